@@ -1,0 +1,122 @@
+"""One validation helper for every public boundary of the package.
+
+Errors name the offending argument and show the expected against the actual shape, as
+kornia's ``KORNIA_CHECK_SHAPE`` does. All checks raise ``ValueError`` (or ``TypeError`` for a
+non-tensor) and never ``assert``: they stay active under ``python -O``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import cast
+
+import torch
+
+__all__ = [
+    "check",
+    "check_finite",
+    "check_mask",
+    "check_points",
+    "check_same_device_dtype",
+    "check_shape",
+]
+
+
+def check(condition: bool, message: str) -> None:
+    """Raise ``ValueError(message)`` when ``condition`` is false."""
+    if not condition:
+        raise ValueError(message)
+
+
+def check_shape(
+    x: object, dims: Sequence[str | int], name: str, sizes: dict[str, int] | None = None
+) -> dict[str, int]:
+    """Check that ``x`` is a tensor whose shape matches ``dims``.
+
+    Args:
+        x: the value to check.
+        dims: one entry per dimension: an int (that exact size), a letter (a named size, which must
+            agree with earlier uses of the same letter in ``sizes``) or ``"*"`` (anything).
+        name: the argument's name, used in the error message.
+        sizes: named sizes seen so far; updated in place and returned.
+
+    Returns:
+        The dictionary of named sizes, including the ones bound by ``x``.
+
+    Raises:
+        TypeError: ``x`` is not a tensor.
+        ValueError: wrong number of dimensions or a size that does not match.
+    """
+    sizes = {} if sizes is None else sizes
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    expected = "(" + ", ".join(str(d) for d in dims) + ")"
+    if x.dim() != len(dims):
+        raise ValueError(f"{name} must have shape {expected}, got {tuple(x.shape)}")
+    for axis, (want, got) in enumerate(zip(dims, x.shape)):
+        if want == "*":
+            continue
+        if isinstance(want, int):
+            if got != want:
+                raise ValueError(
+                    f"{name} must have shape {expected}, got {tuple(x.shape)} (dim {axis} should be {want})"
+                )
+            continue
+        if want in sizes and sizes[want] != got:
+            raise ValueError(
+                f"{name} must have shape {expected} with {want}={sizes[want]} (from the other inputs), "
+                f"got {tuple(x.shape)}"
+            )
+        sizes[want] = int(got)
+    return sizes
+
+
+def check_finite(x: torch.Tensor, name: str) -> None:
+    """Raise when ``x`` holds NaN or Inf."""
+    if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} contains NaN or Inf values")
+
+
+def check_same_device_dtype(named: dict[str, torch.Tensor | None], dtype: bool = True) -> None:
+    """Raise when the given (non-None) floating tensors live on different devices or dtypes."""
+    items = [(k, v) for k, v in named.items() if v is not None]
+    if not items:
+        return
+    ref_name, ref = items[0]
+    for k, v in items[1:]:
+        if v.device != ref.device:
+            raise ValueError(f"{k} is on {v.device} but {ref_name} is on {ref.device}: use one device")
+        if dtype and v.is_floating_point() and ref.is_floating_point() and v.dtype != ref.dtype:
+            raise ValueError(f"{k} has dtype {v.dtype} but {ref_name} has {ref.dtype}: use one dtype")
+
+
+def check_mask(mask: torch.Tensor | None, batch: int, n: int, name: str, device: torch.device) -> torch.Tensor:
+    """Validate an optional ``(B, N)`` boolean validity mask and return it (all-True if ``None``).
+
+    Raises when the mask has the wrong shape or dtype, lives on another device, or marks a batch
+    item as having no valid point (an empty cloud).
+    """
+    if mask is None:
+        return torch.ones(batch, n, dtype=torch.bool, device=device)
+    check_shape(mask, [batch, n], name)
+    if mask.dtype != torch.bool:
+        raise ValueError(f"{name} must be a bool tensor, got {mask.dtype}")
+    if mask.device != device:
+        raise ValueError(f"{name} is on {mask.device} but the points are on {device}")
+    empty = ~mask.any(dim=1)
+    if bool(empty.any()):
+        items = empty.nonzero().flatten().tolist()
+        raise ValueError(f"{name} marks no valid point in batch item(s) {items}: empty cloud")
+    return mask
+
+
+def check_points(x: object, name: str, letter: str, sizes: dict[str, int]) -> dict[str, int]:
+    """Check a ``(B, N, 3)`` float point cloud: shape, dtype, non-empty, finite."""
+    check_shape(x, ["B", letter, 3], name, sizes)
+    x = cast(torch.Tensor, x)
+    if not x.is_floating_point():
+        raise ValueError(f"{name} must be a floating-point tensor, got {x.dtype}")
+    if x.shape[1] == 0:
+        raise ValueError(f"{name} is an empty cloud (0 points)")
+    check_finite(x, name)
+    return sizes
