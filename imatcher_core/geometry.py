@@ -25,6 +25,7 @@ __all__ = [
     "compose_transforms",
     "invert_transform",
     "make_transform",
+    "procrustes_unchecked",
     "random_rotation",
     "random_transform",
     "rotation_angle",
@@ -107,7 +108,8 @@ def weighted_procrustes(
     Degenerate items give the identity transform and ``valid = False``, with finite (zero)
     gradients: all weights zero, all weighted points coincident, or collinear points (rotation
     about the line is undetermined). An item is degenerate when its weight sum is below ``eps`` or
-    when its second singular value of the weighted covariance is below ``eps`` times the first.
+    when its second singular value of the weighted covariance is below ``max(eps, 64 * machine eps)``
+    times the first.
 
     Args:
         src: :math:`(B, M, 3)` source points.
@@ -132,6 +134,21 @@ def weighted_procrustes(
     check_finite(weights, "weights")
     check(bool((weights >= 0).all()), "weights must be non-negative")
 
+    transform, valid = procrustes_unchecked(src, tgt, weights, eps)
+    if return_valid:
+        return transform, valid
+    return transform
+
+
+def procrustes_unchecked(src: Tensor, tgt: Tensor, weights: Tensor, eps: float = 1e-6) -> tuple[Tensor, Tensor]:
+    """:func:`weighted_procrustes` without input validation (for internal hot paths).
+
+    Args:
+        src: :math:`(B, M, 3)`; tgt: :math:`(B, M, 3)`; weights: :math:`(B, M)` non-negative.
+
+    Returns:
+        ``(transform (B, 4, 4), valid (B,) bool)``.
+    """
     total = weights.sum(dim=1, keepdim=True)  # (B, 1)
     has_weight = total.squeeze(1) > eps
     w = weights / total.clamp_min(eps)  # (B, M)
@@ -143,7 +160,8 @@ def weighted_procrustes(
 
     sv = torch.linalg.svdvals(cov.detach())
     spread = sv[:, 0] > eps * eps
-    non_collinear = sv[:, 1] > eps * sv[:, 0].clamp_min(torch.finfo(src.dtype).tiny)
+    rel = max(eps, 64 * torch.finfo(src.dtype).eps)  # float32 round-off alone reaches ~1e-7
+    non_collinear = sv[:, 1] > rel * sv[:, 0].clamp_min(torch.finfo(src.dtype).tiny)
     valid = has_weight & spread & non_collinear
 
     # Degenerate items get a well-conditioned stand-in before the SVD so that neither the forward
@@ -155,9 +173,7 @@ def weighted_procrustes(
     trans = tgt_c - (rot @ src_c[..., None]).squeeze(-1)
     trans = torch.where(valid[:, None], trans, torch.zeros_like(trans))
     transform = make_transform(rot, trans)
-    if return_valid:
-        return transform, valid
-    return transform
+    return transform, valid
 
 
 def make_transform(rotation: Tensor, translation: Tensor) -> Tensor:

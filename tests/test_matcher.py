@@ -1,0 +1,329 @@
+"""IMatcher: shapes, paper semantics, invariances, masks, ablations, gradients, validation."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from imatcher_core import ABLATIONS, IMatcher, IMatcherConfig, MatchResult
+from imatcher_core.geometry import apply_transform, invert_transform, random_transform
+from imatcher_core.matcher import MASKED_LOG_SCORE, spatial_consistency
+
+
+def make_pair(b=2, m=40, n=50, d=32, dtype=torch.float32, seed=0, overlap=True):
+    """Target = a rigid motion of (a superset of) the source; features shared by true pairs."""
+    g = torch.Generator().manual_seed(seed)
+    tgt = torch.randn(b, n, 3, generator=g, dtype=torch.float64)
+    tgt_feats = torch.randn(b, n, d, generator=g, dtype=torch.float64)
+    gt = random_transform(b, dtype=torch.float64, generator=g)  # src -> tgt
+    perm = torch.stack([torch.randperm(n, generator=g)[:m] for _ in range(b)])
+    src = apply_transform(invert_transform(gt), torch.gather(tgt, 1, perm[..., None].expand(-1, -1, 3)))
+    src_feats = torch.gather(tgt_feats, 1, perm[..., None].expand(-1, -1, d))
+    src_feats = src_feats + 0.1 * torch.randn(b, m, d, generator=g, dtype=torch.float64)
+    return [x.to(dtype) for x in (src, tgt, src_feats, tgt_feats, gt)] + [perm]
+
+
+@pytest.fixture
+def small_matcher():
+    torch.manual_seed(0)
+    return IMatcher(IMatcherConfig(feature_dim=32, k=4))
+
+
+class TestConfig:
+    def test_paper_defaults(self):
+        cfg = IMatcherConfig()
+        assert (cfg.feature_dim, cfg.k) == (256, 12)
+        assert cfg.use_gcnn and cfg.use_bilateral and cfg.use_global_consistency and cfg.use_repositioning
+
+    def test_presets_and_ablations(self):
+        assert IMatcherConfig.preset("tudl_rpmnet").feature_dim == 96
+        assert IMatcherConfig.preset("kitti").k == 32
+        with pytest.raises(ValueError, match="valid presets"):
+            IMatcherConfig.preset("nope")
+        assert not IMatcherConfig.ablation("a").use_gcnn
+        assert IMatcherConfig.ablation("e") == IMatcherConfig()
+        with pytest.raises(ValueError, match="valid rows"):
+            IMatcherConfig.ablation("z")
+
+    @pytest.mark.parametrize("kwargs", [{"feature_dim": 30}, {"k": 0}, {"num_groups": 7}, {"sigma_init": 0.0}])
+    def test_invalid_config(self, kwargs):
+        with pytest.raises(ValueError):
+            IMatcherConfig(**kwargs)
+
+    def test_layer_sizes_follow_paper(self):
+        d = 64
+        m = IMatcher(IMatcherConfig(feature_dim=d, k=4))
+        assert m.local.edge1.weight.shape == (d, 2 * d)
+        assert m.local.edge2.weight.shape == (d, d)
+        assert m.local.edge3.weight.shape == (2 * d, d)
+        assert m.local.out.weight.shape == (d, 2 * d)
+        assert m.pair_proj.weight.shape == (d, 2 * d)
+        assert [lin.out_features for lin in m.compat.linears] == [d // 4, d // 2, d]
+        linears = [mod for mod in m.matchability.mlp if isinstance(mod, torch.nn.Linear)]
+        assert next(lin.in_features for lin in linears) == 2 * d
+        assert [lin.out_features for lin in linears] == [d // 4, d // 4, d // 2, 1]
+        assert isinstance(m.input_proj, torch.nn.Identity)
+        assert IMatcher(IMatcherConfig(feature_dim=d, input_dim=96)).input_proj.weight.shape == (d, 96)
+
+
+class TestForward:
+    def test_shapes_and_ranges(self, small_matcher):
+        src, tgt, fs, ft, gt, _ = make_pair()
+        out = small_matcher(src, tgt, fs, ft)
+        assert isinstance(out, MatchResult)
+        assert out.scores.shape == (2, 40, 50) and out.log_scores.shape == (2, 40, 50)
+        assert out.src_matchability.shape == (2, 40) and out.tgt_matchability.shape == (2, 50)
+        assert out.pre_alignment.shape == (2, 4, 4)
+        assert ((out.scores >= 0) & (out.scores <= 1)).all()
+        # S = tau tau^T o softmax_row o softmax_col: rows sum to at most tau_i, columns to tau_j.
+        assert (out.scores.sum(2) <= out.src_matchability + 1e-6).all()
+        assert (out.scores.sum(1) <= out.tgt_matchability + 1e-6).all()
+        torch.testing.assert_close(out.scores, out.log_scores.exp())
+
+    def test_fusion_equation(self, small_matcher):
+        src, tgt, fs, ft, gt, _ = make_pair(dtype=torch.float64)
+        out = small_matcher.double()(src, tgt, fs, ft)
+        s_hat = out.initial_scores
+        expected = (
+            out.src_matchability[:, :, None]
+            * out.tgt_matchability[:, None, :]
+            * torch.softmax(s_hat, 2)
+            * torch.softmax(s_hat, 1)
+        )
+        torch.testing.assert_close(out.scores, expected)
+
+    def test_float64_and_float32(self, dtype):
+        torch.manual_seed(0)
+        m = IMatcher(IMatcherConfig(feature_dim=32, k=4)).to(dtype)
+        src, tgt, fs, ft, gt, _ = make_pair(dtype=dtype)
+        out = m(src, tgt, fs, ft)
+        assert out.scores.dtype == dtype and torch.isfinite(out.log_scores).all()
+
+    def test_repositioning_recovers_pose_on_good_features(self):
+        # With informative features, the guided Procrustes must find the true pose and the
+        # bilateral pairs must be the true correspondences.
+        torch.manual_seed(0)
+        m = IMatcher(IMatcherConfig(feature_dim=32, k=4, use_gcnn=False)).double().eval()
+        m.input_proj.weight.data = 3 * torch.eye(32, dtype=torch.float64)
+        m.input_proj.bias.data.zero_()
+        src, tgt, fs, ft, gt, perm = make_pair(b=2, m=40, n=50, dtype=torch.float64)
+        out = m(src, tgt, fs, ft)
+        assert out.pre_alignment_valid.all()
+        torch.testing.assert_close(out.pre_alignment, gt, atol=1e-3, rtol=0)
+        assert (out.src_pairs == perm).all()
+
+    def test_gt_transform_warps_in_training_only(self, small_matcher):
+        src, tgt, fs, ft, gt, perm = make_pair()
+        small_matcher.train()
+        out = small_matcher(src, tgt, fs, ft, gt_transform=gt)
+        torch.testing.assert_close(out.pre_alignment, gt)
+        assert (out.src_pairs == perm).all()  # GT warp + NN = the true pairs
+        small_matcher.eval()
+        out = small_matcher(src, tgt, fs, ft, gt_transform=gt)
+        assert not torch.allclose(out.pre_alignment, gt)
+
+    def test_no_md_by_md_by_d_tensor(self, small_matcher, monkeypatch):
+        """No tensor of size M x N x d is ever built (the largest is M x k x 2d or M x N)."""
+        src, tgt, fs, ft, _, _ = make_pair(b=1, m=64, n=64, d=32)
+        biggest = []
+        import torch.nn.functional as functional
+
+        def watch(fn):
+            def wrapped(*args, **kwargs):
+                out = fn(*args, **kwargs)
+                if isinstance(out, torch.Tensor):
+                    biggest.append(out.numel())
+                return out
+            return wrapped
+
+        for name in ("linear", "conv2d", "relu", "group_norm"):
+            monkeypatch.setattr(functional, name, watch(getattr(functional, name)))
+        small_matcher(src, tgt, fs, ft)
+        assert max(biggest) < 64 * 64 * 32
+
+
+class TestInvariances:
+    def test_source_permutation_permutes_rows(self, small_matcher):
+        small_matcher.eval()
+        src, tgt, fs, ft, _, _ = make_pair(dtype=torch.float64)
+        small_matcher.double()
+        out = small_matcher(src, tgt, fs, ft)
+        perm = torch.randperm(40, generator=torch.Generator().manual_seed(3))
+        out_p = small_matcher(src[:, perm], tgt, fs[:, perm], ft)
+        torch.testing.assert_close(out_p.scores, out.scores[:, perm], atol=1e-10, rtol=1e-8)
+        torch.testing.assert_close(out_p.src_matchability, out.src_matchability[:, perm])
+
+    def test_rigid_motion_of_target_leaves_scores_unchanged(self, small_matcher):
+        small_matcher.double().eval()
+        src, tgt, fs, ft, _, _ = make_pair(dtype=torch.float64)
+        out = small_matcher(src, tgt, fs, ft)
+        motion = random_transform(2, dtype=torch.float64, generator=torch.Generator().manual_seed(9))
+        out_moved = small_matcher(src, apply_transform(motion, tgt), fs, ft)
+        torch.testing.assert_close(out_moved.scores, out.scores, atol=1e-10, rtol=1e-7)
+        torch.testing.assert_close(out_moved.pre_alignment, motion @ out.pre_alignment, atol=1e-8, rtol=0)
+
+    def test_outlier_gets_lower_consistency(self):
+        g = torch.Generator().manual_seed(0)
+        x = torch.randn(1, 12, 3, generator=g, dtype=torch.float64)
+        y = apply_transform(random_transform(1, dtype=torch.float64, generator=g), x)
+        y[0, 4] += torch.tensor([2.0, -1.5, 1.0], dtype=torch.float64)  # pair 4 is an outlier
+        alpha = spatial_consistency(x, y, torch.ones(1, 12, dtype=torch.bool), torch.tensor(2.0))
+        inliers = torch.cat([alpha[0, :4], alpha[0, 5:]])
+        assert alpha[0, 4] < inliers.min()
+        assert inliers.min() > 0.5 and alpha[0, 4] < 0.5
+
+
+class TestMasks:
+    @pytest.mark.parametrize("training", [False, True])
+    def test_padding_changes_nothing_for_real_points(self, training):
+        torch.manual_seed(0)
+        m = IMatcher(IMatcherConfig(feature_dim=32, k=4)).double().train(training)
+        src, tgt, fs, ft, gt, _ = make_pair(b=2, m=30, n=36, dtype=torch.float64)
+        ref = m(src, tgt, fs, ft, gt_transform=gt)
+        pad_m, pad_n = 7, 5
+        g = torch.Generator().manual_seed(5)
+
+        def pad(x, extra):
+            junk = 100 * torch.randn(x.shape[0], extra, x.shape[2], generator=g, dtype=x.dtype)
+            return torch.cat([x, junk], dim=1)
+
+        src_mask = torch.ones(2, 30 + pad_m, dtype=torch.bool)
+        src_mask[:, 30:] = False
+        tgt_mask = torch.ones(2, 36 + pad_n, dtype=torch.bool)
+        tgt_mask[:, 36:] = False
+        out = m(pad(src, pad_m), pad(tgt, pad_n), pad(fs, pad_m), pad(ft, pad_n),
+                src_mask=src_mask, tgt_mask=tgt_mask, gt_transform=gt)
+        torch.testing.assert_close(out.scores[:, :30, :36], ref.scores, atol=1e-10, rtol=1e-7)
+        torch.testing.assert_close(out.src_matchability[:, :30], ref.src_matchability, atol=1e-10, rtol=1e-7)
+        assert (out.scores[:, 30:] == 0).all() and (out.scores[:, :, 36:] == 0).all()
+        assert (out.log_scores[:, 30:] == MASKED_LOG_SCORE).all()
+        assert (out.src_pairs[:, :30] < 36).all() and (out.src_pairs[:, 30:] == -1).all()
+
+    def test_items_of_different_sizes_in_one_batch(self):
+        torch.manual_seed(0)
+        m = IMatcher(IMatcherConfig(feature_dim=32, k=4)).double().eval()
+        src, tgt, fs, ft, _, _ = make_pair(b=2, m=30, n=36, dtype=torch.float64)
+        src_mask = torch.ones(2, 30, dtype=torch.bool)
+        src_mask[1, 20:] = False
+        out = m(src, tgt, fs, ft, src_mask=src_mask)
+        single = m(src[1:, :20], tgt[1:], fs[1:, :20], ft[1:])
+        torch.testing.assert_close(out.scores[1, :20], single.scores[0], atol=1e-10, rtol=1e-7)
+
+    def test_cloud_smaller_than_k_after_masking(self):
+        # An item with fewer real points than k + 1: missing neighbours are dropped, no crash/NaN.
+        torch.manual_seed(0)
+        m = IMatcher(IMatcherConfig(feature_dim=32, k=6))
+        src, tgt, fs, ft, _, _ = make_pair(b=2, m=20, n=20)
+        src_mask = torch.zeros(2, 20, dtype=torch.bool)
+        src_mask[:, :3] = True
+        out = m(src, tgt, fs, ft, src_mask=src_mask)
+        out.scores.sum().backward()
+        assert torch.isfinite(out.log_scores).all()
+        assert all(p.grad is None or torch.isfinite(p.grad).all() for p in m.parameters())
+
+
+class TestAblations:
+    @pytest.mark.parametrize("row", sorted(ABLATIONS))
+    def test_each_row_runs_and_trains(self, row):
+        torch.manual_seed(0)
+        m = IMatcher(IMatcherConfig.ablation(row, feature_dim=32, k=4))
+        src, tgt, fs, ft, gt, _ = make_pair()
+        out = m(src, tgt, fs, ft, gt_transform=gt)
+        assert out.scores.shape == (2, 40, 50)
+        (-out.log_scores.clamp_min(-30).mean()).backward()
+        grads = [p.grad for p in m.parameters() if p.requires_grad]
+        assert all(gr is not None and torch.isfinite(gr).all() for gr in grads)
+        assert (m.local is None) == (row == "a")
+        assert (m.compat is None) == (row in "abc")
+
+    def test_without_repositioning_pairs_come_from_scores(self):
+        torch.manual_seed(0)
+        m = IMatcher(IMatcherConfig.ablation("d", feature_dim=32, k=4)).eval()
+        src, tgt, fs, ft, _, _ = make_pair()
+        out = m(src, tgt, fs, ft)
+        assert (out.src_pairs == out.initial_scores.argmax(2)).all()
+        assert (out.tgt_pairs == out.initial_scores.argmax(1)).all()
+        torch.testing.assert_close(out.pre_alignment, torch.eye(4).expand(2, 4, 4))
+
+
+class TestGradients:
+    def test_gradcheck_whole_layer(self):
+        torch.manual_seed(0)
+        m = IMatcher(IMatcherConfig(feature_dim=8, k=3, num_groups=2)).double().eval()
+        src, tgt, fs, ft, _, _ = make_pair(b=1, m=7, n=8, d=8, dtype=torch.float64)
+        fs.requires_grad_()
+        ft.requires_grad_()
+
+        def fn(a, b):
+            return m(src, tgt, a, b).log_scores
+
+        assert torch.autograd.gradcheck(fn, (fs, ft), eps=1e-6, atol=1e-5)
+
+    def test_gradcheck_training_mode_with_gt(self):
+        torch.manual_seed(0)
+        m = IMatcher(IMatcherConfig(feature_dim=8, k=3, num_groups=2)).double().train()
+        src, tgt, fs, ft, gt, _ = make_pair(b=2, m=7, n=8, d=8, dtype=torch.float64)
+        fs.requires_grad_()
+
+        def fn(a):
+            return m(src, tgt, a, ft, gt_transform=gt).log_scores
+
+        assert torch.autograd.gradcheck(fn, (fs,), eps=1e-6, atol=1e-5)
+
+    @pytest.mark.parametrize("case", ["duplicates", "collinear", "all_same_features"])
+    def test_degenerate_inputs_finite(self, case):
+        torch.manual_seed(0)
+        m = IMatcher(IMatcherConfig(feature_dim=16, k=4))
+        src, tgt, fs, ft, _, _ = make_pair(b=1, m=12, n=12, d=16)
+        if case == "duplicates":
+            src = src[:, :1].expand(-1, 12, -1).clone()
+            tgt = tgt[:, :1].expand(-1, 12, -1).clone()
+        elif case == "collinear":
+            line = torch.linspace(0, 1, 12)[None, :, None] * torch.tensor([1.0, 2.0, -1.0])
+            src, tgt = line.clone(), line.clone() + 1
+        else:
+            fs = torch.ones_like(fs)
+            ft = torch.ones_like(ft)
+        src.requires_grad_()
+        fs.requires_grad_()
+        out = m(src, tgt, fs, ft)
+        out.log_scores.clamp_min(-50).sum().backward()
+        assert torch.isfinite(out.log_scores).all()
+        assert torch.isfinite(src.grad).all() and torch.isfinite(fs.grad).all()
+
+
+class TestValidation:
+    def _args(self):
+        src, tgt, fs, ft, _, _ = make_pair(b=2, m=10, n=12, d=32)
+        return {"src_xyz": src, "tgt_xyz": tgt, "src_feats": fs, "tgt_feats": ft}
+
+    @pytest.mark.parametrize(
+        "change,match",
+        [
+            (lambda a: a.update(src_xyz=a["src_xyz"][..., :2]), "src_xyz"),
+            (lambda a: a.update(tgt_feats=a["tgt_feats"][:, :5]), "tgt_feats"),
+            (lambda a: a.update(src_feats=a["src_feats"][:1]), "src_feats"),
+            (lambda a: a.update(src_feats=a["src_feats"][..., :16], tgt_feats=a["tgt_feats"][..., :16]), "width"),
+            (lambda a: a["src_xyz"].__setitem__((0, 0, 0), math.nan), "src_xyz contains NaN"),
+            (lambda a: a["tgt_feats"].__setitem__((0, 0, 0), math.inf), "tgt_feats contains NaN or Inf"),
+            (lambda a: a.update(src_xyz=a["src_xyz"][:, :0], src_feats=a["src_feats"][:, :0]), "empty"),
+            (lambda a: a.update(src_xyz=a["src_xyz"][:, :4], src_feats=a["src_feats"][:, :4]), "k=4"),
+            (lambda a: a.update(tgt_xyz=a["tgt_xyz"].double()), "dtype"),
+            (lambda a: a.update(tgt_xyz=a["tgt_xyz"].to("meta")), "device"),
+            (lambda a: a.update(src_mask=torch.zeros(2, 10, dtype=torch.bool)), "empty cloud"),
+            (lambda a: a.update(src_mask=torch.ones(2, 10)), "bool"),
+            (lambda a: a.update(gt_transform=torch.eye(3).expand(2, 3, 3)), "gt_transform"),
+        ],
+    )
+    def test_bad_inputs_name_the_argument(self, small_matcher, change, match):
+        args = self._args()
+        change(args)
+        with pytest.raises((ValueError, TypeError), match=match):
+            small_matcher(**args)
+
+    def test_module_dtype_mismatch(self, small_matcher):
+        args = {k: v.double() for k, v in self._args().items()}
+        with pytest.raises(ValueError, match="parameters"):
+            small_matcher(**args)
