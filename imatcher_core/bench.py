@@ -1,0 +1,234 @@
+"""``imatcher bench``: time and peak memory of IMatcher against the three Sinkhorn layers.
+
+Every method gets the same inputs in one run: points ``(B, M, 3)`` and features ``(B, M, d)``
+for both clouds. The Sinkhorn side includes its score computation ``<f_i, f_j> / sqrt(d)`` so
+that both sides go from features to a score matrix. Times are medians over repeats; peak memory
+is the high-water mark of tensors allocated by the call (tracked on every device, CPU included,
+by a dispatch mode; on CUDA the allocator's own peak is reported when larger).
+
+Run by hand; it prints a table and optionally writes it as CSV/JSON lines. Never used in tests
+for timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import statistics
+import time
+import weakref
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_leaves
+
+from .matcher import IMatcher, IMatcherConfig
+from .sinkhorn import LearnableLogOptimalTransport, log_optimal_transport, rpm_sinkhorn
+
+__all__ = ["BenchRow", "PeakMemory", "add_arguments", "run", "run_benchmark"]
+
+
+class PeakMemory(TorchDispatchMode):
+    """High-water mark of the bytes held by tensors created inside the ``with`` block.
+
+    Storages are counted once however many views share them and released when their last tensor
+    dies; tensors that existed before the block (inputs, parameters) are not counted.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.live = 0
+        self.peak = 0
+        self._refs: dict[tuple[int, str], int] = {}
+
+    def _release(self, key: tuple[int, str], nbytes: int) -> None:
+        count = self._refs.get(key, 0) - 1
+        if count <= 0:
+            self._refs.pop(key, None)
+            self.live -= nbytes
+        else:
+            self._refs[key] = count
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # type: ignore[override]
+        out = func(*args, **(kwargs or {}))
+        for t in tree_leaves(out):
+            if isinstance(t, torch.Tensor) and t.device.type != "meta":
+                storage = t.untyped_storage()
+                key = (storage.data_ptr(), str(t.device))
+                if key in self._refs:
+                    self._refs[key] += 1
+                else:
+                    self._refs[key] = 1
+                    self.live += storage.nbytes()
+                    self.peak = max(self.peak, self.live)
+                weakref.finalize(t, self._release, key, storage.nbytes())
+        return out
+
+
+@dataclass
+class BenchRow:
+    batch: int
+    points: int
+    dim: int
+    method: str
+    iters: int | None
+    forward_ms: float
+    forward_backward_ms: float
+    forward_peak_mb: float
+    forward_backward_peak_mb: float
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _measure(fn: Callable[[], torch.Tensor], device: torch.device, repeats: int, backward: bool) -> tuple[float, float]:
+    """Median wall time (ms) and peak tensor memory (MB) of ``fn`` (+ backward of its sum)."""
+
+    def step() -> None:
+        out = fn()
+        if backward:
+            out.sum().backward()
+
+    step()  # warm-up (allocator, lazy init)
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        start = time.perf_counter()
+        step()
+        _sync(device)
+        times.append((time.perf_counter() - start) * 1e3)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+        base = torch.cuda.memory_allocated(device)
+    with PeakMemory() as tracker:
+        step()
+    peak = tracker.peak
+    if device.type == "cuda":
+        peak = max(peak, torch.cuda.max_memory_allocated(device) - base)
+    return statistics.median(times), peak / 2**20
+
+
+def _cases(
+    batch: int, points: int, dim: int, iters_list: list[int], k: int, device: torch.device, dtype: torch.dtype
+) -> list[tuple[str, int | None, Callable[[bool], Callable[[], torch.Tensor]], list[torch.Tensor]]]:
+    gen = torch.Generator(device="cpu").manual_seed(0)
+    src = torch.randn(batch, points, 3, generator=gen, dtype=dtype).to(device)
+    tgt = torch.randn(batch, points, 3, generator=gen, dtype=dtype).to(device)
+    fs = torch.randn(batch, points, dim, generator=gen, dtype=dtype).to(device)
+    ft = torch.randn(batch, points, dim, generator=gen, dtype=dtype).to(device)
+    feats = [fs, ft]
+    matcher = IMatcher(IMatcherConfig(feature_dim=dim, k=k)).to(device=device, dtype=dtype)
+    bin_score = torch.nn.Parameter(torch.tensor(1.0, dtype=dtype, device=device))
+    cases: list[tuple[str, int | None, Callable[[bool], Callable[[], torch.Tensor]], list[torch.Tensor]]] = []
+
+    def imatcher(train: bool) -> Callable[[], torch.Tensor]:
+        matcher.train(train)
+        return lambda: matcher(src, tgt, fs, ft).log_scores
+
+    cases.append(("IMatcher", None, imatcher, feats))
+
+    def scores() -> torch.Tensor:
+        return fs @ ft.transpose(1, 2) / dim**0.5
+
+    for iters in iters_list:
+        geo = LearnableLogOptimalTransport(iters).to(device=device, dtype=dtype)
+        cases.append(("rpm_sinkhorn", iters, lambda _t, n=iters: (lambda: rpm_sinkhorn(scores(), n_iters=n)), feats))
+        cases.append(
+            ("log_optimal_transport", iters,
+             lambda _t, n=iters: (lambda: log_optimal_transport(scores(), bin_score, n)), feats)
+        )
+        cases.append(("LearnableLogOptimalTransport", iters, lambda _t, g=geo: (lambda: g(scores())), feats))
+    return cases
+
+
+def run_benchmark(
+    sizes: list[int],
+    dims: list[int],
+    batches: list[int],
+    iters_list: list[int],
+    *,
+    k: int = 12,
+    repeats: int = 3,
+    device: str = "cpu",
+    dtype: torch.dtype = torch.float32,
+    progress: bool = True,
+) -> list[BenchRow]:
+    """Run the grid and return one :class:`BenchRow` per (B, M, d, method, iterations)."""
+    dev = torch.device(device)
+    rows: list[BenchRow] = []
+    grid = list(itertools.product(batches, sizes, dims))
+    try:
+        from tqdm import tqdm
+
+        iterator = tqdm(grid, desc="bench", disable=not progress)
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        iterator = grid
+    for batch, points, dim in iterator:
+        for name, iters, make, feats in _cases(batch, points, dim, iters_list, k, dev, dtype):
+            with torch.no_grad():
+                fwd_ms, fwd_mb = _measure(make(False), dev, repeats, backward=False)
+            for f in feats:
+                f.requires_grad_(True)
+            fb_ms, fb_mb = _measure(make(True), dev, repeats, backward=True)
+            for f in feats:
+                f.requires_grad_(False)
+                f.grad = None
+            rows.append(BenchRow(batch, points, dim, name, iters, fwd_ms, fb_ms, fwd_mb, fb_mb))
+    return rows
+
+
+def format_table(rows: list[BenchRow]) -> str:
+    """Markdown table with the ratio IMatcher / method for forward and forward+backward time."""
+    ref = {(r.batch, r.points, r.dim): r for r in rows if r.method == "IMatcher"}
+    lines = [
+        "| B | M=N | d | method | iters | fwd ms | fwd+bwd ms | fwd peak MB | fwd+bwd peak MB "
+        "| IMatcher/this fwd | IMatcher/this fwd+bwd |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        base = ref[(r.batch, r.points, r.dim)]
+        lines.append(
+            f"| {r.batch} | {r.points} | {r.dim} | {r.method} | {r.iters if r.iters is not None else '-'} "
+            f"| {r.forward_ms:.1f} | {r.forward_backward_ms:.1f} | {r.forward_peak_mb:.1f} "
+            f"| {r.forward_backward_peak_mb:.1f} | {base.forward_ms / r.forward_ms:.2f} "
+            f"| {base.forward_backward_ms / r.forward_backward_ms:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def _ints(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--sizes", type=_ints, default=[256, 768, 2048], help="M=N values (comma-separated)")
+    parser.add_argument("--dims", type=_ints, default=[96, 256], help="feature widths d")
+    parser.add_argument("--batches", type=_ints, default=[1, 8], help="batch sizes B")
+    parser.add_argument("--iters", type=_ints, default=[5, 50, 100], help="Sinkhorn iterations")
+    parser.add_argument("--k", type=int, default=12, help="IMatcher graph neighbours")
+    parser.add_argument("--repeats", type=int, default=3, help="timed repeats per case (median reported)")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    parser.add_argument("--quick", action="store_true", help="only B=1, d=256, M=N in {256, 768}")
+    parser.add_argument("--jsonl", default=None, help="also write the rows as JSON lines to this file")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.quick:
+        args.sizes, args.dims, args.batches = [256, 768], [256], [1]
+    rows = run_benchmark(
+        args.sizes, args.dims, args.batches, args.iters, k=args.k, repeats=args.repeats,
+        device=args.device, dtype=getattr(torch, args.dtype),
+    )
+    print(f"device: {args.device}, dtype: {args.dtype}, threads: {torch.get_num_threads()}, k={args.k}")
+    print(format_table(rows))
+    if args.jsonl:
+        with open(args.jsonl, "w") as fh:
+            for r in rows:
+                fh.write(json.dumps(asdict(r)) + "\n")
+    return 0

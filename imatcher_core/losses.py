@@ -1,0 +1,258 @@
+"""Matching losses on log-assignment scores with dustbins.
+
+* :func:`gap_loss`: MDGAT's gap loss, implemented from its formula (the published code's column
+  term is misaligned and it round-trips ``-log(exp(S))``, which overflows on padding).
+* :func:`unassigned_log_scores`: turns the dustbin-less scores of a matcher whose row and column
+  sums are at most 1 into the ``(B, M + 1, N + 1)`` form the gap loss consumes.
+
+Padded (masked) rows and columns are filled with ``-1e12`` by convention, never ``-inf``.
+
+References:
+    Shi et al., "Keypoint Matching for Point Cloud Registration using Multiplex Dynamic Graph
+    Attention Networks" (MDGAT), RA-L 2021.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import cast
+
+import torch
+from torch import Tensor
+
+from ._checks import check, check_finite, check_mask, check_shape
+
+__all__ = ["gap_loss", "unassigned_log_scores"]
+
+PAD_VALUE = -1e12
+"""The log-score that stands for ``-inf`` in padded rows and columns."""
+
+_REDUCTIONS = ("mean", "sum", "none")
+
+
+def _check_log_scores(log_scores: object, name: str, dims: list[str | int]) -> dict[str, int]:
+    """Validate a finite floating 3-D score tensor and return its named sizes."""
+    sizes = check_shape(log_scores, dims, name)
+    log_scores = cast(Tensor, log_scores)
+    check(log_scores.is_floating_point(), f"{name} must be a floating-point tensor, got {log_scores.dtype}")
+    check_finite(log_scores, name)
+    return sizes
+
+
+def _check_matches(matches: object, name: str, valid: Tensor, other_valid: Tensor) -> Tensor:
+    """Validate ``(B, L)`` integer GT matches in ``[-1, L_other)``; return them as long.
+
+    Args:
+        matches: the GT matches to check.
+        name: the argument's name, for error messages.
+        valid: validity of this side, shape ``(B, L)``; it gives the expected shape and device.
+        other_valid: validity of the other side, shape ``(B, L_other)``. Valid entries of
+            ``matches`` must be ``-1`` (unmatched) or the index of a valid point there.
+    """
+    batch, length = valid.shape
+    n_other = other_valid.shape[1]
+    check_shape(matches, [batch, length], name)
+    matches = cast(Tensor, matches)
+    check(
+        not matches.is_floating_point() and not matches.is_complex() and matches.dtype != torch.bool,
+        f"{name} must be an integer tensor, got {matches.dtype}",
+    )
+    check(
+        matches.device == valid.device,
+        f"{name} is on {matches.device} but log_scores is on {valid.device}: use one device",
+    )
+    matches = matches.long()
+    out_of_range = (matches < -1) | (matches >= n_other)
+    if bool(out_of_range.any()):
+        bad = matches[out_of_range]
+        raise ValueError(
+            f"{name} must hold -1 (unmatched) or an index in [0, {n_other - 1}], "
+            f"got values in [{int(bad.min())}, {int(bad.max())}]"
+        )
+    target = torch.gather(other_valid, 1, matches.clamp(min=0))
+    to_padding = valid & (matches >= 0) & ~target
+    if bool(to_padding.any()):
+        items = to_padding.any(dim=1).nonzero().flatten().tolist()
+        raise ValueError(f"{name} matches a valid point to a masked (padded) one in batch item(s) {items}")
+    return matches
+
+
+def _hinge_terms(
+    scores: Tensor, positives: Tensor, anchor_valid: Tensor, negative_valid: Tensor, margin: float
+) -> Tensor:
+    """Per-anchor ``2 * log(1 + sum_j relu(margin + S_aj - S_a,pos(a)))`` over the allowed negatives.
+
+    Args:
+        scores: anchors along dim 1, candidates along dim 2, shape ``(B, A, C)``.
+        positives: index of each anchor's positive candidate, shape ``(B, A)``, in ``[0, C)``.
+        anchor_valid: shape ``(B, A)``; invalid anchors get 0.
+        negative_valid: which candidates may serve as negatives, shape ``(B, C)``.
+        margin: the gap ``gamma``.
+
+    Returns:
+        Shape ``(B, A)``.
+    """
+    pos_score = torch.gather(scores, 2, positives[:, :, None])  # (B, A, 1)
+    is_pos = torch.arange(scores.shape[2], device=scores.device) == positives[:, :, None]  # (B, A, C)
+    allowed = anchor_valid[:, :, None] & negative_valid[:, None, :] & ~is_pos
+    hinge = torch.relu(margin + scores - pos_score)
+    hinge = torch.where(allowed, hinge, torch.zeros_like(hinge))
+    return 2.0 * torch.log1p(hinge.sum(dim=2))
+
+
+def _masked_mean(values: Tensor, valid: Tensor) -> Tensor:
+    """Mean over dim 1 of ``(B, L)`` values restricted to ``valid``; returns ``(B,)``."""
+    values = torch.where(valid, values, torch.zeros_like(values))
+    return values.sum(dim=1) / valid.to(values.dtype).sum(dim=1)
+
+
+def _with_dustbin(mask: Tensor) -> Tensor:
+    """Append an always-valid dustbin entry to a ``(B, L)`` mask, giving ``(B, L + 1)``."""
+    return torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1)
+
+
+def gap_loss(
+    log_scores: Tensor,
+    gt_matches0: Tensor,
+    gt_matches1: Tensor,
+    margin: float = 0.5,
+    src_mask: Tensor | None = None,
+    tgt_mask: Tensor | None = None,
+    reduction: str = "mean",
+) -> Tensor:
+    """MDGAT's gap loss on log-assignment scores with dustbins.
+
+    With ``S = log_scores``, ``g0(i)`` the GT column of row ``i`` (``-1`` meaning the dustbin
+    column ``N``) and ``g1(j)`` the GT row of column ``j`` (``-1`` meaning the dustbin row ``M``),
+    per batch item::
+
+        L_row = mean_{valid i} 2 log(1 + sum_{j in validcols + {N}, j != g0(i)} relu(m + S_ij - S_{i,g0(i)}))
+        L_col = mean_{valid j} 2 log(1 + sum_{i in validrows + {M}, i != g1(j)} relu(m + S_ij - S_{g1(j),j}))
+        L = (L_row + L_col) / 2
+
+    The dustbin row and column are never anchors and the corner is unused. Padded rows and
+    columns are neither anchors nor negatives, so padding an item does not change its loss, and
+    ``-1e12`` padding gives finite values and gradients. The loss works on ``S`` directly (no
+    ``exp``/``log`` round trip).
+
+    Args:
+        log_scores: log-assignment scores with dustbins, shape ``(B, M + 1, N + 1)``, finite.
+        gt_matches0: GT column of each row, shape ``(B, M)``, integer in ``[-1, N)``.
+        gt_matches1: GT row of each column, shape ``(B, N)``, integer in ``[-1, M)``.
+        margin: the gap ``m`` (MDGAT uses 0.5).
+        src_mask: bool validity of the rows, shape ``(B, M)``; ``None`` means all valid.
+        tgt_mask: bool validity of the columns, shape ``(B, N)``; ``None`` means all valid.
+        reduction: ``"mean"`` (over the batch, a scalar), ``"sum"`` (a scalar) or ``"none"``
+            (shape ``(B,)``).
+
+    Returns:
+        The loss: a scalar, or shape ``(B,)`` for ``reduction="none"``.
+
+    Raises:
+        TypeError: a tensor argument is not a tensor.
+        ValueError: bad shapes, dtypes or devices, NaN/Inf scores, GT indices out of range or
+            pointing to padded points, an item without valid rows or columns, a bad ``margin`` or
+            ``reduction``.
+    """
+    sizes = _check_log_scores(log_scores, "log_scores", ["B", "M+1", "N+1"])
+    check(reduction in _REDUCTIONS, f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+    check(
+        isinstance(margin, int | float) and math.isfinite(margin),
+        f"margin must be a finite number, got {margin!r}",
+    )
+    b, m1, n1 = log_scores.shape
+    m, n = m1 - 1, n1 - 1
+    check(m > 0 and n > 0, f"log_scores must have shape (B, M + 1, N + 1) with M, N >= 1, got {(b, m1, n1)}")
+    device = log_scores.device
+    src_mask = check_mask(src_mask, sizes["B"], m, "src_mask", device)
+    tgt_mask = check_mask(tgt_mask, sizes["B"], n, "tgt_mask", device)
+    g0 = _check_matches(gt_matches0, "gt_matches0", src_mask, tgt_mask)
+    g1 = _check_matches(gt_matches1, "gt_matches1", tgt_mask, src_mask)
+
+    pos0 = torch.where(g0 < 0, torch.full_like(g0, n), g0)  # dustbin column for unmatched rows
+    pos1 = torch.where(g1 < 0, torch.full_like(g1, m), g1)  # dustbin row for unmatched columns
+    row_terms = _hinge_terms(log_scores[:, :m, :], pos0, src_mask, _with_dustbin(tgt_mask), margin)
+    col_terms = _hinge_terms(log_scores[:, :, :n].transpose(1, 2), pos1, tgt_mask, _with_dustbin(src_mask), margin)
+    per_item = 0.5 * (_masked_mean(row_terms, src_mask) + _masked_mean(col_terms, tgt_mask))
+    if reduction == "none":
+        return per_item
+    return per_item.sum() if reduction == "sum" else per_item.mean()
+
+
+def _log1mexp(x: Tensor) -> Tensor:
+    """``log(1 - exp(x))`` for ``x < 0``, accurate near 0 and for very negative ``x``."""
+    near_zero = x > -math.log(2.0)
+    # Each branch sees a safe stand-in where it is not selected, so neither can produce an
+    # infinite gradient that the ``where`` would turn into NaN.
+    small = torch.log(-torch.expm1(torch.where(near_zero, x, torch.full_like(x, -1.0))))
+    large = torch.log1p(-torch.exp(torch.where(near_zero, torch.full_like(x, -1.0), x)))
+    return torch.where(near_zero, small, large)
+
+
+def _leftover_log_mass(log_scores: Tensor, dim: int, other_valid: Tensor, eps: float) -> Tensor:
+    """``log(max(1 - sum S, eps))`` along ``dim`` of ``(B, M, N)`` log-scores, over valid entries.
+
+    ``other_valid`` masks the summed axis: shape ``(B, N)`` for ``dim=2``, ``(B, M)`` for ``dim=1``.
+    """
+    keep = other_valid[:, None, :] if dim == 2 else other_valid[:, :, None]
+    masked = log_scores.masked_fill(~keep, PAD_VALUE)
+    total = torch.logsumexp(masked, dim=dim)
+    total = total.clamp(max=math.log1p(-eps))  # a sum >= 1 - eps leaves mass eps (zero gradient)
+    return _log1mexp(total).clamp(min=math.log(eps))
+
+
+def unassigned_log_scores(
+    log_scores: Tensor,
+    src_mask: Tensor | None = None,
+    tgt_mask: Tensor | None = None,
+    eps: float = 1e-6,
+) -> Tensor:
+    """Append dustbins holding the unassigned mass of a dustbin-less soft assignment.
+
+    This is how a dustbin-less matcher (iMatcher's final ``S``, whose row and column sums are at
+    most 1) is trained with :func:`gap_loss`: the dustbin entry of row ``i`` is
+    ``log(1 - sum_j S_ij)`` and that of column ``j`` is ``log(1 - sum_i S_ij)``, both computed in
+    log space (``log1mexp`` of the logsumexp) and clamped below at ``log(eps)``; the unused corner
+    is ``log(eps)``.
+
+    Why this choice: for a matched point the gap loss then rewards putting mass on its true match
+    (it must beat the leftover mass and every other entry by the margin), and for an unmatched
+    point it rewards leaving the row (column) empty, since its positive is the leftover mass.
+    It is a pure function of ``S`` with no extra parameters (unlike a learned dustbin score), and
+    it is exactly the slack mass RPMNet's Sinkhorn leaves in its slack row and column, so a valid
+    row of ``exp(result)`` sums to 1 including its dustbin (as long as its sum is below
+    ``1 - eps``).
+
+    Args:
+        log_scores: log of the soft assignment ``S``, shape ``(B, M, N)``, finite (use ``-1e12``
+            rather than ``-inf`` for zeros).
+        src_mask: bool validity of the rows, shape ``(B, M)``; ``None`` means all valid.
+        tgt_mask: bool validity of the columns, shape ``(B, N)``; ``None`` means all valid.
+        eps: the smallest leftover mass, in ``(0, 1)``; it bounds the dustbin entries below by
+            ``log(eps)`` and keeps them finite when a row or column sums to 1.
+
+    Returns:
+        Log-scores with dustbins, shape ``(B, M + 1, N + 1)``. Entries of masked rows and
+        columns (including their dustbin entries) are ``-1e12``.
+
+    Raises:
+        TypeError: ``log_scores`` is not a tensor.
+        ValueError: bad shape, dtype or device, NaN/Inf, an empty mask, or ``eps`` outside (0, 1).
+    """
+    sizes = _check_log_scores(log_scores, "log_scores", ["B", "M", "N"])
+    check(
+        isinstance(eps, int | float) and 0.0 < eps < 1.0,
+        f"eps must be a number in (0, 1), got {eps!r}",
+    )
+    b, m, n = log_scores.shape
+    check(m > 0 and n > 0, f"log_scores must be non-empty, got shape {(b, m, n)}")
+    src_mask = check_mask(src_mask, sizes["B"], sizes["M"], "src_mask", log_scores.device)
+    tgt_mask = check_mask(tgt_mask, sizes["B"], sizes["N"], "tgt_mask", log_scores.device)
+
+    row_bins = _leftover_log_mass(log_scores, 2, tgt_mask, eps)  # (B, M)
+    col_bins = _leftover_log_mass(log_scores, 1, src_mask, eps)  # (B, N)
+    corner = log_scores.new_full((b, 1, 1), math.log(eps))
+    out = torch.cat([log_scores, row_bins[:, :, None]], dim=2)
+    out = torch.cat([out, torch.cat([col_bins[:, None, :], corner], dim=2)], dim=1)
+    invalid = ~_with_dustbin(src_mask)[:, :, None] | ~_with_dustbin(tgt_mask)[:, None, :]
+    return out.masked_fill(invalid, PAD_VALUE)
