@@ -166,31 +166,46 @@ class MatchResult:
 # Helpers
 
 
-def _masked_group_norm(x: Tensor, valid: Tensor, norm: nn.GroupNorm) -> Tensor:
-    """GroupNorm over the valid entries of a channel-first edge map.
+def _group_norm_affine(x: Tensor, valid: Tensor | None, norm: nn.GroupNorm) -> tuple[Tensor, Tensor]:
+    """Per-channel ``(scale, shift)`` such that ``x * scale + shift`` is GroupNorm of ``x``.
 
-    Statistics per batch item and channel group over every valid ``(point, neighbour)`` entry: what
-    ``nn.GroupNorm`` computes on the map with the padding removed (its fused kernel is used when
-    nothing is padded).
+    Statistics per batch item and channel group over every valid ``(point, neighbour)`` edge:
+    what ``nn.GroupNorm`` computes on the ``(B, C, M, k)`` map with the padding removed. The
+    reductions run over the leading dimensions of a channels-last tensor (vectorised along C).
 
     Args:
-        x: :math:`(B, C, M, k)` features.
-        valid: :math:`(B, M, k)` bool, True for real edges.
+        x: :math:`(B, M, k, C)` edge features (channels last).
+        valid: :math:`(B, M, k)` bool, True for real edges, or ``None`` when all are real.
         norm: the module holding ``num_groups``, ``eps``, ``weight`` and ``bias``.
+
+    Returns:
+        ``scale``, ``shift``: :math:`(B, 1, 1, C)` each.
     """
-    if bool(valid.all()):
-        return F.group_norm(x, norm.num_groups, norm.weight, norm.bias, norm.eps)
-    b, c, m, k = x.shape
+    b, m, k, c = x.shape
     g = norm.num_groups
-    xg = x.reshape(b, g, c // g, m, k)
-    w = valid.to(x.dtype)[:, None, None]  # (B, 1, 1, M, k)
-    count = (w.sum(dim=(2, 3, 4), keepdim=True) * (c // g)).clamp_min(1.0)  # (B, 1, 1, 1, 1)
-    xw = xg * w
-    mean = xw.sum(dim=(2, 3, 4), keepdim=True) / count  # (B, G, 1, 1, 1)
-    var = ((xw * xg).sum(dim=(2, 3, 4), keepdim=True) / count - mean.square()).clamp_min(0.0)
-    scale = torch.rsqrt(var + norm.eps) * norm.weight.reshape(1, g, c // g, 1, 1)
-    shift = norm.bias.reshape(1, g, c // g, 1, 1) - mean * scale
-    return torch.addcmul(shift, xg, scale).reshape(b, c, m, k)
+    flat = x.reshape(b, m * k, c)
+    if valid is None:
+        s1 = flat.sum(1)
+        s2 = flat.square().sum(1)
+        count = x.new_full((b, 1), float(m * k * (c // g)))
+    else:
+        w = valid.reshape(b, m * k, 1).to(x.dtype)
+        weighted = flat * w
+        s1 = weighted.sum(1)
+        s2 = (weighted * flat).sum(1)
+        count = (w.sum(1) * (c // g)).clamp_min(1.0)  # (B, 1)
+    mean = s1.reshape(b, g, c // g).sum(-1) / count  # (B, G)
+    var = (s2.reshape(b, g, c // g).sum(-1) / count - mean.square()).clamp_min(0.0)
+    rstd = torch.rsqrt(var + norm.eps)
+    scale = rstd.repeat_interleave(c // g, dim=1) * norm.weight  # (B, C)
+    shift = norm.bias - mean.repeat_interleave(c // g, dim=1) * scale
+    return scale[:, None, None, :], shift[:, None, None, :]
+
+
+def _group_norm_relu(x: Tensor, valid: Tensor | None, norm: nn.GroupNorm) -> Tensor:
+    """ReLU(GroupNorm(x)) over valid edges, ``(B, M, k, C) -> (B, M, k, C)``."""
+    scale, shift = _group_norm_affine(x, valid, norm)
+    return torch.addcmul(shift, x, scale).relu_()
 
 
 def _masked_batch_norm(x: Tensor, mask: Tensor, norm: nn.BatchNorm1d) -> Tensor:
@@ -314,24 +329,37 @@ class LocalConsistency(nn.Module):
     def forward(self, feats: Tensor, mask: Tensor) -> Tensor:
         """``feats (B, M, d)``, ``mask (B, M)`` -> local descriptors ``h_hat (B, M, d)``.
 
-        Edge features are kept channel-first, ``(B, C, M, k)``, so that the 1x1 layers run as
-        convolutions and GroupNorm uses its fused kernel.
+        Edge maps are channels-last ``(B, M, k, C)`` so every layer is one GEMM. The last layer
+        is never normalised edge by edge: ``max_k ReLU(s y + t) = ReLU(s max_k y + t)`` for
+        ``s >= 0`` (``min_k`` for ``s < 0``), so GroupNorm and ReLU run on the pooled
+        ``(B, M, 2d)`` map only, with the same value and gradient.
         """
         b, m, d = feats.shape
         idx, valid = _knn_in_feature_space(feats, mask, self.k)
+        all_valid = bool(valid.all())
+        edge_mask = None if all_valid else valid
         w_a, w_b = self.edge1.weight[:, :d], self.edge1.weight[:, d:]
-        centre = F.linear(feats, w_a + w_b, self.edge1.bias).transpose(1, 2)  # (B, d, M)
-        neighbour = F.linear(feats, w_b).transpose(1, 2)  # (B, d, M)
-        gathered = neighbour.gather(2, idx.reshape(b, 1, m * self.k).expand(-1, d, -1))
-        x = centre[..., None] - gathered.reshape(b, d, m, self.k)  # (B, d, M, k)
-        for linear, norm in ((None, self.norm1), (self.edge2, self.norm2), (self.edge3, self.norm3)):
-            if linear is not None:
-                x = F.conv2d(x, linear.weight[:, :, None, None], linear.bias)
-            x = F.relu(_masked_group_norm(x, valid, norm))
-        # ReLU outputs are >= 0, so zeroing invalid edges before the max removes them exactly
-        # (and gives 0 for a point without any neighbour).
-        x = x.masked_fill(~valid[:, None], 0.0).amax(dim=-1)  # (B, 2d, M)
-        return self.out(x.transpose(1, 2))
+        centre = F.linear(feats, w_a + w_b, self.edge1.bias)  # (B, M, d)
+        neighbour = F.linear(feats, w_b)  # (B, M, d)
+        x = centre[:, :, None, :] - _gather_rows(neighbour, idx)  # (B, M, k, d)
+        x = _group_norm_relu(x, edge_mask, self.norm1)
+        x = _group_norm_relu(self.edge2(x), edge_mask, self.norm2)
+        y = self.edge3(x)  # (B, M, k, 2d)
+        scale, shift = _group_norm_affine(y, edge_mask, self.norm3)
+        if all_valid:
+            y_max, y_min = y.amax(dim=2), y.amin(dim=2)
+        else:
+            invalid = ~valid[..., None]
+            y_max = y.masked_fill(invalid, -math.inf).amax(dim=2)
+            y_min = y.masked_fill(invalid, math.inf).amin(dim=2)
+            lonely = ~valid.any(dim=2, keepdim=True)  # a point without any real neighbour
+            y_max = y_max.masked_fill(lonely, 0.0)
+            y_min = y_min.masked_fill(lonely, 0.0)
+        scale, shift = scale[:, :, 0], shift[:, :, 0]  # (B, 1, 2d)
+        pooled = F.relu(torch.where(scale >= 0, y_max, y_min) * scale + shift)  # (B, M, 2d)
+        if not all_valid:
+            pooled = pooled.masked_fill(~valid.any(dim=2, keepdim=True), 0.0)
+        return self.out(pooled)
 
 
 class SpatialCompatibility(nn.Module):
