@@ -327,3 +327,49 @@ class TestValidation:
         args = {k: v.double() for k, v in self._args().items()}
         with pytest.raises(ValueError, match="parameters"):
             small_matcher(**args)
+
+
+class TestLocalConsistencyMatchesNaiveEdgeConv:
+    """The optimised EdgeConv equals the paper's definition computed naively on full edge tensors."""
+
+    @staticmethod
+    def naive(block, feats, idx):
+        b, m, d = feats.shape
+        nbr = torch.stack([feats[i, idx[i]] for i in range(b)])  # (B, M, k, d)
+        centre = feats[:, :, None, :].expand_as(nbr)
+        x = torch.cat([centre, centre - nbr], dim=-1)  # [f_i, f_i - f_j], (B, M, k, 2d)
+
+        def gn_relu(t, norm):
+            return torch.relu(norm(t.permute(0, 3, 1, 2)).permute(0, 2, 3, 1))
+
+        x = gn_relu(block.edge1(x), block.norm1)
+        x = gn_relu(block.edge2(x), block.norm2)
+        x = gn_relu(block.edge3(x), block.norm3)
+        return block.out(x.amax(dim=2))
+
+    def test_equal_to_naive(self):
+        from imatcher_core.matcher import LocalConsistency, _knn_in_feature_space
+
+        torch.manual_seed(0)
+        block = LocalConsistency(16, 5, 4).double()
+        for norm in (block.norm1, block.norm2, block.norm3):  # non-trivial affine, negative scales too
+            norm.weight.data.normal_()
+            norm.bias.data.normal_()
+        feats = torch.randn(2, 20, 16, dtype=torch.float64)
+        mask = torch.ones(2, 20, dtype=torch.bool)
+        idx, _ = _knn_in_feature_space(feats, mask, 5)
+        assert not (idx == torch.arange(20)[None, :, None]).any()  # self is not a neighbour
+        torch.testing.assert_close(block(feats, mask), self.naive(block, feats, idx))
+
+    def test_masked_group_norm_equals_cropped(self):
+        from imatcher_core.matcher import _group_norm_affine
+
+        norm = torch.nn.GroupNorm(4, 16).double()
+        norm.weight.data.normal_()
+        norm.bias.data.normal_()
+        x = torch.randn(1, 10, 3, 16, dtype=torch.float64)
+        valid = torch.ones(1, 10, 3, dtype=torch.bool)
+        valid[0, 7:] = False
+        scale, shift = _group_norm_affine(x, valid, norm)
+        ref = norm(x[:, :7].permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+        torch.testing.assert_close((x * scale + shift)[:, :7], ref)
