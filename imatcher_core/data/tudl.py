@@ -1,0 +1,392 @@
+"""TUD-L (BOP format) registration pairs, following the DiffusionReg protocol.
+
+A pair is built from one annotated object instance in one depth frame:
+
+* source: the depth pixels inside the object's ``mask_visib`` back-projected to the camera
+  frame (``z = d * depth_scale``, ``x = (u - cx) z / fx``, ``y = (v - cy) z / fy``), cropped to
+  twice the object's ground-truth 3D bounding box, ``num_src`` points drawn with replacement and
+  centred on their mean;
+* target: ``num_tgt`` vertices of the object model;
+* all lengths (mm) divided by ``scale`` (256);
+* ``transform`` maps the source onto the target (camera frame to model frame), from the BOP pose
+  ``p_cam = R p_model + t``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+from scipy.spatial import cKDTree
+from torch.utils.data import Dataset
+
+from .errors import format_error
+from .meshes import vertex_normals
+from .ply import read_ply
+from .render import backproject
+from .sampling import random_indices
+
+__all__ = ["TUDLPairs", "estimate_normals", "read_depth_png", "read_json", "read_mask_png"]
+
+
+def read_json(path: Path) -> Any:
+    """Load a JSON file; a missing file or bad JSON raises :class:`DatasetFormatError`."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.load(fh)
+    except FileNotFoundError:
+        raise format_error(path, "file not found") from None
+    except json.JSONDecodeError as exc:
+        raise format_error(path, f"invalid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise format_error(path, f"cannot read JSON file ({exc})") from None
+
+
+def _read_png(path: Path, what: str) -> np.ndarray:
+    try:
+        with Image.open(path) as img:
+            arr = np.array(img)
+    except FileNotFoundError:
+        raise format_error(path, f"{what} PNG not found") from None
+    except (UnidentifiedImageError, OSError, ValueError) as exc:
+        raise format_error(path, f"not a readable {what} PNG ({exc})") from None
+    if arr.ndim == 3:  # a colour-saved mask: use the first channel
+        arr = arr[..., 0]
+    if arr.ndim != 2:
+        raise format_error(path, f"{what} image must be 2-D, got shape {arr.shape}")
+    return arr
+
+
+def read_depth_png(path: Path) -> np.ndarray:
+    """A 16-bit depth PNG as an :math:`(H, W)` float64 array of raw values (multiply by depth_scale)."""
+    return _read_png(path, "depth").astype(np.float64)
+
+
+def read_mask_png(path: Path) -> np.ndarray:
+    """A mask PNG as an :math:`(H, W)` bool array (non-zero = object)."""
+    return _read_png(path, "mask") > 0
+
+
+def estimate_normals(
+    points: np.ndarray, *, k: int = 30, query: np.ndarray | None = None, viewpoint: np.ndarray | None = None
+) -> np.ndarray:
+    """PCA normals from the ``k`` nearest neighbours (scipy ``cKDTree``).
+
+    Args:
+        points: :math:`(N, 3)` the cloud that provides the neighbourhoods.
+        k: neighbourhood size (clipped to N).
+        query: :math:`(M, 3)` points whose normals are wanted (default: ``points``).
+        viewpoint: :math:`(3,)` when given, normals are flipped to face it.
+
+    Returns:
+        :math:`(M, 3)` unit normals (the smallest-eigenvalue direction of each neighbourhood).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    q = pts if query is None else np.asarray(query, dtype=np.float64)
+    k = int(min(k, len(pts)))
+    if k < 3:
+        return np.tile(np.array([0.0, 0.0, -1.0]), (len(q), 1))
+    _, nn = cKDTree(pts).query(q, k=k)
+    nb = pts[nn]  # (M, k, 3)
+    nb = nb - nb.mean(axis=1, keepdims=True)
+    cov = np.einsum("mki,mkj->mij", nb, nb)
+    _, vecs = np.linalg.eigh(cov)
+    normals = vecs[:, :, 0]
+    if viewpoint is not None:
+        flip = np.einsum("ij,ij->i", normals, np.asarray(viewpoint, dtype=np.float64) - q) < 0
+        normals[flip] *= -1
+    return normals
+
+
+@dataclass(frozen=True)
+class _Entry:
+    scene_id: int
+    im_id: int
+    gt_id: int
+    obj_id: int
+    cam_k: np.ndarray  # (3, 3)
+    depth_scale: float
+    rot: np.ndarray  # (3, 3) model -> camera
+    trans: np.ndarray  # (3,) mm
+    depth_path: Path
+    mask_path: Path
+
+
+@dataclass(frozen=True)
+class _Model:
+    points: np.ndarray  # (V, 3) mm
+    normals: np.ndarray  # (V, 3)
+    box_min: np.ndarray  # (3,) mm, model frame
+    box_max: np.ndarray
+
+
+def _floats(value: Any, size: int, path: Path, field: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise format_error(path, f"expected {size} numbers, got {value!r:.60}", field) from None
+    if arr.size != size or not np.all(np.isfinite(arr)):
+        raise format_error(path, f"expected {size} finite numbers, got {arr.size}", field)
+    return arr
+
+
+def _get(mapping: Any, key: str, path: Path, where: str) -> Any:
+    if not isinstance(mapping, dict) or key not in mapping:
+        raise format_error(path, f"missing key '{key}'", where)
+    return mapping[key]
+
+
+class TUDLPairs(Dataset):
+    """Source-scan / model pairs from a BOP-format TUD-L folder.
+
+    Layout read: ``root/models/{models_info.json, obj_XXXXXX.ply}`` and
+    ``root/<split>/<scene:06d>/{scene_camera.json, scene_gt.json, scene_gt_info.json,
+    depth/<im:06d>.png, mask_visib/<im:06d>_<gt:06d>.png}``. The index is built once from the
+    JSON files; PNGs are read per item. Nothing is ever written into ``root``.
+
+    Sampling is deterministic: at test time (``train=False``) it depends on ``(seed, index)``
+    only, in training on ``(seed, epoch, index)`` with the epoch set by :meth:`set_epoch`.
+
+    Args:
+        root: the dataset folder (holding ``models/`` and the split folders).
+        split: split folder name, e.g. ``"test"``, ``"train_real"``.
+        objects: object ids to keep (default: every object of ``models_info.json``).
+        num_src: source points, drawn with replacement.
+        num_tgt: target (model vertex) points, drawn without replacement when possible.
+        scale: lengths (mm) are divided by this.
+        normals: also return ``src_normals`` (kNN-PCA on the depth points, facing the camera)
+            and ``tgt_normals`` (from the PLY, else from its faces).
+        noise_std: std of Gaussian noise added to the source points, in output units.
+        train: training mode (per-epoch sampling).
+        seed: base seed.
+        frames_per_object: keep at most this many instances per object, evenly spaced over the
+            sorted (scene, image, instance) list; ``None`` keeps all.
+        min_visible_px: skip instances whose ``px_count_visib`` (``scene_gt_info.json``, when
+            present) is below this.
+        crop_factor: the crop box is the model's bounding box scaled by this about its centre.
+        normal_k: neighbourhood size for the source normals.
+
+    Items are dicts: ``src`` :math:`(num\\_src, 3)`, ``tgt`` :math:`(num\\_tgt, 3)`,
+    ``transform`` :math:`(4, 4)` (float32 tensors; ``apply_transform(transform, src)`` lies on the
+    target surface), optional ``src_normals`` / ``tgt_normals``, and int ``obj_id``,
+    ``scene_id``, ``im_id``, ``gt_id``.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str = "test",
+        objects: list[int] | tuple[int, ...] | None = None,
+        num_src: int = 512,
+        num_tgt: int = 1024,
+        scale: float = 256.0,
+        normals: bool = False,
+        noise_std: float = 0.0,
+        train: bool = False,
+        seed: int = 0,
+        frames_per_object: int | None = None,
+        *,
+        min_visible_px: int = 30,
+        crop_factor: float = 2.0,
+        normal_k: int = 30,
+    ) -> None:
+        if num_src <= 0 or num_tgt <= 0:
+            raise ValueError(f"num_src and num_tgt must be positive, got {num_src}, {num_tgt}")
+        if scale <= 0:
+            raise ValueError(f"scale must be positive, got {scale}")
+        self.root = Path(root)
+        self.split = split
+        self.num_src, self.num_tgt = int(num_src), int(num_tgt)
+        self.scale = float(scale)
+        self.normals = bool(normals)
+        self.noise_std = float(noise_std)
+        self.train = bool(train)
+        self.seed = int(seed)
+        self.crop_factor = float(crop_factor)
+        self.normal_k = int(normal_k)
+        self.epoch = 0
+        info_path = self.root / "models" / "models_info.json"
+        models_info = read_json(info_path)
+        if not isinstance(models_info, dict):
+            raise format_error(info_path, "expected an object mapping obj_id to its info")
+        if objects is None:
+            try:
+                objects = sorted(int(k) for k in models_info)
+            except ValueError:
+                raise format_error(info_path, "keys must be object ids") from None
+        self.objects = [int(o) for o in objects]
+        self.entries = self._build_index(min_visible_px, frames_per_object)
+        self.models = {o: self._load_model(o, models_info, info_path) for o in self.objects}
+
+    # --- index --------------------------------------------------------------------------
+
+    def _build_index(self, min_visible_px: int, frames_per_object: int | None) -> list[_Entry]:
+        split_dir = self.root / self.split
+        if not split_dir.is_dir():
+            raise format_error(split_dir, f"split folder '{self.split}' not found")
+        scenes = sorted(p for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit())
+        if not scenes:
+            raise format_error(split_dir, "no scene folders (6-digit names)")
+        wanted = set(self.objects)
+        per_obj: dict[int, list[_Entry]] = {o: [] for o in self.objects}
+        for scene in scenes:
+            cam_path, gt_path, info_path = (
+                scene / n for n in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json")
+            )
+            cams, gts = read_json(cam_path), read_json(gt_path)
+            infos = read_json(info_path) if info_path.exists() else None
+            if not isinstance(gts, dict):
+                raise format_error(gt_path, "expected an object keyed by image id")
+            for im_key in sorted(gts, key=lambda s: int(s) if s.isdigit() else -1):
+                if not im_key.isdigit():
+                    raise format_error(gt_path, "image ids must be integers", f"'{im_key}'")
+                im_id = int(im_key)
+                insts = gts[im_key]
+                if not isinstance(insts, list):
+                    raise format_error(gt_path, "expected a list of instances", f"image {im_id}")
+                if not any(isinstance(g, dict) and g.get("obj_id") in wanted for g in insts):
+                    continue
+                cam = _get(cams, im_key, cam_path, f"image {im_id}")
+                cam_k = _floats(
+                    _get(cam, "cam_K", cam_path, f"image {im_id}"), 9, cam_path, f"image {im_id}: cam_K"
+                )
+                ds = _floats(
+                    _get(cam, "depth_scale", cam_path, f"image {im_id}"),
+                    1,
+                    cam_path,
+                    f"image {im_id}: depth_scale",
+                )[0]
+                for gt_id, g in enumerate(insts):
+                    where = f"image {im_id}, instance {gt_id}"
+                    obj_id = _get(g, "obj_id", gt_path, where)
+                    if obj_id not in wanted:
+                        continue
+                    rot = _floats(_get(g, "cam_R_m2c", gt_path, where), 9, gt_path, f"{where}: cam_R_m2c")
+                    trans = _floats(_get(g, "cam_t_m2c", gt_path, where), 3, gt_path, f"{where}: cam_t_m2c")
+                    if infos is not None and min_visible_px > 0:
+                        inf_list = _get(infos, im_key, info_path, f"image {im_id}")
+                        if not isinstance(inf_list, list) or gt_id >= len(inf_list):
+                            raise format_error(info_path, "no entry for this instance", where)
+                        px = _get(inf_list[gt_id], "px_count_visib", info_path, where)
+                        if px < min_visible_px:
+                            continue
+                    per_obj[int(obj_id)].append(
+                        _Entry(
+                            int(scene.name),
+                            im_id,
+                            gt_id,
+                            int(obj_id),
+                            cam_k.reshape(3, 3),
+                            float(ds),
+                            rot.reshape(3, 3),
+                            trans,
+                            scene / "depth" / f"{im_id:06d}.png",
+                            scene / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png",
+                        )
+                    )
+        entries: list[_Entry] = []
+        for obj in self.objects:
+            lst = per_obj[obj]
+            if frames_per_object is not None and len(lst) > frames_per_object:
+                keep = np.unique(np.linspace(0, len(lst) - 1, frames_per_object).round().astype(int))
+                lst = [lst[i] for i in keep]
+            entries += lst
+        if not entries:
+            raise format_error(split_dir, f"no annotated instance of objects {self.objects}")
+        return entries
+
+    def _load_model(self, obj_id: int, models_info: dict, info_path: Path) -> _Model:
+        info = _get(models_info, str(obj_id), info_path, f"obj_id {obj_id}")
+        mesh = read_ply(self.root / "models" / f"obj_{obj_id:06d}.ply")
+        pts = mesh.vertices
+        if mesh.normals is not None:
+            nrm = mesh.normals / np.maximum(np.linalg.norm(mesh.normals, axis=1, keepdims=True), 1e-12)
+        elif len(mesh.faces):
+            nrm = vertex_normals(pts, mesh.faces)
+        else:
+            nrm = estimate_normals(pts, viewpoint=None)
+        keys = [f"{p}_{a}" for p in ("min", "size") for a in "xyz"]
+        if isinstance(info, dict) and all(k in info for k in keys):
+            lo = np.array([info[f"min_{a}"] for a in "xyz"], dtype=np.float64)
+            hi = lo + np.array([info[f"size_{a}"] for a in "xyz"], dtype=np.float64)
+        else:
+            lo, hi = pts.min(axis=0), pts.max(axis=0)
+        return _Model(pts, nrm, lo, hi)
+
+    # --- items --------------------------------------------------------------------------
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the training sampling of ``epoch`` (no effect when ``train=False``)."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def _rng(self, index: int) -> np.random.Generator:
+        key = [self.seed, self.epoch, index] if self.train else [self.seed, index]
+        return np.random.default_rng(key)
+
+    def source_points(self, index: int) -> np.ndarray:
+        """All cropped observed points of item ``index`` in the camera frame, :math:`(N, 3)` mm."""
+        e = self.entries[index]
+        depth = read_depth_png(e.depth_path)
+        mask = read_mask_png(e.mask_path)
+        if depth.shape != mask.shape:
+            raise format_error(e.mask_path, f"mask shape {mask.shape} differs from depth shape {depth.shape}")
+        pts = backproject(depth * e.depth_scale, e.cam_k, mask)
+        model = self.models[e.obj_id]
+        local = (pts - e.trans) @ e.rot  # model frame: R^T (p - t)
+        centre = (model.box_min + model.box_max) / 2
+        half = (model.box_max - model.box_min) / 2 * self.crop_factor
+        pts = pts[np.all(np.abs(local - centre) <= half, axis=1)]
+        if len(pts) == 0:
+            raise format_error(
+                e.mask_path,
+                "no valid depth pixel inside the mask and the crop box",
+                f"scene {e.scene_id}, image {e.im_id}, instance {e.gt_id}",
+            )
+        return pts
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} items")
+        e = self.entries[index]
+        rng = self._rng(index)
+        obs = self.source_points(index)
+        pick = rng.integers(0, len(obs), size=self.num_src)
+        src_mm = obs[pick]
+        centre = src_mm.mean(axis=0)
+        src = (src_mm - centre) / self.scale
+        if self.noise_std > 0:
+            src = src + rng.standard_normal(src.shape) * self.noise_std
+        model = self.models[e.obj_id]
+        tpick = random_indices(len(model.points), self.num_tgt, rng)
+        tgt = model.points[tpick] / self.scale
+        transform = np.eye(4)
+        transform[:3, :3] = e.rot.T
+        transform[:3, 3] = e.rot.T @ (centre - e.trans) / self.scale
+        item: dict[str, Any] = {
+            "src": torch.from_numpy(src.astype(np.float32)),
+            "tgt": torch.from_numpy(tgt.astype(np.float32)),
+            "transform": torch.from_numpy(transform.astype(np.float32)),
+            "obj_id": e.obj_id,
+            "scene_id": e.scene_id,
+            "im_id": e.im_id,
+            "gt_id": e.gt_id,
+        }
+        if self.normals:
+            sn = estimate_normals(obs, k=self.normal_k, query=src_mm, viewpoint=np.zeros(3))
+            item["src_normals"] = torch.from_numpy(sn.astype(np.float32))
+            item["tgt_normals"] = torch.from_numpy(model.normals[tpick].astype(np.float32))
+        return item
+
+    def __repr__(self) -> str:
+        return (
+            f"TUDLPairs(root={str(self.root)!r}, split={self.split!r}, objects={self.objects}, "
+            f"items={len(self)}, train={self.train})"
+        )
