@@ -1,0 +1,426 @@
+"""Swap the matching layer of a DCP model (learning3d, WangYueFt/dcp, DiffusionReg) for iMatcher.
+
+DCP's matching lives in its ``SVDHead``: ``forward(src_embedding (B,C,M), tgt_embedding (B,C,N),
+src, tgt) -> (R (B,3,3), t (B,3))`` with points ``(B,3,M)`` (learning3d's head takes ``(B,M,3)``
+when its ``input_shape == "bnc"`` and permutes; the patched head mirrors whichever layout the
+given head uses). :func:`patch` gives that head instance a per-instance subclass whose forward
+runs the chosen matcher and a weighted Procrustes; the contract (inputs and ``(R, t)``) is
+unchanged, so the rest of the model and its losses keep working.
+
+Matchers:
+
+* ``"softmax"``: DCP's own row-softmax of ``srcᵀtgt/√C``, soft correspondences, uniform weights
+  (equal to the unpatched head to ~1e-7).
+* ``"sinkhorn"``: the paper's "DCP (Sink.)": RPMNet's slack Sinkhorn (5 iterations) on the same
+  logits ``srcᵀtgt/√C``.
+* ``"imatcher"``: :class:`~imatcher_core.IMatcher` (``input_dim = C``, ``feature_dim``/``k`` from the
+  preset) on the points ``(B,M,3)`` and the embeddings transposed to ``(B,M,C)``.
+
+Pose: in training, weighted Procrustes over the soft correspondences (soft target
+``S·tgt / rowsum``, weight ``rowsum``); in evaluation (``model.eval()``) with ``binarize`` (the
+default for ``"sinkhorn"`` and ``"imatcher"``, as in the paper), mutual top-1 binarisation then
+weighted Procrustes with the kept pairs' scores as weights; an item with fewer than 3 pairs gets the
+identity (``weighted_procrustes``'s degenerate path, no exception).
+
+Device: everything follows the model's device. Note that learning3d's ``DGCNN`` (its
+``get_graph_feature``) builds its indices on ``cuda`` whenever CUDA is available, whatever device
+the input is on, so a learning3d DCP on the CPU of a CUDA machine fails inside DGCNN (not in this
+adapter); WangYueFt/dcp and DiffusionReg hard-code ``cuda`` in their DGCNN.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import fields
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from imatcher_core.geometry import make_transform, weighted_procrustes
+from imatcher_core.matcher import IMatcherConfig
+from imatcher_core.patching import apply_patch, get_patch, remove_patch
+from imatcher_core.registration import (
+    MATCHERS,
+    AdapterPreset,
+    MatchingLayer,
+    MatchRecord,
+    find_layer,
+    layer_records,
+    record_gap_loss,
+    record_inlier_ratio,
+)
+
+__all__ = [
+    "FLAVORS",
+    "PRESETS",
+    "build_model",
+    "detect",
+    "estimate",
+    "gap_loss",
+    "inlier_ratio",
+    "is_patched",
+    "last_match",
+    "last_matches",
+    "patch",
+    "patched",
+    "set_ground_truth",
+    "unpatch",
+]
+
+TAG = "dcp"
+
+#: The DCP implementations this adapter recognises (by structure), with how each is called.
+FLAVORS = {
+    "learning3d": "learning3d.models.DCP: forward(template, source) on (B,N,3) -> dict with est_T",
+    "wangyueft": "WangYueFt/dcp model.DCP: forward(src, tgt) on (B,3,N) -> (R_ab, t_ab, R_ba, t_ba)",
+    "diffusionreg": "Jiang-HB/DiffusionReg modules.DCP.dcp.DCP: forward(data dict) -> (R, t)",
+}
+
+#: Paper defaults ("Training parameters" table). TUD-L DCP: d=256, k=12, batch 16, 20 epochs, Adam 1e-4.
+PRESETS: dict[str, AdapterPreset] = {
+    "tudl": AdapterPreset(
+        name="tudl",
+        matcher=IMatcherConfig(feature_dim=256, k=12),
+        epochs=20,
+        batch_size=16,
+        lr=1e-4,
+        emb_dims=512,
+    ),
+}
+
+_CONFIG_FIELDS = {f.name for f in fields(IMatcherConfig)} - {"input_dim"}
+
+
+# ----------------------------------------------------------------------------------------------
+# Detection
+
+
+def _original_class(net: nn.Module) -> type:
+    record = get_patch(net)
+    if record is not None:
+        for module, original, _ in record.changed:
+            if module is net:
+                return original
+    return type(net)
+
+
+def _unsupported(net: object, why: str) -> TypeError:
+    listing = "; ".join(f"{k} ({v})" for k, v in FLAVORS.items())
+    return TypeError(
+        f"imatcher_dcp does not support {type(net).__module__}.{type(net).__qualname__}: {why}. "
+        f"Supported: DCP models with head='svd' from {listing}"
+    )
+
+
+def detect(net: object) -> str:
+    """Which DCP implementation ``net`` is, from its structure (attributes and signatures).
+
+    A supported model has ``emb_nn``, ``pointer`` and an SVD ``head`` (a module with a (3, 3)
+    ``reflect`` tensor and ``emb_dims``, called as ``head(src_emb, tgt_emb, src, tgt)``); the
+    flavour follows from the model's ``forward`` signature.
+
+    Returns:
+        One of :data:`FLAVORS`.
+
+    Raises:
+        TypeError: not a supported DCP (the message lists what is supported).
+    """
+    if not isinstance(net, nn.Module):
+        raise _unsupported(net, "not a torch.nn.Module")
+    for attr in ("emb_nn", "pointer", "head"):
+        if not isinstance(getattr(net, attr, None), nn.Module):
+            raise _unsupported(net, f"no submodule {attr!r}")
+    head = net.head
+    reflect = getattr(head, "reflect", None)
+    if not isinstance(reflect, Tensor) or tuple(reflect.shape) != (3, 3) or not hasattr(head, "emb_dims"):
+        raise _unsupported(net, "its head is not DCP's SVDHead (no (3, 3) 'reflect' and 'emb_dims'; head='mlp'?)")
+    params = list(inspect.signature(_original_class(net).forward).parameters.values())[1:]
+    names = [p.name for p in params]
+    if names[:2] == ["template", "source"]:
+        return "learning3d"
+    if names == ["data"]:
+        return "diffusionreg"
+    if params and params[0].kind is inspect.Parameter.VAR_POSITIONAL:
+        return "wangyueft"
+    raise _unsupported(net, f"unrecognised forward signature {names}")
+
+
+# ----------------------------------------------------------------------------------------------
+# The patched methods
+
+
+def _points_bn3(head: nn.Module, points: Tensor) -> Tensor:
+    """The head's point argument as ``(B, N, 3)`` (learning3d ``input_shape="bnc"`` or ``(B, 3, N)``)."""
+    return points if getattr(head, "input_shape", "bcn") == "bnc" else points.transpose(1, 2)
+
+
+def _patched_head_forward(self: nn.Module, *inputs: Tensor) -> tuple[Tensor, Tensor]:
+    """DCP head contract: ``(src_emb (B,C,M), tgt_emb (B,C,N), src, tgt) -> (R (B,3,3), t (B,3))``."""
+    src_emb, tgt_emb, src, tgt = inputs[:4]
+    layer: MatchingLayer = self.imatcher  # type: ignore[assignment]
+    src_xyz, tgt_xyz = _points_bn3(self, src), _points_bn3(self, tgt)
+    d_k = src_emb.size(1)
+    logits = torch.matmul(src_emb.transpose(2, 1).contiguous(), tgt_emb) / math.sqrt(d_k)
+    feats = (src_emb.transpose(1, 2), tgt_emb.transpose(1, 2)) if layer.matcher == "imatcher" else (None, None)
+    # With cycle=True the model calls the head a second time, target onto source.
+    scores, _ = layer.match(src_xyz, tgt_xyz, *feats, logits=logits, reversed=len(layer.records) % 2 == 1)
+    if layer.matcher == "softmax" and not layer.use_binarized:
+        # Rows sum to one: DCP's own solve, uniform weights and its soft correspondences
+        # tgt @ scoresᵀ, in its operation order (parity with the unpatched head to ~3e-7).
+        corr = torch.matmul(tgt_xyz.transpose(1, 2), scores.transpose(2, 1).contiguous()).transpose(1, 2)
+        transform = weighted_procrustes(src_xyz, corr)
+    else:
+        transform, _ = layer.solve(scores, src_xyz, tgt_xyz)
+    return transform[:, :3, :3], transform[:, :3, 3]
+
+
+def _patched_root_forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
+    """The model's own forward, after clearing the previous pass's match records."""
+    self.head.imatcher.begin()  # type: ignore[union-attr]
+    return super(type(self), self).forward(*args, **kwargs)
+
+
+# ----------------------------------------------------------------------------------------------
+# Public API
+
+
+def _options(matcher: str, preset: str, binarize: bool | None, overrides: dict[str, Any]) -> dict[str, Any]:
+    if matcher not in MATCHERS:
+        raise ValueError(f"unknown matcher {matcher!r}; valid matchers: {list(MATCHERS)}")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(PRESETS)}")
+    unknown = sorted(set(overrides) - _CONFIG_FIELDS)
+    if unknown:
+        raise TypeError(f"unknown iMatcher option(s) {unknown}; valid: {sorted(_CONFIG_FIELDS)}")
+    if binarize is None:
+        binarize = matcher != "softmax"
+    return {"matcher": matcher, "preset": preset, "binarize": bool(binarize), **overrides}
+
+
+def patch(
+    net: nn.Module, matcher: str = "imatcher", *, preset: str = "tudl", binarize: bool | None = None, **config: Any
+) -> nn.Module:
+    """Replace the matching layer of a DCP model, in place and reversibly.
+
+    Per instance (other DCP instances are untouched) and idempotent (patching again with the same
+    options changes nothing; other options replace the previous patch, with fresh iMatcher
+    weights). The matcher is registered as ``head.imatcher`` (a
+    :class:`~imatcher_core.registration.MatchingLayer`), so its parameters appear in
+    ``state_dict`` under ``head.imatcher.imatcher.`` and move with ``.to()``; a checkpoint of the
+    unpatched model (``head.reflect`` included) still loads into the patched one.
+
+    Args:
+        net: a learning3d / WangYueFt / DiffusionReg DCP with ``head='svd'``.
+        matcher: ``"imatcher"``, ``"sinkhorn"`` or ``"softmax"`` (DCP's own).
+        preset: a key of :data:`PRESETS` (the iMatcher's ``feature_dim`` and ``k``).
+        binarize: in evaluation mode, solve from mutual top-1 pairs; default True for
+            ``"sinkhorn"``/``"imatcher"`` (the paper's protocol), False for ``"softmax"`` (DCP's own).
+        **config: :class:`~imatcher_core.IMatcherConfig` overrides (``k=12``, ``feature_dim=...``);
+            used by ``"imatcher"`` only. ``input_dim`` is the head's ``emb_dims``.
+
+    Returns:
+        ``net`` (patched).
+
+    Raises:
+        TypeError: unsupported model, or unknown option. ValueError: unknown matcher/preset, or
+        the model is patched by another adapter.
+    """
+    detect(net)
+    options = _options(matcher, preset, binarize, config)
+    record = get_patch(net)
+    if record is not None:
+        if record.tag != TAG:
+            raise ValueError(f"the model is already patched by imatcher_{record.tag}: unpatch it first")
+        if record.options == options:
+            return net
+        remove_patch(net)
+    head = net.head
+    cfg = None
+    if matcher == "imatcher":
+        cfg = PRESETS[preset].matcher.replace(input_dim=int(head.emb_dims), **config)  # type: ignore[arg-type]
+    layer = MatchingLayer(matcher, cfg, binarize=options["binarize"])
+    ref = head.reflect
+    layer.to(device=ref.device, dtype=ref.dtype if ref.is_floating_point() else None)
+    layer.train(net.training)
+    new = apply_patch(
+        net,
+        TAG,
+        options,
+        [
+            (head, {"forward": _patched_head_forward}, {"imatcher": layer}),
+            (net, {"forward": _patched_root_forward}, {}),
+        ],
+    )
+    new.state["layer"] = layer
+    return net
+
+
+def unpatch(net: nn.Module) -> nn.Module:
+    """Undo :func:`patch`: the original head class back, ``head.imatcher`` removed (no-op when unpatched).
+
+    Raises:
+        ValueError: the model is patched by another adapter.
+    """
+    record = get_patch(net)
+    if record is not None:
+        if record.tag != TAG:
+            raise ValueError(f"the model is patched by imatcher_{record.tag}, not imatcher_dcp")
+        remove_patch(net)
+    return net
+
+
+def is_patched(net: nn.Module) -> bool:
+    """True when :func:`patch` has patched ``net``."""
+    record = get_patch(net)
+    return record is not None and record.tag == TAG
+
+
+@contextmanager
+def patched(net: nn.Module, matcher: str = "imatcher", **kwargs: Any) -> Iterator[nn.Module]:
+    """Context manager: :func:`patch` on entry, :func:`unpatch` on exit.
+
+    A model already patched with the same options stays patched on exit.
+    """
+    record = get_patch(net)
+    was = record is not None and record.tag == TAG
+    before = dict(record.options) if (record is not None and was) else None
+    patch(net, matcher, **kwargs)
+    same = before is not None and before == get_patch(net).options  # type: ignore[union-attr]
+    if was and not same:
+        raise ValueError("the model is already patched with other options: unpatch it before using patched()")
+    try:
+        yield net
+    finally:
+        if not same:
+            unpatch(net)
+
+
+def last_match(net: nn.Module) -> MatchRecord:
+    """The matching step of the last forward pass (source onto target).
+
+    Returns:
+        A :class:`~imatcher_core.registration.MatchRecord`: ``log_scores_with_dustbin``
+        (B, M+1, N+1), ``src_xyz`` (B, M, 3), ``tgt_xyz`` (B, N, 3), masks,
+        ``src_to_input`` (identity for DCP).
+
+    Raises:
+        ValueError: not patched, or no forward pass yet.
+    """
+    return layer_records(find_layer(net, TAG))[0]
+
+
+def last_matches(net: nn.Module) -> list[MatchRecord]:
+    """All matching steps of the last forward pass (two with ``cycle=True``: ab then ba)."""
+    return list(layer_records(find_layer(net, TAG)))
+
+
+def set_ground_truth(net: nn.Module, gt_transform: Tensor | None) -> None:
+    """Give the iMatcher the GT of the next forward passes (its training-time warp), or None.
+
+    Args:
+        net: the patched model.
+        gt_transform: :math:`(B, 4, 4)` source -> target (what :func:`estimate` estimates).
+    """
+    layer = find_layer(net, TAG)
+    layer.gt_transform = None if gt_transform is None else gt_transform.detach()
+
+
+def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
+    """MDGAT's gap loss of the last forward pass's scores, without re-running the model.
+
+    GT matches by nearest neighbour under ``gt_transform`` within ``threshold``; the scores are
+    given dustbins by :func:`imatcher_core.losses.unassigned_log_scores` for every matcher. With
+    ``cycle=True`` the loss is the mean over both head calls.
+
+    Args:
+        net: the patched model, after a forward pass.
+        gt_transform: :math:`(B, 4, 4)` source -> target.
+        threshold: GT match radius (units of the points).
+        margin: the gap.
+
+    Returns:
+        Scalar loss.
+    """
+    records = layer_records(find_layer(net, TAG))
+    return torch.stack([record_gap_loss(r, gt_transform, threshold, margin) for r in records]).mean()
+
+
+def inlier_ratio(net: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:
+    """:math:`(B,)` share of the last pass's mutual top-1 pairs within ``threshold`` under the GT."""
+    return record_inlier_ratio(last_match(net), gt_transform, threshold)
+
+
+def estimate(
+    net: nn.Module,
+    src: Tensor,
+    tgt: Tensor,
+    *,
+    src_normals: Tensor | None = None,
+    tgt_normals: Tensor | None = None,
+) -> Tensor:
+    """Run the model and return its pose, whichever DCP it is and however it is called.
+
+    Args:
+        net: a supported DCP (patched or not), in the mode the caller wants.
+        src: :math:`(B, M, 3)` source points. tgt: :math:`(B, N, 3)` target points.
+        src_normals, tgt_normals: :math:`(B, M, 3)`/(B, N, 3)` normals, used only by a DiffusionReg
+            DCP with PPF features (zeros when omitted).
+
+    Returns:
+        :math:`(B, 4, 4)` source -> target.
+    """
+    flavor = detect(net)
+    if flavor == "learning3d":
+        out = net(tgt, src)  # learning3d: forward(template, source), est_* map source onto template
+        return out["est_T"]
+    if flavor == "wangyueft":
+        rot, trans = net(src.transpose(1, 2).contiguous(), tgt.transpose(1, 2).contiguous())[:2]
+    else:
+        data = {
+            "src_pcd": src,
+            "model_pcd": tgt,
+            "src_pcd_normal": src_normals if src_normals is not None else torch.zeros_like(src),
+            "model_pcd_normal": tgt_normals if tgt_normals is not None else torch.zeros_like(tgt),
+        }
+        rot, trans = net(data)
+    return make_transform(rot, trans.reshape(-1, 3))
+
+
+_BUILD_OPTIONS = ("emb_dims", "pointer", "cycle", "feature_model")
+
+
+def build_model(preset: str = "tudl", **overrides: Any) -> nn.Module:
+    """The learning3d DCP of the paper's TUD-L setup (unpatched).
+
+    ``DCP(feature_model=DGCNN(emb_dims), pointer_="transformer", head="svd", cycle=False)``: DCP-v2
+    (DGCNN + one Transformer block with 4 heads, learning3d's fixed ff 1024) with DCP's original
+    width ``emb_dims=512``. The feature model is always built here, never learning3d's shared
+    default instance.
+
+    Args:
+        preset: a key of :data:`PRESETS` (its ``emb_dims``).
+        **overrides: ``emb_dims`` (int), ``pointer`` ("transformer" or "identity"), ``cycle``
+            (bool), ``feature_model`` (an ``nn.Module`` with ``emb_dims``, replacing the DGCNN).
+
+    Returns:
+        A ``learning3d.models.DCP`` in training mode.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(PRESETS)}")
+    unknown = sorted(set(overrides) - set(_BUILD_OPTIONS))
+    if unknown:
+        raise TypeError(f"unknown build_model option(s) {unknown}; valid: {list(_BUILD_OPTIONS)}")
+    from learning3d.models import DCP, DGCNN
+
+    emb_dims = int(overrides.get("emb_dims", PRESETS[preset].emb_dims))
+    feature_model = overrides.get("feature_model") or DGCNN(emb_dims=emb_dims)
+    return DCP(
+        feature_model=feature_model,
+        cycle=bool(overrides.get("cycle", False)),
+        pointer_=overrides.get("pointer", "transformer"),
+        head="svd",
+    )

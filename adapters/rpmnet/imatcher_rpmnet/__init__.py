@@ -1,0 +1,52 @@
+"""iMatcher adapter for RPMNet (learning3d 0.1.0, yewzijian/RPMNet).
+
+Example:
+    >>> import torch
+    >>> from learning3d.models import PPFNet, RPMNet
+    >>> import imatcher_rpmnet
+    >>> net = RPMNet(feature_model=PPFNet(num_neighbors=16)).eval()
+    >>> _ = imatcher_rpmnet.patch(net, matcher="imatcher", k=4)
+    >>> imatcher_rpmnet.estimate(net, torch.rand(1, 40, 3), torch.rand(1, 40, 3), max_iterations=2).shape
+    torch.Size([1, 4, 4])
+    >>> _ = imatcher_rpmnet.unpatch(net)
+
+See :mod:`imatcher_rpmnet.adapter` for the details.
+"""
+
+from .adapter import (
+    FLAVORS,
+    MATCHERS,
+    PRESETS,
+    SOLVERS,
+    build_model,
+    detect,
+    estimate,
+    gap_loss,
+    inlier_ratio,
+    is_patched,
+    last_match,
+    last_matches,
+    patch,
+    patched,
+    set_ground_truth,
+    unpatch,
+)
+
+__all__ = [
+    "FLAVORS",
+    "MATCHERS",
+    "PRESETS",
+    "SOLVERS",
+    "build_model",
+    "detect",
+    "estimate",
+    "gap_loss",
+    "inlier_ratio",
+    "is_patched",
+    "last_match",
+    "last_matches",
+    "patch",
+    "patched",
+    "set_ground_truth",
+    "unpatch",
+]

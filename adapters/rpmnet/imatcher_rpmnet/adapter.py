@@ -1,0 +1,574 @@
+"""Swap the Sinkhorn step of an RPMNet model (learning3d, yewzijian/RPMNet) for iMatcher.
+
+RPMNet iterates: predict ``beta, alpha`` from the current (transformed) source and the reference,
+extract 96-d PPF features, affinity ``-beta (d_feat - alpha)``, slack Sinkhorn -> soft
+assignment ``perm (B,J,K)``, weighted reference ``perm @ ref / rowsum``, rigid solve from the
+*original* source with weights ``rowsum``, then move the source by the detached estimate for the
+next iteration. :func:`patch` gives the model instance a per-instance subclass whose ``forward``
+(and learning3d's ``spam``) run that loop with the chosen matcher in place of the Sinkhorn step,
+on the PPF features and the current transformed source. Nothing global is patched
+(``learning3d.models.rpmnet.sinkhorn`` is untouched; other instances keep the original).
+
+Outputs are the model's own: learning3d's dict (``est_R``, ``est_t``, ``est_T``,
+``transformed_source``, ``perm_matrices_init``, ``perm_matrices``, ``weighted_template``, ``beta``,
+``alpha``, ``transforms``) or the original's ``(transforms, endpoints)``; every ``perm_matrices``
+entry has row and column sums <= 1 (slack Sinkhorn; iMatcher's ``S``), so RPMNet's losses
+(including its inlier loss on ``1 - sums``) read them unchanged.
+
+Rigid solve (``solver``): by default ``"procrustes"``, :func:`imatcher_core.geometry.weighted_procrustes`
+on ``(source, weighted reference, rowsum)`` replaces RPMNet's ``compute_rigid_transform``, whose
+``assert det > 0`` turns a NaN into an AssertionError and whose SVD backward is infinite for
+repeated singular values; it differs from RPMNet's only by RPMNet's ``+1e-5`` in the weight
+normalisation (measured <= 1e-6 on the parity test). ``solver="native"`` calls the model module's
+own ``compute_rigid_transform`` instead (bit-level parity of the native Sinkhorn path).
+
+Matchers: ``"sinkhorn"``, RPMNet's own slack Sinkhorn (``imatcher_core.sinkhorn.rpm_sinkhorn``
+with the model's ``num_sk_iter`` and ``add_slack``; equal to the unpatched model), and
+``"imatcher"`` (:class:`~imatcher_core.IMatcher`, ``feature_dim=96`` preset, ``input_dim`` = PPF
+width). ``binarize=True`` makes evaluation solve each iteration from mutual top-1 pairs (the
+paper's object-centric protocol); the default False keeps RPMNet's soft solve for both matchers.
+
+Device: everything follows the model's device (learning3d's PPFNet and RPMNet are device-agnostic).
+"""
+
+from __future__ import annotations
+
+import inspect
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from imatcher_core.geometry import invert_transform, make_transform, weighted_procrustes
+from imatcher_core.matcher import IMatcherConfig
+from imatcher_core.patching import apply_patch, get_patch, remove_patch
+from imatcher_core.registration import (
+    AdapterPreset,
+    MatchingLayer,
+    MatchRecord,
+    find_layer,
+    iteration_weights,
+    layer_records,
+    mutual_top1_procrustes,
+    record_gap_loss,
+    record_inlier_ratio,
+)
+
+__all__ = [
+    "FLAVORS",
+    "MATCHERS",
+    "PRESETS",
+    "SOLVERS",
+    "build_model",
+    "detect",
+    "estimate",
+    "gap_loss",
+    "inlier_ratio",
+    "is_patched",
+    "last_match",
+    "last_matches",
+    "patch",
+    "patched",
+    "set_ground_truth",
+    "unpatch",
+]
+
+TAG = "rpmnet"
+_EPS = 1e-5  # RPMNet's denominator guard in the weighted reference
+_SPAM_ATTRIBUTES = ("beta", "alpha", "feat_source", "feat_template", "affinity", "perm_matrix")
+
+#: The RPMNet implementations this adapter recognises (by structure).
+FLAVORS = {
+    "learning3d": "learning3d.models.RPMNet: forward(template, source, max_iterations) -> dict",
+    "yewzijian": (
+        "yewzijian/RPMNet models.rpmnet.RPMNet(EarlyFusion): forward(data, num_iter) -> (transforms, endpoints)"
+    ),
+}
+MATCHERS = ("sinkhorn", "imatcher")
+SOLVERS = ("procrustes", "native")
+
+#: Paper defaults ("Training parameters"): TUD-L RPMNet d=96, k=12, batch 16, 30 epochs, Adam 1e-4;
+#: RPMNet's 2 training / 5 evaluation iterations.
+PRESETS: dict[str, AdapterPreset] = {
+    "tudl": AdapterPreset(
+        name="tudl",
+        matcher=IMatcherConfig(feature_dim=96, k=12),
+        epochs=30,
+        batch_size=16,
+        lr=1e-4,
+        emb_dims=96,
+        train_iterations=2,
+        eval_iterations=5,
+    ),
+}
+
+_CONFIG_FIELDS = {f.name for f in fields(IMatcherConfig)}
+
+
+# ----------------------------------------------------------------------------------------------
+# Detection
+
+
+def _original_class(net: nn.Module) -> type:
+    record = get_patch(net)
+    if record is not None:
+        for module, original, _ in record.changed:
+            if module is net:
+                return original
+    return type(net)
+
+
+def _unsupported(net: object, why: str) -> TypeError:
+    listing = "; ".join(f"{k} ({v})" for k, v in FLAVORS.items())
+    return TypeError(
+        f"imatcher_rpmnet does not support {type(net).__module__}.{type(net).__qualname__}: {why}. "
+        f"Supported: {listing}"
+    )
+
+
+def detect(net: object) -> str:
+    """Which RPMNet implementation ``net`` is, from its structure (attributes and signatures).
+
+    A supported model has ``weights_net`` and ``feat_extractor`` submodules, ``compute_affinity``,
+    ``add_slack`` and ``num_sk_iter``, and its class's module defines ``match_features`` and
+    ``compute_rigid_transform``.
+
+    Returns:
+        One of :data:`FLAVORS`.
+
+    Raises:
+        TypeError: not a supported RPMNet (the message lists what is supported).
+    """
+    if not isinstance(net, nn.Module):
+        raise _unsupported(net, "not a torch.nn.Module")
+    for attr in ("weights_net", "feat_extractor"):
+        if not isinstance(getattr(net, attr, None), nn.Module):
+            raise _unsupported(net, f"no submodule {attr!r}")
+    for attr in ("compute_affinity", "add_slack", "num_sk_iter"):
+        if not hasattr(net, attr):
+            raise _unsupported(net, f"no attribute {attr!r}")
+    _module_functions(net)
+    names = [p.name for p in list(inspect.signature(_original_class(net).forward).parameters.values())[1:]]
+    if names[:3] == ["template", "source", "max_iterations"] and callable(getattr(net, "spam", None)):
+        return "learning3d"
+    if names[:2] == ["data", "num_iter"]:
+        return "yewzijian"
+    raise _unsupported(net, f"unrecognised forward signature {names}")
+
+
+def _module_functions(net: nn.Module) -> dict[str, Callable[..., Any]]:
+    """``match_features`` and ``compute_rigid_transform`` of the module defining the model's class."""
+    for cls in _original_class(net).__mro__:
+        module = sys.modules.get(cls.__module__)
+        fns = {name: getattr(module, name, None) for name in ("match_features", "compute_rigid_transform")}
+        if all(callable(f) for f in fns.values()):
+            return fns  # type: ignore[return-value]
+    raise _unsupported(net, "its module defines no match_features / compute_rigid_transform")
+
+
+def _feature_width(extractor: nn.Module) -> int:
+    """Output width of the PPF feature extractor (``emb_dims``/``feature_dim``, else its last layer)."""
+    for attr in ("emb_dims", "feature_dim"):
+        value = getattr(extractor, attr, None)
+        if isinstance(value, int):
+            return value
+    width = None
+    for module in extractor.modules():
+        if isinstance(module, nn.Linear):
+            width = module.out_features
+        elif isinstance(module, nn.Conv1d | nn.Conv2d):
+            width = module.out_channels
+    if width is None:
+        raise TypeError("cannot tell the feature extractor's output width: pass input_dim=... to patch()")
+    return width
+
+
+# ----------------------------------------------------------------------------------------------
+# One RPMNet iteration with the chosen matcher
+
+
+@dataclass
+class _Step:
+    beta: Tensor
+    alpha: Tensor
+    feat_src: Tensor
+    feat_ref: Tensor
+    affinity: Tensor
+    perm: Tensor
+    weighted_ref: Tensor
+
+
+def _match_step(
+    net: nn.Module,
+    xyz_src_t: Tensor,
+    norm_src_t: Tensor,
+    xyz_ref: Tensor,
+    norm_ref: Tensor,
+    src_to_input: Tensor | None,
+) -> _Step:
+    """RPMNet's matching step on the current source, with the patched matcher for the Sinkhorn."""
+    record = get_patch(net)
+    layer: MatchingLayer = net.imatcher  # type: ignore[assignment]
+    beta, alpha = net.weights_net([xyz_src_t, xyz_ref])
+    feat_src = net.feat_extractor(xyz_src_t, norm_src_t)
+    feat_ref = net.feat_extractor(xyz_ref, norm_ref)
+    feat_distance = record.state["match_features"](feat_src, feat_ref)  # type: ignore[union-attr]
+    affinity = net.compute_affinity(beta, feat_distance, alpha=alpha)
+    perm, _ = layer.match(
+        xyz_src_t,
+        xyz_ref,
+        feat_src,
+        feat_ref,
+        logits=affinity,
+        n_iters=int(net.num_sk_iter),
+        slack=bool(net.add_slack),
+        src_to_input=src_to_input,
+    )
+    weighted_ref = perm @ xyz_ref / (torch.sum(perm, dim=2, keepdim=True) + _EPS)
+    return _Step(beta, alpha, feat_src, feat_ref, affinity, perm, weighted_ref)
+
+
+def _patched_spam(self: nn.Module, xyz_template: Tensor, norm_template: Tensor, xyz_source: Tensor,
+                  norm_source: Tensor) -> Tensor:
+    """learning3d's ``spam`` contract: sets beta, alpha, feat_*, affinity, perm_matrix; returns weighted template."""
+    step = _match_step(self, xyz_source, norm_source, xyz_template, norm_template,
+                       get_patch(self).state.get("src_to_input"))  # type: ignore[union-attr]
+    self.beta, self.alpha = step.beta, step.alpha
+    self.feat_source, self.feat_template = step.feat_src, step.feat_ref
+    self.affinity, self.perm_matrix = step.affinity, step.perm
+    return step.weighted_ref
+
+
+def _solve(net: nn.Module, step: _Step, xyz_src: Tensor, xyz_ref: Tensor) -> Tensor:
+    """(B, 3, 4) source -> reference from the step, with the configured solver."""
+    record = get_patch(net)
+    layer: MatchingLayer = net.imatcher  # type: ignore[assignment]
+    if layer.use_binarized:
+        transform, _, _ = mutual_top1_procrustes(step.perm, xyz_src, xyz_ref)
+        return transform[:, :3, :]
+    weights = torch.sum(step.perm, dim=2)
+    if record.options["solver"] == "native":  # type: ignore[union-attr]
+        native = record.state["compute_rigid_transform"]  # type: ignore[union-attr]
+        return native(xyz_src, step.weighted_ref, weights=weights)
+    return weighted_procrustes(xyz_src, step.weighted_ref, weights)[:, :3, :]
+
+
+def _iterate(net: nn.Module, xyz_src: Tensor, norm_src: Tensor, xyz_ref: Tensor, norm_ref: Tensor,
+             num_iter: int, use_spam: bool) -> dict[str, list[Any]]:
+    """RPMNet's iteration loop (the detach between iterations kept); returns per-iteration lists."""
+    layer: MatchingLayer = net.imatcher  # type: ignore[assignment]
+    state = get_patch(net).state  # type: ignore[union-attr]
+    layer.begin()
+    xyz_src_t, norm_src_t = xyz_src, norm_src
+    src_to_input = None
+    out: dict[str, list[Any]] = {k: [] for k in ("transforms", "gamma", "perm", "weighted", "beta", "alpha")}
+    for _ in range(num_iter):
+        if use_spam:
+            state["src_to_input"] = src_to_input
+            try:
+                weighted = net.spam(xyz_ref, norm_ref, xyz_src_t, norm_src_t)
+            finally:
+                state["src_to_input"] = None
+            step = _Step(net.beta, net.alpha, net.feat_source, net.feat_template, net.affinity, net.perm_matrix,
+                         weighted)
+        else:
+            step = _match_step(net, xyz_src_t, norm_src_t, xyz_ref, norm_ref, src_to_input)
+        transform = _solve(net, step, xyz_src, xyz_ref)  # (B, 3, 4)
+        rot, trans = transform[..., :3, :3].detach(), transform[..., :3, 3].detach()
+        xyz_src_t = torch.matmul(xyz_src, rot.transpose(-1, -2)) + trans[..., None, :]
+        norm_src_t = norm_src @ rot.transpose(-1, -2)
+        src_to_input = invert_transform(make_transform(rot, trans))
+        out["transforms"].append(transform)
+        out["gamma"].append(torch.exp(step.affinity))
+        out["perm"].append(step.perm)
+        out["weighted"].append(step.weighted_ref)
+        out["beta"].append(step.beta.detach().cpu().numpy())
+        out["alpha"].append(step.alpha.detach().cpu().numpy())
+    return out
+
+
+def _patched_forward_learning3d(
+    self: nn.Module, template: Tensor, source: Tensor, max_iterations: int = 1
+) -> dict[str, Any]:
+    """learning3d's ``RPMNet.forward`` contract, with the patched matcher and solver."""
+    xyz_template, norm_template = self.split_normals(template)
+    xyz_source, norm_source = self.split_normals(source)
+    out = _iterate(self, xyz_source, norm_source, xyz_template, norm_template, max_iterations, use_spam=True)
+    last = out["transforms"][-1]
+    est_t4 = make_transform(last[:, :3, :3], last[:, :3, 3])
+    est_r, est_t = est_t4[:, :3, :3], est_t4[:, :3, 3]
+    transformed = torch.bmm(est_r, source[:, :, :3].permute(0, 2, 1)).permute(0, 2, 1) + est_t.unsqueeze(1)
+    return {
+        "est_R": est_r,
+        "est_t": est_t,
+        "est_T": est_t4,
+        "transformed_source": transformed,
+        "perm_matrices_init": out["gamma"],
+        "perm_matrices": out["perm"],
+        "weighted_template": out["weighted"],
+        "beta": np.stack(out["beta"], axis=0),
+        "alpha": np.stack(out["alpha"], axis=0),
+        "transforms": out["transforms"],
+    }
+
+
+def _patched_forward_original(self: nn.Module, data: dict, num_iter: int = 1) -> tuple[list[Tensor], dict]:
+    """yewzijian/RPMNet's ``forward(data, num_iter)`` contract, with the patched matcher and solver."""
+    xyz_ref, norm_ref = data["points_ref"][:, :, :3], data["points_ref"][:, :, 3:6]
+    xyz_src, norm_src = data["points_src"][:, :, :3], data["points_src"][:, :, 3:6]
+    out = _iterate(self, xyz_src, norm_src, xyz_ref, norm_ref, num_iter, use_spam=False)
+    endpoints = {
+        "perm_matrices_init": out["gamma"],
+        "perm_matrices": out["perm"],
+        "weighted_ref": out["weighted"],
+        "beta": np.stack(out["beta"], axis=0),
+        "alpha": np.stack(out["alpha"], axis=0),
+    }
+    return out["transforms"], endpoints
+
+
+# ----------------------------------------------------------------------------------------------
+# Public API
+
+
+def _options(matcher: str, preset: str, binarize: bool, solver: str, overrides: dict[str, Any]) -> dict[str, Any]:
+    if matcher not in MATCHERS:
+        raise ValueError(f"unknown matcher {matcher!r} for RPMNet; valid matchers: {list(MATCHERS)}")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(PRESETS)}")
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; valid solvers: {list(SOLVERS)}")
+    unknown = sorted(set(overrides) - _CONFIG_FIELDS)
+    if unknown:
+        raise TypeError(f"unknown iMatcher option(s) {unknown}; valid: {sorted(_CONFIG_FIELDS)}")
+    return {"matcher": matcher, "preset": preset, "binarize": bool(binarize), "solver": solver, **overrides}
+
+
+def patch(
+    net: nn.Module,
+    matcher: str = "imatcher",
+    *,
+    preset: str = "tudl",
+    binarize: bool = False,
+    solver: str = "procrustes",
+    **config: Any,
+) -> nn.Module:
+    """Replace the Sinkhorn step of an RPMNet model, in place and reversibly.
+
+    Per instance and idempotent (same options: no change; other options: the previous patch is
+    replaced, with fresh iMatcher weights). The matcher is registered as ``net.imatcher`` (a
+    :class:`~imatcher_core.registration.MatchingLayer`; iMatcher weights under
+    ``imatcher.imatcher.`` in ``state_dict``); a checkpoint of the unpatched model still loads.
+
+    Args:
+        net: a learning3d or yewzijian/RPMNet model.
+        matcher: ``"imatcher"`` or ``"sinkhorn"`` (RPMNet's own).
+        preset: a key of :data:`PRESETS` (the iMatcher's ``feature_dim`` and ``k``).
+        binarize: in evaluation mode, solve each iteration from the mutual top-1 pairs.
+        solver: ``"procrustes"`` (weighted_procrustes, default) or ``"native"`` (the model's
+            ``compute_rigid_transform``).
+        **config: :class:`~imatcher_core.IMatcherConfig` overrides (``k=...``, ``feature_dim=...``,
+            ``input_dim=...`` when the PPF width cannot be read); used by ``"imatcher"`` only.
+
+    Returns:
+        ``net`` (patched).
+    """
+    flavor = detect(net)
+    options = _options(matcher, preset, binarize, solver, config)
+    record = get_patch(net)
+    if record is not None:
+        if record.tag != TAG:
+            raise ValueError(f"the model is already patched by imatcher_{record.tag}: unpatch it first")
+        if record.options == options:
+            return net
+        remove_patch(net)
+    cfg = None
+    if matcher == "imatcher":
+        extra = {"input_dim": _feature_width(net.feat_extractor), **config}
+        cfg = PRESETS[preset].matcher.replace(**extra)
+    layer = MatchingLayer("sinkhorn" if matcher == "sinkhorn" else "imatcher", cfg, binarize=options["binarize"])
+    param = next(net.parameters(), None)
+    if param is not None:
+        layer.to(device=param.device, dtype=param.dtype)
+    layer.train(net.training)
+    methods: dict[str, Callable[..., Any]]
+    if flavor == "learning3d":
+        methods = {"forward": _patched_forward_learning3d, "spam": _patched_spam}
+    else:
+        methods = {"forward": _patched_forward_original}
+    new = apply_patch(net, TAG, options, [(net, methods, {"imatcher": layer})])
+    new.state.update(_module_functions(net))
+    new.state["layer"] = layer
+    new.state["flavor"] = flavor
+    new.state["saved_attributes"] = {a: net.__dict__[a] for a in _SPAM_ATTRIBUTES if a in net.__dict__}
+    return net
+
+
+def unpatch(net: nn.Module) -> nn.Module:
+    """Undo :func:`patch`: the original class back, ``net.imatcher`` removed (no-op when unpatched)."""
+    record = get_patch(net)
+    if record is not None:
+        if record.tag != TAG:
+            raise ValueError(f"the model is patched by imatcher_{record.tag}, not imatcher_rpmnet")
+        saved = record.state.get("saved_attributes", {})
+        remove_patch(net)
+        # learning3d's spam caches its last outputs as plain attributes: put back what was there.
+        for attr in _SPAM_ATTRIBUTES:
+            net.__dict__.pop(attr, None)
+        net.__dict__.update(saved)
+    return net
+
+
+def is_patched(net: nn.Module) -> bool:
+    """True when :func:`patch` has patched ``net``."""
+    record = get_patch(net)
+    return record is not None and record.tag == TAG
+
+
+@contextmanager
+def patched(net: nn.Module, matcher: str = "imatcher", **kwargs: Any) -> Iterator[nn.Module]:
+    """Context manager: :func:`patch` on entry, :func:`unpatch` on exit (a model already patched
+    with the same options stays patched)."""
+    record = get_patch(net)
+    was = record is not None and record.tag == TAG
+    before = dict(record.options) if (record is not None and was) else None
+    patch(net, matcher, **kwargs)
+    same = before is not None and before == get_patch(net).options  # type: ignore[union-attr]
+    if was and not same:
+        raise ValueError("the model is already patched with other options: unpatch it before using patched()")
+    try:
+        yield net
+    finally:
+        if not same:
+            unpatch(net)
+
+
+def last_matches(net: nn.Module) -> list[MatchRecord]:
+    """One record per iteration of the last forward pass.
+
+    Iteration ``i``'s ``src_xyz`` is the source moved by iteration ``i-1``'s (detached) estimate;
+    its ``src_to_input`` is the inverse of that estimate (identity for the first).
+    """
+    return list(layer_records(find_layer(net, TAG)))
+
+
+def last_match(net: nn.Module) -> MatchRecord:
+    """The last iteration's record of the last forward pass (see :func:`last_matches`)."""
+    return layer_records(find_layer(net, TAG))[-1]
+
+
+def set_ground_truth(net: nn.Module, gt_transform: Tensor | None) -> None:
+    """Give the iMatcher the GT (source -> template, (B, 4, 4)) for its training-time warp, or None.
+
+    Each iteration receives it in its own frame, ``gt @ src_to_input``.
+    """
+    find_layer(net, TAG).gt_transform = None if gt_transform is None else gt_transform.detach()
+
+
+def gap_loss(
+    net: nn.Module, gt_transform: Tensor, threshold: float, margin: float = 0.5, iterations: str = "all"
+) -> Tensor:
+    """MDGAT's gap loss of the last forward pass's assignments, without re-running the model.
+
+    Args:
+        net: the patched model, after a forward pass.
+        gt_transform: :math:`(B, 4, 4)` source -> template.
+        threshold: GT match radius (units of the points).
+        margin: the gap.
+        iterations: ``"all"`` (default): sum over iterations weighted ``0.5 ** (n - 1 - i)``, as
+            RPMNet weights its own loss; ``"last"``: the last iteration only.
+
+    Returns:
+        Scalar loss.
+    """
+    if iterations not in ("all", "last"):
+        raise ValueError(f"iterations must be 'all' or 'last', got {iterations!r}")
+    records = layer_records(find_layer(net, TAG))
+    if iterations == "last":
+        return record_gap_loss(records[-1], gt_transform, threshold, margin)
+    weights = iteration_weights(len(records), 0.5)
+    return sum(w * record_gap_loss(r, gt_transform, threshold, margin) for w, r in zip(weights, records))  # type: ignore[return-value]
+
+
+def inlier_ratio(net: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:
+    """:math:`(B,)` share of the last iteration's mutual top-1 pairs within ``threshold`` under the GT."""
+    return record_inlier_ratio(last_match(net), gt_transform, threshold)
+
+
+def estimate(
+    net: nn.Module,
+    src: Tensor,
+    tgt: Tensor,
+    *,
+    max_iterations: int | None = None,
+    src_normals: Tensor | None = None,
+    tgt_normals: Tensor | None = None,
+    preset: str = "tudl",
+) -> Tensor:
+    """Run the model and return its pose.
+
+    Args:
+        net: a supported RPMNet (patched or not).
+        src: :math:`(B, M, 3)` source points. tgt: :math:`(B, N, 3)` target (template) points.
+        max_iterations: RPMNet iterations; default the preset's (2 in training mode, 5 in eval).
+        src_normals, tgt_normals: :math:`(B, M, 3)`/:math:`(B, N, 3)` normals (zeros when omitted;
+            PPF features then degenerate).
+        preset: where the default iteration counts come from.
+
+    Returns:
+        :math:`(B, 4, 4)` source -> target.
+    """
+    flavor = detect(net)
+    p = PRESETS[preset]
+    if max_iterations is None:
+        max_iterations = p.train_iterations if net.training else p.eval_iterations
+    if flavor == "learning3d":
+        source = src if src_normals is None else torch.cat([src, src_normals], dim=-1)
+        template = tgt if tgt_normals is None else torch.cat([tgt, tgt_normals], dim=-1)
+        return net(template, source, max_iterations=max_iterations)["est_T"]
+    data = {
+        "points_src": torch.cat([src, src_normals if src_normals is not None else torch.zeros_like(src)], dim=-1),
+        "points_ref": torch.cat([tgt, tgt_normals if tgt_normals is not None else torch.zeros_like(tgt)], dim=-1),
+    }
+    transforms, _ = net(data, max_iterations)
+    last = transforms[-1]
+    return make_transform(last[:, :3, :3], last[:, :3, 3])
+
+
+_BUILD_OPTIONS = ("emb_dims", "radius", "num_neighbors", "features", "feature_model")
+
+
+def build_model(preset: str = "tudl", **overrides: Any) -> nn.Module:
+    """The learning3d RPMNet of the paper's TUD-L setup (unpatched).
+
+    ``RPMNet(feature_model=PPFNet(features=["ppf", "dxyz", "xyz"], emb_dims=96, radius=0.3,
+    num_neighbors=64))``: RPMNet's early-fusion PPF features (learning3d's defaults, RPMNet's
+    ModelNet values), built here, never learning3d's shared default instance.
+
+    Args:
+        preset: a key of :data:`PRESETS` (its ``emb_dims``).
+        **overrides: ``emb_dims``, ``radius``, ``num_neighbors``, ``features``, or
+            ``feature_model`` (a replacement feature extractor).
+
+    Returns:
+        A ``learning3d.models.RPMNet`` in training mode.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(PRESETS)}")
+    unknown = sorted(set(overrides) - set(_BUILD_OPTIONS))
+    if unknown:
+        raise TypeError(f"unknown build_model option(s) {unknown}; valid: {list(_BUILD_OPTIONS)}")
+    from learning3d.models import PPFNet, RPMNet
+
+    feature_model = overrides.get("feature_model") or PPFNet(
+        features=list(overrides.get("features", ["ppf", "dxyz", "xyz"])),
+        emb_dims=int(overrides.get("emb_dims", PRESETS[preset].emb_dims)),
+        radius=float(overrides.get("radius", 0.3)),
+        num_neighbors=int(overrides.get("num_neighbors", 64)),
+    )
+    return RPMNet(feature_model=feature_model)
