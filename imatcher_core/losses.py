@@ -21,11 +21,12 @@ import torch
 from torch import Tensor
 
 from ._checks import check, check_finite, check_mask, check_shape
+from .matcher import MASKED_LOG_SCORE
 
 __all__ = ["gap_loss", "unassigned_log_scores"]
 
-PAD_VALUE = -1e12
-"""The log-score that stands for ``-inf`` in padded rows and columns."""
+PAD_VALUE = MASKED_LOG_SCORE
+"""The log-score that stands for ``-inf`` in padded rows and columns (the matcher's constant)."""
 
 _REDUCTIONS = ("mean", "sum", "none")
 
