@@ -1,0 +1,3 @@
+from .local_global_registration import LocalGlobalRegistration
+
+__all__ = ["LocalGlobalRegistration"]

@@ -1,0 +1,3 @@
+from .learnable_sinkhorn import LearnableLogOptimalTransport
+
+__all__ = ["LearnableLogOptimalTransport"]

@@ -1,0 +1,255 @@
+"""GeoTransformer adapter against the stand-in (CPU, tiny sizes)."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from imatcher_geotransformer import (
+    ab_evaluate,
+    fine_gap_loss,
+    imatcher_dense_matching,
+    is_patched,
+    lookup_rows,
+    patch,
+    patch_chunk_size,
+    patched,
+    sinkhorn_dense_matching,
+    unpatch,
+)
+
+from imatcher_core.losses import unassigned_log_scores
+from imatcher_core.matcher import IMatcher
+from imatcher_core.patching import adapter_state_dict
+
+
+def _model(standin, seed=0, **cfg):
+    torch.manual_seed(seed)
+    return standin.create_model(standin.make_cfg(**cfg)).eval()
+
+
+def _k_opts():
+    return {"k": 3}
+
+
+def test_unpatched_standin_runs(geotr_standin):
+    model = _model(geotr_standin)
+    out = model(geotr_standin.make_batch())
+    p = out["ref_node_corr_knn_points"].shape[0]
+    assert out["matching_scores"].shape == (p, 9, 9)
+
+
+def test_sinkhorn_mode_parity(geotr_standin):
+    model = _model(geotr_standin)
+    batch = geotr_standin.make_batch(1)
+    with torch.no_grad():
+        ref = model(batch)
+        with patched(model, "sinkhorn", chunk_size=2):
+            out = model(batch)
+    torch.testing.assert_close(out["matching_scores"], ref["matching_scores"], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out["estimated_transform"], ref["estimated_transform"])
+
+
+def test_imatcher_mode_scores_and_handoff(geotr_standin, monkeypatch):
+    model = _model(geotr_standin)
+    batch = geotr_standin.make_batch(2)
+    seen = {}
+    lgr = type(model.fine_matching)
+    original = lgr.forward
+
+    def recording(self, *args):  # what the original LocalGlobalRegistration code receives
+        seen["score_mat"] = args[4]
+        return original(self, *args)
+
+    monkeypatch.setattr(lgr, "forward", recording)
+    patch(model, "imatcher", **_k_opts())
+    with torch.no_grad():
+        out = model(batch)
+    scores = out["matching_scores"]
+    p = out["ref_node_corr_knn_points"].shape[0]
+    assert scores.shape == (p, 9, 9)
+    expected = imatcher_dense_matching(
+        model.imatcher, out["ref_node_corr_knn_points"], out["src_node_corr_knn_points"],
+        out["standin_ref_knn_feats"], out["standin_src_knn_feats"],
+        out["ref_node_corr_knn_masks"], out["src_node_corr_knn_masks"],
+    )
+    torch.testing.assert_close(scores, expected)
+    # LocalGlobalRegistration got iMatcher's log S (it exponentiates it)
+    torch.testing.assert_close(seen["score_mat"], scores[:, :-1, :-1])
+    mass = scores[:, :-1, :-1].exp().sum(-1)
+    assert bool((mass <= 1 + 1e-5).all())
+    assert out["estimated_transform"].shape == (4, 4)
+
+
+def test_chunking_is_exact_in_eval(geotr_standin):
+    model = _model(geotr_standin)
+    batch = geotr_standin.make_batch(3)
+    with torch.no_grad():
+        patch(model, **_k_opts())
+        a = model(batch)["matching_scores"]
+        module = model.imatcher
+        patch(model, chunk_size=1, imatcher=module, **_k_opts())
+        b = model(batch)["matching_scores"]
+    torch.testing.assert_close(a, b)
+
+
+def test_training_end_to_end_both_losses(geotr_standin):
+    model = _model(geotr_standin).train()
+    patch(model, **_k_opts())
+    batch = geotr_standin.make_batch(4)
+    out = model(batch)
+    loss_fn = geotr_standin.loss.FineMatchingLoss(geotr_standin.make_cfg())
+    loss = loss_fn(out, batch) + fine_gap_loss(out, batch, positive_radius=0.1)
+    assert torch.isfinite(loss)
+    loss.backward()
+    grads = [p.grad for p in model.imatcher.parameters() if p.requires_grad]
+    assert any(g is not None and g.abs().sum() > 0 for g in grads)
+    backbone = [p.grad for p in model.backbone.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in backbone)
+    assert any(g.abs().sum() > 0 for g in backbone)
+
+
+def test_patch_is_reversible_and_per_instance(geotr_standin):
+    model = _model(geotr_standin)
+    other = _model(geotr_standin)
+    cls, keys = type(model), set(model.state_dict())
+    batch = geotr_standin.make_batch(5)
+    with torch.no_grad():
+        before = model(batch)["matching_scores"]
+        patch(model, **_k_opts())
+        assert is_patched(model) and not is_patched(other)
+        assert type(other) is cls and type(other.optimal_transport).__name__ == "LearnableLogOptimalTransport"
+        assert any(k.startswith("imatcher.") for k in model.state_dict())
+        assert set(adapter_state_dict(model)) == {k for k in model.state_dict() if k.startswith("imatcher.")}
+        torch.testing.assert_close(other(batch)["matching_scores"], before)
+        unpatch(model)
+        unpatch(model)  # no-op
+    assert type(model) is cls and set(model.state_dict()) == keys and not hasattr(model, "imatcher")
+    with torch.no_grad():
+        torch.testing.assert_close(model(batch)["matching_scores"], before, rtol=0, atol=0)
+
+
+def test_idempotent_and_context_manager_restores(geotr_standin):
+    model = _model(geotr_standin)
+    patch(model, **_k_opts())
+    first = model.imatcher
+    patch(model, **_k_opts())
+    assert model.imatcher is first
+    with patched(model, "sinkhorn"):
+        assert not hasattr(model, "imatcher")
+    assert model.imatcher is first and is_patched(model)
+    patch(model, k=2)
+    assert model.imatcher is not first and model.imatcher.config.k == 2
+    unpatch(model)
+    with patched(model, **_k_opts()):
+        assert is_patched(model)
+    assert not is_patched(model)
+
+
+def test_checkpoints_and_deepcopy(geotr_standin):
+    model = _model(geotr_standin)
+    plain = model.state_dict()
+    patch(model, **_k_opts())
+    model.load_state_dict(plain)  # an unpatched checkpoint loads strictly into the patched model
+    full = copy.deepcopy(model.state_dict())
+    twin = copy.deepcopy(model)
+    assert twin.imatcher is not model.imatcher
+    batch = geotr_standin.make_batch(6)
+    with torch.no_grad():
+        ref = model(batch)["matching_scores"]
+        torch.testing.assert_close(twin(batch)["matching_scores"], ref)
+        for p in twin.imatcher.parameters():
+            p.add_(0.5)
+        assert not torch.allclose(twin(batch)["matching_scores"], ref)
+        torch.testing.assert_close(model(batch)["matching_scores"], ref)
+    fresh = patch(_model(geotr_standin, seed=1), **_k_opts())
+    fresh.load_state_dict(full)
+    with torch.no_grad():
+        torch.testing.assert_close(fresh(batch)["matching_scores"], ref)
+
+
+def test_modelnet_layout_fine_level_zero(geotr_standin):
+    model = _model(geotr_standin, fine_level=0)
+    patch(model, **_k_opts())
+    with torch.no_grad():
+        out = model(geotr_standin.make_batch(7, fine_level=0))
+    assert torch.isfinite(out["matching_scores"]).all()
+
+
+def test_ab_harness_runs_in_eval_and_restores(geotr_standin):
+    model = _model(geotr_standin).train()
+    modes = []
+    model.register_forward_pre_hook(lambda m, args: modes.append(m.training))
+    res = ab_evaluate(model, [geotr_standin.make_batch(8), geotr_standin.make_batch(9)], **_k_opts())
+    assert len(res["baseline"]) == len(res["patched"]) == 2
+    assert set(res["patched"][0]) >= {"RRE", "RTE", "IR", "num_corr"}
+    assert modes == [False] * 4
+    assert model.training and not is_patched(model)
+
+
+def test_dataparallel_wrapper(geotr_standin):
+    model = _model(geotr_standin)
+    wrapped = torch.nn.DataParallel(model)
+    patch(wrapped, **_k_opts())
+    assert is_patched(wrapped) and is_patched(model)
+    with torch.no_grad():
+        out = wrapped(geotr_standin.make_batch(10))
+    assert out["matching_scores"].dim() == 3
+    unpatch(wrapped)
+    assert not is_patched(model)
+
+
+def test_broken_data_flow_raises(geotr_standin):
+    model = _model(geotr_standin)
+    patch(model, **_k_opts())
+    batch = geotr_standin.make_batch(11)
+    # patch points that are not points of the fine cloud
+    hook = model.fine_matching.register_forward_pre_hook(lambda m, args: (args[0] + 0.5, *args[1:]))
+    with torch.no_grad(), pytest.raises(RuntimeError, match="not points of the fine cloud"):
+        model(batch)
+    hook.remove()
+    # a user hook altering the backbone output after the adapter recorded it: caught by verify
+    hook = model.backbone.register_forward_hook(lambda m, args, out: [out[0] * 1.5 + 0.01, out[1]])
+    with torch.no_grad(), pytest.raises(RuntimeError, match="do not reproduce"):
+        model(batch)
+    hook.remove()
+
+
+def test_lookup_rows_and_chunk_size():
+    table = torch.tensor([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0], [6.0, 7.0, 8.0]])
+    idx, found = lookup_rows(table, torch.tensor([[6.0, 7.0, 8.0], [0.0, 1.0, 2.0], [9.0, 9.0, 9.0]]))
+    assert idx.tolist() == [2, 0, -1] and found.tolist() == [True, True, False]
+    assert patch_chunk_size(256, 64, 64, 256) == 128
+    assert patch_chunk_size(256, 128, 128, 256) == 32
+    assert patch_chunk_size(3, 128, 128, 256, max_elements=1) == 1
+
+
+def test_dense_functions_standalone():
+    torch.manual_seed(0)
+    p, k, c = 5, 10, 16
+    ref, src = torch.randn(p, k, 3), torch.randn(p, k, 3)
+    fr, fs = torch.randn(p, k, c), torch.randn(p, k, c)
+    mr = torch.rand(p, k) > 0.2
+    ms = torch.rand(p, k) > 0.2
+    mr[:, 0] = ms[:, 0] = True
+    matcher = IMatcher(feature_dim=c, k=3).eval()
+    with torch.no_grad():
+        full = imatcher_dense_matching(matcher, ref, src, fr, fs, mr, ms, chunk_size=2)
+        direct = matcher(ref, src, fr, fs, src_mask=mr, tgt_mask=ms)
+    torch.testing.assert_close(full, unassigned_log_scores(direct.log_scores, mr, ms))
+    from imatcher_core.sinkhorn import LearnableLogOptimalTransport
+
+    ot = LearnableLogOptimalTransport(20)
+    scores = torch.randn(p, k, k)
+    torch.testing.assert_close(sinkhorn_dense_matching(ot, scores, mr, ms, chunk_size=2), ot(scores, mr, ms))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda(geotr_standin):
+    model = _model(geotr_standin).cuda()
+    patch(model, **_k_opts())
+    assert next(model.imatcher.parameters()).is_cuda
+    with torch.no_grad():
+        out = model(geotr_standin.make_batch(12, device="cuda"))
+    assert out["matching_scores"].is_cuda

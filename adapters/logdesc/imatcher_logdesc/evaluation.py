@@ -1,0 +1,108 @@
+"""MVP-RG evaluation of a (patched or not) LoGDesc model: RRE, RTE, L_RMSE and recall.
+
+Pose from matches: weighted Procrustes (:func:`imatcher_core.geometry.weighted_procrustes`) on the
+``top_k`` most confident valid matches ``keypoints0[i] -> keypoints1[matches0[i]]`` with weights
+``matching_scores0``. (LoGDesc's ``mvp_test.py`` uses an unweighted SVD on the 128 most confident
+matches when it has fewer than 100 matches, and an FPS-patch hypothesis vote otherwise; pass
+``estimator=`` to plug in another solver.) Metrics follow MVP-RG (``imatcher_core.metrics``):
+RRE geodesic degrees, RTE Euclidean, L_RMSE = mean distance of the source points moved by the
+estimate vs. the GT, recall = share with L_RMSE < 0.1.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from imatcher_core.geometry import weighted_procrustes
+from imatcher_core.metrics import mvp_recall, mvp_rmse, relative_rotation_error, relative_translation_error
+
+__all__ = ["estimate_transform", "evaluate_mvp"]
+
+
+def estimate_transform(output: dict[str, Tensor], top_k: int = 128, min_matches: int = 3) -> tuple[Tensor, Tensor]:
+    """Source -> target transforms from a LoGDesc output dict.
+
+    Args:
+        output: ``keypoints0 (B, N, 3)``, ``keypoints1 (B, M, 3)``, ``matches0 (B, N)``,
+            ``matching_scores0 (B, N)``.
+        top_k: matches kept per item (by confidence).
+        min_matches: fewer valid matches give the identity and ``valid = False``.
+
+    Returns:
+        ``(transform (B, 4, 4), valid (B,) bool)``.
+    """
+    kpts0, kpts1 = output["keypoints0"][..., :3], output["keypoints1"][..., :3]
+    matches, conf = output["matches0"], output["matching_scores0"].to(kpts0.dtype)
+    valid = matches >= 0
+    weights = torch.where(valid, conf, torch.zeros_like(conf))
+    kk = min(top_k, weights.shape[1])
+    keep = torch.zeros_like(valid)
+    keep.scatter_(1, weights.topk(kk, dim=1).indices, True)
+    weights = weights * (keep & valid).to(weights.dtype)
+    partners = torch.gather(kpts1, 1, matches.clamp_min(0)[..., None].expand(-1, -1, 3))
+    transform, ok = weighted_procrustes(kpts0, partners, weights, return_valid=True)
+    ok = ok & ((keep & valid).sum(1) >= min_matches)
+    eye = torch.eye(4, dtype=transform.dtype, device=transform.device).expand_as(transform)
+    return torch.where(ok[:, None, None], transform, eye), ok
+
+
+@torch.no_grad()
+def evaluate_mvp(
+    model: nn.Module,
+    loader: Iterable[dict[str, Any]],
+    *,
+    device: torch.device | str | None = None,
+    estimator: Callable[[dict[str, Tensor]], Tensor] | None = None,
+    rmse_points: str = "keypoints0",
+    recall_threshold: float = 0.1,
+) -> dict[str, Any]:
+    """Evaluate on MVP-RG batches (LoGDesc's loader dicts with ``pc0``, ``pc1``, ..., ``T_gt``).
+
+    The model runs in ``eval()`` (its training flag is restored afterwards).
+
+    Args:
+        model: a LoGDesc_reg (patched or not), already in float64 as LoGDesc expects.
+        loader: batches; tensors are moved to ``device`` (default: the model's).
+        estimator: ``output -> (B, 4, 4)`` transforms; default :func:`estimate_transform`.
+        rmse_points: output key of the points the L_RMSE averages over (LoGDesc's script uses the
+            keypoints ``keypoints0``).
+        recall_threshold: recall counts L_RMSE below this.
+
+    Returns:
+        ``{"RRE", "RTE", "L_RMSE", "recall"}`` (means / share over all pairs) and per-pair tensors
+        ``"rre", "rte", "rmse", "transforms"``.
+    """
+    was_training = model.training
+    param = next(model.parameters())
+    device = torch.device(device) if device is not None else param.device
+    model.eval()
+    rre, rte, rmse, transforms = [], [], [], []
+    try:
+        for batch in loader:
+            batch = {k: (v.to(device) if isinstance(v, Tensor) else v) for k, v in batch.items()}
+            output = model(batch)
+            est = estimator(output) if estimator is not None else estimate_transform(output)[0]
+            gt = batch["T_gt"].to(est)
+            rre.append(relative_rotation_error(est[:, :3, :3], gt[:, :3, :3]))
+            rte.append(relative_translation_error(est[:, :3, 3], gt[:, :3, 3]))
+            rmse.append(mvp_rmse(output[rmse_points][..., :3].to(est), est, gt))
+            transforms.append(est)
+    finally:
+        model.train(was_training)
+    if not rre:
+        raise ValueError("the loader yielded no batch")
+    rre_t, rte_t, rmse_t = torch.cat(rre), torch.cat(rte), torch.cat(rmse)
+    return {
+        "RRE": float(rre_t.mean()),
+        "RTE": float(rte_t.mean()),
+        "L_RMSE": float(rmse_t.mean()),
+        "recall": mvp_recall(rmse_t, recall_threshold),
+        "rre": rre_t,
+        "rte": rte_t,
+        "rmse": rmse_t,
+        "transforms": torch.cat(transforms),
+    }

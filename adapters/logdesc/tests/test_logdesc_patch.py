@@ -1,0 +1,120 @@
+"""LoGDesc adapter against the stand-in (CPU, float64, tiny sizes)."""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from imatcher_logdesc import estimate_transform, evaluate_mvp, extract_matches, is_patched, patch, patched, unpatch
+
+from imatcher_core.losses import gap_loss
+
+
+def _model(standin, seed=0):
+    torch.manual_seed(seed)
+    return standin.LoGDesc_reg({"descriptor_dim": 12}).double().eval()
+
+
+def test_extract_matches_equals_upstream_rule(logdesc_standin):
+    model = _model(logdesc_standin)
+    with torch.no_grad():
+        out = model(logdesc_standin.make_batch())
+    mine = extract_matches(out["scores"])
+    for key, value in mine.items():
+        torch.testing.assert_close(value, out[key])
+
+
+def test_sinkhorn_parity(logdesc_standin):
+    model = _model(logdesc_standin)
+    batch = logdesc_standin.make_batch(1)
+    with torch.no_grad():
+        ref = model(batch)
+        with patched(model, "sinkhorn"):
+            out = model(batch)
+    torch.testing.assert_close(out["scores"], ref["scores"], rtol=1e-10, atol=1e-10)
+    assert torch.equal(out["matches0"], ref["matches0"]) and torch.equal(out["matches1"], ref["matches1"])
+
+
+def test_imatcher_float64_layout(logdesc_standin):
+    model = _model(logdesc_standin)
+    patch(model, k=4)
+    assert next(model.imatcher.parameters()).dtype == torch.float64
+    assert model.imatcher.config.input_dim == 12 and not model.imatcher.training
+    batch = logdesc_standin.make_batch(2)
+    with torch.no_grad():
+        out = model(batch)
+    b, n, m = 2, 24, 20
+    assert out["scores"].shape == (b, n + 1, m + 1) and out["scores"].dtype == torch.float64
+    assert out["matches0"].shape == (b, n) and out["matching_scores0"].dtype == torch.float64
+    assert model.config["sinkhorn_iterations"] == 50  # restored after the call
+    rows = out["scores"].exp().sum(2)[:, :-1]
+    torch.testing.assert_close(rows, torch.ones_like(rows), rtol=1e-6, atol=1e-6)  # mass + dustbin = 1
+    for key, value in extract_matches(out["scores"]).items():
+        torch.testing.assert_close(value, out[key])
+
+
+def test_training_gap_loss_backward(logdesc_standin):
+    model = _model(logdesc_standin).train()
+    patch(model, k=4)
+    batch = logdesc_standin.make_batch(3)
+    out = model(batch)
+    b, n = batch["pc0"].shape[:2]
+    m = batch["pc1"].shape[1]
+    gt0 = torch.arange(n).expand(b, n).masked_fill(torch.arange(n) >= m, -1)
+    gt1 = torch.arange(m).expand(b, m)
+    loss = gap_loss(out["scores"], gt0, gt1)
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert model.final_proj.weight.grad is not None and model.final_proj.weight.grad.abs().sum() > 0
+    assert any(p.grad is not None for p in model.imatcher.parameters())
+
+
+def test_reversible_per_instance_state_dict(logdesc_standin):
+    model, other = _model(logdesc_standin), _model(logdesc_standin)
+    cls, keys = type(model), set(model.state_dict())
+    batch = logdesc_standin.make_batch(4)
+    with torch.no_grad():
+        before = model(batch)["scores"]
+        patch(model, k=4)
+        first = model.imatcher
+        patch(model, k=4)
+        assert model.imatcher is first  # idempotent
+        assert is_patched(model) and not is_patched(other) and type(other) is cls
+        assert any(k.startswith("imatcher.") for k in model.state_dict())
+        model.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("imatcher.")})
+        twin = copy.deepcopy(model)
+        torch.testing.assert_close(twin(batch)["scores"], model(batch)["scores"])
+        with patched(model, "sinkhorn"):
+            torch.testing.assert_close(model(batch)["scores"], before)
+        assert model.imatcher is first
+        unpatch(model)
+    assert type(model) is cls and set(model.state_dict()) == keys
+    with torch.no_grad():
+        torch.testing.assert_close(model(batch)["scores"], before, rtol=0, atol=0)
+
+
+def test_module_level_function_untouched(logdesc_standin):
+    fn = logdesc_standin.log_optimal_transport
+    model = _model(logdesc_standin)
+    patch(model, k=4)
+    assert logdesc_standin.log_optimal_transport is fn
+
+
+def test_evaluate_mvp(logdesc_standin):
+    model = _model(logdesc_standin).train()
+    batches = [logdesc_standin.make_batch(5), logdesc_standin.make_batch(6)]
+    base = evaluate_mvp(model, batches)
+    assert model.training
+    patch(model, k=4)
+    res = evaluate_mvp(model, batches)
+    for r in (base, res):
+        assert set(r) >= {"RRE", "RTE", "L_RMSE", "recall"} and r["rre"].shape == (4,)
+        assert 0.0 <= r["recall"] <= 1.0
+    # perfect matches recover the GT pose exactly
+    batch = logdesc_standin.make_batch(7, n=20, m=20)
+    t = batch["T_gt"].double()
+    fake = {"keypoints0": batch["pc0"].double(), "keypoints1": batch["pc0"].double() @ t[:, :3, :3].transpose(1, 2)
+            + t[:, None, :3, 3], "matches0": torch.arange(20).expand(2, 20), "matching_scores0": torch.ones(2, 20)}
+    est, ok = estimate_transform(fake)
+    assert ok.all()
+    torch.testing.assert_close(est, t, rtol=1e-6, atol=1e-6)

@@ -1,0 +1,164 @@
+"""Benchmark GeoTransformer's dense (fine) matching stage: iMatcher vs. the 100-iteration Sinkhorn.
+
+Both arms take the same ``P`` patch pairs of ``K`` points with ``C``-dim features and return the
+``(P, K+1, K+1)`` log layout GeoTransformer's ``LocalGlobalRegistration`` / ``FineMatchingLoss``
+consume: the Sinkhorn arm is the einsum scores + ``LearnableLogOptimalTransport(100)``, the
+iMatcher arm :func:`imatcher_geotransformer.imatcher_dense_matching` (chunked). Inference mode
+(``eval()``, ``no_grad``). Peak memory: ``torch.cuda.max_memory_allocated`` on CUDA; on CPU the
+peak resident-set increase sampled every millisecond from ``/proc/self/statm`` (approximate).
+
+Example::
+
+    python benchmarks/bench_dense_matching.py --repeats 5
+    python benchmarks/bench_dense_matching.py --device cuda --patches 256 --points 64 128
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import math
+import os
+import threading
+import time
+from collections.abc import Callable
+
+import torch
+from imatcher_geotransformer import DEFAULT_MAX_CHUNK_ELEMENTS, imatcher_dense_matching, sinkhorn_dense_matching
+
+from imatcher_core.matcher import IMatcher, IMatcherConfig
+from imatcher_core.sinkhorn import LearnableLogOptimalTransport
+
+
+class _RssPeak:
+    """Peak resident-set size (bytes) above the level at start, sampled in a background thread."""
+
+    def __init__(self, interval: float = 1e-3) -> None:
+        self.interval = interval
+        self.page = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+        self.peak = 0
+        self._stop = threading.Event()
+
+    def _rss(self) -> int:
+        try:
+            with open("/proc/self/statm") as f:
+                return int(f.read().split()[1]) * self.page
+        except OSError:
+            return 0
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, self._rss() - self.base)
+            time.sleep(self.interval)
+
+    def __enter__(self) -> _RssPeak:
+        self.base = self._rss()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self._rss() - self.base)
+
+
+def _measure(fn: Callable[[], torch.Tensor], device: torch.device, repeats: int, warmup: int) -> tuple[float, float]:
+    """Median seconds per call and peak memory (MiB) of ``fn``."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        base = torch.cuda.memory_allocated(device)
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            torch.cuda.synchronize(device)
+            times.append(time.perf_counter() - start)
+        peak = (torch.cuda.max_memory_allocated(device) - base) / 2**20
+    else:
+        with _RssPeak() as rss:
+            for _ in range(repeats):
+                start = time.perf_counter()
+                fn()
+                times.append(time.perf_counter() - start)
+        peak = rss.peak / 2**20
+    times.sort()
+    return times[len(times) // 2], peak
+
+
+@torch.no_grad()
+def _sinkhorn_arm(ot: torch.nn.Module, ref_f: torch.Tensor, src_f: torch.Tensor, ref_m: torch.Tensor,
+                  src_m: torch.Tensor, max_chunk_elements: int) -> torch.Tensor:
+    """GeoTransformer's stage: ``einsum / sqrt(C)`` then the 100-iteration learnable Sinkhorn."""
+    scores = torch.einsum("bnd,bmd->bnm", ref_f, src_f) / math.sqrt(ref_f.shape[-1])
+    return sinkhorn_dense_matching(ot, scores, ref_m, src_m, max_chunk_elements=max_chunk_elements)
+
+
+@torch.no_grad()
+def _imatcher_arm(matcher: IMatcher, inputs: tuple[torch.Tensor, ...], max_chunk_elements: int) -> torch.Tensor:
+    """iMatcher over all patch pairs, chunked, in the same (P, K+1, K+1) layout."""
+    return imatcher_dense_matching(matcher, *inputs, max_chunk_elements=max_chunk_elements)
+
+
+def run(patches: int, points: list[int], channels: int, repeats: int, warmup: int, device: torch.device,
+        max_chunk_elements: int, seed: int = 0) -> list[dict[str, float]]:
+    """Time both arms for every ``K`` in ``points``; returns one row per ``K``."""
+    rows = []
+    for k_pts in points:
+        gen = torch.Generator().manual_seed(seed)
+        ref = torch.randn(patches, k_pts, 3, generator=gen).to(device)
+        src = torch.randn(patches, k_pts, 3, generator=gen).to(device)
+        ref_f = torch.randn(patches, k_pts, channels, generator=gen).to(device)
+        src_f = torch.randn(patches, k_pts, channels, generator=gen).to(device)
+        ref_m = torch.rand(patches, k_pts, generator=gen).to(device) > 0.1
+        src_m = torch.rand(patches, k_pts, generator=gen).to(device) > 0.1
+        ref_m[:, 0] = src_m[:, 0] = True
+        cfg = IMatcherConfig.preset("kitti" if k_pts >= 128 else "3dmatch", input_dim=channels)
+        matcher = IMatcher(cfg).to(device).eval()
+        ot = LearnableLogOptimalTransport(100).to(device)
+
+        sinkhorn_arm = functools.partial(_sinkhorn_arm, ot, ref_f, src_f, ref_m, src_m, max_chunk_elements)
+        imatcher_arm = functools.partial(_imatcher_arm, matcher, (ref, src, ref_f, src_f, ref_m, src_m),
+                                         max_chunk_elements)
+        t_s, m_s = _measure(sinkhorn_arm, device, repeats, warmup)
+        t_i, m_i = _measure(imatcher_arm, device, repeats, warmup)
+        rows.append({"K": k_pts, "k": cfg.k, "sinkhorn_s": t_s, "imatcher_s": t_i, "sinkhorn_mib": m_s,
+                     "imatcher_mib": m_i})
+    return rows
+
+
+def format_table(rows: list[dict[str, float]], patches: int, channels: int, device: torch.device) -> str:
+    """A plain-text table with the iMatcher / Sinkhorn ratios."""
+    head = (f"dense matching, P={patches}, C={channels}, device={device} "
+            f"(torch {torch.__version__}, {torch.get_num_threads()} threads)\n")
+    cols = ("K", "iM k", "Sinkhorn100 ms", "iMatcher ms", "time ratio", "Sinkhorn MiB", "iMatcher MiB", "mem ratio")
+    lines = [head + " | ".join(f"{c:>14}" for c in cols)]
+    for r in rows:
+        mem_ratio = r["imatcher_mib"] / r["sinkhorn_mib"] if r["sinkhorn_mib"] > 0 else float("nan")
+        vals = (f"{r['K']:d}", f"{r['k']:d}", f"{1e3 * r['sinkhorn_s']:.1f}", f"{1e3 * r['imatcher_s']:.1f}",
+                f"{r['imatcher_s'] / r['sinkhorn_s']:.2f}x", f"{r['sinkhorn_mib']:.1f}", f"{r['imatcher_mib']:.1f}",
+                f"{mem_ratio:.2f}x")
+        lines.append(" | ".join(f"{v:>14}" for v in vals))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--patches", type=int, default=256)
+    parser.add_argument("--points", type=int, nargs="+", default=[64, 128])
+    parser.add_argument("--channels", type=int, default=256)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--max-chunk-elements", type=int, default=DEFAULT_MAX_CHUNK_ELEMENTS)
+    args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    rows = run(args.patches, args.points, args.channels, args.repeats, args.warmup, device, args.max_chunk_elements)
+    print(format_table(rows, args.patches, args.channels, device))
+
+
+if __name__ == "__main__":
+    main()
