@@ -1,0 +1,365 @@
+"""Resolve a ``--data`` spec into train/test datasets; built-in synthetic sets live in a cache.
+
+Specs:
+
+* ``tudl:PATH`` — a BOP TUD-L folder (``PATH/models``, ``PATH/<split>/...``): training on the
+  ``train_split`` (default ``train_real``), testing on ``test_split`` (default ``test``, 200 frames
+  per object as DiffusionReg does). Read only.
+* ``mvp:PATH`` — MVP-RG: a folder holding ``MVP_Train_RG.h5`` and ``MVP_Test_RG.h5`` (or the path
+  of one of them). Read only.
+* ``synthetic-tudl`` / ``synthetic-mvp`` — generated once by
+  :func:`imatcher_core.data.write_synthetic_tudl` / :func:`~imatcher_core.data.write_synthetic_mvp`
+  into ``<cache_dir>/<name>-<hash of the generator parameters>/`` (``cache_dir`` defaults to
+  ``$IMATCHER_CACHE``, else ``$XDG_CACHE_HOME/imatcher``, else ``~/.cache/imatcher``). A set is
+  written to a temporary folder and renamed into place, so an interrupted generation never leaves
+  a half-written set behind and concurrent runs agree. Nothing is ever written into a user's
+  data folder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from torch.utils.data import Dataset
+
+__all__ = [
+    "DataBundle",
+    "DataOptions",
+    "LimitedRotation",
+    "WithNormals",
+    "default_cache_dir",
+    "parse_data_spec",
+    "resolve_data",
+]
+
+SYNTHETIC_VERSION = 1  # bump when the generators' output changes, to invalidate old caches
+KINDS = ("tudl", "mvp", "synthetic-tudl", "synthetic-mvp")
+
+
+@dataclass
+class DataOptions:
+    """How pairs are drawn from a dataset (defaults: the paper's TUD-L protocol)."""
+
+    num_src: int = 512  # TUD-L: observed points drawn with replacement (DiffusionReg)
+    num_tgt: int | None = None  # TUD-L: model points; None: 1024 (DiffusionReg), == num_src for DCP (see train)
+    mvp_points: int | None = 768  # MVP-RG: farthest-point keypoints per cloud (LoGDesc)
+    normals: bool = False  # also return src/tgt normals (RPMNet's PPF features need them)
+    train_split: str = "train_real"  # tudl:PATH training split
+    test_split: str = "test"  # tudl:PATH test split
+    train_frames_per_object: int | None = None  # cap on TUD-L training instances per object
+    test_frames_per_object: int | None = 200  # TUD-L test instances per object (DiffusionReg: 200)
+    noise_std: float = 0.0  # Gaussian noise on the TUD-L source points (normalised units)
+    max_train_pairs: int | None = None  # keep only the first N training pairs (debugging)
+    max_test_pairs: int | None = None  # keep only N evenly spaced test pairs
+    # synthetic TUD-L generator (write_synthetic_tudl); the test set uses seed + 1
+    synth_train_frames: int = 100  # frames per object in the synthetic training set
+    synth_test_frames: int = 50  # frames per object in the synthetic test set
+    synth_image_size: tuple[int, int] = (640, 480)
+    synth_objects: list[int] | None = None  # procedural objects (default: all)
+    synth_models_dir: str | None = None  # render these BOP models instead (e.g. the real TUD-L ones)
+    # synthetic MVP-RG generator (write_synthetic_mvp)
+    synth_mvp_train: int = 256
+    synth_mvp_test: int = 64
+    synth_mvp_points: int = 2048
+    max_rotation_deg: float | None = None  # re-pose each target so the GT rotation is <= this (None: as stored)
+    data_seed: int = 0  # seed of the generated sets (independent of the training seed)
+    extra: dict[str, Any] = field(default_factory=dict)  # reserved
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["synth_image_size"] = list(self.synth_image_size)
+        return d
+
+
+@dataclass
+class DataBundle:
+    """The resolved datasets and what the evaluation needs to know about them."""
+
+    spec: str
+    kind: str  # "tudl" or "mvp" (the protocol of the metrics)
+    train: Dataset
+    test: Dataset
+    roots: dict[str, str]  # where the data was read from
+    length_unit_mm: float | None  # TUD-L: mm per point unit (256), None for MVP-RG
+
+
+def default_cache_dir() -> Path:
+    if os.environ.get("IMATCHER_CACHE"):
+        return Path(os.environ["IMATCHER_CACHE"]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "imatcher"
+
+
+def parse_data_spec(spec: str | None) -> tuple[str, str | None]:
+    """``"tudl:/x"`` -> ``("tudl", "/x")``; ``None`` -> the built-in synthetic TUD-L set.
+
+    Raises:
+        ValueError: unknown kind, or a path given to / missing from the wrong kind.
+    """
+    if spec is None or spec == "":
+        return "synthetic-tudl", None
+    kind, sep, path = spec.partition(":")
+    if kind not in KINDS:
+        raise ValueError(f"unknown data spec {spec!r}; use one of tudl:PATH, mvp:PATH, synthetic-tudl, synthetic-mvp")
+    if kind.startswith("synthetic"):
+        if sep:
+            raise ValueError(f"{kind} takes no path (got {spec!r}); use --cache-dir to choose where it is written")
+        return kind, None
+    if not path:
+        raise ValueError(f"data spec {spec!r} needs a path: {kind}:PATH")
+    return kind, path
+
+
+def _cache_key(name: str, params: dict[str, Any]) -> str:
+    blob = json.dumps({"name": name, "version": SYNTHETIC_VERSION, **params}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def _generate_cached(cache_dir: Path, name: str, params: dict[str, Any], writer) -> Path:
+    """``cache_dir/name-<key>``; generated (via a temporary folder + rename) when missing."""
+    final = cache_dir / f"{name}-{_cache_key(name, params)}"
+    if (final / ".complete").exists():
+        return final
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=cache_dir))
+    try:
+        writer(tmp / "data")
+        (tmp / "data" / "params.json").write_text(json.dumps(params, indent=1, sort_keys=True))
+        (tmp / "data" / ".complete").write_text("ok\n")
+        try:
+            os.replace(tmp / "data", final)
+        except OSError:  # another process won the race (final exists and is not empty)
+            if not (final / ".complete").exists():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+def _subset(ds: Dataset, n: int | None, spread: bool) -> Dataset:
+    from torch.utils.data import Subset
+
+    total = len(ds)  # type: ignore[arg-type]
+    if n is None or n >= total:
+        return ds
+    if spread:  # evenly spaced, so every object/category stays represented
+        idx = sorted({round(i * (total - 1) / max(n - 1, 1)) for i in range(n)})
+    else:
+        idx = list(range(n))
+    sub = Subset(ds, idx)
+    if hasattr(ds, "set_epoch"):
+        sub.set_epoch = ds.set_epoch  # type: ignore[attr-defined]
+    return sub
+
+
+def _tudl_pairs(root: Path, split: str, train: bool, opts: DataOptions, seed: int, frames: int | None):
+    from .data import TUDLPairs
+
+    return TUDLPairs(
+        root,
+        split=split,
+        num_src=opts.num_src,
+        num_tgt=opts.num_tgt if opts.num_tgt is not None else 1024,
+        normals=opts.normals,
+        noise_std=opts.noise_std if train else 0.0,
+        train=train,
+        seed=seed,
+        frames_per_object=frames,
+    )
+
+
+class WithNormals(Dataset):
+    """Adds PCA normals (``src_normals``, ``tgt_normals``) to a dataset without them (MVP-RG).
+
+    Normals come from the ``k`` nearest neighbours and are flipped to point away from the cloud's
+    centroid, a rule that commutes with rigid motions (so both clouds of a pair agree).
+    """
+
+    def __init__(self, base: Dataset, k: int = 30) -> None:
+        self.base, self.k = base, int(k)
+
+    def __len__(self) -> int:
+        return len(self.base)  # type: ignore[arg-type]
+
+    def set_epoch(self, epoch: int) -> None:
+        if hasattr(self.base, "set_epoch"):
+            self.base.set_epoch(epoch)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        import numpy as np
+        import torch
+
+        from .data import estimate_normals
+
+        item = dict(self.base[index])
+        for key in ("src", "tgt"):
+            pts = item[key].numpy().astype(np.float64)
+            nrm = estimate_normals(pts, k=self.k)
+            outward = np.einsum("ij,ij->i", nrm, pts - pts.mean(axis=0)) < 0
+            nrm[outward] *= -1
+            item[f"{key}_normals"] = torch.from_numpy(nrm.astype(np.float32))
+        return item
+
+
+class LimitedRotation(Dataset):
+    """Re-poses each pair's target so that its ground-truth rotation is at most ``max_angle_deg``.
+
+    The target (and its normals) is moved by the rigid map ``A = T' T^{-1}`` where ``T`` is the
+    stored GT and ``T' = [R' | t]`` keeps its translation and draws ``R'`` with a uniformly random
+    axis and an angle ``U[0, max_angle_deg]`` (the RPMNet / MVP-RG protocol); the item's
+    ``transform`` becomes ``T'``. Draws are seeded by ``(seed, epoch, index)`` in training and
+    ``(seed, index)`` otherwise. The points themselves and the partiality are unchanged.
+    """
+
+    def __init__(self, base: Dataset, max_angle_deg: float, seed: int, train: bool) -> None:
+        self.base, self.max_angle = base, float(max_angle_deg)
+        self.seed, self.train, self.epoch = int(seed), bool(train), 0
+
+    def __len__(self) -> int:
+        return len(self.base)  # type: ignore[arg-type]
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+        if hasattr(self.base, "set_epoch"):
+            self.base.set_epoch(epoch)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        import math
+
+        import torch
+
+        from .geometry import apply_transform, invert_transform, random_rotation
+
+        item = dict(self.base[index])
+        key = (self.seed * 1_000_003 + self.epoch) * 1_000_003 + index if self.train else self.seed * 1_000_003 + index
+        gen = torch.Generator().manual_seed(int(key) % (2**63))
+        T = item["transform"].double()
+        T_new = T.clone()
+        T_new[:3, :3] = random_rotation(1, max_angle=math.radians(self.max_angle), dtype=torch.float64,
+                                        generator=gen)[0]  # fmt: skip
+        A = T_new @ invert_transform(T)
+        dtype = item["tgt"].dtype
+        item["tgt"] = apply_transform(A, item["tgt"].double()).to(dtype)
+        if "tgt_normals" in item:
+            item["tgt_normals"] = (item["tgt_normals"].double() @ A[:3, :3].T).to(dtype)
+        item["transform"] = T_new.to(item["transform"].dtype)
+        return item
+
+
+def _mvp_files(path: Path) -> tuple[Path, Path]:
+    if path.is_file():
+        path = path.parent
+    train, test = path / "MVP_Train_RG.h5", path / "MVP_Test_RG.h5"
+    missing = [p.name for p in (train, test) if not p.is_file()]
+    if missing:
+        raise FileNotFoundError(f"MVP-RG folder {path} lacks {', '.join(missing)}")
+    return train, test
+
+
+def synthetic_tudl_roots(opts: DataOptions, cache_dir: str | Path | None = None) -> tuple[Path, Path]:
+    """Generate (once) and return the roots of the synthetic TUD-L training and test sets."""
+    from .data import write_synthetic_tudl
+
+    cache = Path(cache_dir).expanduser() if cache_dir else default_cache_dir()
+    roots = []
+    for split, frames, seed in (
+        ("train", opts.synth_train_frames, opts.data_seed),
+        ("test", opts.synth_test_frames, opts.data_seed + 1),
+    ):
+        params = {
+            "split": split,
+            "frames": int(frames),
+            "seed": int(seed),
+            "image_size": list(opts.synth_image_size),
+            "objects": opts.synth_objects,
+            "models_dir": str(Path(opts.synth_models_dir).resolve()) if opts.synth_models_dir else None,
+        }
+
+        def writer(out: Path, split=split, frames=frames, seed=seed) -> None:
+            write_synthetic_tudl(
+                out,
+                num_frames_per_object=int(frames),
+                objects=opts.synth_objects,
+                models_dir=opts.synth_models_dir,
+                seed=int(seed),
+                image_size=tuple(opts.synth_image_size),
+                split=split,
+            )
+
+        roots.append(_generate_cached(cache, "synthetic-tudl", params, writer))
+    return roots[0], roots[1]
+
+
+def resolve_data(
+    spec: str | None, opts: DataOptions | None = None, *, seed: int = 0, cache_dir: str | Path | None = None
+) -> DataBundle:
+    """Build the train and test datasets named by ``spec`` (see the module docstring).
+
+    Args:
+        spec: ``tudl:PATH``, ``mvp:PATH``, ``synthetic-tudl``, ``synthetic-mvp`` or ``None``
+            (synthetic TUD-L).
+        opts: sampling options.
+        seed: sampling seed of the training set (the test sampling uses a fixed seed so that every
+            run evaluates the very same pairs).
+        cache_dir: where synthetic sets are generated.
+    """
+    opts = opts or DataOptions()
+    kind, path = parse_data_spec(spec)
+    cache = Path(cache_dir).expanduser() if cache_dir else default_cache_dir()
+    test_seed = 12345  # fixed: identical test pairs for every method and run
+    if kind in ("tudl", "synthetic-tudl"):
+        if kind == "tudl":
+            root = Path(path).expanduser()  # type: ignore[arg-type]
+            train_root = test_root = root
+            train_split, test_split = opts.train_split, opts.test_split
+        else:
+            train_root, test_root = synthetic_tudl_roots(opts, cache)
+            train_split, test_split = "train", "test"
+        train = _tudl_pairs(train_root, train_split, True, opts, seed, opts.train_frames_per_object)
+        test_frames = opts.test_frames_per_object if kind == "tudl" else None
+        test = _tudl_pairs(test_root, test_split, False, opts, test_seed, test_frames)
+        roots = {"train": str(train_root / train_split), "test": str(test_root / test_split)}
+        bundle_kind, unit = "tudl", 256.0
+    else:
+        from .data import MVPRGPairs
+
+        if kind == "mvp":
+            train_file, test_file = _mvp_files(Path(path).expanduser())  # type: ignore[arg-type]
+        else:
+            from .data import write_synthetic_mvp
+
+            params = {
+                "num_train": opts.synth_mvp_train,
+                "num_test": opts.synth_mvp_test,
+                "num_points": opts.synth_mvp_points,
+                "seed": opts.data_seed,
+            }
+            root = _generate_cached(
+                cache,
+                "synthetic-mvp",
+                params,
+                lambda out: write_synthetic_mvp(
+                    out, num_train=opts.synth_mvp_train, num_test=opts.synth_mvp_test,
+                    num_points=opts.synth_mvp_points, seed=opts.data_seed,
+                ),
+            )
+            train_file, test_file = _mvp_files(root)
+        train = MVPRGPairs(train_file, train=True, num_points=opts.mvp_points, seed=seed)
+        test = MVPRGPairs(test_file, train=False, num_points=opts.mvp_points, seed=test_seed)
+        if opts.normals:
+            train, test = WithNormals(train), WithNormals(test)
+        roots = {"train": str(train_file), "test": str(test_file)}
+        bundle_kind, unit = "mvp", None
+    if opts.max_rotation_deg is not None:
+        train = LimitedRotation(train, opts.max_rotation_deg, seed, train=True)
+        test = LimitedRotation(test, opts.max_rotation_deg, test_seed, train=False)
+    train = _subset(train, opts.max_train_pairs, spread=False)
+    test = _subset(test, opts.max_test_pairs, spread=True)
+    return DataBundle(spec or "synthetic-tudl", bundle_kind, train, test, roots, unit)

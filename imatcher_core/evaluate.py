@@ -1,0 +1,254 @@
+"""Run a patched model over test pairs and collect per-pair estimates, errors, inlier ratios, timings.
+
+Protocol (both sides of an A/B comparison get exactly this):
+
+* ``model.eval()``, no ground truth given to the model (``set_ground_truth(net, None)``), no
+  gradients; the adapter's evaluation-mode pose (mutual top-1 + weighted Procrustes for
+  ``"sinkhorn"``/``"imatcher"``, the paper's object-centric protocol).
+* Inference time: wall time of ``adapter.estimate`` only (data loading excluded; CUDA
+  synchronised), after one untimed warm-up pass, divided by the pairs of the batch (use
+  ``batch_size=1`` for true per-pair latency, the default).
+* IR: share of the mutual top-1 pairs of the final matching step (the adapter's ``last_match``)
+  whose residual under the GT is below ``ir_threshold``. Defaults: 0.1 normalised units on TUD-L
+  (2.56 cm: with 256-1024 points drawn independently on scan and model, the nearest model point of
+  a scan point is often 1-2 cm away, so a tighter radius would mostly measure sampling) and 0.05
+  on MVP-RG (unit-sphere objects).
+* IR against the number of correspondences kept (the paper's figure): the ``n`` highest-scoring
+  entries of the score matrix (``topk_correspondences``), for ``n`` in 250/500/1000/5000 when the
+  matrix has that many entries.
+* Pose errors: RRE (deg) and RTE; TUD-L also in DiffusionReg's convention (squared cm) and in
+  Euclidean cm (:func:`imatcher_core.metrics.tudl_errors`), MVP-RG also L_RMSE.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+
+from .correspondences import topk_correspondences
+from .metrics import (
+    correspondence_inlier_ratio,
+    mvp_recall,
+    registration_errors,
+    tudl_errors,
+    tudl_map,
+)
+
+__all__ = ["DEFAULT_IR_THRESHOLD", "TOPK_COUNTS", "EvalResult", "evaluate", "summarize"]
+
+DEFAULT_IR_THRESHOLD = {"tudl": 0.1, "mvp": 0.05}
+TOPK_COUNTS = (250, 500, 1000, 5000)
+#: TUD-L registration recall: rotation error < 5 deg and Euclidean translation error < 2 cm.
+TUDL_RR = (5.0, 2.0)
+
+
+@dataclass
+class EvalResult:
+    """Per-pair values (lists, one entry per test pair, in dataset order) and their summary."""
+
+    name: str
+    kind: str  # "tudl" or "mvp"
+    per_pair: dict[str, list[float]]
+    summary: dict[str, float]
+    ir_vs_k: dict[int, float]  # mean IR of the n best-scoring entries, per n
+    samples: list[dict[str, Any]] = field(default_factory=list)  # pairs kept for the pictures (numpy arrays)
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "summary": _finite_or_none(self.summary),
+            "ir_vs_num_correspondences": {str(k): v for k, v in self.ir_vs_k.items()},
+            "per_pair": {k: _finite_or_none(v) for k, v in self.per_pair.items()},
+            "settings": self.settings,
+        }
+
+
+def _finite_or_none(x: Any) -> Any:
+    """JSON-safe: non-finite floats become None (a failed estimate has infinite errors)."""
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite_or_none(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _collate(items: list[dict[str, Any]]) -> dict[str, Any]:
+    from .train import collate_pairs
+
+    return collate_pairs(items)
+
+
+def summarize(kind: str, per_pair: dict[str, list[float]], ir_vs_k: dict[int, float]) -> dict[str, float]:
+    """The table's numbers from the per-pair values."""
+    t = {k: torch.tensor(v, dtype=torch.float64) for k, v in per_pair.items()}
+
+    def mean(key: str) -> float:
+        return float(t[key].mean()) if len(t[key]) else float("nan")
+
+    def median(key: str) -> float:
+        return float(t[key].median()) if len(t[key]) else float("nan")
+
+    out: dict[str, float] = {
+        "num_pairs": float(len(t["rre"])),
+        "IR": mean("ir"),
+        "num_mutual": mean("num_mutual"),
+        "RRE": mean("rre"),
+        "RRE_median": median("rre"),
+        "time_ms": mean("time_ms"),
+    }
+    if kind == "tudl":
+        out["RTE_cm"] = mean("tudl_trans_cm")
+        out["RTE_cm_median"] = median("tudl_trans_cm")
+        out["RTE"] = mean("rte")
+        dr = tudl_map(t["tudl_rot_deg"], t["tudl_trans_cm2"])
+        eu = tudl_map(t["tudl_rot_deg"], t["tudl_trans_cm"])
+        out.update({f"DR/{k}": v for k, v in dr.items()})
+        out.update({f"EU/{k}": v for k, v in eu.items() if k.startswith("mAP_t")})
+        ok = (t["tudl_rot_deg"] < TUDL_RR[0]) & (t["tudl_trans_cm"] < TUDL_RR[1])
+        out["RR"] = float(ok.double().mean()) if len(ok) else float("nan")
+    else:
+        out["RTE"] = mean("rte")
+        out["L_RMSE"] = mean("l_rmse")
+        out["RR"] = mvp_recall(t["l_rmse"]) if len(t["l_rmse"]) else float("nan")
+    for n, v in ir_vs_k.items():
+        out[f"IR@{n}"] = v
+    return out
+
+
+@torch.no_grad()
+def evaluate(
+    net: nn.Module,
+    adapter: ModuleType,
+    dataset: Dataset,
+    *,
+    kind: str = "tudl",
+    name: str = "model",
+    device: torch.device | str | None = None,
+    batch_size: int = 1,
+    ir_threshold: float | None = None,
+    length_unit_mm: float = 256.0,
+    topk_counts: Sequence[int] = TOPK_COUNTS,
+    picture_indices: Sequence[int] = (0,),
+    progress: bool = True,
+    num_workers: int = 0,
+) -> EvalResult:
+    """Evaluate one patched model on every pair of ``dataset`` (in order).
+
+    Args:
+        net: the patched model (put in eval mode here).
+        adapter: its adapter module (``estimate``, ``last_match``, ``inlier_ratio``, ``set_ground_truth``).
+        dataset: test pairs (dicts with ``src``, ``tgt``, ``transform``, optional normals).
+        kind: ``"tudl"`` or ``"mvp"`` (which errors and recall).
+        name: label of the method.
+        device: default: the model's device.
+        batch_size: pairs per forward pass.
+        ir_threshold: inlier radius (default :data:`DEFAULT_IR_THRESHOLD`).
+        length_unit_mm: TUD-L mm per point unit.
+        topk_counts: numbers of correspondences for the IR curve.
+        picture_indices: dataset indices whose points and estimates are kept for pictures.
+        progress: tqdm bar.
+
+    Returns:
+        An :class:`EvalResult`.
+    """
+    from tqdm.auto import tqdm
+
+    if kind not in DEFAULT_IR_THRESHOLD:
+        raise ValueError(f"kind must be 'tudl' or 'mvp', got {kind!r}")
+    thr = float(ir_threshold if ir_threshold is not None else DEFAULT_IR_THRESHOLD[kind])
+    dev = torch.device(device) if device is not None else next(net.parameters()).device
+    net.eval()
+    adapter.set_ground_truth(net, None)
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=_collate)
+    keep = set(int(i) for i in picture_indices)
+    per: dict[str, list[float]] = {k: [] for k in ("rre", "rte", "ir", "num_mutual", "time_ms")}
+    if kind == "tudl":
+        per.update({"tudl_rot_deg": [], "tudl_trans_cm": [], "tudl_trans_cm2": []})
+    else:
+        per["l_rmse"] = []
+    ir_k: dict[int, list[float]] = {int(n): [] for n in topk_counts}
+    samples: list[dict[str, Any]] = []
+    warmed = False
+    seen = 0
+
+    def run(batch: dict[str, Any]) -> torch.Tensor:
+        from .train import _estimate
+
+        return _estimate(adapter, net, batch, dev)
+
+    for batch in tqdm(loader, desc=f"eval {name}", disable=not progress, leave=False, dynamic_ncols=True):
+        gt = batch["transform"].to(dev)
+        src = batch["src"].to(dev)
+        b = len(src)
+        if not warmed:  # one untimed pass: lazy initialisation, allocator warm-up
+            run(batch)
+            warmed = True
+        _sync(dev)
+        t0 = time.perf_counter()
+        T_est = run(batch)
+        _sync(dev)
+        dt = (time.perf_counter() - t0) * 1000.0 / b
+        T_est = T_est.to(gt.dtype)
+        err = registration_errors(T_est, gt, src if kind == "mvp" else None)
+        per["rre"] += err["rre"].tolist()
+        per["rte"] += err["rte"].tolist()
+        per["time_ms"] += [dt] * b
+        if kind == "tudl":
+            args = (T_est[:, :3, :3], T_est[:, :3, 3], gt[:, :3, :3], gt[:, :3, 3])
+            rot, sq = tudl_errors(*args, length_unit_mm=length_unit_mm, convention="diffusionreg")
+            _, eu = tudl_errors(*args, length_unit_mm=length_unit_mm, convention="euclidean")
+            per["tudl_rot_deg"] += rot.tolist()
+            per["tudl_trans_cm"] += eu.tolist()
+            per["tudl_trans_cm2"] += sq.tolist()
+        else:
+            per["l_rmse"] += err["l_rmse"].tolist()
+        record = adapter.last_match(net)
+        per["ir"] += adapter.inlier_ratio(net, gt, thr).double().tolist()
+        from .registration import mutual_top1_mask
+
+        per["num_mutual"] += mutual_top1_mask(record.scores, record.src_mask, record.tgt_mask).sum(dim=(1, 2)).tolist()
+        step_gt = record.ground_truth(gt).to(record.src_xyz.dtype)
+        entries = record.log_scores.shape[1] * record.log_scores.shape[2]
+        for n in ir_k:
+            if n > entries:
+                continue
+            corr = topk_correspondences(record.log_scores, n, src_mask=record.src_mask, tgt_mask=record.tgt_mask)
+            ir = correspondence_inlier_ratio(corr, record.src_xyz, record.tgt_xyz, step_gt, thr)
+            ir_k[n] += ir.double().tolist()
+        for j in range(b):
+            if seen + j in keep:
+                samples.append({
+                    "index": seen + j,
+                    "src": batch["src"][j].numpy().astype(np.float32),
+                    "tgt": batch["tgt"][j].numpy().astype(np.float32),
+                    "T_est": T_est[j].double().cpu().numpy(),
+                    "T_gt": gt[j].double().cpu().numpy(),
+                    "rre": per["rre"][seen + j],
+                    "rte": per["rte"][seen + j],
+                })  # fmt: skip
+        seen += b
+    ir_vs_k = {n: float(np.mean(v)) for n, v in ir_k.items() if v}
+    summary = summarize(kind, per, ir_vs_k)
+    settings = {"ir_threshold": thr, "batch_size": batch_size, "device": str(dev), "topk_counts": list(ir_vs_k),
+                "length_unit_mm": length_unit_mm if kind == "tudl" else None,
+                "tudl_rr": {"rot_deg": TUDL_RR[0], "trans_cm": TUDL_RR[1]} if kind == "tudl" else None,
+                "mvp_rr_l_rmse": 0.1 if kind == "mvp" else None}  # fmt: skip
+    return EvalResult(name, kind, per, summary, ir_vs_k, samples, settings)

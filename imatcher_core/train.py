@@ -1,0 +1,717 @@
+"""``imatcher train``: train a patched DCP / RPMNet with the gap loss, resumably, on 1..N processes.
+
+The recipe of the paper's "Training parameters" table: MDGAT's gap loss on the matcher's scores
+(optionally plus the baseline's own pose loss), Adam at 1e-4 with an exponential learning-rate
+decay (every ``lr_decay_every`` epochs, GeoTransformer style), the epochs and batch size of the
+adapter's preset (TUD-L DCP: 20 epochs, batch 16, d=256, k=12; TUD-L RPMNet: 30 epochs, batch 16,
+d=96).
+
+Reproducibility: everything is seeded from ``seed``; the backbone is built right after
+``torch.manual_seed(seed)`` and the matcher is added after ``torch.manual_seed(seed + 1)``, so two
+runs that differ only in their matcher start from bit-identical backbones; the batch order of
+epoch ``e`` is a permutation seeded by ``seed + e``. Checkpoints (``<out>/checkpoints/last.pt``,
+written atomically every epoch and every ``save_every_steps`` steps) hold the model, optimizer,
+scheduler, counters and every RNG state: ``resume=True`` continues a killed run exactly where its
+last checkpoint stopped (bit-identical weights on the same machine, CPU).
+
+Outputs in ``out_dir``: ``config.json``, ``metrics.jsonl`` (one JSON object per epoch), the
+checkpoints, and ``model.pt`` (final weights + config) once training has finished.
+
+Multi-process: ``torchrun --nproc_per_node=2 -m imatcher_core.cli train ...`` (gloo on CPU, NCCL on
+CUDA): the model is wrapped in DistributedDataParallel, each rank reads its shard of every
+epoch's order and the batch size is per process; rank 0 writes the logs and checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import importlib
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, Dataset
+
+from .checkpoint import (
+    atomic_torch_save,
+    capture_rng_state,
+    load_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+    state_fingerprint,
+)
+from .datasets import DataBundle, DataOptions, resolve_data
+from .distributed import (
+    DistInfo,
+    EpochSampler,
+    all_gather_objects,
+    all_reduce_mean,
+    barrier,
+    broadcast_module_state,
+    cleanup_distributed,
+    init_distributed,
+)
+
+__all__ = [
+    "ADAPTERS",
+    "QUICK",
+    "TrainConfig",
+    "TrainResult",
+    "add_arguments",
+    "build_patched_model",
+    "collate_pairs",
+    "load_adapter",
+    "load_trained_model",
+    "pose_loss",
+    "run",
+    "seed_everything",
+    "train",
+]
+
+#: adapter name -> importable module exposing build_model/patch/estimate/gap_loss/...
+ADAPTERS = {"dcp": "imatcher_dcp", "rpmnet": "imatcher_rpmnet"}
+
+#: The ``--quick`` preset: small clouds, a small synthetic TUD-L set and few epochs, so that a full
+#: Sinkhorn-vs-iMatcher comparison finishes in minutes on 2 CPU cores. Chosen for run time only
+#: (never tuned on the test pairs). Per adapter: TrainConfig / DataOptions overrides.
+QUICK: dict[str, dict[str, Any]] = {
+    "dcp": {
+        "train": {"epochs": 6, "batch_size": 8, "model_overrides": {"emb_dims": 64},
+                  "matcher_config": {"feature_dim": 64, "k": 12}},
+        "data": {"num_src": 192, "synth_train_frames": 60, "synth_test_frames": 15,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
+    "rpmnet": {
+        "train": {"epochs": 6, "batch_size": 8, "model_overrides": {"num_neighbors": 32},
+                  "matcher_config": {"feature_dim": 96, "k": 12}},
+        "data": {"num_src": 128, "num_tgt": 256, "synth_train_frames": 40, "synth_test_frames": 15,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
+}
+
+
+def load_adapter(name: str | ModuleType) -> ModuleType:
+    """The adapter module for ``"dcp"`` / ``"rpmnet"`` (a module is returned unchanged)."""
+    if isinstance(name, ModuleType):
+        return name
+    if name not in ADAPTERS:
+        raise ValueError(f"unknown adapter {name!r}; valid adapters: {sorted(ADAPTERS)}")
+    return importlib.import_module(ADAPTERS[name])
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (``None`` = the adapter preset's value)."""
+
+    adapter: str = "dcp"  # "dcp" or "rpmnet"
+    matcher: str = "imatcher"  # "imatcher", "sinkhorn" (or "softmax": DCP's own head)
+    preset: str = "tudl"  # the adapter's PRESETS key (paper table row)
+    data: str | None = None  # tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp (None: synthetic-tudl)
+    data_options: DataOptions = field(default_factory=DataOptions)
+    epochs: int | None = None  # preset: TUD-L DCP 20, RPMNet 30
+    batch_size: int | None = None  # per process; preset: 16
+    lr: float | None = None  # preset: 1e-4
+    lr_decay: float = 0.95  # exponential decay factor (GeoTransformer's 0.95)
+    lr_decay_every: int = 1  # epochs between decays (paper: 1 on 3DMatch, 4 on KITTI)
+    weight_decay: float | None = None  # preset: 0
+    grad_clip: float | None = None  # max gradient norm, None for no clipping
+    gap_threshold: float | None = None  # GT match radius of the gap loss; preset: 0.05 (data units)
+    gap_margin: float | None = None  # MDGAT gap; preset: 0.5
+    pose_loss_weight: float = 0.0  # add the baseline's own pose loss with this weight
+    matcher_config: dict[str, Any] = field(default_factory=dict)  # IMatcherConfig overrides (d, k, ablation switches)
+    ablation: str | None = None  # paper ablation row "a".."e" (iMatcher only)
+    model_overrides: dict[str, Any] = field(default_factory=dict)  # build_model overrides (emb_dims, ...)
+    seed: int = 0
+    device: str = "auto"  # "auto", "cpu", "cuda", "cuda:1", ...
+    out_dir: str = "runs/train"
+    resume: bool = False  # continue from out_dir/checkpoints/last.pt when present
+    save_every_steps: int | None = None  # also checkpoint every N steps inside an epoch
+    stop_after_epochs: int | None = None  # stop (as if killed) after this many epochs in total
+    stop_after_steps: int | None = None  # stop (as if killed) after this many global steps
+    num_workers: int = 0
+    progress: bool = True  # tqdm bars (rank 0 only)
+    cache_dir: str | None = None  # where synthetic sets are generated
+    threads: int | None = None  # torch intra-op threads (None: torch's default); 1 avoids oversubscription
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["data_options"] = self.data_options.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        d = dict(d)
+        opts = dict(d.pop("data_options", {}) or {})
+        if "synth_image_size" in opts:
+            opts["synth_image_size"] = tuple(opts["synth_image_size"])
+        known = {f.name for f in fields(cls)}
+        return cls(data_options=DataOptions(**opts), **{k: v for k, v in d.items() if k in known})
+
+
+@dataclass
+class TrainResult:
+    model: nn.Module  # the trained (patched) model, on the training device
+    config: TrainConfig
+    resolved: dict[str, Any]  # the preset values actually used (epochs, batch size, lr, ...)
+    history: list[dict[str, Any]]  # the metrics.jsonl records
+    out_dir: Path
+    finished: bool  # False when stopped by stop_after_*
+    backbone_fingerprint: str  # hash of the initial (pre-training) backbone weights
+    epochs_run: int = 0  # epochs trained by this call (0: the run had already finished)
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - seed the legacy global stream third-party code uses
+    torch.manual_seed(seed)
+
+
+def collate_pairs(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack the tensors of dataset items; other values become lists."""
+    out: dict[str, Any] = {}
+    for key in items[0]:
+        vals = [it[key] for it in items]
+        out[key] = torch.stack(vals) if isinstance(vals[0], Tensor) else vals
+    return out
+
+
+def _preset(adapter: ModuleType, name: str) -> Any:
+    presets = adapter.PRESETS
+    if name not in presets:
+        raise ValueError(f"unknown preset {name!r} for {adapter.__name__}; valid presets: {sorted(presets)}")
+    return presets[name]
+
+
+def resolve_hparams(cfg: TrainConfig, adapter: ModuleType) -> dict[str, Any]:
+    """The preset values with the config's overrides applied."""
+    p = _preset(adapter, cfg.preset)
+    return {
+        "epochs": int(cfg.epochs if cfg.epochs is not None else p.epochs),
+        "batch_size": int(cfg.batch_size if cfg.batch_size is not None else p.batch_size),
+        "lr": float(cfg.lr if cfg.lr is not None else p.lr),
+        "weight_decay": float(cfg.weight_decay if cfg.weight_decay is not None else getattr(p, "weight_decay", 0.0)),
+        "gap_threshold": float(
+            cfg.gap_threshold if cfg.gap_threshold is not None else getattr(p, "match_threshold", 0.05)
+        ),
+        "gap_margin": float(cfg.gap_margin if cfg.gap_margin is not None else getattr(p, "gap_margin", 0.5)),
+        "lr_decay": float(cfg.lr_decay),
+        "lr_decay_every": int(cfg.lr_decay_every),
+    }
+
+
+def data_options_for(cfg: TrainConfig) -> DataOptions:
+    """The config's data options completed for the adapter.
+
+    RPMNet: normals on (its PPF features need them). DCP: an unset ``num_tgt`` equals ``num_src``,
+    because learning3d's ``DCP.forward`` subtracts the two clouds' feature maps (its ``r`` output)
+    and so needs clouds of one size (DiffusionReg's own DCP takes 512 scan / 1024 model points).
+    """
+    opts = cfg.data_options
+    if cfg.adapter == "rpmnet" and not opts.normals:
+        opts = replace(opts, normals=True)
+    if opts.num_tgt is None:
+        opts = replace(opts, num_tgt=opts.num_src if cfg.adapter == "dcp" else 1024)
+    return opts
+
+
+def matcher_options(cfg: TrainConfig) -> dict[str, Any]:
+    """The keyword arguments given to ``adapter.patch`` (ablation switches included)."""
+    opts = dict(cfg.matcher_config)
+    if cfg.ablation is not None:
+        if cfg.matcher != "imatcher":
+            raise ValueError("ablation rows apply to the iMatcher only (matcher='imatcher')")
+        from .matcher import ABLATIONS
+
+        if cfg.ablation not in ABLATIONS:
+            raise ValueError(f"unknown ablation row {cfg.ablation!r}; valid rows: {sorted(ABLATIONS)}")
+        opts.update(ABLATIONS[cfg.ablation])
+    if cfg.matcher != "imatcher":
+        opts = {}  # the Sinkhorn / softmax matchers take no iMatcher options
+    return opts
+
+
+def _warm_imports() -> None:
+    """Import learning3d before seeding: its import builds default modules and consumes the RNG,
+    which would otherwise make the first model built in a process differ from later ones."""
+    try:
+        importlib.import_module("learning3d.models")
+    except ImportError:  # an adapter that does not use learning3d
+        pass
+
+
+def build_patched_model(cfg: TrainConfig, adapter: ModuleType | None = None) -> tuple[nn.Module, str]:
+    """Build the backbone under ``seed``, then patch in the matcher under ``seed + 1``.
+
+    Returns:
+        ``(model, fingerprint of the backbone's initial weights)``; the model is on the CPU.
+    """
+    adapter = load_adapter(adapter or cfg.adapter)
+    _warm_imports()
+    seed_everything(cfg.seed)
+    net = adapter.build_model(cfg.preset, **cfg.model_overrides)
+    fingerprint = state_fingerprint(net.state_dict())
+    torch.manual_seed(cfg.seed + 1)
+    adapter.patch(net, cfg.matcher, preset=cfg.preset, **matcher_options(cfg))
+    return net, fingerprint
+
+
+def _estimate(adapter: ModuleType, net: nn.Module, batch: dict[str, Any], device: torch.device) -> Tensor:
+    src = batch["src"].to(device)
+    tgt = batch["tgt"].to(device)
+    kwargs = {}
+    if "src_normals" in batch:
+        kwargs = {"src_normals": batch["src_normals"].to(device), "tgt_normals": batch["tgt_normals"].to(device)}
+    return adapter.estimate(net, src, tgt, **kwargs)
+
+
+def pose_loss(adapter_name: str, T_est: Tensor, T_gt: Tensor, src: Tensor) -> Tensor:
+    """The baseline's own pose loss.
+
+    * DCP: ``MSE(R_estᵀ R_gt, I) + MSE(t_est, t_gt)`` (WangYueFt/dcp).
+    * RPMNet: mean L1 distance between the source moved by the estimate and by the GT
+      (yewzijian/RPMNet, without its Sinkhorn-specific inlier term).
+    """
+    if adapter_name == "dcp":
+        eye = torch.eye(3, dtype=T_est.dtype, device=T_est.device).expand(T_est.shape[0], 3, 3)
+        rot = T_est[:, :3, :3].transpose(1, 2) @ T_gt[:, :3, :3]
+        return nn.functional.mse_loss(rot, eye) + nn.functional.mse_loss(T_est[:, :3, 3], T_gt[:, :3, 3])
+    from .geometry import apply_transform
+
+    return (apply_transform(T_est, src) - apply_transform(T_gt, src)).abs().mean()
+
+
+class _TrainStep(nn.Module):
+    """One forward of the training objective, as a module so that DDP can wrap it."""
+
+    def __init__(self, net: nn.Module, adapter: ModuleType, adapter_name: str, threshold: float, margin: float,
+                 pose_weight: float) -> None:  # fmt: skip
+        super().__init__()
+        self.net = net
+        self._adapter = adapter
+        self._name = adapter_name
+        self.threshold, self.margin, self.pose_weight = threshold, margin, pose_weight
+
+    def forward(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
+        device = next(self.net.parameters()).device
+        gt = batch["transform"].to(device)
+        self._adapter.set_ground_truth(self.net, gt)
+        T_est = _estimate(self._adapter, self.net, batch, device)
+        gap = self._adapter.gap_loss(self.net, gt, self.threshold, margin=self.margin)
+        if self.pose_weight > 0:
+            pose = pose_loss(self._name, T_est, gt, batch["src"].to(device))
+        else:
+            pose = gap.new_zeros(())
+        return gap + self.pose_weight * pose, gap.detach(), pose.detach()
+
+
+def _grads_finite(params: list[nn.Parameter]) -> bool:
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return True
+    return bool(torch.stack([torch.isfinite(g).all() for g in grads]).all())
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line:
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:  # a line cut by a kill
+                break
+    return out
+
+
+def _write_jsonl_atomic(path: Path, records: list[dict[str, Any]]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
+    os.replace(tmp, path)
+
+
+def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
+    """The config entries that must match for a resume to continue the same run."""
+    ignore = {"resume", "out_dir", "stop_after_epochs", "stop_after_steps", "progress", "num_workers",
+              "cache_dir", "device", "save_every_steps", "threads"}  # fmt: skip
+    return {k: v for k, v in cfg.items() if k not in ignore}
+
+
+def make_loader(
+    ds: Dataset, batch_size: int, sampler: EpochSampler | None, num_workers: int, seed: int = 0
+) -> DataLoader:
+    return DataLoader(
+        ds,
+        generator=torch.Generator().manual_seed(seed),
+        batch_size=batch_size,
+        sampler=sampler,
+        shuffle=False,
+        num_workers=num_workers,
+        collate_fn=collate_pairs,
+        drop_last=False,
+    )
+
+
+# ---------------------------------------------------------------------------------------------- train
+
+
+def train(
+    cfg: TrainConfig,
+    *,
+    data: DataBundle | None = None,
+    adapter: ModuleType | None = None,
+    dist_info: DistInfo | None = None,
+) -> TrainResult:
+    """Train one model (see the module docstring). Usable from Python; the CLI calls it.
+
+    Args:
+        cfg: the run's configuration.
+        data: already resolved datasets (default: ``resolve_data(cfg.data, ...)``).
+        adapter: the adapter module (default: from ``cfg.adapter``).
+        dist_info: the process group position (default: from the torchrun environment).
+
+    Returns:
+        A :class:`TrainResult`; when the run had already finished (``model.pt`` present and
+        ``resume``), the trained model is loaded and returned without training.
+    """
+    from tqdm.auto import tqdm
+
+    adapter_mod = load_adapter(adapter or cfg.adapter)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    info = dist_info or init_distributed(cfg.device)
+    device = info.device
+    hp = resolve_hparams(cfg, adapter_mod)
+    out = Path(cfg.out_dir)
+    ckpt_path = out / "checkpoints" / "last.pt"
+    log_path = out / "metrics.jsonl"
+    if info.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+    cfg_dict = cfg.to_dict()
+
+    # Data first: resolving it must not consume the RNG streams a resumed run restores below.
+    bundle = data or resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
+    net, fingerprint = build_patched_model(cfg, adapter_mod)
+    net.to(device)
+    params = [p for p in net.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=hp["lr"], weight_decay=hp["weight_decay"])
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=hp["lr_decay"])
+
+    start_epoch, start_step, global_step = 0, 0, 0
+    epoch_sums: dict[str, float] = {}
+    history: list[dict[str, Any]] = []
+    resumed = False
+    if cfg.resume and ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path, map_location=device)
+        if _comparable(json.loads(json.dumps(ckpt.get("config", {})))) != _comparable(json.loads(json.dumps(cfg_dict))):
+            raise ValueError(
+                f"{ckpt_path} belongs to a run with another configuration; use a new out_dir or the same options"
+            )
+        net.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        start_epoch, start_step, global_step = ckpt["epoch"], ckpt["step_in_epoch"], ckpt["global_step"]
+        extra = ckpt.get("extra", {})
+        epoch_sums = dict(extra.get("epoch_sums", {}))
+        fingerprint = extra.get("backbone_fingerprint", fingerprint)
+        per_rank = ckpt.get("rng_per_rank")
+        if per_rank is not None and len(per_rank) == info.world_size:
+            restore_rng_state(per_rank[info.rank])
+        elif info.world_size == 1:
+            restore_rng_state(ckpt["rng"])
+        else:  # another world size: continue with a fresh, still deterministic, per-rank stream
+            seed_everything(cfg.seed * 1000 + start_epoch * 10 + info.rank)
+        resumed = True
+        if info.is_main:  # drop log lines written after the checkpoint (a kill between the two)
+            history = [r for r in _read_jsonl(log_path) if r.get("epoch", 0) <= start_epoch]
+            _write_jsonl_atomic(log_path, history)
+    elif info.is_main:
+        if log_path.exists():
+            log_path.unlink()
+        (out / "config.json").write_text(json.dumps({"config": cfg_dict, "resolved": hp,
+                                                     "backbone_fingerprint": fingerprint}, indent=1))  # fmt: skip
+    if not resumed and info.world_size > 1:  # seed per rank so dropout etc. differ but stay reproducible
+        torch.manual_seed(cfg.seed * 1000 + 7 + info.rank)
+
+    model_path = out / "model.pt"
+    epochs = hp["epochs"]
+    if resumed and start_epoch >= epochs:
+        finished = True
+        if info.is_main and not model_path.exists():
+            _save_final(model_path, net, cfg_dict, hp, fingerprint)
+        return TrainResult(net, cfg, hp, history, out, True, fingerprint)
+
+    train_set = bundle.train
+    sampler = EpochSampler(len(train_set), num_replicas=info.world_size, rank=info.rank, shuffle=True, seed=cfg.seed)
+    batches_per_epoch = math.ceil(sampler.per_rank / hp["batch_size"])
+
+    step_module: nn.Module = _TrainStep(net, adapter_mod, cfg.adapter, hp["gap_threshold"], hp["gap_margin"],
+                                        cfg.pose_loss_weight)  # fmt: skip
+    if info.distributed:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        broadcast_module_state(net)
+        step_module = DDP(
+            step_module,
+            device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=True,
+        )
+
+    def checkpoint(epoch_done: int, step_in_epoch: int, sums: dict[str, float]) -> None:
+        states = all_gather_objects(capture_rng_state())  # collective: every rank calls it
+        if info.is_main:
+            save_checkpoint(
+                ckpt_path, model=net, optimizer=optimizer, scheduler=scheduler, epoch=epoch_done,
+                step_in_epoch=step_in_epoch, global_step=global_step, config=cfg_dict, rng=states[0],
+                rng_per_rank=states if info.world_size > 1 else None,
+                extra={"epoch_sums": dict(sums), "backbone_fingerprint": fingerprint},
+            )  # fmt: skip
+        barrier()
+
+    finished = True
+    epochs_run = 0
+    t_start = time.time()
+    for epoch in range(start_epoch, epochs):
+        skip = start_step if epoch == start_epoch else 0
+        if skip == 0:
+            epoch_sums = {}
+        sampler.set_epoch(epoch, skip=skip * hp["batch_size"])
+        if hasattr(train_set, "set_epoch"):
+            train_set.set_epoch(epoch)
+        # A fresh loader per epoch with its own seeded generator: the global RNG is not consumed.
+        loader = make_loader(train_set, hp["batch_size"], sampler, cfg.num_workers, seed=cfg.seed + epoch)
+        net.train()
+        t_epoch = time.time()
+        bar = tqdm(loader, total=len(loader), initial=0, desc=f"{cfg.matcher} epoch {epoch + 1}/{epochs}",
+                   disable=not (cfg.progress and info.is_main), leave=False, dynamic_ncols=True)  # fmt: skip
+        step_in_epoch = skip
+        stopped = False
+        for batch in bar:
+            optimizer.zero_grad(set_to_none=True)
+            loss, gap, pose = step_module(batch)
+            loss.backward()
+            ok = _grads_finite(params) and bool(torch.isfinite(loss.detach()))
+            if info.distributed:  # every rank must take the same decision
+                ok = bool(all_reduce_mean(torch.tensor([float(ok)], device=device)).item() == 1.0)
+            if ok:
+                if cfg.grad_clip:
+                    torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                optimizer.step()
+            stats = torch.stack([loss.detach(), gap, pose]).double()
+            stats = all_reduce_mean(stats)
+            n = len(batch["src"])
+            for key, val in zip(("loss", "gap_loss", "pose_loss"), stats.tolist()):
+                if math.isfinite(val):
+                    epoch_sums[key] = epoch_sums.get(key, 0.0) + val * n
+            epoch_sums["pairs"] = epoch_sums.get("pairs", 0.0) + n
+            epoch_sums["finite_pairs"] = epoch_sums.get("finite_pairs", 0.0) + (n if ok else 0)
+            epoch_sums["skipped_steps"] = epoch_sums.get("skipped_steps", 0.0) + (0 if ok else 1)
+            global_step += 1
+            step_in_epoch += 1
+            bar.set_postfix(loss=f"{stats[0].item():.4f}", lr=f"{optimizer.param_groups[0]['lr']:.2e}")
+            if cfg.save_every_steps and global_step % cfg.save_every_steps == 0 and step_in_epoch < batches_per_epoch:
+                checkpoint(epoch, step_in_epoch, epoch_sums)
+            if cfg.stop_after_steps is not None and global_step >= cfg.stop_after_steps:
+                stopped = True
+                break
+        bar.close()
+        if stopped and step_in_epoch < batches_per_epoch:
+            checkpoint(epoch, step_in_epoch, epoch_sums)
+            finished = False
+            break
+        lr_used = optimizer.param_groups[0]["lr"]
+        if (epoch + 1) % hp["lr_decay_every"] == 0:
+            scheduler.step()
+        if info.distributed:  # BatchNorm statistics: rank 0's for everybody
+            broadcast_module_state(net)
+        pairs = max(epoch_sums.get("finite_pairs", 0.0), 1.0)
+        record = {
+            "epoch": epoch + 1,
+            "global_step": global_step,
+            "loss": epoch_sums.get("loss", float("nan")) / pairs,
+            "gap_loss": epoch_sums.get("gap_loss", float("nan")) / pairs,
+            "pose_loss": epoch_sums.get("pose_loss", float("nan")) / pairs,
+            "lr": lr_used,
+            "pairs": int(epoch_sums.get("pairs", 0)),
+            "skipped_steps": int(epoch_sums.get("skipped_steps", 0)),
+            "epoch_time_s": round(time.time() - t_epoch, 3),
+            "world_size": info.world_size,
+            "matcher": cfg.matcher,
+        }
+        if info.is_main:
+            history.append(record)
+            with log_path.open("a") as fh:
+                fh.write(json.dumps(record) + "\n")
+        checkpoint(epoch + 1, 0, {})
+        epochs_run += 1
+        if stopped or (cfg.stop_after_epochs is not None and epoch + 1 >= cfg.stop_after_epochs):
+            finished = epoch + 1 >= epochs
+            break
+    if finished and info.is_main:
+        _save_final(model_path, net, cfg_dict, hp, fingerprint, train_time_s=time.time() - t_start)
+    barrier()
+    return TrainResult(net, cfg, hp, history, out, finished, fingerprint, epochs_run)
+
+
+def _save_final(path: Path, net: nn.Module, cfg: dict[str, Any], hp: dict[str, Any], fingerprint: str,
+                train_time_s: float | None = None) -> None:  # fmt: skip
+    atomic_torch_save(
+        {"model": net.state_dict(), "config": cfg, "resolved": hp, "backbone_fingerprint": fingerprint,
+         "train_time_s": train_time_s},
+        path,
+    )
+
+
+def load_trained_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[nn.Module, TrainConfig]:
+    """Rebuild and load a model saved by :func:`train` (``model.pt``, or a checkpoint), ``weights_only``.
+
+    Returns:
+        ``(model in eval mode, its TrainConfig)``.
+    """
+    ckpt = load_checkpoint(path, map_location=device)
+    cfg = TrainConfig.from_dict(ckpt["config"])
+    net, _ = build_patched_model(cfg)
+    net.load_state_dict(ckpt["model"])
+    return net.to(device).eval(), cfg
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+
+
+def add_data_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("data")
+    g.add_argument("--data", default=None,
+                   help="tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp (default: synthetic-tudl)")
+    g.add_argument("--cache-dir", default=None, help="where synthetic sets are generated (default ~/.cache/imatcher)")
+    g.add_argument("--num-src", type=int, default=None, help="source points per pair (TUD-L default 512)")
+    g.add_argument("--num-tgt", type=int, default=None, help="target points per pair (TUD-L default 1024)")
+    g.add_argument("--mvp-points", type=int, default=None, help="MVP-RG keypoints per cloud (default 768)")
+    g.add_argument("--train-split", default=None, help="tudl:PATH training split (default train_real)")
+    g.add_argument("--test-split", default=None, help="tudl:PATH test split (default test)")
+    g.add_argument("--max-train-pairs", type=int, default=None)
+    g.add_argument("--max-test-pairs", type=int, default=None)
+    g.add_argument("--synthetic-frames", type=int, nargs=2, default=None, metavar=("TRAIN", "TEST"),
+                   help="frames per object of the synthetic TUD-L train/test sets")
+    g.add_argument("--synthetic-models", default=None,
+                   help="render these BOP model PLYs in the synthetic TUD-L set (e.g. the real TUD-L models)")
+
+
+def add_model_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("model and optimisation")
+    g.add_argument("--adapter", choices=sorted(ADAPTERS), default="dcp")
+    g.add_argument("--preset", default="tudl", help="adapter preset (paper table row)")
+    g.add_argument("--quick", action="store_true", help="small sizes for a CPU run in minutes (see QUICK)")
+    g.add_argument("--epochs", type=int, default=None)
+    g.add_argument("--batch-size", type=int, default=None, help="per process")
+    g.add_argument("--lr", type=float, default=None)
+    g.add_argument("--lr-decay", type=float, default=0.95)
+    g.add_argument("--lr-decay-every", type=int, default=1)
+    g.add_argument("--grad-clip", type=float, default=None)
+    g.add_argument("--gap-threshold", type=float, default=None, help="GT match radius of the gap loss")
+    g.add_argument("--gap-margin", type=float, default=None)
+    g.add_argument("--pose-loss-weight", type=float, default=0.0, help="add the baseline's own pose loss")
+    g.add_argument("--matcher-d", type=int, default=None, help="iMatcher feature_dim d")
+    g.add_argument("--matcher-k", type=int, default=None, help="iMatcher graph neighbours k")
+    g.add_argument("--emb-dims", type=int, default=None, help="backbone width (DCP)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--device", default="auto")
+    g.add_argument("--num-workers", type=int, default=0)
+    g.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's); use 1 on a shared/oversubscribed machine")
+    g.add_argument("--no-progress", action="store_true")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--matcher", choices=("imatcher", "sinkhorn", "softmax"), default="imatcher")
+    p.add_argument("--ablation", choices=("a", "b", "c", "d", "e"), default=None, help="paper ablation row")
+    p.add_argument("--out", default=None, help="output folder (default runs/train-<adapter>-<matcher>-<time>)")
+    p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoints/last.pt")
+    p.add_argument("--save-every", type=int, default=None, help="also checkpoint every N steps")
+    p.add_argument("--stop-after-epochs", type=int, default=None, help="stop after N epochs (resume later)")
+    add_model_arguments(p)
+    add_data_arguments(p)
+
+
+def config_from_args(
+    args: argparse.Namespace, matcher: str | None = None, ablation: str | None = "args"
+) -> TrainConfig:
+    """A TrainConfig from parsed ``train``/``compare`` arguments (``--quick`` applied first)."""
+    quick = QUICK[args.adapter] if getattr(args, "quick", False) else {"train": {}, "data": {}}
+    opts = DataOptions(**quick["data"])
+    for attr, key in (("num_src", "num_src"), ("num_tgt", "num_tgt"), ("mvp_points", "mvp_points"),
+                      ("train_split", "train_split"), ("test_split", "test_split"),
+                      ("max_train_pairs", "max_train_pairs"), ("max_test_pairs", "max_test_pairs")):  # fmt: skip
+        val = getattr(args, attr, None)
+        if val is not None:
+            setattr(opts, key, val)
+    if getattr(args, "synthetic_frames", None):
+        opts.synth_train_frames, opts.synth_test_frames = args.synthetic_frames
+    if getattr(args, "synthetic_models", None):
+        opts.synth_models_dir = args.synthetic_models
+    if args.adapter == "rpmnet":
+        opts.normals = True
+    t = copy.deepcopy(quick["train"])
+    mcfg = dict(t.pop("matcher_config", {}))
+    mover = dict(t.pop("model_overrides", {}))
+    if args.matcher_d is not None:
+        mcfg["feature_dim"] = args.matcher_d
+    if args.matcher_k is not None:
+        mcfg["k"] = args.matcher_k
+    if getattr(args, "emb_dims", None) is not None:
+        mover["emb_dims"] = args.emb_dims
+    for key in ("epochs", "batch_size", "lr", "gap_threshold", "gap_margin", "grad_clip"):
+        val = getattr(args, key, None)
+        if val is not None:
+            t[key] = val
+    return TrainConfig(
+        adapter=args.adapter,
+        matcher=matcher or args.matcher,
+        preset=args.preset,
+        data=args.data,
+        data_options=opts,
+        lr_decay=args.lr_decay,
+        lr_decay_every=args.lr_decay_every,
+        pose_loss_weight=args.pose_loss_weight,
+        matcher_config=mcfg,
+        model_overrides=mover,
+        ablation=getattr(args, "ablation", None) if ablation == "args" else ablation,
+        seed=args.seed,
+        device=args.device,
+        num_workers=args.num_workers,
+        progress=not args.no_progress,
+        cache_dir=args.cache_dir,
+        threads=args.threads,
+        **t,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    cfg.out_dir = args.out or f"runs/train-{cfg.adapter}-{cfg.matcher}-{stamp}"
+    cfg.resume = bool(args.resume)
+    cfg.save_every_steps = args.save_every
+    cfg.stop_after_epochs = args.stop_after_epochs
+    try:
+        result = train(cfg)
+        if result.history and int(os.environ.get("RANK", "0")) == 0:
+            last = result.history[-1]
+            print(f"done: {len(result.history)} epoch(s) logged, last loss {last['loss']:.4f}; "
+                  f"outputs in {result.out_dir}")
+    finally:
+        cleanup_distributed()
+    return 0

@@ -1,0 +1,132 @@
+"""Training runner: loss goes down, resume is bit-exact, logs/checkpoints/final model, CLI wiring."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from imatcher_core.cli import build_parser
+from imatcher_core.datasets import DataOptions, resolve_data
+from imatcher_core.train import (
+    TrainConfig,
+    _TrainStep,
+    build_patched_model,
+    collate_pairs,
+    config_from_args,
+    data_options_for,
+    load_adapter,
+    load_trained_model,
+    pose_loss,
+    train,
+)
+
+pytest.importorskip("learning3d")
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("imatcher-cache")
+
+
+def tiny(cache, out, **kw) -> TrainConfig:
+    opts = DataOptions(num_src=32, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120),
+                       max_rotation_deg=30.0)  # fmt: skip
+    base = dict(adapter="dcp", matcher="imatcher", data_options=opts, epochs=2, batch_size=4,
+                model_overrides={"emb_dims": 16}, matcher_config={"feature_dim": 16, "k": 4},
+                out_dir=str(out), cache_dir=str(cache), progress=False)  # fmt: skip
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _states_equal(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_loss_decreases_on_a_fixed_batch(cache, tmp_path):
+    torch.set_num_threads(1)
+    cfg = tiny(cache, tmp_path / "x")
+    bundle = resolve_data(cfg.data, data_options_for(cfg), cache_dir=cfg.cache_dir)
+    batch = collate_pairs([bundle.train[i] for i in range(4)])
+    net, _ = build_patched_model(cfg)
+    step = _TrainStep(net, load_adapter("dcp"), "dcp", 0.05, 0.5, 0.0)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(6):
+        opt.zero_grad()
+        loss, gap, _ = step(batch)
+        loss.backward()
+        opt.step()
+        losses.append(float(gap))
+    assert losses[-1] < losses[0], losses
+
+
+def test_resume_is_bit_exact(cache, tmp_path):
+    torch.set_num_threads(1)
+    full = train(tiny(cache, tmp_path / "full"))
+    assert full.finished and (tmp_path / "full" / "model.pt").exists()
+
+    # killed after epoch 1, then resumed
+    part = train(tiny(cache, tmp_path / "part", stop_after_epochs=1))
+    assert not part.finished and not (tmp_path / "part" / "model.pt").exists()
+    resumed = train(tiny(cache, tmp_path / "part", resume=True))
+    assert resumed.finished
+    assert _states_equal(full.model.state_dict(), resumed.model.state_dict())
+
+    # killed in the middle of epoch 1 (2 steps per epoch; checkpoint every step)
+    mid = train(tiny(cache, tmp_path / "mid", save_every_steps=1, stop_after_steps=1))
+    assert not mid.finished
+    ck = torch.load(tmp_path / "mid" / "checkpoints" / "last.pt", weights_only=True)
+    assert (ck["epoch"], ck["step_in_epoch"], ck["global_step"]) == (0, 1, 1)
+    resumed_mid = train(tiny(cache, tmp_path / "mid", save_every_steps=1, resume=True))
+    assert _states_equal(full.model.state_dict(), resumed_mid.model.state_dict())
+
+    logs = [json.loads(line) for line in (tmp_path / "mid" / "metrics.jsonl").read_text().splitlines()]
+    ref = [json.loads(line) for line in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in logs] == [1, 2]
+    for a, b in zip(logs, ref):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-9) and a["global_step"] == b["global_step"]
+        assert a["lr"] == b["lr"]
+    assert ref[1]["lr"] == pytest.approx(ref[0]["lr"] * 0.95)
+
+    # resuming a finished run trains nothing and returns the same weights
+    again = train(tiny(cache, tmp_path / "full", resume=True))
+    assert _states_equal(full.model.state_dict(), again.model.state_dict())
+
+    # the final model loads with weights_only and rebuilds the same network
+    net, cfg = load_trained_model(tmp_path / "full" / "model.pt")
+    assert cfg.matcher == "imatcher" and not net.training
+    assert _states_equal(full.model.state_dict(), net.state_dict())
+
+
+def test_resume_refuses_another_configuration(cache, tmp_path):
+    train(tiny(cache, tmp_path / "r", stop_after_epochs=1, epochs=2))
+    with pytest.raises(ValueError, match="another configuration"):
+        train(tiny(cache, tmp_path / "r", resume=True, epochs=2, seed=5))
+
+
+def test_backbone_identical_across_matchers(cache, tmp_path):
+    _, fp_a = build_patched_model(tiny(cache, tmp_path, matcher="sinkhorn"))
+    _, fp_b = build_patched_model(tiny(cache, tmp_path, matcher="imatcher"))
+    _, fp_c = build_patched_model(tiny(cache, tmp_path, matcher="imatcher", seed=1))
+    assert fp_a == fp_b != fp_c
+
+
+def test_pose_losses_vanish_at_the_ground_truth():
+    T = torch.eye(4).repeat(2, 1, 1)
+    T[:, :3, 3] = torch.tensor([0.1, -0.2, 0.3])
+    src = torch.randn(2, 10, 3)
+    for name in ("dcp", "rpmnet"):
+        assert float(pose_loss(name, T, T, src)) == pytest.approx(0.0, abs=1e-7)
+        assert float(pose_loss(name, torch.eye(4).repeat(2, 1, 1), T, src)) > 0
+
+
+def test_cli_arguments_build_the_config():
+    args = build_parser().parse_args(["train", "--adapter", "rpmnet", "--matcher", "sinkhorn", "--quick",
+                                      "--epochs", "3", "--matcher-k", "8", "--data", "synthetic-tudl"])  # fmt: skip
+    cfg = config_from_args(args)
+    assert (cfg.adapter, cfg.matcher, cfg.epochs, cfg.matcher_config["k"]) == ("rpmnet", "sinkhorn", 3, 8)
+    assert data_options_for(cfg).normals  # RPMNet's PPF features need normals
+    dcp = config_from_args(build_parser().parse_args(["train", "--adapter", "dcp", "--num-src", "64"]))
+    assert data_options_for(dcp).num_tgt == 64  # learning3d's DCP needs clouds of one size
