@@ -166,8 +166,51 @@ class MatchResult:
 # Helpers
 
 
-def _group_norm_affine(x: Tensor, valid: Tensor | None, norm: nn.GroupNorm) -> tuple[Tensor, Tensor]:
-    """Per-channel ``(scale, shift)`` such that ``x * scale + shift`` is GroupNorm of ``x``.
+def _affine_from_sums(
+    s1: Tensor, s2: Tensor, count: Tensor, norm: nn.GroupNorm, bias: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """GroupNorm as a per-channel affine map, from per-channel sums over the valid edges.
+
+    Args:
+        s1: :math:`(B, C)` sum of ``x`` over the valid edges. s2: :math:`(B, C)` sum of ``x**2``.
+        count: :math:`(B, 1)` number of valid edges.
+        norm: the module holding ``num_groups``, ``eps``, ``weight`` and ``bias``.
+        bias: :math:`(C,)` a bias that was *not* added to ``x`` (a linear layer's, folded here).
+
+    Returns:
+        ``scale``, ``shift``: :math:`(B, C)` such that ``GroupNorm(x + bias) = x * scale + shift``.
+    """
+    b, c = s1.shape
+    g = norm.num_groups
+    if bias is not None:  # sums of x + bias from sums of x
+        s2 = s2 + 2 * bias * s1 + count * bias.square()
+        s1 = s1 + count * bias
+    n = (count * (c // g)).clamp_min(1.0)  # (B, 1)
+    mean = s1.reshape(b, g, c // g).sum(-1) / n  # (B, G)
+    var = (s2.reshape(b, g, c // g).sum(-1) / n - mean.square()).clamp_min(0.0)
+    rstd = torch.rsqrt(var + norm.eps)
+    scale = rstd.repeat_interleave(c // g, dim=1) * norm.weight  # (B, C)
+    shift = norm.bias - mean.repeat_interleave(c // g, dim=1) * scale
+    if bias is not None:
+        shift = shift + bias * scale
+    return scale, shift
+
+
+def _edge_sums(x: Tensor, valid: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-channel sum, sum of squares and count over the valid edges of ``x (B, M, k, C)``."""
+    b, m, k, c = x.shape
+    flat = x.reshape(b, m * k, c)
+    if valid is None:
+        return flat.sum(1), (flat * flat).sum(1), x.new_full((b, 1), float(m * k))
+    w = valid.reshape(b, m * k, 1).to(x.dtype)
+    weighted = flat * w
+    return weighted.sum(1), (weighted * flat).sum(1), w.sum(1)
+
+
+def _group_norm_affine(
+    x: Tensor, valid: Tensor | None, norm: nn.GroupNorm, bias: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """Per-channel ``(scale, shift)``, :math:`(B, C)`, with ``GroupNorm(x + bias) = x * scale + shift``.
 
     Statistics per batch item and channel group over every valid ``(point, neighbour)`` edge:
     what ``nn.GroupNorm`` computes on the ``(B, C, M, k)`` map with the padding removed. The
@@ -177,35 +220,16 @@ def _group_norm_affine(x: Tensor, valid: Tensor | None, norm: nn.GroupNorm) -> t
         x: :math:`(B, M, k, C)` edge features (channels last).
         valid: :math:`(B, M, k)` bool, True for real edges, or ``None`` when all are real.
         norm: the module holding ``num_groups``, ``eps``, ``weight`` and ``bias``.
-
-    Returns:
-        ``scale``, ``shift``: :math:`(B, 1, 1, C)` each.
+        bias: :math:`(C,)` optional bias not yet added to ``x``.
     """
-    b, m, k, c = x.shape
-    g = norm.num_groups
-    flat = x.reshape(b, m * k, c)
-    if valid is None:
-        s1 = flat.sum(1)
-        s2 = flat.square().sum(1)
-        count = x.new_full((b, 1), float(m * k * (c // g)))
-    else:
-        w = valid.reshape(b, m * k, 1).to(x.dtype)
-        weighted = flat * w
-        s1 = weighted.sum(1)
-        s2 = (weighted * flat).sum(1)
-        count = (w.sum(1) * (c // g)).clamp_min(1.0)  # (B, 1)
-    mean = s1.reshape(b, g, c // g).sum(-1) / count  # (B, G)
-    var = (s2.reshape(b, g, c // g).sum(-1) / count - mean.square()).clamp_min(0.0)
-    rstd = torch.rsqrt(var + norm.eps)
-    scale = rstd.repeat_interleave(c // g, dim=1) * norm.weight  # (B, C)
-    shift = norm.bias - mean.repeat_interleave(c // g, dim=1) * scale
-    return scale[:, None, None, :], shift[:, None, None, :]
+    s1, s2, count = _edge_sums(x, valid)
+    return _affine_from_sums(s1, s2, count, norm, bias)
 
 
-def _group_norm_relu(x: Tensor, valid: Tensor | None, norm: nn.GroupNorm) -> Tensor:
-    """ReLU(GroupNorm(x)) over valid edges, ``(B, M, k, C) -> (B, M, k, C)``."""
-    scale, shift = _group_norm_affine(x, valid, norm)
-    return torch.addcmul(shift, x, scale).relu_()
+def _group_norm_relu(x: Tensor, valid: Tensor | None, norm: nn.GroupNorm, bias: Tensor | None = None) -> Tensor:
+    """ReLU(GroupNorm(x + bias)) over valid edges, ``(B, M, k, C) -> (B, M, k, C)``."""
+    scale, shift = _group_norm_affine(x, valid, norm, bias)
+    return torch.addcmul(shift[:, None, None], x, scale[:, None, None]).relu_()
 
 
 def _masked_batch_norm(x: Tensor, mask: Tensor, norm: nn.BatchNorm1d) -> Tensor:
@@ -335,27 +359,50 @@ class LocalConsistency(nn.Module):
         ``(B, M, 2d)`` map only, with the same value and gradient.
         """
         b, m, d = feats.shape
-        idx, valid = _knn_in_feature_space(feats, mask, self.k)
+        k = self.k
+        idx, valid = _knn_in_feature_space(feats, mask, k)
         all_valid = bool(valid.all())
         edge_mask = None if all_valid else valid
+
+        # Layer 1 per point: e_ij = A_i - B_j with A = (W_a + W_b) f + b, B = W_b f. Its GroupNorm
+        # statistics come from per-point sums, so the edge map is written once, already normalised.
         w_a, w_b = self.edge1.weight[:, :d], self.edge1.weight[:, d:]
         centre = F.linear(feats, w_a + w_b, self.edge1.bias)  # (B, M, d)
         neighbour = F.linear(feats, w_b)  # (B, M, d)
-        x = centre[:, :, None, :] - _gather_rows(neighbour, idx)  # (B, M, k, d)
-        x = _group_norm_relu(x, edge_mask, self.norm1)
-        x = _group_norm_relu(self.edge2(x), edge_mask, self.norm2)
-        y = self.edge3(x)  # (B, M, k, 2d)
-        scale, shift = _group_norm_affine(y, edge_mask, self.norm3)
+        gathered = _gather_rows(neighbour, idx)  # (B, M, k, d), B_j for each edge
+        if all_valid:
+            degree = torch.full((b, m, 1), float(k), dtype=feats.dtype, device=feats.device)
+            nbr_sum = gathered.sum(dim=2)  # (B, M, d)
+            in_degree = torch.zeros(b, m, dtype=feats.dtype, device=feats.device)
+            in_degree.scatter_add_(1, idx.reshape(b, -1), torch.ones_like(idx, dtype=feats.dtype).reshape(b, -1))
+        else:
+            vf = valid.to(feats.dtype)
+            degree = vf.sum(dim=2, keepdim=True)
+            nbr_sum = (gathered * vf[..., None]).sum(dim=2)
+            in_degree = torch.zeros(b, m, dtype=feats.dtype, device=feats.device)
+            in_degree.scatter_add_(1, idx.reshape(b, -1), vf.reshape(b, -1))
+        s1 = (degree * centre).sum(1) - nbr_sum.sum(1)
+        s2 = (
+            (degree * centre.square()).sum(1)
+            - 2 * (centre * nbr_sum).sum(1)
+            + (in_degree[..., None] * neighbour.square()).sum(1)
+        )
+        scale, shift = _affine_from_sums(s1, s2, degree.sum(1), self.norm1)
+        x = torch.addcmul((centre * scale[:, None] + shift[:, None])[:, :, None], gathered, -scale[:, None, None])
+        x = x.relu_()  # (B, M, k, d) = ReLU(GroupNorm(e))
+
+        # Layers 2 and 3: one GEMM each (biases folded into the normalisation).
+        x = _group_norm_relu(F.linear(x, self.edge2.weight), edge_mask, self.norm2, self.edge2.bias)
+        y = F.linear(x, self.edge3.weight)  # (B, M, k, 2d), bias folded below
+        scale, shift = _group_norm_affine(y, edge_mask, self.norm3, self.edge3.bias)
         if all_valid:
             y_max, y_min = y.amax(dim=2), y.amin(dim=2)
         else:
             invalid = ~valid[..., None]
-            y_max = y.masked_fill(invalid, -math.inf).amax(dim=2)
-            y_min = y.masked_fill(invalid, math.inf).amin(dim=2)
             lonely = ~valid.any(dim=2, keepdim=True)  # a point without any real neighbour
-            y_max = y_max.masked_fill(lonely, 0.0)
-            y_min = y_min.masked_fill(lonely, 0.0)
-        scale, shift = scale[:, :, 0], shift[:, :, 0]  # (B, 1, 2d)
+            y_max = y.masked_fill(invalid, -math.inf).amax(dim=2).masked_fill(lonely, 0.0)
+            y_min = y.masked_fill(invalid, math.inf).amin(dim=2).masked_fill(lonely, 0.0)
+        scale, shift = scale[:, None], shift[:, None]  # (B, 1, 2d)
         pooled = F.relu(torch.where(scale >= 0, y_max, y_min) * scale + shift)  # (B, M, 2d)
         if not all_valid:
             pooled = pooled.masked_fill(~valid.any(dim=2, keepdim=True), 0.0)

@@ -372,4 +372,4 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
         valid[0, 7:] = False
         scale, shift = _group_norm_affine(x, valid, norm)
         ref = norm(x[:, :7].permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
-        torch.testing.assert_close((x * scale + shift)[:, :7], ref)
+        torch.testing.assert_close((x * scale[:, None, None] + shift[:, None, None])[:, :7], ref)
