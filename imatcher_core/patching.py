@@ -23,7 +23,16 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["PatchRecord", "adapter_state_dict", "apply_patch", "get_patch", "is_patched", "remove_patch"]
+__all__ = [
+    "PatchRecord",
+    "adapter_state_dict",
+    "apply_patch",
+    "get_patch",
+    "is_patched",
+    "is_patched_by",
+    "original_class",
+    "remove_patch",
+]
 
 _RECORD_ATTR = "_imatcher_patch"
 
@@ -48,6 +57,26 @@ def get_patch(model: nn.Module) -> PatchRecord | None:
 def is_patched(model: nn.Module) -> bool:
     """True when an iMatcher adapter has patched ``model``."""
     return get_patch(model) is not None
+
+
+def is_patched_by(model: nn.Module, tag: str) -> bool:
+    """True when the adapter called ``tag`` (``"dcp"``, ``"rpmnet"``, ...) has patched ``model``."""
+    record = get_patch(model)
+    return record is not None and record.tag == tag
+
+
+def original_class(model: nn.Module) -> type:
+    """The class ``model`` had before :func:`apply_patch` (its own class when it is not patched).
+
+    ``model`` is the patched root (the record lives there); adapters read the original ``forward``
+    signature from it.
+    """
+    record = get_patch(model)
+    if record is not None:
+        for module, original, _ in record.changed:
+            if module is model:
+                return original
+    return type(model)
 
 
 def _swap_class(module: nn.Module, methods: Mapping[str, Callable[..., Any]], suffix: str) -> type:

@@ -22,7 +22,10 @@ training configuration of the paper's table the adapters expose as ``PRESETS``.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -32,6 +35,7 @@ from .correspondences import ground_truth_matches, mutual_topk
 from .geometry import apply_transform, invert_transform, weighted_procrustes
 from .losses import gap_loss, unassigned_log_scores
 from .matcher import MASKED_LOG_SCORE, IMatcher, IMatcherConfig, MatchResult
+from .patching import PatchRecord, get_patch, is_patched_by, remove_patch
 from .sinkhorn import rpm_sinkhorn
 
 __all__ = [
@@ -39,12 +43,19 @@ __all__ = [
     "AdapterPreset",
     "MatchRecord",
     "MatchingLayer",
+    "begin_patch",
+    "check_build_options",
+    "last_matches_of",
     "mutual_top1_mask",
     "mutual_top1_procrustes",
+    "patched_context",
     "record_gap_loss",
     "record_inlier_ratio",
+    "set_ground_truth_of",
     "soft_procrustes",
     "step_ground_truth",
+    "unpatch_model",
+    "unsupported_model",
 ]
 
 #: Fewest mutual pairs a rigid solve accepts (below that the item falls back to the identity).
@@ -409,8 +420,6 @@ def find_layer(net: nn.Module, tag: str) -> MatchingLayer:
     Raises:
         ValueError: ``net`` is not patched by that adapter.
     """
-    from .patching import get_patch
-
     record = get_patch(net)
     if record is None or record.tag != tag:
         raise ValueError(f"the model is not patched by imatcher_{tag} (call imatcher_{tag}.patch(net) first)")
@@ -427,3 +436,122 @@ def layer_records(layer: MatchingLayer) -> list[MatchRecord]:
 def iteration_weights(count: int, discount: float) -> list[float]:
     """RPMNet's loss weights ``discount ** (count - 1 - i)`` over ``count`` iterations."""
     return [math.pow(discount, count - 1 - i) for i in range(count)]
+
+
+# ----------------------------------------------------------------------------------------------
+# The adapter-independent part of every adapter's public API (``TAG`` is the adapter's name)
+
+
+def unsupported_model(tag: str, net: object, why: str, flavors: Mapping[str, str], supported: str = "") -> TypeError:
+    """The TypeError of adapter ``tag`` for a model it cannot patch, listing the supported flavours.
+
+    The message reads ``imatcher_<tag> does not support <module>.<class>: <why>. Supported:
+    <supported><flavour> (<description>); ...``.
+    """
+    listing = "; ".join(f"{k} ({v})" for k, v in flavors.items())
+    return TypeError(
+        f"imatcher_{tag} does not support {type(net).__module__}.{type(net).__qualname__}: {why}. "
+        f"Supported: {supported}{listing}"
+    )
+
+
+def check_build_options(
+    preset: str, presets: Mapping[str, AdapterPreset], overrides: Mapping[str, Any], valid: Sequence[str]
+) -> None:
+    """Validate an adapter's ``build_model(preset, **overrides)`` arguments.
+
+    Raises:
+        ValueError: ``preset`` is not a key of ``presets``. TypeError: an override not in ``valid``.
+    """
+    if preset not in presets:
+        raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(presets)}")
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise TypeError(f"unknown build_model option(s) {unknown}; valid: {list(valid)}")
+
+
+def _own_patch(net: nn.Module, tag: str, other_message: str) -> PatchRecord | None:
+    """``net``'s patch record (None when unpatched); ValueError(``other_message``) if another adapter's.
+
+    ``other_message`` is formatted with ``other`` (the patching adapter's tag) and ``tag``.
+    """
+    record = get_patch(net)
+    if record is not None and record.tag != tag:
+        raise ValueError(other_message.format(other=record.tag, tag=tag))
+    return record
+
+
+def begin_patch(net: nn.Module, tag: str, options: dict[str, Any]) -> bool:
+    """Get ``net`` ready for adapter ``tag``'s ``patch(net, **options)``.
+
+    Returns:
+        False when ``net`` already has that very patch (nothing to do); True otherwise, after
+        removing a previous patch of ``tag`` with other options.
+
+    Raises:
+        ValueError: ``net`` is patched by another adapter.
+    """
+    record = _own_patch(net, tag, "the model is already patched by imatcher_{other}: unpatch it first")
+    if record is not None:
+        if record.options == options:
+            return False
+        remove_patch(net)
+    return True
+
+
+def unpatch_model(net: nn.Module, tag: str) -> PatchRecord | None:
+    """Remove adapter ``tag``'s patch from ``net`` (no-op when unpatched).
+
+    Returns:
+        The removed :class:`~imatcher_core.patching.PatchRecord` (for adapter-specific clean-up),
+        or None when ``net`` was not patched.
+
+    Raises:
+        ValueError: ``net`` is patched by another adapter.
+    """
+    record = _own_patch(net, tag, "the model is patched by imatcher_{other}, not imatcher_{tag}")
+    if record is not None:
+        remove_patch(net)
+    return record
+
+
+@contextmanager
+def patched_context(
+    patch_fn: Callable[..., nn.Module],
+    unpatch_fn: Callable[[nn.Module], nn.Module],
+    tag: str,
+    net: nn.Module,
+    matcher: str,
+    /,
+    **kwargs: Any,
+) -> Iterator[nn.Module]:
+    """Adapter ``tag``'s ``patched()``: ``patch_fn(net, matcher, **kwargs)`` on entry, ``unpatch_fn(net)`` on exit.
+
+    A model already patched by ``tag`` with the same options stays patched on exit; one patched
+    by ``tag`` with other options is a ValueError.
+    """
+    was = is_patched_by(net, tag)
+    before = dict(get_patch(net).options) if was else None  # type: ignore[union-attr]
+    patch_fn(net, matcher, **kwargs)
+    same = before is not None and before == get_patch(net).options  # type: ignore[union-attr]
+    if was and not same:
+        raise ValueError("the model is already patched with other options: unpatch it before using patched()")
+    try:
+        yield net
+    finally:
+        if not same:
+            unpatch_fn(net)
+
+
+def last_matches_of(net: nn.Module, tag: str) -> list[MatchRecord]:
+    """The records of the last forward pass of a model patched by adapter ``tag`` (a new list).
+
+    Raises:
+        ValueError: not patched by ``tag``, or no forward pass yet.
+    """
+    return list(layer_records(find_layer(net, tag)))
+
+
+def set_ground_truth_of(net: nn.Module, tag: str, gt_transform: Tensor | None) -> None:
+    """Give the matching layer of adapter ``tag`` the (detached) GT of the next forward passes, or None."""
+    find_layer(net, tag).gt_transform = None if gt_transform is None else gt_transform.detach()

@@ -32,8 +32,7 @@ from __future__ import annotations
 
 import inspect
 import math
-from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager
 from dataclasses import fields
 from typing import Any
 
@@ -42,16 +41,21 @@ from torch import Tensor, nn
 
 from imatcher_core.geometry import make_transform, weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
-from imatcher_core.patching import apply_patch, get_patch, remove_patch
+from imatcher_core.patching import apply_patch, is_patched_by, original_class
 from imatcher_core.registration import (
     MATCHERS,
     AdapterPreset,
     MatchingLayer,
     MatchRecord,
-    find_layer,
-    layer_records,
+    begin_patch,
+    check_build_options,
+    last_matches_of,
+    patched_context,
     record_gap_loss,
     record_inlier_ratio,
+    set_ground_truth_of,
+    unpatch_model,
+    unsupported_model,
 )
 
 __all__ = [
@@ -99,21 +103,8 @@ _CONFIG_FIELDS = {f.name for f in fields(IMatcherConfig)} - {"input_dim"}
 # Detection
 
 
-def _original_class(net: nn.Module) -> type:
-    record = get_patch(net)
-    if record is not None:
-        for module, original, _ in record.changed:
-            if module is net:
-                return original
-    return type(net)
-
-
 def _unsupported(net: object, why: str) -> TypeError:
-    listing = "; ".join(f"{k} ({v})" for k, v in FLAVORS.items())
-    return TypeError(
-        f"imatcher_dcp does not support {type(net).__module__}.{type(net).__qualname__}: {why}. "
-        f"Supported: DCP models with head='svd' from {listing}"
-    )
+    return unsupported_model(TAG, net, why, FLAVORS, supported="DCP models with head='svd' from ")
 
 
 def detect(net: object) -> str:
@@ -138,7 +129,7 @@ def detect(net: object) -> str:
     reflect = getattr(head, "reflect", None)
     if not isinstance(reflect, Tensor) or tuple(reflect.shape) != (3, 3) or not hasattr(head, "emb_dims"):
         raise _unsupported(net, "its head is not DCP's SVDHead (no (3, 3) 'reflect' and 'emb_dims'; head='mlp'?)")
-    params = list(inspect.signature(_original_class(net).forward).parameters.values())[1:]
+    params = list(inspect.signature(original_class(net).forward).parameters.values())[1:]
     names = [p.name for p in params]
     if names[:2] == ["template", "source"]:
         return "learning3d"
@@ -231,13 +222,8 @@ def patch(
     """
     detect(net)
     options = _options(matcher, preset, binarize, config)
-    record = get_patch(net)
-    if record is not None:
-        if record.tag != TAG:
-            raise ValueError(f"the model is already patched by imatcher_{record.tag}: unpatch it first")
-        if record.options == options:
-            return net
-        remove_patch(net)
+    if not begin_patch(net, TAG, options):
+        return net
     head = net.head
     cfg = None
     if matcher == "imatcher":
@@ -265,38 +251,21 @@ def unpatch(net: nn.Module) -> nn.Module:
     Raises:
         ValueError: the model is patched by another adapter.
     """
-    record = get_patch(net)
-    if record is not None:
-        if record.tag != TAG:
-            raise ValueError(f"the model is patched by imatcher_{record.tag}, not imatcher_dcp")
-        remove_patch(net)
+    unpatch_model(net, TAG)
     return net
 
 
 def is_patched(net: nn.Module) -> bool:
     """True when :func:`patch` has patched ``net``."""
-    record = get_patch(net)
-    return record is not None and record.tag == TAG
+    return is_patched_by(net, TAG)
 
 
-@contextmanager
-def patched(net: nn.Module, matcher: str = "imatcher", **kwargs: Any) -> Iterator[nn.Module]:
+def patched(net: nn.Module, matcher: str = "imatcher", **kwargs: Any) -> AbstractContextManager[nn.Module]:
     """Context manager: :func:`patch` on entry, :func:`unpatch` on exit.
 
     A model already patched with the same options stays patched on exit.
     """
-    record = get_patch(net)
-    was = record is not None and record.tag == TAG
-    before = dict(record.options) if (record is not None and was) else None
-    patch(net, matcher, **kwargs)
-    same = before is not None and before == get_patch(net).options  # type: ignore[union-attr]
-    if was and not same:
-        raise ValueError("the model is already patched with other options: unpatch it before using patched()")
-    try:
-        yield net
-    finally:
-        if not same:
-            unpatch(net)
+    return patched_context(patch, unpatch, TAG, net, matcher, **kwargs)
 
 
 def last_match(net: nn.Module) -> MatchRecord:
@@ -310,12 +279,12 @@ def last_match(net: nn.Module) -> MatchRecord:
     Raises:
         ValueError: not patched, or no forward pass yet.
     """
-    return layer_records(find_layer(net, TAG))[0]
+    return last_matches_of(net, TAG)[0]
 
 
 def last_matches(net: nn.Module) -> list[MatchRecord]:
     """All matching steps of the last forward pass (two with ``cycle=True``: ab then ba)."""
-    return list(layer_records(find_layer(net, TAG)))
+    return last_matches_of(net, TAG)
 
 
 def set_ground_truth(net: nn.Module, gt_transform: Tensor | None) -> None:
@@ -325,8 +294,7 @@ def set_ground_truth(net: nn.Module, gt_transform: Tensor | None) -> None:
         net: the patched model.
         gt_transform: :math:`(B, 4, 4)` source -> target (what :func:`estimate` estimates).
     """
-    layer = find_layer(net, TAG)
-    layer.gt_transform = None if gt_transform is None else gt_transform.detach()
+    set_ground_truth_of(net, TAG, gt_transform)
 
 
 def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
@@ -345,7 +313,7 @@ def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: flo
     Returns:
         Scalar loss.
     """
-    records = layer_records(find_layer(net, TAG))
+    records = last_matches_of(net, TAG)
     return torch.stack([record_gap_loss(r, gt_transform, threshold, margin) for r in records]).mean()
 
 
@@ -409,11 +377,7 @@ def build_model(preset: str = "tudl", **overrides: Any) -> nn.Module:
     Returns:
         A ``learning3d.models.DCP`` in training mode.
     """
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(PRESETS)}")
-    unknown = sorted(set(overrides) - set(_BUILD_OPTIONS))
-    if unknown:
-        raise TypeError(f"unknown build_model option(s) {unknown}; valid: {list(_BUILD_OPTIONS)}")
+    check_build_options(preset, PRESETS, overrides, _BUILD_OPTIONS)
     from learning3d.models import DCP, DGCNN
 
     emb_dims = int(overrides.get("emb_dims", PRESETS[preset].emb_dims))

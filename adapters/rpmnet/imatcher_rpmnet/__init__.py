@@ -13,40 +13,7 @@ Example:
 See :mod:`imatcher_rpmnet.adapter` for the details.
 """
 
-from .adapter import (
-    FLAVORS,
-    MATCHERS,
-    PRESETS,
-    SOLVERS,
-    build_model,
-    detect,
-    estimate,
-    gap_loss,
-    inlier_ratio,
-    is_patched,
-    last_match,
-    last_matches,
-    patch,
-    patched,
-    set_ground_truth,
-    unpatch,
-)
+from . import adapter
+from .adapter import *  # noqa: F403  (exactly adapter.__all__)
 
-__all__ = [
-    "FLAVORS",
-    "MATCHERS",
-    "PRESETS",
-    "SOLVERS",
-    "build_model",
-    "detect",
-    "estimate",
-    "gap_loss",
-    "inlier_ratio",
-    "is_patched",
-    "last_match",
-    "last_matches",
-    "patch",
-    "patched",
-    "set_ground_truth",
-    "unpatch",
-]
+__all__ = adapter.__all__

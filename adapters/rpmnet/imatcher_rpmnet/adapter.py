@@ -35,8 +35,8 @@ from __future__ import annotations
 
 import inspect
 import sys
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -46,17 +46,22 @@ from torch import Tensor, nn
 
 from imatcher_core.geometry import invert_transform, make_transform, weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
-from imatcher_core.patching import apply_patch, get_patch, remove_patch
+from imatcher_core.patching import apply_patch, get_patch, is_patched_by, original_class
 from imatcher_core.registration import (
     AdapterPreset,
     MatchingLayer,
     MatchRecord,
-    find_layer,
+    begin_patch,
+    check_build_options,
     iteration_weights,
-    layer_records,
+    last_matches_of,
     mutual_top1_procrustes,
+    patched_context,
     record_gap_loss,
     record_inlier_ratio,
+    set_ground_truth_of,
+    unpatch_model,
+    unsupported_model,
 )
 
 __all__ = [
@@ -114,21 +119,8 @@ _CONFIG_FIELDS = {f.name for f in fields(IMatcherConfig)}
 # Detection
 
 
-def _original_class(net: nn.Module) -> type:
-    record = get_patch(net)
-    if record is not None:
-        for module, original, _ in record.changed:
-            if module is net:
-                return original
-    return type(net)
-
-
 def _unsupported(net: object, why: str) -> TypeError:
-    listing = "; ".join(f"{k} ({v})" for k, v in FLAVORS.items())
-    return TypeError(
-        f"imatcher_rpmnet does not support {type(net).__module__}.{type(net).__qualname__}: {why}. "
-        f"Supported: {listing}"
-    )
+    return unsupported_model(TAG, net, why, FLAVORS)
 
 
 def detect(net: object) -> str:
@@ -153,7 +145,7 @@ def detect(net: object) -> str:
         if not hasattr(net, attr):
             raise _unsupported(net, f"no attribute {attr!r}")
     _module_functions(net)
-    names = [p.name for p in list(inspect.signature(_original_class(net).forward).parameters.values())[1:]]
+    names = [p.name for p in list(inspect.signature(original_class(net).forward).parameters.values())[1:]]
     if names[:3] == ["template", "source", "max_iterations"] and callable(getattr(net, "spam", None)):
         return "learning3d"
     if names[:2] == ["data", "num_iter"]:
@@ -163,7 +155,7 @@ def detect(net: object) -> str:
 
 def _module_functions(net: nn.Module) -> dict[str, Callable[..., Any]]:
     """``match_features`` and ``compute_rigid_transform`` of the module defining the model's class."""
-    for cls in _original_class(net).__mro__:
+    for cls in original_class(net).__mro__:
         module = sys.modules.get(cls.__module__)
         fns = {name: getattr(module, name, None) for name in ("match_features", "compute_rigid_transform")}
         if all(callable(f) for f in fns.values()):
@@ -380,13 +372,8 @@ def patch(
     """
     flavor = detect(net)
     options = _options(matcher, preset, binarize, solver, config)
-    record = get_patch(net)
-    if record is not None:
-        if record.tag != TAG:
-            raise ValueError(f"the model is already patched by imatcher_{record.tag}: unpatch it first")
-        if record.options == options:
-            return net
-        remove_patch(net)
+    if not begin_patch(net, TAG, options):
+        return net
     cfg = None
     if matcher == "imatcher":
         extra = {"input_dim": _feature_width(net.feat_extractor), **config}
@@ -411,12 +398,9 @@ def patch(
 
 def unpatch(net: nn.Module) -> nn.Module:
     """Undo :func:`patch`: the original class back, ``net.imatcher`` removed (no-op when unpatched)."""
-    record = get_patch(net)
+    record = unpatch_model(net, TAG)
     if record is not None:
-        if record.tag != TAG:
-            raise ValueError(f"the model is patched by imatcher_{record.tag}, not imatcher_rpmnet")
         saved = record.state.get("saved_attributes", {})
-        remove_patch(net)
         # learning3d's spam caches its last outputs as plain attributes: put back what was there.
         for attr in _SPAM_ATTRIBUTES:
             net.__dict__.pop(attr, None)
@@ -426,26 +410,13 @@ def unpatch(net: nn.Module) -> nn.Module:
 
 def is_patched(net: nn.Module) -> bool:
     """True when :func:`patch` has patched ``net``."""
-    record = get_patch(net)
-    return record is not None and record.tag == TAG
+    return is_patched_by(net, TAG)
 
 
-@contextmanager
-def patched(net: nn.Module, matcher: str = "imatcher", **kwargs: Any) -> Iterator[nn.Module]:
+def patched(net: nn.Module, matcher: str = "imatcher", **kwargs: Any) -> AbstractContextManager[nn.Module]:
     """Context manager: :func:`patch` on entry, :func:`unpatch` on exit (a model already patched
     with the same options stays patched)."""
-    record = get_patch(net)
-    was = record is not None and record.tag == TAG
-    before = dict(record.options) if (record is not None and was) else None
-    patch(net, matcher, **kwargs)
-    same = before is not None and before == get_patch(net).options  # type: ignore[union-attr]
-    if was and not same:
-        raise ValueError("the model is already patched with other options: unpatch it before using patched()")
-    try:
-        yield net
-    finally:
-        if not same:
-            unpatch(net)
+    return patched_context(patch, unpatch, TAG, net, matcher, **kwargs)
 
 
 def last_matches(net: nn.Module) -> list[MatchRecord]:
@@ -454,12 +425,12 @@ def last_matches(net: nn.Module) -> list[MatchRecord]:
     Iteration ``i``'s ``src_xyz`` is the source moved by iteration ``i-1``'s (detached) estimate;
     its ``src_to_input`` is the inverse of that estimate (identity for the first).
     """
-    return list(layer_records(find_layer(net, TAG)))
+    return last_matches_of(net, TAG)
 
 
 def last_match(net: nn.Module) -> MatchRecord:
     """The last iteration's record of the last forward pass (see :func:`last_matches`)."""
-    return layer_records(find_layer(net, TAG))[-1]
+    return last_matches_of(net, TAG)[-1]
 
 
 def set_ground_truth(net: nn.Module, gt_transform: Tensor | None) -> None:
@@ -467,7 +438,7 @@ def set_ground_truth(net: nn.Module, gt_transform: Tensor | None) -> None:
 
     Each iteration receives it in its own frame, ``gt @ src_to_input``.
     """
-    find_layer(net, TAG).gt_transform = None if gt_transform is None else gt_transform.detach()
+    set_ground_truth_of(net, TAG, gt_transform)
 
 
 def gap_loss(
@@ -488,7 +459,7 @@ def gap_loss(
     """
     if iterations not in ("all", "last"):
         raise ValueError(f"iterations must be 'all' or 'last', got {iterations!r}")
-    records = layer_records(find_layer(net, TAG))
+    records = last_matches_of(net, TAG)
     if iterations == "last":
         return record_gap_loss(records[-1], gt_transform, threshold, margin)
     weights = iteration_weights(len(records), 0.5)
@@ -558,11 +529,7 @@ def build_model(preset: str = "tudl", **overrides: Any) -> nn.Module:
     Returns:
         A ``learning3d.models.RPMNet`` in training mode.
     """
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(PRESETS)}")
-    unknown = sorted(set(overrides) - set(_BUILD_OPTIONS))
-    if unknown:
-        raise TypeError(f"unknown build_model option(s) {unknown}; valid: {list(_BUILD_OPTIONS)}")
+    check_build_options(preset, PRESETS, overrides, _BUILD_OPTIONS)
     from learning3d.models import PPFNet, RPMNet
 
     feature_model = overrides.get("feature_model") or PPFNet(
