@@ -32,6 +32,7 @@ __all__ = [
     "is_patched_by",
     "original_class",
     "remove_patch",
+    "unwrap_parallel",
 ]
 
 _RECORD_ATTR = "_imatcher_patch"
@@ -57,6 +58,13 @@ def get_patch(model: nn.Module) -> PatchRecord | None:
 def is_patched(model: nn.Module) -> bool:
     """True when an iMatcher adapter has patched ``model``."""
     return get_patch(model) is not None
+
+
+def unwrap_parallel(model: nn.Module) -> nn.Module:
+    """The module a ``DataParallel`` / ``DistributedDataParallel`` wrapper holds (else ``model``)."""
+    if isinstance(model, nn.DataParallel | nn.parallel.DistributedDataParallel):
+        return model.module
+    return model
 
 
 def is_patched_by(model: nn.Module, tag: str) -> bool:

@@ -46,7 +46,7 @@ import torch
 from torch import Tensor, nn
 
 from imatcher_core.matcher import MASKED_LOG_SCORE, IMatcher, IMatcherConfig
-from imatcher_core.patching import apply_patch, get_patch, remove_patch
+from imatcher_core.patching import apply_patch, get_patch, is_patched_by, remove_patch, unwrap_parallel
 
 from .dense import (
     DEFAULT_MAX_CHUNK_ELEMENTS,
@@ -87,11 +87,6 @@ def _session_for(module: nn.Module) -> _Session | None:
     session = _SESSION.get()
     return session if session is not None and id(module) in session.owners else None
 
-
-def _unwrap(model: nn.Module) -> nn.Module:
-    if isinstance(model, nn.DataParallel | nn.parallel.DistributedDataParallel):
-        return model.module
-    return model
 
 
 def _owners(root: nn.Module) -> frozenset[int]:
@@ -237,8 +232,7 @@ def _param_dtype(module: nn.Module) -> torch.dtype:
 
 def is_patched(model: nn.Module) -> bool:
     """True when ``model`` (or the module a ``DataParallel`` wraps) carries this adapter's patch."""
-    record = get_patch(_unwrap(model))
-    return record is not None and record.tag == TAG
+    return is_patched_by(unwrap_parallel(model), TAG)
 
 
 def patch(
@@ -278,7 +272,7 @@ def patch(
     """
     if matcher not in MATCHERS:
         raise ValueError(f"matcher must be one of {MATCHERS}, got {matcher!r}")
-    root = _unwrap(model)
+    root = unwrap_parallel(model)
     missing = [name for name in _REQUIRED if not isinstance(getattr(root, name, None), nn.Module)]
     if missing:
         raise ValueError(f"{type(root).__name__} is not a GeoTransformer model: missing child module(s) {missing}")
@@ -342,7 +336,7 @@ def _fine_width(root: nn.Module) -> int | None:
 
 def unpatch(model: nn.Module) -> nn.Module:
     """Undo :func:`patch`: original classes back, the ``imatcher`` child removed; a no-op if unpatched."""
-    root = _unwrap(model)
+    root = unwrap_parallel(model)
     record = get_patch(root)
     if record is None or record.tag != TAG:
         return model
@@ -359,7 +353,7 @@ def patched(model: nn.Module, matcher: str = "imatcher", **options: Any) -> Iter
     If the model was already patched by this adapter, that patch (with its iMatcher weights) is
     restored on exit; otherwise the model is unpatched.
     """
-    root = _unwrap(model)
+    root = unwrap_parallel(model)
     previous = get_patch(root)
     prev_options = dict(previous.options) if previous is not None and previous.tag == TAG else None
     prev_module = getattr(root, "imatcher", None) if prev_options is not None else None

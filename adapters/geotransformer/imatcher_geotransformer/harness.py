@@ -16,9 +16,9 @@ from torch import Tensor, nn
 
 from imatcher_core.geometry import apply_transform
 from imatcher_core.metrics import relative_rotation_error, relative_translation_error
-from imatcher_core.patching import get_patch
+from imatcher_core.patching import get_patch, unwrap_parallel
 
-from .adapter import TAG, _unwrap, patch, patched, unpatch
+from .adapter import TAG, patch, patched, unpatch
 
 __all__ = ["ab_evaluate", "registration_summary"]
 
@@ -46,7 +46,7 @@ def registration_summary(inlier_radius: float = 0.1) -> Evaluator:
 
 @contextlib.contextmanager
 def _without_patch(model: nn.Module) -> Iterator[nn.Module]:
-    root = _unwrap(model)
+    root = unwrap_parallel(model)
     record = get_patch(root)
     if record is None or record.tag != TAG:
         yield model
@@ -86,7 +86,7 @@ def ab_evaluate(
         ``{"baseline": [...], "patched": [...]}``, one evaluator result per batch.
     """
     evaluator = evaluator or registration_summary()
-    root = _unwrap(model)
+    root = unwrap_parallel(model)
     was_training = root.training
     record = get_patch(root)
     already = record is not None and record.tag == TAG

@@ -32,7 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from imatcher_core.matcher import IMatcher, IMatcherConfig
-from imatcher_core.patching import apply_patch, get_patch, remove_patch
+from imatcher_core.patching import apply_patch, get_patch, is_patched_by, remove_patch, unwrap_parallel
 from imatcher_core.sinkhorn import log_optimal_transport
 
 __all__ = ["MATCHERS", "TAG", "extract_matches", "is_patched", "patch", "patched", "unpatch"]
@@ -93,16 +93,10 @@ def _forward(self: nn.Module, data: dict[str, Any], *args: Any, **kwargs: Any) -
     return output
 
 
-def _unwrap(model: nn.Module) -> nn.Module:
-    if isinstance(model, nn.DataParallel | nn.parallel.DistributedDataParallel):
-        return model.module
-    return model
-
 
 def is_patched(model: nn.Module) -> bool:
     """True when this adapter patched ``model`` (or the module a ``DataParallel`` wraps)."""
-    record = get_patch(_unwrap(model))
-    return record is not None and record.tag == TAG
+    return is_patched_by(unwrap_parallel(model), TAG)
 
 
 def patch(
@@ -136,7 +130,7 @@ def patch(
     """
     if matcher not in MATCHERS:
         raise ValueError(f"matcher must be one of {MATCHERS}, got {matcher!r}")
-    root = _unwrap(model)
+    root = unwrap_parallel(model)
     for name in ("final_proj", "bin_score", "config"):
         if not hasattr(root, name):
             raise ValueError(f"{type(root).__name__} is not a LoGDesc_reg model: missing attribute {name!r}")
@@ -166,7 +160,7 @@ def patch(
 
 def unpatch(model: nn.Module) -> nn.Module:
     """Undo :func:`patch` (a no-op on an unpatched model)."""
-    root = _unwrap(model)
+    root = unwrap_parallel(model)
     record = get_patch(root)
     if record is not None and record.tag == TAG:
         remove_patch(root)
@@ -176,7 +170,7 @@ def unpatch(model: nn.Module) -> nn.Module:
 @contextlib.contextmanager
 def patched(model: nn.Module, matcher: str = "imatcher", **options: Any) -> Iterator[nn.Module]:
     """Context manager: patched inside, previous state (incl. a previous patch and its iMatcher) after."""
-    root = _unwrap(model)
+    root = unwrap_parallel(model)
     previous = get_patch(root)
     prev = dict(previous.options) if previous is not None and previous.tag == TAG else None
     prev_module = getattr(root, "imatcher", None) if prev is not None else None
