@@ -343,6 +343,11 @@ def estimate(
     """
     flavor = detect(net)
     if flavor == "learning3d":
+        if src.shape[1] != tgt.shape[1]:
+            raise ValueError(
+                f"learning3d's DCP needs clouds of equal size (its forward subtracts the two feature maps): "
+                f"src has {src.shape[1]} points, tgt {tgt.shape[1]}; resample one of them"
+            )
         out = net(tgt, src)  # learning3d: forward(template, source), est_* map source onto template
         return out["est_T"]
     if flavor == "wangyueft":

@@ -305,3 +305,9 @@ def test_diffusionreg_dcp():
         assert imatcher_dcp.estimate(net, src, tgt).shape == (2, 4, 4)
         imatcher_dcp.unpatch(net)
         assert torch.equal(imatcher_dcp.estimate(net, src, tgt), ref)
+
+
+def test_estimate_explains_learning3d_size_limit():
+    net = imatcher_dcp.build_model(emb_dims=32)
+    with pytest.raises(ValueError, match="equal size"):
+        imatcher_dcp.estimate(net, torch.randn(1, 40, 3), torch.randn(1, 48, 3))

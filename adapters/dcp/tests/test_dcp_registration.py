@@ -42,3 +42,4 @@ def test_soft_procrustes_zero_scores_is_identity_not_an_error():
     src, tgt, _, scores = _problem(batch=1)
     transform, valid = soft_procrustes(torch.zeros_like(scores), src, tgt)
     assert not valid.any() and torch.equal(transform[0], torch.eye(4, dtype=torch.float64))
+

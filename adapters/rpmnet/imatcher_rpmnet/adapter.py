@@ -498,6 +498,13 @@ def estimate(
     p = PRESETS[preset]
     if max_iterations is None:
         max_iterations = p.train_iterations if net.training else p.eval_iterations
+    neighbours = getattr(net.feat_extractor, "n_sample", None)  # PPF neighbourhood size
+    if isinstance(neighbours, int) and min(src.shape[1], tgt.shape[1]) < neighbours:
+        raise ValueError(
+            f"RPMNet's PPF features group {neighbours} neighbours per point, but src has {src.shape[1]} and "
+            f"tgt {tgt.shape[1]} points: give each cloud at least {neighbours} points (or build the model "
+            "with a smaller num_neighbors)"
+        )
     if flavor == "learning3d":
         source = src if src_normals is None else torch.cat([src, src_normals], dim=-1)
         template = tgt if tgt_normals is None else torch.cat([tgt, tgt_normals], dim=-1)

@@ -270,3 +270,9 @@ def test_original_rpmnet():
         imatcher_rpmnet.unpatch(net)
         after_t, _ = net(data, 3)
     assert all(torch.equal(a, b) for a, b in zip(after_t, ref_t))
+
+
+def test_estimate_explains_the_neighbourhood_size_limit():
+    net = imatcher_rpmnet.build_model(num_neighbors=16)
+    with pytest.raises(ValueError, match="at least 16 points"):
+        imatcher_rpmnet.estimate(net, torch.randn(1, 10, 3), torch.randn(1, 40, 3))
