@@ -354,9 +354,9 @@ class LocalConsistency(nn.Module):
         """``feats (B, M, d)``, ``mask (B, M)`` -> local descriptors ``h_hat (B, M, d)``.
 
         Edge maps are channels-last ``(B, M, k, C)`` so every layer is one GEMM. The last layer
-        is never normalised edge by edge: ``max_k ReLU(s y + t) = ReLU(s max_k y + t)`` for
-        ``s >= 0`` (``min_k`` for ``s < 0``), so GroupNorm and ReLU run on the pooled
-        ``(B, M, 2d)`` map only, with the same value and gradient.
+        is never normalised edge by edge: ``max_k ReLU(s y + t) = ReLU(|s| max_k(sign(s) y) + t)``,
+        so GroupNorm and ReLU run on the pooled ``(B, M, 2d)`` map only, with the same value and
+        gradient.
         """
         b, m, d = feats.shape
         k = self.k
@@ -393,19 +393,24 @@ class LocalConsistency(nn.Module):
 
         # Layers 2 and 3: one GEMM each (biases folded into the normalisation).
         x = _group_norm_relu(F.linear(x, self.edge2.weight), edge_mask, self.norm2, self.edge2.bias)
-        y = F.linear(x, self.edge3.weight)  # (B, M, k, 2d), bias folded below
-        scale, shift = _group_norm_affine(y, edge_mask, self.norm3, self.edge3.bias)
-        if all_valid:
-            y_max, y_min = y.amax(dim=2), y.amin(dim=2)
-        else:
-            invalid = ~valid[..., None]
-            lonely = ~valid.any(dim=2, keepdim=True)  # a point without any real neighbour
-            y_max = y.masked_fill(invalid, -math.inf).amax(dim=2).masked_fill(lonely, 0.0)
-            y_min = y.masked_fill(invalid, math.inf).amin(dim=2).masked_fill(lonely, 0.0)
-        scale, shift = scale[:, None], shift[:, None]  # (B, 1, 2d)
-        pooled = F.relu(torch.where(scale >= 0, y_max, y_min) * scale + shift)  # (B, M, 2d)
+        # Layer 3 is pooled before it is normalised: GroupNorm's per-channel scale s has the sign of
+        # its weight gamma, so max_k ReLU(s y + t) = ReLU(|s| max_k(sign(gamma) y) + t). The sign is
+        # folded into the GEMM weights, leaving one max-reduction (index backward) per channel.
+        sign = torch.where(self.norm3.weight < 0, -1.0, 1.0).to(x.dtype)  # (2d,)
+        y_signed = F.linear(x, self.edge3.weight * sign[:, None])  # (B, M, k, 2d) = sign * (W x)
+        s1, s2, count = _edge_sums(y_signed, edge_mask)
+        scale, shift = _affine_from_sums(s1 * sign, s2, count, self.norm3, self.edge3.bias)
         if not all_valid:
-            pooled = pooled.masked_fill(~valid.any(dim=2, keepdim=True), 0.0)
+            lonely = ~valid.any(dim=2, keepdim=True)  # a point without any real neighbour
+            y_signed = y_signed.masked_fill(~valid[..., None], -math.inf)
+        # amax is the faster forward; max(dim) keeps indices, whose backward is a scatter rather
+        # than amax's comparison over the whole edge map.
+        y_max = y_signed.max(dim=2).values if torch.is_grad_enabled() else y_signed.amax(dim=2)
+        if not all_valid:
+            y_max = y_max.masked_fill(lonely, 0.0)
+        pooled = F.relu(y_max * scale.abs()[:, None] + shift[:, None])  # (B, M, 2d)
+        if not all_valid:
+            pooled = pooled.masked_fill(lonely, 0.0)
         return self.out(pooled)
 
 
