@@ -196,12 +196,24 @@ def _affine_from_sums(
     return scale, shift
 
 
+def _sum_of_squares(flat: Tensor, rows_per_chunk: int = 2048) -> Tensor:
+    """``(flat ** 2).sum(1)`` for ``flat (B, L, C)``, squaring a few rows at a time.
+
+    Squaring the whole edge map would allocate (and page in) a second map of its size on every
+    call; row chunks keep the temporary small. Differentiable like the plain expression.
+    """
+    if flat.shape[1] <= rows_per_chunk:
+        return (flat * flat).sum(1)
+    parts = [(chunk * chunk).sum(1) for chunk in flat.split(rows_per_chunk, dim=1)]
+    return torch.stack(parts, dim=0).sum(0)
+
+
 def _edge_sums(x: Tensor, valid: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
     """Per-channel sum, sum of squares and count over the valid edges of ``x (B, M, k, C)``."""
     b, m, k, c = x.shape
     flat = x.reshape(b, m * k, c)
     if valid is None:
-        return flat.sum(1), (flat * flat).sum(1), x.new_full((b, 1), float(m * k))
+        return flat.sum(1), _sum_of_squares(flat), x.new_full((b, 1), float(m * k))
     w = valid.reshape(b, m * k, 1).to(x.dtype)
     weighted = flat * w
     return weighted.sum(1), (weighted * flat).sum(1), w.sum(1)
@@ -229,7 +241,14 @@ def _group_norm_affine(
 def _group_norm_relu(x: Tensor, valid: Tensor | None, norm: nn.GroupNorm, bias: Tensor | None = None) -> Tensor:
     """ReLU(GroupNorm(x + bias)) over valid edges, ``(B, M, k, C) -> (B, M, k, C)``."""
     scale, shift = _group_norm_affine(x, valid, norm, bias)
-    return torch.addcmul(shift[:, None, None], x, scale[:, None, None]).relu_()
+    return _affine_relu(x, scale[:, None, None], shift[:, None, None])
+
+
+def _affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
+    """``ReLU(x * scale + shift)``; in place on ``x`` when no gradient is recorded (no new edge map)."""
+    if torch.is_grad_enabled():
+        return torch.addcmul(shift, x, scale).relu_()
+    return x.mul_(scale).add_(shift).relu_()
 
 
 def _masked_batch_norm(x: Tensor, mask: Tensor, norm: nn.BatchNorm1d) -> Tensor:
@@ -388,8 +407,8 @@ class LocalConsistency(nn.Module):
             + (in_degree[..., None] * neighbour.square()).sum(1)
         )
         scale, shift = _affine_from_sums(s1, s2, degree.sum(1), self.norm1)
-        x = torch.addcmul((centre * scale[:, None] + shift[:, None])[:, :, None], gathered, -scale[:, None, None])
-        x = x.relu_()  # (B, M, k, d) = ReLU(GroupNorm(e))
+        # ReLU(GroupNorm(e)) = ReLU((A_i s + t) - B_j s): written over the gathered map when possible.
+        x = _affine_relu(gathered, -scale[:, None, None], (centre * scale[:, None] + shift[:, None])[:, :, None])
 
         # Layers 2 and 3: one GEMM each (biases folded into the normalisation).
         x = _group_norm_relu(F.linear(x, self.edge2.weight), edge_mask, self.norm2, self.edge2.bias)

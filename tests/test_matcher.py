@@ -360,6 +360,12 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
         idx, _ = _knn_in_feature_space(feats, mask, 5)
         assert not (idx == torch.arange(20)[None, :, None]).any()  # self is not a neighbour
         torch.testing.assert_close(block(feats, mask), self.naive(block, feats, idx))
+        with torch.no_grad():  # the in-place inference path gives the same result
+            torch.testing.assert_close(block(feats, mask), self.naive(block, feats, idx))
+            padded = mask.clone()
+            padded[1, 15:] = False
+            out_grad_free = block(feats, padded)
+        torch.testing.assert_close(out_grad_free, block(feats, padded))
 
     def test_masked_group_norm_equals_cropped(self):
         from imatcher_core.matcher import _group_norm_affine
