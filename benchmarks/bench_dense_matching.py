@@ -5,7 +5,7 @@ Both arms take the same ``P`` patch pairs of ``K`` points with ``C``-dim feature
 consume: the Sinkhorn arm is the einsum scores + ``LearnableLogOptimalTransport(100)``, the
 iMatcher arm :func:`imatcher_geotransformer.imatcher_dense_matching` (chunked). Inference mode
 (``eval()``, ``no_grad``). Peak memory: ``torch.cuda.max_memory_allocated`` on CUDA; on CPU the
-peak resident-set increase sampled every millisecond from ``/proc/self/statm`` (approximate).
+high-water mark of the tensors the call allocates (``imatcher_core.bench.PeakMemory``).
 
 Example::
 
@@ -18,49 +18,15 @@ from __future__ import annotations
 import argparse
 import functools
 import math
-import os
-import threading
 import time
 from collections.abc import Callable
 
 import torch
 from imatcher_geotransformer import DEFAULT_MAX_CHUNK_ELEMENTS, imatcher_dense_matching, sinkhorn_dense_matching
 
+from imatcher_core.bench import PeakMemory
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 from imatcher_core.sinkhorn import LearnableLogOptimalTransport
-
-
-class _RssPeak:
-    """Peak resident-set size (bytes) above the level at start, sampled in a background thread."""
-
-    def __init__(self, interval: float = 1e-3) -> None:
-        self.interval = interval
-        self.page = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
-        self.peak = 0
-        self._stop = threading.Event()
-
-    def _rss(self) -> int:
-        try:
-            with open("/proc/self/statm") as f:
-                return int(f.read().split()[1]) * self.page
-        except OSError:
-            return 0
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            self.peak = max(self.peak, self._rss() - self.base)
-            time.sleep(self.interval)
-
-    def __enter__(self) -> _RssPeak:
-        self.base = self._rss()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.peak = max(self.peak, self._rss() - self.base)
 
 
 def _measure(fn: Callable[[], torch.Tensor], device: torch.device, repeats: int, warmup: int) -> tuple[float, float]:
@@ -79,12 +45,13 @@ def _measure(fn: Callable[[], torch.Tensor], device: torch.device, repeats: int,
             times.append(time.perf_counter() - start)
         peak = (torch.cuda.max_memory_allocated(device) - base) / 2**20
     else:
-        with _RssPeak() as rss:
-            for _ in range(repeats):
-                start = time.perf_counter()
-                fn()
-                times.append(time.perf_counter() - start)
-        peak = rss.peak / 2**20
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - start)
+        with PeakMemory() as tracker:  # tensor high-water mark, outside the timed calls
+            fn()
+        peak = tracker.peak / 2**20
     times.sort()
     return times[len(times) // 2], peak
 
