@@ -16,7 +16,11 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="imatcher", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="imatcher",
+        description="iMatcher, a learned matcher for point cloud registration: benchmark it, train a "
+        "patched DCP/RPMNet, or run a Sinkhorn vs iMatcher A/B comparison.",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module_name, help_text) in SUBCOMMANDS.items():
         try:
