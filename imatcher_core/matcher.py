@@ -251,13 +251,6 @@ def _affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
     return x.mul_(scale).add_(shift).relu_()
 
 
-def _masked_batch_norm(x: Tensor, mask: Tensor, norm: nn.BatchNorm1d) -> Tensor:
-    """BatchNorm over the valid points only: ``x (B, M, C)``, ``mask (B, M)`` -> ``(B, M, C)``."""
-    out = torch.zeros_like(x)
-    out[mask] = norm(x[mask])
-    return out
-
-
 def _knn_in_feature_space(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """k nearest neighbours of each point in descriptor space, excluding itself and padding.
 
@@ -627,25 +620,23 @@ class IMatcher(nn.Module):
         tgt_desc = self.describe(tgt_feats, tgt_mask)
         s_hat = self.initial_scores(src_desc, tgt_desc)
         pair_mask = src_mask[:, :, None] & tgt_mask[:, None, :]
-        log_dual = log_dual_softmax_assignment(
-            s_hat, s_hat.new_zeros(src_mask.shape), s_hat.new_zeros(tgt_mask.shape), src_mask, tgt_mask
-        )
 
         # 2. Bilateral pairs: repositioning + 3D nearest neighbours, or the best rows/columns of S_hat.
-        eye = torch.eye(4, dtype=src_xyz.dtype, device=src_xyz.device).expand(src_xyz.shape[0], 4, 4)
+        valid_transform = torch.ones(src_xyz.shape[0], dtype=torch.bool, device=src_xyz.device)
         if cfg.use_repositioning:
             if self.training and gt_transform is not None and cfg.use_gt_in_training:
                 transform = gt_transform
-                valid_transform = torch.ones(src_xyz.shape[0], dtype=torch.bool, device=src_xyz.device)
             else:
+                log_dual = log_dual_softmax_assignment(
+                    s_hat, s_hat.new_zeros(src_mask.shape), s_hat.new_zeros(tgt_mask.shape), src_mask, tgt_mask
+                )
                 transform, valid_transform = self.reposition(src_xyz, tgt_xyz, log_dual, src_mask, tgt_mask)
             with torch.no_grad():
                 dist = _pairwise_distance(apply_transform(transform, src_xyz), tgt_xyz)
                 src_pairs = dist.masked_fill(~tgt_mask[:, None, :], math.inf).argmin(dim=2)
                 tgt_pairs = dist.masked_fill(~src_mask[:, :, None], math.inf).argmin(dim=1)
         else:
-            transform = eye.clone()
-            valid_transform = torch.ones(src_xyz.shape[0], dtype=torch.bool, device=src_xyz.device)
+            transform = torch.eye(4, dtype=src_xyz.dtype, device=src_xyz.device).repeat(src_xyz.shape[0], 1, 1)
             with torch.no_grad():
                 masked = s_hat.masked_fill(~pair_mask, -math.inf)
                 src_pairs = masked.argmax(dim=2)
