@@ -196,63 +196,87 @@ def _affine_from_sums(
     return scale, shift
 
 
-def _sum_of_squares(flat: Tensor, rows_per_chunk: int = 2048) -> Tensor:
-    """``(flat ** 2).sum(1)`` for ``flat (B, L, C)``, squaring a few rows at a time.
+class _ChannelMoments(torch.autograd.Function):
+    """``y (B, C, E) -> (sum_e y, sum_e y**2)``, each ``(B, C)``; backward is one fused pass."""
 
-    Squaring the whole edge map would allocate (and page in) a second map of its size on every
-    call; row chunks keep the temporary small. Differentiable like the plain expression.
+    @staticmethod
+    def forward(ctx: Any, y: Tensor) -> tuple[Tensor, Tensor]:
+        ctx.save_for_backward(y)
+        return y.sum(-1), torch.linalg.vector_norm(y, dim=-1).square()
+
+    @staticmethod
+    def backward(ctx: Any, grad_sum: Tensor, grad_sq: Tensor) -> Tensor:
+        (y,) = ctx.saved_tensors
+        return torch.addcmul(grad_sum.unsqueeze(-1), y, 2 * grad_sq.unsqueeze(-1))
+
+
+def _channel_moments(y: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-channel sum and sum of squares of a channels-first edge map ``y (B, C, E)``: ``(B, C)`` each.
+
+    Both reduce along the contiguous edge axis; the squares come from ``vector_norm`` (one fused
+    pass, no squared copy of the map).
     """
-    if flat.shape[1] <= rows_per_chunk:
-        return (flat * flat).sum(1)
-    parts = [(chunk * chunk).sum(1) for chunk in flat.split(rows_per_chunk, dim=1)]
-    return torch.stack(parts, dim=0).sum(0)
+    if torch.is_grad_enabled() and y.requires_grad:
+        return _ChannelMoments.apply(y)
+    return y.sum(-1), torch.linalg.vector_norm(y, dim=-1).square()
 
 
-def _edge_sums(x: Tensor, valid: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
-    """Per-channel sum, sum of squares and count over the valid edges of ``x (B, M, k, C)``."""
-    b, m, k, c = x.shape
-    flat = x.reshape(b, m * k, c)
-    if valid is None:
-        return flat.sum(1), _sum_of_squares(flat), x.new_full((b, 1), float(m * k))
-    w = valid.reshape(b, m * k, 1).to(x.dtype)
-    weighted = flat * w
-    return weighted.sum(1), (weighted * flat).sum(1), w.sum(1)
+class _PoolWithMoments(torch.autograd.Function):
+    """Per-channel sum of squares and max over the neighbours of an edge map, with a fused backward.
 
-
-def _group_norm_affine(
-    x: Tensor, valid: Tensor | None, norm: nn.GroupNorm, bias: Tensor | None = None
-) -> tuple[Tensor, Tensor]:
-    """Per-channel ``(scale, shift)``, :math:`(B, C)`, with ``GroupNorm(x + bias) = x * scale + shift``.
-
-    Statistics per batch item and channel group over every valid ``(point, neighbour)`` edge:
-    what ``nn.GroupNorm`` computes on the ``(B, C, M, k)`` map with the padding removed. The
-    reductions run over the leading dimensions of a channels-last tensor (vectorised along C).
-
-    Args:
-        x: :math:`(B, M, k, C)` edge features (channels last).
-        valid: :math:`(B, M, k)` bool, True for real edges, or ``None`` when all are real.
-        norm: the module holding ``num_groups``, ``eps``, ``weight`` and ``bias``.
-        bias: :math:`(C,)` optional bias not yet added to ``x``.
+    ``y (B, C, k, M)``, ``blocked (B, 1, k, M)`` bool or ``None`` (edges left out of the max; they
+    must be zero in ``y``) -> ``(sum of y**2 (B, C), max over k (B, C, M))``. The max has
+    ``torch.amax``'s gradient (split evenly among ties); the backward writes the edge map's
+    gradient in two passes instead of the five that autograd's composition needs.
     """
-    s1, s2, count = _edge_sums(x, valid)
-    return _affine_from_sums(s1, s2, count, norm, bias)
+
+    @staticmethod
+    def forward(ctx: Any, y: Tensor, blocked: Tensor | None) -> tuple[Tensor, Tensor]:
+        candidates = y if blocked is None else y.masked_fill(blocked, -math.inf)
+        peak = candidates.amax(dim=2)
+        ctx.save_for_backward(y, candidates, peak)
+        return torch.linalg.vector_norm(y, dim=(2, 3)).square(), peak
+
+    @staticmethod
+    def backward(ctx: Any, grad_sq: Tensor, grad_peak: Tensor) -> tuple[Tensor, None]:
+        y, candidates, peak = ctx.saved_tensors
+        hit = torch.eq(candidates, peak.unsqueeze(2))  # (B, C, k, M) bool, >= 1 hit per (channel, point)
+        ties = hit.view(torch.uint8).sum(dim=2, dtype=torch.uint8 if y.shape[2] < 256 else torch.int32)
+        grad = hit * (grad_peak / ties).unsqueeze(2)
+        return grad.addcmul_(y, 2 * grad_sq[..., None, None]), None
 
 
-def _group_norm_relu(x: Tensor, valid: Tensor | None, norm: nn.GroupNorm, bias: Tensor | None = None) -> Tensor:
-    """ReLU(GroupNorm(x + bias)) over valid edges, ``(B, M, k, C) -> (B, M, k, C)``."""
-    scale, shift = _group_norm_affine(x, valid, norm, bias)
-    return _affine_relu(x, scale[:, None, None], shift[:, None, None])
+def _pool_with_moments(y: Tensor, blocked: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Sum of squares ``(B, C)`` of ``y (B, C, k, M)`` and its max over the k neighbours ``(B, C, M)``.
+
+    ``blocked (B, 1, k, M)``: edges excluded from the max (padding); they must be zero in ``y``.
+    """
+    if torch.is_grad_enabled() and y.requires_grad:
+        return _PoolWithMoments.apply(y, blocked)
+    candidates = y if blocked is None else y.masked_fill(blocked, -math.inf)
+    return torch.linalg.vector_norm(y, dim=(2, 3)).square(), candidates.amax(dim=2)
 
 
 def _affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
     """``ReLU(x * scale + shift)``; in place on ``x`` when no gradient is recorded (no new edge map)."""
     if torch.is_grad_enabled():
         return torch.addcmul(shift, x, scale).relu_()
-    return x.mul_(scale).add_(shift).relu_()
+    return torch.addcmul(shift, x, scale, out=x).relu_()
+
+
+def _batched_linear_channels_first(weight: Tensor, x: Tensor) -> Tensor:
+    """``weight (C_out, C_in)`` applied to ``x (B, C_in, E)`` -> contiguous ``(B, C_out, E)`` (one GEMM per item).
+
+    ``x`` may be a transposed view of a channels-last ``(B, E, C_in)`` map; the GEMM reads it as is.
+    """
+    return torch.bmm(weight.expand(x.shape[0], -1, -1), x)
 
 
 def _knn_in_feature_space(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """k nearest neighbours of each point in descriptor space, excluding itself and padding.
+
+    Ranks ``||f_j||^2 - 2 <f_i, f_j>``, the squared distance less the row constant ``||f_i||^2``
+    (one fused GEMM; the ranking of every row is unchanged).
 
     Args:
         feats: :math:`(B, M, d)`; mask: :math:`(B, M)` bool.
@@ -262,29 +286,90 @@ def _knn_in_feature_space(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, 
         ``k + 1`` real points, or for padded query points).
     """
     with torch.no_grad():
-        sq = feats.square().sum(-1)
-        dist = sq[:, :, None] + sq[:, None, :] - 2 * feats @ feats.transpose(1, 2)  # (B, M, M)
-        blocked = ~mask[:, None, :] | torch.eye(feats.shape[1], dtype=torch.bool, device=feats.device)
-        dist = dist.masked_fill(blocked, math.inf)
+        sq = feats.square().sum(-1)  # (B, M)
+        dist = torch.baddbmm(sq[:, None, :], feats, feats.transpose(1, 2), alpha=-2.0)  # (B, M, M)
+        dist.diagonal(dim1=1, dim2=2).fill_(math.inf)
+        if not bool(mask.all()):
+            dist.masked_fill_(~mask[:, None, :], math.inf)
         best, idx = dist.topk(k, dim=-1, largest=False)
         valid = torch.isfinite(best) & mask[:, :, None]
     return idx, valid
 
 
 def _gather_rows(x: Tensor, idx: Tensor) -> Tensor:
-    """``x (B, N, C)``, ``idx (B, ...)`` long -> ``(B, ..., C)`` with ``out[b, ...] = x[b, idx[b, ...]]``."""
-    b = x.shape[0]
+    """``x (B, N, C)``, ``idx (B, ...)`` long -> ``(B, ..., C)`` with ``out[b, ...] = x[b, idx[b, ...]]``.
+
+    One ``index_select`` of whole rows (it reads one index per row, where ``gather`` would read
+    one per element).
+    """
+    b, n, c = x.shape
     flat = idx.reshape(b, -1)
-    out = x.gather(1, flat[..., None].expand(-1, -1, x.shape[-1]))
-    return out.reshape(*idx.shape, x.shape[-1])
+    if b > 1:
+        flat = flat + torch.arange(b, device=idx.device)[:, None] * n
+    out = x.reshape(b * n, c).index_select(0, flat.reshape(-1))
+    return out.reshape(*idx.shape, c)
+
+
+def _squared_distance(a: Tensor, b: Tensor) -> Tensor:
+    """``||a_i - b_j||^2`` as one GEMM: ``(B, M, 3) x (B, N, 3) -> (B, M, N)``.
+
+    ``[a, |a|^2, 1] . [-2 b, 1, |b|^2]``; the result can be slightly negative from rounding.
+    """
+    one_a = a.new_ones((*a.shape[:-1], 1))
+    one_b = b.new_ones((*b.shape[:-1], 1))
+    a_aug = torch.cat([a, a.square().sum(-1, keepdim=True), one_a], dim=-1)  # (B, M, 5)
+    b_aug = torch.cat([-2 * b, one_b, b.square().sum(-1, keepdim=True)], dim=-1)  # (B, N, 5)
+    return a_aug @ b_aug.transpose(1, 2)
 
 
 def _pairwise_distance(a: Tensor, b: Tensor) -> Tensor:
-    """Euclidean distances ``(B, M, 3) x (B, N, 3) -> (B, M, N)`` with finite gradients at 0."""
-    d2 = a.square().sum(-1)[:, :, None] + b.square().sum(-1)[:, None, :] - 2 * a @ b.transpose(1, 2)
+    """Euclidean distances ``(B, M, 3) x (B, N, 3) -> (B, M, N)`` with finite gradients at 0.
+
+    Squared distances below the dtype's epsilon are clamped (zero gradient there), then rooted;
+    in place when no gradient is recorded.
+    """
+    d2 = _squared_distance(a, b)
     tiny = torch.finfo(a.dtype).eps
-    d2 = torch.where(d2 > tiny, d2, torch.full_like(d2, tiny))
-    return d2.sqrt()
+    if torch.is_grad_enabled():
+        return d2.clamp_min(tiny).sqrt()
+    return d2.clamp_min_(tiny).sqrt_()
+
+
+def _mutual_nearest(a: Tensor, b: Tensor, a_mask: Tensor, b_mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Nearest neighbour in 3D both ways: ``a (B, M, 3)``, ``b (B, N, 3)`` -> ``(B, M)``, ``(B, N)`` long.
+
+    ``a_to_b[i] = argmin_j ||a_i - b_j||`` over the real ``j`` and ``b_to_a[j]`` likewise; rows
+    of padded points hold an arbitrary index. One squared-distance map serves both directions.
+    """
+    with torch.no_grad():
+        d2 = _squared_distance(a, b)
+        if not (bool(a_mask.all()) and bool(b_mask.all())):
+            d2.masked_fill_(~(a_mask[:, :, None] & b_mask[:, None, :]), math.inf)
+        return d2.argmin(dim=2), d2.argmin(dim=1)
+
+
+def _dual_softmax_normalisers(logits: Tensor) -> tuple[Tensor, Tensor]:
+    """Row and column log-normalisers of the dual softmax: ``(B, M, N) -> (B, M), (B, N)``."""
+    return logits.logsumexp(dim=2), logits.logsumexp(dim=1)
+
+
+def _log_dual_softmax(logits: Tensor, row_norm: Tensor, col_norm: Tensor, pair_mask: Tensor | None) -> Tensor:
+    """``2 logits_ij - row_norm_i - col_norm_j`` (two passes), ``MASKED_LOG_SCORE`` where ``pair_mask`` is False.
+
+    With ``row_norm = lse_row - log tau^X`` and ``col_norm = lse_col - log tau^Y`` this is
+    ``log tau^X_i + log tau^Y_j + log softmax_row + log softmax_col``.
+    """
+    log_s = torch.add(row_norm.neg().unsqueeze(2), logits, alpha=2.0).sub_(col_norm.unsqueeze(1))
+    if pair_mask is not None:
+        log_s = log_s.masked_fill_(~pair_mask, MASKED_LOG_SCORE)
+    return log_s
+
+
+def _pair_mask_or_none(src_mask: Tensor, tgt_mask: Tensor) -> Tensor | None:
+    """``(B, M, N)`` bool mask of real pairs, or ``None`` when every point is real."""
+    if bool(src_mask.all()) and bool(tgt_mask.all()):
+        return None
+    return src_mask[:, :, None] & tgt_mask[:, None, :]
 
 
 def log_dual_softmax_assignment(
@@ -307,22 +392,18 @@ def log_dual_softmax_assignment(
     Returns:
         :math:`(B, M, N)` log-scores, ``MASKED_LOG_SCORE`` on padded entries.
     """
-    pair_mask = src_mask[:, :, None] & tgt_mask[:, None, :]
-    logits = initial_scores.masked_fill(~pair_mask, MASKED_LOG_SCORE)
-    log_s = (
-        logits.log_softmax(dim=2)
-        + logits.log_softmax(dim=1)
-        + log_src_matchability[:, :, None]
-        + log_tgt_matchability[:, None, :]
-    )
-    return log_s.masked_fill(~pair_mask, MASKED_LOG_SCORE)
+    pair_mask = _pair_mask_or_none(src_mask, tgt_mask)
+    logits = initial_scores if pair_mask is None else initial_scores.masked_fill(~pair_mask, MASKED_LOG_SCORE)
+    row_lse, col_lse = _dual_softmax_normalisers(logits)
+    return _log_dual_softmax(logits, row_lse - log_src_matchability, col_lse - log_tgt_matchability, pair_mask)
 
 
 def spatial_consistency(points: Tensor, paired_points: Tensor, mask: Tensor, sigma: Tensor) -> Tensor:
     """First-order spatial compatibility score of each correspondence (Eq. imatcher_alpha_mean).
 
     ``G_ij = | ||x_i - x_j|| - ||y_i~ - y_j~|| |`` and ``alpha_i = mean_j exp(-sigma G_ij)`` over the
-    valid ``j`` (``j = i`` included, as in the paper's sum over all M). Memory :math:`O(B M^2)`.
+    valid ``j`` (``j = i`` included, as in the paper's sum over all M). Memory :math:`O(B M^2)`;
+    in place when no gradient is recorded.
 
     Args:
         points: :math:`(B, M, 3)` one cloud. paired_points: :math:`(B, M, 3)` the partner of each
@@ -332,13 +413,58 @@ def spatial_consistency(points: Tensor, paired_points: Tensor, mask: Tensor, sig
         :math:`(B, M)` alpha in (0, 1], 0 on padded points.
     """
     fmask = mask.to(points.dtype)
-    g = (_pairwise_distance(points, points) - _pairwise_distance(paired_points, paired_points)).abs()
-    compat = torch.exp(-sigma.to(points.dtype) * g) * fmask[:, None, :]
-    return compat.sum(-1) / fmask.sum(-1, keepdim=True) * fmask
+    own = _pairwise_distance(points, points)
+    paired = _pairwise_distance(paired_points, paired_points)
+    neg_sigma = -sigma.to(points.dtype)
+    if torch.is_grad_enabled():
+        compat = torch.exp((own - paired).abs() * neg_sigma)
+    else:
+        compat = own.sub_(paired).abs_().mul_(neg_sigma).exp_()
+    total = (compat @ fmask[..., None]).squeeze(-1)  # (B, M), sum over the real j
+    return total / fmask.sum(-1, keepdim=True) * fmask
 
 
 # ----------------------------------------------------------------------------------------------
 # Blocks
+
+
+@dataclass
+class _EdgeGraph:
+    """The descriptor-space kNN graph of one batch, edges ordered neighbour-major.
+
+    Edge ``e = r M + i`` joins point ``i`` to its r-th neighbour ``idx[:, r, i]``.
+    """
+
+    idx: Tensor  # (B, k, M) long
+    valid: Tensor  # (B, k, M) bool, False for padded edges
+    weight: Tensor  # (B, k, M) float, valid as 0/1
+    count: Tensor  # (B, 1) number of real edges
+    all_valid: bool  # no padded edge anywhere (the common case: skips every mask)
+
+    @classmethod
+    def build(cls, feats: Tensor, mask: Tensor, k: int) -> _EdgeGraph:
+        idx, valid = _knn_in_feature_space(feats, mask, k)
+        idx, valid = idx.transpose(1, 2).contiguous(), valid.transpose(1, 2).contiguous()
+        weight = valid.to(feats.dtype)
+        return cls(idx, valid, weight, weight.sum((1, 2))[:, None], bool(valid.all()))
+
+    def rank_chunks(self, columns: int) -> list[slice]:
+        """Consecutive neighbour ranks in chunks of about ``columns`` edges per batch item."""
+        b, k, m = self.idx.shape
+        step = max(1, min(k, columns // (b * m)))
+        return [slice(r, min(r + step, k)) for r in range(0, k, step)]
+
+    def gather(self, point_map: Tensor, ranks: slice = slice(None)) -> Tensor:
+        """``point_map (B, C, M)`` -> its columns at the neighbours of ``ranks``: ``(B, C, r, M)``."""
+        b, c, m = point_map.shape
+        idx = self.idx[:, ranks]
+        cols = point_map.gather(2, idx.reshape(b, 1, -1).expand(-1, c, -1))
+        return cols.view(b, c, idx.shape[1], m)
+
+
+#: Edges per batch item that the inference path keeps in flight per chunk (see
+#: :meth:`LocalConsistency.forward`); about 2 MB of layer-2 activations at d = 256.
+_STREAM_COLUMNS = 2048
 
 
 class LocalConsistency(nn.Module):
@@ -365,65 +491,139 @@ class LocalConsistency(nn.Module):
     def forward(self, feats: Tensor, mask: Tensor) -> Tensor:
         """``feats (B, M, d)``, ``mask (B, M)`` -> local descriptors ``h_hat (B, M, d)``.
 
-        Edge maps are channels-last ``(B, M, k, C)`` so every layer is one GEMM. The last layer
-        is never normalised edge by edge: ``max_k ReLU(s y + t) = ReLU(|s| max_k(sign(s) y) + t)``,
-        so GroupNorm and ReLU run on the pooled ``(B, M, 2d)`` map only, with the same value and
-        gradient.
+        Layout: the ``E = k M`` edges are ordered neighbour-major (``e = r M + i`` for the r-th
+        neighbour of point i) and run channels-first, ``(B, C, E)``: each layer is one GEMM, its
+        GroupNorm statistics reduce along contiguous rows, and the max over the k neighbours is an
+        element-wise max of k contiguous slices. Padded edges are zeroed before each GEMM (biases
+        are folded into the normalisation), so they add nothing to the sums.
+
+        The last layer is never normalised edge by edge: ``max_k ReLU(s y + t) = ReLU(|s| max_k(sign(s) y) + t)``,
+        so GroupNorm and ReLU run on the pooled ``(B, 2d, M)`` map only, with the same value and gradient.
+
+        Without autograd the edges stream through layers 1 and 3 a few neighbour ranks at a time
+        (:meth:`_forward_streaming`): only layer 2's ``(B, d, E)`` map is ever whole, the rest
+        stays in cache, and no ``(B, 2d, E)`` map is allocated. With autograd every map is kept
+        for the backward (:meth:`_forward_full`). Both compute the same function.
         """
-        b, m, d = feats.shape
-        k = self.k
-        idx, valid = _knn_in_feature_space(feats, mask, k)
-        all_valid = bool(valid.all())
-        edge_mask = None if all_valid else valid
+        graph = _EdgeGraph.build(feats, mask, self.k)
+        w_a, w_b = self.edge1.weight[:, : feats.shape[-1]], self.edge1.weight[:, feats.shape[-1] :]
+        feats_cf = feats.transpose(1, 2)  # (B, d, M)
+        centre = _batched_linear_channels_first(w_a + w_b, feats_cf) + self.edge1.bias[:, None]  # A, (B, d, M)
+        neighbour = _batched_linear_channels_first(w_b, feats_cf)  # B, (B, d, M)
+        if torch.is_grad_enabled():
+            return self._forward_full(graph, centre, neighbour)
+        return self._forward_streaming(graph, centre, neighbour)
 
-        # Layer 1 per point: e_ij = A_i - B_j with A = (W_a + W_b) f + b, B = W_b f. Its GroupNorm
-        # statistics come from per-point sums, so the edge map is written once, already normalised.
-        w_a, w_b = self.edge1.weight[:, :d], self.edge1.weight[:, d:]
-        centre = F.linear(feats, w_a + w_b, self.edge1.bias)  # (B, M, d)
-        neighbour = F.linear(feats, w_b)  # (B, M, d)
-        gathered = _gather_rows(neighbour, idx)  # (B, M, k, d), B_j for each edge
-        if all_valid:
-            degree = torch.full((b, m, 1), float(k), dtype=feats.dtype, device=feats.device)
-            nbr_sum = gathered.sum(dim=2)  # (B, M, d)
-            in_degree = torch.zeros(b, m, dtype=feats.dtype, device=feats.device)
-            in_degree.scatter_add_(1, idx.reshape(b, -1), torch.ones_like(idx, dtype=feats.dtype).reshape(b, -1))
-        else:
-            vf = valid.to(feats.dtype)
-            degree = vf.sum(dim=2, keepdim=True)
-            nbr_sum = (gathered * vf[..., None]).sum(dim=2)
-            in_degree = torch.zeros(b, m, dtype=feats.dtype, device=feats.device)
-            in_degree.scatter_add_(1, idx.reshape(b, -1), vf.reshape(b, -1))
-        s1 = (degree * centre).sum(1) - nbr_sum.sum(1)
+    # -- the pieces both paths share ------------------------------------------------------
+    def _first_layer_affine(self, graph: _EdgeGraph, centre: Tensor, neighbour: Tensor, nbr_sum: Tensor):
+        """Layer 1 as ``ReLU(point_shift_i - edge_scale * B_j)``: ``(B, d)`` and ``(B, d, M)``.
+
+        GroupNorm statistics of ``e_ij = A_i - B_j`` from per-point sums: ``sum e = sum_i deg_i A_i
+        - sum_j indeg_j B_j`` and ``sum e^2 = sum_i deg_i A_i^2 - 2 sum_i A_i nbr_sum_i + sum_j
+        indeg_j B_j^2``, with ``nbr_sum_i = sum_{j in N(i)} B_j`` (real edges only).
+        """
+        b, _, m = centre.shape
+        degree = graph.weight.sum(dim=1)[:, None]  # (B, 1, M) real neighbours of each point
+        in_degree = torch.zeros(b, m, dtype=centre.dtype, device=centre.device)
+        in_degree.scatter_add_(1, graph.idx.reshape(b, -1), graph.weight.reshape(b, -1))  # times used
+        s1 = (degree * centre).sum(-1) - (in_degree[:, None] * neighbour).sum(-1)
         s2 = (
-            (degree * centre.square()).sum(1)
-            - 2 * (centre * nbr_sum).sum(1)
-            + (in_degree[..., None] * neighbour.square()).sum(1)
+            (degree * centre.square()).sum(-1)
+            - 2 * (centre * nbr_sum).sum(-1)
+            + (in_degree[:, None] * neighbour.square()).sum(-1)
         )
-        scale, shift = _affine_from_sums(s1, s2, degree.sum(1), self.norm1)
-        # ReLU(GroupNorm(e)) = ReLU((A_i s + t) - B_j s): written over the gathered map when possible.
-        x = _affine_relu(gathered, -scale[:, None, None], (centre * scale[:, None] + shift[:, None])[:, :, None])
+        scale, shift = _affine_from_sums(s1, s2, graph.count, self.norm1)
+        return scale, centre * scale[..., None] + shift[..., None]
 
-        # Layers 2 and 3: one GEMM each (biases folded into the normalisation).
-        x = _group_norm_relu(F.linear(x, self.edge2.weight), edge_mask, self.norm2, self.edge2.bias)
-        # Layer 3 is pooled before it is normalised: GroupNorm's per-channel scale s has the sign of
-        # its weight gamma, so max_k ReLU(s y + t) = ReLU(|s| max_k(sign(gamma) y) + t). The sign is
-        # folded into the GEMM weights, leaving one max-reduction (index backward) per channel.
-        sign = torch.where(self.norm3.weight < 0, -1.0, 1.0).to(x.dtype)  # (2d,)
-        y_signed = F.linear(x, self.edge3.weight * sign[:, None])  # (B, M, k, 2d) = sign * (W x)
-        s1, s2, count = _edge_sums(y_signed, edge_mask)
-        scale, shift = _affine_from_sums(s1 * sign, s2, count, self.norm3, self.edge3.bias)
-        if not all_valid:
-            lonely = ~valid.any(dim=2, keepdim=True)  # a point without any real neighbour
-            y_signed = y_signed.masked_fill(~valid[..., None], -math.inf)
-        # amax is the faster forward; max(dim) keeps indices, whose backward is a scatter rather
-        # than amax's comparison over the whole edge map.
-        y_max = y_signed.max(dim=2).values if torch.is_grad_enabled() else y_signed.amax(dim=2)
-        if not all_valid:
+    def _signed_third_weight(self) -> tuple[Tensor, Tensor]:
+        """Layer 3's weight with GroupNorm's sign folded in: ``sign * W3`` (2d, d) and ``sign`` (2d,)."""
+        sign = torch.where(self.norm3.weight < 0, -1.0, 1.0).to(self.edge3.weight.dtype)
+        return self.edge3.weight * sign[:, None], sign
+
+    def _pool_and_project(self, graph: _EdgeGraph, y_max: Tensor, sum_x: Tensor, sum_sq: Tensor) -> Tensor:
+        """GroupNorm + ReLU of layer 3 on the pooled map, then ``Linear(2d, d)``: ``(B, M, d)``.
+
+        Args:
+            y_max: :math:`(B, 2d, M)` max over the real neighbours of ``sign * W3 x``.
+            sum_x: :math:`(B, d)` sum of layer 3's input over the real edges.
+            sum_sq: :math:`(B, 2d)` sum of ``(W3 x)**2`` over the real edges.
+        """
+        s1 = sum_x @ self.edge3.weight.t()  # (B, 2d) sum of W3 x
+        scale, shift = _affine_from_sums(s1, sum_sq, graph.count, self.norm3, self.edge3.bias)
+        if not graph.all_valid:
+            lonely = ~graph.valid.any(dim=1)[:, None]  # (B, 1, M) a point without any real neighbour
             y_max = y_max.masked_fill(lonely, 0.0)
-        pooled = F.relu(y_max * scale.abs()[:, None] + shift[:, None])  # (B, M, 2d)
-        if not all_valid:
+        pooled = F.relu(y_max * scale.abs()[..., None] + shift[..., None])  # (B, 2d, M)
+        if not graph.all_valid:
             pooled = pooled.masked_fill(lonely, 0.0)
-        return self.out(pooled)
+        return F.linear(pooled.transpose(1, 2), self.out.weight, self.out.bias)
+
+    # -- the two paths --------------------------------------------------------------------
+    def _forward_full(self, graph: _EdgeGraph, centre: Tensor, neighbour: Tensor) -> Tensor:
+        """Every edge map whole, for autograd: ``(B, d, E)`` for layers 1-2 and ``(B, 2d, E)`` for layer 3."""
+        b, d, m = centre.shape
+        k = graph.idx.shape[1]
+        gathered = graph.gather(neighbour)  # (B, d, k, M), B_j for each edge
+        nbr_sum = (gathered if graph.all_valid else gathered * graph.weight[:, None]).sum(dim=2)
+        scale, point_shift = self._first_layer_affine(graph, centre, neighbour, nbr_sum)
+        x = _affine_relu(gathered, -scale[..., None, None], point_shift[:, :, None])
+        if not graph.all_valid:
+            x = x * graph.weight[:, None]
+        x = x.view(b, d, k * m)
+
+        y = _batched_linear_channels_first(self.edge2.weight, x)  # (B, d, E)
+        scale, shift = _affine_from_sums(*_channel_moments(y), graph.count, self.norm2, self.edge2.bias)
+        x = _affine_relu(y, scale[..., None], shift[..., None])
+        if not graph.all_valid:
+            x = x * graph.weight.reshape(b, 1, k * m)
+
+        weight3, _ = self._signed_third_weight()
+        y_signed = _batched_linear_channels_first(weight3, x).view(b, -1, k, m)  # (B, 2d, k, M)
+        blocked = None if graph.all_valid else ~graph.valid[:, None]  # padded edges (zero in y)
+        sum_sq, y_max = _pool_with_moments(y_signed, blocked)
+        return self._pool_and_project(graph, y_max, x.sum(-1), sum_sq)
+
+    def _forward_streaming(self, graph: _EdgeGraph, centre: Tensor, neighbour: Tensor) -> Tensor:
+        """Inference: layers 1 and 3 a chunk of neighbour ranks at a time, in place, no autograd."""
+        b, d, m = centre.shape
+        chunks = graph.rank_chunks(_STREAM_COLUMNS)
+
+        def edge_inputs(ranks: slice) -> Tensor:  # gathered B_j, (B, d, r, M)
+            return graph.gather(neighbour, ranks)
+
+        def zero_padded(x: Tensor, ranks: slice) -> Tensor:  # x (B, C, r, M)
+            return x if graph.all_valid else x.mul_(graph.weight[:, None, ranks])
+
+        nbr_sum = sum(zero_padded(edge_inputs(r), r).sum(dim=2) for r in chunks)
+        scale1, point_shift = self._first_layer_affine(graph, centre, neighbour, nbr_sum)
+
+        # Layer 2: its statistics need every edge, so its output is the one whole map.
+        layer2: list[Tensor] = []
+        sum2 = sq2 = centre.new_zeros(b, d)
+        for ranks in chunks:
+            x = zero_padded(_affine_relu(edge_inputs(ranks), -scale1[..., None, None], point_shift[:, :, None]), ranks)
+            y = _batched_linear_channels_first(self.edge2.weight, x.flatten(2))  # (B, d, r M)
+            s1, s2 = _channel_moments(y)
+            sum2, sq2 = sum2 + s1, sq2 + s2
+            layer2.append(y)
+        scale2, shift2 = _affine_from_sums(sum2, sq2, graph.count, self.norm2, self.edge2.bias)
+
+        # Layer 3, chunk by chunk: its (B, 2d, r M) output is reduced (squares, max) and dropped.
+        weight3, _ = self._signed_third_weight()
+        sum_x = centre.new_zeros(b, d)
+        sum_sq = centre.new_zeros(b, weight3.shape[0])
+        y_max: Tensor | None = None
+        for i, ranks in enumerate(chunks):
+            y2, layer2[i] = layer2[i], None  # release each layer-2 chunk once consumed
+            x = _affine_relu(y2, scale2[..., None], shift2[..., None]).view(b, d, -1, m)
+            x = zero_padded(x, ranks).flatten(2)
+            sum_x += x.sum(-1)
+            y = _batched_linear_channels_first(weight3, x).view(b, -1, ranks.stop - ranks.start, m)
+            blocked = None if graph.all_valid else ~graph.valid[:, None, ranks]
+            sq, peak = _pool_with_moments(y, blocked)
+            sum_sq += sq
+            y_max = peak if y_max is None else torch.maximum(y_max, peak, out=y_max)
+        return self._pool_and_project(graph, y_max, sum_x, sum_sq)
 
 
 class SpatialCompatibility(nn.Module):
@@ -447,9 +647,12 @@ class SpatialCompatibility(nn.Module):
 
     def encode(self, alpha: Tensor, mask: Tensor) -> Tensor:
         """h2 on the valid points: ``alpha (B, M)``, ``mask (B, M)`` -> ``v_hat (B, M, d)``."""
-        x = alpha[mask][:, None]  # (valid, 1)
+        everything = bool(mask.all())
+        x = alpha.reshape(-1, 1) if everything else alpha[mask][:, None]  # (valid, 1)
         for linear, norm in zip(self.linears, self.norms):
             x = F.relu(norm(linear(x)))
+        if everything:
+            return x.reshape(*alpha.shape, x.shape[-1])
         out = alpha.new_zeros(*alpha.shape, x.shape[-1])
         out[mask] = x
         return out
@@ -498,9 +701,7 @@ class IMatcher(nn.Module):
         self.config = config
         d = config.feature_dim
         in_dim = config.input_dim or d
-        self.input_proj: nn.Module = (
-            nn.Linear(in_dim, d) if (in_dim != d or not config.use_gcnn) else nn.Identity()
-        )
+        self.input_proj: nn.Module = nn.Linear(in_dim, d) if (in_dim != d or not config.use_gcnn) else nn.Identity()
         self.local = LocalConsistency(d, config.k, config.num_groups) if config.use_gcnn else None
         # Bilateral matching: W [h_i, h_i~] + b (Eq. imatcher_linear_proj); ablated: W h_i + b.
         self.pair_proj = nn.Linear(2 * d if config.use_bilateral else d, d)
@@ -525,8 +726,13 @@ class IMatcher(nn.Module):
         check_shape(src_feats, ["B", "M", "D"], "src_feats", sizes)
         check_shape(tgt_feats, ["B", "N", "D"], "tgt_feats", sizes)
         check_same_device_dtype(
-            {"src_xyz": src_xyz, "tgt_xyz": tgt_xyz, "src_feats": src_feats, "tgt_feats": tgt_feats,
-             "gt_transform": gt_transform}
+            {
+                "src_xyz": src_xyz,
+                "tgt_xyz": tgt_xyz,
+                "src_feats": src_feats,
+                "tgt_feats": tgt_feats,
+                "gt_transform": gt_transform,
+            }
         )
         param = next(self.parameters())
         if src_feats.dtype != param.dtype or src_feats.device != param.device:
@@ -566,7 +772,7 @@ class IMatcher(nn.Module):
 
     def initial_scores(self, src_desc: Tensor, tgt_desc: Tensor) -> Tensor:
         """S_hat = <h_hat^X_i, h_hat^Y_j> / sqrt(d): ``(B, M, d) x (B, N, d) -> (B, M, N)``."""
-        return src_desc @ tgt_desc.transpose(1, 2) / math.sqrt(src_desc.shape[-1])
+        return (src_desc / math.sqrt(src_desc.shape[-1])) @ tgt_desc.transpose(1, 2)
 
     def reposition(
         self, src_xyz: Tensor, tgt_xyz: Tensor, log_dual: Tensor, src_mask: Tensor, tgt_mask: Tensor
@@ -579,9 +785,11 @@ class IMatcher(nn.Module):
         Returns:
             ``(transform (B, 4, 4), valid (B,) bool)``.
         """
-        prob = log_dual.exp() * src_mask[:, :, None].to(log_dual.dtype)
-        weight = prob.sum(-1)  # (B, M)
-        soft_tgt = prob @ tgt_xyz / weight.clamp_min(torch.finfo(prob.dtype).tiny)[..., None]
+        prob = log_dual.exp()  # (B, M, N), zero on padded columns
+        # One GEMM gives sum_j P_ij y_j and sum_j P_ij: P @ [y, 1].
+        sums = prob @ torch.cat([tgt_xyz, tgt_xyz.new_ones((*tgt_xyz.shape[:-1], 1))], dim=-1)  # (B, M, 4)
+        weight = sums[..., 3] * src_mask.to(prob.dtype)  # (B, M)
+        soft_tgt = sums[..., :3] / sums[..., 3:].clamp_min(torch.finfo(prob.dtype).tiny)
         return procrustes_unchecked(src_xyz, soft_tgt, weight, self.config.procrustes_eps)
 
     def forward(
@@ -615,11 +823,13 @@ class IMatcher(nn.Module):
         fmask_src = src_mask.to(src_xyz.dtype)
         fmask_tgt = tgt_mask.to(src_xyz.dtype)
 
-        # 1. Local consistency -> S_hat.
+        # 1. Local consistency -> S_hat, and the dual-softmax normalisers every later use shares.
         src_desc = self.describe(src_feats, src_mask)
         tgt_desc = self.describe(tgt_feats, tgt_mask)
         s_hat = self.initial_scores(src_desc, tgt_desc)
-        pair_mask = src_mask[:, :, None] & tgt_mask[:, None, :]
+        pair_mask = _pair_mask_or_none(src_mask, tgt_mask)  # None when nothing is padded
+        logits = s_hat if pair_mask is None else s_hat.masked_fill(~pair_mask, MASKED_LOG_SCORE)
+        row_lse, col_lse = _dual_softmax_normalisers(logits)
 
         # 2. Bilateral pairs: repositioning + 3D nearest neighbours, or the best rows/columns of S_hat.
         valid_transform = torch.ones(src_xyz.shape[0], dtype=torch.bool, device=src_xyz.device)
@@ -627,18 +837,14 @@ class IMatcher(nn.Module):
             if self.training and gt_transform is not None and cfg.use_gt_in_training:
                 transform = gt_transform
             else:
-                log_dual = log_dual_softmax_assignment(
-                    s_hat, s_hat.new_zeros(src_mask.shape), s_hat.new_zeros(tgt_mask.shape), src_mask, tgt_mask
-                )
+                log_dual = _log_dual_softmax(logits, row_lse, col_lse, pair_mask)
                 transform, valid_transform = self.reposition(src_xyz, tgt_xyz, log_dual, src_mask, tgt_mask)
-            with torch.no_grad():
-                dist = _pairwise_distance(apply_transform(transform, src_xyz), tgt_xyz)
-                src_pairs = dist.masked_fill(~tgt_mask[:, None, :], math.inf).argmin(dim=2)
-                tgt_pairs = dist.masked_fill(~src_mask[:, :, None], math.inf).argmin(dim=1)
+                del log_dual
+            src_pairs, tgt_pairs = _mutual_nearest(apply_transform(transform, src_xyz), tgt_xyz, src_mask, tgt_mask)
         else:
             transform = torch.eye(4, dtype=src_xyz.dtype, device=src_xyz.device).repeat(src_xyz.shape[0], 1, 1)
             with torch.no_grad():
-                masked = s_hat.masked_fill(~pair_mask, -math.inf)
+                masked = logits if pair_mask is None else s_hat.masked_fill(~pair_mask, -math.inf)
                 src_pairs = masked.argmax(dim=2)
                 tgt_pairs = masked.argmax(dim=1)
 
@@ -670,14 +876,14 @@ class IMatcher(nn.Module):
         tgt_logit = self.matchability(tgt_in)
 
         # 5. Fusion: S = (tau^X tau^Y^T) o softmax_row(S_hat) o softmax_col(S_hat).
-        log_scores = log_dual_softmax_assignment(
-            s_hat, F.logsigmoid(src_logit), F.logsigmoid(tgt_logit), src_mask, tgt_mask
+        log_scores = _log_dual_softmax(
+            logits, row_lse - F.logsigmoid(src_logit), col_lse - F.logsigmoid(tgt_logit), pair_mask
         )
         scores = log_scores.exp()
         return MatchResult(
             scores=scores,
             log_scores=log_scores,
-            initial_scores=s_hat.masked_fill(~pair_mask, 0.0),
+            initial_scores=s_hat if pair_mask is None else s_hat.masked_fill(~pair_mask, 0.0),
             src_matchability=torch.sigmoid(src_logit) * fmask_src,
             tgt_matchability=torch.sigmoid(tgt_logit) * fmask_tgt,
             src_consistency=src_alpha,
@@ -691,4 +897,3 @@ class IMatcher(nn.Module):
             src_mask=src_mask,
             tgt_mask=tgt_mask,
         )
-

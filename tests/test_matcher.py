@@ -136,6 +136,7 @@ class TestForward:
                 if isinstance(out, torch.Tensor):
                     biggest.append(out.numel())
                 return out
+
             return wrapped
 
         for name in ("linear", "conv2d", "relu", "group_norm"):
@@ -193,8 +194,15 @@ class TestMasks:
         src_mask[:, 30:] = False
         tgt_mask = torch.ones(2, 36 + pad_n, dtype=torch.bool)
         tgt_mask[:, 36:] = False
-        out = m(pad(src, pad_m), pad(tgt, pad_n), pad(fs, pad_m), pad(ft, pad_n),
-                src_mask=src_mask, tgt_mask=tgt_mask, gt_transform=gt)
+        out = m(
+            pad(src, pad_m),
+            pad(tgt, pad_n),
+            pad(fs, pad_m),
+            pad(ft, pad_n),
+            src_mask=src_mask,
+            tgt_mask=tgt_mask,
+            gt_transform=gt,
+        )
         torch.testing.assert_close(out.scores[:, :30, :36], ref.scores, atol=1e-10, rtol=1e-7)
         torch.testing.assert_close(out.src_matchability[:, :30], ref.src_matchability, atol=1e-10, rtol=1e-7)
         assert (out.scores[:, 30:] == 0).all() and (out.scores[:, :, 36:] == 0).all()
@@ -367,15 +375,106 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
             out_grad_free = block(feats, padded)
         torch.testing.assert_close(out_grad_free, block(feats, padded))
 
-    def test_masked_group_norm_equals_cropped(self):
-        from imatcher_core.matcher import _group_norm_affine
+    def test_group_norm_from_channel_moments(self):
+        from imatcher_core.matcher import _affine_from_sums, _channel_moments
 
         norm = torch.nn.GroupNorm(4, 16).double()
         norm.weight.data.normal_()
         norm.bias.data.normal_()
-        x = torch.randn(1, 10, 3, 16, dtype=torch.float64)
-        valid = torch.ones(1, 10, 3, dtype=torch.bool)
-        valid[0, 7:] = False
-        scale, shift = _group_norm_affine(x, valid, norm)
-        ref = norm(x[:, :7].permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
-        torch.testing.assert_close((x * scale[:, None, None] + shift[:, None, None])[:, :7], ref)
+        y = torch.randn(2, 16, 30, dtype=torch.float64)  # (B, C, E) channels-first edge map
+        bias = torch.randn(16, dtype=torch.float64)
+        s1, s2 = _channel_moments(y)
+        scale, shift = _affine_from_sums(s1, s2, torch.full((2, 1), 30.0, dtype=torch.float64), norm, bias)
+        ref = norm((y + bias[:, None])[..., None])[..., 0]
+        torch.testing.assert_close(y * scale[..., None] + shift[..., None], ref)
+
+    @pytest.mark.parametrize("grad", [True, False])
+    def test_padded_cloud_equals_cropped(self, grad):
+        """Padding: the real points' descriptors are those of the cloud without its padding."""
+        from imatcher_core.matcher import LocalConsistency
+
+        torch.manual_seed(1)
+        block = LocalConsistency(16, 5, 4).double()
+        for norm in (block.norm1, block.norm2, block.norm3):
+            norm.weight.data.normal_()
+            norm.bias.data.normal_()
+        feats = torch.randn(2, 20, 16, dtype=torch.float64)
+        mask = torch.ones(2, 20, dtype=torch.bool)
+        mask[1, 13:] = False
+        with torch.set_grad_enabled(grad):
+            out = block(feats, mask)
+            cropped = block(feats[1:, :13], mask[1:, :13])
+            alone = block(feats[:1], mask[:1])
+        torch.testing.assert_close(out[1, :13], cropped[0])
+        torch.testing.assert_close(out[0], alone[0])
+
+    def test_lonely_point_gets_a_finite_descriptor(self):
+        """A cloud with fewer than k + 1 real points: points without a full neighbourhood stay finite."""
+        from imatcher_core.matcher import LocalConsistency
+
+        block = LocalConsistency(8, 5, 4).double()
+        feats = torch.randn(1, 10, 8, dtype=torch.float64, requires_grad=True)
+        mask = torch.zeros(1, 10, dtype=torch.bool)
+        mask[0, :4] = True  # 3 real neighbours for k = 5
+        out = block(feats, mask)
+        out.sum().backward()
+        assert torch.isfinite(out).all() and torch.isfinite(feats.grad).all()
+
+    @pytest.mark.parametrize("with_padding", [False, True])
+    def test_pool_with_moments_matches_autograd(self, with_padding):
+        from imatcher_core.matcher import _pool_with_moments
+
+        torch.manual_seed(3)
+        y = torch.randn(2, 3, 4, 5, dtype=torch.float64)
+        y[:, :, 1] = y[:, :, 0]  # exact ties (duplicate neighbours)
+        blocked = None
+        if with_padding:
+            blocked = torch.zeros(2, 1, 4, 5, dtype=torch.bool)
+            blocked[1, :, 2:] = True  # two padded neighbours per point
+            y = y.masked_fill(blocked, 0.0)  # padded edges are zero, as in the block
+        a = y.clone().requires_grad_(True)
+        b = y.clone().requires_grad_(True)
+        g_sq, g_max = torch.randn(2, 3, dtype=torch.float64), torch.randn(2, 3, 5, dtype=torch.float64)
+        sq, peak = _pool_with_moments(a, blocked)
+        candidates = b if blocked is None else b.masked_fill(blocked, -math.inf)
+        ref_sq, ref_peak = b.square().sum((2, 3)), candidates.amax(dim=2)
+        torch.testing.assert_close((sq, peak), (ref_sq, ref_peak))
+        ((sq * g_sq).sum() + (peak * g_max).sum()).backward()
+        ((ref_sq * g_sq).sum() + (ref_peak * g_max).sum()).backward()
+        torch.testing.assert_close(a.grad, b.grad)
+        with torch.no_grad():
+            torch.testing.assert_close(_pool_with_moments(y, blocked), (ref_sq, ref_peak))
+        x = torch.randn(1, 2, 3, 4, dtype=torch.float64, requires_grad=True)
+        torch.autograd.gradcheck(lambda t: _pool_with_moments(t), (x,))
+
+    def test_knn_matches_brute_force(self):
+        from imatcher_core.matcher import _knn_in_feature_space
+
+        torch.manual_seed(2)
+        feats = torch.randn(3, 40, 8, dtype=torch.float64)
+        mask = torch.ones(3, 40, dtype=torch.bool)
+        mask[2, 30:] = False
+        idx, valid = _knn_in_feature_space(feats, mask, 6)
+        for b in range(3):
+            n = int(mask[b].sum())
+            dist = torch.cdist(feats[b, :n], feats[b, :n])
+            dist.fill_diagonal_(math.inf)
+            ref = dist.topk(6, largest=False).indices
+            assert torch.equal(idx[b, :n].sort(-1).values, ref.sort(-1).values)
+            assert valid[b, :n].all() and not valid[b, n:].any()
+
+    @pytest.mark.parametrize("columns", [1, 50, 10_000])  # one rank per chunk, a few ranks, everything at once
+    def test_streaming_inference_equals_autograd_path(self, monkeypatch, columns):
+        from imatcher_core import matcher as matcher_module
+
+        monkeypatch.setattr(matcher_module, "_STREAM_COLUMNS", columns)
+        torch.manual_seed(4)
+        block = matcher_module.LocalConsistency(16, 5, 4).double()
+        for norm in (block.norm1, block.norm2, block.norm3):
+            norm.weight.data.normal_()
+            norm.bias.data.normal_()
+        feats = torch.randn(2, 20, 16, dtype=torch.float64)
+        for mask in (torch.ones(2, 20, dtype=torch.bool), torch.arange(20).expand(2, 20) < torch.tensor([[20], [4]])):
+            with torch.no_grad():
+                streamed = block(feats, mask)
+            torch.testing.assert_close(streamed, block(feats, mask))
