@@ -22,6 +22,13 @@ Choices where the paper is silent (each one is also documented where it is made)
 * Ablations: without bilateral matching, the paired feature ``h^{X<-Y}`` is replaced by a linear
   map of the point's own descriptor (LightGlue-style matchability); without global consistency,
   ``v_hat`` is dropped from h3's input. The switches reproduce the paper's rows (a)-(e).
+
+How it is computed (the same function as the plain definition; ``tests/test_matcher.py`` checks
+each against a naive EdgeConv / softmax): h1's first layer runs per point and is gathered; its
+GroupNorm statistics come from per-point sums; biases fold into the normalisations; the last layer
+is pooled before it is normalised; edge maps are channels-first and neighbour-major; inference
+streams the edges a few neighbour ranks at a time. The M x N stages share one pair of dual-softmax
+normalisers and compute distances as single GEMMs; no ``M x N x d`` tensor is ever built.
 """
 
 from __future__ import annotations
@@ -515,7 +522,9 @@ class LocalConsistency(nn.Module):
         return self._forward_streaming(graph, centre, neighbour)
 
     # -- the pieces both paths share ------------------------------------------------------
-    def _first_layer_affine(self, graph: _EdgeGraph, centre: Tensor, neighbour: Tensor, nbr_sum: Tensor):
+    def _first_layer_affine(
+        self, graph: _EdgeGraph, centre: Tensor, neighbour: Tensor, nbr_sum: Tensor
+    ) -> tuple[Tensor, Tensor]:
         """Layer 1 as ``ReLU(point_shift_i - edge_scale * B_j)``: ``(B, d)`` and ``(B, d, M)``.
 
         GroupNorm statistics of ``e_ij = A_i - B_j`` from per-point sums: ``sum e = sum_i deg_i A_i
