@@ -271,12 +271,13 @@ def _affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
     return torch.addcmul(shift, x, scale, out=x).relu_()
 
 
-def _batched_linear_channels_first(weight: Tensor, x: Tensor) -> Tensor:
+def _batched_linear_channels_first(weight: Tensor, x: Tensor, out: Tensor | None = None) -> Tensor:
     """``weight (C_out, C_in)`` applied to ``x (B, C_in, E)`` -> contiguous ``(B, C_out, E)`` (one GEMM per item).
 
     ``x`` may be a transposed view of a channels-last ``(B, E, C_in)`` map; the GEMM reads it as is.
+    ``out``: an optional contiguous ``(B, C_out, E)`` tensor to write into (no autograd).
     """
-    return torch.bmm(weight.expand(x.shape[0], -1, -1), x)
+    return torch.bmm(weight.expand(x.shape[0], -1, -1), x, out=out)
 
 
 def _knn_in_feature_space(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, Tensor]:
@@ -461,11 +462,14 @@ class _EdgeGraph:
         step = max(1, min(k, columns // (b * m)))
         return [slice(r, min(r + step, k)) for r in range(0, k, step)]
 
-    def gather(self, point_map: Tensor, ranks: slice = slice(None)) -> Tensor:
-        """``point_map (B, C, M)`` -> its columns at the neighbours of ``ranks``: ``(B, C, r, M)``."""
+    def gather(self, point_map: Tensor, ranks: slice = slice(None), out: Tensor | None = None) -> Tensor:
+        """``point_map (B, C, M)`` -> its columns at the neighbours of ``ranks``: ``(B, C, r, M)``.
+
+        ``out``: an optional contiguous ``(B, C, r M)`` tensor to write into (no autograd).
+        """
         b, c, m = point_map.shape
         idx = self.idx[:, ranks]
-        cols = point_map.gather(2, idx.reshape(b, 1, -1).expand(-1, c, -1))
+        cols = torch.gather(point_map, 2, idx.reshape(b, 1, -1).expand(-1, c, -1), out=out)
         return cols.view(b, c, idx.shape[1], m)
 
 
@@ -593,28 +597,35 @@ class LocalConsistency(nn.Module):
         return self._pool_and_project(graph, y_max, x.sum(-1), sum_sq)
 
     def _forward_streaming(self, graph: _EdgeGraph, centre: Tensor, neighbour: Tensor) -> Tensor:
-        """Inference: layers 1 and 3 a chunk of neighbour ranks at a time, in place, no autograd."""
+        """Inference: layers 1 and 3 a chunk of neighbour ranks at a time, in place, no autograd.
+
+        Three allocations carry every edge map: layer 2's output (the one whole map, chunk after
+        chunk in one block), one chunk of gathered layer-1 inputs and one chunk of layer-3 outputs,
+        reused from chunk to chunk.
+        """
         b, d, m = centre.shape
         chunks = graph.rank_chunks(_STREAM_COLUMNS)
+        widths = [b * (r.stop - r.start) * m for r in chunks]  # edges of each chunk, whole batch
+        layer2 = [y.view(b, d, -1) for y in centre.new_empty(d * sum(widths)).split([d * w for w in widths])]
+        gather_buffer = centre.new_empty(d * max(widths))
+        layer3_buffer = centre.new_empty(2 * d * max(widths))
 
-        def edge_inputs(ranks: slice) -> Tensor:  # gathered B_j, (B, d, r, M)
-            return graph.gather(neighbour, ranks)
+        def edge_inputs(ranks: slice, width: int) -> Tensor:  # gathered B_j, (B, d, r, M)
+            return graph.gather(neighbour, ranks, out=gather_buffer[: d * width].view(b, d, -1))
 
         def zero_padded(x: Tensor, ranks: slice) -> Tensor:  # x (B, C, r, M)
             return x if graph.all_valid else x.mul_(graph.weight[:, None, ranks])
 
-        nbr_sum = sum(zero_padded(edge_inputs(r), r).sum(dim=2) for r in chunks)
+        nbr_sum = sum(zero_padded(edge_inputs(r, w), r).sum(dim=2) for r, w in zip(chunks, widths))
         scale1, point_shift = self._first_layer_affine(graph, centre, neighbour, nbr_sum)
 
         # Layer 2: its statistics need every edge, so its output is the one whole map.
-        layer2: list[Tensor] = []
         sum2 = sq2 = centre.new_zeros(b, d)
-        for ranks in chunks:
-            x = zero_padded(_affine_relu(edge_inputs(ranks), -scale1[..., None, None], point_shift[:, :, None]), ranks)
-            y = _batched_linear_channels_first(self.edge2.weight, x.flatten(2))  # (B, d, r M)
-            s1, s2 = _channel_moments(y)
+        for ranks, width, y in zip(chunks, widths, layer2):
+            x = _affine_relu(edge_inputs(ranks, width), -scale1[..., None, None], point_shift[:, :, None])
+            _batched_linear_channels_first(self.edge2.weight, zero_padded(x, ranks).flatten(2), out=y)
+            s1, s2 = _channel_moments(y)  # (B, d) each
             sum2, sq2 = sum2 + s1, sq2 + s2
-            layer2.append(y)
         scale2, shift2 = _affine_from_sums(sum2, sq2, graph.count, self.norm2, self.edge2.bias)
 
         # Layer 3, chunk by chunk: its (B, 2d, r M) output is reduced (squares, max) and dropped.
@@ -622,14 +633,13 @@ class LocalConsistency(nn.Module):
         sum_x = centre.new_zeros(b, d)
         sum_sq = centre.new_zeros(b, weight3.shape[0])
         y_max: Tensor | None = None
-        for i, ranks in enumerate(chunks):
-            y2, layer2[i] = layer2[i], None  # release each layer-2 chunk once consumed
+        for ranks, width, y2 in zip(chunks, widths, layer2):
             x = _affine_relu(y2, scale2[..., None], shift2[..., None]).view(b, d, -1, m)
             x = zero_padded(x, ranks).flatten(2)
             sum_x += x.sum(-1)
-            y = _batched_linear_channels_first(weight3, x).view(b, -1, ranks.stop - ranks.start, m)
+            y = _batched_linear_channels_first(weight3, x, out=layer3_buffer[: 2 * d * width].view(b, 2 * d, -1))
             blocked = None if graph.all_valid else ~graph.valid[:, None, ranks]
-            sq, peak = _pool_with_moments(y, blocked)
+            sq, peak = _pool_with_moments(y.view(b, 2 * d, -1, m), blocked)
             sum_sq += sq
             y_max = peak if y_max is None else torch.maximum(y_max, peak, out=y_max)
         return self._pool_and_project(graph, y_max, sum_x, sum_sq)
