@@ -478,3 +478,61 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
             with torch.no_grad():
                 streamed = block(feats, mask)
             torch.testing.assert_close(streamed, block(feats, mask))
+
+
+class TestPairwiseHelpers:
+    """The M x N helpers equal their textbook definitions."""
+
+    def test_pairwise_distance_matches_cdist_with_finite_gradients(self):
+        from imatcher_core.matcher import _pairwise_distance
+
+        torch.manual_seed(5)
+        a = torch.randn(2, 7, 3, dtype=torch.float64)
+        b = torch.cat([a[:, :3], torch.randn(2, 4, 3, dtype=torch.float64)], dim=1)  # coincident points
+        a.requires_grad_(True)
+        dist = _pairwise_distance(a, b)
+        torch.testing.assert_close(dist, torch.cdist(a, b), atol=1e-7, rtol=1e-7)
+        dist.sum().backward()
+        assert torch.isfinite(a.grad).all()
+        with torch.no_grad():  # the in-place path
+            torch.testing.assert_close(_pairwise_distance(a, b), torch.cdist(a, b), atol=1e-7, rtol=1e-7)
+
+    def test_mutual_nearest_respects_masks(self):
+        from imatcher_core.matcher import _mutual_nearest
+
+        torch.manual_seed(6)
+        a, b = torch.randn(2, 9, 3), torch.randn(2, 11, 3)
+        a_mask = torch.ones(2, 9, dtype=torch.bool)
+        b_mask = torch.ones(2, 11, dtype=torch.bool)
+        b_mask[1, 6:] = False
+        a_mask[1, 5:] = False
+        b[1, 6:] = a[1, :5].mean(0)  # padded targets sit where they would win if not masked
+        a_to_b, b_to_a = _mutual_nearest(a, b, a_mask, b_mask)
+        for i in range(2):
+            na, nb = int(a_mask[i].sum()), int(b_mask[i].sum())
+            dist = torch.cdist(a[i, :na], b[i, :nb])
+            assert torch.equal(a_to_b[i, :na], dist.argmin(1))
+            assert torch.equal(b_to_a[i, :nb], dist.argmin(0))
+
+    def test_log_dual_softmax_matches_the_definition(self):
+        from imatcher_core.matcher import log_dual_softmax_assignment
+
+        torch.manual_seed(7)
+        s = torch.randn(2, 5, 6, dtype=torch.float64) * 3
+        lt_x, lt_y = -torch.rand(2, 5, dtype=torch.float64), -torch.rand(2, 6, dtype=torch.float64)
+        src_mask = torch.ones(2, 5, dtype=torch.bool)
+        tgt_mask = torch.ones(2, 6, dtype=torch.bool)
+        tgt_mask[1, 4:] = False
+        out = log_dual_softmax_assignment(s, lt_x, lt_y, src_mask, tgt_mask)
+        ref = s.log_softmax(2) + s.log_softmax(1) + lt_x[..., None] + lt_y[:, None]
+        torch.testing.assert_close(out[0], ref[0])
+        cropped = s[1:, :, :4]
+        ref1 = cropped.log_softmax(2) + cropped.log_softmax(1) + lt_x[1:, :, None] + lt_y[1:, None, :4]
+        torch.testing.assert_close(out[1, :, :4], ref1[0])
+        assert (out[1, :, 4:] == MASKED_LOG_SCORE).all()
+
+    def test_channel_moments_gradient(self):
+        from imatcher_core.matcher import _channel_moments
+
+        y = torch.randn(2, 3, 5, dtype=torch.float64, requires_grad=True)
+        torch.autograd.gradcheck(lambda t: _channel_moments(t), (y,))
