@@ -228,6 +228,16 @@ def _channel_moments(y: Tensor) -> tuple[Tensor, Tensor]:
     return y.sum(-1), torch.linalg.vector_norm(y, dim=-1).square()
 
 
+def _max_candidates(y: Tensor, blocked: Tensor | None) -> Tensor:
+    """``y (B, C, k, M)`` with the ``blocked (B, 1, k, M)`` edges at -inf (``y`` itself when None)."""
+    return y if blocked is None else y.masked_fill(blocked, -math.inf)
+
+
+def _sum_of_squares(y: Tensor) -> Tensor:
+    """``(y ** 2).sum((2, 3))`` for ``y (B, C, k, M)`` in one fused pass: ``(B, C)``."""
+    return torch.linalg.vector_norm(y, dim=(2, 3)).square()
+
+
 class _PoolWithMoments(torch.autograd.Function):
     """Per-channel sum of squares and max over the neighbours of an edge map, with a fused backward.
 
@@ -239,10 +249,10 @@ class _PoolWithMoments(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, y: Tensor, blocked: Tensor | None) -> tuple[Tensor, Tensor]:
-        candidates = y if blocked is None else y.masked_fill(blocked, -math.inf)
+        candidates = _max_candidates(y, blocked)
         peak = candidates.amax(dim=2)
         ctx.save_for_backward(y, candidates, peak)
-        return torch.linalg.vector_norm(y, dim=(2, 3)).square(), peak
+        return _sum_of_squares(y), peak
 
     @staticmethod
     def backward(ctx: Any, grad_sq: Tensor, grad_peak: Tensor) -> tuple[Tensor, None]:
@@ -260,8 +270,7 @@ def _pool_with_moments(y: Tensor, blocked: Tensor | None = None) -> tuple[Tensor
     """
     if torch.is_grad_enabled() and y.requires_grad:
         return _PoolWithMoments.apply(y, blocked)
-    candidates = y if blocked is None else y.masked_fill(blocked, -math.inf)
-    return torch.linalg.vector_norm(y, dim=(2, 3)).square(), candidates.amax(dim=2)
+    return _sum_of_squares(y), _max_candidates(y, blocked).amax(dim=2)
 
 
 def _affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
@@ -548,10 +557,10 @@ class LocalConsistency(nn.Module):
         scale, shift = _affine_from_sums(s1, s2, graph.count, self.norm1)
         return scale, centre * scale[..., None] + shift[..., None]
 
-    def _signed_third_weight(self) -> tuple[Tensor, Tensor]:
-        """Layer 3's weight with GroupNorm's sign folded in: ``sign * W3`` (2d, d) and ``sign`` (2d,)."""
+    def _signed_third_weight(self) -> Tensor:
+        """Layer 3's weight with the sign of GroupNorm's scale folded in: ``sign(gamma) * W3``, (2d, d)."""
         sign = torch.where(self.norm3.weight < 0, -1.0, 1.0).to(self.edge3.weight.dtype)
-        return self.edge3.weight * sign[:, None], sign
+        return self.edge3.weight * sign[:, None]
 
     def _pool_and_project(self, graph: _EdgeGraph, y_max: Tensor, sum_x: Tensor, sum_sq: Tensor) -> Tensor:
         """GroupNorm + ReLU of layer 3 on the pooled map, then ``Linear(2d, d)``: ``(B, M, d)``.
@@ -590,7 +599,7 @@ class LocalConsistency(nn.Module):
         if not graph.all_valid:
             x = x * graph.weight.reshape(b, 1, k * m)
 
-        weight3, _ = self._signed_third_weight()
+        weight3 = self._signed_third_weight()
         y_signed = _batched_linear_channels_first(weight3, x).view(b, -1, k, m)  # (B, 2d, k, M)
         blocked = None if graph.all_valid else ~graph.valid[:, None]  # padded edges (zero in y)
         sum_sq, y_max = _pool_with_moments(y_signed, blocked)
@@ -629,7 +638,7 @@ class LocalConsistency(nn.Module):
         scale2, shift2 = _affine_from_sums(sum2, sq2, graph.count, self.norm2, self.edge2.bias)
 
         # Layer 3, chunk by chunk: its (B, 2d, r M) output is reduced (squares, max) and dropped.
-        weight3, _ = self._signed_third_weight()
+        weight3 = self._signed_third_weight()
         sum_x = centre.new_zeros(b, d)
         sum_sq = centre.new_zeros(b, weight3.shape[0])
         y_max: Tensor | None = None

@@ -16,7 +16,8 @@ patched module) to save a patched model; ``copy.deepcopy`` works.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import contextlib
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,6 +32,7 @@ __all__ = [
     "is_patched",
     "is_patched_by",
     "original_class",
+    "patched_restoring",
     "remove_patch",
     "unwrap_parallel",
 ]
@@ -175,3 +177,32 @@ def adapter_state_dict(root: nn.Module) -> dict[str, torch.Tensor]:
     if record is None:
         raise ValueError("the model is not patched")
     return {k: v for k, v in root.state_dict().items() if any(k.startswith(p) for p in record.root_prefixes)}
+
+
+@contextlib.contextmanager
+def patched_restoring(
+    patch_fn: Callable[..., nn.Module],
+    unpatch_fn: Callable[[nn.Module], nn.Module],
+    tag: str,
+    model: nn.Module,
+    matcher: str,
+    /,
+    **options: Any,
+) -> Iterator[nn.Module]:
+    """An adapter's ``patched()``: ``patch_fn(model, matcher, **options)`` inside, the previous state after.
+
+    On exit ``unpatch_fn(model)`` runs; if adapter ``tag`` had patched the model before, that patch
+    is applied again with its options and its ``imatcher`` child (trained weights included).
+    ``DataParallel`` wrappers are unwrapped.
+    """
+    root = unwrap_parallel(model)
+    previous = get_patch(root)
+    previous_options = dict(previous.options) if previous is not None and previous.tag == tag else None
+    previous_module = getattr(root, "imatcher", None) if previous_options is not None else None
+    patch_fn(model, matcher, **options)
+    try:
+        yield model
+    finally:
+        unpatch_fn(model)
+        if previous_options is not None:
+            patch_fn(model, previous_options.pop("matcher"), imatcher=previous_module, **previous_options)

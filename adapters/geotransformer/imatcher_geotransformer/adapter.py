@@ -36,9 +36,8 @@ Sinkhorn (same ``alpha``, iterations) device-agnostically and chunked; outputs e
 
 from __future__ import annotations
 
-import contextlib
 import contextvars
-from collections.abc import Iterator
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,7 +45,14 @@ import torch
 from torch import Tensor, nn
 
 from imatcher_core.matcher import MASKED_LOG_SCORE, IMatcher, IMatcherConfig
-from imatcher_core.patching import apply_patch, get_patch, is_patched_by, remove_patch, unwrap_parallel
+from imatcher_core.patching import (
+    apply_patch,
+    get_patch,
+    is_patched_by,
+    patched_restoring,
+    remove_patch,
+    unwrap_parallel,
+)
 
 from .dense import (
     DEFAULT_MAX_CHUNK_ELEMENTS,
@@ -346,21 +352,10 @@ def unpatch(model: nn.Module) -> nn.Module:
     return model
 
 
-@contextlib.contextmanager
-def patched(model: nn.Module, matcher: str = "imatcher", **options: Any) -> Iterator[nn.Module]:
+def patched(model: nn.Module, matcher: str = "imatcher", **options: Any) -> AbstractContextManager[nn.Module]:
     """Context manager: :func:`patch` on entry, back to the previous state on exit.
 
     If the model was already patched by this adapter, that patch (with its iMatcher weights) is
     restored on exit; otherwise the model is unpatched.
     """
-    root = unwrap_parallel(model)
-    previous = get_patch(root)
-    prev_options = dict(previous.options) if previous is not None and previous.tag == TAG else None
-    prev_module = getattr(root, "imatcher", None) if prev_options is not None else None
-    patch(model, matcher, **options)
-    try:
-        yield model
-    finally:
-        unpatch(model)
-        if prev_options is not None:
-            patch(model, prev_options.pop("matcher"), imatcher=prev_module, **prev_options)
+    return patched_restoring(patch, unpatch, TAG, model, matcher, **options)

@@ -23,16 +23,22 @@ Instead the instance's class is swapped (:mod:`imatcher_core.patching`) for one 
 
 from __future__ import annotations
 
-import contextlib
 import math
-from collections.abc import Iterator
+from contextlib import AbstractContextManager
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from imatcher_core.matcher import IMatcher, IMatcherConfig
-from imatcher_core.patching import apply_patch, get_patch, is_patched_by, remove_patch, unwrap_parallel
+from imatcher_core.patching import (
+    apply_patch,
+    get_patch,
+    is_patched_by,
+    patched_restoring,
+    remove_patch,
+    unwrap_parallel,
+)
 from imatcher_core.sinkhorn import log_optimal_transport
 
 __all__ = ["MATCHERS", "TAG", "extract_matches", "is_patched", "patch", "patched", "unpatch"]
@@ -167,17 +173,6 @@ def unpatch(model: nn.Module) -> nn.Module:
     return model
 
 
-@contextlib.contextmanager
-def patched(model: nn.Module, matcher: str = "imatcher", **options: Any) -> Iterator[nn.Module]:
+def patched(model: nn.Module, matcher: str = "imatcher", **options: Any) -> AbstractContextManager[nn.Module]:
     """Context manager: patched inside, previous state (incl. a previous patch and its iMatcher) after."""
-    root = unwrap_parallel(model)
-    previous = get_patch(root)
-    prev = dict(previous.options) if previous is not None and previous.tag == TAG else None
-    prev_module = getattr(root, "imatcher", None) if prev is not None else None
-    patch(model, matcher, **options)
-    try:
-        yield model
-    finally:
-        unpatch(model)
-        if prev is not None:
-            patch(model, prev.pop("matcher"), imatcher=prev_module, **prev)
+    return patched_restoring(patch, unpatch, TAG, model, matcher, **options)
