@@ -2,7 +2,8 @@
 
 Every method gets the same inputs in one run: points ``(B, M, 3)`` and features ``(B, M, d)``
 for both clouds. The Sinkhorn side includes its score computation ``<f_i, f_j> / sqrt(d)`` so
-that both sides go from features to a score matrix. Times are medians over repeats; peak memory
+that both sides go from features to a score matrix. Times are medians over repeats, taken
+round-robin (repeat r of every method before repeat r + 1) so that drift hits all alike; peak memory
 is the high-water mark of tensors allocated by the call (tracked on every device, CPU included,
 by a dispatch mode; on CUDA the allocator's own peak is reported when larger).
 
@@ -86,31 +87,46 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _measure(fn: Callable[[], torch.Tensor], device: torch.device, repeats: int, backward: bool) -> tuple[float, float]:
-    """Median wall time (ms) and peak tensor memory (MB) of ``fn`` (+ backward of its sum)."""
+def _step(fn: Callable[[], torch.Tensor], backward: bool) -> None:
+    out = fn()
+    if backward:
+        out.sum().backward()
 
-    def step() -> None:
-        out = fn()
-        if backward:
-            out.sum().backward()
 
-    step()  # warm-up (allocator, lazy init)
-    times = []
+def _round_robin_times(
+    fns: list[Callable[[], torch.Tensor]], device: torch.device, repeats: int, backward: bool
+) -> list[float]:
+    """Median wall time (ms) of each function, timed in turn: repeat r of every method runs before repeat r + 1.
+
+    Interleaving puts every method under the same machine state (clock drift, allocator, other
+    load), so the ratios of one run are fair even when absolute times drift between runs. Each
+    function runs twice untimed first (lazy initialisation, allocator warm-up).
+    """
+    for fn in fns:
+        for _ in range(2):
+            _step(fn, backward)
+    times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
-        _sync(device)
-        start = time.perf_counter()
-        step()
-        _sync(device)
-        times.append((time.perf_counter() - start) * 1e3)
+        for fn, acc in zip(fns, times):
+            _sync(device)
+            start = time.perf_counter()
+            _step(fn, backward)
+            _sync(device)
+            acc.append((time.perf_counter() - start) * 1e3)
+    return [statistics.median(t) for t in times]
+
+
+def _peak_mb(fn: Callable[[], torch.Tensor], device: torch.device, backward: bool) -> float:
+    """Peak memory (MB) of tensors allocated by one call of ``fn`` (+ backward of its sum)."""
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
         base = torch.cuda.memory_allocated(device)
     with PeakMemory() as tracker:
-        step()
+        _step(fn, backward)
     peak = tracker.peak
     if device.type == "cuda":
         peak = max(peak, torch.cuda.max_memory_allocated(device) - base)
-    return statistics.median(times), peak / 2**20
+    return peak / 2**20
 
 
 def _cases(
@@ -127,8 +143,7 @@ def _cases(
     cases: list[tuple[str, int | None, Callable[[bool], Callable[[], torch.Tensor]], list[torch.Tensor]]] = []
 
     def imatcher(train: bool) -> Callable[[], torch.Tensor]:
-        matcher.train(train)
-        return lambda: matcher(src, tgt, fs, ft).log_scores
+        return lambda: matcher.train(train)(src, tgt, fs, ft).log_scores
 
     cases.append(("IMatcher", None, imatcher, feats))
 
@@ -169,16 +184,22 @@ def run_benchmark(
     except ImportError:  # pragma: no cover - tqdm is a dependency
         iterator = grid
     for batch, points, dim in iterator:
-        for name, iters, make, feats in _cases(batch, points, dim, iters_list, k, dev, dtype):
-            with torch.no_grad():
-                fwd_ms, fwd_mb = _measure(make(False), dev, repeats, backward=False)
-            for f in feats:
-                f.requires_grad_(True)
-            fb_ms, fb_mb = _measure(make(True), dev, repeats, backward=True)
-            for f in feats:
-                f.requires_grad_(False)
-                f.grad = None
-            rows.append(BenchRow(batch, points, dim, name, iters, fwd_ms, fb_ms, fwd_mb, fb_mb))
+        cases = _cases(batch, points, dim, iters_list, k, dev, dtype)
+        feats = cases[0][3]
+        with torch.no_grad():
+            forward_fns = [make(False) for _, _, make, _ in cases]
+            fwd_ms = _round_robin_times(forward_fns, dev, repeats, backward=False)
+            fwd_mb = [_peak_mb(fn, dev, backward=False) for fn in forward_fns]
+        for f in feats:
+            f.requires_grad_(True)
+        train_fns = [make(True) for _, _, make, _ in cases]
+        fb_ms = _round_robin_times(train_fns, dev, repeats, backward=True)
+        fb_mb = [_peak_mb(fn, dev, backward=True) for fn in train_fns]
+        for f in feats:
+            f.requires_grad_(False)
+            f.grad = None
+        for i, (name, iters, _, _) in enumerate(cases):
+            rows.append(BenchRow(batch, points, dim, name, iters, fwd_ms[i], fb_ms[i], fwd_mb[i], fb_mb[i]))
     return rows
 
 

@@ -274,10 +274,14 @@ def _pool_with_moments(y: Tensor, blocked: Tensor | None = None) -> tuple[Tensor
 
 
 def _affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
-    """``ReLU(x * scale + shift)``; in place on ``x`` when no gradient is recorded (no new edge map)."""
+    """``ReLU(x * scale + shift)``; in place on ``x`` when no gradient is recorded (no new edge map).
+
+    ``mul`` then ``add_`` rather than ``addcmul``: with a ``scale`` broadcast along the contiguous
+    axis, ``addcmul``'s CPU kernel is about 3x slower than the two vectorised passes.
+    """
     if torch.is_grad_enabled():
-        return torch.addcmul(shift, x, scale).relu_()
-    return torch.addcmul(shift, x, scale, out=x).relu_()
+        return (x * scale).add_(shift).relu_()
+    return x.mul_(scale).add_(shift).relu_()
 
 
 def _batched_linear_channels_first(weight: Tensor, x: Tensor, out: Tensor | None = None) -> Tensor:
@@ -362,7 +366,8 @@ def _mutual_nearest(a: Tensor, b: Tensor, a_mask: Tensor, b_mask: Tensor) -> tup
         d2 = _squared_distance(a, b)
         if not (bool(a_mask.all()) and bool(b_mask.all())):
             d2.masked_fill_(~(a_mask[:, :, None] & b_mask[:, None, :]), math.inf)
-        return d2.argmin(dim=2), d2.argmin(dim=1)
+        # ``min(...).indices`` is argmin (first minimum on ties) in a faster kernel.
+        return d2.min(dim=2).indices, d2.min(dim=1).indices
 
 
 def _dual_softmax_normalisers(logits: Tensor) -> tuple[Tensor, Tensor]:
@@ -457,13 +462,30 @@ class _EdgeGraph:
     weight: Tensor  # (B, k, M) float, valid as 0/1
     count: Tensor  # (B, 1) number of real edges
     all_valid: bool  # no padded edge anywhere (the common case: skips every mask)
+    bags: Tensor  # (B M, k) long: the neighbours of each point as rows of the flattened (B M, C) map
+    bag_weight: Tensor | None  # (B M, k) float: ``weight`` point-major, None when all_valid
 
     @classmethod
     def build(cls, feats: Tensor, mask: Tensor, k: int) -> _EdgeGraph:
-        idx, valid = _knn_in_feature_space(feats, mask, k)
+        idx, valid = _knn_in_feature_space(feats, mask, k)  # (B, M, k), point-major
+        b, m, _ = idx.shape
+        all_valid = bool(valid.all())
+        offsets = torch.arange(b, device=idx.device)[:, None, None] * m if b > 1 else 0
+        bags = (idx + offsets).reshape(b * m, k)
+        bag_weight = None if all_valid else valid.to(feats.dtype).reshape(b * m, k)
         idx, valid = idx.transpose(1, 2).contiguous(), valid.transpose(1, 2).contiguous()
         weight = valid.to(feats.dtype)
-        return cls(idx, valid, weight, weight.sum((1, 2))[:, None], bool(valid.all()))
+        return cls(idx, valid, weight, weight.sum((1, 2))[:, None], all_valid, bags, bag_weight)
+
+    def neighbour_sum(self, point_map: Tensor) -> Tensor:
+        """``point_map (B, C, M)`` -> ``(B, C, M)``: the sum over the real neighbours of each point.
+
+        One ``embedding_bag`` over the channels-last rows (no ``(B, C, k, M)`` gather).
+        """
+        b, c, m = point_map.shape
+        rows = point_map.transpose(1, 2).contiguous().view(b * m, c)  # a strided table takes a slow path
+        summed = F.embedding_bag(self.bags, rows, mode="sum", per_sample_weights=self.bag_weight)
+        return summed.view(b, m, c).transpose(1, 2)
 
     def rank_chunks(self, columns: int) -> list[slice]:
         """Consecutive neighbour ranks in chunks of about ``columns`` edges per batch item."""
@@ -483,8 +505,9 @@ class _EdgeGraph:
 
 
 #: Edges per batch item that the inference path keeps in flight per chunk (see
-#: :meth:`LocalConsistency.forward`); about 2 MB of layer-2 activations at d = 256.
-_STREAM_COLUMNS = 2048
+#: :meth:`LocalConsistency.forward`); about 3 MB of layer-2 activations at d = 256 (4 neighbour ranks
+#: at M = 768, the fastest of 1-12 ranks on a 2-core AVX-512 CPU).
+_STREAM_COLUMNS = 3072
 
 
 class LocalConsistency(nn.Module):
@@ -586,8 +609,7 @@ class LocalConsistency(nn.Module):
         b, d, m = centre.shape
         k = graph.idx.shape[1]
         gathered = graph.gather(neighbour)  # (B, d, k, M), B_j for each edge
-        nbr_sum = (gathered if graph.all_valid else gathered * graph.weight[:, None]).sum(dim=2)
-        scale, point_shift = self._first_layer_affine(graph, centre, neighbour, nbr_sum)
+        scale, point_shift = self._first_layer_affine(graph, centre, neighbour, graph.neighbour_sum(neighbour))
         x = _affine_relu(gathered, -scale[..., None, None], point_shift[:, :, None])
         if not graph.all_valid:
             x = x * graph.weight[:, None]
@@ -625,8 +647,7 @@ class LocalConsistency(nn.Module):
         def zero_padded(x: Tensor, ranks: slice) -> Tensor:  # x (B, C, r, M)
             return x if graph.all_valid else x.mul_(graph.weight[:, None, ranks])
 
-        nbr_sum = sum(zero_padded(edge_inputs(r, w), r).sum(dim=2) for r, w in zip(chunks, widths))
-        scale1, point_shift = self._first_layer_affine(graph, centre, neighbour, nbr_sum)
+        scale1, point_shift = self._first_layer_affine(graph, centre, neighbour, graph.neighbour_sum(neighbour))
 
         # Layer 2: its statistics need every edge, so its output is the one whole map.
         sum2 = sq2 = centre.new_zeros(b, d)
@@ -641,16 +662,18 @@ class LocalConsistency(nn.Module):
         weight3 = self._signed_third_weight()
         sum_x = centre.new_zeros(b, d)
         sum_sq = centre.new_zeros(b, weight3.shape[0])
-        y_max: Tensor | None = None
+        y_max = centre.new_full((b, weight3.shape[0], m), -math.inf)
         for ranks, width, y2 in zip(chunks, widths, layer2):
             x = _affine_relu(y2, scale2[..., None], shift2[..., None]).view(b, d, -1, m)
             x = zero_padded(x, ranks).flatten(2)
             sum_x += x.sum(-1)
             y = _batched_linear_channels_first(weight3, x, out=layer3_buffer[: 2 * d * width].view(b, 2 * d, -1))
-            blocked = None if graph.all_valid else ~graph.valid[:, None, ranks]
-            sq, peak = _pool_with_moments(y.view(b, 2 * d, -1, m), blocked)
-            sum_sq += sq
-            y_max = peak if y_max is None else torch.maximum(y_max, peak, out=y_max)
+            y = y.view(b, 2 * d, -1, m)
+            sum_sq += _sum_of_squares(y)
+            if not graph.all_valid:  # the chunk buffer is scratch: block padded edges in place
+                y.masked_fill_(~graph.valid[:, None, ranks], -math.inf)
+            for rank in range(y.shape[2]):  # running max, one (B, 2d, M) slice at a time
+                torch.maximum(y_max, y[:, :, rank], out=y_max)
         return self._pool_and_project(graph, y_max, sum_x, sum_sq)
 
 
@@ -873,8 +896,8 @@ class IMatcher(nn.Module):
             transform = torch.eye(4, dtype=src_xyz.dtype, device=src_xyz.device).repeat(src_xyz.shape[0], 1, 1)
             with torch.no_grad():
                 masked = logits if pair_mask is None else s_hat.masked_fill(~pair_mask, -math.inf)
-                src_pairs = masked.argmax(dim=2)
-                tgt_pairs = masked.argmax(dim=1)
+                src_pairs = masked.max(dim=2).indices
+                tgt_pairs = masked.max(dim=1).indices
 
         # 3. Global consistency (FOSC) alpha, always reported; encoded by h2 when enabled.
         paired_tgt_xyz = _gather_rows(tgt_xyz, src_pairs)  # (B, M, 3)

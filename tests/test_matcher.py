@@ -463,6 +463,29 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
             assert torch.equal(idx[b, :n].sort(-1).values, ref.sort(-1).values)
             assert valid[b, :n].all() and not valid[b, n:].any()
 
+    def test_neighbour_sum_matches_brute_force(self):
+        from imatcher_core.matcher import _EdgeGraph
+
+        torch.manual_seed(3)
+        feats = torch.randn(3, 12, 8, dtype=torch.float64)
+        mask = torch.ones(3, 12, dtype=torch.bool)
+        mask[1, 9:] = False
+        mask[2, 4:] = False  # 4 real points, k = 5: every point has padded edges
+        graph = _EdgeGraph.build(feats, mask, 5)
+        point_map = torch.randn(3, 6, 12, dtype=torch.float64, requires_grad=True)  # (B, C, M)
+        summed = graph.neighbour_sum(point_map)
+        ref = torch.zeros_like(summed)
+        for b in range(3):
+            for r in range(5):
+                for i in range(12):
+                    if graph.valid[b, r, i]:
+                        ref[b, :, i] = ref[b, :, i] + point_map[b, :, graph.idx[b, r, i]]
+        torch.testing.assert_close(summed, ref)
+        grad = torch.randn_like(summed)
+        (got,) = torch.autograd.grad(summed, point_map, grad)
+        (want,) = torch.autograd.grad(ref, point_map, grad)
+        torch.testing.assert_close(got, want)
+
     @pytest.mark.parametrize("columns", [1, 50, 10_000])  # one rank per chunk, a few ranks, everything at once
     def test_streaming_inference_equals_autograd_path(self, monkeypatch, columns):
         from imatcher_core import matcher as matcher_module
@@ -474,7 +497,9 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
             norm.weight.data.normal_()
             norm.bias.data.normal_()
         feats = torch.randn(2, 20, 16, dtype=torch.float64)
-        for mask in (torch.ones(2, 20, dtype=torch.bool), torch.arange(20).expand(2, 20) < torch.tensor([[20], [4]])):
+        lengths = (torch.tensor([[20], [4]]), torch.tensor([[20], [1]]))  # some padding; a lonely point
+        masks = [torch.ones(2, 20, dtype=torch.bool)] + [torch.arange(20).expand(2, 20) < n for n in lengths]
+        for mask in masks:
             with torch.no_grad():
                 streamed = block(feats, mask)
             torch.testing.assert_close(streamed, block(feats, mask))

@@ -1,0 +1,68 @@
+"""``imatcher bench``: the grid, the round-robin timing and the table (no timing assertions)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import torch
+
+from imatcher_core import bench
+
+
+def test_grid_rows_and_table(tmp_path):
+    rows = bench.run_benchmark([16], [8], [2], [3], k=3, repeats=2, progress=False)
+    methods = [(r.method, r.iters) for r in rows]
+    assert methods == [
+        ("IMatcher", None),
+        ("rpm_sinkhorn", 3),
+        ("log_optimal_transport", 3),
+        ("LearnableLogOptimalTransport", 3),
+    ]
+    for r in rows:
+        assert (r.batch, r.points, r.dim) == (2, 16, 8)
+        assert r.forward_ms > 0 and r.forward_backward_ms > 0
+        assert r.forward_peak_mb > 0 and r.forward_backward_peak_mb >= r.forward_peak_mb * 0.5
+    table = bench.format_table(rows).splitlines()
+    assert len(table) == 2 + len(rows)
+    assert table[2].endswith("| 1.00 | 1.00 |")  # IMatcher against itself
+
+
+def test_round_robin_interleaves_methods():
+    calls: list[str] = []
+
+    def fn(name):
+        def call():
+            calls.append(name)
+            return torch.zeros(())
+
+        return call
+
+    times = bench._round_robin_times([fn("a"), fn("b")], torch.device("cpu"), repeats=3, backward=False)
+    assert len(times) == 2 and all(t >= 0 for t in times)
+    assert calls == ["a", "a", "b", "b"] + ["a", "b"] * 3  # two warm-ups each, then alternating
+
+
+def test_peak_memory_counts_new_tensors_only():
+    keep = torch.zeros(1 << 20)  # 4 MiB that exists before: not counted
+    with bench.PeakMemory() as tracker:
+        a = torch.ones(1 << 18)  # 1 MiB
+        b = a * 2  # 1 MiB more
+        del a, b
+        c = torch.ones(1 << 17)  # 0.5 MiB, after both were freed
+    assert tracker.peak == 2 * (1 << 20)
+    assert keep.numel() and c.numel()
+
+
+def test_cli_writes_jsonl(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    out = tmp_path / "rows.jsonl"
+    args = parser.parse_args(
+        ["--sizes", "16", "--dims", "8", "--batches", "1", "--iters", "2", "--k", "3", "--repeats", "1",
+         "--jsonl", str(out)]
+    )
+    assert bench.run(args) == 0
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert lines[0]["method"] == "IMatcher" and len(lines) == 4
+    assert "IMatcher/this fwd" in capsys.readouterr().out
