@@ -3,7 +3,8 @@
 Every method gets the same inputs in one run: points ``(B, M, 3)`` and features ``(B, M, d)``
 for both clouds. The Sinkhorn side includes its score computation ``<f_i, f_j> / sqrt(d)`` so
 that both sides go from features to a score matrix. Times are medians over repeats, taken
-round-robin (repeat r of every method before repeat r + 1) so that drift hits all alike; peak memory
+round-robin (repeat r of every method before repeat r + 1, each timed call after an untimed one of
+the same method) so that drift hits all alike; peak memory
 is the high-water mark of tensors allocated by the call (tracked on every device, CPU included,
 by a dispatch mode; on CUDA the allocator's own peak is reported when larger).
 
@@ -98,16 +99,18 @@ def _round_robin_times(
 ) -> list[float]:
     """Median wall time (ms) of each function, timed in turn: repeat r of every method runs before repeat r + 1.
 
-    Interleaving puts every method under the same machine state (clock drift, allocator, other
-    load), so the ratios of one run are fair even when absolute times drift between runs. Each
-    function runs twice untimed first (lazy initialisation, allocator warm-up).
+    Interleaving puts every method under the same machine state (clock drift, other load), so the
+    ratios of one run are fair even when absolute times drift between runs. Each timed call comes
+    right after an untimed call of the same function, as in a training or inference loop: the
+    memory allocator is then in that method's steady state, not in the one the previous method
+    left behind (with glibc's allocator that difference alone is 10-20 ms at M = 768).
     """
-    for fn in fns:
-        for _ in range(2):
-            _step(fn, backward)
+    for fn in fns:  # lazy initialisation
+        _step(fn, backward)
     times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
         for fn, acc in zip(fns, times):
+            _step(fn, backward)
             _sync(device)
             start = time.perf_counter()
             _step(fn, backward)
@@ -172,9 +175,42 @@ def run_benchmark(
     device: str = "cpu",
     dtype: torch.dtype = torch.float32,
     progress: bool = True,
+    matmul_precision: str = "highest",
 ) -> list[BenchRow]:
-    """Run the grid and return one :class:`BenchRow` per (B, M, d, method, iterations)."""
-    dev = torch.device(device)
+    """Run the grid and return one :class:`BenchRow` per (B, M, d, method, iterations).
+
+    ``matmul_precision`` is applied with ``torch.set_float32_matmul_precision`` for the run (and
+    restored after): ``"medium"`` lets float32 GEMMs use bfloat16 on CPUs with AMX/AVX512-BF16 and
+    TF32 on CUDA, ``"high"`` TF32 on CUDA only. iMatcher's geometry stays exact either way
+    (:mod:`imatcher_core.precision`); the Sinkhorn layers have no GEMM besides their score matrix.
+    """
+    def grid() -> list[BenchRow]:
+        return _run_grid(sizes, dims, batches, iters_list, k, repeats, torch.device(device), dtype, progress)
+
+    try:
+        previous = torch.get_float32_matmul_precision()
+    except RuntimeError:  # per-backend flags set with the new API: keep them unless told otherwise
+        if matmul_precision == "highest":
+            return grid()
+        raise
+    torch.set_float32_matmul_precision(matmul_precision)
+    try:
+        return grid()
+    finally:
+        torch.set_float32_matmul_precision(previous)
+
+
+def _run_grid(
+    sizes: list[int],
+    dims: list[int],
+    batches: list[int],
+    iters_list: list[int],
+    k: int,
+    repeats: int,
+    dev: torch.device,
+    dtype: torch.dtype,
+    progress: bool,
+) -> list[BenchRow]:
     rows: list[BenchRow] = []
     grid = list(itertools.product(batches, sizes, dims))
     try:
@@ -235,6 +271,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats per case (median reported)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    parser.add_argument(
+        "--matmul-precision", choices=["highest", "high", "medium"], default="highest",
+        help="torch.set_float32_matmul_precision for the run ('medium': bfloat16 GEMMs on AMX CPUs)",
+    )
     parser.add_argument("--quick", action="store_true", help="only B=1, d=256, M=N in {256, 768}")
     parser.add_argument("--jsonl", default=None, help="also write the rows as JSON lines to this file")
 
@@ -244,9 +284,12 @@ def run(args: argparse.Namespace) -> int:
         args.sizes, args.dims, args.batches = [256, 768], [256], [1]
     rows = run_benchmark(
         args.sizes, args.dims, args.batches, args.iters, k=args.k, repeats=args.repeats,
-        device=args.device, dtype=getattr(torch, args.dtype),
+        device=args.device, dtype=getattr(torch, args.dtype), matmul_precision=args.matmul_precision,
     )
-    print(f"device: {args.device}, dtype: {args.dtype}, threads: {torch.get_num_threads()}, k={args.k}")
+    print(
+        f"device: {args.device}, dtype: {args.dtype}, float32 matmul precision: {args.matmul_precision}, "
+        f"threads: {torch.get_num_threads()}, k={args.k}"
+    )
     print(format_table(rows))
     if args.jsonl:
         with open(args.jsonl, "w") as fh:

@@ -15,6 +15,7 @@ from torch import Tensor
 
 from ._checks import check, check_finite, check_mask, check_points, check_same_device_dtype, check_shape
 from .geometry import apply_transform
+from .precision import exact_cdist
 
 __all__ = [
     "Correspondences",
@@ -87,7 +88,7 @@ def _nearest(
     idx_r = torch.zeros(b, n, dtype=torch.long, device=query.device)
     for start in range(0, m, chunk):
         q = query[:, start : start + chunk]
-        d = torch.cdist(q, ref)  # (B, c, N)
+        d = exact_cdist(q, ref)  # (B, c, N)
         d = torch.where(query_mask[:, start : start + chunk, None] & ref_mask[:, None, :], d, inf)
         idx_q[:, start : start + chunk] = d.argmin(dim=2)
         col_val, col_idx = d.min(dim=1)  # (B, N)

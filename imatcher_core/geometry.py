@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from ._checks import check, check_finite, check_same_device_dtype, check_shape
+from .precision import exact_matmul
 
 __all__ = [
     "apply_transform",
@@ -49,11 +50,11 @@ class _SpecialProcrustes(torch.autograd.Function):
     @staticmethod
     def forward(ctx, m: Tensor) -> Tensor:  # type: ignore[override]
         u, s, vh = torch.linalg.svd(m)
-        det = torch.det(u @ vh)
+        det = torch.det(exact_matmul(u, vh))
         sign = torch.where(det < 0, -torch.ones_like(det), torch.ones_like(det))
         d = torch.ones_like(s)
         d[..., -1] = sign
-        r = (u * d[..., None, :]) @ vh
+        r = exact_matmul(u * d[..., None, :], vh)
         ctx.save_for_backward(r, vh, s * d)
         return r
 
@@ -61,13 +62,13 @@ class _SpecialProcrustes(torch.autograd.Function):
     def backward(ctx, grad_r: Tensor) -> Tensor:  # type: ignore[override]
         r, vh, s_signed = ctx.saved_tensors
         v = vh.transpose(-1, -2)
-        b = v.transpose(-1, -2) @ r.transpose(-1, -2) @ grad_r @ v
+        b = exact_matmul(exact_matmul(vh, r.transpose(-1, -2)), exact_matmul(grad_r, v))
         denom = s_signed[..., :, None] + s_signed[..., None, :]
         scale = s_signed.abs().amax(dim=-1, keepdim=True)[..., None].clamp_min(torch.finfo(r.dtype).tiny)
         floor = scale * (1e3 * torch.finfo(r.dtype).eps)
         denom = torch.where(denom.abs() < floor, floor, denom)
         c = (b - b.transpose(-1, -2)) / denom
-        return r @ v @ c @ v.transpose(-1, -2)
+        return exact_matmul(exact_matmul(r, v), exact_matmul(c, vh))
 
 
 def special_procrustes(m: Tensor) -> Tensor:
@@ -156,7 +157,7 @@ def procrustes_unchecked(src: Tensor, tgt: Tensor, weights: Tensor, eps: float =
     tgt_c = (w[..., None] * tgt).sum(dim=1)
     src0 = src - src_c[:, None]
     tgt0 = tgt - tgt_c[:, None]
-    cov = (src0 * w[..., None]).transpose(1, 2) @ tgt0  # (B, 3, 3) = sum_i w_i x_i y_i^T
+    cov = exact_matmul((src0 * w[..., None]).transpose(1, 2), tgt0)  # (B, 3, 3) = sum_i w_i x_i y_i^T
 
     sv = torch.linalg.svdvals(cov.detach())
     spread = sv[:, 0] > eps * eps
@@ -170,7 +171,7 @@ def procrustes_unchecked(src: Tensor, tgt: Tensor, weights: Tensor, eps: float =
     safe_cov = torch.where(valid[:, None, None], cov, eye)
     rot = special_procrustes(safe_cov.transpose(1, 2))  # R = argmax tr(R^T cov^T)
     rot = torch.where(valid[:, None, None], rot, eye)
-    trans = tgt_c - (rot @ src_c[..., None]).squeeze(-1)
+    trans = tgt_c - exact_matmul(rot, src_c[..., None]).squeeze(-1)
     trans = torch.where(valid[:, None], trans, torch.zeros_like(trans))
     transform = make_transform(rot, trans)
     return transform, valid
@@ -190,18 +191,18 @@ def apply_transform(transform: Tensor, points: Tensor) -> Tensor:
     """Apply :math:`(..., 4, 4)` (or :math:`(..., 3, 4)`) transforms to :math:`(..., N, 3)` points."""
     rot = transform[..., :3, :3]
     trans = transform[..., :3, 3]
-    return points @ rot.transpose(-1, -2) + trans[..., None, :]
+    return exact_matmul(points, rot.transpose(-1, -2)) + trans[..., None, :]
 
 
 def compose_transforms(first: Tensor, second: Tensor) -> Tensor:
     """The transform applying ``first`` then ``second``: ``second @ first``, :math:`(..., 4, 4)`."""
-    return second @ first
+    return exact_matmul(second, first)
 
 
 def invert_transform(transform: Tensor) -> Tensor:
     """Inverse of rigid :math:`(..., 4, 4)` transforms (uses ``R^T``, not a general inverse)."""
     rot_t = transform[..., :3, :3].transpose(-1, -2)
-    trans = -(rot_t @ transform[..., :3, 3:]).squeeze(-1)
+    trans = -exact_matmul(rot_t, transform[..., :3, 3:]).squeeze(-1)
     return make_transform(rot_t, trans)
 
 
@@ -220,7 +221,7 @@ def axis_angle_to_matrix(axis_angle: Tensor) -> Tensor:
     sin = torch.sin(angle)[..., None]
     cos = torch.cos(angle)[..., None]
     eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device).expand_as(k)
-    rot = eye + sin * k + (1 - cos) * (k @ k)
+    rot = eye + sin * k + (1 - cos) * exact_matmul(k, k)
     # First-order expansion near zero keeps the gradient exact there.
     ax = axis_angle
     k0 = torch.stack(
@@ -295,7 +296,7 @@ def rotation_angle(rot_a: Tensor, rot_b: Tensor, degrees: bool = True) -> Tensor
     """
     rot_a = rot_a[..., :3, :3]
     rot_b = rot_b[..., :3, :3]
-    trace = (rot_a.transpose(-1, -2) @ rot_b).diagonal(dim1=-2, dim2=-1).sum(-1)
+    trace = exact_matmul(rot_a.transpose(-1, -2), rot_b).diagonal(dim1=-2, dim2=-1).sum(-1)
     cos = ((trace - 1) / 2).clamp(-1.0, 1.0)
     angle = torch.arccos(cos)
     return torch.rad2deg(angle) if degrees else angle

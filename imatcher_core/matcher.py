@@ -44,6 +44,7 @@ from torch import Tensor, nn
 
 from ._checks import check, check_finite, check_mask, check_points, check_same_device_dtype, check_shape
 from .geometry import apply_transform, procrustes_unchecked
+from .precision import exact_matmul
 
 __all__ = [
     "ABLATIONS",
@@ -340,7 +341,7 @@ def _squared_distance(a: Tensor, b: Tensor) -> Tensor:
     one_b = b.new_ones((*b.shape[:-1], 1))
     a_aug = torch.cat([a, a.square().sum(-1, keepdim=True), one_a], dim=-1)  # (B, M, 5)
     b_aug = torch.cat([-2 * b, one_b, b.square().sum(-1, keepdim=True)], dim=-1)  # (B, N, 5)
-    return a_aug @ b_aug.transpose(1, 2)
+    return exact_matmul(a_aug, b_aug.transpose(1, 2))  # geometry: never TF32/bfloat16
 
 
 def _pairwise_distance(a: Tensor, b: Tensor) -> Tensor:
@@ -442,7 +443,7 @@ def spatial_consistency(points: Tensor, paired_points: Tensor, mask: Tensor, sig
         compat = torch.exp((own - paired).abs() * neg_sigma)
     else:
         compat = own.sub_(paired).abs_().mul_(neg_sigma).exp_()
-    total = (compat @ fmask[..., None]).squeeze(-1)  # (B, M), sum over the real j
+    total = exact_matmul(compat, fmask[..., None]).squeeze(-1)  # (B, M), sum over the real j
     return total / fmask.sum(-1, keepdim=True) * fmask
 
 
@@ -838,7 +839,8 @@ class IMatcher(nn.Module):
         """
         prob = log_dual.exp()  # (B, M, N), zero on padded columns
         # One GEMM gives sum_j P_ij y_j and sum_j P_ij: P @ [y, 1].
-        sums = prob @ torch.cat([tgt_xyz, tgt_xyz.new_ones((*tgt_xyz.shape[:-1], 1))], dim=-1)  # (B, M, 4)
+        y_one = torch.cat([tgt_xyz, tgt_xyz.new_ones((*tgt_xyz.shape[:-1], 1))], dim=-1)
+        sums = exact_matmul(prob, y_one)  # (B, M, 4)
         weight = sums[..., 3] * src_mask.to(prob.dtype)  # (B, M)
         soft_tgt = sums[..., :3] / sums[..., 3:].clamp_min(torch.finfo(prob.dtype).tiny)
         return procrustes_unchecked(src_xyz, soft_tgt, weight, self.config.procrustes_eps)

@@ -36,6 +36,7 @@ from .geometry import apply_transform, invert_transform, weighted_procrustes
 from .losses import gap_loss, unassigned_log_scores
 from .matcher import MASKED_LOG_SCORE, IMatcher, IMatcherConfig, MatchResult
 from .patching import PatchRecord, get_patch, is_patched_by, remove_patch
+from .precision import exact_cdist, exact_matmul
 from .sinkhorn import rpm_sinkhorn
 
 __all__ = [
@@ -101,7 +102,7 @@ def soft_procrustes(
     check_shape(tgt, [sizes["B"], sizes["N"], 3], "tgt")
     s = _masked_scores(scores, src_mask, tgt_mask)
     weight = s.sum(-1)  # (B, M)
-    soft_tgt = s @ tgt / weight.clamp_min(torch.finfo(s.dtype).tiny)[..., None]
+    soft_tgt = exact_matmul(s, tgt) / weight.clamp_min(torch.finfo(s.dtype).tiny)[..., None]
     return weighted_procrustes(src, soft_tgt, weight, eps=eps, return_valid=True)
 
 
@@ -254,7 +255,7 @@ def record_inlier_ratio(record: MatchRecord, gt_transform: Tensor, threshold: fl
     """
     keep = mutual_top1_mask(record.scores, record.src_mask, record.tgt_mask)
     moved = apply_transform(record.ground_truth(gt_transform), record.src_xyz)
-    dist = torch.cdist(moved, record.tgt_xyz)
+    dist = exact_cdist(moved, record.tgt_xyz)
     good = (keep & (dist < threshold)).sum(dim=(1, 2)).to(dist.dtype)
     return good / keep.sum(dim=(1, 2)).clamp_min(1).to(dist.dtype)
 

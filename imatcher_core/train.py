@@ -61,6 +61,8 @@ from .distributed import (
     cleanup_distributed,
     init_distributed,
 )
+from .geometry import apply_transform
+from .precision import exact_matmul
 
 __all__ = [
     "ADAPTERS",
@@ -286,10 +288,8 @@ def pose_loss(adapter_name: str, T_est: Tensor, T_gt: Tensor, src: Tensor) -> Te
     """
     if adapter_name == "dcp":
         eye = torch.eye(3, dtype=T_est.dtype, device=T_est.device).expand(T_est.shape[0], 3, 3)
-        rot = T_est[:, :3, :3].transpose(1, 2) @ T_gt[:, :3, :3]
+        rot = exact_matmul(T_est[:, :3, :3].transpose(1, 2), T_gt[:, :3, :3])
         return nn.functional.mse_loss(rot, eye) + nn.functional.mse_loss(T_est[:, :3, 3], T_gt[:, :3, 3])
-    from .geometry import apply_transform
-
     return (apply_transform(T_est, src) - apply_transform(T_gt, src)).abs().mean()
 
 

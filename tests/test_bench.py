@@ -40,7 +40,8 @@ def test_round_robin_interleaves_methods():
 
     times = bench._round_robin_times([fn("a"), fn("b")], torch.device("cpu"), repeats=3, backward=False)
     assert len(times) == 2 and all(t >= 0 for t in times)
-    assert calls == ["a", "a", "b", "b"] + ["a", "b"] * 3  # two warm-ups each, then alternating
+    # one warm-up each, then alternating pairs: an untimed call of the method, then its timed call
+    assert calls == ["a", "b"] + ["a", "a", "b", "b"] * 3
 
 
 def test_peak_memory_counts_new_tensors_only():
@@ -66,3 +67,9 @@ def test_cli_writes_jsonl(tmp_path, capsys):
     lines = [json.loads(line) for line in out.read_text().splitlines()]
     assert lines[0]["method"] == "IMatcher" and len(lines) == 4
     assert "IMatcher/this fwd" in capsys.readouterr().out
+
+
+def test_matmul_precision_is_restored():
+    rows = bench.run_benchmark([16], [8], [1], [2], k=3, repeats=1, progress=False, matmul_precision="medium")
+    assert len(rows) == 4
+    assert torch.get_float32_matmul_precision() == "highest"

@@ -24,6 +24,7 @@ from torch import Tensor
 
 from imatcher_core.geometry import apply_transform
 from imatcher_core.losses import gap_loss
+from imatcher_core.precision import exact_cdist
 
 __all__ = ["fine_gap_loss", "nearest_gt_matches"]
 
@@ -45,7 +46,7 @@ def nearest_gt_matches(
         ``(gt0 (P, K) long, gt1 (P, K') long, positives (P, K, K') bool)``; ``-1`` marks unmatched.
     """
     moved = apply_transform(transform.to(src_points), src_points)
-    dist = torch.cdist(ref_points, moved)  # (P, K, K')
+    dist = exact_cdist(ref_points, moved)  # (P, K, K'): GT geometry, never TF32/bfloat16
     pair = ref_masks[:, :, None] & src_masks[:, None, :]
     positives = pair & (dist < positive_radius)
     far = dist.masked_fill(~positives, math.inf)

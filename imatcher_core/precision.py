@@ -1,0 +1,83 @@
+"""Float32 matmul precision: geometry stays exact when the learned layers run in TF32 or bfloat16.
+
+``torch.set_float32_matmul_precision("high" | "medium")`` (or the per-backend
+``torch.backends.{cuda,mkldnn}.matmul.fp32_precision``) lets float32 matrix products round their
+inputs: to TF32 on recent NVIDIA GPUs, to bfloat16 on CPUs with AMX/AVX512-BF16 (oneDNN). That is
+the standard speed/precision trade for the learned layers, and iMatcher's follow it: h1's edge
+GEMMs, the descriptor kNN and ``S_hat``. It is wrong for geometry. A squared distance written as
+``|a|^2 + |b|^2 - 2 a.b`` loses everything to cancellation at bfloat16's 8-bit mantissa (3D
+nearest neighbours agree with the exact ones for under 10 % of the points of a 1 cm-spaced
+cloud), and a rotated point moves by ``2^-9`` of its distance to the origin.
+
+So every geometric product (distances, warps, Procrustes sums, transform algebra) goes through
+:func:`exact_matmul`, which computes in float64 when the float32 setting is reduced for the
+inputs' device and is a plain ``@`` otherwise (no cost in the default ``"highest"`` setting).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["exact_cdist", "exact_matmul", "float32_matmul_is_reduced"]
+
+
+def _backend_precision(backend: object) -> str | None:
+    matmul = getattr(backend, "matmul", None)
+    value = getattr(matmul, "fp32_precision", None)
+    return value if isinstance(value, str) else None
+
+
+def float32_matmul_is_reduced(device: torch.device | str) -> bool:
+    """Whether float32 matmuls on ``device`` may round their inputs below float32.
+
+    * CUDA: TF32 (``torch.backends.cuda.matmul.fp32_precision == "tf32"``, which the legacy
+      ``allow_tf32`` and ``set_float32_matmul_precision("high"/"medium")`` also set).
+    * CPU: bfloat16 (``torch.backends.mkldnn.matmul.fp32_precision == "bf16"``, set by
+      ``set_float32_matmul_precision("medium")``). oneDNN's ``"tf32"`` changes nothing on CPUs.
+    * XPU (oneDNN): ``"bf16"`` or ``"tf32"``. Other devices: False.
+
+    Older PyTorch without the per-backend attributes falls back to the legacy flags.
+    """
+    kind = torch.device(device).type
+    if kind == "cuda":
+        value = _backend_precision(torch.backends.cuda)
+        if value is None:  # pragma: no cover - PyTorch < 2.9
+            return bool(torch.backends.cuda.matmul.allow_tf32)
+        return value == "tf32"
+    if kind in ("cpu", "xpu"):
+        value = _backend_precision(torch.backends.mkldnn)
+        if value is None:  # pragma: no cover - PyTorch < 2.9
+            return torch.get_float32_matmul_precision() == "medium"
+        return value == "bf16" or (kind == "xpu" and value == "tf32")
+    return False
+
+
+def _needs_float64(a: Tensor) -> bool:
+    return a.dtype == torch.float32 and float32_matmul_is_reduced(a.device)
+
+
+def exact_matmul(a: Tensor, b: Tensor) -> Tensor:
+    """``a @ b`` with full float32 products whatever the float32 matmul setting.
+
+    Args:
+        a: :math:`(..., n, k)`; b: :math:`(..., k, m)`; same dtype and device.
+
+    Returns:
+        :math:`(..., n, m)` in the inputs' dtype. Float32 inputs are multiplied in float64 (then
+        rounded once) when the setting is reduced for their device; otherwise this is ``a @ b``.
+    """
+    if _needs_float64(a):
+        return (a.double() @ b.double()).to(a.dtype)
+    return a @ b
+
+
+def exact_cdist(a: Tensor, b: Tensor) -> Tensor:
+    """``torch.cdist(a, b)`` (:math:`(B, M, 3), (B, N, 3) -> (B, M, N)`) with full float32 products.
+
+    ``cdist`` itself uses a matrix product for large inputs; under a reduced setting the direct
+    (subtract-square-sum) kernel is used instead.
+    """
+    if _needs_float64(a):
+        return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")
+    return torch.cdist(a, b)

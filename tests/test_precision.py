@@ -1,0 +1,104 @@
+"""Geometry stays exact under ``torch.set_float32_matmul_precision("medium")``; learned layers follow it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from imatcher_core import IMatcher, IMatcherConfig
+from imatcher_core.correspondences import ground_truth_matches
+from imatcher_core.geometry import apply_transform, random_transform, rotation_angle, weighted_procrustes
+from imatcher_core.matcher import _mutual_nearest, _squared_distance
+from imatcher_core.precision import exact_cdist, exact_matmul, float32_matmul_is_reduced
+
+
+@pytest.fixture
+def medium_precision():
+    """float32 matmuls may use bfloat16 (CPU) / TF32 (CUDA) inside the test; restored after."""
+    torch.set_float32_matmul_precision("medium")
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision("highest")
+
+
+def _object_cloud(n: int = 768, seed: int = 0) -> torch.Tensor:
+    """An object 0.2 m across, 0.8 m from the camera: the TUD-L scale where cancellation bites."""
+    gen = torch.Generator().manual_seed(seed)
+    return (torch.rand(1, n, 3, generator=gen) * 0.2 + torch.tensor([0.3, -0.1, 0.8])).contiguous()
+
+
+def _skip_unless_reduced(a: torch.Tensor, b: torch.Tensor) -> None:
+    exact = (a.double() @ b.double()).float()
+    if torch.equal(a @ b, exact) or (a @ b - exact).abs().max() < 1e-5 * exact.abs().max():
+        pytest.skip("this CPU runs float32 matmuls exactly even at 'medium' (no bfloat16 support)")
+
+
+def test_reduced_flag_follows_the_settings():
+    assert not float32_matmul_is_reduced("cpu")
+    torch.set_float32_matmul_precision("medium")
+    try:
+        assert float32_matmul_is_reduced("cpu")
+        assert float32_matmul_is_reduced("cuda")
+    finally:
+        torch.set_float32_matmul_precision("highest")
+    assert not float32_matmul_is_reduced("cpu") and not float32_matmul_is_reduced("cuda")
+    torch.set_float32_matmul_precision("high")  # TF32 on CUDA; nothing on CPUs
+    try:
+        assert float32_matmul_is_reduced("cuda") and not float32_matmul_is_reduced("cpu")
+    finally:
+        torch.set_float32_matmul_precision("highest")
+
+
+def test_exact_matmul_and_cdist_under_medium(medium_precision):
+    a, b = _object_cloud(seed=1), _object_cloud(seed=2)
+    rot = random_transform(1, generator=torch.Generator().manual_seed(3))[:, :3, :3].float()
+    _skip_unless_reduced(a, rot)
+    ref = a.double() @ rot.double()
+    torch.testing.assert_close(exact_matmul(a, rot), ref.float(), atol=1e-6, rtol=0)
+    torch.testing.assert_close(exact_cdist(a, b), torch.cdist(a.double(), b.double()).float(), atol=1e-6, rtol=0)
+    x = a.clone().requires_grad_(True)
+    exact_matmul(x, rot).sum().backward()  # gradient flows through the float64 detour, in float32
+    assert x.grad.dtype == torch.float32
+    torch.testing.assert_close(x.grad, rot.sum(-1).expand_as(x), atol=1e-6, rtol=0)
+    a64 = a.double()
+    assert exact_matmul(a64, rot.double()).dtype == torch.float64
+
+
+def test_geometry_is_exact_under_medium(medium_precision):
+    src = _object_cloud(seed=4)
+    tgt = src + 0.002 * torch.randn(src.shape, generator=torch.Generator().manual_seed(5))
+    _skip_unless_reduced(src, tgt.transpose(1, 2))
+    # 3D distances and nearest neighbours: the augmented GEMM would cancel catastrophically.
+    ref = torch.cdist(src.double(), tgt.double()).square()
+    assert (_squared_distance(src, tgt).double() - ref).abs().max() < 1e-6
+    mask = torch.ones(1, src.shape[1], dtype=torch.bool)
+    a_to_b, b_to_a = _mutual_nearest(src, tgt, mask, mask)
+    assert torch.equal(a_to_b, ref.argmin(2)) and torch.equal(b_to_a, ref.argmin(1))
+    # Rigid motions, Procrustes and ground-truth matches.
+    transform = random_transform(1, generator=torch.Generator().manual_seed(6)).float()
+    moved = apply_transform(transform, src)
+    ref_moved = src.double() @ transform[:, :3, :3].double().transpose(1, 2) + transform[:, None, :3, 3].double()
+    assert (moved.double() - ref_moved).abs().max() < 1e-6
+    estimate, valid = weighted_procrustes(src, moved, torch.ones(1, src.shape[1]), return_valid=True)
+    assert valid.all() and rotation_angle(estimate[:, :3, :3], transform[:, :3, :3]).max() < 1e-3  # degrees
+    gt0, gt1 = ground_truth_matches(src, moved, transform, threshold=0.01)
+    torch.set_float32_matmul_precision("highest")
+    exact0, exact1 = ground_truth_matches(src, moved, transform, threshold=0.01)
+    assert torch.equal(gt0, exact0) and torch.equal(gt1, exact1)
+
+
+def test_matcher_pairs_are_exact_nearest_neighbours_under_medium(medium_precision):
+    """The learned scores follow the setting; the bilateral 3D pairs stay exact for the warp used."""
+    torch.manual_seed(7)
+    src = _object_cloud(96, seed=8)
+    tgt = src + 0.002 * torch.randn_like(src)
+    matcher = IMatcher(IMatcherConfig(feature_dim=32, k=6)).eval()
+    feats = torch.randn(1, 96, 32)
+    with torch.no_grad():
+        out = matcher(src, tgt, feats, feats + 0.01 * torch.randn_like(feats))
+    warped = src.double() @ out.pre_alignment[:, :3, :3].double().transpose(1, 2)
+    warped = warped + out.pre_alignment[:, None, :3, 3].double()
+    dist = torch.cdist(warped, tgt.double())
+    assert torch.equal(out.src_pairs, dist.argmin(2)) and torch.equal(out.tgt_pairs, dist.argmin(1))
+    assert torch.isfinite(out.log_scores).all()
