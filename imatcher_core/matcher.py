@@ -29,6 +29,12 @@ GroupNorm statistics come from per-point sums; biases fold into the normalisatio
 is pooled before it is normalised; edge maps are channels-first and neighbour-major; inference
 streams the edges a few neighbour ranks at a time. The M x N stages share one pair of dual-softmax
 normalisers and compute distances as single GEMMs; no ``M x N x d`` tensor is ever built.
+
+Float32 matmul precision: the learned products (h1's edge GEMMs, the descriptor kNN, ``S_hat``, the
+linear layers) follow ``torch.set_float32_matmul_precision``, so ``"medium"`` runs them in bfloat16
+on AMX CPUs (TF32 on CUDA with ``"high"``). The geometry (3D distances and nearest neighbours,
+the Procrustes sums, FOSC) and the GroupNorm statistics always use full float32 products
+(:mod:`imatcher_core.precision`).
 """
 
 from __future__ import annotations
@@ -594,12 +600,14 @@ class LocalConsistency(nn.Module):
             sum_x: :math:`(B, d)` sum of layer 3's input over the real edges.
             sum_sq: :math:`(B, 2d)` sum of ``(W3 x)**2`` over the real edges.
         """
-        s1 = sum_x @ self.edge3.weight.t()  # (B, 2d) sum of W3 x
+        # (B, 2d) sum of W3 x. Exact whatever the float32 matmul setting: GroupNorm's variance is
+        # E[y^2] - E[y]^2, and a bfloat16-rounded E[y] would cancel into it.
+        s1 = exact_matmul(sum_x, self.edge3.weight.t())
         scale, shift = _affine_from_sums(s1, sum_sq, graph.count, self.norm3, self.edge3.bias)
         if not graph.all_valid:
             lonely = ~graph.valid.any(dim=1)[:, None]  # (B, 1, M) a point without any real neighbour
             y_max = y_max.masked_fill(lonely, 0.0)
-        pooled = F.relu(y_max * scale.abs()[..., None] + shift[..., None])  # (B, 2d, M)
+        pooled = _affine_relu(y_max, scale.abs()[..., None], shift[..., None])  # (B, 2d, M), in place without autograd
         if not graph.all_valid:
             pooled = pooled.masked_fill(lonely, 0.0)
         return F.linear(pooled.transpose(1, 2), self.out.weight, self.out.bias)
@@ -631,19 +639,18 @@ class LocalConsistency(nn.Module):
     def _forward_streaming(self, graph: _EdgeGraph, centre: Tensor, neighbour: Tensor) -> Tensor:
         """Inference: layers 1 and 3 a chunk of neighbour ranks at a time, in place, no autograd.
 
-        Three allocations carry every edge map: layer 2's output (the one whole map, chunk after
-        chunk in one block), one chunk of gathered layer-1 inputs and one chunk of layer-3 outputs,
-        reused from chunk to chunk.
+        Two allocations carry every edge map: layer 2's output (the one whole map, chunk after
+        chunk in one block) and one chunk-sized scratch buffer, reused from chunk to chunk: it holds
+        the gathered layer-1 inputs while layer 2 runs and layer 3's outputs after.
         """
         b, d, m = centre.shape
         chunks = graph.rank_chunks(_STREAM_COLUMNS)
         widths = [b * (r.stop - r.start) * m for r in chunks]  # edges of each chunk, whole batch
         layer2 = [y.view(b, d, -1) for y in centre.new_empty(d * sum(widths)).split([d * w for w in widths])]
-        gather_buffer = centre.new_empty(d * max(widths))
-        layer3_buffer = centre.new_empty(2 * d * max(widths))
+        scratch = centre.new_empty(2 * d * max(widths))  # (B, d, r M) gathers, then (B, 2d, r M) layer 3
 
         def edge_inputs(ranks: slice, width: int) -> Tensor:  # gathered B_j, (B, d, r, M)
-            return graph.gather(neighbour, ranks, out=gather_buffer[: d * width].view(b, d, -1))
+            return graph.gather(neighbour, ranks, out=scratch[: d * width].view(b, d, -1))
 
         def zero_padded(x: Tensor, ranks: slice) -> Tensor:  # x (B, C, r, M)
             return x if graph.all_valid else x.mul_(graph.weight[:, None, ranks])
@@ -668,7 +675,7 @@ class LocalConsistency(nn.Module):
             x = _affine_relu(y2, scale2[..., None], shift2[..., None]).view(b, d, -1, m)
             x = zero_padded(x, ranks).flatten(2)
             sum_x += x.sum(-1)
-            y = _batched_linear_channels_first(weight3, x, out=layer3_buffer[: 2 * d * width].view(b, 2 * d, -1))
+            y = _batched_linear_channels_first(weight3, x, out=scratch[: 2 * d * width].view(b, 2 * d, -1))
             y = y.view(b, 2 * d, -1, m)
             sum_sq += _sum_of_squares(y)
             if not graph.all_valid:  # the chunk buffer is scratch: block padded edges in place
