@@ -303,8 +303,11 @@ def _batched_linear_channels_first(weight: Tensor, x: Tensor, out: Tensor | None
 def _knn_in_feature_space(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """k nearest neighbours of each point in descriptor space, excluding itself and padding.
 
-    Ranks ``||f_j||^2 - 2 <f_i, f_j>``, the squared distance less the row constant ``||f_i||^2``
-    (one fused GEMM; the ranking of every row is unchanged).
+    Ranks ``||g_j||^2 - 2 <g_i, g_j>`` with ``g = f - mean(f)`` (mean over the real points): the
+    squared distance less the row constant ``||g_i||^2``, in one fused GEMM; the ranking of every
+    row is unchanged. Centring first keeps the expansion from cancelling when the descriptors share
+    a large common component (all-positive post-ReLU features, or bfloat16 GEMMs under
+    ``torch.set_float32_matmul_precision("medium")``).
 
     Args:
         feats: :math:`(B, M, d)`; mask: :math:`(B, M)` bool.
@@ -314,6 +317,9 @@ def _knn_in_feature_space(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, 
         ``k + 1`` real points, or for padded query points).
     """
     with torch.no_grad():
+        weight = mask.to(feats.dtype)[..., None]  # (B, M, 1)
+        centre = (feats * weight).sum(1, keepdim=True) / weight.sum(1, keepdim=True).clamp_min(1.0)
+        feats = feats - centre  # (B, M, d); padded rows are masked out below
         sq = feats.square().sum(-1)  # (B, M)
         dist = torch.baddbmm(sq[:, None, :], feats, feats.transpose(1, 2), alpha=-2.0)  # (B, M, M)
         dist.diagonal(dim1=1, dim2=2).fill_(math.inf)

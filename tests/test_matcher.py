@@ -463,6 +463,22 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
             assert torch.equal(idx[b, :n].sort(-1).values, ref.sort(-1).values)
             assert valid[b, :n].all() and not valid[b, n:].any()
 
+    def test_knn_survives_a_large_common_offset(self):
+        """float32 kNN of descriptors sharing a large component equals float64 brute force."""
+        from imatcher_core.matcher import _knn_in_feature_space
+
+        torch.manual_seed(9)
+        feats = torch.randn(2, 60, 16, dtype=torch.float64) * 0.1 + 300.0  # |f|^2 ~ 1e6, distances ~ 0.1
+        mask = torch.ones(2, 60, dtype=torch.bool)
+        mask[1, 45:] = False
+        idx, _ = _knn_in_feature_space(feats.float(), mask, 5)
+        for b, n in ((0, 60), (1, 45)):
+            dist = torch.cdist(feats[b, :n], feats[b, :n])
+            dist.fill_diagonal_(math.inf)
+            ref = dist.topk(5, largest=False).indices
+            agree = (idx[b, :n].sort(-1).values == ref.sort(-1).values).float().mean()
+            assert agree > 0.97  # float32 rounding of the centred values can swap near-ties only
+
     def test_neighbour_sum_matches_brute_force(self):
         from imatcher_core.matcher import _EdgeGraph
 
