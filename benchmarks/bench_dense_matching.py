@@ -11,6 +11,7 @@ Example::
 
     python benchmarks/bench_dense_matching.py --repeats 5
     python benchmarks/bench_dense_matching.py --device cuda --patches 256 --points 64 128
+    python benchmarks/bench_dense_matching.py --matmul-precision medium   # bfloat16 GEMMs (AMX CPUs)
 """
 
 from __future__ import annotations
@@ -121,9 +122,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--max-chunk-elements", type=int, default=DEFAULT_MAX_CHUNK_ELEMENTS)
+    parser.add_argument(
+        "--matmul-precision", choices=["highest", "high", "medium"], default="highest",
+        help="torch.set_float32_matmul_precision for the run ('medium': bfloat16 GEMMs on AMX CPUs)",
+    )
     args = parser.parse_args(argv)
     device = torch.device(args.device)
+    torch.set_float32_matmul_precision(args.matmul_precision)
     rows = run(args.patches, args.points, args.channels, args.repeats, args.warmup, device, args.max_chunk_elements)
+    print(f"float32 matmul precision: {args.matmul_precision}")
     print(format_table(rows, args.patches, args.channels, device))
 
 
