@@ -5,9 +5,10 @@
 inputs: to TF32 on recent NVIDIA GPUs, to bfloat16 on CPUs with AMX/AVX512-BF16 (oneDNN). That is
 the standard speed/precision trade for the learned layers, and iMatcher's follow it: h1's edge
 GEMMs, the descriptor kNN and ``S_hat``. It is wrong for geometry. A squared distance written as
-``|a|^2 + |b|^2 - 2 a.b`` loses everything to cancellation at bfloat16's 8-bit mantissa (3D
-nearest neighbours agree with the exact ones for under 10 % of the points of a 1 cm-spaced
-cloud), and a rotated point moves by ``2^-9`` of its distance to the origin.
+``|a|^2 + |b|^2 - 2 a.b`` loses everything to cancellation at bfloat16's 8-bit mantissa (for a
+768-point object 0.2 m across and 0.8 m from the origin, under 10 % of the 3D nearest neighbours
+agree with the exact ones), and a rotated point moves by up to ``2^-9`` of its distance to the
+origin.
 
 So every geometric product (distances, warps, Procrustes sums, transform algebra) goes through
 :func:`exact_matmul`, which computes in float64 when the float32 setting is reduced for the
