@@ -50,7 +50,7 @@ from torch import Tensor, nn
 
 from ._checks import check, check_finite, check_mask, check_points, check_same_device_dtype, check_shape
 from .geometry import apply_transform, procrustes_unchecked
-from .precision import exact_matmul
+from .precision import autocast_enabled, exact_matmul
 
 __all__ = [
     "ABLATIONS",
@@ -883,7 +883,25 @@ class IMatcher(nn.Module):
 
         Returns:
             A :class:`MatchResult`; ``scores`` is the final S of Eq. (imatcher_eq_softmax).
+
+        Under ``torch.autocast`` the matcher steps out of it and runs in its parameters' dtype
+        (float16/bfloat16 inputs are cast up): autocast would run the Procrustes SVD and the 3D
+        distances in half precision. For lower-precision GEMMs in the learned layers with exact
+        geometry, use ``torch.set_float32_matmul_precision`` (:mod:`imatcher_core.precision`).
         """
+        device_type = src_xyz.device.type if isinstance(src_xyz, Tensor) else "cpu"
+        if autocast_enabled(device_type):
+            dtype = next(self.parameters()).dtype
+
+            def lift(t: Tensor | None) -> Tensor | None:
+                half = isinstance(t, Tensor) and t.dtype in (torch.float16, torch.bfloat16)
+                return t.to(dtype) if half else t
+
+            with torch.autocast(device_type, enabled=False):
+                return self.forward(
+                    lift(src_xyz), lift(tgt_xyz), lift(src_feats), lift(tgt_feats),
+                    src_mask=src_mask, tgt_mask=tgt_mask, gt_transform=lift(gt_transform),
+                )  # fmt: skip
         src_mask, tgt_mask = self._validate(src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform)
         cfg = self.config
         fmask_src = src_mask.to(src_xyz.dtype)

@@ -13,14 +13,18 @@ origin.
 So every geometric product (distances, warps, Procrustes sums, transform algebra) goes through
 :func:`exact_matmul`, which computes in float64 when the float32 setting is reduced for the
 inputs' device and is a plain ``@`` otherwise (no cost in the default ``"highest"`` setting).
+It also steps out of ``torch.autocast``, which would otherwise run those products in
+float16/bfloat16.
 """
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager, nullcontext
+
 import torch
 from torch import Tensor
 
-__all__ = ["exact_cdist", "exact_matmul", "float32_matmul_is_reduced"]
+__all__ = ["autocast_enabled", "exact_cdist", "exact_matmul", "float32_matmul_is_reduced"]
 
 
 def _backend_precision(backend: object) -> str | None:
@@ -54,6 +58,20 @@ def float32_matmul_is_reduced(device: torch.device | str) -> bool:
     return False
 
 
+def autocast_enabled(device: torch.device | str) -> bool:
+    """Whether ``torch.autocast`` is active for ``device``'s type in the current thread."""
+    kind = torch.device(device).type
+    try:
+        return bool(torch.is_autocast_enabled(kind))
+    except TypeError:  # pragma: no cover - PyTorch < 2.4 has no device argument
+        return bool(torch.is_autocast_cpu_enabled() if kind == "cpu" else torch.is_autocast_enabled())
+
+
+def _without_autocast(a: Tensor) -> AbstractContextManager[None]:
+    kind = a.device.type
+    return torch.autocast(kind, enabled=False) if autocast_enabled(kind) else nullcontext()
+
+
 def _needs_float64(a: Tensor) -> bool:
     return a.dtype == torch.float32 and float32_matmul_is_reduced(a.device)
 
@@ -67,10 +85,12 @@ def exact_matmul(a: Tensor, b: Tensor) -> Tensor:
     Returns:
         :math:`(..., n, m)` in the inputs' dtype. Float32 inputs are multiplied in float64 (then
         rounded once) when the setting is reduced for their device; otherwise this is ``a @ b``.
+        Never autocast.
     """
-    if _needs_float64(a):
-        return (a.double() @ b.double()).to(a.dtype)
-    return a @ b
+    with _without_autocast(a):
+        if _needs_float64(a):
+            return (a.double() @ b.double()).to(a.dtype)
+        return a @ b
 
 
 def exact_cdist(a: Tensor, b: Tensor) -> Tensor:
@@ -79,6 +99,7 @@ def exact_cdist(a: Tensor, b: Tensor) -> Tensor:
     ``cdist`` itself uses a matrix product for large inputs; under a reduced setting the direct
     (subtract-square-sum) kernel is used instead.
     """
-    if _needs_float64(a):
-        return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")
-    return torch.cdist(a, b)
+    with _without_autocast(a):
+        if _needs_float64(a):
+            return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")
+        return torch.cdist(a, b)

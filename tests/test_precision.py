@@ -102,3 +102,32 @@ def test_matcher_pairs_are_exact_nearest_neighbours_under_medium(medium_precisio
     dist = torch.cdist(warped, tgt.double())
     assert torch.equal(out.src_pairs, dist.argmin(2)) and torch.equal(out.tgt_pairs, dist.argmin(1))
     assert torch.isfinite(out.log_scores).all()
+
+
+@pytest.mark.parametrize("training", [False, True])
+def test_matcher_steps_out_of_autocast(training):
+    """Under torch.autocast the matcher runs in float32 and gives the float32 result."""
+    torch.manual_seed(10)
+    matcher = IMatcher(IMatcherConfig(feature_dim=32, k=6)).train(training)
+    src, tgt = _object_cloud(50, seed=11), _object_cloud(60, seed=12)
+    f_src, f_tgt = torch.randn(1, 50, 32, requires_grad=True), torch.randn(1, 60, 32)
+    ref = matcher(src, tgt, f_src, f_tgt).log_scores
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = matcher(src, tgt, f_src, f_tgt).log_scores
+        half = matcher(src, tgt, f_src.detach().bfloat16(), f_tgt.bfloat16()).log_scores  # autocast backbone output
+    assert out.dtype == torch.float32 and half.dtype == torch.float32
+    torch.testing.assert_close(out, ref)
+    assert torch.isfinite(half).all()
+    if training:
+        out.sum().backward()
+        assert torch.isfinite(f_src.grad).all()
+
+
+def test_exact_matmul_ignores_autocast():
+    a, b = _object_cloud(seed=13), _object_cloud(seed=14)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert (a @ b.transpose(1, 2)).dtype == torch.bfloat16  # what autocast would do
+        prod = exact_matmul(a, b.transpose(1, 2))
+        dist = exact_cdist(a, b)
+    assert prod.dtype == torch.float32 and dist.dtype == torch.float32
+    torch.testing.assert_close(prod, a @ b.transpose(1, 2))
