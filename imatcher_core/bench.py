@@ -101,9 +101,8 @@ def _round_robin_times(
 
     Interleaving puts every method under the same machine state (clock drift, other load), so the
     ratios of one run are fair even when absolute times drift between runs. Each timed call comes
-    right after an untimed call of the same function, as in a training or inference loop: the
-    memory allocator is then in that method's steady state, not in the one the previous method
-    left behind (with glibc's allocator that difference alone is 10-20 ms at M = 768).
+    right after an untimed call of the same function, as in a training or inference loop, so the
+    memory allocator holds that method's own working set rather than the previous method's.
     """
     for fn in fns:  # lazy initialisation
         _step(fn, backward)
@@ -132,36 +131,39 @@ def _peak_mb(fn: Callable[[], torch.Tensor], device: torch.device, backward: boo
     return peak / 2**20
 
 
+_Case = tuple[str, int | None, Callable[[bool], Callable[[], torch.Tensor]]]  # name, iterations, make(train)
+
+
 def _cases(
     batch: int, points: int, dim: int, iters_list: list[int], k: int, device: torch.device, dtype: torch.dtype
-) -> list[tuple[str, int | None, Callable[[bool], Callable[[], torch.Tensor]], list[torch.Tensor]]]:
+) -> tuple[list[_Case], list[torch.Tensor]]:
+    """Every method on one shared input, and the two feature tensors the backward differentiates."""
     gen = torch.Generator(device="cpu").manual_seed(0)
     src = torch.randn(batch, points, 3, generator=gen, dtype=dtype).to(device)
     tgt = torch.randn(batch, points, 3, generator=gen, dtype=dtype).to(device)
     fs = torch.randn(batch, points, dim, generator=gen, dtype=dtype).to(device)
     ft = torch.randn(batch, points, dim, generator=gen, dtype=dtype).to(device)
-    feats = [fs, ft]
     matcher = IMatcher(IMatcherConfig(feature_dim=dim, k=k)).to(device=device, dtype=dtype)
     bin_score = torch.nn.Parameter(torch.tensor(1.0, dtype=dtype, device=device))
-    cases: list[tuple[str, int | None, Callable[[bool], Callable[[], torch.Tensor]], list[torch.Tensor]]] = []
+    cases: list[_Case] = []
 
     def imatcher(train: bool) -> Callable[[], torch.Tensor]:
         return lambda: matcher.train(train)(src, tgt, fs, ft).log_scores
 
-    cases.append(("IMatcher", None, imatcher, feats))
+    cases.append(("IMatcher", None, imatcher))
 
     def scores() -> torch.Tensor:
         return fs @ ft.transpose(1, 2) / dim**0.5
 
     for iters in iters_list:
         geo = LearnableLogOptimalTransport(iters).to(device=device, dtype=dtype)
-        cases.append(("rpm_sinkhorn", iters, lambda _t, n=iters: (lambda: rpm_sinkhorn(scores(), n_iters=n)), feats))
+        cases.append(("rpm_sinkhorn", iters, lambda _t, n=iters: (lambda: rpm_sinkhorn(scores(), n_iters=n))))
         cases.append(
             ("log_optimal_transport", iters,
-             lambda _t, n=iters: (lambda: log_optimal_transport(scores(), bin_score, n)), feats)
-        )
-        cases.append(("LearnableLogOptimalTransport", iters, lambda _t, g=geo: (lambda: g(scores())), feats))
-    return cases
+             lambda _t, n=iters: (lambda: log_optimal_transport(scores(), bin_score, n)))
+        )  # fmt: skip
+        cases.append(("LearnableLogOptimalTransport", iters, lambda _t, g=geo: (lambda: g(scores()))))
+    return cases, [fs, ft]
 
 
 def run_benchmark(
@@ -220,21 +222,20 @@ def _run_grid(
     except ImportError:  # pragma: no cover - tqdm is a dependency
         iterator = grid
     for batch, points, dim in iterator:
-        cases = _cases(batch, points, dim, iters_list, k, dev, dtype)
-        feats = cases[0][3]
+        cases, feats = _cases(batch, points, dim, iters_list, k, dev, dtype)
         with torch.no_grad():
-            forward_fns = [make(False) for _, _, make, _ in cases]
+            forward_fns = [make(False) for _, _, make in cases]
             fwd_ms = _round_robin_times(forward_fns, dev, repeats, backward=False)
             fwd_mb = [_peak_mb(fn, dev, backward=False) for fn in forward_fns]
         for f in feats:
             f.requires_grad_(True)
-        train_fns = [make(True) for _, _, make, _ in cases]
+        train_fns = [make(True) for _, _, make in cases]
         fb_ms = _round_robin_times(train_fns, dev, repeats, backward=True)
         fb_mb = [_peak_mb(fn, dev, backward=True) for fn in train_fns]
         for f in feats:
             f.requires_grad_(False)
             f.grad = None
-        for i, (name, iters, _, _) in enumerate(cases):
+        for i, (name, iters, _) in enumerate(cases):
             rows.append(BenchRow(batch, points, dim, name, iters, fwd_ms[i], fb_ms[i], fwd_mb[i], fb_mb[i]))
     return rows
 

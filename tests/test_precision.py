@@ -30,7 +30,7 @@ def _object_cloud(n: int = 768, seed: int = 0) -> torch.Tensor:
 
 def _skip_unless_reduced(a: torch.Tensor, b: torch.Tensor) -> None:
     exact = (a.double() @ b.double()).float()
-    if torch.equal(a @ b, exact) or (a @ b - exact).abs().max() < 1e-5 * exact.abs().max():
+    if (a @ b - exact).abs().max() < 1e-5 * exact.abs().max():
         pytest.skip("this CPU runs float32 matmuls exactly even at 'medium' (no bfloat16 support)")
 
 

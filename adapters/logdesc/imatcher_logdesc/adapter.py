@@ -99,7 +99,6 @@ def _forward(self: nn.Module, data: dict[str, Any], *args: Any, **kwargs: Any) -
     return output
 
 
-
 def is_patched(model: nn.Module) -> bool:
     """True when this adapter patched ``model`` (or the module a ``DataParallel`` wraps)."""
     return is_patched_by(unwrap_parallel(model), TAG)
