@@ -8,6 +8,15 @@ the same method) so that drift hits all alike; peak memory
 is the high-water mark of tensors allocated by the call (tracked on every device, CPU included,
 by a dispatch mode; on CUDA the allocator's own peak is reported when larger).
 
+Memory allocator: on Linux, glibc's ``malloc`` hands every freed multi-MB block back to the kernel
+(it trims the heap top and unmaps large blocks), and the next allocation page-faults it back in.
+Both sides of the comparison allocate such temporaries (a 768 x 768 score matrix is 2.4 MB), so in
+one process a method's time depends on what ran before it: a 100-iteration Sinkhorn took 75 ms after
+an IMatcher call and 325 ms on its own, from 228,000 page faults per call. ``imatcher bench``
+therefore sets glibc to keep freed memory for reuse in its own process (``--allocator retain``,
+the default: :func:`retain_freed_memory`), which is what the jemalloc/tcmalloc allocators that
+PyTorch's CPU performance guide recommends do; ``--allocator system`` measures glibc's defaults.
+
 Run by hand; it prints a table and optionally writes it as CSV/JSON lines. Never used in tests
 for timing.
 """
@@ -15,8 +24,10 @@ for timing.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import itertools
 import json
+import platform
 import statistics
 import time
 import weakref
@@ -30,7 +41,28 @@ from torch.utils._pytree import tree_leaves
 from .matcher import IMatcher, IMatcherConfig
 from .sinkhorn import LearnableLogOptimalTransport, log_optimal_transport, rpm_sinkhorn
 
-__all__ = ["BenchRow", "PeakMemory", "add_arguments", "run", "run_benchmark"]
+__all__ = ["BenchRow", "PeakMemory", "add_arguments", "retain_freed_memory", "run", "run_benchmark"]
+
+# glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_MAX = -4
+
+
+def retain_freed_memory() -> bool:
+    """Make glibc keep freed memory in the process for reuse (no heap trimming, no ``mmap`` blocks).
+
+    Process-wide and for the rest of the process's life: call it only in a process of your own
+    (``imatcher bench`` does). Equivalent to starting the process with ``MALLOC_TRIM_THRESHOLD_=-1
+    MALLOC_MMAP_MAX_=0``. Returns False, changing nothing, where the C library is not glibc.
+    """
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # pragma: no cover - glibc always has mallopt
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(_M_TRIM_THRESHOLD, -1)) and bool(mallopt(_M_MMAP_MAX, 0))
 
 
 class PeakMemory(TorchDispatchMode):
@@ -276,6 +308,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--matmul-precision", choices=["highest", "high", "medium"], default="highest",
         help="torch.set_float32_matmul_precision for the run ('medium': bfloat16 GEMMs on AMX CPUs)",
     )
+    parser.add_argument(
+        "--allocator", choices=["retain", "system"], default="retain",
+        help="'retain': glibc keeps freed memory for reuse in this process (no page-fault churn, as with "
+        "jemalloc/tcmalloc); 'system': glibc's defaults",
+    )
     parser.add_argument("--quick", action="store_true", help="only B=1, d=256, M=N in {256, 768}")
     parser.add_argument("--jsonl", default=None, help="also write the rows as JSON lines to this file")
 
@@ -283,13 +320,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.quick:
         args.sizes, args.dims, args.batches = [256, 768], [256], [1]
+    allocator = args.allocator
+    if allocator == "retain" and not retain_freed_memory():
+        allocator = "system (retain needs glibc)"
     rows = run_benchmark(
         args.sizes, args.dims, args.batches, args.iters, k=args.k, repeats=args.repeats,
         device=args.device, dtype=getattr(torch, args.dtype), matmul_precision=args.matmul_precision,
     )
     print(
         f"device: {args.device}, dtype: {args.dtype}, float32 matmul precision: {args.matmul_precision}, "
-        f"threads: {torch.get_num_threads()}, k={args.k}"
+        f"threads: {torch.get_num_threads()}, k={args.k}, allocator: {allocator}"
     )
     print(format_table(rows))
     if args.jsonl:

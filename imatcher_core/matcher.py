@@ -292,21 +292,39 @@ def _affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
 
 
 def _batched_linear_channels_first(weight: Tensor, x: Tensor, out: Tensor | None = None) -> Tensor:
-    """``weight (C_out, C_in)`` applied to ``x (B, C_in, E)`` -> contiguous ``(B, C_out, E)`` (one GEMM per item).
+    """``weight (C_out, C_in)`` or ``(B, C_out, C_in)`` applied to ``x (B, C_in, E)`` -> contiguous ``(B, C_out, E)``.
 
-    ``x`` may be a transposed view of a channels-last ``(B, E, C_in)`` map; the GEMM reads it as is.
-    ``out``: an optional contiguous ``(B, C_out, E)`` tensor to write into (no autograd).
+    One GEMM per item. ``x`` may be a transposed view of a channels-last ``(B, E, C_in)`` map; the
+    GEMM reads it as is. ``out``: an optional contiguous ``(B, C_out, E)`` tensor to write into (no
+    autograd).
     """
-    return torch.bmm(weight.expand(x.shape[0], -1, -1), x, out=out)
+    if weight.dim() == 2:
+        weight = weight.expand(x.shape[0], -1, -1)
+    return torch.bmm(weight, x, out=out)
+
+
+def _scale_out_offset(scale: Tensor, shift: Tensor) -> Tensor | None:
+    """``shift / scale`` where ``ReLU(x * scale + shift) = scale * ReLU(x + shift / scale)`` holds, else None.
+
+    ``scale``, ``shift``: :math:`(B, C)`. The identity needs every ``scale > 0`` (and a finite
+    quotient). It lets an affine + ReLU pass run as an add + ReLU (a multiply broadcast along the
+    contiguous axis is the slowest CPU pass of the three) with ``scale`` absorbed by the weight
+    columns of the linear layer that follows.
+    """
+    if not bool((scale > 0).all()):
+        return None
+    offset = shift / scale
+    return offset if bool(torch.isfinite(offset).all()) else None
 
 
 def _knn_in_feature_space(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """k nearest neighbours of each point in descriptor space, excluding itself and padding.
 
-    Ranks ``||g_j||^2 - 2 <g_i, g_j>`` with ``g = f - mean(f)`` (mean over the real points): the
-    squared distance less the row constant ``||g_i||^2``, in one fused GEMM; the ranking of every
-    row is unchanged. Centring first keeps the expansion from cancelling when the descriptors share
-    a large common component (all-positive post-ReLU features, or bfloat16 GEMMs under
+    Ranks ``2 <g_i, g_j> - ||g_j||^2`` (largest first) with ``g = f - mean(f)`` (mean over the
+    real points): minus the squared distance plus the row constant ``||g_i||^2``, in one fused
+    GEMM; the ranking of every row is unchanged (``topk`` of the largest values is the faster CPU
+    kernel). Centring first keeps the expansion from cancelling when the descriptors share a large
+    common component (all-positive post-ReLU features, or bfloat16 GEMMs under
     ``torch.set_float32_matmul_precision("medium")``).
 
     Args:
@@ -321,11 +339,11 @@ def _knn_in_feature_space(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, 
         centre = (feats * weight).sum(1, keepdim=True) / weight.sum(1, keepdim=True).clamp_min(1.0)
         feats = feats - centre  # (B, M, d); padded rows are masked out below
         sq = feats.square().sum(-1)  # (B, M)
-        dist = torch.baddbmm(sq[:, None, :], feats, feats.transpose(1, 2), alpha=-2.0)  # (B, M, M)
-        dist.diagonal(dim1=1, dim2=2).fill_(math.inf)
+        closeness = torch.baddbmm(sq.neg()[:, None, :], feats, feats.transpose(1, 2), alpha=2.0)  # (B, M, M)
+        closeness.diagonal(dim1=1, dim2=2).fill_(-math.inf)
         if not bool(mask.all()):
-            dist.masked_fill_(~mask[:, None, :], math.inf)
-        best, idx = dist.topk(k, dim=-1, largest=False)
+            closeness.masked_fill_(~mask[:, None, :], -math.inf)
+        best, idx = closeness.topk(k, dim=-1)
         valid = torch.isfinite(best) & mask[:, :, None]
     return idx, valid
 
@@ -477,6 +495,7 @@ class _EdgeGraph:
     all_valid: bool  # no padded edge anywhere (the common case: skips every mask)
     bags: Tensor  # (B M, k) long: the neighbours of each point as rows of the flattened (B M, C) map
     bag_weight: Tensor | None  # (B M, k) float: ``weight`` point-major, None when all_valid
+    rows: Tensor  # (B, k, M) long: ``idx`` as rows of the flattened (B M, C) map (``bags`` neighbour-major)
 
     @classmethod
     def build(cls, feats: Tensor, mask: Tensor, k: int) -> _EdgeGraph:
@@ -486,19 +505,19 @@ class _EdgeGraph:
         offsets = torch.arange(b, device=idx.device)[:, None, None] * m if b > 1 else 0
         bags = (idx + offsets).reshape(b * m, k)
         bag_weight = None if all_valid else valid.to(feats.dtype).reshape(b * m, k)
+        rows = bags.view(b, m, k).transpose(1, 2).contiguous()
         idx, valid = idx.transpose(1, 2).contiguous(), valid.transpose(1, 2).contiguous()
         weight = valid.to(feats.dtype)
-        return cls(idx, valid, weight, weight.sum((1, 2))[:, None], all_valid, bags, bag_weight)
+        return cls(idx, valid, weight, weight.sum((1, 2))[:, None], all_valid, bags, bag_weight, rows)
 
-    def neighbour_sum(self, point_map: Tensor) -> Tensor:
-        """``point_map (B, C, M)`` -> ``(B, C, M)``: the sum over the real neighbours of each point.
+    def neighbour_sum(self, rows: Tensor) -> Tensor:
+        """``rows (B, M, C)`` channels-last -> ``(B, M, C)``: the sum over the real neighbours of each point.
 
-        One ``embedding_bag`` over the channels-last rows (no ``(B, C, k, M)`` gather).
+        One ``embedding_bag`` over the rows (no ``(B, k, M, C)`` gather).
         """
-        b, c, m = point_map.shape
-        rows = point_map.transpose(1, 2).contiguous().view(b * m, c)  # a strided table takes a slow path
-        summed = F.embedding_bag(self.bags, rows, mode="sum", per_sample_weights=self.bag_weight)
-        return summed.view(b, m, c).transpose(1, 2)
+        b, m, c = rows.shape
+        summed = F.embedding_bag(self.bags, rows.reshape(b * m, c), mode="sum", per_sample_weights=self.bag_weight)
+        return summed.view(b, m, c)
 
     def rank_chunks(self, columns: int) -> list[slice]:
         """Consecutive neighbour ranks in chunks of about ``columns`` edges per batch item."""
@@ -506,15 +525,16 @@ class _EdgeGraph:
         step = max(1, min(k, columns // (b * m)))
         return [slice(r, min(r + step, k)) for r in range(0, k, step)]
 
-    def gather(self, point_map: Tensor, ranks: slice = slice(None), out: Tensor | None = None) -> Tensor:
-        """``point_map (B, C, M)`` -> its columns at the neighbours of ``ranks``: ``(B, C, r, M)``.
+    def gather_rows(self, table: Tensor, ranks: slice = slice(None), out: Tensor | None = None) -> Tensor:
+        """Rows of a channels-last ``table (B M, C)`` at the neighbours of ``ranks``: ``(B, r, M, C)``.
 
-        ``out``: an optional contiguous ``(B, C, r M)`` tensor to write into (no autograd).
+        One ``index_select`` of whole rows (several times faster than a channels-first ``gather``;
+        ``table`` must be contiguous, a strided one takes a slow path). ``out``: an optional
+        contiguous ``(B r M, C)`` tensor to write into (no autograd).
         """
-        b, c, m = point_map.shape
-        idx = self.idx[:, ranks]
-        cols = torch.gather(point_map, 2, idx.reshape(b, 1, -1).expand(-1, c, -1), out=out)
-        return cols.view(b, c, idx.shape[1], m)
+        b, _, m = self.idx.shape
+        picked = torch.index_select(table, 0, self.rows[:, ranks].reshape(-1), out=out)
+        return picked.view(b, -1, m, table.shape[1])
 
 
 #: Edges per batch item that the inference path keeps in flight per chunk (see
@@ -563,35 +583,41 @@ class LocalConsistency(nn.Module):
         """
         graph = _EdgeGraph.build(feats, mask, self.k)
         w_a, w_b = self.edge1.weight[:, : feats.shape[-1]], self.edge1.weight[:, feats.shape[-1] :]
-        feats_cf = feats.transpose(1, 2)  # (B, d, M)
-        centre = _batched_linear_channels_first(w_a + w_b, feats_cf) + self.edge1.bias[:, None]  # A, (B, d, M)
-        neighbour = _batched_linear_channels_first(w_b, feats_cf)  # B, (B, d, M)
+        centre = F.linear(feats, w_a + w_b, self.edge1.bias)  # A, (B, M, d)
+        neighbour = F.linear(feats, w_b)  # B, (B, M, d)
+        first_layer = self._first_layer_affine(graph, centre, neighbour)
         if torch.is_grad_enabled():
-            return self._forward_full(graph, centre, neighbour)
-        return self._forward_streaming(graph, centre, neighbour)
+            return self._forward_full(graph, *first_layer)
+        return self._forward_streaming(graph, *first_layer)
 
     # -- the pieces both paths share ------------------------------------------------------
-    def _first_layer_affine(
-        self, graph: _EdgeGraph, centre: Tensor, neighbour: Tensor, nbr_sum: Tensor
-    ) -> tuple[Tensor, Tensor]:
-        """Layer 1 as ``ReLU(point_shift_i - edge_scale * B_j)``: ``(B, d)`` and ``(B, d, M)``.
+    def _first_layer_affine(self, graph: _EdgeGraph, centre: Tensor, neighbour: Tensor) -> tuple[Tensor, Tensor]:
+        """Layer 1 on edge ``(i, j)`` as ``ReLU(point_shift_i - table_j)``, both channels-last.
 
+        ``centre`` (``A = (W_a + W_b) f + b``) and ``neighbour`` (``B = W_b f``): :math:`(B, M, d)`.
         GroupNorm statistics of ``e_ij = A_i - B_j`` from per-point sums: ``sum e = sum_i deg_i A_i
         - sum_j indeg_j B_j`` and ``sum e^2 = sum_i deg_i A_i^2 - 2 sum_i A_i nbr_sum_i + sum_j
-        indeg_j B_j^2``, with ``nbr_sum_i = sum_{j in N(i)} B_j`` (real edges only).
+        indeg_j B_j^2``, with ``nbr_sum_i = sum_{j in N(i)} B_j`` (real edges only). With the
+        affine map ``(scale, shift)`` of GroupNorm, ``scale e + shift = point_shift_i - table_j``.
+
+        Returns:
+            ``table (B M, d)`` contiguous, the rows ``scale * B_j``; ``point_shift (B, M, d)``,
+            ``scale * A_i + shift``.
         """
-        b, _, m = centre.shape
-        degree = graph.weight.sum(dim=1)[:, None]  # (B, 1, M) real neighbours of each point
+        b, m, d = centre.shape
+        degree = graph.weight.sum(dim=1)[..., None]  # (B, M, 1) real neighbours of each point
         in_degree = torch.zeros(b, m, dtype=centre.dtype, device=centre.device)
         in_degree.scatter_add_(1, graph.idx.reshape(b, -1), graph.weight.reshape(b, -1))  # times used
-        s1 = (degree * centre).sum(-1) - (in_degree[:, None] * neighbour).sum(-1)
+        in_degree = in_degree[..., None]  # (B, M, 1)
+        s1 = (degree * centre).sum(1) - (in_degree * neighbour).sum(1)  # (B, d)
         s2 = (
-            (degree * centre.square()).sum(-1)
-            - 2 * (centre * nbr_sum).sum(-1)
-            + (in_degree[:, None] * neighbour.square()).sum(-1)
+            (degree * centre.square()).sum(1)
+            - 2 * (centre * graph.neighbour_sum(neighbour)).sum(1)
+            + (in_degree * neighbour.square()).sum(1)
         )
         scale, shift = _affine_from_sums(s1, s2, graph.count, self.norm1)
-        return scale, centre * scale[..., None] + shift[..., None]
+        table = (neighbour * scale[:, None]).view(b * m, d)
+        return table, centre * scale[:, None] + shift[:, None]
 
     def _signed_third_weight(self) -> Tensor:
         """Layer 3's weight with the sign of GroupNorm's scale folded in: ``sign(gamma) * W3``, (2d, d)."""
@@ -619,18 +645,18 @@ class LocalConsistency(nn.Module):
         return F.linear(pooled.transpose(1, 2), self.out.weight, self.out.bias)
 
     # -- the two paths --------------------------------------------------------------------
-    def _forward_full(self, graph: _EdgeGraph, centre: Tensor, neighbour: Tensor) -> Tensor:
-        """Every edge map whole, for autograd: ``(B, d, E)`` for layers 1-2 and ``(B, 2d, E)`` for layer 3."""
-        b, d, m = centre.shape
-        k = graph.idx.shape[1]
-        gathered = graph.gather(neighbour)  # (B, d, k, M), B_j for each edge
-        scale, point_shift = self._first_layer_affine(graph, centre, neighbour, graph.neighbour_sum(neighbour))
-        x = _affine_relu(gathered, -scale[..., None, None], point_shift[:, :, None])
-        if not graph.all_valid:
-            x = x * graph.weight[:, None]
-        x = x.view(b, d, k * m)
+    def _forward_full(self, graph: _EdgeGraph, table: Tensor, point_shift: Tensor) -> Tensor:
+        """Every edge map whole, for autograd: layer 1 ``(B, k, M, d)``, layer 2 ``(B, d, E)``, layer 3 ``(B, 2d, E)``.
 
-        y = _batched_linear_channels_first(self.edge2.weight, x)  # (B, d, E)
+        ``table (B M, d)``, ``point_shift (B, M, d)``: layer 1, from :meth:`_first_layer_affine`.
+        """
+        b, m, d = point_shift.shape
+        k = graph.idx.shape[1]
+        x = (point_shift[:, None] - graph.gather_rows(table)).relu()  # (B, k, M, d) layer 1, channels-last
+        if not graph.all_valid:
+            x = x * graph.weight[..., None]
+
+        y = _batched_linear_channels_first(self.edge2.weight, x.view(b, k * m, d).transpose(1, 2))  # (B, d, E)
         scale, shift = _affine_from_sums(*_channel_moments(y), graph.count, self.norm2, self.edge2.bias)
         x = _affine_relu(y, scale[..., None], shift[..., None])
         if not graph.all_valid:
@@ -642,52 +668,67 @@ class LocalConsistency(nn.Module):
         sum_sq, y_max = _pool_with_moments(y_signed, blocked)
         return self._pool_and_project(graph, y_max, x.sum(-1), sum_sq)
 
-    def _forward_streaming(self, graph: _EdgeGraph, centre: Tensor, neighbour: Tensor) -> Tensor:
+    def _forward_streaming(self, graph: _EdgeGraph, table: Tensor, point_shift: Tensor) -> Tensor:
         """Inference: layers 1 and 3 a chunk of neighbour ranks at a time, in place, no autograd.
 
         Two allocations carry every edge map: layer 2's output (the one whole map, chunk after
         chunk in one block) and one chunk-sized scratch buffer, reused from chunk to chunk: it holds
-        the gathered layer-1 inputs while layer 2 runs and layer 3's outputs after.
+        the gathered layer-1 rows while layer 2 runs and layer 3's outputs after.
+
+        The same function as :meth:`_forward_full`, in fewer memory passes: layer 2 runs with
+        ``sign(gamma_2)`` folded into its weight rows, so that its GroupNorm scale ``s`` is positive
+        and ``ReLU(s y + t) = s ReLU(y + t / s)``: ``s`` goes into layer 3's weight columns
+        (:func:`_scale_out_offset`).
         """
-        b, d, m = centre.shape
+        b, m, d = point_shift.shape
         chunks = graph.rank_chunks(_STREAM_COLUMNS)
         widths = [b * (r.stop - r.start) * m for r in chunks]  # edges of each chunk, whole batch
-        layer2 = [y.view(b, d, -1) for y in centre.new_empty(d * sum(widths)).split([d * w for w in widths])]
-        scratch = centre.new_empty(2 * d * max(widths))  # (B, d, r M) gathers, then (B, 2d, r M) layer 3
-
-        def edge_inputs(ranks: slice, width: int) -> Tensor:  # gathered B_j, (B, d, r, M)
-            return graph.gather(neighbour, ranks, out=scratch[: d * width].view(b, d, -1))
-
-        def zero_padded(x: Tensor, ranks: slice) -> Tensor:  # x (B, C, r, M)
-            return x if graph.all_valid else x.mul_(graph.weight[:, None, ranks])
-
-        scale1, point_shift = self._first_layer_affine(graph, centre, neighbour, graph.neighbour_sum(neighbour))
+        layer2 = [y.view(b, d, -1) for y in point_shift.new_empty(d * sum(widths)).split([d * w for w in widths])]
+        scratch = point_shift.new_empty(2 * d * max(widths))  # (B r M, d) gathers, then (B, 2d, r M) layer 3
+        shift_rows = point_shift[:, None]  # (B, 1, M, d)
 
         # Layer 2: its statistics need every edge, so its output is the one whole map.
-        sum2 = sq2 = centre.new_zeros(b, d)
+        sign2 = torch.where(self.norm2.weight < 0, -1.0, 1.0).to(table.dtype)  # (d,)
+        weight2 = self.edge2.weight * sign2[:, None]
+        sum2 = sq2 = table.new_zeros(b, d)
         for ranks, width, y in zip(chunks, widths, layer2):
-            x = _affine_relu(edge_inputs(ranks, width), -scale1[..., None, None], point_shift[:, :, None])
-            _batched_linear_channels_first(self.edge2.weight, zero_padded(x, ranks).flatten(2), out=y)
+            x = graph.gather_rows(table, ranks, out=scratch[: d * width].view(-1, d))  # (B, r, M, d)
+            x = torch.sub(shift_rows, x, out=x).relu_()
+            if not graph.all_valid:
+                x.mul_(graph.weight[:, ranks, :, None])
+            _batched_linear_channels_first(weight2, x.view(b, -1, d).transpose(1, 2), out=y)  # sign2 * W2 x
             s1, s2 = _channel_moments(y)  # (B, d) each
             sum2, sq2 = sum2 + s1, sq2 + s2
-        scale2, shift2 = _affine_from_sums(sum2, sq2, graph.count, self.norm2, self.edge2.bias)
+        scale2, shift2 = _affine_from_sums(sum2 * sign2, sq2, graph.count, self.norm2, self.edge2.bias)
+        scale2 = scale2 * sign2  # |scale2|: GroupNorm(y + b2) = scale2 * (sign2 * y) + shift2
 
         # Layer 3, chunk by chunk: its (B, 2d, r M) output is reduced (squares, max) and dropped.
-        weight3 = self._signed_third_weight()
-        sum_x = centre.new_zeros(b, d)
-        sum_sq = centre.new_zeros(b, weight3.shape[0])
-        y_max = centre.new_full((b, weight3.shape[0], m), -math.inf)
+        weight3 = self._signed_third_weight()  # (2d, d)
+        offset2 = _scale_out_offset(scale2, shift2)
+        if offset2 is not None:  # layer 3's input is scale2 * ReLU(y + offset2): scale2 goes into W3
+            weight3 = weight3 * scale2[:, None, :]  # (B, 2d, d)
+        sum_x = table.new_zeros(b, d)
+        sum_sq = table.new_zeros(b, 2 * d)
+        y_max: Tensor | None = None
         for ranks, width, y2 in zip(chunks, widths, layer2):
-            x = _affine_relu(y2, scale2[..., None], shift2[..., None]).view(b, d, -1, m)
-            x = zero_padded(x, ranks).flatten(2)
+            if offset2 is None:
+                y2.mul_(scale2[..., None]).add_(shift2[..., None]).relu_()
+            else:
+                y2.add_(offset2[..., None]).relu_()
+            x = y2.view(b, d, -1, m)
+            if not graph.all_valid:
+                x.mul_(graph.weight[:, None, ranks])
+            x = x.flatten(2)
             sum_x += x.sum(-1)
             y = _batched_linear_channels_first(weight3, x, out=scratch[: 2 * d * width].view(b, 2 * d, -1))
             y = y.view(b, 2 * d, -1, m)
             sum_sq += _sum_of_squares(y)
             if not graph.all_valid:  # the chunk buffer is scratch: block padded edges in place
                 y.masked_fill_(~graph.valid[:, None, ranks], -math.inf)
-            for rank in range(y.shape[2]):  # running max, one (B, 2d, M) slice at a time
-                torch.maximum(y_max, y[:, :, rank], out=y_max)
+            chunk_max = y.amax(dim=2)
+            y_max = chunk_max if y_max is None else torch.maximum(y_max, chunk_max, out=y_max)
+        if offset2 is not None:
+            sum_x = sum_x * scale2
         return self._pool_and_project(graph, y_max, sum_x, sum_sq)
 
 
@@ -858,6 +899,41 @@ class IMatcher(nn.Module):
         soft_tgt = sums[..., :3] / sums[..., 3:].clamp_min(torch.finfo(prob.dtype).tiny)
         return procrustes_unchecked(src_xyz, soft_tgt, weight, self.config.procrustes_eps)
 
+    def matchability_logits(
+        self, src_desc: Tensor, tgt_desc: Tensor, src_pairs: Tensor, tgt_pairs: Tensor, v_hat: Tensor | None
+    ) -> tuple[Tensor, Tensor]:
+        """Logits of tau^X ``(B, M)`` and tau^Y ``(B, N)``: h3 of ``[v_hat_i, W_p [h_i, h_i~] + b_p]``.
+
+        Args:
+            src_desc: :math:`(B, M, d)` h_hat^X. tgt_desc: :math:`(B, N, d)` h_hat^Y.
+            src_pairs: :math:`(B, M)` long, the target paired with each source point (i~).
+            tgt_pairs: :math:`(B, N)` long.
+            v_hat: :math:`(B, M + N, d)` the h2 encodings of both clouds' alpha, or None when
+                global consistency is ablated.
+
+        The bilateral projection (Eq. imatcher_linear_proj) and h3's first layer have no
+        activation between them, so they compose into one linear map, applied per cloud before the
+        pairs are gathered: ``W_1 [v, W_p [h_i, h_i~] + b_p] + b_1 = W_v v + A h_i + C h_i~ + c``
+        with ``A, C`` of shape ``(d/4, d)``. The same function as projecting, concatenating and
+        applying h3, with a quarter of the projection's FLOPs and no ``(B, M, 2d)`` copies.
+        """
+        d = src_desc.shape[-1]
+        first, rest = self.matchability.mlp[0], self.matchability.mlp[1:]
+        w_pair = first.weight if v_hat is None else first.weight[:, d:]  # (d/4, d), acts on W_p [...] + b_p
+        w = w_pair @ self.pair_proj.weight  # (d/4, 2d) bilateral, (d/4, d) ablated
+        bias = w_pair @ self.pair_proj.bias + first.bias
+        if self.config.use_bilateral:
+            own, paired = w[:, :d], w[:, d:]
+            src_pre = F.linear(src_desc, own, bias) + _gather_rows(F.linear(tgt_desc, paired), src_pairs)
+            tgt_pre = F.linear(tgt_desc, own, bias) + _gather_rows(F.linear(src_desc, paired), tgt_pairs)
+        else:
+            src_pre, tgt_pre = F.linear(src_desc, w, bias), F.linear(tgt_desc, w, bias)
+        both = torch.cat([src_pre, tgt_pre], dim=1)  # (B, M + N, d/4): the rest of h3 in one pass
+        if v_hat is not None:
+            both = both + F.linear(v_hat, first.weight[:, :d])
+        logits = rest(both).squeeze(-1)  # (B, M + N)
+        return logits[:, : src_desc.shape[1]], logits[:, src_desc.shape[1] :]
+
     def forward(
         self,
         src_xyz: Tensor,
@@ -942,22 +1018,10 @@ class IMatcher(nn.Module):
             tgt_alpha = spatial_consistency(tgt_xyz, paired_src_xyz, tgt_mask, sigma)
 
         # 4. Matchability tau from [v_hat, h^{X<-Y}] (Eq. imatcher_eq_tau).
-        if cfg.use_bilateral:
-            src_pair_feat = self.pair_proj(torch.cat([src_desc, _gather_rows(tgt_desc, src_pairs)], dim=-1))
-            tgt_pair_feat = self.pair_proj(torch.cat([tgt_desc, _gather_rows(src_desc, tgt_pairs)], dim=-1))
-        else:
-            src_pair_feat = self.pair_proj(src_desc)
-            tgt_pair_feat = self.pair_proj(tgt_desc)
+        v_hat = None
         if compat is not None:
-            both_alpha = torch.cat([src_alpha, tgt_alpha], dim=1)
-            both_mask = torch.cat([src_mask, tgt_mask], dim=1)
-            v_hat = compat.encode(both_alpha, both_mask)
-            src_in = torch.cat([v_hat[:, : src_alpha.shape[1]], src_pair_feat], dim=-1)
-            tgt_in = torch.cat([v_hat[:, src_alpha.shape[1] :], tgt_pair_feat], dim=-1)
-        else:
-            src_in, tgt_in = src_pair_feat, tgt_pair_feat
-        src_logit = self.matchability(src_in)
-        tgt_logit = self.matchability(tgt_in)
+            v_hat = compat.encode(torch.cat([src_alpha, tgt_alpha], dim=1), torch.cat([src_mask, tgt_mask], dim=1))
+        src_logit, tgt_logit = self.matchability_logits(src_desc, tgt_desc, src_pairs, tgt_pairs, v_hat)
 
         # 5. Fusion: S = (tau^X tau^Y^T) o softmax_row(S_hat) o softmax_col(S_hat).
         log_scores = _log_dual_softmax(

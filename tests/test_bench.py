@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import platform
+import subprocess
+import sys
 
+import pytest
 import torch
 
 from imatcher_core import bench
@@ -61,12 +65,43 @@ def test_cli_writes_jsonl(tmp_path, capsys):
     out = tmp_path / "rows.jsonl"
     args = parser.parse_args(
         ["--sizes", "16", "--dims", "8", "--batches", "1", "--iters", "2", "--k", "3", "--repeats", "1",
-         "--jsonl", str(out)]
-    )
+         "--jsonl", str(out), "--allocator", "system"]
+    )  # fmt: skip
     assert bench.run(args) == 0
     lines = [json.loads(line) for line in out.read_text().splitlines()]
     assert lines[0]["method"] == "IMatcher" and len(lines) == 4
-    assert "IMatcher/this fwd" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "IMatcher/this fwd" in printed and "allocator: system" in printed
+
+
+_GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
+
+_FAULTS_AFTER_RETAIN = """
+import resource, torch
+from imatcher_core.bench import retain_freed_memory
+
+def faults():
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(5):
+        big, mid = torch.ones(8 << 20), torch.ones(600_000)  # 32 MB and 2.4 MB, freed each round
+        del big, mid
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+faults()
+default = faults()
+assert retain_freed_memory()
+faults()
+print(default, faults())
+"""
+
+
+@pytest.mark.skipif(not _GLIBC, reason="mallopt is glibc's")
+def test_retain_freed_memory_stops_page_fault_churn():
+    """In a process of its own (the setting is process-wide): glibc's defaults refault freed blocks, retain does not."""
+    done = subprocess.run([sys.executable, "-c", _FAULTS_AFTER_RETAIN], capture_output=True, text=True, check=True)
+    default, retained = map(int, done.stdout.split())
+    assert default > 1000  # 32 MB blocks are mapped and unmapped every round by default
+    assert retained < 100
 
 
 def test_matmul_precision_is_restored():

@@ -488,14 +488,14 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
         mask[1, 9:] = False
         mask[2, 4:] = False  # 4 real points, k = 5: every point has padded edges
         graph = _EdgeGraph.build(feats, mask, 5)
-        point_map = torch.randn(3, 6, 12, dtype=torch.float64, requires_grad=True)  # (B, C, M)
+        point_map = torch.randn(3, 12, 6, dtype=torch.float64, requires_grad=True)  # (B, M, C)
         summed = graph.neighbour_sum(point_map)
         ref = torch.zeros_like(summed)
         for b in range(3):
             for r in range(5):
                 for i in range(12):
                     if graph.valid[b, r, i]:
-                        ref[b, :, i] = ref[b, :, i] + point_map[b, :, graph.idx[b, r, i]]
+                        ref[b, i] = ref[b, i] + point_map[b, graph.idx[b, r, i]]
         torch.testing.assert_close(summed, ref)
         grad = torch.randn_like(summed)
         (got,) = torch.autograd.grad(summed, point_map, grad)
@@ -519,6 +519,49 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
             with torch.no_grad():
                 streamed = block(feats, mask)
             torch.testing.assert_close(streamed, block(feats, mask))
+
+    @pytest.mark.parametrize("zero_channel", [False, True])
+    def test_streaming_with_degenerate_layer2_scales(self, zero_channel):
+        """Layer 2's scale goes into layer 3's weights only where it is positive; a zero gamma falls back."""
+        from imatcher_core.matcher import LocalConsistency, _knn_in_feature_space
+
+        torch.manual_seed(8)
+        block = LocalConsistency(16, 5, 4).double()
+        for norm in (block.norm1, block.norm2, block.norm3):
+            norm.weight.data.normal_()
+            norm.bias.data.normal_(std=3.0)  # large shifts: ReLU(s y + t) is often all-on or all-off
+        if zero_channel:
+            block.norm2.weight.data[3] = 0.0  # a constant channel: ReLU(t)
+        feats = torch.randn(2, 20, 16, dtype=torch.float64)
+        mask = torch.ones(2, 20, dtype=torch.bool)
+        idx, _ = _knn_in_feature_space(feats, mask, 5)
+        with torch.no_grad():
+            torch.testing.assert_close(block(feats, mask), self.naive(block, feats, idx))
+
+
+class TestMatchabilityLogits:
+    """h3 on ``[v_hat, W_p [h_i, h_i~] + b_p]`` equals the composed per-cloud form."""
+
+    @pytest.mark.parametrize("bilateral", [True, False])
+    @pytest.mark.parametrize("global_consistency", [True, False])
+    def test_equals_project_concatenate_apply(self, bilateral, global_consistency):
+        torch.manual_seed(11)
+        d, m, n = 16, 9, 7
+        cfg = IMatcherConfig(feature_dim=d, k=3, use_bilateral=bilateral, use_global_consistency=global_consistency)
+        matcher = IMatcher(cfg).double()
+        src, tgt = torch.randn(2, m, d, dtype=torch.float64), torch.randn(2, n, d, dtype=torch.float64)
+        src_pairs, tgt_pairs = torch.randint(0, n, (2, m)), torch.randint(0, m, (2, n))
+        v_hat = torch.randn(2, m + n, d, dtype=torch.float64) if global_consistency else None
+        src_logit, tgt_logit = matcher.matchability_logits(src, tgt, src_pairs, tgt_pairs, v_hat)
+
+        def plain(own, other, pairs, v):
+            paired = torch.stack([other[b, pairs[b]] for b in range(2)])
+            feat = matcher.pair_proj(torch.cat([own, paired], -1) if bilateral else own)
+            return matcher.matchability(feat if v is None else torch.cat([v, feat], -1))
+
+        v_src, v_tgt = (None, None) if v_hat is None else (v_hat[:, :m], v_hat[:, m:])
+        torch.testing.assert_close(src_logit, plain(src, tgt, src_pairs, v_src))
+        torch.testing.assert_close(tgt_logit, plain(tgt, src, tgt_pairs, v_tgt))
 
 
 class TestPairwiseHelpers:
