@@ -4,7 +4,8 @@ Every method gets the same inputs in one run: points ``(B, M, 3)`` and features 
 for both clouds. The Sinkhorn side includes its score computation ``<f_i, f_j> / sqrt(d)`` so
 that both sides go from features to a score matrix. Times are medians over repeats, taken
 round-robin (repeat r of every method before repeat r + 1, each timed call after an untimed one of
-the same method) so that drift hits all alike; peak memory
+the same method) so that drift hits all alike; the ratios are medians of the per-round ratios, which
+cancel drift better than a ratio of medians on a shared machine; peak memory
 is the high-water mark of tensors allocated by the call (tracked on every device, CPU included,
 by a dispatch mode; on CUDA the allocator's own peak is reported when larger).
 
@@ -113,6 +114,8 @@ class BenchRow:
     forward_backward_ms: float
     forward_peak_mb: float
     forward_backward_peak_mb: float
+    forward_ratio: float = float("nan")  # IMatcher / this method, median of the per-round ratios
+    forward_backward_ratio: float = float("nan")
 
 
 def _sync(device: torch.device) -> None:
@@ -128,8 +131,8 @@ def _step(fn: Callable[[], torch.Tensor], backward: bool) -> None:
 
 def _round_robin_times(
     fns: list[Callable[[], torch.Tensor]], device: torch.device, repeats: int, backward: bool
-) -> list[float]:
-    """Median wall time (ms) of each function, timed in turn: repeat r of every method runs before repeat r + 1.
+) -> list[list[float]]:
+    """Wall times (ms), ``repeats`` per function, timed in turn: round r of every method runs before round r + 1.
 
     Interleaving puts every method under the same machine state (clock drift, other load), so the
     ratios of one run are fair even when absolute times drift between runs. Each timed call comes
@@ -147,7 +150,16 @@ def _round_robin_times(
             _step(fn, backward)
             _sync(device)
             acc.append((time.perf_counter() - start) * 1e3)
-    return [statistics.median(t) for t in times]
+    return times
+
+
+def _paired_ratios(times: list[list[float]]) -> list[float]:
+    """``times[0]`` (IMatcher) over each method's times: the median over rounds of the per-round ratio.
+
+    Calls of one round run seconds apart at most, so a ratio taken within a round cancels the slow
+    drift of a shared machine that a ratio of two medians would keep.
+    """
+    return [statistics.median(a / b for a, b in zip(times[0], t)) for t in times]
 
 
 def _peak_mb(fn: Callable[[], torch.Tensor], device: torch.device, backward: bool) -> float:
@@ -257,24 +269,38 @@ def _run_grid(
         cases, feats = _cases(batch, points, dim, iters_list, k, dev, dtype)
         with torch.no_grad():
             forward_fns = [make(False) for _, _, make in cases]
-            fwd_ms = _round_robin_times(forward_fns, dev, repeats, backward=False)
+            fwd = _round_robin_times(forward_fns, dev, repeats, backward=False)
             fwd_mb = [_peak_mb(fn, dev, backward=False) for fn in forward_fns]
         for f in feats:
             f.requires_grad_(True)
         train_fns = [make(True) for _, _, make in cases]
-        fb_ms = _round_robin_times(train_fns, dev, repeats, backward=True)
+        fb = _round_robin_times(train_fns, dev, repeats, backward=True)
         fb_mb = [_peak_mb(fn, dev, backward=True) for fn in train_fns]
         for f in feats:
             f.requires_grad_(False)
             f.grad = None
+        fwd_ratio, fb_ratio = _paired_ratios(fwd), _paired_ratios(fb)
         for i, (name, iters, _) in enumerate(cases):
-            rows.append(BenchRow(batch, points, dim, name, iters, fwd_ms[i], fb_ms[i], fwd_mb[i], fb_mb[i]))
+            rows.append(
+                BenchRow(
+                    batch, points, dim, name, iters, statistics.median(fwd[i]), statistics.median(fb[i]),
+                    fwd_mb[i], fb_mb[i], fwd_ratio[i], fb_ratio[i],
+                )
+            )  # fmt: skip
     return rows
 
 
 def format_table(rows: list[BenchRow]) -> str:
-    """Markdown table with the ratio IMatcher / method for forward and forward+backward time."""
+    """Markdown table with the ratio IMatcher / method for forward and forward+backward time.
+
+    Times are medians over rounds; ratios are medians of the per-round ratios
+    (:func:`_paired_ratios`), or the ratio of the medians for rows that carry none.
+    """
     ref = {(r.batch, r.points, r.dim): r for r in rows if r.method == "IMatcher"}
+
+    def ratio(paired: float, imatcher_ms: float, method_ms: float) -> float:
+        return paired if paired == paired else imatcher_ms / method_ms  # NaN: no paired ratio
+
     lines = [
         "| B | M=N | d | method | iters | fwd ms | fwd+bwd ms | fwd peak MB | fwd+bwd peak MB "
         "| IMatcher/this fwd | IMatcher/this fwd+bwd |",
@@ -285,8 +311,8 @@ def format_table(rows: list[BenchRow]) -> str:
         lines.append(
             f"| {r.batch} | {r.points} | {r.dim} | {r.method} | {r.iters if r.iters is not None else '-'} "
             f"| {r.forward_ms:.1f} | {r.forward_backward_ms:.1f} | {r.forward_peak_mb:.1f} "
-            f"| {r.forward_backward_peak_mb:.1f} | {base.forward_ms / r.forward_ms:.2f} "
-            f"| {base.forward_backward_ms / r.forward_backward_ms:.2f} |"
+            f"| {r.forward_backward_peak_mb:.1f} | {ratio(r.forward_ratio, base.forward_ms, r.forward_ms):.2f} "
+            f"| {ratio(r.forward_backward_ratio, base.forward_backward_ms, r.forward_backward_ms):.2f} |"
         )
     return "\n".join(lines)
 

@@ -725,8 +725,11 @@ class LocalConsistency(nn.Module):
             sum_sq += _sum_of_squares(y)
             if not graph.all_valid:  # the chunk buffer is scratch: block padded edges in place
                 y.masked_fill_(~graph.valid[:, None, ranks], -math.inf)
-            chunk_max = y.amax(dim=2)
-            y_max = chunk_max if y_max is None else torch.maximum(y_max, chunk_max, out=y_max)
+            ranks_left = range(y.shape[2])
+            if y_max is None:  # the first chunk starts the running max (no -inf fill)
+                y_max, ranks_left = y[:, :, 0].clone(), range(1, y.shape[2])
+            for rank in ranks_left:  # running max, one (B, 2d, M) slice at a time (amax fills, then reduces)
+                torch.maximum(y_max, y[:, :, rank], out=y_max)
         if offset2 is not None:
             sum_x = sum_x * scale2
         return self._pool_and_project(graph, y_max, sum_x, sum_sq)

@@ -43,9 +43,26 @@ def test_round_robin_interleaves_methods():
         return call
 
     times = bench._round_robin_times([fn("a"), fn("b")], torch.device("cpu"), repeats=3, backward=False)
-    assert len(times) == 2 and all(t >= 0 for t in times)
+    assert len(times) == 2 and all(len(t) == 3 and min(t) >= 0 for t in times)
     # one warm-up each, then alternating pairs: an untimed call of the method, then its timed call
     assert calls == ["a", "b"] + ["a", "a", "b", "b"] * 3
+
+
+def test_paired_ratios_cancel_a_shared_drift():
+    """Rounds that are all 3x slower for every method (a busy machine) leave the paired ratio alone."""
+    imatcher = [1.0, 3.0, 1.0, 3.0, 3.0]
+    other = [2.0, 6.0, 2.0, 6.0, 6.0]
+    assert bench._paired_ratios([imatcher, other]) == [1.0, 0.5]
+    # the machine slows down after round 2 (IMatcher's round 3 still ran fast): the ratio of the
+    # medians would read 1 / 6, the paired ratio keeps 0.5
+    assert bench._paired_ratios([[1.0, 1.0, 1.0, 3.0, 3.0], [2.0, 2.0, 6.0, 6.0, 6.0]])[1] == 0.5
+    rows = [
+        bench.BenchRow(1, 8, 4, "IMatcher", None, 2.0, 4.0, 1.0, 1.0, 1.0, 1.0),
+        bench.BenchRow(1, 8, 4, "x", 5, 4.0, 4.0, 1.0, 1.0, 0.4, 0.9),
+        bench.BenchRow(1, 8, 4, "y", 5, 4.0, 8.0, 1.0, 1.0),  # no paired ratio: ratio of medians
+    ]
+    table = bench.format_table(rows).splitlines()
+    assert table[3].endswith("| 0.40 | 0.90 |") and table[4].endswith("| 0.50 | 0.50 |")
 
 
 def test_peak_memory_counts_new_tensors_only():
