@@ -25,7 +25,7 @@ from collections.abc import Callable
 import torch
 from imatcher_geotransformer import DEFAULT_MAX_CHUNK_ELEMENTS, imatcher_dense_matching, sinkhorn_dense_matching
 
-from imatcher_core.bench import PeakMemory
+from imatcher_core.bench import PeakMemory, retain_freed_memory
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 
@@ -126,11 +126,16 @@ def main(argv: list[str] | None = None) -> None:
         "--matmul-precision", choices=["highest", "high", "medium"], default="highest",
         help="torch.set_float32_matmul_precision for the run ('medium': bfloat16 GEMMs on AMX CPUs)",
     )
+    parser.add_argument(
+        "--allocator", choices=["retain", "system"], default="retain",
+        help="'retain': glibc keeps freed memory for reuse (as imatcher bench); 'system': glibc's defaults",
+    )
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     torch.set_float32_matmul_precision(args.matmul_precision)
+    allocator = args.allocator if args.allocator == "system" or retain_freed_memory() else "system (no glibc)"
     rows = run(args.patches, args.points, args.channels, args.repeats, args.warmup, device, args.max_chunk_elements)
-    print(f"float32 matmul precision: {args.matmul_precision}")
+    print(f"float32 matmul precision: {args.matmul_precision}, allocator: {allocator}")
     print(format_table(rows, args.patches, args.channels, device))
 
 

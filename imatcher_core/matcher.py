@@ -26,9 +26,11 @@ Choices where the paper is silent (each one is also documented where it is made)
 How it is computed (the same function as the plain definition; ``tests/test_matcher.py`` checks
 each against a naive EdgeConv / softmax): h1's first layer runs per point and is gathered; its
 GroupNorm statistics come from per-point sums; biases fold into the normalisations; the last layer
-is pooled before it is normalised; edge maps are channels-first and neighbour-major; inference
-streams the edges a few neighbour ranks at a time. The M x N stages share one pair of dual-softmax
-normalisers and compute distances as single GEMMs; no ``M x N x d`` tensor is ever built.
+is pooled before it is normalised; edges are neighbour-major, layer 1's rows channels-last (one
+``index_select`` per chunk) and the later maps channels-first; inference streams the edges a few
+neighbour ranks at a time. The bilateral projection and h3's first layer compose into one linear
+map. The M x N stages share one pair of dual-softmax normalisers and compute distances as single
+GEMMs; no ``M x N x d`` tensor is ever built.
 
 Float32 matmul precision: the learned products (h1's edge GEMMs, the descriptor kNN, ``S_hat``, the
 linear layers) follow ``torch.set_float32_matmul_precision``, so ``"medium"`` runs them in bfloat16
@@ -568,10 +570,12 @@ class LocalConsistency(nn.Module):
         """``feats (B, M, d)``, ``mask (B, M)`` -> local descriptors ``h_hat (B, M, d)``.
 
         Layout: the ``E = k M`` edges are ordered neighbour-major (``e = r M + i`` for the r-th
-        neighbour of point i) and run channels-first, ``(B, C, E)``: each layer is one GEMM, its
-        GroupNorm statistics reduce along contiguous rows, and the max over the k neighbours is an
-        element-wise max of k contiguous slices. Padded edges are zeroed before each GEMM (biases
-        are folded into the normalisation), so they add nothing to the sums.
+        neighbour of point i). Layer 1 is ``ReLU(point_shift_i - table_j)`` on channels-last rows
+        ``(B, k, M, d)`` gathered by ``index_select`` (:meth:`_first_layer_affine`); layer 2's GEMM
+        reads them as a transposed view and writes channels-first ``(B, C, E)``, so that every
+        later GroupNorm statistic reduces along contiguous rows and the max over the k neighbours
+        is an element-wise max of k contiguous slices. Padded edges are zeroed before each GEMM
+        (biases are folded into the normalisation), so they add nothing to the sums.
 
         The last layer is never normalised edge by edge: ``max_k ReLU(s y + t) = ReLU(|s| max_k(sign(s) y) + t)``,
         so GroupNorm and ReLU run on the pooled ``(B, 2d, M)`` map only, with the same value and gradient.
@@ -586,6 +590,7 @@ class LocalConsistency(nn.Module):
         centre = F.linear(feats, w_a + w_b, self.edge1.bias)  # A, (B, M, d)
         neighbour = F.linear(feats, w_b)  # B, (B, M, d)
         first_layer = self._first_layer_affine(graph, centre, neighbour)
+        del centre, neighbour  # (B, M, d) each: not needed by the edge layers
         if torch.is_grad_enabled():
             return self._forward_full(graph, *first_layer)
         return self._forward_streaming(graph, *first_layer)
@@ -704,7 +709,9 @@ class LocalConsistency(nn.Module):
 
         # Layer 3, chunk by chunk: its (B, 2d, r M) output is reduced (squares, max) and dropped.
         weight3 = self._signed_third_weight()  # (2d, d)
-        offset2 = _scale_out_offset(scale2, shift2)
+        # The fold costs per-item weights, (B, 2d, d): worth it only when they are small next to
+        # the (B, d, k M) map whose multiply pass they save (not for GeoTransformer's small patches).
+        offset2 = _scale_out_offset(scale2, shift2) if 8 * d <= graph.idx.shape[1] * m else None
         if offset2 is not None:  # layer 3's input is scale2 * ReLU(y + offset2): scale2 goes into W3
             weight3 = weight3 * scale2[:, None, :]  # (B, 2d, d)
         sum_x = table.new_zeros(b, d)

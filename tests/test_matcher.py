@@ -521,22 +521,31 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
             torch.testing.assert_close(streamed, block(feats, mask))
 
     @pytest.mark.parametrize("zero_channel", [False, True])
-    def test_streaming_with_degenerate_layer2_scales(self, zero_channel):
+    def test_streaming_with_degenerate_layer2_scales(self, monkeypatch, zero_channel):
         """Layer 2's scale goes into layer 3's weights only where it is positive; a zero gamma falls back."""
+        from imatcher_core import matcher as matcher_module
         from imatcher_core.matcher import LocalConsistency, _knn_in_feature_space
 
+        offsets, original = [], matcher_module._scale_out_offset
+
+        def spy(scale, shift):
+            offsets.append(original(scale, shift))
+            return offsets[-1]
+
+        monkeypatch.setattr(matcher_module, "_scale_out_offset", spy)
         torch.manual_seed(8)
-        block = LocalConsistency(16, 5, 4).double()
+        block = LocalConsistency(8, 5, 2).double()  # 8 d <= k M: the per-item weights are worth folding
         for norm in (block.norm1, block.norm2, block.norm3):
             norm.weight.data.normal_()
             norm.bias.data.normal_(std=3.0)  # large shifts: ReLU(s y + t) is often all-on or all-off
         if zero_channel:
             block.norm2.weight.data[3] = 0.0  # a constant channel: ReLU(t)
-        feats = torch.randn(2, 20, 16, dtype=torch.float64)
+        feats = torch.randn(2, 20, 8, dtype=torch.float64)
         mask = torch.ones(2, 20, dtype=torch.bool)
         idx, _ = _knn_in_feature_space(feats, mask, 5)
         with torch.no_grad():
             torch.testing.assert_close(block(feats, mask), self.naive(block, feats, idx))
+        assert len(offsets) == 1 and (offsets[0] is None) == zero_channel  # the path under test ran
 
 
 class TestMatchabilityLogits:
