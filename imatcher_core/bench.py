@@ -28,6 +28,7 @@ import argparse
 import ctypes
 import itertools
 import json
+import math
 import platform
 import statistics
 import time
@@ -299,7 +300,7 @@ def format_table(rows: list[BenchRow]) -> str:
     ref = {(r.batch, r.points, r.dim): r for r in rows if r.method == "IMatcher"}
 
     def ratio(paired: float, imatcher_ms: float, method_ms: float) -> float:
-        return paired if paired == paired else imatcher_ms / method_ms  # NaN: no paired ratio
+        return imatcher_ms / method_ms if math.isnan(paired) else paired  # NaN: the row has no paired ratio
 
     lines = [
         "| B | M=N | d | method | iters | fwd ms | fwd+bwd ms | fwd peak MB | fwd+bwd peak MB "

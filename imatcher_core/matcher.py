@@ -624,10 +624,14 @@ class LocalConsistency(nn.Module):
         table = (neighbour * scale[:, None]).view(b * m, d)
         return table, centre * scale[:, None] + shift[:, None]
 
-    def _signed_third_weight(self) -> Tensor:
-        """Layer 3's weight with the sign of GroupNorm's scale folded in: ``sign(gamma) * W3``, (2d, d)."""
-        sign = torch.where(self.norm3.weight < 0, -1.0, 1.0).to(self.edge3.weight.dtype)
-        return self.edge3.weight * sign[:, None]
+    @staticmethod
+    def _gamma_sign(norm: nn.GroupNorm) -> Tensor:
+        """``(C,)`` the sign of GroupNorm's per-channel scale gamma, 0 counted as +1.
+
+        Folded into the rows of the preceding layer's weight, it makes GroupNorm's affine scale
+        non-negative: ``GroupNorm(y) = |s| (sign * y) + t``.
+        """
+        return torch.where(norm.weight < 0, -1.0, 1.0).to(norm.weight.dtype)
 
     def _pool_and_project(self, graph: _EdgeGraph, y_max: Tensor, sum_x: Tensor, sum_sq: Tensor) -> Tensor:
         """GroupNorm + ReLU of layer 3 on the pooled map, then ``Linear(2d, d)``: ``(B, M, d)``.
@@ -667,7 +671,7 @@ class LocalConsistency(nn.Module):
         if not graph.all_valid:
             x = x * graph.weight.reshape(b, 1, k * m)
 
-        weight3 = self._signed_third_weight()
+        weight3 = self.edge3.weight * self._gamma_sign(self.norm3)[:, None]
         y_signed = _batched_linear_channels_first(weight3, x).view(b, -1, k, m)  # (B, 2d, k, M)
         blocked = None if graph.all_valid else ~graph.valid[:, None]  # padded edges (zero in y)
         sum_sq, y_max = _pool_with_moments(y_signed, blocked)
@@ -693,7 +697,7 @@ class LocalConsistency(nn.Module):
         shift_rows = point_shift[:, None]  # (B, 1, M, d)
 
         # Layer 2: its statistics need every edge, so its output is the one whole map.
-        sign2 = torch.where(self.norm2.weight < 0, -1.0, 1.0).to(table.dtype)  # (d,)
+        sign2 = self._gamma_sign(self.norm2)  # (d,)
         weight2 = self.edge2.weight * sign2[:, None]
         sum2 = sq2 = table.new_zeros(b, d)
         for ranks, width, y in zip(chunks, widths, layer2):
@@ -708,7 +712,7 @@ class LocalConsistency(nn.Module):
         scale2 = scale2 * sign2  # |scale2|: GroupNorm(y + b2) = scale2 * (sign2 * y) + shift2
 
         # Layer 3, chunk by chunk: its (B, 2d, r M) output is reduced (squares, max) and dropped.
-        weight3 = self._signed_third_weight()  # (2d, d)
+        weight3 = self.edge3.weight * self._gamma_sign(self.norm3)[:, None]  # (2d, d)
         # The fold costs per-item weights, (B, 2d, d): worth it only when they are small next to
         # the (B, d, k M) map whose multiply pass they save (not for GeoTransformer's small patches).
         offset2 = _scale_out_offset(scale2, shift2) if 8 * d <= graph.idx.shape[1] * m else None
