@@ -404,8 +404,31 @@ def _mutual_nearest(a: Tensor, b: Tensor, a_mask: Tensor, b_mask: Tensor) -> tup
 
 
 def _dual_softmax_normalisers(logits: Tensor) -> tuple[Tensor, Tensor]:
-    """Row and column log-normalisers of the dual softmax: ``(B, M, N) -> (B, M), (B, N)``."""
-    return logits.logsumexp(dim=2), logits.logsumexp(dim=1)
+    """Row and column log-normalisers of the dual softmax: ``(B, M, N) -> (B, M), (B, N)``.
+
+    ``logsumexp`` over both axes from one exponential map: ``E_ij = exp(x_ij - m_i)`` with the
+    row maxima ``m_i`` gives ``lse_row_i = m_i + log sum_j E_ij`` and, with ``t = max_i m_i``,
+    ``lse_col_j = t + log sum_i exp(m_i - t) E_ij`` (one GEMV). The shifts are constants for
+    autograd, so the gradients are the two softmaxes, as for ``torch.logsumexp``.
+
+    The column sums lose the terms of rows whose ``exp(m_i - t)`` underflows; each lost term is
+    below the dtype's smallest normal number, so a column sum of at least ``tiny * M / eps`` is
+    exact to rounding. Columns below that (a padded column, or scores spread over more than ~80
+    nats in float32) are recomputed with ``torch.logsumexp``.
+    """
+    with torch.no_grad():
+        row_max = logits.amax(dim=2, keepdim=True)  # (B, M, 1)
+        top = row_max.amax(dim=1, keepdim=True)  # (B, 1, 1)
+        row_weight = (row_max - top).exp_()  # (B, M, 1) in (0, 1]
+    shifted = torch.sub(logits, row_max).exp_()  # (B, M, N), every row's largest entry is 1
+    row_lse = shifted.sum(dim=2).log_() + row_max.squeeze(2)
+    col_sum = torch.bmm(row_weight.transpose(1, 2), shifted).squeeze(1)  # (B, N)
+    info = torch.finfo(logits.dtype)
+    too_small = col_sum < info.tiny * logits.shape[1] / info.eps
+    col_lse = col_sum.log() + top.squeeze(2)
+    if bool(too_small.any()):
+        col_lse = torch.where(too_small, logits.logsumexp(dim=1), col_lse)
+    return row_lse, col_lse
 
 
 def _log_dual_softmax(logits: Tensor, row_norm: Tensor, col_norm: Tensor, pair_mask: Tensor | None) -> Tensor:
@@ -766,11 +789,20 @@ class SpatialCompatibility(nn.Module):
         return self.log_sigma.exp()
 
     def encode(self, alpha: Tensor, mask: Tensor) -> Tensor:
-        """h2 on the valid points: ``alpha (B, M)``, ``mask (B, M)`` -> ``v_hat (B, M, d)``."""
+        """h2 on the valid points: ``alpha (B, M)``, ``mask (B, M)`` -> ``v_hat (B, M, d)``.
+
+        In eval mode each BatchNorm (running statistics) is folded into the linear layer before
+        it, one pass instead of two; in training it normalises with the batch statistics.
+        """
         everything = bool(mask.all())
         x = alpha.reshape(-1, 1) if everything else alpha[mask][:, None]  # (valid, 1)
         for linear, norm in zip(self.linears, self.norms):
-            x = F.relu(norm(linear(x)))
+            if norm.training or norm.running_var is None:
+                x = F.relu(norm(linear(x)))
+            else:
+                scale = norm.weight * torch.rsqrt(norm.running_var + norm.eps)
+                bias = (linear.bias - norm.running_mean) * scale + norm.bias
+                x = F.relu(F.linear(x, linear.weight * scale[:, None], bias))
         if everything:
             return x.reshape(*alpha.shape, x.shape[-1])
         out = alpha.new_zeros(*alpha.shape, x.shape[-1])
@@ -890,6 +922,20 @@ class IMatcher(nn.Module):
             x = self.local(x, mask)
         return x * mask[..., None].to(x.dtype)
 
+    def describe_pair(
+        self, src_feats: Tensor, tgt_feats: Tensor, src_mask: Tensor, tgt_mask: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Both clouds' local descriptors: ``(B, M, D), (B, N, D) -> (B, M, d), (B, N, d)``.
+
+        Same-sized clouds go through :meth:`describe` as one batch of 2B items: every statistic
+        of the local-consistency block (kNN graph, GroupNorm moments) is per item, so this is the
+        same function as two calls, with half the operator launches and small-tensor passes.
+        """
+        if src_feats.shape != tgt_feats.shape:
+            return self.describe(src_feats, src_mask), self.describe(tgt_feats, tgt_mask)
+        both = self.describe(torch.cat([src_feats, tgt_feats]), torch.cat([src_mask, tgt_mask]))
+        return both[: src_feats.shape[0]], both[src_feats.shape[0] :]
+
     def initial_scores(self, src_desc: Tensor, tgt_desc: Tensor) -> Tensor:
         """S_hat = <h_hat^X_i, h_hat^Y_j> / sqrt(d): ``(B, M, d) x (B, N, d) -> (B, M, N)``."""
         return (src_desc / math.sqrt(src_desc.shape[-1])) @ tgt_desc.transpose(1, 2)
@@ -998,8 +1044,7 @@ class IMatcher(nn.Module):
         fmask_tgt = tgt_mask.to(src_xyz.dtype)
 
         # 1. Local consistency -> S_hat, and the dual-softmax normalisers every later use shares.
-        src_desc = self.describe(src_feats, src_mask)
-        tgt_desc = self.describe(tgt_feats, tgt_mask)
+        src_desc, tgt_desc = self.describe_pair(src_feats, tgt_feats, src_mask, tgt_mask)
         s_hat = self.initial_scores(src_desc, tgt_desc)
         pair_mask = _pair_mask_or_none(src_mask, tgt_mask)  # None when nothing is padded
         logits = s_hat if pair_mask is None else s_hat.masked_fill(~pair_mask, MASKED_LOG_SCORE)

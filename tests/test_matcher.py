@@ -548,6 +548,68 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
         assert len(offsets) == 1 and (offsets[0] is None) == zero_channel  # the path under test ran
 
 
+class TestDescribePair:
+    """Both clouds described in one batch equal two separate calls (every statistic is per item)."""
+
+    @pytest.mark.parametrize("grad", [True, False])
+    @pytest.mark.parametrize("padded", [False, True])
+    def test_same_sized_clouds_in_one_batch(self, grad, padded):
+        torch.manual_seed(5)
+        matcher = IMatcher(IMatcherConfig(feature_dim=16, k=4)).double()
+        for norm in (matcher.local.norm1, matcher.local.norm2, matcher.local.norm3):
+            norm.weight.data.normal_()
+            norm.bias.data.normal_()
+        src, tgt = torch.randn(2, 30, 16, dtype=torch.float64), torch.randn(2, 30, 16, dtype=torch.float64)
+        src_mask, tgt_mask = torch.ones(2, 30, dtype=torch.bool), torch.ones(2, 30, dtype=torch.bool)
+        if padded:
+            tgt_mask[1, 21:] = False
+        calls = []
+        original = matcher.describe
+
+        def counting(feats, mask):
+            calls.append(feats.shape[0])
+            return original(feats, mask)
+
+        matcher.describe = counting
+        with torch.set_grad_enabled(grad):
+            src_desc, tgt_desc = matcher.describe_pair(src, tgt, src_mask, tgt_mask)
+            assert calls == [4]  # one batched call
+            torch.testing.assert_close(src_desc, original(src, src_mask))
+            torch.testing.assert_close(tgt_desc, original(tgt, tgt_mask))
+            _, uneven = matcher.describe_pair(src, tgt[:, :25], src_mask, tgt_mask[:, :25])
+            assert calls == [4, 2, 2]  # different sizes: one call per cloud
+            torch.testing.assert_close(uneven, original(tgt[:, :25], tgt_mask[:, :25]))
+        if grad:
+            (src_desc.sum() + tgt_desc.square().sum()).backward()
+            assert all(torch.isfinite(p.grad).all() for p in matcher.local.parameters())
+
+
+class TestCompatibilityEncoder:
+    """h2 = Linear + BatchNorm + ReLU three times; eval mode folds each BatchNorm into its linear."""
+
+    @pytest.mark.parametrize("training", [True, False])
+    def test_equals_linear_batchnorm_relu(self, training):
+        from imatcher_core.matcher import SpatialCompatibility
+
+        torch.manual_seed(4)
+        h2 = SpatialCompatibility(16, 5.0).double()
+        for norm in h2.norms:  # non-trivial running statistics and affine parameters
+            norm.running_mean.normal_()
+            norm.running_var.uniform_(0.2, 3.0)
+            norm.weight.data.normal_()
+            norm.bias.data.normal_()
+        h2.train(training)
+        alpha = torch.rand(2, 9, dtype=torch.float64)
+        mask = torch.ones(2, 9, dtype=torch.bool)
+        mask[1, 6:] = False
+        ref = alpha[mask][:, None]
+        for linear, norm in zip(h2.linears, h2.norms):
+            ref = torch.relu(norm(linear(ref)))
+        out = h2.encode(alpha, mask)
+        torch.testing.assert_close(out[mask], ref)
+        assert (out[~mask] == 0).all()
+
+
 class TestMatchabilityLogits:
     """h3 on ``[v_hat, W_p [h_i, h_i~] + b_p]`` equals the composed per-cloud form."""
 
@@ -623,6 +685,32 @@ class TestPairwiseHelpers:
         ref1 = cropped.log_softmax(2) + cropped.log_softmax(1) + lt_x[1:, :, None] + lt_y[1:, None, :4]
         torch.testing.assert_close(out[1, :, :4], ref1[0])
         assert (out[1, :, 4:] == MASKED_LOG_SCORE).all()
+
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    def test_dual_softmax_normalisers_equal_logsumexp(self, dtype, monkeypatch):
+        """One shared exponential map gives both logsumexps, also where column sums underflow."""
+        from imatcher_core.matcher import _dual_softmax_normalisers
+
+        torch.manual_seed(3)
+        x = torch.randn(3, 40, 50, dtype=dtype) * 5
+        x[1, :, 45:] = MASKED_LOG_SCORE  # padded columns and rows
+        x[1, 30:, :] = MASKED_LOG_SCORE
+        x[2, :5] += 500.0  # rows far above the rest: exp(m_i - t) underflows for the others
+        x[2, 20:, 7] += 480.0  # ... and column 7's mass sits in such rows
+        calls = []
+        original = torch.Tensor.logsumexp
+        monkeypatch.setattr(torch.Tensor, "logsumexp", lambda t, dim: calls.append(dim) or original(t, dim))
+        row, col = _dual_softmax_normalisers(x[:1])
+        assert calls == []  # the common case needs no fallback
+        torch.testing.assert_close(row, original(x[:1], 2))
+        torch.testing.assert_close(col, original(x[:1], 1))
+        row, col = _dual_softmax_normalisers(x)
+        assert calls == [1]  # the padded / underflowing columns are recomputed
+        torch.testing.assert_close(row, original(x, 2))
+        torch.testing.assert_close(col, original(x, 1))
+        if dtype == torch.float64:
+            y = (torch.randn(2, 6, 7, dtype=dtype) * 4).requires_grad_()
+            assert torch.autograd.gradcheck(_dual_softmax_normalisers, (y,))
 
     def test_channel_moments_gradient(self):
         from imatcher_core.matcher import _channel_moments
