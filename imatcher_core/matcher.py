@@ -590,7 +590,7 @@ class LocalConsistency(nn.Module):
         self.out = nn.Linear(2 * d, d)
 
     def forward(self, feats: Tensor, mask: Tensor) -> Tensor:
-        """``feats (B, M, d)``, ``mask (B, M)`` -> local descriptors ``h_hat (B, M, d)``.
+        """``feats (B, M, d)``, ``mask (B, M)`` -> local descriptors ``h_hat (B, M, d)`` (view of ``(B, d, M)``).
 
         Layout: the ``E = k M`` edges are ordered neighbour-major (``e = r M + i`` for the r-th
         neighbour of point i). Layer 1 is ``ReLU(point_shift_i - table_j)`` on channels-last rows
@@ -610,7 +610,7 @@ class LocalConsistency(nn.Module):
         """
         graph = _EdgeGraph.build(feats, mask, self.k)
         w_a, w_b = self.edge1.weight[:, : feats.shape[-1]], self.edge1.weight[:, feats.shape[-1] :]
-        centre = F.linear(feats, w_a + w_b, self.edge1.bias)  # A, (B, M, d)
+        centre = F.linear(feats, w_a + w_b)  # A, (B, M, d); the bias is folded into the normalisation
         neighbour = F.linear(feats, w_b)  # B, (B, M, d)
         first_layer = self._first_layer_affine(graph, centre, neighbour)
         del centre, neighbour  # (B, M, d) each: not needed by the edge layers
@@ -622,11 +622,12 @@ class LocalConsistency(nn.Module):
     def _first_layer_affine(self, graph: _EdgeGraph, centre: Tensor, neighbour: Tensor) -> tuple[Tensor, Tensor]:
         """Layer 1 on edge ``(i, j)`` as ``ReLU(point_shift_i - table_j)``, both channels-last.
 
-        ``centre`` (``A = (W_a + W_b) f + b``) and ``neighbour`` (``B = W_b f``): :math:`(B, M, d)`.
+        ``centre`` (``A = (W_a + W_b) f``) and ``neighbour`` (``B = W_b f``): :math:`(B, M, d)`; the
+        bias ``b`` of the edge input ``A_i - B_j + b`` enters through the normalisation's sums.
         GroupNorm statistics of ``e_ij = A_i - B_j`` from per-point sums: ``sum e = sum_i deg_i A_i
         - sum_j indeg_j B_j`` and ``sum e^2 = sum_i deg_i A_i^2 - 2 sum_i A_i nbr_sum_i + sum_j
         indeg_j B_j^2``, with ``nbr_sum_i = sum_{j in N(i)} B_j`` (real edges only). With the
-        affine map ``(scale, shift)`` of GroupNorm, ``scale e + shift = point_shift_i - table_j``.
+        affine map ``(scale, shift)`` of GroupNorm, ``GroupNorm(e + b) = scale e + shift = point_shift_i - table_j``.
 
         Returns:
             ``table (B M, d)`` contiguous, the rows ``scale * B_j``; ``point_shift (B, M, d)``,
@@ -643,7 +644,7 @@ class LocalConsistency(nn.Module):
             - 2 * (centre * graph.neighbour_sum(neighbour)).sum(1)
             + (in_degree * neighbour.square()).sum(1)
         )
-        scale, shift = _affine_from_sums(s1, s2, graph.count, self.norm1)
+        scale, shift = _affine_from_sums(s1, s2, graph.count, self.norm1, self.edge1.bias)
         table = (neighbour * scale[:, None]).view(b * m, d)
         return table, centre * scale[:, None] + shift[:, None]
 
@@ -674,7 +675,10 @@ class LocalConsistency(nn.Module):
         pooled = _affine_relu(y_max, scale.abs()[..., None], shift[..., None])  # (B, 2d, M), in place without autograd
         if not graph.all_valid:
             pooled = pooled.masked_fill(lonely, 0.0)
-        return F.linear(pooled.transpose(1, 2), self.out.weight, self.out.bias)
+        # Channels-first GEMM (B, d, M), returned as a (B, M, d) view: a linear layer on the
+        # transposed pooled map would first copy it to channels-last.
+        weight = self.out.weight.expand(pooled.shape[0], -1, -1)
+        return torch.baddbmm(self.out.bias[:, None], weight, pooled).transpose(1, 2)
 
     # -- the two paths --------------------------------------------------------------------
     def _forward_full(self, graph: _EdgeGraph, table: Tensor, point_shift: Tensor) -> Tensor:
@@ -760,8 +764,9 @@ class LocalConsistency(nn.Module):
             if not graph.all_valid:  # the chunk buffer is scratch: block padded edges in place
                 y.masked_fill_(~graph.valid[:, None, ranks], -math.inf)
             ranks_left = range(y.shape[2])
-            if y_max is None:  # the first chunk starts the running max (no -inf fill)
-                y_max, ranks_left = y[:, :, 0].clone(), range(1, y.shape[2])
+            if y_max is None:  # the first chunk starts the running max from its first two ranks (no copy, no fill)
+                y_max = torch.maximum(y[:, :, 0], y[:, :, 1]) if y.shape[2] > 1 else y[:, :, 0].clone()
+                ranks_left = range(2, y.shape[2])
             for rank in ranks_left:  # running max, one (B, 2d, M) slice at a time (amax fills, then reduces)
                 torch.maximum(y_max, y[:, :, rank], out=y_max)
         if offset2 is not None:
@@ -916,11 +921,14 @@ class IMatcher(nn.Module):
 
     # -- stages ----------------------------------------------------------------------------
     def describe(self, feats: Tensor, mask: Tensor) -> Tensor:
-        """Local descriptors h_hat: ``(B, M, D)`` features -> ``(B, M, d)`` (zeros on padding)."""
+        """Local descriptors h_hat: ``(B, M, D)`` features -> contiguous ``(B, M, d)`` (zeros on padding)."""
         x = self.input_proj(feats)
         if self.local is not None:
-            x = self.local(x, mask)
-        return x * mask[..., None].to(x.dtype)
+            x = self.local(x, mask)  # may be a (B, M, d) view of channels-first memory
+        fmask = mask[..., None].to(x.dtype)
+        if torch.is_grad_enabled() or x.is_contiguous():
+            return (x * fmask).contiguous()
+        return torch.mul(x, fmask, out=torch.empty_like(x, memory_format=torch.contiguous_format))
 
     def describe_pair(
         self, src_feats: Tensor, tgt_feats: Tensor, src_mask: Tensor, tgt_mask: Tensor
