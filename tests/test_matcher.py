@@ -579,6 +579,9 @@ class TestDescribePair:
             _, uneven = matcher.describe_pair(src, tgt[:, :25], src_mask, tgt_mask[:, :25])
             assert calls == [4, 2, 2]  # different sizes: one call per cloud
             torch.testing.assert_close(uneven, original(tgt[:, :25], tgt_mask[:, :25]))
+            big = torch.randn(2, 520, 16, dtype=torch.float64)
+            matcher.describe_pair(big, big, torch.ones(2, 520, dtype=torch.bool), torch.ones(2, 520, dtype=torch.bool))
+            assert calls == [4, 2, 2, 2, 2]  # 2080 points: one cloud at a time
         if grad:
             (src_desc.sum() + tgt_desc.square().sum()).backward()
             assert all(torch.isfinite(p.grad).all() for p in matcher.local.parameters())
