@@ -293,6 +293,17 @@ def _affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
     return x.mul_(scale).add_(shift).relu_()
 
 
+def _add_relu(x: Tensor, other: Tensor, *, alpha: float = 1.0, out: Tensor) -> Tensor:
+    """``ReLU(x + alpha * other)`` written into ``out`` (which may alias ``x`` or ``other``); no autograd.
+
+    One pass on CPU with ATen's fused add-ReLU kernel (``aten::_add_relu``, the one TorchScript's
+    add + ReLU fusion emits); an add then an in-place ReLU elsewhere.
+    """
+    if out.device.type == "cpu":
+        return torch.ops.aten._add_relu.out(x, other, alpha=alpha, out=out)
+    return torch.add(x, other, alpha=alpha, out=out).relu_()
+
+
 def _batched_linear_channels_first(weight: Tensor, x: Tensor, out: Tensor | None = None) -> Tensor:
     """``weight (C_out, C_in)`` or ``(B, C_out, C_in)`` applied to ``x (B, C_in, E)`` -> contiguous ``(B, C_out, E)``.
 
@@ -733,7 +744,7 @@ class LocalConsistency(nn.Module):
         sum2 = sq2 = table.new_zeros(b, d)
         for ranks, width, y in zip(chunks, widths, layer2):
             x = graph.gather_rows(table, ranks, out=scratch[: d * width].view(-1, d))  # (B, r, M, d)
-            x = torch.sub(shift_rows, x, out=x).relu_()
+            x = _add_relu(shift_rows, x, alpha=-1.0, out=x)  # ReLU(point_shift_i - table_j)
             if not graph.all_valid:
                 x.mul_(graph.weight[:, ranks, :, None])
             _batched_linear_channels_first(weight2, x.view(b, -1, d).transpose(1, 2), out=y)  # sign2 * W2 x
@@ -754,9 +765,9 @@ class LocalConsistency(nn.Module):
         y_max: Tensor | None = None
         for ranks, width, y2 in zip(chunks, widths, layer2):
             if offset2 is None:
-                y2.mul_(scale2[..., None]).add_(shift2[..., None]).relu_()
+                _add_relu(y2.mul_(scale2[..., None]), shift2[..., None], out=y2)
             else:
-                y2.add_(offset2[..., None]).relu_()
+                _add_relu(y2, offset2[..., None], out=y2)
             x = y2.view(b, d, -1, m)
             if not graph.all_valid:
                 x.mul_(graph.weight[:, None, ranks])
