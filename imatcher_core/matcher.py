@@ -299,9 +299,12 @@ def _add_relu(x: Tensor, other: Tensor, *, alpha: float = 1.0, out: Tensor) -> T
     One pass on CPU with ATen's fused add-ReLU kernel (``aten::_add_relu``, the one TorchScript's
     add + ReLU fusion emits); an add then an in-place ReLU elsewhere.
     """
-    if out.device.type == "cpu":
+    if out.device.type == "cpu" and _FUSED_ADD_RELU:
         return torch.ops.aten._add_relu.out(x, other, alpha=alpha, out=out)
     return torch.add(x, other, alpha=alpha, out=out).relu_()
+
+
+_FUSED_ADD_RELU = hasattr(torch.ops.aten, "_add_relu")
 
 
 def _batched_linear_channels_first(weight: Tensor, x: Tensor, out: Tensor | None = None) -> Tensor:

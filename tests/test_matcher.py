@@ -715,6 +715,22 @@ class TestPairwiseHelpers:
             y = (torch.randn(2, 6, 7, dtype=dtype) * 4).requires_grad_()
             assert torch.autograd.gradcheck(_dual_softmax_normalisers, (y,))
 
+    @pytest.mark.parametrize("fused", [True, False])
+    def test_add_relu_in_place_and_aliased(self, fused, monkeypatch):
+        import imatcher_core.matcher as matcher_module
+
+        monkeypatch.setattr(matcher_module, "_FUSED_ADD_RELU", fused)
+        torch.manual_seed(2)
+        x, other = torch.randn(2, 3, 5, 4), torch.randn(2, 1, 5, 4)
+        ref_sub = torch.relu(other - x)
+        out = matcher_module._add_relu(other, x, alpha=-1.0, out=x)  # the layer-1 form: out aliases x
+        assert out.data_ptr() == x.data_ptr()
+        torch.testing.assert_close(x, ref_sub)
+        y, offset = torch.randn(2, 6, 7, dtype=torch.float64), torch.randn(2, 6, 1, dtype=torch.float64)
+        ref_add = torch.relu(y + offset)
+        matcher_module._add_relu(y, offset, out=y)  # the layer-3 form: in place with a broadcast add
+        torch.testing.assert_close(y, ref_add)
+
     def test_channel_moments_gradient(self):
         from imatcher_core.matcher import _channel_moments
 
