@@ -282,15 +282,7 @@ def _pool_with_moments(y: Tensor, blocked: Tensor | None = None) -> tuple[Tensor
     return _sum_of_squares(y), _max_candidates(y, blocked).amax(dim=2)
 
 
-def _affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
-    """``ReLU(x * scale + shift)``; in place on ``x`` when no gradient is recorded (no new edge map).
-
-    ``mul`` then ``add_`` rather than ``addcmul``: with a ``scale`` broadcast along the contiguous
-    axis, ``addcmul``'s CPU kernel is about 3x slower than the two vectorised passes.
-    """
-    if torch.is_grad_enabled():
-        return (x * scale).add_(shift).relu_()
-    return x.mul_(scale).add_(shift).relu_()
+_FUSED_ADD_RELU = hasattr(torch.ops.aten, "_add_relu")
 
 
 def _add_relu(x: Tensor, other: Tensor, *, alpha: float = 1.0, out: Tensor) -> Tensor:
@@ -304,7 +296,15 @@ def _add_relu(x: Tensor, other: Tensor, *, alpha: float = 1.0, out: Tensor) -> T
     return torch.add(x, other, alpha=alpha, out=out).relu_()
 
 
-_FUSED_ADD_RELU = hasattr(torch.ops.aten, "_add_relu")
+def _affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
+    """``ReLU(x * scale + shift)``; in place on ``x`` when no gradient is recorded (no new edge map).
+
+    ``mul`` then an add + ReLU rather than ``addcmul``: with a ``scale`` broadcast along the
+    contiguous axis, ``addcmul``'s CPU kernel is about 3x slower than the vectorised passes.
+    """
+    if torch.is_grad_enabled():
+        return (x * scale).add_(shift).relu_()
+    return _add_relu(x.mul_(scale), shift, out=x)
 
 
 def _batched_linear_channels_first(weight: Tensor, x: Tensor, out: Tensor | None = None) -> Tensor:
@@ -768,7 +768,7 @@ class LocalConsistency(nn.Module):
         y_max: Tensor | None = None
         for ranks, width, y2 in zip(chunks, widths, layer2):
             if offset2 is None:
-                _add_relu(y2.mul_(scale2[..., None]), shift2[..., None], out=y2)
+                _affine_relu(y2, scale2[..., None], shift2[..., None])
             else:
                 _add_relu(y2, offset2[..., None], out=y2)
             x = y2.view(b, d, -1, m)
