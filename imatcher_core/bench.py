@@ -43,7 +43,16 @@ from torch.utils._pytree import tree_leaves
 from .matcher import IMatcher, IMatcherConfig
 from .sinkhorn import LearnableLogOptimalTransport, log_optimal_transport, rpm_sinkhorn
 
-__all__ = ["BenchRow", "PeakMemory", "add_arguments", "retain_freed_memory", "run", "run_benchmark"]
+__all__ = [
+    "BenchRow",
+    "PeakMemory",
+    "add_arguments",
+    "format_table",
+    "plot_rows",
+    "retain_freed_memory",
+    "run",
+    "run_benchmark",
+]
 
 # glibc mallopt parameters (malloc.h)
 _M_TRIM_THRESHOLD = -1
@@ -318,6 +327,80 @@ def format_table(rows: list[BenchRow]) -> str:
     return "\n".join(lines)
 
 
+def _label(row: BenchRow) -> str:
+    """``"IMatcher"`` or ``"<method> (<iters> it.)"``."""
+    return row.method if row.iters is None else f"{row.method} ({row.iters} it.)"
+
+
+def _curves(rows: list[BenchRow], field: str) -> dict[tuple[int, int], dict[str, list[tuple[int, float]]]]:
+    """Rows grouped for plotting: ``{(B, d): {label: [(M, value), ...] sorted by M}}``.
+
+    ``label`` is :func:`_label`'s; ``field`` is a :class:`BenchRow` time field (``"forward_ms"`` or
+    ``"forward_backward_ms"``).
+    """
+    curves: dict[tuple[int, int], dict[str, list[tuple[int, float]]]] = {}
+    for r in rows:
+        curves.setdefault((r.batch, r.dim), {}).setdefault(_label(r), []).append((r.points, getattr(r, field)))
+    for panel in curves.values():
+        for points in panel.values():
+            points.sort()
+    return curves
+
+
+def _minor_tick_label(value: float, _position: int) -> str:
+    """Label the 2, 3 and 5 of each decade on a log axis (plain numbers), leave the rest blank."""
+    if value <= 0:
+        return ""
+    leading = round(value / 10 ** math.floor(math.log10(value)))
+    return f"{value:g}" if leading in (2, 3, 5) else ""
+
+
+def plot_rows(rows: list[BenchRow], path: str) -> str:
+    """Time against M = N (log-log), one panel per (B, d), forward on top and forward+backward below.
+
+    IMatcher is the thick black line; each Sinkhorn layer has its own colour, its iteration counts
+    their own line styles. Written with matplotlib's Agg canvas (headless); returns ``path``.
+    """
+    from .report import _figure  # matplotlib is imported only when a plot is asked for
+
+    fields = [("forward_ms", "forward"), ("forward_backward_ms", "forward + backward")]
+    panels = sorted(_curves(rows, fields[0][0]))
+    fig = _figure(3.6 * len(panels) + 2.4, 6.4, layout="constrained")
+    axes = fig.subplots(2, len(panels), squeeze=False, sharex=True)
+    colours = {"rpm_sinkhorn": "tab:blue", "log_optimal_transport": "tab:orange",
+               "LearnableLogOptimalTransport": "tab:green"}  # fmt: skip
+    iters = sorted({r.iters for r in rows if r.iters is not None})
+    styles = dict(zip(iters, itertools.cycle(["dotted", "dashed", "solid", "dashdot"])))
+    by_label = {_label(r): r for r in rows}
+    for row_axes, (field, title) in zip(axes, fields):
+        curves = _curves(rows, field)
+        for ax, key in zip(row_axes, panels):
+            for label, points in curves[key].items():
+                r = by_label[label]
+                xs, ys = zip(*points)
+                if r.iters is None:
+                    ax.plot(xs, ys, color="black", linewidth=2.5, marker="o", label=label)
+                else:
+                    ax.plot(xs, ys, color=colours.get(r.method, "tab:gray"), linestyle=styles[r.iters],
+                            marker=".", label=label)  # fmt: skip
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.yaxis.set_major_formatter("{x:g}")  # plain numbers, not 10^0
+            ax.yaxis.set_minor_formatter(_minor_tick_label)
+            sizes = sorted({p for points in curves[key].values() for p, _ in points})
+            ax.set_xticks(sizes, [str(p) for p in sizes])
+            ax.xaxis.set_minor_formatter("")
+            ax.set_title(f"{title}, B={key[0]}, d={key[1]}", fontsize=9)
+            ax.grid(True, which="both", alpha=0.3)
+            ax.set_ylabel("ms (median)")
+    for ax in axes[-1]:
+        ax.set_xlabel("points per cloud (M = N)")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside right upper", fontsize=8)
+    fig.savefig(path, dpi=120)
+    return path
+
+
 def _ints(text: str) -> list[int]:
     return [int(x) for x in text.split(",") if x]
 
@@ -342,6 +425,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--quick", action="store_true", help="only B=1, d=256, M=N in {256, 768}")
     parser.add_argument("--jsonl", default=None, help="also write the rows as JSON lines to this file")
+    parser.add_argument("--plot", default=None, help="also draw time against M per (B, d) to this image (PNG)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -363,4 +447,6 @@ def run(args: argparse.Namespace) -> int:
         with open(args.jsonl, "w") as fh:
             for r in rows:
                 fh.write(json.dumps(asdict(r)) + "\n")
+    if args.plot:
+        print(f"plot: {plot_rows(rows, args.plot)}")
     return 0

@@ -125,3 +125,41 @@ def test_matmul_precision_is_restored():
     rows = bench.run_benchmark([16], [8], [1], [2], k=3, repeats=1, progress=False, matmul_precision="medium")
     assert len(rows) == 4
     assert torch.get_float32_matmul_precision() == "highest"
+
+
+def test_plot_groups_rows_per_panel_and_writes_a_png(tmp_path):
+    from PIL import Image
+
+    def row(b, m, d, method, iters, fwd):
+        return bench.BenchRow(b, m, d, method, iters, fwd, 2 * fwd, 1.0, 1.0)
+
+    rows = [
+        row(1, 768, 256, "IMatcher", None, 50.0),
+        row(1, 256, 256, "IMatcher", None, 9.0),
+        row(1, 768, 256, "log_optimal_transport", 100, 80.0),
+        row(1, 256, 256, "log_optimal_transport", 100, 8.0),
+        row(8, 256, 96, "IMatcher", None, 30.0),
+        row(8, 256, 96, "log_optimal_transport", 100, 60.0),
+    ]
+    curves = bench._curves(rows, "forward_backward_ms")
+    assert sorted(curves) == [(1, 256), (8, 96)]
+    assert curves[(1, 256)] == {
+        "IMatcher": [(256, 18.0), (768, 100.0)],  # sorted by M
+        "log_optimal_transport (100 it.)": [(256, 16.0), (768, 160.0)],
+    }
+    assert [bench._minor_tick_label(v, 0) for v in (0.2, 0.4, 3.0, 50.0, 70.0)] == ["0.2", "", "3", "50", ""]
+    path = bench.plot_rows(rows, str(tmp_path / "bench.png"))
+    with Image.open(path) as image:
+        assert image.format == "PNG" and image.width > image.height > 300  # two panels side by side
+
+
+def test_cli_plot(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    out = tmp_path / "bench.png"
+    args = parser.parse_args(
+        ["--sizes", "12,16", "--dims", "8", "--batches", "1", "--iters", "2", "--k", "3", "--repeats", "1",
+         "--plot", str(out), "--allocator", "system"]
+    )  # fmt: skip
+    assert bench.run(args) == 0
+    assert out.stat().st_size > 10_000 and f"plot: {out}" in capsys.readouterr().out
