@@ -76,19 +76,20 @@ def test_peak_memory_counts_new_tensors_only():
     assert keep.numel() and c.numel()
 
 
-def test_cli_writes_jsonl(tmp_path, capsys):
+def test_cli_writes_jsonl_and_plot(tmp_path, capsys):
     parser = argparse.ArgumentParser()
     bench.add_arguments(parser)
-    out = tmp_path / "rows.jsonl"
+    out, figure = tmp_path / "rows.jsonl", tmp_path / "bench.png"
     args = parser.parse_args(
-        ["--sizes", "16", "--dims", "8", "--batches", "1", "--iters", "2", "--k", "3", "--repeats", "1",
-         "--jsonl", str(out), "--allocator", "system"]
+        ["--sizes", "12,16", "--dims", "8", "--batches", "1", "--iters", "2", "--k", "3", "--repeats", "1",
+         "--jsonl", str(out), "--plot", str(figure), "--allocator", "system"]
     )  # fmt: skip
     assert bench.run(args) == 0
     lines = [json.loads(line) for line in out.read_text().splitlines()]
-    assert lines[0]["method"] == "IMatcher" and len(lines) == 4
+    assert lines[0]["method"] == "IMatcher" and len(lines) == 8
     printed = capsys.readouterr().out
     assert "IMatcher/this fwd" in printed and "allocator: system" in printed
+    assert figure.stat().st_size > 10_000 and f"plot: {figure}" in printed
 
 
 _GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
@@ -152,14 +153,3 @@ def test_plot_groups_rows_per_panel_and_writes_a_png(tmp_path):
     with Image.open(path) as image:
         assert image.format == "PNG" and image.width > image.height > 300  # two panels side by side
 
-
-def test_cli_plot(tmp_path, capsys):
-    parser = argparse.ArgumentParser()
-    bench.add_arguments(parser)
-    out = tmp_path / "bench.png"
-    args = parser.parse_args(
-        ["--sizes", "12,16", "--dims", "8", "--batches", "1", "--iters", "2", "--k", "3", "--repeats", "1",
-         "--plot", str(out), "--allocator", "system"]
-    )  # fmt: skip
-    assert bench.run(args) == 0
-    assert out.stat().st_size > 10_000 and f"plot: {out}" in capsys.readouterr().out
