@@ -65,6 +65,8 @@ def autocast_enabled(device: torch.device | str) -> bool:
         return bool(torch.is_autocast_enabled(kind))
     except TypeError:  # pragma: no cover - PyTorch < 2.4 has no device argument
         return bool(torch.is_autocast_cpu_enabled() if kind == "cpu" else torch.is_autocast_enabled())
+    except RuntimeError:  # a device type autocast does not know ("meta"): it cannot be active there
+        return False
 
 
 def _without_autocast(a: Tensor) -> AbstractContextManager[None]:

@@ -320,6 +320,7 @@ class TestValidation:
             (lambda a: a.update(src_xyz=a["src_xyz"][:, :4], src_feats=a["src_feats"][:, :4]), "k=4"),
             (lambda a: a.update(tgt_xyz=a["tgt_xyz"].double()), "dtype"),
             (lambda a: a.update(tgt_xyz=a["tgt_xyz"].to("meta")), "device"),
+            (lambda a: a.update(src_xyz=a["src_xyz"].to("meta")), "device"),  # autocast knows no "meta"
             (lambda a: a.update(src_mask=torch.zeros(2, 10, dtype=torch.bool)), "empty cloud"),
             (lambda a: a.update(src_mask=torch.ones(2, 10)), "bool"),
             (lambda a: a.update(gt_transform=torch.eye(3).expand(2, 3, 3)), "gt_transform"),
