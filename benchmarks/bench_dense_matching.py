@@ -25,7 +25,7 @@ from collections.abc import Callable
 import torch
 from imatcher_geotransformer import DEFAULT_MAX_CHUNK_ELEMENTS, imatcher_dense_matching, sinkhorn_dense_matching
 
-from imatcher_core.bench import PeakMemory, retain_freed_memory
+from imatcher_core.bench import PeakMemory, add_environment_arguments, use_allocator
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 
@@ -122,18 +122,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--max-chunk-elements", type=int, default=DEFAULT_MAX_CHUNK_ELEMENTS)
-    parser.add_argument(
-        "--matmul-precision", choices=["highest", "high", "medium"], default="highest",
-        help="torch.set_float32_matmul_precision for the run ('medium': bfloat16 GEMMs on AMX CPUs)",
-    )
-    parser.add_argument(
-        "--allocator", choices=["retain", "system"], default="retain",
-        help="'retain': glibc keeps freed memory for reuse (as imatcher bench); 'system': glibc's defaults",
-    )
+    add_environment_arguments(parser)
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     torch.set_float32_matmul_precision(args.matmul_precision)
-    allocator = args.allocator if args.allocator == "system" or retain_freed_memory() else "system (no glibc)"
+    allocator = use_allocator(args.allocator)
     rows = run(args.patches, args.points, args.channels, args.repeats, args.warmup, device, args.max_chunk_elements)
     print(f"float32 matmul precision: {args.matmul_precision}, allocator: {allocator}")
     print(format_table(rows, args.patches, args.channels, device))

@@ -47,11 +47,13 @@ __all__ = [
     "BenchRow",
     "PeakMemory",
     "add_arguments",
+    "add_environment_arguments",
     "format_table",
     "plot_rows",
     "retain_freed_memory",
     "run",
     "run_benchmark",
+    "use_allocator",
 ]
 
 # glibc mallopt parameters (malloc.h)
@@ -364,7 +366,7 @@ def plot_rows(rows: list[BenchRow], path: str) -> str:
     from .report import _figure  # matplotlib is imported only when a plot is asked for
 
     fields = [("forward_ms", "forward"), ("forward_backward_ms", "forward + backward")]
-    panels = sorted(_curves(rows, fields[0][0]))
+    panels = sorted({(r.batch, r.dim) for r in rows})
     fig = _figure(3.6 * len(panels) + 2.4, 6.4, layout="constrained")
     axes = fig.subplots(2, len(panels), squeeze=False, sharex=True)
     colours = {"rpm_sinkhorn": "tab:blue", "log_optimal_transport": "tab:orange",
@@ -405,15 +407,8 @@ def _ints(text: str) -> list[int]:
     return [int(x) for x in text.split(",") if x]
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--sizes", type=_ints, default=[256, 768, 2048], help="M=N values (comma-separated)")
-    parser.add_argument("--dims", type=_ints, default=[96, 256], help="feature widths d")
-    parser.add_argument("--batches", type=_ints, default=[1, 8], help="batch sizes B")
-    parser.add_argument("--iters", type=_ints, default=[5, 50, 100], help="Sinkhorn iterations")
-    parser.add_argument("--k", type=int, default=12, help="IMatcher graph neighbours")
-    parser.add_argument("--repeats", type=int, default=3, help="timed repeats per case (median reported)")
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+def add_environment_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--matmul-precision`` and ``--allocator``: the options of every benchmark script that set up its process."""
     parser.add_argument(
         "--matmul-precision", choices=["highest", "high", "medium"], default="highest",
         help="torch.set_float32_matmul_precision for the run ('medium': bfloat16 GEMMs on AMX CPUs)",
@@ -423,6 +418,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="'retain': glibc keeps freed memory for reuse in this process (no page-fault churn, as with "
         "jemalloc/tcmalloc); 'system': glibc's defaults",
     )
+
+
+def use_allocator(choice: str) -> str:
+    """Apply an ``--allocator`` choice to this process; returns what was applied, for the printed header."""
+    if choice == "retain" and not retain_freed_memory():
+        return "system (retain needs glibc)"
+    return choice
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--sizes", type=_ints, default=[256, 768, 2048], help="M=N values (comma-separated)")
+    parser.add_argument("--dims", type=_ints, default=[96, 256], help="feature widths d")
+    parser.add_argument("--batches", type=_ints, default=[1, 8], help="batch sizes B")
+    parser.add_argument("--iters", type=_ints, default=[5, 50, 100], help="Sinkhorn iterations")
+    parser.add_argument("--k", type=int, default=12, help="IMatcher graph neighbours")
+    parser.add_argument("--repeats", type=int, default=3, help="timed repeats per case (median reported)")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    add_environment_arguments(parser)
     parser.add_argument("--quick", action="store_true", help="only B=1, d=256, M=N in {256, 768}")
     parser.add_argument("--jsonl", default=None, help="also write the rows as JSON lines to this file")
     parser.add_argument("--plot", default=None, help="also draw time against M per (B, d) to this image (PNG)")
@@ -431,9 +445,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.quick:
         args.sizes, args.dims, args.batches = [256, 768], [256], [1]
-    allocator = args.allocator
-    if allocator == "retain" and not retain_freed_memory():
-        allocator = "system (retain needs glibc)"
+    allocator = use_allocator(args.allocator)
     rows = run_benchmark(
         args.sizes, args.dims, args.batches, args.iters, k=args.k, repeats=args.repeats,
         device=args.device, dtype=getattr(torch, args.dtype), matmul_precision=args.matmul_precision,

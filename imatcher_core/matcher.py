@@ -307,15 +307,19 @@ def _affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
     return _add_relu(x.mul_(scale), shift, out=x)
 
 
-def _batched_linear_channels_first(weight: Tensor, x: Tensor, out: Tensor | None = None) -> Tensor:
+def _batched_linear_channels_first(
+    weight: Tensor, x: Tensor, out: Tensor | None = None, bias: Tensor | None = None
+) -> Tensor:
     """``weight (C_out, C_in)`` or ``(B, C_out, C_in)`` applied to ``x (B, C_in, E)`` -> contiguous ``(B, C_out, E)``.
 
-    One GEMM per item. ``x`` may be a transposed view of a channels-last ``(B, E, C_in)`` map; the
-    GEMM reads it as is. ``out``: an optional contiguous ``(B, C_out, E)`` tensor to write into (no
-    autograd).
+    One GEMM per item (with ``bias (C_out,)`` added in it when given). ``x`` may be a transposed
+    view of a channels-last ``(B, E, C_in)`` map; the GEMM reads it as is. ``out``: an optional
+    contiguous ``(B, C_out, E)`` tensor to write into (no autograd).
     """
     if weight.dim() == 2:
         weight = weight.expand(x.shape[0], -1, -1)
+    if bias is not None:
+        return torch.baddbmm(bias[:, None], weight, x, out=out)
     return torch.bmm(weight, x, out=out)
 
 
@@ -695,8 +699,7 @@ class LocalConsistency(nn.Module):
             pooled = pooled.masked_fill(lonely, 0.0)
         # Channels-first GEMM (B, d, M), returned as a (B, M, d) view: a linear layer on the
         # transposed pooled map would first copy it to channels-last.
-        weight = self.out.weight.expand(pooled.shape[0], -1, -1)
-        return torch.baddbmm(self.out.bias[:, None], weight, pooled).transpose(1, 2)
+        return _batched_linear_channels_first(self.out.weight, pooled, bias=self.out.bias).transpose(1, 2)
 
     # -- the two paths --------------------------------------------------------------------
     def _forward_full(self, graph: _EdgeGraph, table: Tensor, point_shift: Tensor) -> Tensor:
