@@ -5,7 +5,7 @@ Both arms take the same ``P`` patch pairs of ``K`` points with ``C``-dim feature
 consume: the Sinkhorn arm is the einsum scores + ``LearnableLogOptimalTransport(100)``, the
 iMatcher arm :func:`imatcher_geotransformer.imatcher_dense_matching` (chunked). Inference mode
 (``eval()``, ``no_grad``). Peak memory: ``torch.cuda.max_memory_allocated`` on CUDA; on CPU the
-high-water mark of the tensors the call allocates (``imatcher_core.bench.PeakMemory``).
+high-water mark of the tensors the call allocates (``imatcher_core.experiments.bench.PeakMemory``).
 
 Example::
 
@@ -25,7 +25,7 @@ from collections.abc import Callable
 import torch
 from imatcher_geotransformer import DEFAULT_MAX_CHUNK_ELEMENTS, imatcher_dense_matching, sinkhorn_dense_matching
 
-from imatcher_core.bench import PeakMemory, add_environment_arguments, use_allocator
+from imatcher_core.experiments.bench import PeakMemory, add_environment_arguments, use_allocator
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 

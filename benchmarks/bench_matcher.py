@@ -7,7 +7,7 @@
 import argparse
 import sys
 
-from imatcher_core import bench
+from imatcher_core.experiments import bench
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__)

@@ -1,11 +1,18 @@
 """iMatcher: local-to-global geometric-consistency matching for point cloud registration.
 
-The layer (:class:`IMatcher`), its configuration and result; reference Sinkhorn layers live in
-:mod:`imatcher_core.sinkhorn`, the gap loss in :mod:`imatcher_core.losses`, geometry in
-:mod:`imatcher_core.geometry`, metrics in :mod:`imatcher_core.metrics`.
+The library: the layer (:class:`IMatcher`, its :class:`IMatcherConfig` and :class:`MatchResult`,
+in :mod:`imatcher_core.matcher`), the dual-softmax assignment (:mod:`.assignment`), reference
+Sinkhorn layers (:mod:`.sinkhorn`), the gap loss (:mod:`.losses`), geometry, correspondences,
+pose solves (:mod:`.pose`), metrics, and the plug-in kit the adapters use (:mod:`.plugin`).
+Data loaders live in :mod:`.data`; the experiment runner (training, A/B, benchmarks, the
+``imatcher`` command) in :mod:`.experiments`.
 """
 
-from .matcher import ABLATIONS, PRESETS, IMatcher, IMatcherConfig, MatchResult, log_dual_softmax_assignment
+from . import _deprecated
+from .assignment import log_dual_softmax_assignment
+from .matcher import ABLATIONS, PRESETS, IMatcher, IMatcherConfig, MatchResult
+
+_deprecated.install()
 
 __all__ = [
     "ABLATIONS",
@@ -15,4 +22,4 @@ __all__ = [
     "MatchResult",
     "log_dual_softmax_assignment",
 ]
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -20,24 +20,12 @@ from typing import cast
 import torch
 from torch import Tensor
 
-from ._checks import check, check_finite, check_mask, check_shape
-from .matcher import MASKED_LOG_SCORE
+from ._checks import check, check_mask, check_shape
+from .assignment import check_log_scores, unassigned_log_scores, with_dustbin
 
 __all__ = ["gap_loss", "unassigned_log_scores"]
 
-PAD_VALUE = MASKED_LOG_SCORE
-"""The log-score that stands for ``-inf`` in padded rows and columns (the matcher's constant)."""
-
 _REDUCTIONS = ("mean", "sum", "none")
-
-
-def _check_log_scores(log_scores: object, name: str, dims: list[str | int]) -> dict[str, int]:
-    """Validate a finite floating 3-D score tensor and return its named sizes."""
-    sizes = check_shape(log_scores, dims, name)
-    log_scores = cast(Tensor, log_scores)
-    check(log_scores.is_floating_point(), f"{name} must be a floating-point tensor, got {log_scores.dtype}")
-    check_finite(log_scores, name)
-    return sizes
 
 
 def _check_matches(matches: object, name: str, valid: Tensor, other_valid: Tensor) -> Tensor:
@@ -107,11 +95,6 @@ def _masked_mean(values: Tensor, valid: Tensor) -> Tensor:
     return values.sum(dim=1) / valid.to(values.dtype).sum(dim=1)
 
 
-def _with_dustbin(mask: Tensor) -> Tensor:
-    """Append an always-valid dustbin entry to a ``(B, L)`` mask, giving ``(B, L + 1)``."""
-    return torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1)
-
-
 def gap_loss(
     log_scores: Tensor,
     gt_matches0: Tensor,
@@ -155,7 +138,7 @@ def gap_loss(
             pointing to padded points, an item without valid rows or columns, a bad ``margin`` or
             ``reduction``.
     """
-    sizes = _check_log_scores(log_scores, "log_scores", ["B", "M+1", "N+1"])
+    sizes = check_log_scores(log_scores, "log_scores", ["B", "M+1", "N+1"])
     check(reduction in _REDUCTIONS, f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
     check(
         isinstance(margin, int | float) and math.isfinite(margin),
@@ -172,88 +155,11 @@ def gap_loss(
 
     pos0 = torch.where(g0 < 0, torch.full_like(g0, n), g0)  # dustbin column for unmatched rows
     pos1 = torch.where(g1 < 0, torch.full_like(g1, m), g1)  # dustbin row for unmatched columns
-    row_terms = _hinge_terms(log_scores[:, :m, :], pos0, src_mask, _with_dustbin(tgt_mask), margin)
-    col_terms = _hinge_terms(log_scores[:, :, :n].transpose(1, 2), pos1, tgt_mask, _with_dustbin(src_mask), margin)
+    row_terms = _hinge_terms(log_scores[:, :m, :], pos0, src_mask, with_dustbin(tgt_mask), margin)
+    col_terms = _hinge_terms(log_scores[:, :, :n].transpose(1, 2), pos1, tgt_mask, with_dustbin(src_mask), margin)
     per_item = 0.5 * (_masked_mean(row_terms, src_mask) + _masked_mean(col_terms, tgt_mask))
     if reduction == "none":
         return per_item
     return per_item.sum() if reduction == "sum" else per_item.mean()
 
 
-def _log1mexp(x: Tensor) -> Tensor:
-    """``log(1 - exp(x))`` for ``x < 0``, accurate near 0 and for very negative ``x``."""
-    near_zero = x > -math.log(2.0)
-    # Each branch sees a safe stand-in where it is not selected, so neither can produce an
-    # infinite gradient that the ``where`` would turn into NaN.
-    small = torch.log(-torch.expm1(torch.where(near_zero, x, torch.full_like(x, -1.0))))
-    large = torch.log1p(-torch.exp(torch.where(near_zero, torch.full_like(x, -1.0), x)))
-    return torch.where(near_zero, small, large)
-
-
-def _leftover_log_mass(log_scores: Tensor, dim: int, other_valid: Tensor, eps: float) -> Tensor:
-    """``log(max(1 - sum S, eps))`` along ``dim`` of ``(B, M, N)`` log-scores, over valid entries.
-
-    ``other_valid`` masks the summed axis: shape ``(B, N)`` for ``dim=2``, ``(B, M)`` for ``dim=1``.
-    """
-    keep = other_valid[:, None, :] if dim == 2 else other_valid[:, :, None]
-    masked = log_scores.masked_fill(~keep, PAD_VALUE)
-    total = torch.logsumexp(masked, dim=dim)
-    total = total.clamp(max=math.log1p(-eps))  # a sum >= 1 - eps leaves mass eps (zero gradient)
-    return _log1mexp(total).clamp(min=math.log(eps))
-
-
-def unassigned_log_scores(
-    log_scores: Tensor,
-    src_mask: Tensor | None = None,
-    tgt_mask: Tensor | None = None,
-    eps: float = 1e-6,
-) -> Tensor:
-    """Append dustbins holding the unassigned mass of a dustbin-less soft assignment.
-
-    This is how a dustbin-less matcher (iMatcher's final ``S``, whose row and column sums are at
-    most 1) is trained with :func:`gap_loss`: the dustbin entry of row ``i`` is
-    ``log(1 - sum_j S_ij)`` and that of column ``j`` is ``log(1 - sum_i S_ij)``, both computed in
-    log space (``log1mexp`` of the logsumexp) and clamped below at ``log(eps)``; the unused corner
-    is ``log(eps)``.
-
-    Why this choice: for a matched point the gap loss then rewards putting mass on its true match
-    (it must beat the leftover mass and every other entry by the margin), and for an unmatched
-    point it rewards leaving the row (column) empty, since its positive is the leftover mass.
-    It is a pure function of ``S`` with no extra parameters (unlike a learned dustbin score), and
-    it is exactly the slack mass RPMNet's Sinkhorn leaves in its slack row and column, so a valid
-    row of ``exp(result)`` sums to 1 including its dustbin (as long as its sum is below
-    ``1 - eps``).
-
-    Args:
-        log_scores: log of the soft assignment ``S``, shape ``(B, M, N)``, finite (use ``-1e12``
-            rather than ``-inf`` for zeros).
-        src_mask: bool validity of the rows, shape ``(B, M)``; ``None`` means all valid.
-        tgt_mask: bool validity of the columns, shape ``(B, N)``; ``None`` means all valid.
-        eps: the smallest leftover mass, in ``(0, 1)``; it bounds the dustbin entries below by
-            ``log(eps)`` and keeps them finite when a row or column sums to 1.
-
-    Returns:
-        Log-scores with dustbins, shape ``(B, M + 1, N + 1)``. Entries of masked rows and
-        columns (including their dustbin entries) are ``-1e12``.
-
-    Raises:
-        TypeError: ``log_scores`` is not a tensor.
-        ValueError: bad shape, dtype or device, NaN/Inf, an empty mask, or ``eps`` outside (0, 1).
-    """
-    sizes = _check_log_scores(log_scores, "log_scores", ["B", "M", "N"])
-    check(
-        isinstance(eps, int | float) and 0.0 < eps < 1.0,
-        f"eps must be a number in (0, 1), got {eps!r}",
-    )
-    b, m, n = log_scores.shape
-    check(m > 0 and n > 0, f"log_scores must be non-empty, got shape {(b, m, n)}")
-    src_mask = check_mask(src_mask, sizes["B"], sizes["M"], "src_mask", log_scores.device)
-    tgt_mask = check_mask(tgt_mask, sizes["B"], sizes["N"], "tgt_mask", log_scores.device)
-
-    row_bins = _leftover_log_mass(log_scores, 2, tgt_mask, eps)  # (B, M)
-    col_bins = _leftover_log_mass(log_scores, 1, src_mask, eps)  # (B, N)
-    corner = log_scores.new_full((b, 1, 1), math.log(eps))
-    out = torch.cat([log_scores, row_bins[:, :, None]], dim=2)
-    out = torch.cat([out, torch.cat([col_bins[:, None, :], corner], dim=2)], dim=1)
-    invalid = ~_with_dustbin(src_mask)[:, :, None] | ~_with_dustbin(tgt_mask)[:, None, :]
-    return out.masked_fill(invalid, PAD_VALUE)

@@ -8,10 +8,10 @@ import math
 import pytest
 import torch
 
-from imatcher_core.datasets import DataOptions, parse_data_spec, resolve_data
-from imatcher_core.evaluate import EvalResult, summarize
-from imatcher_core.report import improvement, markdown_table
-from imatcher_core.train import TrainConfig
+from imatcher_core.experiments.datasets import DataOptions, parse_data_spec, resolve_data
+from imatcher_core.experiments.evaluate import EvalResult, summarize
+from imatcher_core.experiments.report import improvement, markdown_table
+from imatcher_core.experiments.train import TrainConfig
 
 
 def test_improvement_follows_the_papers_rows():
@@ -93,7 +93,7 @@ def test_limited_rotation_keeps_pairs_consistent(tmp_path):
 @pytest.mark.slow
 def test_compare_end_to_end(tmp_path):
     pytest.importorskip("learning3d")
-    from imatcher_core.compare import compare
+    from imatcher_core.experiments.compare import compare
 
     torch.set_num_threads(1)
     opts = DataOptions(num_src=32, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120),
@@ -125,7 +125,7 @@ def test_compare_end_to_end(tmp_path):
 
 
 def test_variants_share_everything_but_the_matcher():
-    from imatcher_core.compare import variants
+    from imatcher_core.experiments.compare import variants
 
     base = TrainConfig(adapter="rpmnet", seed=3, epochs=2, matcher_config={"k": 8})
     two = variants(base)

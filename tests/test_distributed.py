@@ -10,7 +10,7 @@ import textwrap
 import pytest
 import torch
 
-from imatcher_core.distributed import EpochSampler, init_distributed
+from imatcher_core.experiments.distributed import EpochSampler, init_distributed
 
 
 def test_epoch_sampler_shards_partition_each_epoch():
@@ -40,9 +40,9 @@ WORKER = textwrap.dedent(
     """
     import os, sys, torch
     torch.set_num_threads(1)
-    from imatcher_core.datasets import DataOptions
-    from imatcher_core.distributed import cleanup_distributed
-    from imatcher_core.train import TrainConfig, train
+    from imatcher_core.experiments.datasets import DataOptions
+    from imatcher_core.experiments.distributed import cleanup_distributed
+    from imatcher_core.experiments.train import TrainConfig, train
 
     out, cache = sys.argv[1], sys.argv[2]
     opts = DataOptions(num_src=32, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120))
@@ -79,8 +79,8 @@ def test_two_rank_ddp_on_cpu_agrees(tmp_path):
     ck = torch.load(out / "checkpoints" / "last.pt", weights_only=True)
     assert len(ck["rng_per_rank"]) == 2
     # training moved the weights away from their initial values
-    from imatcher_core.datasets import DataOptions
-    from imatcher_core.train import TrainConfig, build_patched_model
+    from imatcher_core.experiments.datasets import DataOptions
+    from imatcher_core.experiments.train import TrainConfig, build_patched_model
 
     init, _ = build_patched_model(TrainConfig(adapter="dcp", model_overrides={"emb_dims": 16},
                                               matcher_config={"feature_dim": 16, "k": 4},

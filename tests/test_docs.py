@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-MODULES_WITH_EXAMPLES = ["imatcher_core.matcher", "imatcher_dcp", "imatcher_rpmnet"]
+MODULES_WITH_EXAMPLES = ["imatcher_core.matcher.layer", "imatcher_dcp", "imatcher_rpmnet"]
 
 
 @pytest.mark.parametrize("name", MODULES_WITH_EXAMPLES)

@@ -7,7 +7,8 @@ import math
 import pytest
 import torch
 
-from imatcher_core.losses import gap_loss, unassigned_log_scores
+from imatcher_core.assignment import unassigned_log_scores
+from imatcher_core.losses import gap_loss
 from imatcher_core.sinkhorn import LearnableLogOptimalTransport, rpm_sinkhorn
 
 PAD = -1e12

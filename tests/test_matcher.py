@@ -357,7 +357,7 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
         return block.out(x.amax(dim=2))
 
     def test_equal_to_naive(self):
-        from imatcher_core.matcher import LocalConsistency, _knn_in_feature_space
+        from imatcher_core.matcher.layer import LocalConsistency, _knn_in_feature_space
 
         torch.manual_seed(0)
         block = LocalConsistency(16, 5, 4).double()
@@ -377,7 +377,7 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
         torch.testing.assert_close(out_grad_free, block(feats, padded))
 
     def test_group_norm_from_channel_moments(self):
-        from imatcher_core.matcher import _affine_from_sums, _channel_moments
+        from imatcher_core.matcher.layer import _affine_from_sums, _channel_moments
 
         norm = torch.nn.GroupNorm(4, 16).double()
         norm.weight.data.normal_()
@@ -392,7 +392,7 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
     @pytest.mark.parametrize("grad", [True, False])
     def test_padded_cloud_equals_cropped(self, grad):
         """Padding: the real points' descriptors are those of the cloud without its padding."""
-        from imatcher_core.matcher import LocalConsistency
+        from imatcher_core.matcher.layer import LocalConsistency
 
         torch.manual_seed(1)
         block = LocalConsistency(16, 5, 4).double()
@@ -411,7 +411,7 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
 
     def test_lonely_point_gets_a_finite_descriptor(self):
         """A cloud with fewer than k + 1 real points: points without a full neighbourhood stay finite."""
-        from imatcher_core.matcher import LocalConsistency
+        from imatcher_core.matcher.layer import LocalConsistency
 
         block = LocalConsistency(8, 5, 4).double()
         feats = torch.randn(1, 10, 8, dtype=torch.float64, requires_grad=True)
@@ -423,7 +423,7 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
 
     @pytest.mark.parametrize("with_padding", [False, True])
     def test_pool_with_moments_matches_autograd(self, with_padding):
-        from imatcher_core.matcher import _pool_with_moments
+        from imatcher_core.matcher.layer import _pool_with_moments
 
         torch.manual_seed(3)
         y = torch.randn(2, 3, 4, 5, dtype=torch.float64)
@@ -449,7 +449,7 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
         torch.autograd.gradcheck(lambda t: _pool_with_moments(t), (x,))
 
     def test_knn_matches_brute_force(self):
-        from imatcher_core.matcher import _knn_in_feature_space
+        from imatcher_core.matcher.layer import _knn_in_feature_space
 
         torch.manual_seed(2)
         feats = torch.randn(3, 40, 8, dtype=torch.float64)
@@ -466,7 +466,7 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
 
     def test_knn_survives_a_large_common_offset(self):
         """float32 kNN of descriptors sharing a large component equals float64 brute force."""
-        from imatcher_core.matcher import _knn_in_feature_space
+        from imatcher_core.matcher.layer import _knn_in_feature_space
 
         torch.manual_seed(9)
         feats = torch.randn(2, 60, 16, dtype=torch.float64) * 0.1 + 300.0  # |f|^2 ~ 1e6, distances ~ 0.1
@@ -481,7 +481,7 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
             assert agree > 0.97  # float32 rounding of the centred values can swap near-ties only
 
     def test_neighbour_sum_matches_brute_force(self):
-        from imatcher_core.matcher import _EdgeGraph
+        from imatcher_core.matcher.layer import _EdgeGraph
 
         torch.manual_seed(3)
         feats = torch.randn(3, 12, 8, dtype=torch.float64)
@@ -505,7 +505,7 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
 
     @pytest.mark.parametrize("columns", [1, 50, 10_000])  # one rank per chunk, a few ranks, everything at once
     def test_streaming_inference_equals_autograd_path(self, monkeypatch, columns):
-        from imatcher_core import matcher as matcher_module
+        from imatcher_core.matcher import layer as matcher_module
 
         monkeypatch.setattr(matcher_module, "_STREAM_COLUMNS", columns)
         torch.manual_seed(4)
@@ -524,8 +524,8 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
     @pytest.mark.parametrize("zero_channel", [False, True])
     def test_streaming_with_degenerate_layer2_scales(self, monkeypatch, zero_channel):
         """Layer 2's scale goes into layer 3's weights only where it is positive; a zero gamma falls back."""
-        from imatcher_core import matcher as matcher_module
-        from imatcher_core.matcher import LocalConsistency, _knn_in_feature_space
+        from imatcher_core.matcher import layer as matcher_module
+        from imatcher_core.matcher.layer import LocalConsistency, _knn_in_feature_space
 
         offsets, original = [], matcher_module._scale_out_offset
 
@@ -593,7 +593,7 @@ class TestCompatibilityEncoder:
 
     @pytest.mark.parametrize("training", [True, False])
     def test_equals_linear_batchnorm_relu(self, training):
-        from imatcher_core.matcher import SpatialCompatibility
+        from imatcher_core.matcher.layer import SpatialCompatibility
 
         torch.manual_seed(4)
         h2 = SpatialCompatibility(16, 5.0).double()
@@ -643,7 +643,7 @@ class TestPairwiseHelpers:
     """The M x N helpers equal their textbook definitions."""
 
     def test_pairwise_distance_matches_cdist_with_finite_gradients(self):
-        from imatcher_core.matcher import _pairwise_distance
+        from imatcher_core.matcher.layer import _pairwise_distance
 
         torch.manual_seed(5)
         a = torch.randn(2, 7, 3, dtype=torch.float64)
@@ -657,7 +657,7 @@ class TestPairwiseHelpers:
             torch.testing.assert_close(_pairwise_distance(a, b), torch.cdist(a, b), atol=1e-7, rtol=1e-7)
 
     def test_mutual_nearest_respects_masks(self):
-        from imatcher_core.matcher import _mutual_nearest
+        from imatcher_core.matcher.layer import _mutual_nearest
 
         torch.manual_seed(6)
         a, b = torch.randn(2, 9, 3), torch.randn(2, 11, 3)
@@ -693,7 +693,7 @@ class TestPairwiseHelpers:
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
     def test_dual_softmax_normalisers_equal_logsumexp(self, dtype, monkeypatch):
         """One shared exponential map gives both logsumexps, also where column sums underflow."""
-        from imatcher_core.matcher import _dual_softmax_normalisers
+        from imatcher_core.assignment import dual_softmax_normalisers as _dual_softmax_normalisers
 
         torch.manual_seed(3)
         x = torch.randn(3, 40, 50, dtype=dtype) * 5
@@ -718,7 +718,7 @@ class TestPairwiseHelpers:
 
     @pytest.mark.parametrize("fused", [True, False])
     def test_add_relu_in_place_and_aliased(self, fused, monkeypatch):
-        import imatcher_core.matcher as matcher_module
+        import imatcher_core.matcher.layer as matcher_module
 
         monkeypatch.setattr(matcher_module, "_FUSED_ADD_RELU", fused)
         torch.manual_seed(2)
@@ -733,7 +733,7 @@ class TestPairwiseHelpers:
         torch.testing.assert_close(y, ref_add)
 
     def test_channel_moments_gradient(self):
-        from imatcher_core.matcher import _channel_moments
+        from imatcher_core.matcher.layer import _channel_moments
 
         y = torch.randn(2, 3, 5, dtype=torch.float64, requires_grad=True)
         torch.autograd.gradcheck(lambda t: _channel_moments(t), (y,))

@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from imatcher_core.patching import adapter_state_dict, apply_patch, get_patch, is_patched, remove_patch
+from imatcher_core.plugin.patching import adapter_state_dict, apply_patch, get_patch, is_patched, remove_patch
 
 
 class Head(nn.Module):

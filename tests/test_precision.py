@@ -8,7 +8,7 @@ import torch
 from imatcher_core import IMatcher, IMatcherConfig
 from imatcher_core.correspondences import ground_truth_matches
 from imatcher_core.geometry import apply_transform, random_transform, rotation_angle, weighted_procrustes
-from imatcher_core.matcher import _mutual_nearest, _squared_distance
+from imatcher_core.matcher.layer import _mutual_nearest, _squared_distance
 from imatcher_core.precision import exact_cdist, exact_matmul, float32_matmul_is_reduced
 
 

@@ -7,9 +7,9 @@ import json
 import pytest
 import torch
 
-from imatcher_core.cli import build_parser
-from imatcher_core.datasets import DataOptions, resolve_data
-from imatcher_core.train import (
+from imatcher_core.experiments.cli import build_parser
+from imatcher_core.experiments.datasets import DataOptions, resolve_data
+from imatcher_core.experiments.train import (
     TrainConfig,
     _TrainStep,
     build_patched_model,

@@ -240,14 +240,24 @@ GROUPS: dict[str, Callable[[], Iterator[tuple[str, np.ndarray]]]] = {
 
 
 def compute(groups: tuple[str, ...] = tuple(GROUPS)) -> dict[str, np.ndarray]:
-    """Every recorded entry of ``groups``, computed now."""
-    torch.use_deterministic_algorithms(False)
+    """Every recorded entry of ``groups``, computed now.
+
+    One intra-op thread and full float32 matmul precision, whatever the caller's settings (a
+    different thread count splits reductions differently), restored afterwards.
+    """
+    threads, precision = torch.get_num_threads(), torch.get_float32_matmul_precision()
+    torch.set_num_threads(1)
+    torch.set_float32_matmul_precision("highest")
     out: dict[str, np.ndarray] = {}
-    for group in groups:
-        for key, value in GROUPS[group]():
-            if key in out:
-                raise KeyError(f"duplicate golden key {key}")
-            out[key] = value
+    try:
+        for group in groups:
+            for key, value in GROUPS[group]():
+                if key in out:
+                    raise KeyError(f"duplicate golden key {key}")
+                out[key] = value
+    finally:
+        torch.set_num_threads(threads)
+        torch.set_float32_matmul_precision(precision)
     return out
 
 

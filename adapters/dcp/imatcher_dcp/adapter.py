@@ -41,8 +41,7 @@ from torch import Tensor, nn
 
 from imatcher_core.geometry import make_transform, weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
-from imatcher_core.patching import apply_patch, is_patched_by, original_class
-from imatcher_core.registration import (
+from imatcher_core.plugin import (
     MATCHERS,
     AdapterPreset,
     MatchingLayer,
@@ -57,6 +56,7 @@ from imatcher_core.registration import (
     unpatch_model,
     unsupported_model,
 )
+from imatcher_core.plugin.patching import apply_patch, is_patched_by, original_class
 
 __all__ = [
     "FLAVORS",
@@ -200,7 +200,7 @@ def patch(
     Per instance (other DCP instances are untouched) and idempotent (patching again with the same
     options changes nothing; other options replace the previous patch, with fresh iMatcher
     weights). The matcher is registered as ``head.imatcher`` (a
-    :class:`~imatcher_core.registration.MatchingLayer`), so its parameters appear in
+    :class:`~imatcher_core.plugin.MatchingLayer`), so its parameters appear in
     ``state_dict`` under ``head.imatcher.imatcher.`` and move with ``.to()``; a checkpoint of the
     unpatched model (``head.reflect`` included) still loads into the patched one.
 
@@ -272,7 +272,7 @@ def last_match(net: nn.Module) -> MatchRecord:
     """The matching step of the last forward pass (source onto target).
 
     Returns:
-        A :class:`~imatcher_core.registration.MatchRecord`: ``log_scores_with_dustbin``
+        A :class:`~imatcher_core.plugin.MatchRecord`: ``log_scores_with_dustbin``
         (B, M+1, N+1), ``src_xyz`` (B, M, 3), ``tgt_xyz`` (B, N, 3), masks,
         ``src_to_input`` (identity for DCP).
 

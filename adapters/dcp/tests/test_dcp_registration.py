@@ -1,11 +1,11 @@
-"""imatcher_core.registration: the shared pose-from-scores head of the DCP and RPMNet adapters."""
+"""imatcher_core.pose: the shared pose-from-scores solves of the DCP and RPMNet adapters."""
 
 from __future__ import annotations
 
 import torch
 
 from imatcher_core.geometry import apply_transform, random_transform
-from imatcher_core.registration import mutual_top1_procrustes, soft_procrustes
+from imatcher_core.pose import mutual_top1_procrustes, soft_procrustes
 
 
 def _problem(batch: int = 3, m: int = 20):

@@ -14,7 +14,7 @@ the dense matching is inline in ``forward``::
                                  matching_scores, node_corr_scores)
 
 iMatcher needs the patch points and features, which ``optimal_transport`` does not receive. The
-patch swaps the classes of four modules of *this instance* (``imatcher_core.patching``):
+patch swaps the classes of four modules of *this instance* (``imatcher_core.plugin.patching``):
 
 * the model: ``forward`` opens a per-call session (a ``ContextVar``: thread- and re-entrancy-safe)
   holding ``data_dict``, runs the original ``forward``, then writes iMatcher's
@@ -45,7 +45,7 @@ import torch
 from torch import Tensor, nn
 
 from imatcher_core.matcher import MASKED_LOG_SCORE, IMatcher, IMatcherConfig
-from imatcher_core.patching import (
+from imatcher_core.plugin.patching import (
     apply_patch,
     get_patch,
     is_patched_by,

@@ -23,8 +23,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from imatcher_core.assignment import unassigned_log_scores
 from imatcher_core.geometry import invert_transform
-from imatcher_core.losses import unassigned_log_scores
 from imatcher_core.matcher import IMatcher
 from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 

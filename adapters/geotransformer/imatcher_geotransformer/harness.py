@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from imatcher_core.geometry import apply_transform
 from imatcher_core.metrics import relative_rotation_error, relative_translation_error
-from imatcher_core.patching import get_patch, unwrap_parallel
+from imatcher_core.plugin.patching import get_patch, unwrap_parallel
 
 from .adapter import TAG, patch, patched, unpatch
 

@@ -19,9 +19,9 @@ from imatcher_geotransformer import (
     unpatch,
 )
 
-from imatcher_core.losses import unassigned_log_scores
+from imatcher_core.assignment import unassigned_log_scores
 from imatcher_core.matcher import IMatcher
-from imatcher_core.patching import adapter_state_dict
+from imatcher_core.plugin.patching import adapter_state_dict
 
 
 def _model(standin, seed=0, **cfg):

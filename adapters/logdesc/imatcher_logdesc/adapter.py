@@ -7,7 +7,7 @@ dict then carries ``scores`` ((B, N+1, M+1) log with dustbin), ``matches0/1``,
 ``matching_scores0/1``, ``desc0/1`` (the final descriptors, (B, D, N)) and ``keypoints0/1``.
 
 Patching the module-level function would change every instance, so this adapter never touches it.
-Instead the instance's class is swapped (:mod:`imatcher_core.patching`) for one whose ``forward``
+Instead the instance's class is swapped (:mod:`imatcher_core.plugin.patching`) for one whose ``forward``
 
 1. runs the original forward with ``sinkhorn_iterations = 0`` for this call only (an instance
    attribute, restored afterwards; skips the 50 wasted iterations and their autograd memory),
@@ -31,7 +31,7 @@ import torch
 from torch import Tensor, nn
 
 from imatcher_core.matcher import IMatcher, IMatcherConfig
-from imatcher_core.patching import (
+from imatcher_core.plugin.patching import (
     apply_patch,
     get_patch,
     is_patched_by,

@@ -46,8 +46,7 @@ from torch import Tensor, nn
 
 from imatcher_core.geometry import invert_transform, make_transform, weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
-from imatcher_core.patching import apply_patch, get_patch, is_patched_by, original_class
-from imatcher_core.registration import (
+from imatcher_core.plugin import (
     AdapterPreset,
     MatchingLayer,
     MatchRecord,
@@ -55,7 +54,6 @@ from imatcher_core.registration import (
     check_build_options,
     iteration_weights,
     last_matches_of,
-    mutual_top1_procrustes,
     patched_context,
     record_gap_loss,
     record_inlier_ratio,
@@ -63,6 +61,8 @@ from imatcher_core.registration import (
     unpatch_model,
     unsupported_model,
 )
+from imatcher_core.plugin.patching import apply_patch, get_patch, is_patched_by, original_class
+from imatcher_core.pose import mutual_top1_procrustes
 
 __all__ = [
     "FLAVORS",
@@ -354,7 +354,7 @@ def patch(
 
     Per instance and idempotent (same options: no change; other options: the previous patch is
     replaced, with fresh iMatcher weights). The matcher is registered as ``net.imatcher`` (a
-    :class:`~imatcher_core.registration.MatchingLayer`; iMatcher weights under
+    :class:`~imatcher_core.plugin.MatchingLayer`; iMatcher weights under
     ``imatcher.imatcher.`` in ``state_dict``); a checkpoint of the unpatched model still loads.
 
     Args:

@@ -17,7 +17,7 @@ from learning3d.models import PPFNet, RPMNet
 from torch import nn
 
 from imatcher_core.geometry import apply_transform, random_transform
-from imatcher_core.patching import adapter_state_dict
+from imatcher_core.plugin.patching import adapter_state_dict
 
 TOL = 1e-6
 M = 48

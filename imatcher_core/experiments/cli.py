@@ -9,9 +9,9 @@ import sys
 
 # subcommand -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "bench": ("imatcher_core.bench", "time and memory of IMatcher against the Sinkhorn layers"),
-    "train": ("imatcher_core.train", "train a patched DCP/RPMNet with the gap loss"),
-    "compare": ("imatcher_core.compare", "A/B: Sinkhorn vs iMatcher on the same model, data and seed"),
+    "bench": ("imatcher_core.experiments.bench", "time and memory of IMatcher against the Sinkhorn layers"),
+    "train": ("imatcher_core.experiments.train", "train a patched DCP/RPMNet with the gap loss"),
+    "compare": ("imatcher_core.experiments.compare", "A/B: Sinkhorn vs iMatcher on the same model, data and seed"),
 }
 
 

@@ -40,8 +40,8 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 
-from .matcher import IMatcher, IMatcherConfig
-from .sinkhorn import LearnableLogOptimalTransport, log_optimal_transport, rpm_sinkhorn
+from ..matcher import IMatcher, IMatcherConfig
+from ..sinkhorn import LearnableLogOptimalTransport, log_optimal_transport, rpm_sinkhorn
 
 __all__ = [
     "BenchRow",

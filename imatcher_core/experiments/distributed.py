@@ -1,6 +1,6 @@
 """Multi-process training helpers: torchrun initialisation, sharded sampling, rank-0 output.
 
-Launch with ``torchrun --nproc_per_node=N -m imatcher_core.cli train ...`` (or ``torchrun
+Launch with ``torchrun --nproc_per_node=N -m imatcher_core.experiments.cli train ...`` (or ``torchrun
 --nnodes=... --node_rank=... --rdzv-endpoint=...`` for several nodes). The process group is built
 from torchrun's environment (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR``,
 ``MASTER_PORT``) with NCCL when the training device is CUDA and gloo otherwise (gloo works on CPU).

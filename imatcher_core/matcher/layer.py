@@ -43,16 +43,25 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, fields
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ._checks import check, check_finite, check_mask, check_points, check_same_device_dtype, check_shape
-from .geometry import apply_transform, procrustes_unchecked
-from .precision import autocast_enabled, exact_matmul
+from .._checks import check, check_finite, check_mask, check_points, check_same_device_dtype, check_shape
+from ..assignment import (
+    MASKED_LOG_SCORE,
+    dual_softmax_normalisers,
+    log_dual_softmax,
+    log_dual_softmax_assignment,
+    pair_mask_or_none,
+    unassigned_log_scores,
+)
+from ..geometry import apply_transform, procrustes_unchecked
+from ..precision import autocast_enabled, exact_matmul
+from .config import ABLATIONS, PRESETS, IMatcherConfig
 
 __all__ = [
     "ABLATIONS",
@@ -64,83 +73,6 @@ __all__ = [
     "log_dual_softmax_assignment",
     "spatial_consistency",
 ]
-
-#: Value written into log-score entries of padded rows/columns (``exp`` gives exactly 0). Finite, as
-#: in GeoTransformer, so that losses and gradients never see ``inf - inf``.
-MASKED_LOG_SCORE = -1e12
-
-
-@dataclass(frozen=True)
-class IMatcherConfig:
-    """Hyper-parameters of :class:`IMatcher`; defaults are the paper's (TUD-L DCP / 3DMatch row)."""
-
-    feature_dim: int = 256  # d: width of every block (paper Table "Training parameters")
-    input_dim: int | None = None  # D: width of the backbone features; None means D == d
-    k: int = 12  # neighbours of the descriptor-space graph (12 on TUD-L/3DMatch/MVP, 32 on KITTI)
-    use_gcnn: bool = True  # ablation "GCNN": EdgeConv local consistency (else a linear projection)
-    use_bilateral: bool = True  # ablation "Bi. Match": paired features [h_i, h_i~] in the matchability
-    use_global_consistency: bool = True  # ablation "G.C": first-order spatial compatibility + h2
-    use_repositioning: bool = True  # ablation "Rep": weighted-Procrustes warp + 3D NN (else argmax S_hat)
-    use_gt_in_training: bool = True  # warp with the GT transform in training when it is given (paper)
-    num_groups: int = 8  # GroupNorm groups in h1 (paper: "Group Normalization", count unspecified)
-    sigma_init: float = 5.0  # initial FOSC temperature; learned as exp(log_sigma)
-    procrustes_eps: float = 1e-6  # degeneracy threshold of the guided Procrustes
-
-    def __post_init__(self) -> None:
-        d = self.feature_dim
-        if d < 4 or d % 4:
-            raise ValueError(f"feature_dim must be a positive multiple of 4 (h2/h3 use d/4, d/2), got {d}")
-        if d % self.num_groups or (2 * d) % self.num_groups:
-            raise ValueError(f"feature_dim={d} must be divisible by num_groups={self.num_groups}")
-        if self.k < 1:
-            raise ValueError(f"k must be >= 1, got {self.k}")
-        if self.input_dim is not None and self.input_dim < 1:
-            raise ValueError(f"input_dim must be positive, got {self.input_dim}")
-        if self.sigma_init <= 0:
-            raise ValueError(f"sigma_init must be positive, got {self.sigma_init}")
-
-    @classmethod
-    def preset(cls, name: str, **overrides: Any) -> IMatcherConfig:
-        """A named configuration from the paper's training table, with overrides.
-
-        Raises:
-            ValueError: unknown preset (the message lists the valid ones).
-        """
-        if name not in PRESETS:
-            raise ValueError(f"unknown preset {name!r}; valid presets: {sorted(PRESETS)}")
-        return cls(**{**PRESETS[name], **overrides})
-
-    @classmethod
-    def ablation(cls, row: str, **overrides: Any) -> IMatcherConfig:
-        """The configuration of ablation row ``"a"``..``"e"`` (paper Table "Performance on KITTI")."""
-        if row not in ABLATIONS:
-            raise ValueError(f"unknown ablation row {row!r}; valid rows: {sorted(ABLATIONS)}")
-        return cls(**{**overrides, **ABLATIONS[row]})
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    def replace(self, **changes: Any) -> IMatcherConfig:
-        return replace(self, **changes)
-
-
-PRESETS: dict[str, dict[str, Any]] = {
-    "tudl_dcp": {"feature_dim": 256, "k": 12},
-    "tudl_rpmnet": {"feature_dim": 96, "k": 12},
-    "mvp_rg": {"feature_dim": 256, "k": 12},
-    "3dmatch": {"feature_dim": 256, "k": 12},
-    "kitti": {"feature_dim": 256, "k": 32},
-}
-
-# Rows of the paper's ablation table: GCNN, Bi. Match, G.C, Rep.
-ABLATIONS: dict[str, dict[str, bool]] = {
-    "a": {"use_gcnn": False, "use_bilateral": False, "use_global_consistency": False, "use_repositioning": False},
-    "b": {"use_gcnn": True, "use_bilateral": False, "use_global_consistency": False, "use_repositioning": False},
-    "c": {"use_gcnn": True, "use_bilateral": True, "use_global_consistency": False, "use_repositioning": False},
-    "d": {"use_gcnn": True, "use_bilateral": True, "use_global_consistency": True, "use_repositioning": False},
-    "e": {"use_gcnn": True, "use_bilateral": True, "use_global_consistency": True, "use_repositioning": True},
-}
-
 
 @dataclass
 class MatchResult:
@@ -168,10 +100,8 @@ class MatchResult:
     def with_dustbin(self, eps: float = 1e-6) -> Tensor:
         """Log-scores with an "unassigned" row/column, :math:`(B, M+1, N+1)`, for the gap loss.
 
-        See :func:`imatcher_core.losses.unassigned_log_scores`.
+        See :func:`imatcher_core.assignment.unassigned_log_scores`.
         """
-        from .losses import unassigned_log_scores
-
         return unassigned_log_scores(self.log_scores, self.src_mask, self.tgt_mask, eps=eps)
 
     def to_dict(self) -> dict[str, Tensor]:
@@ -419,79 +349,6 @@ def _mutual_nearest(a: Tensor, b: Tensor, a_mask: Tensor, b_mask: Tensor) -> tup
             d2.masked_fill_(~(a_mask[:, :, None] & b_mask[:, None, :]), math.inf)
         # ``min(...).indices`` is argmin (first minimum on ties) in a faster kernel.
         return d2.min(dim=2).indices, d2.min(dim=1).indices
-
-
-def _dual_softmax_normalisers(logits: Tensor) -> tuple[Tensor, Tensor]:
-    """Row and column log-normalisers of the dual softmax: ``(B, M, N) -> (B, M), (B, N)``.
-
-    ``logsumexp`` over both axes from one exponential map: ``E_ij = exp(x_ij - m_i)`` with the
-    row maxima ``m_i`` gives ``lse_row_i = m_i + log sum_j E_ij`` and, with ``t = max_i m_i``,
-    ``lse_col_j = t + log sum_i exp(m_i - t) E_ij`` (one GEMV). The shifts are constants for
-    autograd, so the gradients are the two softmaxes, as for ``torch.logsumexp``.
-
-    The column sums lose the terms of rows whose ``exp(m_i - t)`` underflows; each lost term is
-    below the dtype's smallest normal number, so a column sum of at least ``tiny * M / eps`` is
-    exact to rounding. Columns below that (a padded column, or scores spread over more than ~80
-    nats in float32) are recomputed with ``torch.logsumexp``.
-    """
-    with torch.no_grad():
-        row_max = logits.amax(dim=2, keepdim=True)  # (B, M, 1)
-        top = row_max.amax(dim=1, keepdim=True)  # (B, 1, 1)
-        row_weight = (row_max - top).exp_()  # (B, M, 1) in (0, 1]
-    shifted = torch.sub(logits, row_max).exp_()  # (B, M, N), every row's largest entry is 1
-    row_lse = shifted.sum(dim=2).log_() + row_max.squeeze(2)
-    col_sum = torch.bmm(row_weight.transpose(1, 2), shifted).squeeze(1)  # (B, N)
-    info = torch.finfo(logits.dtype)
-    too_small = col_sum < info.tiny * logits.shape[1] / info.eps
-    col_lse = col_sum.log() + top.squeeze(2)
-    if bool(too_small.any()):
-        col_lse = torch.where(too_small, logits.logsumexp(dim=1), col_lse)
-    return row_lse, col_lse
-
-
-def _log_dual_softmax(logits: Tensor, row_norm: Tensor, col_norm: Tensor, pair_mask: Tensor | None) -> Tensor:
-    """``2 logits_ij - row_norm_i - col_norm_j`` (two passes), ``MASKED_LOG_SCORE`` where ``pair_mask`` is False.
-
-    With ``row_norm = lse_row - log tau^X`` and ``col_norm = lse_col - log tau^Y`` this is
-    ``log tau^X_i + log tau^Y_j + log softmax_row + log softmax_col``.
-    """
-    log_s = torch.add(row_norm.neg().unsqueeze(2), logits, alpha=2.0).sub_(col_norm.unsqueeze(1))
-    if pair_mask is not None:
-        log_s = log_s.masked_fill_(~pair_mask, MASKED_LOG_SCORE)
-    return log_s
-
-
-def _pair_mask_or_none(src_mask: Tensor, tgt_mask: Tensor) -> Tensor | None:
-    """``(B, M, N)`` bool mask of real pairs, or ``None`` when every point is real."""
-    if bool(src_mask.all()) and bool(tgt_mask.all()):
-        return None
-    return src_mask[:, :, None] & tgt_mask[:, None, :]
-
-
-def log_dual_softmax_assignment(
-    initial_scores: Tensor,
-    log_src_matchability: Tensor,
-    log_tgt_matchability: Tensor,
-    src_mask: Tensor,
-    tgt_mask: Tensor,
-) -> Tensor:
-    """log S = log tau^X_i + log tau^Y_j + log softmax_row(S_hat)_ij + log softmax_col(S_hat)_ij.
-
-    The log of Eq. (imatcher_eq_softmax) with the matchability matrix of Eq.
-    (imatcher_eq_tau_matrice); padded rows/columns neither receive nor contribute mass.
-
-    Args:
-        initial_scores: :math:`(B, M, N)` S_hat.
-        log_src_matchability: :math:`(B, M)` log tau^X. log_tgt_matchability: :math:`(B, N)`.
-        src_mask: :math:`(B, M)` bool. tgt_mask: :math:`(B, N)` bool.
-
-    Returns:
-        :math:`(B, M, N)` log-scores, ``MASKED_LOG_SCORE`` on padded entries.
-    """
-    pair_mask = _pair_mask_or_none(src_mask, tgt_mask)
-    logits = initial_scores if pair_mask is None else initial_scores.masked_fill(~pair_mask, MASKED_LOG_SCORE)
-    row_lse, col_lse = _dual_softmax_normalisers(logits)
-    return _log_dual_softmax(logits, row_lse - log_src_matchability, col_lse - log_tgt_matchability, pair_mask)
 
 
 def spatial_consistency(points: Tensor, paired_points: Tensor, mask: Tensor, sigma: Tensor) -> Tensor:
@@ -1078,9 +935,9 @@ class IMatcher(nn.Module):
         # 1. Local consistency -> S_hat, and the dual-softmax normalisers every later use shares.
         src_desc, tgt_desc = self.describe_pair(src_feats, tgt_feats, src_mask, tgt_mask)
         s_hat = self.initial_scores(src_desc, tgt_desc)
-        pair_mask = _pair_mask_or_none(src_mask, tgt_mask)  # None when nothing is padded
+        pair_mask = pair_mask_or_none(src_mask, tgt_mask)  # None when nothing is padded
         logits = s_hat if pair_mask is None else s_hat.masked_fill(~pair_mask, MASKED_LOG_SCORE)
-        row_lse, col_lse = _dual_softmax_normalisers(logits)
+        row_lse, col_lse = dual_softmax_normalisers(logits)
 
         # 2. Bilateral pairs: repositioning + 3D nearest neighbours, or the best rows/columns of S_hat.
         valid_transform = torch.ones(src_xyz.shape[0], dtype=torch.bool, device=src_xyz.device)
@@ -1088,7 +945,7 @@ class IMatcher(nn.Module):
             if self.training and gt_transform is not None and cfg.use_gt_in_training:
                 transform = gt_transform
             else:
-                log_dual = _log_dual_softmax(logits, row_lse, col_lse, pair_mask)
+                log_dual = log_dual_softmax(logits, row_lse, col_lse, pair_mask)
                 transform, valid_transform = self.reposition(src_xyz, tgt_xyz, log_dual, src_mask, tgt_mask)
                 del log_dual
             src_pairs, tgt_pairs = _mutual_nearest(apply_transform(transform, src_xyz), tgt_xyz, src_mask, tgt_mask)
@@ -1115,7 +972,7 @@ class IMatcher(nn.Module):
         src_logit, tgt_logit = self.matchability_logits(src_desc, tgt_desc, src_pairs, tgt_pairs, v_hat)
 
         # 5. Fusion: S = (tau^X tau^Y^T) o softmax_row(S_hat) o softmax_col(S_hat).
-        log_scores = _log_dual_softmax(
+        log_scores = log_dual_softmax(
             logits, row_lse - F.logsigmoid(src_logit), col_lse - F.logsigmoid(tgt_logit), pair_mask
         )
         scores = log_scores.exp()

@@ -5,11 +5,11 @@ under the same seed before the matcher is patched in; their fingerprints are che
 reported), the training data and its order (same datasets object, same seeded per-epoch
 permutation), the optimiser recipe and the test pairs. Each variant is trained (or loaded from a
 previous run's ``model.pt``; an interrupted run resumes) and evaluated with
-:func:`imatcher_core.evaluate.evaluate`.
+:func:`imatcher_core.experiments.evaluate.evaluate`.
 
 Without ``--data`` the built-in synthetic TUD-L-style set is used (generated once into the cache).
 ``--quick`` shrinks clouds, set and epochs to finish in minutes on 2 CPU cores
-(:data:`imatcher_core.train.QUICK`); without it the paper's preset is used (for GPUs).
+(:data:`imatcher_core.experiments.train.QUICK`); without it the paper's preset is used (for GPUs).
 ``--ablation`` runs the paper's ablation rows (a)-(e) of the iMatcher next to the Sinkhorn.
 
 Outputs (``--out``, default ``runs/compare-<adapter>-<time>/``): ``table.md``, ``results.json``

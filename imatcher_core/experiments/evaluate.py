@@ -34,8 +34,8 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
-from .correspondences import topk_correspondences
-from .metrics import (
+from ..correspondences import topk_correspondences
+from ..metrics import (
     correspondence_inlier_ratio,
     mvp_recall,
     registration_errors,
@@ -222,7 +222,7 @@ def evaluate(
             per["l_rmse"] += err["l_rmse"].tolist()
         record = adapter.last_match(net)
         per["ir"] += adapter.inlier_ratio(net, gt, thr).double().tolist()
-        from .registration import mutual_top1_mask
+        from ..pose import mutual_top1_mask
 
         per["num_mutual"] += mutual_top1_mask(record.scores, record.src_mask, record.tgt_mask).sum(dim=(1, 2)).tolist()
         step_gt = record.ground_truth(gt).to(record.src_xyz.dtype)

@@ -17,7 +17,7 @@ last checkpoint stopped (bit-identical weights on the same machine, CPU).
 Outputs in ``out_dir``: ``config.json``, ``metrics.jsonl`` (one JSON object per epoch), the
 checkpoints, and ``model.pt`` (final weights + config) once training has finished.
 
-Multi-process: ``torchrun --nproc_per_node=2 -m imatcher_core.cli train ...`` (gloo on CPU, NCCL on
+Multi-process: ``torchrun --nproc_per_node=2 -m imatcher_core.experiments.cli train ...`` (gloo on CPU, NCCL on
 CUDA): the model is wrapped in DistributedDataParallel, each rank reads its shard of every
 epoch's order and the batch size is per process; rank 0 writes the logs and checkpoints.
 """
@@ -42,6 +42,8 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
+from ..geometry import apply_transform
+from ..precision import exact_matmul
 from .checkpoint import (
     atomic_torch_save,
     capture_rng_state,
@@ -61,8 +63,6 @@ from .distributed import (
     cleanup_distributed,
     init_distributed,
 )
-from .geometry import apply_transform
-from .precision import exact_matmul
 
 __all__ = [
     "ADAPTERS",
@@ -235,7 +235,7 @@ def matcher_options(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.ablation is not None:
         if cfg.matcher != "imatcher":
             raise ValueError("ablation rows apply to the iMatcher only (matcher='imatcher')")
-        from .matcher import ABLATIONS
+        from ..matcher import ABLATIONS
 
         if cfg.ablation not in ABLATIONS:
             raise ValueError(f"unknown ablation row {cfg.ablation!r}; valid rows: {sorted(ABLATIONS)}")

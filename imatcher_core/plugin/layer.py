@@ -1,0 +1,284 @@
+"""What a patched model runs and keeps at each matching step: :class:`MatchingLayer` and :class:`MatchRecord`.
+
+:class:`MatchingLayer` is the child module every adapter registers on the model it patches: it
+runs the chosen matcher (``softmax``, ``sinkhorn`` or ``imatcher``) on one matching step and keeps
+a :class:`MatchRecord` of it (the points the matcher saw, in the frame it saw them, and its
+log-scores), so that :func:`record_gap_loss` can train it with MDGAT's gap loss without re-running
+the model.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from .._checks import check
+from ..assignment import MASKED_LOG_SCORE, unassigned_log_scores
+from ..correspondences import ground_truth_matches
+from ..geometry import apply_transform, invert_transform
+from ..losses import gap_loss
+from ..matcher import IMatcher, IMatcherConfig, MatchResult
+from ..pose import mutual_top1_mask, mutual_top1_procrustes, soft_procrustes
+from ..precision import exact_cdist
+from ..sinkhorn import rpm_sinkhorn
+
+__all__ = [
+    "MATCHERS",
+    "MatchRecord",
+    "MatchingLayer",
+    "iteration_weights",
+    "layer_records",
+    "record_gap_loss",
+    "record_inlier_ratio",
+    "step_ground_truth",
+]
+
+@dataclass
+class MatchRecord:
+    """One matching step of a patched model, enough to compute the gap loss afterwards.
+
+    Attributes:
+        matcher: which matcher produced it (``"softmax"``, ``"sinkhorn"``, ``"imatcher"``).
+        log_scores: :math:`(B, M, N)` log of the soft assignment S (``-1e12`` where S is 0).
+        src_xyz: :math:`(B, M, 3)` the source points the matcher saw, in the frame it saw them.
+        tgt_xyz: :math:`(B, N, 3)` the target points it saw.
+        src_mask: :math:`(B, M)` bool. tgt_mask: :math:`(B, N)` bool.
+        src_to_input: :math:`(B, 4, 4)` maps ``src_xyz`` back to the source the user passed in
+            (identity for DCP; RPMNet's iterations see the source moved by the previous
+            estimate). The GT of this step is ``gt_transform @ src_to_input``.
+        reversed: True when the step matched target onto source (DCP with ``cycle=True``, second
+            call): its GT is then ``inverse(gt_transform) @ src_to_input``.
+        iteration: index of the step within the forward pass.
+        result: the full :class:`~imatcher_core.matcher.MatchResult` for the iMatcher, else None.
+    """
+
+    matcher: str
+    log_scores: Tensor
+    src_xyz: Tensor
+    tgt_xyz: Tensor
+    src_mask: Tensor
+    tgt_mask: Tensor
+    src_to_input: Tensor
+    reversed: bool = False
+    iteration: int = 0
+    result: MatchResult | None = field(default=None, repr=False)
+
+    @property
+    def scores(self) -> Tensor:
+        """:math:`(B, M, N)` the soft assignment S."""
+        return self.log_scores.exp()
+
+    @property
+    def log_scores_with_dustbin(self) -> Tensor:
+        """:math:`(B, M+1, N+1)` log-scores with the unassigned mass in a dustbin row/column.
+
+        :func:`imatcher_core.losses.unassigned_log_scores` for every matcher, so that both sides
+        of an A/B comparison are trained with the same loss on the same footing.
+        """
+        return unassigned_log_scores(self.log_scores, self.src_mask, self.tgt_mask)
+
+    def ground_truth(self, gt_transform: Tensor) -> Tensor:
+        """:math:`(B, 4, 4)` the GT mapping ``src_xyz`` onto ``tgt_xyz``, from the input-frame GT (src -> tgt)."""
+        return step_ground_truth(gt_transform.to(self.src_to_input.dtype), self.src_to_input, self.reversed)
+
+
+def step_ground_truth(gt_transform: Tensor, src_to_input: Tensor, reversed: bool = False) -> Tensor:
+    """GT of one matching step: ``gt @ src_to_input`` (``inverse(gt) @ src_to_input`` when reversed).
+
+    Args:
+        gt_transform: :math:`(B, 4, 4)` GT, user's source -> target.
+        src_to_input: :math:`(B, 4, 4)` maps the step's source points to the user's source frame.
+        reversed: the step matched the target onto the source.
+
+    Returns:
+        :math:`(B, 4, 4)`.
+    """
+    gt = invert_transform(gt_transform) if reversed else gt_transform
+    return gt @ src_to_input
+
+
+def record_gap_loss(record: MatchRecord, gt_transform: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
+    """MDGAT's gap loss of one recorded step against the ground-truth pose.
+
+    GT matches: nearest neighbour of each (GT-moved) point within ``threshold``, in both
+    directions (:func:`imatcher_core.correspondences.ground_truth_matches`).
+
+    Args:
+        record: the step.
+        gt_transform: :math:`(B, 4, 4)` GT, user's source -> target.
+        threshold: match radius, in the units of the points.
+        margin: the gap (MDGAT: 0.5).
+
+    Returns:
+        Scalar loss (batch mean).
+    """
+    gt = record.ground_truth(gt_transform)
+    gt0, gt1 = ground_truth_matches(
+        record.src_xyz.detach(), record.tgt_xyz.detach(), gt.detach(), threshold, record.src_mask, record.tgt_mask
+    )
+    return gap_loss(record.log_scores_with_dustbin, gt0, gt1, margin, record.src_mask, record.tgt_mask)
+
+
+@torch.no_grad()
+def record_inlier_ratio(record: MatchRecord, gt_transform: Tensor, threshold: float) -> Tensor:
+    """Share of the mutual top-1 pairs of a step whose GT residual is below ``threshold``.
+
+    Args:
+        record: the step. gt_transform: :math:`(B, 4, 4)` GT, user's source -> target.
+        threshold: inlier radius.
+
+    Returns:
+        :math:`(B,)` inlier ratio (0 for an item without pairs).
+    """
+    keep = mutual_top1_mask(record.scores, record.src_mask, record.tgt_mask)
+    moved = apply_transform(record.ground_truth(gt_transform), record.src_xyz)
+    dist = exact_cdist(moved, record.tgt_xyz)
+    good = (keep & (dist < threshold)).sum(dim=(1, 2)).to(dist.dtype)
+    return good / keep.sum(dim=(1, 2)).clamp_min(1).to(dist.dtype)
+
+
+#: The matchers an adapter can put inside a model.
+MATCHERS = ("softmax", "sinkhorn", "imatcher")
+
+
+class MatchingLayer(nn.Module):
+    """The matcher an adapter registers on a patched model, and what it saw last.
+
+    A child module of the patched model, so ``state_dict``, ``.to()``, ``.train()``/``.eval()``
+    and optimizers see the iMatcher's parameters (``softmax`` and ``sinkhorn`` have none). It
+    keeps the :class:`MatchRecord` of every matching step of the current forward pass and the
+    ground truth given by ``set_ground_truth`` (used by the iMatcher's training-time warp).
+
+    Args:
+        matcher: one of :data:`MATCHERS`.
+        config: the iMatcher's configuration (``matcher="imatcher"`` only).
+        binarize: in evaluation mode, solve from the mutual top-1 pairs instead of the soft
+            correspondences.
+    """
+
+    def __init__(self, matcher: str, config: IMatcherConfig | None = None, binarize: bool = False) -> None:
+        super().__init__()
+        if matcher not in MATCHERS:
+            raise ValueError(f"unknown matcher {matcher!r}; valid matchers: {list(MATCHERS)}")
+        self.matcher = matcher
+        self.binarize = bool(binarize)
+        self.imatcher = IMatcher(config) if matcher == "imatcher" else None
+        self.records: list[MatchRecord] = []
+        self.gt_transform: Tensor | None = None
+
+    def extra_repr(self) -> str:
+        return f"matcher={self.matcher!r}, binarize={self.binarize}"
+
+    def begin(self) -> None:
+        """Forget the records of the previous forward pass."""
+        self.records = []
+
+    @property
+    def use_binarized(self) -> bool:
+        """True when the current mode solves from mutual top-1 pairs (evaluation with ``binarize``)."""
+        return self.binarize and not self.training
+
+    def _step_ground_truth(self, batch: int, src_to_input: Tensor, reversed: bool) -> Tensor | None:
+        if self.gt_transform is None or not self.training:
+            return None
+        gt = self.gt_transform
+        check(
+            tuple(gt.shape) == (batch, 4, 4),
+            f"the ground truth given to set_ground_truth has shape {tuple(gt.shape)} but the batch has "
+            f"{batch} items: call set_ground_truth(net, gt) with a (B, 4, 4) tensor for every batch, or None",
+        )
+        return step_ground_truth(gt.to(device=src_to_input.device, dtype=src_to_input.dtype), src_to_input, reversed)
+
+    def match(
+        self,
+        src_xyz: Tensor,
+        tgt_xyz: Tensor,
+        src_feats: Tensor | None = None,
+        tgt_feats: Tensor | None = None,
+        *,
+        logits: Tensor | None = None,
+        n_iters: int = 5,
+        slack: bool = True,
+        src_to_input: Tensor | None = None,
+        reversed: bool = False,
+    ) -> tuple[Tensor, MatchRecord]:
+        """Run the matcher once and record the step.
+
+        Args:
+            src_xyz: :math:`(B, M, 3)` source points as the matcher sees them.
+            tgt_xyz: :math:`(B, N, 3)` target points.
+            src_feats: :math:`(B, M, D)` source features (iMatcher only).
+            tgt_feats: :math:`(B, N, D)` target features (iMatcher only).
+            logits: :math:`(B, M, N)` the host model's matching logits (softmax: row-softmax of
+                them; sinkhorn: slack Sinkhorn of them). Unused by the iMatcher.
+            n_iters: Sinkhorn iterations. slack: Sinkhorn slack row/column.
+            src_to_input: :math:`(B, 4, 4)` see :class:`MatchRecord` (default identity).
+            reversed: see :class:`MatchRecord`.
+
+        Returns:
+            ``(scores (B, M, N), record)``.
+        """
+        b, m, _ = src_xyz.shape
+        n = tgt_xyz.shape[1]
+        if src_to_input is None:
+            src_to_input = torch.eye(4, dtype=src_xyz.dtype, device=src_xyz.device).expand(b, 4, 4)
+        src_mask = torch.ones(b, m, dtype=torch.bool, device=src_xyz.device)
+        tgt_mask = torch.ones(b, n, dtype=torch.bool, device=src_xyz.device)
+        result = None
+        if self.matcher == "imatcher":
+            check(src_feats is not None and tgt_feats is not None, "the iMatcher needs src_feats and tgt_feats")
+            gt = self._step_ground_truth(b, src_to_input, reversed)
+            result = self.imatcher(src_xyz, tgt_xyz, src_feats, tgt_feats, gt_transform=gt)  # type: ignore[misc]
+            log_scores, scores = result.log_scores, result.scores
+        else:
+            check(logits is not None, f"matcher {self.matcher!r} needs the host model's logits")
+            if self.matcher == "softmax":
+                scores = torch.softmax(logits, dim=2)  # type: ignore[arg-type]
+                log_scores = torch.log_softmax(logits, dim=2)  # type: ignore[arg-type]
+            else:
+                log_scores = rpm_sinkhorn(logits, n_iters=n_iters, slack=slack)  # type: ignore[arg-type]
+                scores = log_scores.exp()
+            log_scores = log_scores.clamp_min(MASKED_LOG_SCORE)
+        record = MatchRecord(
+            matcher=self.matcher,
+            log_scores=log_scores,
+            src_xyz=src_xyz,
+            tgt_xyz=tgt_xyz,
+            src_mask=src_mask,
+            tgt_mask=tgt_mask,
+            src_to_input=src_to_input,
+            reversed=reversed,
+            iteration=len(self.records),
+            result=result,
+        )
+        self.records.append(record)
+        return scores, record
+
+    def solve(self, scores: Tensor, src_xyz: Tensor, tgt_xyz: Tensor) -> tuple[Tensor, Tensor]:
+        """Pose from scores: soft correspondences, or mutual top-1 pairs in evaluation with ``binarize``.
+
+        Args:
+            scores: :math:`(B, M, N)`. src_xyz: :math:`(B, M, 3)`. tgt_xyz: :math:`(B, N, 3)`.
+
+        Returns:
+            ``(transform (B, 4, 4) src -> tgt, valid (B,) bool)``.
+        """
+        if self.use_binarized:
+            transform, valid, _ = mutual_top1_procrustes(scores, src_xyz, tgt_xyz)
+            return transform, valid
+        return soft_procrustes(scores, src_xyz, tgt_xyz)
+
+
+def layer_records(layer: MatchingLayer) -> list[MatchRecord]:
+    """The records of the last forward pass, or a ValueError when there was none."""
+    if not layer.records:
+        raise ValueError("no forward pass since the model was patched: run the model first")
+    return layer.records
+
+
+def iteration_weights(count: int, discount: float) -> list[float]:
+    """RPMNet's loss weights ``discount ** (count - 1 - i)`` over ``count`` iterations."""
+    return [math.pow(discount, count - 1 - i) for i in range(count)]
