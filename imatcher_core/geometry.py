@@ -145,7 +145,10 @@ def procrustes_unchecked(src: Tensor, tgt: Tensor, weights: Tensor, eps: float =
     """:func:`weighted_procrustes` without input validation (for internal hot paths).
 
     Args:
-        src: :math:`(B, M, 3)`; tgt: :math:`(B, M, 3)`; weights: :math:`(B, M)` non-negative.
+        src: :math:`(B, M, 3)` source points.
+        tgt: :math:`(B, M, 3)` their targets.
+        weights: :math:`(B, M)` non-negative.
+        eps: degeneracy threshold (total weight, spread, collinearity).
 
     Returns:
         ``(transform (B, 4, 4), valid (B,) bool)``.
@@ -245,7 +248,9 @@ def random_rotation(
         max_angle: ``None`` draws uniformly (Haar measure) over SO(3) from normalised Gaussian
             quaternions; a value in radians draws a uniformly random axis and an angle
             ``U[0, max_angle]``, as the MVP-RG / RPMNet protocols do.
-        dtype, device, generator: as for ``torch.randn``.
+        dtype: as for ``torch.randn``.
+        device: as for ``torch.randn``.
+        generator: as for ``torch.randn``.
     """
     gen_device = generator.device if generator is not None else device
     if max_angle is None:
@@ -277,8 +282,11 @@ def random_transform(
     device: torch.device | str | None = None,
     generator: torch.Generator | None = None,
 ) -> Tensor:
-    """Random rigid transforms :math:`(B, 4, 4)`: a rotation as in :func:`random_rotation` and a
-    translation of random direction and length ``U[0, max_translation]`` (the MVP-RG ``random_pose``)."""
+    """Random rigid transforms :math:`(B, 4, 4)`.
+
+    A rotation as in :func:`random_rotation` and a translation of random direction and length
+    ``U[0, max_translation]`` (the MVP-RG ``random_pose``).
+    """
     rot = random_rotation(batch, max_angle=max_angle, dtype=torch.float64, device=device, generator=generator)
     gen_device = generator.device if generator is not None else device
     direction = torch.randn(batch, 3, dtype=torch.float64, device=gen_device, generator=generator)
@@ -292,7 +300,9 @@ def rotation_angle(rot_a: Tensor, rot_b: Tensor, degrees: bool = True) -> Tensor
     """Geodesic angle between rotations: ``arccos((tr(R_a^T R_b) - 1) / 2)``, :math:`(...)`.
 
     Args:
-        rot_a, rot_b: :math:`(..., 3, 3)` rotations (or the rotation blocks of 4x4 transforms).
+        rot_a: :math:`(..., 3, 3)` rotations (or the rotation blocks of 4x4 transforms).
+        rot_b: :math:`(..., 3, 3)` likewise.
+        degrees: the angle in degrees (else radians).
     """
     rot_a = rot_a[..., :3, :3]
     rot_b = rot_b[..., :3, :3]

@@ -316,7 +316,9 @@ def registration_recall(
         rre: :math:`(P,)` rotation errors in degrees (for ``"kitti"``).
         rte: :math:`(P,)` translation errors (for ``"kitti"``).
         convention: ``"3dmatch"`` or ``"kitti"``.
-        rmse_threshold, rre_threshold, rte_threshold: strict upper bounds.
+        rmse_threshold: strict upper bound on ``rmse`` (``"3dmatch"``).
+        rre_threshold: strict upper bound on ``rre``, degrees (``"kitti"``).
+        rte_threshold: strict upper bound on ``rte`` (``"kitti"``).
 
     Returns:
         The recall in ``[0, 1]``.
@@ -515,6 +517,13 @@ def summarize_registration(
         src_xyz: :math:`(B, N, 3)` source points (optional).
         src_mask: :math:`(B, N)` bool, False for padded source points.
         inlier_ratios: :math:`(B,)` per-pair inlier ratios (optional).
+        rre_threshold: RRE bound of ``RR_kitti``, degrees.
+        rte_threshold: RTE bound of ``RR_kitti``.
+        rmse_threshold: error bound of ``RR_3dmatch``.
+        rmse_reduction: ``"mean"`` (GeoTransformer's evaluator) or ``"rms"`` for ``RR_3dmatch``.
+        mvp_threshold: L_RMSE bound of ``recall_mvp``.
+        fmr_tau: inlier-ratio threshold of ``FMR``.
+        tudl_length_unit_mm: millimetres per input length unit, for the TUD-L keys (None: none).
 
     Returns:
         A flat dict of python floats.

@@ -82,7 +82,8 @@ def exact_matmul(a: Tensor, b: Tensor) -> Tensor:
     """``a @ b`` with full float32 products whatever the float32 matmul setting.
 
     Args:
-        a: :math:`(..., n, k)`; b: :math:`(..., k, m)`; same dtype and device.
+        a: :math:`(..., n, k)`.
+        b: :math:`(..., k, m)`, same dtype and device.
 
     Returns:
         :math:`(..., n, m)` in the inputs' dtype. Float32 inputs are multiplied in float64 (then

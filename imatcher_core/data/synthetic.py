@@ -117,7 +117,8 @@ def write_synthetic_tudl(
         depth_scale: mm per depth-PNG unit (BOP TUD-L uses 0.1).
         distance_range: range of the object-centre depth, mm.
         noise: add sensor noise and missing pixels.
-        dropout, edge_dropout: missing-pixel probabilities (see :func:`.render.drop_pixels`).
+        dropout: probability of a random missing pixel (see :func:`.render.drop_pixels`).
+        edge_dropout: probability of a missing pixel at a depth edge.
         occluder_prob: probability that a frame gets one or two occluding boxes.
         min_visib_fract: occluders are redrawn (up to 5 times, then dropped) until at least
             this fraction of the object stays visible.
@@ -240,7 +241,8 @@ def visible_points(
 
     Args:
         mesh: the mesh (unit-sphere scale, centred on the origin).
-        points, normals: :math:`(N, 3)` samples of its surface and their normals.
+        points: :math:`(N, 3)` samples of its surface.
+        normals: :math:`(N, 3)` their normals.
         eye: :math:`(3,)` camera centre, outside the unit sphere.
         size: rendered image side in pixels.
         tol: depth tolerance.
@@ -342,7 +344,8 @@ def write_synthetic_mvp(
 
     Args:
         out_dir: a new (or empty) folder.
-        num_train, num_test: numbers of pairs.
+        num_train: number of training pairs.
+        num_test: number of test pairs.
         seed: seed of everything random.
         num_points: points per cloud.
         dense_points: surface samples per mesh before visibility and FPS.

@@ -142,7 +142,7 @@ def _get(mapping: Any, key: str, path: Path, where: str) -> Any:
 
 
 class TUDLPairs(Dataset):
-    """Source-scan / model pairs from a BOP-format TUD-L folder.
+    r"""Source-scan / model pairs from a BOP-format TUD-L folder.
 
     Layout read: ``root/models/{models_info.json, obj_XXXXXX.ply}`` and
     ``root/<split>/<scene:06d>/{scene_camera.json, scene_gt.json, scene_gt_info.json,
@@ -171,7 +171,7 @@ class TUDLPairs(Dataset):
         crop_factor: the crop box is the model's bounding box scaled by this about its centre.
         normal_k: neighbourhood size for the source normals.
 
-    Items are dicts: ``src`` :math:`(num\\_src, 3)`, ``tgt`` :math:`(num\\_tgt, 3)`,
+    Items are dicts: ``src`` :math:`(num\_src, 3)`, ``tgt`` :math:`(num\_tgt, 3)`,
     ``transform`` :math:`(4, 4)` (float32 tensors; ``apply_transform(transform, src)`` lies on the
     target surface), optional ``src_normals`` / ``tgt_normals``, and int ``obj_id``,
     ``scene_id``, ``im_id``, ``gt_id``.
