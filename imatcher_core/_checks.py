@@ -17,6 +17,7 @@ __all__ = [
     "check_finite",
     "check_mask",
     "check_points",
+    "check_rigid_transform",
     "check_same_device_dtype",
     "check_shape",
 ]
@@ -129,3 +130,48 @@ def check_points(x: object, name: str, letter: str, sizes: dict[str, int]) -> di
         raise ValueError(f"{name} is an empty cloud (0 points)")
     check_finite(x, name)
     return sizes
+
+
+def check_rigid_transform(x: object, name: str, batch: int | None = None, *, tol: float | None = None) -> None:
+    """Check a ``(B, 4, 4)`` rigid transform: float dtype, finite, rotation block in SO(3), last row ``0 0 0 1``.
+
+    The rotation block ``R`` must satisfy ``|R^T R - I| <= tol`` element-wise and ``det R > 0``
+    (a reflection is rejected); ``tol`` defaults to ``1e-3`` for float32 / half inputs (what a
+    rotation composed from float32 products keeps) and ``1e-6`` for float64. Zeros, a scaled
+    matrix, a reflection, a random matrix, a bad last row and an integer tensor all raise.
+
+    Args:
+        x: the value to check.
+        name: the argument's name, used in the error message.
+        batch: the expected batch size B (None: any).
+        tol: the orthonormality tolerance (None: from the dtype, as above).
+
+    Raises:
+        TypeError: ``x`` is not a tensor.
+        ValueError: wrong shape, a non-floating dtype, NaN/Inf, or a transform that is not rigid
+            (the message names the first offending batch item).
+    """
+    check_shape(x, ["B" if batch is None else batch, 4, 4], name)
+    x = cast(torch.Tensor, x)
+    if not x.is_floating_point():
+        raise ValueError(f"{name} must be a floating-point tensor, got {x.dtype}")
+    check_finite(x, name)
+    if x.shape[0] == 0:
+        return
+    if tol is None:
+        tol = 1e-6 if x.dtype == torch.float64 else 1e-3
+    t = x.detach().to(torch.float64)
+    rot = t[:, :3, :3]
+    eye = torch.eye(3, dtype=t.dtype, device=t.device)
+    gram_error = (rot.transpose(1, 2) @ rot - eye).abs().amax(dim=(1, 2))  # (B,)
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=t.dtype, device=t.device)
+    row_error = (t[:, 3] - bottom).abs().amax(dim=1)
+    problems = [
+        (gram_error > tol, f"its rotation block is not orthonormal (max |R^T R - I| above {tol:g})"),
+        (torch.linalg.det(rot) <= 0, "its rotation block has det <= 0 (a reflection or a degenerate matrix)"),
+        (row_error > tol, "its last row is not [0, 0, 0, 1]"),
+    ]
+    for bad, what in problems:
+        if bool(bad.any()):
+            item = int(bad.nonzero()[0, 0])
+            raise ValueError(f"{name} is not a rigid transform: in batch item {item}, {what}")
