@@ -117,6 +117,8 @@ class PeakMemory(TorchDispatchMode):
 
 @dataclass
 class BenchRow:
+    """One measured (method, B, M, d) point of the benchmark."""
+
     batch: int
     points: int
     dim: int
@@ -428,6 +430,7 @@ def use_allocator(choice: str) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``imatcher bench``."""
     parser.add_argument("--sizes", type=_ints, default=[256, 768, 2048], help="M=N values (comma-separated)")
     parser.add_argument("--dims", type=_ints, default=[96, 256], help="feature widths d")
     parser.add_argument("--batches", type=_ints, default=[1, 8], help="batch sizes B")
@@ -443,6 +446,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``imatcher bench`` with parsed arguments; returns the exit status."""
     if args.quick:
         args.sizes, args.dims, args.batches = [256, 768], [256], [1]
     allocator = use_allocator(args.allocator)

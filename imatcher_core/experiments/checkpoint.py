@@ -11,7 +11,7 @@ class), so :func:`load_checkpoint` can always use ``torch.load(..., weights_only
   distributed run stores one such state per rank under ``rng_per_rank``;
 * ``config``: the training configuration as a JSON-compatible dict, plus any ``extra`` entries.
 
-Saving writes a temporary file next to the target, flushes and fsyncs it, then ``os.replace``\\ s it
+Saving writes a temporary file next to the target, flushes and fsyncs it, then ``os.replace``-s it
 over the target: a crash or an exception while saving leaves the previous checkpoint intact.
 """
 
@@ -130,7 +130,8 @@ def save_checkpoint(
     Args:
         path: target file; its folder is created.
         model: the (unwrapped) model whose ``state_dict`` is stored.
-        optimizer, scheduler: optional, stored by ``state_dict``.
+        optimizer: optional, stored by ``state_dict``.
+        scheduler: optional, stored by ``state_dict``.
         epoch: number of epochs completed.
         step_in_epoch: batches of epoch ``epoch`` already done (0 at an epoch boundary).
         global_step: optimisation steps done in total.

@@ -1,5 +1,8 @@
-"""The ``imatcher`` command. Each subcommand lives in its own module exposing
-``add_arguments(parser)`` and ``run(args) -> int``; this file only wires them together."""
+"""The ``imatcher`` command.
+
+Each subcommand lives in its own module exposing ``add_arguments(parser)`` and
+``run(args) -> int``; this file only wires them together.
+"""
 
 from __future__ import annotations
 
@@ -16,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``imatcher`` parser with one subparser per shipped subcommand."""
     parser = argparse.ArgumentParser(
         prog="imatcher",
         description="iMatcher, a learned matcher for point cloud registration: benchmark it, train a "
@@ -36,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``imatcher`` console script: parse ``argv`` and run the subcommand; returns its exit status."""
     args = build_parser().parse_args(argv)
     return int(args._run(args) or 0)
 

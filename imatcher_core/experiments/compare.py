@@ -58,6 +58,8 @@ __all__ = ["CompareResult", "add_arguments", "compare", "run", "variants"]
 
 @dataclass
 class CompareResult:
+    """What :func:`compare` wrote: its folder, the markdown table and every variant's evaluation."""
+
     out_dir: Path
     table: str  # markdown
     results: list[EvalResult]
@@ -198,6 +200,7 @@ def compare(
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``imatcher compare`` (those of ``train`` but the matcher's)."""
     p.add_argument("--ablation", action="store_true", help="run the paper's ablation rows (a)-(e) of the iMatcher")
     p.add_argument("--out", default=None, help="output folder (default runs/compare-<adapter>-<time>)")
     p.add_argument("--load-dir", default=None, help="a previous compare folder to load trained variants from")
@@ -208,6 +211,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``imatcher compare`` with parsed arguments; returns the exit status."""
     base = config_from_args(args, matcher="imatcher", ablation=None)
     result = compare(
         base, ablation=args.ablation, out_dir=args.out, load_dir=args.load_dir,

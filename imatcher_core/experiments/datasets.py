@@ -73,6 +73,7 @@ class DataOptions:
     extra: dict[str, Any] = field(default_factory=dict)  # reserved
 
     def to_dict(self) -> dict[str, Any]:
+        """A JSON-compatible dict (``synth_image_size`` as a list)."""
         d = asdict(self)
         d["synth_image_size"] = list(self.synth_image_size)
         return d
@@ -91,6 +92,7 @@ class DataBundle:
 
 
 def default_cache_dir() -> Path:
+    """``$IMATCHER_CACHE``, else ``$XDG_CACHE_HOME/imatcher`` or ``~/.cache/imatcher``."""
     if os.environ.get("IMATCHER_CACHE"):
         return Path(os.environ["IMATCHER_CACHE"]).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
@@ -189,6 +191,7 @@ class WithNormals(Dataset):
         return len(self.base)  # type: ignore[arg-type]
 
     def set_epoch(self, epoch: int) -> None:
+        """Pass the epoch on to the wrapped dataset."""
         if hasattr(self.base, "set_epoch"):
             self.base.set_epoch(epoch)
 
@@ -226,6 +229,7 @@ class LimitedRotation(Dataset):
         return len(self.base)  # type: ignore[arg-type]
 
     def set_epoch(self, epoch: int) -> None:
+        """Draw this epoch's per-item randomness from ``epoch`` (and pass it on to the wrapped dataset)."""
         self.epoch = int(epoch)
         if hasattr(self.base, "set_epoch"):
             self.base.set_epoch(epoch)

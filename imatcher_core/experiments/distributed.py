@@ -45,10 +45,12 @@ class DistInfo:
 
     @property
     def distributed(self) -> bool:
+        """More than one process."""
         return self.world_size > 1
 
     @property
     def is_main(self) -> bool:
+        """Rank 0, the process that writes logs and checkpoints."""
         return self.rank == 0
 
 
@@ -96,6 +98,7 @@ def cleanup_distributed() -> None:
 
 
 def barrier() -> None:
+    """Wait for every process (nothing to do without a process group)."""
     if dist.is_available() and dist.is_initialized():
         dist.barrier()
 
@@ -166,6 +169,7 @@ class EpochSampler(Sampler[int]):
         self.skip = 0
 
     def set_epoch(self, epoch: int, skip: int = 0) -> None:
+        """Use the order of ``epoch``, leaving out its first ``skip`` items (a resumed epoch)."""
         self.epoch = int(epoch)
         self.skip = max(0, int(skip))
 

@@ -64,6 +64,7 @@ class EvalResult:
     settings: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
+        """A JSON-compatible dict (non-finite numbers as ``None``; samples left out)."""
         return {
             "name": self.name,
             "kind": self.kind,
@@ -165,6 +166,7 @@ def evaluate(
         topk_counts: numbers of correspondences for the IR curve.
         picture_indices: dataset indices whose points and estimates are kept for pictures.
         progress: tqdm bar.
+        num_workers: data-loader worker processes.
 
     Returns:
         An :class:`EvalResult`.

@@ -112,8 +112,10 @@ PAIRED = {
 
 def paired_stats(base: EvalResult, new: EvalResult, key: str, higher_is_better: bool,
                  resamples: int = 2000, seed: int = 0) -> dict[str, float]:  # fmt: skip
-    """Paired comparison over the same test pairs: mean of ``new - base``, a 95 % bootstrap interval
-    (seeded, over pairs), and the share of pairs where ``new`` is better / worse (ties excluded).
+    """Paired comparison over the same test pairs.
+
+    The mean of ``new - base``, a 95 % bootstrap interval (seeded, over pairs), and the share of
+    pairs where ``new`` is better / worse (ties excluded).
 
     Non-finite values (failed estimates) are dropped pairwise.
     """

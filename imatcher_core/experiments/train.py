@@ -26,12 +26,14 @@ from __future__ import annotations
 
 import argparse
 import copy
+import enum
 import importlib
 import json
 import math
 import os
 import random
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from types import ModuleType
@@ -44,6 +46,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..geometry import apply_transform
 from ..precision import exact_matmul
+from . import registry
 from .checkpoint import (
     atomic_torch_save,
     capture_rng_state,
@@ -65,7 +68,6 @@ from .distributed import (
 )
 
 __all__ = [
-    "ADAPTERS",
     "QUICK",
     "TrainConfig",
     "TrainResult",
@@ -80,8 +82,6 @@ __all__ = [
     "train",
 ]
 
-#: adapter name -> importable module exposing build_model/patch/estimate/gap_loss/...
-ADAPTERS = {"dcp": "imatcher_dcp", "rpmnet": "imatcher_rpmnet"}
 
 #: The ``--quick`` preset: small clouds, a small synthetic TUD-L set and few epochs, so that a full
 #: Sinkhorn-vs-iMatcher comparison finishes in minutes on 2 CPU cores. Chosen for run time only
@@ -103,12 +103,31 @@ QUICK: dict[str, dict[str, Any]] = {
 
 
 def load_adapter(name: str | ModuleType) -> ModuleType:
-    """The adapter module for ``"dcp"`` / ``"rpmnet"`` (a module is returned unchanged)."""
+    """The trainable adapter called ``name``, from the registry (a module is returned unchanged).
+
+    Raises:
+        ValueError: for a name the registry does not know, or an adapter without the trainer protocol
+            (:data:`.registry.TRAINER_PROTOCOL`); the message lists the trainable adapters.
+    """
     if isinstance(name, ModuleType):
         return name
-    if name not in ADAPTERS:
-        raise ValueError(f"unknown adapter {name!r}; valid adapters: {sorted(ADAPTERS)}")
-    return importlib.import_module(ADAPTERS[name])
+    if name not in registry.adapter_names():
+        raise ValueError(f"unknown adapter {name!r}; valid adapters: {registry.trainable_adapters()}")
+    module = registry.get_adapter(name)
+    missing = registry.missing_for_training(module)
+    if missing:
+        raise ValueError(f"adapter {name!r} cannot be trained (it lacks {', '.join(missing)}); "
+                         f"valid adapters: {registry.trainable_adapters()}")  # fmt: skip
+    return module
+
+
+def __getattr__(name: str) -> Any:
+    """``ADAPTERS``, deprecated: the trainable adapters' names -> modules, from the registry."""
+    if name == "ADAPTERS":
+        warnings.warn("imatcher_core.experiments.train.ADAPTERS is deprecated; use "
+                      "imatcher_core.experiments.registry.trainable_adapters()", DeprecationWarning, stacklevel=2)
+        return {n: registry.get_adapter(n).__name__ for n in registry.trainable_adapters()}
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass
@@ -146,12 +165,14 @@ class TrainConfig:
     threads: int | None = None  # torch intra-op threads (None: torch's default); 1 avoids oversubscription
 
     def to_dict(self) -> dict[str, Any]:
+        """A JSON-compatible dict (the ``config`` of ``config.json`` and of checkpoints)."""
         d = asdict(self)
         d["data_options"] = self.data_options.to_dict()
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """The config :meth:`to_dict` gave (unknown keys are ignored)."""
         d = dict(d)
         opts = dict(d.pop("data_options", {}) or {})
         if "synth_image_size" in opts:
@@ -162,6 +183,8 @@ class TrainConfig:
 
 @dataclass
 class TrainResult:
+    """What :func:`train` returns: the model, the configuration and values used, the log and where it all is."""
+
     model: nn.Module  # the trained (patched) model, on the training device
     config: TrainConfig
     resolved: dict[str, Any]  # the preset values actually used (epochs, batch size, lr, ...)
@@ -176,6 +199,7 @@ class TrainResult:
 
 
 def seed_everything(seed: int) -> None:
+    """Seed python's ``random``, numpy's global stream and torch."""
     random.seed(seed)
     np.random.seed(seed % 2**32)  # noqa: NPY002 - seed the legacy global stream third-party code uses
     torch.manual_seed(seed)
@@ -245,13 +269,17 @@ def matcher_options(cfg: TrainConfig) -> dict[str, Any]:
     return opts
 
 
-def _warm_imports() -> None:
-    """Import learning3d before seeding: its import builds default modules and consumes the RNG,
-    which would otherwise make the first model built in a process differ from later ones."""
-    try:
-        importlib.import_module("learning3d.models")
-    except ImportError:  # an adapter that does not use learning3d
-        pass
+def _warm_imports(adapter: ModuleType) -> None:
+    """Import the adapter's warm-up modules (:func:`.registry.warm_imports`) before seeding.
+
+    Some imports build default modules and consume the RNG (learning3d's does), which would
+    otherwise make the first model built in a process differ from later ones.
+    """
+    for module in registry.warm_imports(adapter):
+        try:
+            importlib.import_module(module)
+        except ImportError:  # an optional dependency that is not installed
+            pass
 
 
 def build_patched_model(cfg: TrainConfig, adapter: ModuleType | None = None) -> tuple[nn.Module, str]:
@@ -261,7 +289,7 @@ def build_patched_model(cfg: TrainConfig, adapter: ModuleType | None = None) -> 
         ``(model, fingerprint of the backbone's initial weights)``; the model is on the CPU.
     """
     adapter = load_adapter(adapter or cfg.adapter)
-    _warm_imports()
+    _warm_imports(adapter)
     seed_everything(cfg.seed)
     net = adapter.build_model(cfg.preset, **cfg.model_overrides)
     fingerprint = state_fingerprint(net.state_dict())
@@ -369,6 +397,303 @@ def make_loader(
 # ---------------------------------------------------------------------------------------------- train
 
 
+@dataclass
+class _Run:
+    """The state of one training run, shared by its steps (set-up, resume, epoch, step, checkpoint).
+
+    The counters (``start_*``, ``global_step``), ``epoch_sums`` and ``history`` change as the run goes.
+    """
+
+    cfg: TrainConfig
+    adapter: ModuleType
+    info: DistInfo
+    hp: dict[str, Any]
+    out: Path
+    cfg_dict: dict[str, Any]
+    bundle: DataBundle
+    net: nn.Module
+    fingerprint: str
+    params: list[nn.Parameter]
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    start_epoch: int = 0
+    start_step: int = 0
+    global_step: int = 0
+    epoch_sums: dict[str, float] = field(default_factory=dict)
+    history: list[dict[str, Any]] = field(default_factory=list)
+    resumed: bool = False
+
+    @property
+    def device(self) -> torch.device:
+        """The training device of this process."""
+        return self.info.device
+
+    @property
+    def ckpt_path(self) -> Path:
+        """``<out>/checkpoints/last.pt``."""
+        return self.out / "checkpoints" / "last.pt"
+
+    @property
+    def log_path(self) -> Path:
+        """``<out>/metrics.jsonl``."""
+        return self.out / "metrics.jsonl"
+
+    @property
+    def model_path(self) -> Path:
+        """``<out>/model.pt``, written once training has finished."""
+        return self.out / "model.pt"
+
+    def result(self, finished: bool, epochs_run: int = 0) -> TrainResult:
+        """The :class:`TrainResult` of the run as it stands."""
+        return TrainResult(self.net, self.cfg, self.hp, self.history, self.out, finished, self.fingerprint,
+                           epochs_run)  # fmt: skip
+
+
+def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | None,
+            dist_info: DistInfo | None) -> _Run:  # fmt: skip
+    """Set-up: threads, process group, hyper-parameters, output folder, data, model and optimizer.
+
+    The data is resolved before the model is built, so that resolving it does not consume the RNG
+    streams a resumed run restores afterwards.
+    """
+    adapter_mod = load_adapter(adapter or cfg.adapter)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    info = dist_info or init_distributed(cfg.device)
+    hp = resolve_hparams(cfg, adapter_mod)
+    out = Path(cfg.out_dir)
+    if info.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+    cfg_dict = cfg.to_dict()
+    bundle = data or resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
+    net, fingerprint = build_patched_model(cfg, adapter_mod)
+    net.to(info.device)
+    params = [p for p in net.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=hp["lr"], weight_decay=hp["weight_decay"])
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=hp["lr_decay"])
+    return _Run(cfg, adapter_mod, info, hp, out, cfg_dict, bundle, net, fingerprint, params, optimizer, scheduler)
+
+
+def _resume(run: _Run) -> None:
+    """Resume: restore model, optimizer, scheduler, counters and RNG states from ``last.pt``.
+
+    The RNG states are the checkpointing rank's own when the world size is unchanged; with another
+    world size each rank continues with a fresh, still deterministic stream. Log lines written after
+    the checkpoint (a kill between the two writes) are dropped.
+
+    Raises:
+        ValueError: when the checkpoint belongs to a run with another configuration.
+    """
+    cfg, info = run.cfg, run.info
+    ckpt = load_checkpoint(run.ckpt_path, map_location=run.device)
+    if _comparable(json.loads(json.dumps(ckpt.get("config", {})))) != _comparable(json.loads(json.dumps(run.cfg_dict))):
+        raise ValueError(
+            f"{run.ckpt_path} belongs to a run with another configuration; use a new out_dir or the same options"
+        )
+    run.net.load_state_dict(ckpt["model"])
+    run.optimizer.load_state_dict(ckpt["optimizer"])
+    run.scheduler.load_state_dict(ckpt["scheduler"])
+    run.start_epoch, run.start_step, run.global_step = ckpt["epoch"], ckpt["step_in_epoch"], ckpt["global_step"]
+    extra = ckpt.get("extra", {})
+    run.epoch_sums = dict(extra.get("epoch_sums", {}))
+    run.fingerprint = extra.get("backbone_fingerprint", run.fingerprint)
+    per_rank = ckpt.get("rng_per_rank")
+    if per_rank is not None and len(per_rank) == info.world_size:
+        restore_rng_state(per_rank[info.rank])
+    elif info.world_size == 1:
+        restore_rng_state(ckpt["rng"])
+    else:  # another world size: continue with a fresh, still deterministic, per-rank stream
+        seed_everything(cfg.seed * 1000 + run.start_epoch * 10 + info.rank)
+    run.resumed = True
+    if info.is_main:
+        run.history = [r for r in _read_jsonl(run.log_path) if r.get("epoch", 0) <= run.start_epoch]
+        _write_jsonl_atomic(run.log_path, run.history)
+
+
+def _start_fresh(run: _Run) -> None:
+    """A new run: drop an old ``metrics.jsonl`` and write ``config.json`` (rank 0 only)."""
+    if run.info.is_main:
+        if run.log_path.exists():
+            run.log_path.unlink()
+        (run.out / "config.json").write_text(json.dumps(
+            {"config": run.cfg_dict, "resolved": run.hp, "backbone_fingerprint": run.fingerprint}, indent=1))
+
+
+def _start(run: _Run) -> None:
+    """Resume from ``last.pt`` when asked and present, else start fresh; then seed each rank of a new run.
+
+    A new multi-process run seeds each rank differently (dropout etc. differ) but reproducibly.
+    """
+    if run.cfg.resume and run.ckpt_path.exists():
+        _resume(run)
+    else:
+        _start_fresh(run)
+    if not run.resumed and run.info.world_size > 1:
+        torch.manual_seed(run.cfg.seed * 1000 + 7 + run.info.rank)
+
+
+def _step_module(run: _Run) -> nn.Module:
+    """The training objective as a module, wrapped in DistributedDataParallel on several processes."""
+    step_module: nn.Module = _TrainStep(run.net, run.adapter, run.cfg.adapter, run.hp["gap_threshold"],
+                                        run.hp["gap_margin"], run.cfg.pose_loss_weight)  # fmt: skip
+    if run.info.distributed:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        broadcast_module_state(run.net)
+        step_module = DDP(
+            step_module,
+            device_ids=[run.device.index] if run.device.type == "cuda" else None,
+            find_unused_parameters=True,
+        )
+    return step_module
+
+
+def _checkpoint(run: _Run, epoch_done: int, step_in_epoch: int, sums: dict[str, float]) -> None:
+    """Checkpoint: write ``last.pt`` atomically (rank 0) with every rank's RNG state.
+
+    A collective: every rank must call it. ``epoch_done`` epochs and ``step_in_epoch`` steps of the
+    next one are done; ``sums`` are that epoch's running sums.
+    """
+    states = all_gather_objects(capture_rng_state())
+    if run.info.is_main:
+        save_checkpoint(
+            run.ckpt_path, model=run.net, optimizer=run.optimizer, scheduler=run.scheduler, epoch=epoch_done,
+            step_in_epoch=step_in_epoch, global_step=run.global_step, config=run.cfg_dict, rng=states[0],
+            rng_per_rank=states if run.info.world_size > 1 else None,
+            extra={"epoch_sums": dict(sums), "backbone_fingerprint": run.fingerprint},
+        )  # fmt: skip
+    barrier()
+
+
+def _step(run: _Run, step_module: nn.Module, batch: dict[str, Any]) -> Tensor:
+    """Step: one optimizer step on ``batch``, skipped (on every rank) when the loss or a gradient is not finite.
+
+    Adds the batch to ``run.epoch_sums`` and counts the step in ``run.global_step``.
+
+    Returns:
+        The ``(loss, gap loss, pose loss)`` of the batch, averaged over the ranks (float64).
+    """
+    run.optimizer.zero_grad(set_to_none=True)
+    loss, gap, pose = step_module(batch)
+    loss.backward()
+    ok = _grads_finite(run.params) and bool(torch.isfinite(loss.detach()))
+    if run.info.distributed:  # every rank must take the same decision
+        ok = bool(all_reduce_mean(torch.tensor([float(ok)], device=run.device)).item() == 1.0)
+    if ok:
+        if run.cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(run.params, run.cfg.grad_clip)
+        run.optimizer.step()
+    stats = all_reduce_mean(torch.stack([loss.detach(), gap, pose]).double())
+    _accumulate(run.epoch_sums, stats, ok, len(batch["src"]))
+    run.global_step += 1
+    return stats
+
+
+def _accumulate(sums: dict[str, float], stats: Tensor, ok: bool, n: int) -> None:
+    """Add one step of ``n`` pairs to an epoch's running sums (non-finite losses are left out)."""
+    for key, val in zip(("loss", "gap_loss", "pose_loss"), stats.tolist()):
+        if math.isfinite(val):
+            sums[key] = sums.get(key, 0.0) + val * n
+    sums["pairs"] = sums.get("pairs", 0.0) + n
+    sums["finite_pairs"] = sums.get("finite_pairs", 0.0) + (n if ok else 0)
+    sums["skipped_steps"] = sums.get("skipped_steps", 0.0) + (0 if ok else 1)
+
+
+def _epoch_loader(run: _Run, sampler: EpochSampler, epoch: int, skip: int) -> DataLoader:
+    """The loader of ``epoch``, past its first ``skip`` batches (a resumed epoch).
+
+    A fresh loader per epoch with its own seeded generator: the global RNG is not consumed.
+    """
+    sampler.set_epoch(epoch, skip=skip * run.hp["batch_size"])
+    if hasattr(run.bundle.train, "set_epoch"):
+        run.bundle.train.set_epoch(epoch)
+    return make_loader(run.bundle.train, run.hp["batch_size"], sampler, run.cfg.num_workers, seed=run.cfg.seed + epoch)
+
+
+class _EpochEnd(enum.Enum):
+    """How :func:`_epoch` ended."""
+
+    COMPLETE = "complete"  # every batch done
+    STOPPED = "stopped"  # stop_after_steps reached on the epoch's last batch: the epoch is complete
+    INTERRUPTED = "interrupted"  # stop_after_steps reached inside the epoch (checkpointed there)
+
+
+def _epoch(run: _Run, step_module: nn.Module, sampler: EpochSampler, epoch: int,
+           batches_per_epoch: int) -> _EpochEnd:  # fmt: skip
+    """Epoch: the steps of ``epoch`` (from ``run.start_step`` when it is the resumed one).
+
+    Checkpoints every ``save_every_steps`` steps inside the epoch, and where ``stop_after_steps``
+    stops the run inside the epoch.
+
+    Returns:
+        How the epoch ended (see :class:`_EpochEnd`).
+    """
+    from tqdm.auto import tqdm
+
+    cfg = run.cfg
+    skip = run.start_step if epoch == run.start_epoch else 0
+    if skip == 0:
+        run.epoch_sums = {}
+    loader = _epoch_loader(run, sampler, epoch, skip)
+    run.net.train()
+    bar = tqdm(loader, total=len(loader), initial=0, desc=f"{cfg.matcher} epoch {epoch + 1}/{run.hp['epochs']}",
+               disable=not (cfg.progress and run.info.is_main), leave=False, dynamic_ncols=True)  # fmt: skip
+    step_in_epoch = skip
+    stopped = False
+    for batch in bar:
+        stats = _step(run, step_module, batch)
+        step_in_epoch += 1
+        bar.set_postfix(loss=f"{stats[0].item():.4f}", lr=f"{run.optimizer.param_groups[0]['lr']:.2e}")
+        if cfg.save_every_steps and run.global_step % cfg.save_every_steps == 0 and step_in_epoch < batches_per_epoch:
+            _checkpoint(run, epoch, step_in_epoch, run.epoch_sums)
+        if cfg.stop_after_steps is not None and run.global_step >= cfg.stop_after_steps:
+            stopped = True
+            break
+    bar.close()
+    if not stopped:
+        return _EpochEnd.COMPLETE
+    if step_in_epoch < batches_per_epoch:
+        _checkpoint(run, epoch, step_in_epoch, run.epoch_sums)
+        return _EpochEnd.INTERRUPTED
+    return _EpochEnd.STOPPED
+
+
+def _end_epoch(run: _Run, epoch: int, t_epoch: float) -> None:
+    """After an epoch's steps: learning-rate decay, BatchNorm sync, the ``metrics.jsonl`` record, a checkpoint."""
+    lr_used = run.optimizer.param_groups[0]["lr"]
+    if (epoch + 1) % run.hp["lr_decay_every"] == 0:
+        run.scheduler.step()
+    if run.info.distributed:  # BatchNorm statistics: rank 0's for everybody
+        broadcast_module_state(run.net)
+    sums = run.epoch_sums
+    pairs = max(sums.get("finite_pairs", 0.0), 1.0)
+    record = {
+        "epoch": epoch + 1,
+        "global_step": run.global_step,
+        "loss": sums.get("loss", float("nan")) / pairs,
+        "gap_loss": sums.get("gap_loss", float("nan")) / pairs,
+        "pose_loss": sums.get("pose_loss", float("nan")) / pairs,
+        "lr": lr_used,
+        "pairs": int(sums.get("pairs", 0)),
+        "skipped_steps": int(sums.get("skipped_steps", 0)),
+        "epoch_time_s": round(time.time() - t_epoch, 3),
+        "world_size": run.info.world_size,
+        "matcher": run.cfg.matcher,
+    }
+    if run.info.is_main:
+        run.history.append(record)
+        with run.log_path.open("a") as fh:
+            fh.write(json.dumps(record) + "\n")
+    _checkpoint(run, epoch + 1, 0, {})
+
+
+def _finish_resumed(run: _Run) -> TrainResult:
+    """A resumed run whose epochs were all done: write ``model.pt`` if a kill prevented it, train nothing."""
+    if run.info.is_main and not run.model_path.exists():
+        _save_final(run.model_path, run.net, run.cfg_dict, run.hp, run.fingerprint)
+    return run.result(True)
+
+
 def train(
     cfg: TrainConfig,
     *,
@@ -377,6 +702,10 @@ def train(
     dist_info: DistInfo | None = None,
 ) -> TrainResult:
     """Train one model (see the module docstring). Usable from Python; the CLI calls it.
+
+    The steps: :func:`_set_up`, :func:`_start` (:func:`_resume` or :func:`_start_fresh`), then per
+    epoch :func:`_epoch` (its :func:`_step` calls, :func:`_checkpoint` inside the epoch when asked)
+    and :func:`_end_epoch` (log record and checkpoint), and ``model.pt`` once every epoch is done.
 
     Args:
         cfg: the run's configuration.
@@ -388,183 +717,34 @@ def train(
         A :class:`TrainResult`; when the run had already finished (``model.pt`` present and
         ``resume``), the trained model is loaded and returned without training.
     """
-    from tqdm.auto import tqdm
-
-    adapter_mod = load_adapter(adapter or cfg.adapter)
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
-    info = dist_info or init_distributed(cfg.device)
-    device = info.device
-    hp = resolve_hparams(cfg, adapter_mod)
-    out = Path(cfg.out_dir)
-    ckpt_path = out / "checkpoints" / "last.pt"
-    log_path = out / "metrics.jsonl"
-    if info.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-    cfg_dict = cfg.to_dict()
-
-    # Data first: resolving it must not consume the RNG streams a resumed run restores below.
-    bundle = data or resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
-    net, fingerprint = build_patched_model(cfg, adapter_mod)
-    net.to(device)
-    params = [p for p in net.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=hp["lr"], weight_decay=hp["weight_decay"])
-    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=hp["lr_decay"])
-
-    start_epoch, start_step, global_step = 0, 0, 0
-    epoch_sums: dict[str, float] = {}
-    history: list[dict[str, Any]] = []
-    resumed = False
-    if cfg.resume and ckpt_path.exists():
-        ckpt = load_checkpoint(ckpt_path, map_location=device)
-        if _comparable(json.loads(json.dumps(ckpt.get("config", {})))) != _comparable(json.loads(json.dumps(cfg_dict))):
-            raise ValueError(
-                f"{ckpt_path} belongs to a run with another configuration; use a new out_dir or the same options"
-            )
-        net.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        start_epoch, start_step, global_step = ckpt["epoch"], ckpt["step_in_epoch"], ckpt["global_step"]
-        extra = ckpt.get("extra", {})
-        epoch_sums = dict(extra.get("epoch_sums", {}))
-        fingerprint = extra.get("backbone_fingerprint", fingerprint)
-        per_rank = ckpt.get("rng_per_rank")
-        if per_rank is not None and len(per_rank) == info.world_size:
-            restore_rng_state(per_rank[info.rank])
-        elif info.world_size == 1:
-            restore_rng_state(ckpt["rng"])
-        else:  # another world size: continue with a fresh, still deterministic, per-rank stream
-            seed_everything(cfg.seed * 1000 + start_epoch * 10 + info.rank)
-        resumed = True
-        if info.is_main:  # drop log lines written after the checkpoint (a kill between the two)
-            history = [r for r in _read_jsonl(log_path) if r.get("epoch", 0) <= start_epoch]
-            _write_jsonl_atomic(log_path, history)
-    elif info.is_main:
-        if log_path.exists():
-            log_path.unlink()
-        (out / "config.json").write_text(json.dumps({"config": cfg_dict, "resolved": hp,
-                                                     "backbone_fingerprint": fingerprint}, indent=1))  # fmt: skip
-    if not resumed and info.world_size > 1:  # seed per rank so dropout etc. differ but stay reproducible
-        torch.manual_seed(cfg.seed * 1000 + 7 + info.rank)
-
-    model_path = out / "model.pt"
-    epochs = hp["epochs"]
-    if resumed and start_epoch >= epochs:
-        finished = True
-        if info.is_main and not model_path.exists():
-            _save_final(model_path, net, cfg_dict, hp, fingerprint)
-        return TrainResult(net, cfg, hp, history, out, True, fingerprint)
-
-    train_set = bundle.train
-    sampler = EpochSampler(len(train_set), num_replicas=info.world_size, rank=info.rank, shuffle=True, seed=cfg.seed)
-    batches_per_epoch = math.ceil(sampler.per_rank / hp["batch_size"])
-
-    step_module: nn.Module = _TrainStep(net, adapter_mod, cfg.adapter, hp["gap_threshold"], hp["gap_margin"],
-                                        cfg.pose_loss_weight)  # fmt: skip
-    if info.distributed:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        broadcast_module_state(net)
-        step_module = DDP(
-            step_module,
-            device_ids=[device.index] if device.type == "cuda" else None,
-            find_unused_parameters=True,
-        )
-
-    def checkpoint(epoch_done: int, step_in_epoch: int, sums: dict[str, float]) -> None:
-        states = all_gather_objects(capture_rng_state())  # collective: every rank calls it
-        if info.is_main:
-            save_checkpoint(
-                ckpt_path, model=net, optimizer=optimizer, scheduler=scheduler, epoch=epoch_done,
-                step_in_epoch=step_in_epoch, global_step=global_step, config=cfg_dict, rng=states[0],
-                rng_per_rank=states if info.world_size > 1 else None,
-                extra={"epoch_sums": dict(sums), "backbone_fingerprint": fingerprint},
-            )  # fmt: skip
-        barrier()
-
+    run = _set_up(cfg, data, adapter, dist_info)
+    _start(run)
+    epochs = run.hp["epochs"]
+    if run.resumed and run.start_epoch >= epochs:
+        return _finish_resumed(run)
+    sampler = EpochSampler(len(run.bundle.train), num_replicas=run.info.world_size, rank=run.info.rank, shuffle=True,
+                           seed=cfg.seed)  # fmt: skip
+    batches_per_epoch = math.ceil(sampler.per_rank / run.hp["batch_size"])
+    step_module = _step_module(run)
     finished = True
     epochs_run = 0
     t_start = time.time()
-    for epoch in range(start_epoch, epochs):
-        skip = start_step if epoch == start_epoch else 0
-        if skip == 0:
-            epoch_sums = {}
-        sampler.set_epoch(epoch, skip=skip * hp["batch_size"])
-        if hasattr(train_set, "set_epoch"):
-            train_set.set_epoch(epoch)
-        # A fresh loader per epoch with its own seeded generator: the global RNG is not consumed.
-        loader = make_loader(train_set, hp["batch_size"], sampler, cfg.num_workers, seed=cfg.seed + epoch)
-        net.train()
+    for epoch in range(run.start_epoch, epochs):
         t_epoch = time.time()
-        bar = tqdm(loader, total=len(loader), initial=0, desc=f"{cfg.matcher} epoch {epoch + 1}/{epochs}",
-                   disable=not (cfg.progress and info.is_main), leave=False, dynamic_ncols=True)  # fmt: skip
-        step_in_epoch = skip
-        stopped = False
-        for batch in bar:
-            optimizer.zero_grad(set_to_none=True)
-            loss, gap, pose = step_module(batch)
-            loss.backward()
-            ok = _grads_finite(params) and bool(torch.isfinite(loss.detach()))
-            if info.distributed:  # every rank must take the same decision
-                ok = bool(all_reduce_mean(torch.tensor([float(ok)], device=device)).item() == 1.0)
-            if ok:
-                if cfg.grad_clip:
-                    torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-                optimizer.step()
-            stats = torch.stack([loss.detach(), gap, pose]).double()
-            stats = all_reduce_mean(stats)
-            n = len(batch["src"])
-            for key, val in zip(("loss", "gap_loss", "pose_loss"), stats.tolist()):
-                if math.isfinite(val):
-                    epoch_sums[key] = epoch_sums.get(key, 0.0) + val * n
-            epoch_sums["pairs"] = epoch_sums.get("pairs", 0.0) + n
-            epoch_sums["finite_pairs"] = epoch_sums.get("finite_pairs", 0.0) + (n if ok else 0)
-            epoch_sums["skipped_steps"] = epoch_sums.get("skipped_steps", 0.0) + (0 if ok else 1)
-            global_step += 1
-            step_in_epoch += 1
-            bar.set_postfix(loss=f"{stats[0].item():.4f}", lr=f"{optimizer.param_groups[0]['lr']:.2e}")
-            if cfg.save_every_steps and global_step % cfg.save_every_steps == 0 and step_in_epoch < batches_per_epoch:
-                checkpoint(epoch, step_in_epoch, epoch_sums)
-            if cfg.stop_after_steps is not None and global_step >= cfg.stop_after_steps:
-                stopped = True
-                break
-        bar.close()
-        if stopped and step_in_epoch < batches_per_epoch:
-            checkpoint(epoch, step_in_epoch, epoch_sums)
+        end = _epoch(run, step_module, sampler, epoch, batches_per_epoch)
+        if end is _EpochEnd.INTERRUPTED:
             finished = False
             break
-        lr_used = optimizer.param_groups[0]["lr"]
-        if (epoch + 1) % hp["lr_decay_every"] == 0:
-            scheduler.step()
-        if info.distributed:  # BatchNorm statistics: rank 0's for everybody
-            broadcast_module_state(net)
-        pairs = max(epoch_sums.get("finite_pairs", 0.0), 1.0)
-        record = {
-            "epoch": epoch + 1,
-            "global_step": global_step,
-            "loss": epoch_sums.get("loss", float("nan")) / pairs,
-            "gap_loss": epoch_sums.get("gap_loss", float("nan")) / pairs,
-            "pose_loss": epoch_sums.get("pose_loss", float("nan")) / pairs,
-            "lr": lr_used,
-            "pairs": int(epoch_sums.get("pairs", 0)),
-            "skipped_steps": int(epoch_sums.get("skipped_steps", 0)),
-            "epoch_time_s": round(time.time() - t_epoch, 3),
-            "world_size": info.world_size,
-            "matcher": cfg.matcher,
-        }
-        if info.is_main:
-            history.append(record)
-            with log_path.open("a") as fh:
-                fh.write(json.dumps(record) + "\n")
-        checkpoint(epoch + 1, 0, {})
+        _end_epoch(run, epoch, t_epoch)
         epochs_run += 1
-        if stopped or (cfg.stop_after_epochs is not None and epoch + 1 >= cfg.stop_after_epochs):
+        if end is _EpochEnd.STOPPED or (cfg.stop_after_epochs is not None and epoch + 1 >= cfg.stop_after_epochs):
             finished = epoch + 1 >= epochs
             break
-    if finished and info.is_main:
-        _save_final(model_path, net, cfg_dict, hp, fingerprint, train_time_s=time.time() - t_start)
+    if finished and run.info.is_main:
+        _save_final(run.model_path, run.net, run.cfg_dict, run.hp, run.fingerprint,
+                    train_time_s=time.time() - t_start)  # fmt: skip
     barrier()
-    return TrainResult(net, cfg, hp, history, out, finished, fingerprint, epochs_run)
+    return run.result(finished, epochs_run)
 
 
 def _save_final(path: Path, net: nn.Module, cfg: dict[str, Any], hp: dict[str, Any], fingerprint: str,
@@ -612,7 +792,7 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model and optimisation")
-    g.add_argument("--adapter", choices=sorted(ADAPTERS), default="dcp")
+    g.add_argument("--adapter", choices=registry.trainable_adapters(), default="dcp")
     g.add_argument("--preset", default="tudl", help="adapter preset (paper table row)")
     g.add_argument("--quick", action="store_true", help="small sizes for a CPU run in minutes (see QUICK)")
     g.add_argument("--epochs", type=int, default=None)
@@ -636,6 +816,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``imatcher train``."""
     p.add_argument("--matcher", choices=("imatcher", "sinkhorn", "softmax"), default="imatcher")
     p.add_argument("--ablation", choices=("a", "b", "c", "d", "e"), default=None, help="paper ablation row")
     p.add_argument("--out", default=None, help="output folder (default runs/train-<adapter>-<matcher>-<time>)")
@@ -700,6 +881,7 @@ def config_from_args(
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``imatcher train`` with parsed arguments; returns the exit status."""
     cfg = config_from_args(args)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     cfg.out_dir = args.out or f"runs/train-{cfg.adapter}-{cfg.matcher}-{stamp}"
