@@ -1,0 +1,183 @@
+"""The adapter registry: entry points, the bundled fallback, user registrations and the trainer protocol."""
+
+from __future__ import annotations
+
+import ast
+import importlib.metadata
+import sys
+import types
+import warnings
+from pathlib import Path
+
+import pytest
+
+from imatcher_core.experiments import registry, train
+from imatcher_core.experiments.cli import build_parser
+
+TRAINER_ATTRS = registry.TRAINER_PROTOCOL
+
+
+def _fake_adapter(name: str, trainable: bool = True) -> types.ModuleType:
+    module = types.ModuleType(name)
+    for attr in TRAINER_ATTRS if trainable else ("patch",):
+        setattr(module, attr, object())
+    return module
+
+
+@pytest.fixture
+def no_entry_points(monkeypatch):
+    monkeypatch.setattr(importlib.metadata, "entry_points", lambda **kw: importlib.metadata.EntryPoints(()))
+
+
+@pytest.fixture
+def clean_registrations(monkeypatch):
+    monkeypatch.setattr(registry, "_REGISTERED", {})
+
+
+def _entry_points(monkeypatch, **values: str) -> list[dict]:
+    calls: list[dict] = []
+    eps = importlib.metadata.EntryPoints(
+        importlib.metadata.EntryPoint(name, value, registry.ENTRY_POINT_GROUP) for name, value in values.items()
+    )
+
+    def fake(**kw):
+        calls.append(kw)
+        return eps.select(**kw)
+
+    monkeypatch.setattr(importlib.metadata, "entry_points", fake)
+    return calls
+
+
+def test_bundled_fallback_without_entry_points(no_entry_points, clean_registrations):
+    assert registry.adapter_names() == ["dcp", "geotransformer", "logdesc", "rpmnet"]
+    assert registry.trainable_adapters() == ["dcp", "rpmnet"]
+    assert registry.get_adapter("dcp").__name__ == "imatcher_dcp"
+    assert registry.get_adapter("logdesc").__name__ == "imatcher_logdesc"
+
+
+def test_entry_points_are_read_and_take_precedence(monkeypatch, clean_registrations):
+    fake = _fake_adapter("fake_ep_adapter")
+    monkeypatch.setitem(sys.modules, "fake_ep_adapter", fake)
+    monkeypatch.setitem(sys.modules, "fake_ep_pkg", types.SimpleNamespace(inner=fake))
+    calls = _entry_points(monkeypatch, dcp="fake_ep_adapter", mine="fake_ep_pkg:inner")
+    assert registry.get_adapter("dcp") is fake  # the entry point wins over the bundled module name
+    assert registry.get_adapter("mine") is fake  # "module:attr" values
+    assert "mine" in registry.trainable_adapters()
+    assert registry.get_adapter("rpmnet").__name__ == "imatcher_rpmnet"  # no entry point: the fallback
+    assert calls and all(kw == {"group": "imatcher.adapters"} for kw in calls)
+
+
+def test_pyproject_declares_the_bundled_adapters():
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]
+    assert project["entry-points"]["imatcher.adapters"] == registry.BUNDLED
+
+
+def test_register_adapter_module_path_and_file(tmp_path, monkeypatch, no_entry_points, clean_registrations):
+    mod = _fake_adapter("user_adapter_obj")
+    registry.register_adapter("obj", mod)
+    assert registry.get_adapter("obj") is mod
+
+    monkeypatch.setitem(sys.modules, "user_adapter_dotted", _fake_adapter("user_adapter_dotted", trainable=False))
+    registry.register_adapter("dotted", "user_adapter_dotted")
+    assert registry.get_adapter("dotted") is sys.modules["user_adapter_dotted"]
+
+    file = tmp_path / "user_adapter_file.py"
+    file.write_text("".join(f"{attr} = None\n" for attr in TRAINER_ATTRS))
+    monkeypatch.delitem(sys.modules, "user_adapter_file", raising=False)
+    registry.register_adapter("file", file)
+    assert registry.get_adapter("file").__file__ == str(file)
+
+    assert {"obj", "file"} <= set(registry.trainable_adapters())
+    assert "dotted" not in registry.trainable_adapters()
+    assert "dotted" in registry.adapter_names()
+    registry.unregister_adapter("obj")
+    assert "obj" not in registry.adapter_names()
+
+
+def test_register_adapter_rejects_bad_arguments(clean_registrations):
+    with pytest.raises(ValueError, match="non-empty"):
+        registry.register_adapter("", "x")
+    with pytest.raises(ValueError, match="empty module path"):
+        registry.register_adapter("x", " ")
+    with pytest.raises(TypeError, match="expected a module"):
+        registry.register_adapter("x", 3)  # type: ignore[arg-type]
+
+
+def test_unknown_and_broken_adapters(no_entry_points, clean_registrations):
+    with pytest.raises(ValueError, match="unknown adapter 'nope'"):
+        registry.get_adapter("nope")
+    registry.register_adapter("broken", "no_such_module_for_imatcher_tests")
+    assert "broken" not in registry.trainable_adapters()  # an import error leaves it out
+    with pytest.raises(ImportError):
+        registry.get_adapter("broken")
+
+
+def test_missing_for_training_names_the_attributes():
+    module = _fake_adapter("partial")
+    del module.gap_loss, module.PRESETS
+    assert registry.missing_for_training(module) == ["PRESETS", "gap_loss"]
+    assert not registry.is_trainable(module)
+    assert registry.is_trainable(_fake_adapter("full"))
+
+
+def test_train_load_adapter_uses_the_registry(no_entry_points, clean_registrations):
+    assert train.load_adapter("rpmnet").__name__ == "imatcher_rpmnet"
+    with pytest.raises(ValueError, match=r"'geotransformer' cannot be trained \(it lacks PRESETS, build_model"):
+        train.load_adapter("geotransformer")
+    with pytest.raises(ValueError, match=r"unknown adapter 'nope'; valid adapters: \['dcp', 'rpmnet'\]"):
+        train.load_adapter("nope")
+    mine = _fake_adapter("mine")
+    registry.register_adapter("mine", mine)
+    assert train.load_adapter("mine") is mine
+
+
+def test_deprecated_adapters_constant(no_entry_points, clean_registrations):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert train.ADAPTERS == {"dcp": "imatcher_dcp", "rpmnet": "imatcher_rpmnet"}
+    assert any(issubclass(w.category, DeprecationWarning) for w in caught)
+
+
+def test_cli_adapter_choices_come_from_the_registry(no_entry_points, clean_registrations):
+    registry.register_adapter("mine", _fake_adapter("mine"))
+    args = build_parser().parse_args(["train", "--adapter", "mine"])
+    assert args.adapter == "mine"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--adapter", "geotransformer"])
+
+
+def test_warm_imports(monkeypatch):
+    assert registry.warm_imports(registry.get_adapter("dcp")) == ("learning3d.models",)
+    declared = _fake_adapter("declares")
+    declared.WARM_IMPORTS = ["json"]
+    assert registry.warm_imports(declared) == ("json",)
+    assert registry.warm_imports(_fake_adapter("plain")) == ()
+
+
+ADAPTER_MODULES = ("imatcher_dcp", "imatcher_rpmnet", "imatcher_geotransformer", "imatcher_logdesc")
+CORE = Path(__file__).resolve().parents[1] / "imatcher_core"
+
+
+def test_core_imports_no_adapter():
+    """No module of the core imports an adapter (or learning3d) by an import statement."""
+    offenders = []
+    for path in CORE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module or ""]
+            offenders += [f"{path.relative_to(CORE)}: {n}" for n in names
+                          if n.split(".")[0] in (*ADAPTER_MODULES, "learning3d")]  # fmt: skip
+    assert not offenders
+
+
+def test_runner_names_adapter_modules_only_in_the_registry():
+    """In the runner's code (comments aside) only registry.py names the adapters' modules."""
+    offenders = []
+    for path in (CORE / "experiments").rglob("*.py"):
+        if path.name == "registry.py":
+            continue
+        code = "\n".join(line.split("#", 1)[0] for line in path.read_text().splitlines())
+        offenders += [f"{path.name}: {name}" for name in (*ADAPTER_MODULES, '"learning3d') if name in code]
+    assert not offenders
