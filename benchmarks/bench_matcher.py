@@ -1,4 +1,4 @@
-"""IMatcher against the Sinkhorn layers: same as ``imatcher bench`` (see imatcher_core/bench.py).
+"""IMatcher against the Sinkhorn layers: same as ``imatcher bench`` (see imatcher_core/experiments/bench.py).
 
     python benchmarks/bench_matcher.py --quick
     python benchmarks/bench_matcher.py --sizes 768 --dims 256 --batches 1 --iters 100 --repeats 7
