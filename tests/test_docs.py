@@ -29,3 +29,13 @@ def test_readme_layer_example():
     exec(compile(block.group(1), "README.md", "exec"), namespace)
     assert namespace["out"].scores.shape == (2, 700, 800)
     assert namespace["loss_input"].shape == (2, 701, 801)
+
+
+def test_readme_points_at_files_that_exist():
+    text = (ROOT / "README.md").read_text()
+    found = re.findall(r"`([\w./*<>-]+(?:/|\.md))`", text)
+    paths = {p for p in found if p == "CHANGELOG.md" or p.split("/")[0] in ("imatcher_core", "adapters", "benchmarks")}
+    assert {"benchmarks/README.md", "CHANGELOG.md", "adapters/*/README.md"} <= paths
+    for path in paths:
+        assert list(ROOT.glob(path.replace("<name>", "*").rstrip("/"))), f"README.md names {path}, which does not exist"
+    assert len(text.splitlines()) <= 120
