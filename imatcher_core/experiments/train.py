@@ -14,6 +14,10 @@ written atomically every epoch and every ``save_every_steps`` steps) hold the mo
 scheduler, counters and every RNG state: ``resume=True`` continues a killed run exactly where its
 last checkpoint stopped (bit-identical weights on the same machine, CPU).
 
+Adapters come from :mod:`.registry`: ``cfg.adapter`` may name any adapter that follows its trainer
+protocol (today ``dcp`` and ``rpmnet``); :func:`train` runs the steps :func:`_set_up`,
+:func:`_start` (:func:`_resume`), :func:`_epoch` / :func:`_step`, :func:`_checkpoint`, :func:`_end_epoch`.
+
 Outputs in ``out_dir``: ``config.json``, ``metrics.jsonl`` (one JSON object per epoch), the
 checkpoints, and ``model.pt`` (final weights + config) once training has finished.
 
