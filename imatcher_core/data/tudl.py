@@ -15,6 +15,8 @@ A pair is built from one annotated object instance in one depth frame:
 from __future__ import annotations
 
 import json
+import math
+import operator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +32,7 @@ from .meshes import vertex_normals
 from .ply import read_ply
 from .render import backproject
 from .sampling import random_indices
+from .validate import check_intrinsics, check_points, check_rotations, json_number, json_number_rows, json_numbers
 
 __all__ = ["TUDLPairs", "estimate_normals", "read_depth_png", "read_json", "read_mask_png"]
 
@@ -113,8 +116,29 @@ class _Entry:
     depth_scale: float
     rot: np.ndarray  # (3, 3) model -> camera
     trans: np.ndarray  # (3,) mm
-    depth_path: Path
-    mask_path: Path
+    scene_dir: Path
+
+    @property
+    def depth_path(self) -> Path:
+        return self.scene_dir / "depth" / f"{self.im_id:06d}.png"
+
+    @property
+    def mask_path(self) -> Path:
+        return self.scene_dir / "mask_visib" / f"{self.im_id:06d}_{self.gt_id:06d}.png"
+
+
+@dataclass
+class _Pending:
+    """An instance of a wanted object whose pose is validated per scene, vectorised."""
+
+    im_id: int
+    gt_id: int
+    obj_id: int
+    cam_k: np.ndarray
+    depth_scale: float
+    rot: Any  # raw JSON
+    trans: Any
+    keep: bool
 
 
 @dataclass(frozen=True)
@@ -125,20 +149,63 @@ class _Model:
     box_max: np.ndarray
 
 
-def _floats(value: Any, size: int, path: Path, field: str) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise format_error(path, f"expected {size} numbers, got {value!r:.60}", field) from None
-    if arr.size != size or not np.all(np.isfinite(arr)):
-        raise format_error(path, f"expected {size} finite numbers, got {arr.size}", field)
-    return arr
-
-
 def _get(mapping: Any, key: str, path: Path, where: str) -> Any:
     if not isinstance(mapping, dict) or key not in mapping:
         raise format_error(path, f"missing key '{key}'", where)
     return mapping[key]
+
+
+def _obj_id(inst: Any, path: Path, im_id: int, gt_id: int) -> int:
+    """The ``obj_id`` of one ``scene_gt.json`` instance: a non-negative JSON integer (O(1) fast path)."""
+    if type(inst) is dict:
+        obj = inst.get("obj_id")
+        if type(obj) is int and obj >= 0:
+            return obj
+    where = f"image {im_id}, instance {gt_id}"
+    if not isinstance(inst, dict):
+        raise format_error(path, f"instance entry must be an object, got {inst!r:.60}", where)
+    return json_number(_get(inst, "obj_id", path, where), path, f"{where}: obj_id", integer=True, minimum=0)
+
+
+def _px_count(info: Any, path: Path, im_id: int, gt_id: int) -> int:
+    """``px_count_visib`` of one ``scene_gt_info.json`` entry: a non-negative JSON integer."""
+    if type(info) is dict:
+        px = info.get("px_count_visib")
+        if type(px) is int and px >= 0:
+            return px
+    where = f"image {im_id}, instance {gt_id}"
+    if not isinstance(info, dict):
+        raise format_error(path, f"instance info must be an object, got {info!r:.60}", f"{where}: px_count_visib")
+    px = _get(info, "px_count_visib", path, where)
+    return json_number(px, path, f"{where}: px_count_visib", integer=True, minimum=0)
+
+
+def _camera(cam: Any, path: Path, im_id: int) -> tuple[np.ndarray, float]:
+    """``cam_K`` (a pinhole matrix, fx, fy > 0) and ``depth_scale`` (> 0) of one image."""
+    where = f"image {im_id}"
+    k = json_numbers(_get(cam, "cam_K", path, where), 9, path, f"{where}: cam_K")
+    k = check_intrinsics(k, path, f"{where}: cam_K")
+    scale = json_number(_get(cam, "depth_scale", path, where), path, f"{where}: depth_scale", positive=True)
+    return k, scale
+
+
+def _positive_int(name: str, value: Any, minimum: int) -> int:
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        out = operator.index(value)
+    except TypeError:
+        raise ValueError(f"{name} must be an integer, got {value!r}") from None
+    if out < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
+    return out
+
+
+def _finite(name: str, value: Any, *, positive: bool) -> float:
+    out = float(value)
+    if not math.isfinite(out) or out < 0 or (positive and out == 0):
+        raise ValueError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, got {value!r}")
+    return out
 
 
 class TUDLPairs(Dataset):
@@ -197,29 +264,30 @@ class TUDLPairs(Dataset):
     ) -> None:
         if num_src <= 0 or num_tgt <= 0:
             raise ValueError(f"num_src and num_tgt must be positive, got {num_src}, {num_tgt}")
-        if scale <= 0:
-            raise ValueError(f"scale must be positive, got {scale}")
         self.root = Path(root)
         self.split = split
         self.num_src, self.num_tgt = int(num_src), int(num_tgt)
-        self.scale = float(scale)
+        self.scale = _finite("scale", scale, positive=True)
         self.normals = bool(normals)
-        self.noise_std = float(noise_std)
+        self.noise_std = _finite("noise_std", noise_std, positive=False)
         self.train = bool(train)
         self.seed = int(seed)
-        self.crop_factor = float(crop_factor)
-        self.normal_k = int(normal_k)
+        self.crop_factor = _finite("crop_factor", crop_factor, positive=True)
+        self.normal_k = _positive_int("normal_k", normal_k, 3)
+        min_visible_px = _positive_int("min_visible_px", min_visible_px, 0)
+        if frames_per_object is not None:
+            frames_per_object = _positive_int("frames_per_object", frames_per_object, 1)
         self.epoch = 0
         info_path = self.root / "models" / "models_info.json"
         models_info = read_json(info_path)
         if not isinstance(models_info, dict):
             raise format_error(info_path, "expected an object mapping obj_id to its info")
         if objects is None:
-            try:
-                objects = sorted(int(k) for k in models_info)
-            except ValueError:
-                raise format_error(info_path, "keys must be object ids") from None
-        self.objects = [int(o) for o in objects]
+            bad = next((k for k in models_info if not k.isdigit()), None)
+            if bad is not None:
+                raise format_error(info_path, "keys must be object ids (non-negative integers)", f"obj_id {bad!r}")
+            objects = sorted(int(k) for k in models_info)
+        self.objects = [_positive_int("objects", o, 0) for o in objects]
         self.entries = self._build_index(min_visible_px, frames_per_object)
         self.models = {o: self._load_model(o, models_info, info_path) for o in self.objects}
 
@@ -235,60 +303,8 @@ class TUDLPairs(Dataset):
         wanted = set(self.objects)
         per_obj: dict[int, list[_Entry]] = {o: [] for o in self.objects}
         for scene in scenes:
-            cam_path, gt_path, info_path = (
-                scene / n for n in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json")
-            )
-            cams, gts = read_json(cam_path), read_json(gt_path)
-            infos = read_json(info_path) if info_path.exists() else None
-            if not isinstance(gts, dict):
-                raise format_error(gt_path, "expected an object keyed by image id")
-            for im_key in sorted(gts, key=lambda s: int(s) if s.isdigit() else -1):
-                if not im_key.isdigit():
-                    raise format_error(gt_path, "image ids must be integers", f"'{im_key}'")
-                im_id = int(im_key)
-                insts = gts[im_key]
-                if not isinstance(insts, list):
-                    raise format_error(gt_path, "expected a list of instances", f"image {im_id}")
-                if not any(isinstance(g, dict) and g.get("obj_id") in wanted for g in insts):
-                    continue
-                cam = _get(cams, im_key, cam_path, f"image {im_id}")
-                cam_k = _floats(
-                    _get(cam, "cam_K", cam_path, f"image {im_id}"), 9, cam_path, f"image {im_id}: cam_K"
-                )
-                ds = _floats(
-                    _get(cam, "depth_scale", cam_path, f"image {im_id}"),
-                    1,
-                    cam_path,
-                    f"image {im_id}: depth_scale",
-                )[0]
-                for gt_id, g in enumerate(insts):
-                    where = f"image {im_id}, instance {gt_id}"
-                    obj_id = _get(g, "obj_id", gt_path, where)
-                    if obj_id not in wanted:
-                        continue
-                    rot = _floats(_get(g, "cam_R_m2c", gt_path, where), 9, gt_path, f"{where}: cam_R_m2c")
-                    trans = _floats(_get(g, "cam_t_m2c", gt_path, where), 3, gt_path, f"{where}: cam_t_m2c")
-                    if infos is not None and min_visible_px > 0:
-                        inf_list = _get(infos, im_key, info_path, f"image {im_id}")
-                        if not isinstance(inf_list, list) or gt_id >= len(inf_list):
-                            raise format_error(info_path, "no entry for this instance", where)
-                        px = _get(inf_list[gt_id], "px_count_visib", info_path, where)
-                        if px < min_visible_px:
-                            continue
-                    per_obj[int(obj_id)].append(
-                        _Entry(
-                            int(scene.name),
-                            im_id,
-                            gt_id,
-                            int(obj_id),
-                            cam_k.reshape(3, 3),
-                            float(ds),
-                            rot.reshape(3, 3),
-                            trans,
-                            scene / "depth" / f"{im_id:06d}.png",
-                            scene / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png",
-                        )
-                    )
+            for entry in self._scene_entries(scene, wanted, min_visible_px):
+                per_obj[entry.obj_id].append(entry)
         entries: list[_Entry] = []
         for obj in self.objects:
             lst = per_obj[obj]
@@ -300,20 +316,93 @@ class TUDLPairs(Dataset):
             raise format_error(split_dir, f"no annotated instance of objects {self.objects}")
         return entries
 
+    def _scene_entries(self, scene: Path, wanted: set[int], min_visible_px: int) -> list[_Entry]:
+        """The instances of ``wanted`` objects in one scene folder, every field read validated."""
+        cam_path, gt_path, info_path = (
+            scene / n for n in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json")
+        )
+        cams, gts = read_json(cam_path), read_json(gt_path)
+        infos = read_json(info_path) if min_visible_px > 0 and info_path.exists() else None
+        if not isinstance(gts, dict):
+            raise format_error(gt_path, "expected an object keyed by image id")
+        if not isinstance(cams, dict):
+            raise format_error(cam_path, "expected an object keyed by image id")
+        if infos is not None and not isinstance(infos, dict):
+            raise format_error(info_path, "expected an object keyed by image id")
+        pending: list[_Pending] = []
+        for im_key in sorted(gts, key=lambda s: int(s) if s.isdigit() else -1):
+            if not im_key.isdigit():
+                raise format_error(gt_path, "image ids must be integers", f"'{im_key}'")
+            im_id = int(im_key)
+            insts = gts[im_key]
+            if not isinstance(insts, list):
+                raise format_error(gt_path, "expected a list of instances", f"image {im_id}")
+            # every instance's obj_id is checked, also those of objects not selected
+            sel = [(gt_id, o) for gt_id, o in enumerate([_obj_id(g, gt_path, im_id, k) for k, g in enumerate(insts)])
+                   if o in wanted]  # fmt: skip
+            if not sel:
+                continue
+            cam_k, depth_scale = _camera(_get(cams, im_key, cam_path, f"image {im_id}"), cam_path, im_id)
+            inf_list = None
+            if infos is not None:
+                inf_list = _get(infos, im_key, info_path, f"image {im_id}")
+                if not isinstance(inf_list, list):
+                    raise format_error(info_path, "expected a list of instance infos", f"image {im_id}")
+            for gt_id, obj_id in sel:
+                g = insts[gt_id]
+                if "cam_R_m2c" not in g or "cam_t_m2c" not in g:
+                    where = f"image {im_id}, instance {gt_id}"
+                    _get(g, "cam_R_m2c", gt_path, where)
+                    _get(g, "cam_t_m2c", gt_path, where)
+                keep = True
+                if inf_list is not None:
+                    if gt_id >= len(inf_list):
+                        raise format_error(info_path, "no entry for this instance", f"image {im_id}, instance {gt_id}")
+                    keep = _px_count(inf_list[gt_id], info_path, im_id, gt_id) >= min_visible_px
+                pending.append(
+                    _Pending(im_id, gt_id, obj_id, cam_k, depth_scale, g["cam_R_m2c"], g["cam_t_m2c"], keep)
+                )
+        if not pending:
+            return []
+
+        def field(key: str) -> Any:
+            return lambda i: f"image {pending[i].im_id}, instance {pending[i].gt_id}: {key}"
+
+        rots = json_number_rows([p.rot for p in pending], 9, gt_path, field("cam_R_m2c")).reshape(-1, 3, 3)
+        trans = json_number_rows([p.trans for p in pending], 3, gt_path, field("cam_t_m2c"))
+        check_rotations(rots, gt_path, field("cam_R_m2c"))
+        scene_id = int(scene.name)
+        return [
+            _Entry(scene_id, p.im_id, p.gt_id, p.obj_id, p.cam_k, p.depth_scale, rots[i], trans[i], scene)
+            for i, p in enumerate(pending)
+            if p.keep
+        ]
+
     def _load_model(self, obj_id: int, models_info: dict, info_path: Path) -> _Model:
         info = _get(models_info, str(obj_id), info_path, f"obj_id {obj_id}")
-        mesh = read_ply(self.root / "models" / f"obj_{obj_id:06d}.ply")
-        pts = mesh.vertices
+        if not isinstance(info, dict):
+            raise format_error(info_path, f"expected an object, got {info!r:.60}", f"obj_id {obj_id}")
+        ply_path = self.root / "models" / f"obj_{obj_id:06d}.ply"
+        mesh = read_ply(ply_path)
+        pts = check_points(mesh.vertices, ply_path, f"obj_id {obj_id}: element vertex")
         if mesh.normals is not None:
+            if not np.isfinite(mesh.normals).all():
+                raise format_error(ply_path, "non-finite normals", f"obj_id {obj_id}: element vertex (nx, ny, nz)")
             nrm = mesh.normals / np.maximum(np.linalg.norm(mesh.normals, axis=1, keepdims=True), 1e-12)
         elif len(mesh.faces):
             nrm = vertex_normals(pts, mesh.faces)
         else:
             nrm = estimate_normals(pts, viewpoint=None)
         keys = [f"{p}_{a}" for p in ("min", "size") for a in "xyz"]
-        if isinstance(info, dict) and all(k in info for k in keys):
-            lo = np.array([info[f"min_{a}"] for a in "xyz"], dtype=np.float64)
-            hi = lo + np.array([info[f"size_{a}"] for a in "xyz"], dtype=np.float64)
+        present = [k for k in keys if k in info]
+        if present:  # the 3D box from models_info.json: all six fields, sizes > 0
+            where = f"obj_id {obj_id}"
+            vals = [
+                json_number(_get(info, k, info_path, where), info_path, f"{where}: {k}", positive=k[0] == "s")
+                for k in keys
+            ]
+            lo = np.array(vals[:3], dtype=np.float64)
+            hi = lo + np.array(vals[3:], dtype=np.float64)
         else:
             lo, hi = pts.min(axis=0), pts.max(axis=0)
         return _Model(pts, nrm, lo, hi)
