@@ -24,6 +24,7 @@ from torch.utils.data import Dataset
 from ..geometry import apply_transform, random_transform
 from .errors import format_error
 from .sampling import farthest_point_sampling
+from .validate import check_labels, check_numeric_dtype, check_points, check_rigid_transforms
 
 __all__ = ["MVPRGPairs"]
 
@@ -49,6 +50,15 @@ class MVPRGPairs(Dataset):
     :math:`(4, 4)` (float32 tensors, ``apply_transform(transform, src)`` overlays ``tgt``), int
     ``cat_label`` (-1 when absent), ``match_level`` (-1 when absent) and, for test files,
     ``rot_level`` (-1 when absent).
+
+    Validation (every failure is a :class:`DatasetFormatError` naming the file, the key and, where
+    there is one, the h5 row):
+
+    * when the dataset is built (cheap): the keys, shapes and numeric dtypes of the point datasets;
+      every row of the labels (``cat_label``, ``match_level``, ``rot_level``: finite non-negative
+      integers) and of ``transforms`` (finite and rigid: rotation block orthonormal with det +1
+      within 1e-3, last row ``0 0 0 1``). These small arrays are kept in memory;
+    * when an item is read: the points of that row (finite), so opening a large file stays fast.
     """
 
     def __init__(
@@ -73,6 +83,10 @@ class MVPRGPairs(Dataset):
             raise ValueError(f"num_points must be positive or None, got {num_points}")
         if not 0 <= self.max_angle <= 180:
             raise ValueError(f"max_angle must be in [0, 180] degrees, got {max_angle}")
+        if not (math.isfinite(self.max_trans) and self.max_trans >= 0):
+            raise ValueError(f"max_trans must be a finite number >= 0, got {max_trans}")
+        self._scalars: dict[str, np.ndarray] = {}
+        self._transforms: np.ndarray | None = None
         self._src_key, self._tgt_key = ("src", "tgt") if self.train else ("rotated_src", "rotated_tgt")
         with self._open() as fh:
             self._length, self._points, self._label_key = self._validate(fh)
@@ -134,17 +148,27 @@ class MVPRGPairs(Dataset):
         label_key = next((k for k in _LABEL_KEYS if k in fh), None)
         if self.train and label_key is None:
             raise format_error(self.path, "missing key 'cat_label' (or 'cat_labels')", "cat_label")
+        for key, ds in ((self._src_key, src), (self._tgt_key, tgt)):
+            check_numeric_dtype(ds.dtype, self.path, key)
         optional = ["match_level"] + ([] if self.train else ["rot_level"])
         for key in [label_key, *optional]:
             if key is None or key not in fh:
                 continue
             ds = self._dataset(fh, key)
-            if ds.shape[0] != n or int(np.prod(ds.shape[1:])) != 1:
+            if ds.ndim == 0 or ds.shape[0] != n or int(np.prod(ds.shape[1:])) != 1:
                 raise format_error(self.path, f"expected shape ({n},) or ({n}, 1), got {ds.shape}", key)
+            check_numeric_dtype(ds.dtype, self.path, key)
+            self._scalars[key] = check_labels(
+                np.asarray(ds[()]).reshape(n), self.path, lambda i, key=key: f"{key}, row {i}"
+            )
         if not self.train:
             tr = self._dataset(fh, "transforms")
-            if tuple(tr.shape[1:]) not in ((4, 4), (3, 4)) or tr.shape[0] != n:
+            if tr.ndim != 3 or tuple(tr.shape[1:]) not in ((4, 4), (3, 4)) or tr.shape[0] != n:
                 raise format_error(self.path, f"expected shape ({n}, 4, 4), got {tr.shape}", "transforms")
+            check_numeric_dtype(tr.dtype, self.path, "transforms")
+            t = np.asarray(tr[()], dtype=np.float64)
+            check_rigid_transforms(t, self.path, lambda i: f"transforms, row {i}")
+            self._transforms = t
         return n, int(src.shape[1]), label_key
 
     def _read(self, key: str, index: int) -> np.ndarray:
@@ -155,9 +179,11 @@ class MVPRGPairs(Dataset):
             raise format_error(self.path, f"cannot read item {index} ({exc})", key) from None
 
     def _scalar(self, key: str | None, index: int) -> int:
-        if key is None or key not in self._file():
-            return -1
-        return int(self._read(key, index).reshape(-1)[0])
+        values = None if key is None else self._scalars.get(key)
+        return -1 if values is None else int(values[index])
+
+    def _cloud(self, key: str, index: int) -> np.ndarray:
+        return check_points(self._read(key, index), self.path, f"{key}, row {index}")
 
     # --- items ----------------------------------------------------------------------------
 
@@ -183,8 +209,8 @@ class MVPRGPairs(Dataset):
         if not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} items")
         rng, gen = self._seeds(index)
-        src = self._read(self._src_key, index).astype(np.float64)
-        tgt = self._read(self._tgt_key, index).astype(np.float64)
+        src = self._cloud(self._src_key, index)
+        tgt = self._cloud(self._tgt_key, index)
         src = torch.from_numpy(self._keypoints(src, rng))
         tgt = torch.from_numpy(self._keypoints(tgt, rng))
         if self.train:
@@ -201,7 +227,8 @@ class MVPRGPairs(Dataset):
             pose2 = transform @ pose1
             src, tgt = apply_transform(pose1, src), apply_transform(pose2, tgt)
         else:
-            t = self._read("transforms", index).astype(np.float64)
+            assert self._transforms is not None
+            t = self._transforms[index]
             transform = torch.eye(4, dtype=torch.float64)
             transform[: t.shape[0]] = torch.from_numpy(t)
         item: dict[str, Any] = {
