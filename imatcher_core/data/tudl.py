@@ -216,6 +216,17 @@ class TUDLPairs(Dataset):
     depth/<im:06d>.png, mask_visib/<im:06d>_<gt:06d>.png}``. The index is built once from the
     JSON files; PNGs are read per item. Nothing is ever written into ``root``.
 
+    Validation: every field read is checked when the dataset is built (all JSON metadata is
+    cheap), and a failure is a :class:`DatasetFormatError` naming the file, the key and the
+    image / instance (or ``obj_id``): ``obj_id`` of every instance (a non-negative JSON integer;
+    instances that are not objects are errors, never dropped), ``cam_R_m2c`` (9 finite numbers
+    forming a rotation: orthonormal with det +1 within 1e-3), ``cam_t_m2c`` (3 finite numbers),
+    ``cam_K`` (finite ``[fx, 0, cx, 0, fy, cy, 0, 0, 1]`` with fx, fy > 0), ``depth_scale`` (> 0),
+    ``px_count_visib`` (a non-negative integer; read only when ``min_visible_px > 0``), the
+    ``models_info.json`` box (``min_*`` finite, ``size_*`` > 0, all six or none) and the model PLY
+    (at least one vertex, finite normals). Strings, bools, nulls and NaN are never taken for
+    numbers. Pose checks are vectorised per scene. The PNGs are checked when an item is read.
+
     Sampling is deterministic: at test time (``train=False``) it depends on ``(seed, index)``
     only, in training on ``(seed, epoch, index)`` with the epoch set by :meth:`set_epoch`.
 
