@@ -1,19 +1,23 @@
 """The plug-in kit every adapter is built from.
 
-* :mod:`.patching`: reversible per-instance patching (apply / remove / record).
+* :mod:`.adapter`: :class:`Adapter`, an adapter's seam, whose methods are its public patch API
+  (``patch`` / ``unpatch`` / ``is_patched`` / ``patched`` / ``without_patch``, parallel wrappers
+  unwrapped, one behaviour for every adapter).
+* :mod:`.patching`: reversible per-instance patching (apply / remove / suspend / resume / record).
 * :mod:`.layer`: :class:`MatchingLayer` (the matcher a patched model runs) and :class:`MatchRecord`.
-* :mod:`.kit`: the shared parts of an adapter's public API (options, patch/unpatch/patched).
+* :mod:`.kit`: presets, option checks, matcher configs and the unsupported-model error.
+* :mod:`.testing`: loading a baseline's stand-in in isolation (adapter tests).
 """
 
+from .adapter import Adapter, PatchPlan, Target
 from .kit import (
+    CONFIG_FIELDS,
     AdapterPreset,
-    begin_patch,
     check_build_options,
-    find_layer,
-    last_matches_of,
-    patched_context,
-    set_ground_truth_of,
-    unpatch_model,
+    check_choice,
+    check_config_overrides,
+    matcher_config,
+    place_like,
     unsupported_model,
 )
 from .layer import (
@@ -28,43 +32,49 @@ from .layer import (
 )
 from .patching import (
     PatchRecord,
+    SuspendedPatch,
     adapter_state_dict,
     apply_patch,
     get_patch,
     is_patched,
     is_patched_by,
     original_class,
-    patched_restoring,
     remove_patch,
+    resume_patch,
+    suspend_patch,
     unwrap_parallel,
 )
 
 __all__ = [
+    "CONFIG_FIELDS",
     "MATCHERS",
+    "Adapter",
     "AdapterPreset",
     "MatchRecord",
     "MatchingLayer",
+    "PatchPlan",
     "PatchRecord",
+    "SuspendedPatch",
+    "Target",
     "adapter_state_dict",
     "apply_patch",
-    "begin_patch",
     "check_build_options",
-    "find_layer",
+    "check_choice",
+    "check_config_overrides",
     "get_patch",
     "is_patched",
     "is_patched_by",
     "iteration_weights",
-    "last_matches_of",
     "layer_records",
+    "matcher_config",
     "original_class",
-    "patched_context",
-    "patched_restoring",
+    "place_like",
     "record_gap_loss",
     "record_inlier_ratio",
     "remove_patch",
-    "set_ground_truth_of",
+    "resume_patch",
     "step_ground_truth",
-    "unpatch_model",
+    "suspend_patch",
     "unsupported_model",
     "unwrap_parallel",
 ]

@@ -1,29 +1,28 @@
-"""The adapter-independent part of every adapter's public API (``tag`` is the adapter's name)."""
+"""The small shared helpers of the adapters' seams: presets, option checks, matcher configs, errors."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
-from dataclasses import dataclass
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass, fields
 from typing import Any
 
 from torch import Tensor, nn
 
 from ..matcher import IMatcherConfig
-from .layer import MatchingLayer, MatchRecord, layer_records
-from .patching import PatchRecord, get_patch, is_patched_by, remove_patch
 
 __all__ = [
+    "CONFIG_FIELDS",
     "AdapterPreset",
-    "begin_patch",
     "check_build_options",
-    "find_layer",
-    "last_matches_of",
-    "patched_context",
-    "set_ground_truth_of",
-    "unpatch_model",
+    "check_choice",
+    "check_config_overrides",
+    "matcher_config",
+    "place_like",
     "unsupported_model",
 ]
+
+#: The :class:`~imatcher_core.matcher.IMatcherConfig` fields (what ``**config`` overrides may name).
+CONFIG_FIELDS = frozenset(f.name for f in fields(IMatcherConfig))
 
 @dataclass(frozen=True)
 class AdapterPreset:
@@ -48,18 +47,6 @@ class AdapterPreset:
     eval_iterations: int | None = None  # RPMNet: iterations in evaluation (5), None for DCP
 
 
-def find_layer(net: nn.Module, tag: str) -> MatchingLayer:
-    """The :class:`MatchingLayer` an adapter called ``tag`` put on ``net``.
-
-    Raises:
-        ValueError: ``net`` is not patched by that adapter.
-    """
-    record = get_patch(net)
-    if record is None or record.tag != tag:
-        raise ValueError(f"the model is not patched by imatcher_{tag} (call imatcher_{tag}.patch(net) first)")
-    return record.state["layer"]
-
-
 def unsupported_model(tag: str, net: object, why: str, flavors: Mapping[str, str], supported: str = "") -> TypeError:
     """The TypeError of adapter ``tag`` for a model it cannot patch, listing the supported flavours.
 
@@ -81,95 +68,61 @@ def check_build_options(
     Raises:
         ValueError: ``preset`` is not a key of ``presets``. TypeError: an override not in ``valid``.
     """
-    if preset not in presets:
-        raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(presets)}")
+    check_choice("preset", preset, sorted(presets))
     unknown = sorted(set(overrides) - set(valid))
     if unknown:
         raise TypeError(f"unknown build_model option(s) {unknown}; valid: {list(valid)}")
 
 
-def _own_patch(net: nn.Module, tag: str, other_message: str) -> PatchRecord | None:
-    """``net``'s patch record (None when unpatched); ValueError(``other_message``) if another adapter's.
-
-    ``other_message`` is formatted with ``other`` (the patching adapter's tag) and ``tag``.
-    """
-    record = get_patch(net)
-    if record is not None and record.tag != tag:
-        raise ValueError(other_message.format(other=record.tag, tag=tag))
-    return record
+def check_choice(kind: str, value: Any, valid: Collection[Any], where: str = "") -> None:
+    """Raise ``ValueError("unknown <kind> <value><where>; valid <kind>s: [...]")`` unless ``value in valid``."""
+    if value not in valid:
+        raise ValueError(f"unknown {kind} {value!r}{where}; valid {kind}s: {list(valid)}")
 
 
-def begin_patch(net: nn.Module, tag: str, options: dict[str, Any]) -> bool:
-    """Get ``net`` ready for adapter ``tag``'s ``patch(net, **options)``.
-
-    Returns:
-        False when ``net`` already has that very patch (nothing to do); True otherwise, after
-        removing a previous patch of ``tag`` with other options.
-
-    Raises:
-        ValueError: ``net`` is patched by another adapter.
-    """
-    record = _own_patch(net, tag, "the model is already patched by imatcher_{other}: unpatch it first")
-    if record is not None:
-        if record.options == options:
-            return False
-        remove_patch(net)
-    return True
+def check_config_overrides(overrides: Mapping[str, Any], exclude: Collection[str] = ()) -> None:
+    """Raise TypeError when ``overrides`` names anything but an IMatcherConfig field (less ``exclude``)."""
+    valid = CONFIG_FIELDS - set(exclude)
+    unknown = sorted(set(overrides) - valid)
+    if unknown:
+        raise TypeError(f"unknown iMatcher option(s) {unknown}; valid: {sorted(valid)}")
 
 
-def unpatch_model(net: nn.Module, tag: str) -> PatchRecord | None:
-    """Remove adapter ``tag``'s patch from ``net`` (no-op when unpatched).
+def matcher_config(config: IMatcherConfig | None, default: str, *, k: int | None, width: int | None) -> IMatcherConfig:
+    """The iMatcher config of a ``patch(k=..., config=...)`` call.
+
+    Args:
+        config: the user's full config, or None for ``IMatcherConfig.preset(default)``.
+        default: the preset name used when ``config`` is None.
+        k: overrides the config's ``k`` when given.
+        width: the backbone's descriptor width; becomes ``input_dim`` when it differs from
+            ``feature_dim`` and the config sets no ``input_dim``.
 
     Returns:
-        The removed :class:`~imatcher_core.patching.PatchRecord` (for adapter-specific clean-up),
-        or None when ``net`` was not patched.
-
-    Raises:
-        ValueError: ``net`` is patched by another adapter.
+        The config.
     """
-    record = _own_patch(net, tag, "the model is patched by imatcher_{other}, not imatcher_{tag}")
-    if record is not None:
-        remove_patch(net)
-    return record
+    config = config or IMatcherConfig.preset(default)
+    if k is not None:
+        config = config.replace(k=k)
+    if width is not None and width != config.feature_dim and config.input_dim is None:
+        config = config.replace(input_dim=width)
+    return config
 
 
-@contextmanager
-def patched_context(
-    patch_fn: Callable[..., nn.Module],
-    unpatch_fn: Callable[[nn.Module], nn.Module],
-    tag: str,
-    net: nn.Module,
-    matcher: str,
-    /,
-    **kwargs: Any,
-) -> Iterator[nn.Module]:
-    """Adapter ``tag``'s ``patched()``: ``patch_fn(net, matcher, **kwargs)`` on entry, ``unpatch_fn(net)`` on exit.
+def place_like(module: nn.Module, like: Tensor | None, training: bool, dtype: Any = None) -> nn.Module:
+    """Move ``module`` to ``like``'s device (and dtype, or ``dtype``) and set its training mode.
 
-    A model already patched by ``tag`` with the same options stays patched on exit; one patched
-    by ``tag`` with other options is a ValueError.
+    Args:
+        module: the new matcher module.
+        like: a tensor of the model (None: leave device and dtype).
+        training: the model's ``training`` flag.
+        dtype: the dtype to use; default ``like``'s when it is floating point.
+
+    Returns:
+        ``module``.
     """
-    was = is_patched_by(net, tag)
-    before = dict(get_patch(net).options) if was else None  # type: ignore[union-attr]
-    patch_fn(net, matcher, **kwargs)
-    same = before is not None and before == get_patch(net).options  # type: ignore[union-attr]
-    if was and not same:
-        raise ValueError("the model is already patched with other options: unpatch it before using patched()")
-    try:
-        yield net
-    finally:
-        if not same:
-            unpatch_fn(net)
-
-
-def last_matches_of(net: nn.Module, tag: str) -> list[MatchRecord]:
-    """The records of the last forward pass of a model patched by adapter ``tag`` (a new list).
-
-    Raises:
-        ValueError: not patched by ``tag``, or no forward pass yet.
-    """
-    return list(layer_records(find_layer(net, tag)))
-
-
-def set_ground_truth_of(net: nn.Module, tag: str, gt_transform: Tensor | None) -> None:
-    """Give the matching layer of adapter ``tag`` the (detached) GT of the next forward passes, or None."""
-    find_layer(net, tag).gt_transform = None if gt_transform is None else gt_transform.detach()
+    if like is not None:
+        if dtype is None and like.is_floating_point():
+            dtype = like.dtype
+        module.to(device=like.device, dtype=dtype)
+    return module.train(training)

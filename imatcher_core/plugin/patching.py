@@ -10,14 +10,16 @@ Checkpoint compatibility: the patched root also accepts a checkpoint of the *unp
 ``load_state_dict`` (strict or not): when none of the adapter's keys are present, the adapter keeps
 its current weights and only the original model's weights are loaded.
 
-Note: the per-instance class is created at run time, so pickle the ``state_dict`` (not the whole
-patched module) to save a patched model; ``copy.deepcopy`` works.
+Serialisation: the per-instance class is created at run time, so a patched module refuses to be
+pickled (its ``__getstate__`` raises, as ``torch.nn.utils.parametrize``'s modules do): save the
+``state_dict`` instead. ``copy.deepcopy`` works (the class also defines ``__deepcopy__``) and gives
+the copy per-instance classes of its own, so the copy is an independent patched model.
 """
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Callable, Iterator, Mapping
+import copy
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,14 +28,16 @@ from torch import nn
 
 __all__ = [
     "PatchRecord",
+    "SuspendedPatch",
     "adapter_state_dict",
     "apply_patch",
     "get_patch",
     "is_patched",
     "is_patched_by",
     "original_class",
-    "patched_restoring",
     "remove_patch",
+    "resume_patch",
+    "suspend_patch",
     "unwrap_parallel",
 ]
 
@@ -63,9 +67,12 @@ def is_patched(model: nn.Module) -> bool:
 
 
 def unwrap_parallel(model: nn.Module) -> nn.Module:
-    """The module a ``DataParallel`` / ``DistributedDataParallel`` wrapper holds (else ``model``)."""
-    if isinstance(model, nn.DataParallel | nn.parallel.DistributedDataParallel):
-        return model.module
+    """The module a ``DataParallel`` / ``DistributedDataParallel`` wrapper holds (else ``model``).
+
+    Nested wrappers are unwrapped down to the innermost module.
+    """
+    while isinstance(model, nn.DataParallel | nn.parallel.DistributedDataParallel):
+        model = model.module
     return model
 
 
@@ -89,9 +96,36 @@ def original_class(model: nn.Module) -> type:
     return type(model)
 
 
-def _swap_class(module: nn.Module, methods: Mapping[str, Callable[..., Any]], suffix: str) -> type:
+def _refuse_pickling(self: nn.Module) -> Any:
+    """``__getstate__`` of a per-instance patched class: pickling would need the run-time class."""
+    raise RuntimeError(
+        f"{type(self).__qualname__} is patched by iMatcher (a per-instance class made at run time) and cannot be "
+        "pickled: save the state_dict instead (torch.save(model.state_dict(), ...)) and load it into a model "
+        "patched the same way"
+    )
+
+
+def _fresh_class(cls: type) -> type:
+    """A new class with the same bases and attributes as the per-instance class ``cls``."""
+    attrs = {k: v for k, v in vars(cls).items() if k not in ("__dict__", "__weakref__")}
+    return type(cls.__name__, cls.__bases__, attrs)
+
+
+def _patched_deepcopy(self: nn.Module, memo: dict[int, Any]) -> nn.Module:
+    """``__deepcopy__`` of a per-instance patched class: the copy gets a per-instance class of its own."""
+    replica = memo.get(id(self))
+    if replica is not None:
+        return replica
+    replica = object.__new__(_fresh_class(type(self)))
+    memo[id(self)] = replica
+    replica.__dict__ = copy.deepcopy(self.__dict__, memo)
+    return replica
+
+
+def _swap_class(module: nn.Module, methods: Mapping[str, Any], suffix: str) -> type:
     original = type(module)
-    patched = type(f"{original.__name__}{suffix}", (original,), dict(methods))
+    attrs = {"__getstate__": _refuse_pickling, "__deepcopy__": _patched_deepcopy, **methods}
+    patched = type(f"{original.__name__}{suffix}", (original,), attrs)
     patched.__module__ = original.__module__
     patched.__qualname__ = f"{original.__qualname__}{suffix}"
     module.__class__ = patched
@@ -117,7 +151,7 @@ def apply_patch(
     root: nn.Module,
     tag: str,
     options: dict[str, Any],
-    targets: list[tuple[nn.Module, Mapping[str, Callable[..., Any]], Mapping[str, nn.Module]]],
+    targets: list[tuple[nn.Module, Mapping[str, Any], Mapping[str, nn.Module]]],
 ) -> PatchRecord:
     """Patch ``root`` in place.
 
@@ -126,7 +160,8 @@ def apply_patch(
         tag: the adapter's name.
         options: the adapter options, kept for :func:`is_patched` callers and re-patching.
         targets: for each module to change (``root`` itself or one of its descendants): the
-            methods its per-instance class overrides and the child modules to register on it.
+            methods (or other class attributes) its per-instance class defines and the child
+            modules to register on it.
 
     Returns:
         The :class:`PatchRecord` stored on ``root``. Patching a patched model first removes the
@@ -179,30 +214,45 @@ def adapter_state_dict(root: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v for k, v in root.state_dict().items() if any(k.startswith(p) for p in record.root_prefixes)}
 
 
-@contextlib.contextmanager
-def patched_restoring(
-    patch_fn: Callable[..., nn.Module],
-    unpatch_fn: Callable[[nn.Module], nn.Module],
-    tag: str,
-    model: nn.Module,
-    matcher: str,
-    /,
-    **options: Any,
-) -> Iterator[nn.Module]:
-    """An adapter's ``patched()``: ``patch_fn(model, matcher, **options)`` inside, the previous state after.
+@dataclass
+class SuspendedPatch:
+    """A patch taken off by :func:`suspend_patch`, with what :func:`resume_patch` puts back."""
 
-    On exit ``unpatch_fn(model)`` runs; if adapter ``tag`` had patched the model before, that patch
-    is applied again with its options and its ``imatcher`` child (trained weights included).
-    ``DataParallel`` wrappers are unwrapped.
+    record: PatchRecord
+    classes: list[type]  # the per-instance class of each module of ``record.changed``
+    children: list[dict[str, nn.Module]]  # the child modules the patch had added to each
+
+
+def suspend_patch(root: nn.Module) -> SuspendedPatch | None:
+    """Take the patch off ``root`` like :func:`remove_patch`, keeping it for :func:`resume_patch`.
+
+    Returns:
+        The suspended patch (its classes, child modules and record, the very objects), or None
+        when ``root`` is not patched.
     """
-    root = unwrap_parallel(model)
-    previous = get_patch(root)
-    previous_options = dict(previous.options) if previous is not None and previous.tag == tag else None
-    previous_module = getattr(root, "imatcher", None) if previous_options is not None else None
-    patch_fn(model, matcher, **options)
-    try:
-        yield model
-    finally:
-        unpatch_fn(model)
-        if previous_options is not None:
-            patch_fn(model, previous_options.pop("matcher"), imatcher=previous_module, **previous_options)
+    record = get_patch(root)
+    if record is None:
+        return None
+    classes = [type(module) for module, _, _ in record.changed]
+    children = [{name: getattr(module, name) for name in added} for module, _, added in record.changed]
+    remove_patch(root)
+    return SuspendedPatch(record, classes, children)
+
+
+def resume_patch(root: nn.Module, suspended: SuspendedPatch) -> PatchRecord:
+    """Put a suspended patch back on ``root``: the same classes, child modules (weights) and record.
+
+    Raises:
+        ValueError: ``root`` is patched, or a module's class changed since it was suspended.
+    """
+    if is_patched(root):
+        raise ValueError("cannot resume a suspended patch: the model is patched")
+    for module, original, _ in suspended.record.changed:
+        if type(module) is not original:
+            raise ValueError(f"cannot resume a suspended patch: {original.__name__} changed class")
+    for (module, _, _), cls, children in zip(suspended.record.changed, suspended.classes, suspended.children):
+        module.__class__ = cls
+        for name, child in children.items():
+            module.add_module(name, child)
+    root.__dict__[_RECORD_ATTR] = suspended.record
+    return suspended.record

@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import inspect
 import math
-from contextlib import AbstractContextManager
-from dataclasses import fields
 from typing import Any
 
 import torch
@@ -43,22 +41,24 @@ from imatcher_core.geometry import make_transform, weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
 from imatcher_core.plugin import (
     MATCHERS,
+    Adapter,
     AdapterPreset,
     MatchingLayer,
     MatchRecord,
-    begin_patch,
+    PatchPlan,
     check_build_options,
-    last_matches_of,
-    patched_context,
+    check_choice,
+    check_config_overrides,
+    original_class,
+    place_like,
     record_gap_loss,
     record_inlier_ratio,
-    set_ground_truth_of,
-    unpatch_model,
     unsupported_model,
+    unwrap_parallel,
 )
-from imatcher_core.plugin.patching import apply_patch, is_patched_by, original_class
 
 __all__ = [
+    "ADAPTER",
     "FLAVORS",
     "PRESETS",
     "build_model",
@@ -96,9 +96,6 @@ PRESETS: dict[str, AdapterPreset] = {
     ),
 }
 
-_CONFIG_FIELDS = {f.name for f in fields(IMatcherConfig)} - {"input_dim"}
-
-
 # ----------------------------------------------------------------------------------------------
 # Detection
 
@@ -114,12 +111,16 @@ def detect(net: object) -> str:
     ``reflect`` tensor and ``emb_dims``, called as ``head(src_emb, tgt_emb, src, tgt)``); the
     flavour follows from the model's ``forward`` signature.
 
+    Args:
+        net: the model (``DataParallel`` / ``DistributedDataParallel`` wrappers are unwrapped).
+
     Returns:
         One of :data:`FLAVORS`.
 
     Raises:
         TypeError: not a supported DCP (the message lists what is supported).
     """
+    net = unwrap_parallel(net) if isinstance(net, nn.Module) else net
     if not isinstance(net, nn.Module):
         raise _unsupported(net, "not a torch.nn.Module")
     for attr in ("emb_nn", "pointer", "head"):
@@ -179,17 +180,31 @@ def _patched_root_forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
 # Public API
 
 
-def _options(matcher: str, preset: str, binarize: bool | None, overrides: dict[str, Any]) -> dict[str, Any]:
-    if matcher not in MATCHERS:
-        raise ValueError(f"unknown matcher {matcher!r}; valid matchers: {list(MATCHERS)}")
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(PRESETS)}")
-    unknown = sorted(set(overrides) - _CONFIG_FIELDS)
-    if unknown:
-        raise TypeError(f"unknown iMatcher option(s) {unknown}; valid: {sorted(_CONFIG_FIELDS)}")
+def _options(net: nn.Module, matcher: str, *, preset: str = "tudl", binarize: bool | None = None, **config: Any
+             ) -> dict[str, Any]:
+    check_choice("preset", preset, sorted(PRESETS))
+    check_config_overrides(config, exclude=("input_dim",))
     if binarize is None:
         binarize = matcher != "softmax"
-    return {"matcher": matcher, "preset": preset, "binarize": bool(binarize), **overrides}
+    return {"preset": preset, "binarize": bool(binarize), **config}
+
+
+def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
+    """The head's matcher (child ``head.imatcher``) and forward, and the root's forward."""
+    head, matcher = net.head, options["matcher"]
+    cfg = None
+    if matcher == "imatcher":
+        overrides = {k: v for k, v in options.items() if k not in ("matcher", "preset", "binarize")}
+        cfg = PRESETS[options["preset"]].matcher.replace(input_dim=int(head.emb_dims), **overrides)
+    layer = place_like(MatchingLayer(matcher, cfg, binarize=options["binarize"]), head.reflect, net.training)
+    targets = [
+        (head, {"forward": _patched_head_forward}, {"imatcher": layer}),
+        (net, {"forward": _patched_root_forward}, {}),
+    ]
+    return PatchPlan(targets, {"layer": layer})
+
+
+ADAPTER = Adapter(tag=TAG, matchers=tuple(MATCHERS), detect=detect, options=_options, build=_build)
 
 
 def patch(
@@ -205,7 +220,8 @@ def patch(
     unpatched model (``head.reflect`` included) still loads into the patched one.
 
     Args:
-        net: a learning3d / WangYueFt / DiffusionReg DCP with ``head='svd'``.
+        net: a learning3d / WangYueFt / DiffusionReg DCP with ``head='svd'`` (or a
+            ``DataParallel`` / ``DistributedDataParallel`` holding one).
         matcher: ``"imatcher"``, ``"sinkhorn"`` or ``"softmax"`` (DCP's own).
         preset: a key of :data:`PRESETS` (the iMatcher's ``feature_dim`` and ``k``).
         binarize: in evaluation mode, solve from mutual top-1 pairs; default True for
@@ -220,52 +236,14 @@ def patch(
         TypeError: unsupported model, or unknown option. ValueError: unknown matcher/preset, or
         the model is patched by another adapter.
     """
-    detect(net)
-    options = _options(matcher, preset, binarize, config)
-    if not begin_patch(net, TAG, options):
-        return net
-    head = net.head
-    cfg = None
-    if matcher == "imatcher":
-        cfg = PRESETS[preset].matcher.replace(input_dim=int(head.emb_dims), **config)  # type: ignore[arg-type]
-    layer = MatchingLayer(matcher, cfg, binarize=options["binarize"])
-    ref = head.reflect
-    layer.to(device=ref.device, dtype=ref.dtype if ref.is_floating_point() else None)
-    layer.train(net.training)
-    new = apply_patch(
-        net,
-        TAG,
-        options,
-        [
-            (head, {"forward": _patched_head_forward}, {"imatcher": layer}),
-            (net, {"forward": _patched_root_forward}, {}),
-        ],
-    )
-    new.state["layer"] = layer
-    return net
+    return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, **config)
 
 
-def unpatch(net: nn.Module) -> nn.Module:
-    """Undo :func:`patch`: the original head class back, ``head.imatcher`` removed (no-op when unpatched).
-
-    Raises:
-        ValueError: the model is patched by another adapter.
-    """
-    unpatch_model(net, TAG)
-    return net
-
-
-def is_patched(net: nn.Module) -> bool:
-    """True when :func:`patch` has patched ``net``."""
-    return is_patched_by(net, TAG)
-
-
-def patched(net: nn.Module, matcher: str = "imatcher", **kwargs: Any) -> AbstractContextManager[nn.Module]:
-    """Context manager: :func:`patch` on entry, :func:`unpatch` on exit.
-
-    A model already patched with the same options stays patched on exit.
-    """
-    return patched_context(patch, unpatch, TAG, net, matcher, **kwargs)
+unpatch = ADAPTER.unpatch
+is_patched = ADAPTER.is_patched
+patched = ADAPTER.patched
+last_matches = ADAPTER.last_matches
+set_ground_truth = ADAPTER.set_ground_truth
 
 
 def last_match(net: nn.Module) -> MatchRecord:
@@ -279,22 +257,7 @@ def last_match(net: nn.Module) -> MatchRecord:
     Raises:
         ValueError: not patched, or no forward pass yet.
     """
-    return last_matches_of(net, TAG)[0]
-
-
-def last_matches(net: nn.Module) -> list[MatchRecord]:
-    """All matching steps of the last forward pass (two with ``cycle=True``: ab then ba)."""
-    return last_matches_of(net, TAG)
-
-
-def set_ground_truth(net: nn.Module, gt_transform: Tensor | None) -> None:
-    """Give the iMatcher the GT of the next forward passes (its training-time warp), or None.
-
-    Args:
-        net: the patched model.
-        gt_transform: :math:`(B, 4, 4)` source -> target (what :func:`estimate` estimates).
-    """
-    set_ground_truth_of(net, TAG, gt_transform)
+    return ADAPTER.last_matches(net)[0]
 
 
 def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
@@ -313,7 +276,7 @@ def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: flo
     Returns:
         Scalar loss.
     """
-    records = last_matches_of(net, TAG)
+    records = ADAPTER.last_matches(net)
     return torch.stack([record_gap_loss(r, gt_transform, threshold, margin) for r in records]).mean()
 
 

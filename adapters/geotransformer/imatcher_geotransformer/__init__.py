@@ -8,7 +8,7 @@
 See ``adapters/geotransformer/README.md`` for how the patch hooks into the real model.
 """
 
-from .adapter import MATCHERS, is_patched, patch, patched, unpatch
+from .adapter import ADAPTER, MATCHERS, detect, is_patched, patch, patched, unpatch
 from .dense import (
     DEFAULT_MAX_CHUNK_ELEMENTS,
     imatcher_dense_matching,
@@ -21,9 +21,11 @@ from .harness import ab_evaluate, registration_summary
 from .loss import fine_gap_loss, nearest_gt_matches
 
 __all__ = [
+    "ADAPTER",
     "DEFAULT_MAX_CHUNK_ELEMENTS",
     "MATCHERS",
     "ab_evaluate",
+    "detect",
     "fine_gap_loss",
     "imatcher_dense_matching",
     "is_patched",

@@ -37,7 +37,6 @@ Sinkhorn (same ``alpha``, iterations) device-agnostically and chunked; outputs e
 from __future__ import annotations
 
 import contextvars
-from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,14 +44,7 @@ import torch
 from torch import Tensor, nn
 
 from imatcher_core.matcher import MASKED_LOG_SCORE, IMatcher, IMatcherConfig
-from imatcher_core.plugin.patching import (
-    apply_patch,
-    get_patch,
-    is_patched_by,
-    patched_restoring,
-    remove_patch,
-    unwrap_parallel,
-)
+from imatcher_core.plugin import Adapter, PatchPlan, Target, matcher_config, place_like
 
 from .dense import (
     DEFAULT_MAX_CHUNK_ELEMENTS,
@@ -62,7 +54,7 @@ from .dense import (
     sinkhorn_dense_matching,
 )
 
-__all__ = ["MATCHERS", "TAG", "is_patched", "patch", "patched", "unpatch"]
+__all__ = ["ADAPTER", "MATCHERS", "TAG", "detect", "is_patched", "patch", "patched", "unpatch"]
 
 TAG = "geotransformer"
 MATCHERS = ("imatcher", "sinkhorn")
@@ -134,7 +126,7 @@ def _backbone_forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
 
 def _ot_forward(self: nn.Module, scores: Tensor, row_masks: Tensor | None = None,
                 col_masks: Tensor | None = None) -> Tensor:
-    options = self.__dict__["_imatcher_options"]
+    options = self._imatcher_options
     session = _session_for(self)
     if options["matcher"] == "sinkhorn" or session is None:
         return sinkhorn_dense_matching(
@@ -185,7 +177,7 @@ def _fine_matching_forward(self: nn.Module, ref_knn_points: Tensor, src_knn_poin
     if session is None or session.placeholder is None:
         return base(ref_knn_points, src_knn_points, ref_knn_masks, src_knn_masks, score_mat, global_scores,
                     *args, **kwargs)
-    options = self.__dict__["_imatcher_options"]
+    options = self._imatcher_options
     matcher = session.matcher
     if matcher is None:
         raise RuntimeError("imatcher_geotransformer: the patched model has no 'imatcher' child")
@@ -236,9 +228,45 @@ def _param_dtype(module: nn.Module) -> torch.dtype:
 # Public API
 
 
-def is_patched(model: nn.Module) -> bool:
-    """True when ``model`` (or the module a ``DataParallel`` wraps) carries this adapter's patch."""
-    return is_patched_by(unwrap_parallel(model), TAG)
+def detect(model: nn.Module) -> None:
+    """Check that ``model`` (unwrapped) is a GeoTransformer experiment model.
+
+    Raises:
+        ValueError: a child module ``backbone``, ``optimal_transport`` or ``fine_matching`` is missing.
+    """
+    missing = [name for name in _REQUIRED if not isinstance(getattr(model, name, None), nn.Module)]
+    if missing:
+        raise ValueError(f"{type(model).__name__} is not a GeoTransformer model: missing child module(s) {missing}")
+
+
+def _options(root: nn.Module, matcher: str, *, k: int | None = None, config: IMatcherConfig | None = None,
+             chunk_size: int | None = None, max_chunk_elements: int = DEFAULT_MAX_CHUNK_ELEMENTS,
+             verify: bool = True) -> dict[str, Any]:
+    return {"k": k, "config": config, "chunk_size": chunk_size, "max_chunk_elements": max_chunk_elements,
+            "verify": verify}
+
+
+def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
+    """``optimal_transport`` always; with iMatcher also ``backbone``, ``fine_matching`` and the child ``imatcher``.
+
+    The patched submodules read the options from their per-instance class (``_imatcher_options``).
+    """
+    own = {"_imatcher_options": options}
+    targets: list[Target] = [(root.optimal_transport, {"forward": _ot_forward, **own}, {})]
+    root_children: dict[str, nn.Module] = {}
+    if options["matcher"] == "imatcher":
+        module = imatcher if imatcher is not None else IMatcher(_make_config(root, options["k"], options["config"]))
+        # follow the model's device, dtype and mode (patching after model.eval() stays eval)
+        root_children["imatcher"] = place_like(module, next(root.parameters(), None), root.training)
+        targets += [
+            (root.backbone, {"forward": _backbone_forward}, {}),
+            (root.fine_matching, {"forward": _fine_matching_forward, **own}, {}),
+        ]
+    targets.append((root, {"forward": _model_forward}, root_children))
+    return PatchPlan(targets)
+
+
+ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build)
 
 
 def patch(
@@ -256,7 +284,8 @@ def patch(
 
     Args:
         model: a GeoTransformer experiment model (``backbone``, ``optimal_transport``,
-            ``fine_matching`` children; ``DataParallel`` wrappers are unwrapped).
+            ``fine_matching`` children; ``DataParallel`` / ``DistributedDataParallel`` wrappers
+            are unwrapped).
         matcher: ``"imatcher"`` or ``"sinkhorn"`` (GeoTransformer's own transport, run chunked and
             device-agnostically; outputs equal the unpatched model's).
         k: iMatcher's descriptor-graph neighbours; default 32 when ``num_points_in_patch >= 128``
@@ -274,56 +303,17 @@ def patch(
         the same options (and no ``imatcher``) is a no-op; other options re-patch.
 
     Raises:
-        ValueError: unknown matcher, or a model without the expected children.
+        ValueError: unknown matcher, a model without the expected children, or a model patched by
+        another adapter.
     """
-    if matcher not in MATCHERS:
-        raise ValueError(f"matcher must be one of {MATCHERS}, got {matcher!r}")
-    root = unwrap_parallel(model)
-    missing = [name for name in _REQUIRED if not isinstance(getattr(root, name, None), nn.Module)]
-    if missing:
-        raise ValueError(f"{type(root).__name__} is not a GeoTransformer model: missing child module(s) {missing}")
-    options: dict[str, Any] = {
-        "matcher": matcher, "k": k, "config": config, "chunk_size": chunk_size,
-        "max_chunk_elements": max_chunk_elements, "verify": verify,
-    }
-    current = get_patch(root)
-    if current is not None and current.tag == TAG and current.options == options and imatcher is None:
-        return model
-    if current is not None:
-        unpatch(root)
-
-    ref_param = next(root.parameters(), None)
-    targets: list[tuple[nn.Module, dict[str, Any], dict[str, nn.Module]]] = [
-        (root.optimal_transport, {"forward": _ot_forward}, {}),
-    ]
-    root_children: dict[str, nn.Module] = {}
-    if matcher == "imatcher":
-        module = imatcher if imatcher is not None else IMatcher(_make_config(root, k, config))
-        if ref_param is not None:
-            module = module.to(device=ref_param.device, dtype=ref_param.dtype)
-        module.train(root.training)  # follow the model's mode (patching after model.eval() stays eval)
-        root_children["imatcher"] = module
-        targets += [
-            (root.backbone, {"forward": _backbone_forward}, {}),
-            (root.fine_matching, {"forward": _fine_matching_forward}, {}),
-        ]
-    targets.append((root, {"forward": _model_forward}, root_children))
-    apply_patch(root, TAG, options, targets)
-    for m, _, _ in targets:
-        if m is not root:
-            m.__dict__["_imatcher_options"] = options  # a plain dict: copied by deepcopy/replicate
-    return model
+    return ADAPTER.patch(model, matcher, imatcher=imatcher, k=k, config=config, chunk_size=chunk_size,
+                         max_chunk_elements=max_chunk_elements, verify=verify)
 
 
 def _make_config(root: nn.Module, k: int | None, config: IMatcherConfig | None) -> IMatcherConfig:
     num_points = getattr(root, "num_points_in_patch", None)
-    if config is None:
-        config = IMatcherConfig.preset("kitti" if (num_points or 0) >= 128 else "3dmatch")
-    if k is not None:
-        config = config.replace(k=k)
-    width = _fine_width(root)
-    if width is not None and width != config.feature_dim and config.input_dim is None:
-        config = config.replace(input_dim=width)
+    default = "kitti" if (num_points or 0) >= 128 else "3dmatch"
+    config = matcher_config(config, default, k=k, width=_fine_width(root))
     if num_points is not None and config.k >= num_points:
         raise ValueError(f"iMatcher k={config.k} must be smaller than num_points_in_patch={num_points}")
     return config
@@ -340,22 +330,6 @@ def _fine_width(root: nn.Module) -> int | None:
     return last.out_features if isinstance(last, nn.Linear) else last.out_channels
 
 
-def unpatch(model: nn.Module) -> nn.Module:
-    """Undo :func:`patch`: original classes back, the ``imatcher`` child removed; a no-op if unpatched."""
-    root = unwrap_parallel(model)
-    record = get_patch(root)
-    if record is None or record.tag != TAG:
-        return model
-    for module, _, _ in record.changed:
-        module.__dict__.pop("_imatcher_options", None)
-    remove_patch(root)
-    return model
-
-
-def patched(model: nn.Module, matcher: str = "imatcher", **options: Any) -> AbstractContextManager[nn.Module]:
-    """Context manager: :func:`patch` on entry, back to the previous state on exit.
-
-    If the model was already patched by this adapter, that patch (with its iMatcher weights) is
-    restored on exit; otherwise the model is unpatched.
-    """
-    return patched_restoring(patch, unpatch, TAG, model, matcher, **options)
+unpatch = ADAPTER.unpatch
+is_patched = ADAPTER.is_patched
+patched = ADAPTER.patched

@@ -8,7 +8,7 @@ the model to eval for the comparison and restores its training flag and patch st
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import torch
@@ -16,9 +16,9 @@ from torch import Tensor, nn
 
 from imatcher_core.geometry import apply_transform
 from imatcher_core.metrics import relative_rotation_error, relative_translation_error
-from imatcher_core.plugin.patching import get_patch, unwrap_parallel
+from imatcher_core.plugin import unwrap_parallel
 
-from .adapter import TAG, patch, patched, unpatch
+from .adapter import ADAPTER, patched
 
 __all__ = ["ab_evaluate", "registration_summary"]
 
@@ -42,22 +42,6 @@ def registration_summary(inlier_radius: float = 0.1) -> Evaluator:
         }
 
     return evaluate
-
-
-@contextlib.contextmanager
-def _without_patch(model: nn.Module) -> Iterator[nn.Module]:
-    root = unwrap_parallel(model)
-    record = get_patch(root)
-    if record is None or record.tag != TAG:
-        yield model
-        return
-    options = dict(record.options)
-    module = getattr(root, "imatcher", None)
-    unpatch(model)
-    try:
-        yield model
-    finally:
-        patch(model, options.pop("matcher"), imatcher=module, **options)
 
 
 def ab_evaluate(
@@ -88,14 +72,13 @@ def ab_evaluate(
     evaluator = evaluator or registration_summary()
     root = unwrap_parallel(model)
     was_training = root.training
-    record = get_patch(root)
-    already = record is not None and record.tag == TAG
+    already = ADAPTER.is_patched(root)
     results: dict[str, list[dict[str, Any]]] = {"baseline": [], "patched": []}
     model.eval()
     try:
         with torch.no_grad():
             for data_dict in batches:
-                with _without_patch(model):
+                with ADAPTER.without_patch(model):
                     results["baseline"].append(_detach(evaluator(model(data_dict), data_dict)))
                 arm = contextlib.nullcontext(model) if already else patched(model, matcher, **patch_options)
                 with arm:

@@ -24,24 +24,16 @@ Instead the instance's class is swapped (:mod:`imatcher_core.plugin.patching`) f
 from __future__ import annotations
 
 import math
-from contextlib import AbstractContextManager
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from imatcher_core.matcher import IMatcher, IMatcherConfig
-from imatcher_core.plugin.patching import (
-    apply_patch,
-    get_patch,
-    is_patched_by,
-    patched_restoring,
-    remove_patch,
-    unwrap_parallel,
-)
+from imatcher_core.plugin import Adapter, PatchPlan, get_patch, matcher_config, place_like
 from imatcher_core.sinkhorn import log_optimal_transport
 
-__all__ = ["MATCHERS", "TAG", "extract_matches", "is_patched", "patch", "patched", "unpatch"]
+__all__ = ["ADAPTER", "MATCHERS", "TAG", "detect", "extract_matches", "is_patched", "patch", "patched", "unpatch"]
 
 TAG = "logdesc"
 MATCHERS = ("imatcher", "sinkhorn")
@@ -99,9 +91,34 @@ def _forward(self: nn.Module, data: dict[str, Any], *args: Any, **kwargs: Any) -
     return output
 
 
-def is_patched(model: nn.Module) -> bool:
-    """True when this adapter patched ``model`` (or the module a ``DataParallel`` wraps)."""
-    return is_patched_by(unwrap_parallel(model), TAG)
+def detect(model: nn.Module) -> None:
+    """Check that ``model`` (unwrapped) is a ``LoGDesc_reg``.
+
+    Raises:
+        ValueError: an attribute ``final_proj``, ``bin_score`` or ``config`` is missing.
+    """
+    for name in ("final_proj", "bin_score", "config"):
+        if not hasattr(model, name):
+            raise ValueError(f"{type(model).__name__} is not a LoGDesc_reg model: missing attribute {name!r}")
+
+
+def _options(root: nn.Module, matcher: str, *, k: int | None = None, config: IMatcherConfig | None = None,
+             dtype: torch.dtype = torch.float64, skip_sinkhorn: bool = True, eps: float = 1e-6) -> dict[str, Any]:
+    return {"k": k, "config": config, "dtype": dtype, "skip_sinkhorn": skip_sinkhorn, "eps": eps}
+
+
+def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
+    """The patched ``forward``, and with iMatcher the child ``imatcher`` (in ``options["dtype"]``)."""
+    children: dict[str, nn.Module] = {}
+    if options["matcher"] == "imatcher":
+        if imatcher is None:
+            width = int(root.config["descriptor_dim"])
+            imatcher = IMatcher(matcher_config(options["config"], "mvp_rg", k=options["k"], width=width))
+        children["imatcher"] = place_like(imatcher, root.bin_score, root.training, dtype=options["dtype"])
+    return PatchPlan([(root, {"forward": _forward}, children)])
+
+
+ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build)
 
 
 def patch(
@@ -119,7 +136,7 @@ def patch(
 
     Args:
         model: a ``LoGDesc_reg`` (``final_proj``, ``bin_score``, ``config`` dict); ``DataParallel``
-            is unwrapped.
+            / ``DistributedDataParallel`` wrappers are unwrapped.
         matcher: ``"imatcher"`` or ``"sinkhorn"`` (the original transport, for parity checks).
         k: iMatcher graph neighbours (default: preset ``mvp_rg``, 12).
         config: a full :class:`IMatcherConfig`; ``input_dim`` is set to ``descriptor_dim`` (132)
@@ -131,47 +148,15 @@ def patch(
 
     Returns:
         ``model``, patched in place; the iMatcher is the child ``imatcher``. Patching again with the
-        same options is a no-op.
+        same options (and no ``imatcher``) is a no-op; other options re-patch.
+
+    Raises:
+        ValueError: unknown matcher, not a LoGDesc_reg, or a model patched by another adapter.
     """
-    if matcher not in MATCHERS:
-        raise ValueError(f"matcher must be one of {MATCHERS}, got {matcher!r}")
-    root = unwrap_parallel(model)
-    for name in ("final_proj", "bin_score", "config"):
-        if not hasattr(root, name):
-            raise ValueError(f"{type(root).__name__} is not a LoGDesc_reg model: missing attribute {name!r}")
-    options = {"matcher": matcher, "k": k, "config": config, "dtype": dtype, "skip_sinkhorn": skip_sinkhorn,
-               "eps": eps}
-    current = get_patch(root)
-    if current is not None and current.tag == TAG and current.options == options and imatcher is None:
-        return model
-    if current is not None:
-        remove_patch(root)
-    children: dict[str, nn.Module] = {}
-    if matcher == "imatcher":
-        if imatcher is None:
-            cfg = config or IMatcherConfig.preset("mvp_rg")
-            if k is not None:
-                cfg = cfg.replace(k=k)
-            width = int(root.config["descriptor_dim"])
-            if width != cfg.feature_dim and cfg.input_dim is None:
-                cfg = cfg.replace(input_dim=width)
-            imatcher = IMatcher(cfg)
-        imatcher = imatcher.to(device=root.bin_score.device, dtype=dtype)
-        imatcher.train(root.training)
-        children["imatcher"] = imatcher
-    apply_patch(root, TAG, options, [(root, {"forward": _forward}, children)])
-    return model
+    return ADAPTER.patch(model, matcher, imatcher=imatcher, k=k, config=config, dtype=dtype,
+                         skip_sinkhorn=skip_sinkhorn, eps=eps)
 
 
-def unpatch(model: nn.Module) -> nn.Module:
-    """Undo :func:`patch` (a no-op on an unpatched model)."""
-    root = unwrap_parallel(model)
-    record = get_patch(root)
-    if record is not None and record.tag == TAG:
-        remove_patch(root)
-    return model
-
-
-def patched(model: nn.Module, matcher: str = "imatcher", **options: Any) -> AbstractContextManager[nn.Module]:
-    """Context manager: patched inside, previous state (incl. a previous patch and its iMatcher) after."""
-    return patched_restoring(patch, unpatch, TAG, model, matcher, **options)
+unpatch = ADAPTER.unpatch
+is_patched = ADAPTER.is_patched
+patched = ADAPTER.patched

@@ -36,8 +36,7 @@ from __future__ import annotations
 import inspect
 import sys
 from collections.abc import Callable
-from contextlib import AbstractContextManager
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -47,24 +46,28 @@ from torch import Tensor, nn
 from imatcher_core.geometry import invert_transform, make_transform, weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
 from imatcher_core.plugin import (
+    Adapter,
     AdapterPreset,
     MatchingLayer,
     MatchRecord,
-    begin_patch,
+    PatchPlan,
+    PatchRecord,
     check_build_options,
+    check_choice,
+    check_config_overrides,
+    get_patch,
     iteration_weights,
-    last_matches_of,
-    patched_context,
+    original_class,
+    place_like,
     record_gap_loss,
     record_inlier_ratio,
-    set_ground_truth_of,
-    unpatch_model,
     unsupported_model,
+    unwrap_parallel,
 )
-from imatcher_core.plugin.patching import apply_patch, get_patch, is_patched_by, original_class
 from imatcher_core.pose import mutual_top1_procrustes
 
 __all__ = [
+    "ADAPTER",
     "FLAVORS",
     "MATCHERS",
     "PRESETS",
@@ -112,9 +115,6 @@ PRESETS: dict[str, AdapterPreset] = {
     ),
 }
 
-_CONFIG_FIELDS = {f.name for f in fields(IMatcherConfig)}
-
-
 # ----------------------------------------------------------------------------------------------
 # Detection
 
@@ -130,12 +130,16 @@ def detect(net: object) -> str:
     ``add_slack`` and ``num_sk_iter``, and its class's module defines ``match_features`` and
     ``compute_rigid_transform``.
 
+    Args:
+        net: the model (``DataParallel`` / ``DistributedDataParallel`` wrappers are unwrapped).
+
     Returns:
         One of :data:`FLAVORS`.
 
     Raises:
         TypeError: not a supported RPMNet (the message lists what is supported).
     """
+    net = unwrap_parallel(net) if isinstance(net, nn.Module) else net
     if not isinstance(net, nn.Module):
         raise _unsupported(net, "not a torch.nn.Module")
     for attr in ("weights_net", "feat_extractor"):
@@ -328,17 +332,46 @@ def _patched_forward_original(self: nn.Module, data: dict, num_iter: int = 1) ->
 # Public API
 
 
-def _options(matcher: str, preset: str, binarize: bool, solver: str, overrides: dict[str, Any]) -> dict[str, Any]:
-    if matcher not in MATCHERS:
-        raise ValueError(f"unknown matcher {matcher!r} for RPMNet; valid matchers: {list(MATCHERS)}")
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(PRESETS)}")
-    if solver not in SOLVERS:
-        raise ValueError(f"unknown solver {solver!r}; valid solvers: {list(SOLVERS)}")
-    unknown = sorted(set(overrides) - _CONFIG_FIELDS)
-    if unknown:
-        raise TypeError(f"unknown iMatcher option(s) {unknown}; valid: {sorted(_CONFIG_FIELDS)}")
-    return {"matcher": matcher, "preset": preset, "binarize": bool(binarize), "solver": solver, **overrides}
+def _options(net: nn.Module, matcher: str, *, preset: str = "tudl", binarize: bool = False,
+             solver: str = "procrustes", **config: Any) -> dict[str, Any]:
+    check_choice("preset", preset, sorted(PRESETS))
+    check_choice("solver", solver, SOLVERS)
+    check_config_overrides(config)
+    return {"preset": preset, "binarize": bool(binarize), "solver": solver, **config}
+
+
+def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
+    """The matcher (child ``imatcher``) and the flavour's patched forward (and learning3d's ``spam``)."""
+    flavor, matcher = detect(net), options["matcher"]
+    cfg = None
+    if matcher == "imatcher":
+        config = {k: v for k, v in options.items() if k not in ("matcher", "preset", "binarize", "solver")}
+        cfg = PRESETS[options["preset"]].matcher.replace(**{"input_dim": _feature_width(net.feat_extractor), **config})
+    layer = place_like(MatchingLayer(matcher, cfg, binarize=options["binarize"]), next(net.parameters(), None),
+                       net.training)
+    methods: dict[str, Callable[..., Any]]
+    if flavor == "learning3d":
+        methods = {"forward": _patched_forward_learning3d, "spam": _patched_spam}
+    else:
+        methods = {"forward": _patched_forward_original}
+    state = {
+        **_module_functions(net),
+        "layer": layer,
+        "flavor": flavor,
+        "saved_attributes": {a: net.__dict__[a] for a in _SPAM_ATTRIBUTES if a in net.__dict__},
+    }
+    return PatchPlan([(net, methods, {"imatcher": layer})], state)
+
+
+def _restore_attributes(net: nn.Module, record: PatchRecord) -> None:
+    """learning3d's ``spam`` caches its last outputs as plain attributes: put back what was there."""
+    for attr in _SPAM_ATTRIBUTES:
+        net.__dict__.pop(attr, None)
+    net.__dict__.update(record.state.get("saved_attributes", {}))
+
+
+ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build,
+                  on_unpatch=_restore_attributes)
 
 
 def patch(
@@ -358,7 +391,8 @@ def patch(
     ``imatcher.imatcher.`` in ``state_dict``); a checkpoint of the unpatched model still loads.
 
     Args:
-        net: a learning3d or yewzijian/RPMNet model.
+        net: a learning3d or yewzijian/RPMNet model (or a ``DataParallel`` /
+            ``DistributedDataParallel`` holding one).
         matcher: ``"imatcher"`` or ``"sinkhorn"`` (RPMNet's own).
         preset: a key of :data:`PRESETS` (the iMatcher's ``feature_dim`` and ``k``).
         binarize: in evaluation mode, solve each iteration from the mutual top-1 pairs.
@@ -369,54 +403,18 @@ def patch(
 
     Returns:
         ``net`` (patched).
+
+    Raises:
+        TypeError: unsupported model, or unknown option. ValueError: unknown matcher/preset/solver,
+        or the model is patched by another adapter.
     """
-    flavor = detect(net)
-    options = _options(matcher, preset, binarize, solver, config)
-    if not begin_patch(net, TAG, options):
-        return net
-    cfg = None
-    if matcher == "imatcher":
-        extra = {"input_dim": _feature_width(net.feat_extractor), **config}
-        cfg = PRESETS[preset].matcher.replace(**extra)
-    layer = MatchingLayer("sinkhorn" if matcher == "sinkhorn" else "imatcher", cfg, binarize=options["binarize"])
-    param = next(net.parameters(), None)
-    if param is not None:
-        layer.to(device=param.device, dtype=param.dtype)
-    layer.train(net.training)
-    methods: dict[str, Callable[..., Any]]
-    if flavor == "learning3d":
-        methods = {"forward": _patched_forward_learning3d, "spam": _patched_spam}
-    else:
-        methods = {"forward": _patched_forward_original}
-    new = apply_patch(net, TAG, options, [(net, methods, {"imatcher": layer})])
-    new.state.update(_module_functions(net))
-    new.state["layer"] = layer
-    new.state["flavor"] = flavor
-    new.state["saved_attributes"] = {a: net.__dict__[a] for a in _SPAM_ATTRIBUTES if a in net.__dict__}
-    return net
+    return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, solver=solver, **config)
 
 
-def unpatch(net: nn.Module) -> nn.Module:
-    """Undo :func:`patch`: the original class back, ``net.imatcher`` removed (no-op when unpatched)."""
-    record = unpatch_model(net, TAG)
-    if record is not None:
-        saved = record.state.get("saved_attributes", {})
-        # learning3d's spam caches its last outputs as plain attributes: put back what was there.
-        for attr in _SPAM_ATTRIBUTES:
-            net.__dict__.pop(attr, None)
-        net.__dict__.update(saved)
-    return net
-
-
-def is_patched(net: nn.Module) -> bool:
-    """True when :func:`patch` has patched ``net``."""
-    return is_patched_by(net, TAG)
-
-
-def patched(net: nn.Module, matcher: str = "imatcher", **kwargs: Any) -> AbstractContextManager[nn.Module]:
-    """Context manager: :func:`patch` on entry, :func:`unpatch` on exit (a model already patched
-    with the same options stays patched)."""
-    return patched_context(patch, unpatch, TAG, net, matcher, **kwargs)
+unpatch = ADAPTER.unpatch
+is_patched = ADAPTER.is_patched
+patched = ADAPTER.patched
+set_ground_truth = ADAPTER.set_ground_truth
 
 
 def last_matches(net: nn.Module) -> list[MatchRecord]:
@@ -425,20 +423,12 @@ def last_matches(net: nn.Module) -> list[MatchRecord]:
     Iteration ``i``'s ``src_xyz`` is the source moved by iteration ``i-1``'s (detached) estimate;
     its ``src_to_input`` is the inverse of that estimate (identity for the first).
     """
-    return last_matches_of(net, TAG)
+    return ADAPTER.last_matches(net)
 
 
 def last_match(net: nn.Module) -> MatchRecord:
     """The last iteration's record of the last forward pass (see :func:`last_matches`)."""
-    return last_matches_of(net, TAG)[-1]
-
-
-def set_ground_truth(net: nn.Module, gt_transform: Tensor | None) -> None:
-    """Give the iMatcher the GT (source -> template, (B, 4, 4)) for its training-time warp, or None.
-
-    Each iteration receives it in its own frame, ``gt @ src_to_input``.
-    """
-    set_ground_truth_of(net, TAG, gt_transform)
+    return ADAPTER.last_matches(net)[-1]
 
 
 def gap_loss(
@@ -459,7 +449,7 @@ def gap_loss(
     """
     if iterations not in ("all", "last"):
         raise ValueError(f"iterations must be 'all' or 'last', got {iterations!r}")
-    records = last_matches_of(net, TAG)
+    records = ADAPTER.last_matches(net)
     if iterations == "last":
         return record_gap_loss(records[-1], gt_transform, threshold, margin)
     weights = iteration_weights(len(records), 0.5)
@@ -494,11 +484,11 @@ def estimate(
     Returns:
         :math:`(B, 4, 4)` source -> target.
     """
-    flavor = detect(net)
+    flavor, root = detect(net), unwrap_parallel(net)
     p = PRESETS[preset]
     if max_iterations is None:
-        max_iterations = p.train_iterations if net.training else p.eval_iterations
-    neighbours = getattr(net.feat_extractor, "n_sample", None)  # PPF neighbourhood size
+        max_iterations = p.train_iterations if root.training else p.eval_iterations
+    neighbours = getattr(root.feat_extractor, "n_sample", None)  # PPF neighbourhood size
     if isinstance(neighbours, int) and min(src.shape[1], tgt.shape[1]) < neighbours:
         raise ValueError(
             f"RPMNet's PPF features group {neighbours} neighbours per point, but src has {src.shape[1]} and "

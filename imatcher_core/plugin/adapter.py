@@ -1,0 +1,217 @@
+"""One adapter description, and the public API every adapter gets from it.
+
+An adapter module defines only its seam (what models it supports, the patched methods, its
+options) in an :class:`Adapter` and binds the generic functions::
+
+    ADAPTER = Adapter(tag="dcp", matchers=MATCHERS, detect=detect, options=_options, build=_build)
+    unpatch, is_patched, patched = ADAPTER.unpatch, ADAPTER.is_patched, ADAPTER.patched
+
+so that every adapter behaves the same way:
+
+* ``DataParallel`` / ``DistributedDataParallel`` wrappers are unwrapped by every function;
+* ``patch`` with the options the model is already patched with is a no-op; other options replace
+  the patch (fresh iMatcher weights unless an ``imatcher`` module is given);
+* ``patch`` / ``unpatch`` of a model patched by *another* adapter raise the same ValueError,
+  naming that adapter; ``unpatch`` of an unpatched model is a no-op;
+* ``patched()`` puts the previous state back on exit: the previous patch of this adapter (the
+  very classes and iMatcher modules, so trained weights included, with its options), or no patch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import AbstractContextManager, contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+from torch import Tensor, nn
+
+from .kit import check_choice
+from .layer import MatchingLayer, MatchRecord, layer_records
+from .patching import PatchRecord, apply_patch, get_patch, remove_patch, resume_patch, suspend_patch, unwrap_parallel
+
+__all__ = ["Adapter", "PatchPlan", "Target"]
+
+#: One module to patch: (the module, the attributes of its per-instance class, the children to add).
+Target = tuple[nn.Module, Mapping[str, Any], Mapping[str, nn.Module]]
+
+
+@dataclass
+class PatchPlan:
+    """What an adapter's ``build`` returns: the modules to patch and the record's initial state."""
+
+    targets: list[Target]
+    state: dict[str, Any] = field(default_factory=dict)  # copied into PatchRecord.state
+
+
+@dataclass(frozen=True, eq=False)
+class Adapter:
+    """An adapter's seam; its methods are the adapter's public patch API.
+
+    Attributes:
+        tag: the adapter's short name (``"dcp"``); the package is ``imatcher_<tag>``.
+        matchers: the valid ``matcher`` values.
+        detect: ``detect(root)`` raises (TypeError / ValueError) when the unwrapped model is not
+            supported; its return value is ignored here.
+        options: ``options(root, matcher, **options) -> dict``: validates the adapter's options and
+            returns them normalised (what the patch record keeps and compares); without ``matcher``.
+        build: ``build(root, options, imatcher) -> PatchPlan`` with ``options`` including
+            ``"matcher"`` and ``imatcher`` the module given to :meth:`patch` (or None).
+        on_unpatch: ``on_unpatch(root, record)``, adapter clean-up after its patch is removed.
+    """
+
+    tag: str
+    matchers: tuple[str, ...]
+    detect: Callable[[nn.Module], Any]
+    options: Callable[..., dict[str, Any]]
+    build: Callable[[nn.Module, dict[str, Any], nn.Module | None], PatchPlan]
+    on_unpatch: Callable[[nn.Module, PatchRecord], None] | None = None
+
+    @property
+    def name(self) -> str:
+        """The adapter's package name, ``imatcher_<tag>``."""
+        return f"imatcher_{self.tag}"
+
+    def record(self, model: nn.Module) -> PatchRecord | None:
+        """This adapter's patch record of ``model`` (unwrapped), None when it is not patched.
+
+        Raises:
+            ValueError: ``model`` is patched by another adapter.
+        """
+        record = get_patch(unwrap_parallel(model))
+        if record is not None and record.tag != self.tag:
+            raise ValueError(f"the model is patched by imatcher_{record.tag}, not {self.name}")
+        return record
+
+    def is_patched(self, model: nn.Module) -> bool:
+        """True when this adapter has patched ``model`` (or the module a parallel wrapper holds)."""
+        record = get_patch(unwrap_parallel(model))
+        return record is not None and record.tag == self.tag
+
+    def normalised_options(self, model: nn.Module, matcher: str, options: Mapping[str, Any]) -> dict[str, Any]:
+        """Check that this adapter supports ``model`` and validate ``matcher`` and ``options``.
+
+        Returns:
+            The options as the patch record keeps them: ``{"matcher": matcher, ...}``.
+        """
+        root = unwrap_parallel(model)
+        self.detect(root)
+        check_choice("matcher", matcher, self.matchers, f" for {self.name}")
+        return {"matcher": matcher, **self.options(root, matcher, **options)}
+
+    def patch(self, model: nn.Module, matcher: str = "imatcher", *, imatcher: nn.Module | None = None,
+              **options: Any) -> nn.Module:
+        """Patch ``model`` in place (see the module docstring for the rules).
+
+        Args:
+            model: the model, or a ``DataParallel`` / ``DistributedDataParallel`` holding it.
+            matcher: one of :attr:`matchers`.
+            imatcher: an existing (e.g. trained) matcher module for ``build`` to use.
+            **options: the adapter's options.
+
+        Returns:
+            ``model``.
+
+        Raises:
+            ValueError: the model is patched by another adapter, or an invalid option.
+        """
+        root = unwrap_parallel(model)
+        record = self.record(root)
+        wanted = self.normalised_options(root, matcher, options)
+        if record is not None:
+            if record.options == wanted and imatcher is None:
+                return model
+            self._remove(root, record)
+        plan = self.build(root, wanted, imatcher)
+        apply_patch(root, self.tag, wanted, plan.targets).state.update(plan.state)
+        return model
+
+    def _remove(self, root: nn.Module, record: PatchRecord) -> None:
+        remove_patch(root)
+        if self.on_unpatch is not None:
+            self.on_unpatch(root, record)
+
+    def unpatch(self, model: nn.Module) -> nn.Module:
+        """Remove this adapter's patch from ``model``: the original classes back, its children removed.
+
+        A no-op on an unpatched model.
+
+        Returns:
+            ``model``.
+
+        Raises:
+            ValueError: the model is patched by another adapter.
+        """
+        root = unwrap_parallel(model)
+        record = self.record(root)
+        if record is not None:
+            self._remove(root, record)
+        return model
+
+    def patched(self, model: nn.Module, matcher: str = "imatcher", **options: Any
+                ) -> AbstractContextManager[nn.Module]:
+        """Context manager: ``model`` patched with ``matcher`` and ``options`` inside, its previous state after.
+
+        A model patched with the same options is used as it is; a previous patch with other
+        options is suspended and put back on exit (same iMatcher modules and options); an
+        unpatched model is unpatched on exit.
+        """
+        return self._patched(model, matcher, options)
+
+    @contextmanager
+    def _patched(self, model: nn.Module, matcher: str, options: dict[str, Any]) -> Iterator[nn.Module]:
+        root = unwrap_parallel(model)
+        record = self.record(root)
+        if record is not None and "imatcher" not in options:
+            if record.options == self.normalised_options(root, matcher, options):
+                yield model
+                return
+        suspended = suspend_patch(root) if record is not None else None
+        try:
+            self.patch(model, matcher, **options)
+            try:
+                yield model
+            finally:
+                self.unpatch(model)
+        finally:
+            if suspended is not None:
+                resume_patch(root, suspended)
+
+    def without_patch(self, model: nn.Module) -> AbstractContextManager[nn.Module]:
+        """Context manager: ``model`` without this adapter's patch inside, the same patch back after."""
+        return self._without_patch(model)
+
+    @contextmanager
+    def _without_patch(self, model: nn.Module) -> Iterator[nn.Module]:
+        root = unwrap_parallel(model)
+        suspended = suspend_patch(root) if self.record(root) is not None else None
+        try:
+            yield model
+        finally:
+            if suspended is not None:
+                resume_patch(root, suspended)
+
+    # The adapters whose patch carries a MatchingLayer (``state["layer"]``): DCP, RPMNet.
+
+    def layer(self, model: nn.Module) -> MatchingLayer:
+        """The :class:`MatchingLayer` this adapter put on ``model``.
+
+        Raises:
+            ValueError: ``model`` is not patched by this adapter.
+        """
+        record = self.record(model)
+        if record is None or "layer" not in record.state:
+            raise ValueError(f"the model is not patched by {self.name} (call {self.name}.patch(net) first)")
+        return record.state["layer"]
+
+    def last_matches(self, model: nn.Module) -> list[MatchRecord]:
+        """The records of the last forward pass (a new list).
+
+        Raises:
+            ValueError: not patched by this adapter, or no forward pass yet.
+        """
+        return list(layer_records(self.layer(model)))
+
+    def set_ground_truth(self, model: nn.Module, gt_transform: Tensor | None) -> None:
+        """Give the matching layer the (detached) GT ``(B, 4, 4)`` of the next forward passes, or None."""
+        self.layer(model).gt_transform = None if gt_transform is None else gt_transform.detach()
