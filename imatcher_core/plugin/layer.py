@@ -45,7 +45,8 @@ class MatchRecord:
         log_scores: :math:`(B, M, N)` log of the soft assignment S (``-1e12`` where S is 0).
         src_xyz: :math:`(B, M, 3)` the source points the matcher saw, in the frame it saw them.
         tgt_xyz: :math:`(B, N, 3)` the target points it saw.
-        src_mask: :math:`(B, M)` bool. tgt_mask: :math:`(B, N)` bool.
+        src_mask: :math:`(B, M)` bool.
+        tgt_mask: :math:`(B, N)` bool.
         src_to_input: :math:`(B, 4, 4)` maps ``src_xyz`` back to the source the user passed in
             (identity for DCP; RPMNet's iterations see the source moved by the previous
             estimate). The GT of this step is ``gt_transform @ src_to_input``.
@@ -127,7 +128,8 @@ def record_inlier_ratio(record: MatchRecord, gt_transform: Tensor, threshold: fl
     """Share of the mutual top-1 pairs of a step whose GT residual is below ``threshold``.
 
     Args:
-        record: the step. gt_transform: :math:`(B, 4, 4)` GT, user's source -> target.
+        record: the step.
+        gt_transform: :math:`(B, 4, 4)` GT, user's source -> target.
         threshold: inlier radius.
 
     Returns:
@@ -170,6 +172,7 @@ class MatchingLayer(nn.Module):
         self.gt_transform: Tensor | None = None
 
     def extra_repr(self) -> str:
+        """The matcher and the binarisation flag, for ``repr``."""
         return f"matcher={self.matcher!r}, binarize={self.binarize}"
 
     def begin(self) -> None:
@@ -214,7 +217,8 @@ class MatchingLayer(nn.Module):
             tgt_feats: :math:`(B, N, D)` target features (iMatcher only).
             logits: :math:`(B, M, N)` the host model's matching logits (softmax: row-softmax of
                 them; sinkhorn: slack Sinkhorn of them). Unused by the iMatcher.
-            n_iters: Sinkhorn iterations. slack: Sinkhorn slack row/column.
+            n_iters: Sinkhorn iterations.
+            slack: Sinkhorn slack row/column.
             src_to_input: :math:`(B, 4, 4)` see :class:`MatchRecord` (default identity).
             reversed: see :class:`MatchRecord`.
 
@@ -261,7 +265,9 @@ class MatchingLayer(nn.Module):
         """Pose from scores: soft correspondences, or mutual top-1 pairs in evaluation with ``binarize``.
 
         Args:
-            scores: :math:`(B, M, N)`. src_xyz: :math:`(B, M, 3)`. tgt_xyz: :math:`(B, N, 3)`.
+            scores: :math:`(B, M, N)`.
+            src_xyz: :math:`(B, M, 3)`.
+            tgt_xyz: :math:`(B, N, 3)`.
 
         Returns:
             ``(transform (B, 4, 4) src -> tgt, valid (B,) bool)``.

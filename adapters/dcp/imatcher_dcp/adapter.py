@@ -297,8 +297,10 @@ def estimate(
 
     Args:
         net: a supported DCP (patched or not), in the mode the caller wants.
-        src: :math:`(B, M, 3)` source points. tgt: :math:`(B, N, 3)` target points.
-        src_normals, tgt_normals: :math:`(B, M, 3)`/(B, N, 3)` normals, used only by a DiffusionReg
+        src: :math:`(B, M, 3)` source points.
+        tgt: :math:`(B, N, 3)` target points.
+        src_normals: :math:`(B, M, 3)` source normals.
+        tgt_normals: :math:`(B, N, 3)` target normals; both used only by a DiffusionReg
             DCP with PPF features (zeros when omitted).
 
     Returns:

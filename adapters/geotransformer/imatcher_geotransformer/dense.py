@@ -48,7 +48,8 @@ def patch_chunk_size(num_patches: int, k_rows: int, k_cols: int, width: int,
 
     Args:
         num_patches: P, the number of patch pairs.
-        k_rows: points per reference patch. k_cols: points per source patch.
+        k_rows: points per reference patch.
+        k_cols: points per source patch.
         width: the per-entry work width (the matcher width d).
         max_elements: the budget; at least one patch pair is always processed.
 
@@ -89,7 +90,7 @@ def imatcher_dense_matching(
     max_chunk_elements: int = DEFAULT_MAX_CHUNK_ELEMENTS,
     eps: float = 1e-6,
 ) -> Tensor:
-    """iMatcher on every patch pair, in chunks, in GeoTransformer's dustbin layout.
+    """Run iMatcher on every patch pair, in chunks, in GeoTransformer's dustbin layout.
 
     For each patch correspondence ``i``, ``S_i = iMatcher(X_i, Y_i, F_i^X, F_i^Y)`` with the
     reference patch as rows (iMatcher's "source") and the source patch as columns.
@@ -153,7 +154,8 @@ def sinkhorn_dense_matching(
         optimal_transport: a module with ``alpha`` (a one-element parameter), ``num_iterations``
             and ``inf``.
         scores: :math:`(P, K, K')` feature scores ``<f_i, f_j> / sqrt(C)``.
-        ref_masks: :math:`(P, K)` bool or ``None``. src_masks: :math:`(P, K')` bool or ``None``.
+        ref_masks: :math:`(P, K)` bool or ``None``.
+        src_masks: :math:`(P, K')` bool or ``None``.
         chunk_size: patch pairs per chunk; ``None`` derives it from ``max_chunk_elements``.
         max_chunk_elements: budget for ``chunk x (K+1) x (K'+1) x 4`` (a few live copies).
 

@@ -26,8 +26,15 @@ Evaluator = Callable[[dict[str, Any], dict[str, Any]], dict[str, Any]]
 
 
 def registration_summary(inlier_radius: float = 0.1) -> Evaluator:
-    """An evaluator giving RRE (deg), RTE, IR (share of dense correspondences within ``inlier_radius``
-    under the GT pose; 0.1 m on 3DMatch, 1.0 m on KITTI) and the number of correspondences."""
+    """An evaluator giving RRE (deg), RTE, IR and the number of correspondences.
+
+    Args:
+        inlier_radius: IR is the share of dense correspondences within it under the GT pose
+            (0.1 m on 3DMatch, 1.0 m on KITTI).
+
+    Returns:
+        ``evaluate(output_dict, data_dict) -> {"RRE", "RTE", "IR", "num_corr"}``.
+    """
 
     def evaluate(output_dict: dict[str, Any], data_dict: dict[str, Any]) -> dict[str, float]:
         gt = data_dict["transform"].to(output_dict["estimated_transform"])

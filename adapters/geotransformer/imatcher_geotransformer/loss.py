@@ -37,8 +37,10 @@ def nearest_gt_matches(
     """One GT match per patch point: the nearest partner within ``positive_radius`` under the GT pose.
 
     Args:
-        ref_points: :math:`(P, K, 3)`. src_points: :math:`(P, K', 3)`.
-        ref_masks: :math:`(P, K)` bool. src_masks: :math:`(P, K')` bool.
+        ref_points: :math:`(P, K, 3)`.
+        src_points: :math:`(P, K', 3)`.
+        ref_masks: :math:`(P, K)` bool.
+        src_masks: :math:`(P, K')` bool.
         transform: :math:`(4, 4)` GeoTransformer GT (source -> reference).
         positive_radius: the GT distance threshold (GeoTransformer: 0.05 m 3DMatch, 0.6 m KITTI).
 

@@ -66,7 +66,8 @@ def evaluate_mvp(
 
     Args:
         model: a LoGDesc_reg (patched or not), already in float64 as LoGDesc expects.
-        loader: batches; tensors are moved to ``device`` (default: the model's).
+        loader: batches; tensors are moved to ``device``.
+        device: where the batches go (default: the model's device).
         estimator: ``output -> (B, 4, 4)`` transforms; default :func:`estimate_transform`.
         rmse_points: output key of the points the L_RMSE averages over (LoGDesc's script uses the
             keypoints ``keypoints0``).

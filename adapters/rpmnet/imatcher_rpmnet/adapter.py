@@ -475,9 +475,11 @@ def estimate(
 
     Args:
         net: a supported RPMNet (patched or not).
-        src: :math:`(B, M, 3)` source points. tgt: :math:`(B, N, 3)` target (template) points.
+        src: :math:`(B, M, 3)` source points.
+        tgt: :math:`(B, N, 3)` target (template) points.
         max_iterations: RPMNet iterations; default the preset's (2 in training mode, 5 in eval).
-        src_normals, tgt_normals: :math:`(B, M, 3)`/:math:`(B, N, 3)` normals (zeros when omitted;
+        src_normals: :math:`(B, M, 3)` source normals.
+        tgt_normals: :math:`(B, N, 3)` target normals (both zeros when omitted;
             PPF features then degenerate).
         preset: where the default iteration counts come from.
 
