@@ -18,6 +18,8 @@ from .kit import (
     check_config_overrides,
     matcher_config,
     place_like,
+    supported_root,
+    training_api,
     unsupported_model,
 )
 from .layer import (
@@ -74,7 +76,9 @@ __all__ = [
     "remove_patch",
     "resume_patch",
     "step_ground_truth",
+    "supported_root",
     "suspend_patch",
+    "training_api",
     "unsupported_model",
     "unwrap_parallel",
 ]

@@ -27,7 +27,7 @@ from typing import Any
 from torch import Tensor, nn
 
 from .kit import check_choice
-from .layer import MatchingLayer, MatchRecord, layer_records
+from .layer import MatchingLayer, MatchRecord, layer_records, record_inlier_ratio
 from .patching import PatchRecord, apply_patch, get_patch, remove_patch, resume_patch, suspend_patch, unwrap_parallel
 
 __all__ = ["Adapter", "PatchPlan", "Target"]
@@ -58,6 +58,8 @@ class Adapter:
         build: ``build(root, options, imatcher) -> PatchPlan`` with ``options`` including
             ``"matcher"`` and ``imatcher`` the module given to :meth:`patch` (or None).
         on_unpatch: ``on_unpatch(root, record)``, adapter clean-up after its patch is removed.
+        main_record: which record of a forward pass :meth:`last_match` returns (DCP: 0, the
+            source-onto-target call; RPMNet: -1, the last iteration).
     """
 
     tag: str
@@ -66,6 +68,7 @@ class Adapter:
     options: Callable[..., dict[str, Any]]
     build: Callable[[nn.Module, dict[str, Any], nn.Module | None], PatchPlan]
     on_unpatch: Callable[[nn.Module, PatchRecord], None] | None = None
+    main_record: int = -1
 
     @property
     def name(self) -> str:
@@ -215,3 +218,16 @@ class Adapter:
     def set_ground_truth(self, model: nn.Module, gt_transform: Tensor | None) -> None:
         """Give the matching layer the (detached) GT ``(B, 4, 4)`` of the next forward passes, or None."""
         self.layer(model).gt_transform = None if gt_transform is None else gt_transform.detach()
+
+    def last_match(self, model: nn.Module) -> MatchRecord:
+        """The main matching record of the last forward pass (see :attr:`main_record`).
+
+        Returns:
+            A :class:`MatchRecord`: ``log_scores_with_dustbin`` (B, M+1, N+1), ``src_xyz`` (B, M, 3),
+            ``tgt_xyz`` (B, N, 3), masks, ``src_to_input`` (B, 4, 4).
+        """
+        return self.last_matches(model)[self.main_record]
+
+    def inlier_ratio(self, model: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:
+        """:math:`(B,)` share of :meth:`last_match`'s mutual top-1 pairs within ``threshold`` under the GT."""
+        return record_inlier_ratio(self.last_match(model), gt_transform, threshold)

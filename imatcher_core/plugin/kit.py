@@ -18,6 +18,8 @@ __all__ = [
     "check_config_overrides",
     "matcher_config",
     "place_like",
+    "supported_root",
+    "training_api",
     "unsupported_model",
 ]
 
@@ -45,6 +47,16 @@ class AdapterPreset:
     emb_dims: int = 512  # backbone width used by build_model
     train_iterations: int | None = None  # RPMNet: iterations in training (2), None for DCP
     eval_iterations: int | None = None  # RPMNet: iterations in evaluation (5), None for DCP
+
+
+def training_api() -> list[str]:
+    """The functions an adapter offers the experiment runner (DCP, RPMNet), for its ``__all__``.
+
+    ``build_model``, ``detect``, ``estimate``, ``gap_loss``, ``inlier_ratio``, ``is_patched``,
+    ``last_match``, ``last_matches``, ``patch``, ``patched``, ``set_ground_truth``, ``unpatch``.
+    """
+    return ["build_model", "detect", "estimate", "gap_loss", "inlier_ratio", "is_patched", "last_match",
+            "last_matches", "patch", "patched", "set_ground_truth", "unpatch"]
 
 
 def unsupported_model(tag: str, net: object, why: str, flavors: Mapping[str, str], supported: str = "") -> TypeError:
@@ -126,3 +138,21 @@ def place_like(module: nn.Module, like: Tensor | None, training: bool, dtype: An
             dtype = like.dtype
         module.to(device=like.device, dtype=dtype)
     return module.train(training)
+
+
+def supported_root(
+    tag: str, net: object, submodules: Sequence[str], flavors: Mapping[str, str], supported: str = ""
+) -> nn.Module:
+    """The model a parallel wrapper holds (or ``net``), once it is a module with the given submodules.
+
+    Raises:
+        TypeError: :func:`unsupported_model`'s, when ``net`` is not an ``nn.Module`` or lacks a submodule.
+    """
+    while isinstance(net, nn.DataParallel | nn.parallel.DistributedDataParallel):
+        net = net.module
+    if not isinstance(net, nn.Module):
+        raise unsupported_model(tag, net, "not a torch.nn.Module", flavors, supported)
+    for attr in submodules:
+        if not isinstance(getattr(net, attr, None), nn.Module):
+            raise unsupported_model(tag, net, f"no submodule {attr!r}", flavors, supported)
+    return net

@@ -39,41 +39,13 @@ from torch import Tensor, nn
 
 from imatcher_core.geometry import make_transform, weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
-from imatcher_core.plugin import (
-    MATCHERS,
-    Adapter,
-    AdapterPreset,
-    MatchingLayer,
-    MatchRecord,
-    PatchPlan,
-    check_build_options,
-    check_choice,
-    check_config_overrides,
-    original_class,
-    place_like,
-    record_gap_loss,
-    record_inlier_ratio,
-    unsupported_model,
-    unwrap_parallel,
-)
+from imatcher_core.plugin import AdapterPreset, check_build_options, check_choice, place_like
+from imatcher_core.plugin.adapter import Adapter, PatchPlan
+from imatcher_core.plugin.kit import check_config_overrides, supported_root, training_api, unsupported_model
+from imatcher_core.plugin.layer import MATCHERS, MatchingLayer, record_gap_loss
+from imatcher_core.plugin.patching import original_class
 
-__all__ = [
-    "ADAPTER",
-    "FLAVORS",
-    "PRESETS",
-    "build_model",
-    "detect",
-    "estimate",
-    "gap_loss",
-    "inlier_ratio",
-    "is_patched",
-    "last_match",
-    "last_matches",
-    "patch",
-    "patched",
-    "set_ground_truth",
-    "unpatch",
-]
+__all__ = ["ADAPTER", "FLAVORS", "PRESETS", *training_api()]
 
 TAG = "dcp"
 
@@ -87,12 +59,8 @@ FLAVORS = {
 #: Paper defaults ("Training parameters" table). TUD-L DCP: d=256, k=12, batch 16, 20 epochs, Adam 1e-4.
 PRESETS: dict[str, AdapterPreset] = {
     "tudl": AdapterPreset(
-        name="tudl",
-        matcher=IMatcherConfig(feature_dim=256, k=12),
-        epochs=20,
-        batch_size=16,
-        lr=1e-4,
-        emb_dims=512,
+        name="tudl", matcher=IMatcherConfig(feature_dim=256,
+        k=12), epochs=20, batch_size=16, lr=1e-4, emb_dims=512,
     ),
 }
 
@@ -100,8 +68,11 @@ PRESETS: dict[str, AdapterPreset] = {
 # Detection
 
 
+_SUPPORTED = "DCP models with head='svd' from "
+
+
 def _unsupported(net: object, why: str) -> TypeError:
-    return unsupported_model(TAG, net, why, FLAVORS, supported="DCP models with head='svd' from ")
+    return unsupported_model(TAG, net, why, FLAVORS, _SUPPORTED)
 
 
 def detect(net: object) -> str:
@@ -112,7 +83,7 @@ def detect(net: object) -> str:
     flavour follows from the model's ``forward`` signature.
 
     Args:
-        net: the model (``DataParallel`` / ``DistributedDataParallel`` wrappers are unwrapped).
+        net: the model (parallel wrappers are unwrapped).
 
     Returns:
         One of :data:`FLAVORS`.
@@ -120,12 +91,7 @@ def detect(net: object) -> str:
     Raises:
         TypeError: not a supported DCP (the message lists what is supported).
     """
-    net = unwrap_parallel(net) if isinstance(net, nn.Module) else net
-    if not isinstance(net, nn.Module):
-        raise _unsupported(net, "not a torch.nn.Module")
-    for attr in ("emb_nn", "pointer", "head"):
-        if not isinstance(getattr(net, attr, None), nn.Module):
-            raise _unsupported(net, f"no submodule {attr!r}")
+    net = supported_root(TAG, net, ("emb_nn", "pointer", "head"), FLAVORS, _SUPPORTED)
     head = net.head
     reflect = getattr(head, "reflect", None)
     if not isinstance(reflect, Tensor) or tuple(reflect.shape) != (3, 3) or not hasattr(head, "emb_dims"):
@@ -204,7 +170,7 @@ def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) 
     return PatchPlan(targets, {"layer": layer})
 
 
-ADAPTER = Adapter(tag=TAG, matchers=tuple(MATCHERS), detect=detect, options=_options, build=_build)
+ADAPTER = Adapter(tag=TAG, matchers=tuple(MATCHERS), detect=detect, options=_options, build=_build, main_record=0)
 
 
 def patch(
@@ -239,25 +205,10 @@ def patch(
     return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, **config)
 
 
-unpatch = ADAPTER.unpatch
-is_patched = ADAPTER.is_patched
-patched = ADAPTER.patched
+unpatch, is_patched, patched = ADAPTER.unpatch, ADAPTER.is_patched, ADAPTER.patched
+last_match, inlier_ratio = ADAPTER.last_match, ADAPTER.inlier_ratio
 last_matches = ADAPTER.last_matches
 set_ground_truth = ADAPTER.set_ground_truth
-
-
-def last_match(net: nn.Module) -> MatchRecord:
-    """The matching step of the last forward pass (source onto target).
-
-    Returns:
-        A :class:`~imatcher_core.plugin.MatchRecord`: ``log_scores_with_dustbin``
-        (B, M+1, N+1), ``src_xyz`` (B, M, 3), ``tgt_xyz`` (B, N, 3), masks,
-        ``src_to_input`` (identity for DCP).
-
-    Raises:
-        ValueError: not patched, or no forward pass yet.
-    """
-    return ADAPTER.last_matches(net)[0]
 
 
 def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
@@ -280,16 +231,8 @@ def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: flo
     return torch.stack([record_gap_loss(r, gt_transform, threshold, margin) for r in records]).mean()
 
 
-def inlier_ratio(net: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:
-    """:math:`(B,)` share of the last pass's mutual top-1 pairs within ``threshold`` under the GT."""
-    return record_inlier_ratio(last_match(net), gt_transform, threshold)
-
-
 def estimate(
-    net: nn.Module,
-    src: Tensor,
-    tgt: Tensor,
-    *,
+    net: nn.Module, src: Tensor, tgt: Tensor, *,
     src_normals: Tensor | None = None,
     tgt_normals: Tensor | None = None,
 ) -> Tensor:

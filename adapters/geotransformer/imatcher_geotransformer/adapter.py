@@ -270,11 +270,7 @@ ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, b
 
 
 def patch(
-    model: nn.Module,
-    matcher: str = "imatcher",
-    *,
-    k: int | None = None,
-    config: IMatcherConfig | None = None,
+    model: nn.Module, matcher: str = "imatcher", *, k: int | None = None, config: IMatcherConfig | None = None,
     imatcher: IMatcher | None = None,
     chunk_size: int | None = None,
     max_chunk_elements: int = DEFAULT_MAX_CHUNK_ELEMENTS,

@@ -122,11 +122,7 @@ ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, b
 
 
 def patch(
-    model: nn.Module,
-    matcher: str = "imatcher",
-    *,
-    k: int | None = None,
-    config: IMatcherConfig | None = None,
+    model: nn.Module, matcher: str = "imatcher", *, k: int | None = None, config: IMatcherConfig | None = None,
     imatcher: IMatcher | None = None,
     dtype: torch.dtype = torch.float64,
     skip_sinkhorn: bool = True,

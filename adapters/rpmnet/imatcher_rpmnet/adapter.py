@@ -45,46 +45,19 @@ from torch import Tensor, nn
 
 from imatcher_core.geometry import invert_transform, make_transform, weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
-from imatcher_core.plugin import (
-    Adapter,
-    AdapterPreset,
+from imatcher_core.plugin import AdapterPreset, check_choice, check_config_overrides, supported_root
+from imatcher_core.plugin.adapter import Adapter, PatchPlan
+from imatcher_core.plugin.kit import check_build_options, place_like, training_api, unsupported_model
+from imatcher_core.plugin.layer import (
     MatchingLayer,
     MatchRecord,
-    PatchPlan,
-    PatchRecord,
-    check_build_options,
-    check_choice,
-    check_config_overrides,
-    get_patch,
     iteration_weights,
-    original_class,
-    place_like,
     record_gap_loss,
-    record_inlier_ratio,
-    unsupported_model,
-    unwrap_parallel,
 )
+from imatcher_core.plugin.patching import PatchRecord, get_patch, original_class, unwrap_parallel
 from imatcher_core.pose import mutual_top1_procrustes
 
-__all__ = [
-    "ADAPTER",
-    "FLAVORS",
-    "MATCHERS",
-    "PRESETS",
-    "SOLVERS",
-    "build_model",
-    "detect",
-    "estimate",
-    "gap_loss",
-    "inlier_ratio",
-    "is_patched",
-    "last_match",
-    "last_matches",
-    "patch",
-    "patched",
-    "set_ground_truth",
-    "unpatch",
-]
+__all__ = ["ADAPTER", "FLAVORS", "MATCHERS", "PRESETS", "SOLVERS", *training_api()]
 
 TAG = "rpmnet"
 _EPS = 1e-5  # RPMNet's denominator guard in the weighted reference
@@ -104,14 +77,8 @@ SOLVERS = ("procrustes", "native")
 #: RPMNet's 2 training / 5 evaluation iterations.
 PRESETS: dict[str, AdapterPreset] = {
     "tudl": AdapterPreset(
-        name="tudl",
-        matcher=IMatcherConfig(feature_dim=96, k=12),
-        epochs=30,
-        batch_size=16,
-        lr=1e-4,
-        emb_dims=96,
-        train_iterations=2,
-        eval_iterations=5,
+        name="tudl", matcher=IMatcherConfig(feature_dim=96,
+        k=12), epochs=30, batch_size=16, lr=1e-4, emb_dims=96, train_iterations=2, eval_iterations=5,
     ),
 }
 
@@ -131,7 +98,7 @@ def detect(net: object) -> str:
     ``compute_rigid_transform``.
 
     Args:
-        net: the model (``DataParallel`` / ``DistributedDataParallel`` wrappers are unwrapped).
+        net: the model (parallel wrappers are unwrapped).
 
     Returns:
         One of :data:`FLAVORS`.
@@ -139,12 +106,7 @@ def detect(net: object) -> str:
     Raises:
         TypeError: not a supported RPMNet (the message lists what is supported).
     """
-    net = unwrap_parallel(net) if isinstance(net, nn.Module) else net
-    if not isinstance(net, nn.Module):
-        raise _unsupported(net, "not a torch.nn.Module")
-    for attr in ("weights_net", "feat_extractor"):
-        if not isinstance(getattr(net, attr, None), nn.Module):
-            raise _unsupported(net, f"no submodule {attr!r}")
+    net = supported_root(TAG, net, ("weights_net", "feat_extractor"), FLAVORS)
     for attr in ("compute_affinity", "add_slack", "num_sk_iter"):
         if not hasattr(net, attr):
             raise _unsupported(net, f"no attribute {attr!r}")
@@ -371,7 +333,7 @@ def _restore_attributes(net: nn.Module, record: PatchRecord) -> None:
 
 
 ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build,
-                  on_unpatch=_restore_attributes)
+                  on_unpatch=_restore_attributes, main_record=-1)
 
 
 def patch(
@@ -411,9 +373,8 @@ def patch(
     return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, solver=solver, **config)
 
 
-unpatch = ADAPTER.unpatch
-is_patched = ADAPTER.is_patched
-patched = ADAPTER.patched
+unpatch, is_patched, patched = ADAPTER.unpatch, ADAPTER.is_patched, ADAPTER.patched
+last_match, inlier_ratio = ADAPTER.last_match, ADAPTER.inlier_ratio
 set_ground_truth = ADAPTER.set_ground_truth
 
 
@@ -424,11 +385,6 @@ def last_matches(net: nn.Module) -> list[MatchRecord]:
     its ``src_to_input`` is the inverse of that estimate (identity for the first).
     """
     return ADAPTER.last_matches(net)
-
-
-def last_match(net: nn.Module) -> MatchRecord:
-    """The last iteration's record of the last forward pass (see :func:`last_matches`)."""
-    return ADAPTER.last_matches(net)[-1]
 
 
 def gap_loss(
@@ -456,16 +412,8 @@ def gap_loss(
     return sum(w * record_gap_loss(r, gt_transform, threshold, margin) for w, r in zip(weights, records))  # type: ignore[return-value]
 
 
-def inlier_ratio(net: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:
-    """:math:`(B,)` share of the last iteration's mutual top-1 pairs within ``threshold`` under the GT."""
-    return record_inlier_ratio(last_match(net), gt_transform, threshold)
-
-
 def estimate(
-    net: nn.Module,
-    src: Tensor,
-    tgt: Tensor,
-    *,
+    net: nn.Module, src: Tensor, tgt: Tensor, *,
     max_iterations: int | None = None,
     src_normals: Tensor | None = None,
     tgt_normals: Tensor | None = None,
