@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import copy
 import importlib
-import importlib.util
 import pickle
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -25,7 +24,7 @@ import torch
 from torch import nn
 
 from imatcher_core.plugin import Adapter, adapter_state_dict, apply_patch, get_patch, unwrap_parallel
-from imatcher_core.plugin.testing import isolated_import_path
+from imatcher_core.plugin.testing import isolated_import_path, load_module
 
 ADAPTERS_DIR = Path(__file__).resolve().parents[1] / "adapters"
 
@@ -75,17 +74,9 @@ def _rpmnet() -> Kind:
                 {"matcher": "sinkhorn"})
 
 
-def _load(path: Path, name: str) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(name, path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _geotransformer() -> Kind:
     standin = ADAPTERS_DIR / "geotransformer" / "tests" / "standin"
-    mod = _load(standin / "experiments" / "geotransformer.standin" / "model.py", "imatcher_contract_geotr_model")
+    mod = load_module(standin / "experiments" / "geotransformer.standin" / "model.py", "imatcher_contract_geotr_model")
 
     def make() -> nn.Module:
         torch.manual_seed(0)

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from types import ModuleType
 
-__all__ = ["isolated_import_path"]
+__all__ = ["isolated_import_path", "load_module"]
 
 
 @contextmanager
@@ -34,3 +36,21 @@ def isolated_import_path(path: str | Path, top_level: Sequence[str]) -> Iterator
         for k in [k for k in sys.modules if k.split(".")[0] in top_level]:
             del sys.modules[k]
         sys.modules.update(saved)
+
+
+def load_module(path: str | Path, name: str) -> ModuleType:
+    """Import the file ``path`` as a module called ``name`` (not entered in ``sys.modules``).
+
+    Args:
+        path: the ``.py`` file (e.g. a stand-in's ``experiments/<name>/model.py``, not a package).
+        name: the module's ``__name__``.
+
+    Returns:
+        The executed module.
+    """
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {path}")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

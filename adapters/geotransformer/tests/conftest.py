@@ -2,31 +2,22 @@
 
 from __future__ import annotations
 
-import importlib.util
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 
 import pytest
 
-from imatcher_core.plugin.testing import isolated_import_path
+from imatcher_core.plugin.testing import isolated_import_path, load_module
 
 STANDIN = Path(__file__).parent / "standin"
 EXPERIMENT = STANDIN / "experiments" / "geotransformer.standin"
 
 
-def _load(path: Path, name: str) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(name, path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def load_standin() -> ModuleType:
     """The stand-in experiment ``model`` module (call inside :func:`isolated_import_path`)."""
-    model = _load(EXPERIMENT / "model.py", "imatcher_test_geotr_standin_model")
-    model.loss = _load(EXPERIMENT / "loss.py", "imatcher_test_geotr_standin_loss")
+    model = load_module(EXPERIMENT / "model.py", "imatcher_test_geotr_standin_model")
+    model.loss = load_module(EXPERIMENT / "loss.py", "imatcher_test_geotr_standin_loss")
     return model
 
 

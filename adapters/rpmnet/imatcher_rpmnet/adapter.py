@@ -98,13 +98,13 @@ def detect(net: object) -> str:
     ``compute_rigid_transform``.
 
     Args:
-        net: the model (parallel wrappers are unwrapped).
+        net: the model; a ``DataParallel`` / ``DistributedDataParallel`` is unwrapped.
 
     Returns:
-        One of :data:`FLAVORS`.
+        The flavour, a key of :data:`FLAVORS`.
 
     Raises:
-        TypeError: not a supported RPMNet (the message lists what is supported).
+        TypeError: not a supported RPMNet; the message lists the supported ones.
     """
     net = supported_root(TAG, net, ("weights_net", "feat_extractor"), FLAVORS)
     for attr in ("compute_affinity", "add_slack", "num_sk_iter"):

@@ -225,11 +225,11 @@ def test_gap_loss_training_lowers_loss_and_raises_inlier_ratio(matcher):
         imatcher_rpmnet.set_ground_truth(net, gt)
         net(tgt, src, max_iterations=1)
         loss = imatcher_rpmnet.gap_loss(net, gt, threshold=threshold)
-        ratios.append(float(imatcher_rpmnet.inlier_ratio(net, gt, threshold).mean()))
+        losses.append(float(loss.detach()))
         optim.zero_grad()
         loss.backward()
         optim.step()
-        losses.append(float(loss.detach()))
+        ratios.append(float(imatcher_rpmnet.inlier_ratio(net, gt, threshold).mean()))  # of the pass before the step
     assert sum(losses[-3:]) / 3 < 0.8 * sum(losses[:3]) / 3
     assert sum(ratios[-3:]) / 3 > sum(ratios[:3]) / 3 + 0.1
 
