@@ -19,11 +19,12 @@ import importlib.util
 import json
 import sys
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from imatcher_core.plugin.testing import isolated_import_path, load_module
 
 HERE = Path(__file__).resolve().parent
 ADAPTERS = HERE.parents[1] / "adapters"
@@ -155,37 +156,13 @@ def rpmnet_outputs() -> Iterator[tuple[str, np.ndarray]]:
                 yield f"rpmnet/{matcher}/train/grad/{pname}", _np(p.grad)
 
 
-@contextmanager
-def _standin(top: str, root: Path) -> Iterator[None]:
-    saved_path = list(sys.path)
-    saved = {k: v for k, v in sys.modules.items() if k.split(".")[0] == top}
-    for k in saved:
-        del sys.modules[k]
-    sys.path.insert(0, str(root))
-    try:
-        yield
-    finally:
-        sys.path[:] = saved_path
-        for k in [k for k in sys.modules if k.split(".")[0] == top]:
-            del sys.modules[k]
-        sys.modules.update(saved)
-
-
-def _load(path: Path, name: str):
-    spec = importlib.util.spec_from_file_location(name, path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def geotransformer_outputs() -> Iterator[tuple[str, np.ndarray]]:
     """The GeoTransformer stand-in patched with each matcher: eval outputs, train fine scores' gradients."""
     import imatcher_geotransformer
 
     root = ADAPTERS / "geotransformer" / "tests" / "standin"
-    with _standin("geotransformer", root):
-        model_mod = _load(root / "experiments" / "geotransformer.standin" / "model.py", "golden_geotr_model")
+    with isolated_import_path(root, ("geotransformer",)):
+        model_mod = load_module(root / "experiments" / "geotransformer.standin" / "model.py", "golden_geotr_model")
         for matcher in ("sinkhorn", "imatcher"):
             torch.manual_seed(0)
             model = model_mod.create_model(model_mod.make_cfg()).eval()
@@ -211,7 +188,7 @@ def logdesc_outputs() -> Iterator[tuple[str, np.ndarray]]:
     import imatcher_logdesc
 
     root = ADAPTERS / "logdesc" / "tests" / "standin"
-    with _standin("models", root):
+    with isolated_import_path(root, ("models",)):
         mod = importlib.import_module("models.LoGDesc_reg")
         for matcher in ("sinkhorn", "imatcher"):
             torch.manual_seed(0)
