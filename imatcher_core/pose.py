@@ -102,7 +102,8 @@ def mutual_top1_procrustes(
         scores: :math:`(B, M, N)` non-negative scores S.
         src: :math:`(B, M, 3)` source points.
         tgt: :math:`(B, N, 3)` target points.
-        src_mask: :math:`(B, M)` bool. tgt_mask: :math:`(B, N)` bool.
+        src_mask: :math:`(B, M)` bool, False for padded rows.
+        tgt_mask: :math:`(B, N)` bool, False for padded columns.
         threshold: a pair is kept only when its score is strictly above it.
         min_pairs: fewest pairs for a solve (3 for a rigid transform).
         eps: degeneracy threshold of :func:`weighted_procrustes`.
