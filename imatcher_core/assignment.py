@@ -11,7 +11,7 @@ Padded (masked) entries hold ``MASKED_LOG_SCORE = -1e12`` by convention, never `
 from __future__ import annotations
 
 import math
-from typing import cast
+from typing import NamedTuple, cast
 
 import torch
 from torch import Tensor
@@ -20,9 +20,11 @@ from ._checks import check, check_finite, check_mask, check_shape
 
 __all__ = [
     "MASKED_LOG_SCORE",
+    "DualSoftmax",
     "dual_softmax_normalisers",
     "log_dual_softmax",
     "log_dual_softmax_assignment",
+    "masked_dual_softmax",
     "pair_mask_or_none",
     "unassigned_log_scores",
 ]
@@ -95,29 +97,61 @@ def pair_mask_or_none(src_mask: Tensor, tgt_mask: Tensor) -> Tensor | None:
     return src_mask[:, :, None] & tgt_mask[:, None, :]
 
 
+class DualSoftmax(NamedTuple):
+    """The masked initial scores and their dual-softmax log-normalisers, shared by every use of one S_hat."""
+
+    logits: Tensor  # (B, M, N) S_hat, MASKED_LOG_SCORE on padded pairs
+    row_lse: Tensor  # (B, M) logsumexp over each row
+    col_lse: Tensor  # (B, N) logsumexp over each column
+    pair_mask: Tensor | None  # (B, M, N) bool real pairs, None when nothing is padded
+
+
+def masked_dual_softmax(initial_scores: Tensor, src_mask: Tensor, tgt_mask: Tensor) -> DualSoftmax:
+    """Mask ``initial_scores`` :math:`(B, M, N)` and compute its row/column log-normalisers once.
+
+    Args:
+        initial_scores: :math:`(B, M, N)` S_hat.
+        src_mask: :math:`(B, M)` bool.
+        tgt_mask: :math:`(B, N)` bool.
+
+    Returns:
+        A :class:`DualSoftmax` for :func:`log_dual_softmax_assignment` (``normalisers=``).
+    """
+    pair_mask = pair_mask_or_none(src_mask, tgt_mask)
+    logits = initial_scores if pair_mask is None else initial_scores.masked_fill(~pair_mask, MASKED_LOG_SCORE)
+    row_lse, col_lse = dual_softmax_normalisers(logits)
+    return DualSoftmax(logits, row_lse, col_lse, pair_mask)
+
+
 def log_dual_softmax_assignment(
     initial_scores: Tensor,
     log_src_matchability: Tensor,
     log_tgt_matchability: Tensor,
     src_mask: Tensor,
     tgt_mask: Tensor,
+    *,
+    normalisers: DualSoftmax | None = None,
 ) -> Tensor:
-    """log S = log tau^X_i + log tau^Y_j + log softmax_row(S_hat)_ij + log softmax_col(S_hat)_ij.
+    """Log-scores ``log S = log tau^X_i + log tau^Y_j + log softmax_row(S_hat)_ij + log softmax_col(S_hat)_ij``.
 
     The log of Eq. (imatcher_eq_softmax) with the matchability matrix of Eq.
     (imatcher_eq_tau_matrice); padded rows/columns neither receive nor contribute mass.
 
     Args:
         initial_scores: :math:`(B, M, N)` S_hat.
-        log_src_matchability: :math:`(B, M)` log tau^X. log_tgt_matchability: :math:`(B, N)`.
-        src_mask: :math:`(B, M)` bool. tgt_mask: :math:`(B, N)` bool.
+        log_src_matchability: :math:`(B, M)` log tau^X.
+        log_tgt_matchability: :math:`(B, N)` log tau^Y.
+        src_mask: :math:`(B, M)` bool.
+        tgt_mask: :math:`(B, N)` bool.
+        normalisers: ``masked_dual_softmax(initial_scores, src_mask, tgt_mask)`` when the caller
+            already has it (it then replaces the masking and the two logsumexps; same result).
 
     Returns:
         :math:`(B, M, N)` log-scores, ``MASKED_LOG_SCORE`` on padded entries.
     """
-    pair_mask = pair_mask_or_none(src_mask, tgt_mask)
-    logits = initial_scores if pair_mask is None else initial_scores.masked_fill(~pair_mask, MASKED_LOG_SCORE)
-    row_lse, col_lse = dual_softmax_normalisers(logits)
+    if normalisers is None:
+        normalisers = masked_dual_softmax(initial_scores, src_mask, tgt_mask)
+    logits, row_lse, col_lse, pair_mask = normalisers
     return log_dual_softmax(logits, row_lse - log_src_matchability, col_lse - log_tgt_matchability, pair_mask)
 
 

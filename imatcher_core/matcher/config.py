@@ -5,7 +5,11 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
-__all__ = ["ABLATIONS", "PRESETS", "IMatcherConfig"]
+__all__ = ["ABLATIONS", "IMPLEMENTATIONS", "PRESETS", "IMatcherConfig"]
+
+#: Values of :attr:`IMatcherConfig.implementation`: the optimised path (:mod:`.fused`) and the plain
+#: definition (:mod:`.reference`); the same function.
+IMPLEMENTATIONS = ("fused", "reference")
 
 
 @dataclass(frozen=True)
@@ -23,6 +27,7 @@ class IMatcherConfig:
     num_groups: int = 8  # GroupNorm groups in h1 (paper: "Group Normalization", count unspecified)
     sigma_init: float = 5.0  # initial FOSC temperature; learned as exp(log_sigma)
     procrustes_eps: float = 1e-6  # degeneracy threshold of the guided Procrustes
+    implementation: str = "fused"  # "fused" (optimised kernels, the default) or "reference" (the plain definition)
 
     def __post_init__(self) -> None:
         d = self.feature_dim
@@ -36,6 +41,8 @@ class IMatcherConfig:
             raise ValueError(f"input_dim must be positive, got {self.input_dim}")
         if self.sigma_init <= 0:
             raise ValueError(f"sigma_init must be positive, got {self.sigma_init}")
+        if self.implementation not in IMPLEMENTATIONS:
+            raise ValueError(f"implementation must be one of {IMPLEMENTATIONS}, got {self.implementation!r}")
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> IMatcherConfig:
@@ -56,9 +63,11 @@ class IMatcherConfig:
         return cls(**{**overrides, **ABLATIONS[row]})
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as a plain dict (for JSON and checkpoints)."""
         return asdict(self)
 
     def replace(self, **changes: Any) -> IMatcherConfig:
+        """A copy with ``changes`` applied (validated again)."""
         return replace(self, **changes)
 
 

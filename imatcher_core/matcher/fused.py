@@ -1,0 +1,742 @@
+"""The optimised implementation of the iMatcher layer: the same functions as :mod:`.reference`, computed faster.
+
+Every function here has a plain counterpart in :mod:`.reference` (``tests/test_matcher.py`` checks
+the two paths of :class:`~imatcher_core.IMatcher` against each other, values and gradients). What
+makes them fast, and why each piece exists:
+
+* h1's first layer runs per point and is gathered (k times fewer FLOPs than on the edges); its
+  GroupNorm statistics come from per-point sums (no ``(B, M, k, 2d)`` edge tensor).
+* Biases fold into the normalisations; GroupNorm is an affine map from per-channel sums.
+* The last layer is pooled before it is normalised (``max_k ReLU(s y + t) = ReLU(|s| max_k(sign(s) y) + t)``),
+  so its GroupNorm + ReLU run on ``(B, 2d, M)`` instead of ``(B, 2d, k M)``.
+* Edges are neighbour-major, layer 1's rows channels-last (one ``index_select`` per chunk), the
+  later maps channels-first (GroupNorm sums and the max reduce along contiguous memory).
+* Custom autograd Functions fuse the backward of the moment / max reductions (two memory passes
+  instead of five).
+* Inference streams the edges a few neighbour ranks at a time, in place (only layer 2's map is
+  ever whole); the chunk size is a tuned constant (:data:`STREAM_COLUMNS`).
+* Small same-sized clouds are described as one batch of 2B items (half the operator launches).
+* h2's BatchNorm folds into its linear layers in eval mode; the bilateral projection and h3's first
+  layer compose into one linear map (no ``(B, M, 2d)`` copies).
+* The M x N stages share one pair of dual-softmax normalisers and compute distances as single GEMMs;
+  no ``M x N x d`` tensor is ever built.
+
+Float32 matmul precision: the learned products (h1's edge GEMMs, the descriptor kNN, ``S_hat``, the
+linear layers) follow ``torch.set_float32_matmul_precision``; the geometry (3D distances and nearest
+neighbours, the Procrustes sums, FOSC) and the GroupNorm statistics always use full float32 products
+(:mod:`imatcher_core.precision`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..assignment import DualSoftmax, log_dual_softmax
+from ..geometry import procrustes_unchecked
+from ..precision import exact_matmul
+from .reference import EdgeConvWeights
+
+__all__ = [
+    "EdgeGraph",
+    "affine_from_sums",
+    "channel_moments",
+    "describe_pair",
+    "gather_rows",
+    "guided_procrustes",
+    "h2_encode",
+    "initial_scores",
+    "knn_in_feature_space",
+    "local_consistency",
+    "masked_descriptors",
+    "matchability_logits",
+    "mutual_nearest",
+    "pairwise_distance",
+    "pool_with_moments",
+    "spatial_consistency",
+    "squared_distance",
+    "top1_pairs",
+]
+
+# ----------------------------------------------------------------------------------------------
+# Kernels
+
+
+def affine_from_sums(
+    s1: Tensor, s2: Tensor, count: Tensor, norm: nn.GroupNorm, bias: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """GroupNorm as a per-channel affine map, from per-channel sums over the valid edges.
+
+    Args:
+        s1: :math:`(B, C)` sum of ``x`` over the valid edges.
+        s2: :math:`(B, C)` sum of ``x**2``.
+        count: :math:`(B, 1)` number of valid edges.
+        norm: the module holding ``num_groups``, ``eps``, ``weight`` and ``bias``.
+        bias: :math:`(C,)` a bias that was *not* added to ``x`` (a linear layer's, folded here).
+
+    Returns:
+        ``scale``, ``shift``: :math:`(B, C)` such that ``GroupNorm(x + bias) = x * scale + shift``.
+    """
+    b, c = s1.shape
+    g = norm.num_groups
+    if bias is not None:  # sums of x + bias from sums of x
+        s2 = s2 + 2 * bias * s1 + count * bias.square()
+        s1 = s1 + count * bias
+    n = (count * (c // g)).clamp_min(1.0)  # (B, 1)
+    mean = s1.reshape(b, g, c // g).sum(-1) / n  # (B, G)
+    var = (s2.reshape(b, g, c // g).sum(-1) / n - mean.square()).clamp_min(0.0)
+    rstd = torch.rsqrt(var + norm.eps)
+    scale = rstd.repeat_interleave(c // g, dim=1) * norm.weight  # (B, C)
+    shift = norm.bias - mean.repeat_interleave(c // g, dim=1) * scale
+    if bias is not None:
+        shift = shift + bias * scale
+    return scale, shift
+
+
+class _ChannelMoments(torch.autograd.Function):
+    """``y (B, C, E) -> (sum_e y, sum_e y**2)``, each ``(B, C)``; backward is one fused pass."""
+
+    @staticmethod
+    def forward(ctx: Any, y: Tensor) -> tuple[Tensor, Tensor]:
+        ctx.save_for_backward(y)
+        return y.sum(-1), torch.linalg.vector_norm(y, dim=-1).square()
+
+    @staticmethod
+    def backward(ctx: Any, grad_sum: Tensor, grad_sq: Tensor) -> Tensor:
+        (y,) = ctx.saved_tensors
+        return torch.addcmul(grad_sum.unsqueeze(-1), y, 2 * grad_sq.unsqueeze(-1))
+
+
+def channel_moments(y: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-channel sum and sum of squares of a channels-first edge map ``y (B, C, E)``: ``(B, C)`` each.
+
+    Both reduce along the contiguous edge axis; the squares come from ``vector_norm`` (one fused
+    pass, no squared copy of the map).
+    """
+    if torch.is_grad_enabled() and y.requires_grad:
+        return _ChannelMoments.apply(y)
+    return y.sum(-1), torch.linalg.vector_norm(y, dim=-1).square()
+
+
+def _max_candidates(y: Tensor, blocked: Tensor | None) -> Tensor:
+    """``y (B, C, k, M)`` with the ``blocked (B, 1, k, M)`` edges at -inf (``y`` itself when None)."""
+    return y if blocked is None else y.masked_fill(blocked, -math.inf)
+
+
+def sum_of_squares(y: Tensor) -> Tensor:
+    """``(y ** 2).sum((2, 3))`` for ``y (B, C, k, M)`` in one fused pass: ``(B, C)``."""
+    return torch.linalg.vector_norm(y, dim=(2, 3)).square()
+
+
+class _PoolWithMoments(torch.autograd.Function):
+    """Per-channel sum of squares and max over the neighbours of an edge map, with a fused backward.
+
+    ``y (B, C, k, M)``, ``blocked (B, 1, k, M)`` bool or ``None`` (edges left out of the max; they
+    must be zero in ``y``) -> ``(sum of y**2 (B, C), max over k (B, C, M))``. The max has
+    ``torch.amax``'s gradient (split evenly among ties); the backward writes the edge map's
+    gradient in two passes instead of the five that autograd's composition needs.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, y: Tensor, blocked: Tensor | None) -> tuple[Tensor, Tensor]:
+        candidates = _max_candidates(y, blocked)
+        peak = candidates.amax(dim=2)
+        ctx.save_for_backward(y, candidates, peak)
+        return sum_of_squares(y), peak
+
+    @staticmethod
+    def backward(ctx: Any, grad_sq: Tensor, grad_peak: Tensor) -> tuple[Tensor, None]:
+        y, candidates, peak = ctx.saved_tensors
+        hit = torch.eq(candidates, peak.unsqueeze(2))  # (B, C, k, M) bool, >= 1 hit per (channel, point)
+        ties = hit.view(torch.uint8).sum(dim=2, dtype=torch.uint8 if y.shape[2] < 256 else torch.int32)
+        grad = hit * (grad_peak / ties).unsqueeze(2)
+        return grad.addcmul_(y, 2 * grad_sq[..., None, None]), None
+
+
+def pool_with_moments(y: Tensor, blocked: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Sum of squares ``(B, C)`` of ``y (B, C, k, M)`` and its max over the k neighbours ``(B, C, M)``.
+
+    ``blocked (B, 1, k, M)``: edges excluded from the max (padding); they must be zero in ``y``.
+    """
+    if torch.is_grad_enabled() and y.requires_grad:
+        return _PoolWithMoments.apply(y, blocked)
+    return sum_of_squares(y), _max_candidates(y, blocked).amax(dim=2)
+
+
+FUSED_ADD_RELU = hasattr(torch.ops.aten, "_add_relu")
+
+
+def add_relu(x: Tensor, other: Tensor, *, alpha: float = 1.0, out: Tensor) -> Tensor:
+    """``ReLU(x + alpha * other)`` written into ``out`` (which may alias ``x`` or ``other``); no autograd.
+
+    One pass on CPU with ATen's fused add-ReLU kernel (``aten::add_relu``, the one TorchScript's
+    add + ReLU fusion emits); an add then an in-place ReLU elsewhere.
+    """
+    if out.device.type == "cpu" and FUSED_ADD_RELU:
+        return torch.ops.aten._add_relu.out(x, other, alpha=alpha, out=out)
+    return torch.add(x, other, alpha=alpha, out=out).relu_()
+
+
+def affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
+    """``ReLU(x * scale + shift)``; in place on ``x`` when no gradient is recorded (no new edge map).
+
+    ``mul`` then an add + ReLU rather than ``addcmul``: with a ``scale`` broadcast along the
+    contiguous axis, ``addcmul``'s CPU kernel is about 3x slower than the vectorised passes.
+    """
+    if torch.is_grad_enabled():
+        return (x * scale).add_(shift).relu_()
+    return add_relu(x.mul_(scale), shift, out=x)
+
+
+def batched_linear_channels_first(
+    weight: Tensor, x: Tensor, out: Tensor | None = None, bias: Tensor | None = None
+) -> Tensor:
+    """``weight (C_out, C_in)`` or ``(B, C_out, C_in)`` applied to ``x (B, C_in, E)`` -> contiguous ``(B, C_out, E)``.
+
+    One GEMM per item (with ``bias (C_out,)`` added in it when given). ``x`` may be a transposed
+    view of a channels-last ``(B, E, C_in)`` map; the GEMM reads it as is. ``out``: an optional
+    contiguous ``(B, C_out, E)`` tensor to write into (no autograd).
+    """
+    if weight.dim() == 2:
+        weight = weight.expand(x.shape[0], -1, -1)
+    if bias is not None:
+        return torch.baddbmm(bias[:, None], weight, x, out=out)
+    return torch.bmm(weight, x, out=out)
+
+
+def scale_out_offset(scale: Tensor, shift: Tensor) -> Tensor | None:
+    """``shift / scale`` where ``ReLU(x * scale + shift) = scale * ReLU(x + shift / scale)`` holds, else None.
+
+    ``scale``, ``shift``: :math:`(B, C)`. The identity needs every ``scale > 0`` (and a finite
+    quotient). It lets an affine + ReLU pass run as an add + ReLU (a multiply broadcast along the
+    contiguous axis is the slowest CPU pass of the three) with ``scale`` absorbed by the weight
+    columns of the linear layer that follows.
+    """
+    if not bool((scale > 0).all()):
+        return None
+    offset = shift / scale
+    return offset if bool(torch.isfinite(offset).all()) else None
+
+
+def knn_in_feature_space(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """The k nearest neighbours of each point in descriptor space, excluding itself and padding.
+
+    Ranks ``2 <g_i, g_j> - ||g_j||^2`` (largest first) with ``g = f - mean(f)`` (mean over the
+    real points): minus the squared distance plus the row constant ``||g_i||^2``, in one fused
+    GEMM; the ranking of every row is unchanged (``topk`` of the largest values is the faster CPU
+    kernel). Centring first keeps the expansion from cancelling when the descriptors share a large
+    common component (all-positive post-ReLU features, or bfloat16 GEMMs under
+    ``torch.set_float32_matmul_precision("medium")``).
+
+    Args:
+        feats: :math:`(B, M, d)`.
+        mask: :math:`(B, M)` bool.
+        k: neighbours per point.
+
+    Returns:
+        ``idx (B, M, k)`` long and ``valid (B, M, k)`` bool (False where a cloud has fewer than
+        ``k + 1`` real points, or for padded query points).
+    """
+    with torch.no_grad():
+        weight = mask.to(feats.dtype)[..., None]  # (B, M, 1)
+        centre = (feats * weight).sum(1, keepdim=True) / weight.sum(1, keepdim=True).clamp_min(1.0)
+        feats = feats - centre  # (B, M, d); padded rows are masked out below
+        sq = feats.square().sum(-1)  # (B, M)
+        closeness = torch.baddbmm(sq.neg()[:, None, :], feats, feats.transpose(1, 2), alpha=2.0)  # (B, M, M)
+        closeness.diagonal(dim1=1, dim2=2).fill_(-math.inf)
+        if not bool(mask.all()):
+            closeness.masked_fill_(~mask[:, None, :], -math.inf)
+        best, idx = closeness.topk(k, dim=-1)
+        valid = torch.isfinite(best) & mask[:, :, None]
+    return idx, valid
+
+
+def gather_rows(x: Tensor, idx: Tensor) -> Tensor:
+    """``x (B, N, C)``, ``idx (B, ...)`` long -> ``(B, ..., C)`` with ``out[b, ...] = x[b, idx[b, ...]]``.
+
+    One ``index_select`` of whole rows (it reads one index per row, where ``gather`` would read
+    one per element).
+    """
+    b, n, c = x.shape
+    flat = idx.reshape(b, -1)
+    if b > 1:
+        flat = flat + torch.arange(b, device=idx.device)[:, None] * n
+    out = x.reshape(b * n, c).index_select(0, flat.reshape(-1))
+    return out.reshape(*idx.shape, c)
+
+
+def squared_distance(a: Tensor, b: Tensor) -> Tensor:
+    """``||a_i - b_j||^2`` as one GEMM: ``(B, M, 3) x (B, N, 3) -> (B, M, N)``.
+
+    ``[a, |a|^2, 1] . [-2 b, 1, |b|^2]``; the result can be slightly negative from rounding.
+    """
+    one_a = a.new_ones((*a.shape[:-1], 1))
+    one_b = b.new_ones((*b.shape[:-1], 1))
+    a_aug = torch.cat([a, a.square().sum(-1, keepdim=True), one_a], dim=-1)  # (B, M, 5)
+    b_aug = torch.cat([-2 * b, one_b, b.square().sum(-1, keepdim=True)], dim=-1)  # (B, N, 5)
+    return exact_matmul(a_aug, b_aug.transpose(1, 2))  # geometry: never TF32/bfloat16
+
+
+def pairwise_distance(a: Tensor, b: Tensor) -> Tensor:
+    """Euclidean distances ``(B, M, 3) x (B, N, 3) -> (B, M, N)`` with finite gradients at 0.
+
+    Squared distances below the dtype's epsilon are clamped (zero gradient there), then rooted;
+    in place when no gradient is recorded.
+    """
+    d2 = squared_distance(a, b)
+    tiny = torch.finfo(a.dtype).eps
+    if torch.is_grad_enabled():
+        return d2.clamp_min(tiny).sqrt()
+    return d2.clamp_min_(tiny).sqrt_()
+
+
+def mutual_nearest(a: Tensor, b: Tensor, a_mask: Tensor, b_mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Nearest neighbour in 3D both ways: ``a (B, M, 3)``, ``b (B, N, 3)`` -> ``(B, M)``, ``(B, N)`` long.
+
+    ``a_to_b[i] = argmin_j ||a_i - b_j||`` over the real ``j`` and ``b_to_a[j]`` likewise; rows
+    of padded points hold an arbitrary index. One squared-distance map serves both directions.
+    """
+    with torch.no_grad():
+        d2 = squared_distance(a, b)
+        if not (bool(a_mask.all()) and bool(b_mask.all())):
+            d2.masked_fill_(~(a_mask[:, :, None] & b_mask[:, None, :]), math.inf)
+        # ``min(...).indices`` is argmin (first minimum on ties) in a faster kernel.
+        return d2.min(dim=2).indices, d2.min(dim=1).indices
+
+
+def spatial_consistency(points: Tensor, paired_points: Tensor, mask: Tensor, sigma: Tensor) -> Tensor:
+    """:func:`.reference.fosc_alpha` with distances as GEMMs, in place without autograd (Eq. imatcher_alpha_mean).
+
+    ``G_ij = | ||x_i - x_j|| - ||y_i~ - y_j~|| |`` and ``alpha_i = mean_j exp(-sigma G_ij)`` over the
+    valid ``j`` (``j = i`` included, as in the paper's sum over all M). Memory :math:`O(B M^2)`;
+    in place when no gradient is recorded.
+
+    Args:
+        points: :math:`(B, M, 3)` one cloud.
+        paired_points: :math:`(B, M, 3)` the partner of each point in the other cloud.
+        mask: :math:`(B, M)` bool.
+        sigma: scalar tensor > 0.
+
+    Returns:
+        :math:`(B, M)` alpha in (0, 1], 0 on padded points.
+    """
+    fmask = mask.to(points.dtype)
+    own = pairwise_distance(points, points)
+    paired = pairwise_distance(paired_points, paired_points)
+    neg_sigma = -sigma.to(points.dtype)
+    if torch.is_grad_enabled():
+        compat = torch.exp((own - paired).abs() * neg_sigma)
+    else:
+        compat = own.sub_(paired).abs_().mul_(neg_sigma).exp_()
+    total = exact_matmul(compat, fmask[..., None]).squeeze(-1)  # (B, M), sum over the real j
+    return total / fmask.sum(-1, keepdim=True) * fmask
+
+
+@dataclass
+class EdgeGraph:
+    """The descriptor-space kNN graph of one batch, edges ordered neighbour-major.
+
+    Edge ``e = r M + i`` joins point ``i`` to its r-th neighbour ``idx[:, r, i]``.
+    """
+
+    idx: Tensor  # (B, k, M) long
+    valid: Tensor  # (B, k, M) bool, False for padded edges
+    weight: Tensor  # (B, k, M) float, valid as 0/1
+    count: Tensor  # (B, 1) number of real edges
+    all_valid: bool  # no padded edge anywhere (the common case: skips every mask)
+    bags: Tensor  # (B M, k) long: the neighbours of each point as rows of the flattened (B M, C) map
+    bag_weight: Tensor | None  # (B M, k) float: ``weight`` point-major, None when all_valid
+    rows: Tensor  # (B, k, M) long: ``idx`` as rows of the flattened (B M, C) map (``bags`` neighbour-major)
+
+    @classmethod
+    def build(cls, feats: Tensor, mask: Tensor, k: int) -> EdgeGraph:
+        """The graph of ``feats (B, M, d)``, ``mask (B, M)`` (:func:`knn_in_feature_space`), in every layout used."""
+        idx, valid = knn_in_feature_space(feats, mask, k)  # (B, M, k), point-major
+        b, m, _ = idx.shape
+        all_valid = bool(valid.all())
+        offsets = torch.arange(b, device=idx.device)[:, None, None] * m if b > 1 else 0
+        bags = (idx + offsets).reshape(b * m, k)
+        bag_weight = None if all_valid else valid.to(feats.dtype).reshape(b * m, k)
+        rows = bags.view(b, m, k).transpose(1, 2).contiguous()
+        idx, valid = idx.transpose(1, 2).contiguous(), valid.transpose(1, 2).contiguous()
+        weight = valid.to(feats.dtype)
+        return cls(idx, valid, weight, weight.sum((1, 2))[:, None], all_valid, bags, bag_weight, rows)
+
+    def neighbour_sum(self, rows: Tensor) -> Tensor:
+        """``rows (B, M, C)`` channels-last -> ``(B, M, C)``: the sum over the real neighbours of each point.
+
+        One ``embedding_bag`` over the rows (no ``(B, k, M, C)`` gather).
+        """
+        b, m, c = rows.shape
+        summed = F.embedding_bag(self.bags, rows.reshape(b * m, c), mode="sum", per_sample_weights=self.bag_weight)
+        return summed.view(b, m, c)
+
+    def rank_chunks(self, columns: int) -> list[slice]:
+        """Consecutive neighbour ranks in chunks of about ``columns`` edges per batch item."""
+        b, k, m = self.idx.shape
+        step = max(1, min(k, columns // (b * m)))
+        return [slice(r, min(r + step, k)) for r in range(0, k, step)]
+
+    def gather_rows(self, table: Tensor, ranks: slice = slice(None), out: Tensor | None = None) -> Tensor:
+        """Rows of a channels-last ``table (B M, C)`` at the neighbours of ``ranks``: ``(B, r, M, C)``.
+
+        One ``index_select`` of whole rows (several times faster than a channels-first ``gather``;
+        ``table`` must be contiguous, a strided one takes a slow path). ``out``: an optional
+        contiguous ``(B r M, C)`` tensor to write into (no autograd).
+        """
+        b, _, m = self.idx.shape
+        picked = torch.index_select(table, 0, self.rows[:, ranks].reshape(-1), out=out)
+        return picked.view(b, -1, m, table.shape[1])
+
+
+#: Edges per batch item that the inference path keeps in flight per chunk (see
+#: :func:`forward_streaming`); about 3 MB of layer-2 activations at d = 256 (4 neighbour ranks
+#: at M = 768, the fastest of 1-12 ranks on a 2-core AVX-512 CPU).
+STREAM_COLUMNS = 3072
+
+
+#: Largest number of points (both clouds) that :func:`describe_pair` describes as one batch.
+STACKED_POINTS = 2048
+
+
+# ----------------------------------------------------------------------------------------------
+# Step 1: local consistency (h1 on the kNN graph) and S_hat
+
+
+def local_consistency(block: EdgeConvWeights, feats: Tensor, mask: Tensor) -> Tensor:
+    """:func:`.reference.local_consistency`, fused: ``feats (B, M, d)`` -> ``h_hat (B, M, d)`` (view of ``(B, d, M)``).
+
+    Layout: the ``E = k M`` edges are ordered neighbour-major (``e = r M + i`` for the r-th
+    neighbour of point i). Layer 1 is ``ReLU(point_shift_i - table_j)`` on channels-last rows
+    ``(B, k, M, d)`` gathered by ``index_select`` (:func:`first_layer_affine`); layer 2's GEMM
+    reads them as a transposed view and writes channels-first ``(B, C, E)``, so that every later
+    GroupNorm statistic reduces along contiguous rows and the max over the k neighbours is an
+    element-wise max of k contiguous slices. Padded edges are zeroed before each GEMM (biases are
+    folded into the normalisation), so they add nothing to the sums.
+
+    Without autograd the edges stream (:func:`forward_streaming`, less memory); with autograd every
+    map is kept for the backward (:func:`forward_full`). Both compute the same function.
+    """
+    graph = EdgeGraph.build(feats, mask, block.k)
+    d = feats.shape[-1]
+    w_a, w_b = block.edge1.weight[:, :d], block.edge1.weight[:, d:]
+    centre = F.linear(feats, w_a + w_b)  # A, (B, M, d); the bias is folded into the normalisation
+    neighbour = F.linear(feats, w_b)  # B, (B, M, d)
+    first_layer = first_layer_affine(block, graph, centre, neighbour)
+    del centre, neighbour  # (B, M, d) each: not needed by the edge layers
+    if torch.is_grad_enabled():
+        return forward_full(block, graph, *first_layer)
+    return forward_streaming(block, graph, *first_layer)
+
+
+def first_layer_affine(
+    block: EdgeConvWeights, graph: EdgeGraph, centre: Tensor, neighbour: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Layer 1 on edge ``(i, j)`` as ``ReLU(point_shift_i - table_j)``, both channels-last (k times fewer FLOPs).
+
+    ``W [f_i, f_i - f_j] + b = (W_a + W_b) f_i - W_b f_j + b``: ``centre`` (``A = (W_a + W_b) f``)
+    and ``neighbour`` (``B = W_b f``), :math:`(B, M, d)`. GroupNorm statistics of ``e_ij = A_i - B_j``
+    from per-point sums: ``sum e = sum_i deg_i A_i - sum_j indeg_j B_j`` and ``sum e^2 = sum_i
+    deg_i A_i^2 - 2 sum_i A_i nbr_sum_i + sum_j indeg_j B_j^2``, with ``nbr_sum_i = sum_{j in N(i)}
+    B_j`` (real edges only); ``GroupNorm(e + b) = scale e + shift = point_shift_i - table_j``.
+
+    Returns:
+        ``table (B M, d)`` contiguous, the rows ``scale * B_j``; ``point_shift (B, M, d)``,
+        ``scale * A_i + shift``.
+    """
+    b, m, d = centre.shape
+    degree = graph.weight.sum(dim=1)[..., None]  # (B, M, 1) real neighbours of each point
+    in_degree = torch.zeros(b, m, dtype=centre.dtype, device=centre.device)
+    in_degree.scatter_add_(1, graph.idx.reshape(b, -1), graph.weight.reshape(b, -1))  # times used
+    in_degree = in_degree[..., None]  # (B, M, 1)
+    s1 = (degree * centre).sum(1) - (in_degree * neighbour).sum(1)  # (B, d)
+    s2 = (
+        (degree * centre.square()).sum(1)
+        - 2 * (centre * graph.neighbour_sum(neighbour)).sum(1)
+        + (in_degree * neighbour.square()).sum(1)
+    )
+    scale, shift = affine_from_sums(s1, s2, graph.count, block.norm1, block.edge1.bias)
+    table = (neighbour * scale[:, None]).view(b * m, d)
+    return table, centre * scale[:, None] + shift[:, None]
+
+
+def gamma_sign(norm: nn.GroupNorm) -> Tensor:
+    """``(C,)`` the sign of GroupNorm's gamma, 0 counted as +1: folded into the preceding weight rows, ``|s| >= 0``."""
+    return torch.where(norm.weight < 0, -1.0, 1.0).to(norm.weight.dtype)
+
+
+def pool_and_project(block: EdgeConvWeights, graph: EdgeGraph, y_max: Tensor, sum_x: Tensor, sum_sq: Tensor) -> Tensor:
+    """GroupNorm + ReLU of layer 3 on the pooled map (k times less work), then ``Linear(2d, d)``: ``(B, M, d)``.
+
+    Args:
+        block: the h1 parameters.
+        graph: the kNN graph.
+        y_max: :math:`(B, 2d, M)` max over the real neighbours of ``sign * W3 x``.
+        sum_x: :math:`(B, d)` sum of layer 3's input over the real edges.
+        sum_sq: :math:`(B, 2d)` sum of ``(W3 x)**2`` over the real edges.
+
+    Returns:
+        :math:`(B, M, d)`, a view of channels-first memory.
+    """
+    # (B, 2d) sum of W3 x. Exact whatever the float32 matmul setting: GroupNorm's variance is
+    # E[y^2] - E[y]^2, and a bfloat16-rounded E[y] would cancel into it.
+    s1 = exact_matmul(sum_x, block.edge3.weight.t())
+    scale, shift = affine_from_sums(s1, sum_sq, graph.count, block.norm3, block.edge3.bias)
+    if not graph.all_valid:
+        lonely = ~graph.valid.any(dim=1)[:, None]  # (B, 1, M) a point without any real neighbour
+        y_max = y_max.masked_fill(lonely, 0.0)
+    pooled = affine_relu(y_max, scale.abs()[..., None], shift[..., None])  # (B, 2d, M), in place without autograd
+    if not graph.all_valid:
+        pooled = pooled.masked_fill(lonely, 0.0)
+    # Channels-first GEMM (B, d, M), returned as a (B, M, d) view: a linear layer on the
+    # transposed pooled map would first copy it to channels-last.
+    return batched_linear_channels_first(block.out.weight, pooled, bias=block.out.bias).transpose(1, 2)
+
+
+def forward_full(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, point_shift: Tensor) -> Tensor:
+    """Every edge map whole, for autograd: layer 1 ``(B, k, M, d)``, layer 2 ``(B, d, E)``, layer 3 ``(B, 2d, E)``.
+
+    ``table (B M, d)``, ``point_shift (B, M, d)``: layer 1, from :func:`first_layer_affine`.
+    """
+    b, m, d = point_shift.shape
+    k = graph.idx.shape[1]
+    x = (point_shift[:, None] - graph.gather_rows(table)).relu()  # (B, k, M, d) layer 1, channels-last
+    if not graph.all_valid:
+        x = x * graph.weight[..., None]
+
+    y = batched_linear_channels_first(block.edge2.weight, x.view(b, k * m, d).transpose(1, 2))  # (B, d, E)
+    scale, shift = affine_from_sums(*channel_moments(y), graph.count, block.norm2, block.edge2.bias)
+    x = affine_relu(y, scale[..., None], shift[..., None])
+    if not graph.all_valid:
+        x = x * graph.weight.reshape(b, 1, k * m)
+
+    weight3 = block.edge3.weight * gamma_sign(block.norm3)[:, None]
+    y_signed = batched_linear_channels_first(weight3, x).view(b, -1, k, m)  # (B, 2d, k, M)
+    blocked = None if graph.all_valid else ~graph.valid[:, None]  # padded edges (zero in y)
+    sum_sq, y_max = pool_with_moments(y_signed, blocked)
+    return pool_and_project(block, graph, y_max, x.sum(-1), sum_sq)
+
+
+def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, point_shift: Tensor) -> Tensor:
+    """Inference: layers 1 and 3 a chunk of neighbour ranks at a time, in place, no autograd (less memory traffic).
+
+    Two allocations carry every edge map: layer 2's output (the one whole map, chunk after chunk in
+    one block) and one chunk-sized scratch buffer, reused from chunk to chunk: it holds the gathered
+    layer-1 rows while layer 2 runs and layer 3's outputs after.
+
+    The same function as :func:`forward_full`, in fewer memory passes: layer 2 runs with
+    ``sign(gamma_2)`` folded into its weight rows, so that its GroupNorm scale ``s`` is positive and
+    ``ReLU(s y + t) = s ReLU(y + t / s)``: ``s`` goes into layer 3's weight columns
+    (:func:`scale_out_offset`).
+    """
+    b, m, d = point_shift.shape
+    chunks = graph.rank_chunks(STREAM_COLUMNS)
+    widths = [b * (r.stop - r.start) * m for r in chunks]  # edges of each chunk, whole batch
+    layer2 = [y.view(b, d, -1) for y in point_shift.new_empty(d * sum(widths)).split([d * w for w in widths])]
+    scratch = point_shift.new_empty(2 * d * max(widths))  # (B r M, d) gathers, then (B, 2d, r M) layer 3
+    shift_rows = point_shift[:, None]  # (B, 1, M, d)
+
+    # Layer 2: its statistics need every edge, so its output is the one whole map.
+    sign2 = gamma_sign(block.norm2)  # (d,)
+    weight2 = block.edge2.weight * sign2[:, None]
+    sum2 = sq2 = table.new_zeros(b, d)
+    for ranks, width, y in zip(chunks, widths, layer2, strict=True):
+        x = graph.gather_rows(table, ranks, out=scratch[: d * width].view(-1, d))  # (B, r, M, d)
+        x = add_relu(shift_rows, x, alpha=-1.0, out=x)  # ReLU(point_shift_i - table_j)
+        if not graph.all_valid:
+            x.mul_(graph.weight[:, ranks, :, None])
+        batched_linear_channels_first(weight2, x.view(b, -1, d).transpose(1, 2), out=y)  # sign2 * W2 x
+        s1, s2 = channel_moments(y)  # (B, d) each
+        sum2, sq2 = sum2 + s1, sq2 + s2
+    scale2, shift2 = affine_from_sums(sum2 * sign2, sq2, graph.count, block.norm2, block.edge2.bias)
+    scale2 = scale2 * sign2  # |scale2|: GroupNorm(y + b2) = scale2 * (sign2 * y) + shift2
+
+    # Layer 3, chunk by chunk: its (B, 2d, r M) output is reduced (squares, max) and dropped.
+    weight3 = block.edge3.weight * gamma_sign(block.norm3)[:, None]  # (2d, d)
+    # The fold costs per-item weights, (B, 2d, d): worth it only when they are small next to
+    # the (B, d, k M) map whose multiply pass they save (not for GeoTransformer's small patches).
+    offset2 = scale_out_offset(scale2, shift2) if 8 * d <= graph.idx.shape[1] * m else None
+    if offset2 is not None:  # layer 3's input is scale2 * ReLU(y + offset2): scale2 goes into W3
+        weight3 = weight3 * scale2[:, None, :]  # (B, 2d, d)
+    sum_x = table.new_zeros(b, d)
+    sum_sq = table.new_zeros(b, 2 * d)
+    y_max: Tensor | None = None
+    for ranks, width, y2 in zip(chunks, widths, layer2, strict=True):
+        if offset2 is None:
+            affine_relu(y2, scale2[..., None], shift2[..., None])
+        else:
+            add_relu(y2, offset2[..., None], out=y2)
+        x = y2.view(b, d, -1, m)
+        if not graph.all_valid:
+            x.mul_(graph.weight[:, None, ranks])
+        x = x.flatten(2)
+        sum_x += x.sum(-1)
+        y = batched_linear_channels_first(weight3, x, out=scratch[: 2 * d * width].view(b, 2 * d, -1))
+        y = y.view(b, 2 * d, -1, m)
+        sum_sq += sum_of_squares(y)
+        if not graph.all_valid:  # the chunk buffer is scratch: block padded edges in place
+            y.masked_fill_(~graph.valid[:, None, ranks], -math.inf)
+        ranks_left = range(y.shape[2])
+        if y_max is None:  # the first chunk starts the running max from its first two ranks (no copy, no fill)
+            y_max = torch.maximum(y[:, :, 0], y[:, :, 1]) if y.shape[2] > 1 else y[:, :, 0].clone()
+            ranks_left = range(2, y.shape[2])
+        for rank in ranks_left:  # running max, one (B, 2d, M) slice at a time (amax fills, then reduces)
+            torch.maximum(y_max, y[:, :, rank], out=y_max)
+    if offset2 is not None:
+        sum_x = sum_x * scale2
+    return pool_and_project(block, graph, y_max, sum_x, sum_sq)
+
+
+def masked_descriptors(x: Tensor, mask: Tensor) -> Tensor:
+    """``x (B, M, d)`` with padded rows zeroed, contiguous; without autograd written straight into new memory."""
+    fmask = mask[..., None].to(x.dtype)
+    if torch.is_grad_enabled() or x.is_contiguous():
+        return (x * fmask).contiguous()
+    return torch.mul(x, fmask, out=torch.empty_like(x, memory_format=torch.contiguous_format))
+
+
+def describe_pair(
+    describe: Callable[[Tensor, Tensor], Tensor],
+    src_feats: Tensor,
+    tgt_feats: Tensor,
+    src_mask: Tensor,
+    tgt_mask: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """Both clouds' descriptors ``(B, M, d), (B, N, d)``; small same-sized clouds as one batch (fewer launches).
+
+    Every statistic of the local-consistency block (kNN graph, GroupNorm moments) is per item, so
+    one call on the 2B items is the same function as two calls, with half the operator launches
+    (4-12% faster at B = 1, M = 256-768 on a 2-core CPU). Larger inputs (more than
+    :data:`STACKED_POINTS` points) gain nothing from it and would double the inference path's peak
+    memory, so they are described one cloud at a time.
+    """
+    if src_feats.shape != tgt_feats.shape or 2 * src_feats.shape[0] * src_feats.shape[1] > STACKED_POINTS:
+        return describe(src_feats, src_mask), describe(tgt_feats, tgt_mask)
+    both = describe(torch.cat([src_feats, tgt_feats]), torch.cat([src_mask, tgt_mask]))
+    return both[: src_feats.shape[0]], both[src_feats.shape[0] :]
+
+
+def initial_scores(src_desc: Tensor, tgt_desc: Tensor) -> Tensor:
+    """S_hat = <h_i, h_j> / sqrt(d) with the scale on the smaller operand: ``(B, M, d) x (B, N, d) -> (B, M, N)``."""
+    return (src_desc / math.sqrt(src_desc.shape[-1])) @ tgt_desc.transpose(1, 2)
+
+
+# ----------------------------------------------------------------------------------------------
+# Step 2: repositioning and bilateral pairs
+
+
+def guided_procrustes(
+    src_xyz: Tensor, tgt_xyz: Tensor, dual: DualSoftmax, src_mask: Tensor, eps: float
+) -> tuple[Tensor, Tensor]:
+    """:func:`.reference.guided_procrustes` from the shared normalisers, its sums as one exact GEMM.
+
+    Args:
+        src_xyz: :math:`(B, M, 3)`.
+        tgt_xyz: :math:`(B, N, 3)`.
+        dual: the masked S_hat and its dual-softmax normalisers.
+        src_mask: :math:`(B, M)` bool.
+        eps: the Procrustes degeneracy threshold.
+
+    Returns:
+        ``(transform (B, 4, 4), valid (B,) bool)``.
+    """
+    prob = log_dual_softmax(dual.logits, dual.row_lse, dual.col_lse, dual.pair_mask).exp()  # (B, M, N)
+    # One GEMM gives sum_j P_ij y_j and sum_j P_ij: P @ [y, 1].
+    y_one = torch.cat([tgt_xyz, tgt_xyz.new_ones((*tgt_xyz.shape[:-1], 1))], dim=-1)
+    sums = exact_matmul(prob, y_one)  # (B, M, 4)
+    weight = sums[..., 3] * src_mask.to(prob.dtype)  # (B, M)
+    soft_tgt = sums[..., :3] / sums[..., 3:].clamp_min(torch.finfo(prob.dtype).tiny)
+    return procrustes_unchecked(src_xyz, soft_tgt, weight, eps)
+
+
+def top1_pairs(s_hat: Tensor, dual: DualSoftmax) -> tuple[Tensor, Tensor]:
+    """:func:`.reference.top1_pairs` reusing the masked S_hat when nothing is padded: ``(B, M)``, ``(B, N)`` long."""
+    with torch.no_grad():
+        masked = dual.logits if dual.pair_mask is None else s_hat.masked_fill(~dual.pair_mask, -math.inf)
+        return masked.max(dim=2).indices, masked.max(dim=1).indices
+
+
+# ----------------------------------------------------------------------------------------------
+# Steps 3-4: h2 and h3
+
+
+def h2_encode(linears: Sequence[nn.Linear], norms: Sequence[nn.BatchNorm1d], alpha: Tensor, mask: Tensor) -> Tensor:
+    """:func:`.reference.h2` with each eval-mode BatchNorm folded into the linear layer before it (one pass, not two).
+
+    Args:
+        linears: h2's three linear layers.
+        norms: their BatchNorms.
+        alpha: :math:`(B, M)`.
+        mask: :math:`(B, M)` bool.
+
+    Returns:
+        ``v_hat`` :math:`(B, M, d)`, zero on padded points.
+    """
+    everything = bool(mask.all())
+    x = alpha.reshape(-1, 1) if everything else alpha[mask][:, None]  # (valid, 1)
+    for linear, norm in zip(linears, norms, strict=True):
+        if norm.training or norm.running_var is None:
+            x = F.relu(norm(linear(x)))
+        else:
+            scale = norm.weight * torch.rsqrt(norm.running_var + norm.eps)
+            bias = (linear.bias - norm.running_mean) * scale + norm.bias
+            x = F.relu(F.linear(x, linear.weight * scale[:, None], bias))
+    if everything:
+        return x.reshape(*alpha.shape, x.shape[-1])
+    out = alpha.new_zeros(*alpha.shape, x.shape[-1])
+    out[mask] = x
+    return out
+
+
+def matchability_logits(
+    pair_proj: nn.Linear,
+    h3: nn.Sequential,
+    src_desc: Tensor,
+    tgt_desc: Tensor,
+    src_pairs: Tensor,
+    tgt_pairs: Tensor,
+    v_hat: Tensor | None,
+    bilateral: bool,
+) -> tuple[Tensor, Tensor]:
+    """:func:`.reference.matchability_logits` with the bilateral projection composed into h3's first layer.
+
+    The bilateral projection (Eq. imatcher_linear_proj) and h3's first layer have no activation
+    between them, so they compose into one linear map, applied per cloud before the pairs are
+    gathered: ``W_1 [v, W_p [h_i, h_i~] + b_p] + b_1 = W_v v + A h_i + C h_i~ + c`` with ``A, C`` of
+    shape ``(d/4, d)``: a quarter of the projection's FLOPs and no ``(B, M, 2d)`` copies.
+
+    Args:
+        pair_proj: ``Linear(2d, d)`` (``Linear(d, d)`` without bilateral matching).
+        h3: the matchability MLP.
+        src_desc: :math:`(B, M, d)`.
+        tgt_desc: :math:`(B, N, d)`.
+        src_pairs: :math:`(B, M)` long.
+        tgt_pairs: :math:`(B, N)` long.
+        v_hat: :math:`(B, M + N, d)` or None.
+        bilateral: whether the paired descriptor enters.
+
+    Returns:
+        Logits of tau^X :math:`(B, M)` and tau^Y :math:`(B, N)`.
+    """
+    d = src_desc.shape[-1]
+    first, rest = h3[0], h3[1:]
+    w_pair = first.weight if v_hat is None else first.weight[:, d:]  # (d/4, d), acts on W_p [...] + b_p
+    w = w_pair @ pair_proj.weight  # (d/4, 2d) bilateral, (d/4, d) ablated
+    bias = w_pair @ pair_proj.bias + first.bias
+    if bilateral:
+        own, paired = w[:, :d], w[:, d:]
+        src_pre = F.linear(src_desc, own, bias) + gather_rows(F.linear(tgt_desc, paired), src_pairs)
+        tgt_pre = F.linear(tgt_desc, own, bias) + gather_rows(F.linear(src_desc, paired), tgt_pairs)
+    else:
+        src_pre, tgt_pre = F.linear(src_desc, w, bias), F.linear(tgt_desc, w, bias)
+    both = torch.cat([src_pre, tgt_pre], dim=1)  # (B, M + N, d/4): the rest of h3 in one pass
+    if v_hat is not None:
+        both = both + F.linear(v_hat, first.weight[:, :d])
+    logits = rest(both).squeeze(-1)  # (B, M + N)
+    return logits[:, : src_desc.shape[1]], logits[:, src_desc.shape[1] :]
