@@ -338,92 +338,280 @@ class TestValidation:
             small_matcher(**args)
 
 
-class TestLocalConsistencyMatchesNaiveEdgeConv:
-    """The optimised EdgeConv equals the paper's definition computed naively on full edge tensors."""
+def _randomised(cfg, dtype, seed=0):
+    """Reference and fused IMatchers sharing one randomised state_dict (negative GroupNorm gammas included)."""
+    torch.manual_seed(seed)
+    fused_matcher = IMatcher(cfg.replace(implementation="fused")).to(dtype)
+    with torch.no_grad():
+        for p in fused_matcher.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+        for name, buf in fused_matcher.named_buffers():
+            if name.endswith("running_mean"):
+                buf.normal_()
+            elif name.endswith("running_var"):
+                buf.uniform_(0.2, 3.0)
+    reference_matcher = IMatcher(cfg.replace(implementation="reference")).to(dtype)
+    reference_matcher.load_state_dict(fused_matcher.state_dict())
+    return reference_matcher, fused_matcher
 
-    @staticmethod
-    def naive(block, feats, idx):
-        b, m, d = feats.shape
-        nbr = torch.stack([feats[i, idx[i]] for i in range(b)])  # (B, M, k, d)
-        centre = feats[:, :, None, :].expand_as(nbr)
-        x = torch.cat([centre, centre - nbr], dim=-1)  # [f_i, f_i - f_j], (B, M, k, 2d)
 
-        def gn_relu(t, norm):
-            return torch.relu(norm(t.permute(0, 3, 1, 2)).permute(0, 2, 3, 1))
+def _grid_pair(b, m, n, d, dtype, seed):
+    """Clouds on a dyadic grid (multiples of 1/32 in [0, 1]^3) and Gaussian features.
 
-        x = gn_relu(block.edge1(x), block.norm1)
-        x = gn_relu(block.edge2(x), block.norm2)
-        x = gn_relu(block.edge3(x), block.norm3)
-        return block.out(x.amax(dim=2))
+    On the grid both distance formulas are exact: the fused GEMM expansion ``|a|^2 + |b|^2 - 2 a.b``
+    and the reference's ``|a - b|^2``. Off the grid they differ by the expansion's rounding, up to
+    ``sqrt(eps)`` on the diagonal (``sqrt`` of a rounding residue instead of the clamp), which the
+    FOSC exponent passes on to alpha (~1e-9 in float64).
+    """
+    g = torch.Generator().manual_seed(seed)
+    src = torch.randint(0, 33, (b, m, 3), generator=g).to(dtype) / 32
+    tgt = torch.randint(0, 33, (b, n, 3), generator=g).to(dtype) / 32
+    src_feats = torch.randn(b, m, d, generator=g, dtype=dtype)
+    tgt_feats = torch.randn(b, n, d, generator=g, dtype=dtype)
+    return src, tgt, src_feats, tgt_feats
 
-    def test_equal_to_naive(self):
-        from imatcher_core.matcher.layer import LocalConsistency, _knn_in_feature_space
 
-        torch.manual_seed(0)
-        block = LocalConsistency(16, 5, 4).double()
-        for norm in (block.norm1, block.norm2, block.norm3):  # non-trivial affine, negative scales too
-            norm.weight.data.normal_()
-            norm.bias.data.normal_()
+def _run(matcher, inputs, masks, training, gt=None):
+    """Every MatchResult field and, in training, the gradients of a loss on all outputs (inputs and parameters)."""
+    src, tgt, fs, ft = (t.clone().requires_grad_(training) for t in inputs)
+    matcher.train(training)
+    with torch.set_grad_enabled(training):
+        out = matcher(src, tgt, fs, ft, src_mask=masks[0], tgt_mask=masks[1], gt_transform=gt)
+    values = {k: v for k, v in out.to_dict().items() if k not in ("src_mask", "tgt_mask")}
+    if training:
+        weights = torch.linspace(0.5, 1.5, out.scores.numel(), dtype=src.dtype).view_as(out.scores)
+        loss = (out.log_scores.clamp_min(-50) * weights).sum() + out.src_matchability.sum()
+        loss = loss + out.tgt_matchability.square().sum() + out.src_consistency.sum() + out.pre_alignment.sum()
+        loss = loss + out.src_descriptors.sum()
+        loss.backward()
+        values.update({f"grad/{name}": t.grad for name, t in zip(("src", "tgt", "fs", "ft"), (src, tgt, fs, ft))})
+        values.update({f"grad/{name}": p.grad for name, p in matcher.named_parameters()})
+        values.update({f"buffer/{name}": b for name, b in matcher.named_buffers()})
+    return values
+
+
+def _assert_same(got, want, tol):
+    """Every entry within ``tol`` relative to the entry's scale (gradients of a sum reach ~1e3)."""
+    assert got.keys() == want.keys()
+    for key in want:
+        a, b = got[key], want[key]
+        if a is None or b is None:
+            assert a is None and b is None, key
+            continue
+        assert a.shape == b.shape and a.dtype == b.dtype, key
+        if not a.is_floating_point():
+            assert torch.equal(a, b), key
+            continue
+        scale = max(1.0, b.abs().max().item())
+        err = (a - b).abs().max().item()
+        assert err <= tol * scale, f"{key}: |fused - reference| = {err:.3g} > {tol * scale:.3g}"
+
+
+_TOLERANCE = {torch.float64: 1e-10, torch.float32: 1e-3}
+
+
+class TestReferenceEqualsFused:
+    """The plain definition (``implementation="reference"``) and the fused kernels are the same function."""
+
+    @pytest.mark.parametrize("row", sorted(ABLATIONS))
+    @pytest.mark.parametrize("training", [False, True], ids=["eval", "train"])
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+    @pytest.mark.parametrize("padded", [False, True], ids=["full", "padded"])
+    def test_values_and_gradients(self, row, training, dtype, padded):
+        cfg = IMatcherConfig.ablation(row, feature_dim=16, k=5, num_groups=4)
+        reference_matcher, fused_matcher = _randomised(cfg, dtype)
+        inputs = _grid_pair(2, 30, 26, 16, dtype, seed=1)
+        src_mask, tgt_mask = torch.ones(2, 30, dtype=torch.bool), torch.ones(2, 26, dtype=torch.bool)
+        if padded:  # different real sizes per item
+            src_mask[1, 21:] = False
+            tgt_mask[0, 17:] = False
+        masks = (src_mask, tgt_mask)
+        want = _run(reference_matcher, inputs, masks, training)
+        got = _run(fused_matcher, inputs, masks, training)
+        _assert_same(got, want, _TOLERANCE[dtype])
+        if training:
+            assert want["grad/fs"].abs().sum() > 0  # the comparison covers non-trivial gradients
+
+    @pytest.mark.parametrize("training", [False, True], ids=["eval", "train"])
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+    def test_k_close_to_m_and_tiny_clouds(self, training, dtype):
+        """k = M - 1 (every other point is a neighbour); a padded item with fewer than k + 1 real points."""
+        cfg = IMatcherConfig(feature_dim=16, k=17, num_groups=4)
+        reference_matcher, fused_matcher = _randomised(cfg, dtype, seed=2)
+        inputs = _grid_pair(2, 18, 20, 16, dtype, seed=3)
+        src_mask, tgt_mask = torch.ones(2, 18, dtype=torch.bool), torch.ones(2, 20, dtype=torch.bool)
+        src_mask[1, 6:] = False  # 6 real points, k = 17: most neighbours are missing
+        tgt_mask[1, 11:] = False
+        want = _run(reference_matcher, inputs, (src_mask, tgt_mask), training)
+        got = _run(fused_matcher, inputs, (src_mask, tgt_mask), training)
+        _assert_same(got, want, _TOLERANCE[dtype])
+
+    def test_training_with_gt_transform(self):
+        cfg = IMatcherConfig(feature_dim=16, k=4, num_groups=4)
+        reference_matcher, fused_matcher = _randomised(cfg, torch.float64, seed=4)
+        inputs = _grid_pair(2, 24, 22, 16, torch.float64, seed=5)
+        gt = random_transform(2, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+        masks = (torch.ones(2, 24, dtype=torch.bool), torch.ones(2, 22, dtype=torch.bool))
+        want = _run(reference_matcher, inputs, masks, True, gt)
+        _assert_same(_run(fused_matcher, inputs, masks, True, gt), want, 1e-10)
+        torch.testing.assert_close(want["pre_alignment"], gt, rtol=0, atol=0)
+
+    def test_off_grid_clouds_agree_to_distance_rounding(self):
+        """Off the grid the two distance formulas round differently (see :func:`_grid_pair`); nothing more."""
+        reference_matcher, fused_matcher = _randomised(IMatcherConfig(feature_dim=16, k=4, num_groups=4), torch.float64)
+        g = torch.Generator().manual_seed(7)
+        inputs = [
+            torch.rand(2, 30, 3, generator=g, dtype=torch.float64),
+            torch.rand(2, 26, 3, generator=g, dtype=torch.float64),
+        ]
+        inputs += [
+            torch.randn(2, 30, 16, generator=g, dtype=torch.float64),
+            torch.randn(2, 26, 16, generator=g, dtype=torch.float64),
+        ]
+        masks = (torch.ones(2, 30, dtype=torch.bool), torch.ones(2, 26, dtype=torch.bool))
+        _assert_same(_run(fused_matcher, inputs, masks, False), _run(reference_matcher, inputs, masks, False), 1e-7)
+
+    def test_the_comparison_can_fail(self):
+        """A perturbed parameter on one side is caught (the check is not vacuous)."""
+        reference_matcher, fused_matcher = _randomised(IMatcherConfig(feature_dim=16, k=4, num_groups=4), torch.float64)
+        with torch.no_grad():
+            fused_matcher.local.norm3.bias[0] += 1e-6
+        inputs = _grid_pair(1, 20, 20, 16, torch.float64, seed=8)
+        masks = (torch.ones(1, 20, dtype=torch.bool), torch.ones(1, 20, dtype=torch.bool))
+        with pytest.raises(AssertionError):
+            _assert_same(
+                _run(fused_matcher, inputs, masks, False), _run(reference_matcher, inputs, masks, False), 1e-10
+            )
+
+    def test_default_is_fused_and_unknown_is_rejected(self):
+        assert IMatcherConfig().implementation == "fused"
+        with pytest.raises(ValueError, match="implementation"):
+            IMatcherConfig(implementation="naive")
+
+
+def _edge_block(d, k, groups, seed, dtype=torch.float64, shift_std=1.0):
+    """A LocalConsistency block with non-trivial GroupNorm affines (negative scales too)."""
+    from imatcher_core.matcher.layer import LocalConsistency
+
+    torch.manual_seed(seed)
+    block = LocalConsistency(d, k, groups).to(dtype)
+    for norm in (block.norm1, block.norm2, block.norm3):
+        norm.weight.data.normal_()
+        norm.bias.data.normal_(std=shift_std)
+    return block
+
+
+class TestLocalConsistencyKernels:
+    """:func:`fused.local_consistency` (both its autograd and streaming paths) equals the reference EdgeConv."""
+
+    def test_reference_is_torch_group_norm_on_the_edge_map(self):
+        """Unpadded, the reference's masked GroupNorm is PyTorch's GroupNorm on the ``(C, M, k)`` edge map."""
+        from imatcher_core.matcher import reference
+
+        block = _edge_block(16, 5, 4, seed=0)
         feats = torch.randn(2, 20, 16, dtype=torch.float64)
         mask = torch.ones(2, 20, dtype=torch.bool)
-        idx, _ = _knn_in_feature_space(feats, mask, 5)
-        assert not (idx == torch.arange(20)[None, :, None]).any()  # self is not a neighbour
-        torch.testing.assert_close(block(feats, mask), self.naive(block, feats, idx))
-        with torch.no_grad():  # the in-place inference path gives the same result
-            torch.testing.assert_close(block(feats, mask), self.naive(block, feats, idx))
-            padded = mask.clone()
-            padded[1, 15:] = False
-            out_grad_free = block(feats, padded)
-        torch.testing.assert_close(out_grad_free, block(feats, padded))
+        idx, valid = reference.knn_graph(feats, mask, 5)
+        assert valid.all() and not (idx == torch.arange(20)[None, :, None]).any()  # self is not a neighbour
+        x = reference.edge_features(feats, idx)
+        for linear, norm in ((block.edge1, block.norm1), (block.edge2, block.norm2), (block.edge3, block.norm3)):
+            x = torch.relu(norm(linear(x).permute(0, 3, 1, 2)).permute(0, 2, 3, 1))
+        torch.testing.assert_close(reference.local_consistency(block, feats, mask), block.out(x.amax(dim=2)))
+
+    @pytest.mark.parametrize("grad", [True, False], ids=["autograd", "streaming"])
+    @pytest.mark.parametrize("real", [20, 13, 4, 1], ids=["full", "padded", "fewer_than_k", "lonely"])
+    def test_equals_reference(self, grad, real):
+        from imatcher_core.matcher import fused, reference
+
+        block = _edge_block(16, 5, 4, seed=1)
+        feats = torch.randn(2, 20, 16, dtype=torch.float64, requires_grad=grad)
+        mask = torch.ones(2, 20, dtype=torch.bool)
+        mask[1, real:] = False
+        with torch.set_grad_enabled(grad):
+            got = fused.local_consistency(block, feats, mask)
+            want = reference.local_consistency(block, feats, mask)
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+        assert torch.isfinite(got).all()
+        if grad:
+            weights = torch.randn_like(want)
+            params = [feats, *block.parameters()]
+            for a, b in zip(torch.autograd.grad(got, params, weights), torch.autograd.grad(want, params, weights)):
+                torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+
+    @pytest.mark.parametrize("columns", [1, 50, 10_000])  # one rank per chunk, a few ranks, everything at once
+    def test_streaming_chunk_sizes(self, monkeypatch, columns):
+        from imatcher_core.matcher import fused, reference
+
+        monkeypatch.setattr(fused, "STREAM_COLUMNS", columns)
+        block = _edge_block(16, 5, 4, seed=4)
+        feats = torch.randn(2, 20, 16, dtype=torch.float64)
+        for real in (20, 4, 1):
+            mask = torch.arange(20).expand(2, 20) < torch.tensor([[20], [real]])
+            with torch.no_grad():
+                got = fused.local_consistency(block, feats, mask)
+            torch.testing.assert_close(got, reference.local_consistency(block, feats, mask), rtol=1e-10, atol=1e-10)
+
+    @pytest.mark.parametrize("zero_channel", [False, True])
+    def test_streaming_with_degenerate_layer2_scales(self, monkeypatch, zero_channel):
+        """Layer 2's scale goes into layer 3's weights only where it is positive; a zero gamma falls back."""
+        from imatcher_core.matcher import fused, reference
+
+        offsets, original = [], fused.scale_out_offset
+
+        def spy(scale, shift):
+            offsets.append(original(scale, shift))
+            return offsets[-1]
+
+        monkeypatch.setattr(fused, "scale_out_offset", spy)
+        block = _edge_block(8, 5, 2, seed=8, shift_std=3.0)  # 8 d <= k M: worth folding; large shifts
+        if zero_channel:
+            block.norm2.weight.data[3] = 0.0  # a constant channel: ReLU(t)
+        feats = torch.randn(2, 20, 8, dtype=torch.float64)
+        mask = torch.ones(2, 20, dtype=torch.bool)
+        with torch.no_grad():
+            got = fused.local_consistency(block, feats, mask)
+        torch.testing.assert_close(got, reference.local_consistency(block, feats, mask), rtol=1e-10, atol=1e-10)
+        assert len(offsets) == 1 and (offsets[0] is None) == zero_channel  # the path under test ran
+
+    @pytest.mark.parametrize("grad", [True, False])
+    def test_padded_cloud_equals_cropped(self, grad):
+        """Padding: the real points' descriptors are those of the cloud without its padding."""
+        from imatcher_core.matcher import fused
+
+        block = _edge_block(16, 5, 4, seed=1)
+        feats = torch.randn(2, 20, 16, dtype=torch.float64)
+        mask = torch.ones(2, 20, dtype=torch.bool)
+        mask[1, 13:] = False
+        with torch.set_grad_enabled(grad):
+            out = fused.local_consistency(block, feats, mask)
+            cropped = fused.local_consistency(block, feats[1:, :13], mask[1:, :13])
+            alone = fused.local_consistency(block, feats[:1], mask[:1])
+        torch.testing.assert_close(out[1, :13], cropped[0])
+        torch.testing.assert_close(out[0], alone[0])
 
     def test_group_norm_from_channel_moments(self):
-        from imatcher_core.matcher.layer import _affine_from_sums, _channel_moments
+        from imatcher_core.matcher import fused, reference
 
         norm = torch.nn.GroupNorm(4, 16).double()
         norm.weight.data.normal_()
         norm.bias.data.normal_()
         y = torch.randn(2, 16, 30, dtype=torch.float64)  # (B, C, E) channels-first edge map
         bias = torch.randn(16, dtype=torch.float64)
-        s1, s2 = _channel_moments(y)
-        scale, shift = _affine_from_sums(s1, s2, torch.full((2, 1), 30.0, dtype=torch.float64), norm, bias)
-        ref = norm((y + bias[:, None])[..., None])[..., 0]
+        s1, s2 = fused.channel_moments(y)
+        scale, shift = fused.affine_from_sums(s1, s2, torch.full((2, 1), 30.0, dtype=torch.float64), norm, bias)
+        edges = (y + bias[:, None]).transpose(1, 2)[:, :, None]  # (B, E, 1, C): one neighbour per "point"
+        ref = reference.masked_group_norm(edges, torch.ones(2, 30, 1, dtype=torch.bool), norm)[:, :, 0].transpose(1, 2)
         torch.testing.assert_close(y * scale[..., None] + shift[..., None], ref)
 
-    @pytest.mark.parametrize("grad", [True, False])
-    def test_padded_cloud_equals_cropped(self, grad):
-        """Padding: the real points' descriptors are those of the cloud without its padding."""
-        from imatcher_core.matcher.layer import LocalConsistency
+    def test_channel_moments_gradient(self):
+        from imatcher_core.matcher import fused
 
-        torch.manual_seed(1)
-        block = LocalConsistency(16, 5, 4).double()
-        for norm in (block.norm1, block.norm2, block.norm3):
-            norm.weight.data.normal_()
-            norm.bias.data.normal_()
-        feats = torch.randn(2, 20, 16, dtype=torch.float64)
-        mask = torch.ones(2, 20, dtype=torch.bool)
-        mask[1, 13:] = False
-        with torch.set_grad_enabled(grad):
-            out = block(feats, mask)
-            cropped = block(feats[1:, :13], mask[1:, :13])
-            alone = block(feats[:1], mask[:1])
-        torch.testing.assert_close(out[1, :13], cropped[0])
-        torch.testing.assert_close(out[0], alone[0])
-
-    def test_lonely_point_gets_a_finite_descriptor(self):
-        """A cloud with fewer than k + 1 real points: points without a full neighbourhood stay finite."""
-        from imatcher_core.matcher.layer import LocalConsistency
-
-        block = LocalConsistency(8, 5, 4).double()
-        feats = torch.randn(1, 10, 8, dtype=torch.float64, requires_grad=True)
-        mask = torch.zeros(1, 10, dtype=torch.bool)
-        mask[0, :4] = True  # 3 real neighbours for k = 5
-        out = block(feats, mask)
-        out.sum().backward()
-        assert torch.isfinite(out).all() and torch.isfinite(feats.grad).all()
+        y = torch.randn(2, 3, 5, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(fused.channel_moments, (y,))
 
     @pytest.mark.parametrize("with_padding", [False, True])
     def test_pool_with_moments_matches_autograd(self, with_padding):
-        from imatcher_core.matcher.layer import _pool_with_moments
+        from imatcher_core.matcher import fused
 
         torch.manual_seed(3)
         y = torch.randn(2, 3, 4, 5, dtype=torch.float64)
@@ -436,7 +624,7 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
         a = y.clone().requires_grad_(True)
         b = y.clone().requires_grad_(True)
         g_sq, g_max = torch.randn(2, 3, dtype=torch.float64), torch.randn(2, 3, 5, dtype=torch.float64)
-        sq, peak = _pool_with_moments(a, blocked)
+        sq, peak = fused.pool_with_moments(a, blocked)
         candidates = b if blocked is None else b.masked_fill(blocked, -math.inf)
         ref_sq, ref_peak = b.square().sum((2, 3)), candidates.amax(dim=2)
         torch.testing.assert_close((sq, peak), (ref_sq, ref_peak))
@@ -444,51 +632,46 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
         ((ref_sq * g_sq).sum() + (ref_peak * g_max).sum()).backward()
         torch.testing.assert_close(a.grad, b.grad)
         with torch.no_grad():
-            torch.testing.assert_close(_pool_with_moments(y, blocked), (ref_sq, ref_peak))
+            torch.testing.assert_close(fused.pool_with_moments(y, blocked), (ref_sq, ref_peak))
         x = torch.randn(1, 2, 3, 4, dtype=torch.float64, requires_grad=True)
-        torch.autograd.gradcheck(lambda t: _pool_with_moments(t), (x,))
+        assert torch.autograd.gradcheck(lambda t: fused.pool_with_moments(t), (x,))
 
-    def test_knn_matches_brute_force(self):
-        from imatcher_core.matcher.layer import _knn_in_feature_space
+    def test_knn_equals_reference(self):
+        from imatcher_core.matcher import fused, reference
 
         torch.manual_seed(2)
         feats = torch.randn(3, 40, 8, dtype=torch.float64)
         mask = torch.ones(3, 40, dtype=torch.bool)
         mask[2, 30:] = False
-        idx, valid = _knn_in_feature_space(feats, mask, 6)
-        for b in range(3):
-            n = int(mask[b].sum())
-            dist = torch.cdist(feats[b, :n], feats[b, :n])
-            dist.fill_diagonal_(math.inf)
-            ref = dist.topk(6, largest=False).indices
-            assert torch.equal(idx[b, :n].sort(-1).values, ref.sort(-1).values)
-            assert valid[b, :n].all() and not valid[b, n:].any()
+        mask[1, 5:] = False  # 5 real points for k = 6: one missing neighbour each
+        idx, valid = fused.knn_in_feature_space(feats, mask, 6)
+        ref_idx, ref_valid = reference.knn_graph(feats, mask, 6)
+        assert torch.equal(valid, ref_valid) and valid[0].all() and not valid[2, 30:].any()
+        assert torch.equal(idx.masked_fill(~valid, -1).sort(-1).values, ref_idx.masked_fill(~valid, -1).sort(-1).values)
 
     def test_knn_survives_a_large_common_offset(self):
-        """float32 kNN of descriptors sharing a large component equals float64 brute force."""
-        from imatcher_core.matcher.layer import _knn_in_feature_space
+        """float32 kNN of descriptors sharing a large component equals the float64 reference."""
+        from imatcher_core.matcher import fused, reference
 
         torch.manual_seed(9)
         feats = torch.randn(2, 60, 16, dtype=torch.float64) * 0.1 + 300.0  # |f|^2 ~ 1e6, distances ~ 0.1
         mask = torch.ones(2, 60, dtype=torch.bool)
         mask[1, 45:] = False
-        idx, _ = _knn_in_feature_space(feats.float(), mask, 5)
+        idx, _ = fused.knn_in_feature_space(feats.float(), mask, 5)
+        ref, _ = reference.knn_graph(feats, mask, 5)
         for b, n in ((0, 60), (1, 45)):
-            dist = torch.cdist(feats[b, :n], feats[b, :n])
-            dist.fill_diagonal_(math.inf)
-            ref = dist.topk(5, largest=False).indices
-            agree = (idx[b, :n].sort(-1).values == ref.sort(-1).values).float().mean()
+            agree = (idx[b, :n].sort(-1).values == ref[b, :n].sort(-1).values).float().mean()
             assert agree > 0.97  # float32 rounding of the centred values can swap near-ties only
 
     def test_neighbour_sum_matches_brute_force(self):
-        from imatcher_core.matcher.layer import _EdgeGraph
+        from imatcher_core.matcher import fused
 
         torch.manual_seed(3)
         feats = torch.randn(3, 12, 8, dtype=torch.float64)
         mask = torch.ones(3, 12, dtype=torch.bool)
         mask[1, 9:] = False
         mask[2, 4:] = False  # 4 real points, k = 5: every point has padded edges
-        graph = _EdgeGraph.build(feats, mask, 5)
+        graph = fused.EdgeGraph.build(feats, mask, 5)
         point_map = torch.randn(3, 12, 6, dtype=torch.float64, requires_grad=True)  # (B, M, C)
         summed = graph.neighbour_sum(point_map)
         ref = torch.zeros_like(summed)
@@ -503,50 +686,108 @@ class TestLocalConsistencyMatchesNaiveEdgeConv:
         (want,) = torch.autograd.grad(ref, point_map, grad)
         torch.testing.assert_close(got, want)
 
-    @pytest.mark.parametrize("columns", [1, 50, 10_000])  # one rank per chunk, a few ranks, everything at once
-    def test_streaming_inference_equals_autograd_path(self, monkeypatch, columns):
-        from imatcher_core.matcher import layer as matcher_module
+    @pytest.mark.parametrize("fused_kernel", [True, False])
+    def test_add_relu_in_place_and_aliased(self, fused_kernel, monkeypatch):
+        from imatcher_core.matcher import fused
 
-        monkeypatch.setattr(matcher_module, "_STREAM_COLUMNS", columns)
+        monkeypatch.setattr(fused, "FUSED_ADD_RELU", fused_kernel)
+        torch.manual_seed(2)
+        x, other = torch.randn(2, 3, 5, 4), torch.randn(2, 1, 5, 4)
+        ref_sub = torch.relu(other - x)
+        out = fused.add_relu(other, x, alpha=-1.0, out=x)  # the layer-1 form: out aliases x
+        assert out.data_ptr() == x.data_ptr()
+        torch.testing.assert_close(x, ref_sub)
+        y, offset = torch.randn(2, 6, 7, dtype=torch.float64), torch.randn(2, 6, 1, dtype=torch.float64)
+        ref_add = torch.relu(y + offset)
+        fused.add_relu(y, offset, out=y)  # the layer-3 form: in place with a broadcast add
+        torch.testing.assert_close(y, ref_add)
+
+
+class TestHeadKernels:
+    """h2 (eval-mode BatchNorm folded) and h3 (projection composed into its first layer) equal the reference."""
+
+    @pytest.mark.parametrize("training", [True, False])
+    def test_h2_equals_reference(self, training):
+        from imatcher_core.matcher import fused, reference
+        from imatcher_core.matcher.layer import SpatialCompatibility
+
         torch.manual_seed(4)
-        block = matcher_module.LocalConsistency(16, 5, 4).double()
-        for norm in (block.norm1, block.norm2, block.norm3):
+        compat = SpatialCompatibility(16, 5.0).double()
+        for norm in compat.norms:  # non-trivial running statistics and affine parameters
+            norm.running_mean.normal_()
+            norm.running_var.uniform_(0.2, 3.0)
             norm.weight.data.normal_()
             norm.bias.data.normal_()
-        feats = torch.randn(2, 20, 16, dtype=torch.float64)
-        lengths = (torch.tensor([[20], [4]]), torch.tensor([[20], [1]]))  # some padding; a lonely point
-        masks = [torch.ones(2, 20, dtype=torch.bool)] + [torch.arange(20).expand(2, 20) < n for n in lengths]
-        for mask in masks:
-            with torch.no_grad():
-                streamed = block(feats, mask)
-            torch.testing.assert_close(streamed, block(feats, mask))
+        compat.train(training)
+        alpha = torch.rand(2, 9, dtype=torch.float64)
+        mask = torch.ones(2, 9, dtype=torch.bool)
+        mask[1, 6:] = False
+        out = fused.h2_encode(compat.linears, compat.norms, alpha, mask)
+        torch.testing.assert_close(out, reference.h2(compat.linears, compat.norms, alpha, mask))
+        assert (out[~mask] == 0).all() and (out[mask] != 0).any()
 
-    @pytest.mark.parametrize("zero_channel", [False, True])
-    def test_streaming_with_degenerate_layer2_scales(self, monkeypatch, zero_channel):
-        """Layer 2's scale goes into layer 3's weights only where it is positive; a zero gamma falls back."""
-        from imatcher_core.matcher import layer as matcher_module
-        from imatcher_core.matcher.layer import LocalConsistency, _knn_in_feature_space
+    @pytest.mark.parametrize("bilateral", [True, False])
+    @pytest.mark.parametrize("global_consistency", [True, False])
+    def test_h3_equals_reference(self, bilateral, global_consistency):
+        from imatcher_core.matcher import fused, reference
 
-        offsets, original = [], matcher_module._scale_out_offset
+        torch.manual_seed(11)
+        d, m, n = 16, 9, 7
+        cfg = IMatcherConfig(feature_dim=d, k=3, use_bilateral=bilateral, use_global_consistency=global_consistency)
+        matcher = IMatcher(cfg).double()
+        src, tgt = torch.randn(2, m, d, dtype=torch.float64), torch.randn(2, n, d, dtype=torch.float64)
+        src_pairs, tgt_pairs = torch.randint(0, n, (2, m)), torch.randint(0, m, (2, n))
+        v_hat = torch.randn(2, m + n, d, dtype=torch.float64) if global_consistency else None
+        args = (matcher.pair_proj, matcher.matchability.mlp, src, tgt, src_pairs, tgt_pairs, v_hat, bilateral)
+        torch.testing.assert_close(fused.matchability_logits(*args), reference.matchability_logits(*args))
 
-        def spy(scale, shift):
-            offsets.append(original(scale, shift))
-            return offsets[-1]
 
-        monkeypatch.setattr(matcher_module, "_scale_out_offset", spy)
-        torch.manual_seed(8)
-        block = LocalConsistency(8, 5, 2).double()  # 8 d <= k M: the per-item weights are worth folding
-        for norm in (block.norm1, block.norm2, block.norm3):
-            norm.weight.data.normal_()
-            norm.bias.data.normal_(std=3.0)  # large shifts: ReLU(s y + t) is often all-on or all-off
-        if zero_channel:
-            block.norm2.weight.data[3] = 0.0  # a constant channel: ReLU(t)
-        feats = torch.randn(2, 20, 8, dtype=torch.float64)
-        mask = torch.ones(2, 20, dtype=torch.bool)
-        idx, _ = _knn_in_feature_space(feats, mask, 5)
-        with torch.no_grad():
-            torch.testing.assert_close(block(feats, mask), self.naive(block, feats, idx))
-        assert len(offsets) == 1 and (offsets[0] is None) == zero_channel  # the path under test ran
+class TestGeometryKernels:
+    """The M x N geometry kernels equal the reference's plain differences."""
+
+    def test_pairwise_distance_equals_reference_with_finite_gradients(self):
+        from imatcher_core.matcher import fused, reference
+
+        torch.manual_seed(5)
+        a = torch.randn(2, 7, 3, dtype=torch.float64)
+        a = torch.cat([a, a[:, :2]], dim=1).requires_grad_(True)  # coincident points
+        dist = fused.pairwise_distance(a, a)
+        torch.testing.assert_close(dist, reference.pairwise_distance(a), atol=1e-7, rtol=1e-7)
+        dist.sum().backward()
+        assert torch.isfinite(a.grad).all()
+        with torch.no_grad():  # the in-place path
+            torch.testing.assert_close(fused.pairwise_distance(a, a), torch.cdist(a, a), atol=1e-7, rtol=1e-7)
+
+    def test_spatial_consistency_equals_reference(self):
+        from imatcher_core.matcher import fused, reference, spatial_consistency
+
+        assert spatial_consistency is fused.spatial_consistency
+        g = torch.Generator().manual_seed(5)
+        pts = torch.randint(0, 33, (2, 12, 3), generator=g).double() / 32  # exact distances (see _grid_pair)
+        paired = torch.randint(0, 33, (2, 12, 3), generator=g).double() / 32
+        mask = torch.ones(2, 12, dtype=torch.bool)
+        mask[1, 8:] = False
+        sigma = torch.tensor(3.0, dtype=torch.float64, requires_grad=True)
+        got, want = spatial_consistency(pts, paired, mask, sigma), reference.fosc_alpha(pts, paired, mask, sigma)
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+        (g_got,), (g_want,) = torch.autograd.grad(got.sum(), sigma), torch.autograd.grad(want.sum(), sigma)
+        torch.testing.assert_close(g_got, g_want, rtol=1e-12, atol=1e-12)
+        assert (want[~mask] == 0).all() and (want[mask] > 0).all()
+
+    def test_mutual_nearest_equals_reference_and_respects_masks(self):
+        from imatcher_core.matcher import fused, reference
+
+        torch.manual_seed(6)
+        a, b = torch.randn(2, 9, 3), torch.randn(2, 11, 3)
+        a_mask = torch.ones(2, 9, dtype=torch.bool)
+        b_mask = torch.ones(2, 11, dtype=torch.bool)
+        b_mask[1, 6:] = False
+        a_mask[1, 5:] = False
+        b[1, 6:] = a[1, :5].mean(0)  # padded targets sit where they would win if not masked
+        a_to_b, b_to_a = fused.mutual_nearest(a, b, a_mask, b_mask)
+        ref_a, ref_b = reference.bilateral_nearest(a, b, a_mask, b_mask)
+        assert torch.equal(a_to_b[a_mask], ref_a[a_mask]) and torch.equal(b_to_a[b_mask], ref_b[b_mask])
+        assert (a_to_b[1, :5] < 6).all()
 
 
 class TestDescribePair:
@@ -588,90 +829,8 @@ class TestDescribePair:
             assert all(torch.isfinite(p.grad).all() for p in matcher.local.parameters())
 
 
-class TestCompatibilityEncoder:
-    """h2 = Linear + BatchNorm + ReLU three times; eval mode folds each BatchNorm into its linear."""
-
-    @pytest.mark.parametrize("training", [True, False])
-    def test_equals_linear_batchnorm_relu(self, training):
-        from imatcher_core.matcher.layer import SpatialCompatibility
-
-        torch.manual_seed(4)
-        h2 = SpatialCompatibility(16, 5.0).double()
-        for norm in h2.norms:  # non-trivial running statistics and affine parameters
-            norm.running_mean.normal_()
-            norm.running_var.uniform_(0.2, 3.0)
-            norm.weight.data.normal_()
-            norm.bias.data.normal_()
-        h2.train(training)
-        alpha = torch.rand(2, 9, dtype=torch.float64)
-        mask = torch.ones(2, 9, dtype=torch.bool)
-        mask[1, 6:] = False
-        ref = alpha[mask][:, None]
-        for linear, norm in zip(h2.linears, h2.norms):
-            ref = torch.relu(norm(linear(ref)))
-        out = h2.encode(alpha, mask)
-        torch.testing.assert_close(out[mask], ref)
-        assert (out[~mask] == 0).all()
-
-
-class TestMatchabilityLogits:
-    """h3 on ``[v_hat, W_p [h_i, h_i~] + b_p]`` equals the composed per-cloud form."""
-
-    @pytest.mark.parametrize("bilateral", [True, False])
-    @pytest.mark.parametrize("global_consistency", [True, False])
-    def test_equals_project_concatenate_apply(self, bilateral, global_consistency):
-        torch.manual_seed(11)
-        d, m, n = 16, 9, 7
-        cfg = IMatcherConfig(feature_dim=d, k=3, use_bilateral=bilateral, use_global_consistency=global_consistency)
-        matcher = IMatcher(cfg).double()
-        src, tgt = torch.randn(2, m, d, dtype=torch.float64), torch.randn(2, n, d, dtype=torch.float64)
-        src_pairs, tgt_pairs = torch.randint(0, n, (2, m)), torch.randint(0, m, (2, n))
-        v_hat = torch.randn(2, m + n, d, dtype=torch.float64) if global_consistency else None
-        src_logit, tgt_logit = matcher.matchability_logits(src, tgt, src_pairs, tgt_pairs, v_hat)
-
-        def plain(own, other, pairs, v):
-            paired = torch.stack([other[b, pairs[b]] for b in range(2)])
-            feat = matcher.pair_proj(torch.cat([own, paired], -1) if bilateral else own)
-            return matcher.matchability(feat if v is None else torch.cat([v, feat], -1))
-
-        v_src, v_tgt = (None, None) if v_hat is None else (v_hat[:, :m], v_hat[:, m:])
-        torch.testing.assert_close(src_logit, plain(src, tgt, src_pairs, v_src))
-        torch.testing.assert_close(tgt_logit, plain(tgt, src, tgt_pairs, v_tgt))
-
-
-class TestPairwiseHelpers:
-    """The M x N helpers equal their textbook definitions."""
-
-    def test_pairwise_distance_matches_cdist_with_finite_gradients(self):
-        from imatcher_core.matcher.layer import _pairwise_distance
-
-        torch.manual_seed(5)
-        a = torch.randn(2, 7, 3, dtype=torch.float64)
-        b = torch.cat([a[:, :3], torch.randn(2, 4, 3, dtype=torch.float64)], dim=1)  # coincident points
-        a.requires_grad_(True)
-        dist = _pairwise_distance(a, b)
-        torch.testing.assert_close(dist, torch.cdist(a, b), atol=1e-7, rtol=1e-7)
-        dist.sum().backward()
-        assert torch.isfinite(a.grad).all()
-        with torch.no_grad():  # the in-place path
-            torch.testing.assert_close(_pairwise_distance(a, b), torch.cdist(a, b), atol=1e-7, rtol=1e-7)
-
-    def test_mutual_nearest_respects_masks(self):
-        from imatcher_core.matcher.layer import _mutual_nearest
-
-        torch.manual_seed(6)
-        a, b = torch.randn(2, 9, 3), torch.randn(2, 11, 3)
-        a_mask = torch.ones(2, 9, dtype=torch.bool)
-        b_mask = torch.ones(2, 11, dtype=torch.bool)
-        b_mask[1, 6:] = False
-        a_mask[1, 5:] = False
-        b[1, 6:] = a[1, :5].mean(0)  # padded targets sit where they would win if not masked
-        a_to_b, b_to_a = _mutual_nearest(a, b, a_mask, b_mask)
-        for i in range(2):
-            na, nb = int(a_mask[i].sum()), int(b_mask[i].sum())
-            dist = torch.cdist(a[i, :na], b[i, :nb])
-            assert torch.equal(a_to_b[i, :na], dist.argmin(1))
-            assert torch.equal(b_to_a[i, :nb], dist.argmin(0))
+class TestAssignment:
+    """The dual-softmax assignment of :mod:`imatcher_core.assignment` equals its definition."""
 
     def test_log_dual_softmax_matches_the_definition(self):
         from imatcher_core.matcher import log_dual_softmax_assignment
@@ -715,25 +874,3 @@ class TestPairwiseHelpers:
         if dtype == torch.float64:
             y = (torch.randn(2, 6, 7, dtype=dtype) * 4).requires_grad_()
             assert torch.autograd.gradcheck(_dual_softmax_normalisers, (y,))
-
-    @pytest.mark.parametrize("fused", [True, False])
-    def test_add_relu_in_place_and_aliased(self, fused, monkeypatch):
-        import imatcher_core.matcher.layer as matcher_module
-
-        monkeypatch.setattr(matcher_module, "_FUSED_ADD_RELU", fused)
-        torch.manual_seed(2)
-        x, other = torch.randn(2, 3, 5, 4), torch.randn(2, 1, 5, 4)
-        ref_sub = torch.relu(other - x)
-        out = matcher_module._add_relu(other, x, alpha=-1.0, out=x)  # the layer-1 form: out aliases x
-        assert out.data_ptr() == x.data_ptr()
-        torch.testing.assert_close(x, ref_sub)
-        y, offset = torch.randn(2, 6, 7, dtype=torch.float64), torch.randn(2, 6, 1, dtype=torch.float64)
-        ref_add = torch.relu(y + offset)
-        matcher_module._add_relu(y, offset, out=y)  # the layer-3 form: in place with a broadcast add
-        torch.testing.assert_close(y, ref_add)
-
-    def test_channel_moments_gradient(self):
-        from imatcher_core.matcher.layer import _channel_moments
-
-        y = torch.randn(2, 3, 5, dtype=torch.float64, requires_grad=True)
-        torch.autograd.gradcheck(lambda t: _channel_moments(t), (y,))

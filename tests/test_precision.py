@@ -8,7 +8,7 @@ import torch
 from imatcher_core import IMatcher, IMatcherConfig
 from imatcher_core.correspondences import ground_truth_matches
 from imatcher_core.geometry import apply_transform, random_transform, rotation_angle, weighted_procrustes
-from imatcher_core.matcher.layer import _mutual_nearest, _squared_distance
+from imatcher_core.matcher import fused, reference
 from imatcher_core.precision import exact_cdist, exact_matmul, float32_matmul_is_reduced
 
 
@@ -71,10 +71,11 @@ def test_geometry_is_exact_under_medium(medium_precision):
     _skip_unless_reduced(src, tgt.transpose(1, 2))
     # 3D distances and nearest neighbours: the augmented GEMM would cancel catastrophically.
     ref = torch.cdist(src.double(), tgt.double()).square()
-    assert (_squared_distance(src, tgt).double() - ref).abs().max() < 1e-6
+    assert (fused.squared_distance(src, tgt).double() - ref).abs().max() < 1e-6
     mask = torch.ones(1, src.shape[1], dtype=torch.bool)
-    a_to_b, b_to_a = _mutual_nearest(src, tgt, mask, mask)
-    assert torch.equal(a_to_b, ref.argmin(2)) and torch.equal(b_to_a, ref.argmin(1))
+    a_to_b, b_to_a = fused.mutual_nearest(src, tgt, mask, mask)
+    ref_a, ref_b = reference.bilateral_nearest(src.double(), tgt.double(), mask, mask)
+    assert torch.equal(a_to_b, ref_a) and torch.equal(b_to_a, ref_b)
     # Rigid motions, Procrustes and ground-truth matches.
     transform = random_transform(1, generator=torch.Generator().manual_seed(6)).float()
     moved = apply_transform(transform, src)
@@ -88,12 +89,13 @@ def test_geometry_is_exact_under_medium(medium_precision):
     assert torch.equal(gt0, exact0) and torch.equal(gt1, exact1)
 
 
-def test_matcher_pairs_are_exact_nearest_neighbours_under_medium(medium_precision):
+@pytest.mark.parametrize("implementation", ["fused", "reference"])
+def test_matcher_pairs_are_exact_nearest_neighbours_under_medium(medium_precision, implementation):
     """The learned scores follow the setting; the bilateral 3D pairs stay exact for the warp used."""
     torch.manual_seed(7)
     src = _object_cloud(96, seed=8)
     tgt = src + 0.002 * torch.randn_like(src)
-    matcher = IMatcher(IMatcherConfig(feature_dim=32, k=6)).eval()
+    matcher = IMatcher(IMatcherConfig(feature_dim=32, k=6, implementation=implementation)).eval()
     feats = torch.randn(1, 96, 32)
     with torch.no_grad():
         out = matcher(src, tgt, feats, feats + 0.01 * torch.randn_like(feats))
@@ -104,11 +106,12 @@ def test_matcher_pairs_are_exact_nearest_neighbours_under_medium(medium_precisio
     assert torch.isfinite(out.log_scores).all()
 
 
+@pytest.mark.parametrize("implementation", ["fused", "reference"])
 @pytest.mark.parametrize("training", [False, True])
-def test_matcher_steps_out_of_autocast(training):
+def test_matcher_steps_out_of_autocast(training, implementation):
     """Under torch.autocast the matcher runs in float32 and gives the float32 result."""
     torch.manual_seed(10)
-    matcher = IMatcher(IMatcherConfig(feature_dim=32, k=6)).train(training)
+    matcher = IMatcher(IMatcherConfig(feature_dim=32, k=6, implementation=implementation)).train(training)
     src, tgt = _object_cloud(50, seed=11), _object_cloud(60, seed=12)
     f_src, f_tgt = torch.randn(1, 50, 32, requires_grad=True), torch.randn(1, 60, 32)
     ref = matcher(src, tgt, f_src, f_tgt).log_scores

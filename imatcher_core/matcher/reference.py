@@ -6,6 +6,9 @@ pooled with ``amax``; masks are handled plainly. :mod:`.fused` computes the same
 ``tests/test_matcher.py`` checks that both paths of :class:`~imatcher_core.IMatcher` agree (values
 and gradients).
 
+Every product here follows ``torch.set_float32_matmul_precision`` (the fused path keeps the geometry
+in full float32 whatever the setting, :mod:`imatcher_core.precision`).
+
 Shapes: ``B`` batch, ``M`` source points, ``N`` target points, ``d`` the matcher width, ``k`` graph
 neighbours. Masks are bool, False for padded points.
 """
