@@ -1,7 +1,10 @@
 """The iMatcher layer (paper, section "Proposed Method"): configuration, definition and implementation.
 
 * :mod:`.config`: :class:`IMatcherConfig`, its presets and the ablation rows (a)-(e).
-* :mod:`.layer`: :class:`IMatcher` and :class:`MatchResult`.
+* :mod:`.reference`: the paper in plain torch, one function per equation (the definition).
+* :mod:`.fused`: the same functions as optimised kernels (the default implementation).
+* :mod:`.layer`: :class:`IMatcher` (the paper's steps, each through either) and :class:`MatchResult`;
+  its docstring lists the choices where the paper is silent and where we deviate from it.
 """
 
 from ..assignment import MASKED_LOG_SCORE, log_dual_softmax_assignment

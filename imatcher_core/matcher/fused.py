@@ -45,6 +45,7 @@ from .reference import EdgeConvWeights
 
 __all__ = [
     "EdgeGraph",
+    "add_relu",
     "affine_from_sums",
     "channel_moments",
     "describe_pair",
@@ -59,6 +60,7 @@ __all__ = [
     "mutual_nearest",
     "pairwise_distance",
     "pool_with_moments",
+    "scale_out_offset",
     "spatial_consistency",
     "squared_distance",
     "top1_pairs",

@@ -31,20 +31,21 @@ Choices where the paper is silent:
   linear map of the point's own descriptor (LightGlue-style matchability); without global
   consistency, ``v_hat`` is dropped from h3's input (alpha is still reported); without
   repositioning, pairs are the top-1 scores of S_hat both ways (the paper's "top-1 score search").
-* Padding: padded rows/columns of S hold ``MASKED_LOG_SCORE`` in the log domain (0 in S) and take
-  no part in any softmax, mean or statistic.
+* Padding (batches of clouds of different sizes): padded points take no part in any softmax, mean
+  (alpha averages over the real points, ``j = i`` included, as the paper's sum over all M) or
+  statistic; padded rows/columns of S hold ``MASKED_LOG_SCORE`` in the log domain (0 in S).
+* Precision: under ``torch.autocast`` the layer runs in its parameters' dtype (half-precision
+  inputs are cast up); on the fused path the learned GEMMs follow
+  ``torch.set_float32_matmul_precision`` while the geometry stays in full float32
+  (:mod:`imatcher_core.precision`).
 
 Where we deviate from the paper:
 
 * Initial scores ``S_hat = <h_i, h_j> / sqrt(d)`` (the DCP/GeoTransformer scaling); the paper
-  defines ``S_hat_ij = (h_i)^T h_j`` with no ``1/sqrt(d)``.
-* alpha averages over the real points of the cloud (``j = i`` included), where the paper divides
-  by M: the same on unpadded clouds.
+  defines ``S_hat_ij = (h_i)^T h_j`` with no ``1/sqrt(d)``. Every use of S_hat (the guided
+  Procrustes and the dual softmax of the final S) sees the scaled one.
 * Distances in FOSC are ``sqrt(max(d^2, eps))`` (eps the dtype's), so that the gradient stays
   finite at 0: distances below ``sqrt(eps)`` read as ``sqrt(eps)``.
-* Under ``torch.autocast`` the layer runs in its parameters' dtype (half-precision inputs are cast
-  up); the learned GEMMs follow ``torch.set_float32_matmul_precision`` while the geometry stays in
-  full float32 (:mod:`imatcher_core.precision`).
 """
 
 from __future__ import annotations
@@ -278,7 +279,7 @@ class IMatcher(nn.Module):
         return self.config.implementation == "fused"
 
     def describe(self, feats: Tensor, mask: Tensor) -> Tensor:
-        """Step 1a, local descriptors h_hat: ``(B, M, D)`` features -> contiguous ``(B, M, d)`` (zeros on padding)."""
+        """Step 1, local descriptors h_hat: ``(B, M, D)`` features -> contiguous ``(B, M, d)`` (zeros on padding)."""
         x = self.input_proj(feats)
         if self.is_fused:
             if self.local is not None:
@@ -291,7 +292,7 @@ class IMatcher(nn.Module):
     def describe_pair(
         self, src_feats: Tensor, tgt_feats: Tensor, src_mask: Tensor, tgt_mask: Tensor
     ) -> tuple[Tensor, Tensor]:
-        """Step 1a for both clouds: ``(B, M, D), (B, N, D) -> (B, M, d), (B, N, d)``."""
+        """Step 1 for both clouds: ``(B, M, D), (B, N, D) -> (B, M, d), (B, N, d)``."""
         if self.is_fused:
             return fused.describe_pair(self.describe, src_feats, tgt_feats, src_mask, tgt_mask)
         return self.describe(src_feats, src_mask), self.describe(tgt_feats, tgt_mask)
