@@ -9,7 +9,7 @@ import torch
 
 from imatcher_core import ABLATIONS, IMatcher, IMatcherConfig, MatchResult
 from imatcher_core.geometry import apply_transform, invert_transform, random_transform
-from imatcher_core.matcher import MASKED_LOG_SCORE, spatial_consistency
+from imatcher_core.matcher import MASKED_LOG_SCORE, log_dual_softmax_assignment, spatial_consistency
 
 
 def make_pair(b=2, m=40, n=50, d=32, dtype=torch.float32, seed=0, overlap=True):
@@ -759,7 +759,7 @@ class TestGeometryKernels:
             torch.testing.assert_close(fused.pairwise_distance(a, a), torch.cdist(a, a), atol=1e-7, rtol=1e-7)
 
     def test_spatial_consistency_equals_reference(self):
-        from imatcher_core.matcher import fused, reference, spatial_consistency
+        from imatcher_core.matcher import fused, reference
 
         assert spatial_consistency is fused.spatial_consistency
         g = torch.Generator().manual_seed(5)
@@ -832,9 +832,25 @@ class TestDescribePair:
 class TestAssignment:
     """The dual-softmax assignment of :mod:`imatcher_core.assignment` equals its definition."""
 
-    def test_log_dual_softmax_matches_the_definition(self):
-        from imatcher_core.matcher import log_dual_softmax_assignment
+    @pytest.mark.parametrize("padded", [False, True])
+    def test_shared_normalisers_give_the_same_scores(self, padded):
+        """``normalisers=masked_dual_softmax(...)`` (the fused path's sharing) changes no bit of log S."""
+        from imatcher_core.assignment import masked_dual_softmax
 
+        torch.manual_seed(8)
+        s = torch.randn(2, 5, 6, dtype=torch.float64) * 3
+        lt_x, lt_y = -torch.rand(2, 5, dtype=torch.float64), -torch.rand(2, 6, dtype=torch.float64)
+        src_mask, tgt_mask = torch.ones(2, 5, dtype=torch.bool), torch.ones(2, 6, dtype=torch.bool)
+        if padded:
+            src_mask[0, 3:] = False
+            tgt_mask[1, 4:] = False
+        shared = masked_dual_softmax(s, src_mask, tgt_mask)
+        assert (shared.pair_mask is None) == (not padded)
+        plain = log_dual_softmax_assignment(s, lt_x, lt_y, src_mask, tgt_mask)
+        assert torch.equal(log_dual_softmax_assignment(s, lt_x, lt_y, src_mask, tgt_mask, normalisers=shared), plain)
+        assert (plain == MASKED_LOG_SCORE).any() == padded
+
+    def test_log_dual_softmax_matches_the_definition(self):
         torch.manual_seed(7)
         s = torch.randn(2, 5, 6, dtype=torch.float64) * 3
         lt_x, lt_y = -torch.rand(2, 5, dtype=torch.float64), -torch.rand(2, 6, dtype=torch.float64)
@@ -850,9 +866,9 @@ class TestAssignment:
         assert (out[1, :, 4:] == MASKED_LOG_SCORE).all()
 
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-    def test_dual_softmax_normalisers_equal_logsumexp(self, dtype, monkeypatch):
+    def testdual_softmax_normalisers_equal_logsumexp(self, dtype, monkeypatch):
         """One shared exponential map gives both logsumexps, also where column sums underflow."""
-        from imatcher_core.assignment import dual_softmax_normalisers as _dual_softmax_normalisers
+        from imatcher_core.assignment import dual_softmax_normalisers
 
         torch.manual_seed(3)
         x = torch.randn(3, 40, 50, dtype=dtype) * 5
@@ -863,14 +879,14 @@ class TestAssignment:
         calls = []
         original = torch.Tensor.logsumexp
         monkeypatch.setattr(torch.Tensor, "logsumexp", lambda t, dim: calls.append(dim) or original(t, dim))
-        row, col = _dual_softmax_normalisers(x[:1])
+        row, col = dual_softmax_normalisers(x[:1])
         assert calls == []  # the common case needs no fallback
         torch.testing.assert_close(row, original(x[:1], 2))
         torch.testing.assert_close(col, original(x[:1], 1))
-        row, col = _dual_softmax_normalisers(x)
+        row, col = dual_softmax_normalisers(x)
         assert calls == [1]  # the padded / underflowing columns are recomputed
         torch.testing.assert_close(row, original(x, 2))
         torch.testing.assert_close(col, original(x, 1))
         if dtype == torch.float64:
             y = (torch.randn(2, 6, 7, dtype=dtype) * 4).requires_grad_()
-            assert torch.autograd.gradcheck(_dual_softmax_normalisers, (y,))
+            assert torch.autograd.gradcheck(dual_softmax_normalisers, (y,))
