@@ -7,6 +7,7 @@ non-tensor) and never ``assert``: they stay active under ``python -O``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import cast
 
@@ -14,6 +15,7 @@ import torch
 
 __all__ = [
     "check",
+    "check_coordinate_scale",
     "check_finite",
     "check_mask",
     "check_points",
@@ -130,6 +132,63 @@ def check_points(x: object, name: str, letter: str, sizes: dict[str, int]) -> di
         raise ValueError(f"{name} is an empty cloud (0 points)")
     check_finite(x, name)
     return sizes
+
+
+#: A cloud's coordinates must resolve ``2**-COORDINATE_BITS`` of its extent (see
+#: :func:`check_coordinate_scale`; for float32, clouds up to about 32 000 times their extent from
+#: the origin).
+COORDINATE_BITS = 8
+
+
+def check_coordinate_scale(points: torch.Tensor, name: str, mask: torch.Tensor | None = None) -> None:
+    """Raise when a cloud's coordinates are too large for its dtype to resolve its geometry.
+
+    Per batch item, over the valid points, with ``|x|`` the largest absolute coordinate, ``e`` the
+    cloud's extent (the longest side of its bounding box) and ``eps``/``max`` the dtype's:
+
+    * overflow: ``|x| > sqrt(max) / 4`` (float32: about 4.6e18): squares of the coordinates, and
+      squared distances of the uncentred points, overflow to Inf (NaN downstream);
+    * resolution: ``e > 0`` and ``|x| * eps > e * 2**-COORDINATE_BITS``: the dtype's step at that
+      offset (float32 at 1e4: about 1e-3) is more than 1/256 of the cloud's own extent, so its
+      geometry is mostly rounding. A cloud whose points all coincide (``e = 0``) is a defined
+      degenerate case and passes.
+
+    Args:
+        points: :math:`(B, N, 3)` float, finite.
+        name: the argument's name, used in the message.
+        mask: :math:`(B, N)` bool, False for padded points (ignored), or None.
+
+    Raises:
+        ValueError: naming ``name``, the batch item, the offset and the extent.
+    """
+    if points.numel() == 0 or not points.is_floating_point():
+        return
+    with torch.no_grad():
+        info = torch.finfo(points.dtype)
+        valid = None if mask is None else mask[..., None]
+        x = points.detach()
+        magnitude = x.abs() if valid is None else x.abs().masked_fill(~valid, 0.0)
+        high = x if valid is None else x.masked_fill(~valid, -math.inf)
+        low = x if valid is None else x.masked_fill(~valid, math.inf)
+        offset = magnitude.flatten(1).amax(1).double()  # (B,)
+        extent = (high.amax(1).double() - low.amin(1).double()).amax(1)  # (B,) longest side of the box
+        overflow = offset > math.sqrt(info.max) / 4
+        coarse = (extent > 0) & (offset * info.eps > extent * 2.0**-COORDINATE_BITS)
+        bad = overflow | coarse
+        if not bool(bad.any()):
+            return
+        item = int(bad.nonzero()[0, 0])
+        off, ext = float(offset[item]), float(extent[item])
+        if bool(overflow[item]):
+            raise ValueError(
+                f"{name} has coordinates of magnitude {off:.3g} (batch item {item}): their squares overflow "
+                f"{points.dtype} (largest magnitude {math.sqrt(info.max) / 4:.3g}); rescale or re-centre the clouds"
+            )
+        raise ValueError(
+            f"{name} lies {off:.3g} from the origin but spans only {ext:.3g} (batch item {item}): "
+            f"{points.dtype} resolves steps of {off * info.eps:.3g} there, more than 1/{2**COORDINATE_BITS} of the "
+            f"cloud's extent; subtract a nearby point (in float64) before casting, or pass float64 clouds"
+        )
 
 
 def check_rigid_transform(x: object, name: str, batch: int | None = None, *, tol: float | None = None) -> None:

@@ -13,8 +13,16 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._checks import check, check_finite, check_mask, check_points, check_same_device_dtype, check_shape
-from .geometry import apply_transform
+from ._checks import (
+    check,
+    check_coordinate_scale,
+    check_finite,
+    check_mask,
+    check_points,
+    check_same_device_dtype,
+    check_shape,
+)
+from .geometry import apply_transform, masked_centroid, recentre_transform
 from .precision import exact_cdist
 
 __all__ = [
@@ -82,13 +90,14 @@ def _nearest(
     """
     b, m, _ = query.shape
     n = ref.shape[1]
+    origin = query.new_zeros(b, 3)  # the caller passes both clouds in local frames
     inf = torch.tensor(float("inf"), dtype=query.dtype, device=query.device)
     idx_q = torch.empty(b, m, dtype=torch.long, device=query.device)
     best_r = torch.full((b, n), float("inf"), dtype=query.dtype, device=query.device)
     idx_r = torch.zeros(b, n, dtype=torch.long, device=query.device)
     for start in range(0, m, chunk):
         q = query[:, start : start + chunk]
-        d = exact_cdist(q, ref)  # (B, c, N)
+        d = exact_cdist(q, ref, origin)  # (B, c, N)
         d = torch.where(query_mask[:, start : start + chunk, None] & ref_mask[:, None, :], d, inf)
         idx_q[:, start : start + chunk] = d.argmin(dim=2)
         col_val, col_idx = d.min(dim=1)  # (B, N)
@@ -120,7 +129,9 @@ def ground_truth_matches(
     directions are independent (several sources may point at one target) unless ``mutual`` is
     set, which keeps only the pairs with ``gt1[gt0[i]] == i`` (and symmetrically). Padded points
     (mask False) get -1 and are never chosen as a neighbour. Exact distance ties resolve to one of
-    the tied indices (no guarantee which).
+    the tied indices (no guarantee which). Distances are computed with both clouds relative to
+    their own centroids (and the transform with them), so they keep float32 accuracy far from the
+    origin.
 
     Args:
         src_xyz: :math:`(B, M, 3)` source points.
@@ -134,6 +145,10 @@ def ground_truth_matches(
 
     Returns:
         ``(gt0, gt1)``: :math:`(B, M)` and :math:`(B, N)` long tensors, -1 for unmatched.
+
+    Raises:
+        ValueError: bad shapes, non-finite values, or coordinates too large for the dtype
+            (:func:`imatcher_core._checks.check_coordinate_scale`); the message names the argument.
     """
     sizes = check_points(src_xyz, "src_xyz", "M", {})
     check_points(tgt_xyz, "tgt_xyz", "N", sizes)
@@ -147,8 +162,12 @@ def ground_truth_matches(
     src_mask = check_mask(src_mask, b, m, "src_mask", src_xyz.device)
     tgt_mask = check_mask(tgt_mask, b, n, "tgt_mask", tgt_xyz.device)
 
-    moved = apply_transform(transform, src_xyz)
-    dist0, idx0, dist1, idx1 = _nearest(moved, tgt_xyz, src_mask, tgt_mask, chunk_size)
+    check_coordinate_scale(src_xyz, "src_xyz", src_mask)
+    check_coordinate_scale(tgt_xyz, "tgt_xyz", tgt_mask)
+    # Both clouds relative to their centroids (float32 distances far from the origin), the GT with them.
+    src_origin, tgt_origin = masked_centroid(src_xyz, src_mask), masked_centroid(tgt_xyz, tgt_mask)
+    moved = apply_transform(recentre_transform(transform, src_origin, tgt_origin), src_xyz - src_origin[:, None])
+    dist0, idx0, dist1, idx1 = _nearest(moved, tgt_xyz - tgt_origin[:, None], src_mask, tgt_mask, chunk_size)
     ok0 = src_mask & (dist0 < threshold)
     ok1 = tgt_mask & (dist1 < threshold)
     minus_one = torch.full_like(idx0, -1)

@@ -26,9 +26,11 @@ __all__ = [
     "compose_transforms",
     "invert_transform",
     "make_transform",
+    "masked_centroid",
     "procrustes_unchecked",
     "random_rotation",
     "random_transform",
+    "recentre_transform",
     "rotation_angle",
     "special_procrustes",
     "weighted_procrustes",
@@ -178,6 +180,48 @@ def procrustes_unchecked(src: Tensor, tgt: Tensor, weights: Tensor, eps: float =
     trans = torch.where(valid[:, None], trans, torch.zeros_like(trans))
     transform = make_transform(rot, trans)
     return transform, valid
+
+
+def masked_centroid(points: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Mean of the valid points of each item: ``(B, N, 3)``, ``(B, N)`` bool or None -> ``(B, 3)``.
+
+    An item without a valid point gives the origin.
+    """
+    if mask is None:
+        return points.mean(dim=1) if points.shape[1] else points.new_zeros(points.shape[0], points.shape[-1])
+    weight = mask.to(points.dtype)[..., None]  # (B, N, 1)
+    total = torch.where(mask[..., None], points, torch.zeros_like(points)).sum(dim=1)
+    return total / weight.sum(dim=1).clamp_min(1.0)
+
+
+def _wide_dtype(t: Tensor) -> torch.dtype:
+    """float64 for float32 (and float64) tensors where the device has it, else the tensor's dtype."""
+    return torch.float64 if t.dtype in (torch.float32, torch.float64) and t.device.type != "mps" else t.dtype
+
+
+def recentre_transform(transform: Tensor, src_origin: Tensor, tgt_origin: Tensor) -> Tensor:
+    """A transform between clouds re-expressed relative to new origins: ``T(-o_t) . T . T(o_s)``.
+
+    If ``T`` maps source points ``x`` onto target points ``y``, the result maps ``x - o_s`` onto
+    ``y - o_t``: the rotation is unchanged and ``t' = R o_s + t - o_t``. That sum of large terms is
+    computed in float64 (for float32 inputs, where the device has it) and rounded once, so a
+    transform between two clouds far from the origin keeps its float32 accuracy relative to them.
+    ``recentre_transform(T', -o_s, -o_t)`` undoes it.
+
+    Args:
+        transform: :math:`(B, 4, 4)` rigid transforms, source -> target.
+        src_origin: :math:`(B, 3)` the source's new origin ``o_s``.
+        tgt_origin: :math:`(B, 3)` the target's new origin ``o_t``.
+
+    Returns:
+        :math:`(B, 4, 4)` in ``transform``'s dtype (differentiable in all three inputs).
+    """
+    wide = _wide_dtype(transform)
+    rot = transform[..., :3, :3]
+    t = transform[..., :3, 3].to(wide)
+    moved = exact_matmul(rot.to(wide), src_origin.to(wide)[..., None]).squeeze(-1)
+    trans = (moved + t - tgt_origin.to(wide)).to(transform.dtype)
+    return make_transform(rot, trans)
 
 
 def make_transform(rotation: Tensor, translation: Tensor) -> Tensor:

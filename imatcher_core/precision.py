@@ -24,7 +24,7 @@ from contextlib import AbstractContextManager, nullcontext
 import torch
 from torch import Tensor
 
-__all__ = ["autocast_enabled", "exact_cdist", "exact_matmul", "float32_matmul_is_reduced"]
+__all__ = ["autocast_enabled", "exact_cdist", "exact_matmul", "float32_matmul_is_reduced", "without_autocast"]
 
 
 def _backend_precision(backend: object) -> str | None:
@@ -69,7 +69,8 @@ def autocast_enabled(device: torch.device | str) -> bool:
         return False
 
 
-def _without_autocast(a: Tensor) -> AbstractContextManager[None]:
+def without_autocast(a: Tensor) -> AbstractContextManager[None]:
+    """A context that disables ``torch.autocast`` for ``a``'s device type when it is active (else a no-op)."""
     kind = a.device.type
     return torch.autocast(kind, enabled=False) if autocast_enabled(kind) else nullcontext()
 
@@ -90,19 +91,26 @@ def exact_matmul(a: Tensor, b: Tensor) -> Tensor:
         rounded once) when the setting is reduced for their device; otherwise this is ``a @ b``.
         Never autocast.
     """
-    with _without_autocast(a):
+    with without_autocast(a):
         if _needs_float64(a):
             return (a.double() @ b.double()).to(a.dtype)
         return a @ b
 
 
-def exact_cdist(a: Tensor, b: Tensor) -> Tensor:
-    """``torch.cdist(a, b)`` (:math:`(B, M, 3), (B, N, 3) -> (B, M, N)`) with full float32 products.
+def exact_cdist(a: Tensor, b: Tensor, origin: Tensor | None = None) -> Tensor:
+    """``torch.cdist(a, b)`` (:math:`(B, M, 3), (B, N, 3) -> (B, M, N)`), exact far from the origin too.
 
-    ``cdist`` itself uses a matrix product for large inputs; under a reduced setting the direct
-    (subtract-square-sum) kernel is used instead.
+    ``cdist`` uses the expansion ``|a|^2 + |b|^2 - 2 a.b`` (a matrix product) for large inputs,
+    which cancels ``|a|^2 eps``: so both inputs are first expressed relative to one shared
+    ``origin`` (:math:`(B, 3)`; default the mean of ``a``'s rows, detached; pass the masked
+    centroid when ``a`` is padded), which changes no distance. Under a reduced float32 matmul
+    setting the direct (subtract-square-sum) kernel is used instead.
     """
-    with _without_autocast(a):
+    if origin is None:
+        origin = a.detach().mean(dim=1) if a.shape[1] else a.new_zeros(a.shape[0], a.shape[-1])
+    shift = origin.detach().to(a.dtype)[:, None]
+    a, b = a - shift, b - shift
+    with without_autocast(a):
         if _needs_float64(a):
             return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")
         return torch.cdist(a, b)

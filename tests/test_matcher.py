@@ -890,3 +890,41 @@ class TestAssignment:
         if dtype == torch.float64:
             y = (torch.randn(2, 6, 7, dtype=dtype) * 4).requires_grad_()
             assert torch.autograd.gradcheck(dual_softmax_normalisers, (y,))
+
+
+class TestReducedPrecisionAndEmptyBatches:
+    """``.half()`` / ``.bfloat16()`` raise one clear error; a batch of 0 pairs gives an empty result."""
+
+    @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+    @pytest.mark.parametrize("implementation", ["fused", "reference"])
+    def test_half_precision_module_names_the_dtype(self, dtype, implementation):
+        m = IMatcher(IMatcherConfig(feature_dim=16, k=4, implementation=implementation)).to(dtype)
+        src, tgt, fs, ft, _, _ = make_pair(b=1, m=10, n=12, d=16)
+        with pytest.raises(ValueError, match=f"parameters are {dtype}.*float32 or float64.*autocast"):
+            m(src.to(dtype), tgt.to(dtype), fs.to(dtype), ft.to(dtype))
+        with pytest.raises(ValueError, match=f"parameters are {dtype}"):  # float32 inputs too
+            m(src, tgt, fs, ft)
+
+    def test_autocast_still_runs_in_float32(self):
+        m = IMatcher(IMatcherConfig(feature_dim=16, k=4)).eval()
+        src, tgt, fs, ft, _, _ = make_pair(b=1, m=10, n=12, d=16)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = m(src, tgt, fs.bfloat16(), ft.bfloat16())
+        assert out.scores.dtype == torch.float32 and torch.isfinite(out.log_scores).all()
+
+    @pytest.mark.parametrize("implementation", ["fused", "reference"])
+    @pytest.mark.parametrize("training", [True, False])
+    def test_empty_batch_gives_empty_result(self, implementation, training):
+        m = IMatcher(IMatcherConfig(feature_dim=16, k=4, implementation=implementation)).train(training)
+        fs = torch.randn(0, 10, 16, requires_grad=True)
+        gt = torch.eye(4).expand(0, 4, 4)
+        out = m(torch.randn(0, 10, 3), torch.randn(0, 12, 3), fs, torch.randn(0, 12, 16), gt_transform=gt)
+        want = {"scores": (0, 10, 12), "log_scores": (0, 10, 12), "src_matchability": (0, 10),
+                "tgt_consistency": (0, 12), "pre_alignment": (0, 4, 4), "src_pairs": (0, 10),
+                "src_descriptors": (0, 10, 16), "src_mask": (0, 10)}  # fmt: skip
+        for name, shape in want.items():
+            assert tuple(getattr(out, name).shape) == shape, name
+        assert out.with_dustbin().shape == (0, 11, 13)
+        (out.log_scores.sum() + out.src_matchability.sum()).backward()  # a loss over no pair backpropagates
+        assert fs.grad is not None and fs.grad.shape == fs.shape
+        assert all(p.grad is not None and not p.grad.any() for p in m.parameters())

@@ -18,8 +18,9 @@ makes them fast, and why each piece exists:
 * Small same-sized clouds are described as one batch of 2B items (half the operator launches).
 * h2's BatchNorm folds into its linear layers in eval mode; the bilateral projection and h3's first
   layer compose into one linear map (no ``(B, M, 2d)`` copies).
-* The M x N stages share one pair of dual-softmax normalisers and compute distances as single GEMMs;
-  no ``M x N x d`` tensor is ever built.
+* The M x N stages share one pair of dual-softmax normalisers and compute distances as single GEMMs
+  (of coordinates relative to a centroid: the expansion would cancel far from the origin); no
+  ``M x N x d`` tensor is ever built.
 
 Float32 matmul precision: the learned products (h1's edge GEMMs, the descriptor kNN, ``S_hat``, the
 linear layers) follow ``torch.set_float32_matmul_precision``; the geometry (3D distances and nearest
@@ -39,8 +40,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..assignment import DualSoftmax, log_dual_softmax
-from ..geometry import procrustes_unchecked
-from ..precision import exact_matmul
+from ..geometry import masked_centroid, procrustes_unchecked
+from ..precision import exact_matmul, without_autocast
 from .reference import EdgeConvWeights
 
 __all__ = [
@@ -273,39 +274,60 @@ def gather_rows(x: Tensor, idx: Tensor) -> Tensor:
     return out.reshape(*idx.shape, c)
 
 
-def squared_distance(a: Tensor, b: Tensor) -> Tensor:
+def squared_distance(a: Tensor, b: Tensor, origin: Tensor | None = None) -> Tensor:
     """``||a_i - b_j||^2`` as one GEMM: ``(B, M, 3) x (B, N, 3) -> (B, M, N)``.
 
-    ``[a, |a|^2, 1] . [-2 b, 1, |b|^2]``; the result can be slightly negative from rounding.
+    ``[a, |a|^2, 1] . [-2 b, 1, |b|^2]`` of the points relative to a shared ``origin (B, 3)``
+    (default: the mean of ``a``'s rows, detached; pass the masked centroid when ``a`` is padded):
+    the expansion cancels ``|a|^2 * eps``, so it must see coordinates near the origin; the
+    difference is exact in floating point when the offset dominates the spread. With ``b is a``
+    the diagonal is exactly 0. The result can be slightly negative from rounding.
     """
+    if origin is None:
+        origin = a.detach().mean(dim=1)
+    shift = origin.detach()[:, None]  # (B, 1, 3)
+    same = a is b
+    a = a - shift
+    b = a if same else b - shift
     one_a = a.new_ones((*a.shape[:-1], 1))
     one_b = b.new_ones((*b.shape[:-1], 1))
     a_aug = torch.cat([a, a.square().sum(-1, keepdim=True), one_a], dim=-1)  # (B, M, 5)
     b_aug = torch.cat([-2 * b, one_b, b.square().sum(-1, keepdim=True)], dim=-1)  # (B, N, 5)
-    return exact_matmul(a_aug, b_aug.transpose(1, 2))  # geometry: never TF32/bfloat16
+    d2 = exact_matmul(a_aug, b_aug.transpose(1, 2))  # geometry: never TF32/bfloat16
+    if same:  # self-distances are exactly 0 (the expansion leaves |a|^2 eps there)
+        zero = torch.eye(a.shape[1], dtype=torch.bool, device=a.device)
+        d2 = d2.masked_fill(zero, 0.0) if torch.is_grad_enabled() and d2.requires_grad else d2.masked_fill_(zero, 0.0)
+    return d2
 
 
 def pairwise_distance(a: Tensor, b: Tensor) -> Tensor:
-    """Euclidean distances ``(B, M, 3) x (B, N, 3) -> (B, M, N)`` with finite gradients at 0.
+    """Euclidean distances ``(B, M, 3) x (B, N, 3) -> (B, M, N)`` with finite gradients at 0 (FOSC's d_ij).
 
-    Squared distances below the dtype's epsilon are clamped (zero gradient there), then rooted;
-    in place when no gradient is recorded.
+    ``torch.cdist``'s direct kernel (differences, then squares): exact to rounding whatever the
+    offset of the clouds and the float32 matmul setting, no faster or slower than the GEMM
+    expansion on CPU at M = 512-2048, and within ``1e-5`` of float64 in alpha where the expansion
+    (``|a|^2 eps`` of cancellation) is not, for 100 mm objects in mm units. Distances below
+    ``sqrt(eps)`` (the dtype's) read as ``sqrt(eps)`` (zero gradient there), as
+    :func:`.reference.pairwise_distance`'s clamp of the squares; in place when no gradient is
+    recorded.
     """
-    d2 = squared_distance(a, b)
-    tiny = torch.finfo(a.dtype).eps
+    with without_autocast(a):
+        d = torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")
+    tiny = math.sqrt(torch.finfo(a.dtype).eps)
     if torch.is_grad_enabled():
-        return d2.clamp_min(tiny).sqrt()
-    return d2.clamp_min_(tiny).sqrt_()
+        return d.clamp_min(tiny)
+    return d.clamp_min_(tiny)
 
 
 def mutual_nearest(a: Tensor, b: Tensor, a_mask: Tensor, b_mask: Tensor) -> tuple[Tensor, Tensor]:
     """Nearest neighbour in 3D both ways: ``a (B, M, 3)``, ``b (B, N, 3)`` -> ``(B, M)``, ``(B, N)`` long.
 
     ``a_to_b[i] = argmin_j ||a_i - b_j||`` over the real ``j`` and ``b_to_a[j]`` likewise; rows
-    of padded points hold an arbitrary index. One squared-distance map serves both directions.
+    of padded points hold an arbitrary index. One squared-distance map serves both directions,
+    computed relative to ``a``'s masked centroid (translation-invariant in float32).
     """
     with torch.no_grad():
-        d2 = squared_distance(a, b)
+        d2 = squared_distance(a, b, masked_centroid(a, a_mask))
         if not (bool(a_mask.all()) and bool(b_mask.all())):
             d2.masked_fill_(~(a_mask[:, :, None] & b_mask[:, None, :]), math.inf)
         # ``min(...).indices`` is argmin (first minimum on ties) in a faster kernel.
@@ -316,8 +338,9 @@ def spatial_consistency(points: Tensor, paired_points: Tensor, mask: Tensor, sig
     """:func:`.reference.fosc_alpha` with distances as GEMMs, in place without autograd (Eq. imatcher_alpha_mean).
 
     ``G_ij = | ||x_i - x_j|| - ||y_i~ - y_j~|| |`` and ``alpha_i = mean_j exp(-sigma G_ij)`` over the
-    valid ``j`` (``j = i`` included, as in the paper's sum over all M). Memory :math:`O(B M^2)`;
-    in place when no gradient is recorded.
+    valid ``j`` (``j = i`` included, as in the paper's sum over all M). The distances are direct
+    differences (:func:`pairwise_distance`; translation-invariant in float32). Memory
+    :math:`O(B M^2)`; in place when no gradient is recorded.
 
     Args:
         points: :math:`(B, M, 3)` one cloud.

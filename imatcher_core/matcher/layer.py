@@ -37,7 +37,16 @@ Choices where the paper is silent:
 * Precision: under ``torch.autocast`` the layer runs in its parameters' dtype (half-precision
   inputs are cast up); on the fused path the learned GEMMs follow
   ``torch.set_float32_matmul_precision`` while the geometry stays in full float32
-  (:mod:`imatcher_core.precision`).
+  (:mod:`imatcher_core.precision`). Parameters in float16/bfloat16 (``.half()``,
+  ``.bfloat16()``) raise a ``ValueError`` naming the dtype (float32 and float64 only).
+* Frames: each cloud is expressed relative to its own masked centroid before any geometry (the
+  GT transform with them, the pre-alignment mapped back; :mod:`.frames`), so float32 results do
+  not depend on where the clouds lie; clouds too far from the origin for their dtype to resolve
+  (``|x| eps`` above 1/256 of the extent) or with overflowing squares raise a ``ValueError``
+  naming the argument. A degenerate guided Procrustes falls back to the identity of the local
+  frames, i.e. the translation aligning the centroids (``pre_alignment_valid`` False).
+* A batch of 0 pairs gives a :class:`MatchResult` of batch size 0 (connected to the inputs and
+  parameters, zero gradients).
 
 Where we deviate from the paper:
 
@@ -72,6 +81,7 @@ from ..geometry import apply_transform
 from ..precision import autocast_enabled
 from . import fused, reference
 from .config import ABLATIONS, PRESETS, IMatcherConfig
+from .frames import LocalFrames
 from .fused import spatial_consistency
 
 __all__ = [
@@ -189,6 +199,37 @@ class MatchabilityHead(nn.Module):
 # ----------------------------------------------------------------------------------------------
 # The layer
 
+#: Parameter dtypes :class:`IMatcher` runs in (``.half()`` / ``.bfloat16()`` raise a clear error).
+SUPPORTED_DTYPES = (torch.float32, torch.float64)
+
+
+def empty_result(
+    matcher: nn.Module, src_xyz: Tensor, tgt_xyz: Tensor, src_feats: Tensor, tgt_feats: Tensor,
+    src_mask: Tensor, tgt_mask: Tensor,
+) -> MatchResult:
+    """The :class:`MatchResult` of a batch of 0 pairs: every field with batch size 0.
+
+    Its float fields are connected to the features and the parameters (with zero gradients), so a
+    loss summed over an empty batch backpropagates like any other.
+    """
+    b, m, n = src_xyz.shape[0], src_xyz.shape[1], tgt_xyz.shape[1]
+    zero = src_feats.sum() * 0 + tgt_feats.sum() * 0
+    zero = zero + sum((p.sum() * 0 for p in matcher.parameters() if p.requires_grad), zero.new_zeros(()))
+
+    def floats(*shape: int) -> Tensor:
+        return src_xyz.new_zeros(shape) + zero
+
+    d = matcher.config.feature_dim
+    return MatchResult(
+        scores=floats(b, m, n), log_scores=floats(b, m, n), initial_scores=floats(b, m, n),
+        src_matchability=floats(b, m), tgt_matchability=floats(b, n),
+        src_consistency=floats(b, m), tgt_consistency=floats(b, n),
+        pre_alignment=floats(b, 4, 4), pre_alignment_valid=torch.zeros(b, dtype=torch.bool, device=src_xyz.device),
+        src_pairs=torch.zeros(b, m, dtype=torch.long, device=src_xyz.device),
+        tgt_pairs=torch.zeros(b, n, dtype=torch.long, device=src_xyz.device),
+        src_descriptors=floats(b, m, d), tgt_descriptors=floats(b, n, d), src_mask=src_mask, tgt_mask=tgt_mask,
+    )  # fmt: skip
+
 
 class IMatcher(nn.Module):
     """iMatcher: a drop-in replacement for a Sinkhorn layer that returns a soft assignment S.
@@ -231,6 +272,13 @@ class IMatcher(nn.Module):
         gt_transform: Tensor | None,
     ) -> tuple[Tensor, Tensor]:
         sizes: dict[str, int] = {}
+        param = next(self.parameters())
+        check(
+            param.dtype in SUPPORTED_DTYPES,
+            f"the IMatcher parameters are {param.dtype}: the matcher runs in float32 or float64 only (its SVD and "
+            f"fused kernels have no half-precision form); keep the model in float32 and run it under "
+            f"torch.autocast(..., dtype={param.dtype}) instead of .half()/.bfloat16() (the matcher steps out of it)",
+        )
         check_shape(src_xyz, ["B", "M", 3], "src_xyz", sizes)
         check_shape(tgt_xyz, ["B", "N", 3], "tgt_xyz", sizes)
         check_shape(src_feats, ["B", "M", "D"], "src_feats", sizes)
@@ -244,7 +292,6 @@ class IMatcher(nn.Module):
                 "gt_transform": gt_transform,
             }
         )
-        param = next(self.parameters())
         if src_feats.dtype != param.dtype or src_feats.device != param.device:
             raise ValueError(
                 f"src_feats is {src_feats.dtype} on {src_feats.device} but the IMatcher parameters are "
@@ -426,6 +473,12 @@ class IMatcher(nn.Module):
                     src_mask=src_mask, tgt_mask=tgt_mask, gt_transform=lift(gt_transform),
                 )  # fmt: skip
         src_mask, tgt_mask = self._validate(src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform)
+        if src_xyz.shape[0] == 0:
+            return empty_result(self, src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask)
+        # Each cloud relative to its centroid (float32 distances far from the origin; see .frames).
+        frames = LocalFrames.of(src_xyz, tgt_xyz, src_mask, tgt_mask)
+        given_gt, gt_transform = gt_transform, frames.to_local(gt_transform)
+        src_xyz, tgt_xyz = frames.localise(src_xyz, tgt_xyz)
 
         # 1. Local consistency (GCNN) -> S_hat; the fused path shares its dual-softmax normalisers.
         src_desc, tgt_desc = self.describe_pair(src_feats, tgt_feats, src_mask, tgt_mask)
@@ -465,7 +518,9 @@ class IMatcher(nn.Module):
             tgt_matchability=torch.sigmoid(tgt_logit) * tgt_mask.to(src_xyz.dtype),
             src_consistency=src_alpha,
             tgt_consistency=tgt_alpha,
-            pre_alignment=transform,
+            pre_alignment=frames.pre_alignment(
+                transform, repositioned=self.config.use_repositioning, local_gt=gt_transform, gt=given_gt
+            ),
             pre_alignment_valid=valid,
             src_pairs=src_pairs.masked_fill(~src_mask, -1),
             tgt_pairs=tgt_pairs.masked_fill(~tgt_mask, -1),

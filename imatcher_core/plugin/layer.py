@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from .._checks import check
 from ..assignment import MASKED_LOG_SCORE, unassigned_log_scores
 from ..correspondences import ground_truth_matches
-from ..geometry import apply_transform, invert_transform
+from ..geometry import apply_transform, invert_transform, masked_centroid, recentre_transform
 from ..losses import gap_loss
 from ..matcher import IMatcher, IMatcherConfig, MatchResult
 from ..pose import mutual_top1_mask, mutual_top1_procrustes, soft_procrustes
@@ -136,8 +136,12 @@ def record_inlier_ratio(record: MatchRecord, gt_transform: Tensor, threshold: fl
         :math:`(B,)` inlier ratio (0 for an item without pairs).
     """
     keep = mutual_top1_mask(record.scores, record.src_mask, record.tgt_mask)
-    moved = apply_transform(record.ground_truth(gt_transform), record.src_xyz)
-    dist = exact_cdist(moved, record.tgt_xyz)
+    # Both clouds relative to their centroids, the GT with them: float32 distances far from the origin.
+    src_origin = masked_centroid(record.src_xyz, record.src_mask)
+    tgt_origin = masked_centroid(record.tgt_xyz, record.tgt_mask)
+    local_gt = recentre_transform(record.ground_truth(gt_transform), src_origin, tgt_origin)
+    moved = apply_transform(local_gt, record.src_xyz - src_origin[:, None])
+    dist = exact_cdist(moved, record.tgt_xyz - tgt_origin[:, None], torch.zeros_like(tgt_origin))
     good = (keep & (dist < threshold)).sum(dim=(1, 2)).to(dist.dtype)
     return good / keep.sum(dim=(1, 2)).clamp_min(1).to(dist.dtype)
 

@@ -22,7 +22,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from imatcher_core.geometry import apply_transform
+from imatcher_core.geometry import apply_transform, masked_centroid, recentre_transform
 from imatcher_core.losses import gap_loss
 from imatcher_core.precision import exact_cdist
 
@@ -41,14 +41,22 @@ def nearest_gt_matches(
         src_points: :math:`(P, K', 3)`.
         ref_masks: :math:`(P, K)` bool.
         src_masks: :math:`(P, K')` bool.
-        transform: :math:`(4, 4)` GeoTransformer GT (source -> reference).
+        transform: :math:`(4, 4)` or :math:`(P, 4, 4)` GeoTransformer GT (source -> reference).
         positive_radius: the GT distance threshold (GeoTransformer: 0.05 m 3DMatch, 0.6 m KITTI).
 
     Returns:
         ``(gt0 (P, K) long, gt1 (P, K') long, positives (P, K, K') bool)``; ``-1`` marks unmatched.
+
+    Distances are computed with each patch relative to its own (masked) centroid and the GT with
+    them, so they keep float32 accuracy far from the origin.
     """
-    moved = apply_transform(transform.to(src_points), src_points)
-    dist = exact_cdist(ref_points, moved)  # (P, K, K'): GT geometry, never TF32/bfloat16
+    # Each patch relative to its centroid, the GT with them: float32 distances far from the origin.
+    ref_origin, src_origin = masked_centroid(ref_points, ref_masks), masked_centroid(src_points, src_masks)
+    transform = transform.to(src_points)
+    transform = transform.expand(src_points.shape[0], 4, 4) if transform.dim() == 2 else transform
+    moved = apply_transform(recentre_transform(transform, src_origin, ref_origin), src_points - src_origin[:, None])
+    local_ref = ref_points - ref_origin[:, None]
+    dist = exact_cdist(local_ref, moved, torch.zeros_like(ref_origin))  # (P, K, K'): never TF32/bfloat16
     pair = ref_masks[:, :, None] & src_masks[:, None, :]
     positives = pair & (dist < positive_radius)
     far = dist.masked_fill(~positives, math.inf)

@@ -253,3 +253,33 @@ def test_cuda(geotr_standin):
     with torch.no_grad():
         out = model(geotr_standin.make_batch(12, device="cuda"))
     assert out["matching_scores"].is_cuda
+
+
+def test_dense_matching_half_precision_and_shifted_patches():
+    """bfloat16 matcher: one clear error; patches far from the origin: the scores of the unshifted patches."""
+    from imatcher_geotransformer.dense import imatcher_dense_matching
+    from imatcher_geotransformer.loss import nearest_gt_matches
+
+    from imatcher_core import IMatcher, IMatcherConfig
+
+    g = torch.Generator().manual_seed(0)
+    p, k, c = 3, 40, 16
+    base = torch.rand(p, k, 3, generator=g) * 2.4  # metre-scale patches
+    ref = torch.round(base / 2**-8) * 2**-8
+    src = torch.round((ref + 0.01 * torch.randn(p, k, 3, generator=g)) / 2**-8) * 2**-8
+    fr, fs = torch.randn(p, k, c, generator=g), torch.randn(p, k, c, generator=g)
+    masks = torch.ones(p, k, dtype=torch.bool)
+    torch.manual_seed(0)
+    matcher = IMatcher(IMatcherConfig(feature_dim=c, k=4, num_groups=4)).eval()
+    with torch.no_grad():
+        want = imatcher_dense_matching(matcher, ref, src, fr, fs, masks, masks)
+        want_gt = nearest_gt_matches(ref, src, masks, masks, torch.eye(4), 0.05)
+        for offset in (80.0, 1e3, 1e4):
+            shift = torch.tensor([1.0, -0.5, 0.7]) * offset
+            got = imatcher_dense_matching(matcher, ref + shift, src + shift, fr, fs, masks, masks)
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+            got_gt = nearest_gt_matches(ref + shift, src + shift, masks, masks, torch.eye(4), 0.05)
+            assert all(torch.equal(a, b) for a, b in zip(got_gt, want_gt)), offset
+        with pytest.raises(ValueError, match=r"parameters are torch.bfloat16"):
+            imatcher_dense_matching(matcher.bfloat16(), ref.bfloat16(), src.bfloat16(), fr.bfloat16(),
+                                    fs.bfloat16(), masks, masks)  # fmt: skip

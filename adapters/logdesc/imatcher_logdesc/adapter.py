@@ -11,8 +11,10 @@ Instead the instance's class is swapped (:mod:`imatcher_core.plugin.patching`) f
 
 1. runs the original forward with ``sinkhorn_iterations = 0`` for this call only (an instance
    attribute, restored afterwards; skips the 50 wasted iterations and their autograd memory),
-2. runs iMatcher (child module ``imatcher``, float64 like the model) on the final descriptors
-   ``desc0/desc1`` and keypoints ``keypoints0/1`` of the output,
+2. runs iMatcher (child module ``imatcher``, float64 like the model by default; the inputs are
+   cast to its dtype and its scores back) on the final descriptors ``desc0/desc1`` and keypoints
+   ``keypoints0/1`` of the output (the matcher expresses each cloud relative to its centroid, so
+   keypoints far from the origin keep float32 accuracy),
 3. writes back ``scores`` = iMatcher's ``log S`` bordered by the unassigned-mass dustbin
    (:func:`imatcher_core.losses.unassigned_log_scores`) and re-extracts ``matches0/1`` and
    ``matching_scores0/1`` with LoGDesc's rule (row/column argmax including the dustbin).
@@ -80,12 +82,13 @@ def _forward(self: nn.Module, data: dict[str, Any], *args: Any, **kwargs: Any) -
     else:
         kpts0, kpts1 = output["keypoints0"][..., :3], output["keypoints1"][..., :3]
         gt = data.get("T_gt") if self.imatcher.training else None
+        dtype = next(self.imatcher.parameters()).dtype  # the matcher's (options["dtype"]); LoGDesc's is float64
         result = self.imatcher(
-            kpts0.to(desc0.dtype), kpts1.to(desc0.dtype), desc0.transpose(1, 2), desc1.transpose(1, 2),
-            gt_transform=None if gt is None else gt.to(desc0),
+            kpts0.to(dtype), kpts1.to(dtype), desc0.transpose(1, 2).to(dtype), desc1.transpose(1, 2).to(dtype),
+            gt_transform=None if gt is None else gt.to(device=desc0.device, dtype=dtype),
         )
-        log_scores = result.with_dustbin(eps=options["eps"])
-        output["imatcher_scores"] = result.scores
+        log_scores = result.with_dustbin(eps=options["eps"]).to(desc0.dtype)
+        output["imatcher_scores"] = result.scores.to(desc0.dtype)
     output["scores"] = log_scores
     output.update(extract_matches(log_scores))
     return output

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 
+import pytest
 import torch
 from imatcher_logdesc import estimate_transform, evaluate_mvp, extract_matches, is_patched, patch, patched, unpatch
 
@@ -118,3 +119,28 @@ def test_evaluate_mvp(logdesc_standin):
     est, ok = estimate_transform(fake)
     assert ok.all()
     torch.testing.assert_close(est, t, rtol=1e-6, atol=1e-6)
+
+
+def test_half_precision_matcher_in_patched_model_names_the_dtype(logdesc_standin):
+    """A patched model whose matcher was made bfloat16: one clear error naming the dtype, not an SVD failure."""
+    model = _model(logdesc_standin)
+    patch(model, k=4)
+    model.imatcher.bfloat16()
+    with pytest.raises(ValueError, match=r"parameters are torch.bfloat16.*float32 or float64"), torch.no_grad():
+        model(logdesc_standin.make_batch(1))
+
+
+def test_float32_matcher_on_shifted_keypoints(logdesc_standin):
+    """LoGDesc keypoints far from the origin: the float32 iMatcher gives the scores of the unshifted clouds."""
+    model = _model(logdesc_standin)
+    patch(model, k=4, dtype=torch.float32)
+    batch = logdesc_standin.make_batch(2)
+    with torch.no_grad():
+        want = model(batch)
+        for offset in (40.0, 1e3, 1e4):
+            shifted = {**batch}
+            for key in ("pc0", "pc1"):
+                shifted[key] = batch[key] + offset
+            got = model(shifted)
+            assert torch.equal(got["matches0"], want["matches0"]), offset
+            torch.testing.assert_close(got["imatcher_scores"], want["imatcher_scores"], atol=1e-5, rtol=0)
