@@ -42,6 +42,7 @@ from torch.utils._pytree import tree_leaves
 
 from ..matcher import IMatcher, IMatcherConfig
 from ..sinkhorn import LearnableLogOptimalTransport, log_optimal_transport, rpm_sinkhorn
+from .argtypes import int_at_least, int_list_at_least
 
 __all__ = [
     "BenchRow",
@@ -405,10 +406,6 @@ def plot_rows(rows: list[BenchRow], path: str) -> str:
     return path
 
 
-def _ints(text: str) -> list[int]:
-    return [int(x) for x in text.split(",") if x]
-
-
 def add_environment_arguments(parser: argparse.ArgumentParser) -> None:
     """``--matmul-precision`` and ``--allocator``: the options of every benchmark script that set up its process."""
     parser.add_argument(
@@ -431,12 +428,13 @@ def use_allocator(choice: str) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``imatcher bench``."""
-    parser.add_argument("--sizes", type=_ints, default=[256, 768, 2048], help="M=N values (comma-separated)")
-    parser.add_argument("--dims", type=_ints, default=[96, 256], help="feature widths d")
-    parser.add_argument("--batches", type=_ints, default=[1, 8], help="batch sizes B")
-    parser.add_argument("--iters", type=_ints, default=[5, 50, 100], help="Sinkhorn iterations")
-    parser.add_argument("--k", type=int, default=12, help="IMatcher graph neighbours")
-    parser.add_argument("--repeats", type=int, default=3, help="timed repeats per case (median reported)")
+    parser.add_argument("--sizes", type=int_list_at_least(1), default=[256, 768, 2048],
+                        help="M=N values (comma-separated)")
+    parser.add_argument("--dims", type=int_list_at_least(1), default=[96, 256], help="feature widths d")
+    parser.add_argument("--batches", type=int_list_at_least(1), default=[1, 8], help="batch sizes B")
+    parser.add_argument("--iters", type=int_list_at_least(1), default=[5, 50, 100], help="Sinkhorn iterations")
+    parser.add_argument("--k", type=int_at_least(1), default=12, help="IMatcher graph neighbours")
+    parser.add_argument("--repeats", type=int_at_least(1), default=3, help="timed repeats per case (median reported)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     add_environment_arguments(parser)

@@ -11,14 +11,24 @@ class), so :func:`load_checkpoint` can always use ``torch.load(..., weights_only
   distributed run stores one such state per rank under ``rng_per_rank``;
 * ``config``: the training configuration as a JSON-compatible dict, plus any ``extra`` entries.
 
-Saving writes a temporary file next to the target, flushes and fsyncs it, then ``os.replace``-s it
-over the target: a crash or an exception while saving leaves the previous checkpoint intact.
+Saving writes a temporary file next to the target (``.<name>.<random>.tmp``), flushes and fsyncs
+it, then ``os.replace``-s it over the target: a crash or an exception while saving leaves the
+previous checkpoint intact. A failed write raises :class:`CheckpointWriteError` (an ``OSError``)
+saying ``could not write <file>: no space left on the device`` when the disk is full. A process
+killed while saving leaves its temporary file behind; :func:`remove_stale_temporaries` removes
+them (the trainer calls it when a run starts).
+
+Loading: a file that is not a readable checkpoint (empty, truncated, random bytes, another
+format) raises :class:`CheckpointError` naming the file and what to do.
 """
 
 from __future__ import annotations
 
+import errno
 import os
+import pickle
 import random
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -27,15 +37,63 @@ import numpy as np
 import torch
 
 __all__ = [
+    "CheckpointError",
+    "CheckpointWriteError",
     "atomic_torch_save",
     "capture_rng_state",
     "load_checkpoint",
+    "remove_stale_temporaries",
     "restore_rng_state",
     "save_checkpoint",
     "state_fingerprint",
 ]
 
 FORMAT_VERSION = 1
+
+#: What to do about an unreadable checkpoint, appended to :class:`CheckpointError` messages.
+ADVICE = "use another checkpoint, or start afresh (without --resume / resume=False, or with a new output folder)"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used; the message names the file, the reason and what to do."""
+
+
+class _CheckpointUnpicklingError(CheckpointError, pickle.UnpicklingError):
+    """A :class:`CheckpointError` whose cause is an unpickling failure (``weights_only`` refusal, random bytes)."""
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint (or final model) that could not be written; the previous file at that path is intact."""
+
+
+def _is_no_space(err: BaseException) -> bool:
+    """True for the errors a full disk gives: ``OSError(ENOSPC)``, or torch's zip writer ``unexpected pos``."""
+    if isinstance(err, OSError) and err.errno in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
+        return True
+    text = str(err)
+    return isinstance(err, RuntimeError) and ("unexpected pos" in text or "No space left" in text)
+
+
+def remove_stale_temporaries(path: str | os.PathLike[str]) -> list[Path]:
+    """Remove the temporary files that killed :func:`atomic_torch_save` calls left next to ``path``.
+
+    Only files named ``.<name of path>.*.tmp`` in ``path``'s folder are removed; call it when no
+    other process writes ``path`` (the trainer does, as a run starts, on rank 0).
+
+    Returns:
+        The files removed.
+    """
+    path = Path(path)
+    removed = []
+    if not path.parent.is_dir():
+        return removed
+    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+        try:
+            tmp.unlink()
+        except FileNotFoundError:
+            continue
+        removed.append(tmp)
+    return removed
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
@@ -46,6 +104,10 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
 
     Returns:
         The path written.
+
+    Raises:
+        CheckpointWriteError: the file could not be written (``could not write <path>: no space
+            left on the device`` for a full disk); the previous file at ``path`` is intact.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -56,11 +118,16 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp_name, path)
-    except BaseException:
+    except BaseException as err:
         try:
             os.unlink(tmp_name)
         except FileNotFoundError:
             pass
+        if _is_no_space(err):
+            raise CheckpointWriteError(errno.ENOSPC, f"could not write {path}: no space left on the device "
+                                       "(the previous file there, if any, is intact)") from err  # fmt: skip
+        if isinstance(err, OSError):
+            raise CheckpointWriteError(err.errno, f"could not write {path}: {err.strerror or err}") from err
         raise
     try:  # make the rename itself durable; not available everywhere (e.g. Windows)
         dir_fd = os.open(path.parent, os.O_RDONLY)
@@ -165,14 +232,25 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
 
     Raises:
         FileNotFoundError: no file at ``path``.
-        ValueError: the file is not a checkpoint of this format.
+        CheckpointError: (a ``ValueError``) the file is empty, truncated, not a torch file, or not a
+            checkpoint of this format; the message names the file and says what to do.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"checkpoint {path} is empty (0 bytes; a write that was cut?): {ADVICE}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # zip "central directory", EOFError, UnpicklingError, "Unsupported operand", ...
+        reason = " ".join(re.sub(r"\x1b\[[0-9;]*m", "", str(err)).split())[:200] or type(err).__name__
+        if "Weights only load failed" in reason:
+            reason = "it holds objects other than tensors and plain values, which weights_only loading refuses"
+        cls = _CheckpointUnpicklingError if isinstance(err, pickle.UnpicklingError) else CheckpointError
+        raise cls(f"checkpoint {path} is unreadable (truncated, or not an imatcher checkpoint: {reason}): "
+                  f"{ADVICE}") from err  # fmt: skip
     if not isinstance(ckpt, dict) or "model" not in ckpt:
-        raise ValueError(f"{path} is not an imatcher checkpoint (expected a dict with a 'model' entry)")
+        raise CheckpointError(f"{path} is not an imatcher checkpoint (expected a dict with a 'model' entry): {ADVICE}")
     return ckpt
 
 

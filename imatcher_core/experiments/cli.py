@@ -2,12 +2,18 @@
 
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and
 ``run(args) -> int``; this file only wires them together.
+
+Errors: a bad option is argparse's one-line usage error (exit status 2, before anything runs); an
+error while running prints as one line, ``imatcher <command>: error: <message>``, without a
+traceback (exit status 1). ``--debug`` (before or after the subcommand) or ``IMATCHER_DEBUG=1``
+lets the exception propagate with its traceback instead. ``KeyboardInterrupt`` always propagates.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # subcommand -> (module, one-line help)
@@ -25,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="iMatcher, a learned matcher for point cloud registration: benchmark it, train a "
         "patched DCP/RPMNet, or run a Sinkhorn vs iMatcher A/B comparison.",
     )
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error (or IMATCHER_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module_name, help_text) in SUBCOMMANDS.items():
         try:
@@ -35,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         p = sub.add_parser(name, help=help_text, description=help_text)
         module.add_arguments(p)
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help="show the traceback of an error (or IMATCHER_DEBUG=1)")  # fmt: skip
         p.set_defaults(_run=module.run)
     return parser
 
@@ -42,7 +51,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """The ``imatcher`` console script: parse ``argv`` and run the subcommand; returns its exit status."""
     args = build_parser().parse_args(argv)
-    return int(args._run(args) or 0)
+    debug = bool(getattr(args, "debug", False)) or os.environ.get("IMATCHER_DEBUG", "") not in ("", "0")
+    try:
+        return int(args._run(args) or 0)
+    except Exception as err:
+        if debug:
+            raise
+        message = " ".join(str(err).split()) or type(err).__name__
+        print(f"imatcher {args.command}: error: {message} (--debug or IMATCHER_DEBUG=1 shows the traceback)",
+              file=sys.stderr)  # fmt: skip
+        return 1
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ from typing import Any
 
 import torch
 
+from .argtypes import float_in, int_at_least
 from .checkpoint import load_checkpoint
 from .datasets import resolve_data
 from .evaluate import EvalResult, evaluate
@@ -204,8 +205,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ablation", action="store_true", help="run the paper's ablation rows (a)-(e) of the iMatcher")
     p.add_argument("--out", default=None, help="output folder (default runs/compare-<adapter>-<time>)")
     p.add_argument("--load-dir", default=None, help="a previous compare folder to load trained variants from")
-    p.add_argument("--eval-batch-size", type=int, default=1)
-    p.add_argument("--ir-threshold", type=float, default=None, help="inlier radius (default 0.1 TUD-L, 0.05 MVP)")
+    p.add_argument("--eval-batch-size", type=int_at_least(1), default=1)
+    p.add_argument("--ir-threshold", type=float_in(0.0), default=None,
+                   help="inlier radius (default 0.1 TUD-L, 0.05 MVP)")
     add_model_arguments(p)
     add_data_arguments(p)
 

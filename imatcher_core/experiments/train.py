@@ -20,6 +20,11 @@ protocol (today ``dcp`` and ``rpmnet``); :func:`train` runs the steps :func:`_se
 
 Outputs in ``out_dir``: ``config.json``, ``metrics.jsonl`` (one JSON object per epoch), the
 checkpoints, and ``model.pt`` (final weights + config) once training has finished.
+``metrics.jsonl`` is append-only: a resume keeps every valid line and moves damaged lines and the
+lines the resumed run supersedes to ``metrics.jsonl.damaged-<time>`` / ``.superseded-<time>``
+(:func:`reconcile_log`); a fresh run in the same folder moves the old log to
+``metrics.jsonl.previous-<time>``. Options out of range raise ValueError before anything runs; an
+unusable checkpoint raises :class:`~.checkpoint.CheckpointError` naming the file.
 
 Multi-process: ``torchrun --nproc_per_node=2 -m imatcher_core.experiments.cli train ...`` (gloo on CPU, NCCL on
 CUDA): the model is wrapped in DistributedDataParallel, each rank reads its shard of every
@@ -51,10 +56,14 @@ from torch.utils.data import DataLoader, Dataset
 from ..geometry import apply_transform
 from ..precision import exact_matmul
 from . import registry
+from .argtypes import float_in, int_at_least
+from .checkpoint import ADVICE as CHECKPOINT_ADVICE
 from .checkpoint import (
+    CheckpointError,
     atomic_torch_save,
     capture_rng_state,
     load_checkpoint,
+    remove_stale_temporaries,
     restore_rng_state,
     save_checkpoint,
     state_fingerprint,
@@ -225,10 +234,37 @@ def _preset(adapter: ModuleType, name: str) -> Any:
     return presets[name]
 
 
+def _check_ranges(cfg: TrainConfig, hp: dict[str, Any]) -> None:
+    """Raise ValueError naming the first option out of range (the CLI's parser checks the same ranges)."""
+    positive = {"epochs": hp["epochs"], "batch_size": hp["batch_size"], "lr_decay_every": hp["lr_decay_every"],
+                "save_every_steps": cfg.save_every_steps, "stop_after_epochs": cfg.stop_after_epochs,
+                "stop_after_steps": cfg.stop_after_steps, "threads": cfg.threads}  # fmt: skip
+    for name, value in positive.items():
+        if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if int(cfg.num_workers) != cfg.num_workers or cfg.num_workers < 0:
+        raise ValueError(f"num_workers must be an integer >= 0, got {cfg.num_workers!r}")
+    checks = [("lr", hp["lr"], 0.0, False), ("gap_threshold", hp["gap_threshold"], 0.0, False),
+              ("gap_margin", hp["gap_margin"], 0.0, True), ("weight_decay", hp["weight_decay"], 0.0, True),
+              ("pose_loss_weight", float(cfg.pose_loss_weight), 0.0, True)]  # fmt: skip
+    if cfg.grad_clip is not None:
+        checks.append(("grad_clip", float(cfg.grad_clip), 0.0, False))
+    for name, value, low, closed in checks:
+        if not math.isfinite(value) or value < low or (value == low and not closed):
+            raise ValueError(f"{name} must be a finite number {'>=' if closed else '>'} {low:g}, got {value!r}")
+    if not (0.0 < hp["lr_decay"] <= 1.0):
+        raise ValueError(f"lr_decay must be in (0, 1], got {hp['lr_decay']!r}")
+
+
 def resolve_hparams(cfg: TrainConfig, adapter: ModuleType) -> dict[str, Any]:
-    """The preset values with the config's overrides applied."""
+    """The preset values with the config's overrides applied.
+
+    Raises:
+        ValueError: an option out of range (epochs, batch size, lr_decay_every, save_every_steps,
+            stop_after_*, threads < 1; lr, gap_threshold, grad_clip <= 0; lr_decay outside (0, 1]; ...).
+    """
     p = _preset(adapter, cfg.preset)
-    return {
+    hp = {
         "epochs": int(cfg.epochs if cfg.epochs is not None else p.epochs),
         "batch_size": int(cfg.batch_size if cfg.batch_size is not None else p.batch_size),
         "lr": float(cfg.lr if cfg.lr is not None else p.lr),
@@ -240,6 +276,8 @@ def resolve_hparams(cfg: TrainConfig, adapter: ModuleType) -> dict[str, Any]:
         "lr_decay": float(cfg.lr_decay),
         "lr_decay_every": int(cfg.lr_decay_every),
     }
+    _check_ranges(cfg, hp)
+    return hp
 
 
 def data_options_for(cfg: TrainConfig) -> DataOptions:
@@ -356,24 +394,94 @@ def _grads_finite(params: list[nn.Parameter]) -> bool:
     return bool(torch.stack([torch.isfinite(g).all() for g in grads]).all())
 
 
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+def _log_record(line: str) -> dict[str, Any] | None:
+    """The ``metrics.jsonl`` record of one line, or None for a damaged line (not JSON, no valid ``epoch``)."""
+    try:
+        rec = json.loads(line)
+    except json.JSONDecodeError:  # a line cut by a kill, or edited by hand
+        return None
+    if not isinstance(rec, dict):
+        return None
+    epoch = rec.get("epoch")
+    if not isinstance(epoch, int) or isinstance(epoch, bool) or epoch < 1:
+        return None
+    return rec
+
+
+def _set_aside(path: Path, kind: str, lines: list[str]) -> Path:
+    """Write ``lines`` (verbatim) to a new ``<path>.<kind>-<time>`` next to ``path``; returns it."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    target = path.with_name(f"{path.name}.{kind}-{stamp}")
+    n = 1
+    while target.exists():
+        target = path.with_name(f"{path.name}.{kind}-{stamp}-{n}")
+        n += 1
+    target.write_text("".join(line + "\n" for line in lines))
+    return target
+
+
+def _numbers(lines: list[tuple[int, str]]) -> str:
+    return ", ".join(str(n) for n, _ in lines)
+
+
+def reconcile_log(path: Path, epochs_done: int) -> list[dict[str, Any]]:
+    """Resume: the records of ``metrics.jsonl`` up to the checkpoint's epoch; nothing is ever deleted.
+
+    Every valid line of an epoch ``<= epochs_done`` stays in the log (one per epoch, in epoch order;
+    of two lines of one epoch the later one stays). Lines are set aside, verbatim, in files next to
+    the log, with a warning naming their line numbers and the file:
+
+    * a damaged line (not JSON, or no positive integer ``epoch``) -> ``metrics.jsonl.damaged-<time>``;
+    * a line of an epoch after the checkpoint (written between the checkpoint and a kill: the resumed
+      run trains that epoch again and writes its record anew), or the earlier of two lines of one
+      epoch -> ``metrics.jsonl.superseded-<time>``.
+
+    So readers of ``metrics.jsonl`` see at most one record per epoch. The aside files are written
+    before the log is replaced (atomically), so a crash in between duplicates lines, never loses them.
+
+    Returns:
+        The records kept, in epoch order.
+    """
     if not path.exists():
         return []
-    out = []
-    for line in path.read_text().splitlines():
-        line = line.strip()
-        if line:
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:  # a line cut by a kill
-                break
-    return out
-
-
-def _write_jsonl_atomic(path: Path, records: list[dict[str, Any]]) -> None:
+    text = path.read_text(errors="replace")
+    damaged: list[tuple[int, str]] = []
+    superseded: list[tuple[int, str]] = []
+    by_epoch: dict[int, tuple[int, str, dict[str, Any]]] = {}
+    for number, raw in enumerate(text.splitlines(), 1):
+        line = raw.strip()
+        if not line:
+            continue
+        rec = _log_record(line)
+        if rec is None:
+            damaged.append((number, line))
+        elif rec["epoch"] > epochs_done:
+            superseded.append((number, line))
+        else:
+            if rec["epoch"] in by_epoch:
+                superseded.append(by_epoch[rec["epoch"]][:2])
+            by_epoch[rec["epoch"]] = (number, line, rec)
+    kept = [by_epoch[e] for e in sorted(by_epoch)]
+    changed = bool(damaged or superseded) or [n for n, _, _ in kept] != sorted(n for n, _, _ in kept)
+    if not changed and (not text or text.endswith("\n")):
+        return [rec for _, _, rec in kept]
+    notes = []
+    if damaged:
+        aside = _set_aside(path, "damaged", [line for _, line in damaged])
+        notes.append(f"damaged line(s) {_numbers(damaged)} set aside in {aside}")
+    if superseded:
+        aside = _set_aside(path, "superseded", [line for _, line in sorted(superseded)])
+        notes.append(f"line(s) {_numbers(sorted(superseded))} superseded by the resumed run (epochs after the "
+                     f"checkpoint's {epochs_done}, or a second line of one epoch) set aside in {aside}")  # fmt: skip
+    absent = [e for e in range(1, epochs_done + 1) if e not in by_epoch]
+    if absent:
+        notes.append(f"epoch(s) {', '.join(map(str, absent))} have no valid record in the log")
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
+    tmp.write_text("".join(line + "\n" for _, line, _ in kept))
     os.replace(tmp, path)
+    if notes:
+        warnings.warn(f"{path}: " + "; ".join(notes), stacklevel=2)
+    return [rec for _, _, rec in kept]
 
 
 def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -482,22 +590,52 @@ def _resume(run: _Run) -> None:
     """Resume: restore model, optimizer, scheduler, counters and RNG states from ``last.pt``.
 
     The RNG states are the checkpointing rank's own when the world size is unchanged; with another
-    world size each rank continues with a fresh, still deterministic stream. Log lines written after
-    the checkpoint (a kill between the two writes) are dropped.
+    world size each rank continues with a fresh, still deterministic stream. The log is reconciled by
+    :func:`reconcile_log`: lines of epochs after the checkpoint (a kill between the two writes) and
+    damaged lines are set aside in files next to it, never deleted.
 
     Raises:
         ValueError: when the checkpoint belongs to a run with another configuration.
+        CheckpointError: (a ValueError) an unreadable checkpoint, one without an entry a resume needs,
+            weights of another model, or an epoch beyond the configured epochs; the message names the
+            file and says what to do.
     """
     cfg, info = run.cfg, run.info
-    ckpt = load_checkpoint(run.ckpt_path, map_location=run.device)
+    path = run.ckpt_path
+    ckpt = load_checkpoint(path, map_location=run.device)
+    missing = [k for k in ("model", "optimizer", "scheduler", "epoch", "step_in_epoch", "global_step", "rng")
+               if k not in ckpt]  # fmt: skip
+    if missing:
+        raise CheckpointError(f"checkpoint {path} has no {', '.join(map(repr, missing))} entry (edited by hand, or "
+                              f"not written by imatcher train): {CHECKPOINT_ADVICE}")  # fmt: skip
     if _comparable(json.loads(json.dumps(ckpt.get("config", {})))) != _comparable(json.loads(json.dumps(run.cfg_dict))):
         raise ValueError(
             f"{run.ckpt_path} belongs to a run with another configuration; use a new out_dir or the same options"
         )
-    run.net.load_state_dict(ckpt["model"])
-    run.optimizer.load_state_dict(ckpt["optimizer"])
-    run.scheduler.load_state_dict(ckpt["scheduler"])
-    run.start_epoch, run.start_step, run.global_step = ckpt["epoch"], ckpt["step_in_epoch"], ckpt["global_step"]
+    counters = [ckpt["epoch"], ckpt["step_in_epoch"], ckpt["global_step"]]
+    if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counters):
+        raise CheckpointError(f"checkpoint {path} has invalid counters (epoch, step_in_epoch, global_step) = "
+                              f"{tuple(counters)}: {CHECKPOINT_ADVICE}")  # fmt: skip
+    epochs = run.hp["epochs"]
+    if counters[0] > epochs or (counters[0] == epochs and counters[1] > 0):
+        raise CheckpointError(f"checkpoint {path} is at epoch {counters[0]} (step {counters[1]}) but the run is "
+                              f"configured for {epochs} epoch(s): {CHECKPOINT_ADVICE}")  # fmt: skip
+    own, theirs = set(run.net.state_dict()), set(ckpt["model"])
+    if own != theirs:
+        lacking, extra_keys = sorted(own - theirs), sorted(theirs - own)
+        raise CheckpointError(
+            f"checkpoint {path} holds the weights of another model ({len(lacking)} key(s) missing, e.g. "
+            f"{lacking[:3]}; {len(extra_keys)} unexpected, e.g. {extra_keys[:3]}): {CHECKPOINT_ADVICE}"
+        )
+    try:
+        run.net.load_state_dict(ckpt["model"])
+        run.optimizer.load_state_dict(ckpt["optimizer"])
+        run.scheduler.load_state_dict(ckpt["scheduler"])
+    except (RuntimeError, ValueError, KeyError, TypeError) as err:
+        reason = " ".join(str(err).split())[:300]
+        raise CheckpointError(f"checkpoint {path} does not fit this model and optimizer ({reason}): "
+                              f"{CHECKPOINT_ADVICE}") from err  # fmt: skip
+    run.start_epoch, run.start_step, run.global_step = counters
     extra = ckpt.get("extra", {})
     run.epoch_sums = dict(extra.get("epoch_sums", {}))
     run.fingerprint = extra.get("backbone_fingerprint", run.fingerprint)
@@ -510,15 +648,25 @@ def _resume(run: _Run) -> None:
         seed_everything(cfg.seed * 1000 + run.start_epoch * 10 + info.rank)
     run.resumed = True
     if info.is_main:
-        run.history = [r for r in _read_jsonl(run.log_path) if r.get("epoch", 0) <= run.start_epoch]
-        _write_jsonl_atomic(run.log_path, run.history)
+        run.history = reconcile_log(run.log_path, run.start_epoch)
 
 
 def _start_fresh(run: _Run) -> None:
-    """A new run: drop an old ``metrics.jsonl`` and write ``config.json`` (rank 0 only)."""
+    """A new run: set an old ``metrics.jsonl`` aside (``metrics.jsonl.previous-<time>``), write ``config.json``.
+
+    Rank 0 only. The old log is moved, not deleted, with a warning naming where it went.
+    """
     if run.info.is_main:
         if run.log_path.exists():
-            run.log_path.unlink()
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            aside = run.log_path.with_name(f"{run.log_path.name}.previous-{stamp}")
+            n = 1
+            while aside.exists():
+                aside = run.log_path.with_name(f"{run.log_path.name}.previous-{stamp}-{n}")
+                n += 1
+            os.replace(run.log_path, aside)
+            warnings.warn(f"{run.log_path} of an earlier run in {run.out} was moved to {aside} (a new run starts "
+                          "there; use --resume to continue the earlier one)", stacklevel=2)  # fmt: skip
         (run.out / "config.json").write_text(json.dumps(
             {"config": run.cfg_dict, "resolved": run.hp, "backbone_fingerprint": run.fingerprint}, indent=1))
 
@@ -527,7 +675,14 @@ def _start(run: _Run) -> None:
     """Resume from ``last.pt`` when asked and present, else start fresh; then seed each rank of a new run.
 
     A new multi-process run seeds each rank differently (dropout etc. differ) but reproducibly.
+    First (rank 0) the temporary files that killed checkpoint / model writes left in the output
+    folder are removed.
     """
+    if run.info.is_main:
+        removed = [f for target in (run.ckpt_path, run.model_path) for f in remove_stale_temporaries(target)]
+        if removed:
+            warnings.warn(f"removed {len(removed)} temporary file(s) left by interrupted checkpoint writes: "
+                          f"{', '.join(str(f) for f in removed)}", stacklevel=2)  # fmt: skip
     if run.cfg.resume and run.ckpt_path.exists():
         _resume(run)
     else:
@@ -775,20 +930,22 @@ def load_trained_model(path: str | Path, device: str | torch.device = "cpu") -> 
 
 # ---------------------------------------------------------------------------------------------- CLI
 
+_POS = int_at_least(1)  # a positive count
+
 
 def add_data_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("data")
     g.add_argument("--data", default=None,
                    help="tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp (default: synthetic-tudl)")
     g.add_argument("--cache-dir", default=None, help="where synthetic sets are generated (default ~/.cache/imatcher)")
-    g.add_argument("--num-src", type=int, default=None, help="source points per pair (TUD-L default 512)")
-    g.add_argument("--num-tgt", type=int, default=None, help="target points per pair (TUD-L default 1024)")
-    g.add_argument("--mvp-points", type=int, default=None, help="MVP-RG keypoints per cloud (default 768)")
+    g.add_argument("--num-src", type=_POS, default=None, help="source points per pair (TUD-L default 512)")
+    g.add_argument("--num-tgt", type=_POS, default=None, help="target points per pair (TUD-L default 1024)")
+    g.add_argument("--mvp-points", type=_POS, default=None, help="MVP-RG keypoints per cloud (default 768)")
     g.add_argument("--train-split", default=None, help="tudl:PATH training split (default train_real)")
     g.add_argument("--test-split", default=None, help="tudl:PATH test split (default test)")
-    g.add_argument("--max-train-pairs", type=int, default=None)
-    g.add_argument("--max-test-pairs", type=int, default=None)
-    g.add_argument("--synthetic-frames", type=int, nargs=2, default=None, metavar=("TRAIN", "TEST"),
+    g.add_argument("--max-train-pairs", type=_POS, default=None)
+    g.add_argument("--max-test-pairs", type=_POS, default=None)
+    g.add_argument("--synthetic-frames", type=_POS, nargs=2, default=None, metavar=("TRAIN", "TEST"),
                    help="frames per object of the synthetic TUD-L train/test sets")
     g.add_argument("--synthetic-models", default=None,
                    help="render these BOP model PLYs in the synthetic TUD-L set (e.g. the real TUD-L models)")
@@ -799,22 +956,23 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--adapter", choices=registry.trainable_adapters(), default="dcp")
     g.add_argument("--preset", default="tudl", help="adapter preset (paper table row)")
     g.add_argument("--quick", action="store_true", help="small sizes for a CPU run in minutes (see QUICK)")
-    g.add_argument("--epochs", type=int, default=None)
-    g.add_argument("--batch-size", type=int, default=None, help="per process")
-    g.add_argument("--lr", type=float, default=None)
-    g.add_argument("--lr-decay", type=float, default=0.95)
-    g.add_argument("--lr-decay-every", type=int, default=1)
-    g.add_argument("--grad-clip", type=float, default=None)
-    g.add_argument("--gap-threshold", type=float, default=None, help="GT match radius of the gap loss")
-    g.add_argument("--gap-margin", type=float, default=None)
-    g.add_argument("--pose-loss-weight", type=float, default=0.0, help="add the baseline's own pose loss")
-    g.add_argument("--matcher-d", type=int, default=None, help="iMatcher feature_dim d")
-    g.add_argument("--matcher-k", type=int, default=None, help="iMatcher graph neighbours k")
-    g.add_argument("--emb-dims", type=int, default=None, help="backbone width (DCP)")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--epochs", type=_POS, default=None)
+    g.add_argument("--batch-size", type=_POS, default=None, help="per process")
+    g.add_argument("--lr", type=float_in(0.0), default=None)
+    g.add_argument("--lr-decay", type=float_in(0.0, 1.0), default=0.95, help="in (0, 1]")
+    g.add_argument("--lr-decay-every", type=_POS, default=1)
+    g.add_argument("--grad-clip", type=float_in(0.0), default=None)
+    g.add_argument("--gap-threshold", type=float_in(0.0), default=None, help="GT match radius of the gap loss")
+    g.add_argument("--gap-margin", type=float_in(0.0, low_open=False), default=None)
+    g.add_argument("--pose-loss-weight", type=float_in(0.0, low_open=False), default=0.0,
+                   help="add the baseline's own pose loss")
+    g.add_argument("--matcher-d", type=_POS, default=None, help="iMatcher feature_dim d")
+    g.add_argument("--matcher-k", type=_POS, default=None, help="iMatcher graph neighbours k")
+    g.add_argument("--emb-dims", type=_POS, default=None, help="backbone width (DCP)")
+    g.add_argument("--seed", type=int_at_least(0), default=0)
     g.add_argument("--device", default="auto")
-    g.add_argument("--num-workers", type=int, default=0)
-    g.add_argument("--threads", type=int, default=None,
+    g.add_argument("--num-workers", type=int_at_least(0), default=0)
+    g.add_argument("--threads", type=_POS, default=None,
                    help="torch CPU threads (default: torch's); use 1 on a shared/oversubscribed machine")
     g.add_argument("--no-progress", action="store_true")
 
@@ -825,8 +983,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ablation", choices=("a", "b", "c", "d", "e"), default=None, help="paper ablation row")
     p.add_argument("--out", default=None, help="output folder (default runs/train-<adapter>-<matcher>-<time>)")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoints/last.pt")
-    p.add_argument("--save-every", type=int, default=None, help="also checkpoint every N steps")
-    p.add_argument("--stop-after-epochs", type=int, default=None, help="stop after N epochs (resume later)")
+    p.add_argument("--save-every", type=_POS, default=None, help="also checkpoint every N steps")
+    p.add_argument("--stop-after-epochs", type=_POS, default=None, help="stop after N epochs (resume later)")
     add_model_arguments(p)
     add_data_arguments(p)
 
