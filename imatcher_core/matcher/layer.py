@@ -59,7 +59,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .._checks import check, check_finite, check_mask, check_points, check_same_device_dtype, check_shape
+from .._checks import (
+    check,
+    check_finite,
+    check_mask,
+    check_points,
+    check_rigid_transform,
+    check_same_device_dtype,
+    check_shape,
+)
 from ..assignment import (
     MASKED_LOG_SCORE,
     DualSoftmax,
@@ -268,8 +276,7 @@ class IMatcher(nn.Module):
         src_mask = check_mask(src_mask, b, m, "src_mask", src_xyz.device)
         tgt_mask = check_mask(tgt_mask, b, n, "tgt_mask", src_xyz.device)
         if gt_transform is not None:
-            check_shape(gt_transform, [b, 4, 4], "gt_transform")
-            check_finite(gt_transform, "gt_transform")
+            check_rigid_transform(gt_transform, "gt_transform", b)
         return src_mask, tgt_mask
 
     # -- the paper's steps -------------------------------------------------------------------

@@ -24,8 +24,10 @@ from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
 from torch import Tensor, nn
 
+from .._checks import check_rigid_transform
 from .kit import check_choice
 from .layer import MatchingLayer, MatchRecord, layer_records, record_inlier_ratio
 from .patching import PatchRecord, apply_patch, get_patch, remove_patch, resume_patch, suspend_patch, unwrap_parallel
@@ -115,6 +117,9 @@ class Adapter:
         Returns:
             ``model``.
 
+        Under ``torch.inference_mode()`` the new matcher is still built with ordinary tensors (its
+        construction runs under ``inference_mode(False)``), so the model can be trained afterwards.
+
         Raises:
             ValueError: the model is patched by another adapter, or an invalid option.
         """
@@ -125,7 +130,8 @@ class Adapter:
             if record.options == wanted and imatcher is None:
                 return model
             self._remove(root, record)
-        plan = self.build(root, wanted, imatcher)
+        with torch.inference_mode(False):  # inference-mode parameters could never be trained
+            plan = self.build(root, wanted, imatcher)
         apply_patch(root, self.tag, wanted, plan.targets).state.update(plan.state)
         return model
 
@@ -216,7 +222,14 @@ class Adapter:
         return list(layer_records(self.layer(model)))
 
     def set_ground_truth(self, model: nn.Module, gt_transform: Tensor | None) -> None:
-        """Give the matching layer the (detached) GT ``(B, 4, 4)`` of the next forward passes, or None."""
+        """Give the matching layer the (detached) GT ``(B, 4, 4)`` of the next forward passes, or None.
+
+        Raises:
+            ValueError: ``gt_transform`` is not a float ``(B, 4, 4)`` rigid transform (zeros, a scaled
+                or random matrix, a reflection, a bad last row, an integer tensor, NaN).
+        """
+        if gt_transform is not None:
+            check_rigid_transform(gt_transform, "gt_transform")
         self.layer(model).gt_transform = None if gt_transform is None else gt_transform.detach()
 
     def last_match(self, model: nn.Module) -> MatchRecord:
@@ -229,5 +242,10 @@ class Adapter:
         return self.last_matches(model)[self.main_record]
 
     def inlier_ratio(self, model: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:
-        """:math:`(B,)` share of :meth:`last_match`'s mutual top-1 pairs within ``threshold`` under the GT."""
+        """:math:`(B,)` share of :meth:`last_match`'s mutual top-1 pairs within ``threshold`` under the GT.
+
+        Raises:
+            ValueError: ``gt_transform`` is not a float ``(B, 4, 4)`` rigid transform.
+        """
+        check_rigid_transform(gt_transform, "gt_transform")
         return record_inlier_ratio(self.last_match(model), gt_transform, threshold)

@@ -8,7 +8,11 @@ the model behaves bit for bit as before. Other instances of the same class are n
 
 Checkpoint compatibility: the patched root also accepts a checkpoint of the *unpatched* model in
 ``load_state_dict`` (strict or not): when none of the adapter's keys are present, the adapter keeps
-its current weights and only the original model's weights are loaded.
+its current weights and only the original model's weights are loaded, with one
+:class:`AdapterWeightsNotLoadedWarning` listing the adapter keys left at their current (initial)
+values (a Sinkhorn-patched DCP's state_dict, which has no adapter keys, is such a checkpoint). A
+checkpoint holding some of the adapter's keys but not all is a ValueError (strict or not): its
+adapter weights would be partly loaded, partly random.
 
 Serialisation: the per-instance class is created at run time, so a patched module refuses to be
 pickled (its ``__getstate__`` raises, as ``torch.nn.utils.parametrize``'s modules do): save the
@@ -19,6 +23,7 @@ the copy per-instance classes of its own, so the copy is an independent patched 
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -27,6 +32,7 @@ import torch
 from torch import nn
 
 __all__ = [
+    "AdapterWeightsNotLoadedWarning",
     "PatchRecord",
     "SuspendedPatch",
     "adapter_state_dict",
@@ -132,18 +138,41 @@ def _swap_class(module: nn.Module, methods: Mapping[str, Any], suffix: str) -> t
     return original
 
 
+class AdapterWeightsNotLoadedWarning(UserWarning):
+    """A checkpoint without the adapter's weights was loaded into a patched model: they keep their values."""
+
+
 def _tolerant_load_state_dict(
     self: nn.Module, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False
 ) -> Any:
-    """``load_state_dict`` that accepts checkpoints of the unpatched model (adapter keys absent)."""
+    """``load_state_dict`` that accepts checkpoints of the unpatched model (adapter keys absent).
+
+    Warns (:class:`AdapterWeightsNotLoadedWarning`, once per call, listing the keys) when the
+    adapter's weights are absent; raises ValueError when only some of them are present.
+    """
     record = get_patch(self)
     base = super(type(self), self).load_state_dict  # type: ignore[misc]
     if record is None:
         return base(state_dict, strict=strict, assign=assign)
     own = self.state_dict()
     adapter_keys = [k for k in own if any(k.startswith(p) for p in record.root_prefixes)]
-    if adapter_keys and not any(k in state_dict for k in adapter_keys):
+    present = [k for k in adapter_keys if k in state_dict]
+    if adapter_keys and not present:
+        shown = ", ".join(adapter_keys[:8]) + (f", ... ({len(adapter_keys)} in all)" if len(adapter_keys) > 8 else "")
+        warnings.warn(
+            f"the state_dict has none of the {record.tag} adapter's {len(adapter_keys)} weights (a checkpoint of the "
+            f"unpatched model, or of another matcher): they keep their current, e.g. initial, values: {shown}",
+            AdapterWeightsNotLoadedWarning,
+            stacklevel=2,
+        )
         state_dict = {**dict(state_dict), **{k: own[k] for k in adapter_keys}}
+    elif len(present) < len(adapter_keys):
+        missing = [k for k in adapter_keys if k not in state_dict]
+        raise ValueError(
+            f"the state_dict has {len(present)} of the {record.tag} adapter's {len(adapter_keys)} weights: missing "
+            f"{', '.join(missing[:8])}{', ...' if len(missing) > 8 else ''}; it is neither a checkpoint of the "
+            "unpatched model nor one of a model patched the same way (use a complete checkpoint)"
+        )
     return base(state_dict, strict=strict, assign=assign)
 
 

@@ -37,6 +37,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from imatcher_core._checks import check_rigid_transform
 from imatcher_core.geometry import make_transform, weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
 from imatcher_core.plugin import AdapterPreset, check_build_options, check_choice, place_like
@@ -226,7 +227,11 @@ def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: flo
 
     Returns:
         Scalar loss.
+
+    Raises:
+        ValueError: ``gt_transform`` is not a float ``(B, 4, 4)`` rigid transform.
     """
+    check_rigid_transform(gt_transform, "gt_transform")
     records = ADAPTER.last_matches(net)
     return torch.stack([record_gap_loss(r, gt_transform, threshold, margin) for r in records]).mean()
 

@@ -22,6 +22,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from imatcher_core._checks import check_rigid_transform
 from imatcher_core.geometry import apply_transform
 from imatcher_core.losses import gap_loss
 from imatcher_core.precision import exact_cdist
@@ -73,7 +74,13 @@ def fine_gap_loss(
 
     Returns:
         A scalar loss.
+
+    Raises:
+        ValueError: ``data_dict["transform"]`` is not a float (4, 4) rigid transform.
     """
+    transform = data_dict["transform"]
+    check_rigid_transform(transform[None] if isinstance(transform, Tensor) and transform.dim() == 2 else transform,
+                          'data_dict["transform"]', 1)  # fmt: skip
     ref_points = output_dict["ref_node_corr_knn_points"]
     src_points = output_dict["src_node_corr_knn_points"]
     ref_masks = output_dict["ref_node_corr_knn_masks"]

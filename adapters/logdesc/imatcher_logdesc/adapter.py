@@ -29,6 +29,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from imatcher_core._checks import check_rigid_transform
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 from imatcher_core.plugin import Adapter, PatchPlan, get_patch, matcher_config, place_like
 from imatcher_core.sinkhorn import log_optimal_transport
@@ -80,6 +81,8 @@ def _forward(self: nn.Module, data: dict[str, Any], *args: Any, **kwargs: Any) -
     else:
         kpts0, kpts1 = output["keypoints0"][..., :3], output["keypoints1"][..., :3]
         gt = data.get("T_gt") if self.imatcher.training else None
+        if gt is not None:  # before the cast to the descriptors' dtype: an integer GT is an error
+            check_rigid_transform(gt, 'data["T_gt"]', kpts0.shape[0])
         result = self.imatcher(
             kpts0.to(desc0.dtype), kpts1.to(desc0.dtype), desc0.transpose(1, 2), desc1.transpose(1, 2),
             gt_transform=None if gt is None else gt.to(desc0),

@@ -43,6 +43,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from imatcher_core._checks import check_rigid_transform
 from imatcher_core.geometry import invert_transform, make_transform, weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
 from imatcher_core.plugin import AdapterPreset, check_choice, check_config_overrides, supported_root
@@ -402,9 +403,13 @@ def gap_loss(
 
     Returns:
         Scalar loss.
+
+    Raises:
+        ValueError: ``gt_transform`` is not a float ``(B, 4, 4)`` rigid transform, or a bad ``iterations``.
     """
     if iterations not in ("all", "last"):
         raise ValueError(f"iterations must be 'all' or 'last', got {iterations!r}")
+    check_rigid_transform(gt_transform, "gt_transform")
     records = ADAPTER.last_matches(net)
     if iterations == "last":
         return record_gap_loss(records[-1], gt_transform, threshold, margin)
