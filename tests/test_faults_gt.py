@@ -1,4 +1,4 @@
-"""Hostile ground truths: a non-rigid, integer or NaN ``gt_transform`` is an error naming the argument at every boundary."""
+"""Hostile ground truths: a non-rigid, integer or NaN ``gt_transform`` is an error naming the argument everywhere."""
 
 from __future__ import annotations
 
