@@ -31,6 +31,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from imatcher_core._checks import check_rigid_transform
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 from imatcher_core.plugin import Adapter, PatchPlan, get_patch, matcher_config, place_like
 from imatcher_core.sinkhorn import log_optimal_transport
@@ -83,6 +84,8 @@ def _forward(self: nn.Module, data: dict[str, Any], *args: Any, **kwargs: Any) -
         kpts0, kpts1 = output["keypoints0"][..., :3], output["keypoints1"][..., :3]
         gt = data.get("T_gt") if self.imatcher.training else None
         dtype = next(self.imatcher.parameters()).dtype  # the matcher's (options["dtype"]); LoGDesc's is float64
+        if gt is not None:  # before the cast to the matcher's dtype: an integer GT is an error
+            check_rigid_transform(gt, 'data["T_gt"]', kpts0.shape[0])
         result = self.imatcher(
             kpts0.to(dtype), kpts1.to(dtype), desc0.transpose(1, 2).to(dtype), desc1.transpose(1, 2).to(dtype),
             gt_transform=None if gt is None else gt.to(device=desc0.device, dtype=dtype),
