@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -119,9 +120,36 @@ def test_compare_end_to_end(tmp_path):
         assert png.exists() and png.read_bytes()[:4] == b"\x89PNG"
     assert len(res.results) == 2 and res.table in table
 
+    # which estimator each arm used: DCP's defaults are mutual top-1 for both arms
+    assert record["estimator_option"] == "default"
+    assert [r["estimator"] for r in record["runs"]] == ["mutual_top1", "mutual_top1"]
+    assert record["estimators"]["iMatcher"]["estimator"] == "mutual_top1"
+    assert all(r["settings"]["estimator"] == "mutual_top1" for r in record["results"])
+    assert "| Pose from |" in table and "pose estimators (--estimator default)" in table
+
     # re-running in the same folder reuses the finished trainings
     again = compare(base, out_dir=out, eval_batch_size=2)
     assert [r.summary["RRE"] for r in again.results] == [r.summary["RRE"] for r in res.results]
+
+    # --estimator native: both arms under DCP's soft solve, trainings reused
+    native = compare(replace(base, estimator="native"), out_dir=out, eval_batch_size=2)
+    record = json.loads((out / "results.json").read_text())
+    assert [r["estimator"] for r in record["runs"]] == ["native", "native"]
+    assert all(r["source"] != "trained" for r in record["runs"])
+    assert "| Sinkhorn | DCP soft solve |" in (out / "table.md").read_text()
+    assert [r.summary["RRE"] for r in native.results] != [r.summary["RRE"] for r in res.results]
+
+
+def test_markdown_table_names_each_arms_estimator():
+    a = _result("Sinkhorn", [2.0, 30.0], [0.5, 3.0], [0.2, 0.4])
+    b = _result("iMatcher", [1.0, 4.0], [0.5, 1.5], [0.6, 0.6])
+    a.settings["estimator_label"], b.settings["estimator_label"] = "RPMNet soft solve", "mutual top-1"
+    lines = markdown_table([a, b], baseline="Sinkhorn").strip().splitlines()
+    assert lines[0].startswith("| Method | Pose from | IR")
+    assert lines[2].startswith("| Sinkhorn | RPMNet soft solve | ")
+    assert lines[3].startswith("| iMatcher | mutual top-1 | ")
+    assert lines[4].startswith("| *Improvement (%)* | | ")
+    assert len({line.count("|") for line in lines}) == 1  # every row has the same columns
 
 
 def test_variants_share_everything_but_the_matcher():

@@ -130,3 +130,21 @@ def test_cli_arguments_build_the_config():
     assert data_options_for(cfg).normals  # RPMNet's PPF features need normals
     dcp = config_from_args(build_parser().parse_args(["train", "--adapter", "dcp", "--num-src", "64"]))
     assert data_options_for(dcp).num_tgt == 64  # learning3d's DCP needs clouds of one size
+
+
+def test_estimator_option_reaches_the_patch_and_defaults_per_matcher(cache, tmp_path):
+    from imatcher_core.plugin.layer import estimator_of
+
+    assert config_from_args(build_parser().parse_args(["train"])).estimator == "default"
+    args = build_parser().parse_args(["compare", "--adapter", "rpmnet", "--estimator", "mutual_top1"])
+    assert config_from_args(args, matcher="imatcher").estimator == "mutual_top1"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--estimator", "soft"])
+    rpm = dict(adapter="rpmnet", model_overrides={"num_neighbors": 8}, matcher_config={"feature_dim": 16, "k": 4})
+    expected = {("sinkhorn", "default"): "native", ("imatcher", "default"): "mutual_top1",
+                ("sinkhorn", "mutual_top1"): "mutual_top1", ("imatcher", "native"): "native"}
+    for (matcher, estimator), want in expected.items():
+        net, _ = build_patched_model(tiny(cache, tmp_path, matcher=matcher, estimator=estimator, **rpm))
+        assert estimator_of(net) == want, (matcher, estimator)
+    for matcher in ("sinkhorn", "imatcher"):  # DCP: mutual top-1 for both arms by default
+        assert estimator_of(build_patched_model(tiny(cache, tmp_path, matcher=matcher))[0]) == "mutual_top1"

@@ -12,6 +12,12 @@ Without ``--data`` the built-in synthetic TUD-L-style set is used (generated onc
 (:data:`imatcher_core.experiments.train.QUICK`); without it the paper's preset is used (for GPUs).
 ``--ablation`` runs the paper's ablation rows (a)-(e) of the iMatcher next to the Sinkhorn.
 
+Pose estimators (``--estimator``, both arms): ``default`` evaluates the iMatcher with the paper's
+mutual top-1 + weighted Procrustes and the Sinkhorn arm with the baseline's own estimator (RPMNet:
+its soft solve; DCP: mutual top-1, as the paper's "DCP (Sink.)"); ``mutual_top1`` or ``native``
+puts both arms under one estimator for an A/B of the matcher alone. ``table.md`` (its header and
+"Pose from" column) and ``results.json`` (``estimators``, each run's ``estimator``) say which ran.
+
 Outputs (``--out``, default ``runs/compare-<adapter>-<time>/``): ``table.md``, ``results.json``
 (every number, per-pair values and the exact configuration of each variant), ``plots/`` (IR vs.
 number of correspondences, cumulative error curves, one registration picture per method) and
@@ -150,9 +156,10 @@ def compare(
         print(f"[compare] {label}: {source} in {train_s:.0f}s; evaluating", flush=True)
         ev = evaluate(net, adapter, bundle.test, kind=bundle.kind, name=label, batch_size=eval_batch_size,
                       ir_threshold=ir_threshold, length_unit_mm=bundle.length_unit_mm or 256.0,
-                      picture_indices=pictures, progress=base.progress)  # fmt: skip
+                      picture_indices=pictures, progress=base.progress, estimator=cfg.estimator)  # fmt: skip
         results.append(ev)
         runs.append({"label": label, "config": cfg.to_dict(), "source": source, "train_time_s": round(train_s, 2),
+                     "estimator": ev.settings["estimator"], "estimator_label": ev.settings["estimator_label"],
                      "train_history": history, "backbone_fingerprint": fingerprint,
                      "trainable_parameters": sum(p.numel() for p in net.parameters() if p.requires_grad)})  # fmt: skip
         del net
@@ -166,7 +173,10 @@ def compare(
         f"({len(bundle.train)} train / {len(bundle.test)} test pairs), "
         f"{'quick' if quick else 'full'} preset, seed {base.seed}, "
         f"epochs {runs[0]['config']['epochs'] or adapter.PRESETS[base.preset].epochs}, "
-        f"IR radius {results[0].settings['ir_threshold']}, wall time {wall / 60:.1f} min"
+        f"IR radius {results[0].settings['ir_threshold']}, "
+        f"pose estimators ({'--estimator ' + base.estimator}): "
+        + "; ".join(f"{r.name}: {r.settings['estimator_label']}" for r in results) + ", "
+        f"wall time {wall / 60:.1f} min"
         f"{' (evaluation only: trainings reused)' if all(r['source'] != 'trained' for r in runs) else ''}.\n\n"
     )
     paired = paired_table(results, baseline="Sinkhorn")
@@ -182,6 +192,9 @@ def compare(
         "quick": quick,
         "ablation": ablation,
         "seed": base.seed,
+        "estimator_option": base.estimator,
+        "estimators": {r.name: {"estimator": r.settings["estimator"], "label": r.settings["estimator_label"]}
+                       for r in results},
         "identical_initial_backbone": True,
         "backbone_fingerprints": fingerprints,
         "runs": runs,

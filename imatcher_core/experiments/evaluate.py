@@ -3,8 +3,12 @@
 Protocol (both sides of an A/B comparison get exactly this):
 
 * ``model.eval()``, no ground truth given to the model (``set_ground_truth(net, None)``), no
-  gradients; the adapter's evaluation-mode pose (mutual top-1 + weighted Procrustes for
-  ``"sinkhorn"``/``"imatcher"``, the paper's object-centric protocol).
+  gradients; the adapter's evaluation-mode pose, set by its ``estimator`` option or by
+  ``evaluate(estimator=...)`` for the run: ``"mutual_top1"`` (mutual top-1 binarisation, then the
+  weighted Procrustes: the paper's object-centric protocol, every adapter's default for the
+  iMatcher) or ``"native"`` (the baseline's own: RPMNet's soft solve, the default for RPMNet's
+  Sinkhorn; DCP's default for its Sinkhorn arm is mutual top-1, as the paper's "DCP (Sink.)").
+  ``settings["estimator"]`` and ``settings["estimator_label"]`` record which one ran.
 * Inference time: wall time of ``adapter.estimate`` only (data loading excluded; CUDA
   synchronised), after one untimed warm-up pass, divided by the pairs of the batch (use
   ``batch_size=1`` for true per-pair latency, the default).
@@ -42,6 +46,7 @@ from ..metrics import (
     tudl_errors,
     tudl_map,
 )
+from ..plugin.layer import estimator_of, evaluation_estimator
 
 __all__ = ["DEFAULT_IR_THRESHOLD", "TOPK_COUNTS", "EvalResult", "evaluate", "summarize"]
 
@@ -150,6 +155,7 @@ def evaluate(
     picture_indices: Sequence[int] = (0,),
     progress: bool = True,
     num_workers: int = 0,
+    estimator: str | None = None,
 ) -> EvalResult:
     """Evaluate one patched model on every pair of ``dataset`` (in order).
 
@@ -167,18 +173,34 @@ def evaluate(
         picture_indices: dataset indices whose points and estimates are kept for pictures.
         progress: tqdm bar.
         num_workers: data-loader worker processes.
+        estimator: ``"mutual_top1"`` or ``"native"`` for this evaluation (the model's matching
+            layers are switched back afterwards); ``None``/``"default"``: the patch's own.
 
     Returns:
         An :class:`EvalResult`.
     """
-    from tqdm.auto import tqdm
-
     if kind not in DEFAULT_IR_THRESHOLD:
         raise ValueError(f"kind must be 'tudl' or 'mvp', got {kind!r}")
     thr = float(ir_threshold if ir_threshold is not None else DEFAULT_IR_THRESHOLD[kind])
     dev = torch.device(device) if device is not None else next(net.parameters()).device
     net.eval()
     adapter.set_ground_truth(net, None)
+    with evaluation_estimator(net, estimator):
+        used = estimator_of(net)
+        result = _evaluate(net, adapter, dataset, kind, name, dev, batch_size, thr, length_unit_mm, topk_counts,
+                           picture_indices, progress, num_workers)  # fmt: skip
+    labels = getattr(adapter, "ESTIMATOR_LABELS", {})
+    result.settings["estimator"] = used
+    result.settings["estimator_label"] = labels.get(used, used) if used is not None else None
+    return result
+
+
+def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, name: str, dev: torch.device,
+              batch_size: int, thr: float, length_unit_mm: float, topk_counts: Sequence[int],
+              picture_indices: Sequence[int], progress: bool, num_workers: int) -> EvalResult:  # fmt: skip
+    """The loop of :func:`evaluate` (its arguments resolved)."""
+    from tqdm.auto import tqdm
+
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=_collate)
     keep = set(int(i) for i in picture_indices)
     per: dict[str, list[float]] = {k: [] for k in ("rre", "rte", "ir", "num_mutual", "time_ms")}

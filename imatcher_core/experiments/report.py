@@ -78,6 +78,9 @@ def _fmt(value: float | None, fmt: str) -> str:
 def markdown_table(results: Sequence[EvalResult], baseline: str | None = None, kind: str | None = None) -> str:
     """One row per method, then one "Improvement (%)" row per non-baseline method.
 
+    When the results say which pose estimator they used (``settings["estimator_label"]``, set by
+    :func:`~.evaluate.evaluate`), a "Pose from" column after the method names it.
+
     Args:
         results: the evaluated methods (the first one is the baseline unless ``baseline`` names it).
         baseline: name of the reference method.
@@ -88,9 +91,12 @@ def markdown_table(results: Sequence[EvalResult], baseline: str | None = None, k
     kind = kind or results[0].kind
     cols = METRICS[kind]
     base = next((r for r in results if r.name == baseline), results[0])
-    lines = ["| Method | " + " | ".join(c[1] for c in cols) + " |", "|---|" + "---:|" * len(cols)]
+    pose = any(r.settings.get("estimator_label") for r in results)
+    head, rule = ("| Method | Pose from | ", "|---|---|") if pose else ("| Method | ", "|---|")
+    lines = [head + " | ".join(c[1] for c in cols) + " |", rule + "---:|" * len(cols)]
     for r in results:
-        lines.append(f"| {r.name} | " + " | ".join(_fmt(r.summary.get(k), f) for k, _, _, f in cols) + " |")
+        label = f"{r.settings.get('estimator_label') or '–'} | " if pose else ""
+        lines.append(f"| {r.name} | {label}" + " | ".join(_fmt(r.summary.get(k), f) for k, _, _, f in cols) + " |")
     for r in results:
         if r is base:
             continue
@@ -99,7 +105,7 @@ def markdown_table(results: Sequence[EvalResult], baseline: str | None = None, k
             imp = improvement(base.summary.get(key, float("nan")), r.summary.get(key, float("nan")), higher)
             cells.append("–" if math.isnan(imp) else f"{imp:+.1f}")
         label = "Improvement (%)" if len(results) == 2 else f"Improvement (%) {r.name} vs {base.name}"
-        lines.append(f"| *{label}* | " + " | ".join(cells) + " |")
+        lines.append(f"| *{label}* | " + ("| " if pose else "") + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

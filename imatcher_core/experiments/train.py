@@ -154,6 +154,7 @@ class TrainConfig:
     gap_margin: float | None = None  # MDGAT gap; preset: 0.5
     pose_loss_weight: float = 0.0  # add the baseline's own pose loss with this weight
     matcher_config: dict[str, Any] = field(default_factory=dict)  # IMatcherConfig overrides (d, k, ablation switches)
+    estimator: str = "default"  # evaluation pose: "default" (per matcher), "mutual_top1" or "native" (adapter.patch)
     ablation: str | None = None  # paper ablation row "a".."e" (iMatcher only)
     model_overrides: dict[str, Any] = field(default_factory=dict)  # build_model overrides (emb_dims, ...)
     seed: int = 0
@@ -298,7 +299,8 @@ def build_patched_model(cfg: TrainConfig, adapter: ModuleType | None = None) -> 
     net = adapter.build_model(cfg.preset, **cfg.model_overrides)
     fingerprint = state_fingerprint(net.state_dict())
     torch.manual_seed(cfg.seed + 1)
-    adapter.patch(net, cfg.matcher, preset=cfg.preset, **matcher_options(cfg))
+    estimator = {} if cfg.estimator == "default" else {"estimator": cfg.estimator}
+    adapter.patch(net, cfg.matcher, preset=cfg.preset, **estimator, **matcher_options(cfg))
     return net, fingerprint
 
 
@@ -379,7 +381,7 @@ def _write_jsonl_atomic(path: Path, records: list[dict[str, Any]]) -> None:
 def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
     """The config entries that must match for a resume to continue the same run."""
     ignore = {"resume", "out_dir", "stop_after_epochs", "stop_after_steps", "progress", "num_workers",
-              "cache_dir", "device", "save_every_steps", "threads"}  # fmt: skip
+              "cache_dir", "device", "save_every_steps", "threads", "estimator"}  # fmt: skip
     return {k: v for k, v in cfg.items() if k not in ignore}
 
 
@@ -808,6 +810,9 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--gap-threshold", type=float, default=None, help="GT match radius of the gap loss")
     g.add_argument("--gap-margin", type=float, default=None)
     g.add_argument("--pose-loss-weight", type=float, default=0.0, help="add the baseline's own pose loss")
+    g.add_argument("--estimator", choices=("default", "mutual_top1", "native"), default="default",
+                   help="evaluation pose of both arms: default (mutual top-1 + weighted Procrustes for the iMatcher, "
+                   "the baseline's own for Sinkhorn), mutual_top1 or native (the baseline's own)")
     g.add_argument("--matcher-d", type=int, default=None, help="iMatcher feature_dim d")
     g.add_argument("--matcher-k", type=int, default=None, help="iMatcher graph neighbours k")
     g.add_argument("--emb-dims", type=int, default=None, help="backbone width (DCP)")
@@ -872,6 +877,7 @@ def config_from_args(
         lr_decay_every=args.lr_decay_every,
         pose_loss_weight=args.pose_loss_weight,
         matcher_config=mcfg,
+        estimator=getattr(args, "estimator", "default"),
         model_overrides=mover,
         ablation=getattr(args, "ablation", None) if ablation == "args" else ablation,
         seed=args.seed,

@@ -5,11 +5,21 @@ runs the chosen matcher (``softmax``, ``sinkhorn`` or ``imatcher``) on one match
 a :class:`MatchRecord` of it (the points the matcher saw, in the frame it saw them, and its
 log-scores), so that :func:`record_gap_loss` can train it with MDGAT's gap loss without re-running
 the model.
+
+Pose estimators in evaluation (:data:`ESTIMATORS`): ``"mutual_top1"`` binarises S by mutual
+(source-to-target and target-to-source) top-1 selection and solves a weighted Procrustes on the
+kept pairs, the paper's object-centric protocol; ``"native"`` is the host baseline's own estimator
+(e.g. RPMNet's soft solve); ``"default"`` is each adapter's per-matcher default (the paper's
+protocol for the iMatcher, the baseline's own for its Sinkhorn). :func:`resolve_estimator` turns an
+option into ``"mutual_top1"``/``"native"``; :func:`evaluation_estimator` switches a patched model's
+layers for a block of code.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import torch
@@ -26,15 +36,47 @@ from ..precision import exact_cdist
 from ..sinkhorn import rpm_sinkhorn
 
 __all__ = [
+    "ESTIMATORS",
     "MATCHERS",
     "MatchRecord",
     "MatchingLayer",
+    "estimator_of",
+    "evaluation_estimator",
     "iteration_weights",
     "layer_records",
+    "matching_layers",
     "record_gap_loss",
     "record_inlier_ratio",
+    "resolve_estimator",
     "step_ground_truth",
 ]
+
+#: The evaluation pose estimators an adapter's ``estimator=`` option takes (see the module docstring).
+ESTIMATORS = ("default", "mutual_top1", "native")
+
+
+def resolve_estimator(estimator: str, default: str, binarize: bool | None = None) -> str:
+    """The estimator an ``estimator=`` (and legacy ``binarize=``) option means: ``"mutual_top1"`` or ``"native"``.
+
+    Args:
+        estimator: one of :data:`ESTIMATORS`.
+        default: what ``"default"`` means for this adapter and matcher (``"mutual_top1"`` or ``"native"``).
+        binarize: the older boolean option (True: ``"mutual_top1"``, False: ``"native"``); None: not given.
+
+    Returns:
+        ``"mutual_top1"`` or ``"native"``.
+
+    Raises:
+        ValueError: an unknown ``estimator``, or ``binarize`` contradicting an explicit ``estimator``.
+    """
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {estimator!r}; valid estimators: {list(ESTIMATORS)}")
+    legacy = None if binarize is None else ("mutual_top1" if binarize else "native")
+    if estimator == "default":
+        return legacy or default
+    if legacy is not None and legacy != estimator:
+        raise ValueError(f"binarize={binarize!r} contradicts estimator={estimator!r}: give one of them")
+    return estimator
 
 @dataclass
 class MatchRecord:
@@ -158,7 +200,7 @@ class MatchingLayer(nn.Module):
         matcher: one of :data:`MATCHERS`.
         config: the iMatcher's configuration (``matcher="imatcher"`` only).
         binarize: in evaluation mode, solve from the mutual top-1 pairs instead of the soft
-            correspondences.
+            correspondences (:attr:`estimator` ``"mutual_top1"``; else ``"native"``).
     """
 
     def __init__(self, matcher: str, config: IMatcherConfig | None = None, binarize: bool = False) -> None:
@@ -178,6 +220,11 @@ class MatchingLayer(nn.Module):
     def begin(self) -> None:
         """Forget the records of the previous forward pass."""
         self.records = []
+
+    @property
+    def estimator(self) -> str:
+        """The evaluation pose estimator: ``"mutual_top1"`` (``binarize``) or ``"native"``."""
+        return "mutual_top1" if self.binarize else "native"
 
     @property
     def use_binarized(self) -> bool:
@@ -276,6 +323,46 @@ class MatchingLayer(nn.Module):
             transform, valid, _ = mutual_top1_procrustes(scores, src_xyz, tgt_xyz)
             return transform, valid
         return soft_procrustes(scores, src_xyz, tgt_xyz)
+
+
+def matching_layers(net: nn.Module) -> list[MatchingLayer]:
+    """The :class:`MatchingLayer` modules of a patched model (empty for an unpatched one)."""
+    return [m for m in net.modules() if isinstance(m, MatchingLayer)]
+
+
+def estimator_of(net: nn.Module) -> str | None:
+    """The evaluation estimator of a patched model's layers (``"mutual_top1"``/``"native"``), None without one."""
+    names = {layer.estimator for layer in matching_layers(net)}
+    return names.pop() if len(names) == 1 else None
+
+
+@contextmanager
+def evaluation_estimator(net: nn.Module, estimator: str | None) -> Iterator[nn.Module]:
+    """Context manager: ``net``'s matching layers evaluate with ``estimator`` inside, as before after.
+
+    Args:
+        net: a patched model.
+        estimator: ``"mutual_top1"`` or ``"native"``; ``None`` or ``"default"`` leaves the patch's.
+
+    Raises:
+        ValueError: an unknown estimator, or one given for a model without matching layers.
+    """
+    if estimator in (None, "default"):
+        yield net
+        return
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {estimator!r}; valid estimators: {list(ESTIMATORS)}")
+    layers = matching_layers(net)
+    if not layers:
+        raise ValueError(f"estimator={estimator!r} needs a model patched by an adapter with a MatchingLayer")
+    saved = [layer.binarize for layer in layers]
+    try:
+        for layer in layers:
+            layer.binarize = estimator == "mutual_top1"
+        yield net
+    finally:
+        for layer, flag in zip(layers, saved):
+            layer.binarize = flag
 
 
 def layer_records(layer: MatchingLayer) -> list[MatchRecord]:

@@ -17,8 +17,8 @@ Matchers:
   preset) on the points ``(B,M,3)`` and the embeddings transposed to ``(B,M,C)``.
 
 Pose: in training, weighted Procrustes over the soft correspondences (soft target
-``S·tgt / rowsum``, weight ``rowsum``); in evaluation (``model.eval()``) with ``binarize`` (the
-default for ``"sinkhorn"`` and ``"imatcher"``, as in the paper), mutual top-1 binarisation then
+``S·tgt / rowsum``, weight ``rowsum``); in evaluation (``model.eval()``) with ``estimator="mutual_top1"``
+(the default for ``"sinkhorn"`` and ``"imatcher"``, as in the paper), mutual top-1 binarisation then
 weighted Procrustes with the kept pairs' scores as weights; an item with fewer than 3 pairs gets the
 identity (``weighted_procrustes``'s degenerate path, no exception).
 
@@ -42,10 +42,10 @@ from imatcher_core.matcher import IMatcherConfig
 from imatcher_core.plugin import AdapterPreset, check_build_options, check_choice, place_like
 from imatcher_core.plugin.adapter import Adapter, PatchPlan
 from imatcher_core.plugin.kit import check_config_overrides, supported_root, training_api, unsupported_model
-from imatcher_core.plugin.layer import MATCHERS, MatchingLayer, record_gap_loss
+from imatcher_core.plugin.layer import MATCHERS, MatchingLayer, record_gap_loss, resolve_estimator
 from imatcher_core.plugin.patching import original_class
 
-__all__ = ["ADAPTER", "FLAVORS", "PRESETS", *training_api()]
+__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "PRESETS", *training_api()]
 
 TAG = "dcp"
 
@@ -55,6 +55,11 @@ FLAVORS = {
     "wangyueft": "WangYueFt/dcp model.DCP: forward(src, tgt) on (B,3,N) -> (R_ab, t_ab, R_ba, t_ba)",
     "diffusionreg": "Jiang-HB/DiffusionReg modules.DCP.dcp.DCP: forward(data dict) -> (R, t)",
 }
+
+#: What ``estimator="default"`` means per matcher (mutual top-1 is the paper's protocol for DCP and DCP (Sink.)).
+DEFAULT_ESTIMATORS = {"softmax": "native", "sinkhorn": "mutual_top1", "imatcher": "mutual_top1"}
+#: Short names of the evaluation estimators, for result tables.
+ESTIMATOR_LABELS = {"mutual_top1": "mutual top-1 + weighted Procrustes", "native": "DCP soft solve"}
 
 #: Paper defaults ("Training parameters" table). TUD-L DCP: d=256, k=12, batch 16, 20 epochs, Adam 1e-4.
 PRESETS: dict[str, AdapterPreset] = {
@@ -146,13 +151,12 @@ def _patched_root_forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
 # Public API
 
 
-def _options(net: nn.Module, matcher: str, *, preset: str = "tudl", binarize: bool | None = None, **config: Any
-             ) -> dict[str, Any]:
+def _options(net: nn.Module, matcher: str, *, preset: str = "tudl", binarize: bool | None = None,
+             estimator: str = "default", **config: Any) -> dict[str, Any]:
     check_choice("preset", preset, sorted(PRESETS))
     check_config_overrides(config, exclude=("input_dim",))
-    if binarize is None:
-        binarize = matcher != "softmax"
-    return {"preset": preset, "binarize": bool(binarize), **config}
+    chosen = resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher], binarize)
+    return {"preset": preset, "binarize": chosen == "mutual_top1", **config}
 
 
 def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
@@ -174,7 +178,8 @@ ADAPTER = Adapter(tag=TAG, matchers=tuple(MATCHERS), detect=detect, options=_opt
 
 
 def patch(
-    net: nn.Module, matcher: str = "imatcher", *, preset: str = "tudl", binarize: bool | None = None, **config: Any
+    net: nn.Module, matcher: str = "imatcher", *, preset: str = "tudl", binarize: bool | None = None,
+    estimator: str = "default", **config: Any
 ) -> nn.Module:
     """Replace the matching layer of a DCP model, in place and reversibly.
 
@@ -190,8 +195,11 @@ def patch(
             ``DataParallel`` / ``DistributedDataParallel`` holding one).
         matcher: ``"imatcher"``, ``"sinkhorn"`` or ``"softmax"`` (DCP's own).
         preset: a key of :data:`PRESETS` (the iMatcher's ``feature_dim`` and ``k``).
-        binarize: in evaluation mode, solve from mutual top-1 pairs; default True for
-            ``"sinkhorn"``/``"imatcher"`` (the paper's protocol), False for ``"softmax"`` (DCP's own).
+        binarize: older spelling of ``estimator``: True ``"mutual_top1"``, False ``"native"``.
+        estimator: the evaluation pose: ``"mutual_top1"`` (mutual top-1 pairs + weighted
+            Procrustes), ``"native"`` (DCP's soft solve: soft correspondences ``S·tgt / rowsum``)
+            or ``"default"`` (:data:`DEFAULT_ESTIMATORS`: ``"mutual_top1"`` for ``"sinkhorn"`` and
+            ``"imatcher"``, the paper's protocol; ``"native"`` for ``"softmax"``, DCP's own).
         **config: :class:`~imatcher_core.IMatcherConfig` overrides (``k=12``, ``feature_dim=...``);
             used by ``"imatcher"`` only. ``input_dim`` is the head's ``emb_dims``.
 
@@ -199,10 +207,10 @@ def patch(
         ``net`` (patched).
 
     Raises:
-        TypeError: unsupported model, or unknown option. ValueError: unknown matcher/preset, or
-        the model is patched by another adapter.
+        TypeError: unsupported model, or unknown option. ValueError: unknown matcher/preset/estimator,
+        ``binarize`` contradicting ``estimator``, or the model is patched by another adapter.
     """
-    return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, **config)
+    return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, estimator=estimator, **config)
 
 
 unpatch, is_patched, patched = ADAPTER.unpatch, ADAPTER.is_patched, ADAPTER.patched

@@ -19,6 +19,15 @@ Instead the instance's class is swapped (:mod:`imatcher_core.plugin.patching`) f
 
 ``matcher="sinkhorn"`` recomputes the scores with :func:`imatcher_core.sinkhorn.log_optimal_transport`
 (same ``bin_score`` and iterations): the outputs equal the unpatched model's (parity check).
+
+Matches in evaluation (``estimator``, :data:`imatcher_core.plugin.layer.ESTIMATORS`): with
+``"mutual_top1"`` (the default for the iMatcher: the paper's object-centric protocol) an evaluation
+forward (``model.eval()``) writes ``matches0/1`` and ``matching_scores0/1`` from the mutual
+top-1 pairs of the soft assignment (the scores without the dustbin), so that a weighted Procrustes
+on them (:func:`imatcher_logdesc.estimate_transform`) is the paper's estimator; with ``"native"``
+(the default for Sinkhorn, LoGDesc's own) they come from LoGDesc's rule (row/column argmax against
+the dustbin). Training forwards always use LoGDesc's rule. The output's ``"estimator"`` names the
+rule used (``"mutual_top1"`` or ``"native"``).
 """
 
 from __future__ import annotations
@@ -31,12 +40,17 @@ from torch import Tensor, nn
 
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 from imatcher_core.plugin import Adapter, PatchPlan, get_patch, matcher_config, place_like
+from imatcher_core.plugin.layer import resolve_estimator
+from imatcher_core.pose import mutual_top1_mask
 from imatcher_core.sinkhorn import log_optimal_transport
 
-__all__ = ["ADAPTER", "MATCHERS", "TAG", "detect", "extract_matches", "is_patched", "patch", "patched", "unpatch"]
+__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "MATCHERS", "TAG", "detect", "extract_matches", "extract_mutual_matches",
+           "is_patched", "patch", "patched", "unpatch"]
 
 TAG = "logdesc"
 MATCHERS = ("imatcher", "sinkhorn")
+#: What ``estimator="default"`` means per matcher: the paper's protocol for the iMatcher, LoGDesc's rule for Sinkhorn.
+DEFAULT_ESTIMATORS = {"imatcher": "mutual_top1", "sinkhorn": "native"}
 
 
 def extract_matches(log_scores: Tensor) -> dict[str, Tensor]:
@@ -59,6 +73,29 @@ def extract_matches(log_scores: Tensor) -> dict[str, Tensor]:
         "matches1": torch.where(valid1, max1.indices, max1.indices.new_tensor(-1)),
         "matching_scores0": torch.where(valid0, max0.values.exp(), zero),
         "matching_scores1": torch.where(valid1, max1.values.exp(), zero),
+    }
+
+
+def extract_mutual_matches(log_scores: Tensor) -> dict[str, Tensor]:
+    """Mutual top-1 matches from ``(B, N+1, M+1)`` log-scores with a dustbin (the dustbin is ignored).
+
+    Pair ``(i, j)`` is kept when ``j`` is row ``i``'s argmax and ``i`` column ``j``'s argmax over
+    the real entries (score above 0); confidence ``exp(score)``. The paper's binarisation.
+
+    Returns:
+        The keys of :func:`extract_matches`: ``matches0 (B, N)``, ``matches1 (B, M)`` (-1 =
+        unmatched), ``matching_scores0 (B, N)``, ``matching_scores1 (B, M)``.
+    """
+    scores = log_scores[:, :-1, :-1].exp()
+    keep = mutual_top1_mask(scores)
+    any0, any1 = keep.any(2), keep.any(1)
+    idx0, idx1 = keep.to(torch.uint8).argmax(2), keep.to(torch.uint8).argmax(1)
+    zero = scores.new_tensor(0.0)
+    return {
+        "matches0": torch.where(any0, idx0, idx0.new_tensor(-1)),
+        "matches1": torch.where(any1, idx1, idx1.new_tensor(-1)),
+        "matching_scores0": torch.where(any0, (scores * keep).amax(2), zero),
+        "matching_scores1": torch.where(any1, (scores * keep).amax(1), zero),
     }
 
 
@@ -87,7 +124,9 @@ def _forward(self: nn.Module, data: dict[str, Any], *args: Any, **kwargs: Any) -
         log_scores = result.with_dustbin(eps=options["eps"])
         output["imatcher_scores"] = result.scores
     output["scores"] = log_scores
-    output.update(extract_matches(log_scores))
+    rule = "native" if self.training else options["estimator"]
+    output.update(extract_mutual_matches(log_scores) if rule == "mutual_top1" else extract_matches(log_scores))
+    output["estimator"] = rule
     return output
 
 
@@ -103,8 +142,10 @@ def detect(model: nn.Module) -> None:
 
 
 def _options(root: nn.Module, matcher: str, *, k: int | None = None, config: IMatcherConfig | None = None,
-             dtype: torch.dtype = torch.float64, skip_sinkhorn: bool = True, eps: float = 1e-6) -> dict[str, Any]:
-    return {"k": k, "config": config, "dtype": dtype, "skip_sinkhorn": skip_sinkhorn, "eps": eps}
+             dtype: torch.dtype = torch.float64, skip_sinkhorn: bool = True, eps: float = 1e-6,
+             estimator: str = "default") -> dict[str, Any]:
+    return {"k": k, "config": config, "dtype": dtype, "skip_sinkhorn": skip_sinkhorn, "eps": eps,
+            "estimator": resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher])}
 
 
 def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
@@ -127,6 +168,7 @@ def patch(
     dtype: torch.dtype = torch.float64,
     skip_sinkhorn: bool = True,
     eps: float = 1e-6,
+    estimator: str = "default",
 ) -> nn.Module:
     """Replace LoGDesc_reg's Sinkhorn with iMatcher on one model instance.
 
@@ -141,16 +183,20 @@ def patch(
         dtype: the iMatcher's dtype; LoGDesc runs in float64.
         skip_sinkhorn: run the original forward with 0 Sinkhorn iterations (its output is replaced).
         eps: smallest unassigned mass of the dustbin entries.
+        estimator: the matches of an evaluation forward: ``"mutual_top1"`` (mutual top-1 pairs of
+            the assignment, the paper's), ``"native"`` (LoGDesc's rule against the dustbin) or
+            ``"default"`` (:data:`DEFAULT_ESTIMATORS`: mutual top-1 for the iMatcher, LoGDesc's
+            rule for Sinkhorn).
 
     Returns:
         ``model``, patched in place; the iMatcher is the child ``imatcher``. Patching again with the
         same options (and no ``imatcher``) is a no-op; other options re-patch.
 
     Raises:
-        ValueError: unknown matcher, not a LoGDesc_reg, or a model patched by another adapter.
+        ValueError: unknown matcher or estimator, not a LoGDesc_reg, or a model patched by another adapter.
     """
     return ADAPTER.patch(model, matcher, imatcher=imatcher, k=k, config=config, dtype=dtype,
-                         skip_sinkhorn=skip_sinkhorn, eps=eps)
+                         skip_sinkhorn=skip_sinkhorn, eps=eps, estimator=estimator)
 
 
 unpatch = ADAPTER.unpatch

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import copy
 
+import pytest
 import torch
 from imatcher_logdesc import estimate_transform, evaluate_mvp, extract_matches, is_patched, patch, patched, unpatch
+from imatcher_logdesc.adapter import extract_mutual_matches
 
 from imatcher_core.losses import gap_loss
 
@@ -49,8 +51,57 @@ def test_imatcher_float64_layout(logdesc_standin):
     assert model.config["sinkhorn_iterations"] == 50  # restored after the call
     rows = out["scores"].exp().sum(2)[:, :-1]
     torch.testing.assert_close(rows, torch.ones_like(rows), rtol=1e-6, atol=1e-6)  # mass + dustbin = 1
-    for key, value in extract_matches(out["scores"]).items():
+    # evaluation with the iMatcher: the paper's mutual top-1 pairs (the default estimator)
+    assert out["estimator"] == "mutual_top1"
+    for key, value in extract_mutual_matches(out["scores"]).items():
         torch.testing.assert_close(value, out[key])
+
+
+def test_mutual_matches_are_mutual_top1():
+    log_s = torch.log(torch.tensor([[[0.7, 0.1, 0.2], [0.6, 0.3, 0.1], [0.01, 0.02, 0.97]]], dtype=torch.float64))
+    out = extract_mutual_matches(log_s)  # 2x2 real block, last row/column the dustbin
+    assert out["matches0"].tolist() == [[0, -1]] and out["matches1"].tolist() == [[0, -1]]
+    torch.testing.assert_close(out["matching_scores0"], torch.tensor([[0.7, 0.0]], dtype=torch.float64))
+
+
+@pytest.mark.parametrize(("matcher", "estimator", "rule"), [
+    ("imatcher", "default", "mutual_top1"), ("sinkhorn", "default", "native"),
+    ("imatcher", "native", "native"), ("sinkhorn", "mutual_top1", "mutual_top1"),
+])
+def test_eval_estimator_defaults_and_switch(logdesc_standin, matcher, estimator, rule):
+    model = _model(logdesc_standin)
+    patch(model, matcher, k=4, estimator=estimator)
+    batch = logdesc_standin.make_batch(2)
+    with torch.no_grad():
+        out = model(batch)
+        train_out = model.train()(batch)
+    extract = extract_mutual_matches if rule == "mutual_top1" else extract_matches
+    assert out["estimator"] == rule and train_out["estimator"] == "native"  # training: LoGDesc's rule
+    for key, value in extract(out["scores"]).items():
+        torch.testing.assert_close(value, out[key])
+    model.eval()
+    assert evaluate_mvp(model, [batch])["estimator"] == rule
+    other = "native" if rule == "mutual_top1" else "mutual_top1"
+    assert evaluate_mvp(model, [batch], estimator=other)["estimator"] == other
+
+
+def test_unknown_estimator(logdesc_standin):
+    with pytest.raises(ValueError, match="estimator"):
+        patch(_model(logdesc_standin), k=4, estimator="argmax")
+
+
+def test_identical_clouds_untrained_imatcher_gets_mutual_matches(logdesc_standin):
+    # An untrained iMatcher on identical clouds: LoGDesc's rule may find (almost) nothing against
+    # the dustbin (here none); the mutual top-1 default keeps pairs.
+    model = _model(logdesc_standin)
+    patch(model, k=4)
+    batch = logdesc_standin.make_batch(3, n=20, m=20)
+    batch["pc1"] = batch["pc0"].clone()
+    batch["T_gt"] = torch.eye(4).repeat(2, 1, 1)
+    with torch.no_grad():
+        out = model(batch)
+    native = int((extract_matches(out["scores"])["matches0"] >= 0).sum())
+    assert int((out["matches0"] >= 0).sum()) > native == 0
 
 
 def test_training_gap_loss_backward(logdesc_standin):

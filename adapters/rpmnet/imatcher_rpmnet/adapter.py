@@ -25,8 +25,14 @@ own ``compute_rigid_transform`` instead (bit-level parity of the native Sinkhorn
 Matchers: ``"sinkhorn"``, RPMNet's own slack Sinkhorn (``imatcher_core.sinkhorn.rpm_sinkhorn``
 with the model's ``num_sk_iter`` and ``add_slack``; equal to the unpatched model), and
 ``"imatcher"`` (:class:`~imatcher_core.IMatcher`, ``feature_dim=96`` preset, ``input_dim`` = PPF
-width). ``binarize=True`` makes evaluation solve each iteration from mutual top-1 pairs (the
-paper's object-centric protocol); the default False keeps RPMNet's soft solve for both matchers.
+width).
+
+Evaluation pose (``estimator``, :data:`imatcher_core.plugin.layer.ESTIMATORS`): ``"mutual_top1"``
+solves each iteration from the mutual top-1 pairs of the assignment with a weighted Procrustes
+(the paper's object-centric protocol); ``"native"`` is RPMNet's soft solve (the rigid solve above
+on ``perm @ ref / rowsum`` with weights ``rowsum``). ``"default"``: ``"mutual_top1"`` for the
+iMatcher, ``"native"`` for RPMNet's Sinkhorn (the baseline's own estimator). Training always uses
+the soft solve. ``binarize=True/False`` is the older spelling of ``"mutual_top1"``/``"native"``.
 
 Device: everything follows the model's device (learning3d's PPFNet and RPMNet are device-agnostic).
 """
@@ -53,11 +59,13 @@ from imatcher_core.plugin.layer import (
     MatchRecord,
     iteration_weights,
     record_gap_loss,
+    resolve_estimator,
 )
 from imatcher_core.plugin.patching import PatchRecord, get_patch, original_class, unwrap_parallel
 from imatcher_core.pose import mutual_top1_procrustes
 
-__all__ = ["ADAPTER", "FLAVORS", "MATCHERS", "PRESETS", "SOLVERS", *training_api()]
+__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "MATCHERS", "PRESETS", "SOLVERS",
+           *training_api()]
 
 TAG = "rpmnet"
 _EPS = 1e-5  # RPMNet's denominator guard in the weighted reference
@@ -72,6 +80,10 @@ FLAVORS = {
 }
 MATCHERS = ("sinkhorn", "imatcher")
 SOLVERS = ("procrustes", "native")
+#: What ``estimator="default"`` means per matcher: the paper's protocol for the iMatcher, RPMNet's own for Sinkhorn.
+DEFAULT_ESTIMATORS = {"imatcher": "mutual_top1", "sinkhorn": "native"}
+#: Short names of the evaluation estimators, for result tables.
+ESTIMATOR_LABELS = {"mutual_top1": "mutual top-1 + weighted Procrustes", "native": "RPMNet soft solve"}
 
 #: Paper defaults ("Training parameters"): TUD-L RPMNet d=96, k=12, batch 16, 30 epochs, Adam 1e-4;
 #: RPMNet's 2 training / 5 evaluation iterations.
@@ -294,12 +306,13 @@ def _patched_forward_original(self: nn.Module, data: dict, num_iter: int = 1) ->
 # Public API
 
 
-def _options(net: nn.Module, matcher: str, *, preset: str = "tudl", binarize: bool = False,
-             solver: str = "procrustes", **config: Any) -> dict[str, Any]:
+def _options(net: nn.Module, matcher: str, *, preset: str = "tudl", binarize: bool | None = None,
+             estimator: str = "default", solver: str = "procrustes", **config: Any) -> dict[str, Any]:
     check_choice("preset", preset, sorted(PRESETS))
     check_choice("solver", solver, SOLVERS)
     check_config_overrides(config)
-    return {"preset": preset, "binarize": bool(binarize), "solver": solver, **config}
+    chosen = resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher], binarize)
+    return {"preset": preset, "binarize": chosen == "mutual_top1", "solver": solver, **config}
 
 
 def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
@@ -341,7 +354,8 @@ def patch(
     matcher: str = "imatcher",
     *,
     preset: str = "tudl",
-    binarize: bool = False,
+    binarize: bool | None = None,
+    estimator: str = "default",
     solver: str = "procrustes",
     **config: Any,
 ) -> nn.Module:
@@ -357,7 +371,10 @@ def patch(
             ``DistributedDataParallel`` holding one).
         matcher: ``"imatcher"`` or ``"sinkhorn"`` (RPMNet's own).
         preset: a key of :data:`PRESETS` (the iMatcher's ``feature_dim`` and ``k``).
-        binarize: in evaluation mode, solve each iteration from the mutual top-1 pairs.
+        binarize: older spelling of ``estimator``: True ``"mutual_top1"``, False ``"native"``.
+        estimator: the evaluation pose: ``"default"`` (``"mutual_top1"`` for the iMatcher,
+            ``"native"`` for Sinkhorn), ``"mutual_top1"`` (mutual top-1 pairs + weighted
+            Procrustes, each iteration) or ``"native"`` (RPMNet's soft solve).
         solver: ``"procrustes"`` (weighted_procrustes, default) or ``"native"`` (the model's
             ``compute_rigid_transform``).
         **config: :class:`~imatcher_core.IMatcherConfig` overrides (``k=...``, ``feature_dim=...``,
@@ -367,10 +384,11 @@ def patch(
         ``net`` (patched).
 
     Raises:
-        TypeError: unsupported model, or unknown option. ValueError: unknown matcher/preset/solver,
-        or the model is patched by another adapter.
+        TypeError: unsupported model, or unknown option. ValueError: unknown matcher/preset/solver/
+        estimator, ``binarize`` contradicting ``estimator``, or the model is patched by another adapter.
     """
-    return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, solver=solver, **config)
+    return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, estimator=estimator, solver=solver,
+                         **config)
 
 
 unpatch, is_patched, patched = ADAPTER.unpatch, ADAPTER.is_patched, ADAPTER.patched

@@ -153,6 +153,49 @@ def test_binarized_evaluation_runs():
     assert torch.isfinite(out["est_T"]).all()
 
 
+def _solve_from_last_perm(net, src, tgt, estimator):
+    """The pose the last iteration's assignment gives under ``estimator`` (recomputed here)."""
+    from imatcher_core.geometry import weighted_procrustes
+    from imatcher_core.pose import mutual_top1_procrustes
+
+    out = _run(net, src, tgt, 1)
+    perm = out["perm_matrices"][-1]
+    if estimator == "mutual_top1":
+        return mutual_top1_procrustes(perm, src[..., :3], tgt[..., :3])[0], out["est_T"]
+    weighted = perm @ tgt[..., :3] / (perm.sum(2, keepdim=True) + 1e-5)
+    return weighted_procrustes(src[..., :3], weighted, perm.sum(2)), out["est_T"]
+
+
+@pytest.mark.parametrize(("matcher", "estimator", "expected"), [
+    ("imatcher", "default", "mutual_top1"), ("sinkhorn", "default", "native"),
+    ("imatcher", "native", "native"), ("sinkhorn", "mutual_top1", "mutual_top1"),
+])
+def test_eval_estimator_defaults_per_matcher_and_switch(matcher, estimator, expected):
+    net = _model().eval()
+    kwargs = {"k": 4, "feature_dim": 16} if matcher == "imatcher" else {}
+    imatcher_rpmnet.patch(net, matcher=matcher, estimator=estimator, **kwargs)
+    assert net.imatcher.estimator == expected
+    src, tgt, _ = _pair()
+    want, got = _solve_from_last_perm(net, src, tgt, expected)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    other = "native" if expected == "mutual_top1" else "mutual_top1"
+    want_other, _ = _solve_from_last_perm(net, src, tgt, other)
+    assert (want_other - want).abs().max() > 1e-4  # the two estimators differ here: the test can fail
+
+
+def test_estimator_options_validated_and_legacy_binarize():
+    net = _model()
+    with pytest.raises(ValueError, match="estimator"):
+        imatcher_rpmnet.patch(net, matcher="sinkhorn", estimator="soft")
+    with pytest.raises(ValueError, match="contradicts"):
+        imatcher_rpmnet.patch(net, matcher="sinkhorn", estimator="native", binarize=True)
+    imatcher_rpmnet.patch(net, matcher="sinkhorn", binarize=True)
+    assert net.imatcher.estimator == "mutual_top1"
+    layer = net.imatcher
+    imatcher_rpmnet.patch(net, matcher="sinkhorn", estimator="mutual_top1")  # same options: no-op
+    assert net.imatcher is layer
+
+
 # ----------------------------------------------------------------------------------------------
 # Modules and checkpoints
 
