@@ -15,6 +15,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("imatcher_core.experiments.bench", "time and memory of IMatcher against the Sinkhorn layers"),
     "train": ("imatcher_core.experiments.train", "train a patched DCP/RPMNet with the gap loss"),
     "compare": ("imatcher_core.experiments.compare", "A/B: Sinkhorn vs iMatcher on the same model, data and seed"),
+    "data-stats": ("imatcher_core.experiments.data_stats", "share of points the gap loss labels matched, per radius"),
 }
 
 

@@ -150,7 +150,8 @@ class TrainConfig:
     lr_decay_every: int = 1  # epochs between decays (paper: 1 on 3DMatch, 4 on KITTI)
     weight_decay: float | None = None  # preset: 0
     grad_clip: float | None = None  # max gradient norm, None for no clipping
-    gap_threshold: float | None = None  # GT match radius of the gap loss; preset: 0.05 (data units)
+    gap_threshold: float | None = None  # GT match radius of the gap loss (data units); None: preset, else the
+    # data's default (data_stats.default_match_radius: 2 x the median GT distance to the nearest target point)
     gap_margin: float | None = None  # MDGAT gap; preset: 0.5
     pose_loss_weight: float = 0.0  # add the baseline's own pose loss with this weight
     matcher_config: dict[str, Any] = field(default_factory=dict)  # IMatcherConfig overrides (d, k, ablation switches)
@@ -226,6 +227,10 @@ def _preset(adapter: ModuleType, name: str) -> Any:
     return presets[name]
 
 
+def _optional_float(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
 def resolve_hparams(cfg: TrainConfig, adapter: ModuleType) -> dict[str, Any]:
     """The preset values with the config's overrides applied."""
     p = _preset(adapter, cfg.preset)
@@ -234,9 +239,8 @@ def resolve_hparams(cfg: TrainConfig, adapter: ModuleType) -> dict[str, Any]:
         "batch_size": int(cfg.batch_size if cfg.batch_size is not None else p.batch_size),
         "lr": float(cfg.lr if cfg.lr is not None else p.lr),
         "weight_decay": float(cfg.weight_decay if cfg.weight_decay is not None else getattr(p, "weight_decay", 0.0)),
-        "gap_threshold": float(
-            cfg.gap_threshold if cfg.gap_threshold is not None else getattr(p, "match_threshold", 0.05)
-        ),
+        "gap_threshold": _optional_float(cfg.gap_threshold if cfg.gap_threshold is not None
+                                         else getattr(p, "match_threshold", None)),  # None: from the data
         "gap_margin": float(cfg.gap_margin if cfg.gap_margin is not None else getattr(p, "gap_margin", 0.5)),
         "lr_decay": float(cfg.lr_decay),
         "lr_decay_every": int(cfg.lr_decay_every),
@@ -472,6 +476,10 @@ def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | Non
         out.mkdir(parents=True, exist_ok=True)
     cfg_dict = cfg.to_dict()
     bundle = data or resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
+    if hp["gap_threshold"] is None:  # the data's default radius (point density), see .data_stats
+        from .data_stats import default_match_radius
+
+        hp["gap_threshold"] = default_match_radius(bundle.train)
     net, fingerprint = build_patched_model(cfg, adapter_mod)
     net.to(info.device)
     params = [p for p in net.parameters() if p.requires_grad]
@@ -807,7 +815,9 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--lr-decay", type=float, default=0.95)
     g.add_argument("--lr-decay-every", type=int, default=1)
     g.add_argument("--grad-clip", type=float, default=None)
-    g.add_argument("--gap-threshold", type=float, default=None, help="GT match radius of the gap loss")
+    g.add_argument("--gap-threshold", type=float, default=None,
+                   help="GT match radius of the gap loss (default: from the data's point density, "
+                   "see imatcher data-stats)")
     g.add_argument("--gap-margin", type=float, default=None)
     g.add_argument("--pose-loss-weight", type=float, default=0.0, help="add the baseline's own pose loss")
     g.add_argument("--estimator", choices=("default", "mutual_top1", "native"), default="default",

@@ -43,7 +43,8 @@ class AdapterPreset:
     weight_decay: float = 0.0
     loss: str = "gap"  # MDGAT gap loss (paper)
     gap_margin: float = 0.5  # MDGAT's gamma
-    match_threshold: float = 0.05  # GT match radius for the gap loss (units of the data; adapter's choice)
+    match_threshold: float | None = None  # GT match radius of the gap loss (data units); None: from the data's
+    # point density (imatcher_core.experiments.data_stats.default_match_radius; no upstream radius exists)
     emb_dims: int = 512  # backbone width used by build_model
     train_iterations: int | None = None  # RPMNet: iterations in training (2), None for DCP
     eval_iterations: int | None = None  # RPMNet: iterations in evaluation (5), None for DCP

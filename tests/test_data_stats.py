@@ -1,0 +1,84 @@
+"""The gap loss's GT match radius: matched fractions, the density-based default, ``imatcher data-stats``."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from imatcher_core.experiments import data_stats
+from imatcher_core.experiments.cli import SUBCOMMANDS, build_parser
+from imatcher_core.geometry import apply_transform, random_transform
+
+
+class _Pairs(torch.utils.data.Dataset):
+    """Source points on a grid plane; target = the grid at ``step`` spacing, offset by half a step, GT-moved."""
+
+    def __init__(self, step: float, count: int = 3) -> None:
+        self.items = []
+        g = torch.Generator().manual_seed(0)
+        for _ in range(count):
+            xs = torch.arange(10, dtype=torch.float64) * step
+            grid = torch.stack(torch.meshgrid(xs, xs, indexing="ij"), -1).reshape(-1, 2)
+            tgt_local = torch.cat([grid, torch.zeros(len(grid), 1, dtype=torch.float64)], 1)
+            src = tgt_local[:50] + torch.tensor([step / 2, 0.0, 0.0], dtype=torch.float64)  # half a step off
+            gt = random_transform(1, generator=g).double()[0]
+            tgt = apply_transform(gt[None], torch.cat([tgt_local, tgt_local[:5]])[None])[0]  # with repeats
+            self.items.append({"src": src, "tgt": tgt, "transform": gt})
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> dict:
+        return self.items[i]
+
+
+def test_density_measures_and_default_radius():
+    ds = _Pairs(step=0.1)
+    assert data_stats.mean_spacing(ds) == pytest.approx(0.1, rel=1e-6)  # repeated points count once
+    assert data_stats.median_gt_distance(ds) == pytest.approx(0.05, rel=1e-6)
+    assert data_stats.default_match_radius(ds) == pytest.approx(data_stats.RADIUS_FACTOR * 0.05, rel=1e-6)
+
+
+def test_matched_fractions_per_radius():
+    ds = _Pairs(step=0.1)
+    tight, default = data_stats.matched_fractions(ds, [0.04, data_stats.default_match_radius(ds)])
+    assert tight.mean == 0.0 and tight.worst == 0.0  # every source point is half a step from the target
+    assert default.mean == 1.0 and default.worst == 1.0 and len(default.fractions) == 3
+
+
+def test_empty_dataset_is_a_clear_error():
+    with pytest.raises(ValueError, match="no pairs"):
+        data_stats.median_gt_distance(_Pairs(0.1, count=0))
+
+
+def test_data_stats_command(tmp_path, capsys, monkeypatch):
+    assert "data-stats" in SUBCOMMANDS
+    args = build_parser().parse_args(["data-stats", "--num-src", "32", "--num-tgt", "64", "--pairs", "2",
+                                      "--radius", "0.05", "0.1", "--cache-dir", str(tmp_path)])
+    real = data_stats.DataOptions  # a tiny synthetic set: smaller generator sizes
+
+    monkeypatch.setattr(data_stats, "DataOptions", lambda **kw: real(synth_train_frames=1, synth_test_frames=1,
+                                                                     synth_image_size=(160, 120), **kw))
+    assert args._run(args) == 0
+    out = capsys.readouterr().out
+    assert "default radius" in out and "| 0.0500 |" in out and "| 0.1000 |" in out
+    assert "matched (worst)" in out
+
+
+def test_training_uses_the_data_default_radius(tmp_path):
+    pytest.importorskip("learning3d")
+    from imatcher_core.experiments.datasets import DataOptions, resolve_data
+    from imatcher_core.experiments.train import TrainConfig, _set_up, resolve_hparams
+
+    opts = DataOptions(num_src=32, num_tgt=32, synth_train_frames=1, synth_test_frames=1, synth_image_size=(160, 120))
+    cfg = TrainConfig(adapter="dcp", data_options=opts, epochs=1, batch_size=2, model_overrides={"emb_dims": 16},
+                      matcher_config={"feature_dim": 16, "k": 4}, out_dir=str(tmp_path / "run"),
+                      cache_dir=str(tmp_path / "cache"), progress=False)
+    from imatcher_core.experiments.train import load_adapter
+
+    assert resolve_hparams(cfg, load_adapter("dcp"))["gap_threshold"] is None  # no preset radius
+    run = _set_up(cfg, None, None, None)
+    bundle = resolve_data(None, opts, cache_dir=tmp_path / "cache")
+    assert run.hp["gap_threshold"] == pytest.approx(data_stats.default_match_radius(bundle.train))
+    fixed = _set_up(TrainConfig(**{**cfg.__dict__, "gap_threshold": 0.07}), None, None, None)
+    assert fixed.hp["gap_threshold"] == 0.07
