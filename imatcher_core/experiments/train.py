@@ -159,10 +159,12 @@ class TrainConfig:
     lr_decay_every: int = 1  # epochs between decays (paper: 1 on 3DMatch, 4 on KITTI)
     weight_decay: float | None = None  # preset: 0
     grad_clip: float | None = None  # max gradient norm, None for no clipping
-    gap_threshold: float | None = None  # GT match radius of the gap loss; preset: 0.05 (data units)
+    gap_threshold: float | None = None  # GT match radius of the gap loss (data units); None: preset, else the
+    # data's default (data_stats.default_match_radius: 2 x the median GT distance to the nearest target point)
     gap_margin: float | None = None  # MDGAT gap; preset: 0.5
     pose_loss_weight: float = 0.0  # add the baseline's own pose loss with this weight
     matcher_config: dict[str, Any] = field(default_factory=dict)  # IMatcherConfig overrides (d, k, ablation switches)
+    estimator: str = "default"  # evaluation pose: "default" (per matcher), "mutual_top1" or "native" (adapter.patch)
     ablation: str | None = None  # paper ablation row "a".."e" (iMatcher only)
     model_overrides: dict[str, Any] = field(default_factory=dict)  # build_model overrides (emb_dims, ...)
     seed: int = 0
@@ -244,9 +246,11 @@ def _check_ranges(cfg: TrainConfig, hp: dict[str, Any]) -> None:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
     if int(cfg.num_workers) != cfg.num_workers or cfg.num_workers < 0:
         raise ValueError(f"num_workers must be an integer >= 0, got {cfg.num_workers!r}")
-    checks = [("lr", hp["lr"], 0.0, False), ("gap_threshold", hp["gap_threshold"], 0.0, False),
+    checks = [("lr", hp["lr"], 0.0, False),
               ("gap_margin", hp["gap_margin"], 0.0, True), ("weight_decay", hp["weight_decay"], 0.0, True),
               ("pose_loss_weight", float(cfg.pose_loss_weight), 0.0, True)]  # fmt: skip
+    if hp["gap_threshold"] is not None:  # None: chosen from the data's point density
+        checks.append(("gap_threshold", hp["gap_threshold"], 0.0, False))
     if cfg.grad_clip is not None:
         checks.append(("grad_clip", float(cfg.grad_clip), 0.0, False))
     for name, value, low, closed in checks:
@@ -254,6 +258,10 @@ def _check_ranges(cfg: TrainConfig, hp: dict[str, Any]) -> None:
             raise ValueError(f"{name} must be a finite number {'>=' if closed else '>'} {low:g}, got {value!r}")
     if not (0.0 < hp["lr_decay"] <= 1.0):
         raise ValueError(f"lr_decay must be in (0, 1], got {hp['lr_decay']!r}")
+
+
+def _optional_float(value: Any) -> float | None:
+    return None if value is None else float(value)
 
 
 def resolve_hparams(cfg: TrainConfig, adapter: ModuleType) -> dict[str, Any]:
@@ -269,9 +277,8 @@ def resolve_hparams(cfg: TrainConfig, adapter: ModuleType) -> dict[str, Any]:
         "batch_size": int(cfg.batch_size if cfg.batch_size is not None else p.batch_size),
         "lr": float(cfg.lr if cfg.lr is not None else p.lr),
         "weight_decay": float(cfg.weight_decay if cfg.weight_decay is not None else getattr(p, "weight_decay", 0.0)),
-        "gap_threshold": float(
-            cfg.gap_threshold if cfg.gap_threshold is not None else getattr(p, "match_threshold", 0.05)
-        ),
+        "gap_threshold": _optional_float(cfg.gap_threshold if cfg.gap_threshold is not None
+                                         else getattr(p, "match_threshold", None)),  # None: from the data
         "gap_margin": float(cfg.gap_margin if cfg.gap_margin is not None else getattr(p, "gap_margin", 0.5)),
         "lr_decay": float(cfg.lr_decay),
         "lr_decay_every": int(cfg.lr_decay_every),
@@ -336,7 +343,8 @@ def build_patched_model(cfg: TrainConfig, adapter: ModuleType | None = None) -> 
     net = adapter.build_model(cfg.preset, **cfg.model_overrides)
     fingerprint = state_fingerprint(net.state_dict())
     torch.manual_seed(cfg.seed + 1)
-    adapter.patch(net, cfg.matcher, preset=cfg.preset, **matcher_options(cfg))
+    estimator = {} if cfg.estimator == "default" else {"estimator": cfg.estimator}
+    adapter.patch(net, cfg.matcher, preset=cfg.preset, **estimator, **matcher_options(cfg))
     return net, fingerprint
 
 
@@ -487,7 +495,7 @@ def reconcile_log(path: Path, epochs_done: int) -> list[dict[str, Any]]:
 def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
     """The config entries that must match for a resume to continue the same run."""
     ignore = {"resume", "out_dir", "stop_after_epochs", "stop_after_steps", "progress", "num_workers",
-              "cache_dir", "device", "save_every_steps", "threads"}  # fmt: skip
+              "cache_dir", "device", "save_every_steps", "threads", "estimator"}  # fmt: skip
     return {k: v for k, v in cfg.items() if k not in ignore}
 
 
@@ -578,6 +586,10 @@ def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | Non
         out.mkdir(parents=True, exist_ok=True)
     cfg_dict = cfg.to_dict()
     bundle = data or resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
+    if hp["gap_threshold"] is None:  # the data's default radius (point density), see .data_stats
+        from .data_stats import default_match_radius
+
+        hp["gap_threshold"] = default_match_radius(bundle.train)
     net, fingerprint = build_patched_model(cfg, adapter_mod)
     net.to(info.device)
     params = [p for p in net.parameters() if p.requires_grad]
@@ -962,10 +974,15 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--lr-decay", type=float_in(0.0, 1.0), default=0.95, help="in (0, 1]")
     g.add_argument("--lr-decay-every", type=_POS, default=1)
     g.add_argument("--grad-clip", type=float_in(0.0), default=None)
-    g.add_argument("--gap-threshold", type=float_in(0.0), default=None, help="GT match radius of the gap loss")
+    g.add_argument("--gap-threshold", type=float_in(0.0), default=None,
+                   help="GT match radius of the gap loss (default: from the data's point density, "
+                   "see imatcher data-stats)")
     g.add_argument("--gap-margin", type=float_in(0.0, low_open=False), default=None)
     g.add_argument("--pose-loss-weight", type=float_in(0.0, low_open=False), default=0.0,
                    help="add the baseline's own pose loss")
+    g.add_argument("--estimator", choices=("default", "mutual_top1", "native"), default="default",
+                   help="evaluation pose of both arms: default (mutual top-1 + weighted Procrustes for the iMatcher, "
+                   "the baseline's own for Sinkhorn), mutual_top1 or native (the baseline's own)")
     g.add_argument("--matcher-d", type=_POS, default=None, help="iMatcher feature_dim d")
     g.add_argument("--matcher-k", type=_POS, default=None, help="iMatcher graph neighbours k")
     g.add_argument("--emb-dims", type=_POS, default=None, help="backbone width (DCP)")
@@ -1030,6 +1047,7 @@ def config_from_args(
         lr_decay_every=args.lr_decay_every,
         pose_loss_weight=args.pose_loss_weight,
         matcher_config=mcfg,
+        estimator=getattr(args, "estimator", "default"),
         model_overrides=mover,
         ablation=getattr(args, "ablation", None) if ablation == "args" else ablation,
         seed=args.seed,
