@@ -72,9 +72,12 @@ def dual_softmax_normalisers(logits: Tensor) -> tuple[Tensor, Tensor]:
     col_sum = torch.bmm(row_weight.transpose(1, 2), shifted).squeeze(1)  # (B, N)
     info = torch.finfo(logits.dtype)
     too_small = col_sum < info.tiny * logits.shape[1] / info.eps
-    col_lse = col_sum.log() + top.squeeze(2)
     if bool(too_small.any()):
-        col_lse = torch.where(too_small, logits.logsumexp(dim=1), col_lse)
+        # log of 1 where recomputed: log(0) would give an infinite gradient that the where turns into NaN
+        safe = col_sum.masked_fill(too_small, 1.0).log() + top.squeeze(2)
+        col_lse = torch.where(too_small, logits.logsumexp(dim=1), safe)
+    else:
+        col_lse = col_sum.log() + top.squeeze(2)
     return row_lse, col_lse
 
 

@@ -350,6 +350,14 @@ def _randomised(cfg, dtype, seed=0):
                 buf.normal_()
             elif name.endswith("running_var"):
                 buf.uniform_(0.2, 3.0)
+        if cfg.score_scale == "none":
+            # These perturbed weights give |S_hat| ~ 150 without the 1/sqrt(d): a dual softmax that is
+            # one-hot to float32 precision and a guided Procrustes on the edge of degeneracy, where the
+            # two implementations' roundings legitimately take different branches. Scaling the
+            # descriptors by d^(-1/4) keeps S_hat in the range these tests had with the 1/sqrt(d) scaling.
+            last = fused_matcher.local.out if fused_matcher.local is not None else fused_matcher.input_proj
+            last.weight.mul_(cfg.feature_dim**-0.25)
+            last.bias.mul_(cfg.feature_dim**-0.25)
     reference_matcher = IMatcher(cfg.replace(implementation="reference")).to(dtype)
     reference_matcher.load_state_dict(fused_matcher.state_dict())
     return reference_matcher, fused_matcher
@@ -403,6 +411,10 @@ def _assert_same(got, want, tol):
             assert torch.equal(a, b), key
             continue
         scale = max(1.0, b.abs().max().item())
+        if key.startswith("grad/compat.linears.") and key.endswith(".bias"):
+            # the bias before a training-mode BatchNorm cancels: its gradient is 0 up to the rounding
+            # of sums of terms at the scale of its layer's weight gradient
+            scale = max(scale, want[key[: -len("bias")] + "weight"].abs().max().item())
         err = (a - b).abs().max().item()
         assert err <= tol * scale, f"{key}: |fused - reference| = {err:.3g} > {tol * scale:.3g}"
 
@@ -890,3 +902,97 @@ class TestAssignment:
         if dtype == torch.float64:
             y = (torch.randn(2, 6, 7, dtype=dtype) * 4).requires_grad_()
             assert torch.autograd.gradcheck(dual_softmax_normalisers, (y,))
+
+
+class TestScoreScale:
+    """S_hat is the paper's ``(h_i)^T h_j`` by default; ``score_scale="sqrt_d"`` (ours) divides by sqrt(d)."""
+
+    def test_default_is_the_paper_and_unknown_is_rejected(self):
+        from imatcher_core.matcher.config import SCORE_SCALES
+
+        assert IMatcherConfig().score_scale == "none"
+        assert SCORE_SCALES == ("none", "sqrt_d")
+        for bad in ("sqrt", "1/sqrt(d)", 16.0, None):
+            with pytest.raises(ValueError, match="score_scale"):
+                IMatcherConfig(score_scale=bad)
+
+    def test_presets_ablations_and_adapters_get_the_default(self):
+        import imatcher_dcp
+        import imatcher_rpmnet
+
+        from imatcher_core.matcher import PRESETS
+        from imatcher_core.plugin import matcher_config
+
+        configs = [IMatcherConfig.preset(name) for name in PRESETS]
+        configs += [IMatcherConfig.ablation(row) for row in ABLATIONS]
+        configs += [p.matcher for adapter in (imatcher_dcp, imatcher_rpmnet) for p in adapter.PRESETS.values()]
+        configs += [matcher_config(None, name, k=None, width=132) for name in ("3dmatch", "kitti", "mvp_rg")]
+        assert configs and all(cfg.score_scale == "none" for cfg in configs)
+        assert IMatcherConfig.preset("kitti", score_scale="sqrt_d").score_scale == "sqrt_d"
+
+    def test_cli_flag_reaches_the_matcher_options(self):
+        import argparse
+
+        from imatcher_core.experiments.train import add_arguments, config_from_args, matcher_options
+
+        parser = argparse.ArgumentParser()
+        add_arguments(parser)
+        assert "score_scale" not in matcher_options(config_from_args(parser.parse_args(["--quick"])))
+        cfg = config_from_args(parser.parse_args(["--quick", "--score-scale", "sqrt_d"]))
+        assert matcher_options(cfg)["score_scale"] == "sqrt_d"
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--score-scale", "16"])
+
+    @pytest.mark.parametrize("implementation", ["reference", "fused"])
+    @pytest.mark.parametrize("score_scale", ["none", "sqrt_d"])
+    def test_initial_scores_are_the_inner_products(self, implementation, score_scale):
+        d = 16
+        cfg = IMatcherConfig(feature_dim=d, k=4, num_groups=4, implementation=implementation, score_scale=score_scale)
+        torch.manual_seed(0)
+        matcher = IMatcher(cfg).double().eval()
+        src, tgt, fs, ft = _grid_pair(2, 20, 18, d, torch.float64, seed=9)
+        out = matcher(src, tgt, fs, ft)
+        inner = torch.einsum("bmd,bnd->bmn", out.src_descriptors, out.tgt_descriptors)
+        want = inner / math.sqrt(d) if score_scale == "sqrt_d" else inner
+        torch.testing.assert_close(out.initial_scores, want, rtol=1e-12, atol=1e-12)
+        # the final S is the dual softmax of that S_hat, weighted by tau (Eq. imatcher_eq_softmax)
+        dual = torch.softmax(want, dim=2) * torch.softmax(want, dim=1)
+        tau = out.src_matchability[:, :, None] * out.tgt_matchability[:, None, :]
+        torch.testing.assert_close(out.scores, tau * dual, rtol=1e-9, atol=1e-12)
+
+    @pytest.mark.parametrize("score_scale", ["none", "sqrt_d"])
+    @pytest.mark.parametrize("training", [False, True], ids=["eval", "train"])
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+    def test_reference_equals_fused(self, score_scale, training, dtype):
+        cfg = IMatcherConfig(feature_dim=16, k=5, num_groups=4, score_scale=score_scale)
+        reference_matcher, fused_matcher = _randomised(cfg, dtype, seed=10)
+        inputs = _grid_pair(2, 30, 26, 16, dtype, seed=11)
+        src_mask, tgt_mask = torch.ones(2, 30, dtype=torch.bool), torch.ones(2, 26, dtype=torch.bool)
+        src_mask[1, 21:] = False
+        masks = (src_mask, tgt_mask)
+        _assert_same(_run(fused_matcher, inputs, masks, training), _run(reference_matcher, inputs, masks, training),
+                     _TOLERANCE[dtype])
+
+    def test_the_two_settings_differ(self):
+        torch.manual_seed(0)
+        paper = IMatcher(IMatcherConfig(feature_dim=16, k=4, num_groups=4)).double().eval()
+        ours = IMatcher(paper.config.replace(score_scale="sqrt_d")).double().eval()
+        ours.load_state_dict(paper.state_dict())
+        inputs = _grid_pair(1, 20, 18, 16, torch.float64, seed=12)
+        a, b = paper(*inputs), ours(*inputs)
+        torch.testing.assert_close(a.initial_scores, 4.0 * b.initial_scores, rtol=1e-12, atol=1e-12)
+        assert (a.scores - b.scores).abs().max() > 1e-3
+
+    def test_widely_spread_scores_have_finite_gradients_in_float32(self):
+        """Unscaled S_hat spreads over more than float32's ~87 nats: the column normalisers' fallback stays finite."""
+        logits = torch.tensor([[[100.0, -100.0, 3.0], [-100.0, -150.0, 2.0]]], requires_grad=True)
+        masks = torch.ones(1, 2, dtype=torch.bool), torch.ones(1, 3, dtype=torch.bool)
+        zeros = torch.zeros(1, 2), torch.zeros(1, 3)
+        log_s = log_dual_softmax_assignment(logits, *zeros, *masks)
+        (log_s * torch.linspace(0.5, 1.5, 6).view(1, 2, 3)).sum().backward()
+        assert torch.isfinite(logits.grad).all()
+        wide = logits.detach().double().requires_grad_(True)
+        want = log_dual_softmax_assignment(wide, *(z.double() for z in zeros), *masks)
+        (want * torch.linspace(0.5, 1.5, 6, dtype=torch.float64).view(1, 2, 3)).sum().backward()
+        torch.testing.assert_close(log_s.double(), want, rtol=1e-6, atol=1e-4)
+        torch.testing.assert_close(logits.grad.double(), wide.grad, rtol=1e-6, atol=1e-6)

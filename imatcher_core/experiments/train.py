@@ -49,6 +49,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
 from ..geometry import apply_transform
+from ..matcher.config import SCORE_SCALES
 from ..precision import exact_matmul
 from . import registry
 from .checkpoint import (
@@ -810,6 +811,8 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--pose-loss-weight", type=float, default=0.0, help="add the baseline's own pose loss")
     g.add_argument("--matcher-d", type=int, default=None, help="iMatcher feature_dim d")
     g.add_argument("--matcher-k", type=int, default=None, help="iMatcher graph neighbours k")
+    g.add_argument("--score-scale", choices=SCORE_SCALES, default=None,
+                   help="iMatcher S_hat scaling: none (the paper, default) or sqrt_d (ours: / sqrt(d))")
     g.add_argument("--emb-dims", type=int, default=None, help="backbone width (DCP)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--device", default="auto")
@@ -856,6 +859,8 @@ def config_from_args(
         mcfg["feature_dim"] = args.matcher_d
     if args.matcher_k is not None:
         mcfg["k"] = args.matcher_k
+    if getattr(args, "score_scale", None) is not None:
+        mcfg["score_scale"] = args.score_scale
     if getattr(args, "emb_dims", None) is not None:
         mover["emb_dims"] = args.emb_dims
     for key in ("epochs", "batch_size", "lr", "gap_threshold", "gap_margin", "grad_clip"):

@@ -5,11 +5,16 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
-__all__ = ["ABLATIONS", "IMPLEMENTATIONS", "PRESETS", "IMatcherConfig"]
+__all__ = ["ABLATIONS", "IMPLEMENTATIONS", "PRESETS", "SCORE_SCALES", "IMatcherConfig"]
 
 #: Values of :attr:`IMatcherConfig.implementation`: the optimised path (:mod:`.fused`) and the plain
 #: definition (:mod:`.reference`); the same function.
 IMPLEMENTATIONS = ("fused", "reference")
+
+#: Values of :attr:`IMatcherConfig.score_scale`, the scaling of the initial scores S_hat:
+#: ``"none"``, the paper's ``S_hat_ij = (h_i)^T h_j`` (Eq. imatcher_eq_intermediate_matrix), and
+#: ``"sqrt_d"``, ours (the DCP/GeoTransformer scaling), ``S_hat_ij = (h_i)^T h_j / sqrt(d)``.
+SCORE_SCALES = ("none", "sqrt_d")
 
 
 @dataclass(frozen=True)
@@ -28,6 +33,7 @@ class IMatcherConfig:
     sigma_init: float = 5.0  # initial FOSC temperature; learned as exp(log_sigma)
     procrustes_eps: float = 1e-6  # degeneracy threshold of the guided Procrustes
     implementation: str = "fused"  # "fused" (optimised kernels, the default) or "reference" (the plain definition)
+    score_scale: str = "none"  # S_hat scaling: "none" (paper: (h_i)^T h_j) or "sqrt_d" (ours: / sqrt(d))
 
     def __post_init__(self) -> None:
         d = self.feature_dim
@@ -43,6 +49,8 @@ class IMatcherConfig:
             raise ValueError(f"sigma_init must be positive, got {self.sigma_init}")
         if self.implementation not in IMPLEMENTATIONS:
             raise ValueError(f"implementation must be one of {IMPLEMENTATIONS}, got {self.implementation!r}")
+        if self.score_scale not in SCORE_SCALES:
+            raise ValueError(f"score_scale must be one of {SCORE_SCALES}, got {self.score_scale!r}")
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> IMatcherConfig:

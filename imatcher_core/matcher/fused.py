@@ -624,9 +624,11 @@ def describe_pair(
     return both[: src_feats.shape[0]], both[src_feats.shape[0] :]
 
 
-def initial_scores(src_desc: Tensor, tgt_desc: Tensor) -> Tensor:
-    """S_hat = <h_i, h_j> / sqrt(d) with the scale on the smaller operand: ``(B, M, d) x (B, N, d) -> (B, M, N)``."""
-    return (src_desc / math.sqrt(src_desc.shape[-1])) @ tgt_desc.transpose(1, 2)
+def initial_scores(src_desc: Tensor, tgt_desc: Tensor, score_scale: str = "none") -> Tensor:
+    """:func:`.reference.initial_scores`: ``(B, M, d) x (B, N, d) -> (B, M, N)``; any ``1/sqrt(d)`` on one operand."""
+    if score_scale == "sqrt_d":
+        src_desc = src_desc / math.sqrt(src_desc.shape[-1])
+    return src_desc @ tgt_desc.transpose(1, 2)
 
 
 # ----------------------------------------------------------------------------------------------

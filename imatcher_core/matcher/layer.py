@@ -41,9 +41,10 @@ Choices where the paper is silent:
 
 Where we deviate from the paper:
 
-* Initial scores ``S_hat = <h_i, h_j> / sqrt(d)`` (the DCP/GeoTransformer scaling); the paper
-  defines ``S_hat_ij = (h_i)^T h_j`` with no ``1/sqrt(d)``. Every use of S_hat (the guided
-  Procrustes and the dual softmax of the final S) sees the scaled one.
+* Only when chosen, ``IMatcherConfig(score_scale="sqrt_d")``: initial scores
+  ``S_hat = <h_i, h_j> / sqrt(d)`` (the DCP/GeoTransformer scaling; at d = 256 it divides the dual
+  softmax's initial logits by 16). The default, ``"none"``, is the paper's ``S_hat_ij = (h_i)^T h_j``.
+  Every use of S_hat (the guided Procrustes and the dual softmax of the final S) sees the chosen one.
 * Distances in FOSC are ``sqrt(max(d^2, eps))`` (eps the dtype's), so that the gradient stays
   finite at 0: distances below ``sqrt(eps)`` read as ``sqrt(eps)``.
 """
@@ -430,10 +431,10 @@ class IMatcher(nn.Module):
         # 1. Local consistency (GCNN) -> S_hat; the fused path shares its dual-softmax normalisers.
         src_desc, tgt_desc = self.describe_pair(src_feats, tgt_feats, src_mask, tgt_mask)
         if self.is_fused:
-            s_hat = fused.initial_scores(src_desc, tgt_desc)
+            s_hat = fused.initial_scores(src_desc, tgt_desc, self.config.score_scale)
             dual: DualSoftmax | None = masked_dual_softmax(s_hat, src_mask, tgt_mask)
         else:
-            s_hat, dual = reference.initial_scores(src_desc, tgt_desc), None
+            s_hat, dual = reference.initial_scores(src_desc, tgt_desc, self.config.score_scale), None
 
         # 2. Repositioning (guided Procrustes) + bilateral 3D nearest neighbours.
         transform, valid, src_pairs, tgt_pairs = self.pairs(

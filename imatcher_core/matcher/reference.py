@@ -148,17 +148,19 @@ def local_consistency(block: EdgeConvWeights, feats: Tensor, mask: Tensor) -> Te
     return block.out(pooled)
 
 
-def initial_scores(src_desc: Tensor, tgt_desc: Tensor) -> Tensor:
-    """``S_hat_ij = (h_hat^X_i)^T h_hat^Y_j / sqrt(d)`` (Eq. imatcher_eq_intermediate_matrix, with our 1/sqrt(d)).
+def initial_scores(src_desc: Tensor, tgt_desc: Tensor, score_scale: str = "none") -> Tensor:
+    """``S_hat_ij = (h_hat^X_i)^T h_hat^Y_j`` (Eq. imatcher_eq_intermediate_matrix); ``/ sqrt(d)`` with ``"sqrt_d"``.
 
     Args:
         src_desc: :math:`(B, M, d)`.
         tgt_desc: :math:`(B, N, d)`.
+        score_scale: ``"none"`` (the paper) or ``"sqrt_d"`` (ours, ``IMatcherConfig.score_scale``).
 
     Returns:
         :math:`(B, M, N)`.
     """
-    return torch.einsum("bmd,bnd->bmn", src_desc, tgt_desc) / math.sqrt(src_desc.shape[-1])
+    s_hat = torch.einsum("bmd,bnd->bmn", src_desc, tgt_desc)
+    return s_hat / math.sqrt(src_desc.shape[-1]) if score_scale == "sqrt_d" else s_hat
 
 
 def dual_softmax(s_hat: Tensor, src_mask: Tensor, tgt_mask: Tensor) -> Tensor:
