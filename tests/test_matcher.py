@@ -996,3 +996,81 @@ class TestScoreScale:
         (want * torch.linspace(0.5, 1.5, 6, dtype=torch.float64).view(1, 2, 3)).sum().backward()
         torch.testing.assert_close(log_s.double(), want, rtol=1e-6, atol=1e-4)
         torch.testing.assert_close(logits.grad.double(), wide.grad, rtol=1e-6, atol=1e-6)
+
+
+class TestForwardChunked:
+    """``IMatcher.forward_chunked``: slices of a batch processed as one batch (h2's BatchNorm pools them all)."""
+
+    @staticmethod
+    def _inputs(dtype=torch.float64):
+        src, tgt, fs, ft = _grid_pair(5, 20, 18, 16, dtype, seed=13)
+        src_mask, tgt_mask = torch.ones(5, 20, dtype=torch.bool), torch.ones(5, 18, dtype=torch.bool)
+        src_mask[1, 14:] = False
+        tgt_mask[3, 11:] = False
+        gt = random_transform(5, dtype=dtype, generator=torch.Generator().manual_seed(14))
+        return (src, tgt, fs, ft), (src_mask, tgt_mask), gt
+
+    @staticmethod
+    def _train(matcher, inputs, masks, gt, chunk_size):
+        """Concatenated fields, gradients (inputs, parameters) and buffers after one training forward."""
+        import copy
+
+        matcher = copy.deepcopy(matcher).train()
+        src, tgt, fs, ft = (t.clone().requires_grad_(True) for t in inputs)
+        if chunk_size is None:
+            outs = [matcher(src, tgt, fs, ft, src_mask=masks[0], tgt_mask=masks[1], gt_transform=gt)]
+        else:
+            outs = matcher.forward_chunked(src, tgt, fs, ft, src_mask=masks[0], tgt_mask=masks[1], gt_transform=gt,
+                                           chunk_size=chunk_size)
+        fields = ("log_scores", "src_matchability", "tgt_consistency", "pre_alignment", "src_pairs")
+        values = {f: torch.cat([getattr(o, f) for o in outs]) for f in fields}
+        log_s = values["log_scores"]
+        weights = torch.linspace(0.5, 1.5, log_s.numel(), dtype=log_s.dtype).view_as(log_s)
+        ((log_s.clamp_min(-50) * weights).sum() + values["src_matchability"].square().sum()).backward()
+        values = {k: v.detach() for k, v in values.items()}
+        values.update({f"grad/{n}": t.grad for n, t in zip(("src", "tgt", "fs", "ft"), (src, tgt, fs, ft))})
+        values.update({f"grad/{n}": p.grad for n, p in matcher.named_parameters()})
+        values.update({f"buffer/{n}": b.clone() for n, b in matcher.named_buffers()})
+        return values
+
+    @pytest.mark.parametrize("implementation", ["fused", "reference"])
+    @pytest.mark.parametrize("with_gt", [True, False], ids=["gt-warp", "procrustes"])
+    def test_training_equals_one_forward_of_the_batch(self, implementation, with_gt):
+        cfg = IMatcherConfig(feature_dim=16, k=4, num_groups=4, implementation=implementation)
+        matcher = _randomised(cfg, torch.float64, seed=15)[implementation == "fused"]
+        inputs, masks, gt = self._inputs()
+        gt = gt if with_gt else None
+        want = self._train(matcher, inputs, masks, gt, None)
+        assert int(want["buffer/compat.norms.0.num_batches_tracked"]) == 1
+        for chunk in (1, 2, 3):
+            _assert_same(self._train(matcher, inputs, masks, gt, chunk), want, 1e-10)
+
+    def test_one_slice_is_bit_identical_to_forward(self):
+        matcher = _randomised(IMatcherConfig(feature_dim=16, k=4, num_groups=4), torch.float64, seed=16)[1]
+        inputs, masks, gt = self._inputs()
+        want = self._train(matcher, inputs, masks, gt, None)
+        got = self._train(matcher, inputs, masks, gt, 5)
+        assert got.keys() == want.keys()
+        assert all(torch.equal(got[k], want[k]) for k in want if want[k] is not None)
+
+    def test_eval_slices_are_independent_forwards(self):
+        matcher = _randomised(IMatcherConfig(feature_dim=16, k=4, num_groups=4), torch.float64, seed=17)[1].eval()
+        inputs, masks, gt = self._inputs()
+        with torch.no_grad():
+            got = matcher.forward_chunked(*inputs, src_mask=masks[0], tgt_mask=masks[1], chunk_size=2,
+                                          reduce=lambda result, sl: (result.scores, sl))
+            assert [sl for _, sl in got] == [slice(0, 2), slice(2, 4), slice(4, 6)]
+            for scores, sl in got:
+                want = matcher(*(t[sl] for t in inputs), src_mask=masks[0][sl], tgt_mask=masks[1][sl]).scores
+                assert torch.equal(scores, want)
+
+    def test_without_global_consistency_and_bad_chunk_size(self):
+        matcher = IMatcher(IMatcherConfig.ablation("c", feature_dim=16, k=4, num_groups=4)).double().train()
+        assert not matcher.batch_statistics
+        inputs, masks, _ = self._inputs()
+        outs = matcher.forward_chunked(*inputs, src_mask=masks[0], tgt_mask=masks[1], chunk_size=2)
+        assert [o.scores.shape[0] for o in outs] == [2, 2, 1]
+        assert IMatcher(IMatcherConfig(feature_dim=16, k=4, num_groups=4)).train().batch_statistics
+        for bad in (0, -1, 1.5, True, None):
+            with pytest.raises(ValueError, match="chunk_size"):
+                matcher.forward_chunked(*inputs, chunk_size=bad)

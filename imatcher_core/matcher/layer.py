@@ -51,8 +51,10 @@ Where we deviate from the paper:
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -83,6 +85,7 @@ __all__ = [
     "IMatcherConfig",
     "LocalConsistency",
     "MatchResult",
+    "MatchState",
     "MatchabilityHead",
     "SpatialCompatibility",
     "log_dual_softmax_assignment",
@@ -123,6 +126,32 @@ class MatchResult:
     def to_dict(self) -> dict[str, Tensor]:
         """The fields by name."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass
+class MatchState:
+    """What steps 1-3 of :class:`IMatcher` (:meth:`IMatcher.prepare`) hand to h2 and to steps 4-5.
+
+    Per-point tensors, and S_hat only when kept: :meth:`IMatcher.finish` recomputes a dropped S_hat
+    (the same GEMM on the same descriptors, the same bits).
+    """
+
+    src_mask: Tensor  # (B, M) bool
+    tgt_mask: Tensor  # (B, N) bool
+    src_desc: Tensor  # (B, M, d) h_hat^X
+    tgt_desc: Tensor  # (B, N, d) h_hat^Y
+    transform: Tensor  # (B, 4, 4) the pre-alignment src -> tgt
+    valid: Tensor  # (B,) bool
+    src_pairs: Tensor  # (B, M) long, i~
+    tgt_pairs: Tensor  # (B, N) long
+    src_alpha: Tensor  # (B, M) alpha^X (Eq. imatcher_alpha_mean)
+    tgt_alpha: Tensor  # (B, N) alpha^Y
+    initial_scores: Tensor | None = None  # (B, M, N) S_hat, None when not kept
+    dual: DualSoftmax | None = None  # its shared dual-softmax normalisers (fused path), None when not kept
+
+    def consistency_input(self) -> tuple[Tensor, Tensor]:
+        """h2's input: both clouds' alpha ``(B, M + N)`` and masks ``(B, M + N)``, source first."""
+        return torch.cat([self.src_alpha, self.tgt_alpha], dim=1), torch.cat([self.src_mask, self.tgt_mask], dim=1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -302,7 +331,7 @@ class IMatcher(nn.Module):
         self,
         src_xyz: Tensor,
         tgt_xyz: Tensor,
-        s_hat: Tensor,
+        s_hat: Tensor | None,
         dual: DualSoftmax | None,
         src_mask: Tensor,
         tgt_mask: Tensor,
@@ -313,8 +342,9 @@ class IMatcher(nn.Module):
         Args:
             src_xyz: :math:`(B, M, 3)`.
             tgt_xyz: :math:`(B, N, 3)`.
-            s_hat: :math:`(B, M, N)`.
-            dual: the shared dual-softmax normalisers (fused path), None on the reference path.
+            s_hat: :math:`(B, M, N)`; may be None when the GT transform warps (not read then).
+            dual: the shared dual-softmax normalisers (fused path), None on the reference path (or
+                with ``s_hat``).
             src_mask: :math:`(B, M)`.
             tgt_mask: :math:`(B, N)`.
             gt_transform: :math:`(B, 4, 4)` or None; replaces the estimate in training.
@@ -338,7 +368,7 @@ class IMatcher(nn.Module):
                 src_xyz, tgt_xyz, s_hat, src_mask, tgt_mask, cfg.procrustes_eps
             )
         warped = apply_transform(transform, src_xyz)
-        nearest = fused.mutual_nearest if dual is not None else reference.bilateral_nearest
+        nearest = fused.mutual_nearest if self.is_fused else reference.bilateral_nearest
         return transform, valid, *nearest(warped, tgt_xyz, src_mask, tgt_mask)
 
     def consistency(
@@ -356,31 +386,240 @@ class IMatcher(nn.Module):
             tgt_alpha = alpha(tgt_xyz, gather(src_xyz, tgt_pairs), tgt_mask, sigma)
         return src_alpha, tgt_alpha
 
+    def initial_scores(
+        self, src_desc: Tensor, tgt_desc: Tensor, src_mask: Tensor, tgt_mask: Tensor
+    ) -> tuple[Tensor, DualSoftmax | None]:
+        """S_hat ``(B, M, N)`` (Eq. imatcher_eq_intermediate_matrix) and, on the fused path, its shared normalisers."""
+        if self.is_fused:
+            s_hat = fused.initial_scores(src_desc, tgt_desc, self.config.score_scale)
+            return s_hat, masked_dual_softmax(s_hat, src_mask, tgt_mask)
+        return reference.initial_scores(src_desc, tgt_desc, self.config.score_scale), None
+
+    @property
+    def batch_statistics(self) -> bool:
+        """Whether h2's BatchNorms normalise with the statistics of their input (training mode).
+
+        Then the samples of a batch are not independent: a batch processed in slices must go through
+        :meth:`forward_chunked` to be normalised as one.
+        """
+        return self.compat is not None and any(n.training or n.running_var is None for n in self.compat.norms)
+
+    def prepare(
+        self,
+        src_xyz: Tensor,
+        tgt_xyz: Tensor,
+        src_feats: Tensor,
+        tgt_feats: Tensor,
+        src_mask: Tensor,
+        tgt_mask: Tensor,
+        gt_transform: Tensor | None,
+        *,
+        keep_scores: bool = True,
+    ) -> MatchState:
+        """Stage A, steps 1-3 (descriptors, S_hat, repositioning + bilateral pairs, alpha) on checked inputs.
+
+        Each sample of the batch independently of the others (h2, whose BatchNorm couples them in
+        training, is :meth:`encode_consistency`).
+
+        Args:
+            src_xyz: :math:`(B, M, 3)`.
+            tgt_xyz: :math:`(B, N, 3)`.
+            src_feats: :math:`(B, M, D)`.
+            tgt_feats: :math:`(B, N, D)`.
+            src_mask: :math:`(B, M)` bool (as :meth:`forward` checks them).
+            tgt_mask: :math:`(B, N)` bool.
+            gt_transform: :math:`(B, 4, 4)` or None.
+            keep_scores: keep S_hat and its normalisers in the state; else only per-point tensors are
+                kept and :meth:`finish` recomputes them.
+
+        Returns:
+            The :class:`MatchState`.
+        """
+        cfg = self.config
+        # 1. Local consistency (GCNN) -> S_hat; the fused path shares its dual-softmax normalisers.
+        src_desc, tgt_desc = self.describe_pair(src_feats, tgt_feats, src_mask, tgt_mask)
+        warp_with_gt = cfg.use_repositioning and self.training and gt_transform is not None and cfg.use_gt_in_training
+        s_hat, dual = None, None
+        if keep_scores or not warp_with_gt:  # step 2 reads S_hat unless it warps with the GT
+            s_hat, dual = self.initial_scores(src_desc, tgt_desc, src_mask, tgt_mask)
+
+        # 2. Repositioning (guided Procrustes) + bilateral 3D nearest neighbours.
+        transform, valid, src_pairs, tgt_pairs = self.pairs(
+            src_xyz, tgt_xyz, s_hat, dual, src_mask, tgt_mask, gt_transform
+        )
+
+        # 3. Global consistency: FOSC alpha.
+        src_alpha, tgt_alpha = self.consistency(src_xyz, tgt_xyz, src_pairs, tgt_pairs, src_mask, tgt_mask)
+        return MatchState(
+            src_mask=src_mask, tgt_mask=tgt_mask, src_desc=src_desc, tgt_desc=tgt_desc, transform=transform,
+            valid=valid, src_pairs=src_pairs, tgt_pairs=tgt_pairs, src_alpha=src_alpha, tgt_alpha=tgt_alpha,
+            initial_scores=s_hat if keep_scores else None, dual=dual if keep_scores else None,
+        )  # fmt: skip
+
+    def encode_consistency(self, alpha: Tensor, mask: Tensor) -> Tensor | None:
+        """Stage B, h2: ``v_hat (B, L, d)`` of alpha ``(B, L)`` on its real points; None without global consistency.
+
+        In training, one BatchNorm call per layer: one set of statistics over every real point passed
+        in, and one running-statistics update, whatever ``B`` and ``L`` hold.
+        """
+        if self.compat is None:
+            return None
+        h2 = fused.h2_encode if self.is_fused else reference.h2
+        return h2(self.compat.linears, self.compat.norms, alpha, mask)
+
     def matchability_logits(
-        self, src_desc: Tensor, tgt_desc: Tensor, src_pairs: Tensor, tgt_pairs: Tensor, alpha: Tensor, mask: Tensor
+        self, src_desc: Tensor, tgt_desc: Tensor, src_pairs: Tensor, tgt_pairs: Tensor, v_hat: Tensor | None
     ) -> tuple[Tensor, Tensor]:
-        """Step 4, logits of tau^X ``(B, M)`` and tau^Y ``(B, N)``: h3 of ``[h2(alpha_i), W [h_i, h_i~] + b]``.
+        """Step 4, logits of tau^X ``(B, M)`` and tau^Y ``(B, N)``: h3 of ``[v_hat_i, W [h_i, h_i~] + b]``.
 
         Args:
             src_desc: :math:`(B, M, d)` h_hat^X.
             tgt_desc: :math:`(B, N, d)` h_hat^Y.
             src_pairs: :math:`(B, M)` long, the target paired with each source point (i~).
             tgt_pairs: :math:`(B, N)` long.
-            alpha: :math:`(B, M + N)` both clouds' alpha.
-            mask: :math:`(B, M + N)` both clouds' masks.
+            v_hat: :math:`(B, M + N, d)` h2 of both clouds' alpha (:meth:`encode_consistency`), or
+                None without global consistency.
 
         Returns:
             ``(src_logit, tgt_logit)``.
         """
         impl = fused if self.is_fused else reference
-        v_hat = None
-        if self.compat is not None:
-            h2 = fused.h2_encode if self.is_fused else reference.h2
-            v_hat = h2(self.compat.linears, self.compat.norms, alpha, mask)  # (B, M + N, d)
         return impl.matchability_logits(
             self.pair_proj, self.matchability.mlp, src_desc, tgt_desc, src_pairs, tgt_pairs, v_hat,
             self.config.use_bilateral,
         )  # fmt: skip
+
+    def finish(self, state: MatchState, v_hat: Tensor | None) -> MatchResult:
+        """Stage C, steps 4-5: matchability tau and the fusion S of Eq. (imatcher_eq_softmax).
+
+        Args:
+            state: :meth:`prepare`'s output.
+            v_hat: :math:`(B, M + N, d)`, :meth:`encode_consistency` of ``state.consistency_input()``
+                (alone or concatenated with other states'), or None.
+
+        Returns:
+            The :class:`MatchResult`.
+        """
+        src_mask, tgt_mask = state.src_mask, state.tgt_mask
+        s_hat, dual = state.initial_scores, state.dual
+        if s_hat is None:
+            s_hat, dual = self.initial_scores(state.src_desc, state.tgt_desc, src_mask, tgt_mask)
+
+        # 4. Matchability tau = Sigmoid(h3([h2(alpha), h^{X<-Y}])) (Eq. imatcher_eq_tau).
+        src_logit, tgt_logit = self.matchability_logits(
+            state.src_desc, state.tgt_desc, state.src_pairs, state.tgt_pairs, v_hat
+        )
+
+        # 5. Fusion: S = (tau^X tau^Y^T) o softmax_row(S_hat) o softmax_col(S_hat) (Eq. imatcher_eq_softmax).
+        if dual is not None:
+            log_scores = log_dual_softmax_assignment(
+                s_hat, F.logsigmoid(src_logit), F.logsigmoid(tgt_logit), src_mask, tgt_mask, normalisers=dual
+            )
+        else:
+            log_scores = reference.final_log_scores(s_hat, src_logit, tgt_logit, src_mask, tgt_mask)
+        pair_mask = pair_mask_or_none(src_mask, tgt_mask) if dual is None else dual.pair_mask
+        dtype = state.src_alpha.dtype
+        return MatchResult(
+            scores=log_scores.exp(),
+            log_scores=log_scores,
+            initial_scores=s_hat if pair_mask is None else s_hat.masked_fill(~pair_mask, 0.0),
+            src_matchability=torch.sigmoid(src_logit) * src_mask.to(dtype),
+            tgt_matchability=torch.sigmoid(tgt_logit) * tgt_mask.to(dtype),
+            src_consistency=state.src_alpha,
+            tgt_consistency=state.tgt_alpha,
+            pre_alignment=state.transform,
+            pre_alignment_valid=state.valid,
+            src_pairs=state.src_pairs.masked_fill(~src_mask, -1),
+            tgt_pairs=state.tgt_pairs.masked_fill(~tgt_mask, -1),
+            src_descriptors=state.src_desc,
+            tgt_descriptors=state.tgt_desc,
+            src_mask=src_mask,
+            tgt_mask=tgt_mask,
+        )
+
+    def forward_chunked(
+        self,
+        src_xyz: Tensor,
+        tgt_xyz: Tensor,
+        src_feats: Tensor,
+        tgt_feats: Tensor,
+        *,
+        src_mask: Tensor | None = None,
+        tgt_mask: Tensor | None = None,
+        gt_transform: Tensor | None = None,
+        chunk_size: int,
+        reduce: Callable[[MatchResult, slice], Any] | None = None,
+    ) -> list[Any]:
+        """:meth:`forward` over slices of ``chunk_size`` samples of the batch, as one batch.
+
+        With batch statistics (:attr:`batch_statistics`, training), h2 runs once over the alphas of
+        every slice: its BatchNorm takes one set of statistics over all real points of the batch and
+        updates its running statistics once, whatever ``chunk_size``; steps 1-3 and 4-5 run per slice
+        (:meth:`prepare`, :meth:`finish`), keeping only per-point tensors between them. Otherwise
+        each slice is an independent :meth:`forward`.
+
+        Args:
+            src_xyz: :math:`(B, M, 3)`.
+            tgt_xyz: :math:`(B, N, 3)`.
+            src_feats: :math:`(B, M, D)`.
+            tgt_feats: :math:`(B, N, D)`.
+            src_mask: :math:`(B, M)` bool or None.
+            tgt_mask: :math:`(B, N)` bool or None.
+            gt_transform: :math:`(B, 4, 4)` or None.
+            chunk_size: samples per slice (>= 1).
+            reduce: ``reduce(result, batch_slice)`` applied to each slice's :class:`MatchResult` as
+                soon as it is computed (so that only what it returns is kept); default: the result.
+
+        Returns:
+            One entry per slice, in batch order.
+        """
+        if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+            raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+        check(isinstance(src_xyz, Tensor) and src_xyz.dim() >= 1, "src_xyz must be a (B, M, 3) tensor")
+        slices = [slice(start, start + chunk_size) for start in range(0, src_xyz.shape[0], chunk_size)]
+        if not slices:  # an empty batch has no slices
+            return []
+        reduce = reduce or (lambda result, _: result)
+
+        def part(t: Tensor | None, sl: slice) -> Tensor | None:
+            return None if t is None else t[sl]
+
+        if not self.batch_statistics:  # the samples are independent: one forward per slice
+            return [
+                reduce(self(src_xyz[sl], tgt_xyz[sl], src_feats[sl], tgt_feats[sl], src_mask=part(src_mask, sl),
+                            tgt_mask=part(tgt_mask, sl), gt_transform=part(gt_transform, sl)), sl)
+                for sl in slices
+            ]  # fmt: skip
+        device_type = src_xyz.device.type
+        no_autocast = autocast_enabled(device_type)  # as forward: step out of autocast, lift half inputs
+        dtype = next(self.parameters()).dtype
+
+        def lift(t: Tensor | None) -> Tensor | None:
+            half = no_autocast and isinstance(t, Tensor) and t.dtype in (torch.float16, torch.bfloat16)
+            return t.to(dtype) if half else t
+
+        src_xyz, tgt_xyz, src_feats, tgt_feats = (lift(t) for t in (src_xyz, tgt_xyz, src_feats, tgt_feats))
+        gt_transform = lift(gt_transform)
+        with torch.autocast(device_type, enabled=False) if no_autocast else contextlib.nullcontext():
+            src_mask, tgt_mask = self._validate(
+                src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform
+            )
+            states = [
+                self.prepare(src_xyz[sl], tgt_xyz[sl], src_feats[sl], tgt_feats[sl], src_mask[sl], tgt_mask[sl],
+                             part(gt_transform, sl), keep_scores=len(slices) == 1)
+                for sl in slices
+            ]  # fmt: skip
+            alpha, mask = zip(*(state.consistency_input() for state in states), strict=True)
+            v_hat = self.encode_consistency(torch.cat(alpha), torch.cat(mask))  # one BatchNorm call per layer
+            v_parts = v_hat.split([state.src_mask.shape[0] for state in states]) if v_hat is not None else None
+        outputs = []
+        for i, sl in enumerate(slices):
+            with torch.autocast(device_type, enabled=False) if no_autocast else contextlib.nullcontext():
+                result = self.finish(states[i], None if v_parts is None else v_parts[i])
+            outputs.append(reduce(result, sl))
+            states[i] = None  # type: ignore[call-overload]
+            del result
+        return outputs
 
     def forward(
         self,
@@ -428,50 +667,7 @@ class IMatcher(nn.Module):
                 )  # fmt: skip
         src_mask, tgt_mask = self._validate(src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform)
 
-        # 1. Local consistency (GCNN) -> S_hat; the fused path shares its dual-softmax normalisers.
-        src_desc, tgt_desc = self.describe_pair(src_feats, tgt_feats, src_mask, tgt_mask)
-        if self.is_fused:
-            s_hat = fused.initial_scores(src_desc, tgt_desc, self.config.score_scale)
-            dual: DualSoftmax | None = masked_dual_softmax(s_hat, src_mask, tgt_mask)
-        else:
-            s_hat, dual = reference.initial_scores(src_desc, tgt_desc, self.config.score_scale), None
-
-        # 2. Repositioning (guided Procrustes) + bilateral 3D nearest neighbours.
-        transform, valid, src_pairs, tgt_pairs = self.pairs(
-            src_xyz, tgt_xyz, s_hat, dual, src_mask, tgt_mask, gt_transform
-        )
-
-        # 3. Global consistency: FOSC alpha.
-        src_alpha, tgt_alpha = self.consistency(src_xyz, tgt_xyz, src_pairs, tgt_pairs, src_mask, tgt_mask)
-
-        # 4. Matchability tau = Sigmoid(h3([h2(alpha), h^{X<-Y}])) (Eq. imatcher_eq_tau).
-        src_logit, tgt_logit = self.matchability_logits(
-            src_desc, tgt_desc, src_pairs, tgt_pairs,
-            torch.cat([src_alpha, tgt_alpha], dim=1), torch.cat([src_mask, tgt_mask], dim=1),
-        )  # fmt: skip
-
-        # 5. Fusion: S = (tau^X tau^Y^T) o softmax_row(S_hat) o softmax_col(S_hat) (Eq. imatcher_eq_softmax).
-        if dual is not None:
-            log_scores = log_dual_softmax_assignment(
-                s_hat, F.logsigmoid(src_logit), F.logsigmoid(tgt_logit), src_mask, tgt_mask, normalisers=dual
-            )
-        else:
-            log_scores = reference.final_log_scores(s_hat, src_logit, tgt_logit, src_mask, tgt_mask)
-        pair_mask = pair_mask_or_none(src_mask, tgt_mask) if dual is None else dual.pair_mask
-        return MatchResult(
-            scores=log_scores.exp(),
-            log_scores=log_scores,
-            initial_scores=s_hat if pair_mask is None else s_hat.masked_fill(~pair_mask, 0.0),
-            src_matchability=torch.sigmoid(src_logit) * src_mask.to(src_xyz.dtype),
-            tgt_matchability=torch.sigmoid(tgt_logit) * tgt_mask.to(src_xyz.dtype),
-            src_consistency=src_alpha,
-            tgt_consistency=tgt_alpha,
-            pre_alignment=transform,
-            pre_alignment_valid=valid,
-            src_pairs=src_pairs.masked_fill(~src_mask, -1),
-            tgt_pairs=tgt_pairs.masked_fill(~tgt_mask, -1),
-            src_descriptors=src_desc,
-            tgt_descriptors=tgt_desc,
-            src_mask=src_mask,
-            tgt_mask=tgt_mask,
-        )
+        # Stage A: steps 1-3 (descriptors, S_hat, pairs, alpha); B: h2 (one BatchNorm call); C: steps 4-5.
+        state = self.prepare(src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform)
+        v_hat = self.encode_consistency(*state.consistency_input())
+        return self.finish(state, v_hat)

@@ -14,6 +14,8 @@ Both matchers return GeoTransformer's ``(P, K + 1, K + 1)`` log layout:
   (:class:`imatcher_core.sinkhorn.LearnableLogOptimalTransport`), device-agnostic.
 
 Both run over chunks of patches so that peak memory stays bounded (see :func:`patch_chunk_size`).
+The chunking changes nothing: in training, iMatcher's h2 BatchNorm normalises over every patch of
+the call at once and updates its running statistics once (:meth:`IMatcher.forward_chunked`).
 """
 
 from __future__ import annotations
@@ -106,7 +108,9 @@ def imatcher_dense_matching(
         gt_transform: :math:`(4, 4)` or :math:`(P, 4, 4)` GeoTransformer GT ``transform``
             (maps *source* onto *reference*); inverted here because iMatcher's rows are the
             reference patch. Only used by iMatcher in training mode.
-        chunk_size: patch pairs per chunk; ``None`` derives it from ``max_chunk_elements``.
+        chunk_size: patch pairs per chunk; ``None`` derives it from ``max_chunk_elements``. The
+            result does not depend on it (in training h2's BatchNorm pools all patches, see
+            :meth:`IMatcher.forward_chunked`).
         max_chunk_elements: budget for ``chunk x K x K' x d`` (see :func:`patch_chunk_size`).
         eps: smallest leftover mass of the dustbin entries.
 
@@ -123,15 +127,13 @@ def imatcher_dense_matching(
         gt = invert_transform(gt_transform.to(ref_points.dtype))
         gt = gt.expand(p, 4, 4) if gt.dim() == 2 else gt
     step = chunk_size or patch_chunk_size(p, k_ref, k_src, matcher.config.feature_dim, max_chunk_elements)
-    outputs = []
-    for start in range(0, p, step):
-        sl = slice(start, start + step)
-        result = matcher(
-            ref_points[sl], src_points[sl], ref_feats[sl], src_feats[sl],
-            src_mask=ref_masks[sl], tgt_mask=src_masks[sl],
-            gt_transform=None if gt is None else gt[sl],
-        )
-        outputs.append(unassigned_log_scores(result.log_scores, ref_masks[sl], src_masks[sl], eps=eps))
+    # In training h2's BatchNorm sees every patch at once (one set of statistics, one running update),
+    # whatever the chunking; each chunk's S is reduced to the dustbin layout as soon as it is computed.
+    outputs = matcher.forward_chunked(
+        ref_points, src_points, ref_feats, src_feats, src_mask=ref_masks, tgt_mask=src_masks, gt_transform=gt,
+        chunk_size=step,
+        reduce=lambda result, sl: unassigned_log_scores(result.log_scores, ref_masks[sl], src_masks[sl], eps=eps),
+    )
     return torch.cat(outputs, dim=0)
 
 
