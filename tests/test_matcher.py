@@ -411,10 +411,14 @@ def _assert_same(got, want, tol):
             assert torch.equal(a, b), key
             continue
         scale = max(1.0, b.abs().max().item())
-        if key.startswith("grad/compat.linears.") and key.endswith(".bias"):
-            # the bias before a training-mode BatchNorm cancels: its gradient is 0 up to the rounding
-            # of sums of terms at the scale of its layer's weight gradient
-            scale = max(scale, want[key[: -len("bias")] + "weight"].abs().max().item())
+        if key.startswith("grad/compat.linears.") and key.endswith(".bias") and key.replace("bias", "weight") in want:
+            # The bias before a training-mode BatchNorm cancels: its gradient is 0 up to the rounding of
+            # sums of terms at the scale of its layer's weight gradient. Both sides must be that zero
+            # (comparing their rounding noise with each other would be meaningless).
+            noise = 10 * tol * max(scale, want[key.replace("bias", "weight")].abs().max().item())
+            peak = max(a.abs().max().item(), b.abs().max().item())
+            assert peak <= noise, f"{key}: |gradient| = {peak:.3g} > {noise:.3g} (should cancel)"
+            continue
         err = (a - b).abs().max().item()
         assert err <= tol * scale, f"{key}: |fused - reference| = {err:.3g} > {tol * scale:.3g}"
 
