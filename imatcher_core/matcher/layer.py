@@ -24,7 +24,9 @@ Choices where the paper is silent:
   ``pre_alignment_valid``.
 * The target side of the bilateral matching mirrors the source side (the paper: "in the same way").
 * ``sigma = exp(log_sigma)``, learned, initialised to ``sigma_init``.
-* BatchNorm in h2 pools the real points of both clouds (one set of statistics per forward).
+* BatchNorm in h2 pools the real points of both clouds (one set of statistics per forward);
+  :meth:`IMatcher.forward_chunked` keeps that for a batch processed in slices (GeoTransformer's
+  patch chunks): one set of statistics and one running update over all slices.
 * h3 has ReLU between its four layers and no normalisation (the paper names no activation).
 * Ablations (the paper gives the rows, not the replacements): without the GCNN, S_hat comes from
   the input projection alone; without bilateral matching, the paired feature ``h^{X<-Y}`` is a
