@@ -350,6 +350,14 @@ def _randomised(cfg, dtype, seed=0):
                 buf.normal_()
             elif name.endswith("running_var"):
                 buf.uniform_(0.2, 3.0)
+        if cfg.score_scale == "none":
+            # These perturbed weights give |S_hat| ~ 150 without the 1/sqrt(d): a dual softmax that is
+            # one-hot to float32 precision and a guided Procrustes on the edge of degeneracy, where the
+            # two implementations' roundings legitimately take different branches. Scaling the
+            # descriptors by d^(-1/4) keeps S_hat in the range these tests had with the 1/sqrt(d) scaling.
+            last = fused_matcher.local.out if fused_matcher.local is not None else fused_matcher.input_proj
+            last.weight.mul_(cfg.feature_dim**-0.25)
+            last.bias.mul_(cfg.feature_dim**-0.25)
     reference_matcher = IMatcher(cfg.replace(implementation="reference")).to(dtype)
     reference_matcher.load_state_dict(fused_matcher.state_dict())
     return reference_matcher, fused_matcher
@@ -403,6 +411,14 @@ def _assert_same(got, want, tol):
             assert torch.equal(a, b), key
             continue
         scale = max(1.0, b.abs().max().item())
+        if key.startswith("grad/compat.linears.") and key.endswith(".bias") and key.replace("bias", "weight") in want:
+            # The bias before a training-mode BatchNorm cancels: its gradient is 0 up to the rounding of
+            # sums of terms at the scale of its layer's weight gradient. Both sides must be that zero
+            # (comparing their rounding noise with each other would be meaningless).
+            noise = 10 * tol * max(scale, want[key.replace("bias", "weight")].abs().max().item())
+            peak = max(a.abs().max().item(), b.abs().max().item())
+            assert peak <= noise, f"{key}: |gradient| = {peak:.3g} > {noise:.3g} (should cancel)"
+            continue
         err = (a - b).abs().max().item()
         assert err <= tol * scale, f"{key}: |fused - reference| = {err:.3g} > {tol * scale:.3g}"
 
@@ -928,3 +944,175 @@ class TestReducedPrecisionAndEmptyBatches:
         (out.log_scores.sum() + out.src_matchability.sum()).backward()  # a loss over no pair backpropagates
         assert fs.grad is not None and fs.grad.shape == fs.shape
         assert all(p.grad is not None and not p.grad.any() for p in m.parameters())
+
+
+class TestScoreScale:
+    """S_hat is the paper's ``(h_i)^T h_j`` by default; ``score_scale="sqrt_d"`` (ours) divides by sqrt(d)."""
+
+    def test_default_is_the_paper_and_unknown_is_rejected(self):
+        from imatcher_core.matcher.config import SCORE_SCALES
+
+        assert IMatcherConfig().score_scale == "none"
+        assert SCORE_SCALES == ("none", "sqrt_d")
+        for bad in ("sqrt", "1/sqrt(d)", 16.0, None):
+            with pytest.raises(ValueError, match="score_scale"):
+                IMatcherConfig(score_scale=bad)
+
+    def test_presets_ablations_and_adapters_get_the_default(self):
+        import imatcher_dcp
+        import imatcher_rpmnet
+
+        from imatcher_core.matcher import PRESETS
+        from imatcher_core.plugin import matcher_config
+
+        configs = [IMatcherConfig.preset(name) for name in PRESETS]
+        configs += [IMatcherConfig.ablation(row) for row in ABLATIONS]
+        configs += [p.matcher for adapter in (imatcher_dcp, imatcher_rpmnet) for p in adapter.PRESETS.values()]
+        configs += [matcher_config(None, name, k=None, width=132) for name in ("3dmatch", "kitti", "mvp_rg")]
+        assert configs and all(cfg.score_scale == "none" for cfg in configs)
+        assert IMatcherConfig.preset("kitti", score_scale="sqrt_d").score_scale == "sqrt_d"
+
+    def test_cli_flag_reaches_the_matcher_options(self):
+        import argparse
+
+        from imatcher_core.experiments.train import add_arguments, config_from_args, matcher_options
+
+        parser = argparse.ArgumentParser()
+        add_arguments(parser)
+        assert "score_scale" not in matcher_options(config_from_args(parser.parse_args(["--quick"])))
+        cfg = config_from_args(parser.parse_args(["--quick", "--score-scale", "sqrt_d"]))
+        assert matcher_options(cfg)["score_scale"] == "sqrt_d"
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--score-scale", "16"])
+
+    @pytest.mark.parametrize("implementation", ["reference", "fused"])
+    @pytest.mark.parametrize("score_scale", ["none", "sqrt_d"])
+    def test_initial_scores_are_the_inner_products(self, implementation, score_scale):
+        d = 16
+        cfg = IMatcherConfig(feature_dim=d, k=4, num_groups=4, implementation=implementation, score_scale=score_scale)
+        torch.manual_seed(0)
+        matcher = IMatcher(cfg).double().eval()
+        src, tgt, fs, ft = _grid_pair(2, 20, 18, d, torch.float64, seed=9)
+        out = matcher(src, tgt, fs, ft)
+        inner = torch.einsum("bmd,bnd->bmn", out.src_descriptors, out.tgt_descriptors)
+        want = inner / math.sqrt(d) if score_scale == "sqrt_d" else inner
+        torch.testing.assert_close(out.initial_scores, want, rtol=1e-12, atol=1e-12)
+        # the final S is the dual softmax of that S_hat, weighted by tau (Eq. imatcher_eq_softmax)
+        dual = torch.softmax(want, dim=2) * torch.softmax(want, dim=1)
+        tau = out.src_matchability[:, :, None] * out.tgt_matchability[:, None, :]
+        torch.testing.assert_close(out.scores, tau * dual, rtol=1e-9, atol=1e-12)
+
+    @pytest.mark.parametrize("score_scale", ["none", "sqrt_d"])
+    @pytest.mark.parametrize("training", [False, True], ids=["eval", "train"])
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+    def test_reference_equals_fused(self, score_scale, training, dtype):
+        cfg = IMatcherConfig(feature_dim=16, k=5, num_groups=4, score_scale=score_scale)
+        reference_matcher, fused_matcher = _randomised(cfg, dtype, seed=10)
+        inputs = _grid_pair(2, 30, 26, 16, dtype, seed=11)
+        src_mask, tgt_mask = torch.ones(2, 30, dtype=torch.bool), torch.ones(2, 26, dtype=torch.bool)
+        src_mask[1, 21:] = False
+        masks = (src_mask, tgt_mask)
+        _assert_same(_run(fused_matcher, inputs, masks, training), _run(reference_matcher, inputs, masks, training),
+                     _TOLERANCE[dtype])
+
+    def test_the_two_settings_differ(self):
+        torch.manual_seed(0)
+        paper = IMatcher(IMatcherConfig(feature_dim=16, k=4, num_groups=4)).double().eval()
+        ours = IMatcher(paper.config.replace(score_scale="sqrt_d")).double().eval()
+        ours.load_state_dict(paper.state_dict())
+        inputs = _grid_pair(1, 20, 18, 16, torch.float64, seed=12)
+        a, b = paper(*inputs), ours(*inputs)
+        torch.testing.assert_close(a.initial_scores, 4.0 * b.initial_scores, rtol=1e-12, atol=1e-12)
+        assert (a.scores - b.scores).abs().max() > 1e-3
+
+    def test_widely_spread_scores_have_finite_gradients_in_float32(self):
+        """Unscaled S_hat spreads over more than float32's ~87 nats: the column normalisers' fallback stays finite."""
+        logits = torch.tensor([[[100.0, -100.0, 3.0], [-100.0, -150.0, 2.0]]], requires_grad=True)
+        masks = torch.ones(1, 2, dtype=torch.bool), torch.ones(1, 3, dtype=torch.bool)
+        zeros = torch.zeros(1, 2), torch.zeros(1, 3)
+        log_s = log_dual_softmax_assignment(logits, *zeros, *masks)
+        (log_s * torch.linspace(0.5, 1.5, 6).view(1, 2, 3)).sum().backward()
+        assert torch.isfinite(logits.grad).all()
+        wide = logits.detach().double().requires_grad_(True)
+        want = log_dual_softmax_assignment(wide, *(z.double() for z in zeros), *masks)
+        (want * torch.linspace(0.5, 1.5, 6, dtype=torch.float64).view(1, 2, 3)).sum().backward()
+        torch.testing.assert_close(log_s.double(), want, rtol=1e-6, atol=1e-4)
+        torch.testing.assert_close(logits.grad.double(), wide.grad, rtol=1e-6, atol=1e-6)
+
+
+class TestForwardChunked:
+    """``IMatcher.forward_chunked``: slices of a batch processed as one batch (h2's BatchNorm pools them all)."""
+
+    @staticmethod
+    def _inputs(dtype=torch.float64):
+        src, tgt, fs, ft = _grid_pair(5, 20, 18, 16, dtype, seed=13)
+        src_mask, tgt_mask = torch.ones(5, 20, dtype=torch.bool), torch.ones(5, 18, dtype=torch.bool)
+        src_mask[1, 14:] = False
+        tgt_mask[3, 11:] = False
+        gt = random_transform(5, dtype=dtype, generator=torch.Generator().manual_seed(14))
+        return (src, tgt, fs, ft), (src_mask, tgt_mask), gt
+
+    @staticmethod
+    def _train(matcher, inputs, masks, gt, chunk_size):
+        """Concatenated fields, gradients (inputs, parameters) and buffers after one training forward."""
+        import copy
+
+        matcher = copy.deepcopy(matcher).train()
+        src, tgt, fs, ft = (t.clone().requires_grad_(True) for t in inputs)
+        if chunk_size is None:
+            outs = [matcher(src, tgt, fs, ft, src_mask=masks[0], tgt_mask=masks[1], gt_transform=gt)]
+        else:
+            outs = matcher.forward_chunked(src, tgt, fs, ft, src_mask=masks[0], tgt_mask=masks[1], gt_transform=gt,
+                                           chunk_size=chunk_size)
+        fields = ("log_scores", "src_matchability", "tgt_consistency", "pre_alignment", "src_pairs")
+        values = {f: torch.cat([getattr(o, f) for o in outs]) for f in fields}
+        log_s = values["log_scores"]
+        weights = torch.linspace(0.5, 1.5, log_s.numel(), dtype=log_s.dtype).view_as(log_s)
+        ((log_s.clamp_min(-50) * weights).sum() + values["src_matchability"].square().sum()).backward()
+        values = {k: v.detach() for k, v in values.items()}
+        values.update({f"grad/{n}": t.grad for n, t in zip(("src", "tgt", "fs", "ft"), (src, tgt, fs, ft))})
+        values.update({f"grad/{n}": p.grad for n, p in matcher.named_parameters()})
+        values.update({f"buffer/{n}": b.clone() for n, b in matcher.named_buffers()})
+        return values
+
+    @pytest.mark.parametrize("implementation", ["fused", "reference"])
+    @pytest.mark.parametrize("with_gt", [True, False], ids=["gt-warp", "procrustes"])
+    def test_training_equals_one_forward_of_the_batch(self, implementation, with_gt):
+        cfg = IMatcherConfig(feature_dim=16, k=4, num_groups=4, implementation=implementation)
+        matcher = _randomised(cfg, torch.float64, seed=15)[implementation == "fused"]
+        inputs, masks, gt = self._inputs()
+        gt = gt if with_gt else None
+        want = self._train(matcher, inputs, masks, gt, None)
+        assert int(want["buffer/compat.norms.0.num_batches_tracked"]) == 1
+        for chunk in (1, 2, 3):
+            _assert_same(self._train(matcher, inputs, masks, gt, chunk), want, 1e-10)
+
+    def test_one_slice_is_bit_identical_to_forward(self):
+        matcher = _randomised(IMatcherConfig(feature_dim=16, k=4, num_groups=4), torch.float64, seed=16)[1]
+        inputs, masks, gt = self._inputs()
+        want = self._train(matcher, inputs, masks, gt, None)
+        got = self._train(matcher, inputs, masks, gt, 5)
+        assert got.keys() == want.keys()
+        assert all(torch.equal(got[k], want[k]) for k in want if want[k] is not None)
+
+    def test_eval_slices_are_independent_forwards(self):
+        matcher = _randomised(IMatcherConfig(feature_dim=16, k=4, num_groups=4), torch.float64, seed=17)[1].eval()
+        inputs, masks, gt = self._inputs()
+        with torch.no_grad():
+            got = matcher.forward_chunked(*inputs, src_mask=masks[0], tgt_mask=masks[1], chunk_size=2,
+                                          reduce=lambda result, sl: (result.scores, sl))
+            assert [sl for _, sl in got] == [slice(0, 2), slice(2, 4), slice(4, 6)]
+            for scores, sl in got:
+                want = matcher(*(t[sl] for t in inputs), src_mask=masks[0][sl], tgt_mask=masks[1][sl]).scores
+                assert torch.equal(scores, want)
+
+    def test_without_global_consistency_and_bad_chunk_size(self):
+        matcher = IMatcher(IMatcherConfig.ablation("c", feature_dim=16, k=4, num_groups=4)).double().train()
+        assert not matcher.batch_statistics
+        inputs, masks, _ = self._inputs()
+        outs = matcher.forward_chunked(*inputs, src_mask=masks[0], tgt_mask=masks[1], chunk_size=2)
+        assert [o.scores.shape[0] for o in outs] == [2, 2, 1]
+        assert IMatcher(IMatcherConfig(feature_dim=16, k=4, num_groups=4)).train().batch_statistics
+        for bad in (0, -1, 1.5, True, None):
+            with pytest.raises(ValueError, match="chunk_size"):
+                matcher.forward_chunked(*inputs, chunk_size=bad)

@@ -54,6 +54,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
 from ..geometry import apply_transform
+from ..matcher.config import SCORE_SCALES
 from ..precision import exact_matmul
 from . import registry
 from .argtypes import float_in, int_at_least
@@ -987,6 +988,8 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--matcher-k", type=_POS, default=None, help="iMatcher graph neighbours k")
     g.add_argument("--emb-dims", type=_POS, default=None, help="backbone width (DCP)")
     g.add_argument("--seed", type=int_at_least(0), default=0)
+    g.add_argument("--score-scale", choices=SCORE_SCALES, default=None,
+                   help="iMatcher S_hat scaling: none (the paper, default) or sqrt_d (ours: / sqrt(d))")
     g.add_argument("--device", default="auto")
     g.add_argument("--num-workers", type=int_at_least(0), default=0)
     g.add_argument("--threads", type=_POS, default=None,
@@ -1031,6 +1034,8 @@ def config_from_args(
         mcfg["feature_dim"] = args.matcher_d
     if args.matcher_k is not None:
         mcfg["k"] = args.matcher_k
+    if getattr(args, "score_scale", None) is not None:
+        mcfg["score_scale"] = args.score_scale
     if getattr(args, "emb_dims", None) is not None:
         mover["emb_dims"] = args.emb_dims
     for key in ("epochs", "batch_size", "lr", "gap_threshold", "gap_margin", "grad_clip"):
