@@ -41,6 +41,7 @@ import torch
 from torch import Tensor, nn
 
 from imatcher_core._checks import check_rigid_transform
+from imatcher_core.geometry import masked_centroid, recentre_transform
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 from imatcher_core.plugin import Adapter, PatchPlan, get_patch, matcher_config, place_like
 from imatcher_core.plugin.layer import resolve_estimator
@@ -123,9 +124,15 @@ def _forward(self: nn.Module, data: dict[str, Any], *args: Any, **kwargs: Any) -
         dtype = next(self.imatcher.parameters()).dtype  # the matcher's (options["dtype"]); LoGDesc's is float64
         if gt is not None:  # before the cast to the matcher's dtype: an integer GT is an error
             check_rigid_transform(gt, 'data["T_gt"]', kpts0.shape[0])
+        # Each cloud relative to its centroid in the model's own dtype (float64) before any cast to the
+        # matcher's: keypoints far from the origin keep their resolution in a float32 matcher.
+        origin0, origin1 = masked_centroid(kpts0), masked_centroid(kpts1)
+        kpts0, kpts1 = kpts0 - origin0[:, None], kpts1 - origin1[:, None]
+        if gt is not None:
+            gt = recentre_transform(gt.to(device=kpts0.device, dtype=kpts0.dtype), origin0, origin1)
         result = self.imatcher(
             kpts0.to(dtype), kpts1.to(dtype), desc0.transpose(1, 2).to(dtype), desc1.transpose(1, 2).to(dtype),
-            gt_transform=None if gt is None else gt.to(device=desc0.device, dtype=dtype),
+            gt_transform=None if gt is None else gt.to(dtype=dtype),
         )
         log_scores = result.with_dustbin(eps=options["eps"]).to(desc0.dtype)
         output["imatcher_scores"] = result.scores.to(desc0.dtype)

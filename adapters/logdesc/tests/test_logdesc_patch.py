@@ -189,8 +189,8 @@ def test_float32_matcher_on_shifted_keypoints(logdesc_standin):
         want = model(batch)
         for offset in (40.0, 1e3, 1e4):
             shifted = {**batch}
-            for key in ("pc0", "pc1"):
-                shifted[key] = batch[key] + offset
+            for key in ("pc0", "pc1"):  # shifted in float64 (LoGDesc's dtype): a float32 input at 1e4 is itself rounded
+                shifted[key] = batch[key].double() + offset
             got = model(shifted)
             assert torch.equal(got["matches0"], want["matches0"]), offset
             torch.testing.assert_close(got["imatcher_scores"], want["imatcher_scores"], atol=1e-5, rtol=0)
