@@ -274,6 +274,12 @@ def empty_result(
     )  # fmt: skip
 
 
+def _lift_half(t: Tensor | None, dtype: torch.dtype) -> Tensor | None:
+    """``t`` cast to ``dtype`` when it is a float16/bfloat16 tensor (what autocast hands the matcher), else ``t``."""
+    half = isinstance(t, Tensor) and t.dtype in (torch.float16, torch.bfloat16)
+    return t.to(dtype) if half else t
+
+
 class IMatcher(nn.Module):
     """iMatcher: a drop-in replacement for a Sinkhorn layer that returns a soft assignment S.
 
@@ -659,14 +665,11 @@ class IMatcher(nn.Module):
             ]  # fmt: skip
         device_type = src_xyz.device.type
         no_autocast = autocast_enabled(device_type)  # as forward: step out of autocast, lift half inputs
-        dtype = next(self.parameters()).dtype
-
-        def lift(t: Tensor | None) -> Tensor | None:
-            half = no_autocast and isinstance(t, Tensor) and t.dtype in (torch.float16, torch.bfloat16)
-            return t.to(dtype) if half else t
-
-        src_xyz, tgt_xyz, src_feats, tgt_feats = (lift(t) for t in (src_xyz, tgt_xyz, src_feats, tgt_feats))
-        gt_transform = lift(gt_transform)
+        if no_autocast:
+            dtype = next(self.parameters()).dtype
+            src_xyz, tgt_xyz, src_feats, tgt_feats, gt_transform = (
+                _lift_half(t, dtype) for t in (src_xyz, tgt_xyz, src_feats, tgt_feats, gt_transform)
+            )
         with torch.autocast(device_type, enabled=False) if no_autocast else contextlib.nullcontext():
             src_mask, tgt_mask = self._validate(
                 src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform
@@ -722,15 +725,11 @@ class IMatcher(nn.Module):
         device_type = src_xyz.device.type if isinstance(src_xyz, Tensor) else "cpu"
         if autocast_enabled(device_type):
             dtype = next(self.parameters()).dtype
-
-            def lift(t: Tensor | None) -> Tensor | None:
-                half = isinstance(t, Tensor) and t.dtype in (torch.float16, torch.bfloat16)
-                return t.to(dtype) if half else t
-
             with torch.autocast(device_type, enabled=False):
                 return self.forward(
-                    lift(src_xyz), lift(tgt_xyz), lift(src_feats), lift(tgt_feats),
-                    src_mask=src_mask, tgt_mask=tgt_mask, gt_transform=lift(gt_transform),
+                    _lift_half(src_xyz, dtype), _lift_half(tgt_xyz, dtype), _lift_half(src_feats, dtype),
+                    _lift_half(tgt_feats, dtype), src_mask=src_mask, tgt_mask=tgt_mask,
+                    gt_transform=_lift_half(gt_transform, dtype),
                 )  # fmt: skip
         src_mask, tgt_mask = self._validate(src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform)
         if src_xyz.shape[0] == 0:
