@@ -194,6 +194,11 @@ class MVPRGPairs(Dataset):
     def __len__(self) -> int:
         return self._length
 
+    def category_labels(self) -> list[int]:
+        """The ``cat_label`` of every item, in order (``-1`` each when the file has none)."""
+        values = None if self._label_key is None else self._scalars.get(self._label_key)
+        return [-1] * self._length if values is None else [int(v) for v in values]
+
     def _seeds(self, index: int) -> tuple[np.random.Generator, torch.Generator]:
         key = [self.seed, self.epoch, index] if self.train else [self.seed, index]
         seq = np.random.SeedSequence(key)

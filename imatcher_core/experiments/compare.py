@@ -171,7 +171,8 @@ def compare(
     wall = time.time() - t0
     header = (
         f"**{base.adapter.upper()}: Sinkhorn vs iMatcher** — data `{bundle.spec}` "
-        f"({len(bundle.train)} train / {len(bundle.test)} test pairs), "
+        f"({len(bundle.train)} train / {len(bundle.test)} "
+        f"{'validation (carved from the training data)' if bundle.eval_split == 'val' else 'test'} pairs), "
         f"{'quick' if quick else 'full'} preset, seed {base.seed}, "
         f"epochs {runs[0]['config']['epochs'] or adapter.PRESETS[base.preset].epochs}, "
         f"IR radius {results[0].settings['ir_threshold']}, "
@@ -189,7 +190,8 @@ def compare(
     record = {
         "adapter": base.adapter,
         "data": {"spec": bundle.spec, "kind": bundle.kind, "roots": bundle.roots, "train_pairs": len(bundle.train),
-                 "test_pairs": len(bundle.test), "options": data_options_for(base).to_dict()},
+                 "test_pairs": len(bundle.test), "eval_split": bundle.eval_split,
+                 "options": data_options_for(base).to_dict()},
         "quick": quick,
         "ablation": ablation,
         "seed": base.seed,

@@ -40,6 +40,7 @@ __all__ = [
     "LimitedRotation",
     "WithNormals",
     "default_cache_dir",
+    "holdout_indices",
     "parse_data_spec",
     "remove_stale_generations",
     "resolve_data",
@@ -76,6 +77,10 @@ class DataOptions:
     synth_mvp_points: int = 2048
     max_rotation_deg: float | None = None  # re-pose each target so the GT rotation is <= this (None: as stored)
     data_seed: int = 0  # seed of the generated sets (independent of the training seed)
+    # evaluation split: "test" (the dataset's test split) or "val" (a validation split carved from the
+    # training data: the last ``val_fraction`` of each object's training instances, held out of training)
+    eval_split: str = "test"
+    val_fraction: float = 0.2
     extra: dict[str, Any] = field(default_factory=dict)  # reserved
 
     def to_dict(self) -> dict[str, Any]:
@@ -95,6 +100,7 @@ class DataBundle:
     test: Dataset
     roots: dict[str, str]  # where the data was read from
     length_unit_mm: float | None  # TUD-L: mm per point unit (256), None for MVP-RG
+    eval_split: str = "test"  # what ``test`` holds: "test" or "val" (carved from the training data)
 
 
 def default_cache_dir() -> Path:
@@ -224,6 +230,56 @@ def _subset(ds: Dataset, n: int | None, spread: bool) -> Dataset:
         idx = sorted({round(i * (total - 1) / max(n - 1, 1)) for i in range(n)})
     else:
         idx = list(range(n))
+    sub = Subset(ds, idx)
+    if hasattr(ds, "set_epoch"):
+        sub.set_epoch = ds.set_epoch  # type: ignore[attr-defined]
+    return sub
+
+
+def holdout_indices(groups: list[int], fraction: float) -> tuple[list[int], list[int]]:
+    """Split item indices into ``(train, validation)``: the last ``fraction`` of each group's items.
+
+    Items of a group (a TUD-L object, an MVP-RG category) are in recording order, so a tail block
+    keeps consecutive video frames on one side (a random split would put near-duplicates of the
+    validation frames into training). Every group with at least two items keeps one for training
+    and gives at least one to validation.
+
+    Raises:
+        ValueError: ``fraction`` outside (0, 1), or nothing left to validate on.
+    """
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"val_fraction must be in (0, 1), got {fraction}")
+    by_group: dict[int, list[int]] = {}
+    for i, g in enumerate(groups):
+        by_group.setdefault(int(g), []).append(i)
+    train_idx: list[int] = []
+    val_idx: list[int] = []
+    for members in by_group.values():
+        n = len(members)
+        n_val = 0 if n < 2 else min(n - 1, max(1, round(fraction * n)))
+        train_idx += members[: n - n_val]
+        val_idx += members[n - n_val :]
+    if not val_idx:
+        raise ValueError("the training data is too small to carve a validation split from (no group has 2 items)")
+    return sorted(train_idx), sorted(val_idx)
+
+
+class _Frozen(Dataset):
+    """A dataset whose per-epoch randomness stays at epoch 0 (a fixed validation draw)."""
+
+    def __init__(self, base: Dataset) -> None:
+        self.base = base
+
+    def __len__(self) -> int:
+        return len(self.base)  # type: ignore[arg-type]
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.base[index]
+
+
+def _take(ds: Dataset, idx: list[int]) -> Dataset:
+    from torch.utils.data import Subset
+
     sub = Subset(ds, idx)
     if hasattr(ds, "set_epoch"):
         sub.set_epoch = ds.set_epoch  # type: ignore[attr-defined]
@@ -384,6 +440,8 @@ def resolve_data(
         cache_dir: where synthetic sets are generated.
     """
     opts = opts or DataOptions()
+    if opts.eval_split not in ("test", "val"):
+        raise ValueError(f"eval_split must be 'test' or 'val', got {opts.eval_split!r}")
     kind, path = parse_data_spec(spec)
     cache = Path(cache_dir).expanduser() if cache_dir else default_cache_dir()
     test_seed = 12345  # fixed: identical test pairs for every method and run
@@ -396,8 +454,14 @@ def resolve_data(
             train_root, test_root = synthetic_tudl_roots(opts, cache)
             train_split, test_split = "train", "test"
         train = _tudl_pairs(train_root, train_split, True, opts, seed, opts.train_frames_per_object)
-        test_frames = opts.test_frames_per_object if kind == "tudl" else None
-        test = _tudl_pairs(test_root, test_split, False, opts, test_seed, test_frames)
+        if opts.eval_split == "val":
+            test = _tudl_pairs(train_root, train_split, False, opts, test_seed, opts.train_frames_per_object)
+            train_idx, val_idx = holdout_indices([e.obj_id for e in train.entries], opts.val_fraction)
+            train, test = _take(train, train_idx), _take(test, val_idx)
+            test_root, test_split = train_root, f"{train_split} (validation: last {opts.val_fraction:g} per object)"
+        else:
+            test_frames = opts.test_frames_per_object if kind == "tudl" else None
+            test = _tudl_pairs(test_root, test_split, False, opts, test_seed, test_frames)
         roots = {"train": str(train_root / train_split), "test": str(test_root / test_split)}
         bundle_kind, unit = "tudl", 256.0
     else:
@@ -425,7 +489,13 @@ def resolve_data(
             )
             train_file, test_file = _mvp_files(root)
         train = MVPRGPairs(train_file, train=True, num_points=opts.mvp_points, seed=seed)
-        test = MVPRGPairs(test_file, train=False, num_points=opts.mvp_points, seed=test_seed)
+        if opts.eval_split == "val":  # a fixed draw (epoch 0, test seed) of held-out training pairs
+            held = _Frozen(MVPRGPairs(train_file, train=True, num_points=opts.mvp_points, seed=test_seed))
+            train_idx, val_idx = holdout_indices(train.category_labels(), opts.val_fraction)
+            train, test = _take(train, train_idx), _take(held, val_idx)
+            test_file = Path(f"{train_file} (validation: last {opts.val_fraction:g} per category)")
+        else:
+            test = MVPRGPairs(test_file, train=False, num_points=opts.mvp_points, seed=test_seed)
         if opts.normals:
             train, test = WithNormals(train), WithNormals(test)
         roots = {"train": str(train_file), "test": str(test_file)}
@@ -435,4 +505,4 @@ def resolve_data(
         test = LimitedRotation(test, opts.max_rotation_deg, test_seed, train=False)
     train = _subset(train, opts.max_train_pairs, spread=False)
     test = _subset(test, opts.max_test_pairs, spread=True)
-    return DataBundle(spec or "synthetic-tudl", bundle_kind, train, test, roots, unit)
+    return DataBundle(spec or "synthetic-tudl", bundle_kind, train, test, roots, unit, opts.eval_split)

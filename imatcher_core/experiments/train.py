@@ -960,6 +960,11 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-test-pairs", type=_POS, default=None)
     g.add_argument("--synthetic-frames", type=_POS, nargs=2, default=None, metavar=("TRAIN", "TEST"),
                    help="frames per object of the synthetic TUD-L train/test sets")
+    g.add_argument("--eval-split", choices=("test", "val"), default=None,
+                   help="evaluate on the test split (default) or on a validation split carved from the training "
+                   "data (held out of training; use it to choose settings)")
+    g.add_argument("--val-fraction", type=float_in(0.0, 1.0, high_open=True), default=None,
+                   help="share of each object's training instances held out by --eval-split val (default 0.2)")
     g.add_argument("--synthetic-models", default=None,
                    help="render these BOP model PLYs in the synthetic TUD-L set (e.g. the real TUD-L models)")
 
@@ -1017,7 +1022,8 @@ def config_from_args(
     opts = DataOptions(**quick["data"])
     for attr, key in (("num_src", "num_src"), ("num_tgt", "num_tgt"), ("mvp_points", "mvp_points"),
                       ("train_split", "train_split"), ("test_split", "test_split"),
-                      ("max_train_pairs", "max_train_pairs"), ("max_test_pairs", "max_test_pairs")):  # fmt: skip
+                      ("max_train_pairs", "max_train_pairs"), ("max_test_pairs", "max_test_pairs"),
+                      ("eval_split", "eval_split"), ("val_fraction", "val_fraction")):  # fmt: skip
         val = getattr(args, attr, None)
         if val is not None:
             setattr(opts, key, val)
