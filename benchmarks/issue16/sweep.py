@@ -1,0 +1,234 @@
+"""Issue 16's one-change-at-a-time sweep on the validation split (run by hand; hours on 2 CPU cores).
+
+Every run trains one arm of the quick preset (``imatcher compare --quick``'s settings) with one
+change, on the training data minus a validation split carved from it (``--eval-split val``: the
+last 20 % of each object's training frames), and evaluates it on that validation split. The test
+split is never read. Each (change, seed) is a folder ``<root>/<adapter>/<change>/seed-<s>/`` with
+the trainer's outputs and ``eval.json`` (the :class:`~imatcher_core.experiments.evaluate.EvalResult`);
+finished runs are skipped, interrupted ones resume.
+
+    python benchmarks/issue16/sweep.py run --adapter dcp --seeds 0 1 2 --changes sinkhorn default sqrt_d
+    python benchmarks/issue16/sweep.py report --adapter dcp --out benchmarks/issue16/effects_dcp.md
+
+``report`` pairs every change with the default iMatcher of the same seed (and every arm with the
+Sinkhorn of the same seed) on the same validation pairs, with a 95 % bootstrap interval over seeds
+and pairs (:func:`imatcher_core.experiments.report.seed_pair_bootstrap` when available).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: name -> (matcher, TrainConfig field overrides, IMatcherConfig overrides, evaluate() keyword overrides, what)
+CHANGES: dict[str, tuple[str, dict[str, Any], dict[str, Any], dict[str, Any], str]] = {
+    "sinkhorn": ("sinkhorn", {}, {}, {}, "the baseline's Sinkhorn (quick preset)"),
+    "default": ("imatcher", {}, {}, {},
+                "iMatcher, quick preset (the paper's method: S_hat = h^T h, GT warp, unassigned-mass bin)"),
+    "sqrt_d": ("imatcher", {}, {"score_scale": "sqrt_d"}, {}, "S_hat / sqrt(d) (ours) instead of the paper's h^T h"),
+    "predicted_warp": ("imatcher", {}, {"use_gt_in_training": False}, {},
+                       "training pre-alignment from the predicted S_hat instead of the paper's GT warp"),
+    "radius_half": ("imatcher", {"gap_threshold_scale": 0.5}, {}, {}, "GT-match radius of the gap loss x 0.5"),
+    "radius_double": ("imatcher", {"gap_threshold_scale": 2.0}, {}, {}, "GT-match radius of the gap loss x 2"),
+    "d256": ("imatcher", {}, {"feature_dim": 256}, {}, "matcher width d = 256 (quick: 64 DCP, 96 RPMNet)"),
+    "epochs30": ("imatcher", {"epochs": 30}, {}, {}, "30 epochs instead of 6"),
+    "sinkhorn_epochs30": ("sinkhorn", {"epochs": 30}, {}, {}, "Sinkhorn, 30 epochs instead of 6"),
+    "dustbin_learned": ("imatcher", {"imatcher_dustbin": "learned"}, {}, {}, "gap loss with a learned bin score"),
+    "dustbin_none": ("imatcher", {"imatcher_dustbin": "none"}, {}, {}, "gap loss without dustbin terms"),
+}
+#: evaluation-only variants of a trained run: name -> (the trained change, evaluate() keyword overrides, what)
+EVAL_VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
+    "select_dual_softmax": ("default", {"selection": "dual_softmax"},
+                            "mutual top-1 and IR@n ranking on the tau-free dual softmax instead of S"),
+}
+METRICS = (("ir", "IR (mutual top-1)", True), ("num_mutual", "mutual pairs", True), ("ir@250", "IR@250", True),
+           ("ir@500", "IR@500", True), ("ir@1000", "IR@1000", True), ("rre", "RRE (deg)", False),
+           ("rte", "RTE", False))  # fmt: skip
+
+
+def _base_config(adapter: str, seed: int, threads: int):
+    from imatcher_core.experiments.cli import build_parser
+    from imatcher_core.experiments.train import config_from_args
+
+    args = build_parser().parse_args(["train", "--adapter", adapter, "--quick", "--eval-split", "val", "--seed",
+                                      str(seed), "--threads", str(threads), "--no-progress"])  # fmt: skip
+    return config_from_args(args)
+
+
+def _config(adapter: str, change: str, seed: int, threads: int, out: Path, bundle):
+    from imatcher_core.experiments.data_stats import default_match_radius
+
+    matcher, fields, mcfg, _, _ = CHANGES[change]
+    cfg = _base_config(adapter, seed, threads)
+    fields = dict(fields)
+    scale = fields.pop("gap_threshold_scale", None)
+    if scale is not None:
+        fields["gap_threshold"] = scale * default_match_radius(bundle.train)
+    return replace(cfg, matcher=matcher, out_dir=str(out), resume=True,
+                   matcher_config={**cfg.matcher_config, **mcfg}, **fields)  # fmt: skip
+
+
+def _evaluate(cfg, bundle, net, name: str, extra: dict[str, Any]) -> dict[str, Any]:
+    from imatcher_core.experiments.evaluate import evaluate
+    from imatcher_core.experiments.train import load_adapter
+
+    ev = evaluate(net, load_adapter(cfg.adapter), bundle.test, kind=bundle.kind, name=name, progress=False,
+                  length_unit_mm=bundle.length_unit_mm or 256.0, estimator=cfg.estimator, **extra)  # fmt: skip
+    return ev.to_dict()
+
+
+def run(args: argparse.Namespace) -> None:
+    import torch
+
+    from imatcher_core.experiments.datasets import resolve_data
+    from imatcher_core.experiments.train import data_options_for, train
+
+    torch.set_num_threads(args.threads)
+    root = Path(args.root) / args.adapter
+    for seed in args.seeds:
+        bundle = None
+        for change in args.changes:
+            folder = root / change / f"seed-{seed}"
+            if (folder / "eval.json").exists() and not args.reeval:
+                continue
+            if bundle is None:
+                base = _base_config(args.adapter, seed, args.threads)
+                bundle = resolve_data(base.data, data_options_for(base), seed=seed, cache_dir=base.cache_dir)
+            cfg = _config(args.adapter, change, seed, args.threads, folder, bundle)
+            t0 = time.time()
+            res = train(cfg, data=bundle)
+            t_train = time.time() - t0
+            record = _evaluate(cfg, bundle, res.model, change, CHANGES[change][3])
+            record.update(change=change, seed=seed, train_time_s=round(t_train, 1), config=cfg.to_dict(),
+                          val_pairs=len(bundle.test), train_pairs=len(bundle.train))  # fmt: skip
+            (folder / "eval.json").write_text(json.dumps(record))
+            for variant, (trained, extra, _) in EVAL_VARIANTS.items():
+                if trained == change and variant in args.changes + args.eval_variants:
+                    out = root / variant / f"seed-{seed}"
+                    out.mkdir(parents=True, exist_ok=True)
+                    rec = _evaluate(cfg, bundle, res.model, variant, extra)
+                    rec.update(change=variant, seed=seed, config=cfg.to_dict())
+                    (out / "eval.json").write_text(json.dumps(rec))
+            s = record["summary"]
+            print(f"[sweep] {args.adapter} {change} seed {seed}: trained {t_train:.0f}s; IR {s['IR']:.3f} "
+                  f"mutual {s['num_mutual']:.1f} RRE {s['RRE']:.2f}", flush=True)  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------------------ report
+
+
+def _load(root: Path) -> dict[str, dict[int, dict[str, Any]]]:
+    out: dict[str, dict[int, dict[str, Any]]] = {}
+    for f in sorted(root.glob("*/seed-*/eval.json")):
+        rec = json.loads(f.read_text())
+        out.setdefault(rec["change"], {})[int(rec["seed"])] = rec
+    return out
+
+
+def _values(rec: dict[str, Any], key: str) -> np.ndarray | None:
+    v = rec["per_pair"].get(key)
+    return None if v is None else np.array([np.nan if x is None else x for x in v], dtype=float)
+
+
+def _bootstrap(diffs: list[np.ndarray], n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    try:
+        from imatcher_core.experiments.report import seed_pair_bootstrap
+    except ImportError:
+        seed_pair_bootstrap = None
+    if seed_pair_bootstrap is not None:
+        r = seed_pair_bootstrap(diffs, n_boot=n_boot, seed=seed)
+        return r["mean"], r["lo"], r["hi"]
+    rng = np.random.default_rng(seed)  # two-level bootstrap: seeds, then pairs within each seed
+    diffs = [d[np.isfinite(d)] for d in diffs]
+    means = np.empty(n_boot)
+    for b in range(n_boot):
+        picks = rng.integers(0, len(diffs), len(diffs))
+        means[b] = np.mean([diffs[i][rng.integers(0, len(diffs[i]), len(diffs[i]))].mean() for i in picks])
+    return float(np.mean([d.mean() for d in diffs])), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+
+
+def report(args: argparse.Namespace) -> None:
+    data = _load(Path(args.root) / args.adapter)
+    lines = [f"**{args.adapter.upper()}, validation split** (the last 20 % of each object's training frames; "
+             "quick preset; one change at a time; paired on the same validation pairs; 95 % CI: bootstrap "
+             "over seeds and pairs; *n.s.*: the interval spans zero)", ""]  # fmt: skip
+    # per-arm summary: mean over seeds (min-max)
+    head = "| run | what | seeds | " + " | ".join(label for _, label, _ in METRICS) + " | train s |"
+    lines += ["### Summary (mean over seeds, [min, max])", "", head, "|" + "---|" * (len(METRICS) + 4)]
+    what = {**{k: v[4] for k, v in CHANGES.items()}, **{k: v[2] for k, v in EVAL_VARIANTS.items()}}
+    for change, by_seed in data.items():
+        cells = []
+        for key, _, _ in METRICS:
+            vals = [np.nanmean(v) for r in by_seed.values() if (v := _values(r, key)) is not None]
+            cells.append(f"{np.mean(vals):.3f} [{min(vals):.3f}, {max(vals):.3f}]" if vals else "–")
+        t = [r.get("train_time_s") for r in by_seed.values() if r.get("train_time_s")]
+        lines.append(f"| {change} | {what.get(change, '')} | {len(by_seed)} | " + " | ".join(cells)
+                     + f" | {np.mean(t):.0f} |" if t else " | – |")  # fmt: skip
+    for ref in ("default", "sinkhorn"):
+        if ref not in data:
+            continue
+        lines += ["", f"### Paired effect against `{ref}` (same seed, same pairs): mean [95 % CI]", "",
+                  "| change | seeds | " + " | ".join(label for _, label, _ in METRICS) + " |",
+                  "|" + "---|" * (len(METRICS) + 2)]  # fmt: skip
+        for change, by_seed in data.items():
+            if change == ref or (ref == "sinkhorn" and CHANGES.get(change, ("imatcher",))[0] == "sinkhorn"):
+                continue
+            seeds = sorted(set(by_seed) & set(data[ref]))
+            if not seeds:
+                continue
+            cells = []
+            for key, _, higher in METRICS:
+                diffs = []
+                for s in seeds:
+                    a, b = _values(by_seed[s], key), _values(data[ref][s], key)
+                    if a is not None and b is not None and len(a) == len(b):
+                        diffs.append(a - b)
+                if not diffs:
+                    cells.append("–")
+                    continue
+                m, lo, hi = _bootstrap(diffs)
+                sig = "" if lo > 0 or hi < 0 else " *n.s.*"
+                better = (m > 0) == higher
+                mark = "" if sig else (" ✓" if better else " ✗")
+                cells.append(f"{m:+.3f} [{lo:+.3f}, {hi:+.3f}]{sig}{mark}")
+            lines.append(f"| {change} | {len(seeds)} | " + " | ".join(cells) + " |")
+    lines += ["", "✓: significantly better than the reference, ✗: significantly worse."]
+    text = "\n".join(lines) + "\n"
+    if args.out:
+        Path(args.out).write_text(text)
+    print(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("--adapter", default="dcp")
+    r.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    r.add_argument("--changes", nargs="+", default=["sinkhorn", "default"], choices=[*CHANGES, *EVAL_VARIANTS])
+    r.add_argument("--eval-variants", nargs="*", default=[], choices=list(EVAL_VARIANTS))
+    r.add_argument("--root", default="runs/sweep16")
+    r.add_argument("--threads", type=int, default=1)
+    r.add_argument("--reeval", action="store_true", help="evaluate finished runs again (new metrics/options)")
+    q = sub.add_parser("report")
+    q.add_argument("--adapter", default="dcp")
+    q.add_argument("--root", default="runs/sweep16")
+    q.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    if args.cmd == "run":
+        args.changes = [c for c in args.changes if c in CHANGES]
+        run(args)
+    else:
+        report(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
