@@ -4,6 +4,8 @@
   + log softmax_col(S_hat)``, padded rows and columns masked with :data:`MASKED_LOG_SCORE`.
 * :func:`unassigned_log_scores`: the ``(B, M + 1, N + 1)`` form the gap loss consumes, with the
   unassigned mass ``log(1 - sum S)`` in a dustbin row and column.
+* :func:`learned_bin_log_scores`: the same layout with a learned scalar bin score instead (ours, an
+  option: SuperGlue's dustbin score appended to ``log S``).
 
 Padded (masked) entries hold ``MASKED_LOG_SCORE = -1e12`` by convention, never ``-inf``.
 """
@@ -22,6 +24,7 @@ __all__ = [
     "MASKED_LOG_SCORE",
     "DualSoftmax",
     "dual_softmax_normalisers",
+    "learned_bin_log_scores",
     "log_dual_softmax",
     "log_dual_softmax_assignment",
     "masked_dual_softmax",
@@ -231,7 +234,69 @@ def unassigned_log_scores(
     row_bins = _leftover_log_mass(log_scores, 2, tgt_mask, eps)  # (B, M)
     col_bins = _leftover_log_mass(log_scores, 1, src_mask, eps)  # (B, N)
     corner = log_scores.new_full((b, 1, 1), math.log(eps))
+    return _append_dustbins(log_scores, row_bins, col_bins, corner, src_mask, tgt_mask)
+
+
+def _append_dustbins(
+    log_scores: Tensor, row_bins: Tensor, col_bins: Tensor, corner: Tensor, src_mask: Tensor, tgt_mask: Tensor
+) -> Tensor:
+    """``(B, M, N)`` log-scores with dustbin column ``row_bins (B, M)``, row ``col_bins (B, N)``, ``corner (B, 1, 1)``.
+
+    Entries of masked rows and columns (their dustbin entries included) become ``PAD_VALUE``.
+    """
     out = torch.cat([log_scores, row_bins[:, :, None]], dim=2)
     out = torch.cat([out, torch.cat([col_bins[:, None, :], corner], dim=2)], dim=1)
     invalid = ~with_dustbin(src_mask)[:, :, None] | ~with_dustbin(tgt_mask)[:, None, :]
     return out.masked_fill(invalid, PAD_VALUE)
+
+
+def learned_bin_log_scores(
+    log_scores: Tensor,
+    bin_score: Tensor,
+    src_mask: Tensor | None = None,
+    tgt_mask: Tensor | None = None,
+) -> Tensor:
+    """Append a dustbin row and column holding one learned scalar, for the gap loss (ours, an option).
+
+    Ours, not the paper's: the paper trains iMatcher's dustbin-less ``S`` (Eq. imatcher_eq_softmax)
+    with the gap loss and does not say how unmatched points enter it; the default,
+    :func:`unassigned_log_scores`, uses the leftover mass ``log(1 - sum S)``. This alternative is
+    SuperGlue's / LoGDesc's learned dustbin score ``alpha`` put beside ``log S`` with no
+    normalisation (iMatcher has no Sinkhorn to spread it): every dustbin entry of a valid row or
+    column, and the corner, is ``alpha``, so under the gap loss an unmatched point must keep all
+    its ``log S_ij`` below ``alpha - margin`` and a matched one must lift its true ``log S_ij``
+    above ``alpha + margin``; ``alpha`` is a threshold on ``log S`` learned with the matcher.
+    ``S`` itself (and so evaluation) does not depend on ``alpha``.
+
+    Args:
+        log_scores: log of the soft assignment ``S``, shape ``(B, M, N)``, finite.
+        bin_score: the learned scalar ``alpha``, a 0-dim (or one-element) floating tensor; gradients
+            flow into it.
+        src_mask: bool validity of the rows, shape ``(B, M)``; ``None`` means all valid.
+        tgt_mask: bool validity of the columns, shape ``(B, N)``; ``None`` means all valid.
+
+    Returns:
+        Shape ``(B, M + 1, N + 1)``, in the dtype of ``log_scores``; entries of masked rows and
+        columns (their dustbin entries included) are ``-1e12``.
+
+    Raises:
+        TypeError: a tensor argument is not a tensor.
+        ValueError: bad shapes, dtype or device, NaN/Inf, or ``bin_score`` not one finite number.
+    """
+    sizes = check_log_scores(log_scores, "log_scores", ["B", "M", "N"])
+    check(isinstance(bin_score, Tensor), f"bin_score must be a tensor, got {type(bin_score).__name__}")
+    check(
+        bin_score.numel() == 1 and bin_score.is_floating_point(),
+        f"bin_score must be one floating-point number, got shape {tuple(bin_score.shape)} and {bin_score.dtype}",
+    )
+    check(bin_score.device == log_scores.device,
+          f"bin_score is on {bin_score.device} but log_scores is on {log_scores.device}: use one device")  # fmt: skip
+    check_finite(bin_score, "bin_score")
+    b, m, n = log_scores.shape
+    check(m > 0 and n > 0, f"log_scores must be non-empty, got shape {(b, m, n)}")
+    src_mask = check_mask(src_mask, sizes["B"], sizes["M"], "src_mask", log_scores.device)
+    tgt_mask = check_mask(tgt_mask, sizes["B"], sizes["N"], "tgt_mask", log_scores.device)
+    alpha = bin_score.reshape(()).to(log_scores.dtype)
+    return _append_dustbins(
+        log_scores, alpha.expand(b, m), alpha.expand(b, n), alpha.expand(b, 1, 1), src_mask, tgt_mask
+    )

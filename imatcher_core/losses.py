@@ -90,9 +90,9 @@ def _hinge_terms(
 
 
 def _masked_mean(values: Tensor, valid: Tensor) -> Tensor:
-    """Mean over dim 1 of ``(B, L)`` values restricted to ``valid``; returns ``(B,)``."""
+    """Mean over dim 1 of ``(B, L)`` values restricted to ``valid`` (0 where none is); returns ``(B,)``."""
     values = torch.where(valid, values, torch.zeros_like(values))
-    return values.sum(dim=1) / valid.to(values.dtype).sum(dim=1)
+    return values.sum(dim=1) / valid.to(values.dtype).sum(dim=1).clamp_min(1.0)
 
 
 def gap_loss(
@@ -103,8 +103,10 @@ def gap_loss(
     src_mask: Tensor | None = None,
     tgt_mask: Tensor | None = None,
     reduction: str = "mean",
+    *,
+    dustbin: bool = True,
 ) -> Tensor:
-    """MDGAT's gap loss on log-assignment scores with dustbins.
+    """MDGAT's gap loss on log-assignment scores with dustbins (or, as an option, without).
 
     With ``S = log_scores``, ``g0(i)`` the GT column of row ``i`` (``-1`` meaning the dustbin
     column ``N``) and ``g1(j)`` the GT row of column ``j`` (``-1`` meaning the dustbin row ``M``),
@@ -119,8 +121,18 @@ def gap_loss(
     ``-1e12`` padding gives finite values and gradients. The loss works on ``S`` directly (no
     ``exp``/``log`` round trip).
 
+    ``dustbin=False`` (ours, an option; MDGAT's formula always has the dustbins): ``log_scores`` is
+    ``(B, M, N)`` with no dustbin, only GT-matched rows and columns are anchors, and their negatives
+    are the valid real columns (rows) only::
+
+        L_row = mean_{valid i, g0(i) >= 0} 2 log(1 + sum_{valid j != g0(i)} relu(m + S_ij - S_{i,g0(i)}))
+
+    (``L_col`` likewise); an item without a matched row (column) gets 0 for that term. Unmatched
+    points then enter only as negatives of the matched ones.
+
     Args:
-        log_scores: log-assignment scores with dustbins, shape ``(B, M + 1, N + 1)``, finite.
+        log_scores: log-assignment scores with dustbins, shape ``(B, M + 1, N + 1)``, finite
+            (``(B, M, N)`` with ``dustbin=False``).
         gt_matches0: GT column of each row, shape ``(B, M)``, integer in ``[-1, N)``.
         gt_matches1: GT row of each column, shape ``(B, N)``, integer in ``[-1, M)``.
         margin: the gap ``m`` (MDGAT uses 0.5).
@@ -128,6 +140,7 @@ def gap_loss(
         tgt_mask: bool validity of the columns, shape ``(B, N)``; ``None`` means all valid.
         reduction: ``"mean"`` (over the batch, a scalar), ``"sum"`` (a scalar) or ``"none"``
             (shape ``(B,)``).
+        dustbin: False for the dustbin-less form above.
 
     Returns:
         The loss: a scalar, or shape ``(B,)`` for ``reduction="none"``.
@@ -138,26 +151,35 @@ def gap_loss(
             pointing to padded points, an item without valid rows or columns, a bad ``margin`` or
             ``reduction``.
     """
-    sizes = check_log_scores(log_scores, "log_scores", ["B", "M+1", "N+1"])
+    extra = 1 if dustbin else 0
+    sizes = check_log_scores(log_scores, "log_scores", ["B", "M+1", "N+1"] if dustbin else ["B", "M", "N"])
     check(reduction in _REDUCTIONS, f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
     check(
         isinstance(margin, int | float) and math.isfinite(margin),
         f"margin must be a finite number, got {margin!r}",
     )
     b, m1, n1 = log_scores.shape
-    m, n = m1 - 1, n1 - 1
-    check(m > 0 and n > 0, f"log_scores must have shape (B, M + 1, N + 1) with M, N >= 1, got {(b, m1, n1)}")
+    m, n = m1 - extra, n1 - extra
+    layout = "(B, M + 1, N + 1)" if dustbin else "(B, M, N)"
+    check(m > 0 and n > 0, f"log_scores must have shape {layout} with M, N >= 1, got {(b, m1, n1)}")
     device = log_scores.device
     src_mask = check_mask(src_mask, sizes["B"], m, "src_mask", device)
     tgt_mask = check_mask(tgt_mask, sizes["B"], n, "tgt_mask", device)
     g0 = _check_matches(gt_matches0, "gt_matches0", src_mask, tgt_mask)
     g1 = _check_matches(gt_matches1, "gt_matches1", tgt_mask, src_mask)
 
-    pos0 = torch.where(g0 < 0, torch.full_like(g0, n), g0)  # dustbin column for unmatched rows
-    pos1 = torch.where(g1 < 0, torch.full_like(g1, m), g1)  # dustbin row for unmatched columns
-    row_terms = _hinge_terms(log_scores[:, :m, :], pos0, src_mask, with_dustbin(tgt_mask), margin)
-    col_terms = _hinge_terms(log_scores[:, :, :n].transpose(1, 2), pos1, tgt_mask, with_dustbin(src_mask), margin)
-    per_item = 0.5 * (_masked_mean(row_terms, src_mask) + _masked_mean(col_terms, tgt_mask))
+    if dustbin:
+        pos0 = torch.where(g0 < 0, torch.full_like(g0, n), g0)  # dustbin column for unmatched rows
+        pos1 = torch.where(g1 < 0, torch.full_like(g1, m), g1)  # dustbin row for unmatched columns
+        row_anchors, col_anchors = src_mask, tgt_mask
+        row_negatives, col_negatives = with_dustbin(tgt_mask), with_dustbin(src_mask)
+    else:  # matched anchors only, real negatives only
+        pos0, pos1 = g0.clamp(min=0), g1.clamp(min=0)
+        row_anchors, col_anchors = src_mask & (g0 >= 0), tgt_mask & (g1 >= 0)
+        row_negatives, col_negatives = tgt_mask, src_mask
+    row_terms = _hinge_terms(log_scores[:, :m, :], pos0, row_anchors, row_negatives, margin)
+    col_terms = _hinge_terms(log_scores[:, :, :n].transpose(1, 2), pos1, col_anchors, col_negatives, margin)
+    per_item = 0.5 * (_masked_mean(row_terms, row_anchors) + _masked_mean(col_terms, col_anchors))
     if reduction == "none":
         return per_item
     return per_item.sum() if reduction == "sum" else per_item.mean()

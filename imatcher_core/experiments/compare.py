@@ -18,6 +18,11 @@ its soft solve; DCP: mutual top-1, as the paper's "DCP (Sink.)"); ``mutual_top1`
 puts both arms under one estimator for an A/B of the matcher alone. ``table.md`` (its header and
 "Pose from" column) and ``results.json`` (``estimators``, each run's ``estimator``) say which ran.
 
+Evaluation selection (``--selection``, ``--budget-ranking``; ours, the iMatcher arm only): what the
+iMatcher's mutual top-1 pairs and its IR@n ranking use, the final S (``S``, the paper's, default) or
+the tau-free dual softmax (``dual_softmax``); see :mod:`.evaluate`. The Sinkhorn arm always uses
+its S. ``results.json`` records them (``selection``, each result's ``settings``).
+
 Outputs (``--out``, default ``runs/compare-<adapter>-<time>/``): ``table.md``, ``results.json``
 (every number, per-pair values and the exact configuration of each variant), ``plots/`` (IR vs.
 number of correspondences, cumulative error curves, one registration picture per method) and
@@ -36,6 +41,7 @@ from typing import Any
 
 import torch
 
+from ..plugin.layer import SELECTIONS
 from .argtypes import float_in, int_at_least
 from .checkpoint import load_checkpoint
 from .datasets import resolve_data
@@ -105,6 +111,8 @@ def compare(
     eval_batch_size: int = 1,
     ir_threshold: float | None = None,
     quick: bool = False,
+    selection: str = "S",
+    budget_ranking: str | None = None,
 ) -> CompareResult:
     """Train (or load) and evaluate every variant of :func:`variants`; write table, JSON and plots.
 
@@ -119,6 +127,9 @@ def compare(
         eval_batch_size: pairs per forward pass at test time (1: true per-pair latency).
         ir_threshold: inlier radius of the IR (default per dataset, see :mod:`.evaluate`).
         quick: only recorded (the caller has applied the quick preset to ``base``).
+        selection: ``evaluate(selection=...)`` of the iMatcher variants (``"S"`` or ours
+            ``"dual_softmax"``); the Sinkhorn variant is evaluated with ``"S"``.
+        budget_ranking: ``evaluate(budget_ranking=...)`` of the iMatcher variants (None: as ``selection``).
     """
     t0 = time.time()
     if base.threads:
@@ -155,12 +166,14 @@ def compare(
         train_s = time.time() - t_train
         fingerprints[label] = fingerprint
         print(f"[compare] {label}: {source} in {train_s:.0f}s; evaluating", flush=True)
+        own = {"selection": selection, "budget_ranking": budget_ranking} if cfg.matcher == "imatcher" else {}
         ev = evaluate(net, adapter, bundle.test, kind=bundle.kind, name=label, batch_size=eval_batch_size,
                       ir_threshold=ir_threshold, length_unit_mm=bundle.length_unit_mm or 256.0,
-                      picture_indices=pictures, progress=base.progress, estimator=cfg.estimator)  # fmt: skip
+                      picture_indices=pictures, progress=base.progress, estimator=cfg.estimator, **own)  # fmt: skip
         results.append(ev)
         runs.append({"label": label, "config": cfg.to_dict(), "source": source, "train_time_s": round(train_s, 2),
                      "estimator": ev.settings["estimator"], "estimator_label": ev.settings["estimator_label"],
+                     "selection": ev.settings["selection"], "budget_ranking": ev.settings["budget_ranking"],
                      "train_history": history, "backbone_fingerprint": fingerprint,
                      "trainable_parameters": sum(p.numel() for p in net.parameters() if p.requires_grad)})  # fmt: skip
         del net
@@ -178,6 +191,7 @@ def compare(
         f"IR radius {results[0].settings['ir_threshold']}, "
         f"pose estimators ({'--estimator ' + base.estimator}): "
         + "; ".join(f"{r.name}: {r.settings['estimator_label']}" for r in results) + ", "
+        f"{_selection_note(results)}"
         f"wall time {wall / 60:.1f} min"
         f"{' (evaluation only: trainings reused)' if all(r['source'] != 'trained' for r in runs) else ''}.\n\n"
     )
@@ -196,6 +210,9 @@ def compare(
         "ablation": ablation,
         "seed": base.seed,
         "estimator_option": base.estimator,
+        "selection": {"selection_option": selection, "budget_ranking_option": budget_ranking,
+                      **{r.name: {"selection": r.settings["selection"], "budget_ranking": r.settings["budget_ranking"]}
+                         for r in results}},
         "estimators": {r.name: {"estimator": r.settings["estimator"], "label": r.settings["estimator_label"]}
                        for r in results},
         "identical_initial_backbone": True,
@@ -215,6 +232,13 @@ def compare(
     return CompareResult(out, table, results, record, wall)
 
 
+def _selection_note(results: list[EvalResult]) -> str:
+    """``table.md``'s note on a non-default selection / budget ranking ("" when every run used S)."""
+    odd = [r for r in results if (r.settings["selection"], r.settings["budget_ranking"]) != ("S", "S")]
+    return "".join(f"{r.name}: selection {r.settings['selection']}, IR@n ranking {r.settings['budget_ranking']}, "
+                   for r in odd)  # fmt: skip
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``imatcher compare`` (those of ``train`` but the matcher's)."""
     p.add_argument("--ablation", action="store_true", help="run the paper's ablation rows (a)-(e) of the iMatcher")
@@ -223,6 +247,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-batch-size", type=int_at_least(1), default=1)
     p.add_argument("--ir-threshold", type=float_in(0.0), default=None,
                    help="inlier radius (default 0.1 TUD-L, 0.05 MVP)")
+    p.add_argument("--selection", choices=SELECTIONS, default="S",
+                   help="iMatcher arm: mutual top-1 pairs (pose, IR) on the final S (the paper, default) or on the "
+                   "tau-free dual softmax softmax_row(S_hat) * softmax_col(S_hat) (ours)")
+    p.add_argument("--budget-ranking", choices=SELECTIONS, default=None,
+                   help="iMatcher arm: what ranks the IR@n budgets, S or dual_softmax (default: as --selection)")
     add_model_arguments(p)
     add_data_arguments(p)
 
@@ -233,6 +262,7 @@ def run(args: argparse.Namespace) -> int:
     result = compare(
         base, ablation=args.ablation, out_dir=args.out, load_dir=args.load_dir,
         eval_batch_size=args.eval_batch_size, ir_threshold=args.ir_threshold, quick=args.quick,
+        selection=args.selection, budget_ranking=args.budget_ranking,
     )  # fmt: skip
     print()
     print((result.out_dir / "table.md").read_text())

@@ -20,6 +20,13 @@ Protocol (both sides of an A/B comparison get exactly this):
 * IR against the number of correspondences kept (the paper's figure): the ``n`` highest-scoring
   entries of the score matrix (``topk_correspondences``), for ``n`` in 250/500/1000/5000 when the
   matrix has that many entries.
+* Selection (ours, an option; iMatcher only): ``evaluate(selection="dual_softmax")`` makes the
+  mutual top-1 pairs (the pose of the ``mutual_top1`` estimator, with their Procrustes weights, the
+  IR and ``num_mutual``) come from the tau-free dual softmax ``softmax_row(S_hat) * softmax_col(S_hat)``
+  instead of the final ``S = S^M * (...)`` of Eq. (imatcher_eq_softmax); ``budget_ranking`` does the
+  same for the ranking of the IR@n budgets (default: as ``selection``). ``"S"``, the paper's, is
+  the default of both; ``settings["selection"]`` and ``settings["budget_ranking"]`` record them.
+  The ``native`` estimator's soft pose is unaffected.
 * Pose errors: RRE (deg) and RTE; TUD-L also in DiffusionReg's convention (squared cm) and in
   Euclidean cm (:func:`imatcher_core.metrics.tudl_errors`), MVP-RG also L_RMSE.
 """
@@ -46,7 +53,8 @@ from ..metrics import (
     tudl_errors,
     tudl_map,
 )
-from ..plugin.layer import estimator_of, evaluation_estimator
+from ..plugin.layer import SELECTIONS, estimator_of, evaluation_estimator, evaluation_selection, matching_layers
+from ..pose import mutual_top1_mask
 
 __all__ = ["DEFAULT_IR_THRESHOLD", "TOPK_COUNTS", "EvalResult", "evaluate", "summarize"]
 
@@ -156,6 +164,8 @@ def evaluate(
     progress: bool = True,
     num_workers: int = 0,
     estimator: str | None = None,
+    selection: str = "S",
+    budget_ranking: str | None = None,
 ) -> EvalResult:
     """Evaluate one patched model on every pair of ``dataset`` (in order).
 
@@ -175,30 +185,48 @@ def evaluate(
         num_workers: data-loader worker processes.
         estimator: ``"mutual_top1"`` or ``"native"`` for this evaluation (the model's matching
             layers are switched back afterwards); ``None``/``"default"``: the patch's own.
+        selection: what the mutual top-1 pairs are selected on (:data:`~imatcher_core.plugin.layer.SELECTIONS`):
+            ``"S"`` (the paper's final S, default) or ``"dual_softmax"`` (ours, iMatcher only: the
+            tau-free ``softmax_row(S_hat) * softmax_col(S_hat)``, which then also weights the
+            Procrustes of the ``mutual_top1`` pose). Applies to the pose, ``ir`` and ``num_mutual``.
+        budget_ranking: what ranks the entries of the IR@n budgets (``topk_correspondences``):
+            ``"S"`` or ``"dual_softmax"``; ``None`` (default): as ``selection``.
 
     Returns:
         An :class:`EvalResult`.
+
+    Raises:
+        ValueError: a bad ``kind``, ``selection`` or ``budget_ranking``, or ``"dual_softmax"`` for a
+            model whose matching layers are not the iMatcher's.
     """
     if kind not in DEFAULT_IR_THRESHOLD:
         raise ValueError(f"kind must be 'tudl' or 'mvp', got {kind!r}")
+    ranking = selection if budget_ranking is None else budget_ranking
+    if ranking not in SELECTIONS:
+        raise ValueError(f"unknown budget_ranking {ranking!r}; valid: {list(SELECTIONS)}")
+    if ranking != "S" and any(layer.matcher != "imatcher" for layer in matching_layers(net)):
+        raise ValueError(f"budget_ranking={ranking!r} needs the iMatcher's S_hat; this model runs another matcher")
     thr = float(ir_threshold if ir_threshold is not None else DEFAULT_IR_THRESHOLD[kind])
     dev = torch.device(device) if device is not None else next(net.parameters()).device
     net.eval()
     adapter.set_ground_truth(net, None)
-    with evaluation_estimator(net, estimator):
+    with evaluation_estimator(net, estimator), evaluation_selection(net, selection):
         used = estimator_of(net)
         result = _evaluate(net, adapter, dataset, kind, name, dev, batch_size, thr, length_unit_mm, topk_counts,
-                           picture_indices, progress, num_workers)  # fmt: skip
+                           picture_indices, progress, num_workers, ranking)  # fmt: skip
     labels = getattr(adapter, "ESTIMATOR_LABELS", {})
     result.settings["estimator"] = used
     result.settings["estimator_label"] = labels.get(used, used) if used is not None else None
+    result.settings["selection"] = selection
+    result.settings["budget_ranking"] = ranking
     return result
 
 
 def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, name: str, dev: torch.device,
               batch_size: int, thr: float, length_unit_mm: float, topk_counts: Sequence[int],
-              picture_indices: Sequence[int], progress: bool, num_workers: int) -> EvalResult:  # fmt: skip
-    """The loop of :func:`evaluate` (its arguments resolved)."""
+              picture_indices: Sequence[int], progress: bool, num_workers: int,
+              ranking: str = "S") -> EvalResult:  # fmt: skip
+    """The loop of :func:`evaluate` (its arguments resolved; ``ranking``: its ``budget_ranking``)."""
     from tqdm.auto import tqdm
 
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=_collate)
@@ -246,15 +274,15 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
             per["l_rmse"] += err["l_rmse"].tolist()
         record = adapter.last_match(net)
         per["ir"] += adapter.inlier_ratio(net, gt, thr).double().tolist()
-        from ..pose import mutual_top1_mask
-
-        per["num_mutual"] += mutual_top1_mask(record.scores, record.src_mask, record.tgt_mask).sum(dim=(1, 2)).tolist()
+        keep_mutual = mutual_top1_mask(record.selection_scores, record.src_mask, record.tgt_mask)
+        per["num_mutual"] += keep_mutual.sum(dim=(1, 2)).tolist()
         step_gt = record.ground_truth(gt).to(record.src_xyz.dtype)
         entries = record.log_scores.shape[1] * record.log_scores.shape[2]
+        ranked = record.ranking_log_scores(ranking)
         for n in ir_k:
             if n > entries:
                 continue
-            corr = topk_correspondences(record.log_scores, n, src_mask=record.src_mask, tgt_mask=record.tgt_mask)
+            corr = topk_correspondences(ranked, n, src_mask=record.src_mask, tgt_mask=record.tgt_mask)
             ir = correspondence_inlier_ratio(corr, record.src_xyz, record.tgt_xyz, step_gt, thr)
             ir_k[n] += ir.double().tolist()
         for j in range(b):

@@ -55,6 +55,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..geometry import apply_transform
 from ..matcher.config import SCORE_SCALES
+from ..plugin.layer import DUSTBINS, matching_layers
 from ..precision import exact_matmul
 from . import registry
 from .argtypes import float_in, int_at_least
@@ -164,7 +165,10 @@ class TrainConfig:
     # data's default (data_stats.default_match_radius: 2 x the median GT distance to the nearest target point)
     gap_margin: float | None = None  # MDGAT gap; preset: 0.5
     pose_loss_weight: float = 0.0  # add the baseline's own pose loss with this weight
-    matcher_config: dict[str, Any] = field(default_factory=dict)  # IMatcherConfig overrides (d, k, ablation switches)
+    matcher_config: dict[str, Any] = field(default_factory=dict)  # IMatcherConfig overrides (d, k, ablation switches,
+    # score_scale, use_gt_in_training: False warps with the predicted pre-alignment in training, ours; CLI --train-warp)
+    imatcher_dustbin: str = "unassigned"  # dustbin of the iMatcher's gap loss (plugin.layer.DUSTBINS): "unassigned"
+    # (default: log(1 - sum S)), ours "learned" (a learned scalar bin_score) or "none" (no dustbin); iMatcher only
     estimator: str = "default"  # evaluation pose: "default" (per matcher), "mutual_top1" or "native" (adapter.patch)
     ablation: str | None = None  # paper ablation row "a".."e" (iMatcher only)
     model_overrides: dict[str, Any] = field(default_factory=dict)  # build_model overrides (emb_dims, ...)
@@ -259,6 +263,8 @@ def _check_ranges(cfg: TrainConfig, hp: dict[str, Any]) -> None:
             raise ValueError(f"{name} must be a finite number {'>=' if closed else '>'} {low:g}, got {value!r}")
     if not (0.0 < hp["lr_decay"] <= 1.0):
         raise ValueError(f"lr_decay must be in (0, 1], got {hp['lr_decay']!r}")
+    if cfg.imatcher_dustbin not in DUSTBINS:
+        raise ValueError(f"imatcher_dustbin must be one of {list(DUSTBINS)}, got {cfg.imatcher_dustbin!r}")
 
 
 def _optional_float(value: Any) -> float | None:
@@ -304,7 +310,10 @@ def data_options_for(cfg: TrainConfig) -> DataOptions:
 
 
 def matcher_options(cfg: TrainConfig) -> dict[str, Any]:
-    """The keyword arguments given to ``adapter.patch`` (ablation switches included)."""
+    """The keyword arguments given to ``adapter.patch`` (ablation switches included).
+
+    ``cfg.imatcher_dustbin`` becomes ``dustbin=`` when it is not the default (iMatcher only).
+    """
     opts = dict(cfg.matcher_config)
     if cfg.ablation is not None:
         if cfg.matcher != "imatcher":
@@ -315,7 +324,11 @@ def matcher_options(cfg: TrainConfig) -> dict[str, Any]:
             raise ValueError(f"unknown ablation row {cfg.ablation!r}; valid rows: {sorted(ABLATIONS)}")
         opts.update(ABLATIONS[cfg.ablation])
     if cfg.matcher != "imatcher":
-        opts = {}  # the Sinkhorn / softmax matchers take no iMatcher options
+        return {}  # the Sinkhorn / softmax matchers take no iMatcher options
+    if cfg.imatcher_dustbin not in DUSTBINS:
+        raise ValueError(f"imatcher_dustbin must be one of {list(DUSTBINS)}, got {cfg.imatcher_dustbin!r}")
+    if cfg.imatcher_dustbin != DUSTBINS[0]:
+        opts["dustbin"] = cfg.imatcher_dustbin
     return opts
 
 
@@ -852,6 +865,9 @@ def _end_epoch(run: _Run, epoch: int, t_epoch: float) -> None:
         "world_size": run.info.world_size,
         "matcher": run.cfg.matcher,
     }
+    bins = [float(layer.bin_score) for layer in matching_layers(run.net) if layer.bin_score is not None]
+    if bins:  # imatcher_dustbin="learned": the learned dustbin score after the epoch
+        record["bin_score"] = bins[0]
     if run.info.is_main:
         run.history.append(record)
         with run.log_path.open("a") as fh:
@@ -989,6 +1005,13 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--estimator", choices=("default", "mutual_top1", "native"), default="default",
                    help="evaluation pose of both arms: default (mutual top-1 + weighted Procrustes for the iMatcher, "
                    "the baseline's own for Sinkhorn), mutual_top1 or native (the baseline's own)")
+    g.add_argument("--imatcher-dustbin", choices=DUSTBINS, default="unassigned",
+                   help="dustbin of the iMatcher's gap loss in training: unassigned (default: the leftover mass "
+                   "log(1 - sum S)), learned (ours: a learned scalar bin score) or none (ours: no dustbin, matched "
+                   "points only as anchors)")
+    g.add_argument("--train-warp", choices=("gt", "predicted"), default=None,
+                   help="iMatcher repositioning warp in training: gt (the paper, default) or predicted (ours: the "
+                   "guided-Procrustes estimate, as in evaluation)")
     g.add_argument("--matcher-d", type=_POS, default=None, help="iMatcher feature_dim d")
     g.add_argument("--matcher-k", type=_POS, default=None, help="iMatcher graph neighbours k")
     g.add_argument("--emb-dims", type=_POS, default=None, help="backbone width (DCP)")
@@ -1042,6 +1065,8 @@ def config_from_args(
         mcfg["k"] = args.matcher_k
     if getattr(args, "score_scale", None) is not None:
         mcfg["score_scale"] = args.score_scale
+    if getattr(args, "train_warp", None) is not None:
+        mcfg["use_gt_in_training"] = args.train_warp == "gt"
     if getattr(args, "emb_dims", None) is not None:
         mover["emb_dims"] = args.emb_dims
     for key in ("epochs", "batch_size", "lr", "gap_threshold", "gap_margin", "grad_clip"):
@@ -1059,6 +1084,7 @@ def config_from_args(
         pose_loss_weight=args.pose_loss_weight,
         matcher_config=mcfg,
         estimator=getattr(args, "estimator", "default"),
+        imatcher_dustbin=getattr(args, "imatcher_dustbin", "unassigned"),
         model_overrides=mover,
         ablation=getattr(args, "ablation", None) if ablation == "args" else ablation,
         seed=args.seed,

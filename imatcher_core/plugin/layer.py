@@ -13,6 +13,21 @@ kept pairs, the paper's object-centric protocol; ``"native"`` is the host baseli
 protocol for the iMatcher, the baseline's own for its Sinkhorn). :func:`resolve_estimator` turns an
 option into ``"mutual_top1"``/``"native"``; :func:`evaluation_estimator` switches a patched model's
 layers for a block of code.
+
+Options of ours (not the paper's; the defaults are the paper's method):
+
+* Training dustbin of the iMatcher's gap loss (:data:`DUSTBINS`, ``MatchingLayer(dustbin=...)``, the
+  adapters' ``patch(dustbin=...)``): ``"unassigned"`` (default) appends the leftover mass
+  ``log(1 - sum S)`` (:func:`~imatcher_core.assignment.unassigned_log_scores`); ``"learned"`` appends
+  one learned scalar ``bin_score`` (a parameter of the layer, so of the patched model's
+  ``state_dict``; :func:`~imatcher_core.assignment.learned_bin_log_scores`); ``"none"`` uses no
+  dustbin (:func:`~imatcher_core.losses.gap_loss` with ``dustbin=False``). Training only: ``S``
+  does not depend on it.
+* Evaluation selection (:data:`SELECTIONS`, :func:`evaluation_selection`): ``"S"`` (default) selects
+  the mutual top-1 pairs of the final ``S`` of Eq. (imatcher_eq_softmax); ``"dual_softmax"`` (iMatcher
+  only) selects them, and weights their Procrustes, with the tau-free dual softmax
+  ``softmax_row(S_hat) * softmax_col(S_hat)``, i.e. ``S`` without the matchability matrix ``S^M``
+  (Eq. imatcher_eq_tau_matrice). :meth:`MatchRecord.ranking_log_scores` gives either matrix.
 """
 
 from __future__ import annotations
@@ -26,7 +41,12 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import check
-from ..assignment import MASKED_LOG_SCORE, unassigned_log_scores
+from ..assignment import (
+    MASKED_LOG_SCORE,
+    learned_bin_log_scores,
+    log_dual_softmax_assignment,
+    unassigned_log_scores,
+)
 from ..correspondences import ground_truth_matches
 from ..geometry import apply_transform, invert_transform, masked_centroid, recentre_transform
 from ..losses import gap_loss
@@ -36,12 +56,16 @@ from ..precision import exact_cdist
 from ..sinkhorn import rpm_sinkhorn
 
 __all__ = [
+    "BIN_SCORE_INIT",
+    "DUSTBINS",
     "ESTIMATORS",
     "MATCHERS",
+    "SELECTIONS",
     "MatchRecord",
     "MatchingLayer",
     "estimator_of",
     "evaluation_estimator",
+    "evaluation_selection",
     "iteration_weights",
     "layer_records",
     "matching_layers",
@@ -53,6 +77,18 @@ __all__ = [
 
 #: The evaluation pose estimators an adapter's ``estimator=`` option takes (see the module docstring).
 ESTIMATORS = ("default", "mutual_top1", "native")
+
+#: The dustbins the iMatcher's gap loss can be trained with (see the module docstring); the first is the default.
+DUSTBINS = ("unassigned", "learned", "none")
+
+#: Initial value of the learned dustbin score (``dustbin="learned"``): ``log(1/2)``, ours (the paper has no
+#: learned bin). A pair then starts "matched" when ``S_ij > 1/2``, where the default ``"unassigned"`` dustbin
+#: of a row holding a single entry ``S_ij`` breaks even too (``log(1 - S_ij) = log S_ij``).
+BIN_SCORE_INIT = math.log(0.5)
+
+#: The score matrices mutual top-1 selection and the IR@n ranking can use in evaluation (see the module
+#: docstring); the first is the default (the paper's).
+SELECTIONS = ("S", "dual_softmax")
 
 
 def resolve_estimator(estimator: str, default: str, binarize: bool | None = None) -> str:
@@ -96,6 +132,9 @@ class MatchRecord:
             call): its GT is then ``inverse(gt_transform) @ src_to_input``.
         iteration: index of the step within the forward pass.
         result: the full :class:`~imatcher_core.matcher.MatchResult` for the iMatcher, else None.
+        dustbin: the gap loss's dustbin, one of :data:`DUSTBINS` (the layer's).
+        bin_score: the learned dustbin score (0-dim) for ``dustbin="learned"``, else None.
+        selection: what mutual top-1 selects on, one of :data:`SELECTIONS` (the layer's at match time).
     """
 
     matcher: str
@@ -108,6 +147,9 @@ class MatchRecord:
     reversed: bool = False
     iteration: int = 0
     result: MatchResult | None = field(default=None, repr=False)
+    dustbin: str = "unassigned"
+    bin_score: Tensor | None = field(default=None, repr=False)
+    selection: str = "S"
 
     @property
     def scores(self) -> Tensor:
@@ -116,12 +158,48 @@ class MatchRecord:
 
     @property
     def log_scores_with_dustbin(self) -> Tensor:
-        """:math:`(B, M+1, N+1)` log-scores with the unassigned mass in a dustbin row/column.
+        """:math:`(B, M+1, N+1)` log-scores with a dustbin row/column, as the gap loss sees them.
 
-        :func:`imatcher_core.losses.unassigned_log_scores` for every matcher, so that both sides
-        of an A/B comparison are trained with the same loss on the same footing.
+        ``dustbin="unassigned"`` (default): the unassigned mass,
+        :func:`imatcher_core.losses.unassigned_log_scores`, for every matcher, so that both sides
+        of an A/B comparison are trained with the same loss on the same footing. ``"learned"``
+        (ours): :func:`imatcher_core.assignment.learned_bin_log_scores` with :attr:`bin_score`.
+
+        Raises:
+            ValueError: ``dustbin="none"`` (there is no dustbin layout; see :func:`record_gap_loss`).
         """
+        if self.dustbin == "learned":
+            check(self.bin_score is not None, "a record with dustbin='learned' needs its bin_score")
+            return learned_bin_log_scores(self.log_scores, self.bin_score, self.src_mask, self.tgt_mask)  # type: ignore[arg-type]
+        check(self.dustbin == "unassigned", f"a record with dustbin={self.dustbin!r} has no dustbin layout")
         return unassigned_log_scores(self.log_scores, self.src_mask, self.tgt_mask)
+
+    def ranking_log_scores(self, ranking: str = "S") -> Tensor:
+        """:math:`(B, M, N)` the log-scores that rank this step's pairs, for selection or the IR@n budgets.
+
+        Args:
+            ranking: ``"S"``: :attr:`log_scores` (the paper's final S, Eq. imatcher_eq_softmax);
+                ``"dual_softmax"`` (ours, iMatcher only): ``log softmax_row(S_hat) + log softmax_col(S_hat)``,
+                the same S without its matchability factor ``tau_i tau_j`` (Eq. imatcher_eq_tau_matrice),
+                computed from the result's ``initial_scores`` (S_hat) by
+                :func:`~imatcher_core.assignment.log_dual_softmax_assignment` with ``log tau = 0``.
+
+        Raises:
+            ValueError: an unknown ``ranking``, or ``"dual_softmax"`` for a step without an iMatcher result.
+        """
+        check(ranking in SELECTIONS, f"unknown ranking {ranking!r}; valid: {list(SELECTIONS)}")
+        if ranking == "S":
+            return self.log_scores
+        check(self.result is not None, f"ranking={ranking!r} needs the iMatcher's S_hat; this ran {self.matcher!r}")
+        s_hat = self.result.initial_scores  # type: ignore[union-attr]
+        zeros_src = s_hat.new_zeros(s_hat.shape[:2])
+        zeros_tgt = s_hat.new_zeros(s_hat.shape[0], s_hat.shape[2])
+        return log_dual_softmax_assignment(s_hat, zeros_src, zeros_tgt, self.src_mask, self.tgt_mask)
+
+    @property
+    def selection_scores(self) -> Tensor:
+        """:math:`(B, M, N)` the matrix mutual top-1 selection runs on: :attr:`scores`, or the dual softmax."""
+        return self.scores if self.selection == "S" else self.ranking_log_scores(self.selection).exp()
 
     def ground_truth(self, gt_transform: Tensor) -> Tensor:
         """:math:`(B, 4, 4)` the GT mapping ``src_xyz`` onto ``tgt_xyz``, from the input-frame GT (src -> tgt)."""
@@ -147,7 +225,9 @@ def record_gap_loss(record: MatchRecord, gt_transform: Tensor, threshold: float,
     """MDGAT's gap loss of one recorded step against the ground-truth pose.
 
     GT matches: nearest neighbour of each (GT-moved) point within ``threshold``, in both
-    directions (:func:`imatcher_core.correspondences.ground_truth_matches`).
+    directions (:func:`imatcher_core.correspondences.ground_truth_matches`). The dustbin is the
+    record's (:data:`DUSTBINS`): :attr:`MatchRecord.log_scores_with_dustbin`, or for ``"none"``
+    the dustbin-less :func:`~imatcher_core.losses.gap_loss` (``dustbin=False``) on ``log S``.
 
     Args:
         record: the step.
@@ -162,12 +242,14 @@ def record_gap_loss(record: MatchRecord, gt_transform: Tensor, threshold: float,
     gt0, gt1 = ground_truth_matches(
         record.src_xyz.detach(), record.tgt_xyz.detach(), gt.detach(), threshold, record.src_mask, record.tgt_mask
     )
+    if record.dustbin == "none":
+        return gap_loss(record.log_scores, gt0, gt1, margin, record.src_mask, record.tgt_mask, dustbin=False)
     return gap_loss(record.log_scores_with_dustbin, gt0, gt1, margin, record.src_mask, record.tgt_mask)
 
 
 @torch.no_grad()
 def record_inlier_ratio(record: MatchRecord, gt_transform: Tensor, threshold: float) -> Tensor:
-    """Share of the mutual top-1 pairs of a step whose GT residual is below ``threshold``.
+    """Share of a step's mutual top-1 pairs (of :attr:`MatchRecord.selection_scores`) within ``threshold`` under the GT.
 
     Args:
         record: the step.
@@ -177,7 +259,7 @@ def record_inlier_ratio(record: MatchRecord, gt_transform: Tensor, threshold: fl
     Returns:
         :math:`(B,)` inlier ratio (0 for an item without pairs).
     """
-    keep = mutual_top1_mask(record.scores, record.src_mask, record.tgt_mask)
+    keep = mutual_top1_mask(record.selection_scores, record.src_mask, record.tgt_mask)
     # Both clouds relative to their centroids, the GT with them: float32 distances far from the origin.
     src_origin = masked_centroid(record.src_xyz, record.src_mask)
     tgt_origin = masked_centroid(record.tgt_xyz, record.tgt_mask)
@@ -205,21 +287,39 @@ class MatchingLayer(nn.Module):
         config: the iMatcher's configuration (``matcher="imatcher"`` only).
         binarize: in evaluation mode, solve from the mutual top-1 pairs instead of the soft
             correspondences (:attr:`estimator` ``"mutual_top1"``; else ``"native"``).
+        dustbin: the gap loss's dustbin (:data:`DUSTBINS`; ours but the default, see the module
+            docstring); not ``"unassigned"`` for the iMatcher only. ``"learned"`` adds one
+            parameter, ``bin_score`` (0-dim, initialised to :data:`BIN_SCORE_INIT`, created without
+            drawing random numbers, so the iMatcher's initial weights stay those of the default).
+
+    Attributes:
+        selection: what mutual top-1 selection runs on in evaluation mode (:data:`SELECTIONS`;
+            ``"S"``); switched for a block of code by :func:`evaluation_selection`.
     """
 
-    def __init__(self, matcher: str, config: IMatcherConfig | None = None, binarize: bool = False) -> None:
+    def __init__(
+        self, matcher: str, config: IMatcherConfig | None = None, binarize: bool = False, dustbin: str = "unassigned"
+    ) -> None:
         super().__init__()
         if matcher not in MATCHERS:
             raise ValueError(f"unknown matcher {matcher!r}; valid matchers: {list(MATCHERS)}")
+        if dustbin not in DUSTBINS:
+            raise ValueError(f"unknown dustbin {dustbin!r}; valid dustbins: {list(DUSTBINS)}")
+        if dustbin != "unassigned" and matcher != "imatcher":
+            raise ValueError(f"dustbin={dustbin!r} is an option of the iMatcher only, not of matcher={matcher!r}")
         self.matcher = matcher
         self.binarize = bool(binarize)
+        self.dustbin = dustbin
+        self.selection = "S"
         self.imatcher = IMatcher(config) if matcher == "imatcher" else None
+        self.bin_score = nn.Parameter(torch.tensor(BIN_SCORE_INIT)) if dustbin == "learned" else None
         self.records: list[MatchRecord] = []
         self.gt_transform: Tensor | None = None
 
     def extra_repr(self) -> str:
-        """The matcher and the binarisation flag, for ``repr``."""
-        return f"matcher={self.matcher!r}, binarize={self.binarize}"
+        """The matcher and the binarisation flag (and a non-default dustbin), for ``repr``."""
+        extra = "" if self.dustbin == "unassigned" else f", dustbin={self.dustbin!r}"
+        return f"matcher={self.matcher!r}, binarize={self.binarize}{extra}"
 
     def begin(self) -> None:
         """Forget the records of the previous forward pass."""
@@ -308,12 +408,31 @@ class MatchingLayer(nn.Module):
             reversed=reversed,
             iteration=len(self.records),
             result=result,
+            dustbin=self.dustbin,
+            bin_score=self.bin_score,
+            selection=self.selection,
         )
         self.records.append(record)
         return scores, record
 
+    def binarized_scores(self, scores: Tensor) -> Tensor:
+        """The matrix the mutual top-1 pose of the last step selects on and weights with.
+
+        ``scores`` (the step's S) unless :attr:`selection` is ``"dual_softmax"`` in evaluation mode:
+        then the last record's :attr:`MatchRecord.selection_scores`, the tau-free dual softmax,
+        for both the selection and the Procrustes weights (ours; the pose is then tau-free).
+
+        Args:
+            scores: :math:`(B, M, N)` the S of the last :meth:`match`.
+        """
+        if self.selection == "S" or self.training:
+            return scores
+        return layer_records(self)[-1].selection_scores
+
     def solve(self, scores: Tensor, src_xyz: Tensor, tgt_xyz: Tensor) -> tuple[Tensor, Tensor]:
         """Pose from scores: soft correspondences, or mutual top-1 pairs in evaluation with ``binarize``.
+
+        The mutual top-1 pairs and their weights come from :meth:`binarized_scores`.
 
         Args:
             scores: :math:`(B, M, N)`.
@@ -324,7 +443,7 @@ class MatchingLayer(nn.Module):
             ``(transform (B, 4, 4) src -> tgt, valid (B,) bool)``.
         """
         if self.use_binarized:
-            transform, valid, _ = mutual_top1_procrustes(scores, src_xyz, tgt_xyz)
+            transform, valid, _ = mutual_top1_procrustes(self.binarized_scores(scores), src_xyz, tgt_xyz)
             return transform, valid
         return soft_procrustes(scores, src_xyz, tgt_xyz)
 
@@ -367,6 +486,40 @@ def evaluation_estimator(net: nn.Module, estimator: str | None) -> Iterator[nn.M
     finally:
         for layer, flag in zip(layers, saved):
             layer.binarize = flag
+
+
+@contextmanager
+def evaluation_selection(net: nn.Module, selection: str | None) -> Iterator[nn.Module]:
+    """Context manager: ``net``'s matching layers select mutual top-1 pairs on ``selection`` inside, as before after.
+
+    Args:
+        net: a patched model.
+        selection: one of :data:`SELECTIONS`; ``None`` leaves the layers' (``"S"`` unless changed).
+
+    Raises:
+        ValueError: an unknown selection, ``"dual_softmax"`` for a model without matching layers or
+            with a layer that is not the iMatcher's.
+    """
+    if selection is None:
+        yield net
+        return
+    if selection not in SELECTIONS:
+        raise ValueError(f"unknown selection {selection!r}; valid selections: {list(SELECTIONS)}")
+    layers = matching_layers(net)
+    if selection != "S":
+        if not layers:
+            raise ValueError(f"selection={selection!r} needs a model patched by an adapter with a MatchingLayer")
+        others = sorted({layer.matcher for layer in layers if layer.matcher != "imatcher"})
+        if others:
+            raise ValueError(f"selection={selection!r} needs the iMatcher's S_hat; this model runs {others}")
+    saved = [layer.selection for layer in layers]
+    try:
+        for layer in layers:
+            layer.selection = selection
+        yield net
+    finally:
+        for layer, value in zip(layers, saved):
+            layer.selection = value
 
 
 def layer_records(layer: MatchingLayer) -> list[MatchRecord]:

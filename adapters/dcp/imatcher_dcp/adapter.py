@@ -43,7 +43,7 @@ from imatcher_core.matcher import IMatcherConfig
 from imatcher_core.plugin import AdapterPreset, check_build_options, check_choice, place_like
 from imatcher_core.plugin.adapter import Adapter, PatchPlan
 from imatcher_core.plugin.kit import check_config_overrides, supported_root, training_api, unsupported_model
-from imatcher_core.plugin.layer import MATCHERS, MatchingLayer, record_gap_loss, resolve_estimator
+from imatcher_core.plugin.layer import DUSTBINS, MATCHERS, MatchingLayer, record_gap_loss, resolve_estimator
 from imatcher_core.plugin.patching import original_class
 
 __all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "PRESETS", *training_api()]
@@ -153,11 +153,12 @@ def _patched_root_forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
 
 
 def _options(net: nn.Module, matcher: str, *, preset: str = "tudl", binarize: bool | None = None,
-             estimator: str = "default", **config: Any) -> dict[str, Any]:
+             estimator: str = "default", dustbin: str = "unassigned", **config: Any) -> dict[str, Any]:
     check_choice("preset", preset, sorted(PRESETS))
     check_config_overrides(config, exclude=("input_dim",))
     chosen = resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher], binarize)
-    return {"preset": preset, "binarize": chosen == "mutual_top1", **config}
+    check_choice("dustbin", dustbin, DUSTBINS)
+    return {"preset": preset, "binarize": chosen == "mutual_top1", "dustbin": dustbin, **config}
 
 
 def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
@@ -165,9 +166,10 @@ def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) 
     head, matcher = net.head, options["matcher"]
     cfg = None
     if matcher == "imatcher":
-        overrides = {k: v for k, v in options.items() if k not in ("matcher", "preset", "binarize")}
+        overrides = {k: v for k, v in options.items() if k not in ("matcher", "preset", "binarize", "dustbin")}
         cfg = PRESETS[options["preset"]].matcher.replace(input_dim=int(head.emb_dims), **overrides)
-    layer = place_like(MatchingLayer(matcher, cfg, binarize=options["binarize"]), head.reflect, net.training)
+    layer = MatchingLayer(matcher, cfg, binarize=options["binarize"], dustbin=options["dustbin"])
+    layer = place_like(layer, head.reflect, net.training)
     targets = [
         (head, {"forward": _patched_head_forward}, {"imatcher": layer}),
         (net, {"forward": _patched_root_forward}, {}),
@@ -180,7 +182,7 @@ ADAPTER = Adapter(tag=TAG, matchers=tuple(MATCHERS), detect=detect, options=_opt
 
 def patch(
     net: nn.Module, matcher: str = "imatcher", *, preset: str = "tudl", binarize: bool | None = None,
-    estimator: str = "default", **config: Any
+    estimator: str = "default", dustbin: str = "unassigned", **config: Any
 ) -> nn.Module:
     """Replace the matching layer of a DCP model, in place and reversibly.
 
@@ -201,6 +203,9 @@ def patch(
             Procrustes), ``"native"`` (DCP's soft solve: soft correspondences ``S·tgt / rowsum``)
             or ``"default"`` (:data:`DEFAULT_ESTIMATORS`: ``"mutual_top1"`` for ``"sinkhorn"`` and
             ``"imatcher"``, the paper's protocol; ``"native"`` for ``"softmax"``, DCP's own).
+        dustbin: the dustbin of the iMatcher's gap loss in training (:data:`~imatcher_core.plugin.layer.DUSTBINS`):
+            ``"unassigned"`` (default, ``log(1 - sum S)``), or ours ``"learned"`` (a learned scalar
+            ``head.imatcher.bin_score``) or ``"none"``; ``"imatcher"`` only, evaluation unchanged.
         **config: :class:`~imatcher_core.IMatcherConfig` overrides (``k=12``, ``feature_dim=...``);
             used by ``"imatcher"`` only. ``input_dim`` is the head's ``emb_dims``.
 
@@ -211,7 +216,8 @@ def patch(
         TypeError: unsupported model, or unknown option. ValueError: unknown matcher/preset/estimator,
         ``binarize`` contradicting ``estimator``, or the model is patched by another adapter.
     """
-    return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, estimator=estimator, **config)
+    return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, estimator=estimator, dustbin=dustbin,
+                         **config)
 
 
 unpatch, is_patched, patched = ADAPTER.unpatch, ADAPTER.is_patched, ADAPTER.patched

@@ -56,6 +56,7 @@ from imatcher_core.plugin import AdapterPreset, check_choice, check_config_overr
 from imatcher_core.plugin.adapter import Adapter, PatchPlan
 from imatcher_core.plugin.kit import check_build_options, place_like, training_api, unsupported_model
 from imatcher_core.plugin.layer import (
+    DUSTBINS,
     MatchingLayer,
     MatchRecord,
     iteration_weights,
@@ -220,7 +221,7 @@ def _solve(net: nn.Module, step: _Step, xyz_src: Tensor, xyz_ref: Tensor) -> Ten
     record = get_patch(net)
     layer: MatchingLayer = net.imatcher  # type: ignore[assignment]
     if layer.use_binarized:
-        transform, _, _ = mutual_top1_procrustes(step.perm, xyz_src, xyz_ref)
+        transform, _, _ = mutual_top1_procrustes(layer.binarized_scores(step.perm), xyz_src, xyz_ref)
         return transform[:, :3, :]
     weights = torch.sum(step.perm, dim=2)
     if record.options["solver"] == "native":  # type: ignore[union-attr]
@@ -308,12 +309,14 @@ def _patched_forward_original(self: nn.Module, data: dict, num_iter: int = 1) ->
 
 
 def _options(net: nn.Module, matcher: str, *, preset: str = "tudl", binarize: bool | None = None,
-             estimator: str = "default", solver: str = "procrustes", **config: Any) -> dict[str, Any]:
+             estimator: str = "default", solver: str = "procrustes", dustbin: str = "unassigned",
+             **config: Any) -> dict[str, Any]:
     check_choice("preset", preset, sorted(PRESETS))
     check_choice("solver", solver, SOLVERS)
     check_config_overrides(config)
     chosen = resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher], binarize)
-    return {"preset": preset, "binarize": chosen == "mutual_top1", "solver": solver, **config}
+    check_choice("dustbin", dustbin, DUSTBINS)
+    return {"preset": preset, "binarize": chosen == "mutual_top1", "solver": solver, "dustbin": dustbin, **config}
 
 
 def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
@@ -321,10 +324,10 @@ def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) 
     flavor, matcher = detect(net), options["matcher"]
     cfg = None
     if matcher == "imatcher":
-        config = {k: v for k, v in options.items() if k not in ("matcher", "preset", "binarize", "solver")}
+        config = {k: v for k, v in options.items() if k not in ("matcher", "preset", "binarize", "solver", "dustbin")}
         cfg = PRESETS[options["preset"]].matcher.replace(**{"input_dim": _feature_width(net.feat_extractor), **config})
-    layer = place_like(MatchingLayer(matcher, cfg, binarize=options["binarize"]), next(net.parameters(), None),
-                       net.training)
+    layer = MatchingLayer(matcher, cfg, binarize=options["binarize"], dustbin=options["dustbin"])
+    layer = place_like(layer, next(net.parameters(), None), net.training)
     methods: dict[str, Callable[..., Any]]
     if flavor == "learning3d":
         methods = {"forward": _patched_forward_learning3d, "spam": _patched_spam}
@@ -358,6 +361,7 @@ def patch(
     binarize: bool | None = None,
     estimator: str = "default",
     solver: str = "procrustes",
+    dustbin: str = "unassigned",
     **config: Any,
 ) -> nn.Module:
     """Replace the Sinkhorn step of an RPMNet model, in place and reversibly.
@@ -378,6 +382,9 @@ def patch(
             Procrustes, each iteration) or ``"native"`` (RPMNet's soft solve).
         solver: ``"procrustes"`` (weighted_procrustes, default) or ``"native"`` (the model's
             ``compute_rigid_transform``).
+        dustbin: the dustbin of the iMatcher's gap loss in training (:data:`~imatcher_core.plugin.layer.DUSTBINS`):
+            ``"unassigned"`` (default, ``log(1 - sum S)``), or ours ``"learned"`` (a learned scalar
+            ``imatcher.bin_score``) or ``"none"``; ``"imatcher"`` only, evaluation unchanged.
         **config: :class:`~imatcher_core.IMatcherConfig` overrides (``k=...``, ``feature_dim=...``,
             ``input_dim=...`` when the PPF width cannot be read); used by ``"imatcher"`` only.
 
@@ -389,7 +396,7 @@ def patch(
         estimator, ``binarize`` contradicting ``estimator``, or the model is patched by another adapter.
     """
     return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, estimator=estimator, solver=solver,
-                         **config)
+                         dustbin=dustbin, **config)
 
 
 unpatch, is_patched, patched = ADAPTER.unpatch, ADAPTER.is_patched, ADAPTER.patched
