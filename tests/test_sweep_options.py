@@ -383,3 +383,12 @@ def test_compare_records_the_selection_and_trains_the_bin(tmp_path):
     assert "bin_score" in history[-1] and math.isfinite(history[-1]["bin_score"])
     assert "bin_score" not in record["runs"][0]["train_history"][-1]  # the Sinkhorn arm has none
     assert "selection dual_softmax" in (tmp_path / "cmp" / "table.md").read_text()
+
+
+def test_a_checkpoint_from_before_the_dustbin_option_resumes_as_the_default():
+    from imatcher_core.experiments.train import _comparable
+
+    old = TrainConfig().to_dict()
+    del old["imatcher_dustbin"]
+    assert _comparable(old) == _comparable(TrainConfig().to_dict())
+    assert _comparable(old) != _comparable(TrainConfig(imatcher_dustbin="learned").to_dict())

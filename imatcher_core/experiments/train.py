@@ -510,6 +510,7 @@ def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
     """The config entries that must match for a resume to continue the same run."""
     ignore = {"resume", "out_dir", "stop_after_epochs", "stop_after_steps", "progress", "num_workers",
               "cache_dir", "device", "save_every_steps", "threads", "estimator"}  # fmt: skip
+    cfg = {"imatcher_dustbin": DUSTBINS[0], **cfg}  # a checkpoint from before the option: the default
     return {k: v for k, v in cfg.items() if k not in ignore}
 
 

@@ -230,7 +230,8 @@ def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: flo
     """MDGAT's gap loss of the last forward pass's scores, without re-running the model.
 
     GT matches by nearest neighbour under ``gt_transform`` within ``threshold``; the scores are
-    given dustbins by :func:`imatcher_core.losses.unassigned_log_scores` for every matcher. With
+    given dustbins by :func:`imatcher_core.losses.unassigned_log_scores` for every matcher (the
+    patch's ``dustbin`` option of ours changes that for the iMatcher: ``"learned"``, ``"none"``). With
     ``cycle=True`` the loss is the mean over both head calls.
 
     Args:

@@ -418,6 +418,8 @@ def gap_loss(
 ) -> Tensor:
     """MDGAT's gap loss of the last forward pass's assignments, without re-running the model.
 
+    Each iteration's dustbin is the patch's ``dustbin`` (:func:`imatcher_core.plugin.record_gap_loss`).
+
     Args:
         net: the patched model, after a forward pass.
         gt_transform: :math:`(B, 4, 4)` source -> template.
