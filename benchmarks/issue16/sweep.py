@@ -121,6 +121,36 @@ def run(args: argparse.Namespace) -> None:
                   f"mutual {s['num_mutual']:.1f} RRE {s['RRE']:.2f}", flush=True)  # fmt: skip
 
 
+def reeval(args: argparse.Namespace) -> None:
+    """Evaluate finished runs again from their ``model.pt``: evaluation-only variants, new metrics."""
+    import torch
+
+    from imatcher_core.experiments.datasets import resolve_data
+    from imatcher_core.experiments.train import data_options_for, load_trained_model
+
+    torch.set_num_threads(args.threads)
+    root = Path(args.root) / args.adapter
+    for seed in args.seeds:
+        bundle = None
+        for name in args.names:
+            trained, extra = (EVAL_VARIANTS[name][0], EVAL_VARIANTS[name][1]) if name in EVAL_VARIANTS else (name, {})
+            model = root / trained / f"seed-{seed}" / "model.pt"
+            if not model.exists():
+                print(f"[sweep] {name} seed {seed}: {model} not trained yet", flush=True)
+                continue
+            net, cfg = load_trained_model(model)
+            if bundle is None:
+                bundle = resolve_data(cfg.data, data_options_for(cfg), seed=seed, cache_dir=cfg.cache_dir)
+            out = root / name / f"seed-{seed}"
+            out.mkdir(parents=True, exist_ok=True)
+            old = json.loads((out / "eval.json").read_text()) if (out / "eval.json").exists() else {}
+            rec = _evaluate(cfg, bundle, net, name, {**CHANGES.get(name, (None, {}, {}, {}))[3], **extra})
+            rec.update(change=name, seed=seed, config=cfg.to_dict(), val_pairs=len(bundle.test),
+                       train_pairs=len(bundle.train), train_time_s=old.get("train_time_s"))  # fmt: skip
+            (out / "eval.json").write_text(json.dumps(rec))
+            print(f"[sweep] {name} seed {seed}: IR {rec['summary']['IR']:.3f}", flush=True)
+
+
 # ------------------------------------------------------------------------------------------------ report
 
 
@@ -217,6 +247,12 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--root", default="runs/sweep16")
     r.add_argument("--threads", type=int, default=1)
     r.add_argument("--reeval", action="store_true", help="evaluate finished runs again (new metrics/options)")
+    e = sub.add_parser("reeval")
+    e.add_argument("--adapter", default="dcp")
+    e.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    e.add_argument("--names", nargs="+", default=list(EVAL_VARIANTS), choices=[*CHANGES, *EVAL_VARIANTS])
+    e.add_argument("--root", default="runs/sweep16")
+    e.add_argument("--threads", type=int, default=1)
     q = sub.add_parser("report")
     q.add_argument("--adapter", default="dcp")
     q.add_argument("--root", default="runs/sweep16")
@@ -225,6 +261,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "run":
         args.changes = [c for c in args.changes if c in CHANGES]
         run(args)
+    elif args.cmd == "reeval":
+        reeval(args)
     else:
         report(args)
     return 0
