@@ -7,10 +7,12 @@ one-line ``error: argument --epochs: ...`` (exit status 2) before anything runs.
 from __future__ import annotations
 
 import argparse
+import ast
 import math
 from collections.abc import Callable
+from typing import Any
 
-__all__ = ["float_in", "int_at_least", "int_list_at_least"]
+__all__ = ["float_in", "int_at_least", "int_list_at_least", "key_value"]
 
 
 def int_at_least(low: int) -> Callable[[str], int]:
@@ -65,3 +67,27 @@ def float_in(low: float | None = None, high: float | None = None, *, low_open: b
 
     parse.__name__ = f"number in {interval}"
     return parse
+
+
+def key_value(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` as ``(key, value)``.
+
+    The value is a Python literal (``12``, ``True``, ``None``, ``'a'``), ``torch.<dtype>``
+    (``torch.float32``) as that dtype, or else the text itself.
+    """
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE with KEY a Python name, got {text!r}")
+    raw = raw.strip()
+    if raw.startswith("torch."):
+        import torch
+
+        value = getattr(torch, raw[len("torch."):], None)
+        if not isinstance(value, torch.dtype):
+            raise argparse.ArgumentTypeError(f"{raw!r} is not a torch dtype")
+        return key, value
+    try:
+        return key, ast.literal_eval(raw)
+    except (ValueError, SyntaxError):
+        return key, raw

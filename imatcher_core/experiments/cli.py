@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("imatcher_core.experiments.train", "train a patched DCP/RPMNet with the gap loss"),
     "compare": ("imatcher_core.experiments.compare", "A/B: Sinkhorn vs iMatcher on the same model, data and seed"),
     "data-stats": ("imatcher_core.experiments.data_stats", "share of points the gap loss labels matched, per radius"),
+    "run": ("imatcher_core.experiments.run", "run an upstream script unmodified, its models' matcher swapped"),
 }
 
 
@@ -30,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="imatcher",
         description="iMatcher, a learned matcher for point cloud registration: benchmark it, train a "
-        "patched DCP/RPMNet, or run a Sinkhorn vs iMatcher A/B comparison.",
+        "patched DCP/RPMNet, run a Sinkhorn vs iMatcher A/B comparison, or run an upstream script with "
+        "the matcher swapped.",
     )
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error (or IMATCHER_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

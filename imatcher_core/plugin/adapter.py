@@ -57,11 +57,16 @@ class Adapter:
             supported; its return value is ignored here.
         options: ``options(root, matcher, **options) -> dict``: validates the adapter's options and
             returns them normalised (what the patch record keeps and compares); without ``matcher``.
+            ``root`` is None when the options are checked before any model exists
+            (:func:`~imatcher_core.plugin.construction.patch_on_construction`).
         build: ``build(root, options, imatcher) -> PatchPlan`` with ``options`` including
             ``"matcher"`` and ``imatcher`` the module given to :meth:`patch` (or None).
         on_unpatch: ``on_unpatch(root, record)``, adapter clean-up after its patch is removed.
         main_record: which record of a forward pass :meth:`last_match` returns (DCP: 0, the
             source-onto-target call; RPMNet: -1, the last iteration).
+        construction_targets: the model classes ``imatcher run`` patches as they are built, as
+            ``"module:QualName"`` (``"learning3d.models.dcp:DCP"``); their subclasses are patched too
+            (:mod:`imatcher_core.plugin.construction`).
     """
 
     tag: str
@@ -71,6 +76,7 @@ class Adapter:
     build: Callable[[nn.Module, dict[str, Any], nn.Module | None], PatchPlan]
     on_unpatch: Callable[[nn.Module, PatchRecord], None] | None = None
     main_record: int = -1
+    construction_targets: tuple[str, ...] = ()
 
     @property
     def name(self) -> str:

@@ -101,13 +101,15 @@ def check_config_overrides(overrides: Mapping[str, Any], exclude: Collection[str
         raise TypeError(f"unknown iMatcher option(s) {unknown}; valid: {sorted(valid)}")
 
 
-def matcher_config(config: IMatcherConfig | None, default: str, *, k: int | None, width: int | None) -> IMatcherConfig:
+def matcher_config(config: IMatcherConfig | None, default: str, *, k: int | None, width: int | None,
+                   feature_dim: int | None = None) -> IMatcherConfig:
     """The iMatcher config of a ``patch(k=..., config=...)`` call.
 
     Args:
         config: the user's full config, or None for ``IMatcherConfig.preset(default)``.
         default: the preset name used when ``config`` is None.
         k: overrides the config's ``k`` when given.
+        feature_dim: overrides the config's ``feature_dim`` (d) when given.
         width: the backbone's descriptor width; becomes ``input_dim`` when it differs from
             ``feature_dim`` and the config sets no ``input_dim``.
 
@@ -117,6 +119,8 @@ def matcher_config(config: IMatcherConfig | None, default: str, *, k: int | None
     config = config or IMatcherConfig.preset(default)
     if k is not None:
         config = config.replace(k=k)
+    if feature_dim is not None:
+        config = config.replace(feature_dim=feature_dim)
     if width is not None and width != config.feature_dim and config.input_dim is None:
         config = config.replace(input_dim=width)
     return config

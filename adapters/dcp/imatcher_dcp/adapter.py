@@ -175,7 +175,12 @@ def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) 
     return PatchPlan(targets, {"layer": layer})
 
 
-ADAPTER = Adapter(tag=TAG, matchers=tuple(MATCHERS), detect=detect, options=_options, build=_build, main_record=0)
+#: The classes ``imatcher run`` patches as they are built: learning3d, WangYueFt/dcp (``main.py`` imports
+#: ``model``), Jiang-HB/DiffusionReg.
+CONSTRUCTION_TARGETS = ("learning3d.models.dcp:DCP", "model:DCP", "modules.DCP.dcp:DCP")
+
+ADAPTER = Adapter(tag=TAG, matchers=tuple(MATCHERS), detect=detect, options=_options, build=_build, main_record=0,
+                  construction_targets=CONSTRUCTION_TARGETS)
 
 
 def patch(

@@ -243,11 +243,11 @@ def detect(model: nn.Module) -> None:
         raise ValueError(f"{type(model).__name__} is not a GeoTransformer model: missing child module(s) {missing}")
 
 
-def _options(root: nn.Module, matcher: str, *, k: int | None = None, config: IMatcherConfig | None = None,
-             chunk_size: int | None = None, max_chunk_elements: int = DEFAULT_MAX_CHUNK_ELEMENTS,
-             verify: bool = True) -> dict[str, Any]:
-    return {"k": k, "config": config, "chunk_size": chunk_size, "max_chunk_elements": max_chunk_elements,
-            "verify": verify}
+def _options(root: nn.Module, matcher: str, *, k: int | None = None, feature_dim: int | None = None,
+             config: IMatcherConfig | None = None, chunk_size: int | None = None,
+             max_chunk_elements: int = DEFAULT_MAX_CHUNK_ELEMENTS, verify: bool = True) -> dict[str, Any]:
+    return {"k": k, "feature_dim": feature_dim, "config": config, "chunk_size": chunk_size,
+            "max_chunk_elements": max_chunk_elements, "verify": verify}
 
 
 def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
@@ -259,7 +259,9 @@ def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None)
     targets: list[Target] = [(root.optimal_transport, {"forward": _ot_forward, **own}, {})]
     root_children: dict[str, nn.Module] = {}
     if options["matcher"] == "imatcher":
-        module = imatcher if imatcher is not None else IMatcher(_make_config(root, options["k"], options["config"]))
+        module = imatcher
+        if module is None:
+            module = IMatcher(_make_config(root, options["k"], options["feature_dim"], options["config"]))
         # follow the model's device, dtype and mode (patching after model.eval() stays eval)
         root_children["imatcher"] = place_like(module, next(root.parameters(), None), root.training)
         targets += [
@@ -270,11 +272,17 @@ def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None)
     return PatchPlan(targets)
 
 
-ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build)
+#: The class ``imatcher run`` patches as it is built: ``experiments/<name>/model.py``'s ``GeoTransformer``
+#: (``create_model(cfg)``), imported as ``model`` by the experiment's ``trainval.py`` / ``test.py``.
+CONSTRUCTION_TARGETS = ("model:GeoTransformer",)
+
+ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build,
+                  construction_targets=CONSTRUCTION_TARGETS)
 
 
 def patch(
-    model: nn.Module, matcher: str = "imatcher", *, k: int | None = None, config: IMatcherConfig | None = None,
+    model: nn.Module, matcher: str = "imatcher", *, k: int | None = None, feature_dim: int | None = None,
+    config: IMatcherConfig | None = None,
     imatcher: IMatcher | None = None,
     chunk_size: int | None = None,
     max_chunk_elements: int = DEFAULT_MAX_CHUNK_ELEMENTS,
@@ -290,6 +298,7 @@ def patch(
             device-agnostically; outputs equal the unpatched model's).
         k: iMatcher's descriptor-graph neighbours; default 32 when ``num_points_in_patch >= 128``
             (KITTI, paper) else 12.
+        feature_dim: iMatcher's width d (default 256, the 3DMatch / KITTI presets').
         config: a full :class:`IMatcherConfig` (``k`` then overrides its ``k``); ``input_dim`` is
             filled in from the backbone width when it differs from ``feature_dim``.
         imatcher: an existing (e.g. trained) :class:`IMatcher` to use instead of a new one.
@@ -306,14 +315,15 @@ def patch(
         ValueError: unknown matcher, a model without the expected children, or a model patched by
         another adapter.
     """
-    return ADAPTER.patch(model, matcher, imatcher=imatcher, k=k, config=config, chunk_size=chunk_size,
-                         max_chunk_elements=max_chunk_elements, verify=verify)
+    return ADAPTER.patch(model, matcher, imatcher=imatcher, k=k, feature_dim=feature_dim, config=config,
+                         chunk_size=chunk_size, max_chunk_elements=max_chunk_elements, verify=verify)
 
 
-def _make_config(root: nn.Module, k: int | None, config: IMatcherConfig | None) -> IMatcherConfig:
+def _make_config(root: nn.Module, k: int | None, feature_dim: int | None, config: IMatcherConfig | None
+                 ) -> IMatcherConfig:
     num_points = getattr(root, "num_points_in_patch", None)
     default = "kitti" if (num_points or 0) >= 128 else "3dmatch"
-    config = matcher_config(config, default, k=k, width=_fine_width(root))
+    config = matcher_config(config, default, k=k, width=_fine_width(root), feature_dim=feature_dim)
     if num_points is not None and config.k >= num_points:
         raise ValueError(f"iMatcher k={config.k} must be smaller than num_points_in_patch={num_points}")
     return config

@@ -154,10 +154,11 @@ def detect(model: nn.Module) -> None:
             raise ValueError(f"{type(model).__name__} is not a LoGDesc_reg model: missing attribute {name!r}")
 
 
-def _options(root: nn.Module, matcher: str, *, k: int | None = None, config: IMatcherConfig | None = None,
-             dtype: torch.dtype = torch.float64, skip_sinkhorn: bool = True, eps: float = 1e-6,
-             estimator: str = "default") -> dict[str, Any]:
-    return {"k": k, "config": config, "dtype": dtype, "skip_sinkhorn": skip_sinkhorn, "eps": eps,
+def _options(root: nn.Module, matcher: str, *, k: int | None = None, feature_dim: int | None = None,
+             config: IMatcherConfig | None = None, dtype: torch.dtype = torch.float64, skip_sinkhorn: bool = True,
+             eps: float = 1e-6, estimator: str = "default") -> dict[str, Any]:
+    return {"k": k, "feature_dim": feature_dim, "config": config, "dtype": dtype, "skip_sinkhorn": skip_sinkhorn,
+            "eps": eps,
             "estimator": resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher])}
 
 
@@ -167,16 +168,22 @@ def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None)
     if options["matcher"] == "imatcher":
         if imatcher is None:
             width = int(root.config["descriptor_dim"])
-            imatcher = IMatcher(matcher_config(options["config"], "mvp_rg", k=options["k"], width=width))
+            imatcher = IMatcher(matcher_config(options["config"], "mvp_rg", k=options["k"], width=width,
+                                              feature_dim=options["feature_dim"]))
         children["imatcher"] = place_like(imatcher, root.bin_score, root.training, dtype=options["dtype"])
     return PatchPlan([(root, {"forward": _forward}, children)])
 
 
-ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build)
+#: The class ``imatcher run`` patches as it is built (the checkout's ``models/LoGDesc_reg.py``).
+CONSTRUCTION_TARGETS = ("models.LoGDesc_reg:LoGDesc_reg",)
+
+ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build,
+                  construction_targets=CONSTRUCTION_TARGETS)
 
 
 def patch(
-    model: nn.Module, matcher: str = "imatcher", *, k: int | None = None, config: IMatcherConfig | None = None,
+    model: nn.Module, matcher: str = "imatcher", *, k: int | None = None, feature_dim: int | None = None,
+    config: IMatcherConfig | None = None,
     imatcher: IMatcher | None = None,
     dtype: torch.dtype = torch.float64,
     skip_sinkhorn: bool = True,
@@ -190,6 +197,7 @@ def patch(
             / ``DistributedDataParallel`` wrappers are unwrapped.
         matcher: ``"imatcher"`` or ``"sinkhorn"`` (the original transport, for parity checks).
         k: iMatcher graph neighbours (default: preset ``mvp_rg``, 12).
+        feature_dim: iMatcher's width d (default: preset ``mvp_rg``, 256).
         config: a full :class:`IMatcherConfig`; ``input_dim`` is set to ``descriptor_dim`` (132)
             when it differs from ``feature_dim`` (256 in the MVP-RG preset).
         imatcher: an existing (e.g. trained) iMatcher to use.
@@ -208,7 +216,7 @@ def patch(
     Raises:
         ValueError: unknown matcher or estimator, not a LoGDesc_reg, or a model patched by another adapter.
     """
-    return ADAPTER.patch(model, matcher, imatcher=imatcher, k=k, config=config, dtype=dtype,
+    return ADAPTER.patch(model, matcher, imatcher=imatcher, k=k, feature_dim=feature_dim, config=config, dtype=dtype,
                          skip_sinkhorn=skip_sinkhorn, eps=eps, estimator=estimator)
 
 

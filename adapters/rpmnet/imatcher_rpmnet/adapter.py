@@ -346,8 +346,12 @@ def _restore_attributes(net: nn.Module, record: PatchRecord) -> None:
     net.__dict__.update(record.state.get("saved_attributes", {}))
 
 
+#: The classes ``imatcher run`` patches as they are built: learning3d's, and yewzijian/RPMNet's base class
+#: (``src/train.py`` imports ``models.rpmnet``; its ``RPMNetEarlyFusion`` is patched after its own ``__init__``).
+CONSTRUCTION_TARGETS = ("learning3d.models.rpmnet:RPMNet", "models.rpmnet:RPMNet")
+
 ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build,
-                  on_unpatch=_restore_attributes, main_record=-1)
+                  on_unpatch=_restore_attributes, main_record=-1, construction_targets=CONSTRUCTION_TARGETS)
 
 
 def patch(

@@ -1,0 +1,134 @@
+"""``imatcher run``: an upstream script, unmodified, with the matcher of its models swapped.
+
+::
+
+    imatcher run --adapter dcp --matcher imatcher --k 12 -- main.py --exp_name x --eval
+
+runs ``main.py`` as ``python main.py --exp_name x --eval`` would (:func:`run_script`), with every
+model of the adapter's construction targets patched as soon as it is built
+(:func:`imatcher_core.plugin.construction.patch_on_construction`); one line on stderr per patched
+model unless ``--quiet``. The script's own ``state_dict`` checkpoints then hold the iMatcher weights
+and its own evaluation runs the patched model; a checkpoint written that way loads back under
+``imatcher run`` with the same options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import runpy
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from ..plugin.construction import patch_on_construction
+from . import registry
+from .argtypes import int_at_least, key_value
+
+__all__ = ["add_arguments", "patch_options", "run", "run_script"]
+
+
+def _exit_status(code: Any) -> int:
+    """The exit status of ``SystemExit(code)``, as the interpreter computes it (a message is printed)."""
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code
+    print(code, file=sys.stderr)
+    return 1
+
+
+def _script_traceback(tb: TracebackType | None, script: str) -> TracebackType | None:
+    """``tb`` from the script's first frame on (the runner's and runpy's frames dropped)."""
+    current = tb
+    while current is not None and current.tb_frame.f_code.co_filename != script:
+        current = current.tb_next
+    return current if current is not None else tb
+
+
+def run_script(script: str | os.PathLike[str], args: Sequence[str] = (), *, keep_path: bool = False) -> int:
+    """Run ``script`` in this process as ``python script *args`` would, and return its exit status.
+
+    ``sys.argv`` is ``[script, *args]``, the script runs as ``__main__``, ``sys.path[0]`` is its
+    folder (symlinks resolved, as the interpreter does), replacing the runner's own first entry (the
+    ``imatcher`` console script's folder, or the working directory of ``python -m``), or inserted
+    before it with ``keep_path=True``; ``sys.argv`` and ``sys.path`` are put back afterwards.
+    ``SystemExit`` gives its code (``None``: 0; a message is printed on stderr, 1); an uncaught
+    exception goes to ``sys.excepthook`` (the traceback from the script's frames on) and
+    gives 1. ``KeyboardInterrupt`` propagates.
+
+    Raises:
+        FileNotFoundError: ``script`` is not a file.
+    """
+    path = str(script)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"script {path!r}: no such file")
+    saved_argv, saved_path = sys.argv, list(sys.path)
+    sys.argv = [path, *args]
+    folder = os.path.dirname(os.path.realpath(path))
+    if sys.path and not keep_path:
+        sys.path[0] = folder
+    else:
+        sys.path.insert(0, folder)
+    try:
+        runpy.run_path(path, run_name="__main__")
+    except SystemExit as exc:
+        return _exit_status(exc.code)
+    except Exception as exc:
+        tb = _script_traceback(exc.__traceback__, path)
+        sys.excepthook(type(exc), exc.with_traceback(tb), tb)
+        return 1
+    finally:
+        sys.argv = saved_argv
+        sys.path[:] = saved_path
+    return 0
+
+
+def patch_options(k: int | None = None, d: int | None = None, estimator: str | None = None,
+                  options: Sequence[tuple[str, Any]] = ()) -> dict[str, Any]:  # fmt: skip
+    """The adapter's patch options of ``--k``, ``--d`` (``feature_dim``), ``--estimator`` and ``--option``s.
+
+    Raises:
+        ValueError: an option given twice.
+    """
+    out: dict[str, Any] = {}
+    named = [("k", k), ("feature_dim", d), ("estimator", estimator)]
+    for key, value in [*((n, v) for n, v in named if v is not None), *options]:
+        if key in out:
+            raise ValueError(f"matcher option {key!r} given twice")
+        out[key] = value
+    return out
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``imatcher run`` options: adapter, matcher and its options, then ``-- SCRIPT [ARGS...]``."""
+    p.usage = "imatcher run --adapter NAME [--matcher M] [--k K] [--d D] [-o KEY=VALUE ...] [--quiet] -- SCRIPT [ARGS]"
+    p.add_argument("--adapter", required=True, choices=registry.adapter_names(), help="the baseline the script builds")
+    p.add_argument("--matcher", default="imatcher", help="imatcher (default), sinkhorn, ... (the adapter's matchers)")
+    p.add_argument("--k", type=int_at_least(1), default=None, help="iMatcher graph neighbours k")
+    p.add_argument("--d", type=int_at_least(1), default=None, help="iMatcher feature width d (feature_dim)")
+    p.add_argument("--estimator", choices=("default", "mutual_top1", "native"), default=None,
+                   help="evaluation pose (DCP, RPMNet, LoGDesc)")  # fmt: skip
+    p.add_argument("-o", "--option", type=key_value, action="append", default=[], metavar="KEY=VALUE",
+                   help="any other option of the adapter's patch(), e.g. -o preset=tudl -o verify=False")  # fmt: skip
+    p.add_argument("--quiet", action="store_true", help="no line on stderr per patched model")
+    p.add_argument("script", help="the script, run as `python SCRIPT ARGS` would run it")
+    p.add_argument("script_args", nargs=argparse.REMAINDER, help="the script's own arguments")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``args.script`` with ``args.adapter``'s models patched as they are built; the script's exit status."""
+    adapter = registry.get_adapter(args.adapter)
+    options = patch_options(args.k, args.d, args.estimator, args.option)
+    if not Path(args.script).is_file():
+        raise FileNotFoundError(f"script {args.script!r}: no such file")
+
+    def log(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    with patch_on_construction(adapter, args.matcher, log=None if args.quiet else log, **options):
+        status = run_script(args.script, args.script_args)
+    sys.stdout.flush()
+    return status
