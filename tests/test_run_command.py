@@ -191,3 +191,71 @@ def test_the_command_in_its_own_process(tmp_path):
     done = subprocess.run([*base, "raise"], env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 1 and "KeyError: 'from the script'" in done.stderr
     assert "Traceback (most recent call last)" in done.stderr and "runpy" not in done.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# The original repositories' model code (scripts that build the model as their main.py / train.py do),
+# when an environment variable names a checkout.
+
+
+def _checkout(env: str) -> Path:
+    root = os.environ.get(env)
+    if not root:
+        pytest.skip(f"set {env} to a checkout to run this test")
+    return Path(root)
+
+
+@pytest.mark.upstream
+def test_wangyueft_dcp_model_under_imatcher_run(tmp_path, capsys):
+    """WangYueFt/dcp: ``main.py`` does ``from model import DCP`` and ``net = DCP(args)``."""
+    root = _checkout("IMATCHER_DCP_SRC")
+    out = tmp_path / "seen.json"
+    script = _write(tmp_path, "main.py", f"""
+        import argparse, json, sys
+        import torch
+        sys.path.insert(0, {str(root)!r})
+        from model import DCP
+        args = argparse.Namespace(emb_dims=32, cycle=False, emb_nn="pointnet", pointer="transformer", head="svd",
+                                  n_blocks=1, dropout=0.0, ff_dims=64, n_heads=4)
+        net = DCP(args).eval()   # PointNet embedding: the repository's DGCNN hard-codes cuda
+        src = torch.rand(2, 3, 32, generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            rot_ab, t_ab, rot_ba, t_ba = net(src, src + 0.05)
+        json.dump({{"keys": sorted(net.state_dict()), "rot": list(rot_ab.shape)}}, open({str(out)!r}, "w"))
+    """)
+    with isolated_import_path(tmp_path, ("model", "util")):
+        assert cli.main(["run", "--adapter", "dcp", "--k", "4", "--d", "32", "--", str(script)]) == 0
+    seen = json.loads(out.read_text())
+    assert seen["rot"] == [2, 3, 3] and any(k.startswith("head.imatcher.imatcher.") for k in seen["keys"])
+    assert "patched model.DCP with imatcher_dcp" in capsys.readouterr().err
+
+
+@pytest.mark.upstream
+def test_yewzijian_rpmnet_model_under_imatcher_run(tmp_path, capsys):
+    """yewzijian/RPMNet: ``train.py`` builds ``models.rpmnet.get_model(args)``, an ``RPMNetEarlyFusion``."""
+    root = _checkout("IMATCHER_RPMNET_SRC")
+    out = tmp_path / "seen.json"
+    script = _write(tmp_path, "train.py", f"""
+        import argparse, json, sys
+        import torch
+        sys.path.insert(0, {str(root / "src")!r})
+        from models.rpmnet import get_model
+        args = argparse.Namespace(no_slack=False, num_sk_iter=5, features=["ppf", "dxyz", "xyz"], feat_dim=32,
+                                  radius=0.5, num_neighbors=8)
+        net = get_model(args).eval()
+        g = torch.Generator().manual_seed(0)
+        xyz = torch.rand(1, 24, 3, generator=g)
+        normals = torch.nn.functional.normalize(torch.randn(1, 24, 3, generator=g), dim=-1)
+        data = {{"points_src": torch.cat([xyz, normals], -1), "points_ref": torch.cat([xyz + 0.02, normals], -1)}}
+        with torch.no_grad():
+            transforms, endpoints = net(data, 2)
+        json.dump({{"keys": sorted(net.state_dict()), "cls": type(net).__name__, "n": len(transforms)}},
+                  open({str(out)!r}, "w"))
+    """)
+    with isolated_import_path(tmp_path, ("models", "common")):
+        assert cli.main(["run", "--adapter", "rpmnet", "--k", "4", "--", str(script)]) == 0
+    seen = json.loads(out.read_text())
+    assert seen["cls"] == "RPMNetEarlyFusionWithIMatcher" and seen["n"] == 2
+    assert any(k.startswith("imatcher.imatcher.") for k in seen["keys"])
+    err = capsys.readouterr().err
+    assert err.count("imatcher: patched models.rpmnet.RPMNetEarlyFusion with imatcher_rpmnet") == 1

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import json
 import os
 import sys
+import textwrap
 import types
 from pathlib import Path
 
@@ -19,6 +21,7 @@ import numpy as np
 import pytest
 import torch
 from imatcher_geotransformer import (
+    ADAPTER,
     imatcher_dense_matching,
     is_patched,
     patch,
@@ -27,7 +30,9 @@ from imatcher_geotransformer import (
     unpatch,
 )
 
+from imatcher_core.experiments.run import run_script
 from imatcher_core.matcher import IMatcher
+from imatcher_core.plugin.construction import patch_on_construction
 
 SRC = os.environ.get("IMATCHER_GEOTRANSFORMER_SRC")
 pytestmark = [
@@ -174,3 +179,30 @@ def test_real_kitti_model_end_to_end(upstream, tmp_path, monkeypatch):
     with torch.no_grad():
         again = model(batch)
     torch.testing.assert_close(again["matching_scores"], base["matching_scores"])
+
+
+def test_real_model_under_imatcher_run(upstream, tmp_path, monkeypatch, capsys):
+    """The experiment's own construction (``config.make_cfg``, ``model.create_model``, as its ``test.py`` does),
+    run as a script under ``imatcher run``'s hook, then one forward."""
+    monkeypatch.chdir(tmp_path)
+    batch_path, out = tmp_path / "batch.pt", tmp_path / "seen.json"
+    torch.save(_batch(importlib.import_module("config").make_cfg(), upstream), batch_path)
+    script = tmp_path / "test.py"
+    script.write_text(textwrap.dedent(f"""
+        import json
+        import torch
+        from config import make_cfg
+        from model import create_model
+        model = create_model(make_cfg()).to({upstream!r}).eval()
+        with torch.no_grad():
+            output = model(torch.load({str(batch_path)!r}, weights_only=False))
+        json.dump({{"keys": sorted(model.state_dict()), "scores": list(output["matching_scores"].shape),
+                   "finite": bool(torch.isfinite(output["estimated_transform"]).all())}}, open({str(out)!r}, "w"))
+    """))
+    assert "model" not in sys.modules  # imported by the script: the hook finds it on import
+    with patch_on_construction(ADAPTER, "imatcher", k=32, log=print):
+        assert run_script(script, keep_path=True) == 0
+    seen = json.loads(out.read_text())
+    assert seen["finite"] and seen["scores"][1] == seen["scores"][2]
+    assert any(k.startswith("imatcher.") for k in seen["keys"])
+    assert "patched model.GeoTransformer with imatcher_geotransformer" in capsys.readouterr().out

@@ -9,15 +9,20 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import json
 import os
 import random
 import sys
+import textwrap
 import types
 
 import numpy as np
 import pytest
 import torch
-from imatcher_logdesc import evaluate_mvp, extract_matches, is_patched, patch, patched, unpatch
+from imatcher_logdesc import ADAPTER, evaluate_mvp, extract_matches, is_patched, patch, patched, unpatch
+
+from imatcher_core.experiments.run import run_script
+from imatcher_core.plugin.construction import patch_on_construction
 
 SRC = os.environ.get("IMATCHER_LOGDESC_SRC")
 pytestmark = [pytest.mark.upstream, pytest.mark.skipif(not SRC, reason="IMATCHER_LOGDESC_SRC not set")]
@@ -85,3 +90,27 @@ def test_real_logdesc_patch_cycle(real_logdesc):
     assert set(model.state_dict()) == keys
     with torch.no_grad():
         torch.testing.assert_close(run()["scores"], base["scores"], rtol=0, atol=0)
+
+
+def test_real_logdesc_under_imatcher_run(real_logdesc, tmp_path, capsys):
+    """A script building the checkout's ``LoGDesc_reg`` (as its training script does) run under ``imatcher run``."""
+    batch_path, out = tmp_path / "batch.pt", tmp_path / "seen.json"
+    torch.save(_batch(), batch_path)
+    script = tmp_path / "train.py"
+    script.write_text(textwrap.dedent(f"""
+        import json
+        import torch
+        from models.LoGDesc_reg import LoGDesc_reg
+        config = {{"descriptor_dim": 132, "L": 1, "GNN_layers": ["self", "cross"], "use_kpt": False, "lr": 1e-4,
+                   "sinkhorn_iterations": 50}}
+        net = torch.nn.DataParallel(LoGDesc_reg(config).double()).eval()
+        with torch.no_grad():
+            output = net(torch.load({str(batch_path)!r}))
+        json.dump({{"keys": sorted(net.state_dict()), "shape": list(output["imatcher_scores"].shape)}},
+                  open({str(out)!r}, "w"))
+    """))
+    with patch_on_construction(ADAPTER, "imatcher", k=12, log=print):
+        assert run_script(script, keep_path=True) == 0
+    seen = json.loads(out.read_text())
+    assert seen["shape"] == [1, 48, 48] and any(k.startswith("module.imatcher.") for k in seen["keys"])
+    assert "patched models.LoGDesc_reg.LoGDesc_reg with imatcher_logdesc" in capsys.readouterr().out
