@@ -275,11 +275,11 @@ def _script(folder: Path, body: str, name: str = "script.py") -> Path:
     return path
 
 
-def test_run_script_argv_main_path_and_exit_codes(tmp_path, capsys):
+def test_run_script_argv_main_path_and_exit_codes(tmp_path, capsys, monkeypatch):
     out = tmp_path / "seen.txt"
     script = _script(tmp_path, f"""
         import sys
-        open({str(out)!r}, "w").write(repr((sys.argv, __name__, sys.path[0])))
+        open({str(out)!r}, "w").write(repr((sys.argv, __name__, sys.path[0], __file__)))
         if sys.argv[1] == "exit":
             sys.exit(int(sys.argv[2]))
         if sys.argv[1] == "message":
@@ -293,7 +293,7 @@ def test_run_script_argv_main_path_and_exit_codes(tmp_path, capsys):
     """)
     argv, path = list(sys.argv), list(sys.path)
     assert run_script(script, ["ok", "--flag"]) == 0
-    assert eval(out.read_text()) == ([str(script), "ok", "--flag"], "__main__", str(tmp_path.resolve()))
+    assert eval(out.read_text()) == ([str(script), "ok", "--flag"], "__main__", str(tmp_path.resolve()), str(script))
     assert sys.argv == argv and sys.path == path
     assert run_script(script, ["exit", "7"]) == 7
     assert run_script(script, ["exit", "0"]) == 0
@@ -307,6 +307,9 @@ def test_run_script_argv_main_path_and_exit_codes(tmp_path, capsys):
     assert "runpy" not in err and "run.py" not in err
     assert sys.argv == argv and sys.path == path
     assert run_script(script, ["ok"], keep_path=True) == 0 and eval(out.read_text())[2] == str(tmp_path.resolve())
+    monkeypatch.chdir(tmp_path)  # a relative script: argv[0] as given, __file__ absolute
+    assert run_script("script.py", ["ok"]) == 0
+    assert eval(out.read_text()) == (["script.py", "ok"], "__main__", str(tmp_path.resolve()), str(script))
     with pytest.raises(FileNotFoundError, match="no such file"):
         run_script(tmp_path / "missing.py")
 
