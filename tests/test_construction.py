@@ -119,10 +119,12 @@ def test_module_imported_after_the_hook_started(toy):
         assert is_patched(net)
         sys.modules.pop(name)  # imported afresh (a new class): hooked again
         fresh = importlib.import_module(name)
-        assert fresh.Net is not mod.Net and is_patched(fresh.Net())
+        kept = [fresh.Net()]
+        assert fresh.Net is not mod.Net and is_patched(kept[0])
         importlib.reload(fresh)
-        assert is_patched(fresh.Net())
-    assert len(hook.instances) == 3
+        kept.append(fresh.Net())
+        assert is_patched(kept[1])
+    assert hook.instances == [net, *kept]  # the live ones (weak references)
 
 
 def test_several_instances_each_get_their_own_matcher(toy):
