@@ -309,9 +309,9 @@ def test_run_script_argv_main_path_and_exit_codes(tmp_path, capsys, monkeypatch)
     assert "runpy" not in err and "run.py" not in err
     assert sys.argv == argv and sys.path == path
     assert run_script(script, ["ok"], keep_path=True) == 0 and eval(out.read_text())[2] == str(tmp_path.resolve())
-    monkeypatch.chdir(tmp_path)  # a relative script: argv[0] as given, __file__ absolute
+    monkeypatch.chdir(tmp_path)  # a relative script: argv[0] as given, sys.path[0] absolute
     assert run_script("script.py", ["ok"]) == 0
-    assert eval(out.read_text()) == (["script.py", "ok"], "__main__", str(tmp_path.resolve()), str(script))
+    assert eval(out.read_text()) == (["script.py", "ok"], "__main__", str(tmp_path.resolve()), "script.py")
     with pytest.raises(FileNotFoundError, match="no such file"):
         run_script(tmp_path / "missing.py")
 

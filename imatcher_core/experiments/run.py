@@ -51,8 +51,9 @@ def _script_traceback(tb: TracebackType | None, script: str) -> TracebackType | 
 def run_script(script: str | os.PathLike[str], args: Sequence[str] = (), *, keep_path: bool = False) -> int:
     """Run ``script`` in this process as ``python script *args`` would, and return its exit status.
 
-    ``sys.argv`` is ``[script, *args]``, the script runs as ``__main__`` with an absolute ``__file__``
-    (as since Python 3.9), ``sys.path[0]`` is its folder (symlinks resolved, as the interpreter
+    ``sys.argv`` is ``[script, *args]`` (the path as given), the script runs as ``__main__`` (its
+    ``__file__`` is the path as given: runpy's, not absolute as ``python`` >= 3.9 makes it, so that
+    ``sys.argv[0]`` stays exact), ``sys.path[0]`` is its folder (symlinks resolved, as the interpreter
     does), replacing the runner's own first entry (the ``imatcher`` console script's folder, or the
     working directory of ``python -m``), or inserted before it with ``keep_path=True``; ``sys.argv``
     and ``sys.path`` are put back afterwards.
@@ -74,11 +75,11 @@ def run_script(script: str | os.PathLike[str], args: Sequence[str] = (), *, keep
     else:
         sys.path.insert(0, folder)
     try:
-        runpy.run_path(os.path.abspath(path), run_name="__main__")
+        runpy.run_path(path, run_name="__main__")
     except SystemExit as exc:
         return _exit_status(exc.code)
     except Exception as exc:
-        tb = _script_traceback(exc.__traceback__, os.path.abspath(path))
+        tb = _script_traceback(exc.__traceback__, path)
         sys.excepthook(type(exc), exc.with_traceback(tb), tb)
         return 1
     finally:
