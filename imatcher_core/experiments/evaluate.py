@@ -21,7 +21,9 @@ Protocol (both sides of an A/B comparison get exactly this):
   entries of the score matrix (``topk_correspondences``), for ``n`` in 250/500/1000/5000 when the
   matrix has that many entries.
 * Pose errors: RRE (deg) and RTE; TUD-L also in DiffusionReg's convention (squared cm) and in
-  Euclidean cm (:func:`imatcher_core.metrics.tudl_errors`), MVP-RG also L_RMSE.
+  Euclidean cm (:func:`imatcher_core.metrics.tudl_errors`), MVP-RG also L_RMSE (mean distance over
+  the source points, or over the points an adapter's optional ``rmse_points(net)`` names for the
+  last forward: LoGDesc's keypoints, as its ``mvp_test.py``) and RR = share with L_RMSE < 0.1.
 """
 
 from __future__ import annotations
@@ -231,7 +233,9 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
         _sync(dev)
         dt = (time.perf_counter() - t0) * 1000.0 / b
         T_est = T_est.to(gt.dtype)
-        err = registration_errors(T_est, gt, src if kind == "mvp" else None)
+        # L_RMSE over the source points, or over the points the adapter names (LoGDesc: its keypoints)
+        rmse_src = adapter.rmse_points(net).to(gt) if kind == "mvp" and hasattr(adapter, "rmse_points") else src
+        err = registration_errors(T_est, gt, rmse_src if kind == "mvp" else None)
         per["rre"] += err["rre"].tolist()
         per["rte"] += err["rte"].tolist()
         per["time_ms"] += [dt] * b

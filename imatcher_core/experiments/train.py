@@ -89,6 +89,7 @@ __all__ = [
     "build_patched_model",
     "collate_pairs",
     "load_adapter",
+    "load_init_checkpoint",
     "load_trained_model",
     "pose_loss",
     "run",
@@ -112,6 +113,12 @@ QUICK: dict[str, dict[str, Any]] = {
                   "matcher_config": {"feature_dim": 96, "k": 12}},
         "data": {"num_src": 128, "num_tgt": 256, "synth_train_frames": 40, "synth_test_frames": 15,
                  "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
+    "logdesc": {
+        "train": {"epochs": 4, "batch_size": 4,
+                  "model_overrides": {"L": 1, "num_keypoints": 96, "patch_points": 32},
+                  "matcher_config": {"feature_dim": 64, "k": 12}},
+        "data": {"synth_mvp_train": 48, "synth_mvp_test": 16, "synth_mvp_points": 256, "max_rotation_deg": 45.0},
     },
 }
 
@@ -150,7 +157,8 @@ class TrainConfig:
 
     adapter: str = "dcp"  # "dcp" or "rpmnet"
     matcher: str = "imatcher"  # "imatcher", "sinkhorn" (or "softmax": DCP's own head)
-    preset: str = "tudl"  # the adapter's PRESETS key (paper table row)
+    preset: str = "tudl"  # the adapter's PRESETS key (paper table row; LoGDesc: "mvp")
+    init_checkpoint: str | None = None  # backbone weights loaded (strict=False) before training starts
     data: str | None = None  # tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp (None: synthetic-tudl)
     data_options: DataOptions = field(default_factory=DataOptions)
     epochs: int | None = None  # preset: TUD-L DCP 20, RPMNet 30
@@ -291,11 +299,16 @@ def resolve_hparams(cfg: TrainConfig, adapter: ModuleType) -> dict[str, Any]:
 def data_options_for(cfg: TrainConfig) -> DataOptions:
     """The config's data options completed for the adapter.
 
+    An adapter's optional ``DATA_OPTIONS`` dict overrides the options it needs (LoGDesc:
+    ``mvp_points=None``, the full clouds, since it samples its keypoints itself).
     RPMNet: normals on (its PPF features need them). DCP: an unset ``num_tgt`` equals ``num_src``,
     because learning3d's ``DCP.forward`` subtracts the two clouds' feature maps (its ``r`` output)
     and so needs clouds of one size (DiffusionReg's own DCP takes 512 scan / 1024 model points).
     """
     opts = cfg.data_options
+    forced = getattr(load_adapter(cfg.adapter), "DATA_OPTIONS", {})  # e.g. LoGDesc: full clouds
+    if forced:
+        opts = replace(opts, **forced)
     if cfg.adapter == "rpmnet" and not opts.normals:
         opts = replace(opts, normals=True)
     if opts.num_tgt is None:
@@ -347,6 +360,68 @@ def build_patched_model(cfg: TrainConfig, adapter: ModuleType | None = None) -> 
     estimator = {} if cfg.estimator == "default" else {"estimator": cfg.estimator}
     adapter.patch(net, cfg.matcher, preset=cfg.preset, **estimator, **matcher_options(cfg))
     return net, fingerprint
+
+
+def _init_state_dict(obj: Any, path: str) -> dict[str, Tensor]:
+    """The state dict a checkpoint file holds: raw, or under ``model`` / ``state_dict`` / ``net``."""
+    for key in ("model", "state_dict", "net"):
+        if isinstance(obj, dict) and isinstance(obj.get(key), dict):
+            obj = obj[key]
+            break
+    if not isinstance(obj, dict) or not obj or not all(isinstance(v, Tensor) for v in obj.values()):
+        raise CheckpointError(f"--init {path}: no state dict of tensors (raw, or under 'model', 'state_dict' or "
+                              "'net')")  # fmt: skip
+    prefix = "module."  # saved from a DataParallel / DistributedDataParallel (LoGDesc's published weights)
+    if all(k.startswith(prefix) for k in obj):
+        obj = {k[len(prefix):]: v for k, v in obj.items()}
+    return obj
+
+
+def load_init_checkpoint(net: nn.Module, path: str | Path, report: bool = True) -> dict[str, list[str]]:
+    """Load backbone weights (e.g. a published checkpoint) into a patched model, ``strict=False``.
+
+    The checkpoint may be a raw state dict or hold one under ``model`` / ``state_dict`` / ``net``;
+    a ``module.`` prefix on every key (a parallel wrapper's) is removed. The matcher's weights are
+    expected to be missing (a backbone checkpoint has none); one message (a warning, when
+    ``report``) says how many tensors were loaded, which matcher weights were missing and anything
+    else missing or unexpected.
+
+    Returns:
+        ``{"loaded", "missing_matcher", "missing", "unexpected"}``: key lists.
+
+    Raises:
+        CheckpointError: an unreadable file, no state dict, or a tensor whose shape does not fit.
+    """
+    from ..plugin.patching import get_patch, unwrap_parallel
+
+    path = str(path)
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unreadable file is reported the same way
+        raise CheckpointError(f"--init {path}: cannot read it ({' '.join(str(err).split())[:200]})") from err
+    state = _init_state_dict(raw, path)
+    root = unwrap_parallel(net)
+    record = get_patch(root)
+    own = root.state_dict()
+    prefixes = tuple(record.root_prefixes) if record is not None and record.root_prefixes else ("imatcher.",)
+    wrong = [f"{k} {tuple(v.shape)} vs {tuple(own[k].shape)}" for k, v in state.items()
+             if k in own and tuple(v.shape) != tuple(own[k].shape)]  # fmt: skip
+    if wrong:
+        raise CheckpointError(f"--init {path}: {len(wrong)} tensor(s) of another shape, e.g. {wrong[:3]}")
+    result = root.load_state_dict(state, strict=False)
+    matcher_keys = [k for k in result.missing_keys if k.startswith(prefixes)]
+    other_missing = [k for k in result.missing_keys if k not in set(matcher_keys)]
+    out = {"loaded": [k for k in state if k in own], "missing_matcher": matcher_keys, "missing": other_missing,
+           "unexpected": list(result.unexpected_keys)}  # fmt: skip
+    if report:
+        msg = (f"--init {path}: loaded {len(out['loaded'])} tensor(s); {len(matcher_keys)} iMatcher weight(s) missing "
+               f"(expected: a backbone checkpoint has none, they keep their initialisation)")  # fmt: skip
+        if other_missing:
+            msg += f"; {len(other_missing)} other weight(s) missing: {other_missing[:10]}"
+        if out["unexpected"]:
+            msg += f"; {len(out['unexpected'])} unexpected key(s) ignored: {out['unexpected'][:10]}"
+        warnings.warn(msg, stacklevel=2)
+    return out
 
 
 def _estimate(adapter: ModuleType, net: nn.Module, batch: dict[str, Any], device: torch.device) -> Tensor:
@@ -592,6 +667,8 @@ def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | Non
 
         hp["gap_threshold"] = default_match_radius(bundle.train)
     net, fingerprint = build_patched_model(cfg, adapter_mod)
+    if cfg.init_checkpoint:
+        load_init_checkpoint(net, cfg.init_checkpoint, report=info.is_main)
     net.to(info.device)
     params = [p for p in net.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=hp["lr"], weight_decay=hp["weight_decay"])
@@ -972,7 +1049,10 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
 def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model and optimisation")
     g.add_argument("--adapter", choices=registry.trainable_adapters(), default="dcp")
-    g.add_argument("--preset", default="tudl", help="adapter preset (paper table row)")
+    g.add_argument("--preset", default=None, help="adapter preset (paper table row; default: the adapter's first, "
+                   "tudl for DCP / RPMNet, mvp for LoGDesc)")
+    g.add_argument("--init", default=None, metavar="CHECKPOINT",
+                   help="load these backbone weights (strict=False: the matcher's are expected to be missing)")
     g.add_argument("--quick", action="store_true", help="small sizes for a CPU run in minutes (see QUICK)")
     g.add_argument("--epochs", type=_POS, default=None)
     g.add_argument("--batch-size", type=_POS, default=None, help="per process")
@@ -1051,7 +1131,8 @@ def config_from_args(
     return TrainConfig(
         adapter=args.adapter,
         matcher=matcher or args.matcher,
-        preset=args.preset,
+        preset=args.preset or next(iter(load_adapter(args.adapter).PRESETS)),
+        init_checkpoint=getattr(args, "init", None),
         data=args.data,
         data_options=opts,
         lr_decay=args.lr_decay,

@@ -334,9 +334,25 @@ def matching_layers(net: nn.Module) -> list[MatchingLayer]:
     return [m for m in net.modules() if isinstance(m, MatchingLayer)]
 
 
+def _patch_options(net: nn.Module) -> dict | None:
+    """The patch options of a model patched without a MatchingLayer that names its ``estimator`` (LoGDesc), or None."""
+    from .patching import get_patch, unwrap_parallel
+
+    record = get_patch(unwrap_parallel(net))
+    return record.options if record is not None and "estimator" in record.options else None
+
+
 def estimator_of(net: nn.Module) -> str | None:
-    """The evaluation estimator of a patched model's layers (``"mutual_top1"``/``"native"``), None without one."""
-    names = {layer.estimator for layer in matching_layers(net)}
+    """The evaluation estimator of a patched model (``"mutual_top1"``/``"native"``), None without one.
+
+    From its :class:`MatchingLayer` modules, else from the ``estimator`` its patch options name
+    (adapters whose forward reads it there, e.g. LoGDesc's).
+    """
+    layers = matching_layers(net)
+    if not layers:
+        options = _patch_options(net)
+        return None if options is None else str(options["estimator"])
+    names = {layer.estimator for layer in layers}
     return names.pop() if len(names) == 1 else None
 
 
@@ -357,6 +373,15 @@ def evaluation_estimator(net: nn.Module, estimator: str | None) -> Iterator[nn.M
     if estimator not in ESTIMATORS:
         raise ValueError(f"unknown estimator {estimator!r}; valid estimators: {list(ESTIMATORS)}")
     layers = matching_layers(net)
+    options = None if layers else _patch_options(net)
+    if options is not None:  # an adapter whose forward reads the estimator from its patch options
+        saved_option = options["estimator"]
+        try:
+            options["estimator"] = estimator
+            yield net
+        finally:
+            options["estimator"] = saved_option
+        return
     if not layers:
         raise ValueError(f"estimator={estimator!r} needs a model patched by an adapter with a MatchingLayer")
     saved = [layer.binarize for layer in layers]

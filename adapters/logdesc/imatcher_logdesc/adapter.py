@@ -43,18 +43,36 @@ from torch import Tensor, nn
 from imatcher_core._checks import check_rigid_transform
 from imatcher_core.geometry import masked_centroid, recentre_transform
 from imatcher_core.matcher import IMatcher, IMatcherConfig
-from imatcher_core.plugin import Adapter, PatchPlan, get_patch, matcher_config, place_like
+from imatcher_core.plugin import (
+    Adapter,
+    AdapterPreset,
+    PatchPlan,
+    check_choice,
+    check_config_overrides,
+    get_patch,
+    matcher_config,
+    place_like,
+)
 from imatcher_core.plugin.layer import resolve_estimator
 from imatcher_core.pose import mutual_top1_mask
 from imatcher_core.sinkhorn import log_optimal_transport
 
-__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "MATCHERS", "TAG", "detect", "extract_matches", "extract_mutual_matches",
+__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "MATCHERS", "PRESETS", "TAG", "detect", "extract_matches",
+           "extract_mutual_matches",
            "is_patched", "patch", "patched", "unpatch"]
 
 TAG = "logdesc"
 MATCHERS = ("imatcher", "sinkhorn")
 #: What ``estimator="default"`` means per matcher: the paper's protocol for the iMatcher, LoGDesc's rule for Sinkhorn.
 DEFAULT_ESTIMATORS = {"imatcher": "mutual_top1", "sinkhorn": "native"}
+#: The paper's MVP-RG row ("Training parameters"): 200 epochs, batch 1, Adam 1e-4, d = 256, k = 12, gap loss.
+#: GT match radius 0.05: the paper and LoGDesc give none (LoGDesc ships no training code); 0.05 is the
+#: MVP-RG inlier radius of :mod:`imatcher_core.experiments.evaluate`, about the spacing of 768 farthest
+#: points on MVP-RG's unit-sphere objects. ``emb_dims``: LoGDesc's ``descriptor_dim``.
+PRESETS: dict[str, AdapterPreset] = {
+    "mvp": AdapterPreset(name="mvp", matcher=IMatcherConfig(feature_dim=256, k=12), epochs=200, batch_size=1,
+                         lr=1e-4, match_threshold=0.05, emb_dims=132),
+}
 
 
 def extract_matches(log_scores: Tensor) -> dict[str, Tensor]:
@@ -140,6 +158,7 @@ def _forward(self: nn.Module, data: dict[str, Any], *args: Any, **kwargs: Any) -
     rule = "native" if self.training else options["estimator"]
     output.update(extract_mutual_matches(log_scores) if rule == "mutual_top1" else extract_matches(log_scores))
     output["estimator"] = rule
+    record.state["output"] = output  # the last forward, for the trainer (gap_loss, last_match)
     return output
 
 
@@ -156,9 +175,15 @@ def detect(model: nn.Module) -> None:
 
 def _options(root: nn.Module, matcher: str, *, k: int | None = None, config: IMatcherConfig | None = None,
              dtype: torch.dtype = torch.float64, skip_sinkhorn: bool = True, eps: float = 1e-6,
-             estimator: str = "default") -> dict[str, Any]:
+             estimator: str = "default", preset: str | None = None, **overrides: Any) -> dict[str, Any]:
+    if preset is not None:
+        check_choice("preset", preset, sorted(PRESETS))
+    check_config_overrides(overrides, exclude=("input_dim",))
+    if config is not None and preset is not None:
+        raise ValueError("give config or preset, not both")
     return {"k": k, "config": config, "dtype": dtype, "skip_sinkhorn": skip_sinkhorn, "eps": eps,
-            "estimator": resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher])}
+            "estimator": resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher]), "preset": preset,
+            "overrides": dict(sorted(overrides.items()))}
 
 
 def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
@@ -167,7 +192,9 @@ def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None)
     if options["matcher"] == "imatcher":
         if imatcher is None:
             width = int(root.config["descriptor_dim"])
-            imatcher = IMatcher(matcher_config(options["config"], "mvp_rg", k=options["k"], width=width))
+            base = options["config"] or (PRESETS[options["preset"]].matcher if options["preset"] else None)
+            base = (base or IMatcherConfig.preset("mvp_rg")).replace(**options["overrides"])
+            imatcher = IMatcher(matcher_config(base, "mvp_rg", k=options["k"], width=width))
         children["imatcher"] = place_like(imatcher, root.bin_score, root.training, dtype=options["dtype"])
     return PatchPlan([(root, {"forward": _forward}, children)])
 
@@ -182,6 +209,8 @@ def patch(
     skip_sinkhorn: bool = True,
     eps: float = 1e-6,
     estimator: str = "default",
+    preset: str | None = None,
+    **overrides: Any,
 ) -> nn.Module:
     """Replace LoGDesc_reg's Sinkhorn with iMatcher on one model instance.
 
@@ -200,6 +229,9 @@ def patch(
             the assignment, the paper's), ``"native"`` (LoGDesc's rule against the dustbin) or
             ``"default"`` (:data:`DEFAULT_ESTIMATORS`: mutual top-1 for the iMatcher, LoGDesc's
             rule for Sinkhorn).
+        preset: a key of :data:`PRESETS` (the trainer's): its iMatcher ``feature_dim`` and ``k``
+            (the same as the default ``mvp_rg`` configuration).
+        **overrides: :class:`IMatcherConfig` field overrides (``feature_dim=64``, ...; not ``input_dim``).
 
     Returns:
         ``model``, patched in place; the iMatcher is the child ``imatcher``. Patching again with the
@@ -209,7 +241,7 @@ def patch(
         ValueError: unknown matcher or estimator, not a LoGDesc_reg, or a model patched by another adapter.
     """
     return ADAPTER.patch(model, matcher, imatcher=imatcher, k=k, config=config, dtype=dtype,
-                         skip_sinkhorn=skip_sinkhorn, eps=eps, estimator=estimator)
+                         skip_sinkhorn=skip_sinkhorn, eps=eps, estimator=estimator, preset=preset, **overrides)
 
 
 unpatch = ADAPTER.unpatch

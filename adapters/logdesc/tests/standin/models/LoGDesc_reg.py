@@ -5,7 +5,11 @@ Reproduced: module-level ``log_optimal_transport(scores, alpha, iters)`` (SuperG
 (``descriptor_dim`` 132, ``sinkhorn_iterations`` 50), ``final_proj`` Conv1d(D, D, 1),
 ``bin_score`` parameter (1.0), float64 inputs (``data['pc0'].double()``), scores
 ``einsum('bdn,bdm->bnm', mdesc0, mdesc1) / sqrt(D)`` through the module-level function, LoGDesc's
-match extraction and output keys. The descriptor network is a tiny stand-in.
+match extraction and output keys. The inputs are upstream's ``MVP_RG`` dataset items: ``pc0``,
+``pc1`` (B, K, 3), ``lrfs_i``, ``lrfs_j`` (B, K, 3, 3), ``planarity0/1``, ``omnivariance0/1``,
+``anisotropy0/1`` (B, K, 1), all read (a missing key is a KeyError, as upstream) and cast with
+``.double()``. The descriptor network is a tiny stand-in on the centred points, the three local
+features and the LRF normal axis.
 """
 
 import torch
@@ -39,15 +43,19 @@ class LoGDesc_reg(nn.Module):
         super().__init__()
         self.config = {**self.default_config, **config}
         d = self.config["descriptor_dim"]
-        self.desc = nn.Sequential(nn.Conv1d(3, 32, 1), nn.ReLU(), nn.Conv1d(32, d, 1))
+        self.desc = nn.Sequential(nn.Conv1d(9, 32, 1), nn.ReLU(), nn.Conv1d(32, d, 1))
         self.final_proj = nn.Conv1d(d, d, kernel_size=1, bias=True)
         self.register_parameter("bin_score", nn.Parameter(torch.tensor(1.0)))
         self.device = torch.device("cpu")
 
     def forward(self, data):
         pc0, pc1 = data["pc0"].double(), data["pc1"].double()
-        desc0 = self.desc((pc0 - pc0.mean(1, keepdim=True)).permute(0, 2, 1))
-        desc1 = self.desc((pc1 - pc1.mean(1, keepdim=True)).permute(0, 2, 1))
+        lrfs0, lrfs1 = data["lrfs_i"].double(), data["lrfs_j"].double()
+        var0 = torch.cat([data[k + "0"].double() for k in ("planarity", "omnivariance", "anisotropy")], -1)
+        var1 = torch.cat([data[k + "1"].double() for k in ("planarity", "omnivariance", "anisotropy")], -1)
+        f0 = torch.cat([pc0 - pc0.mean(1, keepdim=True), var0, lrfs0[..., 2]], -1)
+        f1 = torch.cat([pc1 - pc1.mean(1, keepdim=True), var1, lrfs1[..., 2]], -1)
+        desc0, desc1 = self.desc(f0.permute(0, 2, 1)), self.desc(f1.permute(0, 2, 1))
         mdesc0, mdesc1 = self.final_proj(desc0), self.final_proj(desc1)
         scores = torch.einsum("bdn,bdm->bnm", mdesc0, mdesc1)
         scores = scores / self.config["descriptor_dim"] ** 0.5
@@ -82,4 +90,10 @@ def make_batch(seed=0, b=2, n=24, m=20):
     pc1 = pc0[:, :m] @ rot.T + t + 0.002 * torch.randn(b, m, 3, generator=g)
     gt = torch.eye(4).repeat(b, 1, 1)
     gt[:, :3, :3], gt[:, :3, 3] = rot, t
-    return {"pc0": pc0.float(), "pc1": pc1.float(), "T_gt": gt, "R_ab": gt[:, :3, :3], "translation_ab": gt[:, :3, 3]}
+    batch = {"pc0": pc0.float(), "pc1": pc1.float(), "T_gt": gt, "R_ab": gt[:, :3, :3], "translation_ab": gt[:, :3, 3]}
+    frames0 = torch.linalg.qr(torch.randn(b, n, 3, 3, generator=g, dtype=torch.float64))[0].float()
+    batch["lrfs_i"], batch["lrfs_j"] = frames0, rot @ frames0[:, :m]  # the target's frames turn with it
+    for key in ("planarity", "omnivariance", "anisotropy"):
+        batch[key + "0"] = torch.rand(b, n, 1, generator=g, dtype=torch.float64)
+        batch[key + "1"] = batch[key + "0"][:, :m].clone()
+    return batch

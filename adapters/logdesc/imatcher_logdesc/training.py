@@ -1,0 +1,196 @@
+"""The trainer protocol for LoGDesc (``imatcher train/compare --adapter logdesc``): MVP-RG, float64.
+
+The paper's MVP-RG row ("Training parameters"): LoGDesc with the iMatcher, 200 epochs, batch 1,
+Adam, lr 1e-4, d = 256, k = 12, MDGAT's gap loss (:data:`PRESETS` ``"mvp"``).
+
+* :func:`build_model`: the user's ``LoGDesc_reg`` (:mod:`.upstream`), in float64 as LoGDesc runs.
+* :func:`estimate`: full clouds in (MVP-RG's 2048 points: the trainer gives this adapter the
+  clouds unsampled, :data:`DATA_OPTIONS`), LoGDesc's inputs built by the user's dataset code
+  (:func:`.inputs.logdesc_inputs`: 768 FPS keypoints, LRFs, planarity / omnivariance / anisotropy),
+  one forward, the pose: in evaluation from the rule the patch names (``"mutual_top1"`` for the
+  iMatcher, the paper's; ``"native"`` for Sinkhorn: LoGDesc's ``mvp_test.py`` rule,
+  :func:`.evaluation.logdesc_vote`), in training a weighted Procrustes on LoGDesc's matches
+  (differentiable, only used by ``--pose-loss-weight``).
+* :func:`gap_loss`: MDGAT's gap loss on the last forward's ``scores`` (B, N+1, M+1) in float64:
+  LoGDesc's own learnable-bin transport for the Sinkhorn arm, the unassigned-mass dustbin for the
+  iMatcher (what :mod:`.adapter` writes there). GT matches: nearest keypoint under the GT within
+  ``threshold``.
+* :func:`last_match` / :func:`inlier_ratio`: a :class:`~imatcher_core.plugin.MatchRecord` of the
+  keypoints and the assignment without the dustbin, for the evaluation's IR.
+* :func:`rmse_points`: L_RMSE over the source keypoints, as LoGDesc's ``mvp_test.py`` computes it.
+
+GT match radius: 0.05, our choice (see :data:`.adapter.PRESETS`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from imatcher_core._checks import check_rigid_transform
+from imatcher_core.assignment import MASKED_LOG_SCORE
+from imatcher_core.correspondences import ground_truth_matches
+from imatcher_core.losses import gap_loss as _gap_loss
+from imatcher_core.plugin import MatchRecord, check_build_options, record_inlier_ratio
+from imatcher_core.plugin.patching import get_patch, unwrap_parallel
+
+from . import upstream
+from .adapter import ADAPTER, PRESETS
+from .evaluation import estimate_transform
+from .inputs import InputSettings, logdesc_inputs
+
+__all__ = ["DATA_OPTIONS", "ESTIMATOR_LABELS", "PRESETS", "build_model", "estimate", "gap_loss", "inlier_ratio",
+           "input_settings",
+           "last_match", "last_matches", "rmse_points", "set_ground_truth"]
+
+#: Data options this adapter needs from the trainer: the full clouds (it samples its own keypoints).
+DATA_OPTIONS: dict[str, Any] = {"mvp_points": None}
+#: Short names of the evaluation estimators, for result tables.
+ESTIMATOR_LABELS = {"mutual_top1": "mutual top-1 + weighted Procrustes",
+                    "native": "LoGDesc's mvp_test rule (SVD / FPS-patch vote)"}
+
+_CONFIG_KEY = "imatcher_inputs"  # where build_model keeps the InputSettings in the model's config dict
+_MODEL_OPTIONS = ("descriptor_dim", "L", "GNN_layers", "sinkhorn_iterations", "use_kpt")
+_INPUT_OPTIONS = ("num_keypoints", "patch_points", "sample_radius")
+
+
+def build_model(preset: str = "mvp", **overrides: Any) -> nn.Module:
+    """The user's ``LoGDesc_reg`` as ``mvp_test.py`` builds it (unpatched, float64, training mode).
+
+    Config: ``descriptor_dim`` 132, ``L`` 6 layer pairs ``["self", "cross"]``, 50 Sinkhorn
+    iterations, ``use_kpt`` False (with 768 FPS keypoints LoGDesc's top-768 selection keeps them all).
+
+    Args:
+        preset: a key of :data:`PRESETS`.
+        **overrides: the model's config (``descriptor_dim``, ``L``, ``GNN_layers``,
+            ``sinkhorn_iterations``, ``use_kpt``) and the inputs' (:class:`~.inputs.InputSettings`:
+            ``num_keypoints``, ``patch_points``, ``sample_radius``), kept in ``config["imatcher_inputs"]``.
+
+    Raises:
+        ValueError: unknown preset or an input setting out of range. TypeError: unknown override.
+        ImportError: no LoGDesc checkout (see :mod:`.upstream`).
+    """
+    check_build_options(preset, PRESETS, overrides, _MODEL_OPTIONS + _INPUT_OPTIONS)
+    inputs = InputSettings(**{k: v for k, v in overrides.items() if k in _INPUT_OPTIONS})
+    config = {"descriptor_dim": PRESETS[preset].emb_dims, "L": 6, "GNN_layers": ["self", "cross"],
+              "sinkhorn_iterations": 50, "use_kpt": False, "lr": PRESETS[preset].lr}  # fmt: skip
+    config.update({k: v for k, v in overrides.items() if k in _MODEL_OPTIONS})
+    net = upstream.model_module().LoGDesc_reg(config)
+    net.config[_CONFIG_KEY] = {k: getattr(inputs, k) for k in _INPUT_OPTIONS}
+    return net.double().train()
+
+
+def input_settings(net: nn.Module) -> InputSettings:
+    """The input settings :func:`build_model` stored in the model's config (defaults for a model built elsewhere)."""
+    return InputSettings.from_dict(getattr(unwrap_parallel(net), "config", {}).get(_CONFIG_KEY))
+
+
+def _state(net: nn.Module) -> dict[str, Any]:
+    record = ADAPTER.record(net)
+    if record is None:
+        raise ValueError("the model is not patched by imatcher_logdesc (call imatcher_logdesc.patch(net) first)")
+    return record.state
+
+
+def set_ground_truth(net: nn.Module, gt_transform: Tensor | None) -> None:
+    """The (detached) GT ``(B, 4, 4)`` source -> target that :func:`estimate` passes as ``T_gt`` (None: none).
+
+    Raises:
+        ValueError: not patched by this adapter, or ``gt_transform`` not a float rigid ``(B, 4, 4)``.
+    """
+    if gt_transform is not None:
+        check_rigid_transform(gt_transform, "gt_transform")
+    _state(net)["gt"] = None if gt_transform is None else gt_transform.detach()
+
+
+def _last_output(net: nn.Module) -> dict[str, Any]:
+    output = _state(net).get("output")
+    if output is None:
+        raise ValueError("no forward pass since the model was patched: run the model first")
+    return output
+
+
+def estimate(net: nn.Module, src: Tensor, tgt: Tensor, *, src_normals: Tensor | None = None,
+             tgt_normals: Tensor | None = None) -> Tensor:  # fmt: skip
+    """Run LoGDesc on full clouds and return its pose (see the module docstring for the rules).
+
+    Args:
+        net: a ``LoGDesc_reg`` patched by this adapter (or a parallel wrapper of one).
+        src: :math:`(B, P, 3)` full source clouds.
+        tgt: :math:`(B, Q, 3)` full target clouds.
+        src_normals: unused (LoGDesc estimates its own normals).
+        tgt_normals: unused.
+
+    Returns:
+        :math:`(B, 4, 4)` source -> target, float64.
+    """
+    root = unwrap_parallel(net)
+    data: dict[str, Any] = logdesc_inputs(src, tgt, input_settings(root))
+    gt = _state(root).get("gt") if root.training else None
+    if gt is not None:
+        data["T_gt"] = gt.to(device=src.device, dtype=torch.float64)
+    output = net(data)
+    output.setdefault("keypoints0", data["keypoints0"])
+    if root.training:  # differentiable weighted Procrustes on LoGDesc's matches (the pose loss only)
+        return estimate_transform(output, estimator="native", solver="procrustes")[0]
+    return estimate_transform(output)[0]
+
+
+def last_matches(net: nn.Module) -> list[MatchRecord]:
+    """The one matching step of the last forward, as a list (the protocol's shape)."""
+    return [last_match(net)]
+
+
+def last_match(net: nn.Module) -> MatchRecord:
+    """The last forward's matching step: keypoints (input frame) and log S without the dustbin.
+
+    Raises:
+        ValueError: not patched by this adapter, or no forward pass yet.
+    """
+    output = _last_output(net)
+    kpts0, kpts1 = output["keypoints0"][..., :3], output["keypoints1"][..., :3]
+    b, n, m = kpts0.shape[0], kpts0.shape[1], kpts1.shape[1]
+    log_scores = output["scores"][:, :-1, :-1].clamp_min(MASKED_LOG_SCORE)
+    ones = torch.ones(b, n, dtype=torch.bool, device=kpts0.device), torch.ones(b, m, dtype=torch.bool,
+                                                                                device=kpts0.device)
+    eye = torch.eye(4, dtype=kpts0.dtype, device=kpts0.device).expand(b, 4, 4)
+    matcher = get_patch(unwrap_parallel(net)).options["matcher"]  # type: ignore[union-attr]
+    return MatchRecord(matcher=matcher, log_scores=log_scores, src_xyz=kpts0, tgt_xyz=kpts1, src_mask=ones[0],
+                       tgt_mask=ones[1], src_to_input=eye)  # fmt: skip
+
+
+def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
+    """MDGAT's gap loss of the last forward's ``scores`` (B, N+1, M+1), without re-running the model.
+
+    Args:
+        net: the patched model, after a forward pass (:func:`estimate`).
+        gt_transform: :math:`(B, 4, 4)` source -> target.
+        threshold: GT match radius (units of the points).
+        margin: the gap.
+
+    Returns:
+        Scalar loss in the scores' dtype (float64).
+
+    Raises:
+        ValueError: ``gt_transform`` not a float rigid ``(B, 4, 4)``, or no forward pass yet.
+    """
+    check_rigid_transform(gt_transform, "gt_transform")
+    output = _last_output(net)
+    scores = output["scores"]
+    kpts0, kpts1 = output["keypoints0"][..., :3].detach(), output["keypoints1"][..., :3].detach()
+    gt0, gt1 = ground_truth_matches(kpts0, kpts1, gt_transform.detach().to(kpts0.dtype), threshold)
+    return _gap_loss(scores, gt0, gt1, margin)
+
+
+def inlier_ratio(net: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:
+    """:math:`(B,)` share of :func:`last_match`'s mutual top-1 pairs within ``threshold`` under the GT."""
+    check_rigid_transform(gt_transform, "gt_transform")
+    return record_inlier_ratio(last_match(net), gt_transform, threshold)
+
+
+def rmse_points(net: nn.Module) -> Tensor:
+    """:math:`(B, K, 3)` the points L_RMSE averages over: the last forward's source keypoints (``mvp_test.py``)."""
+    return _last_output(net)["keypoints0"][..., :3]
+
