@@ -115,10 +115,10 @@ QUICK: dict[str, dict[str, Any]] = {
                  "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
     },
     "logdesc": {
-        "train": {"epochs": 4, "batch_size": 4,
-                  "model_overrides": {"L": 1, "num_keypoints": 96, "patch_points": 32},
+        "train": {"epochs": 3, "batch_size": 4,
+                  "model_overrides": {"L": 1, "num_keypoints": 64, "patch_points": 32},
                   "matcher_config": {"feature_dim": 64, "k": 12}},
-        "data": {"synth_mvp_train": 48, "synth_mvp_test": 16, "synth_mvp_points": 256, "max_rotation_deg": 45.0},
+        "data": {"synth_mvp_train": 32, "synth_mvp_test": 16, "synth_mvp_points": 256, "max_rotation_deg": 45.0},
     },
 }
 
@@ -392,7 +392,7 @@ def load_init_checkpoint(net: nn.Module, path: str | Path, report: bool = True) 
     Raises:
         CheckpointError: an unreadable file, no state dict, or a tensor whose shape does not fit.
     """
-    from ..plugin.patching import get_patch, unwrap_parallel
+    from ..plugin.patching import AdapterWeightsNotLoadedWarning, get_patch, unwrap_parallel
 
     path = str(path)
     try:
@@ -408,7 +408,9 @@ def load_init_checkpoint(net: nn.Module, path: str | Path, report: bool = True) 
              if k in own and tuple(v.shape) != tuple(own[k].shape)]  # fmt: skip
     if wrong:
         raise CheckpointError(f"--init {path}: {len(wrong)} tensor(s) of another shape, e.g. {wrong[:3]}")
-    result = root.load_state_dict(state, strict=False)
+    with warnings.catch_warnings():  # the patch's own "adapter weights not loaded" warning: reported below, once
+        warnings.simplefilter("ignore", AdapterWeightsNotLoadedWarning)
+        result = root.load_state_dict(state, strict=False)
     matcher_keys = [k for k in result.missing_keys if k.startswith(prefixes)]
     other_missing = [k for k in result.missing_keys if k not in set(matcher_keys)]
     out = {"loaded": [k for k in state if k in own], "missing_matcher": matcher_keys, "missing": other_missing,
