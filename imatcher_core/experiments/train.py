@@ -397,7 +397,7 @@ def load_init_checkpoint(net: nn.Module, path: str | Path, report: bool = True) 
     path = str(path)
     try:
         raw = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - any unreadable file is reported the same way
+    except Exception as err:
         raise CheckpointError(f"--init {path}: cannot read it ({' '.join(str(err).split())[:200]})") from err
     state = _init_state_dict(raw, path)
     root = unwrap_parallel(net)
