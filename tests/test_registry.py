@@ -50,7 +50,7 @@ def _entry_points(monkeypatch, **values: str) -> list[dict]:
 
 def test_bundled_fallback_without_entry_points(no_entry_points, clean_registrations):
     assert registry.adapter_names() == ["dcp", "geotransformer", "logdesc", "rpmnet"]
-    assert registry.trainable_adapters() == ["dcp", "rpmnet"]
+    assert registry.trainable_adapters() == ["dcp", "logdesc", "rpmnet"]
     assert registry.get_adapter("dcp").__name__ == "imatcher_dcp"
     assert registry.get_adapter("logdesc").__name__ == "imatcher_logdesc"
 

@@ -35,7 +35,11 @@ import consumes the RNG would otherwise make the first model built in a process 
 ones); the bundled DCP / RPMNet adapters, which build learning3d models, get ``learning3d.models``
 from :data:`BUNDLED_WARM_IMPORTS` while they do not declare it themselves.
 
-Adapters without the trainer protocol (today GeoTransformer and LoGDesc, which patch models you build
+Optionally ``DATA_OPTIONS``: data options the adapter needs (LoGDesc: ``{"mvp_points": None}``, the
+full clouds) and ``rmse_points(net)``: the points MVP-RG's L_RMSE averages over for the last forward
+(LoGDesc: its keypoints). Trainable today: DCP, RPMNet, LoGDesc (``preset="mvp"``).
+
+Adapters without the trainer protocol (today GeoTransformer, which patches models you build
 yourself) are still found by :func:`get_adapter` and listed by :func:`adapter_names`.
 """
 

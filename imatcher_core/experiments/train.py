@@ -15,7 +15,7 @@ scheduler, counters and every RNG state: ``resume=True`` continues a killed run 
 last checkpoint stopped (bit-identical weights on the same machine, CPU).
 
 Adapters come from :mod:`.registry`: ``cfg.adapter`` may name any adapter that follows its trainer
-protocol (today ``dcp`` and ``rpmnet``); :func:`train` runs the steps :func:`_set_up`,
+protocol (today ``dcp``, ``rpmnet`` and ``logdesc``); :func:`train` runs the steps :func:`_set_up`,
 :func:`_start` (:func:`_resume`), :func:`_epoch` / :func:`_step`, :func:`_checkpoint`, :func:`_end_epoch`.
 
 Outputs in ``out_dir``: ``config.json``, ``metrics.jsonl`` (one JSON object per epoch), the
@@ -155,7 +155,7 @@ def __getattr__(name: str) -> Any:
 class TrainConfig:
     """Everything a training run depends on (``None`` = the adapter preset's value)."""
 
-    adapter: str = "dcp"  # "dcp" or "rpmnet"
+    adapter: str = "dcp"  # "dcp", "rpmnet" or "logdesc"
     matcher: str = "imatcher"  # "imatcher", "sinkhorn" (or "softmax": DCP's own head)
     preset: str = "tudl"  # the adapter's PRESETS key (paper table row; LoGDesc: "mvp")
     init_checkpoint: str | None = None  # backbone weights loaded (strict=False) before training starts
