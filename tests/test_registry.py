@@ -125,7 +125,7 @@ def test_train_load_adapter_uses_the_registry(no_entry_points, clean_registratio
     assert train.load_adapter("rpmnet").__name__ == "imatcher_rpmnet"
     with pytest.raises(ValueError, match=r"'geotransformer' cannot be trained \(it lacks PRESETS, build_model"):
         train.load_adapter("geotransformer")
-    with pytest.raises(ValueError, match=r"unknown adapter 'nope'; valid adapters: \['dcp', 'rpmnet'\]"):
+    with pytest.raises(ValueError, match=r"unknown adapter 'nope'; valid adapters: \['dcp', 'logdesc', 'rpmnet'\]"):
         train.load_adapter("nope")
     mine = _fake_adapter("mine")
     registry.register_adapter("mine", mine)
@@ -135,7 +135,7 @@ def test_train_load_adapter_uses_the_registry(no_entry_points, clean_registratio
 def test_deprecated_adapters_constant(no_entry_points, clean_registrations):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        assert train.ADAPTERS == {"dcp": "imatcher_dcp", "rpmnet": "imatcher_rpmnet"}
+        assert train.ADAPTERS == {"dcp": "imatcher_dcp", "logdesc": "imatcher_logdesc", "rpmnet": "imatcher_rpmnet"}
     assert any(issubclass(w.category, DeprecationWarning) for w in caught)
 
 
