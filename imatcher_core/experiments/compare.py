@@ -8,9 +8,21 @@ previous run's ``model.pt``; an interrupted run resumes) and evaluated with
 :func:`imatcher_core.experiments.evaluate.evaluate`.
 
 Without ``--data`` the built-in synthetic TUD-L-style set is used (generated once into the cache).
-``--quick`` shrinks clouds, set and epochs to finish in minutes on 2 CPU cores
-(:data:`imatcher_core.experiments.train.QUICK`); without it the paper's preset is used (for GPUs).
+``--size quick`` (alias ``--quick``) shrinks clouds, set and epochs to finish in minutes on 2 CPU
+cores, ``--size cpu`` is a larger CPU run (<= 15 min per arm on 2 cores; provisional values), see
+:data:`imatcher_core.experiments.train.SIZES`; without one the paper's preset is used (for GPUs).
 ``--ablation`` runs the paper's ablation rows (a)-(e) of the iMatcher next to the Sinkhorn.
+
+Several seeds (``--seeds 0 1 2``): every arm is trained and evaluated once per seed, each seed's
+arms from the same backbone weights (checked per seed); ``seed-<s>/`` holds that seed's complete
+single-seed outputs (the layout below), so ``--load-dir`` and resuming work per seed (a
+single-seed folder also serves as ``--load-dir`` for the seed it was run with). The top-level
+``table.md`` gives mean ± std over seeds of every metric and the paired differences (each
+iMatcher arm minus Sinkhorn, per test pair) with 95 % intervals from a bootstrap over seeds and
+pairs (:func:`~.report.seed_pair_bootstrap`) and the number of seeds favouring each arm;
+``results.json`` keeps every seed's record (every per-pair value) and the pooled statistics;
+``plots/`` shows the spread over seeds. One seed (``--seed N`` or ``--seeds N``) keeps the
+single-seed layout.
 
 Pose estimators (``--estimator``, both arms): ``default`` evaluates the iMatcher with the paper's
 mutual top-1 + weighted Procrustes and the Sinkhorn arm with the baseline's own estimator (RPMNet:
@@ -30,7 +42,7 @@ import argparse
 import json
 import platform
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -48,8 +60,13 @@ from .report import (
     plot_cumulative_errors,
     plot_ir_vs_correspondences,
     plot_registration,
+    seed_paired_stats,
+    seed_paired_table,
+    seed_summary,
+    seed_table,
 )
 from .train import (
+    SIZES,
     TrainConfig,
     add_data_arguments,
     add_model_arguments,
@@ -57,6 +74,7 @@ from .train import (
     config_from_args,
     data_options_for,
     load_adapter,
+    size_of,
     train,
 )
 
@@ -68,10 +86,11 @@ class CompareResult:
     """What :func:`compare` wrote: its folder, the markdown table and every variant's evaluation."""
 
     out_dir: Path
-    table: str  # markdown
-    results: list[EvalResult]
+    table: str  # markdown (several seeds: mean ± std over seeds)
+    results: list[EvalResult]  # several seeds: every seed's, seed after seed
     record: dict[str, Any]  # what results.json holds
     wall_time_s: float
+    per_seed: dict[int, CompareResult] = field(default_factory=dict)  # several seeds: each seed's own result
 
 
 def variants(base: TrainConfig, ablation: bool = False) -> list[tuple[str, str, TrainConfig]]:
@@ -96,30 +115,174 @@ def _load_model(path: Path, cfg: TrainConfig, device: torch.device) -> torch.nn.
     return net.to(device)
 
 
+def _check_size(size: str | None, quick: bool) -> str | None:
+    if size is not None and size not in SIZES:
+        raise ValueError(f"size must be one of {sorted(SIZES)} or None, got {size!r}")
+    if quick and size not in (None, "quick"):
+        raise ValueError(f"quick=True is size='quick'; it contradicts size={size!r}")
+    return "quick" if quick else size
+
+
+def _check_seeds(seeds: list[int] | tuple[int, ...] | None, default: int) -> list[int]:
+    if seeds is None:
+        return [int(default)]
+    seeds = list(seeds)
+    if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds):
+        raise ValueError(f"seeds must be a non-empty list of integers >= 0, got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must not repeat, got {seeds!r}")
+    return seeds
+
+
+def _seed_load_dir(load_dir: str | Path | None, seed: int) -> Path | None:
+    """Where seed ``seed`` loads from.
+
+    ``<load_dir>/seed-<seed>``, or ``load_dir`` itself when it is a single-seed compare folder run with that seed.
+    """
+    if load_dir is None:
+        return None
+    root = Path(load_dir)
+    if not (root / f"seed-{seed}").is_dir() and (root / "train").is_dir() and (root / "results.json").exists():
+        try:
+            if json.loads((root / "results.json").read_text()).get("seed") == seed:
+                return root
+        except (OSError, ValueError):
+            pass
+    return root / f"seed-{seed}"
+
+
 def compare(
     base: TrainConfig,
     *,
+    seeds: list[int] | tuple[int, ...] | None = None,
     ablation: bool = False,
     out_dir: str | Path | None = None,
     load_dir: str | Path | None = None,
     eval_batch_size: int = 1,
     ir_threshold: float | None = None,
     quick: bool = False,
+    size: str | None = None,
 ) -> CompareResult:
     """Train (or load) and evaluate every variant of :func:`variants`; write table, JSON and plots.
 
     Args:
         base: the shared training configuration (its ``matcher``/``ablation``/``out_dir`` are
-            replaced per variant).
+            replaced per variant, its ``seed`` per seed).
+        seeds: training seeds; several: one complete A/B per seed in ``<out>/seed-<s>/`` and the
+            pooled statistics at the top (see the module docstring). ``None``: ``base.seed``.
+            One seed writes the single-seed layout.
         ablation: run the ablation rows (a)-(e) instead of the full iMatcher only.
         out_dir: output folder (default ``runs/compare-<adapter>-<time>``); re-running with the
             same folder resumes unfinished trainings and reuses finished ones.
         load_dir: a previous compare folder whose ``train/<variant>/model.pt`` are loaded instead
-            of training.
+            of training (several seeds: ``<load_dir>/seed-<s>/train/<variant>/model.pt``).
         eval_batch_size: pairs per forward pass at test time (1: true per-pair latency).
         ir_threshold: inlier radius of the IR (default per dataset, see :mod:`.evaluate`).
-        quick: only recorded (the caller has applied the quick preset to ``base``).
+        quick: the same as ``size="quick"`` (kept for compatibility).
+        size: name of the size preset (:data:`~.train.SIZES`) the caller has applied to ``base``;
+            only recorded (``None``: the adapter's paper preset).
     """
+    size = _check_size(size, quick)
+    seeds = _check_seeds(seeds, base.seed)
+    if len(seeds) == 1:
+        return _compare_seed(replace(base, seed=seeds[0]), ablation=ablation, out_dir=out_dir, load_dir=load_dir,
+                             eval_batch_size=eval_batch_size, ir_threshold=ir_threshold, size=size)  # fmt: skip
+    t0 = time.time()
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = Path(out_dir or f"runs/compare-{base.adapter}-{stamp}")
+    (out / "plots").mkdir(parents=True, exist_ok=True)
+    per_seed: dict[int, CompareResult] = {}
+    for s in seeds:
+        print(f"[compare] seed {s} ({seeds.index(s) + 1} of {len(seeds)})", flush=True)
+        per_seed[s] = _compare_seed(replace(base, seed=s), ablation=ablation, out_dir=out / f"seed-{s}",
+                                    load_dir=_seed_load_dir(load_dir, s), eval_batch_size=eval_batch_size,
+                                    ir_threshold=ir_threshold, size=size)  # fmt: skip
+    return _pool_seeds(base, per_seed, out, ablation, size, time.time() - t0)
+
+
+def _header(base: TrainConfig, adapter: Any, data: dict[str, Any], results: list[EvalResult],
+            runs: list[dict[str, Any]], size: str | None, seeds: list[int], wall: float) -> str:  # fmt: skip
+    """The line above ``table.md``'s tables: data, size preset, seed(s), epochs, radius, estimators, wall time."""
+    split = "validation (carved from the training data)" if data["eval_split"] == "val" else "test"
+    seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"{len(seeds)} seeds ({', '.join(map(str, seeds))})"
+    return (
+        f"**{base.adapter.upper()}: Sinkhorn vs iMatcher** — data `{data['spec']}` "
+        f"({data['train_pairs']} train / {data['test_pairs']} {split} pairs), "
+        f"{f'size preset `{size}`' if size else 'paper preset (no --size)'}, {seed_text}, "
+        f"epochs {runs[0]['config']['epochs'] or adapter.PRESETS[base.preset].epochs}, "
+        f"IR radius {results[0].settings['ir_threshold']}, "
+        f"pose estimators ({'--estimator ' + base.estimator}): "
+        + "; ".join(f"{r.name}: {r.settings['estimator_label']}" for r in results) + ", "
+        f"wall time {wall / 60:.1f} min"
+        f"{' (evaluation only: trainings reused)' if all(r['source'] != 'trained' for r in runs) else ''}.\n\n"
+    )
+
+
+def _environment() -> dict[str, Any]:
+    return {"torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine(),
+            "threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}  # fmt: skip
+
+
+def _pool_seeds(base: TrainConfig, per_seed: dict[int, CompareResult], out: Path, ablation: bool,
+                size: str | None, wall: float) -> CompareResult:  # fmt: skip
+    """The multi-seed ``table.md``, ``results.json`` and ``plots/`` from each seed's result."""
+    seeds = list(per_seed)
+    groups = [per_seed[s].results for s in seeds]
+    first = per_seed[seeds[0]]
+    runs = [run for s in seeds for run in per_seed[s].record["runs"]]
+    kind = first.results[0].kind
+    table = seed_table(groups, baseline="Sinkhorn")
+    paired = seed_paired_table(groups, baseline="Sinkhorn")
+    header = _header(base, load_adapter(base.adapter), first.record["data"], first.results, runs, size, seeds, wall)
+    (out / "table.md").write_text(
+        header + f"Mean ± std over {len(seeds)} seeds (each seed's tables: `seed-<s>/table.md`):\n\n" + table
+        + f"\nPaired differences on the same test pairs, pooled over seeds and pairs ({len(seeds)} seeds):\n\n"
+        + paired
+    )  # fmt: skip
+    plot_ir_vs_correspondences(groups, out / "plots" / "ir_vs_correspondences.png")
+    plot_cumulative_errors(groups, out / "plots" / "cumulative_errors.png")
+    names = [r.name for r in first.results]
+    record = {
+        "adapter": base.adapter,
+        "data": first.record["data"],
+        "size": size,
+        "quick": size == "quick",
+        "ablation": ablation,
+        "seeds": seeds,
+        "seed_dirs": {str(s): f"seed-{s}" for s in seeds},
+        "estimator_option": base.estimator,
+        "estimators": first.record["estimators"],
+        "identical_initial_backbone": all(per_seed[s].record["identical_initial_backbone"] for s in seeds),
+        "backbone_fingerprints": {str(s): per_seed[s].record["backbone_fingerprints"] for s in seeds},
+        "per_seed": {str(s): per_seed[s].record for s in seeds},
+        "pooled": {
+            "summary": seed_summary(groups),
+            "paired": {name: {key: seed_paired_stats([g[0] for g in groups], [g[i] for g in groups], key, higher)
+                              for key, _, higher in PAIRED[kind] if key in first.results[0].per_pair}
+                       for i, name in enumerate(names) if i > 0},
+            "bootstrap": "two-level: seeds with replacement, then pairs within each drawn seed; 2000 replicates",
+        },
+        "table_markdown": table,
+        "paired_markdown": paired,
+        "wall_time_s": round(wall, 2),
+        "environment": _environment(),
+    }  # fmt: skip
+    (out / "results.json").write_text(json.dumps(record, indent=1))
+    results = [r for g in groups for r in g]
+    return CompareResult(out, table, results, record, wall, per_seed=dict(per_seed))
+
+
+def _compare_seed(
+    base: TrainConfig,
+    *,
+    ablation: bool,
+    out_dir: str | Path | None,
+    load_dir: str | Path | None,
+    eval_batch_size: int,
+    ir_threshold: float | None,
+    size: str | None,
+) -> CompareResult:
+    """One seed's A/B (``base.seed``): the single-seed layout in ``out_dir``."""
     t0 = time.time()
     if base.threads:
         torch.set_num_threads(int(base.threads))
@@ -169,18 +332,10 @@ def compare(
 
     table = markdown_table(results, baseline="Sinkhorn")
     wall = time.time() - t0
-    header = (
-        f"**{base.adapter.upper()}: Sinkhorn vs iMatcher** — data `{bundle.spec}` "
-        f"({len(bundle.train)} train / {len(bundle.test)} "
-        f"{'validation (carved from the training data)' if bundle.eval_split == 'val' else 'test'} pairs), "
-        f"{'quick' if quick else 'full'} preset, seed {base.seed}, "
-        f"epochs {runs[0]['config']['epochs'] or adapter.PRESETS[base.preset].epochs}, "
-        f"IR radius {results[0].settings['ir_threshold']}, "
-        f"pose estimators ({'--estimator ' + base.estimator}): "
-        + "; ".join(f"{r.name}: {r.settings['estimator_label']}" for r in results) + ", "
-        f"wall time {wall / 60:.1f} min"
-        f"{' (evaluation only: trainings reused)' if all(r['source'] != 'trained' for r in runs) else ''}.\n\n"
-    )
+    data = {"spec": bundle.spec, "kind": bundle.kind, "roots": bundle.roots, "train_pairs": len(bundle.train),
+            "test_pairs": len(bundle.test), "eval_split": bundle.eval_split,
+            "options": data_options_for(base).to_dict()}  # fmt: skip
+    header = _header(base, adapter, data, results, runs, size, [base.seed], wall)
     paired = paired_table(results, baseline="Sinkhorn")
     (out / "table.md").write_text(header + table + "\nPer-pair differences on the same test pairs:\n\n" + paired)
     plot_ir_vs_correspondences(results, out / "plots" / "ir_vs_correspondences.png")
@@ -189,10 +344,9 @@ def compare(
         plot_registration(r, out / "plots" / f"registration_{slug}.png")
     record = {
         "adapter": base.adapter,
-        "data": {"spec": bundle.spec, "kind": bundle.kind, "roots": bundle.roots, "train_pairs": len(bundle.train),
-                 "test_pairs": len(bundle.test), "eval_split": bundle.eval_split,
-                 "options": data_options_for(base).to_dict()},
-        "quick": quick,
+        "data": data,
+        "size": size,
+        "quick": size == "quick",
         "ablation": ablation,
         "seed": base.seed,
         "estimator_option": base.estimator,
@@ -203,13 +357,11 @@ def compare(
         "runs": runs,
         "results": [r.to_dict() for r in results],
         "table_markdown": table,
-        "paired": {r.name: {key: paired_stats(results[0], r, key, higher) for key, _, higher in PAIRED[bundle.kind]}
-                   for r in results[1:]},
+        "paired": {r.name: {key: paired_stats(results[0], r, key, higher) for key, _, higher in PAIRED[bundle.kind]
+                            if key in r.per_pair} for r in results[1:]},
         "paired_markdown": paired,
         "wall_time_s": round(wall, 2),
-        "environment": {"torch": torch.__version__, "python": platform.python_version(),
-                        "machine": platform.machine(), "threads": torch.get_num_threads(),
-                        "cuda": torch.cuda.is_available()},
+        "environment": _environment(),
     }
     (out / "results.json").write_text(json.dumps(record, indent=1))
     return CompareResult(out, table, results, record, wall)
@@ -218,6 +370,9 @@ def compare(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``imatcher compare`` (those of ``train`` but the matcher's)."""
     p.add_argument("--ablation", action="store_true", help="run the paper's ablation rows (a)-(e) of the iMatcher")
+    p.add_argument("--seeds", type=int_at_least(0), nargs="+", default=None, metavar="SEED",
+                   help="several training seeds: one A/B per seed in <out>/seed-<s>/, mean ± std and paired CIs over "
+                   "seeds and pairs at the top (overrides --seed; one seed keeps the single-seed layout)")
     p.add_argument("--out", default=None, help="output folder (default runs/compare-<adapter>-<time>)")
     p.add_argument("--load-dir", default=None, help="a previous compare folder to load trained variants from")
     p.add_argument("--eval-batch-size", type=int_at_least(1), default=1)
@@ -231,8 +386,8 @@ def run(args: argparse.Namespace) -> int:
     """Run ``imatcher compare`` with parsed arguments; returns the exit status."""
     base = config_from_args(args, matcher="imatcher", ablation=None)
     result = compare(
-        base, ablation=args.ablation, out_dir=args.out, load_dir=args.load_dir,
-        eval_batch_size=args.eval_batch_size, ir_threshold=args.ir_threshold, quick=args.quick,
+        base, seeds=args.seeds, ablation=args.ablation, out_dir=args.out, load_dir=args.load_dir,
+        eval_batch_size=args.eval_batch_size, ir_threshold=args.ir_threshold, size=size_of(args),
     )  # fmt: skip
     print()
     print((result.out_dir / "table.md").read_text())

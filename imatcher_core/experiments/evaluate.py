@@ -18,8 +18,13 @@ Protocol (both sides of an A/B comparison get exactly this):
   a scan point is often 1-2 cm away, so a tighter radius would mostly measure sampling) and 0.05
   on MVP-RG (unit-sphere objects).
 * IR against the number of correspondences kept (the paper's figure): the ``n`` highest-scoring
-  entries of the score matrix (``topk_correspondences``), for ``n`` in 250/500/1000/5000 when the
-  matrix has that many entries.
+  entries of the score matrix (``topk_correspondences``), for ``n`` in 250/500/1000/5000. Kept per
+  pair (``per_pair["ir@250"]``, ...). Rule for small matrices (ours): a pair whose matrix has fewer
+  than ``n`` entries (real rows x real columns) gets NaN for ``ir@n``; ``ir_vs_k[n]`` (summary
+  ``IR@n``) is the mean over the pairs where it is defined (so it is the plain mean when every pair
+  has ``n`` entries) and is left out when no pair has; ``settings["topk_pairs"]`` counts those pairs.
+* Mutual pairs (``num_mutual``): the number of mutual top-1 pairs of the final matching step, the
+  correspondences the IR is measured on.
 * Pose errors: RRE (deg) and RTE; TUD-L also in DiffusionReg's convention (squared cm) and in
   Euclidean cm (:func:`imatcher_core.metrics.tudl_errors`), MVP-RG also L_RMSE.
 """
@@ -195,6 +200,14 @@ def evaluate(
     return result
 
 
+def _entries(scores: torch.Tensor, src_mask: torch.Tensor | None, tgt_mask: torch.Tensor | None) -> torch.Tensor:
+    """:math:`(B,)` int64 on the CPU: real rows x real columns of each score matrix :math:`(B, M, N)`."""
+    b, m, n = scores.shape
+    rows = src_mask.sum(dim=1).cpu() if src_mask is not None else torch.full((b,), m)
+    cols = tgt_mask.sum(dim=1).cpu() if tgt_mask is not None else torch.full((b,), n)
+    return rows.long() * cols.long()
+
+
 def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, name: str, dev: torch.device,
               batch_size: int, thr: float, length_unit_mm: float, topk_counts: Sequence[int],
               picture_indices: Sequence[int], progress: bool, num_workers: int) -> EvalResult:  # fmt: skip
@@ -250,13 +263,14 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
 
         per["num_mutual"] += mutual_top1_mask(record.scores, record.src_mask, record.tgt_mask).sum(dim=(1, 2)).tolist()
         step_gt = record.ground_truth(gt).to(record.src_xyz.dtype)
-        entries = record.log_scores.shape[1] * record.log_scores.shape[2]
+        entries = _entries(record.log_scores, record.src_mask, record.tgt_mask)
         for n in ir_k:
-            if n > entries:
-                continue
-            corr = topk_correspondences(record.log_scores, n, src_mask=record.src_mask, tgt_mask=record.tgt_mask)
-            ir = correspondence_inlier_ratio(corr, record.src_xyz, record.tgt_xyz, step_gt, thr)
-            ir_k[n] += ir.double().tolist()
+            ir = torch.full((b,), float("nan"), dtype=torch.float64)
+            if bool((entries >= n).any()):
+                corr = topk_correspondences(record.log_scores, n, src_mask=record.src_mask, tgt_mask=record.tgt_mask)
+                got = correspondence_inlier_ratio(corr, record.src_xyz, record.tgt_xyz, step_gt, thr)
+                ir = torch.where(entries >= n, got.double().cpu(), ir)
+            ir_k[n] += ir.tolist()
         for j in range(b):
             if seen + j in keep:
                 samples.append({
@@ -269,9 +283,13 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
                     "rte": per["rte"][seen + j],
                 })  # fmt: skip
         seen += b
-    ir_vs_k = {n: float(np.mean(v)) for n, v in ir_k.items() if v}
+    for n, v in ir_k.items():
+        per[f"ir@{n}"] = v
+    defined = {n: int(np.isfinite(v).sum()) for n, v in ir_k.items()}
+    ir_vs_k = {n: float(np.nanmean(v)) for n, v in ir_k.items() if defined[n]}
     summary = summarize(kind, per, ir_vs_k)
     settings = {"ir_threshold": thr, "batch_size": batch_size, "device": str(dev), "topk_counts": list(ir_vs_k),
+                "topk_pairs": {str(n): c for n, c in defined.items()},
                 "length_unit_mm": length_unit_mm if kind == "tudl" else None,
                 "tudl_rr": {"rot_deg": TUDL_RR[0], "trans_cm": TUDL_RR[1]} if kind == "tudl" else None,
                 "mvp_rr_l_rmse": 0.1 if kind == "mvp" else None}  # fmt: skip

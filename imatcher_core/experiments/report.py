@@ -1,4 +1,9 @@
-"""Markdown tables with the paper's "Improvement (%)" rows, and the comparison figures.
+"""Markdown tables with the paper's "Improvement (%)" rows, paired statistics, and the comparison figures.
+
+Paired differences (iMatcher arm minus Sinkhorn, on the same test pairs) get 95 % bootstrap
+intervals: over pairs for one seed (:func:`paired_stats`), over seeds and pairs for several
+(:func:`seed_pair_bootstrap`, :func:`seed_paired_stats`); an interval that contains zero is
+reported as "not significant".
 
 Figures are drawn on ``matplotlib.figure.Figure`` objects with the Agg canvas (no pyplot state,
 no global backend switch), so this works headless and inside other programs.
@@ -24,12 +29,27 @@ __all__ = [
     "plot_cumulative_errors",
     "plot_ir_vs_correspondences",
     "plot_registration",
+    "seed_pair_bootstrap",
+    "seed_paired_stats",
+    "seed_paired_table",
+    "seed_table",
+    "verdict",
 ]
 
-#: (summary key, column header, higher is better, format) per dataset kind.
-METRICS: dict[str, list[tuple[str, str, bool, str]]] = {
+#: The columns next to the IR in every table: IR of the n best-scoring entries and the number of
+#: mutual top-1 pairs (no better direction: its "Improvement" cell is left empty).
+_IR_COLUMNS: list[tuple[str, str, bool | None, str]] = [
+    ("IR", "IR ↑", True, "{:.3f}"),
+    ("IR@250", "IR@250 ↑", True, "{:.3f}"),
+    ("IR@500", "IR@500 ↑", True, "{:.3f}"),
+    ("IR@1000", "IR@1000 ↑", True, "{:.3f}"),
+    ("num_mutual", "mutual pairs", None, "{:.1f}"),
+]
+
+#: (summary key, column header, higher is better (None: neither), format) per dataset kind.
+METRICS: dict[str, list[tuple[str, str, bool | None, str]]] = {
     "tudl": [
-        ("IR", "IR ↑", True, "{:.3f}"),
+        *_IR_COLUMNS,
         ("RRE", "RRE (°) ↓", False, "{:.2f}"),
         ("RTE_cm", "RTE (cm) ↓", False, "{:.2f}"),
         ("DR/mAP_R@5", "mAP 5°", True, "{:.2f}"),
@@ -45,7 +65,7 @@ METRICS: dict[str, list[tuple[str, str, bool, str]]] = {
         ("time_ms", "Time/pair (ms) ↓", False, "{:.1f}"),
     ],
     "mvp": [
-        ("IR", "IR ↑", True, "{:.3f}"),
+        *_IR_COLUMNS,
         ("RRE", "RRE (°) ↓", False, "{:.2f}"),
         ("RTE", "RTE ↓", False, "{:.4f}"),
         ("L_RMSE", "L_RMSE ↓", False, "{:.4f}"),
@@ -102,6 +122,9 @@ def markdown_table(results: Sequence[EvalResult], baseline: str | None = None, k
             continue
         cells = []
         for key, _, higher, _ in cols:
+            if higher is None:
+                cells.append("–")
+                continue
             imp = improvement(base.summary.get(key, float("nan")), r.summary.get(key, float("nan")), higher)
             cells.append("–" if math.isnan(imp) else f"{imp:+.1f}")
         label = "Improvement (%)" if len(results) == 2 else f"Improvement (%) {r.name} vs {base.name}"
@@ -109,52 +132,277 @@ def markdown_table(results: Sequence[EvalResult], baseline: str | None = None, k
     return "\n".join(lines) + "\n"
 
 
-#: Per-pair values compared pairwise: (per_pair key, label, higher is better).
-PAIRED = {
-    "tudl": [("ir", "IR", True), ("rre", "RRE (°)", False), ("tudl_trans_cm", "RTE (cm)", False)],
-    "mvp": [("ir", "IR", True), ("rre", "RRE (°)", False), ("rte", "RTE", False), ("l_rmse", "L_RMSE", False)],
+_PAIRED_IR = [("ir", "IR", True), ("ir@250", "IR@250", True), ("ir@500", "IR@500", True),
+              ("ir@1000", "IR@1000", True), ("num_mutual", "mutual pairs", None)]
+
+#: Per-pair values compared pairwise: (per_pair key, label, higher is better; None: neither, then the
+#: "better"/"worse" shares count pairs with more/fewer). Keys a result lacks are skipped.
+PAIRED: dict[str, list[tuple[str, str, bool | None]]] = {
+    "tudl": [*_PAIRED_IR, ("rre", "RRE (°)", False), ("tudl_trans_cm", "RTE (cm)", False)],
+    "mvp": [*_PAIRED_IR, ("rre", "RRE (°)", False), ("rte", "RTE", False), ("l_rmse", "L_RMSE", False)],
 }
 
 
-def paired_stats(base: EvalResult, new: EvalResult, key: str, higher_is_better: bool,
-                 resamples: int = 2000, seed: int = 0) -> dict[str, float]:  # fmt: skip
-    """Paired comparison over the same test pairs.
+def seed_pair_bootstrap(diffs: Sequence[np.ndarray], n_boot: int = 2000, seed: int = 0) -> dict[str, float]:
+    """Two-level (hierarchical) bootstrap of a mean paired difference over seeds and test pairs.
 
-    The mean of ``new - base``, a 95 % bootstrap interval (seeded, over pairs), and the share of
-    pairs where ``new`` is better / worse (ties excluded).
+    Each replicate draws the seeds with replacement, then, independently for every drawn seed, that
+    seed's pairs with replacement; its statistic is the mean over the drawn seeds of the mean over
+    their drawn pairs. The point estimate weighs the seeds equally: the mean of the per-seed means.
+    The interval is the 2.5 / 97.5 percentiles of the replicates. Both sources of variation (which
+    seeds, which pairs) are in the interval. With one seed no seed is drawn and the replicates are
+    exactly :func:`paired_stats`' bootstrap over pairs (same draws for the same ``seed``).
 
-    Non-finite values (failed estimates) are dropped pairwise.
+    Args:
+        diffs: one 1-D array per training seed: the per-pair differences (new - base) on that seed's
+            test pairs. Non-finite entries (failed estimates) are dropped; a seed left empty is dropped.
+        n_boot: bootstrap replicates (>= 1).
+        seed: seed of the resampling.
+
+    Returns:
+        ``{"mean", "lo", "hi", "seeds", "pairs"}`` (``seeds``: used seeds, ``pairs``: their pairs in
+        all); NaN statistics when no finite difference is left.
     """
+    if isinstance(n_boot, bool) or not isinstance(n_boot, int) or n_boot < 1:
+        raise ValueError(f"n_boot must be an integer >= 1, got {n_boot!r}")
+    if isinstance(diffs, np.ndarray) and diffs.ndim == 1:
+        raise ValueError("diffs must be a list of per-seed 1-D arrays, got one 1-D array (wrap it: [d])")
+    kept = []
+    for i, d in enumerate(diffs):
+        a = np.asarray(d, dtype=np.float64)
+        if a.ndim != 1:
+            raise ValueError(f"diffs[{i}] must be 1-D (the per-pair differences of one seed), got shape {a.shape}")
+        a = a[np.isfinite(a)]
+        if len(a):
+            kept.append(a)
+    nan = float("nan")
+    if not kept:
+        return {"mean": nan, "lo": nan, "hi": nan, "seeds": 0, "pairs": 0}
+    rng = np.random.default_rng(seed)
+    n_seeds = len(kept)
+    # which seed fills each of the n_seeds slots of each replicate (one seed: always it, no draw)
+    slots = rng.integers(0, n_seeds, size=(n_boot, n_seeds)) if n_seeds > 1 else np.zeros((n_boot, 1), dtype=np.int64)
+    slot_means = np.empty(slots.shape, dtype=np.float64)
+    for i, a in enumerate(kept):
+        where = slots == i
+        count = int(where.sum())
+        if count:
+            slot_means[where] = a[rng.integers(0, len(a), size=(count, len(a)))].mean(axis=1)
+    reps = slot_means.mean(axis=1)
+    lo, hi = np.percentile(reps, [2.5, 97.5])
+    mean = float(np.mean([a.mean() for a in kept]))
+    return {"mean": mean, "lo": float(lo), "hi": float(hi), "seeds": n_seeds, "pairs": int(sum(len(a) for a in kept))}
+
+
+def _paired_diffs(base: EvalResult, new: EvalResult, key: str) -> np.ndarray:
+    """``new - base`` per test pair, NaN where either is not finite."""
     a = np.asarray(base.per_pair[key], dtype=np.float64)
     b = np.asarray(new.per_pair[key], dtype=np.float64)
-    ok = np.isfinite(a) & np.isfinite(b)
-    d = b[ok] - a[ok]
-    if len(d) == 0:
-        return {"pairs": 0, "mean_diff": float("nan"), "ci_low": float("nan"), "ci_high": float("nan"),
-                "better": float("nan"), "worse": float("nan")}  # fmt: skip
-    rng = np.random.default_rng(seed)
-    means = d[rng.integers(0, len(d), size=(resamples, len(d)))].mean(axis=1)
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    better = (d > 0) if higher_is_better else (d < 0)
-    worse = (d < 0) if higher_is_better else (d > 0)
-    return {"pairs": len(d), "mean_diff": float(d.mean()), "ci_low": float(lo), "ci_high": float(hi),
-            "better": float(better.mean()), "worse": float(worse.mean())}  # fmt: skip
+    if a.shape != b.shape:
+        raise ValueError(f"{new.name!r} and {base.name!r} have {len(b)} and {len(a)} pairs of {key!r}: not paired")
+    return np.where(np.isfinite(a) & np.isfinite(b), b - a, np.nan)
+
+
+def _shares(d: np.ndarray, higher_is_better: bool | None) -> tuple[float, float]:
+    """Shares of the finite differences that favour ``new`` / the base (more / fewer when no direction)."""
+    d = d[np.isfinite(d)]
+    if not len(d):
+        return float("nan"), float("nan")
+    up, down = float((d > 0).mean()), float((d < 0).mean())
+    return (down, up) if higher_is_better is False else (up, down)
+
+
+def verdict(lo: float, hi: float, higher_is_better: bool | None, new: str = "new", base: str = "base") -> str:
+    """``"not significant"`` when the interval ``[lo, hi]`` contains 0 (or is NaN), else who it favours."""
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo <= 0.0 <= hi:
+        return "not significant"
+    if higher_is_better is None:
+        return f"significant: {new} has {'more' if lo > 0 else 'fewer'}"
+    return f"significant: {new if (lo > 0) == higher_is_better else base} better"
+
+
+def paired_stats(base: EvalResult, new: EvalResult, key: str, higher_is_better: bool | None,
+                 resamples: int = 2000, seed: int = 0) -> dict[str, Any]:  # fmt: skip
+    """Paired comparison over the same test pairs.
+
+    The mean of ``new - base``, a 95 % bootstrap interval (seeded, over pairs:
+    :func:`seed_pair_bootstrap` with one seed), whether it is significant (the interval excludes 0,
+    :func:`verdict`), and the share of pairs where ``new`` is better / worse (ties excluded; more /
+    fewer when ``higher_is_better`` is None).
+
+    Non-finite values (failed estimates, undefined IR@n) are dropped pairwise.
+    """
+    d = _paired_diffs(base, new, key)
+    st = seed_pair_bootstrap([d], n_boot=resamples, seed=seed)
+    better, worse = _shares(d, higher_is_better)
+    return {"pairs": st["pairs"], "mean_diff": st["mean"], "ci_low": st["lo"], "ci_high": st["hi"],
+            "significant": verdict(st["lo"], st["hi"], higher_is_better) != "not significant",
+            "better": better, "worse": worse}  # fmt: skip
+
+
+def _arrow(higher: bool | None) -> str:
+    return "" if higher is None else (" ↑" if higher else " ↓")
+
+
+def _pct(x: float) -> str:
+    return "–" if not math.isfinite(x) else f"{100 * x:.0f}%"
+
+
+def _has(results: Sequence[EvalResult], key: str) -> bool:
+    return all(key in r.per_pair for r in results)
 
 
 def paired_table(results: Sequence[EvalResult], baseline: str | None = None) -> str:
     """Markdown: per-pair differences of each method against the baseline on the same test pairs."""
     base = next((r for r in results if r.name == baseline), results[0])
-    lines = ["| Comparison | Metric | mean diff. | 95% CI (bootstrap) | pairs better | pairs worse |",
-             "|---|---|---:|---:|---:|---:|"]  # fmt: skip
+    lines = ["| Comparison | Metric | mean diff. | 95% CI (bootstrap) | verdict | pairs better | pairs worse |",
+             "|---|---|---:|---:|---|---:|---:|"]  # fmt: skip
     for r in results:
         if r is base:
             continue
         for key, label, higher in PAIRED[base.kind]:
+            if not _has([base, r], key):
+                continue
             st = paired_stats(base, r, key, higher)
-            lines.append(f"| {r.name} − {base.name} | {label} {'↑' if higher else '↓'} | {st['mean_diff']:+.3f} | "
-                         f"[{st['ci_low']:+.3f}, {st['ci_high']:+.3f}] | {100 * st['better']:.0f}% | "
-                         f"{100 * st['worse']:.0f}% |")  # fmt: skip
+            lines.append(f"| {r.name} − {base.name} | {label}{_arrow(higher)} | {st['mean_diff']:+.3f} | "
+                         f"[{st['ci_low']:+.3f}, {st['ci_high']:+.3f}] | "
+                         f"{verdict(st['ci_low'], st['ci_high'], higher, r.name, base.name)} | "
+                         f"{_pct(st['better'])} | {_pct(st['worse'])} |")  # fmt: skip
+    note = ("\nmutual pairs has no better direction: its \"better\" / \"worse\" columns count pairs with more / "
+            "fewer. IR@n is left out of a pair whose matrix has fewer than n entries.\n")
+    return "\n".join(lines) + "\n" + note
+
+
+# ------------------------------------------------------------------------------------ several seeds
+
+
+def _by_name(per_seed: Sequence[Sequence[EvalResult]]) -> tuple[list[str], list[dict[str, EvalResult]]]:
+    if not per_seed or not per_seed[0]:
+        raise ValueError("per_seed must hold one non-empty list of results per seed")
+    names = [r.name for r in per_seed[0]]
+    maps = []
+    for i, rs in enumerate(per_seed):
+        if [r.name for r in rs] != names:
+            raise ValueError(f"per_seed[{i}] has methods {[r.name for r in rs]}, expected {names}")
+        maps.append({r.name: r for r in rs})
+    return names, maps
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
+    if not len(v):
+        return float("nan"), float("nan")
+    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
+
+
+def seed_summary(per_seed: Sequence[Sequence[EvalResult]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per method and summary key: ``{"mean", "std", "values"}`` over seeds (sample std, ddof 1)."""
+    names, maps = _by_name(per_seed)
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for name in names:
+        keys = sorted(set().union(*(m[name].summary for m in maps)))
+        out[name] = {}
+        for key in keys:
+            vals = [float(m[name].summary.get(key, float("nan"))) for m in maps]
+            mean, std = _mean_std(vals)
+            out[name][key] = {"mean": mean, "std": std, "values": [v if math.isfinite(v) else None for v in vals]}
+    return out
+
+
+def seed_table(per_seed: Sequence[Sequence[EvalResult]], baseline: str | None = None) -> str:
+    """Markdown: mean ± std over seeds of every column of :func:`markdown_table`, one row per method.
+
+    Then one "Improvement (%)" row per non-baseline method, computed from the means.
+
+    Args:
+        per_seed: one list of results per seed, the same methods in the same order.
+        baseline: name of the reference method (default: the first).
+    """
+    names, maps = _by_name(per_seed)
+    first = maps[0][names[0]]
+    cols = METRICS[first.kind]
+    stats = seed_summary(per_seed)
+    base = baseline if baseline in names else names[0]
+    pose = any(m[n].settings.get("estimator_label") for m in maps for n in names)
+    head, rule = ("| Method | Pose from | ", "|---|---|") if pose else ("| Method | ", "|---|")
+    lines = [head + " | ".join(c[1] for c in cols) + " |", rule + "---:|" * len(cols)]
+
+    def cell(name: str, key: str, fmt: str) -> str:
+        st = stats[name].get(key)
+        if st is None or not math.isfinite(st["mean"]):
+            return "–"
+        return f"{_fmt(st['mean'], fmt)} ± {_fmt(st['std'], fmt)}"
+
+    for name in names:
+        label = f"{maps[0][name].settings.get('estimator_label') or '–'} | " if pose else ""
+        lines.append(f"| {name} | {label}" + " | ".join(cell(name, k, f) for k, _, _, f in cols) + " |")
+    for name in names:
+        if name == base:
+            continue
+        cells = []
+        for key, _, higher, _ in cols:
+            b, n = stats[base].get(key), stats[name].get(key)
+            ok = higher is not None and b is not None and n is not None
+            imp = improvement(b["mean"], n["mean"], bool(higher)) if ok else float("nan")
+            cells.append("–" if math.isnan(imp) else f"{imp:+.1f}")
+        label = "Improvement (%) of the means" if len(names) == 2 else f"Improvement (%) {name} vs {base}"
+        lines.append(f"| *{label}* | " + ("| " if pose else "") + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def seed_paired_stats(per_seed_base: Sequence[EvalResult], per_seed_new: Sequence[EvalResult], key: str,
+                      higher_is_better: bool | None, resamples: int = 2000,
+                      seed: int = 0) -> dict[str, Any]:  # fmt: skip
+    """Paired comparison over several seeds: :func:`seed_pair_bootstrap` of the per-pair differences.
+
+    Also the number of seeds whose mean difference favours ``new`` / the base / neither (``seeds_new``,
+    ``seeds_base``, ``seeds_tied``; for a metric without a better direction: more / fewer), the
+    per-seed mean differences and the pooled shares of better / worse pairs.
+    """
+    if len(per_seed_base) != len(per_seed_new):
+        raise ValueError(f"{len(per_seed_base)} seeds of the baseline but {len(per_seed_new)} of the other arm")
+    diffs = [_paired_diffs(b, n, key) for b, n in zip(per_seed_base, per_seed_new)]
+    st = seed_pair_bootstrap(diffs, n_boot=resamples, seed=seed)
+    seed_means = [float(np.mean(d[np.isfinite(d)])) if np.isfinite(d).any() else float("nan") for d in diffs]
+    sign = -1.0 if higher_is_better is False else 1.0
+    favour = [sign * m for m in seed_means if math.isfinite(m)]
+    better, worse = _shares(np.concatenate(diffs) if diffs else np.zeros(0), higher_is_better)
+    return {"seeds": st["seeds"], "pairs": st["pairs"], "mean_diff": st["mean"], "ci_low": st["lo"],
+            "ci_high": st["hi"],
+            "significant": verdict(st["lo"], st["hi"], higher_is_better) != "not significant",
+            "seed_mean_diffs": [m if math.isfinite(m) else None for m in seed_means],
+            "seeds_new": sum(f > 0 for f in favour), "seeds_base": sum(f < 0 for f in favour),
+            "seeds_tied": sum(f == 0 for f in favour), "better": better, "worse": worse}  # fmt: skip
+
+
+def seed_paired_table(per_seed: Sequence[Sequence[EvalResult]], baseline: str | None = None) -> str:
+    """Markdown: paired differences of each method against the baseline, pooled over seeds and pairs.
+
+    95 % intervals from :func:`seed_pair_bootstrap`; "seeds favouring" counts the seeds whose mean
+    difference favours each arm (for mutual pairs: more / fewer).
+    """
+    names, maps = _by_name(per_seed)
+    base = baseline if baseline in names else names[0]
+    kind = maps[0][base].kind
+    lines = [f"| Comparison | Metric | mean diff. | 95% CI (seeds × pairs bootstrap) | verdict "
+             f"| seeds favouring the arm | seeds favouring {base} | pairs better | pairs worse |",
+             "|---|---|---:|---:|---|---:|---:|---:|---:|"]  # fmt: skip
+    for name in names:
+        if name == base:
+            continue
+        bs, ns = [m[base] for m in maps], [m[name] for m in maps]
+        for key, label, higher in PAIRED[kind]:
+            if not _has(bs + ns, key):
+                continue
+            st = seed_paired_stats(bs, ns, key, higher)
+            lines.append(f"| {name} − {base} | {label}{_arrow(higher)} | {st['mean_diff']:+.3f} | "
+                         f"[{st['ci_low']:+.3f}, {st['ci_high']:+.3f}] | "
+                         f"{verdict(st['ci_low'], st['ci_high'], higher, name, base)} | "
+                         f"{st['seeds_new']}/{st['seeds']} | {st['seeds_base']}/{st['seeds']} | "
+                         f"{_pct(st['better'])} | {_pct(st['worse'])} |")  # fmt: skip
+    note = ("\nmutual pairs has no better direction: its \"favouring\" / \"better\" / \"worse\" columns count more "
+            "(first) / fewer (second). IR@n is left out of a pair whose matrix has fewer than n entries.\n")
+    return "\n".join(lines) + "\n" + note
 
 
 def _figure(width: float, height: float, **kwargs: Any):
@@ -166,40 +414,67 @@ def _figure(width: float, height: float, **kwargs: Any):
     return fig
 
 
-def plot_ir_vs_correspondences(results: Sequence[EvalResult], path: str | Path) -> Path:
-    """Inlier ratio against the number of correspondences kept (the paper's figure)."""
+def _groups(results: Sequence[EvalResult] | Sequence[Sequence[EvalResult]]) -> list[tuple[str, list[EvalResult]]]:
+    """``(method, its results over seeds)``: from one seed's results or one list of results per seed."""
+    if not results:
+        raise ValueError("no results to plot")
+    if isinstance(results[0], EvalResult):
+        return [(r.name, [r]) for r in results]  # type: ignore[list-item]
+    names, maps = _by_name(results)  # type: ignore[arg-type]
+    return [(name, [m[name] for m in maps]) for name in names]
+
+
+def plot_ir_vs_correspondences(results: Sequence[EvalResult] | Sequence[Sequence[EvalResult]],
+                               path: str | Path) -> Path:  # fmt: skip
+    """Inlier ratio against the number of correspondences kept (the paper's figure).
+
+    ``results``: one seed's methods (one line each), or one list of methods per seed (the mean
+    over seeds as a line, the min-max range over seeds as a band, at the counts every seed has).
+    """
+    groups = _groups(results)
     fig = _figure(5.0, 3.6, layout="constrained")
     ax = fig.add_subplot()
-    for r in results:
-        ks = sorted(r.ir_vs_k)
-        if ks:
-            ax.plot(ks, [r.ir_vs_k[k] for k in ks], marker="o", label=r.name)
+    for name, rs in groups:
+        ks = sorted(set.intersection(*(set(r.ir_vs_k) for r in rs)))
+        if not ks:
+            continue
+        values = np.asarray([[r.ir_vs_k[k] for k in ks] for r in rs], dtype=np.float64)  # (seeds, ks)
+        label = name if len(rs) == 1 else f"{name} (mean, min-max of {len(rs)} seeds)"
+        (line,) = ax.plot(ks, values.mean(axis=0), marker="o", label=label)
+        if len(rs) > 1:
+            ax.fill_between(ks, values.min(axis=0), values.max(axis=0), color=line.get_color(), alpha=0.2)
     ax.set_xscale("log")
-    ks_all = sorted({k for r in results for k in r.ir_vs_k})
+    ks_all = sorted({k for _, rs in groups for r in rs for k in r.ir_vs_k})
     if ks_all:
         ax.set_xticks(ks_all, [str(k) for k in ks_all])
         ax.xaxis.set_minor_formatter("")
     ax.set_xlabel("number of correspondences kept (top-scoring)")
     ax.set_ylabel("inlier ratio")
-    thr = results[0].settings.get("ir_threshold") if results else None
+    thr = groups[0][1][0].settings.get("ir_threshold")
     ax.set_title(f"Inlier ratio vs. correspondences (radius {thr})" if thr is not None else "Inlier ratio")
     ax.grid(True, alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=7 if len(groups[0][1]) > 1 else None)
     path = Path(path)
     fig.savefig(path, dpi=130)
     return path
 
 
-def _cdf(ax, values: Sequence[float], label: str, xmax: float) -> None:
+def _cdf(ax, values: Sequence[float], label: str | None, xmax: float, **style: Any) -> None:
     v = np.sort(np.asarray(values, dtype=np.float64))
     v = np.where(np.isfinite(v), v, np.inf)
     y = np.arange(1, len(v) + 1) / max(len(v), 1)
-    ax.step(np.minimum(v, xmax * 1.01), y, where="post", label=label)
+    ax.step(np.minimum(v, xmax * 1.01), y, where="post", label=label, **style)
 
 
-def plot_cumulative_errors(results: Sequence[EvalResult], path: str | Path) -> Path:
-    """Cumulative distributions of the rotation and translation errors (and L_RMSE on MVP-RG)."""
-    kind = results[0].kind
+def plot_cumulative_errors(results: Sequence[EvalResult] | Sequence[Sequence[EvalResult]],
+                           path: str | Path) -> Path:  # fmt: skip
+    """Cumulative distributions of the rotation and translation errors (and L_RMSE on MVP-RG).
+
+    ``results``: one seed's methods, or one list of methods per seed (then one thin line per seed,
+    one colour per method).
+    """
+    groups = _groups(results)
+    kind = groups[0][1][0].kind
     panels = [("rre", "rotation error (°)")]
     panels.append(("tudl_trans_cm", "translation error (cm, Euclidean)") if kind == "tudl" else ("rte", "RTE"))
     if kind == "mvp":
@@ -207,11 +482,14 @@ def plot_cumulative_errors(results: Sequence[EvalResult], path: str | Path) -> P
     fig = _figure(4.2 * len(panels), 3.4, layout="constrained")
     for i, (key, label) in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), i + 1)
-        finite = [x for r in results for x in r.per_pair.get(key, []) if math.isfinite(x)]
+        finite = [x for _, rs in groups for r in rs for x in r.per_pair.get(key, []) if math.isfinite(x)]
         xmax = float(np.percentile(finite, 95)) if finite else 1.0
         xmax = max(xmax, 1e-6)
-        for r in results:
-            _cdf(ax, r.per_pair.get(key, []), r.name, xmax)
+        for j, (name, rs) in enumerate(groups):
+            style = {"color": f"C{j}", "linewidth": 0.8, "alpha": 0.8} if len(rs) > 1 else {}
+            for s, r in enumerate(rs):
+                tag = name if len(rs) == 1 else f"{name} ({len(rs)} seeds)"
+                _cdf(ax, r.per_pair.get(key, []), tag if s == 0 else None, xmax, **style)
         ax.set_xlim(0, xmax)
         ax.set_ylim(0, 1)
         ax.set_xlabel(label)

@@ -82,7 +82,9 @@ from .distributed import (
 )
 
 __all__ = [
+    "CPU",
     "QUICK",
+    "SIZES",
     "TrainConfig",
     "TrainResult",
     "add_arguments",
@@ -93,6 +95,7 @@ __all__ = [
     "pose_loss",
     "run",
     "seed_everything",
+    "size_of",
     "train",
 ]
 
@@ -114,6 +117,30 @@ QUICK: dict[str, dict[str, Any]] = {
                  "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
     },
 }
+
+#: The ``--size cpu`` preset, between ``quick`` (minutes) and the adapter's paper preset (GPUs):
+#: budgeted at <= 15 minutes of training per arm on 2 CPU cores. PROVISIONAL: sized for run time
+#: only; the values are to be chosen on the validation split (``--eval-split val``) by the issue-16
+#: sweep, never on the test pairs. Measured budget: see :data:`CPU_TIMING`.
+CPU: dict[str, dict[str, Any]] = {
+    "dcp": {
+        "train": {"epochs": 20, "batch_size": 8, "model_overrides": {"emb_dims": 96},
+                  "matcher_config": {"feature_dim": 96, "k": 12}},
+        "data": {"num_src": 256, "synth_train_frames": 100, "synth_test_frames": 25,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
+    "rpmnet": {
+        "train": {"epochs": 25, "batch_size": 8, "model_overrides": {"num_neighbors": 32},
+                  "matcher_config": {"feature_dim": 96, "k": 12}},
+        "data": {"num_src": 192, "num_tgt": 384, "synth_train_frames": 60, "synth_test_frames": 25,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
+}
+
+#: Named size presets (``--size NAME``; ``--quick`` is ``--size quick``): per adapter, TrainConfig /
+#: DataOptions overrides applied before the command line's own options. Without one, the adapter's
+#: paper preset is used (for GPUs).
+SIZES: dict[str, dict[str, dict[str, Any]]] = {"quick": QUICK, "cpu": CPU}
 
 
 def load_adapter(name: str | ModuleType) -> ModuleType:
@@ -973,7 +1000,10 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model and optimisation")
     g.add_argument("--adapter", choices=registry.trainable_adapters(), default="dcp")
     g.add_argument("--preset", default="tudl", help="adapter preset (paper table row)")
-    g.add_argument("--quick", action="store_true", help="small sizes for a CPU run in minutes (see QUICK)")
+    g.add_argument("--size", choices=sorted(SIZES), default=None,
+                   help="size preset (see SIZES): quick (a CPU run in minutes) or cpu (<= 15 min per arm on 2 cores, "
+                   "provisional); the issue's '--preset cpu' is '--size cpu' (--preset is the paper table row)")
+    g.add_argument("--quick", action="store_true", help="the same as --size quick")
     g.add_argument("--epochs", type=_POS, default=None)
     g.add_argument("--batch-size", type=_POS, default=None, help="per process")
     g.add_argument("--lr", type=float_in(0.0), default=None)
@@ -1014,11 +1044,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_data_arguments(p)
 
 
+def size_of(args: argparse.Namespace) -> str | None:
+    """The size preset the parsed arguments ask for (``--size``, or ``--quick`` = ``--size quick``), or None.
+
+    Raises:
+        ValueError: ``--quick`` together with another ``--size``.
+    """
+    size, quick = getattr(args, "size", None), bool(getattr(args, "quick", False))
+    if quick and size not in (None, "quick"):
+        raise ValueError(f"--quick is --size quick; it contradicts --size {size}")
+    if size is not None and size not in SIZES:
+        raise ValueError(f"unknown size preset {size!r}; valid sizes: {sorted(SIZES)}")
+    return "quick" if quick else size
+
+
 def config_from_args(
     args: argparse.Namespace, matcher: str | None = None, ablation: str | None = "args"
 ) -> TrainConfig:
-    """A TrainConfig from parsed ``train``/``compare`` arguments (``--quick`` applied first)."""
-    quick = QUICK[args.adapter] if getattr(args, "quick", False) else {"train": {}, "data": {}}
+    """A TrainConfig from parsed ``train``/``compare`` arguments (the size preset, :func:`size_of`, applied first)."""
+    size = size_of(args)
+    quick = SIZES[size][args.adapter] if size else {"train": {}, "data": {}}
     opts = DataOptions(**quick["data"])
     for attr, key in (("num_src", "num_src"), ("num_tgt", "num_tgt"), ("mvp_points", "mvp_points"),
                       ("train_split", "train_split"), ("test_split", "test_split"),

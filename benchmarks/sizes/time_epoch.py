@@ -1,0 +1,54 @@
+"""One training epoch of each arm at a size preset (``--size``), to check its per-arm time budget.
+
+Prints, per adapter and arm, the wall time and the process CPU time of one epoch (1 thread; the
+synthetic sets are generated before timing) and the extrapolation to the preset's epochs. On a
+shared machine the CPU time is the better estimate of an unloaded 1-thread run; 2 cores only make
+it shorter.
+
+    python benchmarks/sizes/time_epoch.py --size cpu --adapters dcp rpmnet
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+import torch
+
+from imatcher_core.experiments.cli import build_parser
+from imatcher_core.experiments.datasets import resolve_data
+from imatcher_core.experiments.train import config_from_args, data_options_for, train
+
+
+def main() -> None:
+    """Time one epoch per adapter and arm; print a markdown table."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", default="cpu")
+    ap.add_argument("--adapters", nargs="+", default=["dcp", "rpmnet"])
+    ap.add_argument("--cache-dir", default=None)
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    print(f"load average before: {os.getloadavg()}, cores {os.cpu_count()}, torch threads 1", flush=True)
+    print("| adapter | arm | train pairs | epoch wall (s) | epoch CPU (s) | epochs | extrapolated CPU (min) |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    for adapter in a.adapters:
+        for matcher in ("sinkhorn", "imatcher"):
+            argv = ["train", "--adapter", adapter, "--matcher", matcher, "--size", a.size, "--threads", "1",
+                    "--no-progress"] + (["--cache-dir", a.cache_dir] if a.cache_dir else [])
+            cfg = config_from_args(build_parser().parse_args(argv))
+            epochs = cfg.epochs
+            bundle = resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
+            with tempfile.TemporaryDirectory() as out:
+                cfg.out_dir, cfg.epochs = out, 1
+                w0, c0 = time.perf_counter(), time.process_time()
+                train(cfg, data=bundle)
+                wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+            print(f"| {adapter} | {matcher} | {len(bundle.train)} | {wall:.1f} | {cpu:.1f} | {epochs} | "
+                  f"{cpu * epochs / 60:.1f} |", flush=True)
+    print(f"load average after: {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
