@@ -28,10 +28,12 @@ def main() -> None:
     ap.add_argument("--size", default="cpu")
     ap.add_argument("--adapters", nargs="+", default=["dcp", "rpmnet"])
     ap.add_argument("--cache-dir", default=None)
+    ap.add_argument("--pairs", type=int, default=None,
+                    help="time only the first N training pairs and extrapolate to the epoch (on a slow machine)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     print(f"load average before: {os.getloadavg()}, cores {os.cpu_count()}, torch threads 1", flush=True)
-    print("| adapter | arm | train pairs | epoch wall (s) | epoch CPU (s) | epochs | extrapolated CPU (min) |")
+    print("| adapter | arm | train pairs | epoch wall (s) | epoch CPU (s) | epochs | CPU at the preset epochs (min) |")
     print("|---|---|---:|---:|---:|---:|---:|")
     for adapter in a.adapters:
         for matcher in ("sinkhorn", "imatcher"):
@@ -40,12 +42,17 @@ def main() -> None:
             cfg = config_from_args(build_parser().parse_args(argv))
             epochs = cfg.epochs
             bundle = resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
+            full = len(bundle.train)
+            if a.pairs and a.pairs < full:
+                cfg.data_options.max_train_pairs = a.pairs
+                bundle = resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
+            scale = full / len(bundle.train)
             with tempfile.TemporaryDirectory() as out:
                 cfg.out_dir, cfg.epochs = out, 1
                 w0, c0 = time.perf_counter(), time.process_time()
                 train(cfg, data=bundle)
-                wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-            print(f"| {adapter} | {matcher} | {len(bundle.train)} | {wall:.1f} | {cpu:.1f} | {epochs} | "
+                wall, cpu = (time.perf_counter() - w0) * scale, (time.process_time() - c0) * scale
+            print(f"| {adapter} | {matcher} | {full} ({len(bundle.train)} timed) | {wall:.1f} | {cpu:.1f} | {epochs} | "
                   f"{cpu * epochs / 60:.1f} |", flush=True)
     print(f"load average after: {os.getloadavg()}")
 

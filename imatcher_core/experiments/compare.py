@@ -162,6 +162,7 @@ def compare(
     ir_threshold: float | None = None,
     quick: bool = False,
     size: str | None = None,
+    plots: bool = True,
 ) -> CompareResult:
     """Train (or load) and evaluate every variant of :func:`variants`; write table, JSON and plots.
 
@@ -181,12 +182,14 @@ def compare(
         quick: the same as ``size="quick"`` (kept for compatibility).
         size: name of the size preset (:data:`~.train.SIZES`) the caller has applied to ``base``;
             only recorded (``None``: the adapter's paper preset).
+        plots: draw ``plots/`` (False: tables and JSON only, e.g. in tests; the figures cost seconds each).
     """
     size = _check_size(size, quick)
     seeds = _check_seeds(seeds, base.seed)
     if len(seeds) == 1:
         return _compare_seed(replace(base, seed=seeds[0]), ablation=ablation, out_dir=out_dir, load_dir=load_dir,
-                             eval_batch_size=eval_batch_size, ir_threshold=ir_threshold, size=size)  # fmt: skip
+                             eval_batch_size=eval_batch_size, ir_threshold=ir_threshold, size=size,
+                             plots=plots)  # fmt: skip
     t0 = time.time()
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = Path(out_dir or f"runs/compare-{base.adapter}-{stamp}")
@@ -196,8 +199,8 @@ def compare(
         print(f"[compare] seed {s} ({seeds.index(s) + 1} of {len(seeds)})", flush=True)
         per_seed[s] = _compare_seed(replace(base, seed=s), ablation=ablation, out_dir=out / f"seed-{s}",
                                     load_dir=_seed_load_dir(load_dir, s), eval_batch_size=eval_batch_size,
-                                    ir_threshold=ir_threshold, size=size)  # fmt: skip
-    return _pool_seeds(base, per_seed, out, ablation, size, time.time() - t0)
+                                    ir_threshold=ir_threshold, size=size, plots=plots)  # fmt: skip
+    return _pool_seeds(base, per_seed, out, ablation, size, time.time() - t0, plots)
 
 
 def _header(base: TrainConfig, adapter: Any, data: dict[str, Any], results: list[EvalResult],
@@ -224,7 +227,7 @@ def _environment() -> dict[str, Any]:
 
 
 def _pool_seeds(base: TrainConfig, per_seed: dict[int, CompareResult], out: Path, ablation: bool,
-                size: str | None, wall: float) -> CompareResult:  # fmt: skip
+                size: str | None, wall: float, plots: bool) -> CompareResult:  # fmt: skip
     """The multi-seed ``table.md``, ``results.json`` and ``plots/`` from each seed's result."""
     seeds = list(per_seed)
     groups = [per_seed[s].results for s in seeds]
@@ -239,8 +242,9 @@ def _pool_seeds(base: TrainConfig, per_seed: dict[int, CompareResult], out: Path
         + f"\nPaired differences on the same test pairs, pooled over seeds and pairs ({len(seeds)} seeds):\n\n"
         + paired
     )  # fmt: skip
-    plot_ir_vs_correspondences(groups, out / "plots" / "ir_vs_correspondences.png")
-    plot_cumulative_errors(groups, out / "plots" / "cumulative_errors.png")
+    if plots:
+        plot_ir_vs_correspondences(groups, out / "plots" / "ir_vs_correspondences.png")
+        plot_cumulative_errors(groups, out / "plots" / "cumulative_errors.png")
     names = [r.name for r in first.results]
     record = {
         "adapter": base.adapter,
@@ -281,6 +285,7 @@ def _compare_seed(
     eval_batch_size: int,
     ir_threshold: float | None,
     size: str | None,
+    plots: bool = True,
 ) -> CompareResult:
     """One seed's A/B (``base.seed``): the single-seed layout in ``out_dir``."""
     t0 = time.time()
@@ -338,10 +343,11 @@ def _compare_seed(
     header = _header(base, adapter, data, results, runs, size, [base.seed], wall)
     paired = paired_table(results, baseline="Sinkhorn")
     (out / "table.md").write_text(header + table + "\nPer-pair differences on the same test pairs:\n\n" + paired)
-    plot_ir_vs_correspondences(results, out / "plots" / "ir_vs_correspondences.png")
-    plot_cumulative_errors(results, out / "plots" / "cumulative_errors.png")
-    for r, (_, slug, _) in zip(results, variants(base, ablation)):
-        plot_registration(r, out / "plots" / f"registration_{slug}.png")
+    if plots:
+        plot_ir_vs_correspondences(results, out / "plots" / "ir_vs_correspondences.png")
+        plot_cumulative_errors(results, out / "plots" / "cumulative_errors.png")
+        for r, (_, slug, _) in zip(results, variants(base, ablation)):
+            plot_registration(r, out / "plots" / f"registration_{slug}.png")
     record = {
         "adapter": base.adapter,
         "data": data,
@@ -376,6 +382,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="output folder (default runs/compare-<adapter>-<time>)")
     p.add_argument("--load-dir", default=None, help="a previous compare folder to load trained variants from")
     p.add_argument("--eval-batch-size", type=int_at_least(1), default=1)
+    p.add_argument("--no-plots", action="store_true", help="write table.md and results.json only (no plots/)")
     p.add_argument("--ir-threshold", type=float_in(0.0), default=None,
                    help="inlier radius (default 0.1 TUD-L, 0.05 MVP)")
     add_model_arguments(p)
@@ -388,6 +395,7 @@ def run(args: argparse.Namespace) -> int:
     result = compare(
         base, seeds=args.seeds, ablation=args.ablation, out_dir=args.out, load_dir=args.load_dir,
         eval_batch_size=args.eval_batch_size, ir_threshold=args.ir_threshold, size=size_of(args),
+        plots=not args.no_plots,
     )  # fmt: skip
     print()
     print((result.out_dir / "table.md").read_text())

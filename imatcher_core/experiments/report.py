@@ -248,6 +248,14 @@ def _pct(x: float) -> str:
     return "–" if not math.isfinite(x) else f"{100 * x:.0f}%"
 
 
+def _diff_cells(st: dict[str, Any], higher: bool | None, new: str, base: str) -> str:
+    """``mean diff. | [lo, hi] | verdict`` cells; dashes and "no pairs" when no pair had finite values."""
+    if not st["pairs"]:
+        return "– | – | no pairs"
+    return (f"{st['mean_diff']:+.3f} | [{st['ci_low']:+.3f}, {st['ci_high']:+.3f}] | "
+            f"{verdict(st['ci_low'], st['ci_high'], higher, new, base)}")  # fmt: skip
+
+
 def _has(results: Sequence[EvalResult], key: str) -> bool:
     return all(key in r.per_pair for r in results)
 
@@ -264,10 +272,9 @@ def paired_table(results: Sequence[EvalResult], baseline: str | None = None) -> 
             if not _has([base, r], key):
                 continue
             st = paired_stats(base, r, key, higher)
-            lines.append(f"| {r.name} − {base.name} | {label}{_arrow(higher)} | {st['mean_diff']:+.3f} | "
-                         f"[{st['ci_low']:+.3f}, {st['ci_high']:+.3f}] | "
-                         f"{verdict(st['ci_low'], st['ci_high'], higher, r.name, base.name)} | "
-                         f"{_pct(st['better'])} | {_pct(st['worse'])} |")  # fmt: skip
+            cells = _diff_cells(st, higher, r.name, base.name)
+            lines.append(f"| {r.name} − {base.name} | {label}{_arrow(higher)} | {cells} | {_pct(st['better'])} | "
+                         f"{_pct(st['worse'])} |")  # fmt: skip
     note = ("\nmutual pairs has no better direction: its \"better\" / \"worse\" columns count pairs with more / "
             "fewer. IR@n is left out of a pair whose matrix has fewer than n entries.\n")
     return "\n".join(lines) + "\n" + note
@@ -395,9 +402,7 @@ def seed_paired_table(per_seed: Sequence[Sequence[EvalResult]], baseline: str | 
             if not _has(bs + ns, key):
                 continue
             st = seed_paired_stats(bs, ns, key, higher)
-            lines.append(f"| {name} − {base} | {label}{_arrow(higher)} | {st['mean_diff']:+.3f} | "
-                         f"[{st['ci_low']:+.3f}, {st['ci_high']:+.3f}] | "
-                         f"{verdict(st['ci_low'], st['ci_high'], higher, name, base)} | "
+            lines.append(f"| {name} − {base} | {label}{_arrow(higher)} | {_diff_cells(st, higher, name, base)} | "
                          f"{st['seeds_new']}/{st['seeds']} | {st['seeds_base']}/{st['seeds']} | "
                          f"{_pct(st['better'])} | {_pct(st['worse'])} |")  # fmt: skip
     note = ("\nmutual pairs has no better direction: its \"favouring\" / \"better\" / \"worse\" columns count more "

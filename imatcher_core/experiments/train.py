@@ -126,13 +126,13 @@ CPU: dict[str, dict[str, Any]] = {
     "dcp": {
         "train": {"epochs": 20, "batch_size": 8, "model_overrides": {"emb_dims": 96},
                   "matcher_config": {"feature_dim": 96, "k": 12}},
-        "data": {"num_src": 256, "synth_train_frames": 100, "synth_test_frames": 25,
+        "data": {"num_src": 192, "synth_train_frames": 80, "synth_test_frames": 25,
                  "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
     },
     "rpmnet": {
-        "train": {"epochs": 25, "batch_size": 8, "model_overrides": {"num_neighbors": 32},
+        "train": {"epochs": 20, "batch_size": 8, "model_overrides": {"num_neighbors": 32},
                   "matcher_config": {"feature_dim": 96, "k": 12}},
-        "data": {"num_src": 192, "num_tgt": 384, "synth_train_frames": 60, "synth_test_frames": 25,
+        "data": {"num_src": 128, "num_tgt": 256, "synth_train_frames": 60, "synth_test_frames": 25,
                  "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
     },
 }
