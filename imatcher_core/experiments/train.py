@@ -118,10 +118,22 @@ QUICK: dict[str, dict[str, Any]] = {
     },
 }
 
-#: The ``--size cpu`` preset, between ``quick`` (minutes) and the adapter's paper preset (GPUs):
-#: budgeted at <= 15 minutes of training per arm on 2 CPU cores. PROVISIONAL: sized for run time
-#: only; the values are to be chosen on the validation split (``--eval-split val``) by the issue-16
-#: sweep, never on the test pairs. Measured budget: see :data:`CPU_TIMING`.
+#: The ``--size cpu`` preset (the issue's "--preset cpu"), between ``quick`` (minutes) and the
+#: adapter's paper preset (GPUs): budgeted at <= 15 minutes of training per arm on 2 CPU cores.
+#: Against quick: 20 epochs (not 6), a third (DCP) / half (RPMNet) more synthetic training pairs
+#: (320 / 240), 100 test pairs (not 60), d = 96 (DCP also 96-wide embeddings, not 64).
+#: PROVISIONAL: sized for run time only; the values are to be chosen on the validation split
+#: (``--eval-split val``) by the issue-16 sweep, never on the test pairs.
+#:
+#: Measured (``benchmarks/sizes/time_epoch.py --pairs 64``, 1 thread, 64 timed pairs scaled to the
+#: epoch, overheads included; machine shared, load average 8-12 on 2 cores, so wall times are
+#: meaningless and the process CPU time is used), CPU seconds per epoch, Sinkhorn / iMatcher arm:
+#: cpu DCP 108 / 95, RPMNet 97 / 108; quick DCP 64 / 55, RPMNet 58 / 68. The quick compare's
+#: known quiet-machine wall time (6.7 min per adapter with ``--threads 1``, both arms, data and
+#: evaluation: <= 33.5 s per arm-epoch; both cores: ~0.67 of that, from the ablation run) calibrates
+#: these: <= 0.57 quiet 1-thread seconds per measured CPU second, so the cpu preset needs <= 62 s
+#: per epoch with 1 thread, ~41 s with both cores: <= 14 min per arm for 20 epochs on 2 cores
+#: (DCP Sinkhorn, the slowest; ~20 min with ``--threads 1``). Evaluation (100 pairs) comes on top.
 CPU: dict[str, dict[str, Any]] = {
     "dcp": {
         "train": {"epochs": 20, "batch_size": 8, "model_overrides": {"emb_dims": 96},
