@@ -399,5 +399,7 @@ def run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     print()
     print((result.out_dir / "table.md").read_text())
-    print(f"outputs: {result.out_dir} (table.md, results.json, plots/); wall time {result.wall_time_s / 60:.1f} min")
+    parts = ["table.md", "results.json"] + (["plots/"] if not args.no_plots else [])
+    parts += ["seed-<s>/"] if result.per_seed else []
+    print(f"outputs: {result.out_dir} ({', '.join(parts)}); wall time {result.wall_time_s / 60:.1f} min")
     return 0
