@@ -83,7 +83,9 @@ from .distributed import (
 )
 
 __all__ = [
+    "CPU",
     "QUICK",
+    "SIZES",
     "TrainConfig",
     "TrainResult",
     "add_arguments",
@@ -95,6 +97,7 @@ __all__ = [
     "pose_loss",
     "run",
     "seed_everything",
+    "size_of",
     "train",
 ]
 
@@ -122,6 +125,42 @@ QUICK: dict[str, dict[str, Any]] = {
         "data": {"synth_mvp_train": 32, "synth_mvp_test": 16, "synth_mvp_points": 256, "max_rotation_deg": 45.0},
     },
 }
+
+#: The ``--size cpu`` preset (the issue's "--preset cpu"), between ``quick`` (minutes) and the
+#: adapter's paper preset (GPUs): budgeted at <= 15 minutes of training per arm on 2 CPU cores.
+#: Against quick: 20 epochs (not 6), a third (DCP) / half (RPMNet) more synthetic training pairs
+#: (320 / 240), 100 test pairs (not 60), d = 96 (DCP also 96-wide embeddings, not 64).
+#: PROVISIONAL: sized for run time only; the values are to be chosen on the validation split
+#: (``--eval-split val``) by the issue-16 sweep, never on the test pairs.
+#:
+#: Measured (``benchmarks/sizes/time_epoch.py --pairs 64``, 1 thread, 64 timed pairs scaled to the
+#: epoch, overheads included; machine shared, load average 8-12 on 2 cores, so wall times are
+#: meaningless and the process CPU time is used), CPU seconds per epoch, Sinkhorn / iMatcher arm:
+#: cpu DCP 108 / 95, RPMNet 97 / 108; quick DCP 64 / 55, RPMNet 58 / 68. The quick compare's
+#: known quiet-machine wall time (6.7 min per adapter with ``--threads 1``, both arms, data and
+#: evaluation: <= 33.5 s per arm-epoch; both cores: ~0.67 of that, from the ablation run) calibrates
+#: these: <= 0.57 quiet 1-thread seconds per measured CPU second, so the cpu preset needs <= 62 s
+#: per epoch with 1 thread, ~41 s with both cores: <= 14 min per arm for 20 epochs on 2 cores
+#: (DCP Sinkhorn, the slowest; ~20 min with ``--threads 1``). Evaluation (100 pairs) comes on top.
+CPU: dict[str, dict[str, Any]] = {
+    "dcp": {
+        "train": {"epochs": 20, "batch_size": 8, "model_overrides": {"emb_dims": 96},
+                  "matcher_config": {"feature_dim": 96, "k": 12}},
+        "data": {"num_src": 192, "synth_train_frames": 80, "synth_test_frames": 25,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
+    "rpmnet": {
+        "train": {"epochs": 20, "batch_size": 8, "model_overrides": {"num_neighbors": 32},
+                  "matcher_config": {"feature_dim": 96, "k": 12}},
+        "data": {"num_src": 128, "num_tgt": 256, "synth_train_frames": 60, "synth_test_frames": 25,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
+}
+
+#: Named size presets (``--size NAME``; ``--quick`` is ``--size quick``): per adapter, TrainConfig /
+#: DataOptions overrides applied before the command line's own options. Without one, the adapter's
+#: paper preset is used (for GPUs).
+SIZES: dict[str, dict[str, dict[str, Any]]] = {"quick": QUICK, "cpu": CPU}
 
 
 def load_adapter(name: str | ModuleType) -> ModuleType:
@@ -1072,7 +1111,10 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                    "tudl for DCP / RPMNet, mvp for LoGDesc)")
     g.add_argument("--init", default=None, metavar="CHECKPOINT",
                    help="load these backbone weights (strict=False: the matcher's are expected to be missing)")
-    g.add_argument("--quick", action="store_true", help="small sizes for a CPU run in minutes (see QUICK)")
+    g.add_argument("--size", choices=sorted(SIZES), default=None,
+                   help="size preset (see SIZES): quick (a CPU run in minutes) or cpu (<= 15 min per arm on 2 cores, "
+                   "provisional); the issue's '--preset cpu' is '--size cpu' (--preset is the paper table row)")
+    g.add_argument("--quick", action="store_true", help="the same as --size quick")
     g.add_argument("--epochs", type=_POS, default=None)
     g.add_argument("--batch-size", type=_POS, default=None, help="per process")
     g.add_argument("--lr", type=float_in(0.0), default=None)
@@ -1120,11 +1162,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_data_arguments(p)
 
 
+def size_of(args: argparse.Namespace) -> str | None:
+    """The size preset the parsed arguments ask for (``--size``, or ``--quick`` = ``--size quick``), or None.
+
+    Raises:
+        ValueError: ``--quick`` together with another ``--size``.
+    """
+    size, quick = getattr(args, "size", None), bool(getattr(args, "quick", False))
+    if quick and size not in (None, "quick"):
+        raise ValueError(f"--quick is --size quick; it contradicts --size {size}")
+    if size is not None and size not in SIZES:
+        raise ValueError(f"unknown size preset {size!r}; valid sizes: {sorted(SIZES)}")
+    return "quick" if quick else size
+
+
 def config_from_args(
     args: argparse.Namespace, matcher: str | None = None, ablation: str | None = "args"
 ) -> TrainConfig:
-    """A TrainConfig from parsed ``train``/``compare`` arguments (``--quick`` applied first)."""
-    quick = QUICK[args.adapter] if getattr(args, "quick", False) else {"train": {}, "data": {}}
+    """A TrainConfig from parsed ``train``/``compare`` arguments (the size preset, :func:`size_of`, applied first)."""
+    size = size_of(args)
+    if size and args.adapter not in SIZES[size]:
+        raise ValueError(f"size preset {size!r} has no settings for adapter {args.adapter!r}; "
+                         f"it has {sorted(SIZES[size])}")  # fmt: skip
+    quick = SIZES[size][args.adapter] if size else {"train": {}, "data": {}}
     opts = DataOptions(**quick["data"])
     for attr, key in (("num_src", "num_src"), ("num_tgt", "num_tgt"), ("mvp_points", "mvp_points"),
                       ("train_split", "train_split"), ("test_split", "test_split"),
