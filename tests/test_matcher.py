@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -387,7 +388,7 @@ def _run(matcher, inputs, masks, training, gt=None):
         out = matcher(src, tgt, fs, ft, src_mask=masks[0], tgt_mask=masks[1], gt_transform=gt)
     values = {k: v for k, v in out.to_dict().items() if k not in ("src_mask", "tgt_mask")}
     if training:
-        weights = torch.linspace(0.5, 1.5, out.scores.numel(), dtype=src.dtype).view_as(out.scores)
+        weights = torch.linspace(0.5, 1.5, out.scores.numel(), dtype=src.dtype, device=src.device).view_as(out.scores)
         loss = (out.log_scores.clamp_min(-50) * weights).sum() + out.src_matchability.sum()
         loss = loss + out.tgt_matchability.square().sum() + out.src_consistency.sum() + out.pre_alignment.sum()
         loss = loss + out.src_descriptors.sum()
@@ -503,6 +504,55 @@ class TestReferenceEqualsFused:
         assert IMatcherConfig().implementation == "fused"
         with pytest.raises(ValueError, match="implementation"):
             IMatcherConfig(implementation="naive")
+
+
+@pytest.mark.cuda
+class TestOnDevice:
+    """The matcher on ``IMATCHER_TEST_DEVICE`` (default CUDA) equals its CPU run: values and gradients.
+
+    Padded batches (different real sizes per item), both implementations, float32 and float64, eval and
+    training (BatchNorm batch statistics, gradients of every output with respect to inputs and parameters).
+    """
+
+    @pytest.mark.parametrize("implementation", ["fused", "reference"])
+    @pytest.mark.parametrize("training", [False, True], ids=["eval", "train"])
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+    def test_values_and_gradients_equal_the_cpu(self, device, implementation, training, dtype):
+        cfg = IMatcherConfig(feature_dim=16, k=5, num_groups=4, implementation=implementation)
+        cpu_matcher = _randomised(cfg, dtype)[1 if implementation == "fused" else 0]
+        inputs = _grid_pair(2, 30, 26, 16, dtype, seed=1)
+        masks = (torch.ones(2, 30, dtype=torch.bool), torch.ones(2, 26, dtype=torch.bool))
+        masks[0][1, 21:] = False
+        masks[1][0, 17:] = False
+        dev_matcher = copy.deepcopy(cpu_matcher).to(device)  # before the CPU run updates the running statistics
+        want = _run(cpu_matcher, inputs, masks, training)
+        got = _run(dev_matcher, [t.to(device) for t in inputs], [m.to(device) for m in masks], training)
+        assert got["scores"].device.type == device.type
+        _assert_same({k: None if v is None else v.cpu() for k, v in got.items()}, want, _TOLERANCE[dtype])
+        if training:
+            assert want["grad/fs"].abs().sum() > 0
+
+    @pytest.mark.parametrize("implementation", ["fused", "reference"])
+    def test_ground_truth_transform_and_chunked_forward(self, device, implementation):
+        """``gt_transform`` (the training pre-alignment) and :meth:`IMatcher.forward_chunked` on the device."""
+        cfg = IMatcherConfig(feature_dim=16, k=4, num_groups=4, implementation=implementation)
+        cpu_matcher = _randomised(cfg, torch.float64, seed=4)[1 if implementation == "fused" else 0]
+        inputs = _grid_pair(3, 24, 22, 16, torch.float64, seed=5)
+        gt = random_transform(3, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+        masks = (torch.ones(3, 24, dtype=torch.bool), torch.ones(3, 22, dtype=torch.bool))
+        masks[0][2, 15:] = False
+        dev_matcher = copy.deepcopy(cpu_matcher).to(device)
+        want = _run(cpu_matcher, inputs, masks, True, gt)
+        dev = [t.to(device) for t in inputs]
+        got = _run(dev_matcher, dev, [m.to(device) for m in masks], True, gt.to(device))
+        _assert_same({k: None if v is None else v.cpu() for k, v in got.items()}, want, 1e-10)
+        with torch.no_grad():
+            dev_matcher.eval()
+            chunked = dev_matcher.forward_chunked(*dev, src_mask=masks[0].to(device), tgt_mask=masks[1].to(device),
+                                                  chunk_size=2)
+            whole = dev_matcher(*dev, src_mask=masks[0].to(device), tgt_mask=masks[1].to(device))
+        assert len(chunked) == 2
+        torch.testing.assert_close(torch.cat([c.log_scores for c in chunked]), whole.log_scores, rtol=1e-10, atol=1e-10)
 
 
 def _edge_block(d, k, groups, seed, dtype=torch.float64, shift_std=1.0):

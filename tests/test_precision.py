@@ -126,6 +126,38 @@ def test_matcher_steps_out_of_autocast(training, implementation):
         assert torch.isfinite(f_src.grad).all()
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("implementation", ["fused", "reference"])
+@pytest.mark.parametrize("half", [torch.float16, torch.bfloat16], ids=["f16", "bf16"])
+def test_autocast_backbone_on_device(device, half, implementation):
+    """``torch.autocast(device, half)`` around a backbone and the matcher, forward and backward.
+
+    The matcher steps out of autocast: its output is float32, equals the float32 run on the same
+    (half-rounded) features, stays close to the run on the backbone's float32 features, and the
+    gradients reach the backbone finite.
+    """
+    torch.manual_seed(20)
+    backbone = torch.nn.Linear(3, 32).to(device)
+    matcher = IMatcher(IMatcherConfig(feature_dim=32, k=6, implementation=implementation)).to(device).train()
+    src, tgt = _object_cloud(120, seed=21).to(device), _object_cloud(140, seed=22).to(device)
+    with torch.autocast(device.type, dtype=half):
+        f_src, f_tgt = backbone(src), backbone(tgt)
+        assert f_src.dtype == half  # what an autocast backbone hands over
+        out = matcher(src, tgt, f_src, f_tgt)
+    assert out.log_scores.dtype == torch.float32 and torch.isfinite(out.log_scores).all()
+    out.log_scores.clamp_min(-50).sum().backward()
+    assert all(torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0 for p in backbone.parameters())
+    matcher.eval()
+    with torch.no_grad():
+        with torch.autocast(device.type, dtype=half):
+            f_src, f_tgt = backbone(src), backbone(tgt)
+            scores = matcher(src, tgt, f_src, f_tgt).scores
+        same_inputs = matcher(src, tgt, f_src.float(), f_tgt.float()).scores
+        full = matcher(src, tgt, backbone(src), backbone(tgt)).scores
+    torch.testing.assert_close(scores, same_inputs, rtol=1e-5, atol=1e-6)
+    assert (scores - full).abs().max() < 0.05, float((scores - full).abs().max())
+
+
 def test_exact_matmul_ignores_autocast():
     a, b = _object_cloud(seed=13), _object_cloud(seed=14)
     with torch.autocast("cpu", dtype=torch.bfloat16):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -148,3 +149,29 @@ def test_estimator_option_reaches_the_patch_and_defaults_per_matcher(cache, tmp_
         assert estimator_of(net) == want, (matcher, estimator)
     for matcher in ("sinkhorn", "imatcher"):  # DCP: mutual top-1 for both arms by default
         assert estimator_of(build_patched_model(tiny(cache, tmp_path, matcher=matcher))[0]) == "mutual_top1"
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("adapter", ["dcp", "rpmnet"])
+def test_training_steps_on_device(device, adapter, cache, tmp_path):
+    """A few :func:`train` steps with ``device`` set: the model and its checkpoints live there, the
+    losses are finite and the first epoch's loss is the CPU run's (same seed, data and order)."""
+    torch.set_num_threads(1)
+    extra = {"model_overrides": {"num_neighbors": 8, "emb_dims": 16}, "data_options": DataOptions(
+        num_src=32, num_tgt=48, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120),
+        max_rotation_deg=30.0)} if adapter == "rpmnet" else {}  # fmt: skip
+    runs = {}
+    for name, where in (("cpu", "cpu"), ("device", str(device))):
+        cfg = tiny(cache, tmp_path / name, adapter=adapter, epochs=1, device=where, save_every_steps=1, **extra)
+        runs[name] = train(cfg)
+    dev = runs["device"]
+    assert dev.finished and len(dev.history) == 1
+    assert all(p.device.type == device.type for p in dev.model.parameters())
+    loss = dev.history[0]["loss"]
+    assert math.isfinite(loss) and loss == pytest.approx(runs["cpu"].history[0]["loss"], rel=1e-3)
+    initial, _ = build_patched_model(tiny(cache, tmp_path / "init", adapter=adapter, **extra))
+    moved = [not torch.equal(a.detach().cpu(), b) for a, b in zip(dev.model.parameters(), initial.parameters())]
+    assert any(moved)  # the optimiser stepped
+    net, _ = load_trained_model(tmp_path / "device" / "model.pt", device=device)
+    assert _states_equal({k: v.cpu() for k, v in net.state_dict().items()},
+                         {k: v.cpu() for k, v in dev.model.state_dict().items()})

@@ -1,15 +1,22 @@
-"""Test support for adapters: import a baseline's stand-in (or checkout) in isolation."""
+"""Test support: import a baseline's stand-in (or checkout) in isolation; the device the device tests run on."""
 
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
-__all__ = ["isolated_import_path", "load_module"]
+import torch
+
+__all__ = ["TEST_DEVICE_ENV", "isolated_import_path", "load_module", "device_under_test", "to_device"]
+
+#: The environment variable naming the device of the tests marked ``cuda`` (default ``"cuda"``).
+TEST_DEVICE_ENV = "IMATCHER_TEST_DEVICE"
 
 
 @contextmanager
@@ -54,3 +61,31 @@ def load_module(path: str | Path, name: str) -> ModuleType:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def device_under_test() -> tuple[torch.device, str | None]:
+    """The device of the tests marked ``cuda`` and, when they cannot run there, why (else None).
+
+    ``IMATCHER_TEST_DEVICE`` names it (default ``"cuda"``): on a machine without CUDA the tests are
+    skipped, and ``IMATCHER_TEST_DEVICE=cpu`` runs the same tests on the CPU (a dry run of the GPU
+    check, ``benchmarks/gpu_check.sh --dry-run``). They compare against a CPU run either way.
+    """
+    name = os.environ.get(TEST_DEVICE_ENV, "") or "cuda"
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise ValueError(f"{TEST_DEVICE_ENV}={name!r} is not a torch device") from err
+    if device.type == "cuda" and not torch.cuda.is_available():
+        return device, f"needs CUDA (or {TEST_DEVICE_ENV}=cpu for a dry run on the CPU)"
+    return device, None
+
+
+def to_device(obj: Any, device: torch.device | str) -> Any:
+    """``obj`` with every tensor in it (nested dicts, lists and tuples) moved to ``device``; the rest as is."""
+    if isinstance(obj, torch.Tensor):
+        return obj.to(device)
+    if isinstance(obj, dict):
+        return {k: to_device(v, device) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(to_device(v, device) for v in obj)
+    return obj
