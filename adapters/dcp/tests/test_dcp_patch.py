@@ -311,3 +311,38 @@ def test_estimate_explains_learning3d_size_limit():
     net = imatcher_dcp.build_model(emb_dims=32)
     with pytest.raises(ValueError, match="equal size"):
         imatcher_dcp.estimate(net, torch.randn(1, 40, 3), torch.randn(1, 48, 3))
+
+
+# ----------------------------------------------------------------------------------------------
+# On the device (IMATCHER_TEST_DEVICE, default CUDA)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("matcher", ["sinkhorn", "imatcher"])
+def test_patched_on_device_equals_cpu(device, matcher):
+    """A patched DCP moved to the device: forward, gap-loss backward, the same values and gradients as on the CPU."""
+    from imatcher_core.plugin.testing import to_device
+
+    cpu_net = _model(seed=0).train()
+    imatcher_dcp.patch(cpu_net, matcher=matcher, k=4, feature_dim=32)
+    dev_net = copy.deepcopy(cpu_net).to(device)
+    src, tgt, gt = _pair(batch=2, seed=5)
+    results = []
+    for net, where in ((cpu_net, "cpu"), (dev_net, device)):
+        s, t, g = to_device((src, tgt, gt), where)
+        imatcher_dcp.set_ground_truth(net, g)
+        out = net(t, s)
+        loss = imatcher_dcp.gap_loss(net, g, threshold=0.05)
+        loss.backward()
+        grads = {n: p.grad.cpu() for n, p in net.named_parameters() if p.grad is not None}
+        results.append((to_device({k: v for k, v in out.items() if torch.is_tensor(v)}, "cpu"), loss.cpu(), grads))
+    (want, want_loss, want_grads), (got, got_loss, got_grads) = results
+    assert got_loss.isfinite() and got_grads.keys() == want_grads.keys() and want_grads
+    if matcher == "imatcher":
+        assert any(n.startswith("head.imatcher.") for n in got_grads)
+    torch.testing.assert_close(got_loss, want_loss, rtol=1e-4, atol=1e-5)
+    for key in want:
+        torch.testing.assert_close(got[key], want[key], rtol=1e-4, atol=1e-4, msg=key)
+    for name in want_grads:
+        scale = max(1.0, float(want_grads[name].abs().max()))
+        assert float((got_grads[name] - want_grads[name]).abs().max()) <= 1e-3 * scale, name

@@ -20,6 +20,7 @@ from imatcher_geotransformer import (
 )
 
 from imatcher_core.assignment import unassigned_log_scores
+from imatcher_core.geometry import random_transform
 from imatcher_core.matcher import IMatcher
 from imatcher_core.plugin.patching import adapter_state_dict
 
@@ -245,14 +246,81 @@ def test_dense_functions_standalone():
     torch.testing.assert_close(sinkhorn_dense_matching(ot, scores, mr, ms, chunk_size=2), ot(scores, mr, ms))
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_cuda(geotr_standin):
-    model = _model(geotr_standin).cuda()
-    patch(model, **_k_opts())
-    assert next(model.imatcher.parameters()).is_cuda
-    with torch.no_grad():
-        out = model(geotr_standin.make_batch(12, device="cuda"))
-    assert out["matching_scores"].is_cuda
+def _grads(module):
+    return {n: p.grad.detach().cpu() for n, p in module.named_parameters() if p.grad is not None}
+
+
+def _assert_grads_close(got, want, tol):
+    assert want and got.keys() == want.keys()
+    for name in want:
+        scale = max(1.0, float(want[name].abs().max()))
+        assert float((got[name] - want[name]).abs().max()) <= tol * scale, name
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("training", [False, True], ids=["eval", "train"])
+def test_patched_on_device_equals_cpu(geotr_standin, device, training):
+    """The patched model on the device: fine matching scores (and in training both losses' gradients) as on the CPU."""
+    cpu_model = _model(geotr_standin).train(training)
+    patch(cpu_model, **_k_opts())
+    dev_model = copy.deepcopy(cpu_model).to(device)
+    loss_fn = geotr_standin.loss.FineMatchingLoss(geotr_standin.make_cfg())
+    results = []
+    for model, where in ((cpu_model, "cpu"), (dev_model, device)):
+        batch = geotr_standin.make_batch(12, device=where)
+        with torch.set_grad_enabled(training):
+            out = model(batch)
+            if training:
+                (loss_fn(out, batch) + fine_gap_loss(out, batch, positive_radius=0.1)).backward()
+        assert out["matching_scores"].device.type == torch.device(where).type
+        results.append((out["matching_scores"].detach().cpu(), out["estimated_transform"].detach().cpu(),
+                        _grads(model)))  # fmt: skip
+    (want, want_t, want_grads), (got, got_t, got_grads) = results
+    assert next(dev_model.imatcher.parameters()).device.type == device.type
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(got_t, want_t, rtol=1e-4, atol=1e-4)
+    if training:
+        assert any(n.startswith("imatcher.") for n in got_grads)
+        _assert_grads_close(got_grads, want_grads, 1e-3)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("training", [False, True], ids=["eval", "train"])
+def test_dense_stage_on_device_equals_cpu(device, training):
+    """:func:`imatcher_dense_matching` (chunked, padded patches, GT pre-alignment in training) and the
+    100-iteration :func:`sinkhorn_dense_matching` on the device: the CPU's log-scores and gradients."""
+    from imatcher_core.sinkhorn import LearnableLogOptimalTransport
+
+    gen = torch.Generator().manual_seed(3)
+    p, k, c = 9, 16, 32
+    inputs = [torch.randn(p, k, 3, generator=gen), torch.randn(p, k, 3, generator=gen),
+              torch.randn(p, k, c, generator=gen), torch.randn(p, k, c, generator=gen)]  # fmt: skip
+    masks = [torch.rand(p, k, generator=gen) > 0.2, torch.rand(p, k, generator=gen) > 0.2]
+    masks[0][:, 0] = masks[1][:, 0] = True
+    gt = random_transform(1, generator=gen)[0]
+    torch.manual_seed(0)
+    cpu_matcher = IMatcher(feature_dim=c, k=4).train(training)
+    dev_matcher = copy.deepcopy(cpu_matcher).to(device)
+    ot = LearnableLogOptimalTransport(100)
+    results = []
+    for matcher, sinkhorn, where in ((cpu_matcher, ot, "cpu"), (dev_matcher, copy.deepcopy(ot).to(device), device)):
+        xs = [t.to(where).requires_grad_(t.is_floating_point() and training) for t in inputs]
+        ms = [m.to(where) for m in masks]
+        with torch.set_grad_enabled(training):
+            dense = imatcher_dense_matching(matcher, *xs, *ms, gt_transform=gt.to(where) if training else None,
+                                            chunk_size=4)  # fmt: skip
+            scores = torch.einsum("bnd,bmd->bnm", xs[2], xs[3]) / c**0.5
+            sink = sinkhorn_dense_matching(sinkhorn, scores, *ms, chunk_size=4)
+            if training:
+                (dense.clamp_min(-50).sum() + sink.clamp_min(-50).sum()).backward()
+        grads = {"ref_feats": xs[2].grad.cpu(), "src_feats": xs[3].grad.cpu(), **_grads(matcher)} if training else {}
+        results.append((dense.detach().cpu(), sink.detach().cpu(), grads))
+    (want, want_sink, want_grads), (got, got_sink, got_grads) = results
+    assert got.shape == (p, k + 1, k + 1) and torch.isfinite(got).all()
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(got_sink, want_sink, rtol=1e-4, atol=1e-4)
+    if training:
+        _assert_grads_close(got_grads, want_grads, 1e-3)
 
 
 def test_dense_matching_half_precision_and_shifted_patches():

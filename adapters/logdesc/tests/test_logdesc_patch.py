@@ -194,3 +194,31 @@ def test_float32_matcher_on_shifted_keypoints(logdesc_standin):
             got = model(shifted)
             assert torch.equal(got["matches0"], want["matches0"]), offset
             torch.testing.assert_close(got["imatcher_scores"], want["imatcher_scores"], atol=1e-5, rtol=0)
+
+
+@pytest.mark.cuda
+def test_patched_on_device_equals_cpu(logdesc_standin, device):
+    """The patched (float64) model on the device: scores, matches and gap-loss gradients as on the CPU."""
+    from imatcher_core.plugin.testing import to_device
+
+    cpu_model = _model(logdesc_standin).train()
+    patch(cpu_model, k=4)
+    dev_model = copy.deepcopy(cpu_model).to(device)
+    batch = logdesc_standin.make_batch(3)
+    b, n = batch["pc0"].shape[:2]
+    m = batch["pc1"].shape[1]
+    gt0 = torch.arange(n).expand(b, n).masked_fill(torch.arange(n) >= m, -1)
+    gt1 = torch.arange(m).expand(b, m)
+    results = []
+    for model, where in ((cpu_model, "cpu"), (dev_model, device)):
+        out = model(to_device(batch, where))
+        gap_loss(out["scores"], gt0.to(where), gt1.to(where)).backward()
+        assert out["scores"].device.type == torch.device(where).type
+        grads = {name: p.grad.cpu() for name, p in model.named_parameters() if p.grad is not None}
+        results.append((out["scores"].detach().cpu(), out["matches0"].cpu(), grads))
+    (want, want_matches, want_grads), (got, got_matches, got_grads) = results
+    torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9)
+    assert torch.equal(got_matches, want_matches)
+    assert want_grads and got_grads.keys() == want_grads.keys() and any(k.startswith("imatcher.") for k in got_grads)
+    for name in want_grads:
+        torch.testing.assert_close(got_grads[name], want_grads[name], rtol=1e-8, atol=1e-8, msg=name)

@@ -319,3 +319,32 @@ def test_estimate_explains_the_neighbourhood_size_limit():
     net = imatcher_rpmnet.build_model(num_neighbors=16)
     with pytest.raises(ValueError, match="at least 16 points"):
         imatcher_rpmnet.estimate(net, torch.randn(1, 10, 3), torch.randn(1, 40, 3))
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("matcher", ["sinkhorn", "imatcher"])
+def test_patched_on_device_equals_cpu(device, matcher):
+    """A patched RPMNet moved to the device: two iterations, gap-loss backward, the CPU's values and gradients."""
+    from imatcher_core.plugin.testing import to_device
+
+    cpu_net = _model(seed=0).train()
+    imatcher_rpmnet.patch(cpu_net, matcher=matcher, k=4, feature_dim=32)
+    dev_net = copy.deepcopy(cpu_net).to(device)
+    src, tgt, gt = _pair(batch=2, seed=5)
+    results = []
+    for net, where in ((cpu_net, "cpu"), (dev_net, device)):
+        s, t, g = to_device((src, tgt, gt), where)
+        imatcher_rpmnet.set_ground_truth(net, g)
+        out = net(t, s, max_iterations=2)
+        loss = imatcher_rpmnet.gap_loss(net, g, threshold=0.05)
+        loss.backward()
+        grads = {n: p.grad.cpu() for n, p in net.named_parameters() if p.grad is not None}
+        results.append((to_device([out["est_T"], *out["perm_matrices"]], "cpu"), loss.cpu(), grads))
+    (want, want_loss, want_grads), (got, got_loss, got_grads) = results
+    assert got_loss.isfinite() and want_grads and got_grads.keys() == want_grads.keys()
+    torch.testing.assert_close(got_loss, want_loss, rtol=1e-4, atol=1e-5)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    for name in want_grads:
+        scale = max(1.0, float(want_grads[name].abs().max()))
+        assert float((got_grads[name] - want_grads[name]).abs().max()) <= 1e-3 * scale, name
