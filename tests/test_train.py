@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 
@@ -22,6 +23,7 @@ from imatcher_core.experiments.train import (
     pose_loss,
     train,
 )
+from imatcher_core.plugin.testing import hide_cuda
 
 pytest.importorskip("learning3d")
 
@@ -163,7 +165,8 @@ def test_training_steps_on_device(device, adapter, cache, tmp_path):
     runs = {}
     for name, where in (("cpu", "cpu"), ("device", str(device))):
         cfg = tiny(cache, tmp_path / name, adapter=adapter, epochs=1, device=where, save_every_steps=1, **extra)
-        runs[name] = train(cfg)
+        with hide_cuda() if where == "cpu" else contextlib.nullcontext():  # learning3d's DGCNN picks cuda
+            runs[name] = train(cfg)
     dev = runs["device"]
     assert dev.finished and len(dev.history) == 1
     assert all(p.device.type == device.type for p in dev.model.parameters())

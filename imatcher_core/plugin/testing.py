@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["TEST_DEVICE_ENV", "isolated_import_path", "load_module", "device_under_test", "to_device"]
+__all__ = ["TEST_DEVICE_ENV", "device_under_test", "hide_cuda", "isolated_import_path", "load_module", "to_device"]
 
 #: The environment variable naming the device of the tests marked ``cuda`` (default ``"cuda"``).
 TEST_DEVICE_ENV = "IMATCHER_TEST_DEVICE"
@@ -89,3 +89,18 @@ def to_device(obj: Any, device: torch.device | str) -> Any:
     if isinstance(obj, (list, tuple)):
         return type(obj)(to_device(v, device) for v in obj)
     return obj
+
+
+@contextmanager
+def hide_cuda() -> Iterator[None]:
+    """Inside, ``torch.cuda.is_available()`` is False: for the CPU reference run of a device test.
+
+    learning3d's ``DGCNN`` builds its neighbour indices on ``cuda`` whenever CUDA is available,
+    whatever the input's device, so a learning3d DCP cannot run on the CPU of a CUDA machine otherwise.
+    """
+    saved = torch.cuda.is_available
+    torch.cuda.is_available = lambda: False
+    try:
+        yield
+    finally:
+        torch.cuda.is_available = saved

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import importlib
@@ -321,7 +322,7 @@ def test_estimate_explains_learning3d_size_limit():
 @pytest.mark.parametrize("matcher", ["sinkhorn", "imatcher"])
 def test_patched_on_device_equals_cpu(device, matcher):
     """A patched DCP moved to the device: forward, gap-loss backward, the same values and gradients as on the CPU."""
-    from imatcher_core.plugin.testing import to_device
+    from imatcher_core.plugin.testing import hide_cuda, to_device
 
     cpu_net = _model(seed=0).train()
     imatcher_dcp.patch(cpu_net, matcher=matcher, k=4, feature_dim=32)
@@ -330,10 +331,11 @@ def test_patched_on_device_equals_cpu(device, matcher):
     results = []
     for net, where in ((cpu_net, "cpu"), (dev_net, device)):
         s, t, g = to_device((src, tgt, gt), where)
-        imatcher_dcp.set_ground_truth(net, g)
-        out = net(t, s)
-        loss = imatcher_dcp.gap_loss(net, g, threshold=0.05)
-        loss.backward()
+        with hide_cuda() if where == "cpu" else contextlib.nullcontext():  # learning3d's DGCNN picks cuda
+            imatcher_dcp.set_ground_truth(net, g)
+            out = net(t, s)
+            loss = imatcher_dcp.gap_loss(net, g, threshold=0.05)
+            loss.backward()
         grads = {n: p.grad.cpu() for n, p in net.named_parameters() if p.grad is not None}
         results.append((to_device({k: v for k, v in out.items() if torch.is_tensor(v)}, "cpu"), loss.cpu(), grads))
     (want, want_loss, want_grads), (got, got_loss, got_grads) = results
