@@ -11,9 +11,9 @@
 # Outputs ($OUT if set, else runs/gpu_check-<time>/; at most 8 files, the device tool's limit):
 #   summary.md       steps (status, seconds, budget), test counts and every table
 #   environment.txt  nvidia-smi, python, torch, CUDA, cuDNN, the GPU, package versions, git commit
-#   tests.log bench.log dense.log compare_dcp.log compare_rpmnet.log   each step's full output
+#   tests.log bench.log dense.log compare_dcp.log compare_rpmnet.log   the steps' full output
 #   artifacts.tar.gz compare folders (table.md, results.json, plots/, train logs; no weights),
-#                    bench.jsonl, bench.png, junit.xml
+#                    bench-B<b>.jsonl, bench-B<b>.png, junit.xml
 set -uo pipefail
 
 usage() {
@@ -87,16 +87,18 @@ EOF
 [[ -n "$missing" ]] && NOTES+=("missing Python packages: $missing")
 
 # --------------------------------------------------------------------------------------- steps
-STEP_NAMES=(); STEP_STATUS=(); STEP_SECONDS=(); STEP_BUDGETS=()
+STEP_NAMES=(); STEP_STATUS=(); STEP_SECONDS=(); STEP_BUDGETS=(); STEP_LOGS=()
 
 record() {  # name status seconds budget
     STEP_NAMES+=("$1"); STEP_STATUS+=("$2"); STEP_SECONDS+=("$3"); STEP_BUDGETS+=("$4")
     printf '[gpu_check] %-15s %-22s %4ss (budget %ss)\n' "$1" "$2" "$3" "$4"
 }
 
-# step NAME BUDGET LOG CMD...: run CMD under `timeout` within both its budget and the global deadline.
+# step NAME BUDGET LOG CMD...: run CMD under `timeout` within both its budget and the global deadline,
+# its output appended to LOG.
 step() {
     local name=$1 budget=$2 log=$3; shift 3
+    STEP_LOGS+=("$(basename "$log")")
     local left=$((DEADLINE - RESERVE - $(date +%s)))
     (( left < budget )) && budget=$left
     if (( budget < 20 )); then
@@ -104,7 +106,7 @@ step() {
     fi
     local t0 rc status
     t0=$(date +%s)
-    echo "\$ $*" >"$log"
+    echo "\$ $*" >>"$log"
     timeout -k 10 "$budget" "$@" >>"$log" 2>&1
     rc=$?
     case $rc in
@@ -117,7 +119,7 @@ step() {
 
 environment() {
     echo "date: $(date -u +%Y-%m-%dT%H:%M:%SZ)"
-    echo "host: $(hostname) ($(nproc) CPUs)"
+    echo "host: $(uname -n) ($(nproc) CPUs)"
     echo "git: $(git -C "$ROOT" rev-parse HEAD 2>/dev/null) $(git -C "$ROOT" status --porcelain 2>/dev/null | grep -q . && echo '(with uncommitted changes)')"
     echo "mode: device=$DEVICE dry_run=$DRY budget=${BUDGET}s"
     for n in "${NOTES[@]}"; do echo "note: $n"; done
@@ -158,26 +160,34 @@ EOF
     if command -v nvidia-smi >/dev/null; then nvidia-smi; else echo "nvidia-smi: not found"; fi
 }
 
+# The bench runs once per batch size (its table is printed at the end of a run: a B=8 run that runs out
+# of time leaves the B=1 table).
 if [[ $DRY == 1 ]]; then
-    BENCH_ARGS=(--sizes 64,128 --dims 32 --batches 1,2 --iters 100 --repeats 2)
+    BATCHES=(1 2)
+    BENCH_ARGS=(--sizes 64,128 --dims 32 --iters 100 --repeats 2)
     DENSE_ARGS=(--patches 4 --points 64 128 --channels 32 --repeats 1 --warmup 1)
     COMPARE_ARGS=(--epochs 1 --max-train-pairs 16 --max-test-pairs 4 --threads 2)
-    B_TESTS=900; B_BENCH=240; B_DENSE=120; B_DCP=300; B_RPM=300
+    B_TESTS=900; B_BENCH=(120 120); B_DENSE=120; B_DCP=300; B_RPM=300
 else
-    BENCH_ARGS=(--sizes 256,768,2048 --dims 96,256 --batches 1,8 --iters 100 --repeats 5)
+    BATCHES=(1 8)
+    BENCH_ARGS=(--sizes 256,768,2048 --dims 96,256 --iters 100 --repeats 5)
     DENSE_ARGS=(--patches 256 --points 64 128 --channels 256 --repeats 5 --warmup 2)
     COMPARE_ARGS=()
-    B_TESTS=120; B_BENCH=120; B_DENSE=40; B_DCP=150; B_RPM=150
+    B_TESTS=120; B_BENCH=(50 90); B_DENSE=40; B_DCP=150; B_RPM=150
 fi
 
 t0=$(date +%s)
 if environment >"$OUTDIR/environment.txt" 2>&1; then env_status=ok; else env_status="FAILED"; fi
-record environment "$env_status" $(($(date +%s) - t0)) 30
+STEP_LOGS+=(environment.txt)
+record environment "$env_status" $(($(date +%s) - t0)) -
 
 step tests "$B_TESTS" "$OUTDIR/tests.log" env IMATCHER_TEST_DEVICE="$DEVICE" "$PY" -m pytest -q -m cuda \
     -p no:cacheprovider --continue-on-collection-errors --junitxml="$WORK/junit.xml" -o junit_family=xunit1
-step bench "$B_BENCH" "$OUTDIR/bench.log" "$PY" -m imatcher_core.experiments.cli bench --device "$DEVICE" \
-    "${BENCH_ARGS[@]}" --jsonl "$WORK/bench.jsonl" --plot "$WORK/bench.png"
+for i in "${!BATCHES[@]}"; do
+    b=${BATCHES[$i]}
+    step "bench_B$b" "${B_BENCH[$i]}" "$OUTDIR/bench.log" "$PY" -m imatcher_core.experiments.cli bench \
+        --device "$DEVICE" --batches "$b" "${BENCH_ARGS[@]}" --jsonl "$WORK/bench-B$b.jsonl" --plot "$WORK/bench-B$b.png"
+done
 step dense "$B_DENSE" "$OUTDIR/dense.log" "$PY" benchmarks/bench_dense_matching.py --device "$DEVICE" "${DENSE_ARGS[@]}"
 for adapter in dcp rpmnet; do
     budget=$B_DCP; [[ $adapter == rpmnet ]] && budget=$B_RPM
@@ -199,8 +209,7 @@ TOTAL=$(($(date +%s) - START))
     echo "| step | status | seconds | budget (s) | log |"
     echo "|---|---|---:|---:|---|"
     for i in "${!STEP_NAMES[@]}"; do
-        log="${STEP_NAMES[$i]}.log"; [[ ${STEP_NAMES[$i]} == environment ]] && log=environment.txt
-        echo "| ${STEP_NAMES[$i]} | ${STEP_STATUS[$i]} | ${STEP_SECONDS[$i]} | ${STEP_BUDGETS[$i]} | $log |"
+        echo "| ${STEP_NAMES[$i]} | ${STEP_STATUS[$i]} | ${STEP_SECONDS[$i]} | ${STEP_BUDGETS[$i]} | ${STEP_LOGS[$i]} |"
     done
     echo
     echo "## Tests (\`pytest -m cuda\`, IMATCHER_TEST_DEVICE=$DEVICE)"
@@ -211,9 +220,9 @@ TOTAL=$(($(date +%s) - START))
     echo
     echo "## imatcher bench ($DEVICE)"
     echo
-    grep -E '^device:' "$OUTDIR/bench.log" 2>/dev/null
+    grep -E '^device:' "$OUTDIR/bench.log" 2>/dev/null | head -n 1
     echo
-    tables_of "$OUTDIR/bench.log"
+    tables_of "$OUTDIR/bench.log" | awk 'NR == 1 || NR == 2 || !/^\| B \|/ && !/^\|---/'
     echo
     echo "## Dense stage (benchmarks/bench_dense_matching.py)"
     echo
@@ -236,7 +245,7 @@ TOTAL=$(($(date +%s) - START))
 
 # Everything else in one archive (the device tool brings back 8 files at most); weights left out.
 (cd "$WORK" && tar --exclude='*.pt' --exclude='cache' --exclude='site' -czf "$OUTDIR/artifacts.tar.gz" \
-    $(ls -d compare-* bench.jsonl bench.png junit.xml 2>/dev/null)) || echo "[gpu_check] archive failed" >&2
+    $(ls -d compare-* bench-*.jsonl bench-*.png junit.xml 2>/dev/null)) || echo "[gpu_check] archive failed" >&2
 
 echo "[gpu_check] done in ${TOTAL} s: $OUTDIR"
 cat "$OUTDIR/summary.md" | head -n 20

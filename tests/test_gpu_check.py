@@ -66,3 +66,17 @@ def test_hide_cuda_is_scoped():
     with hide_cuda():
         assert torch.cuda.is_available() is False
     assert torch.cuda.is_available() == before
+
+
+def test_assert_grads_close_can_fail():
+    from imatcher_core.plugin.testing import assert_grads_close, cpu_grads
+
+    net = torch.nn.Linear(3, 2)
+    net(torch.ones(1, 3)).sum().backward()
+    want = cpu_grads(net)
+    assert set(want) == {"weight", "bias"}
+    assert_grads_close({k: v + 1e-6 for k, v in want.items()}, want, 1e-5)
+    with pytest.raises(AssertionError, match="weight"):
+        assert_grads_close({**want, "weight": want["weight"] + 1e-3}, want, 1e-5)
+    with pytest.raises(AssertionError, match="different parameters"):
+        assert_grads_close({"weight": want["weight"]}, want, 1e-5)

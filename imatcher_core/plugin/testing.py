@@ -13,7 +13,16 @@ from typing import Any
 
 import torch
 
-__all__ = ["TEST_DEVICE_ENV", "device_under_test", "hide_cuda", "isolated_import_path", "load_module", "to_device"]
+__all__ = [
+    "TEST_DEVICE_ENV",
+    "assert_grads_close",
+    "cpu_grads",
+    "device_under_test",
+    "hide_cuda",
+    "isolated_import_path",
+    "load_module",
+    "to_device",
+]
 
 #: The environment variable naming the device of the tests marked ``cuda`` (default ``"cuda"``).
 TEST_DEVICE_ENV = "IMATCHER_TEST_DEVICE"
@@ -104,3 +113,22 @@ def hide_cuda() -> Iterator[None]:
         yield
     finally:
         torch.cuda.is_available = saved
+
+
+def cpu_grads(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """The gradients of ``module``'s parameters that have one, by name, on the CPU."""
+    return {n: p.grad.detach().cpu() for n, p in module.named_parameters() if p.grad is not None}
+
+
+def assert_grads_close(got: dict[str, torch.Tensor], want: dict[str, torch.Tensor], tol: float) -> None:
+    """The same parameters have gradients on both sides, each within ``tol`` times ``max(1, max |want|)``.
+
+    Raises:
+        AssertionError: naming the first parameter that differs (or the names that differ).
+    """
+    assert want, "no parameter has a gradient"
+    assert got.keys() == want.keys(), f"gradients of different parameters: {sorted(got.keys() ^ want.keys())}"
+    for name, w in want.items():
+        scale = max(1.0, float(w.abs().max()))
+        err = float((got[name].to(w.device) - w).abs().max())
+        assert err <= tol * scale, f"{name}: |got - want| = {err:.3g} > {tol * scale:.3g}"

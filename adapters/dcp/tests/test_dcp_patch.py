@@ -322,7 +322,7 @@ def test_estimate_explains_learning3d_size_limit():
 @pytest.mark.parametrize("matcher", ["sinkhorn", "imatcher"])
 def test_patched_on_device_equals_cpu(device, matcher):
     """A patched DCP moved to the device: forward, gap-loss backward, the same values and gradients as on the CPU."""
-    from imatcher_core.plugin.testing import hide_cuda, to_device
+    from imatcher_core.plugin.testing import assert_grads_close, cpu_grads, hide_cuda, to_device
 
     cpu_net = _model(seed=0).train()
     imatcher_dcp.patch(cpu_net, matcher=matcher, k=4, feature_dim=32)
@@ -336,15 +336,13 @@ def test_patched_on_device_equals_cpu(device, matcher):
             out = net(t, s)
             loss = imatcher_dcp.gap_loss(net, g, threshold=0.05)
             loss.backward()
-        grads = {n: p.grad.cpu() for n, p in net.named_parameters() if p.grad is not None}
-        results.append((to_device({k: v for k, v in out.items() if torch.is_tensor(v)}, "cpu"), loss.cpu(), grads))
+        results.append((to_device({k: v for k, v in out.items() if torch.is_tensor(v)}, "cpu"), loss.cpu(),
+                        cpu_grads(net)))  # fmt: skip
     (want, want_loss, want_grads), (got, got_loss, got_grads) = results
-    assert got_loss.isfinite() and got_grads.keys() == want_grads.keys() and want_grads
+    assert got_loss.isfinite()
     if matcher == "imatcher":
         assert any(n.startswith("head.imatcher.") for n in got_grads)
     torch.testing.assert_close(got_loss, want_loss, rtol=1e-4, atol=1e-5)
     for key in want:
         torch.testing.assert_close(got[key], want[key], rtol=1e-4, atol=1e-4, msg=key)
-    for name in want_grads:
-        scale = max(1.0, float(want_grads[name].abs().max()))
-        assert float((got_grads[name] - want_grads[name]).abs().max()) <= 1e-3 * scale, name
+    assert_grads_close(got_grads, want_grads, 1e-3)

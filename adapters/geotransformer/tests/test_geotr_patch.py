@@ -23,6 +23,7 @@ from imatcher_core.assignment import unassigned_log_scores
 from imatcher_core.geometry import random_transform
 from imatcher_core.matcher import IMatcher
 from imatcher_core.plugin.patching import adapter_state_dict
+from imatcher_core.plugin.testing import assert_grads_close, cpu_grads
 
 
 def _model(standin, seed=0, **cfg):
@@ -246,17 +247,6 @@ def test_dense_functions_standalone():
     torch.testing.assert_close(sinkhorn_dense_matching(ot, scores, mr, ms, chunk_size=2), ot(scores, mr, ms))
 
 
-def _grads(module):
-    return {n: p.grad.detach().cpu() for n, p in module.named_parameters() if p.grad is not None}
-
-
-def _assert_grads_close(got, want, tol):
-    assert want and got.keys() == want.keys()
-    for name in want:
-        scale = max(1.0, float(want[name].abs().max()))
-        assert float((got[name] - want[name]).abs().max()) <= tol * scale, name
-
-
 @pytest.mark.cuda
 @pytest.mark.parametrize("training", [False, True], ids=["eval", "train"])
 def test_patched_on_device_equals_cpu(geotr_standin, device, training):
@@ -274,14 +264,14 @@ def test_patched_on_device_equals_cpu(geotr_standin, device, training):
                 (loss_fn(out, batch) + fine_gap_loss(out, batch, positive_radius=0.1)).backward()
         assert out["matching_scores"].device.type == torch.device(where).type
         results.append((out["matching_scores"].detach().cpu(), out["estimated_transform"].detach().cpu(),
-                        _grads(model)))  # fmt: skip
+                        cpu_grads(model)))  # fmt: skip
     (want, want_t, want_grads), (got, got_t, got_grads) = results
     assert next(dev_model.imatcher.parameters()).device.type == device.type
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(got_t, want_t, rtol=1e-4, atol=1e-4)
     if training:
         assert any(n.startswith("imatcher.") for n in got_grads)
-        _assert_grads_close(got_grads, want_grads, 1e-3)
+        assert_grads_close(got_grads, want_grads, 1e-3)
 
 
 @pytest.mark.cuda
@@ -313,14 +303,14 @@ def test_dense_stage_on_device_equals_cpu(device, training):
             sink = sinkhorn_dense_matching(sinkhorn, scores, *ms, chunk_size=4)
             if training:
                 (dense.clamp_min(-50).sum() + sink.clamp_min(-50).sum()).backward()
-        grads = {"ref_feats": xs[2].grad.cpu(), "src_feats": xs[3].grad.cpu(), **_grads(matcher)} if training else {}
+        grads = {"ref_feats": xs[2].grad.cpu(), "src_feats": xs[3].grad.cpu(), **cpu_grads(matcher)} if training else {}
         results.append((dense.detach().cpu(), sink.detach().cpu(), grads))
     (want, want_sink, want_grads), (got, got_sink, got_grads) = results
     assert got.shape == (p, k + 1, k + 1) and torch.isfinite(got).all()
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(got_sink, want_sink, rtol=1e-4, atol=1e-4)
     if training:
-        _assert_grads_close(got_grads, want_grads, 1e-3)
+        assert_grads_close(got_grads, want_grads, 1e-3)
 
 
 def test_dense_matching_half_precision_and_shifted_patches():

@@ -199,7 +199,7 @@ def test_float32_matcher_on_shifted_keypoints(logdesc_standin):
 @pytest.mark.cuda
 def test_patched_on_device_equals_cpu(logdesc_standin, device):
     """The patched (float64) model on the device: scores, matches and gap-loss gradients as on the CPU."""
-    from imatcher_core.plugin.testing import to_device
+    from imatcher_core.plugin.testing import assert_grads_close, cpu_grads, to_device
 
     cpu_model = _model(logdesc_standin).train()
     patch(cpu_model, k=4)
@@ -214,11 +214,9 @@ def test_patched_on_device_equals_cpu(logdesc_standin, device):
         out = model(to_device(batch, where))
         gap_loss(out["scores"], gt0.to(where), gt1.to(where)).backward()
         assert out["scores"].device.type == torch.device(where).type
-        grads = {name: p.grad.cpu() for name, p in model.named_parameters() if p.grad is not None}
-        results.append((out["scores"].detach().cpu(), out["matches0"].cpu(), grads))
+        results.append((out["scores"].detach().cpu(), out["matches0"].cpu(), cpu_grads(model)))
     (want, want_matches, want_grads), (got, got_matches, got_grads) = results
     torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9)
     assert torch.equal(got_matches, want_matches)
-    assert want_grads and got_grads.keys() == want_grads.keys() and any(k.startswith("imatcher.") for k in got_grads)
-    for name in want_grads:
-        torch.testing.assert_close(got_grads[name], want_grads[name], rtol=1e-8, atol=1e-8, msg=name)
+    assert any(k.startswith("imatcher.") for k in got_grads)
+    assert_grads_close(got_grads, want_grads, 1e-8)

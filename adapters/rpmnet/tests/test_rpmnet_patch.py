@@ -325,7 +325,7 @@ def test_estimate_explains_the_neighbourhood_size_limit():
 @pytest.mark.parametrize("matcher", ["sinkhorn", "imatcher"])
 def test_patched_on_device_equals_cpu(device, matcher):
     """A patched RPMNet moved to the device: two iterations, gap-loss backward, the CPU's values and gradients."""
-    from imatcher_core.plugin.testing import to_device
+    from imatcher_core.plugin.testing import assert_grads_close, cpu_grads, to_device
 
     cpu_net = _model(seed=0).train()
     imatcher_rpmnet.patch(cpu_net, matcher=matcher, k=4, feature_dim=32)
@@ -338,13 +338,10 @@ def test_patched_on_device_equals_cpu(device, matcher):
         out = net(t, s, max_iterations=2)
         loss = imatcher_rpmnet.gap_loss(net, g, threshold=0.05)
         loss.backward()
-        grads = {n: p.grad.cpu() for n, p in net.named_parameters() if p.grad is not None}
-        results.append((to_device([out["est_T"], *out["perm_matrices"]], "cpu"), loss.cpu(), grads))
+        results.append((to_device([out["est_T"], *out["perm_matrices"]], "cpu"), loss.cpu(), cpu_grads(net)))
     (want, want_loss, want_grads), (got, got_loss, got_grads) = results
-    assert got_loss.isfinite() and want_grads and got_grads.keys() == want_grads.keys()
+    assert got_loss.isfinite()
     torch.testing.assert_close(got_loss, want_loss, rtol=1e-4, atol=1e-5)
     for a, b in zip(got, want):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
-    for name in want_grads:
-        scale = max(1.0, float(want_grads[name].abs().max()))
-        assert float((got_grads[name] - want_grads[name]).abs().max()) <= 1e-3 * scale, name
+    assert_grads_close(got_grads, want_grads, 1e-3)
