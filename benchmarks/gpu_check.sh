@@ -23,7 +23,7 @@ usage: bash benchmarks/gpu_check.sh [--dry-run] [--device DEV] [--out DIR] [--bu
   --dry-run         the same steps on the CPU at reduced sizes (to know the script works without a GPU)
   --device DEV      torch device of the check (default cuda; --device cpu implies --dry-run sizes)
   --out DIR         output folder (default: $OUT if set, else runs/gpu_check-<time>/)
-  --budget SECONDS  wall-clock budget of the whole check (default 470 on a GPU, 1800 for a dry run)
+  --budget SECONDS  wall-clock budget of the whole check (default 470 on a GPU, 2700 for a dry run)
   -h, --help        this text
 
 Environment: PYTHON (default python3), IMATCHER_WHEELS (default benchmarks/wheels).
@@ -47,7 +47,7 @@ while [[ $# -gt 0 ]]; do
     shift
 done
 [[ "$DEVICE" == cpu ]] && DRY=1
-[[ -z "$BUDGET" ]] && { if [[ $DRY == 1 ]]; then BUDGET=1800; else BUDGET=470; fi; }
+[[ -z "$BUDGET" ]] && { if [[ $DRY == 1 ]]; then BUDGET=2700; else BUDGET=470; fi; }
 [[ -z "$OUTDIR" ]] && OUTDIR="$ROOT/runs/gpu_check-$(date +%Y%m%d-%H%M%S)"
 mkdir -p "$OUTDIR" || exit 1
 OUTDIR="$(cd "$OUTDIR" && pwd)"
@@ -91,7 +91,8 @@ STEP_NAMES=(); STEP_STATUS=(); STEP_SECONDS=(); STEP_BUDGETS=(); STEP_LOGS=()
 
 record() {  # name status seconds budget
     STEP_NAMES+=("$1"); STEP_STATUS+=("$2"); STEP_SECONDS+=("$3"); STEP_BUDGETS+=("$4")
-    printf '[gpu_check] %-15s %-22s %4ss (budget %ss)\n' "$1" "$2" "$3" "$4"
+    local budget="${4}s"; [[ $4 == - ]] && budget="none"
+    printf '[gpu_check] %-15s %-22s %4ss (budget %s)\n' "$1" "$2" "$3" "$budget"
 }
 
 # step NAME BUDGET LOG CMD...: run CMD under `timeout` within both its budget and the global deadline,
@@ -119,12 +120,12 @@ step() {
 
 environment() {
     echo "date: $(date -u +%Y-%m-%dT%H:%M:%SZ)"
-    echo "host: $(uname -n) ($(nproc) CPUs)"
+    echo "host: $(uname -n) ($(getconf _NPROCESSORS_ONLN) CPUs)"
     echo "git: $(git -C "$ROOT" rev-parse HEAD 2>/dev/null) $(git -C "$ROOT" status --porcelain 2>/dev/null | grep -q . && echo '(with uncommitted changes)')"
     echo "mode: device=$DEVICE dry_run=$DRY budget=${BUDGET}s"
     for n in "${NOTES[@]}"; do echo "note: $n"; done
     echo
-    "$PY" - "$DEVICE" <<'EOF'
+    timeout 90 "$PY" - "$DEVICE" <<'EOF'
 import importlib.metadata as md
 import platform
 import sys
@@ -162,12 +163,13 @@ EOF
 
 # The bench runs once per batch size (its table is printed at the end of a run: a B=8 run that runs out
 # of time leaves the B=1 table).
-if [[ $DRY == 1 ]]; then
+if [[ $DRY == 1 ]]; then  # a shared CPU: one thread per process, tiny sizes, a small synthetic set
+    export OMP_NUM_THREADS=1
     BATCHES=(1 2)
-    BENCH_ARGS=(--sizes 64,128 --dims 32 --iters 100 --repeats 2)
-    DENSE_ARGS=(--patches 4 --points 64 128 --channels 32 --repeats 1 --warmup 1)
-    COMPARE_ARGS=(--epochs 1 --max-train-pairs 16 --max-test-pairs 4 --threads 2)
-    B_TESTS=900; B_BENCH=(120 120); B_DENSE=120; B_DCP=300; B_RPM=300
+    BENCH_ARGS=(--sizes 32,64 --dims 16 --iters 100 --repeats 1)
+    DENSE_ARGS=(--patches 2 --points 64 128 --channels 16 --repeats 1 --warmup 0)
+    COMPARE_ARGS=(--epochs 1 --synthetic-frames 6 2 --max-train-pairs 8 --max-test-pairs 2 --threads 1)
+    B_TESTS=900; B_BENCH=(240 240); B_DENSE=240; B_DCP=400; B_RPM=400
 else
     BATCHES=(1 8)
     BENCH_ARGS=(--sizes 256,768,2048 --dims 96,256 --iters 100 --repeats 5)
@@ -215,7 +217,7 @@ TOTAL=$(($(date +%s) - START))
     echo "## Tests (\`pytest -m cuda\`, IMATCHER_TEST_DEVICE=$DEVICE)"
     echo
     echo '```'
-    grep -E '^(FAILED|ERROR)|passed|failed|error|no tests ran' "$OUTDIR/tests.log" 2>/dev/null | tail -n 40
+    grep -E '^(FAILED|ERROR)|passed|failed|error|no tests ran' "$OUTDIR/tests.log" 2>/dev/null | grep -v '^\$ ' | tail -n 40
     echo '```'
     echo
     echo "## imatcher bench ($DEVICE)"
@@ -239,7 +241,7 @@ TOTAL=$(($(date +%s) - START))
             echo "(no table: see compare_$adapter.log)"
             tail -n 5 "$OUTDIR/compare_$adapter.log" 2>/dev/null
         fi
-        grep -E 'wall time' "$OUTDIR/compare_$adapter.log" 2>/dev/null
+        grep -E '^outputs:' "$OUTDIR/compare_$adapter.log" 2>/dev/null
     done
 } >"$OUTDIR/summary.md"
 
