@@ -154,8 +154,11 @@ def test_autocast_backbone_on_device(device, half, implementation):
             scores = matcher(src, tgt, f_src, f_tgt).scores
         same_inputs = matcher(src, tgt, f_src.float(), f_tgt.float()).scores
         full = matcher(src, tgt, backbone(src), backbone(tgt)).scores
-    torch.testing.assert_close(scores, same_inputs, rtol=1e-5, atol=1e-6)
-    assert (scores - full).abs().max() < 0.05, float((scores - full).abs().max())
+    torch.testing.assert_close(scores, same_inputs, rtol=1e-5, atol=1e-6 * float(full.max()))
+    # Against the float32 features: only their half rounding differs (on the CPU 9 % of the peak score for
+    # float16, 16 % for bfloat16 with this untrained matcher); a matcher running in half precision is far off.
+    err = float((scores - full).abs().max() / full.max())
+    assert err < (0.2 if half == torch.float16 else 0.4), err
 
 
 def test_exact_matmul_ignores_autocast():
