@@ -1,15 +1,31 @@
-"""Test support for adapters: import a baseline's stand-in (or checkout) in isolation."""
+"""Test support: import a baseline's stand-in (or checkout) in isolation; the device the device tests run on."""
 
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
-__all__ = ["isolated_import_path", "load_module"]
+import torch
+
+__all__ = [
+    "TEST_DEVICE_ENV",
+    "assert_grads_close",
+    "cpu_grads",
+    "device_under_test",
+    "hide_cuda",
+    "isolated_import_path",
+    "load_module",
+    "to_device",
+]
+
+#: The environment variable naming the device of the tests marked ``cuda`` (default ``"cuda"``).
+TEST_DEVICE_ENV = "IMATCHER_TEST_DEVICE"
 
 
 @contextmanager
@@ -54,3 +70,65 @@ def load_module(path: str | Path, name: str) -> ModuleType:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def device_under_test() -> tuple[torch.device, str | None]:
+    """The device of the tests marked ``cuda`` and, when they cannot run there, why (else None).
+
+    ``IMATCHER_TEST_DEVICE`` names it (default ``"cuda"``): on a machine without CUDA the tests are
+    skipped, and ``IMATCHER_TEST_DEVICE=cpu`` runs the same tests on the CPU (a dry run of the GPU
+    check, ``benchmarks/gpu_check.sh --dry-run``). They compare against a CPU run either way.
+    """
+    name = os.environ.get(TEST_DEVICE_ENV, "") or "cuda"
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise ValueError(f"{TEST_DEVICE_ENV}={name!r} is not a torch device") from err
+    if device.type == "cuda" and not torch.cuda.is_available():
+        return device, f"needs CUDA (or {TEST_DEVICE_ENV}=cpu for a dry run on the CPU)"
+    return device, None
+
+
+def to_device(obj: Any, device: torch.device | str) -> Any:
+    """``obj`` with every tensor in it (nested dicts, lists and tuples) moved to ``device``; the rest as is."""
+    if isinstance(obj, torch.Tensor):
+        return obj.to(device)
+    if isinstance(obj, dict):
+        return {k: to_device(v, device) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(to_device(v, device) for v in obj)
+    return obj
+
+
+@contextmanager
+def hide_cuda() -> Iterator[None]:
+    """Inside, ``torch.cuda.is_available()`` is False: for the CPU reference run of a device test.
+
+    learning3d's ``DGCNN`` builds its neighbour indices on ``cuda`` whenever CUDA is available,
+    whatever the input's device, so a learning3d DCP cannot run on the CPU of a CUDA machine otherwise.
+    """
+    saved = torch.cuda.is_available
+    torch.cuda.is_available = lambda: False
+    try:
+        yield
+    finally:
+        torch.cuda.is_available = saved
+
+
+def cpu_grads(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """The gradients of ``module``'s parameters that have one, by name, on the CPU."""
+    return {n: p.grad.detach().cpu() for n, p in module.named_parameters() if p.grad is not None}
+
+
+def assert_grads_close(got: dict[str, torch.Tensor], want: dict[str, torch.Tensor], tol: float) -> None:
+    """The same parameters have gradients on both sides, each within ``tol`` times ``max(1, max |want|)``.
+
+    Raises:
+        AssertionError: naming the first parameter that differs (or the names that differ).
+    """
+    assert want, "no parameter has a gradient"
+    assert got.keys() == want.keys(), f"gradients of different parameters: {sorted(got.keys() ^ want.keys())}"
+    for name, w in want.items():
+        scale = max(1.0, float(w.abs().max()))
+        err = float((got[name].to(w.device) - w).abs().max())
+        assert err <= tol * scale, f"{name}: |got - want| = {err:.3g} > {tol * scale:.3g}"
