@@ -50,7 +50,7 @@ EVAL_VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
 }
 METRICS = (("ir", "IR (mutual top-1)", True), ("num_mutual", "mutual pairs", True), ("ir@250", "IR@250", True),
            ("ir@500", "IR@500", True), ("ir@1000", "IR@1000", True), ("rre", "RRE (deg)", False),
-           ("rte", "RTE", False))  # fmt: skip
+           ("rte", "RTE (units)", False))  # fmt: skip
 
 
 def _base_config(adapter: str, seed: int, threads: int):
@@ -199,8 +199,8 @@ def report(args: argparse.Namespace) -> None:
             vals = [np.nanmean(v) for r in by_seed.values() if (v := _values(r, key)) is not None]
             cells.append(f"{np.mean(vals):.3f} [{min(vals):.3f}, {max(vals):.3f}]" if vals else "–")
         t = [r.get("train_time_s") for r in by_seed.values() if r.get("train_time_s")]
-        lines.append(f"| {change} | {what.get(change, '')} | {len(by_seed)} | " + " | ".join(cells)
-                     + f" | {np.mean(t):.0f} |" if t else " | – |")  # fmt: skip
+        train_s = f"{np.mean(t):.0f}" if t else "– (evaluation only)"
+        lines.append(f"| {change} | {what.get(change, '')} | {len(by_seed)} | " + " | ".join(cells) + f" | {train_s} |")
     for ref in ("default", "sinkhorn"):
         if ref not in data:
             continue
