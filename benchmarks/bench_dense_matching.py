@@ -4,12 +4,14 @@ Both arms take the same ``P`` patch pairs of ``K`` points with ``C``-dim feature
 ``(P, K+1, K+1)`` log layout GeoTransformer's ``LocalGlobalRegistration`` / ``FineMatchingLoss``
 consume: the Sinkhorn arm is the einsum scores + ``LearnableLogOptimalTransport(100)``, the
 iMatcher arm :func:`imatcher_geotransformer.imatcher_dense_matching` (chunked). Inference mode
-(``eval()``, ``no_grad``). Peak memory: ``torch.cuda.max_memory_allocated`` on CUDA; on CPU the
-high-water mark of the tensors the call allocates (``imatcher_core.experiments.bench.PeakMemory``).
+(``eval()``, ``no_grad``). The two arms are timed round-robin as in ``imatcher bench`` (each timed
+call after an untimed call of the same arm); the time ratio is the median of the per-round ratios.
+Peak memory: ``torch.cuda.max_memory_allocated`` on CUDA; on CPU the high-water mark of the tensors
+the call allocates (``imatcher_core.experiments.bench.PeakMemory``).
 
 Example::
 
-    python benchmarks/bench_dense_matching.py --repeats 5
+    python benchmarks/bench_dense_matching.py --repeats 5 --threads 1
     python benchmarks/bench_dense_matching.py --device cuda --patches 256 --points 64 128
     python benchmarks/bench_dense_matching.py --matmul-precision medium   # bfloat16 GEMMs (AMX CPUs)
 """
@@ -19,42 +21,35 @@ from __future__ import annotations
 import argparse
 import functools
 import math
-import time
+import statistics
 from collections.abc import Callable
 
 import torch
 from imatcher_geotransformer import DEFAULT_MAX_CHUNK_ELEMENTS, imatcher_dense_matching, sinkhorn_dense_matching
 
-from imatcher_core.experiments.bench import PeakMemory, add_environment_arguments, use_allocator
+from imatcher_core.experiments.bench import (
+    PeakMemory,
+    _paired_ratios,
+    _round_robin_times,
+    add_environment_arguments,
+    use_allocator,
+)
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 
 
-def _measure(fn: Callable[[], torch.Tensor], device: torch.device, repeats: int, warmup: int) -> tuple[float, float]:
-    """Median seconds per call and peak memory (MiB) of ``fn``."""
-    for _ in range(warmup):
-        fn()
-    times = []
+def _peak_mib(fn: Callable[[], torch.Tensor], device: torch.device) -> float:
+    """Peak memory (MiB) of one call of ``fn``: the CUDA allocator's on CUDA, the tensors' high-water mark on CPU."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)
         torch.cuda.reset_peak_memory_stats(device)
         base = torch.cuda.memory_allocated(device)
-        for _ in range(repeats):
-            start = time.perf_counter()
-            fn()
-            torch.cuda.synchronize(device)
-            times.append(time.perf_counter() - start)
-        peak = (torch.cuda.max_memory_allocated(device) - base) / 2**20
-    else:
-        for _ in range(repeats):
-            start = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - start)
-        with PeakMemory() as tracker:  # tensor high-water mark, outside the timed calls
-            fn()
-        peak = tracker.peak / 2**20
-    times.sort()
-    return times[len(times) // 2], peak
+        fn()
+        torch.cuda.synchronize(device)
+        return (torch.cuda.max_memory_allocated(device) - base) / 2**20
+    with PeakMemory() as tracker:  # tensor high-water mark, outside the timed calls
+        fn()
+    return tracker.peak / 2**20
 
 
 @torch.no_grad()
@@ -91,10 +86,13 @@ def run(patches: int, points: list[int], channels: int, repeats: int, warmup: in
         sinkhorn_arm = functools.partial(_sinkhorn_arm, ot, ref_f, src_f, ref_m, src_m, max_chunk_elements)
         imatcher_arm = functools.partial(_imatcher_arm, matcher, (ref, src, ref_f, src_f, ref_m, src_m),
                                          max_chunk_elements)
-        t_s, m_s = _measure(sinkhorn_arm, device, repeats, warmup)
-        t_i, m_i = _measure(imatcher_arm, device, repeats, warmup)
-        rows.append({"K": k_pts, "k": cfg.k, "sinkhorn_s": t_s, "imatcher_s": t_i, "sinkhorn_mib": m_s,
-                     "imatcher_mib": m_i})
+        for _ in range(warmup - 1):
+            sinkhorn_arm(), imatcher_arm()
+        times = _round_robin_times([imatcher_arm, sinkhorn_arm], device, repeats, backward=False)
+        t_i, t_s = (statistics.median(t) / 1e3 for t in times)
+        rows.append({"K": k_pts, "k": cfg.k, "sinkhorn_s": t_s, "imatcher_s": t_i,
+                     "ratio": _paired_ratios(times)[1], "sinkhorn_mib": _peak_mib(sinkhorn_arm, device),
+                     "imatcher_mib": _peak_mib(imatcher_arm, device)})
     return rows
 
 
@@ -107,7 +105,7 @@ def format_table(rows: list[dict[str, float]], patches: int, channels: int, devi
     for r in rows:
         mem_ratio = r["imatcher_mib"] / r["sinkhorn_mib"] if r["sinkhorn_mib"] > 0 else float("nan")
         vals = (f"{r['K']:d}", f"{r['k']:d}", f"{1e3 * r['sinkhorn_s']:.1f}", f"{1e3 * r['imatcher_s']:.1f}",
-                f"{r['imatcher_s'] / r['sinkhorn_s']:.2f}x", f"{r['sinkhorn_mib']:.1f}", f"{r['imatcher_mib']:.1f}",
+                f"{r['ratio']:.2f}x", f"{r['sinkhorn_mib']:.1f}", f"{r['imatcher_mib']:.1f}",
                 f"{mem_ratio:.2f}x")
         lines.append(" | ".join(f"{v:>14}" for v in vals))
     return "\n".join(lines)
@@ -119,14 +117,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--points", type=int, nargs="+", default=[64, 128])
     parser.add_argument("--channels", type=int, default=256)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--warmup", type=int, default=1, help="untimed calls of each arm before the rounds (>= 1)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--max-chunk-elements", type=int, default=DEFAULT_MAX_CHUNK_ELEMENTS)
     add_environment_arguments(parser)
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     torch.set_float32_matmul_precision(args.matmul_precision)
-    allocator = use_allocator(args.allocator)
+    allocator = use_allocator(args.allocator, args.threads)
     rows = run(args.patches, args.points, args.channels, args.repeats, args.warmup, device, args.max_chunk_elements)
     print(f"float32 matmul precision: {args.matmul_precision}, allocator: {allocator}")
     print(format_table(rows, args.patches, args.channels, device))

@@ -92,6 +92,28 @@ def test_cli_writes_jsonl_and_plot(tmp_path, capsys):
     assert figure.stat().st_size > 10_000 and f"plot: {figure}" in printed
 
 
+def test_cli_methods_and_threads(capsys):
+    """``--methods`` keeps IMatcher and the named Sinkhorns only; ``--threads`` sets torch's intra-op threads."""
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    threads = torch.get_num_threads()
+    args = parser.parse_args(
+        ["--sizes", "12", "--dims", "8", "--batches", "1", "--iters", "2,3", "--k", "3", "--repeats", "1",
+         "--methods", "log_optimal_transport", "--threads", "1"]
+    )  # fmt: skip
+    try:
+        assert bench.run(args) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 1 |")]
+    assert [row.split("|")[4].strip() for row in rows] == ["IMatcher", "log_optimal_transport", "log_optimal_transport"]
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--methods", "sinkhorn"])
+    with pytest.raises(ValueError, match="unknown methods"):
+        bench.run_benchmark([12], [8], [1], [2], k=3, repeats=1, progress=False, methods=("nope",))
+
+
 _GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 
 _FAULTS_AFTER_RETAIN = """

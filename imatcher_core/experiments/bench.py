@@ -193,10 +193,15 @@ def _peak_mb(fn: Callable[[], torch.Tensor], device: torch.device, backward: boo
 _Case = tuple[str, int | None, Callable[[bool], Callable[[], torch.Tensor]]]  # name, iterations, make(train)
 
 
+#: The Sinkhorn layers ``imatcher bench`` times against IMatcher (``--methods`` picks among them).
+SINKHORN_METHODS = ("rpm_sinkhorn", "log_optimal_transport", "LearnableLogOptimalTransport")
+
+
 def _cases(
-    batch: int, points: int, dim: int, iters_list: list[int], k: int, device: torch.device, dtype: torch.dtype
+    batch: int, points: int, dim: int, iters_list: list[int], k: int, device: torch.device, dtype: torch.dtype,
+    methods: tuple[str, ...] = SINKHORN_METHODS,
 ) -> tuple[list[_Case], list[torch.Tensor]]:
-    """Every method on one shared input, and the two feature tensors the backward differentiates."""
+    """IMatcher and the ``methods`` on one shared input, and the two feature tensors the backward differentiates."""
     gen = torch.Generator(device="cpu").manual_seed(0)
     src = torch.randn(batch, points, 3, generator=gen, dtype=dtype).to(device)
     tgt = torch.randn(batch, points, 3, generator=gen, dtype=dtype).to(device)
@@ -222,7 +227,7 @@ def _cases(
              lambda _t, n=iters: (lambda: log_optimal_transport(scores(), bin_score, n)))
         )  # fmt: skip
         cases.append(("LearnableLogOptimalTransport", iters, lambda _t, g=geo: (lambda: g(scores()))))
-    return cases, [fs, ft]
+    return [c for c in cases if c[0] == "IMatcher" or c[0] in methods], [fs, ft]
 
 
 def run_benchmark(
@@ -237,8 +242,11 @@ def run_benchmark(
     dtype: torch.dtype = torch.float32,
     progress: bool = True,
     matmul_precision: str = "highest",
+    methods: tuple[str, ...] = SINKHORN_METHODS,
 ) -> list[BenchRow]:
     """Run the grid and return one :class:`BenchRow` per (B, M, d, method, iterations).
+
+    ``methods``: the Sinkhorn layers to time against IMatcher (a subset of :data:`SINKHORN_METHODS`).
 
     ``matmul_precision`` is applied with ``torch.set_float32_matmul_precision`` for the run (and
     restored after): ``"medium"`` lets float32 GEMMs use bfloat16 on CPUs with AMX/AVX512-BF16 and
@@ -246,7 +254,7 @@ def run_benchmark(
     (:mod:`imatcher_core.precision`); the Sinkhorn layers have no GEMM besides their score matrix.
     """
     def grid() -> list[BenchRow]:
-        return _run_grid(sizes, dims, batches, iters_list, k, repeats, torch.device(device), dtype, progress)
+        return _run_grid(sizes, dims, batches, iters_list, k, repeats, torch.device(device), dtype, progress, methods)
 
     try:
         previous = torch.get_float32_matmul_precision()
@@ -271,7 +279,11 @@ def _run_grid(
     dev: torch.device,
     dtype: torch.dtype,
     progress: bool,
+    methods: tuple[str, ...],
 ) -> list[BenchRow]:
+    unknown = sorted(set(methods) - set(SINKHORN_METHODS))
+    if unknown:
+        raise ValueError(f"unknown methods {unknown}; valid: {list(SINKHORN_METHODS)}")
     rows: list[BenchRow] = []
     grid = list(itertools.product(batches, sizes, dims))
     try:
@@ -281,7 +293,7 @@ def _run_grid(
     except ImportError:  # pragma: no cover - tqdm is a dependency
         iterator = grid
     for batch, points, dim in iterator:
-        cases, feats = _cases(batch, points, dim, iters_list, k, dev, dtype)
+        cases, feats = _cases(batch, points, dim, iters_list, k, dev, dtype, methods)
         with torch.no_grad():
             forward_fns = [make(False) for _, _, make in cases]
             fwd = _round_robin_times(forward_fns, dev, repeats, backward=False)
@@ -407,7 +419,11 @@ def plot_rows(rows: list[BenchRow], path: str) -> str:
 
 
 def add_environment_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--matmul-precision`` and ``--allocator``: the options of every benchmark script that set up its process."""
+    """``--matmul-precision``, ``--allocator`` and ``--threads``: the options of every benchmark script's process."""
+    parser.add_argument(
+        "--threads", type=int_at_least(1), default=None,
+        help="torch intra-op threads (default: torch's); 1 on a machine shared with other jobs",
+    )
     parser.add_argument(
         "--matmul-precision", choices=["highest", "high", "medium"], default="highest",
         help="torch.set_float32_matmul_precision for the run ('medium': bfloat16 GEMMs on AMX CPUs)",
@@ -419,11 +435,25 @@ def add_environment_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def use_allocator(choice: str) -> str:
-    """Apply an ``--allocator`` choice to this process; returns what was applied, for the printed header."""
+def use_allocator(choice: str, threads: int | None = None) -> str:
+    """Apply an ``--allocator`` choice (and ``--threads``, when given) to this process; returns the allocator applied.
+
+    The returned string is for the printed header.
+    """
+    if threads is not None:
+        torch.set_num_threads(threads)
     if choice == "retain" and not retain_freed_memory():
         return "system (retain needs glibc)"
     return choice
+
+
+def _method_list(text: str) -> tuple[str, ...]:
+    """``--methods``: comma-separated names of :data:`SINKHORN_METHODS`."""
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = sorted(set(names) - set(SINKHORN_METHODS))
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"unknown methods {unknown or text!r}; valid: {','.join(SINKHORN_METHODS)}")
+    return names
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -438,6 +468,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     add_environment_arguments(parser)
+    parser.add_argument("--methods", type=_method_list, default=SINKHORN_METHODS,
+                        help=f"Sinkhorn layers to time, comma-separated (default: all of {','.join(SINKHORN_METHODS)})")
     parser.add_argument("--quick", action="store_true", help="only B=1, d=256, M=N in {256, 768}")
     parser.add_argument("--jsonl", default=None, help="also write the rows as JSON lines to this file")
     parser.add_argument("--plot", default=None, help="also draw time against M per (B, d) to this image (PNG)")
@@ -447,10 +479,11 @@ def run(args: argparse.Namespace) -> int:
     """Run ``imatcher bench`` with parsed arguments; returns the exit status."""
     if args.quick:
         args.sizes, args.dims, args.batches = [256, 768], [256], [1]
-    allocator = use_allocator(args.allocator)
+    allocator = use_allocator(args.allocator, args.threads)
     rows = run_benchmark(
         args.sizes, args.dims, args.batches, args.iters, k=args.k, repeats=args.repeats,
         device=args.device, dtype=getattr(torch, args.dtype), matmul_precision=args.matmul_precision,
+        methods=args.methods,
     )
     print(
         f"device: {args.device}, dtype: {args.dtype}, float32 matmul precision: {args.matmul_precision}, "

@@ -378,6 +378,11 @@ class EdgeGraph:
     bags: Tensor  # (B M, k) long: the neighbours of each point as rows of the flattened (B M, C) map
     bag_weight: Tensor | None  # (B M, k) float: ``weight`` point-major, None when all_valid
     rows: Tensor  # (B, k, M) long: ``idx`` as rows of the flattened (B M, C) map (``bags`` neighbour-major)
+    # (B, k, M) bool: the padded edges of points that have a real one (those the max over the
+    # neighbours must skip), None when there are none. A point without any real edge (a padded
+    # point) pools to 0 whatever its edges hold, so padding alone never needs this mask.
+    max_blocked: Tensor | None = None
+    lonely: Tensor | None = None  # (B, 1, M) bool: points without any real edge, None when all_valid
 
     @classmethod
     def build(cls, feats: Tensor, mask: Tensor, k: int) -> EdgeGraph:
@@ -391,7 +396,15 @@ class EdgeGraph:
         rows = bags.view(b, m, k).transpose(1, 2).contiguous()
         idx, valid = idx.transpose(1, 2).contiguous(), valid.transpose(1, 2).contiguous()
         weight = valid.to(feats.dtype)
-        return cls(idx, valid, weight, weight.sum((1, 2))[:, None], all_valid, bags, bag_weight, rows)
+        max_blocked = lonely = None
+        if not all_valid:
+            has_edge = valid.any(dim=1, keepdim=True)  # (B, 1, M)
+            lonely = ~has_edge
+            max_blocked = ~valid & has_edge
+            if not bool(max_blocked.any()):  # only padded points have padded edges
+                max_blocked = None
+        return cls(idx, valid, weight, weight.sum((1, 2))[:, None], all_valid, bags, bag_weight, rows, max_blocked,
+                   lonely)  # fmt: skip
 
     def neighbour_sum(self, rows: Tensor) -> Tensor:
         """``rows (B, M, C)`` channels-last -> ``(B, M, C)``: the sum over the real neighbours of each point.
@@ -513,12 +526,13 @@ def pool_and_project(block: EdgeConvWeights, graph: EdgeGraph, y_max: Tensor, su
     # E[y^2] - E[y]^2, and a bfloat16-rounded E[y] would cancel into it.
     s1 = exact_matmul(sum_x, block.edge3.weight.t())
     scale, shift = affine_from_sums(s1, sum_sq, graph.count, block.norm3, block.edge3.bias)
-    if not graph.all_valid:
-        lonely = ~graph.valid.any(dim=1)[:, None]  # (B, 1, M) a point without any real neighbour
-        y_max = y_max.masked_fill(lonely, 0.0)
+    lonely = graph.lonely  # (B, 1, M) a point without any real neighbour, None when all_valid
+    in_place = not torch.is_grad_enabled()  # y_max is the caller's scratch then
+    if lonely is not None:
+        y_max = y_max.masked_fill_(lonely, 0.0) if in_place else y_max.masked_fill(lonely, 0.0)
     pooled = affine_relu(y_max, scale.abs()[..., None], shift[..., None])  # (B, 2d, M), in place without autograd
-    if not graph.all_valid:
-        pooled = pooled.masked_fill(lonely, 0.0)
+    if lonely is not None:
+        pooled = pooled.masked_fill_(lonely, 0.0) if in_place else pooled.masked_fill(lonely, 0.0)
     # Channels-first GEMM (B, d, M), returned as a (B, M, d) view: a linear layer on the
     # transposed pooled map would first copy it to channels-last.
     return batched_linear_channels_first(block.out.weight, pooled, bias=block.out.bias).transpose(1, 2)
@@ -543,7 +557,8 @@ def forward_full(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, point_
 
     weight3 = block.edge3.weight * gamma_sign(block.norm3)[:, None]
     y_signed = batched_linear_channels_first(weight3, x).view(b, -1, k, m)  # (B, 2d, k, M)
-    blocked = None if graph.all_valid else ~graph.valid[:, None]  # padded edges (zero in y)
+    # padded edges of real points (zero in y); a padded point's own edges pool to 0 in pool_and_project anyway
+    blocked = None if graph.max_blocked is None else graph.max_blocked[:, None]
     sum_sq, y_max = pool_with_moments(y_signed, blocked)
     return pool_and_project(block, graph, y_max, x.sum(-1), sum_sq)
 
@@ -566,6 +581,9 @@ def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, p
     layer2 = [y.view(b, d, -1) for y in point_shift.new_empty(d * sum(widths)).split([d * w for w in widths])]
     scratch = point_shift.new_empty(2 * d * max(widths))  # (B r M, d) gathers, then (B, 2d, r M) layer 3
     shift_rows = point_shift[:, None]  # (B, 1, M, d)
+    zero_padded_rows = not graph.all_valid and graph.max_blocked is None
+    if zero_padded_rows:  # only padded points have padded edges: ReLU(-inf - table_j) = 0 zeroes their rows
+        shift_rows = shift_rows.masked_fill(graph.lonely[..., None], -math.inf)
 
     # Layer 2: its statistics need every edge, so its output is the one whole map.
     sign2 = gamma_sign(block.norm2)  # (d,)
@@ -574,7 +592,7 @@ def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, p
     for ranks, width, y in zip(chunks, widths, layer2, strict=True):
         x = graph.gather_rows(table, ranks, out=scratch[: d * width].view(-1, d))  # (B, r, M, d)
         x = add_relu(shift_rows, x, alpha=-1.0, out=x)  # ReLU(point_shift_i - table_j)
-        if not graph.all_valid:
+        if not graph.all_valid and not zero_padded_rows:
             x.mul_(graph.weight[:, ranks, :, None])
         batched_linear_channels_first(weight2, x.view(b, -1, d).transpose(1, 2), out=y)  # sign2 * W2 x
         s1, s2 = channel_moments(y)  # (B, d) each
@@ -602,14 +620,16 @@ def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, p
             x.mul_(graph.weight[:, None, ranks])
         x = x.flatten(2)
         sum_x += x.sum(-1)
-        y = batched_linear_channels_first(weight3, x, out=scratch[: 2 * d * width].view(b, 2 * d, -1))
-        y = y.view(b, 2 * d, -1, m)
+        # A first chunk of one rank writes straight into the running max's own memory (no copy).
+        single = y_max is None and ranks.stop - ranks.start == 1
+        out = point_shift.new_empty(b, 2 * d, m) if single else scratch[: 2 * d * width].view(b, 2 * d, -1)
+        y = batched_linear_channels_first(weight3, x, out=out).view(b, 2 * d, -1, m)
         sum_sq += sum_of_squares(y)
-        if not graph.all_valid:  # the chunk buffer is scratch: block padded edges in place
-            y.masked_fill_(~graph.valid[:, None, ranks], -math.inf)
+        if graph.max_blocked is not None:  # the chunk buffer is scratch: block padded edges in place
+            y.masked_fill_(graph.max_blocked[:, None, ranks], -math.inf)
         ranks_left = range(y.shape[2])
         if y_max is None:  # the first chunk starts the running max from its first two ranks (no copy, no fill)
-            y_max = torch.maximum(y[:, :, 0], y[:, :, 1]) if y.shape[2] > 1 else y[:, :, 0].clone()
+            y_max = torch.maximum(y[:, :, 0], y[:, :, 1]) if y.shape[2] > 1 else y[:, :, 0]
             ranks_left = range(2, y.shape[2])
         for rank in ranks_left:  # running max, one (B, 2d, M) slice at a time (amax fills, then reduces)
             torch.maximum(y_max, y[:, :, rank], out=y_max)
