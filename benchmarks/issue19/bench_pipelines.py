@@ -1,4 +1,4 @@
-"""Per-pair evaluation time of DCP and RPMNet with iMatcher against their own Sinkhorn, as ``compare --quick`` runs them.
+"""Per-pair evaluation time of DCP and RPMNet with iMatcher against their own Sinkhorn, as in ``compare --quick``.
 
 Both arms are the adapter's model built from the same seed with ``compare --quick``'s settings
 (:data:`imatcher_core.experiments.train.QUICK`: DCP ``emb_dims=64``, iMatcher ``feature_dim=64``,
