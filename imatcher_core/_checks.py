@@ -165,13 +165,16 @@ def check_coordinate_scale(points: torch.Tensor, name: str, mask: torch.Tensor |
         return
     with torch.no_grad():
         info = torch.finfo(points.dtype)
-        valid = None if mask is None else mask[..., None]
         x = points.detach()
-        magnitude = x.abs() if valid is None else x.abs().masked_fill(~valid, 0.0)
-        high = x if valid is None else x.masked_fill(~valid, -math.inf)
-        low = x if valid is None else x.masked_fill(~valid, math.inf)
-        offset = magnitude.flatten(1).amax(1).double()  # (B,)
-        extent = (high.amax(1).double() - low.amin(1).double()).amax(1)  # (B,) longest side of the box
+        if mask is None or bool(mask.all()):
+            low, high = torch.aminmax(x, dim=1)  # (B, 3) each, one pass
+        else:
+            valid = mask[..., None]
+            high, low = x.masked_fill(~valid, -math.inf).amax(1), x.masked_fill(~valid, math.inf).amin(1)
+        high, low = high.double(), low.double()
+        extent = (high - low).amax(1)  # (B,) longest side of the box; -inf for an item without a valid point
+        # The largest |x| is the largest |bound| of the box (0 for an item without a valid point).
+        offset = torch.maximum(high.abs(), low.abs()).amax(1).masked_fill(extent < 0, 0.0)  # (B,)
         overflow = offset > math.sqrt(info.max) / 4
         coarse = (extent > 0) & (offset * info.eps > extent * 2.0**-COORDINATE_BITS)
         bad = overflow | coarse
