@@ -568,7 +568,10 @@ def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, p
 
     Two allocations carry every edge map: layer 2's output (the one whole map, chunk after chunk in
     one block) and one chunk-sized scratch buffer, reused from chunk to chunk: it holds the gathered
-    layer-1 rows while layer 2 runs and layer 3's outputs after.
+    layer-1 rows while layer 2 runs and layer 3's outputs after (a first chunk of a single neighbour
+    rank writes its layer-3 output into the running max's own ``(B, 2d, M)`` buffer instead).
+    Padded edges: zeroed before each GEMM; kept out of the max only where a real point has them
+    (``EdgeGraph.max_blocked``), since a padded point pools to 0 whatever its edges hold.
 
     The same function as :func:`forward_full`, in fewer memory passes: layer 2 runs with
     ``sign(gamma_2)`` folded into its weight rows, so that its GroupNorm scale ``s`` is positive and
