@@ -35,7 +35,7 @@ torch.set_num_threads(1)
 torch.manual_seed(0 if mode == "save" else 123)       # a reload must not depend on the fresh init
 net = DCP(feature_model=DGCNN(emb_dims=32))
 if mode == "load":
-    net.load_state_dict(torch.load(ckpt))              # strict
+    net.load_state_dict(torch.load(ckpt, weights_only=True))  # strict
 net = torch.nn.DataParallel(net)
 net.eval()
 g = torch.Generator().manual_seed(1)

@@ -190,7 +190,7 @@ def test_wangyueft_dcp_main_trains_and_evaluates(tmp_path):
     train = scripts.run("dcp", "main.py", ["--exp_name", "tiny", *common, "--epochs", "1"], cwd=repo)
     _patched_once(train.stderr, "model.DCP", "imatcher_dcp")
     ckpt = repo / "checkpoints" / "tiny" / "models" / "model.best.t7"
-    state = torch.load(ckpt, map_location="cpu")
+    state = torch.load(ckpt, map_location="cpu", weights_only=True)
     assert any(k.startswith("head.imatcher.imatcher.") for k in state), sorted(state)
     assert len(_imatcher_keys(state)) < len(state)  # the whole DCP, not only the matcher
     best = _dcp_test_loss(train.stdout, "BEST TEST")
@@ -288,7 +288,7 @@ def test_logdesc_mvp_test(tmp_path):
     maker.write_text(textwrap.dedent(LOGDESC_CKPT))
     made = scripts.run("logdesc", maker, [str(repo), str(ckpt)], cwd=tmp_path)
     _patched_once(made.stderr, "models.LoGDesc_reg.LoGDesc_reg", "imatcher_logdesc")
-    state = torch.load(ckpt, map_location="cpu")
+    state = torch.load(ckpt, map_location="cpu", weights_only=True)
     assert _imatcher_keys(state) and len(_imatcher_keys(state)) < len(state)
     done = scripts.run("logdesc", "mvp_test.py", ["--resume_model", "tiny.pth", "--l", "1", "--descriptor_dim", "48"],
                        cwd=repo)  # fmt: skip

@@ -75,13 +75,20 @@ def _config(adapter: str, change: str, seed: int, threads: int, out: Path, bundl
                    matcher_config={**cfg.matcher_config, **mcfg}, **fields)  # fmt: skip
 
 
-def _evaluate(cfg, bundle, net, name: str, extra: dict[str, Any]) -> dict[str, Any]:
+def _write_eval(folder: Path, cfg, bundle, net, name: str, seed: int, extra: dict[str, Any],
+                train_time_s: float | None) -> dict[str, Any]:  # fmt: skip
+    """Evaluate ``net`` on the validation pairs and write ``folder/eval.json``; returns the record."""
     from imatcher_core.experiments.evaluate import evaluate
     from imatcher_core.experiments.train import load_adapter
 
     ev = evaluate(net, load_adapter(cfg.adapter), bundle.test, kind=bundle.kind, name=name, progress=False,
                   length_unit_mm=bundle.length_unit_mm or 256.0, estimator=cfg.estimator, **extra)  # fmt: skip
-    return ev.to_dict()
+    record = ev.to_dict()
+    record.update(change=name, seed=seed, train_time_s=train_time_s, config=cfg.to_dict(),
+                  val_pairs=len(bundle.test), train_pairs=len(bundle.train))  # fmt: skip
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "eval.json").write_text(json.dumps(record))
+    return record
 
 
 def run(args: argparse.Namespace) -> None:
@@ -105,17 +112,10 @@ def run(args: argparse.Namespace) -> None:
             t0 = time.time()
             res = train(cfg, data=bundle)
             t_train = time.time() - t0
-            record = _evaluate(cfg, bundle, res.model, change, CHANGES[change][3])
-            record.update(change=change, seed=seed, train_time_s=round(t_train, 1), config=cfg.to_dict(),
-                          val_pairs=len(bundle.test), train_pairs=len(bundle.train))  # fmt: skip
-            (folder / "eval.json").write_text(json.dumps(record))
+            record = _write_eval(folder, cfg, bundle, res.model, change, seed, CHANGES[change][3], round(t_train, 1))
             for variant, (trained, extra, _) in EVAL_VARIANTS.items():
-                if trained == change and variant in args.changes + args.eval_variants:
-                    out = root / variant / f"seed-{seed}"
-                    out.mkdir(parents=True, exist_ok=True)
-                    rec = _evaluate(cfg, bundle, res.model, variant, extra)
-                    rec.update(change=variant, seed=seed, config=cfg.to_dict())
-                    (out / "eval.json").write_text(json.dumps(rec))
+                if trained == change and variant in args.eval_variants:
+                    _write_eval(root / variant / f"seed-{seed}", cfg, bundle, res.model, variant, seed, extra, None)
             s = record["summary"]
             print(f"[sweep] {args.adapter} {change} seed {seed}: trained {t_train:.0f}s; IR {s['IR']:.3f} "
                   f"mutual {s['num_mutual']:.1f} RRE {s['RRE']:.2f}", flush=True)  # fmt: skip
@@ -142,12 +142,9 @@ def reeval(args: argparse.Namespace) -> None:
             if bundle is None:
                 bundle = resolve_data(cfg.data, data_options_for(cfg), seed=seed, cache_dir=cfg.cache_dir)
             out = root / name / f"seed-{seed}"
-            out.mkdir(parents=True, exist_ok=True)
             old = json.loads((out / "eval.json").read_text()) if (out / "eval.json").exists() else {}
-            rec = _evaluate(cfg, bundle, net, name, {**CHANGES.get(name, (None, {}, {}, {}))[3], **extra})
-            rec.update(change=name, seed=seed, config=cfg.to_dict(), val_pairs=len(bundle.test),
-                       train_pairs=len(bundle.train), train_time_s=old.get("train_time_s"))  # fmt: skip
-            (out / "eval.json").write_text(json.dumps(rec))
+            rec = _write_eval(out, cfg, bundle, net, name, seed, {**CHANGES.get(name, (None, {}, {}, {}))[3], **extra},
+                              old.get("train_time_s"))  # fmt: skip
             print(f"[sweep] {name} seed {seed}: IR {rec['summary']['IR']:.3f}", flush=True)
 
 
@@ -242,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     r = sub.add_parser("run")
     r.add_argument("--adapter", default="dcp")
     r.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    r.add_argument("--changes", nargs="+", default=["sinkhorn", "default"], choices=[*CHANGES, *EVAL_VARIANTS])
+    r.add_argument("--changes", nargs="+", default=["sinkhorn", "default"], choices=list(CHANGES))
     r.add_argument("--eval-variants", nargs="*", default=[], choices=list(EVAL_VARIANTS))
     r.add_argument("--root", default="runs/sweep16")
     r.add_argument("--threads", type=int, default=1)
@@ -259,7 +256,6 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("--out", default=None)
     args = p.parse_args(argv)
     if args.cmd == "run":
-        args.changes = [c for c in args.changes if c in CHANGES]
         run(args)
     elif args.cmd == "reeval":
         reeval(args)

@@ -111,7 +111,7 @@ def test_real_logdesc_under_imatcher_run(real_logdesc, tmp_path, capsys):
                    "sinkhorn_iterations": 50}}
         net = torch.nn.DataParallel(LoGDesc_reg(config).double()).eval()
         with torch.no_grad():
-            output = net(torch.load({str(batch_path)!r}))
+            output = net(torch.load({str(batch_path)!r}, weights_only=True))
         json.dump({{"keys": sorted(net.state_dict()), "shape": list(output["imatcher_scores"].shape)}},
                   open({str(out)!r}, "w"))
     """))
