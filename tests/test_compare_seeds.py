@@ -165,7 +165,7 @@ def test_size_presets_parse_and_apply():
     parse = build_parser().parse_args
     cpu = config_from_args(parse(["compare", "--adapter", "rpmnet", "--size", "cpu"]), matcher="imatcher")
     assert cpu.epochs == CPU["rpmnet"]["train"]["epochs"] and cpu.data_options.num_src == 128
-    assert cpu.matcher_config["feature_dim"] == 96 and cpu.data_options.synth_train_frames == 60
+    assert cpu.matcher_config["feature_dim"] == 96 and cpu.data_options.synth_test_frames == 25  # the paper's d
     assert cpu.data_options.normals  # RPMNet's
     quick = config_from_args(parse(["train", "--size", "quick"]))
     alias = config_from_args(parse(["train", "--quick"]))
@@ -174,10 +174,11 @@ def test_size_presets_parse_and_apply():
     assert set(SIZES) == {"quick", "cpu"} and SIZES["quick"] is QUICK
     for adapter in ("dcp", "rpmnet"):  # cpu sits between quick and the paper preset
         assert QUICK[adapter]["train"]["epochs"] < CPU[adapter]["train"]["epochs"] <= 30
-        assert 96 <= CPU[adapter]["train"]["matcher_config"]["feature_dim"] <= 128
-        assert CPU[adapter]["data"]["synth_train_frames"] > QUICK[adapter]["data"]["synth_train_frames"]
+        assert CPU[adapter]["data"]["synth_train_frames"] >= QUICK[adapter]["data"]["synth_train_frames"]
+        assert CPU[adapter]["data"]["synth_test_frames"] > QUICK[adapter]["data"]["synth_test_frames"]
     with pytest.raises(ValueError, match="--quick is --size quick"):
         config_from_args(parse(["train", "--quick", "--size", "cpu"]))
+    assert CPU["dcp"]["train"]["matcher_config"]["feature_dim"] == 256  # the paper's d per baseline
     with pytest.raises(SystemExit):
         parse(["train", "--size", "huge"])
     args = parse(["compare", "--seeds", "0", "1", "2"])

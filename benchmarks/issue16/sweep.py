@@ -47,6 +47,11 @@ CHANGES: dict[str, tuple[str, dict[str, Any], dict[str, Any], dict[str, Any], st
 EVAL_VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "select_dual_softmax": ("default", {"selection": "dual_softmax"},
                             "mutual top-1 and IR@n ranking on the tau-free dual softmax instead of S"),
+    "d256_native": ("d256", {"estimator": "native"},
+                    "d256, pose from the soft weighted Procrustes over all of S (estimator native)"),
+    "sinkhorn_native": ("sinkhorn", {"estimator": "native"},
+                        "sinkhorn, pose from the soft weighted Procrustes over all of S (estimator native)"),
+    "d256_mutual": ("d256", {"estimator": "mutual_top1"}, "d256, mutual top-1 + weighted Procrustes (explicit)"),
 }
 METRICS = (("ir", "IR (mutual top-1)", True), ("num_mutual", "mutual pairs", True), ("ir@250", "IR@250", True),
            ("ir@500", "IR@500", True), ("ir@1000", "IR@1000", True), ("rre", "RRE (deg)", False),
@@ -82,7 +87,7 @@ def _write_eval(folder: Path, cfg, bundle, net, name: str, seed: int, extra: dic
     from imatcher_core.experiments.train import load_adapter
 
     ev = evaluate(net, load_adapter(cfg.adapter), bundle.test, kind=bundle.kind, name=name, progress=False,
-                  length_unit_mm=bundle.length_unit_mm or 256.0, estimator=cfg.estimator, **extra)  # fmt: skip
+                  length_unit_mm=bundle.length_unit_mm or 256.0, **{"estimator": cfg.estimator, **extra})  # fmt: skip
     record = ev.to_dict()
     record.update(change=name, seed=seed, train_time_s=train_time_s, config=cfg.to_dict(),
                   val_pairs=len(bundle.test), train_pairs=len(bundle.train))  # fmt: skip
@@ -198,7 +203,7 @@ def report(args: argparse.Namespace) -> None:
         t = [r.get("train_time_s") for r in by_seed.values() if r.get("train_time_s")]
         train_s = f"{np.mean(t):.0f}" if t else "– (evaluation only)"
         lines.append(f"| {change} | {what.get(change, '')} | {len(by_seed)} | " + " | ".join(cells) + f" | {train_s} |")
-    for ref in ("default", "sinkhorn"):
+    for ref in args.refs:
         if ref not in data:
             continue
         lines += ["", f"### Paired effect against `{ref}` (same seed, same pairs): mean [95 % CI]", "",
@@ -254,6 +259,8 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("--adapter", default="dcp")
     q.add_argument("--root", default="runs/sweep16")
     q.add_argument("--out", default=None)
+    q.add_argument("--refs", nargs="+", default=["default", "sinkhorn"],
+                   help="runs to pair every other run against (same seed, same pairs)")
     args = p.parse_args(argv)
     if args.cmd == "run":
         run(args)

@@ -6,6 +6,7 @@ shared machine the CPU time is the better estimate of an unloaded 1-thread run; 
 it shorter.
 
     python benchmarks/sizes/time_epoch.py --size cpu --adapters dcp rpmnet
+    python benchmarks/sizes/time_epoch.py --size cpu --pairs 32 --matcher-d 256   # extra train options
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ def main() -> None:
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--pairs", type=int, default=None,
                     help="time only the first N training pairs and extrapolate to the epoch (on a slow machine)")
-    a = ap.parse_args()
+    a, extra = ap.parse_known_args()  # anything else goes to ``imatcher train`` (e.g. --matcher-d 256)
     torch.set_num_threads(1)
     print(f"load average before: {os.getloadavg()}, cores {os.cpu_count()}, torch threads 1", flush=True)
     print("| adapter | arm | train pairs | epoch wall (s) | epoch CPU (s) | epochs | CPU at the preset epochs (min) |")
@@ -38,7 +39,7 @@ def main() -> None:
     for adapter in a.adapters:
         for matcher in ("sinkhorn", "imatcher"):
             argv = ["train", "--adapter", adapter, "--matcher", matcher, "--size", a.size, "--threads", "1",
-                    "--no-progress"] + (["--cache-dir", a.cache_dir] if a.cache_dir else [])
+                    "--no-progress", *extra] + (["--cache-dir", a.cache_dir] if a.cache_dir else [])
             cfg = config_from_args(build_parser().parse_args(argv))
             epochs = cfg.epochs
             bundle = resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)

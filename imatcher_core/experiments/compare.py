@@ -9,7 +9,7 @@ previous run's ``model.pt``; an interrupted run resumes) and evaluated with
 
 Without ``--data`` the built-in synthetic TUD-L-style set is used (generated once into the cache).
 ``--size quick`` (alias ``--quick``) shrinks clouds, set and epochs to finish in minutes on 2 CPU
-cores, ``--size cpu`` is a larger CPU run (<= 15 min per arm on 2 cores; provisional values), see
+cores, ``--size cpu`` is a larger CPU run (<= 15 min per arm on 2 cores, the paper's d), see
 :data:`imatcher_core.experiments.train.SIZES`; without one the paper's preset is used (for GPUs).
 ``--ablation`` runs the paper's ablation rows (a)-(e) of the iMatcher next to the Sinkhorn.
 

@@ -51,6 +51,7 @@ METRICS: dict[str, list[tuple[str, str, bool | None, str]]] = {
     "tudl": [
         *_IR_COLUMNS,
         ("RRE", "RRE (°) ↓", False, "{:.2f}"),
+        ("RRE_median", "RRE median (°) ↓", False, "{:.2f}"),
         ("RTE_cm", "RTE (cm) ↓", False, "{:.2f}"),
         ("DR/mAP_R@5", "mAP 5°", True, "{:.2f}"),
         ("DR/mAP_R@10", "mAP 10°", True, "{:.2f}"),
@@ -67,6 +68,7 @@ METRICS: dict[str, list[tuple[str, str, bool | None, str]]] = {
     "mvp": [
         *_IR_COLUMNS,
         ("RRE", "RRE (°) ↓", False, "{:.2f}"),
+        ("RRE_median", "RRE median (°) ↓", False, "{:.2f}"),
         ("RTE", "RTE ↓", False, "{:.4f}"),
         ("L_RMSE", "L_RMSE ↓", False, "{:.4f}"),
         ("RR", "RR ↑", True, "{:.2f}"),

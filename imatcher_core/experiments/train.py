@@ -127,32 +127,31 @@ QUICK: dict[str, dict[str, Any]] = {
 }
 
 #: The ``--size cpu`` preset (the issue's "--preset cpu"), between ``quick`` (minutes) and the
-#: adapter's paper preset (GPUs): budgeted at <= 15 minutes of training per arm on 2 CPU cores.
-#: Against quick: 20 epochs (not 6), a third (DCP) / half (RPMNet) more synthetic training pairs
-#: (320 / 240), 100 test pairs (not 60), d = 96 (DCP also 96-wide embeddings, not 64).
-#: PROVISIONAL: sized for run time only; the values are to be chosen on the validation split
-#: (``--eval-split val``) by the issue-16 sweep, never on the test pairs.
+#: adapter's paper preset (GPUs): <= 15 minutes of training per arm on 2 CPU cores. Against quick:
+#: the paper's matcher width (Table "Training parameters": d = 256 for DCP, where quick uses 64;
+#: RPMNet's d = 96 as in quick), more epochs (DCP 10, RPMNet 15; quick 6) and 100 test pairs (not
+#: 60); the same training set and backbones.
 #:
-#: Measured (``benchmarks/sizes/time_epoch.py --pairs 64``, 1 thread, 64 timed pairs scaled to the
-#: epoch, overheads included; machine shared, load average 8-12 on 2 cores, so wall times are
-#: meaningless and the process CPU time is used), CPU seconds per epoch, Sinkhorn / iMatcher arm:
-#: cpu DCP 108 / 95, RPMNet 97 / 108; quick DCP 64 / 55, RPMNet 58 / 68. The quick compare's
-#: known quiet-machine wall time (6.7 min per adapter with ``--threads 1``, both arms, data and
-#: evaluation: <= 33.5 s per arm-epoch; both cores: ~0.67 of that, from the ablation run) calibrates
-#: these: <= 0.57 quiet 1-thread seconds per measured CPU second, so the cpu preset needs <= 62 s
-#: per epoch with 1 thread, ~41 s with both cores: <= 14 min per arm for 20 epochs on 2 cores
-#: (DCP Sinkhorn, the slowest; ~20 min with ``--threads 1``). Evaluation (100 pairs) comes on top.
+#: How it was chosen. DCP's width on the validation split (``--eval-split val``, the issue-16 sweep,
+#: ``benchmarks/issue16/effects_dcp.md``): d = 256 against quick's 64 raised every IR budget
+#: significantly over 3 seeds (IR@250 +0.060, IR@500 +0.048, IR@1000 +0.036); no other change did.
+#: RPMNet at d = 256 also did better on one validation seed (``effects_rpmnet.md``), but the paper
+#: gives RPMNet d = 96, so that stays and d = 256 is an option (``--matcher-d 256``). Epochs are what
+#: the budget leaves: with 1 quiet thread (``benchmarks/sizes/time_epoch.py --size cpu``) the
+#: iMatcher arm is the slower one, ~95 s per DCP epoch at d = 256 and ~60 s per RPMNet epoch at
+#: d = 96, so 10 / 15 epochs are ~16 / ~15 min with 1 thread, less with both cores. Longer training
+#: (the sweep's ``epochs30``) was not measured on the validation split.
 CPU: dict[str, dict[str, Any]] = {
     "dcp": {
-        "train": {"epochs": 20, "batch_size": 8, "model_overrides": {"emb_dims": 96},
-                  "matcher_config": {"feature_dim": 96, "k": 12}},
-        "data": {"num_src": 192, "synth_train_frames": 80, "synth_test_frames": 25,
+        "train": {"epochs": 10, "batch_size": 8, "model_overrides": {"emb_dims": 64},
+                  "matcher_config": {"feature_dim": 256, "k": 12}},
+        "data": {"num_src": 192, "synth_train_frames": 60, "synth_test_frames": 25,
                  "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
     },
     "rpmnet": {
-        "train": {"epochs": 20, "batch_size": 8, "model_overrides": {"num_neighbors": 32},
+        "train": {"epochs": 15, "batch_size": 8, "model_overrides": {"num_neighbors": 32},
                   "matcher_config": {"feature_dim": 96, "k": 12}},
-        "data": {"num_src": 128, "num_tgt": 256, "synth_train_frames": 60, "synth_test_frames": 25,
+        "data": {"num_src": 128, "num_tgt": 256, "synth_train_frames": 40, "synth_test_frames": 25,
                  "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
     },
 }
@@ -1113,7 +1112,8 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                    help="load these backbone weights (strict=False: the matcher's are expected to be missing)")
     g.add_argument("--size", choices=sorted(SIZES), default=None,
                    help="size preset (see SIZES): quick (a CPU run in minutes) or cpu (<= 15 min per arm on 2 cores, "
-                   "provisional); the issue's '--preset cpu' is '--size cpu' (--preset is the paper table row)")
+                   "the paper's d, more epochs); the issue's '--preset cpu' is '--size cpu' "
+                   "(--preset is the paper table row)")
     g.add_argument("--quick", action="store_true", help="the same as --size quick")
     g.add_argument("--epochs", type=_POS, default=None)
     g.add_argument("--batch-size", type=_POS, default=None, help="per process")
