@@ -10,20 +10,7 @@ import pytest
 
 from imatcher_core.experiments import checkpoint as ck
 from imatcher_core.experiments import datasets
-
-
-def tiny(cache, out, **kw):
-    """A training run of seconds (as in test_train)."""
-    from imatcher_core.experiments.datasets import DataOptions
-    from imatcher_core.experiments.train import TrainConfig
-
-    opts = DataOptions(num_src=32, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120),
-                       max_rotation_deg=30.0)  # fmt: skip
-    base = dict(adapter="dcp", matcher="imatcher", data_options=opts, epochs=2, batch_size=4,
-                model_overrides={"emb_dims": 16}, matcher_config={"feature_dim": 16, "k": 4},
-                out_dir=str(out), cache_dir=str(cache), progress=False)  # fmt: skip
-    base.update(kw)
-    return TrainConfig(**base)
+from imatcher_core.plugin.testing import tiny_train_config as tiny
 
 
 def test_remove_stale_temporaries_only_touches_its_own_pattern(tmp_path):

@@ -12,7 +12,6 @@ import torch
 from imatcher_core.experiments.cli import build_parser
 from imatcher_core.experiments.datasets import DataOptions, resolve_data
 from imatcher_core.experiments.train import (
-    TrainConfig,
     _TrainStep,
     build_patched_model,
     collate_pairs,
@@ -24,6 +23,7 @@ from imatcher_core.experiments.train import (
     train,
 )
 from imatcher_core.plugin.testing import hide_cuda
+from imatcher_core.plugin.testing import tiny_train_config as tiny
 
 pytest.importorskip("learning3d")
 
@@ -33,14 +33,6 @@ def cache(tmp_path_factory):
     return tmp_path_factory.mktemp("imatcher-cache")
 
 
-def tiny(cache, out, **kw) -> TrainConfig:
-    opts = DataOptions(num_src=32, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120),
-                       max_rotation_deg=30.0)  # fmt: skip
-    base = dict(adapter="dcp", matcher="imatcher", data_options=opts, epochs=2, batch_size=4,
-                model_overrides={"emb_dims": 16}, matcher_config={"feature_dim": 16, "k": 4},
-                out_dir=str(out), cache_dir=str(cache), progress=False)  # fmt: skip
-    base.update(kw)
-    return TrainConfig(**base)
 
 
 def _states_equal(a: dict, b: dict) -> bool:
