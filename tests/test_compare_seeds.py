@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -241,10 +242,13 @@ def test_two_seeds_end_to_end(tmp_path):
     assert all(src.startswith("reused") for src in sources)
     assert [r.summary["RRE"] for r in again.results] == [r.summary["RRE"] for r in res.results]
 
-    # --load-dir per seed; a single-seed folder serves its own seed; a seed not there is trained
-    loaded = compare(base, seeds=[3, 0], out_dir=tmp_path / "loaded", load_dir=out, plots=False)
+    # --load-dir per seed; a single-seed folder serves its own seed; a seed not there is trained.
+    # The header gives the epochs the loaded models were trained with, not the command line's.
+    loaded = compare(replace(base, epochs=7), seeds=[3, 0], out_dir=tmp_path / "loaded", load_dir=out, plots=False)
+    assert "epochs 1," in (tmp_path / "loaded" / "table.md").read_text()
     for s in (3, 0):
         runs = loaded.record["per_seed"][str(s)]["runs"]
+        assert all(r["trained_config"]["epochs"] == 1 and r["config"]["epochs"] == 7 for r in runs)
         assert [r["source"] for r in runs] == [str(out / f"seed-{s}" / "train" / v / "model.pt")
                                                for v in ("sinkhorn", "imatcher")]  # fmt: skip
         assert [r.summary["RRE"] for r in loaded.per_seed[s].results] == [r.summary["RRE"]

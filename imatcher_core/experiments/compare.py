@@ -224,7 +224,7 @@ def _header(base: TrainConfig, adapter: Any, data: dict[str, Any], results: list
         f"**{base.adapter.upper()}: Sinkhorn vs iMatcher** — data `{data['spec']}` "
         f"({data['train_pairs']} train / {data['test_pairs']} {split} pairs), "
         f"{f'size preset `{size}`' if size else 'paper preset (no --size)'}, {seed_text}, "
-        f"epochs {runs[0]['config']['epochs'] or adapter.PRESETS[base.preset].epochs}, "
+        f"epochs {(runs[0]['trained_config'] or runs[0]['config'])['epochs'] or adapter.PRESETS[base.preset].epochs}, "
         f"IR radius {results[0].settings['ir_threshold']}, "
         f"pose estimators ({'--estimator ' + base.estimator}): "
         + "; ".join(f"{r.name}: {r.settings['estimator_label']}" for r in results) + ", "
@@ -346,10 +346,13 @@ def _compare_seed(
             _, fingerprint = build_patched_model(cfg)
             history: list[dict[str, Any]] = []
             source = str(loaded)
+            saved = loaded.parent / "config.json"  # the configuration it was trained with
+            trained_config = json.loads(saved.read_text()).get("config") if saved.exists() else None
         else:
             res = train(cfg, data=bundle)
             net, fingerprint, history = res.model, res.backbone_fingerprint, res.history
             source = "trained" if res.epochs_run else f"reused {out / 'train' / slug / 'model.pt'}"
+            trained_config = cfg.to_dict()
         train_s = time.time() - t_train
         fingerprints[label] = fingerprint
         print(f"[compare] {label}: {source} in {train_s:.0f}s; evaluating", flush=True)
@@ -361,6 +364,7 @@ def _compare_seed(
         runs.append({"label": label, "config": cfg.to_dict(), "source": source, "train_time_s": round(train_s, 2),
                      "estimator": ev.settings["estimator"], "estimator_label": ev.settings["estimator_label"],
                      "selection": ev.settings["selection"], "budget_ranking": ev.settings["budget_ranking"],
+                     "trained_config": trained_config,
                      "train_history": history, "backbone_fingerprint": fingerprint,
                      "trainable_parameters": sum(p.numel() for p in net.parameters() if p.requires_grad)})  # fmt: skip
         del net

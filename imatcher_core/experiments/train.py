@@ -103,12 +103,15 @@ __all__ = [
 
 
 #: The ``--quick`` preset: small clouds, a small synthetic TUD-L set and few epochs, so that a full
-#: Sinkhorn-vs-iMatcher comparison finishes in minutes on 2 CPU cores. Chosen for run time only
-#: (never tuned on the test pairs). Per adapter: TrainConfig / DataOptions overrides.
+#: Sinkhorn-vs-iMatcher comparison finishes in minutes on 2 CPU cores. Sized for run time (never
+#: tuned on the test pairs), except the matcher width: the paper's d (256 for DCP, 96 for RPMNet),
+#: since DCP's d = 64 (a run-time choice until 0.2) lost at every IR budget on the validation split
+#: (``benchmarks/issue16/effects_dcp.md``); LoGDesc keeps d = 64 for run time (the paper: 256; not
+#: measured on a validation split). Per adapter: TrainConfig / DataOptions overrides.
 QUICK: dict[str, dict[str, Any]] = {
     "dcp": {
         "train": {"epochs": 6, "batch_size": 8, "model_overrides": {"emb_dims": 64},
-                  "matcher_config": {"feature_dim": 64, "k": 12}},
+                  "matcher_config": {"feature_dim": 256, "k": 12}},
         "data": {"num_src": 192, "synth_train_frames": 60, "synth_test_frames": 15,
                  "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
     },
@@ -128,9 +131,8 @@ QUICK: dict[str, dict[str, Any]] = {
 
 #: The ``--size cpu`` preset (the issue's "--preset cpu"), between ``quick`` (minutes) and the
 #: adapter's paper preset (GPUs): <= 15 minutes of training per arm on 2 CPU cores. Against quick:
-#: the paper's matcher width (Table "Training parameters": d = 256 for DCP, where quick uses 64;
-#: RPMNet's d = 96 as in quick), more epochs (DCP 10, RPMNet 15; quick 6) and 100 test pairs (not
-#: 60); the same training set and backbones.
+#: more epochs (DCP 10, RPMNet 15; quick 6) and 100 test pairs (not 60); the same training set,
+#: backbones and the paper's matcher width (Table "Training parameters": DCP d = 256, RPMNet 96).
 #:
 #: How it was chosen. DCP's width on the validation split (``--eval-split val``, the issue-16 sweep,
 #: ``benchmarks/issue16/effects_dcp.md``): d = 256 against quick's 64 raised every IR budget
