@@ -17,6 +17,12 @@ small-op counts weigh a little more than without it; the printed wall time is un
 
     python benchmarks/issue19/profile_breakdown.py matcher --points 256 --dim 256 --threads 1
     python benchmarks/issue19/profile_breakdown.py dense --patches 64 --points 64 --threads 1
+
+The first line also times the Sinkhorn arm the issue-19 targets compare with (``matcher``: the
+100-iteration log-domain OT with its score GEMM, as ``imatcher bench``; ``dense``: the einsum
+scores + ``LearnableLogOptimalTransport(100)``, as ``bench_dense_matching.py``), interleaved with
+the iMatcher calls, and prints the **GEMM floor**: the iMatcher's profiled GEMM self time over the
+Sinkhorn arm's wall time, the ratio that no change outside the GEMMs can go below.
 """
 
 from __future__ import annotations
@@ -89,6 +95,39 @@ def dense_workload(args: argparse.Namespace) -> Callable[[], object]:
     return lambda: imatcher_dense_matching(matcher, ref, src, ref_f, src_f, ref_m, src_m)
 
 
+def matcher_reference(args: argparse.Namespace) -> Callable[[], object]:
+    """The 100-iteration log-domain OT on the same features, with its score GEMM (``imatcher bench``'s arm)."""
+    from imatcher_core.sinkhorn import log_optimal_transport
+
+    g = torch.Generator().manual_seed(0)
+    b, m, d = args.batch, args.points, args.dim
+    fs, ft = torch.randn(b, m, d, generator=g), torch.randn(b, m, d, generator=g)
+    bin_score = torch.tensor(1.0)
+    return lambda: log_optimal_transport(fs @ ft.transpose(1, 2) / d**0.5, bin_score, 100)
+
+
+def dense_reference(args: argparse.Namespace) -> Callable[[], object]:
+    """GeoTransformer's own dense stage: einsum scores / sqrt(C) + ``LearnableLogOptimalTransport(100)``."""
+    import math
+
+    from imatcher_geotransformer import sinkhorn_dense_matching
+
+    from imatcher_core.sinkhorn import LearnableLogOptimalTransport
+
+    g = torch.Generator().manual_seed(0)
+    p, k, c = args.patches, args.points, 256
+    ref_f, src_f = torch.randn(p, k, c, generator=g), torch.randn(p, k, c, generator=g)
+    ref_m, src_m = torch.rand(p, k, generator=g) > 0.1, torch.rand(p, k, generator=g) > 0.1
+    ref_m[:, 0] = src_m[:, 0] = True
+    ot = LearnableLogOptimalTransport(100).eval()
+
+    def run() -> object:
+        scores = torch.einsum("bnd,bmd->bnm", ref_f, src_f) / math.sqrt(c)
+        return sinkhorn_dense_matching(ot, scores, ref_m, src_m)
+
+    return run
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("workload", choices=["matcher", "dense"])
@@ -103,13 +142,15 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_float32_matmul_precision(args.matmul_precision)
     use_allocator(args.allocator, args.threads)
     fn = (matcher_workload if args.workload == "matcher" else dense_workload)(args)
+    ref = (matcher_reference if args.workload == "matcher" else dense_reference)(args)
     with torch.no_grad():
-        fn()
-        walls = []
-        for _ in range(args.calls):
-            start = time.perf_counter()
-            fn()
-            walls.append((time.perf_counter() - start) * 1e3)
+        fn(), ref()
+        walls, ref_walls = [], []
+        for _ in range(args.calls):  # interleaved: drift on a shared machine hits both arms alike
+            for f, out in ((fn, walls), (ref, ref_walls)):
+                start = time.perf_counter()
+                f()
+                out.append((time.perf_counter() - start) * 1e3)
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             for _ in range(args.calls):
                 fn()
@@ -123,6 +164,11 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{args.workload}: wall {statistics.median(walls):.1f} ms per call (median of {args.calls}, unprofiled), "
           f"threads {torch.get_num_threads()}, profiled self time {total / 1e3 / args.calls:.1f} ms per call, "
           f"{sum(e.count for e in events) // args.calls} operator calls per call")
+    gemm = by_cat.get("GEMM", 0.0) / 1e3 / args.calls
+    ref_ms = statistics.median(ref_walls)
+    print(f"Sinkhorn arm: wall {ref_ms:.1f} ms per call (median, interleaved); iMatcher / Sinkhorn "
+          f"{statistics.median(walls) / ref_ms:.2f}x; GEMM floor (iMatcher GEMM self time / Sinkhorn wall) "
+          f"{gemm / ref_ms:.2f}x")
     print("| category | ms per call | share | operator calls per call |")
     print("|---|---:|---:|---:|")
     for cat, t in sorted(by_cat.items(), key=lambda kv: -kv[1]):
