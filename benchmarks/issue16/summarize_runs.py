@@ -1,0 +1,81 @@
+"""Issue 16's "done when" table from multi-seed ``imatcher compare`` folders.
+
+Reads each folder's ``results.json`` (``--seeds``, pooled over seeds and pairs) and prints one
+markdown row per run: the paired iMatcher − Sinkhorn differences at IR@250/500/1000 and RRE with
+their 95 % CIs (the two-level seeds × pairs bootstrap of ``report.seed_pair_bootstrap``), the
+mutual-top-1 IR of both arms and its relative change, the mutual pairs, the median RRE (per seed,
+then the mean over seeds) and the RTE, then the issue's three criteria, each "met" or not:
+
+* IR@250, IR@500 and IR@1000: iMatcher >= Sinkhorn (paired mean difference >= 0; its CI is given);
+* mutual-top-1 IR at least 15 % higher (ratio of the means over seeds);
+* RRE: the paired 95 % CI below zero.
+
+    python benchmarks/issue16/summarize_runs.py "DCP, synthetic=runs/final16/dcp" \\
+        "DCP, real models=runs/final16/dcp-real" --out benchmarks/issue16/cpu_preset_summary.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def _diff(paired: dict[str, Any], key: str, digits: int = 3) -> str:
+    p = paired[key]
+    verdict = "" if p["significant"] else " n.s."
+    return f"{p['mean_diff']:+.{digits}f} [{p['ci_low']:+.{digits}f}, {p['ci_high']:+.{digits}f}]{verdict}"
+
+
+def row(label: str, folder: Path) -> tuple[str, list[bool]]:
+    """The markdown row of one multi-seed compare folder, and its three criteria (met or not)."""
+    rec = json.loads((folder / "results.json").read_text())
+    if "pooled" not in rec:
+        raise SystemExit(f"{folder} is a single-seed compare folder; this table wants --seeds")
+    summary, paired = rec["pooled"]["summary"], rec["pooled"]["paired"]["iMatcher"]
+    sink, imat = summary["Sinkhorn"], summary["iMatcher"]
+    ir_s, ir_i = sink["IR"]["mean"], imat["IR"]["mean"]
+    budgets_met = all(paired[f"ir@{n}"]["mean_diff"] >= 0 for n in (250, 500, 1000))
+    ir_met = ir_i >= 1.15 * ir_s
+    rre_met = paired["rre"]["ci_high"] < 0
+    estimator = rec.get("estimator_option", "default")
+    cells = [
+        label, str(len(rec["seeds"])), estimator,
+        *(_diff(paired, f"ir@{n}") for n in (250, 500, 1000)),
+        f"{ir_s:.3f} → {ir_i:.3f} ({100 * (ir_i / ir_s - 1):+.0f} %)",
+        f"{sink['num_mutual']['mean']:.1f} / {imat['num_mutual']['mean']:.1f}",
+        _diff(paired, "rre", 2),
+        f"{sink['RRE_median']['mean']:.2f} / {imat['RRE_median']['mean']:.2f}",
+        _diff(paired, "tudl_trans_cm", 2) if "tudl_trans_cm" in paired else "–",
+        " ".join("met" if ok else "**not met**" for ok in (budgets_met, ir_met, rre_met)),
+    ]  # fmt: skip
+    return "| " + " | ".join(cells) + " |", [budgets_met, ir_met, rre_met]
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Print (and optionally write) the table for ``LABEL=FOLDER`` arguments."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", metavar="LABEL=FOLDER")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    lines = [
+        "| run | seeds | pose (--estimator) | IR@250 diff [95 % CI] | IR@500 diff | IR@1000 diff | IR (mutual top-1) "
+        "Sinkhorn → iMatcher | mutual pairs S / I | RRE diff (°) | median RRE (°) S / I | RTE diff (cm) | "
+        "criteria: budgets, IR +15 %, RRE CI < 0 |",
+        "|---|---:|---|---|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for spec in args.runs:
+        label, _, folder = spec.partition("=")
+        lines.append(row(label, Path(folder))[0])
+    lines += ["", "Differences are iMatcher − Sinkhorn on the same test pairs, pooled over seeds and pairs; "
+              "n.s.: the 95 % interval spans zero. Median RRE: the median over a seed's pairs, then the mean "
+              "over seeds."]  # fmt: skip
+    text = "\n".join(lines) + "\n"
+    if args.out:
+        Path(args.out).write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
