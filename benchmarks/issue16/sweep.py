@@ -52,6 +52,8 @@ EVAL_VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "sinkhorn_native": ("sinkhorn", {"estimator": "native"},
                         "sinkhorn, pose from the soft weighted Procrustes over all of S (estimator native)"),
     "d256_mutual": ("d256", {"estimator": "mutual_top1"}, "d256, mutual top-1 + weighted Procrustes (explicit)"),
+    "default_native": ("default", {"estimator": "native"},
+                       "default, pose from the soft weighted Procrustes over all of S (estimator native)"),
 }
 METRICS = (("ir", "IR (mutual top-1)", True), ("num_mutual", "mutual pairs", True), ("ir@250", "IR@250", True),
            ("ir@500", "IR@500", True), ("ir@1000", "IR@1000", True), ("rre", "RRE (deg)", False),
