@@ -12,6 +12,10 @@ then the mean over seeds) and the RTE, then the issue's three criteria, each "me
 
     python benchmarks/issue16/summarize_runs.py "DCP, synthetic=runs/final16/dcp" \\
         "DCP, real models=runs/final16/dcp-real" --out benchmarks/issue16/cpu_preset_summary.md
+
+``--cross LABEL=A:B`` adds a row pairing the iMatcher arm of folder ``A`` with the Sinkhorn arm of
+folder ``B`` (the same trainings evaluated twice, e.g. each arm under its own best pose estimator);
+the two folders must hold the same seeds and test pairs.
 """
 
 from __future__ import annotations
@@ -53,10 +57,48 @@ def row(label: str, folder: Path) -> tuple[str, list[bool]]:
     return "| " + " | ".join(cells) + " |", [budgets_met, ir_met, rre_met]
 
 
+def _per_seed(folder: Path, arm: str) -> dict[str, dict[str, Any]]:
+    rec = json.loads((folder / "results.json").read_text())
+    return {s: next(r for r in v["results"] if r["name"] == arm) for s, v in rec["per_seed"].items()}
+
+
+def cross_row(label: str, imatcher_folder: Path, sinkhorn_folder: Path) -> str:
+    """A row pairing the iMatcher of one folder with the Sinkhorn of another (same seeds and pairs)."""
+    import numpy as np
+
+    from imatcher_core.experiments.report import seed_pair_bootstrap
+
+    new, base = _per_seed(imatcher_folder, "iMatcher"), _per_seed(sinkhorn_folder, "Sinkhorn")
+    if set(new) != set(base):
+        raise SystemExit(f"{imatcher_folder} and {sinkhorn_folder} hold different seeds")
+
+    def diff(key: str, digits: int) -> str:
+        d = [np.array(new[s]["per_pair"][key], dtype=float) - np.array(base[s]["per_pair"][key], dtype=float)
+             for s in sorted(new)]  # fmt: skip
+        r = seed_pair_bootstrap(d)
+        ns = "" if r["lo"] > 0 or r["hi"] < 0 else " n.s."
+        return f"{r['mean']:+.{digits}f} [{r['lo']:+.{digits}f}, {r['hi']:+.{digits}f}]{ns}", r["hi"] < 0
+
+    def mean(arms: dict[str, dict[str, Any]], key: str) -> float:
+        return float(np.mean([a["summary"][key] for a in arms.values()]))
+
+    rre, rre_met = diff("rre", 2)
+    estimators = f"iMatcher {new[next(iter(new))]['settings']['estimator']}, Sinkhorn " \
+                 f"{base[next(iter(base))]['settings']['estimator']}"  # fmt: skip
+    ir_s, ir_i = mean(base, "IR"), mean(new, "IR")
+    cells = [label, str(len(new)), estimators, *(diff(f"ir@{n}", 3)[0] for n in (250, 500, 1000)),
+             f"{ir_s:.3f} → {ir_i:.3f} ({100 * (ir_i / ir_s - 1):+.0f} %)",
+             f"{mean(base, 'num_mutual'):.1f} / {mean(new, 'num_mutual'):.1f}", rre,
+             f"{mean(base, 'RRE_median'):.2f} / {mean(new, 'RRE_median'):.2f}", diff("tudl_trans_cm", 2)[0],
+             "RRE CI < 0: " + ("met" if rre_met else "**not met**")]  # fmt: skip
+    return "| " + " | ".join(cells) + " |"
+
+
 def main(argv: list[str] | None = None) -> None:
     """Print (and optionally write) the table for ``LABEL=FOLDER`` arguments."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", metavar="LABEL=FOLDER")
+    ap.add_argument("--cross", nargs="*", default=[], metavar="LABEL=IMATCHER_FOLDER:SINKHORN_FOLDER")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     lines = [
@@ -68,6 +110,10 @@ def main(argv: list[str] | None = None) -> None:
     for spec in args.runs:
         label, _, folder = spec.partition("=")
         lines.append(row(label, Path(folder))[0])
+    for spec in args.cross:
+        label, _, folders = spec.partition("=")
+        a, _, b = folders.partition(":")
+        lines.append(cross_row(label, Path(a), Path(b)))
     lines += ["", "Differences are iMatcher − Sinkhorn on the same test pairs, pooled over seeds and pairs; "
               "n.s.: the 95 % interval spans zero. Median RRE: the median over a seed's pairs, then the mean "
               "over seeds."]  # fmt: skip
