@@ -12,7 +12,7 @@ from torch import nn
 
 from imatcher_core.experiments import checkpoint as ck
 from imatcher_core.experiments.checkpoint import CheckpointError, CheckpointWriteError
-from imatcher_core.plugin.testing import tiny_train_config as tiny
+from imatcher_core.experiments.testing import tiny_train_config as tiny
 
 
 def _model(seed: int = 0) -> nn.Module:

@@ -8,8 +8,8 @@ from collections import Counter
 
 import pytest
 
+from imatcher_core.experiments.testing import tiny_train_config as tiny
 from imatcher_core.experiments.train import reconcile_log
-from imatcher_core.plugin.testing import tiny_train_config as tiny
 
 
 def _rec(epoch: int, loss: float = 1.0) -> str:

@@ -10,7 +10,7 @@ import pytest
 
 from imatcher_core.experiments import checkpoint as ck
 from imatcher_core.experiments import datasets
-from imatcher_core.plugin.testing import tiny_train_config as tiny
+from imatcher_core.experiments.testing import tiny_train_config as tiny
 
 
 def test_remove_stale_temporaries_only_touches_its_own_pattern(tmp_path):

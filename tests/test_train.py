@@ -11,6 +11,7 @@ import torch
 
 from imatcher_core.experiments.cli import build_parser
 from imatcher_core.experiments.datasets import DataOptions, resolve_data
+from imatcher_core.experiments.testing import tiny_train_config as tiny
 from imatcher_core.experiments.train import (
     _TrainStep,
     build_patched_model,
@@ -23,7 +24,6 @@ from imatcher_core.experiments.train import (
     train,
 )
 from imatcher_core.plugin.testing import hide_cuda
-from imatcher_core.plugin.testing import tiny_train_config as tiny
 
 pytest.importorskip("learning3d")
 
