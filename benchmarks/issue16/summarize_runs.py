@@ -26,14 +26,19 @@ from pathlib import Path
 from typing import Any
 
 
+def _ci(mean: float, lo: float, hi: float, digits: int) -> str:
+    """``mean [lo, hi]``, with " n.s." when the interval spans zero."""
+    ns = "" if lo > 0 or hi < 0 else " n.s."
+    return f"{mean:+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}]{ns}"
+
+
 def _diff(paired: dict[str, Any], key: str, digits: int = 3) -> str:
     p = paired[key]
-    verdict = "" if p["significant"] else " n.s."
-    return f"{p['mean_diff']:+.{digits}f} [{p['ci_low']:+.{digits}f}, {p['ci_high']:+.{digits}f}]{verdict}"
+    return _ci(p["mean_diff"], p["ci_low"], p["ci_high"], digits)
 
 
-def row(label: str, folder: Path) -> tuple[str, list[bool]]:
-    """The markdown row of one multi-seed compare folder, and its three criteria (met or not)."""
+def row(label: str, folder: Path) -> str:
+    """The markdown row of one multi-seed compare folder, with its three criteria (met or not)."""
     rec = json.loads((folder / "results.json").read_text())
     if "pooled" not in rec:
         raise SystemExit(f"{folder} is a single-seed compare folder; this table wants --seeds")
@@ -54,7 +59,7 @@ def row(label: str, folder: Path) -> tuple[str, list[bool]]:
         _diff(paired, "tudl_trans_cm", 2) if "tudl_trans_cm" in paired else "–",
         " ".join("met" if ok else "**not met**" for ok in (budgets_met, ir_met, rre_met)),
     ]  # fmt: skip
-    return "| " + " | ".join(cells) + " |", [budgets_met, ir_met, rre_met]
+    return "| " + " | ".join(cells) + " |"
 
 
 def _per_seed(folder: Path, arm: str) -> dict[str, dict[str, Any]]:
@@ -76,8 +81,7 @@ def cross_row(label: str, imatcher_folder: Path, sinkhorn_folder: Path) -> str:
         d = [np.array(new[s]["per_pair"][key], dtype=float) - np.array(base[s]["per_pair"][key], dtype=float)
              for s in sorted(new)]  # fmt: skip
         r = seed_pair_bootstrap(d)
-        ns = "" if r["lo"] > 0 or r["hi"] < 0 else " n.s."
-        return f"{r['mean']:+.{digits}f} [{r['lo']:+.{digits}f}, {r['hi']:+.{digits}f}]{ns}", r["hi"] < 0
+        return _ci(r["mean"], r["lo"], r["hi"], digits), r["hi"] < 0
 
     def mean(arms: dict[str, dict[str, Any]], key: str) -> float:
         return float(np.mean([a["summary"][key] for a in arms.values()]))
@@ -109,7 +113,7 @@ def main(argv: list[str] | None = None) -> None:
     ]  # fmt: skip
     for spec in args.runs:
         label, _, folder = spec.partition("=")
-        lines.append(row(label, Path(folder))[0])
+        lines.append(row(label, Path(folder)))
     for spec in args.cross:
         label, _, folders = spec.partition("=")
         a, _, b = folders.partition(":")

@@ -51,7 +51,6 @@ EVAL_VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
                     "d256, pose from the soft weighted Procrustes over all of S (estimator native)"),
     "sinkhorn_native": ("sinkhorn", {"estimator": "native"},
                         "sinkhorn, pose from the soft weighted Procrustes over all of S (estimator native)"),
-    "d256_mutual": ("d256", {"estimator": "mutual_top1"}, "d256, mutual top-1 + weighted Procrustes (explicit)"),
     "default_native": ("default", {"estimator": "native"},
                        "default, pose from the soft weighted Procrustes over all of S (estimator native)"),
 }

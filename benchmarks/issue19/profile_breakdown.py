@@ -70,19 +70,32 @@ def category(name: str) -> str:
     return "other"
 
 
-def matcher_workload(args: argparse.Namespace) -> Callable[[], object]:
-    """One IMatcher forward on random clouds of the requested size."""
+Workload = tuple[Callable[[], object], Callable[[], object]]  # (iMatcher call, Sinkhorn-arm call)
+
+
+def matcher_workload(args: argparse.Namespace) -> Workload:
+    """One IMatcher forward on random clouds of the requested size, and the 100-iteration log-domain
+    OT on the same features with its score GEMM (``imatcher bench``'s arm)."""
+    from imatcher_core.sinkhorn import log_optimal_transport
+
     g = torch.Generator().manual_seed(0)
     b, m, d = args.batch, args.points, args.dim
     src, tgt = torch.randn(b, m, 3, generator=g), torch.randn(b, m, 3, generator=g)
     fs, ft = torch.randn(b, m, d, generator=g), torch.randn(b, m, d, generator=g)
     matcher = IMatcher(IMatcherConfig(feature_dim=d, k=12)).eval()
-    return lambda: matcher(src, tgt, fs, ft)
+    bin_score = torch.tensor(1.0)
+    return (lambda: matcher(src, tgt, fs, ft),
+            lambda: log_optimal_transport(fs @ ft.transpose(1, 2) / d**0.5, bin_score, 100))  # fmt: skip
 
 
-def dense_workload(args: argparse.Namespace) -> Callable[[], object]:
-    """GeoTransformer's dense stage on random patches (the inputs of ``bench_dense_matching.py``)."""
-    from imatcher_geotransformer import imatcher_dense_matching
+def dense_workload(args: argparse.Namespace) -> Workload:
+    """GeoTransformer's dense stage on random patches (the inputs of ``bench_dense_matching.py``), with
+    iMatcher and with its own einsum scores / sqrt(C) + ``LearnableLogOptimalTransport(100)``."""
+    import math
+
+    from imatcher_geotransformer import imatcher_dense_matching, sinkhorn_dense_matching
+
+    from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 
     g = torch.Generator().manual_seed(0)
     p, k, c = args.patches, args.points, 256
@@ -92,40 +105,13 @@ def dense_workload(args: argparse.Namespace) -> Callable[[], object]:
     ref_m[:, 0] = src_m[:, 0] = True
     cfg = IMatcherConfig.preset("kitti" if k >= 128 else "3dmatch", input_dim=c)
     matcher = IMatcher(cfg).eval()
-    return lambda: imatcher_dense_matching(matcher, ref, src, ref_f, src_f, ref_m, src_m)
-
-
-def matcher_reference(args: argparse.Namespace) -> Callable[[], object]:
-    """The 100-iteration log-domain OT on the same features, with its score GEMM (``imatcher bench``'s arm)."""
-    from imatcher_core.sinkhorn import log_optimal_transport
-
-    g = torch.Generator().manual_seed(0)
-    b, m, d = args.batch, args.points, args.dim
-    fs, ft = torch.randn(b, m, d, generator=g), torch.randn(b, m, d, generator=g)
-    bin_score = torch.tensor(1.0)
-    return lambda: log_optimal_transport(fs @ ft.transpose(1, 2) / d**0.5, bin_score, 100)
-
-
-def dense_reference(args: argparse.Namespace) -> Callable[[], object]:
-    """GeoTransformer's own dense stage: einsum scores / sqrt(C) + ``LearnableLogOptimalTransport(100)``."""
-    import math
-
-    from imatcher_geotransformer import sinkhorn_dense_matching
-
-    from imatcher_core.sinkhorn import LearnableLogOptimalTransport
-
-    g = torch.Generator().manual_seed(0)
-    p, k, c = args.patches, args.points, 256
-    ref_f, src_f = torch.randn(p, k, c, generator=g), torch.randn(p, k, c, generator=g)
-    ref_m, src_m = torch.rand(p, k, generator=g) > 0.1, torch.rand(p, k, generator=g) > 0.1
-    ref_m[:, 0] = src_m[:, 0] = True
     ot = LearnableLogOptimalTransport(100).eval()
 
-    def run() -> object:
+    def sinkhorn() -> object:
         scores = torch.einsum("bnd,bmd->bnm", ref_f, src_f) / math.sqrt(c)
         return sinkhorn_dense_matching(ot, scores, ref_m, src_m)
 
-    return run
+    return lambda: imatcher_dense_matching(matcher, ref, src, ref_f, src_f, ref_m, src_m), sinkhorn
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -141,8 +127,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     torch.set_float32_matmul_precision(args.matmul_precision)
     use_allocator(args.allocator, args.threads)
-    fn = (matcher_workload if args.workload == "matcher" else dense_workload)(args)
-    ref = (matcher_reference if args.workload == "matcher" else dense_reference)(args)
+    fn, ref = (matcher_workload if args.workload == "matcher" else dense_workload)(args)
     with torch.no_grad():
         fn(), ref()
         walls, ref_walls = [], []
