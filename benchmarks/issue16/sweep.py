@@ -59,13 +59,21 @@ METRICS = (("ir", "IR (mutual top-1)", True), ("num_mutual", "mutual pairs", Tru
            ("rte", "RTE (units)", False))  # fmt: skip
 
 
+#: The sweep's base matcher width per adapter: the quick preset's as it was when the sweep began. The quick
+#: preset's DCP width has since moved to the paper's d = 256 (this sweep's ``d256`` row chose it); pinning
+#: the base keeps every row of one sweep on one baseline, so later seeds pair with the earlier ones.
+BASE_MATCHER_D = {"dcp": 64, "rpmnet": 96}
+
+
 def _base_config(adapter: str, seed: int, threads: int):
     from imatcher_core.experiments.cli import build_parser
     from imatcher_core.experiments.train import config_from_args
 
-    args = build_parser().parse_args(["train", "--adapter", adapter, "--quick", "--eval-split", "val", "--seed",
-                                      str(seed), "--threads", str(threads), "--no-progress"])  # fmt: skip
-    return config_from_args(args)
+    argv = ["train", "--adapter", adapter, "--quick", "--eval-split", "val", "--seed", str(seed), "--threads",
+            str(threads), "--no-progress"]  # fmt: skip
+    if adapter in BASE_MATCHER_D:
+        argv += ["--matcher-d", str(BASE_MATCHER_D[adapter])]
+    return config_from_args(build_parser().parse_args(argv))
 
 
 def _config(adapter: str, change: str, seed: int, threads: int, out: Path, bundle):

@@ -985,7 +985,7 @@ def _end_epoch(run: _Run, epoch: int, t_epoch: float) -> None:
         "world_size": run.info.world_size,
         "matcher": run.cfg.matcher,
     }
-    bins = [float(layer.bin_score) for layer in matching_layers(run.net) if layer.bin_score is not None]
+    bins = [float(layer.bin_score.detach()) for layer in matching_layers(run.net) if layer.bin_score is not None]
     if bins:  # imatcher_dustbin="learned": the learned dustbin score after the epoch
         record["bin_score"] = bins[0]
     if run.info.is_main:
