@@ -38,6 +38,8 @@ CHANGES: dict[str, tuple[str, dict[str, Any], dict[str, Any], dict[str, Any], st
     "radius_half": ("imatcher", {"gap_threshold_scale": 0.5}, {}, {}, "GT-match radius of the gap loss x 0.5"),
     "radius_double": ("imatcher", {"gap_threshold_scale": 2.0}, {}, {}, "GT-match radius of the gap loss x 2"),
     "d256": ("imatcher", {}, {"feature_dim": 256}, {}, "matcher width d = 256 (quick: 64 DCP, 96 RPMNet)"),
+    "d256_radius_half": ("imatcher", {"gap_threshold_scale": 0.5}, {"feature_dim": 256}, {},
+                         "d256 with the GT-match radius of the gap loss x 0.5"),
     "epochs30": ("imatcher", {"epochs": 30}, {}, {}, "30 epochs instead of 6"),
     "sinkhorn_epochs30": ("sinkhorn", {"epochs": 30}, {}, {}, "Sinkhorn, 30 epochs instead of 6"),
     "dustbin_learned": ("imatcher", {"imatcher_dustbin": "learned"}, {}, {}, "gap loss with a learned bin score"),
