@@ -6,6 +6,8 @@
   unassigned mass ``log(1 - sum S)`` in a dustbin row and column.
 * :func:`learned_bin_log_scores`: the same layout with a learned scalar bin score instead (ours, an
   option: SuperGlue's dustbin score appended to ``log S``).
+* :func:`log_balanced_assignment`: one row-then-column normalisation of a soft assignment (ours, an
+  evaluation option: the selection ``"balanced"`` of :mod:`imatcher_core.plugin.layer`).
 
 Padded (masked) entries hold ``MASKED_LOG_SCORE = -1e12`` by convention, never ``-inf``.
 """
@@ -25,6 +27,7 @@ __all__ = [
     "DualSoftmax",
     "dual_softmax_normalisers",
     "learned_bin_log_scores",
+    "log_balanced_assignment",
     "log_dual_softmax",
     "log_dual_softmax_assignment",
     "masked_dual_softmax",
@@ -159,6 +162,42 @@ def log_dual_softmax_assignment(
         normalisers = masked_dual_softmax(initial_scores, src_mask, tgt_mask)
     logits, row_lse, col_lse, pair_mask = normalisers
     return log_dual_softmax(logits, row_lse - log_src_matchability, col_lse - log_tgt_matchability, pair_mask)
+
+
+def log_balanced_assignment(
+    log_scores: Tensor, src_mask: Tensor | None = None, tgt_mask: Tensor | None = None
+) -> Tensor:
+    """One Sinkhorn step on a soft assignment: ``log S`` normalised over each row, then over each column.
+
+    Ours, not the paper's (an evaluation option). The dual softmax of Eq. (imatcher_eq_softmax) has no
+    marginal constraint, so several rows can put their maximum on one "hub" column and share a
+    single mutual top-1 pair; one row-then-column normalisation spreads that mass before the mutual
+    top-1 selection (issue 16: it triples the mutual pairs of a trained iMatcher). Every valid
+    column of the result sums to 1 over the valid rows. It is monotone within each row and within
+    each column only up to the other axis' normaliser, so it changes which pairs are mutual.
+
+    Args:
+        log_scores: :math:`(B, M, N)` log of a soft assignment, finite (``MASKED_LOG_SCORE`` for zeros).
+        src_mask: :math:`(B, M)` bool validity of the rows; ``None`` means all valid.
+        tgt_mask: :math:`(B, N)` bool validity of the columns; ``None`` means all valid.
+
+    Returns:
+        :math:`(B, M, N)` log-scores, ``MASKED_LOG_SCORE`` on padded pairs.
+
+    Raises:
+        TypeError: ``log_scores`` is not a tensor.
+        ValueError: bad shape, dtype or device, NaN/Inf, an empty cloud, or a bad mask.
+    """
+    sizes = check_log_scores(log_scores, "log_scores", ["B", "M", "N"])
+    check(sizes["M"] > 0 and sizes["N"] > 0, f"log_scores must be non-empty, got shape {tuple(log_scores.shape)}")
+    src_mask = check_mask(src_mask, sizes["B"], sizes["M"], "src_mask", log_scores.device)
+    tgt_mask = check_mask(tgt_mask, sizes["B"], sizes["N"], "tgt_mask", log_scores.device)
+    pair_mask = src_mask[:, :, None] & tgt_mask[:, None, :]
+    x = log_scores.masked_fill(~pair_mask, MASKED_LOG_SCORE)
+    # re-masked after each step: a padded row normalises to finite values, which must not reach the columns
+    x = (x - torch.logsumexp(x, dim=2, keepdim=True)).masked_fill(~pair_mask, MASKED_LOG_SCORE)
+    x = x - torch.logsumexp(x, dim=1, keepdim=True)
+    return x.masked_fill(~pair_mask, MASKED_LOG_SCORE)
 
 
 def _log1mexp(x: Tensor) -> Tensor:

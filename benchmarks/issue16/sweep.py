@@ -53,6 +53,10 @@ EVAL_VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
                     "d256, pose from the soft weighted Procrustes over all of S (estimator native)"),
     "sinkhorn_native": ("sinkhorn", {"estimator": "native"},
                         "sinkhorn, pose from the soft weighted Procrustes over all of S (estimator native)"),
+    "d256_balanced": ("d256", {"selection": "balanced"},
+                      "d256, mutual top-1 (pose, IR) and IR@n ranking on S after one row-then-column normalisation"),
+    "default_balanced": ("default", {"selection": "balanced"}, "default, selection on the balanced S"),
+    "sinkhorn_balanced": ("sinkhorn", {"selection": "balanced"}, "sinkhorn, selection on the balanced S"),
     "default_native": ("default", {"estimator": "native"},
                        "default, pose from the soft weighted Procrustes over all of S (estimator native)"),
 }

@@ -30,10 +30,11 @@ its soft solve; DCP: mutual top-1, as the paper's "DCP (Sink.)"); ``mutual_top1`
 puts both arms under one estimator for an A/B of the matcher alone. ``table.md`` (its header and
 "Pose from" column) and ``results.json`` (``estimators``, each run's ``estimator``) say which ran.
 
-Evaluation selection (``--selection``, ``--budget-ranking``; ours, the iMatcher arm only): what the
-iMatcher's mutual top-1 pairs and its IR@n ranking use, the final S (``S``, the paper's, default) or
-the tau-free dual softmax (``dual_softmax``); see :mod:`.evaluate`. The Sinkhorn arm always uses
-its S. ``results.json`` records them (``selection``, each result's ``settings``).
+Evaluation selection (``--selection``, ``--budget-ranking``; ours): what the mutual top-1 pairs and
+the IR@n ranking use, the final S (``S``, the paper's, default), the iMatcher's tau-free dual softmax
+(``dual_softmax``; the Sinkhorn arm keeps its S), or S after one row-then-column normalisation
+(``balanced``; both arms, so the A/B stays like for like); see :mod:`.evaluate`. ``results.json``
+records them (``selection``, each result's ``settings``).
 
 Outputs (``--out``, default ``runs/compare-<adapter>-<time>/``): ``table.md``, ``results.json``
 (every number, per-pair values and the exact configuration of each variant), ``plots/`` (IR vs.
@@ -191,9 +192,11 @@ def compare(
         size: name of the size preset (:data:`~.train.SIZES`) the caller has applied to ``base``;
             only recorded (``None``: the adapter's paper preset).
         plots: draw ``plots/`` (False: tables and JSON only, e.g. in tests; the figures cost seconds each).
-        selection: ``evaluate(selection=...)`` of the iMatcher variants (``"S"`` or ours
-            ``"dual_softmax"``); the Sinkhorn variant is evaluated with ``"S"``.
-        budget_ranking: ``evaluate(budget_ranking=...)`` of the iMatcher variants (None: as ``selection``).
+        selection: ``evaluate(selection=...)`` of the iMatcher variants (``"S"``, or ours
+            ``"dual_softmax"`` or ``"balanced"``); the Sinkhorn variant is evaluated with ``"S"``
+            unless it is ``"balanced"``.
+        budget_ranking: ``evaluate(budget_ranking=...)`` of the iMatcher variants (None: as ``selection``),
+            of every variant when ``"balanced"``.
     """
     size = _check_size(size, quick)
     seeds = _check_seeds(seeds, base.seed)
@@ -356,7 +359,9 @@ def _compare_seed(
         train_s = time.time() - t_train
         fingerprints[label] = fingerprint
         print(f"[compare] {label}: {source} in {train_s:.0f}s; evaluating", flush=True)
-        own = {"selection": selection, "budget_ranking": budget_ranking} if cfg.matcher == "imatcher" else {}
+        own = {"selection": selection, "budget_ranking": budget_ranking}
+        if cfg.matcher != "imatcher":  # dual_softmax needs the iMatcher's S_hat; balanced applies to every arm
+            own = {k: v for k, v in own.items() if v == "balanced"}
         ev = evaluate(net, adapter, bundle.test, kind=bundle.kind, name=label, batch_size=eval_batch_size,
                       ir_threshold=ir_threshold, length_unit_mm=bundle.length_unit_mm or 256.0,
                       picture_indices=pictures, progress=base.progress, estimator=cfg.estimator, **own)  # fmt: skip
@@ -423,10 +428,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ir-threshold", type=float_in(0.0), default=None,
                    help="inlier radius (default 0.1 TUD-L, 0.05 MVP)")
     p.add_argument("--selection", choices=SELECTIONS, default="S",
-                   help="iMatcher arm: mutual top-1 pairs (pose, IR) on the final S (the paper, default) or on the "
-                   "tau-free dual softmax softmax_row(S_hat) * softmax_col(S_hat) (ours)")
+                   help="mutual top-1 pairs (pose, IR) on the final S (the paper, default), on the iMatcher's "
+                   "tau-free dual softmax (ours), or on S normalised over rows then cols (balanced, ours, both arms)")
     p.add_argument("--budget-ranking", choices=SELECTIONS, default=None,
-                   help="iMatcher arm: what ranks the IR@n budgets, S or dual_softmax (default: as --selection)")
+                   help="what ranks the IR@n budgets (default: as --selection)")
     add_model_arguments(p)
     add_data_arguments(p)
 

@@ -31,7 +31,9 @@ Protocol (both sides of an A/B comparison get exactly this):
   instead of the final ``S = S^M * (...)`` of Eq. (imatcher_eq_softmax); ``budget_ranking`` does the
   same for the ranking of the IR@n budgets (default: as ``selection``). ``"S"``, the paper's, is
   the default of both; ``settings["selection"]`` and ``settings["budget_ranking"]`` record them.
-  The ``native`` estimator's soft pose is unaffected.
+  ``selection="balanced"`` (ours, any matcher) uses ``S`` after one row-then-column normalisation
+  (:func:`imatcher_core.assignment.log_balanced_assignment`) instead. The ``native`` estimator's
+  soft pose is unaffected.
 * Pose errors: RRE (deg) and RTE; TUD-L also in DiffusionReg's convention (squared cm) and in
   Euclidean cm (:func:`imatcher_core.metrics.tudl_errors`), MVP-RG also L_RMSE (mean distance over
   the source points, or over the points an adapter's optional ``rmse_points(net)`` names for the
@@ -195,23 +197,25 @@ def evaluate(
         selection: what the mutual top-1 pairs are selected on (:data:`~imatcher_core.plugin.layer.SELECTIONS`):
             ``"S"`` (the paper's final S, default) or ``"dual_softmax"`` (ours, iMatcher only: the
             tau-free ``softmax_row(S_hat) * softmax_col(S_hat)``, which then also weights the
-            Procrustes of the ``mutual_top1`` pose). Applies to the pose, ``ir`` and ``num_mutual``.
+            Procrustes of the ``mutual_top1`` pose) or ``"balanced"`` (ours, any matcher: ``S``
+            normalised over rows, then columns). Applies to the pose, ``ir`` and ``num_mutual``.
         budget_ranking: what ranks the entries of the IR@n budgets (``topk_correspondences``):
-            ``"S"`` or ``"dual_softmax"``; ``None`` (default): as ``selection``.
+            one of the same three; ``None`` (default): as ``selection``.
 
     Returns:
         An :class:`EvalResult`.
 
     Raises:
-        ValueError: a bad ``kind``, ``selection`` or ``budget_ranking``, or ``"dual_softmax"`` for a
-            model whose matching layers are not the iMatcher's.
+        ValueError: a bad ``kind``, ``selection`` or ``budget_ranking``, ``"dual_softmax"`` for a
+            model whose matching layers are not the iMatcher's, or anything but ``"S"`` for a model
+            without matching layers.
     """
     if kind not in DEFAULT_IR_THRESHOLD:
         raise ValueError(f"kind must be 'tudl' or 'mvp', got {kind!r}")
     ranking = selection if budget_ranking is None else budget_ranking
     if ranking not in SELECTIONS:
         raise ValueError(f"unknown budget_ranking {ranking!r}; valid: {list(SELECTIONS)}")
-    if ranking != "S" and any(layer.matcher != "imatcher" for layer in matching_layers(net)):
+    if ranking == "dual_softmax" and any(layer.matcher != "imatcher" for layer in matching_layers(net)):
         raise ValueError(f"budget_ranking={ranking!r} needs the iMatcher's S_hat; this model runs another matcher")
     thr = float(ir_threshold if ir_threshold is not None else DEFAULT_IR_THRESHOLD[kind])
     dev = torch.device(device) if device is not None else next(net.parameters()).device

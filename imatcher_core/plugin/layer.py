@@ -27,7 +27,10 @@ Options of ours (not the paper's; the defaults are the paper's method):
   the mutual top-1 pairs of the final ``S`` of Eq. (imatcher_eq_softmax); ``"dual_softmax"`` (iMatcher
   only) selects them, and weights their Procrustes, with the tau-free dual softmax
   ``softmax_row(S_hat) * softmax_col(S_hat)``, i.e. ``S`` without the matchability matrix ``S^M``
-  (Eq. imatcher_eq_tau_matrice). :meth:`MatchRecord.ranking_log_scores` gives either matrix.
+  (Eq. imatcher_eq_tau_matrice). ``"balanced"`` (ours, any matcher) uses ``S`` after one
+  row-then-column normalisation (:func:`~imatcher_core.assignment.log_balanced_assignment`): the dual
+  softmax has no marginal constraint, and its "hub" columns cost mutual pairs.
+  :meth:`MatchRecord.ranking_log_scores` gives each matrix.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ from .._checks import check
 from ..assignment import (
     MASKED_LOG_SCORE,
     learned_bin_log_scores,
+    log_balanced_assignment,
     log_dual_softmax_assignment,
     unassigned_log_scores,
 )
@@ -88,7 +92,7 @@ BIN_SCORE_INIT = math.log(0.5)
 
 #: The score matrices mutual top-1 selection and the IR@n ranking can use in evaluation (see the module
 #: docstring); the first is the default (the paper's).
-SELECTIONS = ("S", "dual_softmax")
+SELECTIONS = ("S", "dual_softmax", "balanced")
 
 
 def resolve_estimator(estimator: str, default: str, binarize: bool | None = None) -> str:
@@ -182,7 +186,9 @@ class MatchRecord:
                 ``"dual_softmax"`` (ours, iMatcher only): ``log softmax_row(S_hat) + log softmax_col(S_hat)``,
                 the same S without its matchability factor ``tau_i tau_j`` (Eq. imatcher_eq_tau_matrice),
                 computed from the result's ``initial_scores`` (S_hat) by
-                :func:`~imatcher_core.assignment.log_dual_softmax_assignment` with ``log tau = 0``.
+                :func:`~imatcher_core.assignment.log_dual_softmax_assignment` with ``log tau = 0``;
+                ``"balanced"`` (ours, any matcher): :attr:`log_scores` normalised over each row,
+                then each column (:func:`~imatcher_core.assignment.log_balanced_assignment`).
 
         Raises:
             ValueError: an unknown ``ranking``, or ``"dual_softmax"`` for a step without an iMatcher result.
@@ -190,6 +196,8 @@ class MatchRecord:
         check(ranking in SELECTIONS, f"unknown ranking {ranking!r}; valid: {list(SELECTIONS)}")
         if ranking == "S":
             return self.log_scores
+        if ranking == "balanced":
+            return log_balanced_assignment(self.log_scores, self.src_mask, self.tgt_mask)
         check(self.result is not None, f"ranking={ranking!r} needs the iMatcher's S_hat; this ran {self.matcher!r}")
         s_hat = self.result.initial_scores  # type: ignore[union-attr]
         zeros_src = s_hat.new_zeros(s_hat.shape[:2])
@@ -198,7 +206,7 @@ class MatchRecord:
 
     @property
     def selection_scores(self) -> Tensor:
-        """:math:`(B, M, N)` the matrix mutual top-1 selection runs on: :attr:`scores`, or the dual softmax."""
+        """:math:`(B, M, N)` what mutual top-1 selection runs on: :attr:`scores`, or the :attr:`selection` matrix."""
         return self.scores if self.selection == "S" else self.ranking_log_scores(self.selection).exp()
 
     def ground_truth(self, gt_transform: Tensor) -> Tensor:
@@ -418,9 +426,9 @@ class MatchingLayer(nn.Module):
     def binarized_scores(self, scores: Tensor) -> Tensor:
         """The matrix the mutual top-1 pose of the last step selects on and weights with.
 
-        ``scores`` (the step's S) unless :attr:`selection` is ``"dual_softmax"`` in evaluation mode:
-        then the last record's :attr:`MatchRecord.selection_scores`, the tau-free dual softmax,
-        for both the selection and the Procrustes weights (ours; the pose is then tau-free).
+        ``scores`` (the step's S) unless :attr:`selection` is another of :data:`SELECTIONS` in
+        evaluation mode: then the last record's :attr:`MatchRecord.selection_scores` (the tau-free
+        dual softmax, or the balanced S) for both the selection and the Procrustes weights (ours).
 
         Args:
             scores: :math:`(B, M, N)` the S of the last :meth:`match`.
@@ -522,8 +530,8 @@ def evaluation_selection(net: nn.Module, selection: str | None) -> Iterator[nn.M
         selection: one of :data:`SELECTIONS`; ``None`` leaves the layers' (``"S"`` unless changed).
 
     Raises:
-        ValueError: an unknown selection, ``"dual_softmax"`` for a model without matching layers or
-            with a layer that is not the iMatcher's.
+        ValueError: an unknown selection, anything but ``"S"`` for a model without matching layers,
+            ``"dual_softmax"`` for a layer that is not the iMatcher's.
     """
     if selection is None:
         yield net
@@ -532,8 +540,8 @@ def evaluation_selection(net: nn.Module, selection: str | None) -> Iterator[nn.M
         raise ValueError(f"unknown selection {selection!r}; valid selections: {list(SELECTIONS)}")
     layers = matching_layers(net)
     if selection != "S":
-        if not layers:
-            raise ValueError(f"selection={selection!r} needs a model patched by an adapter with a MatchingLayer")
+        check(bool(layers), f"selection={selection!r} needs a model patched by an adapter with a MatchingLayer")
+    if selection == "dual_softmax":
         others = sorted({layer.matcher for layer in layers if layer.matcher != "imatcher"})
         if others:
             raise ValueError(f"selection={selection!r} needs the iMatcher's S_hat; this model runs {others}")
