@@ -180,21 +180,35 @@ def report(args: argparse.Namespace) -> None:
         masks = {s: _sweep_tail(there[i_name][s], objects[s], args) for s in seen}
         rows.append(("same pairs, object seen in training (the sweep's runs)",
                      {s: (there[i_name][s], there[s_name][s], masks[s]) for s in seen}))  # fmt: skip
+    def effect(rec_i: dict, rec_s: dict, mask: np.ndarray | None, key: str) -> np.ndarray | None:
+        a, b = sweep._values(rec_i, key), sweep._values(rec_s, key)
+        if a is None or b is None:
+            return None
+        return a - b if mask is None else (a - b)[mask]
+
     for label, by_seed in rows:
         cells, n_pairs = [], set()
         for key, _, higher in sweep.METRICS:
-            diffs = []
-            for a_rec, b_rec, mask in by_seed.values():
-                a, b = sweep._values(a_rec, key), sweep._values(b_rec, key)
-                if a is None or b is None:
-                    continue
-                d = a - b if mask is None else (a - b)[mask]
-                n_pairs.add(len(d))
-                diffs.append(d)
+            diffs = [d for args3 in by_seed.values() if (d := effect(*args3, key)) is not None]
+            n_pairs.update(len(d) for d in diffs)
             cells.append(_cell(diffs, higher) if diffs else "–")
         pairs = "/".join(str(n) for n in sorted(n_pairs))
         lines.append(f"| {label} | {len(by_seed)} | {pairs} | " + " | ".join(cells) + " |")
-    lines += ["", "✓: iMatcher significantly better than Sinkhorn, ✗: significantly worse."]
+    if seen:  # the same tail pairs in both rows, in the same order: a paired difference of the two effects
+        cells = []
+        for key, _, higher in sweep.METRICS:
+            diffs = []
+            for s in seen:
+                unseen_d = effect(here[i_name][s], here[s_name][s], tails[s], key)
+                seen_d = effect(there[i_name][s], there[s_name][s], masks[s], key)
+                if unseen_d is not None and seen_d is not None and len(unseen_d) == len(seen_d):
+                    diffs.append(unseen_d - seen_d)
+            cells.append(_cell(diffs, higher) if diffs else "–")
+        n_tail = int(tails[seen[0]].sum())
+        row = f"| unseen − seen (the last two rows, paired) | {len(seen)} | {n_tail} | "
+        lines.append(row + " | ".join(cells) + " |")
+    lines += ["", "✓: iMatcher significantly better than Sinkhorn (last row: the iMatcher's advantage larger when "
+              "the object was not seen), ✗: significantly worse."]  # fmt: skip
     text = "\n".join(lines) + "\n"
     if args.out:
         Path(args.out).write_text(text)
