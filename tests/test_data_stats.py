@@ -82,3 +82,21 @@ def test_training_uses_the_data_default_radius(tmp_path):
     assert run.hp["gap_threshold"] == pytest.approx(data_stats.default_match_radius(bundle.train))
     fixed = _set_up(TrainConfig(**{**cfg.__dict__, "gap_threshold": 0.07}), None, None, None)
     assert fixed.hp["gap_threshold"] == 0.07
+    tighter = _set_up(TrainConfig(**{**cfg.__dict__, "gap_radius_factor": 1.0}), None, None, None)
+    assert tighter.hp["gap_threshold"] == pytest.approx(run.hp["gap_threshold"] / data_stats.RADIUS_FACTOR)
+    with pytest.raises(ValueError, match="gap_radius_factor"):
+        _set_up(TrainConfig(**{**cfg.__dict__, "gap_radius_factor": 0.0}), None, None, None)
+
+
+def test_the_radius_factor_option_and_old_checkpoints():
+    from imatcher_core.experiments.cli import build_parser
+    from imatcher_core.experiments.train import TrainConfig, _comparable, config_from_args
+
+    argv = ["train", "--adapter", "dcp", "--quick"]
+    assert config_from_args(build_parser().parse_args(argv)).gap_radius_factor == data_stats.RADIUS_FACTOR
+    cfg = config_from_args(build_parser().parse_args([*argv, "--gap-radius-factor", "1"]))
+    assert cfg.gap_radius_factor == 1.0
+    old = TrainConfig().to_dict()
+    del old["gap_radius_factor"]  # a checkpoint from before the option resumes as the default
+    assert _comparable(old) == _comparable(TrainConfig().to_dict())
+    assert _comparable(old) != _comparable(TrainConfig(gap_radius_factor=1.0).to_dict())

@@ -210,7 +210,10 @@ class TrainConfig:
     weight_decay: float | None = None  # preset: 0
     grad_clip: float | None = None  # max gradient norm, None for no clipping
     gap_threshold: float | None = None  # GT match radius of the gap loss (data units); None: preset, else the
-    # data's default (data_stats.default_match_radius: 2 x the median GT distance to the nearest target point)
+    # data's default (data_stats.default_match_radius: gap_radius_factor x the median GT distance to the nearest
+    # target point)
+    gap_radius_factor: float = 2.0  # ours (no upstream value): data_stats.RADIUS_FACTOR; 1.0 won on the validation
+    # split for DCP and RPMNet (benchmarks/issue16), the published tables used 2.0
     gap_margin: float | None = None  # MDGAT gap; preset: 0.5
     pose_loss_weight: float = 0.0  # add the baseline's own pose loss with this weight
     matcher_config: dict[str, Any] = field(default_factory=dict)  # IMatcherConfig overrides (d, k, ablation switches,
@@ -304,6 +307,7 @@ def _check_ranges(cfg: TrainConfig, hp: dict[str, Any]) -> None:
               ("pose_loss_weight", float(cfg.pose_loss_weight), 0.0, True)]  # fmt: skip
     if hp["gap_threshold"] is not None:  # None: chosen from the data's point density
         checks.append(("gap_threshold", hp["gap_threshold"], 0.0, False))
+    checks.append(("gap_radius_factor", float(cfg.gap_radius_factor), 0.0, False))
     if cfg.grad_clip is not None:
         checks.append(("grad_clip", float(cfg.grad_clip), 0.0, False))
     for name, value, low, closed in checks:
@@ -627,7 +631,7 @@ def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
     """The config entries that must match for a resume to continue the same run."""
     ignore = {"resume", "out_dir", "stop_after_epochs", "stop_after_steps", "progress", "num_workers",
               "cache_dir", "device", "save_every_steps", "threads", "estimator"}  # fmt: skip
-    cfg = {"imatcher_dustbin": DUSTBINS[0], **cfg}  # a checkpoint from before the option: the default
+    cfg = {"imatcher_dustbin": DUSTBINS[0], "gap_radius_factor": 2.0, **cfg}  # from before the options: defaults
     return {k: v for k, v in cfg.items() if k not in ignore}
 
 
@@ -721,7 +725,7 @@ def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | Non
     if hp["gap_threshold"] is None:  # the data's default radius (point density), see .data_stats
         from .data_stats import default_match_radius
 
-        hp["gap_threshold"] = default_match_radius(bundle.train)
+        hp["gap_threshold"] = default_match_radius(bundle.train, factor=cfg.gap_radius_factor)
     net, fingerprint = build_patched_model(cfg, adapter_mod)
     if cfg.init_checkpoint:
         load_init_checkpoint(net, cfg.init_checkpoint, report=info.is_main)
@@ -1126,6 +1130,9 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--gap-threshold", type=float_in(0.0), default=None,
                    help="GT match radius of the gap loss (default: from the data's point density, "
                    "see imatcher data-stats)")
+    g.add_argument("--gap-radius-factor", type=float_in(0.0), default=None,
+                   help="without --gap-threshold: the radius in units of the median GT nearest-target distance "
+                   "(default 2, ours; 1 won on the validation split, benchmarks/issue16)")
     g.add_argument("--gap-margin", type=float_in(0.0, low_open=False), default=None)
     g.add_argument("--pose-loss-weight", type=float_in(0.0, low_open=False), default=0.0,
                    help="add the baseline's own pose loss")
@@ -1231,6 +1238,7 @@ def config_from_args(
         matcher_config=mcfg,
         estimator=getattr(args, "estimator", "default"),
         imatcher_dustbin=getattr(args, "imatcher_dustbin", "unassigned"),
+        **({"gap_radius_factor": args.gap_radius_factor} if getattr(args, "gap_radius_factor", None) else {}),
         model_overrides=mover,
         ablation=getattr(args, "ablation", None) if ablation == "args" else ablation,
         seed=args.seed,
