@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from imatcher_core.assignment import MASKED_LOG_SCORE, log_balanced_assignment
-from imatcher_core.experiments.datasets import DataOptions
+from imatcher_core.experiments.testing import tiny_train_config, toy_pairs
 from imatcher_core.experiments.train import TrainConfig
 from imatcher_core.pose import mutual_top1_mask
 
@@ -60,24 +60,6 @@ def test_bad_mask_names_the_argument():
         log_balanced_assignment(torch.zeros(1, 2, 3), None, torch.ones(1, 4, dtype=torch.bool))
 
 
-def _pairs(name: str, count: int = 2, m: int = 32) -> list[dict]:
-    from imatcher_core.geometry import apply_transform, random_transform
-
-    gen = torch.Generator().manual_seed(7)
-    out = []
-    for _ in range(count):
-        d = torch.randn(m, 3, generator=gen)
-        src = 0.5 * d / d.norm(dim=1, keepdim=True) * torch.tensor([1.0, 0.6, 0.3])
-        T = random_transform(1, max_angle=0.5, max_translation=0.1, generator=gen)[0]
-        perm = torch.randperm(m, generator=gen)
-        item = {"src": src, "tgt": apply_transform(T[None], src[None])[0][perm], "transform": T}
-        if name == "rpmnet":
-            n = src / src.norm(dim=1, keepdim=True)
-            item["src_normals"], item["tgt_normals"] = n, (n @ T[:3, :3].T)[perm]
-        out.append(item)
-    return out
-
-
 @pytest.mark.parametrize("name", ["dcp", "rpmnet"])
 @pytest.mark.parametrize("matcher", ["imatcher", "sinkhorn"])
 def test_evaluate_balanced_selects_the_mutual_pairs_of_the_balanced_s(name, matcher):
@@ -91,7 +73,7 @@ def test_evaluate_balanced_selects_the_mutual_pairs_of_the_balanced_s(name, matc
     cfg = TrainConfig(adapter=name, matcher=matcher, model_overrides=overrides,
                       matcher_config={"feature_dim": 16, "k": 4})  # fmt: skip
     adapter, (net, _) = load_adapter(name), build_patched_model(cfg)
-    data = _pairs(name)
+    data = toy_pairs(name)
     kw = dict(progress=False, batch_size=len(data), picture_indices=())
     plain = evaluate(net, adapter, data, **kw)
     record = adapter.last_match(net)
@@ -112,11 +94,7 @@ def test_compare_applies_balanced_to_both_arms(tmp_path):
     from imatcher_core.experiments.compare import compare
 
     torch.set_num_threads(1)
-    opts = DataOptions(num_src=32, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120),
-                       max_rotation_deg=30.0)  # fmt: skip
-    base = TrainConfig(adapter="dcp", data_options=opts, epochs=1, batch_size=4, model_overrides={"emb_dims": 16},
-                       matcher_config={"feature_dim": 16, "k": 4}, cache_dir=str(tmp_path / "cache"),
-                       progress=False)  # fmt: skip
+    base = tiny_train_config(tmp_path / "cache", tmp_path / "train", epochs=1)
     compare(base, out_dir=tmp_path / "cmp", eval_batch_size=2, selection="balanced", plots=False)
     record = json.loads((tmp_path / "cmp" / "results.json").read_text())
     assert [(r["selection"], r["budget_ranking"]) for r in record["runs"]] == [("balanced", "balanced")] * 2

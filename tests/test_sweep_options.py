@@ -17,6 +17,7 @@ from imatcher_core.assignment import learned_bin_log_scores, unassigned_log_scor
 from imatcher_core.correspondences import ground_truth_matches, topk_correspondences
 from imatcher_core.experiments.cli import build_parser
 from imatcher_core.experiments.datasets import DataOptions
+from imatcher_core.experiments.testing import toy_pairs
 from imatcher_core.experiments.train import TrainConfig, config_from_args, matcher_options
 from imatcher_core.geometry import apply_transform, random_transform
 from imatcher_core.losses import gap_loss
@@ -285,19 +286,7 @@ def _adapter(name: str):
 
 
 def _pairs(name: str, count: int = 2, m: int = 32) -> list[dict]:
-    gen = torch.Generator().manual_seed(7)
-    out = []
-    for _ in range(count):
-        d = torch.randn(m, 3, generator=gen)
-        src = 0.5 * d / d.norm(dim=1, keepdim=True) * torch.tensor([1.0, 0.6, 0.3])
-        T = random_transform(1, max_angle=0.5, max_translation=0.1, generator=gen)[0]
-        perm = torch.randperm(m, generator=gen)
-        item = {"src": src, "tgt": apply_transform(T[None], src[None])[0][perm], "transform": T}
-        if name == "rpmnet":
-            n = src / src.norm(dim=1, keepdim=True)
-            item["src_normals"], item["tgt_normals"] = n, (n @ T[:3, :3].T)[perm]
-        out.append(item)
-    return out
+    return toy_pairs(name, count, m)
 
 
 @pytest.mark.parametrize("name", ["dcp", "rpmnet"])

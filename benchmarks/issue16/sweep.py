@@ -201,6 +201,14 @@ def _bootstrap(diffs: list[np.ndarray], n_boot: int = 2000, seed: int = 0) -> tu
     return float(np.mean([d.mean() for d in diffs])), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
 
 
+def effect_cell(diffs: list[np.ndarray], higher: bool) -> str:
+    """``mean [lo, hi]`` of per-seed paired differences, then *n.s.* (the CI spans 0), ✓ (better) or ✗ (worse)."""
+    m, lo, hi = _bootstrap(diffs)
+    if lo <= 0 <= hi:
+        return f"{m:+.3f} [{lo:+.3f}, {hi:+.3f}] *n.s.*"
+    return f"{m:+.3f} [{lo:+.3f}, {hi:+.3f}]" + (" ✓" if (m > 0) == higher else " ✗")
+
+
 def report(args: argparse.Namespace) -> None:
     data = _load(Path(args.root) / args.adapter)
     lines = [f"**{args.adapter.upper()}, validation split** (the last 20 % of each object's training frames; "
@@ -240,11 +248,7 @@ def report(args: argparse.Namespace) -> None:
                 if not diffs:
                     cells.append("–")
                     continue
-                m, lo, hi = _bootstrap(diffs)
-                sig = "" if lo > 0 or hi < 0 else " *n.s.*"
-                better = (m > 0) == higher
-                mark = "" if sig else (" ✓" if better else " ✗")
-                cells.append(f"{m:+.3f} [{lo:+.3f}, {hi:+.3f}]{sig}{mark}")
+                cells.append(effect_cell(diffs, higher))
             lines.append(f"| {change} | {len(seeds)} | " + " | ".join(cells) + " |")
     lines += ["", "✓: significantly better than the reference, ✗: significantly worse."]
     text = "\n".join(lines) + "\n"

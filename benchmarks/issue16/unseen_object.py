@@ -150,13 +150,6 @@ def _sweep_tail(sweep_rec: dict[str, Any], obj: int, args: argparse.Namespace) -
     return np.array(_object_ids(full.test)) == obj
 
 
-def _cell(diffs: list[np.ndarray], higher: bool) -> str:
-    m, lo, hi = sweep._bootstrap(diffs)
-    if lo <= 0 <= hi:
-        return f"{m:+.3f} [{lo:+.3f}, {hi:+.3f}] *n.s.*"
-    return f"{m:+.3f} [{lo:+.3f}, {hi:+.3f}]" + (" ✓" if (m > 0) == higher else " ✗")
-
-
 def report(args: argparse.Namespace) -> None:
     s_name, i_name = ARMS[args.adapter]
     here = sweep._load(Path(args.root) / args.adapter)
@@ -191,7 +184,7 @@ def report(args: argparse.Namespace) -> None:
         for key, _, higher in sweep.METRICS:
             diffs = [d for args3 in by_seed.values() if (d := effect(*args3, key)) is not None]
             n_pairs.update(len(d) for d in diffs)
-            cells.append(_cell(diffs, higher) if diffs else "–")
+            cells.append(sweep.effect_cell(diffs, higher) if diffs else "–")
         pairs = "/".join(str(n) for n in sorted(n_pairs))
         lines.append(f"| {label} | {len(by_seed)} | {pairs} | " + " | ".join(cells) + " |")
     if seen:  # the same tail pairs in both rows, in the same order: a paired difference of the two effects
@@ -203,7 +196,7 @@ def report(args: argparse.Namespace) -> None:
                 seen_d = effect(there[i_name][s], there[s_name][s], masks[s], key)
                 if unseen_d is not None and seen_d is not None and len(unseen_d) == len(seen_d):
                     diffs.append(unseen_d - seen_d)
-            cells.append(_cell(diffs, higher) if diffs else "–")
+            cells.append(sweep.effect_cell(diffs, higher) if diffs else "–")
         n_tail = int(tails[seen[0]].sum())
         row = f"| unseen − seen (the last two rows, paired) | {len(seen)} | {n_tail} | "
         lines.append(row + " | ".join(cells) + " |")

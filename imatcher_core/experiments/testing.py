@@ -1,14 +1,16 @@
-"""Test support for the experiments: a training configuration that runs in seconds."""
+"""Test support for the experiments: a training configuration that runs in seconds, and toy pairs."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from .datasets import DataOptions
 from .train import TrainConfig
 
-__all__ = ["tiny_train_config"]
+__all__ = ["tiny_train_config", "toy_pairs"]
 
 
 def tiny_train_config(cache: str | Path, out: str | Path, **overrides: Any) -> TrainConfig:
@@ -26,3 +28,26 @@ def tiny_train_config(cache: str | Path, out: str | Path, **overrides: Any) -> T
                                   out_dir=str(out), cache_dir=str(cache), progress=False)  # fmt: skip
     fields.update(overrides)
     return TrainConfig(**fields)
+
+
+def toy_pairs(adapter: str, count: int = 2, points: int = 32) -> list[dict[str, torch.Tensor]]:
+    """``count`` fixed registration pairs of an ellipsoid surface: ``src (M, 3)``, ``tgt (M, 3)``, ``transform (4, 4)``.
+
+    ``tgt`` is ``src`` under a random small rigid motion, shuffled; RPMNet's pairs carry unit
+    ``src_normals`` / ``tgt_normals``. The same pairs on every call (a fixed generator).
+    """
+    from ..geometry import apply_transform, random_transform
+
+    gen = torch.Generator().manual_seed(7)
+    out = []
+    for _ in range(count):
+        d = torch.randn(points, 3, generator=gen)
+        src = 0.5 * d / d.norm(dim=1, keepdim=True) * torch.tensor([1.0, 0.6, 0.3])
+        T = random_transform(1, max_angle=0.5, max_translation=0.1, generator=gen)[0]
+        perm = torch.randperm(points, generator=gen)
+        item = {"src": src, "tgt": apply_transform(T[None], src[None])[0][perm], "transform": T}
+        if adapter == "rpmnet":
+            n = src / src.norm(dim=1, keepdim=True)
+            item["src_normals"], item["tgt_normals"] = n, (n @ T[:3, :3].T)[perm]
+        out.append(item)
+    return out
