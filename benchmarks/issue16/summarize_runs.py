@@ -16,6 +16,10 @@ then the mean over seeds) and the RTE, then the issue's three criteria, each "me
 ``--cross LABEL=A:B`` adds a row pairing the iMatcher arm of folder ``A`` with the Sinkhorn arm of
 folder ``B`` (the same trainings evaluated twice, e.g. each arm under its own best pose estimator);
 the two folders must hold the same seeds and test pairs.
+
+``--contrast LABEL=A:B`` adds a second table: for each arm, folder ``A``'s arm − folder ``B``'s arm
+on the same test pairs (e.g. the same test set after training on other data), with the same
+bootstrap. Both ``--cross`` and ``--contrast`` refuse folders whose test sets differ.
 """
 
 from __future__ import annotations
@@ -67,20 +71,41 @@ def _per_seed(folder: Path, arm: str) -> dict[str, dict[str, Any]]:
     return {s: next(r for r in v["results"] if r["name"] == arm) for s, v in rec["per_seed"].items()}
 
 
-def cross_row(label: str, imatcher_folder: Path, sinkhorn_folder: Path) -> str:
-    """A row pairing the iMatcher of one folder with the Sinkhorn of another (same seeds and pairs)."""
+def _test_roots(folder: Path) -> dict[str, str]:
+    """Per seed, the test set's root folder (the generated set's cache key names its content)."""
+    rec = json.loads((folder / "results.json").read_text())
+    return {s: v["data"]["roots"]["test"] for s, v in rec["per_seed"].items()}
+
+
+def _check_same_pairs(a: Path, b: Path) -> None:
+    """Refuse two folders that do not hold the same seeds and the same test set."""
+    roots_a, roots_b = _test_roots(a), _test_roots(b)
+    if set(roots_a) != set(roots_b):
+        raise SystemExit(f"{a} and {b} hold different seeds")
+    if roots_a != roots_b:
+        raise SystemExit(f"{a} and {b} were evaluated on different test sets: {roots_a} against {roots_b}")
+
+
+def _paired_diff(new: dict[str, dict[str, Any]], base: dict[str, dict[str, Any]], key: str) -> dict[str, float]:
+    """The seeds x pairs bootstrap of ``new - base`` per pair of metric ``key``."""
     import numpy as np
 
     from imatcher_core.experiments.report import seed_pair_bootstrap
 
-    new, base = _per_seed(imatcher_folder, "iMatcher"), _per_seed(sinkhorn_folder, "Sinkhorn")
-    if set(new) != set(base):
-        raise SystemExit(f"{imatcher_folder} and {sinkhorn_folder} hold different seeds")
+    d = [np.array(new[s]["per_pair"][key], dtype=float) - np.array(base[s]["per_pair"][key], dtype=float)
+         for s in sorted(new)]  # fmt: skip
+    return seed_pair_bootstrap(d)
 
-    def diff(key: str, digits: int) -> str:
-        d = [np.array(new[s]["per_pair"][key], dtype=float) - np.array(base[s]["per_pair"][key], dtype=float)
-             for s in sorted(new)]  # fmt: skip
-        r = seed_pair_bootstrap(d)
+
+def cross_row(label: str, imatcher_folder: Path, sinkhorn_folder: Path) -> str:
+    """A row pairing the iMatcher of one folder with the Sinkhorn of another (same seeds and pairs)."""
+    import numpy as np
+
+    _check_same_pairs(imatcher_folder, sinkhorn_folder)
+    new, base = _per_seed(imatcher_folder, "iMatcher"), _per_seed(sinkhorn_folder, "Sinkhorn")
+
+    def diff(key: str, digits: int) -> tuple[str, bool]:
+        r = _paired_diff(new, base, key)
         return _ci(r["mean"], r["lo"], r["hi"], digits), r["hi"] < 0
 
     def mean(arms: dict[str, dict[str, Any]], key: str) -> float:
@@ -98,11 +123,42 @@ def cross_row(label: str, imatcher_folder: Path, sinkhorn_folder: Path) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+CONTRAST_HEADER = [
+    "| arm: A − B | seeds | IR@250 | IR@500 | IR@1000 | IR (mutual top-1) | mutual pairs | RRE (°) | "
+    "median RRE (°) B → A | RTE (cm) |",
+    "|---|---:|---|---|---|---|---|---|---|---|",
+]  # fmt: skip
+
+
+def contrast_rows(label: str, folder_a: Path, folder_b: Path) -> list[str]:
+    """One row per arm: folder ``a``'s arm − folder ``b``'s on the same seeds and test pairs."""
+    import numpy as np
+
+    _check_same_pairs(folder_a, folder_b)
+    rows = []
+    for arm in ("Sinkhorn", "iMatcher"):
+        new, base = _per_seed(folder_a, arm), _per_seed(folder_b, arm)
+
+        def diff(key: str, digits: int, new=new, base=base) -> str:
+            r = _paired_diff(new, base, key)
+            return _ci(r["mean"], r["lo"], r["hi"], digits)
+
+        def mean(arms: dict[str, dict[str, Any]], key: str) -> float:
+            return float(np.mean([a["summary"][key] for a in arms.values()]))
+
+        medians = f"{mean(base, 'RRE_median'):.2f} → {mean(new, 'RRE_median'):.2f}"
+        cells = [f"{label}, {arm}", str(len(new)), *(diff(f"ir@{n}", 3) for n in (250, 500, 1000)), diff("ir", 3),
+                 diff("num_mutual", 1), diff("rre", 2), medians, diff("tudl_trans_cm", 2)]  # fmt: skip
+        rows.append("| " + " | ".join(cells) + " |")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> None:
     """Print (and optionally write) the table for ``LABEL=FOLDER`` arguments."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", metavar="LABEL=FOLDER")
     ap.add_argument("--cross", nargs="*", default=[], metavar="LABEL=IMATCHER_FOLDER:SINKHORN_FOLDER")
+    ap.add_argument("--contrast", nargs="*", default=[], metavar="LABEL=FOLDER_A:FOLDER_B")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     lines = [
@@ -121,6 +177,14 @@ def main(argv: list[str] | None = None) -> None:
     lines += ["", "Differences are iMatcher − Sinkhorn on the same test pairs, pooled over seeds and pairs; "
               "n.s.: the 95 % interval spans zero. Median RRE: the median over a seed's pairs, then the mean "
               "over seeds."]  # fmt: skip
+    if args.contrast:
+        lines += ["", *CONTRAST_HEADER]
+        for spec in args.contrast:
+            label, _, folders = spec.partition("=")
+            a, _, b = folders.partition(":")
+            lines += contrast_rows(label, Path(a), Path(b))
+        lines += ["", "Contrasts: each arm of folder A − the same arm of folder B, per test pair (same seeds "
+                  "and pairs), the same bootstrap."]  # fmt: skip
     text = "\n".join(lines) + "\n"
     if args.out:
         Path(args.out).write_text(text)
