@@ -142,7 +142,8 @@ QUICK: dict[str, dict[str, Any]] = {
 #: the budget leaves: with 1 quiet thread (``benchmarks/sizes/time_epoch.py --size cpu``) the
 #: iMatcher arm is the slower one, ~95 s per DCP epoch at d = 256 and ~60 s per RPMNet epoch at
 #: d = 96, so 10 / 15 epochs are ~16 / ~15 min with 1 thread, less with both cores. Longer training
-#: (the sweep's ``epochs30``) was not measured on the validation split.
+#: helps both arms on the validation split (the sweep's ``epochs30``, DCP d = 64, 3 seeds) but does not
+#: fit this budget.
 CPU: dict[str, dict[str, Any]] = {
     "dcp": {
         "train": {"epochs": 10, "batch_size": 8, "model_overrides": {"emb_dims": 64},
