@@ -285,10 +285,6 @@ def _adapter(name: str):
     return load_adapter(name), cfg, build_patched_model
 
 
-def _pairs(name: str, count: int = 2, m: int = 32) -> list[dict]:
-    return toy_pairs(name, count, m)
-
-
 @pytest.mark.parametrize("name", ["dcp", "rpmnet"])
 def test_adapters_train_the_learned_bin_and_keep_it(name):
     adapter, cfg, build = _adapter(name)
@@ -300,13 +296,13 @@ def test_adapters_train_the_learned_bin_and_keep_it(name):
     assert len(keys) == 1
     default, _ = build(cfg)
     assert set(net.state_dict()) - set(default.state_dict()) == set(keys)
-    loss, _, _ = _TrainStep(net, adapter, name, 0.1, 0.5, 0.0)(collate_pairs(_pairs(name)))
+    loss, _, _ = _TrainStep(net, adapter, name, 0.1, 0.5, 0.0)(collate_pairs(toy_pairs(name)))
     loss.backward()
     bins = [p for k, p in net.named_parameters() if k.endswith("bin_score")]
     assert len(bins) == 1 and bins[0].grad is not None and float(bins[0].grad.abs()) > 0
     none, _ = build(TrainConfig(**{**cfg.__dict__, "imatcher_dustbin": "none"}))
     assert set(none.state_dict()) == set(default.state_dict())
-    loss, _, _ = _TrainStep(none, adapter, name, 0.1, 0.5, 0.0)(collate_pairs(_pairs(name)))
+    loss, _, _ = _TrainStep(none, adapter, name, 0.1, 0.5, 0.0)(collate_pairs(toy_pairs(name)))
     assert all(r.dustbin == "none" for r in adapter.last_matches(none)) and torch.isfinite(loss)
 
 
@@ -317,7 +313,7 @@ def test_evaluate_dual_softmax_selection_and_budget_ranking(name):
     adapter, cfg, build = _adapter(name)
     torch.set_num_threads(1)
     net, _ = build(cfg)
-    data = _pairs(name)
+    data = toy_pairs(name)
     kw = dict(progress=False, batch_size=2, picture_indices=())
     base = evaluate(net, adapter, data, **kw)
     assert (base.settings["selection"], base.settings["budget_ranking"]) == ("S", "S")

@@ -97,10 +97,13 @@ def _paired_diff(new: dict[str, dict[str, Any]], base: dict[str, dict[str, Any]]
     return seed_pair_bootstrap(d)
 
 
+def _mean(arms: dict[str, dict[str, Any]], key: str) -> float:
+    """The mean over seeds of one arm's summary metric ``key``."""
+    return sum(a["summary"][key] for a in arms.values()) / len(arms)
+
+
 def cross_row(label: str, imatcher_folder: Path, sinkhorn_folder: Path) -> str:
     """A row pairing the iMatcher of one folder with the Sinkhorn of another (same seeds and pairs)."""
-    import numpy as np
-
     _check_same_pairs(imatcher_folder, sinkhorn_folder)
     new, base = _per_seed(imatcher_folder, "iMatcher"), _per_seed(sinkhorn_folder, "Sinkhorn")
 
@@ -108,17 +111,14 @@ def cross_row(label: str, imatcher_folder: Path, sinkhorn_folder: Path) -> str:
         r = _paired_diff(new, base, key)
         return _ci(r["mean"], r["lo"], r["hi"], digits), r["hi"] < 0
 
-    def mean(arms: dict[str, dict[str, Any]], key: str) -> float:
-        return float(np.mean([a["summary"][key] for a in arms.values()]))
-
     rre, rre_met = diff("rre", 2)
     estimators = f"iMatcher {new[next(iter(new))]['settings']['estimator']}, Sinkhorn " \
                  f"{base[next(iter(base))]['settings']['estimator']}"  # fmt: skip
-    ir_s, ir_i = mean(base, "IR"), mean(new, "IR")
+    ir_s, ir_i = _mean(base, "IR"), _mean(new, "IR")
     cells = [label, str(len(new)), estimators, *(diff(f"ir@{n}", 3)[0] for n in (250, 500, 1000)),
              f"{ir_s:.3f} → {ir_i:.3f} ({100 * (ir_i / ir_s - 1):+.0f} %)",
-             f"{mean(base, 'num_mutual'):.1f} / {mean(new, 'num_mutual'):.1f}", rre,
-             f"{mean(base, 'RRE_median'):.2f} / {mean(new, 'RRE_median'):.2f}", diff("tudl_trans_cm", 2)[0],
+             f"{_mean(base, 'num_mutual'):.1f} / {_mean(new, 'num_mutual'):.1f}", rre,
+             f"{_mean(base, 'RRE_median'):.2f} / {_mean(new, 'RRE_median'):.2f}", diff("tudl_trans_cm", 2)[0],
              "RRE CI < 0: " + ("met" if rre_met else "**not met**")]  # fmt: skip
     return "| " + " | ".join(cells) + " |"
 
@@ -132,8 +132,6 @@ CONTRAST_HEADER = [
 
 def contrast_rows(label: str, folder_a: Path, folder_b: Path) -> list[str]:
     """One row per arm: folder ``a``'s arm − folder ``b``'s on the same seeds and test pairs."""
-    import numpy as np
-
     _check_same_pairs(folder_a, folder_b)
     rows = []
     for arm in ("Sinkhorn", "iMatcher"):
@@ -143,10 +141,7 @@ def contrast_rows(label: str, folder_a: Path, folder_b: Path) -> list[str]:
             r = _paired_diff(new, base, key)
             return _ci(r["mean"], r["lo"], r["hi"], digits)
 
-        def mean(arms: dict[str, dict[str, Any]], key: str) -> float:
-            return float(np.mean([a["summary"][key] for a in arms.values()]))
-
-        medians = f"{mean(base, 'RRE_median'):.2f} → {mean(new, 'RRE_median'):.2f}"
+        medians = f"{_mean(base, 'RRE_median'):.2f} → {_mean(new, 'RRE_median'):.2f}"
         cells = [f"{label}, {arm}", str(len(new)), *(diff(f"ir@{n}", 3) for n in (250, 500, 1000)), diff("ir", 3),
                  diff("num_mutual", 1), diff("rre", 2), medians, diff("tudl_trans_cm", 2)]  # fmt: skip
         rows.append("| " + " | ".join(cells) + " |")
