@@ -120,6 +120,15 @@ def test_compare_end_to_end(tmp_path):
         assert png.exists() and png.read_bytes()[:4] == b"\x89PNG"
     assert len(res.results) == 2 and res.table in table
 
+    # each pair's object id is kept, and the table splits the A/B by object (4 procedural objects)
+    objects = record["results"][0]["labels"]["obj_id"]
+    assert sorted(objects) == [1, 2, 3, 4] and record["results"][1]["labels"]["obj_id"] == objects
+    assert "Per obj_id (Sinkhorn → arm" in table and table.count("| Sinkhorn → iMatcher | ") == 4
+    per_object = record["breakdown"]["arms"]["iMatcher"]["rre"]
+    rre = {o: (s, i) for o, s, i in zip(objects, *(r["per_pair"]["rre"] for r in record["results"]))}
+    for o, (s, i) in rre.items():
+        assert per_object[str(o)]["mean_diff"] == pytest.approx(i - s) and per_object[str(o)]["pairs"] == 1
+
     # which estimator each arm used: DCP's defaults are mutual top-1 for both arms
     assert record["estimator_option"] == "default"
     assert [r["estimator"] for r in record["runs"]] == ["mutual_top1", "mutual_top1"]

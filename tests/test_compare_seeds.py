@@ -234,6 +234,9 @@ def test_two_seeds_end_to_end(tmp_path):
     assert "| IR@250 ↑ | IR@500 ↑ | IR@1000 ↑ | mutual pairs |" in table and " ± " in table
     assert "seeds × pairs bootstrap" in table and "| iMatcher − Sinkhorn | mutual pairs |" in table
     assert not list((out / "plots").iterdir())  # plots=False
+    assert "Per obj_id (Sinkhorn → arm, paired difference [95 % CI], pooled over 2 seeds" in table
+    per_object = record["pooled"]["breakdown"]["arms"]["iMatcher"]["ir@250"]
+    assert sorted(per_object) == ["1", "2", "3", "4"] and all(v["seeds"] == 2 for v in per_object.values())
     assert len(res.results) == 4 and set(res.per_seed) == {0, 3}
 
     # a re-run in the same folder reuses every seed's trainings (resume per seed)

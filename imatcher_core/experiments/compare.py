@@ -36,6 +36,11 @@ the IR@n ranking use, the final S (``S``, the paper's, default), the iMatcher's 
 (``balanced``; both arms, so the A/B stays like for like); see :mod:`.evaluate`. ``results.json``
 records them (``selection``, each result's ``settings``).
 
+Per object: when the test pairs carry several object ids (TUD-L ``obj_id``; MVP-RG ``cat_label``),
+``table.md`` ends with the A/B split by object (both arms' means and the paired difference with its
+interval, per object; :mod:`.breakdown`) and ``results.json`` keeps it (``breakdown``, and every
+result's per-pair ``labels``).
+
 Outputs (``--out``, default ``runs/compare-<adapter>-<time>/``): ``table.md``, ``results.json``
 (every number, per-pair values and the exact configuration of each variant), ``plots/`` (IR vs.
 number of correspondences, cumulative error curves, one registration picture per method) and
@@ -56,6 +61,7 @@ import torch
 
 from ..plugin.layer import SELECTIONS
 from .argtypes import float_in, int_at_least
+from .breakdown import BREAKDOWN_METRICS, breakdown_label, breakdown_stats, breakdown_table
 from .checkpoint import load_checkpoint
 from .datasets import resolve_data
 from .evaluate import EvalResult, evaluate
@@ -251,6 +257,30 @@ def _selection_record(selection: str, budget_ranking: str | None, results: list[
                for r in results}}  # fmt: skip
 
 
+def _breakdown_section(per_seed: list[list[EvalResult]]) -> str:
+    """``table.md``'s per-object (TUD-L) / per-category (MVP-RG) section; "" when the data has one label value."""
+    table = breakdown_table(per_seed, baseline="Sinkhorn")
+    if not table:
+        return ""
+    key = breakdown_label([r for rs in per_seed for r in rs])
+    seeds = f", pooled over {len(per_seed)} seeds" if len(per_seed) > 1 else ""
+    return (f"\nPer {key} (Sinkhorn → arm, paired difference [95 % CI]{seeds}; `n.s.`: the interval spans "
+            f"zero):\n\n" + table)  # fmt: skip
+
+
+def _breakdown_record(per_seed: list[list[EvalResult]]) -> dict[str, Any] | None:
+    """``results.json``'s ``breakdown``: per arm, metric and label value, :func:`~.breakdown.breakdown_stats`."""
+    key = breakdown_label([r for rs in per_seed for r in rs])
+    if key is None:
+        return None
+    base = [rs[0] for rs in per_seed]
+    return {"label": key, "arms": {
+        rs_name: {metric: {str(v): st for v, st in breakdown_stats(base, [rs[i] for rs in per_seed], metric,
+                                                                    key).items()}
+                  for metric, _, _ in BREAKDOWN_METRICS if all(metric in rs[i].per_pair for rs in per_seed)}
+        for i, rs_name in enumerate(r.name for r in per_seed[0]) if i > 0}}  # fmt: skip
+
+
 def _environment() -> dict[str, Any]:
     return {"torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine(),
             "threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}  # fmt: skip
@@ -270,7 +300,7 @@ def _pool_seeds(base: TrainConfig, per_seed: dict[int, CompareResult], out: Path
     (out / "table.md").write_text(
         header + f"Mean ± std over {len(seeds)} seeds (each seed's tables: `seed-<s>/table.md`):\n\n" + table
         + f"\nPaired differences on the same test pairs, pooled over seeds and pairs ({len(seeds)} seeds):\n\n"
-        + paired
+        + paired + _breakdown_section(groups)
     )  # fmt: skip
     if plots:
         plot_ir_vs_correspondences(groups, out / "plots" / "ir_vs_correspondences.png")
@@ -296,6 +326,7 @@ def _pool_seeds(base: TrainConfig, per_seed: dict[int, CompareResult], out: Path
                               for key, _, higher in PAIRED[kind] if key in first.results[0].per_pair}
                        for i, name in enumerate(names) if i > 0},
             "bootstrap": "two-level: seeds with replacement, then pairs within each drawn seed; 2000 replicates",
+            "breakdown": _breakdown_record(groups),
         },
         "table_markdown": table,
         "paired_markdown": paired,
@@ -383,7 +414,8 @@ def _compare_seed(
             "options": data_options_for(base).to_dict()}  # fmt: skip
     header = _header(base, adapter, data, results, runs, size, [base.seed], wall)
     paired = paired_table(results, baseline="Sinkhorn")
-    (out / "table.md").write_text(header + table + "\nPer-pair differences on the same test pairs:\n\n" + paired)
+    (out / "table.md").write_text(header + table + "\nPer-pair differences on the same test pairs:\n\n" + paired
+                                  + _breakdown_section([results]))  # fmt: skip
     if plots:
         plot_ir_vs_correspondences(results, out / "plots" / "ir_vs_correspondences.png")
         plot_cumulative_errors(results, out / "plots" / "cumulative_errors.png")
@@ -408,6 +440,7 @@ def _compare_seed(
         "paired": {r.name: {key: paired_stats(results[0], r, key, higher) for key, _, higher in PAIRED[bundle.kind]
                             if key in r.per_pair} for r in results[1:]},
         "paired_markdown": paired,
+        "breakdown": _breakdown_record([results]),
         "wall_time_s": round(wall, 2),
         "environment": _environment(),
     }

@@ -38,6 +38,8 @@ Protocol (both sides of an A/B comparison get exactly this):
   Euclidean cm (:func:`imatcher_core.metrics.tudl_errors`), MVP-RG also L_RMSE (mean distance over
   the source points, or over the points an adapter's optional ``rmse_points(net)`` names for the
   last forward: LoGDesc's keypoints, as its ``mvp_test.py``) and RR = share with L_RMSE < 0.1.
+* Labels: the integer :data:`PAIR_LABELS` the items carry (TUD-L ``obj_id``, MVP-RG ``cat_label``, ...)
+  are kept per pair in ``EvalResult.labels``, for the per-object breakdown (:mod:`.breakdown`).
 """
 
 from __future__ import annotations
@@ -65,10 +67,13 @@ from ..metrics import (
 from ..plugin.layer import SELECTIONS, estimator_of, evaluation_estimator, evaluation_selection, matching_layers
 from ..pose import mutual_top1_mask
 
-__all__ = ["DEFAULT_IR_THRESHOLD", "TOPK_COUNTS", "EvalResult", "evaluate", "summarize"]
+__all__ = ["DEFAULT_IR_THRESHOLD", "PAIR_LABELS", "TOPK_COUNTS", "EvalResult", "evaluate", "summarize"]
 
 DEFAULT_IR_THRESHOLD = {"tudl": 0.1, "mvp": 0.05}
 TOPK_COUNTS = (250, 500, 1000, 5000)
+#: Integer item keys kept per pair in ``EvalResult.labels`` when the dataset's items have them: TUD-L's
+#: object / scene / image ids, MVP-RG's category and overlap / rotation levels (for breakdowns).
+PAIR_LABELS = ("obj_id", "scene_id", "im_id", "cat_label", "match_level", "rot_level")
 #: TUD-L registration recall: rotation error < 5 deg and Euclidean translation error < 2 cm.
 TUDL_RR = (5.0, 2.0)
 
@@ -84,6 +89,8 @@ class EvalResult:
     ir_vs_k: dict[int, float]  # mean IR of the n best-scoring entries, per n
     samples: list[dict[str, Any]] = field(default_factory=list)  # pairs kept for the pictures (numpy arrays)
     settings: dict[str, Any] = field(default_factory=dict)
+    # integer labels per pair, in dataset order, that the items carry (PAIR_LABELS: TUD-L obj_id, ...)
+    labels: dict[str, list[int]] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-compatible dict (non-finite numbers as ``None``; samples left out)."""
@@ -94,6 +101,7 @@ class EvalResult:
             "ir_vs_num_correspondences": {str(k): v for k, v in self.ir_vs_k.items()},
             "per_pair": {k: _finite_or_none(v) for k, v in self.per_pair.items()},
             "settings": self.settings,
+            "labels": self.labels,
         }
 
 
@@ -256,6 +264,7 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
     else:
         per["l_rmse"] = []
     ir_k: dict[int, list[float]] = {int(n): [] for n in topk_counts}
+    labels: dict[str, list[int]] | None = None  # the PAIR_LABELS of the first batch, then of every batch
     samples: list[dict[str, Any]] = []
     warmed = False
     seen = 0
@@ -269,6 +278,10 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
         gt = batch["transform"].to(dev)
         src = batch["src"].to(dev)
         b = len(src)
+        if labels is None:
+            labels = {k: [] for k in PAIR_LABELS if k in batch}
+        for key, values in labels.items():
+            values += [int(v) for v in batch[key]]
         if not warmed:  # one untimed pass: lazy initialisation, allocator warm-up
             run(batch)
             warmed = True
@@ -329,4 +342,4 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
                 "length_unit_mm": length_unit_mm if kind == "tudl" else None,
                 "tudl_rr": {"rot_deg": TUDL_RR[0], "trans_cm": TUDL_RR[1]} if kind == "tudl" else None,
                 "mvp_rr_l_rmse": 0.1 if kind == "mvp" else None}  # fmt: skip
-    return EvalResult(name, kind, per, summary, ir_vs_k, samples, settings)
+    return EvalResult(name, kind, per, summary, ir_vs_k, samples, settings, labels or {})
