@@ -73,3 +73,20 @@ def test_contrasts_refuse_folders_with_other_test_pairs(summarize, tmp_path, oth
         summarize.contrast_rows("x", a, b)
     with pytest.raises(SystemExit, match=message):
         summarize.cross_row("x", a, b)
+
+
+def test_per_object_rows_read_the_compare_breakdown(summarize, tmp_path):
+    folder = _folder(tmp_path, "p", "/cache/test-1", {})
+    stat = {"mean_diff": -0.04, "ci_low": -0.06, "ci_high": -0.02, "pairs": 75}
+    wide = {"mean_diff": 0.01, "ci_low": -0.02, "ci_high": 0.04, "pairs": 75}
+    arm = {k: {"1": stat, "10": wide, "2": wide} for k, _ in summarize.PER_OBJECT_METRICS}
+    rec = json.loads((folder / "results.json").read_text())
+    rec["pooled"] = {"breakdown": {"label": "obj_id", "arms": {"iMatcher": arm}}}
+    (folder / "results.json").write_text(json.dumps(rec))
+    rows = summarize.per_object_rows("DCP", folder)
+    assert [r.split(" | ")[0] for r in rows] == ["| DCP, obj_id 1", "| DCP, obj_id 2", "| DCP, obj_id 10"]
+    assert rows[0].startswith("| DCP, obj_id 1 | 75 | -0.040 [-0.060, -0.020] |") and rows[0].count("n.s.") == 0
+    assert rows[1].count("n.s.") == len(summarize.PER_OBJECT_METRICS)
+    bare = _folder(tmp_path, "bare", "/cache/test-1", {})
+    with pytest.raises(SystemExit, match="no per-object breakdown"):
+        summarize.per_object_rows("DCP", bare)

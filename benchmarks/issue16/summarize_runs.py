@@ -20,6 +20,10 @@ the two folders must hold the same seeds and test pairs.
 ``--contrast LABEL=A:B`` adds a second table: for each arm, folder ``A``'s arm − folder ``B``'s arm
 on the same test pairs (e.g. the same test set after training on other data), with the same
 bootstrap. Both ``--cross`` and ``--contrast`` refuse folders whose test sets differ.
+
+``--per-object`` adds a third table: the runs' iMatcher − Sinkhorn differences per test object, from the
+``pooled.breakdown`` that ``imatcher compare`` writes (folders evaluated before it existed have none: re-run
+them with ``--load-dir``, which re-evaluates the same trainings).
 """
 
 from __future__ import annotations
@@ -123,6 +127,26 @@ def cross_row(label: str, imatcher_folder: Path, sinkhorn_folder: Path) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+PER_OBJECT_METRICS = [("ir@250", 3), ("ir@500", 3), ("ir@1000", 3), ("ir", 3), ("num_mutual", 1), ("rre", 2)]
+
+
+def per_object_rows(label: str, folder: Path) -> list[str]:
+    """One row per test object of a multi-seed folder: iMatcher − Sinkhorn on that object's pairs."""
+    rec = json.loads((folder / "results.json").read_text())
+    breakdown = rec.get("pooled", {}).get("breakdown")
+    if not breakdown:
+        raise SystemExit(f"{folder} has no per-object breakdown (re-evaluate it: imatcher compare --load-dir)")
+    arm = breakdown["arms"]["iMatcher"]
+    rows = []
+    for value in sorted(arm["rre"], key=int):
+        cells = [f"{label}, {breakdown['label']} {value}", str(arm["rre"][value]["pairs"])]
+        for key, digits in PER_OBJECT_METRICS:
+            st = arm[key][value]
+            cells.append(_ci(st["mean_diff"], st["ci_low"], st["ci_high"], digits))
+        rows.append("| " + " | ".join(cells) + " |")
+    return rows
+
+
 CONTRAST_HEADER = [
     "| arm: A − B | seeds | IR@250 | IR@500 | IR@1000 | IR (mutual top-1) | mutual pairs | RRE (°) | "
     "median RRE (°) B → A | RTE (cm) |",
@@ -154,6 +178,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("runs", nargs="+", metavar="LABEL=FOLDER")
     ap.add_argument("--cross", nargs="*", default=[], metavar="LABEL=IMATCHER_FOLDER:SINKHORN_FOLDER")
     ap.add_argument("--contrast", nargs="*", default=[], metavar="LABEL=FOLDER_A:FOLDER_B")
+    ap.add_argument("--per-object", action="store_true", help="add the per-object differences of each run")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     lines = [
@@ -180,6 +205,13 @@ def main(argv: list[str] | None = None) -> None:
             lines += contrast_rows(label, Path(a), Path(b))
         lines += ["", "Contrasts: each arm of folder A − the same arm of folder B, per test pair (same seeds "
                   "and pairs), the same bootstrap."]  # fmt: skip
+    if args.per_object:
+        lines += ["", "| run, object | pairs (all seeds) | IR@250 | IR@500 | IR@1000 | IR (mutual top-1) "
+                  "| mutual pairs | RRE (°) |", "|---|---:|---|---|---|---|---|---|"]  # fmt: skip
+        for spec in args.runs:
+            label, _, folder = spec.partition("=")
+            lines += per_object_rows(label, Path(folder))
+        lines += ["", "Per object: iMatcher − Sinkhorn on that object's test pairs, the same bootstrap."]
     text = "\n".join(lines) + "\n"
     if args.out:
         Path(args.out).write_text(text)
