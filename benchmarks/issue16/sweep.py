@@ -44,6 +44,8 @@ CHANGES: dict[str, tuple[str, dict[str, Any], dict[str, Any], dict[str, Any], st
     "sinkhorn_epochs30": ("sinkhorn", {"epochs": 30}, {}, {}, "Sinkhorn, 30 epochs instead of 6"),
     "dustbin_learned": ("imatcher", {"imatcher_dustbin": "learned"}, {}, {}, "gap loss with a learned bin score"),
     "dustbin_none": ("imatcher", {"imatcher_dustbin": "none"}, {}, {}, "gap loss without dustbin terms"),
+    "gt_mutual": ("imatcher", {"gt_matches": "mutual"}, {}, {},
+                  "gap-loss GT: mutual nearest pairs only (ours) instead of MDGAT's nearest neighbour per point"),
 }
 #: evaluation-only variants of a trained run: name -> (the trained change, evaluate() keyword overrides, what)
 EVAL_VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {

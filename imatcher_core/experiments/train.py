@@ -55,7 +55,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..geometry import apply_transform
 from ..matcher.config import SCORE_SCALES
-from ..plugin.layer import DUSTBINS, matching_layers
+from ..plugin.layer import DUSTBINS, GT_MATCHES, matching_layers, set_gt_matches
 from ..precision import exact_matmul
 from . import registry
 from .argtypes import float_in, int_at_least
@@ -219,6 +219,8 @@ class TrainConfig:
     pose_loss_weight: float = 0.0  # add the baseline's own pose loss with this weight
     matcher_config: dict[str, Any] = field(default_factory=dict)  # IMatcherConfig overrides (d, k, ablation switches,
     # score_scale, use_gt_in_training: False warps with the predicted pre-alignment in training, ours; CLI --train-warp)
+    gt_matches: str = "nearest"  # GT matches of the gap loss (plugin.layer.GT_MATCHES): "nearest" (MDGAT's, default)
+    # or "mutual" (ours: mutual nearest pairs only); both arms (any matcher with a MatchingLayer)
     imatcher_dustbin: str = "unassigned"  # dustbin of the iMatcher's gap loss (plugin.layer.DUSTBINS): "unassigned"
     # (default: log(1 - sum S)), ours "learned" (a learned scalar bin_score) or "none" (no dustbin); iMatcher only
     estimator: str = "default"  # evaluation pose: "default" (per matcher), "mutual_top1" or "native" (adapter.patch)
@@ -318,6 +320,8 @@ def _check_ranges(cfg: TrainConfig, hp: dict[str, Any]) -> None:
         raise ValueError(f"lr_decay must be in (0, 1], got {hp['lr_decay']!r}")
     if cfg.imatcher_dustbin not in DUSTBINS:
         raise ValueError(f"imatcher_dustbin must be one of {list(DUSTBINS)}, got {cfg.imatcher_dustbin!r}")
+    if cfg.gt_matches not in GT_MATCHES:
+        raise ValueError(f"gt_matches must be one of {list(GT_MATCHES)}, got {cfg.gt_matches!r}")
 
 
 def _optional_float(value: Any) -> float | None:
@@ -417,6 +421,8 @@ def build_patched_model(cfg: TrainConfig, adapter: ModuleType | None = None) -> 
     torch.manual_seed(cfg.seed + 1)
     estimator = {} if cfg.estimator == "default" else {"estimator": cfg.estimator}
     adapter.patch(net, cfg.matcher, preset=cfg.preset, **estimator, **matcher_options(cfg))
+    if cfg.gt_matches != GT_MATCHES[0]:
+        set_gt_matches(net, cfg.gt_matches)
     return net, fingerprint
 
 
@@ -632,7 +638,8 @@ def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
     """The config entries that must match for a resume to continue the same run."""
     ignore = {"resume", "out_dir", "stop_after_epochs", "stop_after_steps", "progress", "num_workers",
               "cache_dir", "device", "save_every_steps", "threads", "estimator"}  # fmt: skip
-    cfg = {"imatcher_dustbin": DUSTBINS[0], "gap_radius_factor": 2.0, **cfg}  # from before the options: defaults
+    cfg = {"imatcher_dustbin": DUSTBINS[0], "gap_radius_factor": 2.0, "gt_matches": GT_MATCHES[0],
+           **cfg}  # from before the options: their defaults
     return {k: v for k, v in cfg.items() if k not in ignore}
 
 
@@ -1144,6 +1151,9 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                    help="dustbin of the iMatcher's gap loss in training: unassigned (default: the leftover mass "
                    "log(1 - sum S)), learned (ours: a learned scalar bin score) or none (ours: no dustbin, matched "
                    "points only as anchors)")
+    g.add_argument("--gt-matches", choices=GT_MATCHES, default="nearest",
+                   help="GT matches of the gap loss in training, both arms: nearest (MDGAT's, default: each point's "
+                   "nearest GT neighbour within the radius) or mutual (ours: mutual nearest pairs only)")
     g.add_argument("--train-warp", choices=("gt", "predicted"), default=None,
                    help="iMatcher repositioning warp in training: gt (the paper, default) or predicted (ours: the "
                    "guided-Procrustes estimate, as in evaluation)")
@@ -1239,6 +1249,7 @@ def config_from_args(
         matcher_config=mcfg,
         estimator=getattr(args, "estimator", "default"),
         imatcher_dustbin=getattr(args, "imatcher_dustbin", "unassigned"),
+        gt_matches=getattr(args, "gt_matches", "nearest"),
         **({"gap_radius_factor": args.gap_radius_factor} if getattr(args, "gap_radius_factor", None) else {}),
         model_overrides=mover,
         ablation=getattr(args, "ablation", None) if ablation == "args" else ablation,

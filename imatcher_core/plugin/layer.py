@@ -31,6 +31,11 @@ Options of ours (not the paper's; the defaults are the paper's method):
   row-then-column normalisation (:func:`~imatcher_core.assignment.log_balanced_assignment`): the dual
   softmax has no marginal constraint, and its "hub" columns cost mutual pairs.
   :meth:`MatchRecord.ranking_log_scores` gives each matrix.
+* GT matches of the gap loss (:data:`GT_MATCHES`, :func:`set_gt_matches`; training only, any matcher):
+  ``"nearest"`` (default, MDGAT's) makes each point's nearest GT neighbour within the radius its
+  positive, in each direction independently, so several sources may share one target;
+  ``"mutual"`` keeps only the mutual nearest pairs as positives (the others go to the dustbin), a
+  one-to-one supervision that does not reward the "hub" columns above.
 """
 
 from __future__ import annotations
@@ -63,6 +68,7 @@ __all__ = [
     "BIN_SCORE_INIT",
     "DUSTBINS",
     "ESTIMATORS",
+    "GT_MATCHES",
     "MATCHERS",
     "SELECTIONS",
     "MatchRecord",
@@ -76,6 +82,7 @@ __all__ = [
     "record_gap_loss",
     "record_inlier_ratio",
     "resolve_estimator",
+    "set_gt_matches",
     "step_ground_truth",
 ]
 
@@ -93,6 +100,9 @@ BIN_SCORE_INIT = math.log(0.5)
 #: The score matrices mutual top-1 selection and the IR@n ranking can use in evaluation (see the module
 #: docstring); the first is the default (the paper's).
 SELECTIONS = ("S", "dual_softmax", "balanced")
+
+#: How the gap loss picks its GT matches (see the module docstring); the first is the default (MDGAT's).
+GT_MATCHES = ("nearest", "mutual")
 
 
 def resolve_estimator(estimator: str, default: str, binarize: bool | None = None) -> str:
@@ -139,6 +149,7 @@ class MatchRecord:
         dustbin: the gap loss's dustbin, one of :data:`DUSTBINS` (the layer's).
         bin_score: the learned dustbin score (0-dim) for ``dustbin="learned"``, else None.
         selection: what mutual top-1 selects on, one of :data:`SELECTIONS` (the layer's at match time).
+        gt_matches: how :func:`record_gap_loss` picks the GT matches, one of :data:`GT_MATCHES` (the layer's).
     """
 
     matcher: str
@@ -154,6 +165,7 @@ class MatchRecord:
     dustbin: str = "unassigned"
     bin_score: Tensor | None = field(default=None, repr=False)
     selection: str = "S"
+    gt_matches: str = "nearest"
 
     @property
     def scores(self) -> Tensor:
@@ -233,7 +245,8 @@ def record_gap_loss(record: MatchRecord, gt_transform: Tensor, threshold: float,
     """MDGAT's gap loss of one recorded step against the ground-truth pose.
 
     GT matches: nearest neighbour of each (GT-moved) point within ``threshold``, in both
-    directions (:func:`imatcher_core.correspondences.ground_truth_matches`). The dustbin is the
+    directions (:func:`imatcher_core.correspondences.ground_truth_matches`); only the mutual ones
+    when the record's ``gt_matches`` is ``"mutual"`` (ours, :func:`set_gt_matches`). The dustbin is the
     record's (:data:`DUSTBINS`): :attr:`MatchRecord.log_scores_with_dustbin`, or for ``"none"``
     the dustbin-less :func:`~imatcher_core.losses.gap_loss` (``dustbin=False``) on ``log S``.
 
@@ -248,7 +261,8 @@ def record_gap_loss(record: MatchRecord, gt_transform: Tensor, threshold: float,
     """
     gt = record.ground_truth(gt_transform)
     gt0, gt1 = ground_truth_matches(
-        record.src_xyz.detach(), record.tgt_xyz.detach(), gt.detach(), threshold, record.src_mask, record.tgt_mask
+        record.src_xyz.detach(), record.tgt_xyz.detach(), gt.detach(), threshold, record.src_mask, record.tgt_mask,
+        mutual=record.gt_matches == "mutual",
     )
     if record.dustbin == "none":
         return gap_loss(record.log_scores, gt0, gt1, margin, record.src_mask, record.tgt_mask, dustbin=False)
@@ -303,6 +317,8 @@ class MatchingLayer(nn.Module):
     Attributes:
         selection: what mutual top-1 selection runs on in evaluation mode (:data:`SELECTIONS`;
             ``"S"``); switched for a block of code by :func:`evaluation_selection`.
+        gt_matches: how the gap loss picks its GT matches (:data:`GT_MATCHES`; ``"nearest"``); set by
+            :func:`set_gt_matches`.
     """
 
     def __init__(
@@ -319,6 +335,7 @@ class MatchingLayer(nn.Module):
         self.binarize = bool(binarize)
         self.dustbin = dustbin
         self.selection = "S"
+        self.gt_matches = GT_MATCHES[0]
         self.imatcher = IMatcher(config) if matcher == "imatcher" else None
         self.bin_score = nn.Parameter(torch.tensor(BIN_SCORE_INIT)) if dustbin == "learned" else None
         self.records: list[MatchRecord] = []
@@ -419,6 +436,7 @@ class MatchingLayer(nn.Module):
             dustbin=self.dustbin,
             bin_score=self.bin_score,
             selection=self.selection,
+            gt_matches=self.gt_matches,
         )
         self.records.append(record)
         return scores, record
@@ -553,6 +571,30 @@ def evaluation_selection(net: nn.Module, selection: str | None) -> Iterator[nn.M
     finally:
         for layer, value in zip(layers, saved):
             layer.selection = value
+
+
+def set_gt_matches(net: nn.Module, rule: str) -> nn.Module:
+    """Make every matching layer of ``net`` train its gap loss on ``rule``'s GT matches; returns ``net``.
+
+    A training setting of the patched model (not saved in its ``state_dict``): set it again after
+    building the model, as :func:`imatcher_core.experiments.train.build_patched_model` does.
+
+    Args:
+        net: a patched model.
+        rule: one of :data:`GT_MATCHES` (``"nearest"``, MDGAT's, or ``"mutual"``, ours).
+
+    Raises:
+        ValueError: an unknown rule, or ``"mutual"`` for a model without matching layers (an
+            adapter whose gap loss is not computed from :class:`MatchRecord`, e.g. LoGDesc's).
+    """
+    if rule not in GT_MATCHES:
+        raise ValueError(f"unknown gt_matches {rule!r}; valid: {list(GT_MATCHES)}")
+    layers = matching_layers(net)
+    if rule != GT_MATCHES[0]:
+        check(bool(layers), f"gt_matches={rule!r} needs a model patched by an adapter with a MatchingLayer")
+    for layer in layers:
+        layer.gt_matches = rule
+    return net
 
 
 def layer_records(layer: MatchingLayer) -> list[MatchRecord]:
