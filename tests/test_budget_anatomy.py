@@ -1,0 +1,44 @@
+"""Issue 16's budget anatomy (``benchmarks/issue16/budget_anatomy.py``): the statistics of the top-n entries of S."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+_SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "issue16" / "budget_anatomy.py"
+
+
+@pytest.fixture(scope="module")
+def anatomy():
+    spec = importlib.util.spec_from_file_location("budget_anatomy", _SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_crowded_threshold_is_three_times_the_mean_per_column(anatomy):
+    assert anatomy.crowded_threshold(250, 192) == 4 and anatomy.crowded_threshold(1000, 192) == 16
+    assert anatomy.crowded_threshold(10, 100) == 3  # never below 3
+
+
+def test_a_hub_column_is_found_and_its_entries_scored_apart(anatomy):
+    s = torch.full((6, 8), -10.0)
+    s[:, 0] = torch.tensor([-0.1, -0.2, -0.3, -0.4, -9.0, -9.0])  # a hub: 4 sources point at column 0
+    s[4, 1], s[5, 2] = -0.5, -0.6  # two one-to-one entries
+    inlier = torch.zeros(6, 8, dtype=torch.bool)
+    inlier[0, 0] = inlier[4, 1] = inlier[5, 2] = True
+    st = anatomy.anatomy(s, inlier, 6)  # the 6 highest: the hub's 4 and the two others
+    assert st["ir"] == pytest.approx(3 / 6) and st["rows"] == 6 and st["cols"] == 3 and st["max_per_col"] == 4
+    assert st["crowded_share"] == pytest.approx(4 / 6)  # crowded: max(3, ceil(3 * 6 / 8)) = 3 entries or more
+    assert st["ir_crowded"] == pytest.approx(1 / 4) and st["ir_other"] == pytest.approx(1.0)
+
+
+def test_no_crowded_column_gives_nan_for_it(anatomy):
+    s = -torch.arange(16.0).reshape(4, 4)
+    st = anatomy.anatomy(s, torch.eye(4, dtype=torch.bool), 4)  # the top 4 lie in row 0, one per column
+    assert st["rows"] == 1 and st["cols"] == 4 and st["crowded_share"] == 0.0
+    assert math.isnan(st["ir_crowded"]) and st["ir_other"] == pytest.approx(0.25)
