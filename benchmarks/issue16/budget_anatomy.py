@@ -16,6 +16,9 @@ same ones their tables already report (no choice is made on them).
 
     python benchmarks/issue16/budget_anatomy.py "DCP, real models=runs/real16/dcp" \\
         "RPMNet, real models=runs/real16/rpmnet" --out benchmarks/issue16/budget_anatomy.md
+    python benchmarks/issue16/budget_anatomy.py --sweep "DCP, validation=runs/sweep16/dcp" sinkhorn default gt_mutual
+
+``--sweep`` reads ``sweep.py``'s runs instead (their validation pairs), one row per change.
 """
 
 from __future__ import annotations
@@ -62,49 +65,67 @@ def _model_path(run: dict[str, Any]) -> Path:
     return Path(source) if source.endswith("model.pt") else Path(run["config"]["out_dir"]) / "model.pt"
 
 
-def seed_anatomy(seed_folder: Path) -> dict[str, dict[int, dict[str, float]]]:
-    """Per arm and budget, the pair-mean statistics of one seed's compare folder."""
-    from imatcher_core.experiments.compare import _load_model
+def _resolve(cfg: Any) -> Any:
     from imatcher_core.experiments.datasets import resolve_data
-    from imatcher_core.experiments.train import TrainConfig, _estimate, collate_pairs, data_options_for, load_adapter
+    from imatcher_core.experiments.train import data_options_for
+
+    return resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
+
+
+def arm_anatomy(model: Path, config: dict[str, Any], bundle: Any, threshold: float) -> dict[int, dict[str, float]]:
+    """Per budget, the pair-mean statistics of one trained arm (``model.pt`` and its config) on ``bundle.test``."""
+    from imatcher_core.experiments.compare import _load_model
+    from imatcher_core.experiments.train import TrainConfig, _estimate, collate_pairs, load_adapter
     from imatcher_core.geometry import apply_transform
     from imatcher_core.precision import exact_cdist
 
+    cpu = torch.device("cpu")
+    cfg = TrainConfig.from_dict(config)
+    adapter = load_adapter(cfg.adapter)
+    net = _load_model(model, cfg, cpu).eval()
+    adapter.set_ground_truth(net, None)
+    stats: dict[int, list[dict[str, float]]] = {n: [] for n in BUDGETS}
+    with torch.no_grad():
+        for i in range(len(bundle.test)):
+            batch = collate_pairs([bundle.test[i]])
+            _estimate(adapter, net, batch, cpu)
+            record = adapter.last_match(net)
+            gt = record.ground_truth(batch["transform"]).to(record.src_xyz.dtype)
+            inlier = exact_cdist(apply_transform(gt, record.src_xyz), record.tgt_xyz)[0] < threshold
+            for n in BUDGETS:
+                stats[n].append(anatomy(record.log_scores[0], inlier, n))
+    return {n: {k: float(np.nanmean([s[k] for s in v])) for k in v[0]} for n, v in stats.items()}
+
+
+def seed_anatomy(seed_folder: Path) -> dict[str, dict[int, dict[str, float]]]:
+    """Per arm and budget, the pair-mean statistics of one seed's compare folder."""
+    from imatcher_core.experiments.train import TrainConfig
+
     rec = json.loads((seed_folder / "results.json").read_text())
     threshold = rec["results"][0]["settings"]["ir_threshold"]
-    out: dict[str, dict[int, dict[str, float]]] = {}
-    bundle = None
-    cpu = torch.device("cpu")
-    for run in rec["runs"]:
-        cfg = TrainConfig.from_dict(run["config"])
-        if bundle is None:
-            bundle = resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
-            if bundle.roots["test"] != rec["data"]["roots"]["test"]:
-                raise SystemExit(f"{seed_folder}: the test set resolved to {bundle.roots['test']}, not the folder's")
-        adapter = load_adapter(cfg.adapter)
-        net = _load_model(_model_path(run), cfg, cpu).eval()
-        adapter.set_ground_truth(net, None)
-        stats: dict[int, list[dict[str, float]]] = {n: [] for n in BUDGETS}
-        with torch.no_grad():
-            for i in range(len(bundle.test)):
-                batch = collate_pairs([bundle.test[i]])
-                _estimate(adapter, net, batch, cpu)
-                record = adapter.last_match(net)
-                gt = record.ground_truth(batch["transform"]).to(record.src_xyz.dtype)
-                moved = apply_transform(gt, record.src_xyz)
-                inlier = exact_cdist(moved, record.tgt_xyz)[0] < threshold
-                for n in BUDGETS:
-                    stats[n].append(anatomy(record.log_scores[0], inlier, n))
-        out[run["label"]] = {n: {k: float(np.nanmean([s[k] for s in v])) for k in v[0]} for n, v in stats.items()}
+    bundle = _resolve(TrainConfig.from_dict(rec["runs"][0]["config"]))
+    if bundle.roots["test"] != rec["data"]["roots"]["test"]:
+        raise SystemExit(f"{seed_folder}: the test set resolved to {bundle.roots['test']}, not the folder's")
+    return {run["label"]: arm_anatomy(_model_path(run), run["config"], bundle, threshold) for run in rec["runs"]}
+
+
+def sweep_anatomy(root: Path, changes: list[str]) -> list[dict[str, dict[int, dict[str, float]]]]:
+    """Per seed (those every change has), per change and budget: ``sweep.py``'s runs on their validation pairs."""
+    from imatcher_core.experiments.train import TrainConfig
+
+    seeds = sorted(set.intersection(*({p.parent.name for p in (root / c).glob("seed-*/model.pt")} for c in changes)))
+    if not seeds:
+        raise SystemExit(f"{root}: no seed has a model.pt for every one of {changes}")
+    out = []
+    for seed in seeds:
+        records = {c: json.loads((root / c / seed / "eval.json").read_text()) for c in changes}
+        bundle = _resolve(TrainConfig.from_dict(records[changes[0]]["config"]))
+        out.append({c: arm_anatomy(root / c / seed / "model.pt", r["config"], bundle, r["settings"]["ir_threshold"])
+                    for c, r in records.items()})  # fmt: skip
     return out
 
 
-def folder_rows(label: str, folder: Path) -> list[str]:
-    """Markdown rows (arm x budget) of a multi-seed compare folder: the means over its seeds."""
-    seeds = sorted(folder.glob("seed-*/results.json"))
-    if not seeds:
-        raise SystemExit(f"{folder} holds no seed-<s>/results.json")
-    per_seed = [seed_anatomy(p.parent) for p in seeds]
+def _rows(label: str, per_seed: list[dict[str, dict[int, dict[str, float]]]]) -> list[str]:
     rows = []
     for arm in per_seed[0]:
         for n in BUDGETS:
@@ -115,10 +136,20 @@ def folder_rows(label: str, folder: Path) -> list[str]:
     return rows
 
 
+def folder_rows(label: str, folder: Path) -> list[str]:
+    """Markdown rows (arm x budget) of a multi-seed compare folder: the means over its seeds."""
+    seeds = sorted(folder.glob("seed-*/results.json"))
+    if not seeds:
+        raise SystemExit(f"{folder} holds no seed-<s>/results.json")
+    return _rows(label, [seed_anatomy(p.parent) for p in seeds])
+
+
 def main(argv: list[str] | None = None) -> None:
     """Print (and optionally write) the table for ``LABEL=FOLDER`` arguments."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("runs", nargs="+", metavar="LABEL=FOLDER")
+    ap.add_argument("runs", nargs="*", metavar="LABEL=FOLDER")
+    ap.add_argument("--sweep", nargs="+", default=None, metavar="LABEL=ROOT CHANGE",
+                    help="a sweep.py adapter folder (runs/sweep16/dcp) and the changes to read from it")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -127,8 +158,11 @@ def main(argv: list[str] | None = None) -> None:
              "| entries in crowded columns | IR, crowded | IR, other |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
     for spec in args.runs:
-        label, _, folder = spec.partition("=")
+        label, _, folder = spec.rpartition("=")
         lines += folder_rows(label, Path(folder))
+    if args.sweep:
+        label, _, root = args.sweep[0].rpartition("=")  # the label may hold "="
+        lines += _rows(label, sweep_anatomy(Path(root), args.sweep[1:]))
     lines += ["", "Top-n entries of the final S per pair (the IR@n ranking); means over pairs, then seeds. Crowded "
               "column (ours): at least max(3, ceil(3 n / N)) of the n entries."]  # fmt: skip
     text = "\n".join(lines) + "\n"
