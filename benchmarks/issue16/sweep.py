@@ -46,6 +46,8 @@ CHANGES: dict[str, tuple[str, dict[str, Any], dict[str, Any], dict[str, Any], st
     "dustbin_none": ("imatcher", {"imatcher_dustbin": "none"}, {}, {}, "gap loss without dustbin terms"),
     "gt_mutual": ("imatcher", {"gt_matches": "mutual"}, {}, {},
                   "gap-loss GT: mutual nearest pairs only (ours) instead of MDGAT's nearest neighbour per point"),
+    "gt_mutual_radius_half": ("imatcher", {"gt_matches": "mutual", "gap_threshold_scale": 0.5}, {}, {},
+                              "gt_mutual with the GT-match radius of the gap loss x 0.5"),
 }
 #: evaluation-only variants of a trained run: name -> (the trained change, evaluate() keyword overrides, what)
 EVAL_VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
