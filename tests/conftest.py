@@ -1,8 +1,11 @@
-"""Shared fixtures: dtypes with their tolerances, a seeded generator, the shared data folder."""
+"""Shared fixtures: dtypes with their tolerances, a seeded generator, the shared data folder, benchmark scripts."""
 
 from __future__ import annotations
 
+import importlib.util
+from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 import torch
@@ -32,3 +35,18 @@ def tudl_models_dir() -> Path:
     if not (path / "models_info.json").exists():
         pytest.skip("../shared/data/tudl/models is not available")
     return path
+
+
+@pytest.fixture(scope="session")
+def load_benchmark() -> Callable[[str], ModuleType]:
+    """Import a script of ``benchmarks/`` by its path there (``"issue16/summarize_runs.py"``) as a module."""
+
+    def load(relative: str) -> ModuleType:
+        path = REPO_ROOT / "benchmarks" / relative
+        spec = importlib.util.spec_from_file_location(path.stem, path)
+        assert spec is not None and spec.loader is not None, f"cannot load {path}"
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    return load

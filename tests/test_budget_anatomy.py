@@ -2,22 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 import torch
 
-_SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "issue16" / "budget_anatomy.py"
-
 
 @pytest.fixture(scope="module")
-def anatomy():
-    spec = importlib.util.spec_from_file_location("budget_anatomy", _SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def anatomy(load_benchmark):
+    return load_benchmark("issue16/budget_anatomy.py")
 
 
 def test_crowded_threshold_is_three_times_the_mean_per_column(anatomy):

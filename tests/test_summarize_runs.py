@@ -2,23 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-_SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "issue16" / "summarize_runs.py"
 _KEYS = ("ir", "ir@250", "ir@500", "ir@1000", "num_mutual", "rre", "tudl_trans_cm")
 
 
 @pytest.fixture(scope="module")
-def summarize():
-    spec = importlib.util.spec_from_file_location("summarize_runs", _SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def summarize(load_benchmark):
+    return load_benchmark("issue16/summarize_runs.py")
 
 
 def _arm(name: str, per_pair: dict[str, list[float]]) -> dict:

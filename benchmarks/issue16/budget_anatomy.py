@@ -72,17 +72,15 @@ def _resolve(cfg: Any) -> Any:
     return resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
 
 
-def arm_anatomy(model: Path, config: dict[str, Any], bundle: Any, threshold: float) -> dict[int, dict[str, float]]:
-    """Per budget, the pair-mean statistics of one trained arm (``model.pt`` and its config) on ``bundle.test``."""
-    from imatcher_core.experiments.compare import _load_model
-    from imatcher_core.experiments.train import TrainConfig, _estimate, collate_pairs, load_adapter
+def arm_anatomy(model: Path, bundle: Any, threshold: float) -> dict[int, dict[str, float]]:
+    """Per budget, the pair-mean statistics of one trained arm (its ``model.pt``) on ``bundle.test``."""
+    from imatcher_core.experiments.train import _estimate, collate_pairs, load_adapter, load_trained_model
     from imatcher_core.geometry import apply_transform
     from imatcher_core.precision import exact_cdist
 
     cpu = torch.device("cpu")
-    cfg = TrainConfig.from_dict(config)
+    net, cfg = load_trained_model(model, cpu)
     adapter = load_adapter(cfg.adapter)
-    net = _load_model(model, cfg, cpu).eval()
     adapter.set_ground_truth(net, None)
     stats: dict[int, list[dict[str, float]]] = {n: [] for n in BUDGETS}
     with torch.no_grad():
@@ -106,7 +104,7 @@ def seed_anatomy(seed_folder: Path) -> dict[str, dict[int, dict[str, float]]]:
     bundle = _resolve(TrainConfig.from_dict(rec["runs"][0]["config"]))
     if bundle.roots["test"] != rec["data"]["roots"]["test"]:
         raise SystemExit(f"{seed_folder}: the test set resolved to {bundle.roots['test']}, not the folder's")
-    return {run["label"]: arm_anatomy(_model_path(run), run["config"], bundle, threshold) for run in rec["runs"]}
+    return {run["label"]: arm_anatomy(_model_path(run), bundle, threshold) for run in rec["runs"]}
 
 
 def sweep_anatomy(root: Path, changes: list[str]) -> list[dict[str, dict[int, dict[str, float]]]]:
@@ -120,7 +118,7 @@ def sweep_anatomy(root: Path, changes: list[str]) -> list[dict[str, dict[int, di
     for seed in seeds:
         records = {c: json.loads((root / c / seed / "eval.json").read_text()) for c in changes}
         bundle = _resolve(TrainConfig.from_dict(records[changes[0]]["config"]))
-        out.append({c: arm_anatomy(root / c / seed / "model.pt", r["config"], bundle, r["settings"]["ir_threshold"])
+        out.append({c: arm_anatomy(root / c / seed / "model.pt", bundle, r["settings"]["ir_threshold"])
                     for c, r in records.items()})  # fmt: skip
     return out
 

@@ -16,16 +16,23 @@ Conventions (ours):
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from .evaluate import EvalResult
-from .report import _by_name, seed_pair_bootstrap
+from .report import _by_name, seed_pair_bootstrap, verdict
 
-__all__ = ["BREAKDOWN_LABEL", "BREAKDOWN_METRICS", "breakdown_label", "breakdown_stats", "breakdown_table"]
+__all__ = [
+    "BREAKDOWN_LABEL",
+    "BREAKDOWN_METRICS",
+    "breakdown_label",
+    "breakdown_markdown",
+    "breakdown_record",
+    "breakdown_stats",
+    "breakdown_table",
+]
 
 #: Per kind: (the label the breakdown splits by, what one value of it is called in the table).
 BREAKDOWN_LABEL: dict[str, tuple[str, str]] = {"tudl": ("obj_id", "object"), "mvp": ("cat_label", "category")}
@@ -123,7 +130,7 @@ def _cell(st: dict[str, Any], fmt: str) -> str:
     if not st["pairs"]:
         return "–"
     lo, hi = st["ci_low"], st["ci_high"]
-    ns = " n.s." if not (math.isfinite(lo) and math.isfinite(hi)) or lo <= 0.0 <= hi else ""
+    ns = " n.s." if verdict(lo, hi, None) == "not significant" else ""
     f = "{:+" + fmt[2:]
     return (f"{fmt.format(st['base'])} → {fmt.format(st['new'])}, {f.format(st['mean_diff'])} "
             f"[{f.format(lo)}, {f.format(hi)}]{ns}")  # fmt: skip
@@ -133,37 +140,60 @@ def _fmt_of(metric: str) -> str:
     return {"num_mutual": "{:.1f}", "rre": "{:.2f}"}.get(metric, "{:.3f}")
 
 
-def breakdown_table(per_seed: Sequence[Sequence[EvalResult]], baseline: str | None = None,
-                    key: str | None = None) -> str:  # fmt: skip
-    """Markdown: one row per arm and label value; "" when there is nothing to split by.
-
-    Each cell of a metric of :data:`BREAKDOWN_METRICS` reads ``base → new, diff [95 % CI]``, with
-    "n.s." when the interval spans zero. The pairs column counts the label's pairs over all seeds.
+def breakdown_record(per_seed: Sequence[Sequence[EvalResult]], baseline: str | None = None,
+                     key: str | None = None) -> dict[str, Any] | None:  # fmt: skip
+    """Every arm against the baseline, split by ``key``: what ``results.json`` keeps and the table shows.
 
     Args:
         per_seed: one list of results per seed (the same methods in the same order); one seed is
             ``[results]``.
         baseline: name of the reference method (default: the first).
         key: the label to split by (default: :func:`breakdown_label`).
+
+    Returns:
+        ``{"label", "baseline", "pairs": {value: labelled pairs over all seeds}, "arms": {name: {metric:
+        {value: breakdown_stats' entry}}}}`` (values as strings, in increasing order; the metrics of
+        :data:`BREAKDOWN_METRICS` every result has), or None when there is nothing to split by.
     """
     names, maps = _by_name(per_seed)
     flat = [m[n] for m in maps for n in names]
     key = key or breakdown_label(flat)
     if key is None:
-        return ""
+        return None
     base = baseline if baseline in names else names[0]
+    bs = [m[base] for m in maps]
+    metrics = [m for m, _, _ in BREAKDOWN_METRICS if all(m in r.per_pair for r in flat)]
+    arms = {name: {metric: {str(v): st for v, st in breakdown_stats(bs, [m[name] for m in maps], metric,
+                                                                     key).items()}
+                   for metric in metrics}
+            for name in names if name != base}  # fmt: skip
+    values = sorted({int(v) for r in bs for v in r.labels[key] if v >= 0})
+    pairs = {str(v): sum(int(np.sum(np.asarray(r.labels[key]) == v)) for r in bs) for v in values}
+    return {"label": key, "baseline": base, "pairs": pairs, "arms": arms}
+
+
+def breakdown_markdown(record: dict[str, Any] | None) -> str:
+    """Markdown of a :func:`breakdown_record`: one row per arm and label value; "" for None.
+
+    Each cell of a metric reads ``base → new, diff [95 % CI]``, with "n.s." when the interval spans
+    zero. The pairs column counts the label's pairs over all seeds.
+    """
+    if record is None:
+        return ""
+    key, base = record["label"], record["baseline"]
     noun = next((noun for k, noun in BREAKDOWN_LABEL.values() if k == key), key)
-    metrics = [(m, lab, h) for m, lab, h in BREAKDOWN_METRICS if all(m in r.per_pair for r in flat)]
-    lines = [f"| Comparison | {noun} | pairs | " + " | ".join(lab for _, lab, _ in metrics) + " |",
+    labels = {m: lab for m, lab, _ in BREAKDOWN_METRICS}
+    metrics = list(next(iter(record["arms"].values()), {}))
+    lines = [f"| Comparison | {noun} | pairs | " + " | ".join(labels[m] for m in metrics) + " |",
              "|---|---|---:|" + "---|" * len(metrics)]  # fmt: skip
-    for name in names:
-        if name == base:
-            continue
-        bs, ns = [m[base] for m in maps], [m[name] for m in maps]
-        stats = {metric: breakdown_stats(bs, ns, metric, key) for metric, _, _ in metrics}
-        first = stats[metrics[0][0]]
-        counts = {v: sum(int(np.sum(np.asarray(r.labels[key]) == v)) for r in bs) for v in first}
-        for value in first:
-            cells = [_cell(stats[metric][value], _fmt_of(metric)) for metric, _, _ in metrics]
-            lines.append(f"| {base} → {name} | {value} | {counts[value]} | " + " | ".join(cells) + " |")
+    for name, stats in record["arms"].items():
+        for value, count in record["pairs"].items():
+            cells = [_cell(stats[metric][value], _fmt_of(metric)) for metric in metrics]
+            lines.append(f"| {base} → {name} | {value} | {count} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def breakdown_table(per_seed: Sequence[Sequence[EvalResult]], baseline: str | None = None,
+                    key: str | None = None) -> str:  # fmt: skip
+    """Markdown: :func:`breakdown_markdown` of :func:`breakdown_record` ("" when there is nothing to split by)."""
+    return breakdown_markdown(breakdown_record(per_seed, baseline, key))

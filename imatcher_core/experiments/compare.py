@@ -61,7 +61,7 @@ import torch
 
 from ..plugin.layer import SELECTIONS
 from .argtypes import float_in, int_at_least
-from .breakdown import BREAKDOWN_METRICS, breakdown_label, breakdown_stats, breakdown_table
+from .breakdown import breakdown_markdown, breakdown_record
 from .checkpoint import load_checkpoint
 from .datasets import resolve_data
 from .evaluate import EvalResult, evaluate
@@ -257,28 +257,13 @@ def _selection_record(selection: str, budget_ranking: str | None, results: list[
                for r in results}}  # fmt: skip
 
 
-def _breakdown_section(per_seed: list[list[EvalResult]]) -> str:
-    """``table.md``'s per-object (TUD-L) / per-category (MVP-RG) section; "" when the data has one label value."""
-    table = breakdown_table(per_seed, baseline="Sinkhorn")
-    if not table:
+def _breakdown_section(record: dict[str, Any] | None, seeds: int) -> str:
+    """``table.md``'s per-object (TUD-L) / per-category (MVP-RG) section of a :func:`~.breakdown.breakdown_record`."""
+    if record is None:
         return ""
-    key = breakdown_label([r for rs in per_seed for r in rs])
-    seeds = f", pooled over {len(per_seed)} seeds" if len(per_seed) > 1 else ""
-    return (f"\nPer {key} (Sinkhorn → arm, paired difference [95 % CI]{seeds}; `n.s.`: the interval spans "
-            f"zero):\n\n" + table)  # fmt: skip
-
-
-def _breakdown_record(per_seed: list[list[EvalResult]]) -> dict[str, Any] | None:
-    """``results.json``'s ``breakdown``: per arm, metric and label value, :func:`~.breakdown.breakdown_stats`."""
-    key = breakdown_label([r for rs in per_seed for r in rs])
-    if key is None:
-        return None
-    base = [rs[0] for rs in per_seed]
-    return {"label": key, "arms": {
-        rs_name: {metric: {str(v): st for v, st in breakdown_stats(base, [rs[i] for rs in per_seed], metric,
-                                                                    key).items()}
-                  for metric, _, _ in BREAKDOWN_METRICS if all(metric in rs[i].per_pair for rs in per_seed)}
-        for i, rs_name in enumerate(r.name for r in per_seed[0]) if i > 0}}  # fmt: skip
+    pooled = f", pooled over {seeds} seeds" if seeds > 1 else ""
+    return (f"\nPer {record['label']} (Sinkhorn → arm, paired difference [95 % CI]{pooled}; `n.s.`: the interval "
+            f"spans zero):\n\n" + breakdown_markdown(record))  # fmt: skip
 
 
 def _environment() -> dict[str, Any]:
@@ -296,11 +281,12 @@ def _pool_seeds(base: TrainConfig, per_seed: dict[int, CompareResult], out: Path
     kind = first.results[0].kind
     table = seed_table(groups, baseline="Sinkhorn")
     paired = seed_paired_table(groups, baseline="Sinkhorn")
+    breakdown = breakdown_record(groups, baseline="Sinkhorn")
     header = _header(base, load_adapter(base.adapter), first.record["data"], first.results, runs, size, seeds, wall)
     (out / "table.md").write_text(
         header + f"Mean ± std over {len(seeds)} seeds (each seed's tables: `seed-<s>/table.md`):\n\n" + table
         + f"\nPaired differences on the same test pairs, pooled over seeds and pairs ({len(seeds)} seeds):\n\n"
-        + paired + _breakdown_section(groups)
+        + paired + _breakdown_section(breakdown, len(seeds))
     )  # fmt: skip
     if plots:
         plot_ir_vs_correspondences(groups, out / "plots" / "ir_vs_correspondences.png")
@@ -326,7 +312,7 @@ def _pool_seeds(base: TrainConfig, per_seed: dict[int, CompareResult], out: Path
                               for key, _, higher in PAIRED[kind] if key in first.results[0].per_pair}
                        for i, name in enumerate(names) if i > 0},
             "bootstrap": "two-level: seeds with replacement, then pairs within each drawn seed; 2000 replicates",
-            "breakdown": _breakdown_record(groups),
+            "breakdown": breakdown,
         },
         "table_markdown": table,
         "paired_markdown": paired,
@@ -414,8 +400,9 @@ def _compare_seed(
             "options": data_options_for(base).to_dict()}  # fmt: skip
     header = _header(base, adapter, data, results, runs, size, [base.seed], wall)
     paired = paired_table(results, baseline="Sinkhorn")
+    breakdown = breakdown_record([results], baseline="Sinkhorn")
     (out / "table.md").write_text(header + table + "\nPer-pair differences on the same test pairs:\n\n" + paired
-                                  + _breakdown_section([results]))  # fmt: skip
+                                  + _breakdown_section(breakdown, 1))  # fmt: skip
     if plots:
         plot_ir_vs_correspondences(results, out / "plots" / "ir_vs_correspondences.png")
         plot_cumulative_errors(results, out / "plots" / "cumulative_errors.png")
@@ -440,7 +427,7 @@ def _compare_seed(
         "paired": {r.name: {key: paired_stats(results[0], r, key, higher) for key, _, higher in PAIRED[bundle.kind]
                             if key in r.per_pair} for r in results[1:]},
         "paired_markdown": paired,
-        "breakdown": _breakdown_record([results]),
+        "breakdown": breakdown,
         "wall_time_s": round(wall, 2),
         "environment": _environment(),
     }

@@ -421,8 +421,7 @@ def build_patched_model(cfg: TrainConfig, adapter: ModuleType | None = None) -> 
     torch.manual_seed(cfg.seed + 1)
     estimator = {} if cfg.estimator == "default" else {"estimator": cfg.estimator}
     adapter.patch(net, cfg.matcher, preset=cfg.preset, **estimator, **matcher_options(cfg))
-    if cfg.gt_matches != GT_MATCHES[0]:
-        set_gt_matches(net, cfg.gt_matches)
+    set_gt_matches(net, cfg.gt_matches)  # "nearest" (the layers' default) needs no MatchingLayer
     return net, fingerprint
 
 
