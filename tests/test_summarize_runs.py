@@ -80,8 +80,12 @@ def test_per_object_rows_read_the_compare_breakdown(summarize, tmp_path):
     (folder / "results.json").write_text(json.dumps(rec))
     rows = summarize.per_object_rows("DCP", folder)
     assert [r.split(" | ")[0] for r in rows] == ["| DCP, obj_id 1", "| DCP, obj_id 2", "| DCP, obj_id 10"]
-    assert rows[0].startswith("| DCP, obj_id 1 | 75 | -0.040 [-0.060, -0.020] |") and rows[0].count("n.s.") == 0
+    assert rows[0].startswith("| DCP, obj_id 1 | default | 75 | -0.040 [-0.060, -0.020] |")
+    assert rows[0].count("n.s.") == 0
     assert rows[1].count("n.s.") == len(summarize.PER_OBJECT_METRICS)
+    rec["estimator_option"] = "native"
+    (folder / "results.json").write_text(json.dumps(rec))
+    assert summarize.per_object_rows("DCP", folder)[0].startswith("| DCP, obj_id 1 | native | 75 |")
     bare = _folder(tmp_path, "bare", "/cache/test-1", {})
     with pytest.raises(SystemExit, match="no per-object breakdown"):
         summarize.per_object_rows("DCP", bare)

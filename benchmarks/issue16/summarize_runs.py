@@ -131,15 +131,20 @@ PER_OBJECT_METRICS = [("ir@250", 3), ("ir@500", 3), ("ir@1000", 3), ("ir", 3), (
 
 
 def per_object_rows(label: str, folder: Path) -> list[str]:
-    """One row per test object of a multi-seed folder: iMatcher − Sinkhorn on that object's pairs."""
+    """One row per test object of a multi-seed folder: iMatcher − Sinkhorn on that object's pairs.
+
+    The pose estimator is its own column: a folder evaluated with ``--estimator native`` differs from
+    the default one in the RRE only, and its rows would otherwise read as duplicates.
+    """
     rec = json.loads((folder / "results.json").read_text())
     breakdown = rec.get("pooled", {}).get("breakdown")
     if not breakdown:
         raise SystemExit(f"{folder} has no per-object breakdown (re-evaluate it: imatcher compare --load-dir)")
     arm = breakdown["arms"]["iMatcher"]
+    estimator = rec.get("estimator_option", "default")
     rows = []
     for value in sorted(arm["rre"], key=int):
-        cells = [f"{label}, {breakdown['label']} {value}", str(arm["rre"][value]["pairs"])]
+        cells = [f"{label}, {breakdown['label']} {value}", estimator, str(arm["rre"][value]["pairs"])]
         for key, digits in PER_OBJECT_METRICS:
             st = arm[key][value]
             cells.append(_ci(st["mean_diff"], st["ci_low"], st["ci_high"], digits))
@@ -206,8 +211,9 @@ def main(argv: list[str] | None = None) -> None:
         lines += ["", "Contrasts: each arm of folder A − the same arm of folder B, per test pair (same seeds "
                   "and pairs), the same bootstrap."]  # fmt: skip
     if args.per_object:
-        lines += ["", "| run, object | pairs (all seeds) | IR@250 | IR@500 | IR@1000 | IR (mutual top-1) "
-                  "| mutual pairs | RRE (°) |", "|---|---:|---|---|---|---|---|---|"]  # fmt: skip
+        lines += ["", "| run, object | pose (--estimator) | pairs (all seeds) | IR@250 | IR@500 | IR@1000 "
+                  "| IR (mutual top-1) | mutual pairs | RRE (°) |",
+                  "|---|---|---:|---|---|---|---|---|---|"]  # fmt: skip
         for spec in args.runs:
             label, _, folder = spec.partition("=")
             lines += per_object_rows(label, Path(folder))
