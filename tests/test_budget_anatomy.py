@@ -35,3 +35,22 @@ def test_no_crowded_column_gives_nan_for_it(anatomy):
     st = anatomy.anatomy(s, torch.eye(4, dtype=torch.bool), 4)  # the top 4 lie in row 0, one per column
     assert st["rows"] == 1 and st["cols"] == 4 and st["crowded_share"] == 0.0
     assert math.isnan(st["ir_crowded"]) and st["ir_other"] == pytest.approx(0.25)
+
+
+def test_misses_split_the_entries_into_inliers_unmatchable_rows_near_and_far(anatomy):
+    # 4 sources, 3 targets; dist[i, j] in units of the radius r = 1
+    dist = torch.tensor([
+        [0.5, 1.5, 3.0],  # row 0: matchable (column 0)
+        [2.0, 1.2, 5.0],  # row 1: unmatchable (nothing below 1)
+        [0.2, 4.0, 1.8],  # row 2: matchable
+        [9.0, 9.0, 0.9],  # row 3: matchable
+    ])  # fmt: skip
+    s = torch.full((4, 3), -10.0)
+    s[0, 0], s[1, 1], s[2, 2], s[3, 0] = -0.1, -0.2, -0.3, -0.4  # inlier, unmatchable, near, far
+    st = anatomy.misses(s, dist, 1.0, 4)
+    assert st["ir"] == pytest.approx(0.25) and st["unmatchable"] == pytest.approx(0.25)
+    assert st["near"] == pytest.approx(0.25) and st["far"] == pytest.approx(0.25)
+    assert st["ir"] + st["unmatchable"] + st["near"] + st["far"] == pytest.approx(1.0)
+    assert st["ir_2x"] == pytest.approx(0.75)  # 0.5, 1.2, 1.8 are within 2 r; 9.0 is not
+    assert st["matchable_rows"] == pytest.approx(0.75)
+    assert anatomy.misses(s, dist, 1.0, 1)["ir"] == 1.0  # the single highest entry is the inlier

@@ -19,6 +19,21 @@ same ones their tables already report (no choice is made on them).
     python benchmarks/issue16/budget_anatomy.py --sweep "DCP, validation=runs/sweep16/dcp" sinkhorn default gt_mutual
 
 ``--sweep`` reads ``sweep.py``'s runs instead (their validation pairs), one row per change.
+
+``--misses`` prints, instead, what the top-n entries that are not inliers are, per test object (the
+items' ``obj_id``), as shares of the n entries (ours; they add up to 1 with IR@n):
+
+* ``unmatchable row``: the entry's source point has no target within the inlier radius at all (GT
+  pose), so no column of that row could be an inlier (outside the overlap, or a sparse part of the
+  target): a matchability error;
+* ``near miss``: the row is matchable, the column is wrong but lies within 2 x the radius of where
+  the source point lands: a localisation error;
+* ``far miss``: the row is matchable and the column is further away: a wrong match.
+
+It also gives IR@n at twice the radius and the share of all source rows that are matchable (the base
+rate of the first share).
+
+    python benchmarks/issue16/budget_anatomy.py --misses "DCP, real models=runs/real16/dcp"
 """
 
 from __future__ import annotations
@@ -26,6 +41,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -40,11 +56,17 @@ def crowded_threshold(n: int, num_cols: int) -> int:
     return max(3, math.ceil(3 * n / num_cols))
 
 
+def top_entries(log_scores: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows and columns of the ``n`` highest entries of one ``(M, N)`` matrix (the IR@n ranking)."""
+    cols = log_scores.shape[1]
+    idx = log_scores.flatten().topk(min(n, log_scores.numel())).indices
+    return idx // cols, idx % cols
+
+
 def anatomy(log_scores: torch.Tensor, inlier: torch.Tensor, n: int) -> dict[str, float]:
     """The statistics of the top-``n`` entries of one ``(M, N)`` score matrix; ``inlier`` is ``(M, N)`` bool."""
-    m, cols = log_scores.shape
-    idx = log_scores.flatten().topk(min(n, m * cols)).indices
-    rows, columns = idx // cols, idx % cols
+    cols = log_scores.shape[1]
+    rows, columns = top_entries(log_scores, n)
     ok = inlier[rows, columns].double()
     per_col = torch.bincount(columns, minlength=cols)
     crowded = per_col[columns] >= crowded_threshold(n, cols)
@@ -72,8 +94,30 @@ def _resolve(cfg: Any) -> Any:
     return resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
 
 
-def arm_anatomy(model: Path, bundle: Any, threshold: float) -> dict[int, dict[str, float]]:
-    """Per budget, the pair-mean statistics of one trained arm (its ``model.pt``) on ``bundle.test``."""
+def misses(log_scores: torch.Tensor, dist: torch.Tensor, threshold: float, n: int) -> dict[str, float]:
+    """What the top-``n`` entries of one ``(M, N)`` score matrix are; ``dist`` is ``(M, N)``, GT-aligned.
+
+    ``dist[i, j]`` is the distance from source point i moved by the GT pose to target point j. The
+    shares ``ir``, ``unmatchable``, ``near`` and ``far`` partition the entries (see the module's doc).
+    """
+    rows, columns = top_entries(log_scores, n)
+    d = dist[rows, columns]
+    matchable = dist.min(dim=1).values < threshold  # (M,): some target lies within the radius
+    ok = d < threshold
+    wrong = ~ok & matchable[rows]
+    near = wrong & (d < 2 * threshold)
+    return {
+        "ir": float(ok.double().mean()),
+        "unmatchable": float((~matchable[rows]).double().mean()),
+        "near": float(near.double().mean()),
+        "far": float((wrong & ~near).double().mean()),
+        "ir_2x": float((d < 2 * threshold).double().mean()),
+        "matchable_rows": float(matchable.double().mean()),
+    }
+
+
+def arm_pairs(model: Path, bundle: Any) -> Iterator[tuple[torch.Tensor, torch.Tensor, int]]:
+    """Per test pair of ``bundle``: one arm's final log S ``(M, N)``, the GT-aligned distances ``(M, N)``, obj_id."""
     from imatcher_core.experiments.train import _estimate, collate_pairs, load_adapter, load_trained_model
     from imatcher_core.geometry import apply_transform
     from imatcher_core.precision import exact_cdist
@@ -82,21 +126,46 @@ def arm_anatomy(model: Path, bundle: Any, threshold: float) -> dict[int, dict[st
     net, cfg = load_trained_model(model, cpu)
     adapter = load_adapter(cfg.adapter)
     adapter.set_ground_truth(net, None)
-    stats: dict[int, list[dict[str, float]]] = {n: [] for n in BUDGETS}
     with torch.no_grad():
         for i in range(len(bundle.test)):
             batch = collate_pairs([bundle.test[i]])
             _estimate(adapter, net, batch, cpu)
             record = adapter.last_match(net)
             gt = record.ground_truth(batch["transform"]).to(record.src_xyz.dtype)
-            inlier = exact_cdist(apply_transform(gt, record.src_xyz), record.tgt_xyz)[0] < threshold
-            for n in BUDGETS:
-                stats[n].append(anatomy(record.log_scores[0], inlier, n))
-    return {n: {k: float(np.nanmean([s[k] for s in v])) for k in v[0]} for n, v in stats.items()}
+            dist = exact_cdist(apply_transform(gt, record.src_xyz), record.tgt_xyz)[0]
+            obj = int(batch["obj_id"][0]) if "obj_id" in batch else 0
+            yield record.log_scores[0], dist, obj
 
 
-def seed_anatomy(seed_folder: Path) -> dict[str, dict[int, dict[str, float]]]:
-    """Per arm and budget, the pair-mean statistics of one seed's compare folder."""
+def _means(stats: list[dict[str, float]]) -> dict[str, float]:
+    """Key-wise means of a list of statistics (over pairs, or over seeds); NaN entries are left out."""
+    return {k: float(np.nanmean([s[k] for s in stats])) for k in stats[0]}
+
+
+def arm_anatomy(model: Path, bundle: Any, threshold: float) -> dict[int, dict[str, float]]:
+    """Per budget, the pair-mean statistics of one trained arm (its ``model.pt``) on ``bundle.test``."""
+    stats: dict[int, list[dict[str, float]]] = {n: [] for n in BUDGETS}
+    for log_scores, dist, _ in arm_pairs(model, bundle):
+        for n in BUDGETS:
+            stats[n].append(anatomy(log_scores, dist < threshold, n))
+    return {n: _means(v) for n, v in stats.items()}
+
+
+def arm_misses(model: Path, bundle: Any, threshold: float) -> dict[int, dict[int, dict[str, float]]]:
+    """Per test object and budget, the pair-mean :func:`misses` of one trained arm on ``bundle.test``."""
+    stats: dict[int, dict[int, list[dict[str, float]]]] = {}
+    for log_scores, dist, obj in arm_pairs(model, bundle):
+        per_obj = stats.setdefault(obj, {n: [] for n in BUDGETS})
+        for n in BUDGETS:
+            per_obj[n].append(misses(log_scores, dist, threshold, n))
+    return {obj: {n: _means(v) for n, v in per_n.items()} for obj, per_n in sorted(stats.items())}
+
+
+ArmStats = Callable[[Path, Any, float], dict[int, Any]]
+
+
+def seed_anatomy(seed_folder: Path, arm_stats: ArmStats = arm_anatomy) -> dict[str, dict[int, Any]]:
+    """Per arm, ``arm_stats`` (:func:`arm_anatomy` or :func:`arm_misses`) of one seed's compare folder."""
     from imatcher_core.experiments.train import TrainConfig
 
     rec = json.loads((seed_folder / "results.json").read_text())
@@ -104,11 +173,11 @@ def seed_anatomy(seed_folder: Path) -> dict[str, dict[int, dict[str, float]]]:
     bundle = _resolve(TrainConfig.from_dict(rec["runs"][0]["config"]))
     if bundle.roots["test"] != rec["data"]["roots"]["test"]:
         raise SystemExit(f"{seed_folder}: the test set resolved to {bundle.roots['test']}, not the folder's")
-    return {run["label"]: arm_anatomy(_model_path(run), bundle, threshold) for run in rec["runs"]}
+    return {run["label"]: arm_stats(_model_path(run), bundle, threshold) for run in rec["runs"]}
 
 
-def sweep_anatomy(root: Path, changes: list[str]) -> list[dict[str, dict[int, dict[str, float]]]]:
-    """Per seed (those every change has), per change and budget: ``sweep.py``'s runs on their validation pairs."""
+def sweep_anatomy(root: Path, changes: list[str], arm_stats: ArmStats = arm_anatomy) -> list[dict[str, Any]]:
+    """Per seed (those every change has), per change: ``sweep.py``'s runs on their validation pairs."""
     from imatcher_core.experiments.train import TrainConfig
 
     seeds = sorted(set.intersection(*({p.parent.name for p in (root / c).glob("seed-*/model.pt")} for c in changes)))
@@ -118,7 +187,7 @@ def sweep_anatomy(root: Path, changes: list[str]) -> list[dict[str, dict[int, di
     for seed in seeds:
         records = {c: json.loads((root / c / seed / "eval.json").read_text()) for c in changes}
         bundle = _resolve(TrainConfig.from_dict(records[changes[0]]["config"]))
-        out.append({c: arm_anatomy(root / c / seed / "model.pt", bundle, r["settings"]["ir_threshold"])
+        out.append({c: arm_stats(root / c / seed / "model.pt", bundle, r["settings"]["ir_threshold"])
                     for c, r in records.items()})  # fmt: skip
     return out
 
@@ -127,18 +196,44 @@ def _rows(label: str, per_seed: list[dict[str, dict[int, dict[str, float]]]]) ->
     rows = []
     for arm in per_seed[0]:
         for n in BUDGETS:
-            mean = {k: float(np.nanmean([s[arm][n][k] for s in per_seed])) for k in per_seed[0][arm][n]}
+            mean = _means([s[arm][n] for s in per_seed])
             rows.append(f"| {label} | {arm} | {n} | {len(per_seed)} | {mean['ir']:.3f} | {mean['rows']:.1f} | "
                         f"{mean['cols']:.1f} | {mean['max_per_col']:.1f} | {100 * mean['crowded_share']:.0f} % | "
                         f"{mean['ir_crowded']:.3f} | {mean['ir_other']:.3f} |")  # fmt: skip
     return rows
 
 
-def folder_rows(label: str, folder: Path) -> list[str]:
-    """Markdown rows (arm x budget) of a multi-seed compare folder: the means over its seeds."""
+def _miss_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, dict[str, float]]]]]) -> list[str]:
+    rows = []
+    for obj in per_seed[0][next(iter(per_seed[0]))]:
+        for n in BUDGETS:
+            for arm in per_seed[0]:
+                m = _means([s[arm][obj][n] for s in per_seed])
+                rows.append(f"| {label} | {obj} | {n} | {arm} | {len(per_seed)} | {m['ir']:.3f} | "
+                            f"{m['unmatchable']:.3f} | {m['near']:.3f} | {m['far']:.3f} | {m['ir_2x']:.3f} | "
+                            f"{m['matchable_rows']:.3f} |")  # fmt: skip
+    return rows
+
+
+ANATOMY_HEADER = [
+    "| run | arm | n | seeds | IR@n | rows covered | columns covered | max entries in one column "
+    "| entries in crowded columns | IR, crowded | IR, other |",
+    "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+]  # fmt: skip
+MISSES_HEADER = [
+    "| run | obj_id | n | arm | seeds | IR@n | unmatchable row | near miss (< 2 r) | far miss | IR@n at 2 r "
+    "| matchable source rows |",
+    "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+]  # fmt: skip
+
+
+def folder_rows(label: str, folder: Path, misses_table: bool = False) -> list[str]:
+    """Markdown rows of a multi-seed compare folder (arm x budget, or object x budget x arm): seed means."""
     seeds = sorted(folder.glob("seed-*/results.json"))
     if not seeds:
         raise SystemExit(f"{folder} holds no seed-<s>/results.json")
+    if misses_table:
+        return _miss_rows(label, [seed_anatomy(p.parent, arm_misses) for p in seeds])
     return _rows(label, [seed_anatomy(p.parent) for p in seeds])
 
 
@@ -148,21 +243,27 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("runs", nargs="*", metavar="LABEL=FOLDER")
     ap.add_argument("--sweep", nargs="+", default=None, metavar="LABEL=ROOT CHANGE",
                     help="a sweep.py adapter folder (runs/sweep16/dcp) and the changes to read from it")
+    ap.add_argument("--misses", action="store_true", help="what the non-inlier entries are, per object")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    lines = ["| run | arm | n | seeds | IR@n | rows covered | columns covered | max entries in one column "
-             "| entries in crowded columns | IR, crowded | IR, other |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    lines = list(MISSES_HEADER if args.misses else ANATOMY_HEADER)
     for spec in args.runs:
         label, _, folder = spec.rpartition("=")
-        lines += folder_rows(label, Path(folder))
+        lines += folder_rows(label, Path(folder), args.misses)
     if args.sweep:
         label, _, root = args.sweep[0].rpartition("=")  # the label may hold "="
-        lines += _rows(label, sweep_anatomy(Path(root), args.sweep[1:]))
-    lines += ["", "Top-n entries of the final S per pair (the IR@n ranking); means over pairs, then seeds. Crowded "
-              "column (ours): at least max(3, ceil(3 n / N)) of the n entries."]  # fmt: skip
+        if args.misses:
+            lines += _miss_rows(label, sweep_anatomy(Path(root), args.sweep[1:], arm_misses))
+        else:
+            lines += _rows(label, sweep_anatomy(Path(root), args.sweep[1:]))
+    if args.misses:
+        lines += ["", "Shares of the top-n entries of the final S per pair (the IR@n ranking), means over an object's "
+                  "pairs, then seeds; r: the inlier radius. IR@n + unmatchable + near + far = 1."]  # fmt: skip
+    else:
+        lines += ["", "Top-n entries of the final S per pair (the IR@n ranking); means over pairs, then seeds. "
+                  "Crowded column (ours): at least max(3, ceil(3 n / N)) of the n entries."]  # fmt: skip
     text = "\n".join(lines) + "\n"
     if args.out:
         Path(args.out).write_text(text)

@@ -1,0 +1,36 @@
+"""Issue 16's sweep (``benchmarks/issue16/sweep.py``): every change builds the run it says it is."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pytest
+
+from imatcher_core.matcher import IMatcherConfig
+
+
+@pytest.fixture(scope="module")
+def sweep(load_benchmark):
+    return load_benchmark("issue16/sweep.py")
+
+
+def test_every_change_builds_a_valid_config(sweep, tmp_path, monkeypatch):
+    monkeypatch.setattr("imatcher_core.experiments.data_stats.default_match_radius", lambda train: 0.2)
+    bundle = SimpleNamespace(train=None)
+    for change, (matcher, fields, mcfg, _, _) in sweep.CHANGES.items():
+        cfg = sweep._config("dcp", change, 0, 1, tmp_path / change, bundle)
+        assert cfg.matcher == matcher and cfg.adapter == "dcp", change
+        built = IMatcherConfig(**cfg.matcher_config)  # a typo in an override fails here
+        for key, value in mcfg.items():
+            assert getattr(built, key) == value, (change, key)
+        expected_threshold = 0.2 * fields["gap_threshold_scale"] if "gap_threshold_scale" in fields else None
+        assert cfg.gap_threshold == expected_threshold, change
+
+
+def test_the_smoothing_changes_reach_the_matcher(sweep, tmp_path):
+    base = IMatcherConfig(**sweep._config("dcp", "default", 0, 1, tmp_path / "d", None).matcher_config)
+    k6 = IMatcherConfig(**sweep._config("dcp", "k6", 0, 1, tmp_path / "k", None).matcher_config)
+    no_gcnn = IMatcherConfig(**sweep._config("dcp", "no_gcnn", 0, 1, tmp_path / "g", None).matcher_config)
+    assert (base.k, base.use_gcnn) == (12, True)  # the paper's TUD-L values
+    assert (k6.k, k6.use_gcnn) == (6, True) and (no_gcnn.k, no_gcnn.use_gcnn) == (12, False)
+    assert base.feature_dim == k6.feature_dim == no_gcnn.feature_dim == sweep.BASE_MATCHER_D["dcp"]
