@@ -100,3 +100,21 @@ def test_the_radius_factor_option_and_old_checkpoints():
     del old["gap_radius_factor"]  # a checkpoint from before the option resumes as the default
     assert _comparable(old) == _comparable(TrainConfig().to_dict())
     assert _comparable(old) != _comparable(TrainConfig(gap_radius_factor=1.0).to_dict())
+
+
+def test_the_default_radius_does_not_depend_on_the_epoch_the_set_was_left_at(tmp_path):
+    """Both arms of a compare read one training set, the second after the first trained on it."""
+    pytest.importorskip("learning3d")
+    from imatcher_core.experiments.datasets import DataOptions, resolve_data
+    from imatcher_core.experiments.train import TrainConfig, _set_up
+
+    opts = DataOptions(num_src=32, num_tgt=32, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120))
+    cfg = TrainConfig(adapter="dcp", data_options=opts, epochs=1, batch_size=2, model_overrides={"emb_dims": 16},
+                      matcher_config={"feature_dim": 16, "k": 4}, out_dir=str(tmp_path / "run"),
+                      cache_dir=str(tmp_path / "cache"), progress=False)  # fmt: skip
+    bundle = resolve_data(None, opts, cache_dir=tmp_path / "cache")
+    at_zero = data_stats.default_match_radius(bundle.train)
+    bundle.train.set_epoch(3)  # where the first arm's training left it
+    assert data_stats.default_match_radius(bundle.train) != pytest.approx(at_zero, rel=1e-9)  # epochs differ
+    run = _set_up(cfg, bundle, None, None)
+    assert run.hp["gap_threshold"] == pytest.approx(at_zero, rel=1e-12)
