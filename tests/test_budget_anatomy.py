@@ -54,3 +54,24 @@ def test_misses_split_the_entries_into_inliers_unmatchable_rows_near_and_far(ana
     assert st["ir_2x"] == pytest.approx(0.75)  # 0.5, 1.2, 1.8 are within 2 r; 9.0 is not
     assert st["matchable_rows"] == pytest.approx(0.75)
     assert anatomy.misses(s, dist, 1.0, 1)["ir"] == 1.0  # the single highest entry is the inlier
+
+
+def test_miss_differences_are_paired_per_object_and_budget(anatomy):
+    def pair(ir, near):
+        return {"ir": ir, "unmatchable": 0.0, "near": near, "far": 1.0 - ir - near, "ir_2x": ir + near,
+                "matchable_rows": 1.0}  # fmt: skip
+
+    def arm(ir, near):
+        return {7: {n: [pair(ir, near), pair(ir + 0.1, near)] for n in anatomy.BUDGETS}}
+
+    per_seed = [{"Sinkhorn": arm(0.5, 0.2), "iMatcher": arm(0.4, 0.35)} for _ in range(2)]
+    rows = anatomy._miss_diff_rows("DCP", per_seed)
+    assert len(rows) == len(anatomy.BUDGETS)
+    cells = rows[0].strip("| ").split(" | ")
+    assert cells[:4] == ["DCP, obj_id 7", "250", "iMatcher − Sinkhorn", "4"]
+    assert cells[4] == "-0.100 [-0.100, -0.100]"  # every pair: 0.1 lower IR@n
+    assert cells[6] == "+0.150 [+0.150, +0.150]"  # and 0.15 more near misses
+    assert cells[8] == "+0.050 [+0.050, +0.050]"  # IR@n at 2 r: ahead by their difference
+    assert cells[5] == "+0.000 [+0.000, +0.000] n.s."  # no difference in unmatchable rows
+    mean_rows = anatomy._miss_rows("DCP", per_seed)
+    assert mean_rows[1].startswith("| DCP | 7 | 250 | iMatcher | 2 | 0.450 | 0.000 | 0.350 | 0.200 | 0.800 |")

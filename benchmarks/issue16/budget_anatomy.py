@@ -151,14 +151,14 @@ def arm_anatomy(model: Path, bundle: Any, threshold: float) -> dict[int, dict[st
     return {n: _means(v) for n, v in stats.items()}
 
 
-def arm_misses(model: Path, bundle: Any, threshold: float) -> dict[int, dict[int, dict[str, float]]]:
-    """Per test object and budget, the pair-mean :func:`misses` of one trained arm on ``bundle.test``."""
+def arm_misses(model: Path, bundle: Any, threshold: float) -> dict[int, dict[int, list[dict[str, float]]]]:
+    """Per test object and budget, the per-pair :func:`misses` of one trained arm on ``bundle.test`` (in order)."""
     stats: dict[int, dict[int, list[dict[str, float]]]] = {}
     for log_scores, dist, obj in arm_pairs(model, bundle):
         per_obj = stats.setdefault(obj, {n: [] for n in BUDGETS})
         for n in BUDGETS:
             per_obj[n].append(misses(log_scores, dist, threshold, n))
-    return {obj: {n: _means(v) for n, v in per_n.items()} for obj, per_n in sorted(stats.items())}
+    return dict(sorted(stats.items()))
 
 
 ArmStats = Callable[[Path, Any, float], dict[int, Any]]
@@ -203,15 +203,39 @@ def _rows(label: str, per_seed: list[dict[str, dict[int, dict[str, float]]]]) ->
     return rows
 
 
-def _miss_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, dict[str, float]]]]]) -> list[str]:
+MISS_KEYS = ("ir", "unmatchable", "near", "far", "ir_2x")
+
+
+def _miss_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, list[dict[str, float]]]]]]) -> list[str]:
     rows = []
     for obj in per_seed[0][next(iter(per_seed[0]))]:
         for n in BUDGETS:
             for arm in per_seed[0]:
-                m = _means([s[arm][obj][n] for s in per_seed])
+                m = _means([_means(s[arm][obj][n]) for s in per_seed])
                 rows.append(f"| {label} | {obj} | {n} | {arm} | {len(per_seed)} | {m['ir']:.3f} | "
                             f"{m['unmatchable']:.3f} | {m['near']:.3f} | {m['far']:.3f} | {m['ir_2x']:.3f} | "
                             f"{m['matchable_rows']:.3f} |")  # fmt: skip
+    return rows
+
+
+def _miss_diff_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, list[dict[str, float]]]]]]) -> list[str]:
+    """Each arm − the first arm (compare: iMatcher − Sinkhorn) per object and budget, on the same pairs."""
+    from imatcher_core.experiments.report import seed_pair_bootstrap
+
+    arms = list(per_seed[0])
+    base, rows = arms[0], []
+    for obj in per_seed[0][base]:
+        for n in BUDGETS:
+            for arm in arms[1:]:
+                cells = [f"{label}, obj_id {obj}", str(n), f"{arm} − {base}",
+                         str(sum(len(s[arm][obj][n]) for s in per_seed))]  # fmt: skip
+                for key in MISS_KEYS:
+                    diffs = [np.array([a[key] - b[key] for a, b in zip(s[arm][obj][n], s[base][obj][n], strict=True)])
+                             for s in per_seed]  # fmt: skip
+                    r = seed_pair_bootstrap(diffs)
+                    ns = " n.s." if r["lo"] <= 0 <= r["hi"] else ""
+                    cells.append(f"{r['mean']:+.3f} [{r['lo']:+.3f}, {r['hi']:+.3f}]{ns}")
+                rows.append("| " + " | ".join(cells) + " |")
     return rows
 
 
@@ -220,6 +244,10 @@ ANATOMY_HEADER = [
     "| entries in crowded columns | IR, crowded | IR, other |",
     "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
 ]  # fmt: skip
+MISS_DIFF_HEADER = [
+    "| run, object | n | arms | pairs (all seeds) | IR@n | unmatchable row | near miss | far miss | IR@n at 2 r |",
+    "|---|---:|---|---:|---|---|---|---|---|",
+]  # fmt: skip
 MISSES_HEADER = [
     "| run | obj_id | n | arm | seeds | IR@n | unmatchable row | near miss (< 2 r) | far miss | IR@n at 2 r "
     "| matchable source rows |",
@@ -227,14 +255,16 @@ MISSES_HEADER = [
 ]  # fmt: skip
 
 
-def folder_rows(label: str, folder: Path, misses_table: bool = False) -> list[str]:
-    """Markdown rows of a multi-seed compare folder (arm x budget, or object x budget x arm): seed means."""
+def folder_rows(label: str, folder: Path, misses_table: bool = False) -> tuple[list[str], list[str]]:
+    """Markdown rows of a multi-seed compare folder: seed means (arm x budget, or object x budget x arm),
+    and with ``misses_table`` the paired differences of :func:`_miss_diff_rows` (else none)."""
     seeds = sorted(folder.glob("seed-*/results.json"))
     if not seeds:
         raise SystemExit(f"{folder} holds no seed-<s>/results.json")
     if misses_table:
-        return _miss_rows(label, [seed_anatomy(p.parent, arm_misses) for p in seeds])
-    return _rows(label, [seed_anatomy(p.parent) for p in seeds])
+        per_seed = [seed_anatomy(p.parent, arm_misses) for p in seeds]
+        return _miss_rows(label, per_seed), _miss_diff_rows(label, per_seed)
+    return _rows(label, [seed_anatomy(p.parent) for p in seeds]), []
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -249,18 +279,26 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     lines = list(MISSES_HEADER if args.misses else ANATOMY_HEADER)
+    diff_lines: list[str] = []
     for spec in args.runs:
         label, _, folder = spec.rpartition("=")
-        lines += folder_rows(label, Path(folder), args.misses)
+        rows, diffs = folder_rows(label, Path(folder), args.misses)
+        lines += rows
+        diff_lines += diffs
     if args.sweep:
         label, _, root = args.sweep[0].rpartition("=")  # the label may hold "="
         if args.misses:
-            lines += _miss_rows(label, sweep_anatomy(Path(root), args.sweep[1:], arm_misses))
+            per_seed = sweep_anatomy(Path(root), args.sweep[1:], arm_misses)
+            lines += _miss_rows(label, per_seed)
+            diff_lines += _miss_diff_rows(label, per_seed)
         else:
             lines += _rows(label, sweep_anatomy(Path(root), args.sweep[1:]))
     if args.misses:
         lines += ["", "Shares of the top-n entries of the final S per pair (the IR@n ranking), means over an object's "
-                  "pairs, then seeds; r: the inlier radius. IR@n + unmatchable + near + far = 1."]  # fmt: skip
+                  "pairs, then seeds; r: the inlier radius. IR@n + unmatchable + near + far = 1.", "",
+                  *MISS_DIFF_HEADER, *diff_lines, "",
+                  "Paired differences on the same pairs (compare: iMatcher − Sinkhorn; --sweep: each change − the "
+                  "first), mean [95 % CI] of the seeds x pairs bootstrap; n.s.: the interval spans zero."]  # fmt: skip
     else:
         lines += ["", "Top-n entries of the final S per pair (the IR@n ranking); means over pairs, then seeds. "
                   "Crowded column (ours): at least max(3, ceil(3 n / N)) of the n entries."]  # fmt: skip
