@@ -48,6 +48,8 @@ CHANGES: dict[str, tuple[str, dict[str, Any], dict[str, Any], dict[str, Any], st
                   "gap-loss GT: mutual nearest pairs only (ours) instead of MDGAT's nearest neighbour per point"),
     "gt_mutual_radius_half": ("imatcher", {"gt_matches": "mutual", "gap_threshold_scale": 0.5}, {}, {},
                               "gt_mutual with the GT-match radius of the gap loss x 0.5"),
+    "sinkhorn_gt_mutual": ("sinkhorn", {"gt_matches": "mutual"}, {}, {},
+                           "Sinkhorn trained on the mutual GT pairs only (gt_mutual's labels)"),
     "k6": ("imatcher", {}, {"k": 6}, {}, "EdgeConv graph of k = 6 descriptor-space neighbours (paper: 12)"),
     "no_gcnn": ("imatcher", {}, {"use_gcnn": False}, {},
                 "the paper's ablation (a) without GCNN: h_hat a linear projection of the features, no EdgeConv"),
