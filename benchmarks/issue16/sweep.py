@@ -52,7 +52,7 @@ CHANGES: dict[str, tuple[str, dict[str, Any], dict[str, Any], dict[str, Any], st
                            "Sinkhorn trained on the mutual GT pairs only (gt_mutual's labels)"),
     "k6": ("imatcher", {}, {"k": 6}, {}, "EdgeConv graph of k = 6 descriptor-space neighbours (paper: 12)"),
     "no_gcnn": ("imatcher", {}, {"use_gcnn": False}, {},
-                "without the GCNN (use_gcnn=False, the switch of ablation (a); all else kept): h_hat a linear projection"),
+                "no GCNN (use_gcnn=False, ablation (a)'s switch; all else kept): h_hat a linear projection"),
 }
 #: evaluation-only variants of a trained run: name -> (the trained change, evaluate() keyword overrides, what)
 EVAL_VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
