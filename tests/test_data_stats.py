@@ -115,6 +115,7 @@ def test_the_default_radius_does_not_depend_on_the_epoch_the_set_was_left_at(tmp
     bundle = resolve_data(None, opts, cache_dir=tmp_path / "cache")
     at_zero = data_stats.default_match_radius(bundle.train)
     bundle.train.set_epoch(3)  # where the first arm's training left it
-    assert data_stats.default_match_radius(bundle.train) != pytest.approx(at_zero, rel=1e-9)  # epochs differ
+    at_three = data_stats.RADIUS_FACTOR * data_stats.median_gt_distance(bundle.train)
+    assert at_three != pytest.approx(at_zero, rel=1e-9)  # the epochs draw other points
     run = _set_up(cfg, bundle, None, None)
     assert run.hp["gap_threshold"] == pytest.approx(at_zero, rel=1e-12)

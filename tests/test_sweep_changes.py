@@ -15,7 +15,7 @@ def sweep(load_benchmark):
 
 
 def test_every_change_builds_a_valid_config(sweep, tmp_path, monkeypatch):
-    monkeypatch.setattr("imatcher_core.experiments.train.default_gap_threshold", lambda train, factor: 0.1 * factor)
+    monkeypatch.setattr("imatcher_core.experiments.data_stats.default_match_radius", lambda train, factor: 0.1 * factor)
     bundle = SimpleNamespace(train=None)
     for change, (matcher, fields, mcfg, _, _) in sweep.CHANGES.items():
         cfg = sweep._config("dcp", change, 0, 1, tmp_path / change, bundle)

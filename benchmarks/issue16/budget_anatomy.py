@@ -220,7 +220,7 @@ def _miss_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, list[dic
 
 def _miss_diff_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, list[dict[str, float]]]]]]) -> list[str]:
     """Each arm − the first arm (compare: iMatcher − Sinkhorn) per object and budget, on the same pairs."""
-    from imatcher_core.experiments.report import seed_pair_bootstrap
+    from imatcher_core.experiments.report import seed_pair_bootstrap, verdict
 
     arms = list(per_seed[0])
     base, rows = arms[0], []
@@ -233,7 +233,7 @@ def _miss_diff_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, lis
                     diffs = [np.array([a[key] - b[key] for a, b in zip(s[arm][obj][n], s[base][obj][n], strict=True)])
                              for s in per_seed]  # fmt: skip
                     r = seed_pair_bootstrap(diffs)
-                    ns = " n.s." if r["lo"] <= 0 <= r["hi"] else ""
+                    ns = " n.s." if verdict(r["lo"], r["hi"], None) == "not significant" else ""
                     cells.append(f"{r['mean']:+.3f} [{r['lo']:+.3f}, {r['hi']:+.3f}]{ns}")
                 rows.append("| " + " | ".join(cells) + " |")
     return rows
@@ -255,16 +255,23 @@ MISSES_HEADER = [
 ]  # fmt: skip
 
 
+def table_rows(label: str, per_seed: Callable[[ArmStats], list[dict[str, Any]]],
+               misses_table: bool = False) -> tuple[list[str], list[str]]:  # fmt: skip
+    """Markdown rows of one run (``per_seed(arm_stats)``: one dict of arms per seed): the seed means
+    (arm x budget, or object x budget x arm), and with ``misses_table`` the paired differences of
+    :func:`_miss_diff_rows` (else none)."""
+    if misses_table:
+        stats = per_seed(arm_misses)
+        return _miss_rows(label, stats), _miss_diff_rows(label, stats)
+    return _rows(label, per_seed(arm_anatomy)), []
+
+
 def folder_rows(label: str, folder: Path, misses_table: bool = False) -> tuple[list[str], list[str]]:
-    """Markdown rows of a multi-seed compare folder: seed means (arm x budget, or object x budget x arm),
-    and with ``misses_table`` the paired differences of :func:`_miss_diff_rows` (else none)."""
+    """:func:`table_rows` of a multi-seed compare folder (its ``seed-<s>/`` folders)."""
     seeds = sorted(folder.glob("seed-*/results.json"))
     if not seeds:
         raise SystemExit(f"{folder} holds no seed-<s>/results.json")
-    if misses_table:
-        per_seed = [seed_anatomy(p.parent, arm_misses) for p in seeds]
-        return _miss_rows(label, per_seed), _miss_diff_rows(label, per_seed)
-    return _rows(label, [seed_anatomy(p.parent) for p in seeds]), []
+    return table_rows(label, lambda arm_stats: [seed_anatomy(p.parent, arm_stats) for p in seeds], misses_table)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -287,12 +294,10 @@ def main(argv: list[str] | None = None) -> None:
         diff_lines += diffs
     if args.sweep:
         label, _, root = args.sweep[0].rpartition("=")  # the label may hold "="
-        if args.misses:
-            per_seed = sweep_anatomy(Path(root), args.sweep[1:], arm_misses)
-            lines += _miss_rows(label, per_seed)
-            diff_lines += _miss_diff_rows(label, per_seed)
-        else:
-            lines += _rows(label, sweep_anatomy(Path(root), args.sweep[1:]))
+        rows, diffs = table_rows(label, lambda arm_stats: sweep_anatomy(Path(root), args.sweep[1:], arm_stats),
+                                 args.misses)  # fmt: skip
+        lines += rows
+        diff_lines += diffs
     if args.misses:
         lines += ["", "Shares of the top-n entries of the final S per pair (the IR@n ranking), means over an object's "
                   "pairs, then seeds; r: the inlier radius. IR@n + unmatchable + near + far = 1.", "",

@@ -92,14 +92,14 @@ def _base_config(adapter: str, seed: int, threads: int):
 
 
 def _config(adapter: str, change: str, seed: int, threads: int, out: Path, bundle):
-    from imatcher_core.experiments.train import default_gap_threshold
+    from imatcher_core.experiments.data_stats import default_match_radius
 
     matcher, fields, mcfg, _, _ = CHANGES[change]
     cfg = _base_config(adapter, seed, threads)
     fields = dict(fields)
     scale = fields.pop("gap_threshold_scale", None)
     if scale is not None:  # the default radius at epoch 0, as train() reads it, times the scale
-        fields["gap_threshold"] = scale * default_gap_threshold(bundle.train, cfg.gap_radius_factor)
+        fields["gap_threshold"] = scale * default_match_radius(bundle.train, factor=cfg.gap_radius_factor)
     return replace(cfg, matcher=matcher, out_dir=str(out), resume=True,
                    matcher_config={**cfg.matcher_config, **mcfg}, **fields)  # fmt: skip
 

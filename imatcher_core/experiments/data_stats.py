@@ -115,7 +115,15 @@ def median_gt_distance(dataset: Dataset, pairs: int | None = DENSITY_PAIRS) -> f
 
 
 def default_match_radius(dataset: Dataset, pairs: int | None = DENSITY_PAIRS, factor: float = RADIUS_FACTOR) -> float:
-    """The default GT match radius of the gap loss for ``dataset``: ``factor`` x :func:`median_gt_distance`."""
+    """The default GT match radius of the gap loss for ``dataset``: ``factor`` x :func:`median_gt_distance`.
+
+    Read at epoch 0: training items are drawn per ``(seed, epoch, index)``, so a set left at another epoch
+    (the second arm of a ``compare`` reads it after the first arm's training, a resumed run mid-way) would
+    give another radius. A set with ``set_epoch`` is set to epoch 0; the training loop sets each epoch
+    before it reads the set, so nothing else changes.
+    """
+    if hasattr(dataset, "set_epoch"):
+        dataset.set_epoch(0)
     return float(factor) * median_gt_distance(dataset, pairs)
 
 

@@ -498,21 +498,6 @@ def _estimate(adapter: ModuleType, net: nn.Module, batch: dict[str, Any], device
     return adapter.estimate(net, src, tgt, **kwargs)
 
 
-def default_gap_threshold(train_set: Any, factor: float) -> float:
-    """The gap loss's default GT radius on ``train_set``, read at epoch 0 (``data_stats.default_match_radius``).
-
-    Training items are drawn per ``(seed, epoch, index)``. Reading the radius at whatever epoch the set
-    was left at would give the second arm of a ``compare`` (trained on the same set after the first) or
-    a resumed run another radius than the first arm; epoch 0 makes it a property of the data alone.
-    The training loop sets each epoch before it reads the set, so nothing else changes.
-    """
-    from .data_stats import default_match_radius
-
-    if hasattr(train_set, "set_epoch"):
-        train_set.set_epoch(0)
-    return default_match_radius(train_set, factor=factor)
-
-
 def pose_loss(adapter_name: str, T_est: Tensor, T_gt: Tensor, src: Tensor) -> Tensor:
     """The baseline's own pose loss.
 
@@ -745,7 +730,9 @@ def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | Non
     cfg_dict = cfg.to_dict()
     bundle = data or resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
     if hp["gap_threshold"] is None:  # the data's default radius (point density), see .data_stats
-        hp["gap_threshold"] = default_gap_threshold(bundle.train, cfg.gap_radius_factor)
+        from .data_stats import default_match_radius
+
+        hp["gap_threshold"] = default_match_radius(bundle.train, factor=cfg.gap_radius_factor)
     net, fingerprint = build_patched_model(cfg, adapter_mod)
     if cfg.init_checkpoint:
         load_init_checkpoint(net, cfg.init_checkpoint, report=info.is_main)
