@@ -34,3 +34,18 @@ def test_the_smoothing_changes_reach_the_matcher(sweep, tmp_path):
     assert (base.k, base.use_gcnn) == (12, True)  # the paper's TUD-L values
     assert (k6.k, k6.use_gcnn) == (6, True) and (no_gcnn.k, no_gcnn.use_gcnn) == (12, False)
     assert base.feature_dim == k6.feature_dim == no_gcnn.feature_dim == sweep.BASE_MATCHER_D["dcp"]
+
+
+def test_a_sweep_on_other_models_renders_them_and_takes_the_presets_width(sweep, tmp_path):
+    from imatcher_core.experiments.train import QUICK, data_options_for
+
+    models = str(tmp_path / "models")
+    for adapter in ("dcp", "rpmnet"):
+        pinned = sweep._config(adapter, "no_gcnn", 0, 1, tmp_path / "p", None)
+        other = sweep._config(adapter, "no_gcnn", 0, 1, tmp_path / "o", None, models)
+        assert data_options_for(pinned).synth_models_dir is None
+        assert data_options_for(other).synth_models_dir == models
+        assert data_options_for(other).eval_split == "val"  # still the validation split, never the test
+        assert pinned.matcher_config["feature_dim"] == sweep.BASE_MATCHER_D[adapter]
+        assert other.matcher_config["feature_dim"] == QUICK[adapter]["train"]["matcher_config"]["feature_dim"]
+        assert other.matcher_config["use_gcnn"] is False and other.matcher == "imatcher"

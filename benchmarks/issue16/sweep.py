@@ -80,22 +80,31 @@ METRICS = (("ir", "IR (mutual top-1)", True), ("num_mutual", "mutual pairs", Tru
 BASE_MATCHER_D = {"dcp": 64, "rpmnet": 96}
 
 
-def _base_config(adapter: str, seed: int, threads: int):
+def _base_config(adapter: str, seed: int, threads: int, models: str | None = None):
+    """The sweep's baseline TrainConfig: the quick preset on the validation split.
+
+    ``models``: a folder of object models (``--synthetic-models``, e.g. the real TUD-L models) that the
+    training set, and so the validation split carved from it, is rendered from. Such a sweep is a new
+    baseline, so it takes the quick preset's matcher width as it is now (the paper's: DCP 256, RPMNet
+    96), the width of the cpu-preset runs on those models; the synthetic sweep keeps ``BASE_MATCHER_D``.
+    """
     from imatcher_core.experiments.cli import build_parser
     from imatcher_core.experiments.train import config_from_args
 
     argv = ["train", "--adapter", adapter, "--quick", "--eval-split", "val", "--seed", str(seed), "--threads",
             str(threads), "--no-progress"]  # fmt: skip
-    if adapter in BASE_MATCHER_D:
+    if models is not None:
+        argv += ["--synthetic-models", str(models)]
+    elif adapter in BASE_MATCHER_D:
         argv += ["--matcher-d", str(BASE_MATCHER_D[adapter])]
     return config_from_args(build_parser().parse_args(argv))
 
 
-def _config(adapter: str, change: str, seed: int, threads: int, out: Path, bundle):
+def _config(adapter: str, change: str, seed: int, threads: int, out: Path, bundle, models: str | None = None):
     from imatcher_core.experiments.data_stats import default_match_radius
 
     matcher, fields, mcfg, _, _ = CHANGES[change]
-    cfg = _base_config(adapter, seed, threads)
+    cfg = _base_config(adapter, seed, threads, models)
     fields = dict(fields)
     scale = fields.pop("gap_threshold_scale", None)
     if scale is not None:  # the default radius at epoch 0, as train() reads it, times the scale
@@ -135,9 +144,9 @@ def run(args: argparse.Namespace) -> None:
             if (folder / "eval.json").exists() and not args.reeval:
                 continue
             if bundle is None:
-                base = _base_config(args.adapter, seed, args.threads)
+                base = _base_config(args.adapter, seed, args.threads, args.synthetic_models)
                 bundle = resolve_data(base.data, data_options_for(base), seed=seed, cache_dir=base.cache_dir)
-            cfg = _config(args.adapter, change, seed, args.threads, folder, bundle)
+            cfg = _config(args.adapter, change, seed, args.threads, folder, bundle, args.synthetic_models)
             t0 = time.time()
             res = train(cfg, data=bundle)
             t_train = time.time() - t0
@@ -276,6 +285,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--eval-variants", nargs="*", default=[], choices=list(EVAL_VARIANTS))
     r.add_argument("--root", default="runs/sweep16")
     r.add_argument("--threads", type=int, default=1)
+    r.add_argument("--synthetic-models", default=None,
+                   help="render the training set (and its validation split) from these object models, e.g. the "
+                   "real TUD-L models; use its own --root")
     r.add_argument("--reeval", action="store_true", help="evaluate finished runs again (new metrics/options)")
     e = sub.add_parser("reeval")
     e.add_argument("--adapter", default="dcp")
