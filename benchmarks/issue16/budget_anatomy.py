@@ -118,6 +118,13 @@ def misses(log_scores: torch.Tensor, dist: torch.Tensor, threshold: float, n: in
 
 def arm_pairs(model: Path, bundle: Any) -> Iterator[tuple[torch.Tensor, torch.Tensor, int]]:
     """Per test pair of ``bundle``: one arm's final log S ``(M, N)``, the GT-aligned distances ``(M, N)``, obj_id."""
+    for record, dist, obj in arm_records(model, bundle):
+        yield record.log_scores[0], dist, obj
+
+
+def arm_records(model: Path, bundle: Any) -> Iterator[tuple[Any, torch.Tensor, int]]:
+    """Per test pair of ``bundle``: one arm's main :class:`~imatcher_core.plugin.MatchRecord` (batch of 1),
+    the distances ``(M, N)`` from its source points moved by the GT to its target points, and obj_id."""
     from imatcher_core.experiments.train import _estimate, collate_pairs, load_adapter, load_trained_model
     from imatcher_core.geometry import apply_transform
     from imatcher_core.precision import exact_cdist
@@ -134,7 +141,7 @@ def arm_pairs(model: Path, bundle: Any) -> Iterator[tuple[torch.Tensor, torch.Te
             gt = record.ground_truth(batch["transform"]).to(record.src_xyz.dtype)
             dist = exact_cdist(apply_transform(gt, record.src_xyz), record.tgt_xyz)[0]
             obj = int(batch["obj_id"][0]) if "obj_id" in batch else 0
-            yield record.log_scores[0], dist, obj
+            yield record, dist, obj
 
 
 def _means(stats: list[dict[str, float]]) -> dict[str, float]:
