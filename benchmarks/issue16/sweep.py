@@ -10,6 +10,13 @@ finished runs are skipped, interrupted ones resume.
     python benchmarks/issue16/sweep.py run --adapter dcp --seeds 0 1 2 --changes sinkhorn default sqrt_d
     python benchmarks/issue16/sweep.py report --adapter dcp --out benchmarks/issue16/effects_dcp.md
 
+``--synthetic-models ../shared/data/tudl/models`` renders the training set, and so its validation split,
+from those object models instead of the procedural ones (the real TUD-L models: the regime of the
+cpu preset's real-model rows); give such a sweep its own ``--root``:
+
+    python benchmarks/issue16/sweep.py run --adapter dcp --changes sinkhorn default no_gcnn \
+        --synthetic-models ../shared/data/tudl/models --root runs/sweep16real
+
 ``report`` pairs every change with the default iMatcher of the same seed (and every arm with the
 Sinkhorn of the same seed) on the same validation pairs, with a 95 % bootstrap interval over seeds
 and pairs (:func:`imatcher_core.experiments.report.seed_pair_bootstrap` when available).
@@ -229,9 +236,14 @@ def effect_cell(diffs: list[np.ndarray], higher: bool) -> str:
 
 def report(args: argparse.Namespace) -> None:
     data = _load(Path(args.root) / args.adapter)
+    base_runs = data.get("default") or next(iter(data.values()))  # the baseline's width, not a change's
+    first = next(iter(base_runs.values()))["config"]
+    models = first["data_options"].get("synth_models_dir")
+    rendered = f"training set rendered from the object models in `{models}`; " if models else ""
     lines = [f"**{args.adapter.upper()}, validation split** (the last 20 % of each object's training frames; "
-             "quick preset; one change at a time; paired on the same validation pairs; 95 % CI: bootstrap "
-             "over seeds and pairs; *n.s.*: the interval spans zero)", ""]  # fmt: skip
+             f"{rendered}quick preset, base d = {first['matcher_config']['feature_dim']}; one change at a time; "
+             "paired on the same validation pairs; 95 % CI: bootstrap over seeds and pairs; *n.s.*: the interval "
+             "spans zero)", ""]  # fmt: skip
     # per-arm summary: mean over seeds (min-max)
     head = "| run | what | seeds | " + " | ".join(label for _, label, _ in METRICS) + " | train s |"
     lines += ["### Summary (mean over seeds, [min, max])", "", head, "|" + "---|" * (len(METRICS) + 4)]
