@@ -52,3 +52,19 @@ def test_row_first_ranks_every_rows_best_before_any_second(snap):
     s = torch.tensor([[5.0, 4.0, 0.0], [3.0, 2.0, 1.0], [9.0, -1.0, -1e12]])
     rows, cols = snap.row_first_entries(s, 5)
     assert list(zip(rows.tolist(), cols.tolist(), strict=True)) == [(2, 0), (0, 0), (1, 0), (0, 1), (1, 1)]
+
+
+def test_arm_differences_pair_the_same_rule_on_the_same_pairs(snap):
+    def pair(as_is, row_first, s_hat=None):
+        p = {"as is": as_is, "oracle": 1.0, "S": as_is, "soft pose": as_is, "row-first": row_first}
+        return p if s_hat is None else {**p, "S_hat": s_hat, "pre-alignment": as_is}
+
+    per_seed = [{"sinkhorn": {n: [pair(0.5, 0.4), pair(0.3, 0.2)] for n in snap.BUDGETS},
+                 "default": {n: [pair(0.4, 0.5, 0.1), pair(0.2, 0.4, 0.1)] for n in snap.BUDGETS}}]  # fmt: skip
+    rows = snap.arm_diff_rows("X", per_seed)
+    assert len(rows) == len(snap.BUDGETS)
+    cells = rows[0].strip("|").split("|")
+    assert cells[1].strip() == "default − sinkhorn"
+    assert cells[3].strip().startswith("-0.100")  # as is: 0.4 − 0.5 and 0.2 − 0.3
+    assert cells[-1].strip().startswith("+0.150")  # row-first: 0.5 − 0.4 and 0.4 − 0.2
+    assert cells[3 + snap.RULES.index("S_hat")].strip() == "–"  # Sinkhorn has no S_hat

@@ -187,6 +187,33 @@ def rows(label: str, per_seed: list[dict[str, dict[int, list[dict[str, float]]]]
     return out
 
 
+def arm_diff_rows(label: str, per_seed: list[dict[str, dict[int, list[dict[str, float]]]]]) -> list[str]:
+    """Markdown rows: each arm − the first arm (e.g. iMatcher − Sinkhorn) under the same rule, on the same
+    pairs, for the rules both arms have; mean [95 % CI] of the seeds x pairs bootstrap."""
+    from imatcher_core.experiments.report import seed_pair_bootstrap, verdict
+
+    arms = list(per_seed[0])
+    out = []
+    for arm in arms[1:]:
+        for n in BUDGETS:
+            cells = []
+            for rule in RULES:
+                if rule not in per_seed[0][arm][n][0] or rule not in per_seed[0][arms[0]][n][0]:
+                    cells.append("–")
+                    continue
+                diffs = [np.array([a[rule] - b[rule] for a, b in zip(s[arm][n], s[arms[0]][n], strict=True)])
+                         for s in per_seed]  # fmt: skip
+                r = seed_pair_bootstrap(diffs)
+                ns = " n.s." if verdict(r["lo"], r["hi"], None) == "not significant" else ""
+                cells.append(f"{r['mean']:+.3f} [{r['lo']:+.3f}, {r['hi']:+.3f}]{ns}")
+            out.append(f"| {label} | {arm} − {arms[0]} | {n} | " + " | ".join(cells) + " |")
+    return out
+
+
+DIFF_HEADER = [
+    "| run | arms | n | " + " | ".join(f"IR@n, {r}" for r in RULES) + " |",
+    "|---|---|---:|" + "---|" * len(RULES),
+]
 HEADER = [
     "| run | arm | n | k | seeds | " + " | ".join(f"IR@n, {r}" for r in RULES) + " | row-best share "
     "| best re-pick − as is |",
@@ -204,13 +231,17 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     label, _, root = args.sweep.rpartition("=")
-    lines = list(HEADER)
+    lines, diff_lines = list(HEADER), []
     for k in args.k:
-        lines += rows(label, sweep_repicks(Path(root), args.changes, k), k)
+        per_seed = sweep_repicks(Path(root), args.changes, k)
+        lines += rows(label, per_seed, k)
+        diff_lines += [f"| {label}, k = {k}" + row[len(f"| {label}"):] for row in arm_diff_rows(label, per_seed)]
     lines += ["", "IR@n of the top-n entries of the final S (validation pairs, means over pairs then seeds) when each "
               "entry's column is re-picked among its k nearest target points (itself included); oracle: any of the k "
               "is an inlier. Best re-pick: the non-oracle rule with the largest mean gain, mean [95 % CI] of the seeds "
-              "x pairs bootstrap; n.s.: the interval spans zero."]  # fmt: skip
+              "x pairs bootstrap; n.s.: the interval spans zero.", "",
+              "Between arms, the same rule on the same pairs (each arm − the first; mean [95 % CI], seeds x pairs "
+              "bootstrap):", "", *DIFF_HEADER, *diff_lines]  # fmt: skip
     text = "\n".join(lines) + "\n"
     if args.out:
         Path(args.out).write_text(text)
