@@ -256,6 +256,9 @@ def test_two_seeds_end_to_end(tmp_path):
                                                for v in ("sinkhorn", "imatcher")]  # fmt: skip
         assert [r.summary["RRE"] for r in loaded.per_seed[s].results] == [r.summary["RRE"]
                                                                           for r in res.per_seed[s].results]
+    one = compare(base, seeds=[3], out_dir=tmp_path / "one", load_dir=out, plots=False)  # one seed of a multi-seed
+    assert [r["source"] for r in one.record["runs"]] == [str(out / "seed-3" / "train" / v / "model.pt")
+                                                         for v in ("sinkhorn", "imatcher")]  # fmt: skip
     single = out / "seed-0"  # a complete single-seed folder, run with seed 0
     mixed = compare(base, seeds=[0, 5], out_dir=tmp_path / "mixed", load_dir=single, plots=False)
     assert all(r["source"].startswith(str(single / "train")) for r in mixed.record["per_seed"]["0"]["runs"])

@@ -206,7 +206,9 @@ def compare(
     """
     size = _check_size(size, quick)
     seeds = _check_seeds(seeds, base.seed)
-    if len(seeds) == 1:
+    if len(seeds) == 1:  # a multi-seed load_dir serves its seed-<s>/ here too
+        if load_dir is not None and (Path(load_dir) / f"seed-{seeds[0]}").is_dir():
+            load_dir = Path(load_dir) / f"seed-{seeds[0]}"
         return _compare_seed(replace(base, seed=seeds[0]), ablation=ablation, out_dir=out_dir, load_dir=load_dir,
                              eval_batch_size=eval_batch_size, ir_threshold=ir_threshold, size=size,
                              plots=plots, selection=selection, budget_ranking=budget_ranking)  # fmt: skip
@@ -442,7 +444,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="several training seeds: one A/B per seed in <out>/seed-<s>/, mean ± std and paired CIs over "
                    "seeds and pairs at the top (overrides --seed; one seed keeps the single-seed layout)")
     p.add_argument("--out", default=None, help="output folder (default runs/compare-<adapter>-<time>)")
-    p.add_argument("--load-dir", default=None, help="a previous compare folder to load trained variants from")
+    p.add_argument("--load-dir", default=None, help="a previous compare folder to load trained variants from "
+                   "(several seeds: its seed-<s>/ per seed, also with one --seeds value); an arm it lacks is trained")
     p.add_argument("--eval-batch-size", type=int_at_least(1), default=1)
     p.add_argument("--no-plots", action="store_true", help="write table.md and results.json only (no plots/)")
     p.add_argument("--ir-threshold", type=float_in(0.0), default=None,
