@@ -137,7 +137,8 @@ QUICK: dict[str, dict[str, Any]] = {
 #: How it was chosen. DCP's width on the validation split (``--eval-split val``, the issue-16 sweep,
 #: ``benchmarks/issue16/effects_dcp.md``): d = 256 against quick's 64 raised every IR budget
 #: significantly over 3 seeds (IR@250 +0.060, IR@500 +0.048, IR@1000 +0.036); no other change did.
-#: RPMNet at d = 256 also did better on one validation seed (``effects_rpmnet.md``), but the paper
+#: RPMNet at d = 256 also did better on the validation split, 3 seeds, on the procedural objects
+#: (``effects_rpmnet.md``) and on the real TUD-L models (``effects_rpmnet_real.md``), but the paper
 #: gives RPMNet d = 96, so that stays and d = 256 is an option (``--matcher-d 256``). Epochs are what
 #: the budget leaves: with 1 quiet thread (``benchmarks/sizes/time_epoch.py --size cpu``) the
 #: iMatcher arm is the slower one, ~95 s per DCP epoch at d = 256 and ~60 s per RPMNet epoch at
