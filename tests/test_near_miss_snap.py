@@ -36,7 +36,7 @@ def test_a_near_miss_moves_onto_the_inlier_and_duplicates_are_refilled(snap):
     s[1, 3] = -0.3  # row 1: an inlier
     moved = {"gt": GT_SRC}  # a rule that moves the sources by the GT: the nearest candidate is the inlier
     scores = {"S": s}
-    out = snap.repicks(s, DIST, 0.5, 2, TGT, 2, moved, scores)
+    out = snap.repicks(s, DIST, 0.5, 2, TGT, snap.neighbourhoods(TGT, 2), moved, scores)
     assert out["as is"] == 0.0  # the top 2 are (0, 1) and (0, 2): both misses
     assert out["oracle"] == pytest.approx(0.5)  # (0, 1)'s neighbourhood {1, 0} holds the inlier; (0, 2)'s {2, 1} not
     # the GT rule sends (0, 1) -> (0, 0) and (0, 2) -> (0, 1); then (1, 3) stays: the first 2 distinct

@@ -225,10 +225,17 @@ def _miss_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, list[dic
     return rows
 
 
-def _miss_diff_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, list[dict[str, float]]]]]]) -> list[str]:
-    """Each arm − the first arm (compare: iMatcher − Sinkhorn) per object and budget, on the same pairs."""
+def ci_cell(diffs: list[np.ndarray]) -> str:
+    """``mean [lo, hi]`` of per-seed paired differences (the seeds x pairs bootstrap), `` n.s.`` when it spans 0."""
     from imatcher_core.experiments.report import seed_pair_bootstrap, verdict
 
+    r = seed_pair_bootstrap(diffs)
+    ns = " n.s." if verdict(r["lo"], r["hi"], None) == "not significant" else ""
+    return f"{r['mean']:+.3f} [{r['lo']:+.3f}, {r['hi']:+.3f}]{ns}"
+
+
+def _miss_diff_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, list[dict[str, float]]]]]]) -> list[str]:
+    """Each arm − the first arm (compare: iMatcher − Sinkhorn) per object and budget, on the same pairs."""
     arms = list(per_seed[0])
     base, rows = arms[0], []
     for obj in per_seed[0][base]:
@@ -237,11 +244,9 @@ def _miss_diff_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, lis
                 cells = [f"{label}, obj_id {obj}", str(n), f"{arm} − {base}",
                          str(sum(len(s[arm][obj][n]) for s in per_seed))]  # fmt: skip
                 for key in MISS_KEYS:
-                    diffs = [np.array([a[key] - b[key] for a, b in zip(s[arm][obj][n], s[base][obj][n], strict=True)])
-                             for s in per_seed]  # fmt: skip
-                    r = seed_pair_bootstrap(diffs)
-                    ns = " n.s." if verdict(r["lo"], r["hi"], None) == "not significant" else ""
-                    cells.append(f"{r['mean']:+.3f} [{r['lo']:+.3f}, {r['hi']:+.3f}]{ns}")
+                    cells.append(ci_cell([np.array([a[key] - b[key] for a, b in
+                                                    zip(s[arm][obj][n], s[base][obj][n], strict=True)])
+                                          for s in per_seed]))  # fmt: skip
                 rows.append("| " + " | ".join(cells) + " |")
     return rows
 

@@ -85,7 +85,8 @@ def first_distinct(rows: torch.Tensor, cols: torch.Tensor, n: int) -> torch.Tens
 
 
 def repicks(log_scores: torch.Tensor, dist: torch.Tensor, threshold: float, n: int, tgt_xyz: torch.Tensor,
-            k: int, moved: dict[str, torch.Tensor], scores: dict[str, torch.Tensor]) -> dict[str, float]:  # fmt: skip
+            neighbours: torch.Tensor, moved: dict[str, torch.Tensor],
+            scores: dict[str, torch.Tensor]) -> dict[str, float]:  # fmt: skip
     """IR@n of one pair's top-``n`` entries of S under each re-pick rule.
 
     A re-pick can send two entries of one row to the same column; the budget then holds the first
@@ -98,12 +99,12 @@ def repicks(log_scores: torch.Tensor, dist: torch.Tensor, threshold: float, n: i
         threshold: the inlier radius r.
         n: the budget.
         tgt_xyz: ``(N, 3)``, in the frame ``moved`` uses.
-        k: the neighbourhood size (the entry's own column included).
+        neighbours: ``(N, k)`` each target point's k nearest target points, itself first (:func:`neighbourhoods`).
         moved: rule name -> ``(M, 3)`` the source points moved by that rule's transform.
         scores: rule name -> ``(M, N)`` the scores that rule maximises.
     """
     ranked_rows, ranked_cols = _budget_anatomy().top_entries(log_scores, 4 * n)  # the IR@n ranking, and more
-    cand = neighbourhoods(tgt_xyz, k)[ranked_cols]  # (E, k)
+    cand = neighbours[ranked_cols]  # (E, k)
     inlier = dist < threshold
     top = slice(0, n)
 
@@ -151,8 +152,9 @@ def arm_repicks(model: Path, bundle: Any, threshold: float, k: int) -> dict[int,
         if record.result is not None:  # the iMatcher's own signals
             scores["S_hat"] = record.result.initial_scores[0]
             moved["pre-alignment"] = apply_transform(record.result.pre_alignment, src[None])[0]
+        neighbours = neighbourhoods(tgt, k)  # once per pair, for every budget
         for n in BUDGETS:
-            stats[n].append(repicks(log_s, dist, threshold, n, tgt, k, moved, scores))
+            stats[n].append(repicks(log_s, dist, threshold, n, tgt, neighbours, moved, scores))
     return stats
 
 
@@ -167,8 +169,7 @@ def sweep_repicks(root: Path, changes: list[str], k: int) -> list[dict[str, dict
 def rows(label: str, per_seed: list[dict[str, dict[int, list[dict[str, float]]]]], k: int) -> list[str]:
     """Markdown rows: per change and budget, the seeds' mean IR@n under each rule ('–' where it does not apply),
     and the gain of the best non-oracle rule over ``as is`` with the seeds x pairs bootstrap."""
-    from imatcher_core.experiments.report import seed_pair_bootstrap, verdict
-
+    ci_cell = _budget_anatomy().ci_cell
     out = []
     for change in per_seed[0]:
         for n in BUDGETS:
@@ -179,9 +180,8 @@ def rows(label: str, per_seed: list[dict[str, dict[int, list[dict[str, float]]]]
             gains = []
             for rule in RULES[2:-1]:
                 if rule in per_seed[0][change][n][0]:
-                    r = seed_pair_bootstrap([np.array([p[rule] - p["as is"] for p in s[change][n]]) for s in per_seed])
-                    ns = " n.s." if verdict(r["lo"], r["hi"], None) == "not significant" else ""
-                    gains.append((r["mean"], f"{rule}: {r['mean']:+.3f} [{r['lo']:+.3f}, {r['hi']:+.3f}]{ns}"))
+                    diffs = [np.array([p[rule] - p["as is"] for p in s[change][n]]) for s in per_seed]
+                    gains.append((float(np.mean([d.mean() for d in diffs])), f"{rule}: {ci_cell(diffs)}"))
             best = max(gains)[1] if gains else "–"
             out.append(f"| {label} | {change} | {n} | {k} | {len(per_seed)} | " + " | ".join(cells) + f" | {best} |")
     return out
@@ -190,8 +190,7 @@ def rows(label: str, per_seed: list[dict[str, dict[int, list[dict[str, float]]]]
 def arm_diff_rows(label: str, per_seed: list[dict[str, dict[int, list[dict[str, float]]]]]) -> list[str]:
     """Markdown rows: each arm − the first arm (e.g. iMatcher − Sinkhorn) under the same rule, on the same
     pairs, for the rules both arms have; mean [95 % CI] of the seeds x pairs bootstrap."""
-    from imatcher_core.experiments.report import seed_pair_bootstrap, verdict
-
+    ci_cell = _budget_anatomy().ci_cell
     arms = list(per_seed[0])
     out = []
     for arm in arms[1:]:
@@ -201,11 +200,8 @@ def arm_diff_rows(label: str, per_seed: list[dict[str, dict[int, list[dict[str, 
                 if rule not in per_seed[0][arm][n][0] or rule not in per_seed[0][arms[0]][n][0]:
                     cells.append("–")
                     continue
-                diffs = [np.array([a[rule] - b[rule] for a, b in zip(s[arm][n], s[arms[0]][n], strict=True)])
-                         for s in per_seed]  # fmt: skip
-                r = seed_pair_bootstrap(diffs)
-                ns = " n.s." if verdict(r["lo"], r["hi"], None) == "not significant" else ""
-                cells.append(f"{r['mean']:+.3f} [{r['lo']:+.3f}, {r['hi']:+.3f}]{ns}")
+                pairs = [zip(s[arm][n], s[arms[0]][n], strict=True) for s in per_seed]
+                cells.append(ci_cell([np.array([a[rule] - b[rule] for a, b in p]) for p in pairs]))
             out.append(f"| {label} | {arm} − {arms[0]} | {n} | " + " | ".join(cells) + " |")
     return out
 
@@ -235,7 +231,7 @@ def main(argv: list[str] | None = None) -> None:
     for k in args.k:
         per_seed = sweep_repicks(Path(root), args.changes, k)
         lines += rows(label, per_seed, k)
-        diff_lines += [f"| {label}, k = {k}" + row[len(f"| {label}"):] for row in arm_diff_rows(label, per_seed)]
+        diff_lines += arm_diff_rows(f"{label}, k = {k}", per_seed)
     lines += ["", "IR@n of the top-n entries of the final S (validation pairs, means over pairs then seeds) when each "
               "entry's column is re-picked among its k nearest target points (itself included); oracle: any of the k "
               "is an inlier. Best re-pick: the non-oracle rule with the largest mean gain, mean [95 % CI] of the seeds "
