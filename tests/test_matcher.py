@@ -617,6 +617,34 @@ class TestLocalConsistencyKernels:
                 got = fused.local_consistency(block, feats, mask)
             torch.testing.assert_close(got, reference.local_consistency(block, feats, mask), rtol=1e-10, atol=1e-10)
 
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    @pytest.mark.parametrize("d, layout", [(16, "channel-major"), (8, "batch-major")])
+    def test_streaming_layouts(self, monkeypatch, dtype, d, layout):
+        """Many small items with shared weights stream channel-major (one GEMM over the batch), per-item
+        weights (the fold: 8 d <= k M) batch-major; either way each item equals its own B = 1 call."""
+        from imatcher_core.matcher import fused, reference
+
+        calls, original = [], fused.channel_major_linear
+
+        def spy(*args, **kwargs):
+            calls.append(args[1].shape)
+            return original(*args, **kwargs)
+
+        monkeypatch.setattr(fused, "channel_major_linear", spy)
+        block = _edge_block(d, 5, 4 if d == 16 else 2, seed=5).to(dtype)
+        feats = torch.randn(3, 20, d, dtype=dtype)
+        mask = torch.arange(20).expand(3, 20) < torch.tensor([[20], [13], [4]])  # full, padded, fewer than k
+        with torch.no_grad():
+            batched = fused.local_consistency(block, feats, mask)
+            assert bool(calls) == (layout == "channel-major")
+            calls.clear()
+            alone = torch.cat([fused.local_consistency(block, feats[i : i + 1], mask[i : i + 1]) for i in range(3)])
+            assert not calls  # B = 1 is always batch-major
+            want = reference.local_consistency(block, feats, mask)
+        tol = {"rtol": 1e-10, "atol": 1e-10} if dtype == torch.float64 else {"rtol": 1e-4, "atol": 1e-5}
+        torch.testing.assert_close(batched, alone, **tol)
+        torch.testing.assert_close(batched, want, **tol)
+
     @pytest.mark.parametrize("zero_channel", [False, True])
     def test_streaming_with_degenerate_layer2_scales(self, monkeypatch, zero_channel):
         """Layer 2's scale goes into layer 3's weights only where it is positive; a zero gamma falls back."""

@@ -1,14 +1,21 @@
 """Per-pair evaluation time of DCP and RPMNet with iMatcher against their own Sinkhorn, as in ``compare --quick``.
 
 Both arms are the adapter's model built from the same seed with ``compare --quick``'s settings
-(:data:`imatcher_core.experiments.train.QUICK`: DCP ``emb_dims=64``, iMatcher ``feature_dim=64``,
-192 points per cloud; RPMNet ``num_neighbors=32``, iMatcher ``feature_dim=96``, 128 source and 256
-target points, 5 RPMNet iterations in eval), patched with ``"sinkhorn"`` and ``"imatcher"``
+(:data:`imatcher_core.experiments.train.QUICK`, read at run time; at 0.2: DCP ``emb_dims=64``,
+iMatcher ``feature_dim=256`` (the paper's d; 64 before issue 16), 192 points per cloud; RPMNet
+``num_neighbors=32``, iMatcher ``feature_dim=96``, 128 source and 256 target points, 5 RPMNet
+iterations in eval), patched with ``"sinkhorn"`` and ``"imatcher"``
 (:func:`imatcher_core.experiments.train.build_patched_model`), in eval mode under ``no_grad``, one
 pair per call (``compare``'s ``--eval-batch-size 1``). The inputs are random object-like clouds
 (an ellipsoid's surface with normals, the target rotated and shifted), the weights untrained: the
 time per call does not depend on them. Timed round-robin as ``imatcher bench`` (each timed call
 after an untimed call of the same arm), ratio = median of the per-round ratios iMatcher / Sinkhorn.
+
+Where the time goes: forward hooks time each arm's matching layer (the patched ``MatchingLayer``;
+RPMNet calls it once per iteration), and one profiled iMatcher call gives the GEMM self time inside
+it. The **GEMM floor** is the ratio the iMatcher arm would reach if everything in its matching layer
+but the GEMMs took no time: ``(T_sinkhorn - layer_sinkhorn + GEMMs_imatcher) / T_sinkhorn``. No change
+outside the matcher's GEMMs can take the pipeline ratio below it.
 
     python benchmarks/issue19/bench_pipelines.py --threads 1 --repeats 15
 """
@@ -18,11 +25,15 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
+import time
 from collections.abc import Callable
 
 import torch
+from profile_breakdown import CATEGORIES
+from torch import nn
+from torch.profiler import ProfilerActivity, profile, record_function
 
-from imatcher_core.experiments.bench import _paired_ratios, _round_robin_times, add_environment_arguments, use_allocator
+from imatcher_core.experiments.bench import _paired_ratios, add_environment_arguments, use_allocator
 from imatcher_core.experiments.train import QUICK, TrainConfig, build_patched_model, load_adapter
 
 
@@ -35,8 +46,48 @@ def _cloud(n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     return pts[None], (normals / normals.norm(dim=-1, keepdim=True))[None]
 
 
-def _arms(name: str, seed: int) -> list[Callable[[], torch.Tensor]]:
-    """``[iMatcher, Sinkhorn]`` estimate calls of adapter ``name`` on one fixed pair."""
+class LayerTimer:
+    """Wall time spent in one matching layer's ``match`` calls (ms, summed until :meth:`take`), as a profiler region.
+
+    Wraps the method on this instance only (the class and other instances are untouched).
+    """
+
+    LABEL = "matching_layer"
+
+    def __init__(self, layer: nn.Module) -> None:
+        self.total = 0.0
+        match = layer.match
+
+        def timed_match(*args: object, **kwargs: object) -> object:
+            start = time.perf_counter()
+            with record_function(self.LABEL):
+                out = match(*args, **kwargs)
+            self.total += (time.perf_counter() - start) * 1e3
+            return out
+
+        layer.match = timed_match
+
+    def take(self) -> float:
+        total, self.total = self.total, 0.0
+        return total
+
+
+def gemm_ms_inside(events: list, label: str) -> float:
+    """Self time (ms) of the GEMM operators that run inside a ``label`` region, over profiler ``events``."""
+    total = 0.0
+    for e in events:
+        if e.name not in CATEGORIES["GEMM"]:
+            continue
+        parent = e.cpu_parent
+        while parent is not None and parent.name != label:
+            parent = parent.cpu_parent
+        if parent is not None:
+            total += e.self_cpu_time_total / 1e3
+    return total
+
+
+def _arms(name: str, seed: int) -> tuple[list[Callable[[], torch.Tensor]], list[LayerTimer]]:
+    """``[iMatcher, Sinkhorn]`` estimate calls of adapter ``name`` on one fixed pair, and their layers' timers."""
     adapter = load_adapter(name)
     quick = QUICK[name]
     data = quick["data"]
@@ -48,14 +99,35 @@ def _arms(name: str, seed: int) -> list[Callable[[], torch.Tensor]]:
                         [0.0, 0.0, 1.0]])  # fmt: skip
     tgt, tgt_n = tgt @ rot.T + torch.tensor([0.02, -0.01, 0.8]), tgt_n @ rot.T
     kwargs = {"src_normals": src_n, "tgt_normals": tgt_n} if name == "rpmnet" else {}
-    arms = []
+    arms, timers = [], []
     for matcher in ("imatcher", "sinkhorn"):
         cfg = TrainConfig(adapter=name, matcher=matcher, seed=seed, **{
             k: v for k, v in quick["train"].items() if k in ("model_overrides", "matcher_config")})
         net, _ = build_patched_model(cfg, adapter)
         net.eval()
+        layers = [m for m in net.modules() if type(m).__name__ == "MatchingLayer"]
+        if len(layers) != 1:
+            raise RuntimeError(f"{name}: expected one MatchingLayer in the patched model, found {len(layers)}")
+        timers.append(LayerTimer(layers[0]))
         arms.append(lambda net=net: adapter.estimate(net, src, tgt, **kwargs))
-    return arms
+    return arms, timers
+
+
+def _timed(arms: list[Callable[[], torch.Tensor]], timers: list[LayerTimer], repeats: int) -> tuple[list, list]:
+    """Round-robin wall times per call (ms) of each arm, and the time of its matching layer in the same calls."""
+    for arm in arms:
+        arm()
+    times: list[list[float]] = [[] for _ in arms]
+    layer: list[list[float]] = [[] for _ in arms]
+    for _ in range(repeats):
+        for arm, timer, t, lt in zip(arms, timers, times, layer, strict=True):
+            arm()
+            timer.take()
+            start = time.perf_counter()
+            arm()
+            t.append((time.perf_counter() - start) * 1e3)
+            lt.append(timer.take())
+    return times, layer
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -68,14 +140,24 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_float32_matmul_precision(args.matmul_precision)
     allocator = use_allocator(args.allocator, args.threads)
     print(f"threads {torch.get_num_threads()}, allocator {allocator}, float32 matmul precision {args.matmul_precision}")
-    print("| pipeline | iMatcher ms/pair | Sinkhorn ms/pair | iMatcher / Sinkhorn (median of paired ratios) |")
-    print("|---|---:|---:|---:|")
+    print("| pipeline | iMatcher ms/pair | Sinkhorn ms/pair | iMatcher / Sinkhorn (median of paired ratios) "
+          "| matching layer ms/pair, iMatcher / Sinkhorn | GEMMs in the iMatcher layer ms/pair | GEMM floor |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for name in args.adapters:
-        arms = _arms(name, args.seed)
+        arms, timers = _arms(name, args.seed)
         with torch.no_grad():
-            times = _round_robin_times(arms, torch.device("cpu"), args.repeats, backward=False)
+            times, layer = _timed(arms, timers, args.repeats)
+            calls = 3
+            with profile(activities=[ProfilerActivity.CPU]) as prof:
+                for _ in range(calls):
+                    arms[0]()
+        timers[0].take()
+        gemm = gemm_ms_inside(prof.events(), LayerTimer.LABEL) / calls
         ratio = _paired_ratios(times)[1]
-        print(f"| {name} | {statistics.median(times[0]):.1f} | {statistics.median(times[1]):.1f} | {ratio:.2f} |")
+        t_sk, l_im, l_sk = (statistics.median(v) for v in (times[1], layer[0], layer[1]))
+        floor = (t_sk - l_sk + gemm) / t_sk
+        print(f"| {name} | {statistics.median(times[0]):.1f} | {t_sk:.1f} | {ratio:.2f} | {l_im:.1f} / {l_sk:.1f} "
+              f"| {gemm:.1f} | {floor:.2f} |")
 
 
 if __name__ == "__main__":

@@ -48,12 +48,15 @@ __all__ = [
     "EdgeGraph",
     "add_relu",
     "affine_from_sums",
+    "channel_major_linear",
     "channel_moments",
     "describe_pair",
+    "edge_sum",
     "gather_rows",
     "guided_procrustes",
     "h2_encode",
     "initial_scores",
+    "is_channel_major",
     "knn_in_feature_space",
     "local_consistency",
     "masked_descriptors",
@@ -116,15 +119,29 @@ class _ChannelMoments(torch.autograd.Function):
         return torch.addcmul(grad_sum.unsqueeze(-1), y, 2 * grad_sq.unsqueeze(-1))
 
 
+def is_channel_major(y: Tensor) -> bool:
+    """Whether a ``(B, C, ...)`` map is a view of ``(C, B, ...)`` memory (:func:`channel_major_linear`'s layout)."""
+    return y.shape[0] > 1 and y.shape[1] > 1 and y.stride(0) < y.stride(1)
+
+
 def channel_moments(y: Tensor) -> tuple[Tensor, Tensor]:
     """Per-channel sum and sum of squares of a channels-first edge map ``y (B, C, E)``: ``(B, C)`` each.
 
     Both reduce along the contiguous edge axis; the squares come from ``vector_norm`` (one fused
-    pass, no squared copy of the map).
+    pass, no squared copy of the map). A channel-major map is reduced in its storage order (a
+    reduction over the transposed view is 2-3x slower) and its sums come back as ``(B, C)`` views.
     """
     if torch.is_grad_enabled() and y.requires_grad:
         return _ChannelMoments.apply(y)
+    if is_channel_major(y):
+        stored = y.transpose(0, 1)
+        return stored.sum(-1).t(), torch.linalg.vector_norm(stored, dim=-1).square().t()
     return y.sum(-1), torch.linalg.vector_norm(y, dim=-1).square()
+
+
+def edge_sum(y: Tensor) -> Tensor:
+    """``y.sum(-1)`` of a ``(B, C, E)`` edge map, ``(B, C)``; a channel-major map reduced in its storage order."""
+    return y.transpose(0, 1).sum(-1).t() if is_channel_major(y) else y.sum(-1)
 
 
 def _max_candidates(y: Tensor, blocked: Tensor | None) -> Tensor:
@@ -133,7 +150,9 @@ def _max_candidates(y: Tensor, blocked: Tensor | None) -> Tensor:
 
 
 def sum_of_squares(y: Tensor) -> Tensor:
-    """``(y ** 2).sum((2, 3))`` for ``y (B, C, k, M)`` in one fused pass: ``(B, C)``."""
+    """``(y ** 2).sum((2, 3))`` for ``y (B, C, k, M)`` in one fused pass: ``(B, C)`` (channel-major: as stored)."""
+    if is_channel_major(y):
+        return torch.linalg.vector_norm(y.transpose(0, 1), dim=(2, 3)).square().t()
     return torch.linalg.vector_norm(y, dim=(2, 3)).square()
 
 
@@ -211,6 +230,27 @@ def batched_linear_channels_first(
     if bias is not None:
         return torch.baddbmm(bias[:, None], weight, x, out=out)
     return torch.bmm(weight, x, out=out)
+
+
+def channel_major_linear(weight: Tensor, x: Tensor, out: Tensor | None = None, bias: Tensor | None = None) -> Tensor:
+    """:func:`batched_linear_channels_first` with a shared ``weight (C_out, C_in)``, as one GEMM over the batch.
+
+    ``x`` is a ``(B, C_in, E)`` view of channel-major ``(C_in, B, E)`` memory, or of channels-last
+    ``(B, E, C_in)`` rows (both read as one ``(C_in, B E)`` matrix); the result (and ``out``, when
+    given) is a ``(B, C_out, E)`` view of channel-major ``(C_out, B, E)`` memory. One
+    ``(C_out, C_in) x (C_in, B E)`` GEMM instead of B small ones: for many small items (GeoTransformer's
+    patches, ``E`` = 64-768 edges each) it runs 10-30 % faster on a CPU.
+    """
+    b, c_in, e = x.shape
+    rows = x.transpose(0, 1).reshape(c_in, b * e)  # a view for both layouts above
+    if out is None:
+        out = x.new_empty(weight.shape[0], b, e).transpose(0, 1)
+    target = out.transpose(0, 1).view(weight.shape[0], b * e)
+    if bias is not None:
+        torch.addmm(bias[:, None], weight, rows, out=target)
+    else:
+        torch.mm(weight, rows, out=target)
+    return out
 
 
 def scale_out_offset(scale: Tensor, shift: Tensor) -> Tensor | None:
@@ -509,7 +549,14 @@ def gamma_sign(norm: nn.GroupNorm) -> Tensor:
     return torch.where(norm.weight < 0, -1.0, 1.0).to(norm.weight.dtype)
 
 
-def pool_and_project(block: EdgeConvWeights, graph: EdgeGraph, y_max: Tensor, sum_x: Tensor, sum_sq: Tensor) -> Tensor:
+def pool_and_project(
+    block: EdgeConvWeights,
+    graph: EdgeGraph,
+    y_max: Tensor,
+    sum_x: Tensor,
+    sum_sq: Tensor,
+    channel_major: bool = False,
+) -> Tensor:
     """GroupNorm + ReLU of layer 3 on the pooled map (k times less work), then ``Linear(2d, d)``: ``(B, M, d)``.
 
     Args:
@@ -518,6 +565,8 @@ def pool_and_project(block: EdgeConvWeights, graph: EdgeGraph, y_max: Tensor, su
         y_max: :math:`(B, 2d, M)` max over the real neighbours of ``sign * W3 x``.
         sum_x: :math:`(B, d)` sum of layer 3's input over the real edges.
         sum_sq: :math:`(B, 2d)` sum of ``(W3 x)**2`` over the real edges.
+        channel_major: ``y_max`` is a view of ``(2d, B, M)`` memory (:func:`forward_streaming`'s
+            layout for many small items): the projection is one GEMM over the batch.
 
     Returns:
         :math:`(B, M, d)`, a view of channels-first memory.
@@ -535,6 +584,8 @@ def pool_and_project(block: EdgeConvWeights, graph: EdgeGraph, y_max: Tensor, su
         pooled = pooled.masked_fill_(lonely, 0.0) if in_place else pooled.masked_fill(lonely, 0.0)
     # Channels-first GEMM (B, d, M), returned as a (B, M, d) view: a linear layer on the
     # transposed pooled map would first copy it to channels-last.
+    if channel_major:
+        return channel_major_linear(block.out.weight, pooled, bias=block.out.bias).transpose(1, 2)
     return batched_linear_channels_first(block.out.weight, pooled, bias=block.out.bias).transpose(1, 2)
 
 
@@ -576,12 +627,30 @@ def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, p
     The same function as :func:`forward_full`, in fewer memory passes: layer 2 runs with
     ``sign(gamma_2)`` folded into its weight rows, so that its GroupNorm scale ``s`` is positive and
     ``ReLU(s y + t) = s ReLU(y + t / s)``: ``s`` goes into layer 3's weight columns
-    (:func:`scale_out_offset`).
+    (:func:`scale_out_offset`) where those per-item weights are small next to the edge map.
+
+    Layout: batch-major ``(B, C, E)`` maps and one GEMM per item by default. Many small items
+    whose weights stay shared (B > 1 without the fold, e.g. GeoTransformer's patches) keep their
+    maps channel-major, ``(C, B, E)`` memory behind the same ``(B, C, E)`` views, so that every
+    edge GEMM is one ``(C_out, C_in) x (C_in, B E)`` product (:func:`channel_major_linear`); the
+    statistics and the max read the same contiguous rows either way.
     """
     b, m, d = point_shift.shape
+    k = graph.idx.shape[1]
+    # The fold needs per-item layer-3 weights; without it the weights are shared across the batch.
+    may_fold = 8 * d <= k * m
+    channel_major = b > 1 and not may_fold
+    linear = channel_major_linear if channel_major else batched_linear_channels_first
     chunks = graph.rank_chunks(STREAM_COLUMNS)
     widths = [b * (r.stop - r.start) * m for r in chunks]  # edges of each chunk, whole batch
-    layer2 = [y.view(b, d, -1) for y in point_shift.new_empty(d * sum(widths)).split([d * w for w in widths])]
+
+    def edge_map(memory: Tensor, channels: int) -> Tensor:
+        """A ``(B, channels, E)`` view of flat ``memory``, batch- or channel-major."""
+        if channel_major:
+            return memory.view(channels, b, -1).transpose(0, 1)
+        return memory.view(b, channels, -1)
+
+    layer2 = [edge_map(y, d) for y in point_shift.new_empty(d * sum(widths)).split([d * w for w in widths])]
     scratch = point_shift.new_empty(2 * d * max(widths))  # (B r M, d) gathers, then (B, 2d, r M) layer 3
     shift_rows = point_shift[:, None]  # (B, 1, M, d)
     zero_padded_rows = not graph.all_valid and graph.max_blocked is None
@@ -597,7 +666,7 @@ def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, p
         x = add_relu(shift_rows, x, alpha=-1.0, out=x)  # ReLU(point_shift_i - table_j)
         if not graph.all_valid and not zero_padded_rows:
             x.mul_(graph.weight[:, ranks, :, None])
-        batched_linear_channels_first(weight2, x.view(b, -1, d).transpose(1, 2), out=y)  # sign2 * W2 x
+        linear(weight2, x.view(b, -1, d).transpose(1, 2), out=y)  # sign2 * W2 x
         s1, s2 = channel_moments(y)  # (B, d) each
         sum2, sq2 = sum2 + s1, sq2 + s2
     scale2, shift2 = affine_from_sums(sum2 * sign2, sq2, graph.count, block.norm2, block.edge2.bias)
@@ -607,7 +676,7 @@ def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, p
     weight3 = block.edge3.weight * gamma_sign(block.norm3)[:, None]  # (2d, d)
     # The fold costs per-item weights, (B, 2d, d): worth it only when they are small next to
     # the (B, d, k M) map whose multiply pass they save (not for GeoTransformer's small patches).
-    offset2 = scale_out_offset(scale2, shift2) if 8 * d <= graph.idx.shape[1] * m else None
+    offset2 = scale_out_offset(scale2, shift2) if may_fold else None
     if offset2 is not None:  # layer 3's input is scale2 * ReLU(y + offset2): scale2 goes into W3
         weight3 = weight3 * scale2[:, None, :]  # (B, 2d, d)
     sum_x = table.new_zeros(b, d)
@@ -622,11 +691,11 @@ def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, p
         if not graph.all_valid:
             x.mul_(graph.weight[:, None, ranks])
         x = x.flatten(2)
-        sum_x += x.sum(-1)
+        sum_x += edge_sum(x)
         # A first chunk of one rank writes straight into the running max's own memory (no copy).
         single = y_max is None and ranks.stop - ranks.start == 1
-        out = point_shift.new_empty(b, 2 * d, m) if single else scratch[: 2 * d * width].view(b, 2 * d, -1)
-        y = batched_linear_channels_first(weight3, x, out=out).view(b, 2 * d, -1, m)
+        out = edge_map(point_shift.new_empty(2 * d * b * m) if single else scratch[: 2 * d * width], 2 * d)
+        y = linear(weight3, x, out=out).view(b, 2 * d, -1, m)
         sum_sq += sum_of_squares(y)
         if graph.max_blocked is not None:  # the chunk buffer is scratch: block padded edges in place
             y.masked_fill_(graph.max_blocked[:, None, ranks], -math.inf)
@@ -638,7 +707,7 @@ def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, p
             torch.maximum(y_max, y[:, :, rank], out=y_max)
     if offset2 is not None:
         sum_x = sum_x * scale2
-    return pool_and_project(block, graph, y_max, sum_x, sum_sq)
+    return pool_and_project(block, graph, y_max, sum_x, sum_sq, channel_major)
 
 
 def masked_descriptors(x: Tensor, mask: Tensor) -> Tensor:
