@@ -15,6 +15,10 @@ Workloads:
 * ``matcher``: one ``IMatcher`` forward (B, M, N, d, k = 12); Sinkhorn arm: the score GEMM + the
   100-iteration log-domain OT, as ``imatcher bench``.
 
+``--backward``: training steps instead, both matchers in train mode, each call a forward and the
+backward of a fixed random projection of its first output (gradients for the features and the
+weights); the output check then compares the feature gradients too.
+
     python benchmarks/issue19/bench_before_after.py --before 632242b dense --patches 256 --points 64 --rounds 4
     python benchmarks/issue19/bench_before_after.py --before 632242b matcher --batch 8 --points 256 --dim 256
 """
@@ -75,18 +79,20 @@ def dense_arms(args: argparse.Namespace, before) -> dict[str, Callable[[], objec
     ref_f, src_f = torch.randn(p, k, c, generator=g), torch.randn(p, k, c, generator=g)
     ref_m, src_m = torch.rand(p, k, generator=g) > 0.1, torch.rand(p, k, generator=g) > 0.1
     ref_m[:, 0] = src_m[:, 0] = True
+    ref_f.requires_grad_(args.backward)
     preset = "kitti" if k >= 128 else "3dmatch"
-    after = IMatcher(IMatcherConfig.preset(preset, input_dim=c)).eval()
-    old = before.IMatcher(before.IMatcherConfig.preset(preset, input_dim=c)).eval()
+    after = IMatcher(IMatcherConfig.preset(preset, input_dim=c)).train(args.backward)
+    old = before.IMatcher(before.IMatcherConfig.preset(preset, input_dim=c)).train(args.backward)
     old.load_state_dict(after.state_dict())
-    ot = LearnableLogOptimalTransport(100).eval()
+    ot = LearnableLogOptimalTransport(100).train(args.backward)
 
     def sinkhorn() -> object:
         return sinkhorn_dense_matching(ot, torch.einsum("bnd,bmd->bnm", ref_f, src_f) / math.sqrt(c), ref_m, src_m)
 
-    return {"after": lambda: imatcher_dense_matching(after, ref, src, ref_f, src_f, ref_m, src_m),
+    arms = {"after": lambda: imatcher_dense_matching(after, ref, src, ref_f, src_f, ref_m, src_m),
             "before": lambda: imatcher_dense_matching(old, ref, src, ref_f, src_f, ref_m, src_m),
             "sinkhorn": sinkhorn}  # fmt: skip
+    return {name: training_step(fn, ref_f) for name, fn in arms.items()} if args.backward else arms
 
 
 def matcher_arms(args: argparse.Namespace, before) -> dict[str, Callable[[], object]]:
@@ -95,13 +101,33 @@ def matcher_arms(args: argparse.Namespace, before) -> dict[str, Callable[[], obj
     g = torch.Generator().manual_seed(0)
     b, m, n, d = args.batch, args.points, args.target_points or args.points, args.dim
     xs, xt = torch.randn(b, m, 3, generator=g), torch.randn(b, n, 3, generator=g)
-    fs, ft = torch.randn(b, m, d, generator=g), torch.randn(b, n, d, generator=g)
-    after = IMatcher(IMatcherConfig(feature_dim=d, k=12)).eval()
-    old = before.IMatcher(before.IMatcherConfig(feature_dim=d, k=12)).eval()
+    fs, ft = torch.randn(b, m, d, generator=g).requires_grad_(args.backward), torch.randn(b, n, d, generator=g)
+    after = IMatcher(IMatcherConfig(feature_dim=d, k=12)).train(args.backward)
+    old = before.IMatcher(before.IMatcherConfig(feature_dim=d, k=12)).train(args.backward)
     old.load_state_dict(after.state_dict())
-    bin_score = torch.tensor(1.0)
-    return {"after": lambda: after(xs, xt, fs, ft), "before": lambda: old(xs, xt, fs, ft),
+    bin_score = torch.tensor(1.0, requires_grad=args.backward)
+    arms = {"after": lambda: after(xs, xt, fs, ft).scores, "before": lambda: old(xs, xt, fs, ft).scores,
             "sinkhorn": lambda: log_optimal_transport(fs @ ft.transpose(1, 2) / d**0.5, bin_score, 100)}  # fmt: skip
+    if not args.backward:
+        arms["after"], arms["before"] = (lambda: after(xs, xt, fs, ft)), (lambda: old(xs, xt, fs, ft))
+        return arms
+    return {name: training_step(fn, fs) for name, fn in arms.items()}
+
+
+def training_step(fn: Callable[[], object], leaf: torch.Tensor) -> Callable[[], list[torch.Tensor]]:
+    """``fn``'s forward and the backward of a fixed random projection of its first output; returns
+    ``[output, grad of leaf]``."""
+    weights: dict[tuple[int, ...], torch.Tensor] = {}
+
+    def step() -> list[torch.Tensor]:
+        out = tensors(fn())[0]
+        finite = torch.isfinite(out)
+        if out.shape not in weights:
+            weights[out.shape] = torch.randn(out.shape, generator=torch.Generator().manual_seed(1))
+        (grad,) = torch.autograd.grad((torch.where(finite, out, 0.0) * weights[out.shape]).sum(), leaf)
+        return [out.detach(), grad]
+
+    return step
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -114,6 +140,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch", type=int, default=1, help="matcher: B")
     parser.add_argument("--dim", type=int, default=256, help="matcher: d")
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--backward", action="store_true", help="training steps: forward + backward, train mode")
     add_environment_arguments(parser)
     args = parser.parse_args(argv)
     torch.set_float32_matmul_precision(args.matmul_precision)
@@ -121,7 +148,7 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as scratch:
         before = import_before(args.before, Path(scratch))
         arms = (dense_arms if args.workload == "dense" else matcher_arms)(args, before)
-        with torch.no_grad():
+        with torch.set_grad_enabled(args.backward):
             new, old = tensors(arms["after"]()), tensors(arms["before"]())
             same = len(new) == len(old) and all(torch.equal(a, b) for a, b in zip(new, old))
             worst = max((((a - b).abs().max() / b.abs().clamp_max(1e6).max().clamp_min(1e-30)).item()
@@ -144,6 +171,7 @@ def main(argv: list[str] | None = None) -> None:
     print("|---|---:|---:|---:|---:|---:|---:|")
     label = (f"dense P={args.patches} K={args.points}" if args.workload == "dense" else
              f"matcher B={args.batch} M={args.points} N={args.target_points or args.points} d={args.dim}")  # fmt: skip
+    label += ", forward+backward" if args.backward else ""
     med = {name: statistics.median(t) for name, t in times.items()}
     print(f"| {label} | {med['after']:.1f} | {med['before']:.1f} | {med['sinkhorn']:.1f} | "
           f"{ratio('before', 'sinkhorn'):.2f} | {ratio('after', 'sinkhorn'):.2f} | {ratio('after', 'before'):.2f} |")

@@ -243,8 +243,9 @@ def channel_major_linear(weight: Tensor, x: Tensor, out: Tensor | None = None, b
     """
     b, c_in, e = x.shape
     rows = x.transpose(0, 1).reshape(c_in, b * e)  # a view for both layouts above
-    if out is None:
-        out = x.new_empty(weight.shape[0], b, e).transpose(0, 1)
+    if out is None:  # also under autograd
+        product = weight @ rows if bias is None else torch.addmm(bias[:, None], weight, rows)
+        return product.view(-1, b, e).transpose(0, 1)
     target = out.transpose(0, 1).view(weight.shape[0], b * e)
     if bias is not None:
         torch.addmm(bias[:, None], weight, rows, out=target)
@@ -569,7 +570,7 @@ def pool_and_project(
             layout for many small items): the projection is one GEMM over the batch.
 
     Returns:
-        :math:`(B, M, d)`, a view of channels-first memory.
+        :math:`(B, M, d)`, a view of channels-first ``(B, d, M)`` (channel-major: ``(d, B, M)``) memory.
     """
     # (B, 2d) sum of W3 x. Exact whatever the float32 matmul setting: GroupNorm's variance is
     # E[y^2] - E[y]^2, and a bfloat16-rounded E[y] would cancel into it.
