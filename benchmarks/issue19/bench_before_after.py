@@ -37,6 +37,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from profile_breakdown import random_patches
 
 from imatcher_core.experiments.bench import add_environment_arguments, use_allocator
 from imatcher_core.matcher import IMatcher, IMatcherConfig
@@ -73,14 +74,10 @@ def dense_arms(args: argparse.Namespace, before) -> dict[str, Callable[[], objec
 
     from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 
-    g = torch.Generator().manual_seed(0)
-    p, k, c = args.patches, args.points, 256
-    ref, src = torch.randn(p, k, 3, generator=g), torch.randn(p, k, 3, generator=g)
-    ref_f, src_f = torch.randn(p, k, c, generator=g), torch.randn(p, k, c, generator=g)
-    ref_m, src_m = torch.rand(p, k, generator=g) > 0.1, torch.rand(p, k, generator=g) > 0.1
-    ref_m[:, 0] = src_m[:, 0] = True
+    c = 256
+    ref, src, ref_f, src_f, ref_m, src_m = random_patches(args.patches, args.points, c)
     ref_f.requires_grad_(args.backward)
-    preset = "kitti" if k >= 128 else "3dmatch"
+    preset = "kitti" if args.points >= 128 else "3dmatch"
     after = IMatcher(IMatcherConfig.preset(preset, input_dim=c)).train(args.backward)
     old = before.IMatcher(before.IMatcherConfig.preset(preset, input_dim=c)).train(args.backward)
     old.load_state_dict(after.state_dict())

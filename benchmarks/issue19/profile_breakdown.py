@@ -88,6 +88,17 @@ def matcher_workload(args: argparse.Namespace) -> Workload:
             lambda: log_optimal_transport(fs @ ft.transpose(1, 2) / d**0.5, bin_score, 100))  # fmt: skip
 
 
+def random_patches(p: int, k: int, c: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """P random patch pairs of K points with C-dim features, 10 % padded slots (slot 0 always real):
+    ``ref, src (P, K, 3)``, ``ref_f, src_f (P, K, C)``, ``ref_m, src_m (P, K)`` bool."""
+    g = torch.Generator().manual_seed(seed)
+    ref, src = torch.randn(p, k, 3, generator=g), torch.randn(p, k, 3, generator=g)
+    ref_f, src_f = torch.randn(p, k, c, generator=g), torch.randn(p, k, c, generator=g)
+    ref_m, src_m = torch.rand(p, k, generator=g) > 0.1, torch.rand(p, k, generator=g) > 0.1
+    ref_m[:, 0] = src_m[:, 0] = True
+    return ref, src, ref_f, src_f, ref_m, src_m
+
+
 def dense_workload(args: argparse.Namespace) -> Workload:
     """GeoTransformer's dense stage on random patches (the inputs of ``bench_dense_matching.py``), with
     iMatcher and with its own einsum scores / sqrt(C) + ``LearnableLogOptimalTransport(100)``."""
@@ -97,13 +108,9 @@ def dense_workload(args: argparse.Namespace) -> Workload:
 
     from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 
-    g = torch.Generator().manual_seed(0)
-    p, k, c = args.patches, args.points, 256
-    ref, src = torch.randn(p, k, 3, generator=g), torch.randn(p, k, 3, generator=g)
-    ref_f, src_f = torch.randn(p, k, c, generator=g), torch.randn(p, k, c, generator=g)
-    ref_m, src_m = torch.rand(p, k, generator=g) > 0.1, torch.rand(p, k, generator=g) > 0.1
-    ref_m[:, 0] = src_m[:, 0] = True
-    cfg = IMatcherConfig.preset("kitti" if k >= 128 else "3dmatch", input_dim=c)
+    c = 256
+    ref, src, ref_f, src_f, ref_m, src_m = random_patches(args.patches, args.points, c)
+    cfg = IMatcherConfig.preset("kitti" if args.points >= 128 else "3dmatch", input_dim=c)
     matcher = IMatcher(cfg).eval()
     ot = LearnableLogOptimalTransport(100).eval()
 
