@@ -239,7 +239,7 @@ def channel_major_linear(weight: Tensor, x: Tensor, out: Tensor | None = None, b
     ``(B, E, C_in)`` rows (both read as one ``(C_in, B E)`` matrix); the result (and ``out``, when
     given) is a ``(B, C_out, E)`` view of channel-major ``(C_out, B, E)`` memory. One
     ``(C_out, C_in) x (C_in, B E)`` GEMM instead of B small ones: for many small items (GeoTransformer's
-    patches, ``E`` = 64-768 edges each) it runs 10-30 % faster on a CPU.
+    patches, ``E`` = 64-768 edges each) h1's two edge GEMMs ran 6 % and 28 % faster on a 2-core CPU.
     """
     b, c_in, e = x.shape
     rows = x.transpose(0, 1).reshape(c_in, b * e)  # a view for both layouts above
