@@ -52,6 +52,17 @@ def _peak_mib(fn: Callable[[], torch.Tensor], device: torch.device) -> float:
     return tracker.peak / 2**20
 
 
+def random_patches(p: int, k: int, c: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """P random patch pairs of K points with C-dim features, 10 % padded slots (slot 0 always real), on the CPU:
+    ``ref, src (P, K, 3)``, ``ref_f, src_f (P, K, C)``, ``ref_m, src_m (P, K)`` bool."""
+    g = torch.Generator().manual_seed(seed)
+    ref, src = torch.randn(p, k, 3, generator=g), torch.randn(p, k, 3, generator=g)
+    ref_f, src_f = torch.randn(p, k, c, generator=g), torch.randn(p, k, c, generator=g)
+    ref_m, src_m = torch.rand(p, k, generator=g) > 0.1, torch.rand(p, k, generator=g) > 0.1
+    ref_m[:, 0] = src_m[:, 0] = True
+    return ref, src, ref_f, src_f, ref_m, src_m
+
+
 @torch.no_grad()
 def _sinkhorn_arm(ot: torch.nn.Module, ref_f: torch.Tensor, src_f: torch.Tensor, ref_m: torch.Tensor,
                   src_m: torch.Tensor, max_chunk_elements: int) -> torch.Tensor:
@@ -71,14 +82,7 @@ def run(patches: int, points: list[int], channels: int, repeats: int, warmup: in
     """Time both arms for every ``K`` in ``points``; returns one row per ``K``."""
     rows = []
     for k_pts in points:
-        gen = torch.Generator().manual_seed(seed)
-        ref = torch.randn(patches, k_pts, 3, generator=gen).to(device)
-        src = torch.randn(patches, k_pts, 3, generator=gen).to(device)
-        ref_f = torch.randn(patches, k_pts, channels, generator=gen).to(device)
-        src_f = torch.randn(patches, k_pts, channels, generator=gen).to(device)
-        ref_m = torch.rand(patches, k_pts, generator=gen).to(device) > 0.1
-        src_m = torch.rand(patches, k_pts, generator=gen).to(device) > 0.1
-        ref_m[:, 0] = src_m[:, 0] = True
+        ref, src, ref_f, src_f, ref_m, src_m = (t.to(device) for t in random_patches(patches, k_pts, channels, seed))
         cfg = IMatcherConfig.preset("kitti" if k_pts >= 128 else "3dmatch", input_dim=channels)
         matcher = IMatcher(cfg).to(device).eval()
         ot = LearnableLogOptimalTransport(100).to(device)

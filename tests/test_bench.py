@@ -46,6 +46,11 @@ def test_round_robin_interleaves_methods():
     assert len(times) == 2 and all(len(t) == 3 and min(t) >= 0 for t in times)
     # one warm-up each, then alternating pairs: an untimed call of the method, then its timed call
     assert calls == ["a", "b"] + ["a", "a", "b", "b"] * 3
+    calls.clear()
+    times = bench._round_robin_times([fn("a"), fn("b")], torch.device("cpu"), repeats=3, backward=False,
+                                     alternate=True)  # fmt: skip
+    assert calls == ["a", "b", *["a", "a", "b", "b"], *["b", "b", "a", "a"], *["a", "a", "b", "b"]]
+    assert all(len(t) == 3 for t in times)  # each method's times stay in its own list
 
 
 def test_paired_ratios_cancel_a_shared_drift():

@@ -42,6 +42,17 @@ def test_layer_timer_wraps_one_instance(scripts):
     assert timer.take() == 0.0
 
 
+def test_layer_time_per_pipeline_call(scripts):
+    """Several match calls per pipeline call (RPMNet's iterations) sum per pipeline call; the warm-up is left out."""
+    bench_pipelines, _ = scripts
+    timer = bench_pipelines.LayerTimer(_Layer())
+    timer.calls.extend([9.0, 9.0, 1.0, 2.0, 3.0, 4.0])  # 3 pipeline calls of 2 matches each
+    assert timer.per_pipeline_call(3) == [3.0, 7.0] and timer.calls == []
+    timer.calls.extend([1.0, 2.0, 3.0])
+    with pytest.raises(RuntimeError, match="3 match calls in 2 pipeline calls"):
+        timer.per_pipeline_call(2)
+
+
 def test_gemm_time_counts_only_the_region(scripts):
     bench_pipelines, _ = scripts
     label = bench_pipelines.LayerTimer.LABEL

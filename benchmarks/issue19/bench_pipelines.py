@@ -11,11 +11,12 @@ pair per call (``compare``'s ``--eval-batch-size 1``). The inputs are random obj
 time per call does not depend on them. Timed round-robin as ``imatcher bench`` (each timed call
 after an untimed call of the same arm), ratio = median of the per-round ratios iMatcher / Sinkhorn.
 
-Where the time goes: forward hooks time each arm's matching layer (the patched ``MatchingLayer``;
-RPMNet calls it once per iteration), and one profiled iMatcher call gives the GEMM self time inside
-it. The **GEMM floor** is the ratio the iMatcher arm would reach if everything in its matching layer
-but the GEMMs took no time: ``(T_sinkhorn - layer_sinkhorn + GEMMs_imatcher) / T_sinkhorn``. No change
-outside the matcher's GEMMs can take the pipeline ratio below it.
+Where the time goes: each arm's matching layer (the patched ``MatchingLayer``; RPMNet calls it once
+per iteration) is timed in every call of the arm, the warm-up left out, and one profiled iMatcher
+call gives the GEMM self time inside it. The **GEMM floor** is the ratio the iMatcher arm would
+reach if everything in its matching layer but the GEMMs took no time:
+``(T_sinkhorn - layer_sinkhorn + GEMMs_imatcher) / T_sinkhorn``. No change outside the matcher's
+GEMMs can take the pipeline ratio below it.
 
     python benchmarks/issue19/bench_pipelines.py --threads 1 --repeats 15
 """
@@ -33,7 +34,12 @@ from profile_breakdown import CATEGORIES
 from torch import nn
 from torch.profiler import ProfilerActivity, profile, record_function
 
-from imatcher_core.experiments.bench import _paired_ratios, add_environment_arguments, use_allocator
+from imatcher_core.experiments.bench import (
+    _paired_ratios,
+    _round_robin_times,
+    add_environment_arguments,
+    use_allocator,
+)
 from imatcher_core.experiments.train import QUICK, TrainConfig, build_patched_model, load_adapter
 
 
@@ -47,7 +53,7 @@ def _cloud(n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class LayerTimer:
-    """Wall time spent in one matching layer's ``match`` calls (ms, summed until :meth:`take`), as a profiler region.
+    """Wall time (ms) of each of one matching layer's ``match`` calls, in ``calls``; each call a profiler region.
 
     Wraps the method on this instance only (the class and other instances are untouched).
     """
@@ -55,21 +61,32 @@ class LayerTimer:
     LABEL = "matching_layer"
 
     def __init__(self, layer: nn.Module) -> None:
-        self.total = 0.0
+        self.calls: list[float] = []
         match = layer.match
 
         def timed_match(*args: object, **kwargs: object) -> object:
             start = time.perf_counter()
             with record_function(self.LABEL):
                 out = match(*args, **kwargs)
-            self.total += (time.perf_counter() - start) * 1e3
+            self.calls.append((time.perf_counter() - start) * 1e3)
             return out
 
         layer.match = timed_match
 
     def take(self) -> float:
-        total, self.total = self.total, 0.0
+        """The summed time of the calls so far; starts over."""
+        total = sum(self.calls)
+        self.calls.clear()
         return total
+
+    def per_pipeline_call(self, pipeline_calls: int) -> list[float]:
+        """The layer's time in each of the last ``pipeline_calls`` pipeline calls (RPMNet matches once per
+        iteration), the first (warm-up) call left out; starts over."""
+        calls, self.calls = self.calls, []
+        per = len(calls) // pipeline_calls
+        if per * pipeline_calls != len(calls):
+            raise RuntimeError(f"{len(calls)} match calls in {pipeline_calls} pipeline calls")
+        return [sum(calls[i * per : (i + 1) * per]) for i in range(1, pipeline_calls)]
 
 
 def gemm_ms_inside(events: list, label: str) -> float:
@@ -113,23 +130,6 @@ def _arms(name: str, seed: int) -> tuple[list[Callable[[], torch.Tensor]], list[
     return arms, timers
 
 
-def _timed(arms: list[Callable[[], torch.Tensor]], timers: list[LayerTimer], repeats: int) -> tuple[list, list]:
-    """Round-robin wall times per call (ms) of each arm, and the time of its matching layer in the same calls."""
-    for arm in arms:
-        arm()
-    times: list[list[float]] = [[] for _ in arms]
-    layer: list[list[float]] = [[] for _ in arms]
-    for _ in range(repeats):
-        for arm, timer, t, lt in zip(arms, timers, times, layer, strict=True):
-            arm()
-            timer.take()
-            start = time.perf_counter()
-            arm()
-            t.append((time.perf_counter() - start) * 1e3)
-            lt.append(timer.take())
-    return times, layer
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--adapters", nargs="+", default=["dcp", "rpmnet"], choices=["dcp", "rpmnet"])
@@ -146,7 +146,8 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.adapters:
         arms, timers = _arms(name, args.seed)
         with torch.no_grad():
-            times, layer = _timed(arms, timers, args.repeats)
+            times = _round_robin_times(arms, torch.device("cpu"), args.repeats, backward=False)
+            layer = [timer.per_pipeline_call(1 + 2 * args.repeats) for timer in timers]  # every call of the arm
             calls = 3
             with profile(activities=[ProfilerActivity.CPU]) as prof:
                 for _ in range(calls):

@@ -30,14 +30,19 @@ from __future__ import annotations
 import argparse
 import collections
 import statistics
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 from torch.profiler import ProfilerActivity, profile
 
 from imatcher_core.experiments.bench import add_environment_arguments, use_allocator
 from imatcher_core.matcher import IMatcher, IMatcherConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: the dense stage's inputs
+from bench_dense_matching import random_patches
 
 CATEGORIES = {
     "GEMM": ("aten::bmm", "aten::mm", "aten::addmm", "aten::baddbmm"),
@@ -86,17 +91,6 @@ def matcher_workload(args: argparse.Namespace) -> Workload:
     bin_score = torch.tensor(1.0)
     return (lambda: matcher(src, tgt, fs, ft),
             lambda: log_optimal_transport(fs @ ft.transpose(1, 2) / d**0.5, bin_score, 100))  # fmt: skip
-
-
-def random_patches(p: int, k: int, c: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
-    """P random patch pairs of K points with C-dim features, 10 % padded slots (slot 0 always real):
-    ``ref, src (P, K, 3)``, ``ref_f, src_f (P, K, C)``, ``ref_m, src_m (P, K)`` bool."""
-    g = torch.Generator().manual_seed(seed)
-    ref, src = torch.randn(p, k, 3, generator=g), torch.randn(p, k, 3, generator=g)
-    ref_f, src_f = torch.randn(p, k, c, generator=g), torch.randn(p, k, c, generator=g)
-    ref_m, src_m = torch.rand(p, k, generator=g) > 0.1, torch.rand(p, k, generator=g) > 0.1
-    ref_m[:, 0] = src_m[:, 0] = True
-    return ref, src, ref_f, src_f, ref_m, src_m
 
 
 def dense_workload(args: argparse.Namespace) -> Workload:

@@ -145,7 +145,7 @@ def _step(fn: Callable[[], torch.Tensor], backward: bool) -> None:
 
 
 def _round_robin_times(
-    fns: list[Callable[[], torch.Tensor]], device: torch.device, repeats: int, backward: bool
+    fns: list[Callable[[], torch.Tensor]], device: torch.device, repeats: int, backward: bool, alternate: bool = False
 ) -> list[list[float]]:
     """Wall times (ms), ``repeats`` per function, timed in turn: round r of every method runs before round r + 1.
 
@@ -153,12 +153,15 @@ def _round_robin_times(
     ratios of one run are fair even when absolute times drift between runs. Each timed call comes
     right after an untimed call of the same function, as in a training or inference loop, so the
     memory allocator holds that method's own working set rather than the previous method's.
+    ``alternate``: every other round runs the methods in reverse order, so that no method always
+    follows the same other one. Every function runs ``1 + 2 * repeats`` times in all.
     """
     for fn in fns:  # lazy initialisation
         _step(fn, backward)
     times: list[list[float]] = [[] for _ in fns]
-    for _ in range(repeats):
-        for fn, acc in zip(fns, times):
+    for r in range(repeats):
+        order = list(zip(fns, times))
+        for fn, acc in order[::-1] if alternate and r % 2 else order:
             _step(fn, backward)
             _sync(device)
             start = time.perf_counter()

@@ -550,14 +550,7 @@ def gamma_sign(norm: nn.GroupNorm) -> Tensor:
     return torch.where(norm.weight < 0, -1.0, 1.0).to(norm.weight.dtype)
 
 
-def pool_and_project(
-    block: EdgeConvWeights,
-    graph: EdgeGraph,
-    y_max: Tensor,
-    sum_x: Tensor,
-    sum_sq: Tensor,
-    channel_major: bool = False,
-) -> Tensor:
+def pool_and_project(block: EdgeConvWeights, graph: EdgeGraph, y_max: Tensor, sum_x: Tensor, sum_sq: Tensor) -> Tensor:
     """GroupNorm + ReLU of layer 3 on the pooled map (k times less work), then ``Linear(2d, d)``: ``(B, M, d)``.
 
     Args:
@@ -566,8 +559,9 @@ def pool_and_project(
         y_max: :math:`(B, 2d, M)` max over the real neighbours of ``sign * W3 x``.
         sum_x: :math:`(B, d)` sum of layer 3's input over the real edges.
         sum_sq: :math:`(B, 2d)` sum of ``(W3 x)**2`` over the real edges.
-        channel_major: ``y_max`` is a view of ``(2d, B, M)`` memory (:func:`forward_streaming`'s
-            layout for many small items): the projection is one GEMM over the batch.
+
+    A channel-major ``y_max`` (:func:`forward_streaming`'s layout for many small items) is projected
+    by one GEMM over the batch.
 
     Returns:
         :math:`(B, M, d)`, a view of channels-first ``(B, d, M)`` (channel-major: ``(d, B, M)``) memory.
@@ -585,9 +579,8 @@ def pool_and_project(
         pooled = pooled.masked_fill_(lonely, 0.0) if in_place else pooled.masked_fill(lonely, 0.0)
     # Channels-first GEMM (B, d, M), returned as a (B, M, d) view: a linear layer on the
     # transposed pooled map would first copy it to channels-last.
-    if channel_major:
-        return channel_major_linear(block.out.weight, pooled, bias=block.out.bias).transpose(1, 2)
-    return batched_linear_channels_first(block.out.weight, pooled, bias=block.out.bias).transpose(1, 2)
+    linear = channel_major_linear if is_channel_major(pooled) else batched_linear_channels_first
+    return linear(block.out.weight, pooled, bias=block.out.bias).transpose(1, 2)
 
 
 def forward_full(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, point_shift: Tensor) -> Tensor:
@@ -708,7 +701,7 @@ def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, p
             torch.maximum(y_max, y[:, :, rank], out=y_max)
     if offset2 is not None:
         sum_x = sum_x * scale2
-    return pool_and_project(block, graph, y_max, sum_x, sum_sq, channel_major)
+    return pool_and_project(block, graph, y_max, sum_x, sum_sq)
 
 
 def masked_descriptors(x: Tensor, mask: Tensor) -> Tensor:
