@@ -8,10 +8,13 @@ non-tensor) and never ``assert``: they stay active under ``python -O``.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from typing import cast
 
 import torch
+
+from .gt_rotation import ROTATION_TOLERANCE, RotationProjectedWarning, exact_tolerance, repair_rotations
 
 __all__ = [
     "check",
@@ -194,19 +197,30 @@ def check_coordinate_scale(points: torch.Tensor, name: str, mask: torch.Tensor |
         )
 
 
-def check_rigid_transform(x: object, name: str, batch: int | None = None, *, tol: float | None = None) -> None:
-    """Check a ``(B, 4, 4)`` rigid transform: float dtype, finite, rotation block in SO(3), last row ``0 0 0 1``.
+_WARNED_PROJECTED: set[str] = set()
 
-    The rotation block ``R`` must satisfy ``|R^T R - I| <= tol`` element-wise and ``det R > 0``
-    (a reflection is rejected); ``tol`` defaults to ``1e-3`` for float32 / half inputs (what a
-    rotation composed from float32 products keeps) and ``1e-6`` for float64. Zeros, a scaled
-    matrix, a reflection, a random matrix, a bad last row and an integer tensor all raise.
+
+def check_rigid_transform(
+    x: object, name: str, batch: int | None = None, *, tol: float | None = None
+) -> torch.Tensor:
+    """Check a ``(B, 4, 4)`` rigid transform and return it with near-rotations made exact.
+
+    Ground truth arrives rounded (published poses reach ``max |R^T R - I|`` ~1e-2), so the rotation
+    block follows :func:`imatcher_core.gt_rotation.repair_rotations`, the rule every loader uses too:
+    kept as it is when orthonormal to the dtype's precision, replaced by the nearest rotation (SVD in
+    float64, det +1; a warning, once per argument name) up to ``tol``, refused beyond it. Zeros, a
+    scaled matrix, a reflection, a random matrix, a bad last row and an integer tensor all raise.
 
     Args:
         x: the value to check.
         name: the argument's name, used in the error message.
         batch: the expected batch size B (None: any).
-        tol: the orthonormality tolerance (None: from the dtype, as above).
+        tol: the largest orthonormality error accepted (None:
+            :data:`~imatcher_core.gt_rotation.ROTATION_TOLERANCE`).
+
+    Returns:
+        ``x`` itself when every rotation block is exact to its precision, else a copy (same dtype
+        and device) whose projected rotation blocks are exact rotations.
 
     Raises:
         TypeError: ``x`` is not a tensor.
@@ -219,21 +233,28 @@ def check_rigid_transform(x: object, name: str, batch: int | None = None, *, tol
         raise ValueError(f"{name} must be a floating-point tensor, got {x.dtype}")
     check_finite(x, name)
     if x.shape[0] == 0:
-        return
-    if tol is None:
-        tol = 1e-6 if x.dtype == torch.float64 else 1e-3
+        return x
+    tol = ROTATION_TOLERANCE if tol is None else tol
     t = x.detach().to(torch.float64)
-    rot = t[:, :3, :3]
-    eye = torch.eye(3, dtype=t.dtype, device=t.device)
-    gram_error = (rot.transpose(1, 2) @ rot - eye).abs().amax(dim=(1, 2))  # (B,)
+    repair = repair_rotations(t[:, :3, :3], exact_tolerance(x.dtype), tol)
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=t.dtype, device=t.device)
     row_error = (t[:, 3] - bottom).abs().amax(dim=1)
+    scaled = repair.refused & (repair.error > tol)
     problems = [
-        (gram_error > tol, f"its rotation block is not orthonormal (max |R^T R - I| above {tol:g})"),
-        (torch.linalg.det(rot) <= 0, "its rotation block has det <= 0 (a reflection or a degenerate matrix)"),
+        (scaled, f"its rotation block is not orthonormal (max |R^T R - I| above {tol:g})"),
+        (repair.refused & ~scaled, "its rotation block has det <= 0 (a reflection or a degenerate matrix)"),
         (row_error > tol, "its last row is not [0, 0, 0, 1]"),
     ]
-    for bad, what in problems:
-        if bool(bad.any()):
+    flags = torch.stack([bad.any() for bad, _ in problems] + [repair.projected.any()]).tolist()  # one sync
+    for (bad, what), raised in zip(problems, flags):
+        if raised:
             item = int(bad.nonzero()[0, 0])
             raise ValueError(f"{name} is not a rigid transform: in batch item {item}, {what}")
+    if not flags[-1]:
+        return x
+    if name not in _WARNED_PROJECTED:
+        _WARNED_PROJECTED.add(name)
+        warnings.warn(repair.summary(name) + " (said once per argument name)", RotationProjectedWarning, stacklevel=2)
+    out = x.clone()
+    out[:, :3, :3] = repair.rotations.to(x.dtype)
+    return out

@@ -22,6 +22,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..geometry import apply_transform, random_transform
+from ..gt_rotation import RotationStats
 from .errors import format_error
 from .sampling import farthest_point_sampling
 from .validate import check_labels, check_numeric_dtype, check_points, check_rigid_transforms
@@ -56,8 +57,9 @@ class MVPRGPairs(Dataset):
 
     * when the dataset is built (cheap): the keys, shapes and numeric dtypes of the point datasets;
       every row of the labels (``cat_label``, ``match_level``, ``rot_level``: finite non-negative
-      integers) and of ``transforms`` (finite and rigid: rotation block orthonormal with det +1
-      within 1e-3, last row ``0 0 0 1``). These small arrays are kept in memory;
+      integers) and of ``transforms`` (finite and rigid: rotation block with det > 0 and
+      ``max |R^T R - I|`` within 2e-2, rounded ones replaced by the nearest rotation with one warning for
+      the file, :mod:`imatcher_core.gt_rotation`; last row ``0 0 0 1``). These small arrays are kept in memory;
     * when an item is read: the points of that row (finite), so opening a large file stays fast.
     """
 
@@ -87,6 +89,8 @@ class MVPRGPairs(Dataset):
             raise ValueError(f"max_trans must be a finite number >= 0, got {max_trans}")
         self._scalars: dict[str, np.ndarray] = {}
         self._transforms: np.ndarray | None = None
+        #: the GT rotations read and those projected to the nearest rotation (rounded annotations)
+        self.rotation_stats = RotationStats()
         self._src_key, self._tgt_key = ("src", "tgt") if self.train else ("rotated_src", "rotated_tgt")
         with self._open() as fh:
             self._length, self._points, self._label_key = self._validate(fh)
@@ -167,7 +171,8 @@ class MVPRGPairs(Dataset):
                 raise format_error(self.path, f"expected shape ({n}, 4, 4), got {tr.shape}", "transforms")
             check_numeric_dtype(tr.dtype, self.path, "transforms")
             t = np.asarray(tr[()], dtype=np.float64)
-            check_rigid_transforms(t, self.path, lambda i: f"transforms, row {i}")
+            t, repair = check_rigid_transforms(t, self.path, lambda i: f"transforms, row {i}")
+            self.rotation_stats.add(repair)
             self._transforms = t
         return n, int(src.shape[1]), label_key
 

@@ -27,6 +27,7 @@ from PIL import Image, UnidentifiedImageError
 from scipy.spatial import cKDTree
 from torch.utils.data import Dataset
 
+from ..gt_rotation import RotationStats
 from .errors import format_error
 from .meshes import vertex_normals
 from .ply import read_ply
@@ -220,7 +221,9 @@ class TUDLPairs(Dataset):
     cheap), and a failure is a :class:`DatasetFormatError` naming the file, the key and the
     image / instance (or ``obj_id``): ``obj_id`` of every instance (a non-negative JSON integer;
     instances that are not objects are errors, never dropped), ``cam_R_m2c`` (9 finite numbers
-    forming a rotation: orthonormal with det +1 within 1e-3), ``cam_t_m2c`` (3 finite numbers),
+    forming a rotation: det > 0 and ``max |R^T R - I|`` within 2e-2, the published rounding replaced by
+    the nearest rotation with one warning per ``scene_gt.json``; see :mod:`imatcher_core.gt_rotation`),
+    ``cam_t_m2c`` (3 finite numbers),
     ``cam_K`` (finite ``[fx, 0, cx, 0, fy, cy, 0, 0, 1]`` with fx, fy > 0), ``depth_scale`` (> 0),
     ``px_count_visib`` (a non-negative integer; read only when ``min_visible_px > 0``), the
     ``models_info.json`` box (``min_*`` finite, ``size_*`` > 0, all six or none) and the model PLY
@@ -289,6 +292,8 @@ class TUDLPairs(Dataset):
         if frames_per_object is not None:
             frames_per_object = _positive_int("frames_per_object", frames_per_object, 1)
         self.epoch = 0
+        #: the GT rotations read and those projected to the nearest rotation (rounded annotations)
+        self.rotation_stats = RotationStats()
         info_path = self.root / "models" / "models_info.json"
         models_info = read_json(info_path)
         if not isinstance(models_info, dict):
@@ -381,7 +386,8 @@ class TUDLPairs(Dataset):
 
         rots = json_number_rows([p.rot for p in pending], 9, gt_path, field("cam_R_m2c")).reshape(-1, 3, 3)
         trans = json_number_rows([p.trans for p in pending], 3, gt_path, field("cam_t_m2c"))
-        check_rotations(rots, gt_path, field("cam_R_m2c"))
+        rots, repair = check_rotations(rots, gt_path, field("cam_R_m2c"))
+        self.rotation_stats.add(repair)
         scene_id = int(scene.name)
         return [
             _Entry(scene_id, p.im_id, p.gt_id, p.obj_id, p.cam_k, p.depth_scale, rots[i], trans[i], scene)

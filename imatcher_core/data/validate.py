@@ -14,12 +14,15 @@ Kinds: JSON numbers (:func:`json_number`, :func:`json_numbers`, :func:`json_numb
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from ..gt_rotation import ROTATION_TOLERANCE, RotationProjectedWarning, RotationRepair, repair_rotations
 from .errors import format_error
 
 __all__ = [
@@ -35,12 +38,12 @@ __all__ = [
     "json_numbers",
 ]
 
-ROTATION_TOL = 1e-3
-"""Largest accepted ``|R^T R - I|`` entry and ``|det R - 1|``.
+ROTATION_TOL = ROTATION_TOLERANCE
+"""Largest accepted ``|R^T R - I|`` entry: :data:`imatcher_core.gt_rotation.ROTATION_TOLERANCE`.
 
-BOP files store rotations with about 8 significant digits (orthonormality error ~1e-8) and MVP-RG
-stores float32 (~1e-7): 1e-3 accepts both with a wide margin and rejects any scaled, sheared or
-reflected matrix that would make the ground truth non-rigid.
+Real annotations are rounded (BOP19 TUD-L test poses: up to 7.8e-3; files with 8 digits: ~1e-8;
+MVP-RG float32: ~1e-7). Up to this bound a matrix is replaced by the nearest rotation, with one
+warning per file (:func:`check_rotations`); beyond it, and any reflection, it is refused.
 """
 
 _NUMBER_TYPES = frozenset((int, float))
@@ -152,44 +155,56 @@ def json_number_rows(values: list[Any], size: int, path: str | Path, field_of: F
     raise AssertionError("unreachable")  # pragma: no cover
 
 
-def check_rotations(rots: np.ndarray, path: str | Path, field_of: FieldOf, tol: float = ROTATION_TOL) -> None:
-    """Each of the :math:`(M, 3, 3)` finite ``rots`` is a rotation: ``R^T R = I`` and ``det R = +1``.
+def check_rotations(
+    rots: np.ndarray, path: str | Path, field_of: FieldOf, tol: float = ROTATION_TOL
+) -> tuple[np.ndarray, RotationRepair | None]:
+    """Each of the :math:`(M, 3, 3)` finite ``rots`` is a rotation, as published: near ones projected.
+
+    The rule of :func:`imatcher_core.gt_rotation.repair_rotations`: matrices orthonormal to float64
+    precision (1e-6) are kept, those within ``tol`` replaced by the nearest rotation (SVD, det +1)
+    with one :class:`~imatcher_core.gt_rotation.RotationProjectedWarning` for the file (how many, the
+    largest error), and the first that is a reflection or beyond ``tol`` raises, naming the item.
 
     Args:
         rots: :math:`(M, 3, 3)` finite matrices.
         path: the file they were read from.
         field_of: ``field_of(i)`` is the key and index of ``rots[i]``, for the message.
         tol: accepted deviation (see :data:`ROTATION_TOL`).
+
+    Returns:
+        ``(rotations, repair)``: :math:`(M, 3, 3)` float64 rotations (``rots`` itself when none was
+        projected) and what was found (None for ``M = 0``), for the caller's statistics.
     """
     if len(rots) == 0:
-        return
-    gram = np.einsum("nji,njk->nik", rots, rots) - np.eye(3)
-    ortho = np.abs(gram).reshape(len(rots), 9).max(axis=1)
-    det = np.linalg.det(rots)
-    bad = ~((ortho <= tol) & (np.abs(det - 1.0) <= tol))
-    if bad.any():
-        i = int(np.argmax(bad))
-        what = "a reflection" if det[i] < 0 and ortho[i] <= tol else "not orthonormal"
-        raise format_error(
-            path,
-            f"not a rotation matrix ({what}: max |R^T R - I| = {ortho[i]:.3g}, det = {det[i]:.4g}, tolerance {tol:g})",
-            field_of(i),
-        )
+        return rots, None
+    repair = repair_rotations(torch.from_numpy(np.asarray(rots, dtype=np.float64)), tol=tol)
+    refused = repair.refused.numpy()
+    if refused.any():
+        i = int(np.argmax(refused))
+        raise format_error(path, repair.reason(i, tol), field_of(i))
+    if not bool(repair.projected.any()):
+        return rots, repair
+    warnings.warn(repair.summary(str(path)), RotationProjectedWarning, stacklevel=2)
+    return repair.rotations.numpy(), repair
 
 
 def check_rigid_transforms(
     transforms: np.ndarray, path: str | Path, field_of: FieldOf, tol: float = ROTATION_TOL
-) -> None:
-    """Each of the :math:`(M, 4, 4)` or :math:`(M, 3, 4)` ``transforms`` is finite and rigid.
+) -> tuple[np.ndarray, RotationRepair | None]:
+    """Each of the :math:`(M, 4, 4)` or :math:`(M, 3, 4)` ``transforms`` is finite and rigid, as published.
 
-    The 3x3 block must be a rotation (:func:`check_rotations`) and a 4th row, when
-    present, exactly ``0 0 0 1`` (within ``tol``).
+    The 3x3 block must be a rotation (:func:`check_rotations`: near ones projected, one warning for
+    the file) and a 4th row, when present, ``0 0 0 1`` (within ``tol``).
 
     Args:
         transforms: the matrices.
         path: the file they were read from.
         field_of: ``field_of(i)`` is the key and index of ``transforms[i]``, for the message.
         tol: accepted deviation.
+
+    Returns:
+        ``(transforms, repair)``: float64 transforms with the projected rotation blocks replaced, and
+        what :func:`check_rotations` found.
     """
     t = np.asarray(transforms, dtype=np.float64)
     finite = np.isfinite(t).reshape(len(t), -1).all(axis=1)
@@ -200,7 +215,11 @@ def check_rigid_transforms(
         if last.any():
             i = int(np.argmax(last))
             raise format_error(path, f"last row must be 0 0 0 1, got {t[i, 3].tolist()}", field_of(i))
-    check_rotations(t[:, :3, :3], path, field_of, tol)
+    rots, repair = check_rotations(t[:, :3, :3], path, field_of, tol)
+    if repair is not None and bool(repair.projected.any()):
+        t = t.copy()
+        t[:, :3, :3] = rots
+    return t, repair
 
 
 def check_intrinsics(k: np.ndarray, path: str | Path, field: str) -> np.ndarray:

@@ -31,11 +31,12 @@ from torch.utils.data import Dataset
 
 from ..correspondences import ground_truth_matches
 from ..geometry import apply_transform
+from ..gt_rotation import RotationStats
 from ..precision import exact_cdist
 from .datasets import DataOptions, resolve_data
 
 __all__ = ["DENSITY_PAIRS", "RADIUS_FACTOR", "MatchedStats", "add_arguments", "default_match_radius",
-           "matched_fractions", "mean_spacing", "median_gt_distance", "run"]
+           "matched_fractions", "mean_spacing", "median_gt_distance", "rotation_stats", "run"]
 
 #: The default gap-loss radius in units of the median source -> nearest-target GT distance (ours).
 RADIUS_FACTOR = 2.0
@@ -147,6 +148,26 @@ def matched_fractions(dataset: Dataset, radii: list[float], pairs: int | None = 
     return out
 
 
+def rotation_stats(dataset: Dataset) -> RotationStats | None:
+    """The GT-rotation statistics of a loader (through ``Subset`` and ``ConcatDataset`` wrappers), or None."""
+    stats = getattr(dataset, "rotation_stats", None)
+    if isinstance(stats, RotationStats):
+        return stats
+    if hasattr(dataset, "dataset"):  # Subset
+        return rotation_stats(dataset.dataset)  # type: ignore[attr-defined]
+    parts = [rotation_stats(d) for d in getattr(dataset, "datasets", ())]  # ConcatDataset
+    parts = [p for p in parts if p is not None]
+    if not parts:
+        return None
+    total = RotationStats()
+    for part in parts:
+        total.read += part.read
+        total.projected += part.projected
+        total.files += part.files
+        total.largest_error = max(total.largest_error, part.largest_error)
+    return total
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``imatcher data-stats``."""
     p.add_argument("--data", default=None,
@@ -179,6 +200,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"data {bundle.spec} ({args.split}, {count} pairs; {opts.num_src if bundle.kind == 'tudl' else tgt_points} "
           f"src / {tgt_points} tgt points): median GT distance to the nearest target point {step:.4f}, "
           f"target spacing {spacing:.4f}; default radius {RADIUS_FACTOR:g} x {step:.4f} = {default:.4f}")
+    for name, part in (("train", bundle.train), ("test", bundle.test)):
+        found = rotation_stats(part)
+        if found is not None:
+            print(f"{name}: {found.describe()}")
     print()
     print("| radius | matched (mean) | matched (worst) |")
     print("|---:|---:|---:|")

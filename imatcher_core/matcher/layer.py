@@ -319,7 +319,8 @@ class IMatcher(nn.Module):
         src_mask: Tensor | None,
         tgt_mask: Tensor | None,
         gt_transform: Tensor | None,
-    ) -> tuple[Tensor, Tensor]:
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """The masks (all-True where None) and ``gt_transform`` with near-rotations made exact."""
         sizes: dict[str, int] = {}
         param = next(self.parameters())
         check(
@@ -364,8 +365,8 @@ class IMatcher(nn.Module):
         src_mask = check_mask(src_mask, b, m, "src_mask", src_xyz.device)
         tgt_mask = check_mask(tgt_mask, b, n, "tgt_mask", src_xyz.device)
         if gt_transform is not None:
-            check_rigid_transform(gt_transform, "gt_transform", b)
-        return src_mask, tgt_mask
+            gt_transform = check_rigid_transform(gt_transform, "gt_transform", b)
+        return src_mask, tgt_mask, gt_transform
 
     # -- the paper's steps -------------------------------------------------------------------
     @property
@@ -671,7 +672,7 @@ class IMatcher(nn.Module):
                 _lift_half(t, dtype) for t in (src_xyz, tgt_xyz, src_feats, tgt_feats, gt_transform)
             )
         with torch.autocast(device_type, enabled=False) if no_autocast else contextlib.nullcontext():
-            src_mask, tgt_mask = self._validate(
+            src_mask, tgt_mask, gt_transform = self._validate(
                 src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform
             )
             states = [
@@ -731,7 +732,9 @@ class IMatcher(nn.Module):
                     _lift_half(tgt_feats, dtype), src_mask=src_mask, tgt_mask=tgt_mask,
                     gt_transform=_lift_half(gt_transform, dtype),
                 )  # fmt: skip
-        src_mask, tgt_mask = self._validate(src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform)
+        src_mask, tgt_mask, gt_transform = self._validate(
+            src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform
+        )
         if src_xyz.shape[0] == 0:
             return empty_result(self, src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask)
         # Stage A: steps 1-3 (descriptors, S_hat, pairs, alpha); B: h2 (one BatchNorm call); C: steps 4-5.

@@ -235,7 +235,7 @@ class Adapter:
                 or random matrix, a reflection, a bad last row, an integer tensor, NaN).
         """
         if gt_transform is not None:
-            check_rigid_transform(gt_transform, "gt_transform")
+            gt_transform = check_rigid_transform(gt_transform, "gt_transform")
         self.layer(model).gt_transform = None if gt_transform is None else gt_transform.detach()
 
     def last_match(self, model: nn.Module) -> MatchRecord:
@@ -253,5 +253,5 @@ class Adapter:
         Raises:
             ValueError: ``gt_transform`` is not a float ``(B, 4, 4)`` rigid transform.
         """
-        check_rigid_transform(gt_transform, "gt_transform")
+        gt_transform = check_rigid_transform(gt_transform, "gt_transform")
         return record_inlier_ratio(self.last_match(model), gt_transform, threshold)

@@ -15,6 +15,7 @@ import torch
 
 __all__ = [
     "TEST_DEVICE_ENV",
+    "assert_close_at_scale",
     "assert_grads_close",
     "cpu_grads",
     "device_under_test",
@@ -132,3 +133,30 @@ def assert_grads_close(got: dict[str, torch.Tensor], want: dict[str, torch.Tenso
         scale = max(1.0, float(w.abs().max()))
         err = float((got[name].to(w.device) - w).abs().max())
         assert err <= tol * scale, f"{name}: |got - want| = {err:.3g} > {tol * scale:.3g}"
+
+
+def assert_close_at_scale(
+    actual: torch.Tensor, expected: torch.Tensor, *, eps_units: float = 64.0, scale: float | None = None
+) -> None:
+    """``torch.testing.assert_close`` with tolerances taken from the quantity's own scale and dtype.
+
+    Two computations of one quantity in a different order (another chunking, batch layout, BLAS
+    kernel or SIMD width) agree to a few rounding steps of the *largest* terms involved, not of each
+    entry: a log-domain score of 10 computed next to scores of 30 carries the rounding of 30. So
+    ``atol = eps_units * eps * scale`` with ``scale`` the largest finite ``|expected|`` (or the given
+    one) and ``rtol = eps_units * eps``, ``eps`` being ``expected``'s machine epsilon. Infinities must
+    match exactly.
+
+    Args:
+        actual: the computed tensor.
+        expected: the reference, same shape; a floating dtype.
+        eps_units: how many rounding steps to allow (64 by default: enough for a few hundred
+            accumulated products on any CPU, far below any change of the function).
+        scale: the scale of the quantity (None: from ``expected``).
+    """
+    finite = expected[torch.isfinite(expected)]
+    if scale is None:
+        scale = float(finite.abs().max()) if finite.numel() else 1.0
+    eps = torch.finfo(expected.dtype).eps
+    tol = eps_units * eps
+    torch.testing.assert_close(actual, expected, atol=tol * max(scale, torch.finfo(expected.dtype).tiny), rtol=tol)

@@ -251,7 +251,7 @@ def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: flo
     Raises:
         ValueError: ``gt_transform`` is not a float ``(B, 4, 4)`` rigid transform.
     """
-    check_rigid_transform(gt_transform, "gt_transform")
+    gt_transform = check_rigid_transform(gt_transform, "gt_transform")
     records = ADAPTER.last_matches(net)
     return torch.stack([record_gap_loss(r, gt_transform, threshold, margin) for r in records]).mean()
 

@@ -206,8 +206,8 @@ def _fine_matching_forward(self: nn.Module, ref_knn_points: Tensor, src_knn_poin
                 )
         gt = session.data_dict.get("transform") if matcher.training else None
         if gt is not None:  # before any dtype conversion: an integer GT is an error, not a cast
-            check_rigid_transform(gt[None] if isinstance(gt, Tensor) and gt.dim() == 2 else gt,
-                                  'data_dict["transform"]', 1)  # fmt: skip
+            gt = check_rigid_transform(gt[None] if isinstance(gt, Tensor) and gt.dim() == 2 else gt,
+                                       'data_dict["transform"]', 1)[0]  # fmt: skip
         result = imatcher_dense_matching(
             matcher, ref_knn_points, src_knn_points, ref_feats.to(_param_dtype(matcher)),
             src_feats.to(_param_dtype(matcher)), ref_knn_masks, src_knn_masks,

@@ -87,8 +87,9 @@ def fine_gap_loss(
         ValueError: ``data_dict["transform"]`` is not a float (4, 4) rigid transform.
     """
     transform = data_dict["transform"]
-    check_rigid_transform(transform[None] if isinstance(transform, Tensor) and transform.dim() == 2 else transform,
-                          'data_dict["transform"]', 1)  # fmt: skip
+    transform = check_rigid_transform(
+        transform[None] if isinstance(transform, Tensor) and transform.dim() == 2 else transform,
+        'data_dict["transform"]', 1)[0]  # fmt: skip
     ref_points = output_dict["ref_node_corr_knn_points"]
     src_points = output_dict["src_node_corr_knn_points"]
     ref_masks = output_dict["ref_node_corr_knn_masks"]

@@ -23,7 +23,7 @@ from imatcher_core.assignment import unassigned_log_scores
 from imatcher_core.geometry import random_transform
 from imatcher_core.matcher import IMatcher
 from imatcher_core.plugin.patching import adapter_state_dict
-from imatcher_core.plugin.testing import assert_grads_close, cpu_grads
+from imatcher_core.plugin.testing import assert_close_at_scale, assert_grads_close, cpu_grads
 
 
 def _model(standin, seed=0, **cfg):
@@ -76,7 +76,7 @@ def test_imatcher_mode_scores_and_handoff(geotr_standin, monkeypatch):
         out["standin_ref_knn_feats"], out["standin_src_knn_feats"],
         out["ref_node_corr_knn_masks"], out["src_node_corr_knn_masks"],
     )
-    torch.testing.assert_close(scores, expected)
+    assert_close_at_scale(scores, expected)  # another chunking: the same values up to rounding
     # LocalGlobalRegistration got iMatcher's log S (it exponentiates it)
     torch.testing.assert_close(seen["score_mat"], scores[:, :-1, :-1])
     mass = scores[:, :-1, :-1].exp().sum(-1)
@@ -84,7 +84,7 @@ def test_imatcher_mode_scores_and_handoff(geotr_standin, monkeypatch):
     assert out["estimated_transform"].shape == (4, 4)
 
 
-def test_chunking_is_exact_in_eval(geotr_standin):
+def test_chunking_agrees_to_rounding_in_eval(geotr_standin):
     model = _model(geotr_standin)
     batch = geotr_standin.make_batch(3)
     with torch.no_grad():
@@ -93,7 +93,7 @@ def test_chunking_is_exact_in_eval(geotr_standin):
         module = model.imatcher
         patch(model, chunk_size=1, imatcher=module, **_k_opts())
         b = model(batch)["matching_scores"]
-    torch.testing.assert_close(a, b)
+    assert_close_at_scale(b, a)
 
 
 def test_training_end_to_end_both_losses(geotr_standin):

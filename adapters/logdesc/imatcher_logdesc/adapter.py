@@ -141,7 +141,7 @@ def _forward(self: nn.Module, data: dict[str, Any], *args: Any, **kwargs: Any) -
         gt = data.get("T_gt") if self.imatcher.training else None
         dtype = next(self.imatcher.parameters()).dtype  # the matcher's (options["dtype"]); LoGDesc's is float64
         if gt is not None:  # before the cast to the matcher's dtype: an integer GT is an error
-            check_rigid_transform(gt, 'data["T_gt"]', kpts0.shape[0])
+            gt = check_rigid_transform(gt, 'data["T_gt"]', kpts0.shape[0])
         # Each cloud relative to its centroid in the model's own dtype (float64) before any cast to the
         # matcher's: keypoints far from the origin keep their resolution in a float32 matcher.
         origin0, origin1 = masked_centroid(kpts0), masked_centroid(kpts1)

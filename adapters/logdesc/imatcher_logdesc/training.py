@@ -101,7 +101,7 @@ def set_ground_truth(net: nn.Module, gt_transform: Tensor | None) -> None:
         ValueError: not patched by this adapter, or ``gt_transform`` not a float rigid ``(B, 4, 4)``.
     """
     if gt_transform is not None:
-        check_rigid_transform(gt_transform, "gt_transform")
+        gt_transform = check_rigid_transform(gt_transform, "gt_transform")
     _state(net)["gt"] = None if gt_transform is None else gt_transform.detach()
 
 
@@ -176,7 +176,7 @@ def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: flo
     Raises:
         ValueError: ``gt_transform`` not a float rigid ``(B, 4, 4)``, or no forward pass yet.
     """
-    check_rigid_transform(gt_transform, "gt_transform")
+    gt_transform = check_rigid_transform(gt_transform, "gt_transform")
     output = _last_output(net)
     scores = output["scores"]
     kpts0, kpts1 = output["keypoints0"][..., :3].detach(), output["keypoints1"][..., :3].detach()
@@ -186,7 +186,7 @@ def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: flo
 
 def inlier_ratio(net: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:
     """:math:`(B,)` share of :func:`last_match`'s mutual top-1 pairs within ``threshold`` under the GT."""
-    check_rigid_transform(gt_transform, "gt_transform")
+    gt_transform = check_rigid_transform(gt_transform, "gt_transform")
     return record_inlier_ratio(last_match(net), gt_transform, threshold)
 
 

@@ -440,7 +440,7 @@ def gap_loss(
     """
     if iterations not in ("all", "last"):
         raise ValueError(f"iterations must be 'all' or 'last', got {iterations!r}")
-    check_rigid_transform(gt_transform, "gt_transform")
+    gt_transform = check_rigid_transform(gt_transform, "gt_transform")
     records = ADAPTER.last_matches(net)
     if iterations == "last":
         return record_gap_loss(records[-1], gt_transform, threshold, margin)

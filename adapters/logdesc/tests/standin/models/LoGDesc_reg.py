@@ -87,7 +87,7 @@ def make_batch(seed=0, b=2, n=24, m=20):
     c, s = torch.cos(torch.tensor(angle)), torch.sin(torch.tensor(angle))
     rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     t = torch.tensor([0.1, 0.0, -0.05])
-    pc1 = pc0[:, :m] @ rot.T + t + 0.002 * torch.randn(b, m, 3, generator=g)
+    pc1 = pc0[:, :m] @ rot.T + t + 0.002 * torch.randn(b, m, 3, generator=g, dtype=torch.float64).float()
     gt = torch.eye(4).repeat(b, 1, 1)
     gt[:, :3, :3], gt[:, :3, 3] = rot, t
     batch = {"pc0": pc0.float(), "pc1": pc1.float(), "T_gt": gt, "R_ab": gt[:, :3, :3], "translation_ab": gt[:, :3, 3]}

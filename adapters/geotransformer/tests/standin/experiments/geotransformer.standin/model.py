@@ -192,7 +192,7 @@ def make_batch(seed=0, n_ref=48, n_src=40, fine_level=1, device="cpu"):
                         [0.0, 0.0, 1.0]])
     t = torch.tensor([0.2, -0.1, 0.05])
     # src = R^T (ref - t) (+ noise): the GT transform (src -> ref) is [R | t].
-    src_f = (ref_f[:n_src] - t) @ rot + 0.005 * torch.randn(n_src, 3, generator=g)
+    src_f = (ref_f[:n_src] - t) @ rot + 0.005 * torch.randn(n_src, 3, generator=g, dtype=torch.float64).float()
     transform = torch.eye(4)
     transform[:3, :3], transform[:3, 3] = rot, t
     ref_c, src_c = ref_f[::6], src_f[::6]
