@@ -44,15 +44,24 @@ def test_seeds_weigh_equally_and_non_finite_values_drop_out():
 
 
 def test_table_gives_one_row_per_object_and_marks_spanning_intervals():
-    obj = [1, 1, 1, 2, 2, 2]
-    s = _result("Sinkhorn", [0.2, 0.2, 0.2, 0.5, 0.4, 0.6], [10.0] * 6, obj)
-    i = _result("iMatcher", [0.3, 0.3, 0.3, 0.6, 0.3, 0.5], [10.0] * 6, obj)
+    obj = [1] * 12 + [2] * 12
+    s = _result("Sinkhorn", [0.2] * 12 + [0.5, 0.4, 0.6] * 4, [10.0] * 24, obj)
+    i = _result("iMatcher", [0.3] * 12 + [0.6, 0.3, 0.5] * 4, [10.0] * 24, obj)
     table = breakdown_table([[s, i]], baseline="Sinkhorn")
     rows = [line for line in table.splitlines() if line.startswith("| Sinkhorn → iMatcher |")]
     assert len(rows) == 2 and "| object | pairs | IR@250 |" in table
-    assert "| 1 | 3 | 0.200 → 0.300, +0.100 [+0.100, +0.100] |" in rows[0]
+    assert "| 1 | 12 | 0.200 → 0.300, +0.100 [+0.100, +0.100] |" in rows[0]
     assert rows[1].split(" | ")[3].endswith("n.s.")  # IR@250 of object 2: +0.1, -0.1, -0.1
     assert "IR@500" not in table  # a metric the results lack is left out
+
+
+def test_objects_with_few_pairs_get_no_verdict():
+    obj = [1, 1, 1, 2, 2, 2]
+    s = _result("Sinkhorn", [0.2, 0.2, 0.2, 0.5, 0.4, 0.6], [10.0] * 6, obj)
+    i = _result("iMatcher", [0.3, 0.3, 0.3, 0.6, 0.3, 0.5], [10.0] * 6, obj)
+    rows = [line for line in breakdown_table([[s, i]]).splitlines() if line.startswith("| Sinkhorn → iMatcher |")]
+    # a zero-width interval over 3 pairs is no evidence
+    assert "| 1 | 3 | 0.200 → 0.300, +0.100 [+0.100, +0.100] (too few pairs (3 < 10)) |" in rows[0]
 
 
 def test_nothing_to_split_by_gives_no_table():

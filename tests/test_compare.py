@@ -114,6 +114,8 @@ def test_compare_end_to_end(tmp_path):
     assert record["runs"][0]["config"]["seed"] == record["runs"][1]["config"]["seed"]
     for r in record["results"]:
         assert len(r["per_pair"]["rre"]) == 4 and 0 <= r["summary"]["IR"] <= 1
+        assert set(r["per_pair"]["fallback_pose"]) <= {0.0, 1.0}
+        assert r["summary"]["fallback_poses"] == sum(r["per_pair"]["fallback_pose"])
         assert set(r["ir_vs_num_correspondences"]) == {"250", "500", "1000"}  # 32 x 32 = 1024 entries
     for name in ("ir_vs_correspondences", "cumulative_errors", "registration_sinkhorn", "registration_imatcher"):
         png = out / "plots" / f"{name}.png"

@@ -124,7 +124,11 @@ def test_tables_put_ir_at_n_and_mutual_pairs_next_to_the_ir():
         assert label in paired
     assert "| iMatcher − Sinkhorn | IR@1000 ↑ | – | – | no pairs | – | – |" in paired  # undefined on every pair
     st = paired_stats(one[0], one[1], "num_mutual", None)
-    assert st["mean_diff"] == 10.0 and st["better"] == 1.0 and st["significant"]
+    assert st["mean_diff"] == 10.0 and st["better"] == 1.0 and not st["significant"]  # 4 pairs: too few
+    assert "| iMatcher − Sinkhorn | mutual pairs | +10.000 | [+10.000, +10.000] | too few pairs (4 < 10) |" in paired
+    many = [_result(r.name, *(v * 3 for v in (r.per_pair["rre"], r.per_pair["ir"], r.per_pair["num_mutual"],
+                                               r.per_pair["ir@250"]))) for r in one]  # fmt: skip
+    assert paired_stats(many[0], many[1], "num_mutual", None)["significant"]  # 12 pairs, all +10
     assert paired_stats(one[0], one[1], "ir@1000", True)["pairs"] == 0
 
 
@@ -285,3 +289,31 @@ def test_seeds_are_validated():
             compare(TrainConfig(), seeds=bad)
     with pytest.raises(ValueError, match="size"):
         compare(TrainConfig(), size="huge")
+
+
+def test_a_single_pair_is_never_significant_and_fallback_poses_are_counted():
+    from imatcher_core.experiments.report import MIN_PAIRS, verdict
+
+    a = _result("Sinkhorn", [10.0], [0.2], [10.0], [0.1])
+    b = _result("iMatcher", [5.0], [0.5], [20.0], [0.3])
+    for key, higher in (("ir", True), ("rre", False)):
+        st = paired_stats(a, b, key, higher)
+        assert st["ci_low"] == st["ci_high"] and not st["significant"]
+    assert "too few pairs (1 < 10)" in paired_table([a, b])
+    assert "significant" not in paired_table([a, b]).replace("not significant", "")
+    assert verdict(0.1, 0.2, True, pairs=MIN_PAIRS) == "significant: new better"
+    seeds = seed_paired_stats([a, a], [b, b], "ir", True)
+    assert seeds["pairs"] == 2 and not seeds["significant"]
+
+
+def test_fallback_poses_have_a_column():
+    from imatcher_core.experiments.evaluate import summarize
+
+    one = _seed(0.0)
+    for r, flags in zip(one, ([0.0, 1.0, 1.0, 0.0], [0.0] * 4)):
+        r.per_pair["fallback_pose"] = flags
+        r.summary = summarize("tudl", r.per_pair, r.ir_vs_k)
+    table = markdown_table(one).splitlines()
+    col = table[0].split(" | ").index("fallback poses")
+    assert [line.split(" | ")[col] for line in table[2:4]] == ["2", "0"]
+    assert table[4].split(" | ")[col] == "–"  # no better direction: no improvement cell

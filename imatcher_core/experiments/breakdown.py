@@ -130,7 +130,8 @@ def _cell(st: dict[str, Any], fmt: str) -> str:
     if not st["pairs"]:
         return "–"
     lo, hi = st["ci_low"], st["ci_high"]
-    ns = " n.s." if verdict(lo, hi, None) == "not significant" else ""
+    said = verdict(lo, hi, None, pairs=st["pairs"])
+    ns = " n.s." if said == "not significant" else "" if said.startswith("significant") else f" ({said})"
     f = "{:+" + fmt[2:]
     return (f"{fmt.format(st['base'])} → {fmt.format(st['new'])}, {f.format(st['mean_diff'])} "
             f"[{f.format(lo)}, {f.format(hi)}]{ns}")  # fmt: skip
@@ -176,7 +177,8 @@ def breakdown_markdown(record: dict[str, Any] | None) -> str:
     """Markdown of a :func:`breakdown_record`: one row per arm and label value; "" for None.
 
     Each cell of a metric reads ``base → new, diff [95 % CI]``, with "n.s." when the interval spans
-    zero. The pairs column counts the label's pairs over all seeds.
+    zero and "(too few pairs ...)" below :data:`~.report.MIN_PAIRS` pairs. The pairs column counts the
+    label's pairs over all seeds.
     """
     if record is None:
         return ""

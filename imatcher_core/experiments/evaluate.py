@@ -38,6 +38,10 @@ Protocol (both sides of an A/B comparison get exactly this):
   Euclidean cm (:func:`imatcher_core.metrics.tudl_errors`), MVP-RG also L_RMSE (mean distance over
   the source points, or over the points an adapter's optional ``rmse_points(net)`` names for the
   last forward: LoGDesc's keypoints, as its ``mvp_test.py``) and RR = share with L_RMSE < 0.1.
+* Fallback poses (``per_pair["fallback_pose"]``, summary ``fallback_poses``): pairs whose estimate is
+  exactly the identity, what the pose solvers return when they cannot solve (fewer than 3 mutual
+  pairs, all-zero weights). Their errors are averaged into RRE/RTE like any other pair; the count
+  says how many there were.
 * Labels: the integer :data:`PAIR_LABELS` the items carry (TUD-L ``obj_id``, MVP-RG ``cat_label``, ...)
   are kept per pair in ``EvalResult.labels``, for the per-object breakdown (:mod:`.breakdown`).
 """
@@ -145,6 +149,8 @@ def summarize(kind: str, per_pair: dict[str, list[float]], ir_vs_k: dict[int, fl
         "RRE_median": median("rre"),
         "time_ms": mean("time_ms"),
     }
+    if "fallback_pose" in t:
+        out["fallback_poses"] = float(t["fallback_pose"].sum())
     if kind == "tudl":
         out["RTE_cm"] = mean("tudl_trans_cm")
         out["RTE_cm_median"] = median("tudl_trans_cm")
@@ -258,7 +264,7 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
 
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=_collate)
     keep = set(int(i) for i in picture_indices)
-    per: dict[str, list[float]] = {k: [] for k in ("rre", "rte", "ir", "num_mutual", "time_ms")}
+    per: dict[str, list[float]] = {k: [] for k in ("rre", "rte", "ir", "num_mutual", "time_ms", "fallback_pose")}
     if kind == "tudl":
         per.update({"tudl_rot_deg": [], "tudl_trans_cm": [], "tudl_trans_cm2": []})
     else:
@@ -297,6 +303,8 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
         per["rre"] += err["rre"].tolist()
         per["rte"] += err["rte"].tolist()
         per["time_ms"] += [dt] * b
+        eye = torch.eye(4, dtype=T_est.dtype, device=T_est.device)
+        per["fallback_pose"] += (T_est == eye).flatten(1).all(dim=1).double().tolist()
         if kind == "tudl":
             args = (T_est[:, :3, :3], T_est[:, :3, 3], gt[:, :3, :3], gt[:, :3, 3])
             rot, sq = tudl_errors(*args, length_unit_mm=length_unit_mm, convention="diffusionreg")

@@ -3,7 +3,9 @@
 Paired differences (iMatcher arm minus Sinkhorn, on the same test pairs) get 95 % bootstrap
 intervals: over pairs for one seed (:func:`paired_stats`), over seeds and pairs for several
 (:func:`seed_pair_bootstrap`, :func:`seed_paired_stats`); an interval that contains zero is
-reported as "not significant".
+reported as "not significant", and one over fewer than :data:`MIN_PAIRS` finite pairs as "too few
+pairs" (ours: a percentile bootstrap over so few pairs covers far less than 95 %, and over one pair
+its interval has zero width).
 
 Figures are drawn on ``matplotlib.figure.Figure`` objects with the Agg canvas (no pyplot state,
 no global backend switch), so this works headless and inside other programs.
@@ -22,6 +24,7 @@ from .evaluate import EvalResult
 
 __all__ = [
     "METRICS",
+    "MIN_PAIRS",
     "improvement",
     "markdown_table",
     "paired_stats",
@@ -63,6 +66,7 @@ METRICS: dict[str, list[tuple[str, str, bool | None, str]]] = {
         ("EU/mAP_t@2cm", "mAP 2cm (Eucl.)", True, "{:.2f}"),
         ("EU/mAP_t@5cm", "mAP 5cm (Eucl.)", True, "{:.2f}"),
         ("RR", "RR ↑", True, "{:.2f}"),
+        ("fallback_poses", "fallback poses", None, "{:.0f}"),
         ("time_ms", "Time/pair (ms) ↓", False, "{:.1f}"),
     ],
     "mvp": [
@@ -72,9 +76,14 @@ METRICS: dict[str, list[tuple[str, str, bool | None, str]]] = {
         ("RTE", "RTE ↓", False, "{:.4f}"),
         ("L_RMSE", "L_RMSE ↓", False, "{:.4f}"),
         ("RR", "RR ↑", True, "{:.2f}"),
+        ("fallback_poses", "fallback poses", None, "{:.0f}"),
         ("time_ms", "Time/pair (ms) ↓", False, "{:.1f}"),
     ],
 }
+
+
+#: The fewest finite paired differences (over all seeds) an interval is given a verdict for.
+MIN_PAIRS = 10
 
 
 def improvement(base: float, new: float, higher_is_better: bool) -> float:
@@ -214,13 +223,25 @@ def _shares(d: np.ndarray, higher_is_better: bool | None) -> tuple[float, float]
     return (down, up) if higher_is_better is False else (up, down)
 
 
-def verdict(lo: float, hi: float, higher_is_better: bool | None, new: str = "new", base: str = "base") -> str:
-    """``"not significant"`` when the interval ``[lo, hi]`` contains 0 (or is NaN), else who it favours."""
+def verdict(lo: float, hi: float, higher_is_better: bool | None, new: str = "new", base: str = "base",
+            pairs: int | None = None) -> str:  # fmt: skip
+    """Who the interval ``[lo, hi]`` favours.
+
+    ``"too few pairs (n < MIN_PAIRS)"`` when ``pairs`` (the finite differences behind it, None: not
+    checked) is below :data:`MIN_PAIRS`; ``"not significant"`` when it contains 0 (or is NaN).
+    """
+    if pairs is not None and pairs < MIN_PAIRS:
+        return f"too few pairs ({pairs} < {MIN_PAIRS})"
     if not (math.isfinite(lo) and math.isfinite(hi)) or lo <= 0.0 <= hi:
         return "not significant"
     if higher_is_better is None:
         return f"significant: {new} has {'more' if lo > 0 else 'fewer'}"
     return f"significant: {new if (lo > 0) == higher_is_better else base} better"
+
+
+def _significant(st: dict[str, Any], higher_is_better: bool | None) -> bool:
+    """Whether a :func:`seed_pair_bootstrap` result gets a verdict for one arm (enough pairs, 0 outside)."""
+    return verdict(st["lo"], st["hi"], higher_is_better, pairs=st["pairs"]).startswith("significant")
 
 
 def paired_stats(base: EvalResult, new: EvalResult, key: str, higher_is_better: bool | None,
@@ -238,7 +259,7 @@ def paired_stats(base: EvalResult, new: EvalResult, key: str, higher_is_better: 
     st = seed_pair_bootstrap([d], n_boot=resamples, seed=seed)
     better, worse = _shares(d, higher_is_better)
     return {"pairs": st["pairs"], "mean_diff": st["mean"], "ci_low": st["lo"], "ci_high": st["hi"],
-            "significant": verdict(st["lo"], st["hi"], higher_is_better) != "not significant",
+            "significant": _significant(st, higher_is_better),
             "better": better, "worse": worse}  # fmt: skip
 
 
@@ -255,7 +276,7 @@ def _diff_cells(st: dict[str, Any], higher: bool | None, new: str, base: str) ->
     if not st["pairs"]:
         return "– | – | no pairs"
     return (f"{st['mean_diff']:+.3f} | [{st['ci_low']:+.3f}, {st['ci_high']:+.3f}] | "
-            f"{verdict(st['ci_low'], st['ci_high'], higher, new, base)}")  # fmt: skip
+            f"{verdict(st['ci_low'], st['ci_high'], higher, new, base, st['pairs'])}")  # fmt: skip
 
 
 def _has(results: Sequence[EvalResult], key: str) -> bool:
@@ -378,7 +399,7 @@ def seed_paired_stats(per_seed_base: Sequence[EvalResult], per_seed_new: Sequenc
     better, worse = _shares(np.concatenate(diffs) if diffs else np.zeros(0), higher_is_better)
     return {"seeds": st["seeds"], "pairs": st["pairs"], "mean_diff": st["mean"], "ci_low": st["lo"],
             "ci_high": st["hi"],
-            "significant": verdict(st["lo"], st["hi"], higher_is_better) != "not significant",
+            "significant": _significant(st, higher_is_better),
             "seed_mean_diffs": [m if math.isfinite(m) else None for m in seed_means],
             "seeds_new": sum(f > 0 for f in favour), "seeds_base": sum(f < 0 for f in favour),
             "seeds_tied": sum(f == 0 for f in favour), "better": better, "worse": worse}  # fmt: skip
