@@ -119,3 +119,37 @@ def test_the_default_radius_does_not_depend_on_the_epoch_the_set_was_left_at(tmp
     assert at_three != pytest.approx(at_zero, rel=1e-9)  # the epochs draw other points
     run = _set_up(cfg, bundle, None, None)
     assert run.hp["gap_threshold"] == pytest.approx(at_zero, rel=1e-12)
+
+
+def test_data_stats_reads_a_test_only_bop_folder_and_counts_projected_rotations(tmp_path, capsys):
+    import json
+    import warnings
+
+    from imatcher_core.data.synthetic import write_synthetic_tudl
+    from imatcher_core.gt_rotation import RotationProjectedWarning
+
+    root = write_synthetic_tudl(tmp_path / "tudl", num_frames_per_object=2, objects=[1], seed=0,
+                                image_size=(160, 120))  # fmt: skip
+    gt_file = next(root.rglob("scene_gt.json"))
+    data = json.loads(gt_file.read_text())
+    for insts in data.values():  # rounded as published: 3 significant digits
+        for inst in insts:
+            inst["cam_R_m2c"] = [float(f"{v:.2e}") for v in inst["cam_R_m2c"]]
+    gt_file.write_text(json.dumps(data))
+    base = ["data-stats", "--data", f"tudl:{root}", "--num-src", "32", "--num-tgt", "64", "--pairs", "2"]
+    args = build_parser().parse_args(base)
+    with pytest.raises(SystemExit, match="no training split; pass --split test"):
+        args._run(args)
+    args = build_parser().parse_args([*base, "--split", "test"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RotationProjectedWarning)
+        assert args._run(args) == 0
+    out = capsys.readouterr().out
+    assert "measured on 'test'" in out and "GT rotations: 2 read, 2 projected to the nearest rotation" in out
+
+
+@pytest.mark.parametrize("bad", [["--pairs", "0"], ["--pairs", "-3"], ["--num-src", "0"]])
+def test_data_stats_refuses_empty_counts(bad, capsys):
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["data-stats", *bad])
+    assert "must be" in capsys.readouterr().err

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -33,7 +34,8 @@ from ..correspondences import ground_truth_matches
 from ..geometry import apply_transform
 from ..gt_rotation import RotationStats
 from ..precision import exact_cdist
-from .datasets import DataOptions, resolve_data
+from .argtypes import int_at_least
+from .datasets import DataOptions, parse_data_spec, resolve_data
 
 __all__ = ["DENSITY_PAIRS", "RADIUS_FACTOR", "MatchedStats", "add_arguments", "default_match_radius",
            "matched_fractions", "mean_spacing", "median_gt_distance", "rotation_stats", "run"]
@@ -174,11 +176,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp (default: synthetic-tudl)")
     p.add_argument("--radius", type=float, nargs="+", default=None,
                    help="match radii to report (default: 0.05, 0.1 and the spec's default radius)")
-    p.add_argument("--pairs", type=int, default=64, help="pairs to read (default 64)")
+    p.add_argument("--pairs", type=int_at_least(1), default=64, help="pairs to read (default 64)")
     p.add_argument("--split", choices=("train", "test"), default="train")
-    p.add_argument("--num-src", type=int, default=None, help="source points per pair (TUD-L default 512)")
-    p.add_argument("--num-tgt", type=int, default=None, help="target points per pair (TUD-L default 1024)")
-    p.add_argument("--mvp-points", type=int, default=None, help="MVP-RG keypoints per cloud (default 768)")
+    p.add_argument("--num-src", type=int_at_least(1), default=None, help="source points per pair (TUD-L default 512)")
+    p.add_argument("--num-tgt", type=int_at_least(1), default=None, help="target points per pair (TUD-L default 1024)")
+    p.add_argument("--mvp-points", type=int_at_least(1), default=None, help="MVP-RG keypoints per cloud (default 768)")
     p.add_argument("--cache-dir", default=None, help="where synthetic sets are generated")
 
 
@@ -188,6 +190,14 @@ def run(args: argparse.Namespace) -> int:
     for key in ("num_src", "num_tgt", "mvp_points"):
         if getattr(args, key, None) is not None:
             setattr(opts, key, getattr(args, key))
+    kind, path = parse_data_spec(args.data)
+    density_split = "train"
+    if kind == "tudl" and not (Path(path).expanduser() / opts.train_split).is_dir():  # type: ignore[arg-type]
+        if args.split != "test":
+            raise SystemExit(f"imatcher data-stats: {Path(path) / opts.train_split} not found: this BOP folder has no "
+                             f"training split; pass --split test to read its '{opts.test_split}' split")
+        opts.train_split = opts.test_split  # a test-only download: the density is measured on the split read
+        density_split = opts.test_split
     bundle = resolve_data(args.data, opts, cache_dir=args.cache_dir)
     spacing = mean_spacing(bundle.train)
     step = median_gt_distance(bundle.train)
@@ -199,7 +209,8 @@ def run(args: argparse.Namespace) -> int:
     tgt_points = opts.num_tgt if bundle.kind == "tudl" else opts.mvp_points
     print(f"data {bundle.spec} ({args.split}, {count} pairs; {opts.num_src if bundle.kind == 'tudl' else tgt_points} "
           f"src / {tgt_points} tgt points): median GT distance to the nearest target point {step:.4f}, "
-          f"target spacing {spacing:.4f}; default radius {RADIUS_FACTOR:g} x {step:.4f} = {default:.4f}")
+          f"target spacing {spacing:.4f}; default radius {RADIUS_FACTOR:g} x {step:.4f} = {default:.4f}"
+          + ("" if density_split == "train" else f" (measured on '{density_split}': the folder has no training split)"))
     for name, part in (("train", bundle.train), ("test", bundle.test)):
         found = rotation_stats(part)
         if found is not None:
