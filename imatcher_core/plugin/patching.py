@@ -76,7 +76,12 @@ def unwrap_parallel(model: nn.Module) -> nn.Module:
     """The module a ``DataParallel`` / ``DistributedDataParallel`` wrapper holds (else ``model``).
 
     Nested wrappers are unwrapped down to the innermost module.
+
+    Raises:
+        TypeError: ``model`` is not a ``torch.nn.Module`` (the message names what it is).
     """
+    if not isinstance(model, nn.Module):
+        raise TypeError(f"model must be a torch.nn.Module (or a DataParallel of one), got {type(model).__name__}")
     while isinstance(model, nn.DataParallel | nn.parallel.DistributedDataParallel):
         model = model.module
     return model
