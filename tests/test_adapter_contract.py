@@ -187,8 +187,8 @@ def test_unknown_matcher(kind: Kind) -> None:
 @pytest.mark.parametrize("not_a_model", [{"head": 1}, None, "net", [torch.nn.Linear(2, 2)]],
                          ids=["dict", "none", "str", "list"])
 def test_a_model_that_is_not_a_module_gets_a_type_error(kind: Kind, not_a_model: object) -> None:
-    for call in (lambda: kind.module.patch(not_a_model, kind.first["matcher"]), lambda: kind.module.unpatch(not_a_model),
-                 lambda: kind.module.is_patched(not_a_model)):  # fmt: skip
+    for call in (lambda: kind.module.patch(not_a_model, kind.first["matcher"]),
+                 lambda: kind.module.unpatch(not_a_model), lambda: kind.module.is_patched(not_a_model)):  # fmt: skip
         with pytest.raises(TypeError, match=f"model must be a torch.nn.Module .*got {type(not_a_model).__name__}"):
             call()
 
