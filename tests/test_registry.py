@@ -147,6 +147,22 @@ def test_cli_adapter_choices_come_from_the_registry(no_entry_points, clean_regis
         build_parser().parse_args(["train", "--adapter", "geotransformer"])
 
 
+def test_size_presets_are_the_adapters_own(no_entry_points, clean_registrations):
+    """train.SIZES / QUICK / CPU gather each trainable adapter's SIZES (the same objects), user adapters included."""
+    dcp, logdesc = registry.get_adapter("dcp"), registry.get_adapter("logdesc")
+    assert train.SIZES["quick"] is train.QUICK and train.SIZES["cpu"] is train.CPU
+    assert train.QUICK["dcp"] is dcp.SIZES["quick"] and train.CPU["dcp"] is dcp.SIZES["cpu"]
+    assert train.QUICK["logdesc"] is logdesc.SIZES["quick"] and "logdesc" not in train.CPU
+    assert list(train.CPU) == ["dcp", "rpmnet"]
+    mine = _fake_adapter("mine")
+    mine.SIZES = {"quick": {"train": {"epochs": 1}, "data": {}}, "tiny": {"train": {"epochs": 1}, "data": {}}}
+    registry.register_adapter("mine", mine)
+    assert train.QUICK["mine"] is mine.SIZES["quick"] and set(train.SIZES["tiny"]) == {"mine"}
+    assert build_parser().parse_args(["train", "--adapter", "mine", "--size", "tiny"]).size == "tiny"
+    registry.unregister_adapter("mine")
+    assert "tiny" not in train.SIZES and "mine" not in train.QUICK
+
+
 def test_warm_imports(monkeypatch):
     assert registry.warm_imports(registry.get_adapter("dcp")) == ("learning3d.models",)
     declared = _fake_adapter("declares")

@@ -10,7 +10,8 @@ previous run's ``model.pt``; an interrupted run resumes) and evaluated with
 Without ``--data`` the built-in synthetic TUD-L-style set is used (generated once into the cache).
 ``--size quick`` (alias ``--quick``) shrinks clouds, set and epochs to finish in minutes on 2 CPU
 cores, ``--size cpu`` is a larger CPU run (<= 15 min per arm on 2 cores, the paper's d), see
-:data:`imatcher_core.experiments.train.SIZES`; without one the paper's preset is used (for GPUs).
+:func:`imatcher_core.experiments.config.size_presets` (each adapter's ``SIZES``); without one the paper's
+preset is used (for GPUs).
 ``--ablation`` runs the paper's ablation rows (a)-(e) of the iMatcher next to the Sinkhorn.
 
 Several seeds (``--seeds 0 1 2``): every arm is trained and evaluated once per seed, each seed's
@@ -62,9 +63,12 @@ import torch
 from ..plugin.layer import SELECTIONS
 from .argtypes import float_in, int_at_least
 from .breakdown import breakdown_markdown, breakdown_record
+from .build import build_patched_model
 from .checkpoint import load_checkpoint
+from .config import TrainConfig, data_options_for, load_adapter, size_presets
 from .datasets import resolve_data
 from .evaluate import EvalResult, evaluate
+from .loop import train
 from .report import (
     PAIRED,
     markdown_table,
@@ -78,18 +82,7 @@ from .report import (
     seed_summary,
     seed_table,
 )
-from .train import (
-    SIZES,
-    TrainConfig,
-    add_data_arguments,
-    add_model_arguments,
-    build_patched_model,
-    config_from_args,
-    data_options_for,
-    load_adapter,
-    size_of,
-    train,
-)
+from .train_args import add_data_arguments, add_model_arguments, config_from_args, size_of
 
 __all__ = ["CompareResult", "add_arguments", "compare", "run", "variants"]
 
@@ -129,8 +122,8 @@ def _load_model(path: Path, cfg: TrainConfig, device: torch.device) -> torch.nn.
 
 
 def _check_size(size: str | None, quick: bool) -> str | None:
-    if size is not None and size not in SIZES:
-        raise ValueError(f"size must be one of {sorted(SIZES)} or None, got {size!r}")
+    if size is not None and size not in size_presets():
+        raise ValueError(f"size must be one of {sorted(size_presets())} or None, got {size!r}")
     if quick and size not in (None, "quick"):
         raise ValueError(f"quick=True is size='quick'; it contradicts size={size!r}")
     return "quick" if quick else size
@@ -195,7 +188,7 @@ def compare(
         eval_batch_size: pairs per forward pass at test time (1: true per-pair latency).
         ir_threshold: inlier radius of the IR (default per dataset, see :mod:`.evaluate`).
         quick: the same as ``size="quick"`` (kept for compatibility).
-        size: name of the size preset (:data:`~.train.SIZES`) the caller has applied to ``base``;
+        size: name of the size preset (:func:`~.config.size_presets`) the caller has applied to ``base``;
             only recorded (``None``: the adapter's paper preset).
         plots: draw ``plots/`` (False: tables and JSON only, e.g. in tests; the figures cost seconds each).
         selection: ``evaluate(selection=...)`` of the iMatcher variants (``"S"``, or ours

@@ -122,7 +122,7 @@ def _sync(device: torch.device) -> None:
 
 
 def _collate(items: list[dict[str, Any]]) -> dict[str, Any]:
-    from .train import collate_pairs
+    from .loop import collate_pairs
 
     return collate_pairs(items)
 
@@ -270,7 +270,7 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
     seen = 0
 
     def run(batch: dict[str, Any]) -> torch.Tensor:
-        from .train import _estimate
+        from .loop import _estimate
 
         return _estimate(adapter, net, batch, dev)
 

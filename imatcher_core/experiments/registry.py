@@ -35,6 +35,10 @@ import consumes the RNG would otherwise make the first model built in a process 
 ones); the bundled DCP / RPMNet adapters, which build learning3d models, get ``learning3d.models``
 from :data:`BUNDLED_WARM_IMPORTS` while they do not declare it themselves.
 
+Optionally ``SIZES``: the adapter's size presets beside its paper ``PRESETS``, size name -> ``{"train":
+TrainConfig overrides, "data": DataOptions overrides}`` (``--size quick`` / ``--size cpu``; gathered by
+:func:`.config.size_presets`). The bundled DCP and RPMNet declare ``quick`` and ``cpu``, LoGDesc ``quick``.
+
 Optionally ``DATA_OPTIONS``: data options the adapter needs (LoGDesc: ``{"mvp_points": None}``, the
 full clouds) and ``rmse_points(net)``: the points MVP-RG's L_RMSE averages over for the last forward
 (LoGDesc: its keypoints). Trainable today: DCP, RPMNet, LoGDesc (``preset="mvp"``).
@@ -81,7 +85,7 @@ BUNDLED: dict[str, str] = {
     "logdesc": "imatcher_logdesc",
 }
 
-#: What an adapter module must expose to be trained by :mod:`.train` (see the module docstring).
+#: What an adapter module must expose to be trained by :mod:`.loop` (see the module docstring).
 TRAINER_PROTOCOL: tuple[str, ...] = (
     "PRESETS",
     "build_model",

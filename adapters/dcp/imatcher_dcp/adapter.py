@@ -46,7 +46,7 @@ from imatcher_core.plugin.kit import check_config_overrides, supported_root, tra
 from imatcher_core.plugin.layer import DUSTBINS, MATCHERS, MatchingLayer, record_gap_loss, resolve_estimator
 from imatcher_core.plugin.patching import original_class
 
-__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "PRESETS", *training_api()]
+__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "PRESETS", "SIZES", *training_api()]
 
 TAG = "dcp"
 
@@ -68,6 +68,37 @@ PRESETS: dict[str, AdapterPreset] = {
         name="tudl", matcher=IMatcherConfig(feature_dim=256,
         k=12), epochs=20, batch_size=16, lr=1e-4, emb_dims=512,
     ),
+}
+
+#: The size presets of ``imatcher train/compare --size NAME`` (``--quick`` is ``--size quick``): TrainConfig
+#: (``"train"``) and DataOptions (``"data"``) overrides applied before the command line's own options, in
+#: place of the paper's preset sizes (:data:`PRESETS`, for GPUs).
+#:
+#: * ``quick``: small clouds, a small synthetic TUD-L set and few epochs, so that a full Sinkhorn-vs-iMatcher
+#:   comparison finishes in minutes on 2 CPU cores. Sized for run time (never tuned on the test pairs), except
+#:   the matcher width: the paper's d = 256, since d = 64 (a run-time choice until 0.2) lost at every IR budget
+#:   on the validation split (``benchmarks/matching_budgets/effects_dcp.md``).
+#: * ``cpu``: <= 15 minutes of training per arm on 2 CPU cores. Against quick: 10 epochs (not 6) and 100 test
+#:   pairs (not 60); the same training set, backbone and the paper's d. The width was chosen on the validation
+#:   split (``--eval-split val``, ``benchmarks/matching_budgets/effects_dcp.md``): d = 256 against quick's
+#:   former 64 raised every IR budget significantly over 3 seeds (IR@250 +0.060, IR@500 +0.048,
+#:   IR@1000 +0.036); no other change did. The epochs are what the budget leaves: with 1 quiet thread
+#:   (``benchmarks/cpu_preset/time_epoch.py --size cpu``) the iMatcher arm is the slower one, ~95 s per
+#:   epoch at d = 256, so 10 epochs are ~16 min with 1 thread, less with both cores. Longer training helps
+#:   both arms on the validation split (the sweep's ``epochs30``, d = 64, 3 seeds) but does not fit the budget.
+SIZES: dict[str, dict[str, dict[str, Any]]] = {
+    "quick": {
+        "train": {"epochs": 6, "batch_size": 8, "model_overrides": {"emb_dims": 64},
+                  "matcher_config": {"feature_dim": 256, "k": 12}},
+        "data": {"num_src": 192, "synth_train_frames": 60, "synth_test_frames": 15,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
+    "cpu": {
+        "train": {"epochs": 10, "batch_size": 8, "model_overrides": {"emb_dims": 64},
+                  "matcher_config": {"feature_dim": 256, "k": 12}},
+        "data": {"num_src": 192, "synth_train_frames": 60, "synth_test_frames": 25,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
 }
 
 # ----------------------------------------------------------------------------------------------

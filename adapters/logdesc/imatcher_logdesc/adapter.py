@@ -57,7 +57,7 @@ from imatcher_core.plugin.layer import resolve_estimator
 from imatcher_core.pose import mutual_top1_mask
 from imatcher_core.sinkhorn import log_optimal_transport
 
-__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "MATCHERS", "PRESETS", "TAG", "detect", "extract_matches",
+__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "MATCHERS", "PRESETS", "SIZES", "TAG", "detect", "extract_matches",
            "extract_mutual_matches",
            "is_patched", "patch", "patched", "unpatch"]
 
@@ -72,6 +72,20 @@ DEFAULT_ESTIMATORS = {"imatcher": "mutual_top1", "sinkhorn": "native"}
 PRESETS: dict[str, AdapterPreset] = {
     "mvp": AdapterPreset(name="mvp", matcher=IMatcherConfig(feature_dim=256, k=12), epochs=200, batch_size=1,
                          lr=1e-4, match_threshold=0.05, emb_dims=132),
+}
+
+#: The size presets of ``imatcher train/compare --size NAME`` (``--quick`` is ``--size quick``): TrainConfig
+#: (``"train"``) and DataOptions (``"data"``) overrides applied before the command line's own options, in
+#: place of the paper's preset sizes (:data:`PRESETS`). ``quick``: a small synthetic MVP set, one GNN layer
+#: pair and few epochs, minutes on 2 CPU cores; d = 64 for run time (the paper: 256; not measured on a
+#: validation split). No ``cpu`` size.
+SIZES: dict[str, dict[str, dict[str, Any]]] = {
+    "quick": {
+        "train": {"epochs": 3, "batch_size": 4,
+                  "model_overrides": {"L": 1, "num_keypoints": 64, "patch_points": 32},
+                  "matcher_config": {"feature_dim": 64, "k": 12}},
+        "data": {"synth_mvp_train": 32, "synth_mvp_test": 16, "synth_mvp_points": 256, "max_rotation_deg": 45.0},
+    },
 }
 
 

@@ -66,7 +66,7 @@ from imatcher_core.plugin.layer import (
 from imatcher_core.plugin.patching import PatchRecord, get_patch, original_class, unwrap_parallel
 from imatcher_core.pose import mutual_top1_procrustes
 
-__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "MATCHERS", "PRESETS", "SOLVERS",
+__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "MATCHERS", "PRESETS", "SIZES", "SOLVERS",
            *training_api()]
 
 TAG = "rpmnet"
@@ -94,6 +94,35 @@ PRESETS: dict[str, AdapterPreset] = {
         name="tudl", matcher=IMatcherConfig(feature_dim=96,
         k=12), epochs=30, batch_size=16, lr=1e-4, emb_dims=96, train_iterations=2, eval_iterations=5,
     ),
+}
+
+#: The size presets of ``imatcher train/compare --size NAME`` (``--quick`` is ``--size quick``): TrainConfig
+#: (``"train"``) and DataOptions (``"data"``) overrides applied before the command line's own options, in
+#: place of the paper's preset sizes (:data:`PRESETS`, for GPUs).
+#:
+#: * ``quick``: small clouds, a small synthetic TUD-L set and few epochs, so that a full Sinkhorn-vs-iMatcher
+#:   comparison finishes in minutes on 2 CPU cores; sized for run time (never tuned on the test pairs), at the
+#:   paper's matcher width d = 96.
+#: * ``cpu``: <= 15 minutes of training per arm on 2 CPU cores. Against quick: 15 epochs (not 6) and 100 test
+#:   pairs (not 60); the same training set and backbone. d = 256 did better on the validation split, 3 seeds,
+#:   on the procedural objects (``benchmarks/matching_budgets/effects_rpmnet.md``) and on the real TUD-L
+#:   models (``effects_rpmnet_real.md``), but the paper gives RPMNet d = 96, so that stays and d = 256 is an
+#:   option (``--matcher-d 256``). The epochs are what the budget leaves: with 1 quiet thread
+#:   (``benchmarks/cpu_preset/time_epoch.py --size cpu``) the iMatcher arm is the slower one, ~60 s per epoch
+#:   at d = 96, so 15 epochs are ~15 min with 1 thread, less with both cores.
+SIZES: dict[str, dict[str, dict[str, Any]]] = {
+    "quick": {
+        "train": {"epochs": 6, "batch_size": 8, "model_overrides": {"num_neighbors": 32},
+                  "matcher_config": {"feature_dim": 96, "k": 12}},
+        "data": {"num_src": 128, "num_tgt": 256, "synth_train_frames": 40, "synth_test_frames": 15,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
+    "cpu": {
+        "train": {"epochs": 15, "batch_size": 8, "model_overrides": {"num_neighbors": 32},
+                  "matcher_config": {"feature_dim": 96, "k": 12}},
+        "data": {"num_src": 128, "num_tgt": 256, "synth_train_frames": 40, "synth_test_frames": 25,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
 }
 
 # ----------------------------------------------------------------------------------------------
