@@ -3,9 +3,10 @@
 * :func:`soft_procrustes`: training-time solve, soft targets ``y_bar_i = sum_j S_ij y_j / sum_j S_ij``
   weighted by the row sums ``w_i = sum_j S_ij`` (DCP's soft correspondences; RPMNet's weighted
   reference points).
-* :func:`mutual_top1_procrustes`: evaluation-time solve of the paper's object-centric protocol:
+* :func:`mutual_top1_procrustes`: evaluation-time solve after the paper's object-centric protocol:
   binarise ``S`` by mutual (source-to-target and target-to-source) top-1 selection, then weighted
-  Procrustes over the kept pairs with their scores as weights.
+  Procrustes over the kept pairs: with their scores as weights (ours, the default) or with 0/1
+  weights (``binarize=True``, the paper's binarised ``S``).
 
 Both call :func:`imatcher_core.geometry.weighted_procrustes`; degenerate items (fewer than 3
 pairs, zero weights, collinear points) give the identity and ``valid = False`` instead of an
@@ -91,12 +92,19 @@ def mutual_top1_procrustes(
     threshold: float = 0.0,
     min_pairs: int = MIN_PAIRS,
     eps: float = 1e-6,
+    binarize: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Binarise by mutual top-1 selection, then weighted Procrustes with the kept pairs' scores.
+    """Mutual top-1 selection, then weighted Procrustes over the kept pairs.
 
-    The paper's object-centric evaluation protocol (TUD-L, MVP-RG). Items with fewer than
-    ``min_pairs`` kept pairs (or degenerate ones) give the identity and ``valid = False``.
-    Gradients flow into the kept scores (the selection itself is not differentiable).
+    The paper's object-centric evaluation protocol (TUD-L, MVP-RG) binarises ``S`` by mutual top-1
+    selection: every kept pair has weight 1 (``binarize=True``). The default is ours: the kept pairs
+    are weighted by their scores, so a confident pair counts more than a barely kept one. Measured on
+    controlled pairs with 30 % of the kept pairs wrong (``benchmarks/faithfulness/pose_weights.md``):
+    mean RRE 2.9° with score weights against 8.7° with 0/1 weights when the wrong pairs score a
+    quarter of the right ones, but 10.3° against 8.7° when the scores do not tell them apart. Items
+    with fewer than ``min_pairs`` kept pairs (or degenerate ones) give the identity and
+    ``valid = False``. With score weights, gradients flow into the kept scores (the selection itself
+    is not differentiable); with ``binarize=True`` the transform does not depend on the score values.
 
     Args:
         scores: :math:`(B, M, N)` non-negative scores S.
@@ -107,6 +115,7 @@ def mutual_top1_procrustes(
         threshold: a pair is kept only when its score is strictly above it.
         min_pairs: fewest pairs for a solve (3 for a rigid transform).
         eps: degeneracy threshold of :func:`weighted_procrustes`.
+        binarize: weight every kept pair 1 (the paper's binarised ``S``) instead of by its score (ours).
 
     Returns:
         ``(transform (B, 4, 4), valid (B,) bool, num_pairs (B,) long)``.
@@ -114,7 +123,7 @@ def mutual_top1_procrustes(
     check(isinstance(min_pairs, int) and min_pairs >= 1, f"min_pairs must be an int >= 1, got {min_pairs!r}")
     keep = mutual_top1_mask(scores, src_mask, tgt_mask, threshold)
     num_pairs = keep.sum(dim=(1, 2))
-    sparse = torch.where(keep, scores, torch.zeros_like(scores))
+    sparse = keep.to(scores.dtype) if binarize else torch.where(keep, scores, torch.zeros_like(scores))
     transform, valid = soft_procrustes(sparse, src, tgt, src_mask, tgt_mask, eps=eps)
     enough = num_pairs >= min_pairs
     eye = torch.eye(4, dtype=transform.dtype, device=transform.device).expand_as(transform)

@@ -26,8 +26,9 @@ pairs (:func:`~.report.seed_pair_bootstrap`) and the number of seeds favouring e
 single-seed layout.
 
 Pose estimators (``--estimator``, both arms): ``default`` evaluates the iMatcher with the paper's
-mutual top-1 + weighted Procrustes and the Sinkhorn arm with the baseline's own estimator (RPMNet:
-its soft solve; DCP: mutual top-1, as the paper's "DCP (Sink.)"); ``mutual_top1`` or ``native``
+mutual top-1 selection + weighted Procrustes (score weights, ours) and the Sinkhorn arm with the
+adapter's choice (ours; the paper gives no pose rule for the Sinkhorn arms): RPMNet and LoGDesc their
+own estimator, DCP mutual top-1 as for its iMatcher arm; ``mutual_top1`` or ``native``
 puts both arms under one estimator for an A/B of the matcher alone. ``table.md`` (its header and
 "Pose from" column) and ``results.json`` (``estimators``, each run's ``estimator``) say which ran.
 

@@ -4,10 +4,11 @@ Protocol (both sides of an A/B comparison get exactly this):
 
 * ``model.eval()``, no ground truth given to the model (``set_ground_truth(net, None)``), no
   gradients; the adapter's evaluation-mode pose, set by its ``estimator`` option or by
-  ``evaluate(estimator=...)`` for the run: ``"mutual_top1"`` (mutual top-1 binarisation, then the
-  weighted Procrustes: the paper's object-centric protocol, every adapter's default for the
-  iMatcher) or ``"native"`` (the baseline's own: RPMNet's soft solve, the default for RPMNet's
-  Sinkhorn; DCP's default for its Sinkhorn arm is mutual top-1, as the paper's "DCP (Sink.)").
+  ``evaluate(estimator=...)`` for the run: ``"mutual_top1"`` (mutual top-1 selection, then the
+  weighted Procrustes with score weights: the paper's object-centric protocol with our weights, every
+  adapter's default for the iMatcher) or ``"native"`` (the baseline's own: RPMNet's soft solve, the
+  default for RPMNet's Sinkhorn). The Sinkhorn arms' defaults are our choice per adapter (the paper
+  gives no pose rule for them): DCP mutual top-1, RPMNet and LoGDesc their own estimator.
   ``settings["estimator"]`` and ``settings["estimator_label"]`` record which one ran.
 * Inference time: wall time of ``adapter.estimate`` only (data loading excluded; CUDA
   synchronised), after one untimed warm-up pass, divided by the pairs of the batch (use

@@ -78,8 +78,9 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--pose-loss-weight", type=float_in(0.0, low_open=False), default=0.0,
                    help="add the baseline's own pose loss")
     g.add_argument("--estimator", choices=("default", "mutual_top1", "native"), default="default",
-                   help="evaluation pose of both arms: default (mutual top-1 + weighted Procrustes for the iMatcher, "
-                   "the baseline's own for Sinkhorn), mutual_top1 or native (the baseline's own)")
+                   help="evaluation pose of both arms: default (mutual top-1 + score-weighted Procrustes for the "
+                   "iMatcher; for Sinkhorn the adapter's choice: DCP mutual top-1, RPMNet and LoGDesc their own), "
+                   "mutual_top1 or native (the baseline's own)")
     g.add_argument("--imatcher-dustbin", choices=DUSTBINS, default="unassigned",
                    help="dustbin of the iMatcher's gap loss in training: unassigned (default: the leftover mass "
                    "log(1 - sum S)), learned (ours: a learned scalar bin score) or none (ours: no dustbin, matched "

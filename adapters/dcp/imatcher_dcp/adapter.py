@@ -17,10 +17,13 @@ Matchers:
   preset) on the points ``(B,M,3)`` and the embeddings transposed to ``(B,M,C)``.
 
 Pose: in training, weighted Procrustes over the soft correspondences (soft target
-``S·tgt / rowsum``, weight ``rowsum``); in evaluation (``model.eval()``) with ``estimator="mutual_top1"``
-(the default for ``"sinkhorn"`` and ``"imatcher"``, as in the paper), mutual top-1 binarisation then
-weighted Procrustes with the kept pairs' scores as weights; an item with fewer than 3 pairs gets the
-identity (``weighted_procrustes``'s degenerate path, no exception).
+``S·tgt / rowsum``, weight ``rowsum``); in evaluation (``model.eval()``) with ``estimator="mutual_top1"``,
+mutual top-1 selection then weighted Procrustes with the kept pairs' scores as weights
+(:func:`imatcher_core.pose.mutual_top1_procrustes`; the paper's protocol binarises S, the score weights
+are ours); an item with fewer than 3 pairs gets the identity (``weighted_procrustes``'s degenerate path,
+no exception). ``"mutual_top1"`` is the default for ``"imatcher"`` (the paper's object-centric protocol)
+and for ``"sinkhorn"`` (our choice: the paper says nothing about the Sinkhorn arms' pose; the same
+estimator as the iMatcher arm keeps the A/B about the matcher).
 
 Device: everything follows the model's device. Note that learning3d's ``DGCNN`` (its
 ``get_graph_feature``) builds its indices on ``cuda`` whenever CUDA is available, whatever device
@@ -57,7 +60,8 @@ FLAVORS = {
     "diffusionreg": "Jiang-HB/DiffusionReg modules.DCP.dcp.DCP: forward(data dict) -> (R, t)",
 }
 
-#: What ``estimator="default"`` means per matcher (mutual top-1 is the paper's protocol for DCP and DCP (Sink.)).
+#: What ``estimator="default"`` means per matcher: mutual top-1 for the iMatcher (the paper's protocol) and, our
+#: choice, for DCP (Sink.) too (the paper gives no pose rule for the Sinkhorn arms); DCP's own for ``"softmax"``.
 DEFAULT_ESTIMATORS = {"softmax": "native", "sinkhorn": "mutual_top1", "imatcher": "mutual_top1"}
 #: Short names of the evaluation estimators, for result tables.
 ESTIMATOR_LABELS = {"mutual_top1": "mutual top-1 + weighted Procrustes", "native": "DCP soft solve"}
@@ -237,8 +241,8 @@ def patch(
         binarize: older spelling of ``estimator``: True ``"mutual_top1"``, False ``"native"``.
         estimator: the evaluation pose: ``"mutual_top1"`` (mutual top-1 pairs + weighted
             Procrustes), ``"native"`` (DCP's soft solve: soft correspondences ``S·tgt / rowsum``)
-            or ``"default"`` (:data:`DEFAULT_ESTIMATORS`: ``"mutual_top1"`` for ``"sinkhorn"`` and
-            ``"imatcher"``, the paper's protocol; ``"native"`` for ``"softmax"``, DCP's own).
+            or ``"default"`` (:data:`DEFAULT_ESTIMATORS`: ``"mutual_top1"`` for ``"imatcher"``, the
+            paper's protocol, and for ``"sinkhorn"``, ours; ``"native"`` for ``"softmax"``, DCP's own).
         dustbin: the dustbin of the iMatcher's gap loss in training (:data:`~imatcher_core.plugin.layer.DUSTBINS`):
             ``"unassigned"`` (default, ``log(1 - sum S)``), or ours ``"learned"`` (a learned scalar
             ``head.imatcher.bin_score``) or ``"none"``; ``"imatcher"`` only, evaluation unchanged.

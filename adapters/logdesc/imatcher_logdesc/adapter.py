@@ -26,9 +26,10 @@ Matches in evaluation (``estimator``, :data:`imatcher_core.plugin.layer.ESTIMATO
 ``"mutual_top1"`` (the default for the iMatcher: the paper's object-centric protocol) an evaluation
 forward (``model.eval()``) writes ``matches0/1`` and ``matching_scores0/1`` from the mutual
 top-1 pairs of the soft assignment (the scores without the dustbin), so that a weighted Procrustes
-on them (:func:`imatcher_logdesc.estimate_transform`) is the paper's estimator; with ``"native"``
-(the default for Sinkhorn, LoGDesc's own) they come from LoGDesc's rule (row/column argmax against
-the dustbin). Training forwards always use LoGDesc's rule. The output's ``"estimator"`` names the
+on them (:func:`imatcher_logdesc.estimate_transform`) is the paper's estimator (with the kept pairs'
+scores as weights: ours); with ``"native"`` (the default for Sinkhorn: our choice, LoGDesc's own rule,
+since the paper gives no pose rule for the Sinkhorn arms) they come from LoGDesc's rule (row/column
+argmax against the dustbin). Training forwards always use LoGDesc's rule. The output's ``"estimator"`` names the
 rule used (``"mutual_top1"`` or ``"native"``).
 """
 
@@ -63,7 +64,8 @@ __all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "MATCHERS", "PRESETS", "SIZES", "TAG
 
 TAG = "logdesc"
 MATCHERS = ("imatcher", "sinkhorn")
-#: What ``estimator="default"`` means per matcher: the paper's protocol for the iMatcher, LoGDesc's rule for Sinkhorn.
+#: What ``estimator="default"`` means per matcher: the paper's protocol for the iMatcher; for Sinkhorn our choice,
+#: LoGDesc's own rule (the paper gives no pose rule for the Sinkhorn arms).
 DEFAULT_ESTIMATORS = {"imatcher": "mutual_top1", "sinkhorn": "native"}
 #: The paper's MVP-RG row ("Training parameters"): 200 epochs, batch 1, Adam 1e-4, d = 256, k = 12, gap loss.
 #: GT match radius 0.05: the paper and LoGDesc give none (LoGDesc ships no training code); 0.05 is the

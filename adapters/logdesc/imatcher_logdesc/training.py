@@ -8,7 +8,7 @@ Adam, lr 1e-4, d = 256, k = 12, MDGAT's gap loss (:data:`PRESETS` ``"mvp"``).
   clouds unsampled, :data:`DATA_OPTIONS`), LoGDesc's inputs built by the user's dataset code
   (:func:`.inputs.logdesc_inputs`: 768 FPS keypoints, LRFs, planarity / omnivariance / anisotropy),
   one forward, the pose: in evaluation from the rule the patch names (``"mutual_top1"`` for the
-  iMatcher, the paper's; ``"native"`` for Sinkhorn: LoGDesc's ``mvp_test.py`` rule,
+  iMatcher, the paper's; ``"native"`` for Sinkhorn, our choice: LoGDesc's ``mvp_test.py`` rule,
   :func:`.evaluation.logdesc_vote`), in training a weighted Procrustes on LoGDesc's matches
   (differentiable, only used by ``--pose-loss-weight``).
 * :func:`gap_loss`: MDGAT's gap loss on the last forward's ``scores`` (B, N+1, M+1) in float64:

@@ -28,10 +28,12 @@ with the model's ``num_sk_iter`` and ``add_slack``; equal to the unpatched model
 width).
 
 Evaluation pose (``estimator``, :data:`imatcher_core.plugin.layer.ESTIMATORS`): ``"mutual_top1"``
-solves each iteration from the mutual top-1 pairs of the assignment with a weighted Procrustes
-(the paper's object-centric protocol); ``"native"`` is RPMNet's soft solve (the rigid solve above
-on ``perm @ ref / rowsum`` with weights ``rowsum``). ``"default"``: ``"mutual_top1"`` for the
-iMatcher, ``"native"`` for RPMNet's Sinkhorn (the baseline's own estimator). Training always uses
+solves each iteration from the mutual top-1 pairs of the assignment with a weighted Procrustes, the
+kept pairs weighted by their scores (the paper's object-centric protocol binarises S; the score weights
+are ours, :func:`imatcher_core.pose.mutual_top1_procrustes`); ``"native"`` is RPMNet's soft solve (the
+rigid solve above on ``perm @ ref / rowsum`` with weights ``rowsum``). ``"default"``: ``"mutual_top1"``
+for the iMatcher (the paper's protocol), ``"native"`` for RPMNet's Sinkhorn (our choice: the paper says
+nothing about the Sinkhorn arms' pose; RPMNet's own estimator keeps that arm the published RPMNet). Training always uses
 the soft solve. ``binarize=True/False`` is the older spelling of ``"mutual_top1"``/``"native"``.
 
 Device: everything follows the model's device (learning3d's PPFNet and RPMNet are device-agnostic).
@@ -82,7 +84,8 @@ FLAVORS = {
 }
 MATCHERS = ("sinkhorn", "imatcher")
 SOLVERS = ("procrustes", "native")
-#: What ``estimator="default"`` means per matcher: the paper's protocol for the iMatcher, RPMNet's own for Sinkhorn.
+#: What ``estimator="default"`` means per matcher: the paper's protocol for the iMatcher; for Sinkhorn our choice,
+#: RPMNet's own soft solve (the paper gives no pose rule for the Sinkhorn arms).
 DEFAULT_ESTIMATORS = {"imatcher": "mutual_top1", "sinkhorn": "native"}
 #: Short names of the evaluation estimators, for result tables.
 ESTIMATOR_LABELS = {"mutual_top1": "mutual top-1 + weighted Procrustes", "native": "RPMNet soft solve"}
