@@ -39,7 +39,7 @@ def tudl_models_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def load_benchmark() -> Callable[[str], ModuleType]:
-    """Import a script of ``benchmarks/`` by its path there (``"issue16/summarize_runs.py"``) as a module."""
+    """Import a script of ``benchmarks/`` by its path there (``"cpu_preset/summarize_runs.py"``) as a module."""
 
     def load(relative: str) -> ModuleType:
         path = REPO_ROOT / "benchmarks" / relative

@@ -1,4 +1,4 @@
-"""The balanced selection (ours, issue 16): mutual top-1 on S after one row-then-column normalisation."""
+"""The balanced selection (ours): mutual top-1 on S after one row-then-column normalisation."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 16's budget anatomy (``benchmarks/issue16/budget_anatomy.py``): the statistics of the top-n entries of S."""
+"""The budget anatomy (``benchmarks/matching_budgets/budget_anatomy.py``): the statistics of the top-n entries of S."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch
 
 @pytest.fixture(scope="module")
 def anatomy(load_benchmark):
-    return load_benchmark("issue16/budget_anatomy.py")
+    return load_benchmark("matching_budgets/budget_anatomy.py")
 
 
 def test_crowded_threshold_is_three_times_the_mean_per_column(anatomy):

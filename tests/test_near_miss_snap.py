@@ -1,4 +1,4 @@
-"""Issue 16's near-miss re-picks (``benchmarks/issue16/near_miss_snap.py``) on exact small cases."""
+"""The near-miss re-picks (``benchmarks/matching_budgets/near_miss_snap.py``) on exact small cases."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import torch
 
 @pytest.fixture(scope="module")
 def snap(load_benchmark):
-    return load_benchmark("issue16/near_miss_snap.py")
+    return load_benchmark("matching_budgets/near_miss_snap.py")
 
 
 # four targets on a line at x = 0, 1, 2.5, 10; two sources whose GT positions are x = 0.1 and x = 9.9

@@ -1,4 +1,4 @@
-"""Issue 16's summary script (``benchmarks/issue16/summarize_runs.py``): its contrasts pair only like with like."""
+"""The cpu-preset summary script (``benchmarks/cpu_preset/summarize_runs.py``): contrasts pair only like with like."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ _KEYS = ("ir", "ir@250", "ir@500", "ir@1000", "num_mutual", "rre", "tudl_trans_c
 
 @pytest.fixture(scope="module")
 def summarize(load_benchmark):
-    return load_benchmark("issue16/summarize_runs.py")
+    return load_benchmark("cpu_preset/summarize_runs.py")
 
 
 def _arm(name: str, per_pair: dict[str, list[float]]) -> dict:

@@ -1,4 +1,4 @@
-"""Issue 16's sweep (``benchmarks/issue16/sweep.py``): every change builds the run it says it is."""
+"""The matching-budget sweep (``benchmarks/matching_budgets/sweep.py``): every change builds the run it says it is."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from imatcher_core.matcher import IMatcherConfig
 
 @pytest.fixture(scope="module")
 def sweep(load_benchmark):
-    return load_benchmark("issue16/sweep.py")
+    return load_benchmark("matching_budgets/sweep.py")
 
 
 def test_every_change_builds_a_valid_config(sweep, tmp_path, monkeypatch):

@@ -1,4 +1,4 @@
-"""The sweep options of ours (issue 16): the training dustbin, the evaluation selection and budget ranking.
+"""The sweep options of ours: the training dustbin, the evaluation selection and budget ranking.
 
 Each changes what it should and nothing else: ``dustbin="learned"`` adds one trained parameter,
 ``"none"`` drops the dustbin from the gap loss, ``selection="dual_softmax"`` selects on the tau-free

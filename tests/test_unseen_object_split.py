@@ -1,4 +1,4 @@
-"""Issue 16's leave-one-object-out split (``benchmarks/issue16/unseen_object.py``): what it trains and validates on."""
+"""The leave-one-object-out split (``benchmarks/matching_budgets/unseen_object.py``): what it trains and validates."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import torch
 
 from imatcher_core.experiments.datasets import DataOptions, resolve_data
 
-_SCRIPTS = Path(__file__).resolve().parents[1] / "benchmarks" / "issue16"
+_SCRIPTS = Path(__file__).resolve().parents[1] / "benchmarks" / "matching_budgets"
 
 
 @pytest.fixture(scope="module")

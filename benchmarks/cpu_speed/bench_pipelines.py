@@ -2,7 +2,7 @@
 
 Both arms are the adapter's model built from the same seed with ``compare --quick``'s settings
 (:data:`imatcher_core.experiments.train.QUICK`, read at run time; at 0.2: DCP ``emb_dims=64``,
-iMatcher ``feature_dim=256`` (the paper's d; 64 before issue 16), 192 points per cloud; RPMNet
+iMatcher ``feature_dim=256`` (the paper's d; 64 before the matching-budget sweep), 192 points per cloud; RPMNet
 ``num_neighbors=32``, iMatcher ``feature_dim=96``, 128 source and 256 target points, 5 RPMNet
 iterations in eval), patched with ``"sinkhorn"`` and ``"imatcher"``
 (:func:`imatcher_core.experiments.train.build_patched_model`), in eval mode under ``no_grad``, one
@@ -18,7 +18,7 @@ reach if everything in its matching layer but the GEMMs took no time:
 ``(T_sinkhorn - layer_sinkhorn + GEMMs_imatcher) / T_sinkhorn``. No change outside the matcher's
 GEMMs can take the pipeline ratio below it.
 
-    python benchmarks/issue19/bench_pipelines.py --threads 1 --repeats 15
+    python benchmarks/cpu_speed/bench_pipelines.py --threads 1 --repeats 15
 """
 
 from __future__ import annotations

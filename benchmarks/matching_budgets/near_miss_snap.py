@@ -25,7 +25,7 @@ rest are a row's second, third, ... entry, and in S those lie next to the row's 
 
 Read on ``sweep.py``'s runs (their validation pairs); the test split is not read.
 
-    python benchmarks/issue16/near_miss_snap.py "DCP, real models=runs/sweep16real/dcp" sinkhorn default
+    python benchmarks/matching_budgets/near_miss_snap.py "DCP, real models=runs/sweep16real/dcp" sinkhorn default
 """
 
 from __future__ import annotations

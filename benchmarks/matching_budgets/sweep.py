@@ -1,4 +1,4 @@
-"""Issue 16's one-change-at-a-time sweep on the validation split (run by hand; hours on 2 CPU cores).
+"""The matching-budget one-change-at-a-time sweep on the validation split (run by hand; hours on 2 CPU cores).
 
 Every run trains one arm of the quick preset (``imatcher compare --quick``'s settings) with one
 change, on the training data minus a validation split carved from it (``--eval-split val``: the
@@ -7,14 +7,14 @@ split is never read. Each (change, seed) is a folder ``<root>/<adapter>/<change>
 the trainer's outputs and ``eval.json`` (the :class:`~imatcher_core.experiments.evaluate.EvalResult`);
 finished runs are skipped, interrupted ones resume.
 
-    python benchmarks/issue16/sweep.py run --adapter dcp --seeds 0 1 2 --changes sinkhorn default sqrt_d
-    python benchmarks/issue16/sweep.py report --adapter dcp --out benchmarks/issue16/effects_dcp.md
+    python benchmarks/matching_budgets/sweep.py run --adapter dcp --seeds 0 1 2 --changes sinkhorn default sqrt_d
+    python benchmarks/matching_budgets/sweep.py report --adapter dcp --out benchmarks/matching_budgets/effects_dcp.md
 
 ``--synthetic-models ../shared/data/tudl/models`` renders the training set, and so its validation split,
 from those object models instead of the procedural ones (the real TUD-L models: the regime of the
 cpu preset's real-model rows); give such a sweep its own ``--root``:
 
-    python benchmarks/issue16/sweep.py run --adapter dcp --changes sinkhorn default no_gcnn \
+    python benchmarks/matching_budgets/sweep.py run --adapter dcp --changes sinkhorn default no_gcnn \
         --synthetic-models ../shared/data/tudl/models --root runs/sweep16real
 
 ``report`` pairs every change with the default iMatcher of the same seed (and every arm with the

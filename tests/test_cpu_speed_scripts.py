@@ -1,4 +1,4 @@
-"""The issue-19 benchmark scripts' helpers: the per-instance layer timer, GEMM time inside a profiled region,
+"""The CPU-speed benchmark scripts' helpers: the per-instance layer timer, GEMM time inside a profiled region,
 and the before/after run against a git commit."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import torch
 from torch import nn
 from torch.profiler import ProfilerActivity, profile, record_function
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "benchmarks" / "issue19"
+SCRIPTS = Path(__file__).resolve().parents[1] / "benchmarks" / "cpu_speed"
 
 
 @pytest.fixture

@@ -15,10 +15,10 @@ min/max with indices), geometry (``cdist``, SVD, determinants) and the rest (dis
 view bookkeeping, Python). Self times include the profiler's own overhead per operator call, so
 small-op counts weigh a little more than without it; the printed wall time is unprofiled.
 
-    python benchmarks/issue19/profile_breakdown.py matcher --points 256 --dim 256 --threads 1
-    python benchmarks/issue19/profile_breakdown.py dense --patches 64 --points 64 --threads 1
+    python benchmarks/cpu_speed/profile_breakdown.py matcher --points 256 --dim 256 --threads 1
+    python benchmarks/cpu_speed/profile_breakdown.py dense --patches 64 --points 64 --threads 1
 
-The first line also times the Sinkhorn arm the issue-19 targets compare with (``matcher``: the
+The first line also times the Sinkhorn arm the CPU-speed targets compare with (``matcher``: the
 100-iteration log-domain OT with its score GEMM, as ``imatcher bench``; ``dense``: the einsum
 scores + ``LearnableLogOptimalTransport(100)``, as ``bench_dense_matching.py``), interleaved with
 the iMatcher calls, and prints the **GEMM floor**: the iMatcher's profiled GEMM self time over the

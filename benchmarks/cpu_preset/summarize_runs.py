@@ -1,17 +1,17 @@
-"""Issue 16's "done when" table from multi-seed ``imatcher compare`` folders.
+"""The A/B criteria table of multi-seed ``imatcher compare`` folders (``cpu_preset.md``).
 
 Reads each folder's ``results.json`` (``--seeds``, pooled over seeds and pairs) and prints one
 markdown row per run: the paired iMatcher − Sinkhorn differences at IR@250/500/1000 and RRE with
 their 95 % CIs (the two-level seeds × pairs bootstrap of ``report.seed_pair_bootstrap``), the
 mutual-top-1 IR of both arms and its relative change, the mutual pairs, the median RRE (per seed,
-then the mean over seeds) and the RTE, then the issue's three criteria, each "met" or not:
+then the mean over seeds) and the RTE, then the three A/B criteria, each "met" or not:
 
 * IR@250, IR@500 and IR@1000: iMatcher >= Sinkhorn (paired mean difference >= 0; its CI is given);
 * mutual-top-1 IR at least 15 % higher (ratio of the means over seeds);
 * RRE: the paired 95 % CI below zero.
 
-    python benchmarks/issue16/summarize_runs.py "DCP, synthetic=runs/final16/dcp" \\
-        "DCP, real models=runs/final16/dcp-real" --out benchmarks/issue16/cpu_preset_summary.md
+    python benchmarks/cpu_preset/summarize_runs.py "DCP, synthetic=runs/final16/dcp" \\
+        "DCP, real models=runs/final16/dcp-real" --out benchmarks/cpu_preset/cpu_preset_summary.md
 
 ``--cross LABEL=A:B`` adds a row pairing the iMatcher arm of folder ``A`` with the Sinkhorn arm of
 folder ``B`` (the same trainings evaluated twice, e.g. each arm under its own best pose estimator);

@@ -1,4 +1,4 @@
-"""Issue 16: does iMatcher's matching advantage hold on an object it never saw? (validation data only)
+"""Does iMatcher's matching advantage hold on an object it never saw? (validation data only)
 
 The cpu-preset test on the real TUD-L models (objects the models never saw in training) is the one
 place where iMatcher falls below Sinkhorn at IR@250/500/1000. This experiment asks, without reading
@@ -19,9 +19,9 @@ pairs give the seen/unseen contrast:
 Runs live in ``<root>/<adapter>/<change>/seed-<s>/`` with ``eval.json`` (the sweep's record plus
 ``heldout_object`` and ``tail``, the per-pair flag of the sweep's validation pairs).
 
-    python benchmarks/issue16/unseen_object.py run --adapter dcp --seeds 0 1 2
-    python benchmarks/issue16/unseen_object.py report --adapter dcp --sweep-root /work/runs/sweep16 \\
-        --out benchmarks/issue16/unseen_object_dcp.md
+    python benchmarks/matching_budgets/unseen_object.py run --adapter dcp --seeds 0 1 2
+    python benchmarks/matching_budgets/unseen_object.py report --adapter dcp --sweep-root /work/runs/sweep16 \\
+        --out benchmarks/matching_budgets/unseen_object_dcp.md
 """
 
 from __future__ import annotations

@@ -5,8 +5,8 @@ synthetic sets are generated before timing) and the extrapolation to the preset'
 shared machine the CPU time is the better estimate of an unloaded 1-thread run; 2 cores only make
 it shorter.
 
-    python benchmarks/sizes/time_epoch.py --size cpu --adapters dcp rpmnet
-    python benchmarks/sizes/time_epoch.py --size cpu --pairs 32 --matcher-d 256   # extra train options
+    python benchmarks/cpu_preset/time_epoch.py --size cpu --adapters dcp rpmnet
+    python benchmarks/cpu_preset/time_epoch.py --size cpu --pairs 32 --matcher-d 256   # extra train options
 """
 
 from __future__ import annotations

@@ -14,9 +14,10 @@ IR@n ranking), reports:
 Numbers are means over pairs, then over seeds. Only the test pairs of the folders are read, the
 same ones their tables already report (no choice is made on them).
 
-    python benchmarks/issue16/budget_anatomy.py "DCP, real models=runs/real16/dcp" \\
-        "RPMNet, real models=runs/real16/rpmnet" --out benchmarks/issue16/budget_anatomy.md
-    python benchmarks/issue16/budget_anatomy.py --sweep "DCP, validation=runs/sweep16/dcp" sinkhorn default gt_mutual
+    python benchmarks/matching_budgets/budget_anatomy.py "DCP, real models=runs/real16/dcp" \\
+        "RPMNet, real models=runs/real16/rpmnet" --out benchmarks/matching_budgets/budget_anatomy.md
+    python benchmarks/matching_budgets/budget_anatomy.py --sweep "DCP, validation=runs/sweep16/dcp" \\
+        sinkhorn default gt_mutual
 
 ``--sweep`` reads ``sweep.py``'s runs instead (their validation pairs), one row per change.
 
@@ -33,7 +34,7 @@ items' ``obj_id``), as shares of the n entries (ours; they add up to 1 with IR@n
 It also gives IR@n at twice the radius and the share of all source rows that are matchable (the base
 rate of the first share).
 
-    python benchmarks/issue16/budget_anatomy.py --misses "DCP, real models=runs/real16/dcp"
+    python benchmarks/matching_budgets/budget_anatomy.py --misses "DCP, real models=runs/real16/dcp"
 """
 
 from __future__ import annotations

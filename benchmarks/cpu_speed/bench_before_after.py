@@ -20,8 +20,8 @@ Workloads:
 backward of a fixed random projection of its first output (gradients for the features and the
 weights); the output check then compares the feature gradients too.
 
-    python benchmarks/issue19/bench_before_after.py --before 632242b dense --patches 256 --points 64 --rounds 4
-    python benchmarks/issue19/bench_before_after.py --before 632242b matcher --batch 8 --points 256 --dim 256
+    python benchmarks/cpu_speed/bench_before_after.py --before 632242b dense --patches 256 --points 64 --rounds 4
+    python benchmarks/cpu_speed/bench_before_after.py --before 632242b matcher --batch 8 --points 256 --dim 256
 """
 
 from __future__ import annotations
