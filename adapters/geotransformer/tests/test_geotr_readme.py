@@ -5,10 +5,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import imatcher_geotransformer
 import pytest
 import torch
-
-import imatcher_geotransformer
 from imatcher_geotransformer.dense import DEFAULT_MAX_CHUNK_ELEMENTS, patch_chunk_size
 
 README = " ".join((Path(__file__).resolve().parents[1] / "README.md").read_text().split())
