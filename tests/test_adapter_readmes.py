@@ -43,7 +43,7 @@ def test_readme_paper_preset_is_the_code(name):
                       _readme(name))  # fmt: skip
     assert found is not None, "the README states no preset row"
     preset = registry.get_adapter(name).PRESETS[found.group(1)]
-    stated = tuple(int(v) for v in found.group(2, 3, 4, 5)) + (float(found.group(6)),)
+    stated = (*(int(v) for v in found.group(2, 3, 4, 5)), float(found.group(6)))
     assert stated == (preset.matcher.feature_dim, preset.matcher.k, preset.batch_size, preset.epochs, preset.lr)
 
 
