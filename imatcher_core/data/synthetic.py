@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -129,15 +130,42 @@ def write_synthetic_tudl(
     out = Path(out_dir)
     meshes, files = _load_models(objects, None if models_dir is None else Path(models_dir))
     _prepare_out_dir(out, [Path(models_dir)] if models_dir is not None else [])
-    cam = (
-        camera
-        if camera is not None
-        else (
-            TUDL_CAMERA
-            if tuple(image_size) == (TUDL_CAMERA.width, TUDL_CAMERA.height)
-            else TUDL_CAMERA.resized(*image_size)
-        )
-    )
+    cam = _tudl_camera(camera, image_size)
+    info = _write_models(out, meshes, files)
+    sensor = _Sensor(distance_range, noise, dropout, edge_dropout, occluder_prob, min_visib_fract)
+    for obj, mesh in meshes.items():
+        _write_scene(out / split / f"{obj:06d}", obj, mesh, info[str(obj)]["diameter"] / 2, num_frames_per_object,
+                     np.random.default_rng([seed, obj]), cam, depth_scale, sensor)  # fmt: skip
+    return out
+
+
+@dataclass(frozen=True)
+class _Sensor:
+    """How :func:`write_synthetic_tudl` places, occludes and degrades each frame (its arguments of that name)."""
+
+    distance_range: tuple[float, float]  # object-centre depth, mm
+    noise: bool  # sensor noise and missing pixels
+    dropout: float  # random missing pixels
+    edge_dropout: float  # missing pixels at depth edges
+    occluder_prob: float  # chance of one or two occluding boxes
+    min_visib_fract: float  # occluders are redrawn until this much of the object stays visible
+
+
+def _tudl_camera(camera: Camera | None, image_size: tuple[int, int]) -> Camera:
+    """``camera``, else the TUD-L camera (rescaled to ``image_size`` when that is not its own size)."""
+    if camera is not None:
+        return camera
+    if tuple(image_size) == (TUDL_CAMERA.width, TUDL_CAMERA.height):
+        return TUDL_CAMERA
+    return TUDL_CAMERA.resized(*image_size)
+
+
+def _write_models(out: Path, meshes: dict[int, Mesh], files: dict[int, Path]) -> dict[str, dict[str, float]]:
+    """Write ``<out>/models/``: each object's PLY (a given file copied unchanged) and ``models_info.json``.
+
+    Returns:
+        ``models_info.json``'s content: object id (str) -> its entry (``diameter``, bounding box, ...).
+    """
     (out / "models").mkdir()
     info: dict[str, dict[str, float]] = {}
     for obj, mesh in meshes.items():
@@ -154,62 +182,98 @@ def write_synthetic_tudl(
             )
         info[str(obj)] = models_info_entry(mesh.vertices)
     (out / "models" / "models_info.json").write_text(json.dumps(info, indent=1))
+    return info
 
-    for obj, mesh in meshes.items():
-        rng = np.random.default_rng([seed, obj])
-        gen = _torch_gen(rng)
-        scene = out / split / f"{obj:06d}"
-        for sub in ("depth", "mask", "mask_visib"):
-            (scene / sub).mkdir(parents=True)
-        lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
-        box_centre = (lo + hi) / 2
-        radius = info[str(obj)]["diameter"] / 2
-        cams, gts, gt_infos = {}, {}, {}
-        rots = random_rotation(num_frames_per_object, generator=gen, dtype=torch.float64).numpy()
-        for i in range(num_frames_per_object):
-            im_id = i + 1
-            rot = rots[i]
-            z = rng.uniform(*distance_range)
-            u = rng.uniform(0.25, 0.75) * cam.width
-            v = rng.uniform(0.25, 0.75) * cam.height
-            centre_cam = np.array([(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z])
-            trans = centre_cam - rot @ box_centre
-            obj_cam = Mesh(mesh.vertices @ rot.T + trans, mesh.faces)
-            occ = []
-            depth, mask, visib = render_scene(obj_cam, cam)
-            if rng.random() < occluder_prob:
-                for _ in range(5):
-                    occ = random_occluders(rng, centre_cam, radius, count=int(rng.integers(1, 3)))
-                    d2, _, v2 = render_scene(obj_cam, cam, occ)
-                    if v2.sum() >= min_visib_fract * max(mask.sum(), 1):
-                        depth, visib = d2, v2
-                        break
-            if noise:
-                depth = drop_pixels(
-                    add_depth_noise(depth, rng), rng, dropout=dropout, edge_dropout=edge_dropout
-                )
-            raw = np.where(np.isfinite(depth), np.round(depth / depth_scale), 0)
-            _save_png(scene / "depth" / f"{im_id:06d}.png", np.clip(raw, 0, 65535).astype(np.uint16))
-            _save_png(scene / "mask" / f"{im_id:06d}_000000.png", (mask * 255).astype(np.uint8))
-            _save_png(scene / "mask_visib" / f"{im_id:06d}_000000.png", (visib * 255).astype(np.uint8))
-            n_all, n_vis = int(mask.sum()), int(visib.sum())
-            cams[str(im_id)] = {"cam_K": cam.K.reshape(-1).tolist(), "depth_scale": depth_scale}
-            gts[str(im_id)] = [
-                {"cam_R_m2c": rot.reshape(-1).tolist(), "cam_t_m2c": trans.tolist(), "obj_id": obj}
-            ]
-            gt_infos[str(im_id)] = [
-                {
-                    "bbox_obj": _bbox(mask),
-                    "bbox_visib": _bbox(visib),
-                    "px_count_all": n_all,
-                    "px_count_valid": int((mask & (raw > 0)).sum()),
-                    "px_count_visib": n_vis,
-                    "visib_fract": float(n_vis / n_all) if n_all else 0.0,
-                }
-            ]
-        for name, data in (("scene_camera", cams), ("scene_gt", gts), ("scene_gt_info", gt_infos)):
-            (scene / f"{name}.json").write_text(json.dumps(data, indent=1))
-    return out
+
+def _write_scene(scene: Path, obj: int, mesh: Mesh, radius: float, num_frames: int, rng: np.random.Generator,
+                 cam: Camera, depth_scale: float, sensor: _Sensor) -> None:  # fmt: skip
+    """Render and write one object's scene folder: ``num_frames`` frames and the three BOP JSON files.
+
+    The random rotations come first (from ``rng`` through a torch generator), then each frame draws
+    its placement, occluders and noise from ``rng`` in frame order.
+    """
+    gen = _torch_gen(rng)
+    for sub in ("depth", "mask", "mask_visib"):
+        (scene / sub).mkdir(parents=True)
+    lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
+    box_centre = (lo + hi) / 2
+    cams, gts, gt_infos = {}, {}, {}
+    rots = random_rotation(num_frames, generator=gen, dtype=torch.float64).numpy()
+    for i in range(num_frames):
+        im_id = i + 1
+        rot = rots[i]
+        centre_cam, trans = _place(rng, rot, box_centre, cam, sensor.distance_range)
+        depth, mask, visib = _render_frame(Mesh(mesh.vertices @ rot.T + trans, mesh.faces), cam, rng, centre_cam,
+                                           radius, sensor)  # fmt: skip
+        raw = _write_frame_images(scene, im_id, depth, mask, visib, depth_scale)
+        cams[str(im_id)] = {"cam_K": cam.K.reshape(-1).tolist(), "depth_scale": depth_scale}
+        gts[str(im_id)] = [{"cam_R_m2c": rot.reshape(-1).tolist(), "cam_t_m2c": trans.tolist(), "obj_id": obj}]
+        gt_infos[str(im_id)] = [_gt_info(mask, visib, raw)]
+    for name, data in (("scene_camera", cams), ("scene_gt", gts), ("scene_gt_info", gt_infos)):
+        (scene / f"{name}.json").write_text(json.dumps(data, indent=1))
+
+
+def _place(rng: np.random.Generator, rot: np.ndarray, box_centre: np.ndarray, cam: Camera,
+           distance_range: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """A frame's placement: the object centre at a random depth, projecting into the image's central half.
+
+    Returns:
+        ``(centre in camera coordinates (3,), translation (3,) of the model -> camera transform)``.
+    """
+    z = rng.uniform(*distance_range)
+    u = rng.uniform(0.25, 0.75) * cam.width
+    v = rng.uniform(0.25, 0.75) * cam.height
+    centre_cam = np.array([(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z])
+    return centre_cam, centre_cam - rot @ box_centre
+
+
+def _render_frame(obj_cam: Mesh, cam: Camera, rng: np.random.Generator, centre_cam: np.ndarray, radius: float,
+                  sensor: _Sensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Depth (H, W) mm, mask and visible mask (H, W) bool of the posed object, with occluders and sensor noise.
+
+    Occluders (with probability ``occluder_prob``) are redrawn up to 5 times until at least
+    ``min_visib_fract`` of the object stays visible, else dropped.
+    """
+    depth, mask, visib = render_scene(obj_cam, cam)
+    if rng.random() < sensor.occluder_prob:
+        for _ in range(5):
+            occ = random_occluders(rng, centre_cam, radius, count=int(rng.integers(1, 3)))
+            d2, _, v2 = render_scene(obj_cam, cam, occ)
+            if v2.sum() >= sensor.min_visib_fract * max(mask.sum(), 1):
+                depth, visib = d2, v2
+                break
+    if sensor.noise:
+        depth = drop_pixels(
+            add_depth_noise(depth, rng), rng, dropout=sensor.dropout, edge_dropout=sensor.edge_dropout
+        )
+    return depth, mask, visib
+
+
+def _write_frame_images(scene: Path, im_id: int, depth: np.ndarray, mask: np.ndarray, visib: np.ndarray,
+                        depth_scale: float) -> np.ndarray:  # fmt: skip
+    """Write the frame's depth PNG (uint16, ``depth_scale`` mm per unit; 0 = missing) and its two masks.
+
+    Returns:
+        The depth PNG's values (H, W), before the clip to uint16.
+    """
+    raw = np.where(np.isfinite(depth), np.round(depth / depth_scale), 0)
+    _save_png(scene / "depth" / f"{im_id:06d}.png", np.clip(raw, 0, 65535).astype(np.uint16))
+    _save_png(scene / "mask" / f"{im_id:06d}_000000.png", (mask * 255).astype(np.uint8))
+    _save_png(scene / "mask_visib" / f"{im_id:06d}_000000.png", (visib * 255).astype(np.uint8))
+    return raw
+
+
+def _gt_info(mask: np.ndarray, visib: np.ndarray, raw: np.ndarray) -> dict[str, object]:
+    """The frame's ``scene_gt_info.json`` entry: bounding boxes, pixel counts, visible fraction."""
+    n_all, n_vis = int(mask.sum()), int(visib.sum())
+    return {
+        "bbox_obj": _bbox(mask),
+        "bbox_visib": _bbox(visib),
+        "px_count_all": n_all,
+        "px_count_valid": int((mask & (raw > 0)).sum()),
+        "px_count_visib": n_vis,
+        "visib_fract": float(n_vis / n_all) if n_all else 0.0,
+    }
 
 
 # --- MVP-RG ----------------------------------------------------------------------------------
