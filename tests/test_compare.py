@@ -12,6 +12,7 @@ import torch
 from imatcher_core.experiments.datasets import DataOptions, parse_data_spec, resolve_data
 from imatcher_core.experiments.evaluate import EvalResult, summarize
 from imatcher_core.experiments.report import improvement, markdown_table
+from imatcher_core.experiments.testing import tiny_train_config
 from imatcher_core.experiments.train import TrainConfig
 
 
@@ -97,11 +98,7 @@ def test_compare_end_to_end(tmp_path):
     from imatcher_core.experiments.compare import compare
 
     torch.set_num_threads(1)
-    opts = DataOptions(num_src=32, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120),
-                       max_rotation_deg=30.0)  # fmt: skip
-    base = TrainConfig(adapter="dcp", data_options=opts, epochs=1, batch_size=4, model_overrides={"emb_dims": 16},
-                       matcher_config={"feature_dim": 16, "k": 4}, cache_dir=str(tmp_path / "cache"),
-                       progress=False)  # fmt: skip
+    base = tiny_train_config(tmp_path / "cache", tmp_path / "unused", epochs=1)  # compare sets each arm's out_dir
     out = tmp_path / "cmp"
     res = compare(base, out_dir=out, eval_batch_size=2)
     table = (out / "table.md").read_text()

@@ -14,7 +14,6 @@ import pytest
 import torch
 
 from imatcher_core.experiments.cli import build_parser
-from imatcher_core.experiments.datasets import DataOptions
 from imatcher_core.experiments.evaluate import EvalResult, _entries, summarize
 from imatcher_core.experiments.report import (
     markdown_table,
@@ -26,6 +25,7 @@ from imatcher_core.experiments.report import (
     seed_table,
     verdict,
 )
+from imatcher_core.experiments.testing import tiny_train_config
 from imatcher_core.experiments.train import CPU, QUICK, SIZES, TrainConfig, config_from_args
 
 # ------------------------------------------------------------------------------------- bootstrap
@@ -197,11 +197,9 @@ def test_two_seeds_end_to_end(tmp_path):
     from imatcher_core.experiments.compare import compare
 
     torch.set_num_threads(1)
-    opts = DataOptions(num_src=24, synth_train_frames=1, synth_test_frames=1, synth_image_size=(160, 120),
-                       max_rotation_deg=30.0)  # fmt: skip
-    base = TrainConfig(adapter="dcp", data_options=opts, epochs=1, batch_size=4, model_overrides={"emb_dims": 8},
-                       matcher_config={"feature_dim": 8, "k": 4}, cache_dir=str(tmp_path / "cache"),
-                       progress=False)  # fmt: skip
+    base = tiny_train_config(tmp_path / "cache", tmp_path / "unused", epochs=1, model_overrides={"emb_dims": 8},
+                             matcher_config={"feature_dim": 8, "k": 4},
+                             data_options={"num_src": 24, "synth_train_frames": 1})  # fmt: skip
     out = tmp_path / "cmp"
     res = compare(base, seeds=[0, 3], out_dir=out, size="quick", plots=False)
     for s in (0, 3):

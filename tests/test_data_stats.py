@@ -7,6 +7,7 @@ import torch
 
 from imatcher_core.experiments import data_stats
 from imatcher_core.experiments.cli import SUBCOMMANDS, build_parser
+from imatcher_core.experiments.testing import tiny_train_config
 from imatcher_core.geometry import apply_transform, random_transform
 
 
@@ -67,13 +68,12 @@ def test_data_stats_command(tmp_path, capsys, monkeypatch):
 
 def test_training_uses_the_data_default_radius(tmp_path):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.datasets import DataOptions, resolve_data
+    from imatcher_core.experiments.datasets import resolve_data
     from imatcher_core.experiments.train import TrainConfig, _set_up, resolve_hparams
 
-    opts = DataOptions(num_src=32, num_tgt=32, synth_train_frames=1, synth_test_frames=1, synth_image_size=(160, 120))
-    cfg = TrainConfig(adapter="dcp", data_options=opts, epochs=1, batch_size=2, model_overrides={"emb_dims": 16},
-                      matcher_config={"feature_dim": 16, "k": 4}, out_dir=str(tmp_path / "run"),
-                      cache_dir=str(tmp_path / "cache"), progress=False)
+    cfg = tiny_train_config(tmp_path / "cache", tmp_path / "run", epochs=1, batch_size=2,
+                            data_options={"num_tgt": 32, "synth_train_frames": 1, "max_rotation_deg": None})
+    opts = cfg.data_options
     from imatcher_core.experiments.train import load_adapter
 
     assert resolve_hparams(cfg, load_adapter("dcp"))["gap_threshold"] is None  # no preset radius
@@ -105,13 +105,12 @@ def test_the_radius_factor_option_and_old_checkpoints():
 def test_the_default_radius_does_not_depend_on_the_epoch_the_set_was_left_at(tmp_path):
     """Both arms of a compare read one training set, the second after the first trained on it."""
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.datasets import DataOptions, resolve_data
-    from imatcher_core.experiments.train import TrainConfig, _set_up
+    from imatcher_core.experiments.datasets import resolve_data
+    from imatcher_core.experiments.train import _set_up
 
-    opts = DataOptions(num_src=32, num_tgt=32, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120))
-    cfg = TrainConfig(adapter="dcp", data_options=opts, epochs=1, batch_size=2, model_overrides={"emb_dims": 16},
-                      matcher_config={"feature_dim": 16, "k": 4}, out_dir=str(tmp_path / "run"),
-                      cache_dir=str(tmp_path / "cache"), progress=False)  # fmt: skip
+    cfg = tiny_train_config(tmp_path / "cache", tmp_path / "run", epochs=1, batch_size=2,
+                            data_options={"num_tgt": 32, "max_rotation_deg": None})
+    opts = cfg.data_options
     bundle = resolve_data(None, opts, cache_dir=tmp_path / "cache")
     at_zero = data_stats.default_match_radius(bundle.train)
     bundle.train.set_epoch(3)  # where the first arm's training left it

@@ -40,15 +40,12 @@ WORKER = textwrap.dedent(
     """
     import os, sys, torch
     torch.set_num_threads(1)
-    from imatcher_core.experiments.datasets import DataOptions
     from imatcher_core.experiments.distributed import cleanup_distributed
-    from imatcher_core.experiments.train import TrainConfig, train
+    from imatcher_core.experiments.testing import tiny_train_config
+    from imatcher_core.experiments.train import train
 
     out, cache = sys.argv[1], sys.argv[2]
-    opts = DataOptions(num_src=32, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120))
-    cfg = TrainConfig(adapter="dcp", matcher="imatcher", data_options=opts, epochs=1, batch_size=2,
-                      model_overrides={"emb_dims": 16}, matcher_config={"feature_dim": 16, "k": 4},
-                      out_dir=out, cache_dir=cache, progress=False, device="cpu")
+    cfg = tiny_train_config(cache, out, epochs=1, batch_size=2, device="cpu", data_options={"max_rotation_deg": None})
     result = train(cfg)
     rank = int(os.environ["RANK"])
     torch.save({k: v.detach().clone() for k, v in result.model.named_parameters()}, f"{out}/rank{rank}.pt")

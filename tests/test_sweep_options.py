@@ -16,8 +16,7 @@ import torch
 from imatcher_core.assignment import learned_bin_log_scores, unassigned_log_scores
 from imatcher_core.correspondences import ground_truth_matches, topk_correspondences
 from imatcher_core.experiments.cli import build_parser
-from imatcher_core.experiments.datasets import DataOptions
-from imatcher_core.experiments.testing import toy_pairs
+from imatcher_core.experiments.testing import tiny_train_config, toy_pairs
 from imatcher_core.experiments.train import TrainConfig, config_from_args, matcher_options
 from imatcher_core.geometry import apply_transform, random_transform
 from imatcher_core.losses import gap_loss
@@ -353,11 +352,7 @@ def test_compare_records_the_selection_and_trains_the_bin(tmp_path):
     from imatcher_core.experiments.compare import compare
 
     torch.set_num_threads(1)
-    opts = DataOptions(num_src=32, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120),
-                       max_rotation_deg=30.0)  # fmt: skip
-    base = TrainConfig(adapter="dcp", data_options=opts, epochs=1, batch_size=4, model_overrides={"emb_dims": 16},
-                       matcher_config={"feature_dim": 16, "k": 4}, cache_dir=str(tmp_path / "cache"),
-                       progress=False, imatcher_dustbin="learned")  # fmt: skip
+    base = tiny_train_config(tmp_path / "cache", tmp_path / "unused", epochs=1, imatcher_dustbin="learned")
     compare(base, out_dir=tmp_path / "cmp", eval_batch_size=2, selection="dual_softmax", budget_ranking="S")
     record = json.loads((tmp_path / "cmp" / "results.json").read_text())
     assert [(r["selection"], r["budget_ranking"]) for r in record["runs"]] == [("S", "S"), ("dual_softmax", "S")]

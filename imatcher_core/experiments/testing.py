@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -17,12 +19,16 @@ def tiny_train_config(cache: str | Path, out: str | Path, **overrides: Any) -> T
     """A :class:`~imatcher_core.experiments.config.TrainConfig` that trains in seconds on the CPU.
 
     DCP with iMatcher on the built-in synthetic TUD-L set at its smallest: 2 training / 1 test frame
-    per object at 160 x 120, 32 source points, 16-wide embeddings, d = 16, k = 4, 2 epochs of batch 4,
-    no progress bars. ``cache`` holds the generated set, ``out`` the run; ``overrides`` replace any
-    field (``epochs=1``, ``matcher="sinkhorn"``, ...).
+    per object at 160 x 120, 32 source points, GT rotations <= 30 degrees, 16-wide embeddings,
+    d = 16, k = 4, 2 epochs of batch 4, no progress bars. ``cache`` holds the generated set, ``out``
+    the run; ``overrides`` replace any field (``epochs=1``, ``matcher="sinkhorn"``, ...).
+    ``data_options`` may be a :class:`~.datasets.DataOptions` (used as it is) or a mapping of the
+    fields that differ from these (``data_options={"num_tgt": 32}``).
     """
     opts = DataOptions(num_src=32, synth_train_frames=2, synth_test_frames=1, synth_image_size=(160, 120),
                        max_rotation_deg=30.0)  # fmt: skip
+    if isinstance(overrides.get("data_options"), Mapping):
+        overrides["data_options"] = replace(opts, **overrides["data_options"])
     fields: dict[str, Any] = dict(adapter="dcp", matcher="imatcher", data_options=opts, epochs=2, batch_size=4,
                                   model_overrides={"emb_dims": 16}, matcher_config={"feature_dim": 16, "k": 4},
                                   out_dir=str(out), cache_dir=str(cache), progress=False)  # fmt: skip
