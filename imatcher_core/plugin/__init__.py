@@ -4,7 +4,8 @@
   (``patch`` / ``unpatch`` / ``is_patched`` / ``patched`` / ``without_patch``, parallel wrappers
   unwrapped, one behaviour for every adapter).
 * :mod:`.patching`: reversible per-instance patching (apply / remove / suspend / resume / record).
-* :mod:`.layer`: :class:`MatchingLayer` (the matcher a patched model runs) and :class:`MatchRecord`.
+* :mod:`.layer`: :class:`MatchingLayer` (the matcher a patched model runs) and the switches over its layers.
+* :mod:`.record`: :class:`MatchRecord` (what it keeps of each step) and the gap loss and IR computed from it.
 * :mod:`.kit`: presets, option checks, matcher configs and the unsupported-model error.
 * :mod:`.testing`: loading a baseline's stand-in in isolation (adapter tests).
 """
