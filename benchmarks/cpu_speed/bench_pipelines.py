@@ -1,8 +1,9 @@
 """Per-pair evaluation time of DCP and RPMNet with iMatcher against their own Sinkhorn, as in ``compare --quick``.
 
 Both arms are the adapter's model built from the same seed with ``compare --quick``'s settings
-(:data:`imatcher_core.experiments.train.QUICK`, read at run time; at 0.2: DCP ``emb_dims=64``,
-iMatcher ``feature_dim=256`` (the paper's d; 64 before the matching-budget sweep), 192 points per cloud; RPMNet
+(each adapter's ``SIZES["quick"]``, gathered as :data:`imatcher_core.experiments.train.QUICK`, read at run
+time; at 0.2: DCP ``emb_dims=64``, iMatcher ``feature_dim=256`` (the paper's d; 64 before the
+matching-budget sweep), 192 points per cloud; RPMNet
 ``num_neighbors=32``, iMatcher ``feature_dim=96``, 128 source and 256 target points, 5 RPMNet
 iterations in eval), patched with ``"sinkhorn"`` and ``"imatcher"``
 (:func:`imatcher_core.experiments.train.build_patched_model`), in eval mode under ``no_grad``, one
