@@ -31,8 +31,7 @@ import warnings
 from typing import Any
 
 from . import registry
-from .build import _init_state_dict, _warm_imports, build_patched_model, load_init_checkpoint, load_trained_model
-from .build import seed_everything as seed_everything
+from .build import build_patched_model, load_init_checkpoint, load_trained_model, seed_everything
 from .config import (
     TrainConfig,
     TrainResult,
@@ -42,36 +41,14 @@ from .config import (
     resolve_hparams,
     size_presets,
 )
-from .config import _optional_float as _optional_float
-from .config import _preset as _preset
-from .config import check_ranges as _check_ranges
-from .config import comparable as _comparable
-from .loop import (
-    _accumulate,
-    _checkpoint,
-    _end_epoch,
-    _epoch,
-    _epoch_loader,
-    _EpochEnd,
-    _estimate,
-    _finish_resumed,
-    _grads_finite,
-    _resume,
-    _Run,
-    _set_up,
-    _start,
-    _start_fresh,
-    _step,
-    _step_module,
-    _TrainStep,
-    collate_pairs,
-    make_loader,
-    pose_loss,
-    train,
-)
-from .rundir import _log_record, _numbers, _set_aside, reconcile_log
-from .rundir import save_final as _save_final
-from .train_args import _POS, add_arguments, add_data_arguments, add_model_arguments, config_from_args, run, size_of
+from .config import check_ranges as _check_ranges  # noqa: F401 (the tests' name from before the split)
+from .config import comparable as _comparable  # noqa: F401
+from .loop import _estimate as _estimate
+from .loop import _set_up as _set_up
+from .loop import _TrainStep as _TrainStep
+from .loop import collate_pairs, make_loader, pose_loss, train
+from .rundir import reconcile_log
+from .train_args import add_arguments, add_data_arguments, add_model_arguments, config_from_args, run, size_of
 
 __all__ = [
     "CPU",  # noqa: F822 (module __getattr__: gathered from the adapters)
@@ -80,24 +57,26 @@ __all__ = [
     "TrainConfig",
     "TrainResult",
     "add_arguments",
+    "add_data_arguments",
+    "add_model_arguments",
     "build_patched_model",
     "collate_pairs",
+    "config_from_args",
+    "data_options_for",
     "load_adapter",
     "load_init_checkpoint",
     "load_trained_model",
+    "make_loader",
+    "matcher_options",
     "pose_loss",
+    "reconcile_log",
+    "resolve_hparams",
     "run",
     "seed_everything",
     "size_of",
+    "size_presets",
     "train",
 ]
-
-#: Kept importable from here for scripts written before the split (the names are used by tests and benchmarks).
-_REEXPORTED = (_POS, _EpochEnd, _Run, _TrainStep, _accumulate, _check_ranges, _checkpoint, _comparable, _end_epoch,
-               _epoch, _epoch_loader, _estimate, _finish_resumed, _grads_finite, _init_state_dict, _log_record,
-               _numbers, _optional_float, _preset, _resume, _save_final, _set_aside, _set_up, _start, _start_fresh,
-               _step, _step_module, _warm_imports, add_data_arguments, add_model_arguments, config_from_args,
-               data_options_for, make_loader, matcher_options, reconcile_log, resolve_hparams)  # fmt: skip
 
 
 def __getattr__(name: str) -> Any:
