@@ -17,10 +17,13 @@ Matchers:
   preset) on the points ``(B,M,3)`` and the embeddings transposed to ``(B,M,C)``.
 
 Pose: in training, weighted Procrustes over the soft correspondences (soft target
-``S·tgt / rowsum``, weight ``rowsum``); in evaluation (``model.eval()``) with ``estimator="mutual_top1"``
-(the default for ``"sinkhorn"`` and ``"imatcher"``, as in the paper), mutual top-1 binarisation then
-weighted Procrustes with the kept pairs' scores as weights; an item with fewer than 3 pairs gets the
-identity (``weighted_procrustes``'s degenerate path, no exception).
+``S·tgt / rowsum``, weight ``rowsum``); in evaluation (``model.eval()``) with ``estimator="mutual_top1"``,
+mutual top-1 selection then weighted Procrustes with the kept pairs' scores as weights
+(:func:`imatcher_core.pose.mutual_top1_procrustes`; the paper's protocol binarises S, the score weights
+are ours); an item with fewer than 3 pairs gets the identity (``weighted_procrustes``'s degenerate path,
+no exception). ``"mutual_top1"`` is the default for ``"imatcher"`` (the paper's object-centric protocol)
+and for ``"sinkhorn"`` (our choice: the paper says nothing about the Sinkhorn arms' pose; the same
+estimator as the iMatcher arm keeps the A/B about the matcher).
 
 Device: everything follows the model's device. Note that learning3d's ``DGCNN`` (its
 ``get_graph_feature``) builds its indices on ``cuda`` whenever CUDA is available, whatever device
@@ -46,7 +49,7 @@ from imatcher_core.plugin.kit import check_config_overrides, supported_root, tra
 from imatcher_core.plugin.layer import DUSTBINS, MATCHERS, MatchingLayer, record_gap_loss, resolve_estimator
 from imatcher_core.plugin.patching import original_class
 
-__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "PRESETS", *training_api()]
+__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "PRESETS", "SIZES", *training_api()]
 
 TAG = "dcp"
 
@@ -57,7 +60,8 @@ FLAVORS = {
     "diffusionreg": "Jiang-HB/DiffusionReg modules.DCP.dcp.DCP: forward(data dict) -> (R, t)",
 }
 
-#: What ``estimator="default"`` means per matcher (mutual top-1 is the paper's protocol for DCP and DCP (Sink.)).
+#: What ``estimator="default"`` means per matcher: mutual top-1 for the iMatcher (the paper's protocol) and, our
+#: choice, for DCP (Sink.) too (the paper gives no pose rule for the Sinkhorn arms); DCP's own for ``"softmax"``.
 DEFAULT_ESTIMATORS = {"softmax": "native", "sinkhorn": "mutual_top1", "imatcher": "mutual_top1"}
 #: Short names of the evaluation estimators, for result tables.
 ESTIMATOR_LABELS = {"mutual_top1": "mutual top-1 + weighted Procrustes", "native": "DCP soft solve"}
@@ -68,6 +72,37 @@ PRESETS: dict[str, AdapterPreset] = {
         name="tudl", matcher=IMatcherConfig(feature_dim=256,
         k=12), epochs=20, batch_size=16, lr=1e-4, emb_dims=512,
     ),
+}
+
+#: The size presets of ``imatcher train/compare --size NAME`` (``--quick`` is ``--size quick``): TrainConfig
+#: (``"train"``) and DataOptions (``"data"``) overrides applied before the command line's own options, in
+#: place of the paper's preset sizes (:data:`PRESETS`, for GPUs).
+#:
+#: * ``quick``: small clouds, a small synthetic TUD-L set and few epochs, so that a full Sinkhorn-vs-iMatcher
+#:   comparison finishes in minutes on 2 CPU cores. Sized for run time (never tuned on the test pairs), except
+#:   the matcher width: the paper's d = 256, since d = 64 (a run-time choice until 0.2) lost at every IR budget
+#:   on the validation split (``benchmarks/matching_budgets/effects_dcp.md``).
+#: * ``cpu``: <= 15 minutes of training per arm on 2 CPU cores. Against quick: 10 epochs (not 6) and 100 test
+#:   pairs (not 60); the same training set, backbone and the paper's d. The width was chosen on the validation
+#:   split (``--eval-split val``, ``benchmarks/matching_budgets/effects_dcp.md``): d = 256 against quick's
+#:   former 64 raised every IR budget significantly over 3 seeds (IR@250 +0.060, IR@500 +0.048,
+#:   IR@1000 +0.036); no other change did. The epochs are what the budget leaves: with 1 quiet thread
+#:   (``benchmarks/cpu_preset/time_epoch.py --size cpu``) the iMatcher arm is the slower one, ~95 s per
+#:   epoch at d = 256, so 10 epochs are ~16 min with 1 thread, less with both cores. Longer training helps
+#:   both arms on the validation split (the sweep's ``epochs30``, d = 64, 3 seeds) but does not fit the budget.
+SIZES: dict[str, dict[str, dict[str, Any]]] = {
+    "quick": {
+        "train": {"epochs": 6, "batch_size": 8, "model_overrides": {"emb_dims": 64},
+                  "matcher_config": {"feature_dim": 256, "k": 12}},
+        "data": {"num_src": 192, "synth_train_frames": 60, "synth_test_frames": 15,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
+    "cpu": {
+        "train": {"epochs": 10, "batch_size": 8, "model_overrides": {"emb_dims": 64},
+                  "matcher_config": {"feature_dim": 256, "k": 12}},
+        "data": {"num_src": 192, "synth_train_frames": 60, "synth_test_frames": 25,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
 }
 
 # ----------------------------------------------------------------------------------------------
@@ -206,8 +241,8 @@ def patch(
         binarize: older spelling of ``estimator``: True ``"mutual_top1"``, False ``"native"``.
         estimator: the evaluation pose: ``"mutual_top1"`` (mutual top-1 pairs + weighted
             Procrustes), ``"native"`` (DCP's soft solve: soft correspondences ``S·tgt / rowsum``)
-            or ``"default"`` (:data:`DEFAULT_ESTIMATORS`: ``"mutual_top1"`` for ``"sinkhorn"`` and
-            ``"imatcher"``, the paper's protocol; ``"native"`` for ``"softmax"``, DCP's own).
+            or ``"default"`` (:data:`DEFAULT_ESTIMATORS`: ``"mutual_top1"`` for ``"imatcher"``, the
+            paper's protocol, and for ``"sinkhorn"``, ours; ``"native"`` for ``"softmax"``, DCP's own).
         dustbin: the dustbin of the iMatcher's gap loss in training (:data:`~imatcher_core.plugin.layer.DUSTBINS`):
             ``"unassigned"`` (default, ``log(1 - sum S)``), or ours ``"learned"`` (a learned scalar
             ``head.imatcher.bin_score``) or ``"none"``; ``"imatcher"`` only, evaluation unchanged.

@@ -26,9 +26,10 @@ Matches in evaluation (``estimator``, :data:`imatcher_core.plugin.layer.ESTIMATO
 ``"mutual_top1"`` (the default for the iMatcher: the paper's object-centric protocol) an evaluation
 forward (``model.eval()``) writes ``matches0/1`` and ``matching_scores0/1`` from the mutual
 top-1 pairs of the soft assignment (the scores without the dustbin), so that a weighted Procrustes
-on them (:func:`imatcher_logdesc.estimate_transform`) is the paper's estimator; with ``"native"``
-(the default for Sinkhorn, LoGDesc's own) they come from LoGDesc's rule (row/column argmax against
-the dustbin). Training forwards always use LoGDesc's rule. The output's ``"estimator"`` names the
+on them (:func:`imatcher_logdesc.estimate_transform`) is the paper's estimator (with the kept pairs'
+scores as weights: ours); with ``"native"`` (the default for Sinkhorn: our choice, LoGDesc's own rule,
+since the paper gives no pose rule for the Sinkhorn arms) they come from LoGDesc's rule (row/column
+argmax against the dustbin). Training forwards always use LoGDesc's rule. The output's ``"estimator"`` names the
 rule used (``"mutual_top1"`` or ``"native"``).
 """
 
@@ -57,13 +58,14 @@ from imatcher_core.plugin.layer import resolve_estimator
 from imatcher_core.pose import mutual_top1_mask
 from imatcher_core.sinkhorn import log_optimal_transport
 
-__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "MATCHERS", "PRESETS", "TAG", "detect", "extract_matches",
+__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "MATCHERS", "PRESETS", "SIZES", "TAG", "detect", "extract_matches",
            "extract_mutual_matches",
            "is_patched", "patch", "patched", "unpatch"]
 
 TAG = "logdesc"
 MATCHERS = ("imatcher", "sinkhorn")
-#: What ``estimator="default"`` means per matcher: the paper's protocol for the iMatcher, LoGDesc's rule for Sinkhorn.
+#: What ``estimator="default"`` means per matcher: the paper's protocol for the iMatcher; for Sinkhorn our choice,
+#: LoGDesc's own rule (the paper gives no pose rule for the Sinkhorn arms).
 DEFAULT_ESTIMATORS = {"imatcher": "mutual_top1", "sinkhorn": "native"}
 #: The paper's MVP-RG row ("Training parameters"): 200 epochs, batch 1, Adam 1e-4, d = 256, k = 12, gap loss.
 #: GT match radius 0.05: the paper and LoGDesc give none (LoGDesc ships no training code); 0.05 is the
@@ -72,6 +74,20 @@ DEFAULT_ESTIMATORS = {"imatcher": "mutual_top1", "sinkhorn": "native"}
 PRESETS: dict[str, AdapterPreset] = {
     "mvp": AdapterPreset(name="mvp", matcher=IMatcherConfig(feature_dim=256, k=12), epochs=200, batch_size=1,
                          lr=1e-4, match_threshold=0.05, emb_dims=132),
+}
+
+#: The size presets of ``imatcher train/compare --size NAME`` (``--quick`` is ``--size quick``): TrainConfig
+#: (``"train"``) and DataOptions (``"data"``) overrides applied before the command line's own options, in
+#: place of the paper's preset sizes (:data:`PRESETS`). ``quick``: a small synthetic MVP set, one GNN layer
+#: pair and few epochs, minutes on 2 CPU cores; d = 64 for run time (the paper: 256; not measured on a
+#: validation split). No ``cpu`` size.
+SIZES: dict[str, dict[str, dict[str, Any]]] = {
+    "quick": {
+        "train": {"epochs": 3, "batch_size": 4,
+                  "model_overrides": {"L": 1, "num_keypoints": 64, "patch_points": 32},
+                  "matcher_config": {"feature_dim": 64, "k": 12}},
+        "data": {"synth_mvp_train": 32, "synth_mvp_test": 16, "synth_mvp_points": 256, "max_rotation_deg": 45.0},
+    },
 }
 
 

@@ -28,10 +28,12 @@ with the model's ``num_sk_iter`` and ``add_slack``; equal to the unpatched model
 width).
 
 Evaluation pose (``estimator``, :data:`imatcher_core.plugin.layer.ESTIMATORS`): ``"mutual_top1"``
-solves each iteration from the mutual top-1 pairs of the assignment with a weighted Procrustes
-(the paper's object-centric protocol); ``"native"`` is RPMNet's soft solve (the rigid solve above
-on ``perm @ ref / rowsum`` with weights ``rowsum``). ``"default"``: ``"mutual_top1"`` for the
-iMatcher, ``"native"`` for RPMNet's Sinkhorn (the baseline's own estimator). Training always uses
+solves each iteration from the mutual top-1 pairs of the assignment with a weighted Procrustes, the
+kept pairs weighted by their scores (the paper's object-centric protocol binarises S; the score weights
+are ours, :func:`imatcher_core.pose.mutual_top1_procrustes`); ``"native"`` is RPMNet's soft solve (the
+rigid solve above on ``perm @ ref / rowsum`` with weights ``rowsum``). ``"default"``: ``"mutual_top1"``
+for the iMatcher (the paper's protocol), ``"native"`` for RPMNet's Sinkhorn (our choice: the paper says
+nothing about the Sinkhorn arms' pose; RPMNet's own estimator keeps that arm the published RPMNet). Training always uses
 the soft solve. ``binarize=True/False`` is the older spelling of ``"mutual_top1"``/``"native"``.
 
 Device: everything follows the model's device (learning3d's PPFNet and RPMNet are device-agnostic).
@@ -66,7 +68,7 @@ from imatcher_core.plugin.layer import (
 from imatcher_core.plugin.patching import PatchRecord, get_patch, original_class, unwrap_parallel
 from imatcher_core.pose import mutual_top1_procrustes
 
-__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "MATCHERS", "PRESETS", "SOLVERS",
+__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "MATCHERS", "PRESETS", "SIZES", "SOLVERS",
            *training_api()]
 
 TAG = "rpmnet"
@@ -82,7 +84,8 @@ FLAVORS = {
 }
 MATCHERS = ("sinkhorn", "imatcher")
 SOLVERS = ("procrustes", "native")
-#: What ``estimator="default"`` means per matcher: the paper's protocol for the iMatcher, RPMNet's own for Sinkhorn.
+#: What ``estimator="default"`` means per matcher: the paper's protocol for the iMatcher; for Sinkhorn our choice,
+#: RPMNet's own soft solve (the paper gives no pose rule for the Sinkhorn arms).
 DEFAULT_ESTIMATORS = {"imatcher": "mutual_top1", "sinkhorn": "native"}
 #: Short names of the evaluation estimators, for result tables.
 ESTIMATOR_LABELS = {"mutual_top1": "mutual top-1 + weighted Procrustes", "native": "RPMNet soft solve"}
@@ -94,6 +97,35 @@ PRESETS: dict[str, AdapterPreset] = {
         name="tudl", matcher=IMatcherConfig(feature_dim=96,
         k=12), epochs=30, batch_size=16, lr=1e-4, emb_dims=96, train_iterations=2, eval_iterations=5,
     ),
+}
+
+#: The size presets of ``imatcher train/compare --size NAME`` (``--quick`` is ``--size quick``): TrainConfig
+#: (``"train"``) and DataOptions (``"data"``) overrides applied before the command line's own options, in
+#: place of the paper's preset sizes (:data:`PRESETS`, for GPUs).
+#:
+#: * ``quick``: small clouds, a small synthetic TUD-L set and few epochs, so that a full Sinkhorn-vs-iMatcher
+#:   comparison finishes in minutes on 2 CPU cores; sized for run time (never tuned on the test pairs), at the
+#:   paper's matcher width d = 96.
+#: * ``cpu``: <= 15 minutes of training per arm on 2 CPU cores. Against quick: 15 epochs (not 6) and 100 test
+#:   pairs (not 60); the same training set and backbone. d = 256 did better on the validation split, 3 seeds,
+#:   on the procedural objects (``benchmarks/matching_budgets/effects_rpmnet.md``) and on the real TUD-L
+#:   models (``effects_rpmnet_real.md``), but the paper gives RPMNet d = 96, so that stays and d = 256 is an
+#:   option (``--matcher-d 256``). The epochs are what the budget leaves: with 1 quiet thread
+#:   (``benchmarks/cpu_preset/time_epoch.py --size cpu``) the iMatcher arm is the slower one, ~60 s per epoch
+#:   at d = 96, so 15 epochs are ~15 min with 1 thread, less with both cores.
+SIZES: dict[str, dict[str, dict[str, Any]]] = {
+    "quick": {
+        "train": {"epochs": 6, "batch_size": 8, "model_overrides": {"num_neighbors": 32},
+                  "matcher_config": {"feature_dim": 96, "k": 12}},
+        "data": {"num_src": 128, "num_tgt": 256, "synth_train_frames": 40, "synth_test_frames": 15,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
+    "cpu": {
+        "train": {"epochs": 15, "batch_size": 8, "model_overrides": {"num_neighbors": 32},
+                  "matcher_config": {"feature_dim": 96, "k": 12}},
+        "data": {"num_src": 128, "num_tgt": 256, "synth_train_frames": 40, "synth_test_frames": 25,
+                 "synth_image_size": (320, 240), "max_rotation_deg": 45.0},
+    },
 }
 
 # ----------------------------------------------------------------------------------------------
