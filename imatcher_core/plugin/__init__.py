@@ -6,6 +6,7 @@
 * :mod:`.patching`: reversible per-instance patching (apply / remove / suspend / resume / record).
 * :mod:`.layer`: :class:`MatchingLayer` (the matcher a patched model runs) and the switches over its layers.
 * :mod:`.record`: :class:`MatchRecord` (what it keeps of each step) and the gap loss and IR computed from it.
+* :mod:`.provenance`: where a patch's matcher weights come from; no evaluation of untrained ones.
 * :mod:`.kit`: presets, option checks, matcher configs and the unsupported-model error.
 * :mod:`.testing`: loading a baseline's stand-in in isolation (adapter tests).
 """
@@ -34,9 +35,11 @@ from .layer import (
     step_ground_truth,
 )
 from .patching import (
+    AdapterWeightsNotLoadedWarning,
     PatchRecord,
     SuspendedPatch,
     adapter_state_dict,
+    allow_untrained,
     apply_patch,
     get_patch,
     is_patched,
@@ -47,19 +50,24 @@ from .patching import (
     suspend_patch,
     unwrap_parallel,
 )
+from .provenance import ALLOW_UNTRAINED_ENV, MatcherWeightsNotLoadedError, weights_provenance
 
 __all__ = [
+    "ALLOW_UNTRAINED_ENV",
     "CONFIG_FIELDS",
     "MATCHERS",
     "Adapter",
     "AdapterPreset",
+    "AdapterWeightsNotLoadedWarning",
     "MatchRecord",
+    "MatcherWeightsNotLoadedError",
     "MatchingLayer",
     "PatchPlan",
     "PatchRecord",
     "SuspendedPatch",
     "Target",
     "adapter_state_dict",
+    "allow_untrained",
     "apply_patch",
     "check_build_options",
     "check_choice",
@@ -82,4 +90,5 @@ __all__ = [
     "training_api",
     "unsupported_model",
     "unwrap_parallel",
+    "weights_provenance",
 ]

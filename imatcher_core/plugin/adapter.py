@@ -31,6 +31,7 @@ from .._checks import check_rigid_transform
 from .kit import check_choice
 from .layer import MatchingLayer, MatchRecord, layer_records, record_inlier_ratio
 from .patching import PatchRecord, apply_patch, get_patch, remove_patch, resume_patch, suspend_patch, unwrap_parallel
+from .provenance import install_weights_guard
 
 __all__ = ["Adapter", "PatchPlan", "Target"]
 
@@ -111,13 +112,15 @@ class Adapter:
         return {"matcher": matcher, **self.options(root, matcher, **options)}
 
     def patch(self, model: nn.Module, matcher: str = "imatcher", *, imatcher: nn.Module | None = None,
-              **options: Any) -> nn.Module:
+              allow_untrained: bool = False, **options: Any) -> nn.Module:
         """Patch ``model`` in place (see the module docstring for the rules).
 
         Args:
             model: the model, or a ``DataParallel`` / ``DistributedDataParallel`` holding it.
             matcher: one of :attr:`matchers`.
             imatcher: an existing (e.g. trained) matcher module for ``build`` to use.
+            allow_untrained: evaluate the matcher even when a checkpoint without its weights was
+                loaded into the model (:mod:`imatcher_core.plugin.provenance`; default: that raises).
             **options: the adapter's options.
 
         Returns:
@@ -134,11 +137,16 @@ class Adapter:
         wanted = self.normalised_options(root, matcher, options)
         if record is not None:
             if record.options == wanted and imatcher is None:
+                record.state["allow_untrained"] = bool(allow_untrained)
                 return model
             self._remove(root, record)
         with torch.inference_mode(False):  # inference-mode parameters could never be trained
             plan = self.build(root, wanted, imatcher)
-        apply_patch(root, self.tag, wanted, plan.targets).state.update(plan.state)
+        record = apply_patch(root, self.tag, wanted, plan.targets)
+        record.state.update(plan.state)
+        install_weights_guard(record, allowed=allow_untrained)
+        if imatcher is not None:
+            record.state["weights"] = "given"
         return model
 
     def _remove(self, root: nn.Module, record: PatchRecord) -> None:

@@ -31,11 +31,14 @@ from typing import Any
 import torch
 from torch import nn
 
+from .provenance import note_loaded, set_allow_untrained
+
 __all__ = [
     "AdapterWeightsNotLoadedWarning",
     "PatchRecord",
     "SuspendedPatch",
     "adapter_state_dict",
+    "allow_untrained",
     "apply_patch",
     "get_patch",
     "is_patched",
@@ -162,11 +165,14 @@ def _tolerant_load_state_dict(
     own = self.state_dict()
     adapter_keys = [k for k in own if any(k.startswith(p) for p in record.root_prefixes)]
     present = [k for k in adapter_keys if k in state_dict]
+    if adapter_keys:
+        note_loaded(record, bool(present), len(adapter_keys))
     if adapter_keys and not present:
         shown = ", ".join(adapter_keys[:8]) + (f", ... ({len(adapter_keys)} in all)" if len(adapter_keys) > 8 else "")
         warnings.warn(
             f"the state_dict has none of the {record.tag} adapter's {len(adapter_keys)} weights (a checkpoint of the "
-            f"unpatched model, or of another matcher): they keep their current, e.g. initial, values: {shown}",
+            f"unpatched model, or of another matcher): they keep their current, e.g. initial, values, and an "
+            f"evaluation forward raises until they are trained or loaded (allow_untrained=True to allow it): {shown}",
             AdapterWeightsNotLoadedWarning,
             stacklevel=2,
         )
@@ -238,6 +244,21 @@ def remove_patch(root: nn.Module) -> None:
             delattr(module, name)
         module.__class__ = original
     del root.__dict__[_RECORD_ATTR]
+
+
+def allow_untrained(model: nn.Module, allowed: bool = True) -> nn.Module:
+    """Let ``model``'s matcher be evaluated although its weights were neither trained nor loaded; returns ``model``.
+
+    See :mod:`imatcher_core.plugin.provenance` (the rule) and ``patch(..., allow_untrained=True)``.
+
+    Raises:
+        ValueError: ``model`` is not patched.
+    """
+    record = get_patch(unwrap_parallel(model))
+    if record is None:
+        raise ValueError("the model is not patched")
+    set_allow_untrained(record, allowed)
+    return model
 
 
 def adapter_state_dict(root: nn.Module) -> dict[str, torch.Tensor]:

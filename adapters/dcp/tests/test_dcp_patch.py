@@ -18,6 +18,7 @@ from learning3d.models import DCP, DGCNN
 from torch import nn
 
 from imatcher_core.geometry import apply_transform, random_transform
+from imatcher_core.plugin import MatcherWeightsNotLoadedError, allow_untrained
 from imatcher_core.plugin.patching import adapter_state_dict
 
 TOL = 1e-6
@@ -170,7 +171,10 @@ def test_checkpoints_round_trip():
     b = _model(seed=5).eval()
     imatcher_dcp.patch(b, matcher="imatcher", k=4, feature_dim=32)
     b.load_state_dict(a.state_dict())  # a patched checkpoint into a freshly patched model
-    assert torch.equal(_outputs(a, src, tgt)["est_T"], _outputs(b, src, tgt)["est_T"])
+    with pytest.raises(MatcherWeightsNotLoadedError, match=r"imatcher_dcp: .*test_dcp_patch.py:\d+ had none of its"):
+        _outputs(a, src, tgt)  # a's iMatcher is still at its initialisation: no silent evaluation
+    allow_untrained(a)
+    assert torch.equal(_outputs(a, src, tgt)["est_T"], _outputs(b, src, tgt)["est_T"])  # b: loaded
 
 
 def test_shared_backbone_same_inputs_only_matcher_differs():

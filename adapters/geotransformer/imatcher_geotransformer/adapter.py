@@ -287,6 +287,7 @@ def patch(
     chunk_size: int | None = None,
     max_chunk_elements: int = DEFAULT_MAX_CHUNK_ELEMENTS,
     verify: bool = True,
+    allow_untrained: bool = False,
 ) -> nn.Module:
     """Replace the fine-level dense matching of one GeoTransformer model instance.
 
@@ -305,6 +306,9 @@ def patch(
         chunk_size: patch pairs per iMatcher/Sinkhorn call; ``None``: from ``max_chunk_elements``.
         max_chunk_elements: chunk budget in ``patches x K x K x d`` elements.
         verify: check that the recovered patch features reproduce the model's fine scores.
+        allow_untrained: evaluate the iMatcher even after a checkpoint without its weights (an
+            upstream GeoTransformer snapshot) was loaded; by default that evaluation raises
+            (:mod:`imatcher_core.plugin.provenance`), since its scores would be random.
 
     Returns:
         ``model``, patched in place. The iMatcher is the child ``imatcher`` of the model
@@ -316,7 +320,8 @@ def patch(
         another adapter.
     """
     return ADAPTER.patch(model, matcher, imatcher=imatcher, k=k, feature_dim=feature_dim, config=config,
-                         chunk_size=chunk_size, max_chunk_elements=max_chunk_elements, verify=verify)
+                         chunk_size=chunk_size, max_chunk_elements=max_chunk_elements, verify=verify,
+                         allow_untrained=allow_untrained)
 
 
 def _make_config(root: nn.Module, k: int | None, feature_dim: int | None, config: IMatcherConfig | None

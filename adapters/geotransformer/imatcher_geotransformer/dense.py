@@ -28,6 +28,7 @@ from torch import Tensor, nn
 from imatcher_core.assignment import unassigned_log_scores
 from imatcher_core.geometry import invert_transform
 from imatcher_core.matcher import IMatcher
+from imatcher_core.plugin.provenance import check_weights
 from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 
 __all__ = [
@@ -129,6 +130,7 @@ def imatcher_dense_matching(
     step = chunk_size or patch_chunk_size(p, k_ref, k_src, matcher.config.feature_dim, max_chunk_elements)
     # In training h2's BatchNorm sees every patch at once (one set of statistics, one running update),
     # whatever the chunking; each chunk's S is reduced to the dustbin layout as soon as it is computed.
+    check_weights(matcher)  # forward_chunked bypasses forward's hooks: the provenance rule, applied here
     outputs = matcher.forward_chunked(
         ref_points, src_points, ref_feats, src_feats, src_mask=ref_masks, tgt_mask=src_masks, gt_transform=gt,
         chunk_size=step,

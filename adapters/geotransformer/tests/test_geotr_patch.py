@@ -152,7 +152,7 @@ def test_idempotent_and_context_manager_restores(geotr_standin):
 def test_checkpoints_and_deepcopy(geotr_standin):
     model = _model(geotr_standin)
     plain = model.state_dict()
-    patch(model, **_k_opts())
+    patch(model, **_k_opts(), allow_untrained=True)  # evaluated below with the iMatcher as initialised
     model.load_state_dict(plain)  # an unpatched checkpoint loads strictly into the patched model
     full = copy.deepcopy(model.state_dict())
     twin = copy.deepcopy(model)

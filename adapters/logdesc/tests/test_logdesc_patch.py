@@ -10,6 +10,7 @@ from imatcher_logdesc import estimate_transform, evaluate_mvp, extract_matches, 
 from imatcher_logdesc.adapter import extract_mutual_matches
 
 from imatcher_core.losses import gap_loss
+from imatcher_core.plugin import MatcherWeightsNotLoadedError
 
 
 def _model(standin, seed=0):
@@ -133,6 +134,9 @@ def test_reversible_per_instance_state_dict(logdesc_standin):
         assert is_patched(model) and not is_patched(other) and type(other) is cls
         assert any(k.startswith("imatcher.") for k in model.state_dict())
         model.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("imatcher.")})
+        with pytest.raises(MatcherWeightsNotLoadedError, match="imatcher_logdesc: the matcher's weights"):
+            model(batch)
+        patch(model, k=4, allow_untrained=True)  # the same patch, evaluated as initialised on purpose
         twin = copy.deepcopy(model)
         torch.testing.assert_close(twin(batch)["scores"], model(batch)["scores"])
         with patched(model, "sinkhorn"):

@@ -17,7 +17,7 @@ from learning3d.models import PPFNet, RPMNet
 from torch import nn
 
 from imatcher_core.geometry import apply_transform, random_transform
-from imatcher_core.plugin.patching import adapter_state_dict
+from imatcher_core.plugin.patching import adapter_state_dict, allow_untrained
 
 TOL = 1e-6
 M = 48
@@ -213,6 +213,7 @@ def test_state_dict_modes_and_checkpoints():
     b = _model(seed=4).eval()
     imatcher_rpmnet.patch(b, matcher="imatcher", k=4, feature_dim=32)
     b.load_state_dict(a.state_dict())
+    allow_untrained(a)  # a's iMatcher is at its initialisation (upstream weights only): evaluated on purpose
     assert torch.equal(_run(a, src, tgt, 2)["est_T"], _run(b, src, tgt, 2)["est_T"])
     b.train()
     assert b.imatcher.training and b.imatcher.imatcher.training
