@@ -203,8 +203,10 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     if len(pts) == 0:
         return pts.reshape(0, 3)
     keys = np.floor(pts / voxel_size).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]  # lexicographic order of (x, y, z)
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     out = np.empty((len(counts), 3), dtype=np.float64)
     for d in range(3):
         out[:, d] = np.bincount(inverse, weights=pts[:, d], minlength=len(counts)) / counts
