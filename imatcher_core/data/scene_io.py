@@ -3,9 +3,10 @@
 GeoTransformer's metadata are Python pickles (lists of dicts holding numpy arrays and scalars) and its
 3DMatch point files are numpy arrays saved with :func:`torch.save`. Neither is loaded unsafely here:
 
-* :func:`load_metadata_pickle` unpickles with an allowlist: builtins plus the four numpy globals that
-  numpy arrays, dtypes and scalars need (``_reconstruct``, ``ndarray``, ``dtype``, ``scalar``, under
-  their ``numpy.core`` and ``numpy._core`` names); any other global is refused with a
+* :func:`load_metadata_pickle` unpickles with an allowlist: builtin containers and numbers, the numpy
+  globals that arrays, dtypes and scalars need (``_reconstruct``, ``ndarray``, ``dtype``, ``scalar``,
+  under their ``numpy.core`` and ``numpy._core`` names, and the ``numpy.dtypes`` classes) and
+  ``_codecs.encode`` (protocol 2 stores bytes through it); any other global is refused with a
   :class:`~imatcher_core.data.errors.DatasetFormatError` naming the file and the global;
 * :func:`load_torch_points` calls ``torch.load(..., weights_only=True)`` inside
   :func:`torch.serialization.safe_globals` with the same numpy allowlist (torch >= 2.6 refuses numpy
@@ -21,6 +22,7 @@ Also: :func:`voxel_downsample` (the mean of the points of each occupied voxel, a
 from __future__ import annotations
 
 import builtins
+import codecs
 import io
 import pickle
 from collections.abc import Callable
@@ -54,7 +56,11 @@ def _numpy_core() -> Any:
 
 def _allowed_numpy_globals() -> dict[tuple[str, str], Any]:
     mod = _numpy_core()
-    out: dict[tuple[str, str], Any] = {("numpy", "ndarray"): np.ndarray, ("numpy", "dtype"): np.dtype}
+    out: dict[tuple[str, str], Any] = {
+        ("numpy", "ndarray"): np.ndarray,
+        ("numpy", "dtype"): np.dtype,
+        ("_codecs", "encode"): codecs.encode,  # protocol 2 pickles store bytes (an array's buffer) through it
+    }
     for name in ("numpy.core.multiarray", "numpy._core.multiarray"):
         out[(name, "_reconstruct")] = mod._reconstruct
         out[(name, "scalar")] = mod.scalar
@@ -113,7 +119,7 @@ def load_metadata_pickle(path: str | Path) -> Any:
 
 def _torch_safe_globals() -> list[Any]:
     mod = _numpy_core()
-    out: list[Any] = [np.ndarray, np.dtype, mod._reconstruct, mod.scalar]
+    out: list[Any] = [np.ndarray, np.dtype, mod._reconstruct, mod.scalar, bytes]  # bytes: an empty array's buffer
     # files written with numpy < 2 name the functions under numpy.core
     out += [(mod._reconstruct, "numpy.core.multiarray._reconstruct"), (mod.scalar, "numpy.core.multiarray.scalar")]
     dtypes = getattr(np, "dtypes", None)
