@@ -1,15 +1,18 @@
-"""Datasets and data generation: TUD-L (BOP) and MVP-RG loaders, PLY I/O, sampling, rendering.
+"""Datasets and data generation: TUD-L (BOP), MVP-RG, 3DMatch and KITTI loaders, PLY I/O, sampling, rendering.
 
 Public API:
-    * :class:`TUDLPairs`, :class:`MVPRGPairs`: torch datasets yielding
-      ``{"src", "tgt", "transform", ...}`` dicts with ``apply_transform(transform, src) ~ tgt``.
-    * :func:`write_synthetic_tudl`, :func:`write_synthetic_mvp`: built-in data in the same formats.
+    * :class:`TUDLPairs`, :class:`MVPRGPairs`, :class:`ThreeDMatchPairs`, :class:`KittiPairs`: torch datasets
+      yielding ``{"src", "tgt", "transform", ...}`` dicts with ``apply_transform(transform, src) ~ tgt``.
+    * :func:`write_synthetic_tudl`, :func:`write_synthetic_mvp`, :func:`write_synthetic_3dmatch` (procedural
+      indoor scenes in GeoTransformer's 3DMatch layout): built-in data in the same formats.
+    * :func:`read_gt_log`, :func:`read_gt_info`: the 3DMatch benchmark's ground truth.
     * :func:`read_ply`, :func:`write_ply`; :func:`farthest_point_sampling`, :func:`random_indices`;
       :func:`procedural_mesh`; :func:`render_depth`, :func:`render_scene` and sensor effects.
     * :class:`DatasetFormatError`: raised for any malformed input, naming the file and field.
 """
 
 from .errors import DatasetFormatError
+from .kitti import KittiPairs
 from .meshes import (
     PROCEDURAL_OBJECTS,
     Mesh,
@@ -33,7 +36,9 @@ from .render import (
     render_scene,
 )
 from .sampling import farthest_point_sampling, random_indices
+from .scenes import write_synthetic_3dmatch
 from .synthetic import visible_points, write_synthetic_mvp, write_synthetic_tudl
+from .threedmatch import ThreeDMatchPairs, read_gt_info, read_gt_log
 from .tudl import TUDLPairs, estimate_normals, read_depth_png, read_json, read_mask_png
 
 __all__ = [
@@ -41,9 +46,11 @@ __all__ = [
     "TUDL_CAMERA",
     "Camera",
     "DatasetFormatError",
+    "KittiPairs",
     "MVPRGPairs",
     "Mesh",
     "TUDLPairs",
+    "ThreeDMatchPairs",
     "add_depth_noise",
     "backproject",
     "box_mesh",
@@ -57,6 +64,8 @@ __all__ = [
     "random_indices",
     "random_occluders",
     "read_depth_png",
+    "read_gt_info",
+    "read_gt_log",
     "read_json",
     "read_mask_png",
     "read_ply",
@@ -65,6 +74,7 @@ __all__ = [
     "sample_surface",
     "visible_points",
     "write_ply",
+    "write_synthetic_3dmatch",
     "write_synthetic_mvp",
     "write_synthetic_tudl",
 ]
