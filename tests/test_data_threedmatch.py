@@ -280,6 +280,7 @@ def _bench(root: Path) -> Path:
     ("edit", "pattern"),
     [
         (lambda lines: lines.__setitem__(0, "0 1\n"), r"gt\.log \[line 1\]: expected a header 'i j n_fragments'"),
+        (lambda lines: lines.__setitem__(0, "0 +-1 3\n"), r"gt\.log \[line 1\]: expected a header"),
         (lambda lines: lines.__setitem__(2, "1.0 0.0 0.0\n"), r"gt\.log \[line 3\]: expected 4 numbers, got 3"),
         (lambda lines: lines.__setitem__(2, "1.0 0.0 zero 0.0\n"), r"gt\.log \[line 3\]: expected 4 numbers"),
         (lambda lines: lines.__setitem__(2, "nan 0 0 0\n"), r"gt\.log \[line 3\]: non-finite"),

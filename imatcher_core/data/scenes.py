@@ -573,7 +573,12 @@ def write_synthetic_3dmatch(
 
     Every pair ``i < j`` of a room whose overlap is within ``[min_overlap, max_overlap]`` is kept (metadata
     ``frag_id0 = i``, ``frag_id1 = j``, the transform of ``j`` into ``i``); test pairs with an overlap above
-    ``lo_match_threshold`` go to 3DMatch, the others to 3DLoMatch (the benchmarks' split at 30 %).
+    ``lo_match_threshold`` go to 3DMatch, the others to 3DLoMatch (the benchmarks' split at 30 %). A test
+    pair's ``gt.info`` is :func:`information_matrix` of its correspondences within one voxel, its
+    ``gt.log`` the same transform as the metadata, and the header's fragment count the room's.
+    Fragment clouds are :math:`(N, 3)` float32 numpy arrays saved with :func:`torch.save`, as in the
+    real download (upstream's loader then needs ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` with torch >= 2.6;
+    :class:`~imatcher_core.data.threedmatch.ThreeDMatchPairs` loads them weights-only).
 
     Args:
         out_dir: output folder (created; existing files are overwritten).

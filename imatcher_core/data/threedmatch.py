@@ -22,6 +22,7 @@ matrix (translation first, then rotation) used by the benchmark's registration r
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -61,6 +62,8 @@ BENCHMARKS = ("3DMatch", "3DLoMatch")
 
 THREEDMATCH_KEYS = ("scene_name", "frag_id0", "frag_id1", "overlap", "pcd0", "pcd1", "rotation", "translation")
 """The keys of every metadata item."""
+
+_INT = re.compile(r"[+-]?[0-9]+")
 
 GT_PAIR_TOLERANCE = 5e-3
 """Largest accepted entry-wise difference between a metadata transform and its ``gt.log`` entry.
@@ -135,7 +138,7 @@ def _read_blocks(path: Path, rows: int, cols: int) -> list[BenchmarkPair]:
 
 
 def _is_int(text: str) -> bool:
-    return text.lstrip("+-").isdigit()
+    return _INT.fullmatch(text) is not None
 
 
 def read_gt_log(path: str | Path) -> list[BenchmarkPair]:
