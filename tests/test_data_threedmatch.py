@@ -95,6 +95,7 @@ def test_reads_pairs_and_gt_aligns(tmp_path):
     make_3dmatch(tmp_path)
     ds = ThreeDMatchPairs(tmp_path, "3DMatch")
     assert len(ds) == 2 and set(ds.benchmark) == {SCENE}
+    assert ds.rotation_stats.read == 4 and ds.rotation_stats.projected == 0  # metadata and gt.log
     for k in range(len(ds)):
         item = ds[k]
         assert item["src"].dtype == torch.float32 and item["src"].shape == (200, 3)

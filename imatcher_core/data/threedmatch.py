@@ -141,14 +141,16 @@ def _is_int(text: str) -> bool:
     return _INT.fullmatch(text) is not None
 
 
-def read_gt_log(path: str | Path) -> list[BenchmarkPair]:
+def read_gt_log(path: str | Path, stats: RotationStats | None = None) -> list[BenchmarkPair]:
     """A 3DMatch ``gt.log``: per pair ``i j n`` and the 4x4 transform of fragment ``j`` into fragment ``i``.
 
     Every transform must be rigid (:func:`~imatcher_core.data.validate.check_rigid_transforms`: rotation
-    block a rotation, the rounding of the file projected with one warning, last row ``0 0 0 1``).
+    block a rotation, the rounding of the file projected with one warning, last row ``0 0 0 1``). The real
+    benchmark's rotations are rounded (``max |R^T R - I|`` up to 5e-4), so each of its files warns once.
 
     Args:
         path: the file.
+        stats: when given, the rotations read and projected are counted into it.
 
     Returns:
         The pairs in file order, ``matrix`` :math:`(4, 4)` float64.
@@ -158,10 +160,12 @@ def read_gt_log(path: str | Path) -> list[BenchmarkPair]:
     """
     path = Path(path)
     pairs = _read_blocks(path, 4, 4)
-    mats, _ = check_rigid_transforms(
+    mats, repair = check_rigid_transforms(
         np.stack([p.matrix for p in pairs]), path, lambda i: f"pair {pairs[i].frag_id0} {pairs[i].frag_id1}, "
         f"line {pairs[i].line}"
     )
+    if stats is not None:
+        stats.add(repair)
     return [BenchmarkPair(p.frag_id0, p.frag_id1, p.num_fragments, mats[i], p.line) for i, p in enumerate(pairs)]
 
 
@@ -302,7 +306,7 @@ class ThreeDMatchPairs(Dataset):
         self.seed = int(seed)
         self.unsafe_load = bool(unsafe_load)
         self.epoch = 0
-        #: the GT rotations read and those projected to the nearest rotation (rounded annotations)
+        #: the GT rotations read (metadata and gt.log) and those projected to the nearest rotation
         self.rotation_stats = RotationStats()
         self.metadata_path = self.root / "metadata" / f"{subset}.pkl"
         self.data_root = self.root / "data"
@@ -365,7 +369,7 @@ class ThreeDMatchPairs(Dataset):
             by_scene.setdefault(p.scene_name, []).append((i, p))
         for scene, lst in by_scene.items():
             log_path, info_path = folder / scene / "gt.log", folder / scene / "gt.info"
-            log, info = read_gt_log(log_path), read_gt_info(info_path)
+            log, info = read_gt_log(log_path, self.rotation_stats), read_gt_info(info_path)
             if [(p.frag_id0, p.frag_id1) for p in log] != [(p.frag_id0, p.frag_id1) for p in info]:
                 raise format_error(info_path, f"pairs differ from those of {log_path} (same pairs, same order)")
             index = {(p.frag_id0, p.frag_id1): p for p in log}
