@@ -97,7 +97,7 @@ def test_resume_is_bit_exact(cache, tmp_path):
 
 def test_resume_refuses_another_configuration(cache, tmp_path):
     train(tiny(cache, tmp_path / "r", stop_after_epochs=1, epochs=2))
-    with pytest.raises(ValueError, match="another configuration"):
+    with pytest.raises(ValueError, match=r"another configuration \(seed: 0 -> 5\); resume with the same options"):
         train(tiny(cache, tmp_path / "r", resume=True, epochs=2, seed=5))
 
 

@@ -94,7 +94,8 @@ def load_init_checkpoint(net: nn.Module, path: str | Path, report: bool = True) 
         ``{"loaded", "missing_matcher", "missing", "unexpected"}``: key lists.
 
     Raises:
-        CheckpointError: an unreadable file, no state dict, or a tensor whose shape does not fit.
+        CheckpointError: an unreadable file, no state dict, a tensor whose shape does not fit, or no
+            tensor of the model's (nothing would be loaded).
     """
     from ..plugin.patching import AdapterWeightsNotLoadedWarning, get_patch, unwrap_parallel
 
@@ -115,6 +116,11 @@ def load_init_checkpoint(net: nn.Module, path: str | Path, report: bool = True) 
     with warnings.catch_warnings():  # the patch's own "adapter weights not loaded" warning: reported below, once
         warnings.simplefilter("ignore", AdapterWeightsNotLoadedWarning)
         result = root.load_state_dict(state, strict=False)
+    if not any(k in own for k in state):
+        shown = ", ".join(list(state)[:3])
+        mine = ", ".join(k for k in own if not k.startswith(prefixes))[:200]
+        raise CheckpointError(f"--init {path}: none of its {len(state)} tensor(s) is a weight of this model (its keys: "
+                              f"{shown}, ...; the model's: {mine}, ...): a checkpoint of another network or adapter")
     matcher_keys = [k for k in result.missing_keys if k.startswith(prefixes)]
     other_missing = [k for k in result.missing_keys if k not in set(matcher_keys)]
     out = {"loaded": [k for k in state if k in own], "missing_matcher": matcher_keys, "missing": other_missing,

@@ -55,6 +55,7 @@ import argparse
 import json
 import platform
 import time
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -65,8 +66,8 @@ from ..plugin.layer import SELECTIONS
 from .argtypes import float_in, int_at_least
 from .breakdown import breakdown_markdown, breakdown_record
 from .build import build_patched_model
-from .checkpoint import load_checkpoint
-from .config import TrainConfig, data_options_for, load_adapter, size_presets
+from .checkpoint import CheckpointError, load_checkpoint
+from .config import MODEL_DEFINING, TrainConfig, config_differences, data_options_for, load_adapter, size_presets
 from .datasets import resolve_data
 from .evaluate import EvalResult, evaluate
 from .loop import train
@@ -115,11 +116,52 @@ def _picture_indices(n: int, count: int = 3) -> list[int]:
     return sorted({round(i * (n - 1) / max(count - 1, 1)) for i in range(min(count, n))})
 
 
-def _load_model(path: Path, cfg: TrainConfig, device: torch.device) -> torch.nn.Module:
+def _load_model(path: Path, cfg: TrainConfig, device: torch.device) -> tuple[torch.nn.Module, str | None]:
+    """The model of ``path`` (a ``model.pt`` of a compare's ``train/<variant>/``) for the variant ``cfg``.
+
+    Returns:
+        ``(model, the backbone fingerprint written with it)`` (None for a file that has none).
+
+    Raises:
+        ValueError: the file was trained for another network than ``cfg`` names (another adapter,
+            matcher, width, k, seed, ...): the message names the file and every differing option.
+        CheckpointError: the weights do not fit the network ``cfg`` builds.
+    """
     ckpt = load_checkpoint(path, map_location=device)
+    saved = ckpt.get("config")
+    if not isinstance(saved, dict):
+        raise ValueError(f"--load-dir: {path} has no training configuration (not written by imatcher train)")
+    differs = config_differences(saved, cfg.to_dict(), MODEL_DEFINING)
+    if differs:
+        raise ValueError(f"--load-dir: {path} is another model than this compare's {cfg.matcher} arm "
+                         f"({'; '.join(differs)}); rerun with the options it was trained with, or without --load-dir")
+    others = config_differences(saved, cfg.to_dict())
+    if others:
+        warnings.warn(f"--load-dir: {path} was trained with other settings ({'; '.join(others[:6])}); its "
+                      f"numbers are reported under this run's", stacklevel=2)
     net, _ = build_patched_model(cfg)
-    net.load_state_dict(ckpt["model"])
-    return net.to(device)
+    try:
+        net.load_state_dict(ckpt["model"])
+    except (RuntimeError, ValueError) as err:
+        first = str(err).strip().splitlines()[0][:300]
+        raise CheckpointError(f"--load-dir: the weights of {path} do not fit the {cfg.adapter} model of this "
+                              f"compare ({first})") from None
+    fingerprint = ckpt.get("backbone_fingerprint")
+    return net.to(device), fingerprint if isinstance(fingerprint, str) else None
+
+
+def _check_load_dir(load_dir: str | Path | None, seeds: list[int]) -> None:
+    """A ``--load-dir`` must be a compare folder: ``train/<variant>/model.pt`` (one seed) or ``seed-<s>/``."""
+    if load_dir is None:
+        return
+    root = Path(load_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--load-dir {root}: no such folder")
+    if not (root / "train").is_dir() and not any((root / f"seed-{s}").is_dir() for s in seeds):
+        plain = (root / "model.pt").exists()
+        hint = " (a train folder: pass its compare folder, the one holding train/)" if plain else ""
+        raise ValueError(f"--load-dir {root}: not a compare folder, it has neither train/ nor seed-<s>/ for seeds "
+                         f"{seeds}{hint}")
 
 
 def _check_size(size: str | None, quick: bool) -> str | None:
@@ -128,6 +170,16 @@ def _check_size(size: str | None, quick: bool) -> str | None:
     if quick and size not in (None, "quick"):
         raise ValueError(f"quick=True is size='quick'; it contradicts size={size!r}")
     return "quick" if quick else size
+
+
+def _check_variants(base: TrainConfig, ablation: bool) -> None:
+    """Build every variant's model once, before anything trains: a bad option fails now, not after an arm."""
+    for label, _, cfg in variants(base, ablation):
+        try:
+            net, _ = build_patched_model(cfg)
+        except (TypeError, ValueError) as err:
+            raise type(err)(f"the {label} arm: {err}") from None
+        del net
 
 
 def _check_seeds(seeds: list[int] | tuple[int, ...] | None, default: int) -> list[int]:
@@ -200,6 +252,8 @@ def compare(
     """
     size = _check_size(size, quick)
     seeds = _check_seeds(seeds, base.seed)
+    _check_load_dir(load_dir, seeds)
+    _check_variants(base, ablation)
     if len(seeds) == 1:  # a multi-seed load_dir serves its seed-<s>/ here too
         if load_dir is not None and (Path(load_dir) / f"seed-{seeds[0]}").is_dir():
             load_dir = Path(load_dir) / f"seed-{seeds[0]}"
@@ -354,12 +408,20 @@ def _compare_seed(
                       stop_after_epochs=None, stop_after_steps=None)  # fmt: skip
         loaded = Path(load_dir) / "train" / slug / "model.pt" if load_dir else None
         t_train = time.time()
-        if loaded is not None and loaded.exists():
+        if loaded is not None and not loaded.exists():
+            if Path(load_dir).is_dir():  # type: ignore[arg-type]
+                raise FileNotFoundError(f"--load-dir {load_dir}: no {loaded.relative_to(load_dir)} for the {label} "
+                                        "arm (train it first, or run without --load-dir)")
+            print(f"[compare] {label}: seed {base.seed} is not in --load-dir ({load_dir} does not exist): trained",
+                  flush=True)  # fmt: skip
+            loaded = None
+        if loaded is not None:
             from .distributed import resolve_device
 
             device = resolve_device(cfg.device)
-            net = _load_model(loaded, cfg, device)
-            _, fingerprint = build_patched_model(cfg)
+            net, fingerprint = _load_model(loaded, cfg, device)
+            if fingerprint is None:  # written before fingerprints were kept: that of the network it was built as
+                _, fingerprint = build_patched_model(cfg)
             history: list[dict[str, Any]] = []
             source = str(loaded)
             saved = loaded.parent / "config.json"  # the configuration it was trained with

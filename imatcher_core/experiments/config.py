@@ -11,6 +11,7 @@ derives what the trainer hands on (:func:`data_options_for`, :func:`matcher_opti
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -24,9 +25,11 @@ from . import registry
 from .datasets import DataOptions
 
 __all__ = [
+    "MODEL_DEFINING",
     "TrainConfig",
     "TrainResult",
     "comparable",
+    "config_differences",
     "data_options_for",
     "load_adapter",
     "matcher_options",
@@ -279,3 +282,39 @@ def comparable(cfg: dict[str, Any]) -> dict[str, Any]:
     cfg = {"imatcher_dustbin": DUSTBINS[0], "gap_radius_factor": 2.0, "gt_matches": GT_MATCHES[0],
            **cfg}  # from before the options: their defaults
     return {k: v for k, v in cfg.items() if k not in ignore}
+
+
+#: The config entries that decide which network a ``model.pt`` is: a model loaded for a run must match them.
+MODEL_DEFINING = ("adapter", "matcher", "preset", "ablation", "matcher_config", "model_overrides", "imatcher_dustbin",
+                  "seed", "init_checkpoint")
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_differences(old: dict[str, Any], new: dict[str, Any], keys: tuple[str, ...] | None = None) -> list[str]:
+    """``"key: old -> new"`` for every entry of two :meth:`TrainConfig.to_dict` dicts that differs.
+
+    Args:
+        old: e.g. the configuration a checkpoint was written with.
+        new: the configuration asked for now.
+        keys: compare these top-level entries only (None: those of :func:`comparable`). Nested dicts
+            (``data_options``, ``matcher_config``) are compared entry by entry, named ``outer.inner``.
+
+    Returns:
+        The differing entries, sorted, with their values as ``repr``s (``<absent>`` when missing).
+    """
+    a, b = comparable(json.loads(json.dumps(old))), comparable(json.loads(json.dumps(new)))
+    if keys is not None:
+        a, b = {k: a.get(k) for k in keys}, {k: b.get(k) for k in keys}
+    fa, fb = _flat(a), _flat(b)
+    missing = "<absent>"
+    return [f"{k}: {fa.get(k, missing)!r} -> {fb.get(k, missing)!r}" for k in sorted(set(fa) | set(fb))
+            if fa.get(k, missing) != fb.get(k, missing)]

@@ -24,7 +24,6 @@ logs and checkpoints.
 from __future__ import annotations
 
 import enum
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -49,7 +48,14 @@ from .checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
-from .config import TrainConfig, TrainResult, comparable, data_options_for, load_adapter, resolve_hparams
+from .config import (
+    TrainConfig,
+    TrainResult,
+    config_differences,
+    data_options_for,
+    load_adapter,
+    resolve_hparams,
+)
 from .datasets import DataBundle, resolve_data
 from .distributed import (
     DistInfo,
@@ -255,10 +261,11 @@ def _resume(run: _Run) -> None:
     if missing:
         raise CheckpointError(f"checkpoint {path} has no {', '.join(map(repr, missing))} entry (edited by hand, or "
                               f"not written by imatcher train): {CHECKPOINT_ADVICE}")  # fmt: skip
-    if comparable(json.loads(json.dumps(ckpt.get("config", {})))) != comparable(json.loads(json.dumps(run.cfg_dict))):
-        raise ValueError(
-            f"{run.ckpt_path} belongs to a run with another configuration; use a new out_dir or the same options"
-        )
+    differs = config_differences(ckpt.get("config", {}), run.cfg_dict)
+    if differs:
+        shown = "; ".join(differs[:6]) + (f"; ... ({len(differs)} in all)" if len(differs) > 6 else "")
+        raise ValueError(f"{run.ckpt_path} belongs to a run with another configuration ({shown}); resume with the "
+                         "same options, or use a new out_dir")
     counters = [ckpt["epoch"], ckpt["step_in_epoch"], ckpt["global_step"]]
     if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counters):
         raise CheckpointError(f"checkpoint {path} has invalid counters (epoch, step_in_epoch, global_step) = "
