@@ -259,3 +259,66 @@ def test_yewzijian_rpmnet_model_under_imatcher_run(tmp_path, capsys):
     assert any(k.startswith("imatcher.imatcher.") for k in seen["keys"])
     err = capsys.readouterr().err
     assert err.count("imatcher: patched models.rpmnet.RPMNetEarlyFusion with imatcher_rpmnet") == 1
+
+
+UPSTREAM_THEN_EVAL = """
+import sys
+import torch
+from learning3d.models import DCP, DGCNN
+net = DCP(feature_model=DGCNN(emb_dims=32))
+net.load_state_dict(torch.load(sys.argv[1], weights_only=True))   # an upstream checkpoint
+net.eval()
+g = torch.Generator().manual_seed(1)
+with torch.no_grad():
+    net(torch.rand(1, 32, 3, generator=g), torch.rand(1, 32, 3, generator=g))
+print("evaluated")
+"""
+
+
+def test_the_run_says_what_it_patched_and_fails_when_nothing_was(tmp_path, capsys):
+    pytest.importorskip("learning3d")
+    script = _write(tmp_path, "train_dcp.py", DCP_SCRIPT)
+    out = [str(tmp_path / "m.t7"), str(tmp_path / "o.json")]
+    assert cli.main(["run", "--adapter", "dcp", "--k", "4", "--d", "32", "--", str(script), "save", *out]) == 0
+    err = capsys.readouterr().err
+    assert "imatcher run: patched 1 model(s) with imatcher_dcp (matcher='imatcher'): learning3d.models.dcp.DCP" in err
+    # the script builds a DCP, the command names RPMNet: nothing is patched, and that is an error
+    assert cli.main(["run", "--adapter", "rpmnet", "--", str(script), "save", *out]) == 3
+    err = capsys.readouterr().err
+    assert "imatcher run: error: the script built no model that imatcher_rpmnet patches" in err
+    assert cli.main(["run", "--adapter", "rpmnet", "--allow-unpatched", "--", str(script), "save", *out]) == 0
+    assert "imatcher run: warning: the script built no model" in capsys.readouterr().err
+
+
+def test_an_upstream_checkpoint_evaluated_under_imatcher_run_is_an_error(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("learning3d")
+    from imatcher_core.plugin import ALLOW_UNTRAINED_ENV
+
+    monkeypatch.delenv(ALLOW_UNTRAINED_ENV, raising=False)
+    import torch
+    from learning3d.models import DCP, DGCNN
+
+    torch.save(DCP(feature_model=DGCNN(emb_dims=32)).state_dict(), tmp_path / "upstream.t7")  # no imatcher keys
+    script = _write(tmp_path, "test_dcp.py", UPSTREAM_THEN_EVAL)
+    ckpt = str(tmp_path / "upstream.t7")
+    assert cli.main(["run", "--adapter", "dcp", "--k", "4", "--d", "32", "--", str(script), ckpt]) == 1
+    captured = capsys.readouterr()
+    assert "MatcherWeightsNotLoadedError: imatcher_dcp: the matcher's weights were neither trained nor loaded" in \
+        captured.err and "test_dcp.py:" in captured.err and "evaluated" not in captured.out
+    assert cli.main(["run", "--adapter", "dcp", "--k", "4", "--d", "32", "--allow-untrained", "--", str(script),
+                     ckpt]) == 0
+    assert "evaluated" in capsys.readouterr().out
+    assert ALLOW_UNTRAINED_ENV not in __import__("os").environ  # restored after the run
+
+
+@pytest.mark.parametrize(("option", "names"), [
+    (["-o", "k=0"], "k=0: k must be"),
+    (["--d", "30"], "feature_dim=30"),
+    (["-o", "feature_dim=4"], "feature_dim=4: feature_dim=4 must be divisible by num_groups"),
+])
+def test_matcher_option_values_are_checked_before_the_script_runs(tmp_path, capsys, option, names):
+    script = _write(tmp_path, "never.py", "print('ran')\n")
+    assert cli.main(["run", "--adapter", "dcp", *option, "--", str(script)]) == 1
+    captured = capsys.readouterr()
+    assert f"imatcher_dcp: invalid matcher option(s) {names}" in captured.err and "ran" not in captured.out
+    assert "Traceback" not in captured.err

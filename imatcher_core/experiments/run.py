@@ -24,10 +24,11 @@ from types import TracebackType
 from typing import Any
 
 from ..plugin.construction import patch_on_construction
+from ..plugin.provenance import ALLOW_UNTRAINED_ENV
 from . import registry
 from .argtypes import int_at_least, key_value
 
-__all__ = ["add_arguments", "patch_options", "run", "run_script"]
+__all__ = ["NOTHING_PATCHED", "add_arguments", "patch_options", "run", "run_script"]
 
 
 def _exit_status(code: Any) -> int:
@@ -106,7 +107,8 @@ def patch_options(k: int | None = None, d: int | None = None, estimator: str | N
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``imatcher run`` options: adapter, matcher and its options, then ``-- SCRIPT [ARGS...]``."""
-    p.usage = "imatcher run --adapter NAME [--matcher M] [--k K] [--d D] [-o KEY=VALUE ...] [--quiet] -- SCRIPT [ARGS]"
+    p.usage = ("imatcher run --adapter NAME [--matcher M] [--k K] [--d D] [-o KEY=VALUE ...] [--quiet] "
+               "[--allow-unpatched] [--allow-untrained] -- SCRIPT [ARGS]")
     p.add_argument("--adapter", required=True, choices=registry.adapter_names(), help="the baseline the script builds")
     p.add_argument("--matcher", default="imatcher", help="imatcher (default), sinkhorn, ... (the adapter's matchers)")
     p.add_argument("--k", type=int_at_least(1), default=None, help="iMatcher graph neighbours k")
@@ -116,12 +118,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--option", type=key_value, action="append", default=[], metavar="KEY=VALUE",
                    help="any other option of the adapter's patch(), e.g. -o preset=tudl -o verify=False")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no line on stderr per patched model")
+    p.add_argument("--allow-unpatched", action="store_true",
+                   help=f"exit with the script's status even when it built no model the adapter patches (default: "
+                        f"{NOTHING_PATCHED}, an error)")  # fmt: skip
+    p.add_argument("--allow-untrained", action="store_true",
+                   help="evaluate the matcher although a checkpoint without its weights was loaded (an upstream "
+                        "checkpoint: the matcher as initialised, to fine-tune it); default: that raises")  # fmt: skip
     p.add_argument("script", help="the script, run as `python SCRIPT ARGS` would run it")
     p.add_argument("script_args", nargs=argparse.REMAINDER, help="the script's own arguments")
 
 
+#: Exit status of ``imatcher run`` when the script ran but built no model the adapter patches.
+NOTHING_PATCHED = 3
+
+
 def run(args: argparse.Namespace) -> int:
-    """Run ``args.script`` with ``args.adapter``'s models patched as they are built; the script's exit status."""
+    """Run ``args.script`` with ``args.adapter``'s models patched as they are built.
+
+    Returns:
+        The script's exit status; :data:`NOTHING_PATCHED` when it succeeded without building a
+        model the adapter patches (unless ``--allow-unpatched``): its numbers are then upstream's
+        own, not the matcher's asked for.
+    """
     adapter = registry.get_adapter(args.adapter)
     options = patch_options(args.k, args.d, args.estimator, args.option)
     if not Path(args.script).is_file():
@@ -130,7 +148,27 @@ def run(args: argparse.Namespace) -> int:
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    with patch_on_construction(adapter, args.matcher, log=None if args.quiet else log, **options):
-        status = run_script(args.script, args.script_args)
+    saved = os.environ.get(ALLOW_UNTRAINED_ENV)
+    if args.allow_untrained:
+        os.environ[ALLOW_UNTRAINED_ENV] = "1"
+    try:
+        with patch_on_construction(adapter, args.matcher, log=None if args.quiet else log, **options) as hook:
+            status = run_script(args.script, args.script_args)
+    finally:
+        if args.allow_untrained:
+            if saved is None:
+                os.environ.pop(ALLOW_UNTRAINED_ENV, None)
+            else:
+                os.environ[ALLOW_UNTRAINED_ENV] = saved
     sys.stdout.flush()
-    return status
+    built = hook.patched_classes
+    if built:
+        counts = {name: built.count(name) for name in dict.fromkeys(built)}
+        shown = ", ".join(f"{name}" + (f" x{n}" if n > 1 else "") for name, n in counts.items())
+        log(f"imatcher run: patched {len(built)} model(s) with {hook.adapter.name} (matcher={args.matcher!r}): {shown}")
+        return status
+    targets = ", ".join(hook.adapter.construction_targets)
+    log(f"imatcher run: {'warning' if args.allow_unpatched else 'error'}: the script built no model that "
+        f"{hook.adapter.name} patches (its targets: {targets}), so nothing ran with matcher={args.matcher!r}; "
+        f"check --adapter{'' if args.allow_unpatched else ' (--allow-unpatched to accept this)'}")
+    return status if args.allow_unpatched or status != 0 else NOTHING_PATCHED

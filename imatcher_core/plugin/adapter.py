@@ -68,6 +68,9 @@ class Adapter:
         construction_targets: the model classes ``imatcher run`` patches as they are built, as
             ``"module:QualName"`` (``"learning3d.models.dcp:DCP"``); their subclasses are patched too
             (:mod:`imatcher_core.plugin.construction`).
+        matcher_options: its options named like :class:`~imatcher_core.matcher.IMatcherConfig` fields
+            (``k``, ``feature_dim``, ...) configure the iMatcher it builds, so ``imatcher run`` checks their
+            values before the script runs (an iMatcher is built from them on the meta device).
     """
 
     tag: str
@@ -78,6 +81,7 @@ class Adapter:
     on_unpatch: Callable[[nn.Module, PatchRecord], None] | None = None
     main_record: int = -1
     construction_targets: tuple[str, ...] = ()
+    matcher_options: bool = False
 
     @property
     def name(self) -> str:

@@ -78,6 +78,27 @@ def parse_target(text: str) -> tuple[str, str]:
     return module, qualname
 
 
+def _check_matcher_values(name: str, options: dict[str, Any]) -> None:
+    """Build an iMatcher from the options that are :class:`IMatcherConfig` fields, on the meta device (no memory).
+
+    ``k=0``, ``k="abc"``, ``feature_dim=30`` then fail before the script runs, with one line naming the option.
+    """
+    import torch
+
+    from ..matcher import IMatcher, IMatcherConfig
+    from .kit import CONFIG_FIELDS
+
+    given = {k: v for k, v in options.items() if k in CONFIG_FIELDS}
+    base = options.get("config")
+    try:
+        config = base.replace(**given) if isinstance(base, IMatcherConfig) else IMatcherConfig(**given)
+        with torch.device("meta"):
+            IMatcher(config)
+    except (TypeError, ValueError) as err:
+        shown = ", ".join(f"{k}={v!r}" for k, v in given.items())
+        raise ValueError(f"{name}: invalid matcher option(s) {shown}: {err}") from None
+
+
 def _resolve_adapter(adapter: Adapter | ModuleType) -> Adapter:
     found = adapter if isinstance(adapter, Adapter) else getattr(adapter, "ADAPTER", None)
     if not isinstance(found, Adapter):
@@ -103,6 +124,8 @@ class ConstructionHook:
         if not self.adapter.construction_targets:
             raise ValueError(f"{self.adapter.name} declares no construction_targets")
         self.adapter.options(None, matcher, **options)  # unknown or bad options fail now, not at the first model
+        if matcher == "imatcher" and self.adapter.matcher_options:
+            _check_matcher_values(self.adapter.name, options)
         self.matcher, self.options, self._log = matcher, dict(options), log
         self._targets = tuple(_Target(*parse_target(t)) for t in self.adapter.construction_targets)
         self._modules = frozenset(t.module for t in self._targets)
@@ -111,6 +134,8 @@ class ConstructionHook:
         self._wrapped: dict[type, tuple[Callable[..., None], Callable[..., None] | None]] = {}  # cls -> (wrapper, own)
         self._subclass_hooks: dict[type, tuple[classmethod, Any]] = {}  # target -> (our hook, its own or None)
         self._patched: list[weakref.ref[nn.Module]] = []
+        #: ``module.Class`` of every model patched, in order (also those no longer alive)
+        self.patched_classes: list[str] = []
         self._finder = _TargetFinder(self)
         self.active = False
 
@@ -255,6 +280,7 @@ class ConstructionHook:
                      f"{cls.__module__}.{cls.__qualname__} just built, matcher={self.matcher!r})")  # fmt: skip
             raise
         self._patched.append(weakref.ref(model))
+        self.patched_classes.append(f"{cls.__module__}.{cls.__qualname__}")
         if self._log is not None:
             shown = "".join(f", {k}={v!r}" for k, v in self.options.items())
             self._log(f"imatcher: patched {cls.__module__}.{cls.__qualname__} with {self.adapter.name}, "

@@ -217,7 +217,7 @@ def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) 
 CONSTRUCTION_TARGETS = ("learning3d.models.dcp:DCP", "model:DCP", "modules.DCP.dcp:DCP")
 
 ADAPTER = Adapter(tag=TAG, matchers=tuple(MATCHERS), detect=detect, options=_options, build=_build, main_record=0,
-                  construction_targets=CONSTRUCTION_TARGETS)
+                  construction_targets=CONSTRUCTION_TARGETS, matcher_options=True)
 
 
 def patch(

@@ -277,7 +277,7 @@ def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None)
 CONSTRUCTION_TARGETS = ("model:GeoTransformer",)
 
 ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build,
-                  construction_targets=CONSTRUCTION_TARGETS)
+                  construction_targets=CONSTRUCTION_TARGETS, matcher_options=True)
 
 
 def patch(

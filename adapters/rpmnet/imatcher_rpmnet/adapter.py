@@ -386,7 +386,8 @@ def _restore_attributes(net: nn.Module, record: PatchRecord) -> None:
 CONSTRUCTION_TARGETS = ("learning3d.models.rpmnet:RPMNet", "models.rpmnet:RPMNet")
 
 ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build,
-                  on_unpatch=_restore_attributes, main_record=-1, construction_targets=CONSTRUCTION_TARGETS)
+                  on_unpatch=_restore_attributes, main_record=-1, construction_targets=CONSTRUCTION_TARGETS,
+                  matcher_options=True)
 
 
 def patch(
