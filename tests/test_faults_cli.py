@@ -77,3 +77,27 @@ def test_runtime_error_is_one_line_without_traceback(tmp_path, capsys, monkeypat
     monkeypatch.setenv("IMATCHER_DEBUG", "1")
     with pytest.raises(Exception, match="missing"):
         main(argv)
+
+
+@pytest.mark.parametrize("argv", [["compare", "--seeds", "0", str(2**64)], ["train", "--seed", str(2**32)]])
+def test_seeds_beyond_what_the_generators_take_are_a_parser_error(argv, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([*argv, "--out", str(tmp_path / "out")])
+    assert exit_.value.code == 2 and "must be an integer <= 4294967295" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_seeds_are_range_checked_in_python_too():
+    from imatcher_core.experiments.compare import compare
+    from imatcher_core.experiments.config import TrainConfig
+
+    with pytest.raises(ValueError, match=r"seeds must be a non-empty list of integers in \[0, 4294967295\]"):
+        compare(TrainConfig(), seeds=[2**64])
+
+
+def test_each_adapter_trains_on_its_own_benchmark_by_default():
+    from imatcher_core.experiments.config import TrainConfig, data_spec_for
+
+    assert data_spec_for(TrainConfig(adapter="logdesc", preset="mvp")) == "synthetic-mvp"
+    assert data_spec_for(TrainConfig(adapter="dcp")) == "synthetic-tudl"
+    assert data_spec_for(TrainConfig(adapter="logdesc", preset="mvp", data="tudl:/x")) == "tudl:/x"

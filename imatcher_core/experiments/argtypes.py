@@ -12,7 +12,11 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["float_in", "int_at_least", "int_list_at_least", "key_value"]
+__all__ = ["MAX_SEED", "float_in", "int_at_least", "int_list_at_least", "key_value", "seed_value"]
+
+#: The largest training seed: numpy's legacy global stream takes seeds below 2**32, and every seed of a
+#: run feeds it (``seed_everything``).
+MAX_SEED = 2**32 - 1
 
 
 def int_at_least(low: int) -> Callable[[str], int]:
@@ -29,6 +33,17 @@ def int_at_least(low: int) -> Callable[[str], int]:
 
     parse.__name__ = f"integer >= {low}"
     return parse
+
+
+def seed_value(text: str) -> int:
+    """A training seed: an integer in ``[0, MAX_SEED]``."""
+    value = int_at_least(0)(text)
+    if value > MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be an integer <= {MAX_SEED} (2**32 - 1), got {value}")
+    return value
+
+
+seed_value.__name__ = "seed"
 
 
 def int_list_at_least(low: int) -> Callable[[str], list[int]]:

@@ -63,11 +63,19 @@ from typing import Any
 import torch
 
 from ..plugin.layer import SELECTIONS
-from .argtypes import float_in, int_at_least
+from .argtypes import MAX_SEED, float_in, int_at_least, seed_value
 from .breakdown import breakdown_markdown, breakdown_record
 from .build import build_patched_model
 from .checkpoint import CheckpointError, load_checkpoint
-from .config import MODEL_DEFINING, TrainConfig, config_differences, data_options_for, load_adapter, size_presets
+from .config import (
+    MODEL_DEFINING,
+    TrainConfig,
+    config_differences,
+    data_options_for,
+    data_spec_for,
+    load_adapter,
+    size_presets,
+)
 from .datasets import resolve_data
 from .evaluate import EvalResult, evaluate
 from .loop import train
@@ -186,8 +194,8 @@ def _check_seeds(seeds: list[int] | tuple[int, ...] | None, default: int) -> lis
     if seeds is None:
         return [int(default)]
     seeds = list(seeds)
-    if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds):
-        raise ValueError(f"seeds must be a non-empty list of integers >= 0, got {seeds!r}")
+    if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= MAX_SEED for s in seeds):
+        raise ValueError(f"seeds must be a non-empty list of integers in [0, {MAX_SEED}], got {seeds!r}")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must not repeat, got {seeds!r}")
     return seeds
@@ -395,7 +403,7 @@ def _compare_seed(
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = Path(out_dir or f"runs/compare-{base.adapter}-{stamp}")
     (out / "plots").mkdir(parents=True, exist_ok=True)
-    bundle = resolve_data(base.data, data_options_for(base), seed=base.seed, cache_dir=base.cache_dir)
+    bundle = resolve_data(data_spec_for(base), data_options_for(base), seed=base.seed, cache_dir=base.cache_dir)
     print(f"[compare] {base.adapter}: data {bundle.spec} ({len(bundle.train)} train / {len(bundle.test)} test pairs)"
           f" -> {out}", flush=True)  # fmt: skip
 
@@ -496,7 +504,7 @@ def _compare_seed(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``imatcher compare`` (those of ``train`` but the matcher's)."""
     p.add_argument("--ablation", action="store_true", help="run the paper's ablation rows (a)-(e) of the iMatcher")
-    p.add_argument("--seeds", type=int_at_least(0), nargs="+", default=None, metavar="SEED",
+    p.add_argument("--seeds", type=seed_value, nargs="+", default=None, metavar="SEED",
                    help="several training seeds: one A/B per seed in <out>/seed-<s>/, mean ± std and paired CIs over "
                    "seeds and pairs at the top (overrides --seed; one seed keeps the single-seed layout)")
     p.add_argument("--out", default=None, help="output folder (default runs/compare-<adapter>-<time>)")

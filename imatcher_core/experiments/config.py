@@ -31,6 +31,7 @@ __all__ = [
     "comparable",
     "config_differences",
     "data_options_for",
+    "data_spec_for",
     "load_adapter",
     "matcher_options",
     "resolve_hparams",
@@ -46,7 +47,7 @@ class TrainConfig:
     matcher: str = "imatcher"  # "imatcher", "sinkhorn" (or "softmax": DCP's own head)
     preset: str = "tudl"  # the adapter's PRESETS key (paper table row; LoGDesc: "mvp")
     init_checkpoint: str | None = None  # backbone weights loaded (strict=False) before training starts
-    data: str | None = None  # tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp (None: synthetic-tudl)
+    data: str | None = None  # tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp (None: the preset's built-in set)
     data_options: DataOptions = field(default_factory=DataOptions)
     epochs: int | None = None  # preset: TUD-L DCP 20, RPMNet 30
     batch_size: int | None = None  # per process; preset: 16
@@ -184,6 +185,8 @@ def check_ranges(cfg: TrainConfig, hp: dict[str, Any]) -> None:
     for name, value in positive.items():
         if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or not 0 <= cfg.seed <= 2**32 - 1:
+        raise ValueError(f"seed must be an integer in [0, 2**32 - 1], got {cfg.seed!r}")
     if int(cfg.num_workers) != cfg.num_workers or cfg.num_workers < 0:
         raise ValueError(f"num_workers must be an integer >= 0, got {cfg.num_workers!r}")
     checks = [("lr", hp["lr"], 0.0, False),
@@ -230,6 +233,18 @@ def resolve_hparams(cfg: TrainConfig, adapter: ModuleType) -> dict[str, Any]:
     }
     check_ranges(cfg, hp)
     return hp
+
+
+def data_spec_for(cfg: TrainConfig) -> str:
+    """``cfg.data``, or when it is None the built-in set of the adapter preset's benchmark (``AdapterPreset.data``).
+
+    LoGDesc's MVP-RG preset trains on ``synthetic-mvp`` then, not on TUD-L-style data with MVP-RG's radius.
+    """
+    if cfg.data is not None:
+        return cfg.data
+    presets = getattr(load_adapter(cfg.adapter), "PRESETS", {})
+    preset = presets.get(cfg.preset) or next(iter(presets.values()), None)
+    return str(getattr(preset, "data", "synthetic-tudl"))
 
 
 def data_options_for(cfg: TrainConfig) -> DataOptions:

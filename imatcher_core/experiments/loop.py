@@ -53,6 +53,7 @@ from .config import (
     TrainResult,
     config_differences,
     data_options_for,
+    data_spec_for,
     load_adapter,
     resolve_hparams,
 )
@@ -224,7 +225,7 @@ def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | Non
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
     cfg_dict = cfg.to_dict()
-    bundle = data or resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
+    bundle = data or resolve_data(data_spec_for(cfg), data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
     if hp["gap_threshold"] is None:  # the data's default radius (point density), see .data_stats
         from .data_stats import default_match_radius
 

@@ -15,7 +15,7 @@ import time
 from ..matcher.config import SCORE_SCALES
 from ..plugin.layer import DUSTBINS, GT_MATCHES
 from . import registry
-from .argtypes import float_in, int_at_least
+from .argtypes import float_in, int_at_least, seed_value
 from .config import TrainConfig, load_adapter, size_presets
 from .datasets import DataOptions
 from .distributed import cleanup_distributed
@@ -30,7 +30,8 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     """The data options of ``imatcher train`` / ``compare`` (the ``data`` group)."""
     g = p.add_argument_group("data")
     g.add_argument("--data", default=None,
-                   help="tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp (default: synthetic-tudl)")
+                   help="tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp (default: the adapter's built-in set: "
+                        "synthetic-tudl, LoGDesc synthetic-mvp)")
     g.add_argument("--cache-dir", default=None, help="where synthetic sets are generated (default ~/.cache/imatcher)")
     g.add_argument("--num-src", type=_POS, default=None, help="source points per pair (TUD-L default 512)")
     g.add_argument("--num-tgt", type=_POS, default=None, help="target points per pair (TUD-L default 1024)")
@@ -94,7 +95,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--matcher-d", type=_POS, default=None, help="iMatcher feature_dim d")
     g.add_argument("--matcher-k", type=_POS, default=None, help="iMatcher graph neighbours k")
     g.add_argument("--emb-dims", type=_POS, default=None, help="backbone width (DCP)")
-    g.add_argument("--seed", type=int_at_least(0), default=0)
+    g.add_argument("--seed", type=seed_value, default=0)
     g.add_argument("--score-scale", choices=SCORE_SCALES, default=None,
                    help="iMatcher S_hat scaling: none (the paper, default) or sqrt_d (ours: / sqrt(d))")
     g.add_argument("--device", default="auto")

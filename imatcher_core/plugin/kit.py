@@ -48,6 +48,7 @@ class AdapterPreset:
     emb_dims: int = 512  # backbone width used by build_model
     train_iterations: int | None = None  # RPMNet: iterations in training (2), None for DCP
     eval_iterations: int | None = None  # RPMNet: iterations in evaluation (5), None for DCP
+    data: str = "synthetic-tudl"  # the built-in set of this benchmark, the runner's data when none is given
 
 
 def training_api() -> list[str]:

@@ -73,7 +73,7 @@ DEFAULT_ESTIMATORS = {"imatcher": "mutual_top1", "sinkhorn": "native"}
 #: points on MVP-RG's unit-sphere objects. ``emb_dims``: LoGDesc's ``descriptor_dim``.
 PRESETS: dict[str, AdapterPreset] = {
     "mvp": AdapterPreset(name="mvp", matcher=IMatcherConfig(feature_dim=256, k=12), epochs=200, batch_size=1,
-                         lr=1e-4, match_threshold=0.05, emb_dims=132),
+                         lr=1e-4, match_threshold=0.05, emb_dims=132, data="synthetic-mvp"),
 }
 
 #: The size presets of ``imatcher train/compare --size NAME`` (``--quick`` is ``--size quick``): TrainConfig
