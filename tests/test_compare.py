@@ -135,12 +135,24 @@ def test_compare_end_to_end(tmp_path):
     assert all(r["settings"]["estimator"] == "mutual_top1" for r in record["results"])
     assert "| Pose from |" in table and "pose estimators (--estimator default)" in table
 
-    # re-running in the same folder reuses the finished trainings
-    again = compare(base, out_dir=out, eval_batch_size=2)
+    # re-running in the same folder refuses to replace its tables; with overwrite it reuses the finished trainings
+    # and moves the old tables aside; --load-dir of the folder itself re-tabulates it without overwrite
+    from imatcher_core.experiments.folders import OutputExistsError
+
+    with pytest.raises(OutputExistsError, match="--overwrite"):
+        compare(base, out_dir=out, eval_batch_size=2)
+    assert json.loads((out / "results.json").read_text())["results"] == record["results"]
+    again = compare(base, out_dir=out, eval_batch_size=2, overwrite=True)
     assert [r.summary["RRE"] for r in again.results] == [r.summary["RRE"] for r in res.results]
+    assert [p.name for p in out.glob("previous-*/*")] and all((p / "results.json").exists()
+                                                              for p in out.glob("previous-*"))  # fmt: skip
+    retab = compare(base, out_dir=out, load_dir=out, eval_batch_size=2)
+    assert [r.summary["RRE"] for r in retab.results] == [r.summary["RRE"] for r in res.results]
+    assert [r["source"] for r in retab.record["runs"]] == [str(out / "train" / v / "model.pt")
+                                                           for v in ("sinkhorn", "imatcher")]  # fmt: skip
 
     # --estimator native: both arms under DCP's soft solve, trainings reused
-    native = compare(replace(base, estimator="native"), out_dir=out, eval_batch_size=2)
+    native = compare(replace(base, estimator="native"), out_dir=out, eval_batch_size=2, overwrite=True)
     record = json.loads((out / "results.json").read_text())
     assert [r["estimator"] for r in record["runs"]] == ["native", "native"]
     assert all(r["source"] != "trained" for r in record["runs"])

@@ -241,8 +241,19 @@ def test_two_seeds_end_to_end(tmp_path):
     assert sorted(per_object) == ["1", "2", "3", "4"] and all(v["seeds"] == 2 for v in per_object.values())
     assert len(res.results) == 4 and set(res.per_seed) == {0, 3}
 
-    # a re-run in the same folder reuses every seed's trainings (resume per seed)
-    again = compare(base, seeds=[0, 3], out_dir=out, size="quick", plots=False)
+    # a single-seed compare never writes into the multi-seed folder (its pooled tables stay); a re-run there needs
+    # overwrite (the old tables are moved aside) and reuses every seed's trainings (resume per seed)
+    from imatcher_core.experiments.folders import OutputExistsError
+
+    pooled = (out / "results.json").read_text()
+    for extra in ({}, {"overwrite": True}, {"load_dir": out}):
+        with pytest.raises(OutputExistsError, match="several seeds"):
+            compare(base, seeds=[0], out_dir=out, size="quick", plots=False, **extra)
+    with pytest.raises(OutputExistsError, match="--overwrite"):
+        compare(base, seeds=[0, 3], out_dir=out, size="quick", plots=False)
+    assert (out / "results.json").read_text() == pooled
+    again = compare(base, seeds=[0, 3], out_dir=out, size="quick", plots=False, overwrite=True)
+    assert len(list(out.glob("previous-*/results.json"))) == 1
     sources = [run["source"] for s in ("0", "3") for run in again.record["per_seed"][s]["runs"]]
     assert all(src.startswith("reused") for src in sources)
     assert [r.summary["RRE"] for r in again.results] == [r.summary["RRE"] for r in res.results]

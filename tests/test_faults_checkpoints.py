@@ -101,9 +101,12 @@ def _copy(stopped_run, tmp_path):
 
 
 def _edit(path, fn) -> None:
+    """Edit a checkpoint's entries, its digest written anew (the defect is in the content, not the bytes)."""
+    from imatcher_core.experiments.checkpoint import with_digest
+
     ckpt = torch.load(path, weights_only=True)
     fn(ckpt)
-    torch.save(ckpt, path)
+    torch.save(with_digest(ckpt), path)
 
 
 @pytest.mark.parametrize("case", ["truncated", "zero-length", "random bytes", "no optimizer", "no scheduler",
@@ -139,3 +142,19 @@ def test_resume_from_a_good_checkpoint_still_finishes(stopped_run, tmp_path):
     out, cache = _copy(stopped_run, tmp_path)
     result = train(tiny(cache, out, resume=True))
     assert result.finished and [r["epoch"] for r in result.history] == [1, 2] and (out / "model.pt").exists()
+
+
+def test_resume_from_a_checkpoint_with_flipped_bytes_refuses_naming_the_file(stopped_run, tmp_path):
+    from imatcher_core.experiments.train import train
+
+    out, cache = _copy(stopped_run, tmp_path)
+    path = out / "checkpoints" / "last.pt"
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 64] = bytes(b ^ 0xFF for b in data[mid:mid + 64])
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError) as err:
+        train(tiny(cache, out, resume=True))
+    text = str(err.value)
+    assert text.startswith(f"checkpoint {path} is corrupted: its content does not match the digest written with it")
+    assert "start afresh" in text and "NaN" not in text

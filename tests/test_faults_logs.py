@@ -100,8 +100,16 @@ def test_resume_of_a_finished_run_with_a_damaged_log(tmp_path):
         again = train(tiny(cache, out, epochs=3, resume=True))
     assert [r["epoch"] for r in again.history] == [1, 3]  # epoch 3 is not lost
     assert log.read_text().splitlines() == [lines[0], lines[2]]
-    # a fresh run in the same folder moves the old log aside instead of deleting it
-    with pytest.warns(UserWarning, match="moved to"):
+    # a fresh run in the same folder refuses to replace the finished one; with overwrite it moves the run's files
+    # (the log included) aside instead of deleting them
+    from imatcher_core.experiments.folders import OutputExistsError
+
+    with pytest.raises(OutputExistsError, match="--resume to continue it, --overwrite"):
         train(tiny(cache, out, epochs=1))
-    previous = list(out.glob("metrics.jsonl.previous-*"))
+    assert log.read_text().splitlines() == [lines[0], lines[2]]
+    with pytest.warns(UserWarning, match="moved to"):
+        train(tiny(cache, out, epochs=1), overwrite=True)
+    previous = list(out.glob("previous-*/metrics.jsonl"))
     assert len(previous) == 1 and previous[0].read_text().splitlines() == [lines[0], lines[2]]
+    assert {p.name for p in previous[0].parent.iterdir()} == {"model.pt", "checkpoints", "config.json",
+                                                               "metrics.jsonl"}  # fmt: skip

@@ -417,8 +417,9 @@ def plot_rows(rows: list[BenchRow], path: str) -> str:
         ax.set_xlabel("points per cloud (M = N)")
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside right upper", fontsize=8)
-    fig.savefig(path, dpi=120)
-    return path
+    from .report import save_figure
+
+    return save_figure(fig, path, dpi=120)
 
 
 def add_environment_arguments(parser: argparse.ArgumentParser) -> None:
@@ -494,9 +495,9 @@ def run(args: argparse.Namespace) -> int:
     )
     print(format_table(rows))
     if args.jsonl:
-        with open(args.jsonl, "w") as fh:
-            for r in rows:
-                fh.write(json.dumps(asdict(r)) + "\n")
+        from .atomic import atomic_write_text
+
+        atomic_write_text(args.jsonl, "".join(json.dumps(asdict(r)) + "\n" for r in rows))
     if args.plot:
         print(f"plot: {plot_rows(rows, args.plot)}")
     return 0

@@ -9,7 +9,9 @@ class), so :func:`load_checkpoint` can always use ``torch.load(..., weights_only
 * ``rng``: the torch (CPU and every CUDA device), numpy and python ``random`` generator states,
   encoded as tensors and lists (:func:`capture_rng_state` / :func:`restore_rng_state`); a
   distributed run stores one such state per rank under ``rng_per_rank``;
-* ``config``: the training configuration as a JSON-compatible dict, plus any ``extra`` entries.
+* ``config``: the training configuration as a JSON-compatible dict, plus any ``extra`` entries;
+* ``sha256``: the SHA-256 of everything else (:func:`payload_digest`: every tensor's dtype, shape and
+  bytes, every key and plain value), checked by :func:`load_checkpoint`.
 
 Saving writes a temporary file next to the target (``.<name>.<random>.tmp``), flushes and fsyncs
 it, then ``os.replace``-s it over the target: a crash or an exception while saving leaves the
@@ -19,22 +21,24 @@ killed while saving leaves its temporary file behind; :func:`remove_stale_tempor
 them (the trainer calls it when a run starts).
 
 Loading: a file that is not a readable checkpoint (empty, truncated, random bytes, another
-format) raises :class:`CheckpointError` naming the file and what to do.
+format), or whose content does not match its digest (flipped bytes: a damaged disk or copy), raises
+:class:`CheckpointError` naming the file and what to do. Files of format 1 (no digest) still load.
 """
 
 from __future__ import annotations
 
-import errno
+import hashlib
 import os
 import pickle
 import random
 import re
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from .atomic import FileWriteError, atomic_write, is_no_space
 
 __all__ = [
     "CheckpointError",
@@ -42,13 +46,18 @@ __all__ = [
     "atomic_torch_save",
     "capture_rng_state",
     "load_checkpoint",
+    "payload_digest",
     "remove_stale_temporaries",
     "restore_rng_state",
     "save_checkpoint",
     "state_fingerprint",
+    "with_digest",
 ]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: a SHA-256 digest of the content (``sha256``); 1 had none (still loads)
+
+#: The entry holding the SHA-256 of everything else in the file (:func:`payload_digest`).
+DIGEST_KEY = "sha256"
 
 #: What to do about an unreadable checkpoint, appended to :class:`CheckpointError` messages.
 ADVICE = "use another checkpoint, or start afresh (without --resume / resume=False, or with a new output folder)"
@@ -62,16 +71,11 @@ class _CheckpointUnpicklingError(CheckpointError, pickle.UnpicklingError):
     """A :class:`CheckpointError` whose cause is an unpickling failure (``weights_only`` refusal, random bytes)."""
 
 
-class CheckpointWriteError(OSError):
+class CheckpointWriteError(FileWriteError):
     """A checkpoint (or final model) that could not be written; the previous file at that path is intact."""
 
 
-def _is_no_space(err: BaseException) -> bool:
-    """True for the errors a full disk gives: ``OSError(ENOSPC)``, or torch's zip writer ``unexpected pos``."""
-    if isinstance(err, OSError) and err.errno in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
-        return True
-    text = str(err)
-    return isinstance(err, RuntimeError) and ("unexpected pos" in text or "No space left" in text)
+_is_no_space = is_no_space  # the name from before :mod:`.atomic`
 
 
 def remove_stale_temporaries(path: str | os.PathLike[str]) -> list[Path]:
@@ -100,7 +104,8 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
     """``torch.save(obj, path)`` through a temporary file and ``os.replace`` (atomic on POSIX).
 
     The temporary file lives in the target's folder (same file system, so the rename is atomic) and
-    is removed when anything fails; the previous file at ``path``, if any, is then untouched.
+    is removed when anything fails; the previous file at ``path``, if any, is then untouched
+    (:func:`.atomic.atomic_write`).
 
     Returns:
         The path written.
@@ -109,37 +114,7 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
         CheckpointWriteError: the file could not be written (``could not write <path>: no space
             left on the device`` for a full disk); the previous file at ``path`` is intact.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(obj, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp_name, path)
-    except BaseException as err:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        if _is_no_space(err):
-            raise CheckpointWriteError(errno.ENOSPC, f"could not write {path}: no space left on the device "
-                                       "(the previous file there, if any, is intact)") from err  # fmt: skip
-        if isinstance(err, OSError):
-            raise CheckpointWriteError(err.errno, f"could not write {path}: {err.strerror or err}") from err
-        raise
-    try:  # make the rename itself durable; not available everywhere (e.g. Windows)
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return path
-    try:
-        os.fsync(dir_fd)
-    except OSError:
-        pass
-    finally:
-        os.close(dir_fd)
-    return path
+    return atomic_write(path, lambda fh: torch.save(obj, fh), error_cls=CheckpointWriteError)
 
 
 def capture_rng_state() -> dict[str, Any]:
@@ -176,6 +151,50 @@ def restore_rng_state(state: dict[str, Any]) -> None:
         n = min(len(cuda), torch.cuda.device_count())
         for i in range(n):
             torch.cuda.set_rng_state(cuda[i].to("cpu", torch.uint8), i)
+
+
+def _feed(h: Any, obj: Any) -> None:
+    """Add ``obj`` (tensors, dicts, lists, tuples and plain values, recursively) to the hash ``h``, unambiguously."""
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().to("cpu").contiguous()
+        h.update(f"T{t.dtype}{tuple(t.shape)};".encode())
+        if t.numel():
+            h.update(t.reshape(-1).view(torch.uint8).numpy().data)
+    elif isinstance(obj, dict):
+        h.update(f"{{{len(obj)};".encode())
+        for key in sorted(obj, key=lambda k: (type(k).__name__, repr(k))):
+            _feed(h, key)
+            _feed(h, obj[key])
+    elif isinstance(obj, (list, tuple)):
+        h.update(f"[{len(obj)};".encode())
+        for item in obj:
+            _feed(h, item)
+    elif isinstance(obj, str):
+        data = obj.encode("utf-8", "surrogatepass")
+        h.update(f"s{len(data)};".encode() + data)
+    elif isinstance(obj, bool) or obj is None:
+        h.update(f"c{obj};".encode())
+    elif isinstance(obj, int):
+        h.update(f"i{obj};".encode())
+    elif isinstance(obj, float):
+        h.update(f"f{obj.hex()};".encode())
+    else:  # torch.dtype, torch.Size, ...: their text
+        h.update(f"o{type(obj).__name__}:{obj!r};".encode())
+
+
+def payload_digest(obj: dict[str, Any]) -> str:
+    """The SHA-256 (hex) of a checkpoint's content, its ``sha256`` entry left out.
+
+    Independent of the device the tensors are on and of the order of dict keys.
+    """
+    h = hashlib.sha256()
+    _feed(h, {k: v for k, v in obj.items() if k != DIGEST_KEY})
+    return h.hexdigest()
+
+
+def with_digest(obj: dict[str, Any]) -> dict[str, Any]:
+    """``obj`` plus its :func:`payload_digest` under ``sha256`` (what :func:`load_checkpoint` verifies)."""
+    return {**{k: v for k, v in obj.items() if k != DIGEST_KEY}, DIGEST_KEY: payload_digest(obj)}
 
 
 def save_checkpoint(
@@ -224,16 +243,21 @@ def save_checkpoint(
         ckpt["rng_per_rank"] = list(rng_per_rank)
     if extra:
         ckpt["extra"] = dict(extra)
-    return atomic_torch_save(ckpt, path)
+    return atomic_torch_save(with_digest(ckpt), path)
 
 
 def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device | None = "cpu") -> dict[str, Any]:
-    """Load a checkpoint written by :func:`save_checkpoint` with ``weights_only=True``.
+    """Load a checkpoint written by :func:`save_checkpoint` with ``weights_only=True``, its digest verified.
+
+    Returns:
+        The checkpoint's entries (without ``sha256``). A file written without a digest (format 1)
+        loads unchecked.
 
     Raises:
         FileNotFoundError: no file at ``path``.
-        CheckpointError: (a ``ValueError``) the file is empty, truncated, not a torch file, or not a
-            checkpoint of this format; the message names the file and says what to do.
+        CheckpointError: (a ``ValueError``) the file is empty, truncated, not a torch file, not a
+            checkpoint of this format, or its content does not match the digest written with it; the
+            message names the file and says what to do.
     """
     path = Path(path)
     if not path.is_file():
@@ -251,6 +275,10 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
                   f"{ADVICE}") from err  # fmt: skip
     if not isinstance(ckpt, dict) or "model" not in ckpt:
         raise CheckpointError(f"{path} is not an imatcher checkpoint (expected a dict with a 'model' entry): {ADVICE}")
+    stored = ckpt.pop(DIGEST_KEY, None)
+    if stored is not None and stored != payload_digest(ckpt):
+        raise CheckpointError(f"checkpoint {path} is corrupted: its content does not match the digest written with "
+                              f"it (damaged on disk or in a copy): {ADVICE}")  # fmt: skip
     return ckpt
 
 
@@ -259,8 +287,6 @@ def state_fingerprint(state: dict[str, torch.Tensor], prefix: str = "") -> str:
 
     Used to show that two models start from the same weights (key order does not matter).
     """
-    import hashlib
-
     h = hashlib.sha256()
     for key in sorted(k for k in state if k.startswith(prefix)):
         t = state[key].detach().to("cpu").contiguous()

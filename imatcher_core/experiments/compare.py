@@ -46,7 +46,14 @@ result's per-pair ``labels``).
 Outputs (``--out``, default ``runs/compare-<adapter>-<time>/``): ``table.md``, ``results.json``
 (every number, per-pair values and the exact configuration of each variant), ``plots/`` (IR vs.
 number of correspondences, cumulative error curves, one registration picture per method) and
-``train/<variant>/`` (each training run's logs and checkpoints).
+``train/<variant>/`` (each training run's logs and checkpoints). Every file is written atomically
+(:mod:`.atomic`; a full disk leaves the previous file intact and the error names the file).
+
+One compare writes a folder at a time (:func:`~.folders.folder_lock`; a multi-seed compare holds the
+top folder and each ``seed-<s>/`` in turn). A folder holding a finished ``table.md`` / ``results.json``
+is not tabulated again unless ``--overwrite`` (or ``--load-dir`` is that same folder: re-tabulating
+its trainings); the old tables and plots are then moved to ``previous-<time>/``, and finished
+trainings are reused. A single-seed compare never writes into a multi-seed folder.
 """
 
 from __future__ import annotations
@@ -63,12 +70,14 @@ import torch
 
 from ..plugin.layer import SELECTIONS
 from .argtypes import float_in, int_at_least
+from .atomic import atomic_write_json, atomic_write_text
 from .breakdown import breakdown_markdown, breakdown_record
 from .build import build_patched_model
 from .checkpoint import load_checkpoint
 from .config import TrainConfig, data_options_for, load_adapter, size_presets
 from .datasets import resolve_data
 from .evaluate import EvalResult, evaluate
+from .folders import OutputExistsError, folder_lock, move_aside
 from .loop import train
 from .report import (
     PAIRED,
@@ -172,6 +181,7 @@ def compare(
     plots: bool = True,
     selection: str = "S",
     budget_ranking: str | None = None,
+    overwrite: bool = False,
 ) -> CompareResult:
     """Train (or load) and evaluate every variant of :func:`variants`; write table, JSON and plots.
 
@@ -197,27 +207,80 @@ def compare(
             unless it is ``"balanced"``.
         budget_ranking: ``evaluate(budget_ranking=...)`` of the iMatcher variants (None: as ``selection``),
             of every variant when ``"balanced"``.
+        overwrite: tabulate afresh in a folder holding a finished ``table.md`` / ``results.json``: they
+            and ``plots/`` are moved to ``<out>/previous-<time>/`` (finished trainings are reused). Not
+            needed when ``load_dir`` is ``out_dir`` itself (re-tabulating its trainings).
+
+    Raises:
+        FolderInUseError: another run writes the output folder.
+        OutputExistsError: the folder holds finished tables (without ``overwrite``), or a single-seed
+            compare was pointed at a multi-seed folder.
     """
     size = _check_size(size, quick)
     seeds = _check_seeds(seeds, base.seed)
+    out = Path(out_dir or f"runs/compare-{base.adapter}-{time.strftime('%Y%m%d-%H%M%S')}")
     if len(seeds) == 1:  # a multi-seed load_dir serves its seed-<s>/ here too
         if load_dir is not None and (Path(load_dir) / f"seed-{seeds[0]}").is_dir():
             load_dir = Path(load_dir) / f"seed-{seeds[0]}"
-        return _compare_seed(replace(base, seed=seeds[0]), ablation=ablation, out_dir=out_dir, load_dir=load_dir,
-                             eval_batch_size=eval_batch_size, ir_threshold=ir_threshold, size=size,
-                             plots=plots, selection=selection, budget_ranking=budget_ranking)  # fmt: skip
+        with folder_lock(out, "imatcher compare"):
+            _check_out(out, overwrite=overwrite, load_dir=load_dir, seeds=seeds)
+            return _compare_seed(replace(base, seed=seeds[0]), ablation=ablation, out_dir=out, load_dir=load_dir,
+                                 eval_batch_size=eval_batch_size, ir_threshold=ir_threshold, size=size,
+                                 plots=plots, selection=selection, budget_ranking=budget_ranking,
+                                 overwrite=overwrite)  # fmt: skip
     t0 = time.time()
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    out = Path(out_dir or f"runs/compare-{base.adapter}-{stamp}")
-    (out / "plots").mkdir(parents=True, exist_ok=True)
-    per_seed: dict[int, CompareResult] = {}
-    for s in seeds:
-        print(f"[compare] seed {s} ({seeds.index(s) + 1} of {len(seeds)})", flush=True)
-        per_seed[s] = _compare_seed(replace(base, seed=s), ablation=ablation, out_dir=out / f"seed-{s}",
-                                    load_dir=_seed_load_dir(load_dir, s), eval_batch_size=eval_batch_size,
-                                    ir_threshold=ir_threshold, size=size, plots=plots, selection=selection,
-                                    budget_ranking=budget_ranking)  # fmt: skip
-    return _pool_seeds(base, per_seed, out, ablation, size, time.time() - t0, plots)
+    with folder_lock(out, "imatcher compare"):
+        seed_loads = {s: _seed_load_dir(load_dir, s) for s in seeds}  # before the tables are moved aside
+        _check_out(out, overwrite=overwrite, load_dir=load_dir, seeds=seeds)
+        (out / "plots").mkdir(parents=True, exist_ok=True)
+        per_seed: dict[int, CompareResult] = {}
+        for s in seeds:
+            print(f"[compare] seed {s} ({seeds.index(s) + 1} of {len(seeds)})", flush=True)
+            with folder_lock(out / f"seed-{s}", "imatcher compare"):  # this run's own: its tables are re-made
+                _check_out(out / f"seed-{s}", overwrite=True, load_dir=seed_loads[s], seeds=[s])
+                per_seed[s] = _compare_seed(replace(base, seed=s), ablation=ablation, out_dir=out / f"seed-{s}",
+                                            load_dir=seed_loads[s], eval_batch_size=eval_batch_size,
+                                            ir_threshold=ir_threshold, size=size, plots=plots, selection=selection,
+                                            budget_ranking=budget_ranking, overwrite=overwrite)  # fmt: skip
+        return _pool_seeds(base, per_seed, out, ablation, size, time.time() - t0, plots)
+
+
+#: The finished outputs of a compare folder, moved aside together when it is tabulated again.
+RESULT_FILES = ["table.md", "results.json", "plots"]
+
+
+def _is_multi_seed(out: Path) -> bool:
+    """Whether ``out`` is (or is becoming) the folder of a multi-seed compare."""
+    if any(out.glob("seed-*/results.json")) or any(out.glob("seed-*/train")):
+        return True
+    try:
+        return "seeds" in json.loads((out / "results.json").read_text())
+    except (OSError, ValueError, TypeError):
+        return False
+
+
+def _check_out(out: Path, *, overwrite: bool, load_dir: str | Path | None, seeds: list[int]) -> None:
+    """Before a compare writes ``out``: refuse to replace finished tables, or move them aside.
+
+    Raises:
+        OutputExistsError: ``out`` holds a finished ``table.md`` / ``results.json`` and neither
+            ``overwrite`` nor ``load_dir`` is ``out``; or one seed is asked into a multi-seed folder.
+    """
+    if len(seeds) == 1 and _is_multi_seed(out):
+        raise OutputExistsError(
+            f"{out} is the folder of a compare of several seeds (seed-<s>/ and the pooled table.md / results.json); "
+            f"a single-seed compare there would replace its pooled tables: use --out {out / f'seed-{seeds[0]}'} "
+            "(that seed's own folder) or a new --out")  # fmt: skip
+    found = [name for name in RESULT_FILES[:2] if (out / name).exists()]
+    if not found:
+        return
+    same = load_dir is not None and Path(load_dir).resolve() == out.resolve()
+    if not (overwrite or same):
+        raise OutputExistsError(
+            f"{out} holds the finished results of an earlier compare ({', '.join(found)}): use --overwrite to "
+            f"tabulate afresh (they and plots/ are moved to {out}/previous-<time>/; finished trainings are reused), "
+            f"--load-dir {out} to re-tabulate its trainings, or a new --out")  # fmt: skip
+    move_aside(out, RESULT_FILES, "an earlier compare")
 
 
 def _header(base: TrainConfig, adapter: Any, data: dict[str, Any], results: list[EvalResult],
@@ -279,7 +342,8 @@ def _pool_seeds(base: TrainConfig, per_seed: dict[int, CompareResult], out: Path
     paired = seed_paired_table(groups, baseline="Sinkhorn")
     breakdown = breakdown_record(groups, baseline="Sinkhorn")
     header = _header(base, load_adapter(base.adapter), first.record["data"], first.results, runs, size, seeds, wall)
-    (out / "table.md").write_text(
+    atomic_write_text(
+        out / "table.md",
         header + f"Mean ± std over {len(seeds)} seeds (each seed's tables: `seed-<s>/table.md`):\n\n" + table
         + f"\nPaired differences on the same test pairs, pooled over seeds and pairs ({len(seeds)} seeds):\n\n"
         + paired + _breakdown_section(breakdown, len(seeds))
@@ -315,7 +379,7 @@ def _pool_seeds(base: TrainConfig, per_seed: dict[int, CompareResult], out: Path
         "wall_time_s": round(wall, 2),
         "environment": _environment(),
     }  # fmt: skip
-    (out / "results.json").write_text(json.dumps(record, indent=1))
+    atomic_write_json(out / "results.json", record)
     results = [r for g in groups for r in g]
     return CompareResult(out, table, results, record, wall, per_seed=dict(per_seed))
 
@@ -332,8 +396,9 @@ def _compare_seed(
     plots: bool = True,
     selection: str = "S",
     budget_ranking: str | None = None,
+    overwrite: bool = False,
 ) -> CompareResult:
-    """One seed's A/B (``base.seed``): the single-seed layout in ``out_dir``."""
+    """One seed's A/B (``base.seed``): the single-seed layout in ``out_dir`` (locked and checked by the caller)."""
     t0 = time.time()
     if base.threads:
         torch.set_num_threads(int(base.threads))
@@ -365,7 +430,7 @@ def _compare_seed(
             saved = loaded.parent / "config.json"  # the configuration it was trained with
             trained_config = json.loads(saved.read_text()).get("config") if saved.exists() else None
         else:
-            res = train(cfg, data=bundle)
+            res = train(cfg, data=bundle, overwrite=overwrite)
             net, fingerprint, history = res.model, res.backbone_fingerprint, res.history
             source = "trained" if res.epochs_run else f"reused {out / 'train' / slug / 'model.pt'}"
             trained_config = cfg.to_dict()
@@ -397,8 +462,8 @@ def _compare_seed(
     header = _header(base, adapter, data, results, runs, size, [base.seed], wall)
     paired = paired_table(results, baseline="Sinkhorn")
     breakdown = breakdown_record([results], baseline="Sinkhorn")
-    (out / "table.md").write_text(header + table + "\nPer-pair differences on the same test pairs:\n\n" + paired
-                                  + _breakdown_section(breakdown, 1))  # fmt: skip
+    atomic_write_text(out / "table.md", header + table + "\nPer-pair differences on the same test pairs:\n\n" + paired
+                      + _breakdown_section(breakdown, 1))  # fmt: skip
     if plots:
         plot_ir_vs_correspondences(results, out / "plots" / "ir_vs_correspondences.png")
         plot_cumulative_errors(results, out / "plots" / "cumulative_errors.png")
@@ -427,7 +492,7 @@ def _compare_seed(
         "wall_time_s": round(wall, 2),
         "environment": _environment(),
     }
-    (out / "results.json").write_text(json.dumps(record, indent=1))
+    atomic_write_json(out / "results.json", record)
     return CompareResult(out, table, results, record, wall)
 
 
@@ -438,6 +503,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="several training seeds: one A/B per seed in <out>/seed-<s>/, mean ± std and paired CIs over "
                    "seeds and pairs at the top (overrides --seed; one seed keeps the single-seed layout)")
     p.add_argument("--out", default=None, help="output folder (default runs/compare-<adapter>-<time>)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="tabulate afresh in an --out holding a finished table.md / results.json: they and plots/ are "
+                   "moved to <out>/previous-<time>/ (finished trainings are reused); without it such a compare refuses")
     p.add_argument("--load-dir", default=None, help="a previous compare folder to load trained variants from "
                    "(several seeds: its seed-<s>/ per seed, also with one --seeds value); an arm it lacks is trained")
     p.add_argument("--eval-batch-size", type=int_at_least(1), default=1)
@@ -460,6 +528,7 @@ def run(args: argparse.Namespace) -> int:
         base, seeds=args.seeds, ablation=args.ablation, out_dir=args.out, load_dir=args.load_dir,
         eval_batch_size=args.eval_batch_size, ir_threshold=args.ir_threshold, size=size_of(args),
         plots=not args.no_plots, selection=args.selection, budget_ranking=args.budget_ranking,
+        overwrite=args.overwrite,
     )  # fmt: skip
     print()
     print((result.out_dir / "table.md").read_text())

@@ -19,10 +19,15 @@ stopped (bit-identical weights on the same machine, CPU).
 Multi-process (torchrun; gloo on CPU, NCCL on CUDA): the model is wrapped in DistributedDataParallel,
 each rank reads its shard of every epoch's order and the batch size is per process; rank 0 writes the
 logs and checkpoints.
+
+The output folder: rank 0 holds its lock for the whole run (:func:`~.folders.folder_lock`: a second run
+there refuses at once), and a fresh run refuses to replace a finished or resumable one unless
+``overwrite`` (:func:`~.rundir.check_fresh_start`), both before the data and the model are built.
 """
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import json
 import math
@@ -60,6 +65,7 @@ from .distributed import (
     broadcast_module_state,
     init_distributed,
 )
+from .folders import FolderInUseError, OutputExistsError, folder_lock
 
 __all__ = ["collate_pairs", "make_loader", "pose_loss", "train"]
 
@@ -202,12 +208,42 @@ class _Run:
                            epochs_run)  # fmt: skip
 
 
+def _claim_folder(cfg: TrainConfig, out: Path, info: DistInfo, folder: contextlib.ExitStack,
+                  overwrite: bool) -> None:  # fmt: skip
+    """Rank 0 locks ``out`` (held until ``folder`` closes) and checks that a fresh start replaces nothing.
+
+    A collective in a distributed run: every rank raises rank 0's error.
+
+    Raises:
+        FolderInUseError: another run writes ``out``.
+        OutputExistsError: a fresh run would replace a finished or resumable run (no ``overwrite``).
+    """
+    error: Exception | None = None
+    if info.is_main:
+        try:
+            folder.enter_context(folder_lock(out, "imatcher train"))
+            if not (cfg.resume and rundir.checkpoint_path(out).exists()):
+                rundir.check_fresh_start(out, cfg.resume, overwrite)
+        except (FolderInUseError, OutputExistsError) as err:
+            error = err
+    if info.distributed:
+        first = all_gather_objects(None if error is None else (type(error).__name__, str(error)))[0]
+        if first is not None and error is None:
+            cls = FolderInUseError if first[0] == FolderInUseError.__name__ else OutputExistsError
+            raise cls(first[1])
+    if error is not None:
+        raise error
+
+
 def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | None,
-            dist_info: DistInfo | None) -> _Run:  # fmt: skip
+            dist_info: DistInfo | None, folder: contextlib.ExitStack | None = None,
+            overwrite: bool = False) -> _Run:  # fmt: skip
     """Set-up: threads, process group, hyper-parameters, output folder, data, model and optimizer.
 
-    The data is resolved before the model is built, so that resolving it does not consume the RNG
-    streams a resumed run restores afterwards.
+    With ``folder``, rank 0 locks the output folder until ``folder`` closes and checks that a fresh
+    run replaces nothing finished (unless ``overwrite``), before the data and the model: see
+    :func:`_claim_folder`. The data is resolved before the model is built, so that resolving it does
+    not consume the RNG streams a resumed run restores afterwards.
     """
     adapter_mod = load_adapter(adapter or cfg.adapter)
     if cfg.threads:
@@ -217,6 +253,8 @@ def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | Non
     out = Path(cfg.out_dir)
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
+    if folder is not None:
+        _claim_folder(cfg, out, info, folder, overwrite)
     cfg_dict = cfg.to_dict()
     bundle = data or resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
     if hp["gap_threshold"] is None:  # the data's default radius (point density), see .data_stats
@@ -495,48 +533,58 @@ def train(
     data: DataBundle | None = None,
     adapter: ModuleType | None = None,
     dist_info: DistInfo | None = None,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Train one model (see the module docstring). Usable from Python; ``imatcher train`` calls it.
 
     The steps: :func:`_set_up`, :func:`_start` (:func:`_resume` or :func:`_start_fresh`), then per
     epoch :func:`_epoch` (its :func:`_step` calls, :func:`_checkpoint` inside the epoch when asked)
     and :func:`_end_epoch` (log record and checkpoint), and ``model.pt`` once every epoch is done.
+    Rank 0 holds the output folder's lock throughout (released on return and on any exception).
 
     Args:
         cfg: the run's configuration.
         data: already resolved datasets (default: ``resolve_data(cfg.data, ...)``).
         adapter: the adapter module (default: from ``cfg.adapter``).
         dist_info: the process group position (default: from the torchrun environment).
+        overwrite: a fresh run (no ``last.pt`` to resume) in a folder holding an earlier run's
+            ``model.pt`` or ``checkpoints/last.pt`` moves them to ``<out>/previous-<time>/`` (without it:
+            :class:`~.folders.OutputExistsError`). ``imatcher train --overwrite``.
 
     Returns:
         A :class:`TrainResult`; when the run had already finished (``model.pt`` present and
         ``resume``), the trained model is loaded and returned without training.
+
+    Raises:
+        FolderInUseError: another run writes the output folder.
+        OutputExistsError: a fresh run would replace an earlier run's files (without ``overwrite``).
     """
-    run = _set_up(cfg, data, adapter, dist_info)
-    _start(run)
-    epochs = run.hp["epochs"]
-    if run.resumed and run.start_epoch >= epochs:
-        return _finish_resumed(run)
-    sampler = EpochSampler(len(run.bundle.train), num_replicas=run.info.world_size, rank=run.info.rank, shuffle=True,
-                           seed=cfg.seed)  # fmt: skip
-    batches_per_epoch = math.ceil(sampler.per_rank / run.hp["batch_size"])
-    step_module = _step_module(run)
-    finished = True
-    epochs_run = 0
-    t_start = time.time()
-    for epoch in range(run.start_epoch, epochs):
-        t_epoch = time.time()
-        end = _epoch(run, step_module, sampler, epoch, batches_per_epoch)
-        if end is _EpochEnd.INTERRUPTED:
-            finished = False
-            break
-        _end_epoch(run, epoch, t_epoch)
-        epochs_run += 1
-        if end is _EpochEnd.STOPPED or (cfg.stop_after_epochs is not None and epoch + 1 >= cfg.stop_after_epochs):
-            finished = epoch + 1 >= epochs
-            break
-    if finished and run.info.is_main:
-        rundir.save_final(run.model_path, run.net, run.cfg_dict, run.hp, run.fingerprint,
-                    train_time_s=time.time() - t_start)  # fmt: skip
-    barrier()
-    return run.result(finished, epochs_run)
+    with contextlib.ExitStack() as folder:
+        run = _set_up(cfg, data, adapter, dist_info, folder, overwrite)
+        _start(run)
+        epochs = run.hp["epochs"]
+        if run.resumed and run.start_epoch >= epochs:
+            return _finish_resumed(run)
+        sampler = EpochSampler(len(run.bundle.train), num_replicas=run.info.world_size, rank=run.info.rank,
+                               shuffle=True, seed=cfg.seed)  # fmt: skip
+        batches_per_epoch = math.ceil(sampler.per_rank / run.hp["batch_size"])
+        step_module = _step_module(run)
+        finished = True
+        epochs_run = 0
+        t_start = time.time()
+        for epoch in range(run.start_epoch, epochs):
+            t_epoch = time.time()
+            end = _epoch(run, step_module, sampler, epoch, batches_per_epoch)
+            if end is _EpochEnd.INTERRUPTED:
+                finished = False
+                break
+            _end_epoch(run, epoch, t_epoch)
+            epochs_run += 1
+            if end is _EpochEnd.STOPPED or (cfg.stop_after_epochs is not None and epoch + 1 >= cfg.stop_after_epochs):
+                finished = epoch + 1 >= epochs
+                break
+        if finished and run.info.is_main:
+            rundir.save_final(run.model_path, run.net, run.cfg_dict, run.hp, run.fingerprint,
+                              train_time_s=time.time() - t_start)  # fmt: skip
+        barrier()
+        return run.result(finished, epochs_run)

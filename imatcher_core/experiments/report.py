@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from .atomic import atomic_write
 from .evaluate import EvalResult
 
 __all__ = [
@@ -32,6 +33,7 @@ __all__ = [
     "plot_cumulative_errors",
     "plot_ir_vs_correspondences",
     "plot_registration",
+    "save_figure",
     "seed_pair_bootstrap",
     "seed_paired_stats",
     "seed_paired_table",
@@ -433,6 +435,13 @@ def seed_paired_table(per_seed: Sequence[Sequence[EvalResult]], baseline: str | 
     return "\n".join(lines) + "\n" + note
 
 
+def save_figure(fig: Any, path: str | Path, dpi: int = 130) -> Path:
+    """Save the matplotlib figure ``fig`` to ``path`` atomically (its format from the suffix; :mod:`.atomic`)."""
+    path = Path(path)
+    fmt = path.suffix.lstrip(".").lower() or "png"
+    return atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, dpi=dpi))
+
+
 def _figure(width: float, height: float, **kwargs: Any):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -482,9 +491,7 @@ def plot_ir_vs_correspondences(results: Sequence[EvalResult] | Sequence[Sequence
     ax.set_title(f"Inlier ratio vs. correspondences (radius {thr})" if thr is not None else "Inlier ratio")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7 if len(groups[0][1]) > 1 else None)
-    path = Path(path)
-    fig.savefig(path, dpi=130)
-    return path
+    return save_figure(fig, path)
 
 
 def _cdf(ax, values: Sequence[float], label: str | None, xmax: float, **style: Any) -> None:
@@ -524,9 +531,7 @@ def plot_cumulative_errors(results: Sequence[EvalResult] | Sequence[Sequence[Eva
         ax.set_ylabel("fraction of pairs")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="lower right")
-    path = Path(path)
-    fig.savefig(path, dpi=130)
-    return path
+    return save_figure(fig, path)
 
 
 def _apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -555,6 +560,4 @@ def plot_registration(result: EvalResult, path: str | Path, max_pairs: int = 3) 
         if i == 0:
             ax.legend(loc="upper left", fontsize=7, markerscale=4)
     fig.suptitle(result.name)
-    path = Path(path)
-    fig.savefig(path, dpi=130)
-    return path
+    return save_figure(fig, path)

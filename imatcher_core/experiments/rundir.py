@@ -12,7 +12,12 @@ A run folder ``out`` holds:
 * ``model.pt``: the final weights and config, once training has finished (:func:`save_final`).
 
 Killed checkpoint or model writes leave temporary files, removed at the next start
-(:func:`remove_stale_files`).
+(:func:`remove_stale_files`). Every file but the log is written atomically (:mod:`.atomic`); a failed
+write, the log's append included, raises an error naming the file.
+
+One run writes a folder at a time (:func:`~.folders.folder_lock`), and a fresh run never replaces a
+finished one's files unasked (:func:`check_fresh_start`): it refuses, or with ``overwrite`` moves
+them to ``previous-<time>/``.
 """
 
 from __future__ import annotations
@@ -26,10 +31,13 @@ from typing import Any
 
 from torch import nn
 
-from .checkpoint import atomic_torch_save, remove_stale_temporaries
+from .atomic import append_text, atomic_write_json, atomic_write_text
+from .checkpoint import atomic_torch_save, remove_stale_temporaries, with_digest
+from .folders import OutputExistsError, move_aside
 
 __all__ = [
     "append_record",
+    "check_fresh_start",
     "checkpoint_path",
     "log_path",
     "model_path",
@@ -58,24 +66,23 @@ def model_path(out: Path) -> Path:
 
 def write_run_config(out: Path, cfg: dict[str, Any], hp: dict[str, Any], fingerprint: str) -> None:
     """Write ``<out>/config.json``: the config dict, the resolved values and the backbone fingerprint."""
-    (out / "config.json").write_text(json.dumps(
-        {"config": cfg, "resolved": hp, "backbone_fingerprint": fingerprint}, indent=1))
+    atomic_write_json(out / "config.json", {"config": cfg, "resolved": hp, "backbone_fingerprint": fingerprint})
 
 
 def append_record(path: Path, record: dict[str, Any]) -> None:
-    """Append one epoch's record to the log ``path`` as one JSON line."""
-    with path.open("a") as fh:
-        fh.write(json.dumps(record) + "\n")
+    """Append one epoch's record to the log ``path`` as one JSON line (a failed append names the file)."""
+    append_text(path, json.dumps(record) + "\n")
 
 
 def save_final(path: Path, net: nn.Module, cfg: dict[str, Any], hp: dict[str, Any], fingerprint: str,
                train_time_s: float | None = None) -> None:  # fmt: skip
-    """Write ``model.pt`` atomically: the weights, the config dict, the resolved values, fingerprint and time."""
-    atomic_torch_save(
+    """Write ``model.pt`` atomically: the weights, the config dict, the resolved values, fingerprint and time.
+
+    With the SHA-256 digest of its content (:func:`~.checkpoint.with_digest`), checked when it is loaded.
+    """
+    atomic_torch_save(with_digest(
         {"model": net.state_dict(), "config": cfg, "resolved": hp, "backbone_fingerprint": fingerprint,
-         "train_time_s": train_time_s},
-        path,
-    )
+         "train_time_s": train_time_s}), path)  # fmt: skip
 
 
 def remove_stale_files(out: Path) -> None:
@@ -84,6 +91,34 @@ def remove_stale_files(out: Path) -> None:
     if removed:
         warnings.warn(f"removed {len(removed)} temporary file(s) left by interrupted checkpoint writes: "
                       f"{', '.join(str(f) for f in removed)}", stacklevel=3)  # fmt: skip
+
+
+#: What a run leaves in its folder, relative to it: moved aside together when a fresh run overwrites it.
+RUN_FILES = ["model.pt", "checkpoints/last.pt", "config.json", "metrics.jsonl"]
+
+
+def check_fresh_start(out: Path, resume: bool, overwrite: bool) -> None:
+    """Before a fresh run in ``out`` (no ``last.pt`` to resume): refuse to replace a finished or resumable run.
+
+    A folder holding ``model.pt`` or ``checkpoints/last.pt`` raises, unless ``overwrite``: then those
+    files, ``config.json`` and ``metrics.jsonl`` are moved to ``<out>/previous-<time>/`` (nothing is
+    deleted), with a warning.
+
+    Raises:
+        OutputExistsError: ``out`` holds an earlier run's model or checkpoint and ``overwrite`` is False;
+            the message says to use ``--resume``, ``--overwrite`` or a new ``--out``.
+    """
+    found = [name for name in ("model.pt", "checkpoints/last.pt") if (out / name).exists()]
+    if not found:
+        return
+    if not overwrite:
+        aside = f"--overwrite to start afresh (its files are moved to {out}/previous-<time>/) or a new --out"
+        if resume:  # resume asked, but there is no last.pt to resume from
+            raise OutputExistsError(f"{out} holds the model.pt of a finished run but no checkpoints/last.pt to resume "
+                                    f"from, and a fresh run would replace it: use {aside}")  # fmt: skip
+        raise OutputExistsError(f"{out} holds an earlier run ({', '.join(found)}) that a fresh run would replace: use "
+                                f"--resume to continue it, {aside}")  # fmt: skip
+    move_aside(out, RUN_FILES, "the earlier run")
 
 
 def set_aside_previous_log(out: Path) -> None:
@@ -124,7 +159,7 @@ def _set_aside(path: Path, kind: str, lines: list[str]) -> Path:
     while target.exists():
         target = path.with_name(f"{path.name}.{kind}-{stamp}-{n}")
         n += 1
-    target.write_text("".join(line + "\n" for line in lines))
+    atomic_write_text(target, "".join(line + "\n" for line in lines))
     return target
 
 
@@ -184,9 +219,7 @@ def reconcile_log(path: Path, epochs_done: int) -> list[dict[str, Any]]:
     absent = [e for e in range(1, epochs_done + 1) if e not in by_epoch]
     if absent:
         notes.append(f"epoch(s) {', '.join(map(str, absent))} have no valid record in the log")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(line + "\n" for _, line, _ in kept))
-    os.replace(tmp, path)
+    atomic_write_text(path, "".join(line + "\n" for _, line, _ in kept))
     if notes:
         warnings.warn(f"{path}: " + "; ".join(notes), stacklevel=2)
     return [rec for _, _, rec in kept]

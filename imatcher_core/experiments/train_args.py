@@ -110,6 +110,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ablation", choices=("a", "b", "c", "d", "e"), default=None, help="paper ablation row")
     p.add_argument("--out", default=None, help="output folder (default runs/train-<adapter>-<matcher>-<time>)")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoints/last.pt")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start afresh in an --out that holds an earlier run's model.pt / checkpoints/last.pt: "
+                   "they are moved to <out>/previous-<time>/ (without it such a run refuses)")
     p.add_argument("--save-every", type=_POS, default=None, help="also checkpoint every N steps")
     p.add_argument("--stop-after-epochs", type=_POS, default=None, help="stop after N epochs (resume later)")
     add_model_arguments(p)
@@ -207,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
     cfg.save_every_steps = args.save_every
     cfg.stop_after_epochs = args.stop_after_epochs
     try:
-        result = train(cfg)
+        result = train(cfg, overwrite=bool(getattr(args, "overwrite", False)))
         if result.history and int(os.environ.get("RANK", "0")) == 0:
             last = result.history[-1]
             print(f"done: {len(result.history)} epoch(s) logged, last loss {last['loss']:.4f}; "
