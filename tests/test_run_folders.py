@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import socket
 import subprocess
 import sys
 import textwrap
@@ -73,7 +74,7 @@ def test_a_stale_lock_is_taken_over_with_a_warning(tmp_path):
     dead.wait()
     folder = tmp_path / "out"
     folder.mkdir()
-    (folder / LOCK_NAME).write_text(json.dumps({"pid": dead.pid, "host": os.uname().nodename, "started": 1.0}))
+    (folder / LOCK_NAME).write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname(), "started": 1.0}))
     with pytest.warns(UserWarning, match=f"took over the stale lock of pid {dead.pid} "):
         with folder_lock(folder, "imatcher train"):
             assert json.loads((folder / LOCK_NAME).read_text())["pid"] == os.getpid()

@@ -73,7 +73,7 @@ from .argtypes import float_in, int_at_least
 from .atomic import atomic_write_json, atomic_write_text
 from .breakdown import breakdown_markdown, breakdown_record
 from .build import build_patched_model
-from .checkpoint import load_checkpoint
+from .checkpoint import load_checkpoint, remove_stale_temporaries
 from .config import TrainConfig, data_options_for, load_adapter, size_presets
 from .datasets import resolve_data
 from .evaluate import EvalResult, evaluate
@@ -271,6 +271,8 @@ def _check_out(out: Path, *, overwrite: bool, load_dir: str | Path | None, seeds
             f"{out} is the folder of a compare of several seeds (seed-<s>/ and the pooled table.md / results.json); "
             f"a single-seed compare there would replace its pooled tables: use --out {out / f'seed-{seeds[0]}'} "
             "(that seed's own folder) or a new --out")  # fmt: skip
+    for name in RESULT_FILES[:2]:  # left by a compare killed while writing them
+        remove_stale_temporaries(out / name)
     found = [name for name in RESULT_FILES[:2] if (out / name).exists()]
     if not found:
         return

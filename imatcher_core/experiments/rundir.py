@@ -86,8 +86,9 @@ def save_final(path: Path, net: nn.Module, cfg: dict[str, Any], hp: dict[str, An
 
 
 def remove_stale_files(out: Path) -> None:
-    """Remove the temporary files killed checkpoint / ``model.pt`` writes left in ``out``, with a warning."""
-    removed = [f for target in (checkpoint_path(out), model_path(out)) for f in remove_stale_temporaries(target)]
+    """Remove the temporaries killed atomic writes (checkpoint, model.pt, config.json, log) left in ``out``, warning."""
+    targets = (checkpoint_path(out), model_path(out), out / "config.json", log_path(out))
+    removed = [f for target in targets for f in remove_stale_temporaries(target)]
     if removed:
         warnings.warn(f"removed {len(removed)} temporary file(s) left by interrupted checkpoint writes: "
                       f"{', '.join(str(f) for f in removed)}", stacklevel=3)  # fmt: skip

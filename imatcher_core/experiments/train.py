@@ -17,8 +17,11 @@ This module is the command's entry point and keeps every name it had before the 
 
 Outputs in ``out_dir``: ``config.json``, ``metrics.jsonl`` (one JSON object per epoch), the checkpoints,
 and ``model.pt`` (final weights + config) once training has finished. Options out of range raise
-ValueError before anything runs; an unusable checkpoint raises :class:`~.checkpoint.CheckpointError`
-naming the file.
+ValueError before anything runs; an unusable checkpoint (a corrupted one included: checkpoints carry a
+SHA-256 digest) raises :class:`~.checkpoint.CheckpointError` naming the file. One run writes a folder at
+a time (a second one refuses, :class:`~.folders.FolderInUseError`), and a fresh run into a folder holding
+an earlier run's ``model.pt`` / ``last.pt`` refuses unless ``--overwrite`` (they are then moved to
+``previous-<time>/``; :class:`~.folders.OutputExistsError`).
 
 Multi-process: ``torchrun --nproc_per_node=2 -m imatcher_core.experiments.cli train ...`` (gloo on CPU, NCCL on
 CUDA): the model is wrapped in DistributedDataParallel, each rank reads its shard of every
