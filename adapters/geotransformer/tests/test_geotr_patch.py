@@ -341,3 +341,21 @@ def test_dense_matching_half_precision_and_shifted_patches():
         with pytest.raises(ValueError, match=r"parameters are torch.bfloat16"):
             imatcher_dense_matching(matcher.bfloat16(), ref.bfloat16(), src.bfloat16(), fr.bfloat16(),
                                     fs.bfloat16(), masks, masks)  # fmt: skip
+
+
+def test_an_upstream_snapshot_then_evaluation_raises(geotr_standin, monkeypatch):
+    """A released (Sinkhorn) snapshot loads the backbone and leaves the iMatcher random: no silent evaluation."""
+    from imatcher_core.plugin import ALLOW_UNTRAINED_ENV, MatcherWeightsNotLoadedError, allow_untrained
+
+    monkeypatch.delenv(ALLOW_UNTRAINED_ENV, raising=False)
+    model = _model(geotr_standin)
+    snapshot = copy.deepcopy(model.state_dict())
+    patch(model, **_k_opts())
+    with pytest.warns(UserWarning, match="none of the geotransformer adapter's"):
+        model.load_state_dict(snapshot)
+    batch = geotr_standin.make_batch(3)
+    with torch.no_grad(), pytest.raises(MatcherWeightsNotLoadedError, match="imatcher_geotransformer: .*test_geotr"):
+        model(batch)
+    allow_untrained(model)
+    with torch.no_grad():
+        assert torch.isfinite(model(batch)["estimated_transform"]).all()
