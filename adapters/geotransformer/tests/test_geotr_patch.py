@@ -354,7 +354,7 @@ def test_an_upstream_snapshot_then_evaluation_raises(geotr_standin, monkeypatch)
     with pytest.warns(UserWarning, match="none of the geotransformer adapter's"):
         model.load_state_dict(snapshot)
     batch = geotr_standin.make_batch(3)
-    with torch.no_grad(), pytest.raises(MatcherWeightsNotLoadedError, match="imatcher_geotransformer: .*test_geotr"):
+    with torch.no_grad(), pytest.raises(MatcherWeightsNotLoadedError, match=r"imatcher_geotransformer: .*test_geotr"):
         model(batch)
     allow_untrained(model)
     with torch.no_grad():
