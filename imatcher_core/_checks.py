@@ -3,6 +3,12 @@
 Errors name the offending argument and show the expected against the actual shape, as
 kornia's ``KORNIA_CHECK_SHAPE`` does. All checks raise ``ValueError`` (or ``TypeError`` for a
 non-tensor) and never ``assert``: they stay active under ``python -O``.
+
+Host reads: checks of shapes, dtypes and devices read only metadata. Checks of values (NaN/Inf,
+empty masks, coordinate scale) read a tensor on the host, which on a GPU is a synchronisation of
+the stream: they are skipped while ``torch.compile`` traces (:func:`reads_values`), and the
+``*_flags`` forms compute their verdict as a tensor without reading it, so that a caller can fuse
+several checks into one read (:func:`any_flagged`; what :class:`~imatcher_core.IMatcher` does).
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from typing import cast
 import torch
 
 __all__ = [
+    "any_flagged",
     "check",
     "check_coordinate_scale",
     "check_finite",
@@ -22,6 +29,10 @@ __all__ = [
     "check_rigid_transform",
     "check_same_device_dtype",
     "check_shape",
+    "coordinate_scale_flags",
+    "empty_mask_flag",
+    "nonfinite_flag",
+    "reads_values",
 ]
 
 
@@ -74,16 +85,43 @@ def check_shape(
     return sizes
 
 
+def reads_values() -> bool:
+    """Whether value checks may read tensors on the host: False while ``torch.compile`` traces.
+
+    A compiled graph cannot branch on a tensor's value without breaking (and synchronising); the
+    compiled module checks shapes, dtypes and devices only (validate its inputs upstream).
+    """
+    return not torch.compiler.is_compiling()
+
+
+def any_flagged(flags: Sequence[torch.Tensor]) -> bool:
+    """Whether any of the 0-dim or 1-dim bool ``flags`` is set: one host read (one sync on a GPU) for all."""
+    if not flags:
+        return False
+    return bool(torch.cat([f.reshape(-1) for f in flags]).any())
+
+
+def nonfinite_flag(x: torch.Tensor) -> torch.Tensor:
+    """0-dim bool, True when ``x`` may hold NaN or Inf (its sum is not finite); no host read.
+
+    A finite sum proves every element finite (NaN and Inf propagate into it); an overflow of
+    finite values also gives a non-finite sum, so a set flag calls for :func:`check_finite`.
+    """
+    if not x.is_floating_point() or x.numel() == 0:
+        return torch.zeros((), dtype=torch.bool, device=x.device)
+    return ~torch.isfinite(x.sum())
+
+
 def check_finite(x: torch.Tensor, name: str) -> None:
-    """Raise when ``x`` holds NaN or Inf.
+    """Raise when ``x`` holds NaN or Inf (skipped while ``torch.compile`` traces).
 
     A finite sum proves every element finite (NaN and Inf propagate into it); only a non-finite
     sum, which an overflow of finite values can also give, pays for the element-wise test. The sum
-    is about 20x cheaper than ``isfinite(x).all()``.
+    is about 20x cheaper than ``isfinite(x).all()``. Cost: one host read (one sync on a GPU).
     """
-    if not x.is_floating_point() or x.numel() == 0:
+    if not x.is_floating_point() or x.numel() == 0 or not reads_values():
         return
-    if bool(torch.isfinite(x.sum())):
+    if not bool(nonfinite_flag(x)):
         return
     if not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} contains NaN or Inf values")
@@ -102,11 +140,19 @@ def check_same_device_dtype(named: dict[str, torch.Tensor | None], dtype: bool =
             raise ValueError(f"{k} has dtype {v.dtype} but {ref_name} has {ref.dtype}: use one dtype")
 
 
-def check_mask(mask: torch.Tensor | None, batch: int, n: int, name: str, device: torch.device) -> torch.Tensor:
+def empty_mask_flag(mask: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` bool, True for the batch items of a ``(B, N)`` mask without any valid point; no host read."""
+    return ~mask.any(dim=1)
+
+
+def check_mask(
+    mask: torch.Tensor | None, batch: int, n: int, name: str, device: torch.device, *, check_empty: bool = True
+) -> torch.Tensor:
     """Validate an optional ``(B, N)`` boolean validity mask and return it (all-True if ``None``).
 
     Raises when the mask has the wrong shape or dtype, lives on another device, or marks a batch
-    item as having no valid point (an empty cloud).
+    item as having no valid point (an empty cloud). The last needs a host read: ``check_empty=False``
+    leaves it to the caller (:func:`empty_mask_flag`); it is skipped while ``torch.compile`` traces.
     """
     if mask is None:
         return torch.ones(batch, n, dtype=torch.bool, device=device)
@@ -115,7 +161,9 @@ def check_mask(mask: torch.Tensor | None, batch: int, n: int, name: str, device:
         raise ValueError(f"{name} must be a bool tensor, got {mask.dtype}")
     if mask.device != device:
         raise ValueError(f"{name} is on {mask.device} but the points are on {device}")
-    empty = ~mask.any(dim=1)
+    if not check_empty or not reads_values():
+        return mask
+    empty = empty_mask_flag(mask)
     if bool(empty.any()):
         items = empty.nonzero().flatten().tolist()
         raise ValueError(f"{name} marks no valid point in batch item(s) {items}: empty cloud")
@@ -140,6 +188,36 @@ def check_points(x: object, name: str, letter: str, sizes: dict[str, int]) -> di
 COORDINATE_BITS = 8
 
 
+def coordinate_scale_flags(
+    points: torch.Tensor, mask: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The quantities of :func:`check_coordinate_scale`, per batch item, without a host read.
+
+    Args:
+        points: :math:`(B, N, 3)` float.
+        mask: :math:`(B, N)` bool, False for padded points (ignored), or None.
+
+    Returns:
+        ``(overflow, coarse, offset, extent)``, each :math:`(B,)`: the two failures (bool) and the
+        largest absolute coordinate and the extent (float64).
+    """
+    with torch.no_grad():
+        info = torch.finfo(points.dtype)
+        x = points.detach()
+        if mask is None:
+            low, high = torch.aminmax(x, dim=1)  # (B, 3) each, one pass
+        else:
+            valid = mask[..., None]
+            high, low = x.masked_fill(~valid, -math.inf).amax(1), x.masked_fill(~valid, math.inf).amin(1)
+        high, low = high.double(), low.double()
+        extent = (high - low).amax(1)  # (B,) longest side of the box; -inf for an item without a valid point
+        # The largest |x| is the largest |bound| of the box (0 for an item without a valid point).
+        offset = torch.maximum(high.abs(), low.abs()).amax(1).masked_fill(extent < 0, 0.0)  # (B,)
+        overflow = offset > math.sqrt(info.max) / 4
+        coarse = (extent > 0) & (offset * info.eps > extent * 2.0**-COORDINATE_BITS)
+    return overflow, coarse, offset, extent
+
+
 def check_coordinate_scale(points: torch.Tensor, name: str, mask: torch.Tensor | None = None) -> None:
     """Raise when a cloud's coordinates are too large for its dtype to resolve its geometry.
 
@@ -153,6 +231,9 @@ def check_coordinate_scale(points: torch.Tensor, name: str, mask: torch.Tensor |
       geometry is mostly rounding. A cloud whose points all coincide (``e = 0``) is a defined
       degenerate case and passes.
 
+    One host read (skipped while ``torch.compile`` traces); :func:`coordinate_scale_flags` gives
+    the verdict without it.
+
     Args:
         points: :math:`(B, N, 3)` float, finite.
         name: the argument's name, used in the message.
@@ -161,37 +242,25 @@ def check_coordinate_scale(points: torch.Tensor, name: str, mask: torch.Tensor |
     Raises:
         ValueError: naming ``name``, the batch item, the offset and the extent.
     """
-    if points.numel() == 0 or not points.is_floating_point():
+    if points.numel() == 0 or not points.is_floating_point() or not reads_values():
         return
-    with torch.no_grad():
-        info = torch.finfo(points.dtype)
-        x = points.detach()
-        if mask is None or bool(mask.all()):
-            low, high = torch.aminmax(x, dim=1)  # (B, 3) each, one pass
-        else:
-            valid = mask[..., None]
-            high, low = x.masked_fill(~valid, -math.inf).amax(1), x.masked_fill(~valid, math.inf).amin(1)
-        high, low = high.double(), low.double()
-        extent = (high - low).amax(1)  # (B,) longest side of the box; -inf for an item without a valid point
-        # The largest |x| is the largest |bound| of the box (0 for an item without a valid point).
-        offset = torch.maximum(high.abs(), low.abs()).amax(1).masked_fill(extent < 0, 0.0)  # (B,)
-        overflow = offset > math.sqrt(info.max) / 4
-        coarse = (extent > 0) & (offset * info.eps > extent * 2.0**-COORDINATE_BITS)
-        bad = overflow | coarse
-        if not bool(bad.any()):
-            return
-        item = int(bad.nonzero()[0, 0])
-        off, ext = float(offset[item]), float(extent[item])
-        if bool(overflow[item]):
-            raise ValueError(
-                f"{name} has coordinates of magnitude {off:.3g} (batch item {item}): their squares overflow "
-                f"{points.dtype} (largest magnitude {math.sqrt(info.max) / 4:.3g}); rescale or re-centre the clouds"
-            )
+    info = torch.finfo(points.dtype)
+    overflow, coarse, offset, extent = coordinate_scale_flags(points, mask)
+    bad = overflow | coarse
+    if not bool(bad.any()):
+        return
+    item = int(bad.nonzero()[0, 0])
+    off, ext = float(offset[item]), float(extent[item])
+    if bool(overflow[item]):
         raise ValueError(
-            f"{name} lies {off:.3g} from the origin but spans only {ext:.3g} (batch item {item}): "
-            f"{points.dtype} resolves steps of {off * info.eps:.3g} there, more than 1/{2**COORDINATE_BITS} of the "
-            f"cloud's extent; subtract a nearby point (in float64) before casting, or pass float64 clouds"
+            f"{name} has coordinates of magnitude {off:.3g} (batch item {item}): their squares overflow "
+            f"{points.dtype} (largest magnitude {math.sqrt(info.max) / 4:.3g}); rescale or re-centre the clouds"
         )
+    raise ValueError(
+        f"{name} lies {off:.3g} from the origin but spans only {ext:.3g} (batch item {item}): "
+        f"{points.dtype} resolves steps of {off * info.eps:.3g} there, more than 1/{2**COORDINATE_BITS} of the "
+        f"cloud's extent; subtract a nearby point (in float64) before casting, or pass float64 clouds"
+    )
 
 
 def check_rigid_transform(x: object, name: str, batch: int | None = None, *, tol: float | None = None) -> None:

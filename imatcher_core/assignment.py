@@ -67,7 +67,8 @@ def dual_softmax_normalisers(logits: Tensor) -> tuple[Tensor, Tensor]:
     The column sums lose the terms of rows whose ``exp(m_i - t)`` underflows; each lost term is
     below the dtype's smallest normal number, so a column sum of at least ``tiny * M / eps`` is
     exact to rounding. Columns below that (a padded column, or scores spread over more than ~80
-    nats in float32) are recomputed with ``torch.logsumexp``.
+    nats in float32) are recomputed with ``torch.logsumexp``, branch-free (no host read): the
+    recomputation runs on every call and is selected per column, so the result is the same bits.
     """
     with torch.no_grad():
         row_max = logits.amax(dim=2, keepdim=True)  # (B, M, 1)
@@ -78,13 +79,9 @@ def dual_softmax_normalisers(logits: Tensor) -> tuple[Tensor, Tensor]:
     col_sum = torch.bmm(row_weight.transpose(1, 2), shifted).squeeze(1)  # (B, N)
     info = torch.finfo(logits.dtype)
     too_small = col_sum < info.tiny * logits.shape[1] / info.eps
-    if bool(too_small.any()):
-        # log of 1 where recomputed: log(0) would give an infinite gradient that the where turns into NaN
-        safe = col_sum.masked_fill(too_small, 1.0).log() + top.squeeze(2)
-        col_lse = torch.where(too_small, logits.logsumexp(dim=1), safe)
-    else:
-        col_lse = col_sum.log() + top.squeeze(2)
-    return row_lse, col_lse
+    # log of 1 where recomputed: log(0) would give an infinite gradient that the where turns into NaN
+    safe = col_sum.masked_fill(too_small, 1.0).log() + top.squeeze(2)
+    return row_lse, torch.where(too_small, logits.logsumexp(dim=1), safe)
 
 
 def log_dual_softmax(logits: Tensor, row_norm: Tensor, col_norm: Tensor, pair_mask: Tensor | None) -> Tensor:
@@ -99,10 +96,21 @@ def log_dual_softmax(logits: Tensor, row_norm: Tensor, col_norm: Tensor, pair_ma
     return log_s
 
 
-def pair_mask_or_none(src_mask: Tensor, tgt_mask: Tensor) -> Tensor | None:
-    """``(B, M, N)`` bool mask of real pairs, or ``None`` when every point is real."""
-    if bool(src_mask.all()) and bool(tgt_mask.all()):
+def pair_mask_or_none(src_mask: Tensor | None, tgt_mask: Tensor | None, like: Tensor | None = None) -> Tensor | None:
+    """``(B, M, N)`` bool mask of real pairs, or ``None`` when both masks are ``None`` (every point real).
+
+    Decided from what the caller passed, never by reading the masks (no host synchronisation): an
+    all-True mask gives an all-True pair mask. ``like``: a ``(B, M, N)`` tensor giving the shape
+    of a missing mask when only one is given.
+    """
+    if src_mask is None and tgt_mask is None:
         return None
+    if src_mask is None or tgt_mask is None:
+        if like is None:
+            raise ValueError("pair_mask_or_none needs like= (a (B, M, N) tensor) when only one mask is given")
+        b, m, n = like.shape
+        src_mask = like.new_ones(b, m, dtype=torch.bool) if src_mask is None else src_mask
+        tgt_mask = like.new_ones(b, n, dtype=torch.bool) if tgt_mask is None else tgt_mask
     return src_mask[:, :, None] & tgt_mask[:, None, :]
 
 
@@ -115,18 +123,18 @@ class DualSoftmax(NamedTuple):
     pair_mask: Tensor | None  # (B, M, N) bool real pairs, None when nothing is padded
 
 
-def masked_dual_softmax(initial_scores: Tensor, src_mask: Tensor, tgt_mask: Tensor) -> DualSoftmax:
+def masked_dual_softmax(initial_scores: Tensor, src_mask: Tensor | None, tgt_mask: Tensor | None) -> DualSoftmax:
     """Mask ``initial_scores`` :math:`(B, M, N)` and compute its row/column log-normalisers once.
 
     Args:
         initial_scores: :math:`(B, M, N)` S_hat.
-        src_mask: :math:`(B, M)` bool.
-        tgt_mask: :math:`(B, N)` bool.
+        src_mask: :math:`(B, M)` bool, or None (every point real: no masking pass).
+        tgt_mask: :math:`(B, N)` bool, or None.
 
     Returns:
         A :class:`DualSoftmax` for :func:`log_dual_softmax_assignment` (``normalisers=``).
     """
-    pair_mask = pair_mask_or_none(src_mask, tgt_mask)
+    pair_mask = pair_mask_or_none(src_mask, tgt_mask, initial_scores)
     logits = initial_scores if pair_mask is None else initial_scores.masked_fill(~pair_mask, MASKED_LOG_SCORE)
     row_lse, col_lse = dual_softmax_normalisers(logits)
     return DualSoftmax(logits, row_lse, col_lse, pair_mask)

@@ -75,8 +75,19 @@ def without_autocast(a: Tensor) -> AbstractContextManager[None]:
     return torch.autocast(kind, enabled=False) if autocast_enabled(kind) else nullcontext()
 
 
+@torch.compiler.assume_constant_result
+def _reduced_for(kind: str) -> bool:
+    """:func:`float32_matmul_is_reduced` of a device type, a constant of a compiled graph.
+
+    ``torch.compile`` cannot trace the backend-flag lookups; it calls this once while tracing and
+    bakes the answer in (no guard): after changing the float32 matmul setting, ``torch._dynamo.reset()``
+    recompiles with the new one.
+    """
+    return float32_matmul_is_reduced(kind)
+
+
 def _needs_float64(a: Tensor) -> bool:
-    return a.dtype == torch.float32 and float32_matmul_is_reduced(a.device)
+    return a.dtype == torch.float32 and _reduced_for(a.device.type)
 
 
 def exact_matmul(a: Tensor, b: Tensor) -> Tensor:

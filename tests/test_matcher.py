@@ -820,6 +820,28 @@ class TestHeadKernels:
         torch.testing.assert_close(out, reference.h2(compat.linears, compat.norms, alpha, mask))
         assert (out[~mask] == 0).all() and (out[mask] != 0).any()
 
+    @pytest.mark.parametrize("momentum", [0.1, None])
+    def test_masked_batch_norm_equals_batch_norm_of_the_real_rows(self, momentum):
+        """Statistics, running update and gradients of BatchNorm over the selected rows, without selecting them."""
+        from imatcher_core.matcher import fused
+
+        torch.manual_seed(5)
+        x = torch.randn(11, 6, dtype=torch.float64, requires_grad=True)
+        keep = torch.tensor([1, 1, 0, 1, 1, 1, 0, 1, 1, 0, 1], dtype=torch.bool)
+        norms = [torch.nn.BatchNorm1d(6, momentum=momentum).double() for _ in range(2)]
+        for norm in norms:
+            norm.weight.data.normal_()
+            norm.bias.data.normal_()
+        norms[1].load_state_dict(norms[0].state_dict())
+        want = norms[0](x[keep])
+        got = fused.masked_batch_norm(norms[1], x, keep.double())
+        torch.testing.assert_close(got[keep], want)
+        (g_want,) = torch.autograd.grad(want.square().sum(), x)
+        (g_got,) = torch.autograd.grad(got[keep].square().sum(), x)
+        torch.testing.assert_close(g_got, g_want)
+        for name, buf in norms[0].named_buffers():
+            torch.testing.assert_close(dict(norms[1].named_buffers())[name], buf, msg=name)
+
     @pytest.mark.parametrize("bilateral", [True, False])
     @pytest.mark.parametrize("global_consistency", [True, False])
     def test_h3_equals_reference(self, bilateral, global_consistency):
@@ -939,10 +961,14 @@ class TestAssignment:
             src_mask[0, 3:] = False
             tgt_mask[1, 4:] = False
         shared = masked_dual_softmax(s, src_mask, tgt_mask)
-        assert (shared.pair_mask is None) == (not padded)
+        assert shared.pair_mask is not None  # decided from what was passed, never by reading the masks
         plain = log_dual_softmax_assignment(s, lt_x, lt_y, src_mask, tgt_mask)
         assert torch.equal(log_dual_softmax_assignment(s, lt_x, lt_y, src_mask, tgt_mask, normalisers=shared), plain)
         assert (plain == MASKED_LOG_SCORE).any() == padded
+        if not padded:  # no masks at all: no pair mask, the same bits
+            unmasked = masked_dual_softmax(s, None, None)
+            assert unmasked.pair_mask is None
+            assert torch.equal(log_dual_softmax_assignment(s, lt_x, lt_y, None, None, normalisers=unmasked), plain)
 
     def test_log_dual_softmax_matches_the_definition(self):
         torch.manual_seed(7)
@@ -974,11 +1000,11 @@ class TestAssignment:
         original = torch.Tensor.logsumexp
         monkeypatch.setattr(torch.Tensor, "logsumexp", lambda t, dim: calls.append(dim) or original(t, dim))
         row, col = dual_softmax_normalisers(x[:1])
-        assert calls == []  # the common case needs no fallback
+        assert calls == [1]  # branch-free: the fallback runs on every call (no host read), selected per column
         torch.testing.assert_close(row, original(x[:1], 2))
         torch.testing.assert_close(col, original(x[:1], 1))
         row, col = dual_softmax_normalisers(x)
-        assert calls == [1]  # the padded / underflowing columns are recomputed
+        assert calls == [1, 1]  # the padded / underflowing columns are recomputed
         torch.testing.assert_close(row, original(x, 2))
         torch.testing.assert_close(col, original(x, 1))
         if dtype == torch.float64:

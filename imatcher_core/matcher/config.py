@@ -34,6 +34,10 @@ class IMatcherConfig:
     procrustes_eps: float = 1e-6  # degeneracy threshold of the guided Procrustes
     implementation: str = "fused"  # "fused" (optimised kernels, the default) or "reference" (the plain definition)
     score_scale: str = "none"  # S_hat scaling: "none" (paper: (h_i)^T h_j) or "sqrt_d" (ours: / sqrt(d))
+    # Check the inputs' values (NaN/Inf, empty masks, coordinate scale; one fused host read per call, a
+    # sync on a GPU) at the boundary; False for inputs validated upstream: then, as under torch.compile,
+    # the forward reads no tensor on the host (shapes, dtypes and devices are always checked).
+    validate: bool = True
 
     def __post_init__(self) -> None:
         d = self.feature_dim

@@ -13,7 +13,8 @@ geometry and maps the pre-alignment back at the end:
 
 The origins are constants (detached): the outputs are translation-invariant, so their gradient
 with respect to the points is the same either way. Inputs whose magnitude leaves float32 nothing
-to resolve are rejected by :func:`imatcher_core._checks.check_coordinate_scale`.
+to resolve are rejected at the matcher's boundary (:func:`imatcher_core._checks.check_coordinate_scale`,
+part of its one fused validation read).
 """
 
 from __future__ import annotations
@@ -23,8 +24,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .._checks import check_coordinate_scale
-from ..geometry import masked_centroid, recentre_transform
+from ..geometry import recentre_transform
+from .fused import centroid
 
 __all__ = ["LocalFrames"]
 
@@ -37,17 +38,11 @@ class LocalFrames:
     tgt_origin: Tensor  # (B, 3) masked centroid of the target, detached
 
     @classmethod
-    def of(cls, src_xyz: Tensor, tgt_xyz: Tensor, src_mask: Tensor, tgt_mask: Tensor) -> LocalFrames:
-        """The centroid frames of ``src_xyz (B, M, 3)`` and ``tgt_xyz (B, N, 3)``; checks their scale.
-
-        Raises:
-            ValueError: a cloud too far from the origin for its dtype, or too spread (names the argument).
-        """
+    def of(cls, src_xyz: Tensor, tgt_xyz: Tensor, src_mask: Tensor | None, tgt_mask: Tensor | None) -> LocalFrames:
+        """The centroid frames of ``src_xyz (B, M, 3)`` and ``tgt_xyz (B, N, 3)`` (masks None: every point real)."""
         with torch.no_grad():
-            src_origin = masked_centroid(src_xyz.detach(), src_mask)
-            tgt_origin = masked_centroid(tgt_xyz.detach(), tgt_mask)
-        check_coordinate_scale(src_xyz, "src_xyz", src_mask)
-        check_coordinate_scale(tgt_xyz, "tgt_xyz", tgt_mask)
+            src_origin = centroid(src_xyz.detach(), src_mask)
+            tgt_origin = centroid(tgt_xyz.detach(), tgt_mask)
         return cls(src_origin, tgt_origin)
 
     def localise(self, src_xyz: Tensor, tgt_xyz: Tensor) -> tuple[Tensor, Tensor]:

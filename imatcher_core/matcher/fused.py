@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..assignment import DualSoftmax, log_dual_softmax
+from ..assignment import DualSoftmax, log_dual_softmax, pair_mask_or_none
 from ..geometry import masked_centroid, procrustes_unchecked
 from ..precision import exact_matmul, without_autocast
 from .reference import EdgeConvWeights
@@ -48,6 +48,7 @@ __all__ = [
     "EdgeGraph",
     "add_relu",
     "affine_from_sums",
+    "centroid",
     "channel_major_linear",
     "channel_moments",
     "describe_pair",
@@ -59,6 +60,7 @@ __all__ = [
     "is_channel_major",
     "knn_in_feature_space",
     "local_consistency",
+    "masked_batch_norm",
     "masked_descriptors",
     "matchability_logits",
     "mutual_nearest",
@@ -260,7 +262,8 @@ def scale_out_offset(scale: Tensor, shift: Tensor) -> Tensor | None:
     ``scale``, ``shift``: :math:`(B, C)`. The identity needs every ``scale > 0`` (and a finite
     quotient). It lets an affine + ReLU pass run as an add + ReLU (a multiply broadcast along the
     contiguous axis is the slowest CPU pass of the three) with ``scale`` absorbed by the weight
-    columns of the linear layer that follows.
+    columns of the linear layer that follows. It reads the verdict on the host: used for CPU
+    tensors only (no device synchronisation there), never while ``torch.compile`` traces.
     """
     if not bool((scale > 0).all()):
         return None
@@ -268,7 +271,7 @@ def scale_out_offset(scale: Tensor, shift: Tensor) -> Tensor | None:
     return offset if bool(torch.isfinite(offset).all()) else None
 
 
-def knn_in_feature_space(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, Tensor]:
+def knn_in_feature_space(feats: Tensor, mask: Tensor | None, k: int) -> tuple[Tensor, Tensor]:
     """The k nearest neighbours of each point in descriptor space, excluding itself and padding.
 
     Ranks ``2 <g_i, g_j> - ||g_j||^2`` (largest first) with ``g = f - mean(f)`` (mean over the
@@ -280,7 +283,7 @@ def knn_in_feature_space(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, T
 
     Args:
         feats: :math:`(B, M, d)`.
-        mask: :math:`(B, M)` bool.
+        mask: :math:`(B, M)` bool, or None (every point real; no masking pass).
         k: neighbours per point.
 
     Returns:
@@ -288,16 +291,21 @@ def knn_in_feature_space(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, T
         ``k + 1`` real points, or for padded query points).
     """
     with torch.no_grad():
-        weight = mask.to(feats.dtype)[..., None]  # (B, M, 1)
-        centre = (feats * weight).sum(1, keepdim=True) / weight.sum(1, keepdim=True).clamp_min(1.0)
+        if mask is None:
+            centre = feats.sum(1, keepdim=True) / feats.new_full((feats.shape[0], 1, 1), feats.shape[1])
+        else:
+            weight = mask.to(feats.dtype)[..., None]  # (B, M, 1)
+            centre = (feats * weight).sum(1, keepdim=True) / weight.sum(1, keepdim=True).clamp_min(1.0)
         feats = feats - centre  # (B, M, d); padded rows are masked out below
         sq = feats.square().sum(-1)  # (B, M)
         closeness = torch.baddbmm(sq.neg()[:, None, :], feats, feats.transpose(1, 2), alpha=2.0)  # (B, M, M)
         closeness.diagonal(dim1=1, dim2=2).fill_(-math.inf)
-        if not bool(mask.all()):
+        if mask is not None:
             closeness.masked_fill_(~mask[:, None, :], -math.inf)
         best, idx = closeness.topk(k, dim=-1)
-        valid = torch.isfinite(best) & mask[:, :, None]
+        valid = torch.isfinite(best)
+        if mask is not None:
+            valid &= mask[:, :, None]
     return idx, valid
 
 
@@ -360,22 +368,34 @@ def pairwise_distance(a: Tensor, b: Tensor) -> Tensor:
     return d.clamp_min_(tiny)
 
 
-def mutual_nearest(a: Tensor, b: Tensor, a_mask: Tensor, b_mask: Tensor) -> tuple[Tensor, Tensor]:
+def centroid(points: Tensor, mask: Tensor | None) -> Tensor:
+    """:func:`~imatcher_core.geometry.masked_centroid` of ``points (B, M, 3)``: ``(B, 3)``; None: every point real.
+
+    Without a mask, the same sum and division as with an all-True one (the same bits).
+    """
+    if mask is None:
+        return points.sum(dim=1) / points.new_full((points.shape[0], 1), points.shape[1])
+    return masked_centroid(points, mask)
+
+
+def mutual_nearest(a: Tensor, b: Tensor, a_mask: Tensor | None, b_mask: Tensor | None) -> tuple[Tensor, Tensor]:
     """Nearest neighbour in 3D both ways: ``a (B, M, 3)``, ``b (B, N, 3)`` -> ``(B, M)``, ``(B, N)`` long.
 
     ``a_to_b[i] = argmin_j ||a_i - b_j||`` over the real ``j`` and ``b_to_a[j]`` likewise; rows
     of padded points hold an arbitrary index. One squared-distance map serves both directions,
-    computed relative to ``a``'s masked centroid (translation-invariant in float32).
+    computed relative to ``a``'s masked centroid (translation-invariant in float32). A mask of
+    None means every point is real (no masking pass).
     """
     with torch.no_grad():
-        d2 = squared_distance(a, b, masked_centroid(a, a_mask))
-        if not (bool(a_mask.all()) and bool(b_mask.all())):
-            d2.masked_fill_(~(a_mask[:, :, None] & b_mask[:, None, :]), math.inf)
+        d2 = squared_distance(a, b, centroid(a, a_mask))
+        pair_mask = pair_mask_or_none(a_mask, b_mask, d2)
+        if pair_mask is not None:
+            d2.masked_fill_(~pair_mask, math.inf)
         # ``min(...).indices`` is argmin (first minimum on ties) in a faster kernel.
         return d2.min(dim=2).indices, d2.min(dim=1).indices
 
 
-def spatial_consistency(points: Tensor, paired_points: Tensor, mask: Tensor, sigma: Tensor) -> Tensor:
+def spatial_consistency(points: Tensor, paired_points: Tensor, mask: Tensor | None, sigma: Tensor) -> Tensor:
     """:func:`.reference.fosc_alpha` with distances as GEMMs, in place without autograd (Eq. imatcher_alpha_mean).
 
     ``G_ij = | ||x_i - x_j|| - ||y_i~ - y_j~|| |`` and ``alpha_i = mean_j exp(-sigma G_ij)`` over the
@@ -386,13 +406,13 @@ def spatial_consistency(points: Tensor, paired_points: Tensor, mask: Tensor, sig
     Args:
         points: :math:`(B, M, 3)` one cloud.
         paired_points: :math:`(B, M, 3)` the partner of each point in the other cloud.
-        mask: :math:`(B, M)` bool.
+        mask: :math:`(B, M)` bool, or None (every point real).
         sigma: scalar tensor > 0.
 
     Returns:
         :math:`(B, M)` alpha in (0, 1], 0 on padded points.
     """
-    fmask = mask.to(points.dtype)
+    fmask = points.new_ones(points.shape[:2]) if mask is None else mask.to(points.dtype)
     own = pairwise_distance(points, points)
     paired = pairwise_distance(paired_points, paired_points)
     neg_sigma = -sigma.to(points.dtype)
@@ -415,22 +435,28 @@ class EdgeGraph:
     valid: Tensor  # (B, k, M) bool, False for padded edges
     weight: Tensor  # (B, k, M) float, valid as 0/1
     count: Tensor  # (B, 1) number of real edges
-    all_valid: bool  # no padded edge anywhere (the common case: skips every mask)
+    all_valid: bool  # no padded point (mask None, as Python knows: no host read); skips every mask
     bags: Tensor  # (B M, k) long: the neighbours of each point as rows of the flattened (B M, C) map
     bag_weight: Tensor | None  # (B M, k) float: ``weight`` point-major, None when all_valid
     rows: Tensor  # (B, k, M) long: ``idx`` as rows of the flattened (B M, C) map (``bags`` neighbour-major)
     # (B, k, M) bool: the padded edges of points that have a real one (those the max over the
-    # neighbours must skip), None when there are none. A point without any real edge (a padded
-    # point) pools to 0 whatever its edges hold, so padding alone never needs this mask.
+    # neighbours must skip), None when all_valid. A point without any real edge (a padded
+    # point) pools to 0 whatever its edges hold.
     max_blocked: Tensor | None = None
     lonely: Tensor | None = None  # (B, 1, M) bool: points without any real edge, None when all_valid
 
     @classmethod
-    def build(cls, feats: Tensor, mask: Tensor, k: int) -> EdgeGraph:
-        """The graph of ``feats (B, M, d)``, ``mask (B, M)`` (:func:`knn_in_feature_space`), in every layout used."""
+    def build(cls, feats: Tensor, mask: Tensor | None, k: int) -> EdgeGraph:
+        """The graph of ``feats (B, M, d)``, ``mask (B, M)`` (:func:`knn_in_feature_space`), in every layout used.
+
+        ``mask`` None (every point real, ``k < M``) gives the unpadded graph; a mask, even an all-True
+        one, the masked form (the same function; never decided by reading the mask).
+        """
+        if mask is None and k >= feats.shape[1]:
+            raise ValueError(f"k={k} must be smaller than the number of points M={feats.shape[1]}")
         idx, valid = knn_in_feature_space(feats, mask, k)  # (B, M, k), point-major
         b, m, _ = idx.shape
-        all_valid = bool(valid.all())
+        all_valid = mask is None
         offsets = torch.arange(b, device=idx.device)[:, None, None] * m if b > 1 else 0
         bags = (idx + offsets).reshape(b * m, k)
         bag_weight = None if all_valid else valid.to(feats.dtype).reshape(b * m, k)
@@ -442,8 +468,6 @@ class EdgeGraph:
             has_edge = valid.any(dim=1, keepdim=True)  # (B, 1, M)
             lonely = ~has_edge
             max_blocked = ~valid & has_edge
-            if not bool(max_blocked.any()):  # only padded points have padded edges
-                max_blocked = None
         return cls(idx, valid, weight, weight.sum((1, 2))[:, None], all_valid, bags, bag_weight, rows, max_blocked,
                    lonely)  # fmt: skip
 
@@ -488,7 +512,7 @@ STACKED_POINTS = 2048
 # Step 1: local consistency (h1 on the kNN graph) and S_hat
 
 
-def local_consistency(block: EdgeConvWeights, feats: Tensor, mask: Tensor) -> Tensor:
+def local_consistency(block: EdgeConvWeights, feats: Tensor, mask: Tensor | None) -> Tensor:
     """:func:`.reference.local_consistency`, fused: ``feats (B, M, d)`` -> ``h_hat (B, M, d)`` (view of ``(B, d, M)``).
 
     Layout: the ``E = k M`` edges are ordered neighbour-major (``e = r M + i`` for the r-th
@@ -499,8 +523,9 @@ def local_consistency(block: EdgeConvWeights, feats: Tensor, mask: Tensor) -> Te
     element-wise max of k contiguous slices. Padded edges are zeroed before each GEMM (biases are
     folded into the normalisation), so they add nothing to the sums.
 
-    Without autograd the edges stream (:func:`forward_streaming`, less memory); with autograd every
-    map is kept for the backward (:func:`forward_full`). Both compute the same function.
+    Without autograd the edges stream (:func:`forward_streaming`, less memory); with autograd, or
+    while ``torch.compile`` traces (its fused kernels replace the hand-managed buffers), every map
+    is whole (:func:`forward_full`). Both compute the same function. ``mask`` None: every point real.
     """
     graph = EdgeGraph.build(feats, mask, block.k)
     d = feats.shape[-1]
@@ -509,7 +534,7 @@ def local_consistency(block: EdgeConvWeights, feats: Tensor, mask: Tensor) -> Te
     neighbour = F.linear(feats, w_b)  # B, (B, M, d)
     first_layer = first_layer_affine(block, graph, centre, neighbour)
     del centre, neighbour  # (B, M, d) each: not needed by the edge layers
-    if torch.is_grad_enabled():
+    if torch.is_grad_enabled() or torch.compiler.is_compiling():
         return forward_full(block, graph, *first_layer)
     return forward_streaming(block, graph, *first_layer)
 
@@ -670,7 +695,8 @@ def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, p
     weight3 = block.edge3.weight * gamma_sign(block.norm3)[:, None]  # (2d, d)
     # The fold costs per-item weights, (B, 2d, d): worth it only when they are small next to
     # the (B, d, k M) map whose multiply pass they save (not for GeoTransformer's small patches).
-    offset2 = scale_out_offset(scale2, shift2) if may_fold else None
+    # The check reads two flags on the host: free on the CPU (where the fold pays), a sync elsewhere.
+    offset2 = scale_out_offset(scale2, shift2) if may_fold and scale2.device.type == "cpu" else None
     if offset2 is not None:  # layer 3's input is scale2 * ReLU(y + offset2): scale2 goes into W3
         weight3 = weight3 * scale2[:, None, :]  # (B, 2d, d)
     sum_x = table.new_zeros(b, d)
@@ -704,8 +730,10 @@ def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, p
     return pool_and_project(block, graph, y_max, sum_x, sum_sq)
 
 
-def masked_descriptors(x: Tensor, mask: Tensor) -> Tensor:
+def masked_descriptors(x: Tensor, mask: Tensor | None) -> Tensor:
     """``x (B, M, d)`` with padded rows zeroed, contiguous; without autograd written straight into new memory."""
+    if mask is None:
+        return x.contiguous()
     fmask = mask[..., None].to(x.dtype)
     if torch.is_grad_enabled() or x.is_contiguous():
         return (x * fmask).contiguous()
@@ -716,8 +744,8 @@ def describe_pair(
     describe: Callable[[Tensor, Tensor], Tensor],
     src_feats: Tensor,
     tgt_feats: Tensor,
-    src_mask: Tensor,
-    tgt_mask: Tensor,
+    src_mask: Tensor | None,
+    tgt_mask: Tensor | None,
 ) -> tuple[Tensor, Tensor]:
     """Both clouds' descriptors ``(B, M, d), (B, N, d)``; small same-sized clouds as one batch (fewer launches).
 
@@ -729,7 +757,11 @@ def describe_pair(
     """
     if src_feats.shape != tgt_feats.shape or 2 * src_feats.shape[0] * src_feats.shape[1] > STACKED_POINTS:
         return describe(src_feats, src_mask), describe(tgt_feats, tgt_mask)
-    both = describe(torch.cat([src_feats, tgt_feats]), torch.cat([src_mask, tgt_mask]))
+    masks = None
+    if src_mask is not None or tgt_mask is not None:
+        ones = src_feats.new_ones(src_feats.shape[:2], dtype=torch.bool)
+        masks = torch.cat([ones if src_mask is None else src_mask, ones if tgt_mask is None else tgt_mask])
+    both = describe(torch.cat([src_feats, tgt_feats]), masks)
     return both[: src_feats.shape[0]], both[src_feats.shape[0] :]
 
 
@@ -745,7 +777,7 @@ def initial_scores(src_desc: Tensor, tgt_desc: Tensor, score_scale: str = "none"
 
 
 def guided_procrustes(
-    src_xyz: Tensor, tgt_xyz: Tensor, dual: DualSoftmax, src_mask: Tensor, eps: float
+    src_xyz: Tensor, tgt_xyz: Tensor, dual: DualSoftmax, src_mask: Tensor | None, eps: float
 ) -> tuple[Tensor, Tensor]:
     """:func:`.reference.guided_procrustes` from the shared normalisers, its sums as one exact GEMM.
 
@@ -753,7 +785,7 @@ def guided_procrustes(
         src_xyz: :math:`(B, M, 3)`.
         tgt_xyz: :math:`(B, N, 3)`.
         dual: the masked S_hat and its dual-softmax normalisers.
-        src_mask: :math:`(B, M)` bool.
+        src_mask: :math:`(B, M)` bool, or None (every point real).
         eps: the Procrustes degeneracy threshold.
 
     Returns:
@@ -763,7 +795,8 @@ def guided_procrustes(
     # One GEMM gives sum_j P_ij y_j and sum_j P_ij: P @ [y, 1].
     y_one = torch.cat([tgt_xyz, tgt_xyz.new_ones((*tgt_xyz.shape[:-1], 1))], dim=-1)
     sums = exact_matmul(prob, y_one)  # (B, M, 4)
-    weight = sums[..., 3] * src_mask.to(prob.dtype)  # (B, M)
+    # (B, M); contiguous either way (a strided sum reduces in another order: other bits)
+    weight = sums[..., 3].contiguous() if src_mask is None else sums[..., 3] * src_mask.to(prob.dtype)
     soft_tgt = sums[..., :3] / sums[..., 3:].clamp_min(torch.finfo(prob.dtype).tiny)
     return procrustes_unchecked(src_xyz, soft_tgt, weight, eps)
 
@@ -779,32 +812,62 @@ def top1_pairs(s_hat: Tensor, dual: DualSoftmax) -> tuple[Tensor, Tensor]:
 # Steps 3-4: h2 and h3
 
 
-def h2_encode(linears: Sequence[nn.Linear], norms: Sequence[nn.BatchNorm1d], alpha: Tensor, mask: Tensor) -> Tensor:
+def masked_batch_norm(norm: nn.BatchNorm1d, x: Tensor, weight: Tensor) -> Tensor:
+    """``norm(x[valid])`` on every row of ``x (L, C)``, statistics from the rows of ``weight (L,)`` = 1 only.
+
+    Training-mode BatchNorm restricted to the real points without selecting them (a boolean
+    selection has a data-dependent size: a host read). Batch statistics (biased variance) normalise;
+    the running statistics move by ``momentum`` (or the cumulative average when it is None) with
+    the unbiased variance, as :func:`torch.nn.functional.batch_norm` does. Rows of weight 0 are
+    normalised with the same statistics (finite values the caller discards).
+    """
+    count = weight.sum()
+    w = weight[:, None]
+    mean = (x * w).sum(0) / count
+    var = ((x - mean).square() * w).sum(0) / count
+    y = (x - mean) * torch.rsqrt(var + norm.eps)
+    if norm.affine:
+        y = y * norm.weight + norm.bias
+    if norm.training and norm.track_running_stats and norm.running_mean is not None:
+        with torch.no_grad():
+            norm.num_batches_tracked.add_(1)
+            factor = norm.momentum if norm.momentum is not None else 1.0 / norm.num_batches_tracked
+            unbiased = var * (count / (count - 1).clamp_min(1.0))
+            norm.running_mean.mul_(1 - factor).add_(mean.detach() * factor)
+            norm.running_var.mul_(1 - factor).add_(unbiased.detach() * factor)
+    return y
+
+
+def h2_encode(
+    linears: Sequence[nn.Linear], norms: Sequence[nn.BatchNorm1d], alpha: Tensor, mask: Tensor | None
+) -> Tensor:
     """:func:`.reference.h2` with each eval-mode BatchNorm folded into the linear layer before it (one pass, not two).
+
+    Every point goes through the layers (no boolean selection: no host read); with a mask, the
+    training-mode statistics come from the real points only (:func:`masked_batch_norm`) and the
+    padded rows are zeroed at the end.
 
     Args:
         linears: h2's three linear layers.
         norms: their BatchNorms.
         alpha: :math:`(B, M)`.
-        mask: :math:`(B, M)` bool.
+        mask: :math:`(B, M)` bool, or None (every point real).
 
     Returns:
         ``v_hat`` :math:`(B, M, d)`, zero on padded points.
     """
-    everything = bool(mask.all())
-    x = alpha.reshape(-1, 1) if everything else alpha[mask][:, None]  # (valid, 1)
+    x = alpha.reshape(-1, 1)  # (B M, 1)
+    weight = None if mask is None else mask.reshape(-1).to(alpha.dtype)
     for linear, norm in zip(linears, norms, strict=True):
         if norm.training or norm.running_var is None:
-            x = F.relu(norm(linear(x)))
+            x = F.relu(norm(linear(x)) if weight is None else masked_batch_norm(norm, linear(x), weight))
         else:
             scale = norm.weight * torch.rsqrt(norm.running_var + norm.eps)
             bias = (linear.bias - norm.running_mean) * scale + norm.bias
             x = F.relu(F.linear(x, linear.weight * scale[:, None], bias))
-    if everything:
-        return x.reshape(*alpha.shape, x.shape[-1])
-    out = alpha.new_zeros(*alpha.shape, x.shape[-1])
-    out[mask] = x
-    return out
+    if weight is not None:
+        x = x * weight[:, None]
+    return x.reshape(*alpha.shape, x.shape[-1])
 
 
 def matchability_logits(

@@ -74,13 +74,18 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .._checks import (
+    any_flagged,
     check,
+    check_coordinate_scale,
     check_finite,
     check_mask,
-    check_points,
     check_rigid_transform,
     check_same_device_dtype,
     check_shape,
+    coordinate_scale_flags,
+    empty_mask_flag,
+    nonfinite_flag,
+    reads_values,
 )
 from ..assignment import (
     MASKED_LOG_SCORE,
@@ -156,8 +161,8 @@ class MatchState:
     (the same GEMM on the same descriptors, the same bits).
     """
 
-    src_mask: Tensor  # (B, M) bool
-    tgt_mask: Tensor  # (B, N) bool
+    src_mask: Tensor | None  # (B, M) bool, None when every point is real (known without reading a tensor)
+    tgt_mask: Tensor | None  # (B, N) bool or None
     src_desc: Tensor  # (B, M, d) h_hat^X
     tgt_desc: Tensor  # (B, N, d) h_hat^Y
     transform: Tensor  # (B, 4, 4) the pre-alignment src -> tgt, in the centroid frames
@@ -172,9 +177,18 @@ class MatchState:
     given_gt: Tensor | None = None  # (B, 4, 4) the GT as given, input frames
     local_gt: Tensor | None = None  # (B, 4, 4) the GT in the centroid frames
 
-    def consistency_input(self) -> tuple[Tensor, Tensor]:
-        """h2's input: both clouds' alpha ``(B, M + N)`` and masks ``(B, M + N)``, source first."""
-        return torch.cat([self.src_alpha, self.tgt_alpha], dim=1), torch.cat([self.src_mask, self.tgt_mask], dim=1)
+    def consistency_input(self) -> tuple[Tensor, Tensor | None]:
+        """h2's input: both clouds' alpha ``(B, M + N)`` and masks ``(B, M + N)`` (None: no padding), source first."""
+        alpha = torch.cat([self.src_alpha, self.tgt_alpha], dim=1)
+        if self.src_mask is None and self.tgt_mask is None:
+            return alpha, None
+        masks = [mask_or_ones(self.src_mask, self.src_alpha), mask_or_ones(self.tgt_mask, self.tgt_alpha)]
+        return alpha, torch.cat(masks, dim=1)
+
+
+def mask_or_ones(mask: Tensor | None, like: Tensor) -> Tensor:
+    """``mask``, or an all-True ``(B, L)`` bool mask shaped like ``like``'s first two dimensions when None."""
+    return like.new_ones(like.shape[:2], dtype=torch.bool) if mask is None else mask
 
 
 # ----------------------------------------------------------------------------------------------
@@ -319,7 +333,17 @@ class IMatcher(nn.Module):
         src_mask: Tensor | None,
         tgt_mask: Tensor | None,
         gt_transform: Tensor | None,
-    ) -> tuple[Tensor, Tensor]:
+    ) -> tuple[Tensor | None, Tensor | None]:
+        """Check the inputs at the public boundary; returns the masks as given (None: every point real).
+
+        Shapes, dtypes, devices and sizes are metadata, always checked (no tensor is read). The values
+        (NaN/Inf in any input, a mask row without a valid point, coordinates too large for their dtype
+        to resolve the cloud) are checked when ``IMatcherConfig.validate`` is True and ``torch.compile``
+        is not tracing: one fused set of reductions (a sum per input, a min/max per cloud; about one
+        pass over the inputs) and **one** host read per call, a synchronisation on a GPU; only when
+        that read flags something do the detailed checks run, which raise naming the argument. A
+        ``gt_transform`` adds the rigidity check's own reads (training only).
+        """
         sizes: dict[str, int] = {}
         param = next(self.parameters())
         check(
@@ -352,19 +376,44 @@ class IMatcher(nn.Module):
             f"src_feats/tgt_feats have width {sizes['D']} but the matcher expects {expected_d} "
             f"(set IMatcherConfig.input_dim={sizes['D']} to add a projection)",
         )
-        check_points(src_xyz, "src_xyz", "M", sizes)
-        check_points(tgt_xyz, "tgt_xyz", "N", sizes)
-        check_finite(src_feats, "src_feats")
-        check_finite(tgt_feats, "tgt_feats")
+        for x, name in ((src_xyz, "src_xyz"), (tgt_xyz, "tgt_xyz")):
+            check(x.is_floating_point(), f"{name} must be a floating-point tensor, got {x.dtype}")
+            check(x.shape[1] > 0, f"{name} is an empty cloud (0 points)")
         b, m, n = sizes["B"], sizes["M"], sizes["N"]
         k = self.config.k
         if self.local is not None:
             check(k < m, f"k={k} must be smaller than the number of source points M={m} (src_xyz)")
             check(k < n, f"k={k} must be smaller than the number of target points N={n} (tgt_xyz)")
-        src_mask = check_mask(src_mask, b, m, "src_mask", src_xyz.device)
-        tgt_mask = check_mask(tgt_mask, b, n, "tgt_mask", src_xyz.device)
+        masks = ((src_mask, m, "src_mask"), (tgt_mask, n, "tgt_mask"))
+        for mask, size, name in masks:
+            if mask is not None:
+                check_mask(mask, b, size, name, src_xyz.device, check_empty=False)
+        values = self.config.validate and reads_values()
+        suspicious = False
+        if values and b > 0:
+            flags = [nonfinite_flag(x) for x in (src_xyz, tgt_xyz, src_feats, tgt_feats)]
+            flags += [empty_mask_flag(mask) for mask, _, _ in masks if mask is not None]
+            for xyz, mask in ((src_xyz, src_mask), (tgt_xyz, tgt_mask)):
+                overflow, coarse, _, _ = coordinate_scale_flags(xyz, mask)
+                flags.append(overflow | coarse)
+            suspicious = any_flagged(flags)  # the one host read
+        if suspicious:  # the detailed checks, in order: they raise naming the argument
+            for x, name in ((src_xyz, "src_xyz"), (tgt_xyz, "tgt_xyz"), (src_feats, "src_feats"),
+                            (tgt_feats, "tgt_feats")):  # fmt: skip
+                check_finite(x, name)
+            for mask, size, name in masks:
+                if mask is not None:
+                    check_mask(mask, b, size, name, src_xyz.device)
         if gt_transform is not None:
-            check_rigid_transform(gt_transform, "gt_transform", b)
+            if values:
+                check_rigid_transform(gt_transform, "gt_transform", b)
+            else:
+                check_shape(gt_transform, [b, 4, 4], "gt_transform")
+                check(gt_transform.is_floating_point(),
+                      f"gt_transform must be a floating-point tensor, got {gt_transform.dtype}")  # fmt: skip
+        if suspicious:
+            check_coordinate_scale(src_xyz, "src_xyz", src_mask)
+            check_coordinate_scale(tgt_xyz, "tgt_xyz", tgt_mask)
         return src_mask, tgt_mask
 
     # -- the paper's steps -------------------------------------------------------------------
@@ -373,19 +422,23 @@ class IMatcher(nn.Module):
         """Whether the steps run the optimised kernels (:mod:`.fused`) rather than :mod:`.reference`."""
         return self.config.implementation == "fused"
 
-    def describe(self, feats: Tensor, mask: Tensor) -> Tensor:
-        """Step 1, local descriptors h_hat: ``(B, M, D)`` features -> contiguous ``(B, M, d)`` (zeros on padding)."""
+    def describe(self, feats: Tensor, mask: Tensor | None) -> Tensor:
+        """Step 1, local descriptors h_hat: ``(B, M, D)`` features -> contiguous ``(B, M, d)`` (zeros on padding).
+
+        ``mask`` None: every point is real (the fused path then skips every masking pass).
+        """
         x = self.input_proj(feats)
         if self.is_fused:
             if self.local is not None:
                 x = fused.local_consistency(self.local, x, mask)  # may be a (B, M, d) view of channels-first memory
             return fused.masked_descriptors(x, mask)
+        mask = mask_or_ones(mask, feats)
         if self.local is not None:
             x = reference.local_consistency(self.local, x, mask)
         return x * mask[..., None].to(x.dtype)
 
     def describe_pair(
-        self, src_feats: Tensor, tgt_feats: Tensor, src_mask: Tensor, tgt_mask: Tensor
+        self, src_feats: Tensor, tgt_feats: Tensor, src_mask: Tensor | None, tgt_mask: Tensor | None
     ) -> tuple[Tensor, Tensor]:
         """Step 1 for both clouds: ``(B, M, D), (B, N, D) -> (B, M, d), (B, N, d)``."""
         if self.is_fused:
@@ -398,8 +451,8 @@ class IMatcher(nn.Module):
         tgt_xyz: Tensor,
         s_hat: Tensor | None,
         dual: DualSoftmax | None,
-        src_mask: Tensor,
-        tgt_mask: Tensor,
+        src_mask: Tensor | None,
+        tgt_mask: Tensor | None,
         gt_transform: Tensor | None,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Step 2, repositioning + bilateral 3D nearest neighbours (or the top-1 scores of S_hat when ablated).
@@ -410,8 +463,8 @@ class IMatcher(nn.Module):
             s_hat: :math:`(B, M, N)`; may be None when the GT transform warps (not read then).
             dual: the shared dual-softmax normalisers (fused path), None on the reference path (or
                 with ``s_hat``).
-            src_mask: :math:`(B, M)`.
-            tgt_mask: :math:`(B, N)`.
+            src_mask: :math:`(B, M)` or None (every point real).
+            tgt_mask: :math:`(B, N)` or None.
             gt_transform: :math:`(B, 4, 4)` or None; replaces the estimate in training.
 
         Returns:
@@ -423,21 +476,28 @@ class IMatcher(nn.Module):
             transform = torch.eye(4, dtype=src_xyz.dtype, device=src_xyz.device).repeat(src_xyz.shape[0], 1, 1)
             if dual is not None:
                 return transform, valid, *fused.top1_pairs(s_hat, dual)
-            return transform, valid, *reference.top1_pairs(s_hat, src_mask, tgt_mask)
+            return transform, valid, *reference.top1_pairs(
+                s_hat, mask_or_ones(src_mask, src_xyz), mask_or_ones(tgt_mask, tgt_xyz)
+            )
         if self.training and gt_transform is not None and cfg.use_gt_in_training:
             transform = gt_transform
         elif dual is not None:
             transform, valid = fused.guided_procrustes(src_xyz, tgt_xyz, dual, src_mask, cfg.procrustes_eps)
         else:
             transform, valid = reference.guided_procrustes(
-                src_xyz, tgt_xyz, s_hat, src_mask, tgt_mask, cfg.procrustes_eps
+                src_xyz, tgt_xyz, s_hat, mask_or_ones(src_mask, src_xyz), mask_or_ones(tgt_mask, tgt_xyz),
+                cfg.procrustes_eps,
             )
         warped = apply_transform(transform, src_xyz)
-        nearest = fused.mutual_nearest if self.is_fused else reference.bilateral_nearest
-        return transform, valid, *nearest(warped, tgt_xyz, src_mask, tgt_mask)
+        if self.is_fused:
+            return transform, valid, *fused.mutual_nearest(warped, tgt_xyz, src_mask, tgt_mask)
+        return transform, valid, *reference.bilateral_nearest(
+            warped, tgt_xyz, mask_or_ones(src_mask, src_xyz), mask_or_ones(tgt_mask, tgt_xyz)
+        )
 
     def consistency(
-        self, src_xyz: Tensor, tgt_xyz: Tensor, src_pairs: Tensor, tgt_pairs: Tensor, src_mask: Tensor, tgt_mask: Tensor
+        self, src_xyz: Tensor, tgt_xyz: Tensor, src_pairs: Tensor, tgt_pairs: Tensor, src_mask: Tensor | None,
+        tgt_mask: Tensor | None,
     ) -> tuple[Tensor, Tensor]:
         """Step 3, FOSC alpha of both clouds, ``(B, M)`` and ``(B, N)`` (Eq. imatcher_alpha_mean).
 
@@ -445,14 +505,20 @@ class IMatcher(nn.Module):
         """
         gather = fused.gather_rows if self.is_fused else reference.batch_gather
         alpha = spatial_consistency if self.is_fused else reference.fosc_alpha
-        sigma = self.compat.sigma if self.compat is not None else torch.tensor(self.config.sigma_init)
+        if not self.is_fused:
+            src_mask, tgt_mask = mask_or_ones(src_mask, src_xyz), mask_or_ones(tgt_mask, tgt_xyz)
+        sigma = (
+            self.compat.sigma
+            if self.compat is not None
+            else torch.tensor(self.config.sigma_init, device=src_xyz.device)
+        )
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.compat is not None):
             src_alpha = alpha(src_xyz, gather(tgt_xyz, src_pairs), src_mask, sigma)
             tgt_alpha = alpha(tgt_xyz, gather(src_xyz, tgt_pairs), tgt_mask, sigma)
         return src_alpha, tgt_alpha
 
     def initial_scores(
-        self, src_desc: Tensor, tgt_desc: Tensor, src_mask: Tensor, tgt_mask: Tensor
+        self, src_desc: Tensor, tgt_desc: Tensor, src_mask: Tensor | None, tgt_mask: Tensor | None
     ) -> tuple[Tensor, DualSoftmax | None]:
         """S_hat ``(B, M, N)`` (Eq. imatcher_eq_intermediate_matrix) and, on the fused path, its shared normalisers."""
         if self.is_fused:
@@ -475,8 +541,8 @@ class IMatcher(nn.Module):
         tgt_xyz: Tensor,
         src_feats: Tensor,
         tgt_feats: Tensor,
-        src_mask: Tensor,
-        tgt_mask: Tensor,
+        src_mask: Tensor | None,
+        tgt_mask: Tensor | None,
         gt_transform: Tensor | None,
         *,
         keep_scores: bool = True,
@@ -491,8 +557,9 @@ class IMatcher(nn.Module):
             tgt_xyz: :math:`(B, N, 3)`.
             src_feats: :math:`(B, M, D)`.
             tgt_feats: :math:`(B, N, D)`.
-            src_mask: :math:`(B, M)` bool (as :meth:`forward` checks them).
-            tgt_mask: :math:`(B, N)` bool.
+            src_mask: :math:`(B, M)` bool (as :meth:`forward` checks them), or None: every point real (no
+                masking pass; an all-True mask computes the same function).
+            tgt_mask: :math:`(B, N)` bool or None.
             gt_transform: :math:`(B, 4, 4)` or None.
             keep_scores: keep S_hat and its normalisers in the state; else only per-point tensors are
                 kept and :meth:`finish` recomputes them.
@@ -527,7 +594,7 @@ class IMatcher(nn.Module):
             frames=frames, given_gt=given_gt, local_gt=gt_transform,
         )  # fmt: skip
 
-    def encode_consistency(self, alpha: Tensor, mask: Tensor) -> Tensor | None:
+    def encode_consistency(self, alpha: Tensor, mask: Tensor | None) -> Tensor | None:
         """Stage B, h2: ``v_hat (B, L, d)`` of alpha ``(B, L)`` on its real points; None without global consistency.
 
         In training, one BatchNorm call per layer: one set of statistics over every real point passed
@@ -535,8 +602,9 @@ class IMatcher(nn.Module):
         """
         if self.compat is None:
             return None
-        h2 = fused.h2_encode if self.is_fused else reference.h2
-        return h2(self.compat.linears, self.compat.norms, alpha, mask)
+        if self.is_fused:
+            return fused.h2_encode(self.compat.linears, self.compat.norms, alpha, mask)
+        return reference.h2(self.compat.linears, self.compat.norms, alpha, mask_or_ones(mask, alpha))
 
     def matchability_logits(
         self, src_desc: Tensor, tgt_desc: Tensor, src_pairs: Tensor, tgt_pairs: Tensor, v_hat: Tensor | None
@@ -587,27 +655,33 @@ class IMatcher(nn.Module):
                 s_hat, F.logsigmoid(src_logit), F.logsigmoid(tgt_logit), src_mask, tgt_mask, normalisers=dual
             )
         else:
-            log_scores = reference.final_log_scores(s_hat, src_logit, tgt_logit, src_mask, tgt_mask)
-        pair_mask = pair_mask_or_none(src_mask, tgt_mask) if dual is None else dual.pair_mask
-        dtype = state.src_alpha.dtype
+            log_scores = reference.final_log_scores(
+                s_hat, src_logit, tgt_logit, mask_or_ones(src_mask, src_logit[..., None]),
+                mask_or_ones(tgt_mask, tgt_logit[..., None]),
+            )  # fmt: skip
+        pair_mask = pair_mask_or_none(src_mask, tgt_mask, s_hat) if dual is None else dual.pair_mask
+
+        def real(x: Tensor, mask: Tensor | None, fill: float) -> Tensor:
+            return x if mask is None else x.masked_fill(~mask, fill)
+
         return MatchResult(
             scores=log_scores.exp(),
             log_scores=log_scores,
             initial_scores=s_hat if pair_mask is None else s_hat.masked_fill(~pair_mask, 0.0),
-            src_matchability=torch.sigmoid(src_logit) * src_mask.to(dtype),
-            tgt_matchability=torch.sigmoid(tgt_logit) * tgt_mask.to(dtype),
+            src_matchability=real(torch.sigmoid(src_logit), src_mask, 0.0),
+            tgt_matchability=real(torch.sigmoid(tgt_logit), tgt_mask, 0.0),
             src_consistency=state.src_alpha,
             tgt_consistency=state.tgt_alpha,
             pre_alignment=state.frames.pre_alignment(
                 state.transform, repositioned=self.config.use_repositioning, local_gt=state.local_gt, gt=state.given_gt
             ),
             pre_alignment_valid=state.valid,
-            src_pairs=state.src_pairs.masked_fill(~src_mask, -1),
-            tgt_pairs=state.tgt_pairs.masked_fill(~tgt_mask, -1),
+            src_pairs=real(state.src_pairs, src_mask, -1),
+            tgt_pairs=real(state.tgt_pairs, tgt_mask, -1),
             src_descriptors=state.src_desc,
             tgt_descriptors=state.tgt_desc,
-            src_mask=src_mask,
-            tgt_mask=tgt_mask,
+            src_mask=mask_or_ones(src_mask, state.src_alpha),
+            tgt_mask=mask_or_ones(tgt_mask, state.tgt_alpha),
         )
 
     def forward_chunked(
@@ -675,13 +749,14 @@ class IMatcher(nn.Module):
                 src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform
             )
             states = [
-                self.prepare(src_xyz[sl], tgt_xyz[sl], src_feats[sl], tgt_feats[sl], src_mask[sl], tgt_mask[sl],
-                             part(gt_transform, sl), keep_scores=len(slices) == 1)
+                self.prepare(src_xyz[sl], tgt_xyz[sl], src_feats[sl], tgt_feats[sl], part(src_mask, sl),
+                             part(tgt_mask, sl), part(gt_transform, sl), keep_scores=len(slices) == 1)
                 for sl in slices
             ]  # fmt: skip
             alpha, mask = zip(*(state.consistency_input() for state in states), strict=True)
-            v_hat = self.encode_consistency(torch.cat(alpha), torch.cat(mask))  # one BatchNorm call per layer
-            v_parts = v_hat.split([state.src_mask.shape[0] for state in states]) if v_hat is not None else None
+            both_mask = None if mask[0] is None else torch.cat(mask)  # the same for every slice: None or a tensor
+            v_hat = self.encode_consistency(torch.cat(alpha), both_mask)  # one BatchNorm call per layer
+            v_parts = v_hat.split([state.src_alpha.shape[0] for state in states]) if v_hat is not None else None
         outputs = []
         for i, sl in enumerate(slices):
             with torch.autocast(device_type, enabled=False) if no_autocast else contextlib.nullcontext():
@@ -733,7 +808,8 @@ class IMatcher(nn.Module):
                 )  # fmt: skip
         src_mask, tgt_mask = self._validate(src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform)
         if src_xyz.shape[0] == 0:
-            return empty_result(self, src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask)
+            return empty_result(self, src_xyz, tgt_xyz, src_feats, tgt_feats, mask_or_ones(src_mask, src_xyz),
+                                mask_or_ones(tgt_mask, tgt_xyz))  # fmt: skip
         # Stage A: steps 1-3 (descriptors, S_hat, pairs, alpha); B: h2 (one BatchNorm call); C: steps 4-5.
         state = self.prepare(src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform)
         v_hat = self.encode_consistency(*state.consistency_input())

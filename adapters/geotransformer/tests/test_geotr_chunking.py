@@ -83,14 +83,15 @@ class TestChunkingIndependence:
     def test_one_running_statistics_update_over_all_valid_points(self):
         matcher = _matcher()
         *inputs, gt = _patches()
+        stats = []
         for chunk in (1, 3, P):
             trained = copy.deepcopy(matcher).train()
             norm = trained.compat.norms[0]
-            seen: list[int] = []
-            norm.register_forward_hook(lambda mod, args, out, seen=seen: seen.append(args[0].shape[0]))
             imatcher_dense_matching(trained, *inputs, gt_transform=gt, chunk_size=chunk)
             assert int(norm.num_batches_tracked) == 1, chunk
-            assert seen == [int(inputs[4].sum() + inputs[5].sum())], chunk  # one call on every real point
+            stats.append(torch.cat([norm.running_mean, norm.running_var]))
+        for got in stats[1:]:  # one set of statistics over every real point, whatever the chunking
+            torch.testing.assert_close(got, stats[0], rtol=1e-12, atol=1e-12)
 
     def test_eval_mode_equal_for_chunks_1_3_all(self):
         matcher = _matcher().eval()
