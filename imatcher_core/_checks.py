@@ -64,24 +64,27 @@ def check_shape(
     sizes = {} if sizes is None else sizes
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    expected = "(" + ", ".join(str(d) for d in dims) + ")"
+
+    def expected() -> str:  # formatted on failure only: formatting a size would fix it in a compiled graph
+        return "(" + ", ".join(str(d) for d in dims) + ")"
+
     if x.dim() != len(dims):
-        raise ValueError(f"{name} must have shape {expected}, got {tuple(x.shape)}")
+        raise ValueError(f"{name} must have shape {expected()}, got {tuple(x.shape)}")
     for axis, (want, got) in enumerate(zip(dims, x.shape)):
         if want == "*":
             continue
         if isinstance(want, int):
             if got != want:
                 raise ValueError(
-                    f"{name} must have shape {expected}, got {tuple(x.shape)} (dim {axis} should be {want})"
+                    f"{name} must have shape {expected()}, got {tuple(x.shape)} (dim {axis} should be {want})"
                 )
             continue
         if want in sizes and sizes[want] != got:
             raise ValueError(
-                f"{name} must have shape {expected} with {want}={sizes[want]} (from the other inputs), "
+                f"{name} must have shape {expected()} with {want}={sizes[want]} (from the other inputs), "
                 f"got {tuple(x.shape)}"
             )
-        sizes[want] = int(got)
+        sizes[want] = got  # not int(got): that would fix a dynamic size of a compiled graph
     return sizes
 
 

@@ -202,7 +202,7 @@ def add_relu(x: Tensor, other: Tensor, *, alpha: float = 1.0, out: Tensor) -> Te
     One pass on CPU with ATen's fused add-ReLU kernel (``aten::add_relu``, the one TorchScript's
     add + ReLU fusion emits); an add then an in-place ReLU elsewhere.
     """
-    if out.device.type == "cpu" and FUSED_ADD_RELU:
+    if out.device.type == "cpu" and FUSED_ADD_RELU and not torch.compiler.is_compiling():  # no fake kernel
         return torch.ops.aten._add_relu.out(x, other, alpha=alpha, out=out)
     return torch.add(x, other, alpha=alpha, out=out).relu_()
 
@@ -213,7 +213,7 @@ def affine_relu(x: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
     ``mul`` then an add + ReLU rather than ``addcmul``: with a ``scale`` broadcast along the
     contiguous axis, ``addcmul``'s CPU kernel is about 3x slower than the vectorised passes.
     """
-    if torch.is_grad_enabled():
+    if torch.is_grad_enabled() or torch.compiler.is_compiling():  # compiled: inductor fuses the passes itself
         return (x * scale).add_(shift).relu_()
     return add_relu(x.mul_(scale), shift, out=x)
 
@@ -735,7 +735,7 @@ def masked_descriptors(x: Tensor, mask: Tensor | None) -> Tensor:
     if mask is None:
         return x.contiguous()
     fmask = mask[..., None].to(x.dtype)
-    if torch.is_grad_enabled() or x.is_contiguous():
+    if torch.is_grad_enabled() or torch.compiler.is_compiling() or x.is_contiguous():
         return (x * fmask).contiguous()
     return torch.mul(x, fmask, out=torch.empty_like(x, memory_format=torch.contiguous_format))
 

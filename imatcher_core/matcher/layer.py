@@ -371,19 +371,23 @@ class IMatcher(nn.Module):
                 f"{param.dtype} on {param.device}: move the module with .to(...)"
             )
         expected_d = self.config.input_dim or self.config.feature_dim
-        check(
-            sizes["D"] == expected_d,
-            f"src_feats/tgt_feats have width {sizes['D']} but the matcher expects {expected_d} "
-            f"(set IMatcherConfig.input_dim={sizes['D']} to add a projection)",
-        )
+        # Messages are formatted only on failure: formatting a size would fix it in a compiled graph.
+        if sizes["D"] != expected_d:
+            raise ValueError(
+                f"src_feats/tgt_feats have width {sizes['D']} but the matcher expects {expected_d} "
+                f"(set IMatcherConfig.input_dim={sizes['D']} to add a projection)"
+            )
         for x, name in ((src_xyz, "src_xyz"), (tgt_xyz, "tgt_xyz")):
             check(x.is_floating_point(), f"{name} must be a floating-point tensor, got {x.dtype}")
-            check(x.shape[1] > 0, f"{name} is an empty cloud (0 points)")
+            if x.shape[1] == 0:
+                raise ValueError(f"{name} is an empty cloud (0 points)")
         b, m, n = sizes["B"], sizes["M"], sizes["N"]
         k = self.config.k
         if self.local is not None:
-            check(k < m, f"k={k} must be smaller than the number of source points M={m} (src_xyz)")
-            check(k < n, f"k={k} must be smaller than the number of target points N={n} (tgt_xyz)")
+            if not k < m:
+                raise ValueError(f"k={k} must be smaller than the number of source points M={m} (src_xyz)")
+            if not k < n:
+                raise ValueError(f"k={k} must be smaller than the number of target points N={n} (tgt_xyz)")
         masks = ((src_mask, m, "src_mask"), (tgt_mask, n, "tgt_mask"))
         for mask, size, name in masks:
             if mask is not None:
