@@ -476,6 +476,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="only B=1, d=256, M=N in {256, 768}")
     parser.add_argument("--jsonl", default=None, help="also write the rows as JSON lines to this file")
     parser.add_argument("--plot", default=None, help="also draw time against M per (B, d) to this image (PNG)")
+    parser.add_argument("--compile", action="store_true",
+                        help="time IMatcher under torch.compile(fullgraph=True) against eager instead "
+                        "(imatcher_core.experiments.bench_compile; --modes, --compile-mode)")
+    parser.add_argument("--modes", type=lambda t: tuple(t.split(",")), default=("forward", "forward+backward"),
+                        help="with --compile: forward, forward+backward (comma-separated)")
+    parser.add_argument("--compile-mode", default=None,
+                        help="with --compile: torch.compile's mode ('reduce-overhead': CUDA graphs on a GPU)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -483,6 +490,16 @@ def run(args: argparse.Namespace) -> int:
     if args.quick:
         args.sizes, args.dims, args.batches = [256, 768], [256], [1]
     allocator = use_allocator(args.allocator, args.threads)
+    if getattr(args, "compile", False):
+        from .bench_compile import compile_environment, format_compile_table, run_compile_benchmark
+
+        compiled_rows = run_compile_benchmark(
+            args.sizes, args.dims, args.batches, k=args.k, repeats=args.repeats, device=args.device,
+            dtype=getattr(torch, args.dtype), modes=args.modes, compile_mode=args.compile_mode,
+        )  # fmt: skip
+        print(f"{compile_environment(args.device)}, dtype: {args.dtype}, k={args.k}, allocator: {allocator}")
+        print(format_compile_table(compiled_rows))
+        return 0
     rows = run_benchmark(
         args.sizes, args.dims, args.batches, args.iters, k=args.k, repeats=args.repeats,
         device=args.device, dtype=getattr(torch, args.dtype), matmul_precision=args.matmul_precision,

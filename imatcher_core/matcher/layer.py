@@ -72,6 +72,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from .._checks import (
     any_flagged,
@@ -700,6 +701,7 @@ class IMatcher(nn.Module):
         gt_transform: Tensor | None = None,
         chunk_size: int,
         reduce: Callable[[MatchResult, slice], Any] | None = None,
+        recompute: bool = False,
     ) -> list[Any]:
         """:meth:`forward` over slices of ``chunk_size`` samples of the batch, as one batch.
 
@@ -720,6 +722,11 @@ class IMatcher(nn.Module):
             chunk_size: samples per slice (>= 1).
             reduce: ``reduce(result, batch_slice)`` applied to each slice's :class:`MatchResult` as
                 soon as it is computed (so that only what it returns is kept); default: the result.
+            recompute: with autograd and batch statistics, keep none of steps 1-3's activations (the
+                GCNN's ``k``-times-larger edge maps) for the backward: each slice's :meth:`prepare`
+                runs under ``torch.utils.checkpoint`` and is recomputed, one slice at a time, in the
+                backward. Training memory then grows with one slice's edge maps instead of every
+                slice's, for one more forward of steps 1-3; the same outputs and gradients.
 
         Returns:
             One entry per slice, in batch order.
@@ -752,9 +759,17 @@ class IMatcher(nn.Module):
             src_mask, tgt_mask = self._validate(
                 src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform
             )
+            keep = len(slices) == 1
+            checkpointed = recompute and torch.is_grad_enabled()
+
+            def prepare(*args: Any, keep_scores: bool) -> MatchState:
+                if checkpointed:  # nothing saved for the backward: recomputed there, one slice at a time
+                    return checkpoint(self.prepare, *args, keep_scores=keep_scores, use_reentrant=False)
+                return self.prepare(*args, keep_scores=keep_scores)
+
             states = [
-                self.prepare(src_xyz[sl], tgt_xyz[sl], src_feats[sl], tgt_feats[sl], part(src_mask, sl),
-                             part(tgt_mask, sl), part(gt_transform, sl), keep_scores=len(slices) == 1)
+                prepare(src_xyz[sl], tgt_xyz[sl], src_feats[sl], tgt_feats[sl], part(src_mask, sl),
+                        part(tgt_mask, sl), part(gt_transform, sl), keep_scores=keep)
                 for sl in slices
             ]  # fmt: skip
             alpha, mask = zip(*(state.consistency_input() for state in states), strict=True)

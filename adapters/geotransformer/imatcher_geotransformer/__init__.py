@@ -11,6 +11,7 @@ See ``adapters/geotransformer/README.md`` for how the patch hooks into the real 
 from .adapter import ADAPTER, MATCHERS, detect, is_patched, patch, patched, unpatch
 from .dense import (
     DEFAULT_MAX_CHUNK_ELEMENTS,
+    DEFAULT_MAX_RECOMPUTE_ELEMENTS,
     imatcher_dense_matching,
     lookup_rows,
     patch_chunk_size,
@@ -23,6 +24,7 @@ from .loss import fine_gap_loss, nearest_gt_matches
 __all__ = [
     "ADAPTER",
     "DEFAULT_MAX_CHUNK_ELEMENTS",
+    "DEFAULT_MAX_RECOMPUTE_ELEMENTS",
     "MATCHERS",
     "ab_evaluate",
     "detect",

@@ -32,6 +32,7 @@ from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 
 __all__ = [
     "DEFAULT_MAX_CHUNK_ELEMENTS",
+    "DEFAULT_MAX_RECOMPUTE_ELEMENTS",
     "imatcher_dense_matching",
     "lookup_rows",
     "patch_chunk_size",
@@ -42,6 +43,10 @@ __all__ = [
 #: Default budget of one chunk, in elements of the ``P_chunk x K x K x d`` work estimate
 #: (2**27 elements = 512 MiB in float32): 128 patches of K=64 or 32 patches of K=128 at d=256.
 DEFAULT_MAX_CHUNK_ELEMENTS = 2**27
+
+#: Default budget of one recomputed training chunk, in elements of its ``P_chunk x K x k x d`` edge
+#: map (2**22 elements = 16 MiB in float32): 21 patches of K=64, k=12 or 4 of K=128, k=32 at d=256.
+DEFAULT_MAX_RECOMPUTE_ELEMENTS = 2**22
 
 
 def patch_chunk_size(num_patches: int, k_rows: int, k_cols: int, width: int,
@@ -91,6 +96,8 @@ def imatcher_dense_matching(
     chunk_size: int | None = None,
     max_chunk_elements: int = DEFAULT_MAX_CHUNK_ELEMENTS,
     eps: float = 1e-6,
+    recompute: bool | None = None,
+    max_recompute_elements: int = DEFAULT_MAX_RECOMPUTE_ELEMENTS,
 ) -> Tensor:
     """Run iMatcher on every patch pair, in chunks, in GeoTransformer's dustbin layout.
 
@@ -113,6 +120,11 @@ def imatcher_dense_matching(
             :meth:`IMatcher.forward_chunked`).
         max_chunk_elements: budget for ``chunk x K x K' x d`` (see :func:`patch_chunk_size`).
         eps: smallest leftover mass of the dustbin entries.
+        recompute: keep none of the GCNN's edge maps for the backward: recompute them per chunk in
+            it (:meth:`IMatcher.forward_chunked`); ``None``: when autograd records (training). The
+            result and its gradients are the same.
+        max_recompute_elements: with ``recompute``, the chunk size (when ``chunk_size`` is None)
+            bounds ``chunk x K x k x d``, one chunk's edge map: its training memory.
 
     Returns:
         :math:`(P, K + 1, K' + 1)` log-scores; ``[:, :-1, :-1]`` is ``log S`` (``-1e12`` on padded
@@ -126,12 +138,19 @@ def imatcher_dense_matching(
     if gt_transform is not None:
         gt = invert_transform(gt_transform.to(ref_points.dtype))
         gt = gt.expand(p, 4, 4) if gt.dim() == 2 else gt
-    step = chunk_size or patch_chunk_size(p, k_ref, k_src, matcher.config.feature_dim, max_chunk_elements)
+    if recompute is None:
+        recompute = torch.is_grad_enabled()
+    width = matcher.config.feature_dim
+    if recompute:
+        per_patch = max(k_ref, k_src) * matcher.config.k  # edges of the larger patch, per channel
+        step = chunk_size or patch_chunk_size(p, per_patch, 1, width, max_recompute_elements)
+    else:
+        step = chunk_size or patch_chunk_size(p, k_ref, k_src, width, max_chunk_elements)
     # In training h2's BatchNorm sees every patch at once (one set of statistics, one running update),
     # whatever the chunking; each chunk's S is reduced to the dustbin layout as soon as it is computed.
     outputs = matcher.forward_chunked(
         ref_points, src_points, ref_feats, src_feats, src_mask=ref_masks, tgt_mask=src_masks, gt_transform=gt,
-        chunk_size=step,
+        chunk_size=step, recompute=recompute,
         reduce=lambda result, sl: unassigned_log_scores(result.log_scores, ref_masks[sl], src_masks[sl], eps=eps),
     )
     return torch.cat(outputs, dim=0)

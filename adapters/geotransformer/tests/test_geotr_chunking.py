@@ -39,12 +39,12 @@ def _matcher(implementation="fused", dtype=torch.float64):
     return matcher
 
 
-def _train_step(matcher, inputs, chunk_size, gt):
+def _train_step(matcher, inputs, chunk_size, gt, recompute=None):
     """S, the gradients of a loss on S (inputs and parameters) and the buffers after one training forward."""
     matcher = copy.deepcopy(matcher).train()
     ref, src, ref_f, src_f, ref_m, src_m = (t.clone().requires_grad_(t.is_floating_point()) for t in inputs)
     out = imatcher_dense_matching(matcher, ref, src, ref_f, src_f, ref_m, src_m, gt_transform=gt,
-                                  chunk_size=chunk_size)
+                                  chunk_size=chunk_size, recompute=recompute)
     weights = torch.linspace(0.5, 1.5, out.numel(), dtype=out.dtype).view_as(out)
     (out.clamp_min(-30) * weights).sum().backward()
     values = {"S": out.detach()}
@@ -79,6 +79,16 @@ class TestChunkingIndependence:
         assert want["grad/ref_f"].abs().sum() > 0 and want["grad/compat.norms.0.weight"].abs().sum() > 0
         for chunk in (1, 3):
             _assert_close(_train_step(matcher, inputs, chunk, gt), want, 1e-10)
+
+    @pytest.mark.parametrize("with_gt", [True, False], ids=["gt-warp", "procrustes"])
+    def test_recomputed_edge_maps_give_the_unchunked_values_and_gradients(self, with_gt):
+        """``recompute=True`` (checkpointed steps 1-3 per chunk) against one unchunked call that keeps every map."""
+        matcher = _matcher()
+        *inputs, gt = _patches()
+        gt = gt if with_gt else None
+        want = _train_step(matcher, inputs, P, gt, recompute=False)
+        for chunk in (1, 3, None):  # None: the chunk size of the recompute budget
+            _assert_close(_train_step(matcher, inputs, chunk, gt, recompute=True), want, 1e-10)
 
     def test_one_running_statistics_update_over_all_valid_points(self):
         matcher = _matcher()
