@@ -148,3 +148,20 @@ def test_dynamic_shapes_compile_once():
         for b, m, n in ((2, 48, 40), (3, 56, 44), (2, 64, 70)):
             compiled(torch.randn(b, m, 3), torch.randn(b, n, 3), torch.randn(b, m, D), torch.randn(b, n, D))
     assert counter.frame_count == 1
+
+
+def test_compile_matchers_compiles_every_matcher_of_a_model_in_place():
+    """The one-liner after any adapter's ``patch``: the matchers' calls compiled, their state unchanged."""
+    from imatcher_core.plugin import compile_matchers
+
+    torch._dynamo.reset()
+    model = torch.nn.ModuleDict({"head": _matcher(training=False), "other": torch.nn.Linear(2, 2)})
+    keys = set(model.state_dict())
+    args, kwargs = _inputs(masked=False)
+    with torch.no_grad():
+        want = model["head"](*args, **kwargs)
+        assert compile_matchers(model, backend="eager") == 1
+        got = model["head"](*args, **kwargs)
+    assert set(model.state_dict()) == keys
+    assert model["head"]._compiled_call_impl is not None
+    _assert_results_close(got, want)

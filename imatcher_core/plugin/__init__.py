@@ -7,9 +7,11 @@
 * :mod:`.layer`: :class:`MatchingLayer` (the matcher a patched model runs) and :class:`MatchRecord`.
 * :mod:`.kit`: presets, option checks, matcher configs and the unsupported-model error.
 * :mod:`.testing`: loading a baseline's stand-in in isolation (adapter tests).
+* :mod:`.compiled`: :func:`compile_matchers`, ``torch.compile`` for the matchers of a patched model.
 """
 
 from .adapter import Adapter, PatchPlan, Target
+from .compiled import compile_matchers
 from .kit import (
     CONFIG_FIELDS,
     AdapterPreset,
@@ -63,6 +65,7 @@ __all__ = [
     "check_build_options",
     "check_choice",
     "check_config_overrides",
+    "compile_matchers",
     "get_patch",
     "is_patched",
     "is_patched_by",
