@@ -3,7 +3,7 @@
 Compilation is slow on a small CPU (inductor: minutes for this graph on 2 cores): the graph-break
 count uses ``torch._dynamo.explain`` and the dynamic-shape test the ``eager`` backend (tracing
 only), outputs and gradients are compared under ``aot_eager`` (AOT autograd, no code generation).
-Inductor's outputs are compared with eager's by ``imatcher bench --compile`` (its ``max |diff|``).
+Inductor's outputs are compared with eager's by ``imatcher bench --compile`` (its ``max rel diff``).
 """
 
 from __future__ import annotations

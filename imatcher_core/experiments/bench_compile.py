@@ -6,10 +6,10 @@ forward + backward: train mode (h2's BatchNorm in batch statistics), the backwar
 sum. Times are medians over round-robin rounds and the speed-up is the median of the per-round
 ratios eager / compiled (:func:`~imatcher_core.experiments.bench._round_robin_times`); the first
 call of the compiled arm (tracing + code generation) is reported apart, as ``compile s``.
-``max |diff|`` is the largest difference of the log-scores (forward) and of the source features'
-gradient (forward + backward) between the arms. The header names the CPU's vector capability
-(``torch.backends.cpu.get_cpu_capability()``; ``ATEN_CPU_CAPABILITY=avx2`` caps it, for eager
-and inductor's generated code alike).
+``max rel diff`` is the largest difference between the arms of the log-scores (forward) or of the
+source features' gradient (forward + backward), relative to the largest magnitude of eager's. The
+header names the CPU's vector capability (``torch.backends.cpu.get_cpu_capability()``;
+``ATEN_CPU_CAPABILITY=avx2`` caps it, for eager and inductor's generated code alike).
 
 Run by hand; never used in tests for timing.
 """
@@ -42,7 +42,7 @@ class CompileRow:
     compiled_ms: float
     speedup: float  # eager / compiled, median of the per-round ratios
     compile_s: float  # the compiled arm's first call
-    max_abs_diff: float
+    max_rel_diff: float
 
 
 def compile_environment(device: str) -> str:
@@ -120,7 +120,8 @@ def _time_pair(
     got = result(compiled)  # tracing + code generation
     _sync(dev)
     compile_s = time.perf_counter() - start
-    diff = float((got.double() - result(eager).double()).abs().max())
+    want = result(eager).double()
+    diff = float((got.double() - want).abs().max() / want.abs().max().clamp_min(1e-30))
     with torch.set_grad_enabled(train):
         times = _round_robin_times([arm(eager), arm(compiled)], dev, repeats, backward=train, alternate=True)
     fs.grad = None
@@ -131,12 +132,12 @@ def _time_pair(
 def format_compile_table(rows: list[CompileRow]) -> str:
     """Markdown table: eager and compiled ms, the speed-up, the compile time and the largest difference."""
     lines = [
-        "| B | M=N | d | mode | eager ms | compiled ms | speed-up (eager/compiled) | compile s | max abs diff |",
+        "| B | M=N | d | mode | eager ms | compiled ms | speed-up (eager/compiled) | compile s | max rel diff |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r.batch} | {r.points} | {r.dim} | {r.mode} | {r.eager_ms:.1f} | {r.compiled_ms:.1f} "
-            f"| {r.speedup:.2f} | {r.compile_s:.0f} | {r.max_abs_diff:.1e} |"
+            f"| {r.speedup:.2f} | {r.compile_s:.0f} | {r.max_rel_diff:.1e} |"
         )
     return "\n".join(lines)

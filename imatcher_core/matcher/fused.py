@@ -169,15 +169,16 @@ class _PoolWithMoments(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, y: Tensor, blocked: Tensor | None) -> tuple[Tensor, Tensor]:
-        candidates = _max_candidates(y, blocked)
-        peak = candidates.amax(dim=2)
-        ctx.save_for_backward(y, candidates, peak)
+        peak = _max_candidates(y, blocked).amax(dim=2)  # the blocked copy is transient: not saved
+        ctx.save_for_backward(y, blocked, peak)
         return sum_of_squares(y), peak
 
     @staticmethod
     def backward(ctx: Any, grad_sq: Tensor, grad_peak: Tensor) -> tuple[Tensor, None]:
-        y, candidates, peak = ctx.saved_tensors
-        hit = torch.eq(candidates, peak.unsqueeze(2))  # (B, C, k, M) bool, >= 1 hit per (channel, point)
+        y, blocked, peak = ctx.saved_tensors
+        hit = torch.eq(y, peak.unsqueeze(2))  # (B, C, k, M) bool, >= 1 hit per (channel, point)
+        if blocked is not None:  # a blocked edge (0 in y) is no candidate, even where the max is 0
+            hit &= ~blocked
         ties = hit.view(torch.uint8).sum(dim=2, dtype=torch.uint8 if y.shape[2] < 256 else torch.int32)
         grad = hit * (grad_peak / ties).unsqueeze(2)
         return grad.addcmul_(y, 2 * grad_sq[..., None, None]), None
