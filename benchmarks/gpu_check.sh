@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# The GPU check: CUDA tests, `imatcher bench`, the dense-stage benchmark and `compare --quick` on one
-# GPU, in under 8 minutes, with every table, log and the environment in one folder.
+# The GPU check: CUDA tests, the GPU-readiness probes (host syncs of a forward+backward, a CUDA-graph
+# capture of the eval forward, torch.compile against eager, the dense stage's training memory),
+# `imatcher bench`, the dense-stage benchmark and `compare --quick` on one GPU, in under 8 minutes,
+# with every table, log and the environment in one folder.
 #
 # Runs the project from the working tree (PYTHONPATH, nothing installed) with the PyTorch already on
 # the machine (never pip-installs torch); learning3d 0.1.0 comes as a wheel from benchmarks/wheels/
@@ -11,7 +13,8 @@
 # Outputs ($OUT if set, else runs/gpu_check-<time>/; at most 8 files, the device tool's limit):
 #   summary.md       steps (status, seconds, budget), test counts and every table
 #   environment.txt  nvidia-smi, python, torch, CUDA, cuDNN, the GPU, package versions, git commit
-#   tests.log bench.log dense.log compare_dcp.log compare_rpmnet.log   the steps' full output
+#   tests.log readiness.log bench.log dense.log compare.log   the steps' full output (readiness: syncs,
+#                    CUDA graph, compiled bench, dense-stage memory; compare: both adapters)
 #   artifacts.tar.gz compare folders (table.md, results.json, plots/, train logs; no weights),
 #                    bench-B<b>.jsonl, bench-B<b>.png, junit.xml
 set -uo pipefail
@@ -169,13 +172,19 @@ if [[ $DRY == 1 ]]; then  # a shared CPU: one thread per process, tiny sizes, a 
     BENCH_ARGS=(--sizes 32,64 --dims 16 --iters 100 --repeats 1)
     DENSE_ARGS=(--patches 2 --points 64 128 --channels 16 --repeats 1 --warmup 0)
     COMPARE_ARGS=(--epochs 1 --synthetic-frames 6 2 --max-train-pairs 8 --max-test-pairs 2 --threads 1)
-    B_TESTS=900; B_BENCH=(240 240); B_DENSE=240; B_DCP=400; B_RPM=400
+    SYNC_ARGS=(--points 48 --dim 32 --k 6)
+    COMPILE_ARGS=(--sizes 48 --dims 32 --batches 2 --k 6 --repeats 1 --modes forward)
+    MEMORY_ARGS=(--config 4,64,12 --config 2,128,32 --channels 32)
+    B_TESTS=900; B_BENCH=(240 240); B_DENSE=240; B_DCP=400; B_RPM=400; B_SYNC=120; B_COMPILE=300; B_MEMORY=240
 else
     BATCHES=(1 8)
     BENCH_ARGS=(--sizes 256,768,2048 --dims 96,256 --iters 100 --repeats 5)
     DENSE_ARGS=(--patches 256 --points 64 128 --channels 256 --repeats 5 --warmup 2)
     COMPARE_ARGS=()
-    B_TESTS=120; B_BENCH=(50 90); B_DENSE=40; B_DCP=150; B_RPM=150
+    SYNC_ARGS=()
+    COMPILE_ARGS=(--sizes 256 --dims 256 --batches 1 --repeats 10)
+    MEMORY_ARGS=()
+    B_TESTS=100; B_BENCH=(40 70); B_DENSE=30; B_DCP=100; B_RPM=100; B_SYNC=40; B_COMPILE=110; B_MEMORY=40
 fi
 
 t0=$(date +%s)
@@ -185,6 +194,13 @@ record environment "$env_status" $(($(date +%s) - t0)) -
 
 step tests "$B_TESTS" "$OUTDIR/tests.log" env IMATCHER_TEST_DEVICE="$DEVICE" "$PY" -m pytest -q -m cuda \
     -p no:cacheprovider --continue-on-collection-errors --junitxml="$WORK/junit.xml" -o junit_family=xunit1
+# GPU readiness: syncs (target 0) + CUDA graph, compiled vs eager, dense-stage training memory.
+step sync_graphs "$B_SYNC" "$OUTDIR/readiness.log" "$PY" benchmarks/gpu_readiness/sync_and_graphs.py \
+    --device "$DEVICE" "${SYNC_ARGS[@]}"
+step bench_compile "$B_COMPILE" "$OUTDIR/readiness.log" "$PY" -m imatcher_core.experiments.cli bench --compile \
+    --device "$DEVICE" "${COMPILE_ARGS[@]}"
+step dense_memory "$B_MEMORY" "$OUTDIR/readiness.log" "$PY" benchmarks/gpu_readiness/dense_memory.py \
+    --device "$DEVICE" "${MEMORY_ARGS[@]}"
 for i in "${!BATCHES[@]}"; do
     b=${BATCHES[$i]}
     step "bench_B$b" "${B_BENCH[$i]}" "$OUTDIR/bench.log" "$PY" -m imatcher_core.experiments.cli bench \
@@ -193,7 +209,7 @@ done
 step dense "$B_DENSE" "$OUTDIR/dense.log" "$PY" benchmarks/bench_dense_matching.py --device "$DEVICE" "${DENSE_ARGS[@]}"
 for adapter in dcp rpmnet; do
     budget=$B_DCP; [[ $adapter == rpmnet ]] && budget=$B_RPM
-    step "compare_$adapter" "$budget" "$OUTDIR/compare_$adapter.log" "$PY" -m imatcher_core.experiments.cli compare \
+    step "compare_$adapter" "$budget" "$OUTDIR/compare.log" "$PY" -m imatcher_core.experiments.cli compare \
         --adapter "$adapter" --quick --device "$DEVICE" --out "$WORK/compare-$adapter" --cache-dir "$WORK/cache" \
         --no-progress "${COMPARE_ARGS[@]}"
 done
@@ -220,6 +236,12 @@ TOTAL=$(($(date +%s) - START))
     grep -E '^(FAILED|ERROR)|passed|failed|error|no tests ran' "$OUTDIR/tests.log" 2>/dev/null | grep -v '^\$ ' | tail -n 40
     echo '```'
     echo
+    echo "## GPU readiness (benchmarks/gpu_readiness: syncs, CUDA graph, compiled vs eager, dense-stage memory)"
+    echo
+    grep -E '^(device|dense stage|On the CPU|CUDA graph:)' "$OUTDIR/readiness.log" 2>/dev/null
+    echo
+    tables_of "$OUTDIR/readiness.log"
+    echo
     echo "## imatcher bench ($DEVICE)"
     echo
     grep -E '^device:' "$OUTDIR/bench.log" 2>/dev/null | head -n 1
@@ -238,10 +260,10 @@ TOTAL=$(($(date +%s) - START))
         if [[ -f "$WORK/compare-$adapter/table.md" ]]; then
             cat "$WORK/compare-$adapter/table.md"
         else
-            echo "(no table: see compare_$adapter.log)"
-            tail -n 5 "$OUTDIR/compare_$adapter.log" 2>/dev/null
+            echo "(no table: see compare.log)"
+            tail -n 5 "$OUTDIR/compare.log" 2>/dev/null
         fi
-        grep -E '^outputs:' "$OUTDIR/compare_$adapter.log" 2>/dev/null
+        grep -E "^outputs:.*compare-$adapter" "$OUTDIR/compare.log" 2>/dev/null
     done
 } >"$OUTDIR/summary.md"
 

@@ -608,7 +608,7 @@ class TestLocalConsistencyKernels:
     def test_streaming_chunk_sizes(self, monkeypatch, columns):
         from imatcher_core.matcher import fused, reference
 
-        monkeypatch.setattr(fused, "STREAM_COLUMNS", columns)
+        monkeypatch.setattr(fused.edgeconv, "STREAM_COLUMNS", columns)
         block = _edge_block(16, 5, 4, seed=4)
         feats = torch.randn(2, 20, 16, dtype=torch.float64)
         for real in (20, 4, 1):
@@ -630,7 +630,7 @@ class TestLocalConsistencyKernels:
             calls.append(args[1].shape)
             return original(*args, **kwargs)
 
-        monkeypatch.setattr(fused, "channel_major_linear", spy)
+        monkeypatch.setattr(fused.edgeconv, "channel_major_linear", spy)
         block = _edge_block(d, 5, 4 if d == 16 else 2, seed=5).to(dtype)
         feats = torch.randn(3, 20, d, dtype=dtype)
         mask = torch.arange(20).expand(3, 20) < torch.tensor([[20], [13], [4]])  # full, padded, fewer than k
@@ -656,7 +656,7 @@ class TestLocalConsistencyKernels:
             offsets.append(original(scale, shift))
             return offsets[-1]
 
-        monkeypatch.setattr(fused, "scale_out_offset", spy)
+        monkeypatch.setattr(fused.edgeconv, "scale_out_offset", spy)
         block = _edge_block(8, 5, 2, seed=8, shift_std=3.0)  # 8 d <= k M: worth folding; large shifts
         if zero_channel:
             block.norm2.weight.data[3] = 0.0  # a constant channel: ReLU(t)
@@ -784,7 +784,7 @@ class TestLocalConsistencyKernels:
     def test_add_relu_in_place_and_aliased(self, fused_kernel, monkeypatch):
         from imatcher_core.matcher import fused
 
-        monkeypatch.setattr(fused, "FUSED_ADD_RELU", fused_kernel)
+        monkeypatch.setattr(fused.edgeconv, "FUSED_ADD_RELU", fused_kernel)
         torch.manual_seed(2)
         x, other = torch.randn(2, 3, 5, 4), torch.randn(2, 1, 5, 4)
         ref_sub = torch.relu(other - x)

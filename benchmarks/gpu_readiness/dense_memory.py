@@ -120,13 +120,14 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--channels", type=int, default=256)
-    parser.add_argument("--config", default=None, help="P,K,k of one configuration (default: both of CONFIGS)")
+    parser.add_argument("--config", action="append", default=None,
+                        help="P,K,k of a configuration, repeatable (default: those of CONFIGS)")
     parser.add_argument("--arm", choices=ARMS, default=None, help="measure one arm in this process (JSON line)")
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    configs = CONFIGS if args.config is None else (tuple(int(v) for v in args.config.split(",")),)
+    configs = CONFIGS if args.config is None else tuple(tuple(int(v) for v in c.split(",")) for c in args.config)
     if args.arm is not None:
         print(json.dumps(measure(args.arm, *configs[0], args.channels, args.device)))
         return

@@ -3,7 +3,8 @@
 * Syncs: on CUDA, ``torch.cuda.set_sync_debug_mode("warn")`` around one training forward + backward
   (and one eval forward), counting the warnings; on the CPU (a dry run), the operators that would
   synchronise on a GPU (``.item()``/``bool()``, ``nonzero``, boolean indexing), counted by a
-  dispatch mode. ``validate=False`` must give 0; ``validate=True`` one read per call.
+  dispatch mode. ``validate=False`` must give 0 on a GPU; ``validate=True`` one read per call. (On
+  the CPU the eval forward also reads the GCNN's fold check, a CPU-only path: no device to sync.)
 * CUDA graph (CUDA only): the eval forward captured with ``torch.cuda.graph`` on static inputs,
   replayed on new values, compared with eager; its replay time against eager's.
 
@@ -137,7 +138,9 @@ def main(argv: list[str] | None = None) -> None:
                 n = count_syncs(matcher, xs, kwargs, train)
                 print(f"| {validate} | {masked} | {'forward+backward' if train else 'forward'} | {n} |")
     if device.type != "cuda":
-        print("\nCUDA graph: skipped (not a CUDA device)")
+        print("\nOn the CPU the eval forward's reads are the GCNN's CPU-only fold check (fused.scale_out_offset: "
+              "free on a CPU, never taken on a GPU or under torch.compile).")
+        print("CUDA graph: skipped (not a CUDA device)")
         return
     matcher = IMatcher(IMatcherConfig(feature_dim=args.dim, k=args.k, validate=False)).to(device)
     print("\n| CUDA graph of the eval forward | masks | max rel diff to eager | eager ms | replay ms | speed-up |")
