@@ -5,7 +5,9 @@
 default), chosen by ``IMatcherConfig.implementation``. The two compute the same function
 (``tests/test_matcher.py`` checks values and gradients). The parameter-holding blocks are
 :class:`LocalConsistency` (GCNN, h1), :class:`SpatialCompatibility` (sigma, h2) and
-:class:`MatchabilityHead` (h3).
+:class:`MatchabilityHead` (h3) (:mod:`.blocks`); the results :mod:`.results`; the input checks
+:mod:`.validation` (one host read per call; none with ``IMatcherConfig(validate=False)`` or under
+``torch.compile``).
 
 Shapes: ``B`` batch, ``M`` source points, ``N`` target points, ``D`` input feature width, ``d`` the
 matcher width (``IMatcherConfig.feature_dim``), ``k`` graph neighbours.
@@ -63,10 +65,7 @@ Where we deviate from the paper:
 from __future__ import annotations
 
 import contextlib
-import itertools
-import math
 from collections.abc import Callable
-from dataclasses import dataclass, fields
 from typing import Any
 
 import torch
@@ -75,18 +74,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from .._checks import (
-    any_flagged,
     check,
-    check_coordinate_scale,
-    check_finite,
-    check_mask,
-    check_rigid_transform,
-    check_same_device_dtype,
-    check_shape,
-    coordinate_scale_flags,
-    empty_mask_flag,
-    nonfinite_flag,
-    reads_values,
 )
 from ..assignment import (
     MASKED_LOG_SCORE,
@@ -94,14 +82,16 @@ from ..assignment import (
     log_dual_softmax_assignment,
     masked_dual_softmax,
     pair_mask_or_none,
-    unassigned_log_scores,
 )
 from ..geometry import apply_transform
 from ..precision import autocast_enabled
 from . import fused, reference
+from .blocks import LocalConsistency, MatchabilityHead, SpatialCompatibility
 from .config import ABLATIONS, PRESETS, IMatcherConfig
 from .frames import LocalFrames
 from .fused import spatial_consistency
+from .results import MatchResult, MatchState, empty_result, mask_or_ones
+from .validation import validate_inputs
 
 __all__ = [
     "ABLATIONS",
@@ -119,174 +109,8 @@ __all__ = [
 ]
 
 
-@dataclass
-class MatchResult:
-    """Everything :class:`IMatcher` computes; the same fields on every path (ablations included).
-
-    Padded rows/columns hold ``MASKED_LOG_SCORE`` in the log fields and 0 in the others.
-    """
-
-    scores: Tensor  # (B, M, N) final S in [0, 1] (Eq. imatcher_eq_softmax)
-    log_scores: Tensor  # (B, M, N) log S, computed in the log domain
-    initial_scores: Tensor  # (B, M, N) S_hat, the GCNN inner products (Eq. intermediate matrix)
-    src_matchability: Tensor  # (B, M) tau^X (Eq. imatcher_eq_tau)
-    tgt_matchability: Tensor  # (B, N) tau^Y
-    src_consistency: Tensor  # (B, M) alpha^X (Eq. imatcher_alpha_mean)
-    tgt_consistency: Tensor  # (B, N) alpha^Y
-    pre_alignment: Tensor  # (B, 4, 4) the repositioning transform src -> tgt (identity without Rep)
-    pre_alignment_valid: Tensor  # (B,) bool, False where the guided Procrustes was degenerate
-    src_pairs: Tensor  # (B, M) long, index i~ of the target paired with each source point
-    tgt_pairs: Tensor  # (B, N) long, index j~ of the source paired with each target point
-    src_descriptors: Tensor  # (B, M, d) h_hat^X, the local-consistency descriptors
-    tgt_descriptors: Tensor  # (B, N, d) h_hat^Y
-    src_mask: Tensor  # (B, M) bool
-    tgt_mask: Tensor  # (B, N) bool
-
-    def with_dustbin(self, eps: float = 1e-6) -> Tensor:
-        """Log-scores with an "unassigned" row/column, :math:`(B, M+1, N+1)`, for the gap loss.
-
-        See :func:`imatcher_core.assignment.unassigned_log_scores`.
-        """
-        return unassigned_log_scores(self.log_scores, self.src_mask, self.tgt_mask, eps=eps)
-
-    def to_dict(self) -> dict[str, Tensor]:
-        """The fields by name."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
-
-
-@dataclass
-class MatchState:
-    """What steps 1-3 of :class:`IMatcher` (:meth:`IMatcher.prepare`) hand to h2 and to steps 4-5.
-
-    Per-point tensors, and S_hat only when kept: :meth:`IMatcher.finish` recomputes a dropped S_hat
-    (the same GEMM on the same descriptors, the same bits).
-    """
-
-    src_mask: Tensor | None  # (B, M) bool, None when every point is real (known without reading a tensor)
-    tgt_mask: Tensor | None  # (B, N) bool or None
-    src_desc: Tensor  # (B, M, d) h_hat^X
-    tgt_desc: Tensor  # (B, N, d) h_hat^Y
-    transform: Tensor  # (B, 4, 4) the pre-alignment src -> tgt, in the centroid frames
-    valid: Tensor  # (B,) bool
-    src_pairs: Tensor  # (B, M) long, i~
-    tgt_pairs: Tensor  # (B, N) long
-    src_alpha: Tensor  # (B, M) alpha^X (Eq. imatcher_alpha_mean)
-    tgt_alpha: Tensor  # (B, N) alpha^Y
-    initial_scores: Tensor | None = None  # (B, M, N) S_hat, None when not kept
-    dual: DualSoftmax | None = None  # its shared dual-softmax normalisers (fused path), None when not kept
-    frames: LocalFrames | None = None  # the clouds' centroid frames (the geometry ran in them; see .frames)
-    given_gt: Tensor | None = None  # (B, 4, 4) the GT as given, input frames
-    local_gt: Tensor | None = None  # (B, 4, 4) the GT in the centroid frames
-
-    def consistency_input(self) -> tuple[Tensor, Tensor | None]:
-        """h2's input: both clouds' alpha ``(B, M + N)`` and masks ``(B, M + N)`` (None: no padding), source first."""
-        alpha = torch.cat([self.src_alpha, self.tgt_alpha], dim=1)
-        if self.src_mask is None and self.tgt_mask is None:
-            return alpha, None
-        masks = [mask_or_ones(self.src_mask, self.src_alpha), mask_or_ones(self.tgt_mask, self.tgt_alpha)]
-        return alpha, torch.cat(masks, dim=1)
-
-
-def mask_or_ones(mask: Tensor | None, like: Tensor) -> Tensor:
-    """``mask``, or an all-True ``(B, L)`` bool mask shaped like ``like``'s first two dimensions when None."""
-    return like.new_ones(like.shape[:2], dtype=torch.bool) if mask is None else mask
-
-
-# ----------------------------------------------------------------------------------------------
-# Blocks (the parameters; their names and shapes are the checkpoints' format)
-
-
-class LocalConsistency(nn.Module):
-    """GCNN local consistency (section "Graph CNN-based local consistency enforcement"): h1 and ``Linear(2d, d)``.
-
-    EdgeConv on the descriptor-space kNN graph: edge input ``[f_i, f_i - f_j]`` (2d), h1 = three
-    linear layers of widths d, d, 2d each with GroupNorm and ReLU, max-pool over the k neighbours,
-    then ``Linear(2d, d)``. Computed by :func:`.reference.local_consistency` or
-    :func:`.fused.local_consistency`.
-    """
-
-    def __init__(self, d: int, k: int, num_groups: int) -> None:
-        super().__init__()
-        self.k = k
-        self.edge1 = nn.Linear(2 * d, d)
-        self.norm1 = nn.GroupNorm(num_groups, d)
-        self.edge2 = nn.Linear(d, d)
-        self.norm2 = nn.GroupNorm(num_groups, d)
-        self.edge3 = nn.Linear(d, 2 * d)
-        self.norm3 = nn.GroupNorm(num_groups, 2 * d)
-        self.out = nn.Linear(2 * d, d)
-
-
-class SpatialCompatibility(nn.Module):
-    """The FOSC temperature sigma and the encoder h2 (section "1st Order spatial compatibility").
-
-    h2 = 1 -> d/4 -> d/2 -> d, each Linear followed by BatchNorm and ReLU; ``sigma = exp(log_sigma)``.
-    """
-
-    def __init__(self, d: int, sigma_init: float) -> None:
-        super().__init__()
-        self.log_sigma = nn.Parameter(torch.tensor(math.log(sigma_init)))
-        widths = [1, d // 4, d // 2, d]
-        self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
-        self.norms = nn.ModuleList(nn.BatchNorm1d(b) for b in widths[1:])
-
-    @property
-    def sigma(self) -> Tensor:
-        """The learned temperature, a positive scalar tensor."""
-        return self.log_sigma.exp()
-
-
-class MatchabilityHead(nn.Module):
-    """h3: four linear layers of widths d/4, d/4, d/2, 1 (ReLU between) -> logit of tau (Eq. imatcher_eq_tau)."""
-
-    def __init__(self, in_dim: int, d: int) -> None:
-        super().__init__()
-        widths = [in_dim, d // 4, d // 4, d // 2, 1]
-        layers: list[nn.Module] = []
-        for i, (a, b) in enumerate(itertools.pairwise(widths)):
-            layers.append(nn.Linear(a, b))
-            if i < len(widths) - 2:
-                layers.append(nn.ReLU())
-        self.mlp = nn.Sequential(*layers)
-
-    def forward(self, x: Tensor) -> Tensor:
-        """``(B, M, in_dim)`` -> ``(B, M)`` logits."""
-        return self.mlp(x).squeeze(-1)
-
-
 # ----------------------------------------------------------------------------------------------
 # The layer
-
-#: Parameter dtypes :class:`IMatcher` runs in (``.half()`` / ``.bfloat16()`` raise a clear error).
-SUPPORTED_DTYPES = (torch.float32, torch.float64)
-
-
-def empty_result(
-    matcher: nn.Module, src_xyz: Tensor, tgt_xyz: Tensor, src_feats: Tensor, tgt_feats: Tensor,
-    src_mask: Tensor, tgt_mask: Tensor,
-) -> MatchResult:
-    """The :class:`MatchResult` of a batch of 0 pairs: every field with batch size 0.
-
-    Its float fields are connected to the features and the parameters (with zero gradients), so a
-    loss summed over an empty batch backpropagates like any other.
-    """
-    b, m, n = src_xyz.shape[0], src_xyz.shape[1], tgt_xyz.shape[1]
-    zero = src_feats.sum() * 0 + tgt_feats.sum() * 0
-    zero = zero + sum((p.sum() * 0 for p in matcher.parameters() if p.requires_grad), zero.new_zeros(()))
-
-    def floats(*shape: int) -> Tensor:
-        return src_xyz.new_zeros(shape) + zero
-
-    d = matcher.config.feature_dim
-    return MatchResult(
-        scores=floats(b, m, n), log_scores=floats(b, m, n), initial_scores=floats(b, m, n),
-        src_matchability=floats(b, m), tgt_matchability=floats(b, n),
-        src_consistency=floats(b, m), tgt_consistency=floats(b, n),
-        pre_alignment=floats(b, 4, 4), pre_alignment_valid=torch.zeros(b, dtype=torch.bool, device=src_xyz.device),
-        src_pairs=torch.zeros(b, m, dtype=torch.long, device=src_xyz.device),
-        tgt_pairs=torch.zeros(b, n, dtype=torch.long, device=src_xyz.device),
-        src_descriptors=floats(b, m, d), tgt_descriptors=floats(b, n, d), src_mask=src_mask, tgt_mask=tgt_mask,
-    )  # fmt: skip
 
 
 def _lift_half(t: Tensor | None, dtype: torch.dtype) -> Tensor | None:
@@ -335,91 +159,9 @@ class IMatcher(nn.Module):
         tgt_mask: Tensor | None,
         gt_transform: Tensor | None,
     ) -> tuple[Tensor | None, Tensor | None]:
-        """Check the inputs at the public boundary; returns the masks as given (None: every point real).
+        """:func:`.validation.validate_inputs`: the masks as given (None: every point real)."""
+        return validate_inputs(self, src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform)
 
-        Shapes, dtypes, devices and sizes are metadata, always checked (no tensor is read). The values
-        (NaN/Inf in any input, a mask row without a valid point, coordinates too large for their dtype
-        to resolve the cloud) are checked when ``IMatcherConfig.validate`` is True and ``torch.compile``
-        is not tracing: one fused set of reductions (a sum per input, a min/max per cloud; about one
-        pass over the inputs) and **one** host read per call, a synchronisation on a GPU; only when
-        that read flags something do the detailed checks run, which raise naming the argument. A
-        ``gt_transform`` adds the rigidity check's own reads (training only).
-        """
-        sizes: dict[str, int] = {}
-        param = next(self.parameters())
-        check(
-            param.dtype in SUPPORTED_DTYPES,
-            f"the IMatcher parameters are {param.dtype}: the matcher runs in float32 or float64 only (its SVD and "
-            f"fused kernels have no half-precision form); keep the model in float32 and run it under "
-            f"torch.autocast(..., dtype={param.dtype}) instead of .half()/.bfloat16() (the matcher steps out of it)",
-        )
-        check_shape(src_xyz, ["B", "M", 3], "src_xyz", sizes)
-        check_shape(tgt_xyz, ["B", "N", 3], "tgt_xyz", sizes)
-        check_shape(src_feats, ["B", "M", "D"], "src_feats", sizes)
-        check_shape(tgt_feats, ["B", "N", "D"], "tgt_feats", sizes)
-        check_same_device_dtype(
-            {
-                "src_xyz": src_xyz,
-                "tgt_xyz": tgt_xyz,
-                "src_feats": src_feats,
-                "tgt_feats": tgt_feats,
-                "gt_transform": gt_transform,
-            }
-        )
-        if src_feats.dtype != param.dtype or src_feats.device != param.device:
-            raise ValueError(
-                f"src_feats is {src_feats.dtype} on {src_feats.device} but the IMatcher parameters are "
-                f"{param.dtype} on {param.device}: move the module with .to(...)"
-            )
-        expected_d = self.config.input_dim or self.config.feature_dim
-        # Messages are formatted only on failure: formatting a size would fix it in a compiled graph.
-        if sizes["D"] != expected_d:
-            raise ValueError(
-                f"src_feats/tgt_feats have width {sizes['D']} but the matcher expects {expected_d} "
-                f"(set IMatcherConfig.input_dim={sizes['D']} to add a projection)"
-            )
-        for x, name in ((src_xyz, "src_xyz"), (tgt_xyz, "tgt_xyz")):
-            check(x.is_floating_point(), f"{name} must be a floating-point tensor, got {x.dtype}")
-            if x.shape[1] == 0:
-                raise ValueError(f"{name} is an empty cloud (0 points)")
-        b, m, n = sizes["B"], sizes["M"], sizes["N"]
-        k = self.config.k
-        if self.local is not None:
-            if not k < m:
-                raise ValueError(f"k={k} must be smaller than the number of source points M={m} (src_xyz)")
-            if not k < n:
-                raise ValueError(f"k={k} must be smaller than the number of target points N={n} (tgt_xyz)")
-        masks = ((src_mask, m, "src_mask"), (tgt_mask, n, "tgt_mask"))
-        for mask, size, name in masks:
-            if mask is not None:
-                check_mask(mask, b, size, name, src_xyz.device, check_empty=False)
-        values = self.config.validate and reads_values()
-        suspicious = False
-        if values and b > 0:
-            flags = [nonfinite_flag(x) for x in (src_xyz, tgt_xyz, src_feats, tgt_feats)]
-            flags += [empty_mask_flag(mask) for mask, _, _ in masks if mask is not None]
-            for xyz, mask in ((src_xyz, src_mask), (tgt_xyz, tgt_mask)):
-                overflow, coarse, _, _ = coordinate_scale_flags(xyz, mask)
-                flags.append(overflow | coarse)
-            suspicious = any_flagged(flags)  # the one host read
-        if suspicious:  # the detailed checks, in order: they raise naming the argument
-            for x, name in ((src_xyz, "src_xyz"), (tgt_xyz, "tgt_xyz"), (src_feats, "src_feats"),
-                            (tgt_feats, "tgt_feats")):  # fmt: skip
-                check_finite(x, name)
-            for mask, size, name in masks:
-                if mask is not None:
-                    check_mask(mask, b, size, name, src_xyz.device)
-        if gt_transform is not None:
-            if values:
-                check_rigid_transform(gt_transform, "gt_transform", b)
-            else:
-                check_shape(gt_transform, [b, 4, 4], "gt_transform")
-                check(gt_transform.is_floating_point(),
-                      f"gt_transform must be a floating-point tensor, got {gt_transform.dtype}")  # fmt: skip
-        if suspicious:
-            check_coordinate_scale(src_xyz, "src_xyz", src_mask)
-            check_coordinate_scale(tgt_xyz, "tgt_xyz", tgt_mask)
-        return src_mask, tgt_mask
 
     # -- the paper's steps -------------------------------------------------------------------
     @property
