@@ -17,7 +17,15 @@ from typing import overload
 import torch
 from torch import Tensor
 
-from ._checks import check, check_finite, check_same_device_dtype, check_shape
+from ._checks import (
+    any_flagged,
+    check,
+    check_finite,
+    check_same_device_dtype,
+    check_shape,
+    nonfinite_flag,
+    reads_values,
+)
 from .precision import exact_matmul
 
 __all__ = [
@@ -132,10 +140,15 @@ def weighted_procrustes(
     if weights is None:
         weights = torch.ones(src.shape[:2], dtype=src.dtype, device=src.device)
     check_shape(weights, [sizes["B"], sizes["M"]], "weights")
-    check_finite(src, "src")
-    check_finite(tgt, "tgt")
-    check_finite(weights, "weights")
-    check(bool((weights >= 0).all()), "weights must be non-negative")
+    # One host read for the value checks (none while torch.compile traces); the detailed ones when it flags.
+    suspicious = reads_values() and any_flagged(
+        [nonfinite_flag(src), nonfinite_flag(tgt), nonfinite_flag(weights), (weights < 0).any()]
+    )
+    if suspicious:
+        check_finite(src, "src")
+        check_finite(tgt, "tgt")
+        check_finite(weights, "weights")
+        check(bool((weights >= 0).all()), "weights must be non-negative")
 
     transform, valid = procrustes_unchecked(src, tgt, weights, eps)
     if return_valid:

@@ -165,3 +165,24 @@ def test_compile_matchers_compiles_every_matcher_of_a_model_in_place():
     assert set(model.state_dict()) == keys
     assert model["head"]._compiled_call_impl is not None
     _assert_results_close(got, want)
+
+
+def test_sinkhorn_layers_and_helpers_compile_without_graph_breaks():
+    """The Sinkhorn layers, the dustbin helper and the weighted Procrustes: value checks skipped while tracing."""
+    from imatcher_core.assignment import unassigned_log_scores
+    from imatcher_core.geometry import weighted_procrustes
+    from imatcher_core.sinkhorn import LearnableLogOptimalTransport, log_optimal_transport, rpm_sinkhorn
+
+    scores = torch.randn(2, 20, 24)
+    rows, cols = torch.ones(2, 20, dtype=torch.bool), torch.ones(2, 24, dtype=torch.bool)
+    rows[0, 15:] = False
+    cases = [
+        (LearnableLogOptimalTransport(5), (scores, rows, cols)),
+        (lambda x: rpm_sinkhorn(x, 5), (scores,)),
+        (lambda x: log_optimal_transport(x, torch.tensor(1.0), 5), (scores,)),
+        (unassigned_log_scores, (scores, rows, cols)),
+        (weighted_procrustes, (torch.randn(2, 30, 3), torch.randn(2, 30, 3), torch.rand(2, 30))),
+    ]
+    for fn, args in cases:
+        torch._dynamo.reset()
+        assert torch._dynamo.explain(fn)(*args).graph_break_count == 0, fn

@@ -443,6 +443,11 @@ class TestReferenceEqualsFused:
             src_mask[1, 21:] = False
             tgt_mask[0, 17:] = False
         masks = (src_mask, tgt_mask)
+        if not padded and dtype == torch.float32:
+            # No masks: the unpadded path. All-True masks take the masked one (the same function; checked
+            # in float64): in float32 h2's first-layer gradients, which its BatchNorm cancels analytically,
+            # are rounding noise of the order of the tolerance, so one float32 comparison per path is enough.
+            masks = (None, None)
         want = _run(reference_matcher, inputs, masks, training)
         got = _run(fused_matcher, inputs, masks, training)
         _assert_same(got, want, _TOLERANCE[dtype])
