@@ -21,6 +21,7 @@ from ._checks import (
     check_points,
     check_same_device_dtype,
     check_shape,
+    reads_values,
 )
 from .geometry import apply_transform, masked_centroid, recentre_transform
 from .precision import exact_cdist
@@ -195,7 +196,8 @@ def _check_scores(
     """Validate a score matrix and its masks; return the (B, M, N) bool of usable entries."""
     sizes = check_shape(scores, ["B", "M", "N"], "scores")
     check(scores.is_floating_point(), f"scores must be floating point, got {scores.dtype}")
-    check(not bool(torch.isnan(scores).any()), "scores contains NaN values")
+    if reads_values():  # a host read; skipped while torch.compile traces
+        check(not bool(torch.isnan(scores).any()), "scores contains NaN values")
     b, m, n = sizes["B"], sizes["M"], sizes["N"]
     check(m > 0 and n > 0, f"scores must have at least one row and column, got {tuple(scores.shape)}")
     src_mask = _optional_mask(src_mask, b, m, "src_mask", scores.device)
