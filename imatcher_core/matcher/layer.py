@@ -468,7 +468,8 @@ class IMatcher(nn.Module):
                 GCNN's ``k``-times-larger edge maps) for the backward: each slice's :meth:`prepare`
                 runs under ``torch.utils.checkpoint`` and is recomputed, one slice at a time, in the
                 backward. Training memory then grows with one slice's edge maps instead of every
-                slice's, for one more forward of steps 1-3; the same outputs and gradients.
+                slice's, for one more forward of steps 1-3; the same outputs and gradients. A single
+                slice is not recomputed (nothing to gain).
 
         Returns:
             One entry per slice, in batch order.
@@ -502,7 +503,7 @@ class IMatcher(nn.Module):
                 src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform
             )
             keep = len(slices) == 1
-            checkpointed = recompute and torch.is_grad_enabled()
+            checkpointed = recompute and torch.is_grad_enabled() and len(slices) > 1  # one slice: nothing to gain
 
             def prepare(*args: Any, keep_scores: bool) -> MatchState:
                 if checkpointed:  # nothing saved for the backward: recomputed there, one slice at a time
