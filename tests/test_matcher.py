@@ -443,6 +443,11 @@ class TestReferenceEqualsFused:
             src_mask[1, 21:] = False
             tgt_mask[0, 17:] = False
         masks = (src_mask, tgt_mask)
+        if not padded and dtype == torch.float32:
+            # No masks: the unpadded path. All-True masks take the masked one (the same function; checked
+            # in float64): in float32 h2's first-layer gradients, which its BatchNorm cancels analytically,
+            # are rounding noise of the order of the tolerance, so one float32 comparison per path is enough.
+            masks = (None, None)
         want = _run(reference_matcher, inputs, masks, training)
         got = _run(fused_matcher, inputs, masks, training)
         _assert_same(got, want, _TOLERANCE[dtype])
@@ -608,7 +613,7 @@ class TestLocalConsistencyKernels:
     def test_streaming_chunk_sizes(self, monkeypatch, columns):
         from imatcher_core.matcher import fused, reference
 
-        monkeypatch.setattr(fused, "STREAM_COLUMNS", columns)
+        monkeypatch.setattr(fused.edgeconv, "STREAM_COLUMNS", columns)
         block = _edge_block(16, 5, 4, seed=4)
         feats = torch.randn(2, 20, 16, dtype=torch.float64)
         for real in (20, 4, 1):
@@ -630,7 +635,7 @@ class TestLocalConsistencyKernels:
             calls.append(args[1].shape)
             return original(*args, **kwargs)
 
-        monkeypatch.setattr(fused, "channel_major_linear", spy)
+        monkeypatch.setattr(fused.edgeconv, "channel_major_linear", spy)
         block = _edge_block(d, 5, 4 if d == 16 else 2, seed=5).to(dtype)
         feats = torch.randn(3, 20, d, dtype=dtype)
         mask = torch.arange(20).expand(3, 20) < torch.tensor([[20], [13], [4]])  # full, padded, fewer than k
@@ -656,7 +661,7 @@ class TestLocalConsistencyKernels:
             offsets.append(original(scale, shift))
             return offsets[-1]
 
-        monkeypatch.setattr(fused, "scale_out_offset", spy)
+        monkeypatch.setattr(fused.edgeconv, "scale_out_offset", spy)
         block = _edge_block(8, 5, 2, seed=8, shift_std=3.0)  # 8 d <= k M: worth folding; large shifts
         if zero_channel:
             block.norm2.weight.data[3] = 0.0  # a constant channel: ReLU(t)
@@ -784,7 +789,7 @@ class TestLocalConsistencyKernels:
     def test_add_relu_in_place_and_aliased(self, fused_kernel, monkeypatch):
         from imatcher_core.matcher import fused
 
-        monkeypatch.setattr(fused, "FUSED_ADD_RELU", fused_kernel)
+        monkeypatch.setattr(fused.edgeconv, "FUSED_ADD_RELU", fused_kernel)
         torch.manual_seed(2)
         x, other = torch.randn(2, 3, 5, 4), torch.randn(2, 1, 5, 4)
         ref_sub = torch.relu(other - x)
@@ -819,6 +824,28 @@ class TestHeadKernels:
         out = fused.h2_encode(compat.linears, compat.norms, alpha, mask)
         torch.testing.assert_close(out, reference.h2(compat.linears, compat.norms, alpha, mask))
         assert (out[~mask] == 0).all() and (out[mask] != 0).any()
+
+    @pytest.mark.parametrize("momentum", [0.1, None])
+    def test_masked_batch_norm_equals_batch_norm_of_the_real_rows(self, momentum):
+        """Statistics, running update and gradients of BatchNorm over the selected rows, without selecting them."""
+        from imatcher_core.matcher import fused
+
+        torch.manual_seed(5)
+        x = torch.randn(11, 6, dtype=torch.float64, requires_grad=True)
+        keep = torch.tensor([1, 1, 0, 1, 1, 1, 0, 1, 1, 0, 1], dtype=torch.bool)
+        norms = [torch.nn.BatchNorm1d(6, momentum=momentum).double() for _ in range(2)]
+        for norm in norms:
+            norm.weight.data.normal_()
+            norm.bias.data.normal_()
+        norms[1].load_state_dict(norms[0].state_dict())
+        want = norms[0](x[keep])
+        got = fused.masked_batch_norm(norms[1], x, keep.double())
+        torch.testing.assert_close(got[keep], want)
+        (g_want,) = torch.autograd.grad(want.square().sum(), x)
+        (g_got,) = torch.autograd.grad(got[keep].square().sum(), x)
+        torch.testing.assert_close(g_got, g_want)
+        for name, buf in norms[0].named_buffers():
+            torch.testing.assert_close(dict(norms[1].named_buffers())[name], buf, msg=name)
 
     @pytest.mark.parametrize("bilateral", [True, False])
     @pytest.mark.parametrize("global_consistency", [True, False])
@@ -939,10 +966,14 @@ class TestAssignment:
             src_mask[0, 3:] = False
             tgt_mask[1, 4:] = False
         shared = masked_dual_softmax(s, src_mask, tgt_mask)
-        assert (shared.pair_mask is None) == (not padded)
+        assert shared.pair_mask is not None  # decided from what was passed, never by reading the masks
         plain = log_dual_softmax_assignment(s, lt_x, lt_y, src_mask, tgt_mask)
         assert torch.equal(log_dual_softmax_assignment(s, lt_x, lt_y, src_mask, tgt_mask, normalisers=shared), plain)
         assert (plain == MASKED_LOG_SCORE).any() == padded
+        if not padded:  # no masks at all: no pair mask, the same bits
+            unmasked = masked_dual_softmax(s, None, None)
+            assert unmasked.pair_mask is None
+            assert torch.equal(log_dual_softmax_assignment(s, lt_x, lt_y, None, None, normalisers=unmasked), plain)
 
     def test_log_dual_softmax_matches_the_definition(self):
         torch.manual_seed(7)
@@ -974,11 +1005,11 @@ class TestAssignment:
         original = torch.Tensor.logsumexp
         monkeypatch.setattr(torch.Tensor, "logsumexp", lambda t, dim: calls.append(dim) or original(t, dim))
         row, col = dual_softmax_normalisers(x[:1])
-        assert calls == []  # the common case needs no fallback
+        assert calls == [1]  # branch-free: the fallback runs on every call (no host read), selected per column
         torch.testing.assert_close(row, original(x[:1], 2))
         torch.testing.assert_close(col, original(x[:1], 1))
         row, col = dual_softmax_normalisers(x)
-        assert calls == [1]  # the padded / underflowing columns are recomputed
+        assert calls == [1, 1]  # the padded / underflowing columns are recomputed
         torch.testing.assert_close(row, original(x, 2))
         torch.testing.assert_close(col, original(x, 1))
         if dtype == torch.float64:

@@ -5,7 +5,9 @@
 default), chosen by ``IMatcherConfig.implementation``. The two compute the same function
 (``tests/test_matcher.py`` checks values and gradients). The parameter-holding blocks are
 :class:`LocalConsistency` (GCNN, h1), :class:`SpatialCompatibility` (sigma, h2) and
-:class:`MatchabilityHead` (h3).
+:class:`MatchabilityHead` (h3) (:mod:`.blocks`); the results :mod:`.results`; the input checks
+:mod:`.validation` (one host read per call; none with ``IMatcherConfig(validate=False)`` or under
+``torch.compile``).
 
 Shapes: ``B`` batch, ``M`` source points, ``N`` target points, ``D`` input feature width, ``d`` the
 matcher width (``IMatcherConfig.feature_dim``), ``k`` graph neighbours.
@@ -63,24 +65,16 @@ Where we deviate from the paper:
 from __future__ import annotations
 
 import contextlib
-import itertools
-import math
 from collections.abc import Callable
-from dataclasses import dataclass, fields
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from .._checks import (
     check,
-    check_finite,
-    check_mask,
-    check_points,
-    check_rigid_transform,
-    check_same_device_dtype,
-    check_shape,
 )
 from ..assignment import (
     MASKED_LOG_SCORE,
@@ -88,14 +82,16 @@ from ..assignment import (
     log_dual_softmax_assignment,
     masked_dual_softmax,
     pair_mask_or_none,
-    unassigned_log_scores,
 )
 from ..geometry import apply_transform
 from ..precision import autocast_enabled
 from . import fused, reference
+from .blocks import LocalConsistency, MatchabilityHead, SpatialCompatibility
 from .config import ABLATIONS, PRESETS, IMatcherConfig
 from .frames import LocalFrames
 from .fused import spatial_consistency
+from .results import MatchResult, MatchState, empty_result, mask_or_ones
+from .validation import validate_inputs
 
 __all__ = [
     "ABLATIONS",
@@ -113,165 +109,8 @@ __all__ = [
 ]
 
 
-@dataclass
-class MatchResult:
-    """Everything :class:`IMatcher` computes; the same fields on every path (ablations included).
-
-    Padded rows/columns hold ``MASKED_LOG_SCORE`` in the log fields and 0 in the others.
-    """
-
-    scores: Tensor  # (B, M, N) final S in [0, 1] (Eq. imatcher_eq_softmax)
-    log_scores: Tensor  # (B, M, N) log S, computed in the log domain
-    initial_scores: Tensor  # (B, M, N) S_hat, the GCNN inner products (Eq. intermediate matrix)
-    src_matchability: Tensor  # (B, M) tau^X (Eq. imatcher_eq_tau)
-    tgt_matchability: Tensor  # (B, N) tau^Y
-    src_consistency: Tensor  # (B, M) alpha^X (Eq. imatcher_alpha_mean)
-    tgt_consistency: Tensor  # (B, N) alpha^Y
-    pre_alignment: Tensor  # (B, 4, 4) the repositioning transform src -> tgt (identity without Rep)
-    pre_alignment_valid: Tensor  # (B,) bool, False where the guided Procrustes was degenerate
-    src_pairs: Tensor  # (B, M) long, index i~ of the target paired with each source point
-    tgt_pairs: Tensor  # (B, N) long, index j~ of the source paired with each target point
-    src_descriptors: Tensor  # (B, M, d) h_hat^X, the local-consistency descriptors
-    tgt_descriptors: Tensor  # (B, N, d) h_hat^Y
-    src_mask: Tensor  # (B, M) bool
-    tgt_mask: Tensor  # (B, N) bool
-
-    def with_dustbin(self, eps: float = 1e-6) -> Tensor:
-        """Log-scores with an "unassigned" row/column, :math:`(B, M+1, N+1)`, for the gap loss.
-
-        See :func:`imatcher_core.assignment.unassigned_log_scores`.
-        """
-        return unassigned_log_scores(self.log_scores, self.src_mask, self.tgt_mask, eps=eps)
-
-    def to_dict(self) -> dict[str, Tensor]:
-        """The fields by name."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
-
-
-@dataclass
-class MatchState:
-    """What steps 1-3 of :class:`IMatcher` (:meth:`IMatcher.prepare`) hand to h2 and to steps 4-5.
-
-    Per-point tensors, and S_hat only when kept: :meth:`IMatcher.finish` recomputes a dropped S_hat
-    (the same GEMM on the same descriptors, the same bits).
-    """
-
-    src_mask: Tensor  # (B, M) bool
-    tgt_mask: Tensor  # (B, N) bool
-    src_desc: Tensor  # (B, M, d) h_hat^X
-    tgt_desc: Tensor  # (B, N, d) h_hat^Y
-    transform: Tensor  # (B, 4, 4) the pre-alignment src -> tgt, in the centroid frames
-    valid: Tensor  # (B,) bool
-    src_pairs: Tensor  # (B, M) long, i~
-    tgt_pairs: Tensor  # (B, N) long
-    src_alpha: Tensor  # (B, M) alpha^X (Eq. imatcher_alpha_mean)
-    tgt_alpha: Tensor  # (B, N) alpha^Y
-    initial_scores: Tensor | None = None  # (B, M, N) S_hat, None when not kept
-    dual: DualSoftmax | None = None  # its shared dual-softmax normalisers (fused path), None when not kept
-    frames: LocalFrames | None = None  # the clouds' centroid frames (the geometry ran in them; see .frames)
-    given_gt: Tensor | None = None  # (B, 4, 4) the GT as given, input frames
-    local_gt: Tensor | None = None  # (B, 4, 4) the GT in the centroid frames
-
-    def consistency_input(self) -> tuple[Tensor, Tensor]:
-        """h2's input: both clouds' alpha ``(B, M + N)`` and masks ``(B, M + N)``, source first."""
-        return torch.cat([self.src_alpha, self.tgt_alpha], dim=1), torch.cat([self.src_mask, self.tgt_mask], dim=1)
-
-
-# ----------------------------------------------------------------------------------------------
-# Blocks (the parameters; their names and shapes are the checkpoints' format)
-
-
-class LocalConsistency(nn.Module):
-    """GCNN local consistency (section "Graph CNN-based local consistency enforcement"): h1 and ``Linear(2d, d)``.
-
-    EdgeConv on the descriptor-space kNN graph: edge input ``[f_i, f_i - f_j]`` (2d), h1 = three
-    linear layers of widths d, d, 2d each with GroupNorm and ReLU, max-pool over the k neighbours,
-    then ``Linear(2d, d)``. Computed by :func:`.reference.local_consistency` or
-    :func:`.fused.local_consistency`.
-    """
-
-    def __init__(self, d: int, k: int, num_groups: int) -> None:
-        super().__init__()
-        self.k = k
-        self.edge1 = nn.Linear(2 * d, d)
-        self.norm1 = nn.GroupNorm(num_groups, d)
-        self.edge2 = nn.Linear(d, d)
-        self.norm2 = nn.GroupNorm(num_groups, d)
-        self.edge3 = nn.Linear(d, 2 * d)
-        self.norm3 = nn.GroupNorm(num_groups, 2 * d)
-        self.out = nn.Linear(2 * d, d)
-
-
-class SpatialCompatibility(nn.Module):
-    """The FOSC temperature sigma and the encoder h2 (section "1st Order spatial compatibility").
-
-    h2 = 1 -> d/4 -> d/2 -> d, each Linear followed by BatchNorm and ReLU; ``sigma = exp(log_sigma)``.
-    """
-
-    def __init__(self, d: int, sigma_init: float) -> None:
-        super().__init__()
-        self.log_sigma = nn.Parameter(torch.tensor(math.log(sigma_init)))
-        widths = [1, d // 4, d // 2, d]
-        self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
-        self.norms = nn.ModuleList(nn.BatchNorm1d(b) for b in widths[1:])
-
-    @property
-    def sigma(self) -> Tensor:
-        """The learned temperature, a positive scalar tensor."""
-        return self.log_sigma.exp()
-
-
-class MatchabilityHead(nn.Module):
-    """h3: four linear layers of widths d/4, d/4, d/2, 1 (ReLU between) -> logit of tau (Eq. imatcher_eq_tau)."""
-
-    def __init__(self, in_dim: int, d: int) -> None:
-        super().__init__()
-        widths = [in_dim, d // 4, d // 4, d // 2, 1]
-        layers: list[nn.Module] = []
-        for i, (a, b) in enumerate(itertools.pairwise(widths)):
-            layers.append(nn.Linear(a, b))
-            if i < len(widths) - 2:
-                layers.append(nn.ReLU())
-        self.mlp = nn.Sequential(*layers)
-
-    def forward(self, x: Tensor) -> Tensor:
-        """``(B, M, in_dim)`` -> ``(B, M)`` logits."""
-        return self.mlp(x).squeeze(-1)
-
-
 # ----------------------------------------------------------------------------------------------
 # The layer
-
-#: Parameter dtypes :class:`IMatcher` runs in (``.half()`` / ``.bfloat16()`` raise a clear error).
-SUPPORTED_DTYPES = (torch.float32, torch.float64)
-
-
-def empty_result(
-    matcher: nn.Module, src_xyz: Tensor, tgt_xyz: Tensor, src_feats: Tensor, tgt_feats: Tensor,
-    src_mask: Tensor, tgt_mask: Tensor,
-) -> MatchResult:
-    """The :class:`MatchResult` of a batch of 0 pairs: every field with batch size 0.
-
-    Its float fields are connected to the features and the parameters (with zero gradients), so a
-    loss summed over an empty batch backpropagates like any other.
-    """
-    b, m, n = src_xyz.shape[0], src_xyz.shape[1], tgt_xyz.shape[1]
-    zero = src_feats.sum() * 0 + tgt_feats.sum() * 0
-    zero = zero + sum((p.sum() * 0 for p in matcher.parameters() if p.requires_grad), zero.new_zeros(()))
-
-    def floats(*shape: int) -> Tensor:
-        return src_xyz.new_zeros(shape) + zero
-
-    d = matcher.config.feature_dim
-    return MatchResult(
-        scores=floats(b, m, n), log_scores=floats(b, m, n), initial_scores=floats(b, m, n),
-        src_matchability=floats(b, m), tgt_matchability=floats(b, n),
-        src_consistency=floats(b, m), tgt_consistency=floats(b, n),
-        pre_alignment=floats(b, 4, 4), pre_alignment_valid=torch.zeros(b, dtype=torch.bool, device=src_xyz.device),
-        src_pairs=torch.zeros(b, m, dtype=torch.long, device=src_xyz.device),
-        tgt_pairs=torch.zeros(b, n, dtype=torch.long, device=src_xyz.device),
-        src_descriptors=floats(b, m, d), tgt_descriptors=floats(b, n, d), src_mask=src_mask, tgt_mask=tgt_mask,
-    )  # fmt: skip
 
 
 def _lift_half(t: Tensor | None, dtype: torch.dtype) -> Tensor | None:
@@ -319,54 +158,12 @@ class IMatcher(nn.Module):
         src_mask: Tensor | None,
         tgt_mask: Tensor | None,
         gt_transform: Tensor | None,
-    ) -> tuple[Tensor, Tensor, Tensor | None]:
-        """The masks (all-True where None) and ``gt_transform`` with near-rotations made exact."""
-        sizes: dict[str, int] = {}
-        param = next(self.parameters())
-        check(
-            param.dtype in SUPPORTED_DTYPES,
-            f"the IMatcher parameters are {param.dtype}: the matcher runs in float32 or float64 only (its SVD and "
-            f"fused kernels have no half-precision form); keep the model in float32 and run it under "
-            f"torch.autocast(..., dtype={param.dtype}) instead of .half()/.bfloat16() (the matcher steps out of it)",
-        )
-        check_shape(src_xyz, ["B", "M", 3], "src_xyz", sizes)
-        check_shape(tgt_xyz, ["B", "N", 3], "tgt_xyz", sizes)
-        check_shape(src_feats, ["B", "M", "D"], "src_feats", sizes)
-        check_shape(tgt_feats, ["B", "N", "D"], "tgt_feats", sizes)
-        check_same_device_dtype(
-            {
-                "src_xyz": src_xyz,
-                "tgt_xyz": tgt_xyz,
-                "src_feats": src_feats,
-                "tgt_feats": tgt_feats,
-                "gt_transform": gt_transform,
-            }
-        )
-        if src_feats.dtype != param.dtype or src_feats.device != param.device:
-            raise ValueError(
-                f"src_feats is {src_feats.dtype} on {src_feats.device} but the IMatcher parameters are "
-                f"{param.dtype} on {param.device}: move the module with .to(...)"
-            )
-        expected_d = self.config.input_dim or self.config.feature_dim
-        check(
-            sizes["D"] == expected_d,
-            f"src_feats/tgt_feats have width {sizes['D']} but the matcher expects {expected_d} "
-            f"(set IMatcherConfig.input_dim={sizes['D']} to add a projection)",
-        )
-        check_points(src_xyz, "src_xyz", "M", sizes)
-        check_points(tgt_xyz, "tgt_xyz", "N", sizes)
-        check_finite(src_feats, "src_feats")
-        check_finite(tgt_feats, "tgt_feats")
-        b, m, n = sizes["B"], sizes["M"], sizes["N"]
-        k = self.config.k
-        if self.local is not None:
-            check(k < m, f"k={k} must be smaller than the number of source points M={m} (src_xyz)")
-            check(k < n, f"k={k} must be smaller than the number of target points N={n} (tgt_xyz)")
-        src_mask = check_mask(src_mask, b, m, "src_mask", src_xyz.device)
-        tgt_mask = check_mask(tgt_mask, b, n, "tgt_mask", src_xyz.device)
-        if gt_transform is not None:
-            gt_transform = check_rigid_transform(gt_transform, "gt_transform", b)
-        return src_mask, tgt_mask, gt_transform
+    ) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+        """:func:`.validation.validate_inputs`: the masks as given (None: every point real) and ``gt_transform``
+        with near-rotations made exact (:mod:`imatcher_core.gt_rotation`).
+        """
+        return validate_inputs(self, src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform)
+
 
     # -- the paper's steps -------------------------------------------------------------------
     @property
@@ -374,19 +171,23 @@ class IMatcher(nn.Module):
         """Whether the steps run the optimised kernels (:mod:`.fused`) rather than :mod:`.reference`."""
         return self.config.implementation == "fused"
 
-    def describe(self, feats: Tensor, mask: Tensor) -> Tensor:
-        """Step 1, local descriptors h_hat: ``(B, M, D)`` features -> contiguous ``(B, M, d)`` (zeros on padding)."""
+    def describe(self, feats: Tensor, mask: Tensor | None) -> Tensor:
+        """Step 1, local descriptors h_hat: ``(B, M, D)`` features -> contiguous ``(B, M, d)`` (zeros on padding).
+
+        ``mask`` None: every point is real (the fused path then skips every masking pass).
+        """
         x = self.input_proj(feats)
         if self.is_fused:
             if self.local is not None:
                 x = fused.local_consistency(self.local, x, mask)  # may be a (B, M, d) view of channels-first memory
             return fused.masked_descriptors(x, mask)
+        mask = mask_or_ones(mask, feats)
         if self.local is not None:
             x = reference.local_consistency(self.local, x, mask)
         return x * mask[..., None].to(x.dtype)
 
     def describe_pair(
-        self, src_feats: Tensor, tgt_feats: Tensor, src_mask: Tensor, tgt_mask: Tensor
+        self, src_feats: Tensor, tgt_feats: Tensor, src_mask: Tensor | None, tgt_mask: Tensor | None
     ) -> tuple[Tensor, Tensor]:
         """Step 1 for both clouds: ``(B, M, D), (B, N, D) -> (B, M, d), (B, N, d)``."""
         if self.is_fused:
@@ -399,8 +200,8 @@ class IMatcher(nn.Module):
         tgt_xyz: Tensor,
         s_hat: Tensor | None,
         dual: DualSoftmax | None,
-        src_mask: Tensor,
-        tgt_mask: Tensor,
+        src_mask: Tensor | None,
+        tgt_mask: Tensor | None,
         gt_transform: Tensor | None,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Step 2, repositioning + bilateral 3D nearest neighbours (or the top-1 scores of S_hat when ablated).
@@ -411,8 +212,8 @@ class IMatcher(nn.Module):
             s_hat: :math:`(B, M, N)`; may be None when the GT transform warps (not read then).
             dual: the shared dual-softmax normalisers (fused path), None on the reference path (or
                 with ``s_hat``).
-            src_mask: :math:`(B, M)`.
-            tgt_mask: :math:`(B, N)`.
+            src_mask: :math:`(B, M)` or None (every point real).
+            tgt_mask: :math:`(B, N)` or None.
             gt_transform: :math:`(B, 4, 4)` or None; replaces the estimate in training.
 
         Returns:
@@ -424,21 +225,28 @@ class IMatcher(nn.Module):
             transform = torch.eye(4, dtype=src_xyz.dtype, device=src_xyz.device).repeat(src_xyz.shape[0], 1, 1)
             if dual is not None:
                 return transform, valid, *fused.top1_pairs(s_hat, dual)
-            return transform, valid, *reference.top1_pairs(s_hat, src_mask, tgt_mask)
+            return transform, valid, *reference.top1_pairs(
+                s_hat, mask_or_ones(src_mask, src_xyz), mask_or_ones(tgt_mask, tgt_xyz)
+            )
         if self.training and gt_transform is not None and cfg.use_gt_in_training:
             transform = gt_transform
         elif dual is not None:
             transform, valid = fused.guided_procrustes(src_xyz, tgt_xyz, dual, src_mask, cfg.procrustes_eps)
         else:
             transform, valid = reference.guided_procrustes(
-                src_xyz, tgt_xyz, s_hat, src_mask, tgt_mask, cfg.procrustes_eps
+                src_xyz, tgt_xyz, s_hat, mask_or_ones(src_mask, src_xyz), mask_or_ones(tgt_mask, tgt_xyz),
+                cfg.procrustes_eps,
             )
         warped = apply_transform(transform, src_xyz)
-        nearest = fused.mutual_nearest if self.is_fused else reference.bilateral_nearest
-        return transform, valid, *nearest(warped, tgt_xyz, src_mask, tgt_mask)
+        if self.is_fused:
+            return transform, valid, *fused.mutual_nearest(warped, tgt_xyz, src_mask, tgt_mask)
+        return transform, valid, *reference.bilateral_nearest(
+            warped, tgt_xyz, mask_or_ones(src_mask, src_xyz), mask_or_ones(tgt_mask, tgt_xyz)
+        )
 
     def consistency(
-        self, src_xyz: Tensor, tgt_xyz: Tensor, src_pairs: Tensor, tgt_pairs: Tensor, src_mask: Tensor, tgt_mask: Tensor
+        self, src_xyz: Tensor, tgt_xyz: Tensor, src_pairs: Tensor, tgt_pairs: Tensor, src_mask: Tensor | None,
+        tgt_mask: Tensor | None,
     ) -> tuple[Tensor, Tensor]:
         """Step 3, FOSC alpha of both clouds, ``(B, M)`` and ``(B, N)`` (Eq. imatcher_alpha_mean).
 
@@ -446,14 +254,20 @@ class IMatcher(nn.Module):
         """
         gather = fused.gather_rows if self.is_fused else reference.batch_gather
         alpha = spatial_consistency if self.is_fused else reference.fosc_alpha
-        sigma = self.compat.sigma if self.compat is not None else torch.tensor(self.config.sigma_init)
+        if not self.is_fused:
+            src_mask, tgt_mask = mask_or_ones(src_mask, src_xyz), mask_or_ones(tgt_mask, tgt_xyz)
+        sigma = (
+            self.compat.sigma
+            if self.compat is not None
+            else torch.tensor(self.config.sigma_init, device=src_xyz.device)
+        )
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.compat is not None):
             src_alpha = alpha(src_xyz, gather(tgt_xyz, src_pairs), src_mask, sigma)
             tgt_alpha = alpha(tgt_xyz, gather(src_xyz, tgt_pairs), tgt_mask, sigma)
         return src_alpha, tgt_alpha
 
     def initial_scores(
-        self, src_desc: Tensor, tgt_desc: Tensor, src_mask: Tensor, tgt_mask: Tensor
+        self, src_desc: Tensor, tgt_desc: Tensor, src_mask: Tensor | None, tgt_mask: Tensor | None
     ) -> tuple[Tensor, DualSoftmax | None]:
         """S_hat ``(B, M, N)`` (Eq. imatcher_eq_intermediate_matrix) and, on the fused path, its shared normalisers."""
         if self.is_fused:
@@ -476,8 +290,8 @@ class IMatcher(nn.Module):
         tgt_xyz: Tensor,
         src_feats: Tensor,
         tgt_feats: Tensor,
-        src_mask: Tensor,
-        tgt_mask: Tensor,
+        src_mask: Tensor | None,
+        tgt_mask: Tensor | None,
         gt_transform: Tensor | None,
         *,
         keep_scores: bool = True,
@@ -492,8 +306,9 @@ class IMatcher(nn.Module):
             tgt_xyz: :math:`(B, N, 3)`.
             src_feats: :math:`(B, M, D)`.
             tgt_feats: :math:`(B, N, D)`.
-            src_mask: :math:`(B, M)` bool (as :meth:`forward` checks them).
-            tgt_mask: :math:`(B, N)` bool.
+            src_mask: :math:`(B, M)` bool (as :meth:`forward` checks them), or None: every point real (no
+                masking pass; an all-True mask computes the same function).
+            tgt_mask: :math:`(B, N)` bool or None.
             gt_transform: :math:`(B, 4, 4)` or None.
             keep_scores: keep S_hat and its normalisers in the state; else only per-point tensors are
                 kept and :meth:`finish` recomputes them.
@@ -528,7 +343,7 @@ class IMatcher(nn.Module):
             frames=frames, given_gt=given_gt, local_gt=gt_transform,
         )  # fmt: skip
 
-    def encode_consistency(self, alpha: Tensor, mask: Tensor) -> Tensor | None:
+    def encode_consistency(self, alpha: Tensor, mask: Tensor | None) -> Tensor | None:
         """Stage B, h2: ``v_hat (B, L, d)`` of alpha ``(B, L)`` on its real points; None without global consistency.
 
         In training, one BatchNorm call per layer: one set of statistics over every real point passed
@@ -536,8 +351,9 @@ class IMatcher(nn.Module):
         """
         if self.compat is None:
             return None
-        h2 = fused.h2_encode if self.is_fused else reference.h2
-        return h2(self.compat.linears, self.compat.norms, alpha, mask)
+        if self.is_fused:
+            return fused.h2_encode(self.compat.linears, self.compat.norms, alpha, mask)
+        return reference.h2(self.compat.linears, self.compat.norms, alpha, mask_or_ones(mask, alpha))
 
     def matchability_logits(
         self, src_desc: Tensor, tgt_desc: Tensor, src_pairs: Tensor, tgt_pairs: Tensor, v_hat: Tensor | None
@@ -588,27 +404,33 @@ class IMatcher(nn.Module):
                 s_hat, F.logsigmoid(src_logit), F.logsigmoid(tgt_logit), src_mask, tgt_mask, normalisers=dual
             )
         else:
-            log_scores = reference.final_log_scores(s_hat, src_logit, tgt_logit, src_mask, tgt_mask)
-        pair_mask = pair_mask_or_none(src_mask, tgt_mask) if dual is None else dual.pair_mask
-        dtype = state.src_alpha.dtype
+            log_scores = reference.final_log_scores(
+                s_hat, src_logit, tgt_logit, mask_or_ones(src_mask, src_logit[..., None]),
+                mask_or_ones(tgt_mask, tgt_logit[..., None]),
+            )  # fmt: skip
+        pair_mask = pair_mask_or_none(src_mask, tgt_mask, s_hat) if dual is None else dual.pair_mask
+
+        def real(x: Tensor, mask: Tensor | None, fill: float) -> Tensor:
+            return x if mask is None else x.masked_fill(~mask, fill)
+
         return MatchResult(
             scores=log_scores.exp(),
             log_scores=log_scores,
             initial_scores=s_hat if pair_mask is None else s_hat.masked_fill(~pair_mask, 0.0),
-            src_matchability=torch.sigmoid(src_logit) * src_mask.to(dtype),
-            tgt_matchability=torch.sigmoid(tgt_logit) * tgt_mask.to(dtype),
+            src_matchability=real(torch.sigmoid(src_logit), src_mask, 0.0),
+            tgt_matchability=real(torch.sigmoid(tgt_logit), tgt_mask, 0.0),
             src_consistency=state.src_alpha,
             tgt_consistency=state.tgt_alpha,
             pre_alignment=state.frames.pre_alignment(
                 state.transform, repositioned=self.config.use_repositioning, local_gt=state.local_gt, gt=state.given_gt
             ),
             pre_alignment_valid=state.valid,
-            src_pairs=state.src_pairs.masked_fill(~src_mask, -1),
-            tgt_pairs=state.tgt_pairs.masked_fill(~tgt_mask, -1),
+            src_pairs=real(state.src_pairs, src_mask, -1),
+            tgt_pairs=real(state.tgt_pairs, tgt_mask, -1),
             src_descriptors=state.src_desc,
             tgt_descriptors=state.tgt_desc,
-            src_mask=src_mask,
-            tgt_mask=tgt_mask,
+            src_mask=mask_or_ones(src_mask, state.src_alpha),
+            tgt_mask=mask_or_ones(tgt_mask, state.tgt_alpha),
         )
 
     def forward_chunked(
@@ -623,6 +445,7 @@ class IMatcher(nn.Module):
         gt_transform: Tensor | None = None,
         chunk_size: int,
         reduce: Callable[[MatchResult, slice], Any] | None = None,
+        recompute: bool = False,
     ) -> list[Any]:
         """:meth:`forward` over slices of ``chunk_size`` samples of the batch, as one batch.
 
@@ -643,6 +466,12 @@ class IMatcher(nn.Module):
             chunk_size: samples per slice (>= 1).
             reduce: ``reduce(result, batch_slice)`` applied to each slice's :class:`MatchResult` as
                 soon as it is computed (so that only what it returns is kept); default: the result.
+            recompute: with autograd and batch statistics, keep none of steps 1-3's activations (the
+                GCNN's ``k``-times-larger edge maps) for the backward: each slice's :meth:`prepare`
+                runs under ``torch.utils.checkpoint`` and is recomputed, one slice at a time, in the
+                backward. Training memory then grows with one slice's edge maps instead of every
+                slice's, for one more forward of steps 1-3; the same outputs and gradients. A single
+                slice is not recomputed (nothing to gain).
 
         Returns:
             One entry per slice, in batch order.
@@ -675,14 +504,23 @@ class IMatcher(nn.Module):
             src_mask, tgt_mask, gt_transform = self._validate(
                 src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform
             )
+            keep = len(slices) == 1
+            checkpointed = recompute and torch.is_grad_enabled() and len(slices) > 1  # one slice: nothing to gain
+
+            def prepare(*args: Any, keep_scores: bool) -> MatchState:
+                if checkpointed:  # nothing saved for the backward: recomputed there, one slice at a time
+                    return checkpoint(self.prepare, *args, keep_scores=keep_scores, use_reentrant=False)
+                return self.prepare(*args, keep_scores=keep_scores)
+
             states = [
-                self.prepare(src_xyz[sl], tgt_xyz[sl], src_feats[sl], tgt_feats[sl], src_mask[sl], tgt_mask[sl],
-                             part(gt_transform, sl), keep_scores=len(slices) == 1)
+                prepare(src_xyz[sl], tgt_xyz[sl], src_feats[sl], tgt_feats[sl], part(src_mask, sl),
+                        part(tgt_mask, sl), part(gt_transform, sl), keep_scores=keep)
                 for sl in slices
             ]  # fmt: skip
             alpha, mask = zip(*(state.consistency_input() for state in states), strict=True)
-            v_hat = self.encode_consistency(torch.cat(alpha), torch.cat(mask))  # one BatchNorm call per layer
-            v_parts = v_hat.split([state.src_mask.shape[0] for state in states]) if v_hat is not None else None
+            both_mask = None if mask[0] is None else torch.cat(mask)  # the same for every slice: None or a tensor
+            v_hat = self.encode_consistency(torch.cat(alpha), both_mask)  # one BatchNorm call per layer
+            v_parts = v_hat.split([state.src_alpha.shape[0] for state in states]) if v_hat is not None else None
         outputs = []
         for i, sl in enumerate(slices):
             with torch.autocast(device_type, enabled=False) if no_autocast else contextlib.nullcontext():
@@ -736,7 +574,8 @@ class IMatcher(nn.Module):
             src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform
         )
         if src_xyz.shape[0] == 0:
-            return empty_result(self, src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask)
+            return empty_result(self, src_xyz, tgt_xyz, src_feats, tgt_feats, mask_or_ones(src_mask, src_xyz),
+                                mask_or_ones(tgt_mask, tgt_xyz))  # fmt: skip
         # Stage A: steps 1-3 (descriptors, S_hat, pairs, alpha); B: h2 (one BatchNorm call); C: steps 4-5.
         state = self.prepare(src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform)
         v_hat = self.encode_consistency(*state.consistency_input())

@@ -9,9 +9,11 @@
 * :mod:`.provenance`: where a patch's matcher weights come from; no evaluation of untrained ones.
 * :mod:`.kit`: presets, option checks, matcher configs and the unsupported-model error.
 * :mod:`.testing`: loading a baseline's stand-in in isolation (adapter tests).
+* :mod:`.compiled`: :func:`compile_matchers`, ``torch.compile`` for the matchers of a patched model.
 """
 
 from .adapter import Adapter, PatchPlan, Target
+from .compiled import compile_matchers
 from .kit import (
     CONFIG_FIELDS,
     AdapterPreset,
@@ -72,6 +74,7 @@ __all__ = [
     "check_build_options",
     "check_choice",
     "check_config_overrides",
+    "compile_matchers",
     "get_patch",
     "is_patched",
     "is_patched_by",
