@@ -159,9 +159,7 @@ class IMatcher(nn.Module):
         tgt_mask: Tensor | None,
         gt_transform: Tensor | None,
     ) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
-        """:func:`.validation.validate_inputs`: the masks as given (None: every point real) and ``gt_transform``
-        with near-rotations made exact (:mod:`imatcher_core.gt_rotation`).
-        """
+        """:func:`.validation.validate_inputs`: the masks as given (None: all real) and the GT, near-rotations exact."""
         return validate_inputs(self, src_xyz, tgt_xyz, src_feats, tgt_feats, src_mask, tgt_mask, gt_transform)
 
 
