@@ -6,6 +6,8 @@ need a host read, fused into one per call (:func:`validate_inputs`).
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor, nn
 
@@ -28,6 +30,16 @@ __all__ = ["SUPPORTED_DTYPES", "validate_inputs"]
 
 #: Parameter dtypes :class:`IMatcher` runs in (``.half()`` / ``.bfloat16()`` raise a clear error).
 SUPPORTED_DTYPES = (torch.float32, torch.float64)
+
+
+def feature_limit(feats: Tensor) -> float:
+    """The largest feature magnitude whose products stay finite: ``sqrt(max / D) / 4`` of the dtype.
+
+    The matcher's descriptor kNN (squared distances ``|a|^2 + |b|^2 - 2 a.b``) and ``S_hat`` sum ``D``
+    products of two features; beyond this bound they overflow to Inf, and the scores turn to noise.
+    """
+    width = max(int(feats.shape[-1]), 1)
+    return math.sqrt(torch.finfo(feats.dtype).max / width) / 4.0
 
 
 def validate_inputs(
@@ -108,6 +120,8 @@ def validate_inputs(
         for xyz, mask in ((src_xyz, src_mask), (tgt_xyz, tgt_mask)):
             overflow, coarse, _, _ = coordinate_scale_flags(xyz, mask)
             flags.append(overflow | coarse)
+        limit = feature_limit(src_feats)
+        flags += [f.abs().amax() > limit for f in (src_feats, tgt_feats) if f.numel()]
         suspicious = any_flagged(flags)  # the one host read
     if suspicious:  # the detailed checks, in order: they raise naming the argument
         for x, name in ((src_xyz, "src_xyz"), (tgt_xyz, "tgt_xyz"), (src_feats, "src_feats"),
@@ -126,4 +140,12 @@ def validate_inputs(
     if suspicious:
         check_coordinate_scale(src_xyz, "src_xyz", src_mask)
         check_coordinate_scale(tgt_xyz, "tgt_xyz", tgt_mask)
+        for f, name in ((src_feats, "src_feats"), (tgt_feats, "tgt_feats")):
+            largest = float(f.abs().amax()) if f.numel() else 0.0
+            if largest > feature_limit(f):
+                raise ValueError(
+                    f"{name} has values of magnitude {largest:.3g}: inner products and squared distances of "
+                    f"{f.shape[-1]}-wide descriptors overflow {f.dtype} beyond {feature_limit(f):.3g}, and the scores "
+                    "would be noise; normalise or rescale the features (a backbone's outputs are usually O(1))"
+                )
     return src_mask, tgt_mask, gt_transform
