@@ -322,3 +322,12 @@ def test_matcher_option_values_are_checked_before_the_script_runs(tmp_path, caps
     captured = capsys.readouterr()
     assert f"imatcher_dcp: invalid matcher option(s) {names}" in captured.err and "ran" not in captured.out
     assert "Traceback" not in captured.err
+
+
+@pytest.mark.parametrize(("option", "names"), [(["-o", "k=abc"], "k must be an integer, got 'abc'"),
+                                               (["-o", "use_gcnn=maybe"], "use_gcnn must be True or False")])
+def test_matcher_option_types_are_checked_before_the_script_runs(tmp_path, capsys, option, names):
+    script = _write(tmp_path, "never.py", "print('ran')\n")
+    assert cli.main(["run", "--adapter", "dcp", *option, "--", str(script)]) == 1
+    captured = capsys.readouterr()
+    assert names in captured.err and "ran" not in captured.out

@@ -40,6 +40,18 @@ class IMatcherConfig:
     validate: bool = True
 
     def __post_init__(self) -> None:
+        for name in ("feature_dim", "k", "num_groups") + (("input_dim",) if self.input_dim is not None else ()):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError(f"{name} must be an integer, got {value!r}")
+        for name in ("use_gcnn", "use_bilateral", "use_global_consistency", "use_repositioning", "use_gt_in_training",
+                     "validate"):  # fmt: skip
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        for name in ("sigma_init", "procrustes_eps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise TypeError(f"{name} must be a number, got {value!r}")
         d = self.feature_dim
         if d < 4 or d % 4:
             raise ValueError(f"feature_dim must be a positive multiple of 4 (h2/h3 use d/4, d/2), got {d}")
