@@ -66,7 +66,7 @@ from .argtypes import float_in, int_at_least
 from .breakdown import breakdown_markdown, breakdown_record
 from .build import build_patched_model
 from .checkpoint import load_checkpoint
-from .config import TrainConfig, data_options_for, load_adapter, size_presets
+from .config import TrainConfig, data_options_for, data_spec_for, load_adapter, size_presets
 from .datasets import resolve_data
 from .evaluate import EvalResult, evaluate
 from .loop import train
@@ -341,7 +341,7 @@ def _compare_seed(
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = Path(out_dir or f"runs/compare-{base.adapter}-{stamp}")
     (out / "plots").mkdir(parents=True, exist_ok=True)
-    bundle = resolve_data(base.data, data_options_for(base), seed=base.seed, cache_dir=base.cache_dir)
+    bundle = resolve_data(data_spec_for(base), data_options_for(base), seed=base.seed, cache_dir=base.cache_dir)
     print(f"[compare] {base.adapter}: data {bundle.spec} ({len(bundle.train)} train / {len(bundle.test)} test pairs)"
           f" -> {out}", flush=True)  # fmt: skip
 

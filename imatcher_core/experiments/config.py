@@ -28,6 +28,7 @@ __all__ = [
     "TrainResult",
     "comparable",
     "data_options_for",
+    "data_spec_for",
     "load_adapter",
     "matcher_options",
     "resolve_hparams",
@@ -91,8 +92,9 @@ class TrainConfig:
         """The config :meth:`to_dict` gave (unknown keys are ignored)."""
         d = dict(d)
         opts = dict(d.pop("data_options", {}) or {})
-        if "synth_image_size" in opts:
-            opts["synth_image_size"] = tuple(opts["synth_image_size"])
+        for key in ("synth_image_size", "synth_scene_rooms"):
+            if key in opts:
+                opts[key] = tuple(opts[key])
         known = {f.name for f in fields(cls)}
         return cls(data_options=DataOptions(**opts), **{k: v for k, v in d.items() if k in known})
 
@@ -247,6 +249,16 @@ def data_options_for(cfg: TrainConfig) -> DataOptions:
     if opts.num_tgt is None:
         opts = replace(opts, num_tgt=opts.num_src if cfg.adapter == "dcp" else 1024)
     return opts
+
+
+def data_spec_for(cfg: TrainConfig) -> str | None:
+    """The config's ``data`` spec, else its adapter's optional ``DEFAULT_DATA`` (GeoTransformer: ``synthetic-3dmatch``).
+
+    ``None`` (neither): the runner's default, the synthetic TUD-L set.
+    """
+    if cfg.data:
+        return cfg.data
+    return getattr(load_adapter(cfg.adapter), "DEFAULT_DATA", None)
 
 
 def matcher_options(cfg: TrainConfig) -> dict[str, Any]:

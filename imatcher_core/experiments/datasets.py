@@ -17,6 +17,10 @@ Specs:
   which the next generation into that cache removes (:func:`remove_stale_generations`: folders
   whose lock nobody holds, or, without a lock file, untouched for an hour). Nothing is ever written
   into a user's data folder.
+* ``synthetic-3dmatch`` / ``3dmatch:PATH`` / ``kitti:PATH`` — scene-level fragment pairs in
+  GeoTransformer's layouts (the GeoTransformer adapter's data; ``synthetic-3dmatch`` is generated into the
+  cache like the other synthetic sets), see :mod:`.scene_data`; ``DataBundle.kind`` ``"3dmatch"`` /
+  ``"kitti"``. Clouds keep their sizes: batch them one pair at a time.
 """
 
 from __future__ import annotations
@@ -34,6 +38,8 @@ from typing import Any
 
 from torch.utils.data import Dataset
 
+from .scene_data import SCENE_KINDS, scene_datasets
+
 __all__ = [
     "DataBundle",
     "DataOptions",
@@ -47,7 +53,7 @@ __all__ = [
 ]
 
 SYNTHETIC_VERSION = 1  # bump when the generators' output changes, to invalidate old caches
-KINDS = ("tudl", "mvp", "synthetic-tudl", "synthetic-mvp")
+KINDS = ("tudl", "mvp", "synthetic-tudl", "synthetic-mvp", "3dmatch", "kitti", "synthetic-3dmatch")
 
 
 @dataclass
@@ -81,12 +87,18 @@ class DataOptions:
     # training data: the last ``val_fraction`` of each object's training instances, held out of training)
     eval_split: str = "test"
     val_fraction: float = 0.2
+    # scene-level data (synthetic-3dmatch, 3dmatch:PATH, kitti:PATH; see .scene_data)
+    scene_point_limit: int | None = None  # at most this many points per cloud (GeoTransformer's point_limit)
+    scene_test_subset: str = "3DMatch"  # 3dmatch test subset: "3DMatch" or "3DLoMatch"
+    synth_scene_rooms: tuple[int, int, int] = (3, 1, 2)  # synthetic-3dmatch: train / val / test rooms
+    synth_scene_fragments: int = 8  # synthetic-3dmatch: fragments scanned per room
     extra: dict[str, Any] = field(default_factory=dict)  # reserved
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-compatible dict (``synth_image_size`` as a list)."""
         d = asdict(self)
         d["synth_image_size"] = list(self.synth_image_size)
+        d["synth_scene_rooms"] = list(self.synth_scene_rooms)
         return d
 
 
@@ -95,7 +107,7 @@ class DataBundle:
     """The resolved datasets and what the evaluation needs to know about them."""
 
     spec: str
-    kind: str  # "tudl" or "mvp" (the protocol of the metrics)
+    kind: str  # "tudl", "mvp", "3dmatch" or "kitti" (the protocol of the metrics)
     train: Dataset
     test: Dataset
     roots: dict[str, str]  # where the data was read from
@@ -121,7 +133,8 @@ def parse_data_spec(spec: str | None) -> tuple[str, str | None]:
         return "synthetic-tudl", None
     kind, sep, path = spec.partition(":")
     if kind not in KINDS:
-        raise ValueError(f"unknown data spec {spec!r}; use one of tudl:PATH, mvp:PATH, synthetic-tudl, synthetic-mvp")
+        raise ValueError(f"unknown data spec {spec!r}; use one of tudl:PATH, mvp:PATH, synthetic-tudl, synthetic-mvp, "
+                         "3dmatch:PATH, kitti:PATH, synthetic-3dmatch")
     if kind.startswith("synthetic"):
         if sep:
             raise ValueError(f"{kind} takes no path (got {spec!r}); use --cache-dir to choose where it is written")
@@ -445,6 +458,11 @@ def resolve_data(
     kind, path = parse_data_spec(spec)
     cache = Path(cache_dir).expanduser() if cache_dir else default_cache_dir()
     test_seed = 12345  # fixed: identical test pairs for every method and run
+    if kind in SCENE_KINDS:
+        train, test, roots, bundle_kind = scene_datasets(kind, path, opts, seed, test_seed, cache)
+        train = _subset(train, opts.max_train_pairs, spread=False)
+        test = _subset(test, opts.max_test_pairs, spread=True)
+        return DataBundle(spec or kind, bundle_kind, train, test, roots, None, opts.eval_split)
     if kind in ("tudl", "synthetic-tudl"):
         if kind == "tudl":
             root = Path(path).expanduser()  # type: ignore[arg-type]

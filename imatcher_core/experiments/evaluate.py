@@ -43,6 +43,8 @@ Protocol (both sides of an A/B comparison get exactly this):
   exactly the identity, what the pose solvers return when they cannot solve (fewer than 3 mutual
   pairs, all-zero weights). Their errors are averaged into RRE/RTE like any other pair; the count
   says how many there were.
+* Scene-level kinds (``"3dmatch"``, ``"kitti"``: the GeoTransformer adapter's data): FMR, IR, IR@n, RR, RRE,
+  RTE on the model's dense correspondences and pose, see :mod:`.scene_eval` (:func:`evaluate` hands over).
 * Labels: the integer :data:`PAIR_LABELS` the items carry (TUD-L ``obj_id``, MVP-RG ``cat_label``, ...)
   are kept per pair in ``EvalResult.labels``, for the per-object breakdown (:mod:`.breakdown`).
 """
@@ -71,6 +73,7 @@ from ..metrics import (
 )
 from ..plugin.layer import SELECTIONS, estimator_of, evaluation_estimator, evaluation_selection, matching_layers
 from ..pose import mutual_top1_mask
+from .scene_eval import SCENE_IR_THRESHOLD, scene_evaluate
 
 __all__ = ["DEFAULT_IR_THRESHOLD", "PAIR_LABELS", "TOPK_COUNTS", "EvalResult", "evaluate", "summarize"]
 
@@ -225,8 +228,12 @@ def evaluate(
             model whose matching layers are not the iMatcher's, or anything but ``"S"`` for a model
             without matching layers.
     """
+    if kind in SCENE_IR_THRESHOLD:  # 3DMatch / KITTI: scene-level metrics (.scene_eval)
+        return scene_evaluate(net, adapter, dataset, kind=kind, name=name, device=device, ir_threshold=ir_threshold,
+                              picture_indices=picture_indices, progress=progress, num_workers=num_workers,
+                              estimator=estimator, selection=selection, budget_ranking=budget_ranking)  # fmt: skip
     if kind not in DEFAULT_IR_THRESHOLD:
-        raise ValueError(f"kind must be 'tudl' or 'mvp', got {kind!r}")
+        raise ValueError(f"kind must be 'tudl', 'mvp', '3dmatch' or 'kitti', got {kind!r}")
     ranking = selection if budget_ranking is None else budget_ranking
     if ranking not in SELECTIONS:
         raise ValueError(f"unknown budget_ranking {ranking!r}; valid: {list(SELECTIONS)}")

@@ -49,7 +49,7 @@ from .checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
-from .config import TrainConfig, TrainResult, comparable, data_options_for, load_adapter, resolve_hparams
+from .config import TrainConfig, TrainResult, comparable, data_options_for, data_spec_for, load_adapter, resolve_hparams
 from .datasets import DataBundle, resolve_data
 from .distributed import (
     DistInfo,
@@ -218,7 +218,7 @@ def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | Non
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
     cfg_dict = cfg.to_dict()
-    bundle = data or resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
+    bundle = data or resolve_data(data_spec_for(cfg), data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
     if hp["gap_threshold"] is None:  # the data's default radius (point density), see .data_stats
         from .data_stats import default_match_radius
 

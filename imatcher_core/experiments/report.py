@@ -81,6 +81,23 @@ METRICS: dict[str, list[tuple[str, str, bool | None, str]]] = {
     ],
 }
 
+#: Scene-level kinds (3DMatch, KITTI; :mod:`.scene_eval`): FMR, IR, IR@n, RR, RRE, RTE.
+_SCENE_COLUMNS: list[tuple[str, str, bool | None, str]] = [
+    ("FMR", "FMR ↑", True, "{:.3f}"),
+    ("IR", "IR ↑", True, "{:.3f}"),
+    *[(f"IR@{n}", f"IR@{n} ↑", True, "{:.3f}") for n in (250, 500, 1000, 2500, 5000)],
+    ("num_corr", "correspondences", None, "{:.0f}"),
+    ("RR", "RR ↑", True, "{:.3f}"),
+    ("RRE", "RRE (°) ↓", False, "{:.2f}"),
+    ("RRE_median", "RRE median (°) ↓", False, "{:.2f}"),
+    ("RTE", "RTE (m) ↓", False, "{:.3f}"),
+    ("RTE_median", "RTE median (m) ↓", False, "{:.3f}"),
+    ("fallback_poses", "fallback poses", None, "{:.0f}"),
+    ("time_ms", "Time/pair (ms) ↓", False, "{:.1f}"),
+]
+METRICS["3dmatch"] = _SCENE_COLUMNS
+METRICS["kitti"] = _SCENE_COLUMNS
+
 
 #: The fewest finite paired differences (over all seeds) an interval is given a verdict for.
 MIN_PAIRS = 10
@@ -152,6 +169,13 @@ PAIRED: dict[str, list[tuple[str, str, bool | None]]] = {
     "tudl": [*_PAIRED_IR, ("rre", "RRE (°)", False), ("tudl_trans_cm", "RTE (cm)", False)],
     "mvp": [*_PAIRED_IR, ("rre", "RRE (°)", False), ("rte", "RTE", False), ("l_rmse", "L_RMSE", False)],
 }
+_PAIRED_SCENE: list[tuple[str, str, bool | None]] = [
+    ("fmr", "FMR", True), ("ir", "IR", True),
+    *[(f"ir@{n}", f"IR@{n}", True) for n in (250, 500, 1000, 2500, 5000)],
+    ("num_corr", "correspondences", None), ("rr", "RR", True), ("rre", "RRE (°)", False), ("rte", "RTE (m)", False),
+]
+PAIRED["3dmatch"] = _PAIRED_SCENE
+PAIRED["kitti"] = _PAIRED_SCENE
 
 
 def seed_pair_bootstrap(diffs: Sequence[np.ndarray], n_boot: int = 2000, seed: int = 0) -> dict[str, float]:

@@ -5,7 +5,9 @@
 >>> output_dict = model(data_dict)              # doctest: +SKIP  (matching_scores: (P, K+1, K+1) log)
 >>> unpatch(model)                              # doctest: +SKIP
 
-See ``adapters/geotransformer/README.md`` for how the patch hooks into the real model.
+See ``adapters/geotransformer/README.md`` for how the patch hooks into the real model. The trainer
+protocol (``imatcher train/compare --adapter geotransformer``) trains our GeoTransformer-shaped mini model
+(:mod:`.mini`) with GeoTransformer's loss (:mod:`.training`).
 """
 
 from .adapter import ADAPTER, MATCHERS, detect, is_patched, patch, patched, unpatch
@@ -18,24 +20,56 @@ from .dense import (
     sinkhorn_dense_matching,
 )
 from .harness import ab_evaluate, registration_summary
-from .loss import fine_gap_loss, nearest_gt_matches
+from .loss import fine_gap_loss, nearest_gt_matches, overlap_circle_loss, point_matching_loss
+from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
+from .training import (
+    DATA_KINDS,
+    DEFAULT_DATA,
+    PRESETS,
+    SIZES,
+    build_model,
+    estimate,
+    gap_loss,
+    inlier_ratio,
+    last_correspondences,
+    last_match,
+    last_outputs,
+    set_ground_truth,
+)
 
 __all__ = [
     "ADAPTER",
+    "DATA_KINDS",
+    "DEFAULT_DATA",
     "DEFAULT_MAX_CHUNK_ELEMENTS",
     "MATCHERS",
+    "PRESETS",
+    "SIZES",
+    "MiniConfig",
+    "MiniGeoTransformer",
     "ab_evaluate",
+    "build_data_dict",
+    "build_model",
     "detect",
+    "estimate",
     "fine_gap_loss",
+    "gap_loss",
     "imatcher_dense_matching",
+    "inlier_ratio",
     "is_patched",
+    "last_correspondences",
+    "last_match",
+    "last_outputs",
     "lookup_rows",
     "nearest_gt_matches",
+    "overlap_circle_loss",
     "patch",
     "patch_chunk_size",
     "patched",
+    "point_matching_loss",
     "registration_summary",
     "scores_from_feats",
+    "set_ground_truth",
     "sinkhorn_dense_matching",
     "unpatch",
 ]

@@ -45,7 +45,8 @@ from torch import Tensor, nn
 
 from imatcher_core._checks import check_rigid_transform
 from imatcher_core.matcher import MASKED_LOG_SCORE, IMatcher, IMatcherConfig
-from imatcher_core.plugin import Adapter, PatchPlan, Target, matcher_config, place_like
+from imatcher_core.plugin import Adapter, PatchPlan, Target, matcher_config, place_like, unwrap_parallel
+from imatcher_core.plugin.kit import check_config_overrides
 
 from .dense import (
     DEFAULT_MAX_CHUNK_ELEMENTS,
@@ -288,6 +289,8 @@ def patch(
     max_chunk_elements: int = DEFAULT_MAX_CHUNK_ELEMENTS,
     verify: bool = True,
     allow_untrained: bool = False,
+    preset: str | None = None,
+    **config_overrides: Any,
 ) -> nn.Module:
     """Replace the fine-level dense matching of one GeoTransformer model instance.
 
@@ -309,6 +312,10 @@ def patch(
         allow_untrained: evaluate the iMatcher even after a checkpoint without its weights (an
             upstream GeoTransformer snapshot) was loaded; by default that evaluation raises
             (:mod:`imatcher_core.plugin.provenance`), since its scores would be random.
+        preset: ``"3dmatch"`` or ``"kitti"``: the paper's iMatcher settings of that row (d = 256,
+            k = 12 / 32) as the base config (the runner's ``imatcher train/compare`` passes it).
+        **config_overrides: :class:`IMatcherConfig` fields (``feature_dim``, ``k``, ...) applied to the
+            base config (``config``, else ``preset``'s, else the default for the patch size).
 
     Returns:
         ``model``, patched in place. The iMatcher is the child ``imatcher`` of the model
@@ -319,6 +326,14 @@ def patch(
         ValueError: unknown matcher, a model without the expected children, or a model patched by
         another adapter.
     """
+    if preset is not None or config_overrides:
+        check_config_overrides(config_overrides)
+        if config is None:
+            if preset is None:
+                num_points = getattr(unwrap_parallel(model), "num_points_in_patch", None) or 0
+                preset = "kitti" if num_points >= 128 else "3dmatch"
+            config = IMatcherConfig.preset(preset)
+        config = config.replace(**config_overrides) if config_overrides else config
     return ADAPTER.patch(model, matcher, imatcher=imatcher, k=k, feature_dim=feature_dim, config=config,
                          chunk_size=chunk_size, max_chunk_elements=max_chunk_elements, verify=verify,
                          allow_untrained=allow_untrained)

@@ -1,6 +1,6 @@
 """Fine-level losses for a patched GeoTransformer.
 
-Two routes, both on ``output_dict['matching_scores']`` in the ``(P, K+1, K+1)`` layout:
+Three routes; the first two on ``output_dict['matching_scores']`` in the ``(P, K+1, K+1)`` layout:
 
 * GeoTransformer's own ``FineMatchingLoss`` works unchanged: it averages ``-log S`` over every GT
   positive (several per row allowed: all pairs closer than ``positive_radius`` under the GT pose)
@@ -12,6 +12,11 @@ Two routes, both on ``output_dict['matching_scores']`` in the ``(P, K+1, K+1)`` 
   (``-1`` = dustbin when none), and symmetrically for source points; every other pair within the
   radius is neither a positive nor a negative (its score is masked out of the hinge terms), so the
   loss never pushes down a true correspondence just because a closer one exists.
+* Our implementation of GeoTransformer's own training loss, the paper's loss for this setting
+  (``L_oc + L_m``, used by ``imatcher train/compare --adapter geotransformer``):
+  :func:`overlap_circle_loss` on the superpoint features and :func:`point_matching_loss` on the
+  fine matching scores (the same formula as upstream's ``FineMatchingLoss``, written here so that the
+  built-in mini model trains without a checkout).
 """
 
 from __future__ import annotations
@@ -21,13 +26,14 @@ from typing import Any
 
 import torch
 from torch import Tensor
+from torch.nn import functional as F
 
 from imatcher_core._checks import check_rigid_transform
 from imatcher_core.geometry import apply_transform, masked_centroid, recentre_transform
 from imatcher_core.losses import gap_loss
 from imatcher_core.precision import exact_cdist
 
-__all__ = ["fine_gap_loss", "nearest_gt_matches"]
+__all__ = ["fine_gap_loss", "nearest_gt_matches", "overlap_circle_loss", "point_matching_loss"]
 
 
 @torch.no_grad()
@@ -106,3 +112,97 @@ def fine_gap_loss(
     ignore[:, :-1, :-1] = positives & ~chosen
     masked = scores.masked_fill(ignore, -1e12)
     return gap_loss(masked, gt0, gt1, margin=margin, src_mask=ref_masks, tgt_mask=src_masks)
+
+
+# ------------------------------------------------------------------------------------------------
+# GeoTransformer's own training loss (the paper's L_oc + L_m for this setting), our implementation.
+
+
+def overlap_circle_loss(
+    output_dict: dict[str, Any],
+    *,
+    positive_margin: float = 0.1,
+    negative_margin: float = 1.4,
+    positive_optimal: float = 0.1,
+    negative_optimal: float = 1.4,
+    log_scale: float = 24.0,
+    positive_overlap: float = 0.1,
+) -> Tensor:
+    """L_oc: the overlap-aware circle loss on the superpoint features (defaults: upstream's 3DMatch values).
+
+    With ``d_ij`` the distance of the normalised superpoint features and ``o_ij`` the GT overlap of patches
+    ``i`` (reference) and ``j`` (source), positives are the pairs with ``o_ij > positive_overlap`` and
+    negatives those with ``o_ij = 0``. For each reference superpoint with a positive and a negative::
+
+        l_i = softplus(LSE_{j in P_i} [s w+_ij (d_ij - m+)] + LSE_{j in N_i} [s w-_ij (m- - d_ij)]) / s
+
+    with ``w+_ij = sqrt(o_ij) * max(0, d_ij - opt+)`` (the overlap-aware weight) and ``w-_ij = max(0, opt- - d_ij)``
+    (both detached), ``s = log_scale``; the same over the source superpoints (columns), and the loss is the
+    mean of the two means.
+
+    Args:
+        output_dict: ``ref_feats_c`` :math:`(N, C)` and ``src_feats_c`` :math:`(M, C)` (normalised),
+            ``gt_node_corr_indices`` :math:`(G, 2)` long, ``gt_node_corr_overlaps`` :math:`(G,)`.
+        positive_margin: m+.
+        negative_margin: m-.
+        positive_optimal: opt+.
+        negative_optimal: opt-.
+        log_scale: s.
+        positive_overlap: smallest overlap of a positive.
+
+    Returns:
+        A scalar (0, connected to the features, when no superpoint has both a positive and a negative).
+    """
+    ref, src = output_dict["ref_feats_c"], output_dict["src_feats_c"]
+    idx, ov = output_dict["gt_node_corr_indices"], output_dict["gt_node_corr_overlaps"]
+    overlaps = ref.new_zeros(ref.shape[0], src.shape[0])
+    overlaps[idx[:, 0], idx[:, 1]] = ov.to(ref)
+    dist = (2.0 - 2.0 * ref @ src.T).clamp_min(0.0).add(1e-12).sqrt()  # unit vectors: |a-b|^2 = 2 - 2 a.b
+    pos, neg = overlaps > positive_overlap, overlaps == 0
+    with torch.no_grad():
+        w_pos = (dist - positive_optimal).clamp_min(0.0) * overlaps.sqrt() * pos
+        w_neg = (negative_optimal - dist).clamp_min(0.0) * neg
+    big = 1e5
+    pos_logits = log_scale * (dist - positive_margin) * w_pos - big * (~pos)
+    neg_logits = log_scale * (negative_margin - dist) * w_neg - big * (~neg)
+    terms = []
+    for dim in (1, 0):
+        valid = pos.any(dim) & neg.any(dim)
+        if bool(valid.any()):
+            lse = torch.logsumexp(pos_logits, dim=dim) + torch.logsumexp(neg_logits, dim=dim)
+            terms.append((F.softplus(lse) / log_scale)[valid].mean())
+    if not terms:
+        return dist.sum() * 0.0
+    return sum(terms) / len(terms)
+
+
+def point_matching_loss(output_dict: dict[str, Any], transform: Tensor, positive_radius: float) -> Tensor:
+    """L_m: the negative mean log score of the GT assignments of every patch pair (upstream's fine loss).
+
+    GT: the pairs of valid patch points closer than ``positive_radius`` under the GT pose (several per row
+    allowed); a valid row (column) without any is assigned to the dustbin column (row).
+
+    Args:
+        output_dict: ``matching_scores`` :math:`(P, K+1, K'+1)` log scores, the patch points
+            ``ref/src_node_corr_knn_points`` :math:`(P, K, 3)` and masks :math:`(P, K)`.
+        transform: :math:`(4, 4)` GT, source -> reference.
+        positive_radius: GT radius (upstream 0.05 m on 3DMatch, 0.6 m on KITTI).
+
+    Returns:
+        A scalar (0, connected to the scores, when there is no patch pair).
+    """
+    scores = output_dict["matching_scores"]
+    if scores.shape[0] == 0:
+        return scores.sum() * 0.0
+    _, _, positives = nearest_gt_matches(
+        output_dict["ref_node_corr_knn_points"], output_dict["src_node_corr_knn_points"],
+        output_dict["ref_node_corr_knn_masks"], output_dict["src_node_corr_knn_masks"], transform, positive_radius,
+    )
+    ref_m, src_m = output_dict["ref_node_corr_knn_masks"], output_dict["src_node_corr_knn_masks"]
+    labels = torch.zeros_like(scores, dtype=torch.bool)
+    labels[:, :-1, :-1] = positives
+    labels[:, :-1, -1] = ~positives.any(2) & ref_m
+    labels[:, -1, :-1] = ~positives.any(1) & src_m
+    if not bool(labels.any()):
+        return scores.sum() * 0.0
+    return -scores[labels].mean()

@@ -1,0 +1,225 @@
+"""The trainer protocol of ``imatcher train/compare --adapter geotransformer``: the mini model, its loss, its pose.
+
+The model is our GeoTransformer-shaped mini model (:mod:`.mini`), patched by the same :func:`~.adapter.patch`
+as the real one. Training follows the paper's "Training parameters" row for this setting: GeoTransformer's
+own loss ``L_oc + L_m`` (:func:`~.loss.overlap_circle_loss` on the superpoint features plus
+:func:`~.loss.point_matching_loss` on the fine matching scores, our implementations), batch 1, 40 epochs,
+Adam 1e-4, iMatcher d = 256 with k = 12 (3DMatch) or k = 32 (KITTI). The runner calls the loss through the
+protocol's ``gap_loss`` (its name in the protocol): for this adapter it is ``L_oc + L_m``, for both arms.
+
+Evaluation is scene-level (:mod:`imatcher_core.experiments.scene_eval`): the dense correspondences of the
+fine matching (``ref_corr_points`` / ``src_corr_points`` / ``corr_scores``, :func:`last_correspondences`)
+and the model's ``estimated_transform``.
+
+The dataset items' ``tgt`` is GeoTransformer's reference (3DMatch ``pcd0``), ``src`` its source, and the
+items' ``transform`` maps source onto reference, as upstream's ``transform``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from imatcher_core.matcher import IMatcherConfig
+from imatcher_core.plugin import AdapterPreset, unwrap_parallel
+from imatcher_core.plugin.kit import check_build_options
+
+from .loss import overlap_circle_loss, point_matching_loss
+from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
+
+__all__ = [
+    "DATA_KINDS",
+    "DEFAULT_DATA",
+    "LOSSES",
+    "MODEL_CONFIGS",
+    "PRESETS",
+    "SIZES",
+    "CircleLossConfig",
+    "build_model",
+    "estimate",
+    "gap_loss",
+    "inlier_ratio",
+    "last_correspondences",
+    "last_match",
+    "last_outputs",
+    "set_ground_truth",
+]
+
+#: The data of ``imatcher train/compare --adapter geotransformer`` without ``--data``.
+DEFAULT_DATA = "synthetic-3dmatch"
+#: The data kinds this adapter is evaluated on (scene-level metrics).
+DATA_KINDS = ("3dmatch", "kitti")
+
+#: Paper "Training parameters": GeoTransformer, 3DMatch and KITTI: L_oc + L_m, 40 epochs, batch 1, d = 256,
+#: k = 12 (3DMatch) / 32 (KITTI), Adam 1e-4 (upstream: weight decay 1e-6, lr x 0.95 every epoch on 3DMatch,
+#: every 4 on KITTI: ``--lr-decay-every 4``). ``match_threshold`` is L_m's positive radius (upstream 0.05 m / 0.6 m).
+PRESETS: dict[str, AdapterPreset] = {
+    "3dmatch": AdapterPreset(name="3dmatch", matcher=IMatcherConfig.preset("3dmatch"), epochs=40, batch_size=1,
+                             lr=1e-4, weight_decay=1e-6, loss="oc+m", match_threshold=0.05, emb_dims=256),
+    "kitti": AdapterPreset(name="kitti", matcher=IMatcherConfig.preset("kitti"), epochs=40, batch_size=1,
+                           lr=1e-4, weight_decay=1e-6, loss="oc+m", match_threshold=0.6, emb_dims=256),
+}
+
+
+@dataclass(frozen=True)
+class CircleLossConfig:
+    """L_oc's settings (upstream's configs: the margins and optima of both sets; log scale 24 / 40)."""
+
+    positive_margin: float = 0.1
+    negative_margin: float = 1.4
+    positive_optimal: float = 0.1
+    negative_optimal: float = 1.4
+    log_scale: float = 24.0
+    positive_overlap: float = 0.1
+
+
+#: L_oc per preset.
+LOSSES: dict[str, CircleLossConfig] = {"3dmatch": CircleLossConfig(), "kitti": CircleLossConfig(log_scale=40.0)}
+
+#: The mini model per preset (paper-sized widths; upstream's 3DMatch / KITTI voxel sizes, patch sizes and radii).
+MODEL_CONFIGS: dict[str, MiniConfig] = {
+    "3dmatch": MiniConfig(hidden_dim=128, output_dim=256, num_points_in_patch=64, num_correspondences=256,
+                          num_targets=128),
+    "kitti": MiniConfig(voxel_size=0.3, num_stages=4, hidden_dim=128, output_dim=256, num_neighbors=16,
+                        num_points_in_patch=128, ground_truth_matching_radius=0.6, num_correspondences=256,
+                        num_targets=128, acceptance_radius=1.0),
+}
+
+#: ``--size quick`` (a CPU A/B in minutes) and ``--size cpu`` (longer): the mini model on a 5 cm grid (fine level
+#: 10 cm, so L_m's radius and the GT superpoint radius are 0.1 m), small widths.
+SIZES: dict[str, dict[str, dict[str, Any]]] = {
+    "quick": {
+        "train": {"epochs": 5, "batch_size": 1, "lr": 1e-3, "gap_threshold": 0.1,
+                  "model_overrides": {"voxel_size": 0.05, "ground_truth_matching_radius": 0.1, "hidden_dim": 32,
+                                      "output_dim": 32, "num_neighbors": 12,
+                                      "num_points_in_patch": 24, "num_correspondences": 48, "num_targets": 48},
+                  "matcher_config": {"feature_dim": 32, "k": 8}},
+        "data": {"scene_point_limit": 2000, "synth_scene_rooms": (3, 1, 2), "synth_scene_fragments": 8},
+    },
+    "cpu": {
+        "train": {"epochs": 15, "batch_size": 1, "lr": 5e-4, "gap_threshold": 0.1,
+                  "model_overrides": {"voxel_size": 0.05, "ground_truth_matching_radius": 0.1, "hidden_dim": 64,
+                                      "output_dim": 64, "num_neighbors": 16,
+                                      "num_points_in_patch": 32, "num_correspondences": 96, "num_targets": 64},
+                  "matcher_config": {"feature_dim": 64, "k": 12}},
+        "data": {"scene_point_limit": 5000, "synth_scene_rooms": (6, 1, 3), "synth_scene_fragments": 10},
+    },
+}
+
+_BUILD_OPTIONS = tuple(f for f in MiniConfig.__dataclass_fields__)
+_GT = "_imatcher_scene_gt"
+_LAST = "_imatcher_scene_last"
+_LOSS = "_imatcher_scene_loss"
+
+
+def build_model(preset: str = "3dmatch", **overrides: Any) -> nn.Module:
+    """The mini GeoTransformer of ``preset`` (:data:`MODEL_CONFIGS`), in training mode, unpatched.
+
+    Args:
+        preset: ``"3dmatch"`` or ``"kitti"``.
+        **overrides: :class:`~.mini.MiniConfig` fields (``voxel_size``, ``output_dim``, ...).
+
+    Raises:
+        ValueError: unknown preset. TypeError: unknown override.
+    """
+    check_build_options(preset, PRESETS, overrides, _BUILD_OPTIONS)
+    net = MiniGeoTransformer(replace(MODEL_CONFIGS[preset], **overrides))
+    setattr(net, _LOSS, LOSSES[preset])
+    return net.train()
+
+
+def set_ground_truth(net: nn.Module, T_gt: Tensor | None) -> None:
+    """The GT ``(B, 4, 4)`` (source -> reference) the next :func:`estimate` puts into ``data_dict["transform"]``.
+
+    ``None`` (evaluation): the identity goes in; the model reads the GT in training mode only.
+    """
+    setattr(unwrap_parallel(net), _GT, None if T_gt is None else T_gt.detach())
+
+
+def _clouds(x: Tensor | list[Tensor]) -> list[Tensor]:
+    return list(x) if isinstance(x, list | tuple) else [c for c in x]
+
+
+def estimate(net: nn.Module, src: Tensor | list[Tensor], tgt: Tensor | list[Tensor], **_: Any) -> Tensor:
+    """The pose of each pair: one GeoTransformer forward per pair (upstream's batch size is 1).
+
+    Args:
+        net: the (patched) mini model.
+        src: :math:`(B, N, 3)` source clouds, or a list of :math:`(N_b, 3)` (variable sizes).
+        tgt: :math:`(B, M, 3)` reference clouds, or a list.
+
+    Returns:
+        :math:`(B, 4, 4)` ``estimated_transform`` (source -> reference). Each forward's ``data_dict`` and
+        ``output_dict`` are kept for :func:`gap_loss` and :func:`last_correspondences`.
+    """
+    root = unwrap_parallel(net)
+    gt = getattr(root, _GT, None)
+    outs = []
+    for b, (s, t) in enumerate(zip(_clouds(src), _clouds(tgt))):
+        transform = gt[b].to(s) if gt is not None else torch.eye(4, dtype=s.dtype, device=s.device)
+        data_dict = build_data_dict(t, s, transform, root.config)
+        outs.append((data_dict, net(data_dict)))
+    setattr(root, _LAST, outs)
+    return torch.stack([o["estimated_transform"] for _, o in outs])
+
+
+def last_outputs(net: nn.Module) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """``(data_dict, output_dict)`` of each pair of the last :func:`estimate`."""
+    outs = getattr(unwrap_parallel(net), _LAST, None)
+    if outs is None:
+        raise RuntimeError("imatcher_geotransformer: no forward recorded; call estimate() first")
+    return outs
+
+
+def gap_loss(net: nn.Module, T_gt: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
+    """The training loss of this setting, ``L_oc + L_m``, averaged over the pairs of the last :func:`estimate`.
+
+    (The protocol's name; this adapter trains with GeoTransformer's loss, not the gap loss: ``margin`` is
+    unused.)
+
+    Args:
+        net: the model (training mode: the GT superpoint pairs are in its outputs).
+        T_gt: :math:`(B, 4, 4)` GT, source -> reference.
+        threshold: L_m's positive radius.
+        margin: unused.
+
+    Returns:
+        A scalar.
+    """
+    root = unwrap_parallel(net)
+    circle = getattr(root, _LOSS, CircleLossConfig())
+    losses = []
+    for b, (_, out) in enumerate(last_outputs(net)):
+        l_m = point_matching_loss(out, T_gt[b], threshold)
+        if "gt_node_corr_indices" in out:
+            l_oc = overlap_circle_loss(out, **vars(circle))
+        else:  # an evaluation-mode forward has no GT superpoint pairs
+            l_oc = l_m * 0.0
+        losses.append(l_oc + l_m)
+    return torch.stack(losses).mean()
+
+
+def last_correspondences(net: nn.Module) -> list[tuple[Tensor, Tensor, Tensor]]:
+    """``(ref_corr_points (C, 3), src_corr_points (C, 3), corr_scores (C,))`` of each pair of the last forward."""
+    return [(o["ref_corr_points"], o["src_corr_points"], o["corr_scores"]) for _, o in last_outputs(net)]
+
+
+def last_match(net: nn.Module) -> list[tuple[Tensor, Tensor, Tensor]]:
+    """The protocol's last match: here the dense correspondences (:func:`last_correspondences`)."""
+    return last_correspondences(net)
+
+
+def inlier_ratio(net: nn.Module, T_gt: Tensor, threshold: float) -> Tensor:
+    """:math:`(B,)` share of the last forward's dense correspondences within ``threshold`` under the GT (0 if none)."""
+    out = []
+    for b, (ref, src, _) in enumerate(last_correspondences(net)):
+        if ref.shape[0] == 0:
+            out.append(torch.zeros((), dtype=torch.float64))
+            continue
+        t = T_gt[b].to(src)
+        res = (ref - (src @ t[:3, :3].T + t[:3, 3])).norm(dim=-1)
+        out.append((res < threshold).double().mean().cpu())
+    return torch.stack(out)

@@ -1,0 +1,200 @@
+"""The trainer protocol of the GeoTransformer adapter: the mini model patched unchanged, its losses, the scene data,
+the scene-level evaluation and a tiny end-to-end ``compare``."""
+
+from __future__ import annotations
+
+import json
+import math
+import pickle
+from dataclasses import replace
+from pathlib import Path
+
+import imatcher_geotransformer as geotr
+import numpy as np
+import pytest
+import torch
+from imatcher_geotransformer.mini import MiniConfig, MiniGeoTransformer, build_data_dict, grid_subsample
+
+from imatcher_core.experiments import registry
+from imatcher_core.experiments.config import TrainConfig, data_spec_for
+from imatcher_core.experiments.datasets import DataOptions, parse_data_spec, resolve_data
+from imatcher_core.experiments.scene_eval import information_rmse
+
+TINY = {"voxel_size": 0.05, "hidden_dim": 16, "output_dim": 16, "num_neighbors": 8, "num_points_in_patch": 12,
+        "num_correspondences": 16, "num_targets": 16, "ground_truth_matching_radius": 0.1}  # fmt: skip
+TINY_MATCHER = {"feature_dim": 16, "k": 4}
+TINY_DATA = {"scene_point_limit": 800, "synth_scene_rooms": (1, 1, 1), "synth_scene_fragments": 6}
+
+
+def _pair(seed: int = 0, n: int = 900) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A box-room corner scanned twice: ``(ref, src, transform src -> ref)``."""
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(n, 2, generator=g) * 1.5
+    planes = [torch.stack([u[:, 0], u[:, 1], torch.zeros(n)], 1), torch.stack([u[:, 0], torch.zeros(n), u[:, 1]], 1),
+              torch.stack([torch.zeros(n), u[:, 0], u[:, 1]], 1)]  # fmt: skip
+    ref = torch.cat([p[: n // 3] for p in planes])
+    angle = 0.4
+    rot = torch.tensor([[math.cos(angle), -math.sin(angle), 0.0], [math.sin(angle), math.cos(angle), 0.0],
+                        [0.0, 0.0, 1.0]])  # fmt: skip
+    t = torch.tensor([0.1, -0.2, 0.05])
+    src = (ref - t) @ rot  # ref = R src + t
+    transform = torch.eye(4)
+    transform[:3, :3], transform[:3, 3] = rot, t
+    return ref, src + 0.002 * torch.randn(src.shape, generator=g), transform
+
+
+def _model(matcher: str | None, seed: int = 0) -> MiniGeoTransformer:
+    torch.manual_seed(seed)
+    net = geotr.build_model("3dmatch", **TINY)
+    if matcher is not None:
+        torch.manual_seed(seed + 1)
+        geotr.patch(net, matcher, preset="3dmatch", **TINY_MATCHER)
+    return net
+
+
+def test_trainer_protocol_and_default_data():
+    assert registry.is_trainable(geotr)
+    assert "geotransformer" in registry.trainable_adapters()
+    assert data_spec_for(TrainConfig(adapter="geotransformer")) == "synthetic-3dmatch"
+    assert data_spec_for(TrainConfig(adapter="dcp")) is None
+    assert parse_data_spec("synthetic-3dmatch") == ("synthetic-3dmatch", None)
+    assert parse_data_spec("3dmatch:/x") == ("3dmatch", "/x")
+    assert parse_data_spec("kitti:/y") == ("kitti", "/y")
+
+
+def test_grid_levels_and_contract():
+    ref, src, transform = _pair()
+    cfg = MiniConfig(**TINY)
+    dd = build_data_dict(ref, src, transform, cfg)
+    sizes = [int(p.shape[0]) for p in dd["points"]]
+    assert sizes == sorted(sizes, reverse=True) and len(sizes) == cfg.num_stages
+    assert all(int(lv.sum()) == s for lv, s in zip(dd["lengths"], sizes))
+    sub = grid_subsample(ref, 0.2)
+    assert torch.unique(torch.floor(sub / 0.2), dim=0).shape[0] == sub.shape[0]
+
+
+@pytest.mark.parametrize("matcher", ["sinkhorn", "imatcher"])
+def test_mini_model_patched_both_arms(matcher):
+    ref, src, transform = _pair()
+    net = _model(matcher)
+    assert geotr.is_patched(net)
+    dd = build_data_dict(ref, src, transform, net.config)
+    for training in (True, False):
+        net.train(training)
+        out = net(dd)
+        p, k = out["ref_node_corr_knn_masks"].shape
+        assert out["matching_scores"].shape == (p, k + 1, k + 1) and p > 0
+        assert out["estimated_transform"].shape == (4, 4)
+        assert out["ref_corr_points"].shape == out["src_corr_points"].shape
+        assert ("gt_node_corr_indices" in out) == training
+
+
+def test_sinkhorn_arm_equals_unpatched():
+    ref, src, transform = _pair()
+    plain = _model(None).eval()
+    patched = _model(None).eval()
+    geotr.patch(patched, "sinkhorn")
+    dd = build_data_dict(ref, src, transform, plain.config)
+    a, b = plain(dd), patched(dd)
+    torch.testing.assert_close(a["matching_scores"], b["matching_scores"])
+    torch.testing.assert_close(a["estimated_transform"], b["estimated_transform"])
+
+
+@pytest.mark.parametrize("matcher", ["sinkhorn", "imatcher"])
+def test_one_training_step_reaches_the_matcher(matcher):
+    ref, src, transform = _pair()
+    net = _model(matcher).train()
+    geotr.set_ground_truth(net, transform[None])
+    geotr.estimate(net, src[None], ref[None])
+    loss = geotr.gap_loss(net, transform[None], 0.1)
+    assert torch.isfinite(loss) and loss.item() > 0
+    loss.backward()
+    names = [n for n, p in net.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0]
+    assert any(n.startswith("backbone.") for n in names)
+    assert any(n.startswith("transformer.") for n in names)  # L_oc reaches the superpoint features
+    if matcher == "imatcher":
+        assert any(n.startswith("imatcher.") for n in names)
+    else:
+        assert "optimal_transport.alpha" in names
+
+
+def test_losses_behave():
+    ref, src, transform = _pair()
+    net = _model("sinkhorn").train()
+    out = net(build_data_dict(ref, src, transform, net.config))
+    l_m = geotr.point_matching_loss(out, transform, 0.1)
+    l_oc = geotr.overlap_circle_loss(out)
+    assert torch.isfinite(l_m) and torch.isfinite(l_oc) and l_m > 0 and l_oc >= 0
+    # the circle loss is lower when every positive pair shares its feature
+    good = dict(out)
+    idx = out["gt_node_corr_indices"]
+    src_feats = torch.nn.functional.normalize(torch.randn_like(out["src_feats_c"]), dim=1)
+    ref_feats = torch.nn.functional.normalize(torch.randn_like(out["ref_feats_c"]), dim=1)
+    ref_feats[idx[:, 0]] = src_feats[idx[:, 1]]
+    good.update(ref_feats_c=ref_feats, src_feats_c=src_feats)
+    assert geotr.overlap_circle_loss(good) < geotr.overlap_circle_loss({**good, "ref_feats_c": ref_feats.flip(0)})
+
+
+def test_information_rmse():
+    info = np.zeros((6, 6))
+    info[:3, :3] = np.eye(3) * 10
+    info[0, 0] = 10
+    gt = np.eye(4)
+    assert information_rmse(gt, gt, info) == 0.0
+    est = gt.copy()
+    est[:3, 3] = [0.3, 0.0, 0.0]
+    assert information_rmse(est, gt, info) == pytest.approx(0.3)
+    assert information_rmse(np.full((4, 4), np.nan), gt, info) == math.inf
+
+
+@pytest.fixture(scope="module")
+def scene_cache(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("scene-cache")
+
+
+def test_resolve_synthetic_3dmatch(scene_cache):
+    opts = DataOptions(**TINY_DATA)
+    bundle = resolve_data("synthetic-3dmatch", opts, cache_dir=scene_cache)
+    assert bundle.kind == "3dmatch" and len(bundle.train) > 0 and len(bundle.test) > 0
+    item = bundle.test[0]
+    assert item["src"].shape[1] == 3 and item["src"].shape[0] <= 800
+    assert item["info"].shape == (6, 6)  # the benchmark's gt.info rides along for the RR
+    val = resolve_data("synthetic-3dmatch", replace(opts, eval_split="val"), cache_dir=scene_cache)
+    assert "val.pkl" in val.roots["test"]
+
+
+def test_resolve_kitti(tmp_path):
+    rng = np.random.default_rng(0)
+    (tmp_path / "downsampled" / "08").mkdir(parents=True)
+    (tmp_path / "metadata").mkdir()
+    scan = rng.uniform(-20, 20, size=(300, 3)).astype(np.float32)
+    for f in (0, 1):
+        np.save(tmp_path / "downsampled" / "08" / f"{f:06d}.npy", scan)
+    items = [{"seq_id": 8, "frame0": 0, "frame1": 1, "transform": np.eye(4), "pcd0": "downsampled/08/000000.npy",
+              "pcd1": "downsampled/08/000001.npy"}]  # fmt: skip
+    for subset in ("train", "test"):
+        with open(tmp_path / "metadata" / f"{subset}.pkl", "wb") as fh:
+            pickle.dump(items, fh)
+    bundle = resolve_data(f"kitti:{tmp_path}", DataOptions(scene_point_limit=100))
+    assert bundle.kind == "kitti" and bundle.test[0]["src"].shape == (100, 3)
+
+
+@pytest.mark.slow
+def test_tiny_compare_end_to_end(scene_cache, tmp_path):
+    from imatcher_core.experiments.compare import compare
+
+    base = TrainConfig(adapter="geotransformer", preset="3dmatch", epochs=1, lr=1e-3, gap_threshold=0.1,
+                       data_options=DataOptions(**TINY_DATA, max_train_pairs=3, max_test_pairs=3),
+                       model_overrides=TINY, matcher_config=TINY_MATCHER, cache_dir=str(scene_cache),
+                       progress=False, threads=1)  # fmt: skip
+    result = compare(base, out_dir=tmp_path / "cmp")
+    table = (tmp_path / "cmp" / "table.md").read_text()
+    assert "FMR" in table and "IR@250" in table and "RR" in table and "iMatcher" in table
+    record = json.loads((tmp_path / "cmp" / "results.json").read_text())
+    assert record["data"]["kind"] == "3dmatch" and record["identical_initial_backbone"]
+    assert set(record["paired"]["iMatcher"]) >= {"fmr", "ir", "ir@250", "rr", "rre", "rte"}
+    assert (tmp_path / "cmp" / "plots" / "ir_vs_correspondences.png").exists()
+    assert len(result.results) == 2 and result.results[0].summary["num_pairs"] == 3
+    again = compare(base, out_dir=tmp_path / "again", load_dir=tmp_path / "cmp", plots=False)  # --load-dir
+    assert all(r["source"].endswith("model.pt") for r in again.record["runs"])
+    assert again.results[1].per_pair["ir"] == result.results[1].per_pair["ir"]

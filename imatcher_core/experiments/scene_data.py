@@ -1,0 +1,102 @@
+"""The scene-level data specs of the runner: ``synthetic-3dmatch``, ``3dmatch:PATH`` and ``kitti:PATH``.
+
+* ``synthetic-3dmatch``: procedural indoor fragments (:func:`imatcher_core.data.write_synthetic_3dmatch`) in
+  the exact 3DMatch layout, generated once into the cache (``DataOptions.synth_scene_rooms``: train / val /
+  test rooms, ``synth_scene_fragments`` per room, ``data_seed``).
+* ``3dmatch:PATH``: GeoTransformer's ``data/3DMatch`` folder (:class:`~imatcher_core.data.ThreeDMatchPairs`):
+  training on ``train``, testing on ``DataOptions.scene_test_subset`` (``3DMatch`` or ``3DLoMatch``), the
+  validation split (``eval_split="val"``) on ``val``.
+* ``kitti:PATH``: GeoTransformer's ``data/Kitti`` folder (:class:`~imatcher_core.data.KittiPairs`): ``train``,
+  ``test`` and ``val``.
+
+Clouds keep their own sizes (``DataOptions.scene_point_limit`` caps them, GeoTransformer's ``point_limit``),
+so items are batched one pair at a time (the paper's batch size, 1). Test items of the 3DMatch benchmarks
+carry ``info``, the pair's :math:`(6, 6)` ``gt.info`` information matrix, when the benchmark files have it
+(the registration recall's RMSE, :func:`imatcher_core.experiments.scene_eval.information_rmse`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+__all__ = ["SCENE_KINDS", "WithInformation", "scene_datasets"]
+
+#: The data-spec kinds read here, and the ``DataBundle.kind`` (protocol of the metrics) of each.
+SCENE_KINDS = {"synthetic-3dmatch": "3dmatch", "3dmatch": "3dmatch", "kitti": "kitti"}
+
+
+class WithInformation(Dataset):
+    """Adds ``info`` (the pair's ``gt.info`` matrix, :math:`(6, 6)` float64) to the items of a 3DMatch benchmark.
+
+    Pairs the benchmark has no information matrix for get none (the evaluation then uses the mean-distance
+    RMSE of GeoTransformer's evaluator).
+    """
+
+    def __init__(self, base: Any) -> None:
+        self.base = base
+        self.info: dict[tuple[str, int, int], np.ndarray] = {}
+        for scene, (_, infos) in getattr(base, "benchmark", {}).items():
+            for pair in infos:
+                self.info[(scene, int(pair.frag_id0), int(pair.frag_id1))] = pair.matrix
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Pass the epoch on to the wrapped dataset."""
+        self.base.set_epoch(epoch)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        item = dict(self.base[index])
+        info = self.info.get((item.get("scene_name"), item.get("frag_id0"), item.get("frag_id1")))
+        if info is not None:
+            item["info"] = torch.from_numpy(np.asarray(info, dtype=np.float64))
+        return item
+
+
+def _synthetic_root(opts: Any, cache: Path) -> Path:
+    from ..data import write_synthetic_3dmatch
+    from .datasets import _generate_cached
+
+    rooms = [int(r) for r in opts.synth_scene_rooms]
+    params = {"rooms": rooms, "fragments": int(opts.synth_scene_fragments), "seed": int(opts.data_seed)}
+    return _generate_cached(cache, "synthetic-3dmatch", params, lambda out: write_synthetic_3dmatch(
+        out, num_train_rooms=rooms[0], num_val_rooms=rooms[1], num_test_rooms=rooms[2],
+        fragments_per_room=int(opts.synth_scene_fragments), seed=int(opts.data_seed)))
+
+
+def scene_datasets(kind: str, path: str | None, opts: Any, seed: int, test_seed: int, cache: Path
+                   ) -> tuple[Dataset, Dataset, dict[str, str], str]:  # fmt: skip
+    """The training and test datasets of a scene spec.
+
+    Args:
+        kind: a key of :data:`SCENE_KINDS`.
+        path: the dataset folder (``3dmatch`` / ``kitti``).
+        opts: the :class:`~.datasets.DataOptions`.
+        seed: the training sampling seed.
+        test_seed: the fixed test sampling seed.
+        cache: where ``synthetic-3dmatch`` is generated.
+
+    Returns:
+        ``(train, test, roots, bundle kind)``.
+    """
+    from ..data import KittiPairs, ThreeDMatchPairs
+
+    limit = opts.scene_point_limit
+    if kind == "kitti":
+        root = Path(path).expanduser()  # type: ignore[arg-type]
+        test_subset = "val" if opts.eval_split == "val" else "test"
+        train = KittiPairs(root, "train", point_limit=limit, train=True, seed=seed)
+        test: Dataset = KittiPairs(root, test_subset, point_limit=limit, seed=test_seed)
+    else:
+        root = _synthetic_root(opts, cache) if kind == "synthetic-3dmatch" else Path(path).expanduser()  # type: ignore[arg-type]
+        test_subset = "val" if opts.eval_split == "val" else opts.scene_test_subset
+        train = ThreeDMatchPairs(root, "train", point_limit=limit, train=True, seed=seed)
+        test = WithInformation(ThreeDMatchPairs(root, test_subset, point_limit=limit, seed=test_seed))
+    roots = {"train": str(root / "metadata" / "train.pkl"), "test": str(root / "metadata" / f"{test_subset}.pkl")}
+    return train, test, roots, SCENE_KINDS[kind]
