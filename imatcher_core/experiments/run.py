@@ -7,7 +7,9 @@
 runs ``main.py`` as ``python main.py --exp_name x --eval`` would (:func:`run_script`), with every
 model of the adapter's construction targets patched as soon as it is built
 (:func:`imatcher_core.plugin.construction.patch_on_construction`); one line on stderr per patched
-model unless ``--quiet``. The script's own ``state_dict`` checkpoints then hold the iMatcher weights
+model unless ``--quiet``. An adapter's optional ``RUN_COMPAT`` (a context-manager factory; GeoTransformer's
+covers upstream's incompatibilities with current torch / scipy) wraps the run unless ``--no-compat``, one
+line on stderr per thing it changes. The script's own ``state_dict`` checkpoints then hold the iMatcher weights
 and its own evaluation runs the patched model; a checkpoint written that way loads back under
 ``imatcher run`` with the same options.
 """
@@ -15,6 +17,7 @@ and its own evaluation runs the patched model; a checkpoint written that way loa
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import runpy
 import sys
@@ -116,6 +119,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--option", type=key_value, action="append", default=[], metavar="KEY=VALUE",
                    help="any other option of the adapter's patch(), e.g. -o preset=tudl -o verify=False")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no line on stderr per patched model")
+    p.add_argument("--no-compat", action="store_true",
+                   help="do not apply the adapter's compatibility shims for the upstream code (GeoTransformer: "
+                   "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1, cKDTree.query(n_jobs=...))")  # fmt: skip
     p.add_argument("script", help="the script, run as `python SCRIPT ARGS` would run it")
     p.add_argument("script_args", nargs=argparse.REMAINDER, help="the script's own arguments")
 
@@ -130,7 +136,12 @@ def run(args: argparse.Namespace) -> int:
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    with patch_on_construction(adapter, args.matcher, log=None if args.quiet else log, **options):
+    compat = getattr(adapter, "RUN_COMPAT", None)
+    shims = compat() if compat is not None and not getattr(args, "no_compat", False) else contextlib.nullcontext([])
+    with shims as changed, patch_on_construction(adapter, args.matcher, log=None if args.quiet else log, **options):
+        if not args.quiet:
+            for line in changed or ():
+                log(f"imatcher run: compatibility shim: {line}")
         status = run_script(args.script, args.script_args)
     sys.stdout.flush()
     return status

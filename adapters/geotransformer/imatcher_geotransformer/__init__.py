@@ -11,6 +11,7 @@ protocol (``imatcher train/compare --adapter geotransformer``) trains our GeoTra
 """
 
 from .adapter import ADAPTER, MATCHERS, detect, is_patched, patch, patched, unpatch
+from .compat import export_upstream_state_dict, upstream_compat
 from .dense import (
     DEFAULT_MAX_CHUNK_ELEMENTS,
     imatcher_dense_matching,
@@ -37,6 +38,9 @@ from .training import (
     set_ground_truth,
 )
 
+#: What ``imatcher run --adapter geotransformer`` wraps the upstream script in (``--no-compat``: nothing).
+RUN_COMPAT = upstream_compat
+
 __all__ = [
     "ADAPTER",
     "DATA_KINDS",
@@ -44,6 +48,7 @@ __all__ = [
     "DEFAULT_MAX_CHUNK_ELEMENTS",
     "MATCHERS",
     "PRESETS",
+    "RUN_COMPAT",
     "SIZES",
     "MiniConfig",
     "MiniGeoTransformer",
@@ -52,6 +57,7 @@ __all__ = [
     "build_model",
     "detect",
     "estimate",
+    "export_upstream_state_dict",
     "fine_gap_loss",
     "gap_loss",
     "imatcher_dense_matching",
@@ -72,4 +78,5 @@ __all__ = [
     "set_ground_truth",
     "sinkhorn_dense_matching",
     "unpatch",
+    "upstream_compat",
 ]

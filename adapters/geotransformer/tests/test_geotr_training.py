@@ -198,3 +198,48 @@ def test_tiny_compare_end_to_end(scene_cache, tmp_path):
     again = compare(base, out_dir=tmp_path / "again", load_dir=tmp_path / "cmp", plots=False)  # --load-dir
     assert all(r["source"].endswith("model.pt") for r in again.record["runs"])
     assert again.results[1].per_pair["ir"] == result.results[1].per_pair["ir"]
+
+
+def test_upstream_compat_and_run_shim(tmp_path, monkeypatch, capsys):
+    import os
+    import textwrap
+
+    import scipy.spatial
+
+    from imatcher_core.experiments import cli
+
+    monkeypatch.delenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", raising=False)
+    original = scipy.spatial.cKDTree
+    cuda = torch.Tensor.cuda
+    with geotr.upstream_compat(cuda_on_cpu=True) as changed:
+        assert os.environ["TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD"] == "1" and len(changed) == 3
+        x = torch.ones(2)
+        assert x.cuda() is x and torch.nn.Linear(2, 2).cuda().weight.device.type == "cpu"
+        tree = scipy.spatial.cKDTree(np.random.default_rng(0).random((20, 3)))
+        dist, _ = tree.query(np.zeros((2, 3)), k=1, n_jobs=-1)  # upstream's call, removed from scipy 1.9
+        assert dist.shape == (2,)
+    assert "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD" not in os.environ and scipy.spatial.cKDTree is original
+    assert torch.Tensor.cuda is cuda
+    script = tmp_path / "probe.py"
+    script.write_text(textwrap.dedent("""
+        import os, sys
+        from scipy.spatial import cKDTree
+        cKDTree([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]).query([[0.0, 0.0, 0.1]], k=1, n_jobs=-1)
+        sys.exit(0 if os.environ.get("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD") == "1" else 3)
+    """))
+    assert cli.main(["run", "--adapter", "geotransformer", "--", str(script)]) == 0
+    assert "compatibility shim" in capsys.readouterr().err
+    assert cli.main(["run", "--adapter", "geotransformer", "--no-compat", "--quiet", "--", str(script)]) != 0
+
+
+def test_export_upstream_state_dict():
+    net = _model("imatcher")
+    state = net.state_dict()
+    assert any(k.startswith("imatcher.") for k in state)
+    plain = geotr.export_upstream_state_dict(net)
+    assert not any(k.startswith("imatcher.") for k in plain)
+    fresh = geotr.build_model("3dmatch", **TINY)
+    fresh.load_state_dict(plain, strict=True)  # what upstream's test.py does
+    assert geotr.export_upstream_state_dict(state).keys() == plain.keys()
+    with pytest.raises(RuntimeError, match="imatcher"):
+        geotr.build_model("3dmatch", **TINY).load_state_dict(state, strict=True)
