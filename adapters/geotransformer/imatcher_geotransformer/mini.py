@@ -15,10 +15,11 @@ ref_masks, src_masks)`` and, under ``no_grad``, ``[:, :-1, :-1]`` handed to ``fi
 ``estimated_transform``, ...).
 
 What is small: the backbone is KPConv-free (rotation-invariant point-pair features of the k nearest
-fine points, pooled onto grid-subsampled superpoints, decoded back to the fine points), the transformer
-is one self- plus one cross-attention layer without geometric embedding, and the local-to-global
-registration is a compact re-implementation (one hypothesis per patch pair, the best by inlier count,
-then a few inlier re-weighted Procrustes steps). Everything is ours; nothing is copied from upstream.
+fine points, two layers, pooled onto grid-subsampled superpoints, decoded back to the fine points), the
+transformer is two blocks of self-attention (with a learned bias from the pairwise superpoint distances)
+and cross-attention, and the local-to-global registration is a compact re-implementation (one hypothesis
+per patch pair, the best by inlier count, then a few inlier re-weighted Procrustes steps). Everything is
+ours; nothing is copied from upstream.
 """
 
 from __future__ import annotations
@@ -61,6 +62,7 @@ class MiniConfig:
     output_dim: int = 64  # fine feature width C (upstream 256)
     num_neighbors: int = 16  # fine k-NN of the point-pair features
     num_heads: int = 4
+    sigma_d: float = 0.2  # distance unit of the geometric attention bias (upstream's 3DMatch sigma_d; KITTI 4.8)
     num_points_in_patch: int = 32  # K (upstream 64 on 3DMatch, 128 on KITTI)
     ground_truth_matching_radius: float = 0.05  # GT superpoint overlap radius (upstream 0.05 / KITTI 0.6)
     num_correspondences: int = 64  # superpoint correspondences in evaluation (upstream 256)
@@ -160,7 +162,8 @@ class MiniBackbone(nn.Module):
     """``(feats, data_dict) -> [fine feats (N_f, C), coarse feats (N_c, H)]``, each cloud on its own.
 
     Fine: point-pair features of the ``num_neighbors`` nearest fine points, an MLP, max-pooled, plus the
-    local shape (PCA eigenvalue ratios). Coarse: the fine features of the nearest fine points of each
+    local shape (PCA eigenvalue ratios); a second layer pools the neighbours' features with the same pair
+    features (a wider receptive field). Coarse: the fine features of the nearest fine points of each
     superpoint, max-pooled and mixed. Decoder: each fine point's local feature with its superpoint's,
     to the fine width ``C`` (the last ``nn.Linear`` of the module, which the adapter reads as the width).
     The input ``feats`` (upstream's ones) are accepted for the call contract and not used.
@@ -172,6 +175,7 @@ class MiniBackbone(nn.Module):
         self.config = config
         self.edge = _mlp([4, h // 2, h])
         self.point = _mlp([h + 2, h, h])
+        self.edge2 = _mlp([h + 4, h, h])  # second layer: neighbours' features with the pair geometry
         self.pool = _mlp([h, h, h])
         self.decoder = _mlp([2 * h, h, config.output_dim])
 
@@ -179,8 +183,10 @@ class MiniBackbone(nn.Module):
         cfg = self.config
         idx, normals, shape = _local_geometry(fine, cfg.num_neighbors)
         scale = cfg.voxel_size * 2 ** (cfg.fine_level + 2)
-        edge = self.edge(_pair_features(fine, normals, idx, scale)).amax(dim=1)  # (N_f, H)
+        pair = _pair_features(fine, normals, idx, scale)
+        edge = self.edge(pair).amax(dim=1)  # (N_f, H)
         local = self.point(torch.cat([edge, shape], dim=1))
+        local = local + self.edge2(torch.cat([local[idx], pair], dim=-1)).amax(dim=1)  # a wider receptive field
         with torch.no_grad():
             near = _knn(coarse, fine, 2 * cfg.num_points_in_patch)  # (N_c, k) fine points of each superpoint
             owner = _knn(fine, coarse, 1)[:, 0]  # (N_f,) nearest superpoint
@@ -199,24 +205,50 @@ class MiniBackbone(nn.Module):
 
 
 class MiniTransformer(nn.Module):
-    """One self-attention and one cross-attention layer over the superpoints of the two clouds."""
+    """Geometric self-attention and cross-attention over the superpoints of the two clouds (ours, small).
 
-    def __init__(self, hidden_dim: int, output_dim: int, num_heads: int) -> None:
+    Self-attention logits get a bias learned from the sinusoidal embedding of the pairwise superpoint
+    distances (``sigma_d`` apart per unit; rotation-invariant geometry, in the spirit of upstream's
+    geometric structure embedding without its angular part); cross-attention has none (the clouds are not
+    aligned). ``num_blocks`` of (self, cross), each with a residual and LayerNorm, then a linear output.
+    """
+
+    def __init__(self, hidden_dim: int, output_dim: int, num_heads: int, sigma_d: float = 0.2,
+                 num_blocks: int = 2, embed_dim: int = 16) -> None:  # fmt: skip
         super().__init__()
-        self.self_attn = nn.MultiheadAttention(hidden_dim, num_heads, batch_first=True)
-        self.cross_attn = nn.MultiheadAttention(hidden_dim, num_heads, batch_first=True)
-        self.norm1, self.norm2 = nn.LayerNorm(hidden_dim), nn.LayerNorm(hidden_dim)
+        self.num_heads, self.sigma_d, self.embed_dim = num_heads, sigma_d, embed_dim
+        self.geometry = nn.Sequential(nn.Linear(embed_dim, hidden_dim // 2), nn.ReLU(),
+                                      nn.Linear(hidden_dim // 2, num_blocks * num_heads))  # fmt: skip
+        self.self_attn = nn.ModuleList(nn.MultiheadAttention(hidden_dim, num_heads, batch_first=True)
+                                       for _ in range(num_blocks))  # fmt: skip
+        self.cross_attn = nn.ModuleList(nn.MultiheadAttention(hidden_dim, num_heads, batch_first=True)
+                                        for _ in range(num_blocks))  # fmt: skip
+        self.norms = nn.ModuleList(nn.LayerNorm(hidden_dim) for _ in range(2 * num_blocks))
         self.out = nn.Linear(hidden_dim, output_dim)
+
+    def _bias(self, points: Tensor) -> Tensor:
+        """:math:`(blocks, heads, N, N)` attention biases from the pairwise distances of :math:`(N, 3)` points."""
+        d = torch.cdist(points, points) / self.sigma_d  # (N, N)
+        freq = torch.exp(torch.arange(0, self.embed_dim, 2, device=points.device, dtype=points.dtype)
+                         * (-math.log(10000.0) / self.embed_dim))  # fmt: skip
+        angles = d[..., None] * freq
+        emb = torch.cat([angles.sin(), angles.cos()], dim=-1)  # (N, N, E)
+        bias = self.geometry(emb)  # (N, N, blocks * heads)
+        n = points.shape[0]
+        return bias.permute(2, 0, 1).reshape(len(self.self_attn), self.num_heads, n, n)
 
     def forward(self, ref_points: Tensor, src_points: Tensor, ref_feats: Tensor, src_feats: Tensor
                 ) -> tuple[Tensor, Tensor]:  # fmt: skip
-        """``(ref (N, H), src (M, H)) -> (ref (N, C), src (M, C))``; the points are unused (no embedding)."""
+        """``(ref points (N, 3), src points (M, 3), ref (N, H), src (M, H)) -> (ref (N, C), src (M, C))``."""
         r, s = ref_feats[None], src_feats[None]
-        r = self.norm1(r + self.self_attn(r, r, r, need_weights=False)[0])
-        s = self.norm1(s + self.self_attn(s, s, s, need_weights=False)[0])
-        r2 = self.norm2(r + self.cross_attn(r, s, s, need_weights=False)[0])
-        s2 = self.norm2(s + self.cross_attn(s, r, r, need_weights=False)[0])
-        return self.out(r2[0]), self.out(s2[0])
+        ref_bias, src_bias = self._bias(ref_points), self._bias(src_points)
+        for i, (self_attn, cross_attn) in enumerate(zip(self.self_attn, self.cross_attn)):
+            norm_self, norm_cross = self.norms[2 * i], self.norms[2 * i + 1]
+            r = norm_self(r + self_attn(r, r, r, attn_mask=ref_bias[i], need_weights=False)[0])
+            s = norm_self(s + self_attn(s, s, s, attn_mask=src_bias[i], need_weights=False)[0])
+            r, s = (norm_cross(r + cross_attn(r, s, s, need_weights=False)[0]),
+                    norm_cross(s + cross_attn(s, r, r, need_weights=False)[0]))  # fmt: skip
+        return self.out(r[0]), self.out(s[0])
 
 
 def point_to_node_partition(points: Tensor, nodes: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -401,7 +433,7 @@ class MiniGeoTransformer(nn.Module):
         self.matching_radius = cfg.ground_truth_matching_radius
         self.fine_level = cfg.fine_level
         self.backbone = MiniBackbone(cfg)
-        self.transformer = MiniTransformer(cfg.hidden_dim, cfg.output_dim, cfg.num_heads)
+        self.transformer = MiniTransformer(cfg.hidden_dim, cfg.output_dim, cfg.num_heads, sigma_d=cfg.sigma_d)
         self.coarse_target = SuperPointTargetGenerator(cfg.num_targets, cfg.overlap_threshold)
         self.coarse_matching = SuperPointMatching(cfg.num_correspondences)
         self.fine_matching = LocalGlobalRegistration(

@@ -84,7 +84,7 @@ MODEL_CONFIGS: dict[str, MiniConfig] = {
     "3dmatch": MiniConfig(hidden_dim=128, output_dim=256, num_points_in_patch=64, num_correspondences=256,
                           num_targets=128),
     "kitti": MiniConfig(voxel_size=0.3, num_stages=4, hidden_dim=128, output_dim=256, num_neighbors=16,
-                        num_points_in_patch=128, ground_truth_matching_radius=0.6, num_correspondences=256,
+                        num_points_in_patch=128, ground_truth_matching_radius=0.6, num_correspondences=256, sigma_d=4.8,
                         num_targets=128, acceptance_radius=1.0),
 }
 
