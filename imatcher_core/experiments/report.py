@@ -94,6 +94,11 @@ _SCENE_COLUMNS: list[tuple[str, str, bool | None, str]] = [
     ("RTE_median", "RTE median (m) ↓", False, "{:.3f}"),
     ("fallback_poses", "fallback poses", None, "{:.0f}"),
     ("time_ms", "Time/pair (ms) ↓", False, "{:.1f}"),
+    # ours, when the adapter evaluates the fine matching on the GT superpoint pairs as well (scene_eval)
+    ("IR_gtc", "IR, GT patches ↑", True, "{:.3f}"),
+    ("IR@250_gtc", "IR@250, GT patches ↑", True, "{:.3f}"),
+    ("FMR_gtc", "FMR, GT patches ↑", True, "{:.3f}"),
+    ("RRE_gtc", "RRE, GT patches (°) ↓", False, "{:.2f}"),
 ]
 METRICS["3dmatch"] = _SCENE_COLUMNS
 METRICS["kitti"] = _SCENE_COLUMNS
@@ -173,6 +178,8 @@ _PAIRED_SCENE: list[tuple[str, str, bool | None]] = [
     ("fmr", "FMR", True), ("ir", "IR", True),
     *[(f"ir@{n}", f"IR@{n}", True) for n in (250, 500, 1000, 2500, 5000)],
     ("num_corr", "correspondences", None), ("rr", "RR", True), ("rre", "RRE (°)", False), ("rte", "RTE (m)", False),
+    ("ir_gtc", "IR, GT patches", True), ("ir@250_gtc", "IR@250, GT patches", True),
+    ("fmr_gtc", "FMR, GT patches", True), ("rre_gtc", "RRE, GT patches (°)", False),
 ]
 PAIRED["3dmatch"] = _PAIRED_SCENE
 PAIRED["kitti"] = _PAIRED_SCENE

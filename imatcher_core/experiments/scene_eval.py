@@ -15,6 +15,11 @@ Protocol (both arms of an A/B get exactly this; GeoTransformer's evaluator's con
   :func:`information_rmse`), or, for a pair without one, GeoTransformer's evaluator's mean distance
   between the source moved by the estimate and by the GT; KITTI: RRE < 5 deg and RTE < 2 m.
 * Time: wall time of ``adapter.estimate`` per pair after one untimed warm-up pass.
+* Ours, when the adapter declares ``SCENE_ORACLE_COARSE`` (GeoTransformer's mini model): a second forward
+  per pair with the GT superpoint pairs in place of the predicted ones (``estimate(..., coarse_oracle=True)``;
+  the fine matcher still gets no GT) gives ``ir_gtc``, ``fmr_gtc``, ``ir@250_gtc`` and ``rre_gtc`` (summary
+  ``IR (GT patches)``, ...): the fine matching alone, whatever the coarse stage learned. Not the paper's
+  protocol; reported beside it.
 """
 
 from __future__ import annotations
@@ -103,6 +108,9 @@ def scene_summary(kind: str, per_pair: dict[str, list[float]], ir_vs_k: dict[int
            "fallback_poses": float(t["fallback_pose"].sum())}  # fmt: skip
     if kind == "3dmatch":
         out["RMSE_median"] = median("rmse")
+    if "ir_gtc" in t:
+        out.update({"IR_gtc": mean("ir_gtc"), "FMR_gtc": mean("fmr_gtc"), "IR@250_gtc": mean("ir@250_gtc"),
+                    "RRE_gtc": mean("rre_gtc")})  # fmt: skip
     for n, v in ir_vs_k.items():
         out[f"IR@{n}"] = v
     return out
@@ -175,6 +183,9 @@ def scene_evaluate(
     keep = {int(i) for i in picture_indices}
     samples: list[dict[str, Any]] = []
     info_pairs = 0
+    oracle = bool(getattr(adapter, "SCENE_ORACLE_COARSE", False))
+    if oracle:
+        per.update({k: [] for k in ("ir_gtc", "fmr_gtc", "ir@250_gtc", "rre_gtc")})
     warmed = False
     for index, batch in enumerate(tqdm(loader, desc=f"eval {name}", disable=not progress, leave=False)):
         src, tgt = batch["src"].to(dev), batch["tgt"].to(dev)
@@ -215,6 +226,18 @@ def scene_evaluate(
         else:
             per["rmse"].append(float(alignment_error(src.double(), T_est, gt)[0]))
             per["rr"].append(float(rre < KITTI_RR[0] and rte < KITTI_RR[1]))
+        if oracle:
+            adapter.set_ground_truth(net, gt.to(batch["transform"].dtype))
+            T_o = adapter.estimate(net, src, tgt, coarse_oracle=True).double()
+            adapter.set_ground_truth(net, None)
+            ref_o, src_o, scores_o = adapter.last_correspondences(net)[0]
+            res_o = _residuals(ref_o, src_o, gt[0])
+            ir_o = float((res_o < thr).double().mean()) if res_o.numel() else 0.0
+            top_o = res_o[scores_o.double().argsort(descending=True)[:250]]
+            per["ir_gtc"].append(ir_o)
+            per["fmr_gtc"].append(float(ir_o >= FMR_TAU))
+            per["ir@250_gtc"].append(float((top_o < thr).double().mean()) if top_o.numel() else 0.0)
+            per["rre_gtc"].append(float(relative_rotation_error(T_o[:, :3, :3], gt[:, :3, :3])[0]))
         if index in keep:
             samples.append({"index": index, "src": batch["src"][0].numpy().astype(np.float32),
                             "tgt": batch["tgt"][0].numpy().astype(np.float32),
@@ -228,6 +251,6 @@ def scene_evaluate(
                 "rr": ({"rmse_m": RR_RMSE, "pairs_with_gt_info": info_pairs} if kind == "3dmatch"
                        else {"rre_deg": KITTI_RR[0], "rte_m": KITTI_RR[1]}),
                 "estimator": None, "estimator_label": getattr(adapter, "SCENE_ESTIMATOR_LABEL", "the model's own"),
-                "selection": "S", "budget_ranking": "S"}  # fmt: skip
+                "selection": "S", "budget_ranking": "S", "oracle_coarse": oracle}  # fmt: skip
     return EvalResult(name, kind, per, summary, ir_vs_k, samples, settings, {})
 

@@ -12,7 +12,9 @@ zero sentinel row; ``matching_scores = optimal_transport(einsum(ref_knn_feats, s
 ref_masks, src_masks)`` and, under ``no_grad``, ``[:, :-1, :-1]`` handed to ``fine_matching``. The
 ``output_dict`` keys are upstream's (``ref_feats_c``, ``gt_node_corr_indices``, ``gt_node_corr_overlaps``,
 ``ref_node_corr_knn_points``, ``..._masks``, ``matching_scores``, ``ref_corr_points``, ``corr_scores``,
-``estimated_transform``, ...).
+``estimated_transform``, ...). Ours, beyond upstream: ``data_dict["coarse_oracle"] = True`` in evaluation mode
+replaces the predicted superpoint pairs by the GT pairs of largest overlap (an evaluation of the fine
+matching alone; the fine matcher still gets no GT).
 
 What is small: the backbone is KPConv-free (rotation-invariant point-pair features of the k nearest
 fine points, two layers, pooled onto grid-subsampled superpoints, decoded back to the fine points), the
@@ -467,7 +469,8 @@ class MiniGeoTransformer(nn.Module):
         ref_node_knn_points = ref_padded_points_f[ref_node_knn_indices]
         src_node_knn_points = src_padded_points_f[src_node_knn_indices]
 
-        if self.training:  # the GT is read in training only
+        oracle = bool(data_dict.get("coarse_oracle", False)) and not self.training  # ours: an evaluation option
+        if self.training or oracle:  # the GT is read in training only (and by the oracle-coarse evaluation)
             gt_node_corr_indices, gt_node_corr_overlaps = node_overlaps(
                 ref_points_f, src_points_f, ref_owner, src_owner, ref_points_c.shape[0], src_points_c.shape[0],
                 data_dict["transform"].detach(), self.matching_radius)
@@ -485,6 +488,12 @@ class MiniGeoTransformer(nn.Module):
         with torch.no_grad():
             ref_node_corr_indices, src_node_corr_indices, node_corr_scores = self.coarse_matching(
                 ref_feats_c_norm, src_feats_c_norm, ref_node_masks, src_node_masks)
+            if oracle:  # the GT superpoint pairs of largest overlap, deterministically
+                keep = gt_node_corr_overlaps > self.coarse_target.overlap_threshold
+                order = gt_node_corr_overlaps[keep].argsort(descending=True)[: self.coarse_matching.num_correspondences]
+                if order.numel():
+                    pairs, node_corr_scores = gt_node_corr_indices[keep][order], gt_node_corr_overlaps[keep][order]
+                    ref_node_corr_indices, src_node_corr_indices = pairs[:, 0], pairs[:, 1]
             if self.training:
                 targets = self.coarse_target(gt_node_corr_indices, gt_node_corr_overlaps)
                 if targets[0].numel():  # (ours) a pair without GT superpoint pairs keeps the predicted ones

@@ -36,6 +36,7 @@ __all__ = [
     "LOSSES",
     "MODEL_CONFIGS",
     "PRESETS",
+    "SCENE_ORACLE_COARSE",
     "SIZES",
     "CircleLossConfig",
     "build_model",
@@ -52,6 +53,8 @@ __all__ = [
 DEFAULT_DATA = "synthetic-3dmatch"
 #: The data kinds this adapter is evaluated on (scene-level metrics).
 DATA_KINDS = ("3dmatch", "kitti")
+#: The scene evaluation also runs the fine matching on the GT superpoint pairs (``estimate(coarse_oracle=True)``).
+SCENE_ORACLE_COARSE = True
 
 #: Paper "Training parameters": GeoTransformer, 3DMatch and KITTI: L_oc + L_m, 40 epochs, batch 1, d = 256,
 #: k = 12 (3DMatch) / 32 (KITTI), Adam 1e-4 (upstream: weight decay 1e-6, lr x 0.95 every epoch on 3DMatch,
@@ -143,13 +146,16 @@ def _clouds(x: Tensor | list[Tensor]) -> list[Tensor]:
     return list(x) if isinstance(x, list | tuple) else [c for c in x]
 
 
-def estimate(net: nn.Module, src: Tensor | list[Tensor], tgt: Tensor | list[Tensor], **_: Any) -> Tensor:
+def estimate(net: nn.Module, src: Tensor | list[Tensor], tgt: Tensor | list[Tensor], *, coarse_oracle: bool = False,
+             **_: Any) -> Tensor:
     """The pose of each pair: one GeoTransformer forward per pair (upstream's batch size is 1).
 
     Args:
         net: the (patched) mini model.
         src: :math:`(B, N, 3)` source clouds, or a list of :math:`(N_b, 3)` (variable sizes).
         tgt: :math:`(B, M, 3)` reference clouds, or a list.
+        coarse_oracle: (ours, evaluation) the GT superpoint pairs instead of the predicted ones; needs the GT
+            (:func:`set_ground_truth`); the fine matcher gets none.
 
     Returns:
         :math:`(B, 4, 4)` ``estimated_transform`` (source -> reference). Each forward's ``data_dict`` and
@@ -161,6 +167,10 @@ def estimate(net: nn.Module, src: Tensor | list[Tensor], tgt: Tensor | list[Tens
     for b, (s, t) in enumerate(zip(_clouds(src), _clouds(tgt))):
         transform = gt[b].to(s) if gt is not None else torch.eye(4, dtype=s.dtype, device=s.device)
         data_dict = build_data_dict(t, s, transform, root.config)
+        if coarse_oracle:
+            if gt is None:
+                raise ValueError("coarse_oracle=True needs the GT: set_ground_truth(net, T_gt) first")
+            data_dict["coarse_oracle"] = True
         outs.append((data_dict, net(data_dict)))
     setattr(root, _LAST, outs)
     return torch.stack([o["estimated_transform"] for _, o in outs])

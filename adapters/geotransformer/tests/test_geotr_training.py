@@ -192,7 +192,7 @@ def test_tiny_compare_end_to_end(scene_cache, tmp_path):
     assert "FMR" in table and "IR@250" in table and "RR" in table and "iMatcher" in table
     record = json.loads((tmp_path / "cmp" / "results.json").read_text())
     assert record["data"]["kind"] == "3dmatch" and record["identical_initial_backbone"]
-    assert set(record["paired"]["iMatcher"]) >= {"fmr", "ir", "ir@250", "rr", "rre", "rte"}
+    assert set(record["paired"]["iMatcher"]) >= {"fmr", "ir", "ir@250", "rr", "rre", "rte", "ir_gtc"}
     assert (tmp_path / "cmp" / "plots" / "ir_vs_correspondences.png").exists()
     assert len(result.results) == 2 and result.results[0].summary["num_pairs"] == 3
     again = compare(base, out_dir=tmp_path / "again", load_dir=tmp_path / "cmp", plots=False)  # --load-dir
@@ -243,3 +243,18 @@ def test_export_upstream_state_dict():
     assert geotr.export_upstream_state_dict(state).keys() == plain.keys()
     with pytest.raises(RuntimeError, match="imatcher"):
         geotr.build_model("3dmatch", **TINY).load_state_dict(state, strict=True)
+
+
+def test_coarse_oracle_uses_gt_superpoints_in_evaluation():
+    ref, src, transform = _pair()
+    net = _model("imatcher").eval()
+    with pytest.raises(ValueError, match="needs the GT"):
+        geotr.estimate(net, src[None], ref[None], coarse_oracle=True)
+    geotr.set_ground_truth(net, transform[None])
+    with torch.no_grad():
+        geotr.estimate(net, src[None], ref[None], coarse_oracle=True)
+    _, out = geotr.last_outputs(net)[0]
+    assert "gt_node_corr_indices" in out
+    gt = set(map(tuple, out["gt_node_corr_indices"].tolist()))
+    pred = list(zip(out["ref_node_corr_indices"].tolist(), out["src_node_corr_indices"].tolist()))
+    assert pred and all(p in gt for p in pred)
