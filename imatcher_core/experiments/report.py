@@ -181,6 +181,9 @@ _PAIRED_SCENE: list[tuple[str, str, bool | None]] = [
     ("ir_gtc", "IR, GT patches", True), ("ir@250_gtc", "IR@250, GT patches", True),
     ("fmr_gtc", "FMR, GT patches", True), ("rre_gtc", "RRE, GT patches (°)", False),
 ]
+_SCENE_KINDS = ("3dmatch", "kitti")
+_SCENE_NOTE = ("\ncorrespondences has no better direction: its \"better\" / \"worse\" columns count pairs with more / "
+               "fewer. IR@n: the n best-scoring correspondences, all of them when a pair has fewer.\n")
 PAIRED["3dmatch"] = _PAIRED_SCENE
 PAIRED["kitti"] = _PAIRED_SCENE
 
@@ -331,7 +334,7 @@ def paired_table(results: Sequence[EvalResult], baseline: str | None = None) -> 
                          f"{_pct(st['worse'])} |")  # fmt: skip
     note = ("\nmutual pairs has no better direction: its \"better\" / \"worse\" columns count pairs with more / "
             "fewer. IR@n is left out of a pair whose matrix has fewer than n entries.\n")
-    return "\n".join(lines) + "\n" + note
+    return "\n".join(lines) + "\n" + (_SCENE_NOTE if base.kind in _SCENE_KINDS else note)
 
 
 # ------------------------------------------------------------------------------------ several seeds
@@ -461,7 +464,7 @@ def seed_paired_table(per_seed: Sequence[Sequence[EvalResult]], baseline: str | 
                          f"{_pct(st['better'])} | {_pct(st['worse'])} |")  # fmt: skip
     note = ("\nmutual pairs has no better direction: its \"favouring\" / \"better\" / \"worse\" columns count more "
             "(first) / fewer (second). IR@n is left out of a pair whose matrix has fewer than n entries.\n")
-    return "\n".join(lines) + "\n" + note
+    return "\n".join(lines) + "\n" + (_SCENE_NOTE if kind in _SCENE_KINDS else note)
 
 
 def _figure(width: float, height: float, **kwargs: Any):
