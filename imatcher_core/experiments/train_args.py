@@ -30,7 +30,9 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     """The data options of ``imatcher train`` / ``compare`` (the ``data`` group)."""
     g = p.add_argument_group("data")
     g.add_argument("--data", default=None,
-                   help="tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp (default: synthetic-tudl)")
+                   help="tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp | 3dmatch:PATH | kitti:PATH | "
+                   "synthetic-3dmatch (default: the adapter's; synthetic-3dmatch for geotransformer, else "
+                   "synthetic-tudl)")
     g.add_argument("--cache-dir", default=None, help="where synthetic sets are generated (default ~/.cache/imatcher)")
     g.add_argument("--num-src", type=_POS, default=None, help="source points per pair (TUD-L default 512)")
     g.add_argument("--num-tgt", type=_POS, default=None, help="target points per pair (TUD-L default 1024)")
@@ -46,6 +48,11 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
                    "data (held out of training; use it to choose settings)")
     g.add_argument("--val-fraction", type=float_in(0.0, 1.0, high_open=True), default=None,
                    help="share of each object's training instances held out by --eval-split val (default 0.2)")
+    g.add_argument("--scene-point-limit", type=_POS, default=None,
+                   help="3dmatch / kitti / synthetic-3dmatch: at most this many points per cloud (GeoTransformer's "
+                   "point_limit; default: all, --quick 2000)")
+    g.add_argument("--scene-test-subset", choices=("3DMatch", "3DLoMatch"), default=None,
+                   help="3dmatch:PATH / synthetic-3dmatch test benchmark (default 3DMatch)")
     g.add_argument("--synthetic-models", default=None,
                    help="render these BOP model PLYs in the synthetic TUD-L set (e.g. the real TUD-L models)")
 
@@ -144,7 +151,9 @@ def config_from_args(
     for attr, key in (("num_src", "num_src"), ("num_tgt", "num_tgt"), ("mvp_points", "mvp_points"),
                       ("train_split", "train_split"), ("test_split", "test_split"),
                       ("max_train_pairs", "max_train_pairs"), ("max_test_pairs", "max_test_pairs"),
-                      ("eval_split", "eval_split"), ("val_fraction", "val_fraction")):  # fmt: skip
+                      ("eval_split", "eval_split"), ("val_fraction", "val_fraction"),
+                      ("scene_point_limit", "scene_point_limit"),
+                      ("scene_test_subset", "scene_test_subset")):  # fmt: skip
         val = getattr(args, attr, None)
         if val is not None:
             setattr(opts, key, val)
