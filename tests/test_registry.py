@@ -50,7 +50,7 @@ def _entry_points(monkeypatch, **values: str) -> list[dict]:
 
 def test_bundled_fallback_without_entry_points(no_entry_points, clean_registrations):
     assert registry.adapter_names() == ["dcp", "geotransformer", "logdesc", "rpmnet"]
-    assert registry.trainable_adapters() == ["dcp", "logdesc", "rpmnet"]
+    assert registry.trainable_adapters() == ["dcp", "geotransformer", "logdesc", "rpmnet"]
     assert registry.get_adapter("dcp").__name__ == "imatcher_dcp"
     assert registry.get_adapter("logdesc").__name__ == "imatcher_logdesc"
 
@@ -123,9 +123,11 @@ def test_missing_for_training_names_the_attributes():
 
 def test_train_load_adapter_uses_the_registry(no_entry_points, clean_registrations):
     assert train.load_adapter("rpmnet").__name__ == "imatcher_rpmnet"
-    with pytest.raises(ValueError, match=r"'geotransformer' cannot be trained \(it lacks PRESETS, build_model"):
-        train.load_adapter("geotransformer")
-    with pytest.raises(ValueError, match=r"unknown adapter 'nope'; valid adapters: \['dcp', 'logdesc', 'rpmnet'\]"):
+    registry.register_adapter("half", _fake_adapter("half", trainable=False))
+    with pytest.raises(ValueError, match=r"'half' cannot be trained \(it lacks PRESETS, build_model"):
+        train.load_adapter("half")
+    with pytest.raises(ValueError, match=r"unknown adapter 'nope'; valid adapters: \['dcp', 'geotransformer', "
+                       r"'logdesc', 'rpmnet'\]"):  # fmt: skip
         train.load_adapter("nope")
     mine = _fake_adapter("mine")
     registry.register_adapter("mine", mine)
@@ -135,7 +137,8 @@ def test_train_load_adapter_uses_the_registry(no_entry_points, clean_registratio
 def test_deprecated_adapters_constant(no_entry_points, clean_registrations):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        assert train.ADAPTERS == {"dcp": "imatcher_dcp", "logdesc": "imatcher_logdesc", "rpmnet": "imatcher_rpmnet"}
+        assert train.ADAPTERS == {"dcp": "imatcher_dcp", "geotransformer": "imatcher_geotransformer",
+                                  "logdesc": "imatcher_logdesc", "rpmnet": "imatcher_rpmnet"}
     assert any(issubclass(w.category, DeprecationWarning) for w in caught)
 
 
@@ -143,8 +146,9 @@ def test_cli_adapter_choices_come_from_the_registry(no_entry_points, clean_regis
     registry.register_adapter("mine", _fake_adapter("mine"))
     args = build_parser().parse_args(["train", "--adapter", "mine"])
     assert args.adapter == "mine"
+    registry.register_adapter("half", _fake_adapter("half", trainable=False))
     with pytest.raises(SystemExit):
-        build_parser().parse_args(["train", "--adapter", "geotransformer"])
+        build_parser().parse_args(["train", "--adapter", "half"])
 
 
 def test_size_presets_are_the_adapters_own(no_entry_points, clean_registrations):
@@ -153,7 +157,7 @@ def test_size_presets_are_the_adapters_own(no_entry_points, clean_registrations)
     assert train.SIZES["quick"] is train.QUICK and train.SIZES["cpu"] is train.CPU
     assert train.QUICK["dcp"] is dcp.SIZES["quick"] and train.CPU["dcp"] is dcp.SIZES["cpu"]
     assert train.QUICK["logdesc"] is logdesc.SIZES["quick"] and "logdesc" not in train.CPU
-    assert list(train.CPU) == ["dcp", "rpmnet"]
+    assert list(train.CPU) == ["dcp", "rpmnet", "geotransformer"]
     mine = _fake_adapter("mine")
     mine.SIZES = {"quick": {"train": {"epochs": 1}, "data": {}}, "tiny": {"train": {"epochs": 1}, "data": {}}}
     registry.register_adapter("mine", mine)

@@ -40,11 +40,12 @@ __all__ = [
 class TrainConfig:
     """Everything a training run depends on (``None`` = the adapter preset's value)."""
 
-    adapter: str = "dcp"  # "dcp", "rpmnet" or "logdesc"
+    adapter: str = "dcp"  # "dcp", "rpmnet", "logdesc" or "geotransformer"
     matcher: str = "imatcher"  # "imatcher", "sinkhorn" (or "softmax": DCP's own head)
     preset: str = "tudl"  # the adapter's PRESETS key (paper table row; LoGDesc: "mvp")
     init_checkpoint: str | None = None  # backbone weights loaded (strict=False) before training starts
-    data: str | None = None  # tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp (None: synthetic-tudl)
+    data: str | None = None  # tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp | 3dmatch:PATH | kitti:PATH |
+    # synthetic-3dmatch (None: the adapter's DEFAULT_DATA, else synthetic-tudl)
     data_options: DataOptions = field(default_factory=DataOptions)
     epochs: int | None = None  # preset: TUD-L DCP 20, RPMNet 30
     batch_size: int | None = None  # per process; preset: 16

@@ -459,7 +459,7 @@ def resolve_data(
     cache = Path(cache_dir).expanduser() if cache_dir else default_cache_dir()
     test_seed = 12345  # fixed: identical test pairs for every method and run
     if kind in SCENE_KINDS:
-        train, test, roots, bundle_kind = scene_datasets(kind, path, opts, seed, test_seed, cache)
+        train, test, roots, bundle_kind = scene_datasets(kind, path, opts, seed, test_seed, cache, _generate_cached)
         train = _subset(train, opts.max_train_pairs, spread=False)
         test = _subset(test, opts.max_test_pairs, spread=True)
         return DataBundle(spec or kind, bundle_kind, train, test, roots, None, opts.eval_split)

@@ -91,7 +91,7 @@ class EvalResult:
     """Per-pair values (lists, one entry per test pair, in dataset order) and their summary."""
 
     name: str
-    kind: str  # "tudl" or "mvp"
+    kind: str  # "tudl", "mvp", "3dmatch" or "kitti"
     per_pair: dict[str, list[float]]
     summary: dict[str, float]
     ir_vs_k: dict[int, float]  # mean IR of the n best-scoring entries, per n
@@ -229,9 +229,10 @@ def evaluate(
             without matching layers.
     """
     if kind in SCENE_IR_THRESHOLD:  # 3DMatch / KITTI: scene-level metrics (.scene_eval)
-        return scene_evaluate(net, adapter, dataset, kind=kind, name=name, device=device, ir_threshold=ir_threshold,
-                              picture_indices=picture_indices, progress=progress, num_workers=num_workers,
-                              estimator=estimator, selection=selection, budget_ranking=budget_ranking)  # fmt: skip
+        scene = scene_evaluate(net, adapter, dataset, kind=kind, name=name, device=device, ir_threshold=ir_threshold,
+                               picture_indices=picture_indices, progress=progress, num_workers=num_workers,
+                               estimator=estimator, selection=selection, budget_ranking=budget_ranking)  # fmt: skip
+        return EvalResult(name, kind, *scene, {})
     if kind not in DEFAULT_IR_THRESHOLD:
         raise ValueError(f"kind must be 'tudl', 'mvp', '3dmatch' or 'kitti', got {kind!r}")
     ranking = selection if budget_ranking is None else budget_ranking

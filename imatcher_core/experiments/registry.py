@@ -41,10 +41,17 @@ TrainConfig overrides, "data": DataOptions overrides}`` (``--size quick`` / ``--
 
 Optionally ``DATA_OPTIONS``: data options the adapter needs (LoGDesc: ``{"mvp_points": None}``, the
 full clouds) and ``rmse_points(net)``: the points MVP-RG's L_RMSE averages over for the last forward
-(LoGDesc: its keypoints). Trainable today: DCP, RPMNet, LoGDesc (``preset="mvp"``).
+(LoGDesc: its keypoints). Trainable today: DCP, RPMNet, LoGDesc (``preset="mvp"``) and GeoTransformer
+(``preset="3dmatch"`` / ``"kitti"``: its mini model, :mod:`imatcher_geotransformer.training`).
 
-Adapters without the trainer protocol (today GeoTransformer, which patches models you build
-yourself) are still found by :func:`get_adapter` and listed by :func:`adapter_names`.
+Optionally ``DEFAULT_DATA``: the data spec used without ``--data`` (GeoTransformer: ``synthetic-3dmatch``;
+:func:`.config.data_spec_for`). Scene-level data (``DataBundle.kind`` ``"3dmatch"`` / ``"kitti"``) is evaluated
+by :mod:`.scene_eval`, which needs ``last_correspondences(net)`` (and reads an optional
+``SCENE_ORACLE_COARSE``). Optionally ``RUN_COMPAT``: a context-manager factory ``imatcher run`` wraps the
+upstream script in (GeoTransformer's compatibility shims).
+
+Adapters without the trainer protocol are still found by :func:`get_adapter` and listed by
+:func:`adapter_names`.
 """
 
 from __future__ import annotations

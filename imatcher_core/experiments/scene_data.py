@@ -17,6 +17,7 @@ carry ``info``, the pair's :math:`(6, 6)` ``gt.info`` information matrix, when t
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -59,19 +60,18 @@ class WithInformation(Dataset):
         return item
 
 
-def _synthetic_root(opts: Any, cache: Path) -> Path:
+def _synthetic_root(opts: Any, cache: Path, generate: Callable[..., Path]) -> Path:
     from ..data import write_synthetic_3dmatch
-    from .datasets import _generate_cached
 
     rooms = [int(r) for r in opts.synth_scene_rooms]
     params = {"rooms": rooms, "fragments": int(opts.synth_scene_fragments), "seed": int(opts.data_seed)}
-    return _generate_cached(cache, "synthetic-3dmatch", params, lambda out: write_synthetic_3dmatch(
+    return generate(cache, "synthetic-3dmatch", params, lambda out: write_synthetic_3dmatch(
         out, num_train_rooms=rooms[0], num_val_rooms=rooms[1], num_test_rooms=rooms[2],
         fragments_per_room=int(opts.synth_scene_fragments), seed=int(opts.data_seed)))
 
 
-def scene_datasets(kind: str, path: str | None, opts: Any, seed: int, test_seed: int, cache: Path
-                   ) -> tuple[Dataset, Dataset, dict[str, str], str]:  # fmt: skip
+def scene_datasets(kind: str, path: str | None, opts: Any, seed: int, test_seed: int, cache: Path,
+                   generate: Callable[..., Path]) -> tuple[Dataset, Dataset, dict[str, str], str]:  # fmt: skip
     """The training and test datasets of a scene spec.
 
     Args:
@@ -81,6 +81,8 @@ def scene_datasets(kind: str, path: str | None, opts: Any, seed: int, test_seed:
         seed: the training sampling seed.
         test_seed: the fixed test sampling seed.
         cache: where ``synthetic-3dmatch`` is generated.
+        generate: ``generate(cache, name, params, writer) -> folder``, the cache's generator
+            (:func:`.datasets._generate_cached`: temporary folder, rename, locks).
 
     Returns:
         ``(train, test, roots, bundle kind)``.
@@ -94,7 +96,7 @@ def scene_datasets(kind: str, path: str | None, opts: Any, seed: int, test_seed:
         train = KittiPairs(root, "train", point_limit=limit, train=True, seed=seed)
         test: Dataset = KittiPairs(root, test_subset, point_limit=limit, seed=test_seed)
     else:
-        root = _synthetic_root(opts, cache) if kind == "synthetic-3dmatch" else Path(path).expanduser()  # type: ignore[arg-type]
+        root = _synthetic_root(opts, cache, generate) if kind == "synthetic-3dmatch" else Path(path).expanduser()  # type: ignore[arg-type]
         test_subset = "val" if opts.eval_split == "val" else opts.scene_test_subset
         train = ThreeDMatchPairs(root, "train", point_limit=limit, train=True, seed=seed)
         test = WithInformation(ThreeDMatchPairs(root, test_subset, point_limit=limit, seed=test_seed))

@@ -138,7 +138,7 @@ def scene_evaluate(
     selection: str = "S",
     budget_ranking: str | None = None,
     **_: Any,
-) -> Any:
+) -> tuple[dict[str, list[float]], dict[str, float], dict[int, float], list[dict[str, Any]], dict[str, Any]]:
     """Evaluate one model on every pair of ``dataset`` (in order) with the scene-level metrics (module docstring).
 
     Args:
@@ -158,13 +158,12 @@ def scene_evaluate(
         budget_ranking: only ``None`` / ``"S"``.
 
     Returns:
-        An :class:`~.evaluate.EvalResult` of kind ``kind``.
+        ``(per_pair, summary, ir_vs_k, samples, settings)``: what :func:`~.evaluate.evaluate` makes its
+        :class:`~.evaluate.EvalResult` of (kind ``kind``) from.
 
     Raises:
         ValueError: an unknown kind, or an estimator / selection other than the model's own.
     """
-    from .evaluate import EvalResult, _collate
-
     if kind not in SCENE_IR_THRESHOLD:
         raise ValueError(f"scene kind must be one of {sorted(SCENE_IR_THRESHOLD)}, got {kind!r}")
     if estimator not in (None, "default") or selection != "S" or budget_ranking not in (None, "S"):
@@ -176,7 +175,7 @@ def scene_evaluate(
     dev = torch.device(device) if device is not None else next(net.parameters()).device
     net.eval()
     adapter.set_ground_truth(net, None)
-    loader = DataLoader(dataset, batch_size=1, shuffle=False, num_workers=num_workers, collate_fn=_collate)
+    loader = DataLoader(dataset, batch_size=1, shuffle=False, num_workers=num_workers, collate_fn=_collate_one)
     keys = ("rre", "rte", "ir", "fmr", "rr", "rmse", "num_corr", "time_ms", "fallback_pose")
     per: dict[str, list[float]] = {k: [] for k in keys}
     ir_k: dict[int, list[float]] = {int(n): [] for n in topk_counts}
@@ -252,5 +251,11 @@ def scene_evaluate(
                        else {"rre_deg": KITTI_RR[0], "rte_m": KITTI_RR[1]}),
                 "estimator": None, "estimator_label": getattr(adapter, "SCENE_ESTIMATOR_LABEL", "the model's own"),
                 "selection": "S", "budget_ranking": "S", "oracle_coarse": oracle}  # fmt: skip
-    return EvalResult(name, kind, per, summary, ir_vs_k, samples, settings, {})
+    return per, summary, ir_vs_k, samples, settings
+
+
+def _collate_one(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack the tensors of the items (one pair per batch here); other values become lists."""
+    return {k: torch.stack([it[k] for it in items]) if isinstance(items[0][k], Tensor) else [it[k] for it in items]
+            for k in items[0]}
 
