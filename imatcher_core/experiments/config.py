@@ -43,11 +43,12 @@ __all__ = [
 class TrainConfig:
     """Everything a training run depends on (``None`` = the adapter preset's value)."""
 
-    adapter: str = "dcp"  # "dcp", "rpmnet" or "logdesc"
+    adapter: str = "dcp"  # "dcp", "rpmnet", "logdesc" or "geotransformer"
     matcher: str = "imatcher"  # "imatcher", "sinkhorn" (or "softmax": DCP's own head)
     preset: str = "tudl"  # the adapter's PRESETS key (paper table row; LoGDesc: "mvp")
     init_checkpoint: str | None = None  # backbone weights loaded (strict=False) before training starts
-    data: str | None = None  # tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp (None: the preset's built-in set)
+    data: str | None = None  # tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp | 3dmatch:PATH | kitti:PATH |
+    # synthetic-3dmatch (None: the preset's built-in set, AdapterPreset.data)
     data_options: DataOptions = field(default_factory=DataOptions)
     epochs: int | None = None  # preset: TUD-L DCP 20, RPMNet 30
     batch_size: int | None = None  # per process; preset: 16
@@ -95,8 +96,9 @@ class TrainConfig:
         """The config :meth:`to_dict` gave (unknown keys are ignored)."""
         d = dict(d)
         opts = dict(d.pop("data_options", {}) or {})
-        if "synth_image_size" in opts:
-            opts["synth_image_size"] = tuple(opts["synth_image_size"])
+        for key in ("synth_image_size", "synth_scene_rooms"):
+            if key in opts:
+                opts[key] = tuple(opts[key])
         known = {f.name for f in fields(cls)}
         return cls(data_options=DataOptions(**opts), **{k: v for k, v in d.items() if k in known})
 
@@ -238,7 +240,8 @@ def resolve_hparams(cfg: TrainConfig, adapter: ModuleType) -> dict[str, Any]:
 def data_spec_for(cfg: TrainConfig) -> str:
     """``cfg.data``, or when it is None the built-in set of the adapter preset's benchmark (``AdapterPreset.data``).
 
-    LoGDesc's MVP-RG preset trains on ``synthetic-mvp`` then, not on TUD-L-style data with MVP-RG's radius.
+    LoGDesc's MVP-RG preset trains on ``synthetic-mvp`` then, not on TUD-L-style data with MVP-RG's radius;
+    GeoTransformer's on ``synthetic-3dmatch``.
     """
     if cfg.data is not None:
         return cfg.data

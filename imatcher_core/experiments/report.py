@@ -83,6 +83,28 @@ METRICS: dict[str, list[tuple[str, str, bool | None, str]]] = {
     ],
 }
 
+#: Scene-level kinds (3DMatch, KITTI; :mod:`.scene_eval`): FMR, IR, IR@n, RR, RRE, RTE.
+_SCENE_COLUMNS: list[tuple[str, str, bool | None, str]] = [
+    ("FMR", "FMR ↑", True, "{:.3f}"),
+    ("IR", "IR ↑", True, "{:.3f}"),
+    *[(f"IR@{n}", f"IR@{n} ↑", True, "{:.3f}") for n in (250, 500, 1000, 2500, 5000)],
+    ("num_corr", "correspondences", None, "{:.0f}"),
+    ("RR", "RR ↑", True, "{:.3f}"),
+    ("RRE", "RRE (°) ↓", False, "{:.2f}"),
+    ("RRE_median", "RRE median (°) ↓", False, "{:.2f}"),
+    ("RTE", "RTE (m) ↓", False, "{:.3f}"),
+    ("RTE_median", "RTE median (m) ↓", False, "{:.3f}"),
+    ("fallback_poses", "fallback poses", None, "{:.0f}"),
+    ("time_ms", "Time/pair (ms) ↓", False, "{:.1f}"),
+    # ours, when the adapter evaluates the fine matching on the GT superpoint pairs as well (scene_eval)
+    ("IR_gtc", "IR, GT patches ↑", True, "{:.3f}"),
+    ("IR@250_gtc", "IR@250, GT patches ↑", True, "{:.3f}"),
+    ("FMR_gtc", "FMR, GT patches ↑", True, "{:.3f}"),
+    ("RRE_gtc", "RRE, GT patches (°) ↓", False, "{:.2f}"),
+]
+METRICS["3dmatch"] = _SCENE_COLUMNS
+METRICS["kitti"] = _SCENE_COLUMNS
+
 
 #: The fewest finite paired differences (over all seeds) an interval is given a verdict for.
 MIN_PAIRS = 10
@@ -154,6 +176,18 @@ PAIRED: dict[str, list[tuple[str, str, bool | None]]] = {
     "tudl": [*_PAIRED_IR, ("rre", "RRE (°)", False), ("tudl_trans_cm", "RTE (cm)", False)],
     "mvp": [*_PAIRED_IR, ("rre", "RRE (°)", False), ("rte", "RTE", False), ("l_rmse", "L_RMSE", False)],
 }
+_PAIRED_SCENE: list[tuple[str, str, bool | None]] = [
+    ("fmr", "FMR", True), ("ir", "IR", True),
+    *[(f"ir@{n}", f"IR@{n}", True) for n in (250, 500, 1000, 2500, 5000)],
+    ("num_corr", "correspondences", None), ("rr", "RR", True), ("rre", "RRE (°)", False), ("rte", "RTE (m)", False),
+    ("ir_gtc", "IR, GT patches", True), ("ir@250_gtc", "IR@250, GT patches", True),
+    ("fmr_gtc", "FMR, GT patches", True), ("rre_gtc", "RRE, GT patches (°)", False),
+]
+_SCENE_KINDS = ("3dmatch", "kitti")
+_SCENE_NOTE = ("\ncorrespondences has no better direction: its \"better\" / \"worse\" columns count pairs with more / "
+               "fewer. IR@n: the n best-scoring correspondences, all of them when a pair has fewer.\n")
+PAIRED["3dmatch"] = _PAIRED_SCENE
+PAIRED["kitti"] = _PAIRED_SCENE
 
 
 def seed_pair_bootstrap(diffs: Sequence[np.ndarray], n_boot: int = 2000, seed: int = 0) -> dict[str, float]:
@@ -302,7 +336,7 @@ def paired_table(results: Sequence[EvalResult], baseline: str | None = None) -> 
                          f"{_pct(st['worse'])} |")  # fmt: skip
     note = ("\nmutual pairs has no better direction: its \"better\" / \"worse\" columns count pairs with more / "
             "fewer. IR@n is left out of a pair whose matrix has fewer than n entries.\n")
-    return "\n".join(lines) + "\n" + note
+    return "\n".join(lines) + "\n" + (_SCENE_NOTE if base.kind in _SCENE_KINDS else note)
 
 
 # ------------------------------------------------------------------------------------ several seeds
@@ -432,7 +466,7 @@ def seed_paired_table(per_seed: Sequence[Sequence[EvalResult]], baseline: str | 
                          f"{_pct(st['better'])} | {_pct(st['worse'])} |")  # fmt: skip
     note = ("\nmutual pairs has no better direction: its \"favouring\" / \"better\" / \"worse\" columns count more "
             "(first) / fewer (second). IR@n is left out of a pair whose matrix has fewer than n entries.\n")
-    return "\n".join(lines) + "\n" + note
+    return "\n".join(lines) + "\n" + (_SCENE_NOTE if kind in _SCENE_KINDS else note)
 
 
 def save_figure(fig: Any, path: str | Path, dpi: int = 130) -> Path:
