@@ -56,7 +56,7 @@ def test_trainer_protocol_and_default_data():
     assert registry.is_trainable(geotr)
     assert "geotransformer" in registry.trainable_adapters()
     assert data_spec_for(TrainConfig(adapter="geotransformer")) == "synthetic-3dmatch"
-    assert data_spec_for(TrainConfig(adapter="dcp")) is None
+    assert data_spec_for(TrainConfig(adapter="dcp")) == "synthetic-tudl"
     assert parse_data_spec("synthetic-3dmatch") == ("synthetic-3dmatch", None)
     assert parse_data_spec("3dmatch:/x") == ("3dmatch", "/x")
     assert parse_data_spec("kitti:/y") == ("kitti", "/y")
@@ -226,10 +226,11 @@ def test_upstream_compat_and_run_shim(tmp_path, monkeypatch, capsys):
         from scipy.spatial import cKDTree
         cKDTree([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]).query([[0.0, 0.0, 0.1]], k=1, n_jobs=-1)
         sys.exit(0 if os.environ.get("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD") == "1" else 3)
-    """))
-    assert cli.main(["run", "--adapter", "geotransformer", "--", str(script)]) == 0
+    """))  # builds no model: --allow-unpatched keeps the script's own status
+    run = ["run", "--adapter", "geotransformer", "--allow-unpatched"]
+    assert cli.main([*run, "--", str(script)]) == 0
     assert "compatibility shim" in capsys.readouterr().err
-    assert cli.main(["run", "--adapter", "geotransformer", "--no-compat", "--quiet", "--", str(script)]) != 0
+    assert cli.main([*run, "--no-compat", "--quiet", "--", str(script)]) == 1  # n_jobs fails without the shim
 
 
 def test_export_upstream_state_dict():
