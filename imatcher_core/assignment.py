@@ -180,7 +180,8 @@ def log_balanced_assignment(
     Ours, not the paper's (an evaluation option). The dual softmax of Eq. (imatcher_eq_softmax) has no
     marginal constraint, so several rows can put their maximum on one "hub" column and share a
     single mutual top-1 pair; one row-then-column normalisation spreads that mass before the mutual
-    top-1 selection (issue 16: it triples the mutual pairs of a trained iMatcher). Every valid
+    top-1 selection (measured in ``benchmarks/matching_budgets/``: it triples the mutual pairs of a
+    trained iMatcher). Every valid
     column of the result sums to 1 over the valid rows. It is monotone within each row and within
     each column only up to the other axis' normaliser, so it changes which pairs are mutual.
 

@@ -6,7 +6,7 @@
   is set for the run unless already set (those files are the user's own data: trusted); and upstream's
   nearest-neighbour helpers pass ``n_jobs=-1`` to ``cKDTree.query``, which scipy >= 1.9 removed (``workers``
   replaces it): ``scipy.spatial.cKDTree`` is replaced for the run by a subclass that maps ``n_jobs`` to
-  ``workers``; and, on a machine without CUDA only, upstream's hard-coded ``.cuda()`` calls
+  ``workers``; and, on a machine without CUDA only, upstream's hard-coded ``cuda`` moves
   (``torch.Tensor.cuda``, ``torch.nn.Module.cuda``) return the tensor / module unchanged, so the scripts
   run on the CPU (with the CPU build of ``geotransformer.ext``, see the README).
 * :func:`export_upstream_state_dict`: a checkpoint trained under iMatcher holds the iMatcher's weights
@@ -52,7 +52,7 @@ def upstream_compat(weights_only_env: bool = True, kdtree_n_jobs: bool = True,
     Args:
         weights_only_env: set ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` unless the environment sets it.
         kdtree_n_jobs: replace ``scipy.spatial.cKDTree`` by a subclass accepting ``n_jobs``.
-        cuda_on_cpu: make ``Tensor.cuda()`` / ``Module.cuda()`` return their object unchanged; ``None``
+        cuda_on_cpu: make ``Tensor.cuda`` / ``Module.cuda`` return their object unchanged; ``None``
             (default): only when ``torch.cuda.is_available()`` is False.
 
     Yields:
@@ -71,7 +71,7 @@ def upstream_compat(weights_only_env: bool = True, kdtree_n_jobs: bool = True,
             saved_cuda = (torch.Tensor.cuda, nn.Module.cuda)
             torch.Tensor.cuda = _same  # type: ignore[method-assign,assignment]
             nn.Module.cuda = _same  # type: ignore[method-assign,assignment]
-            changed.append(".cuda() returns its tensor / module unchanged (no CUDA on this machine)")
+            changed.append("Tensor.cuda / Module.cuda return their object unchanged (no CUDA on this machine)")
         if weights_only_env and saved_env is None:
             os.environ[_WEIGHTS_ONLY_ENV] = "1"
             changed.append(f"{_WEIGHTS_ONLY_ENV}=1 (upstream torch.loads its own .pth data files)")
@@ -94,7 +94,7 @@ def upstream_compat(weights_only_env: bool = True, kdtree_n_jobs: bool = True,
 
 
 def _same(self: Any, *args: Any, **kwargs: Any) -> Any:
-    """``.cuda()`` on a machine without CUDA: the object itself."""
+    """``Tensor.cuda`` / ``Module.cuda`` on a machine without CUDA: the object itself."""
     return self
 
 
@@ -102,8 +102,8 @@ def export_upstream_state_dict(model_or_state: nn.Module | Mapping[str, Tensor])
     """The plain upstream model's weights: a patched model's (or a checkpoint's) ``state_dict`` less the adapter's.
 
     Args:
-        model_or_state: a patched (or plain) GeoTransformer model, or a state dict (e.g. ``torch.load(path)["model"]``
-            of a snapshot written under ``imatcher run``).
+        model_or_state: a patched (or plain) GeoTransformer model, or a state dict (e.g. the ``"model"``
+            entry of a snapshot written under ``imatcher run``).
 
     Returns:
         A new dict without the adapter's keys (the patch's own prefixes for a patched model, else ``imatcher.*``);
