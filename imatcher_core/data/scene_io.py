@@ -13,7 +13,9 @@ GeoTransformer's metadata are Python pickles (lists of dicts holding numpy array
   arrays in weights-only mode otherwise, which is why upstream needs ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1``).
   The allowlist is local to the call; nothing is added to torch's global list.
 
-Also: :func:`voxel_downsample` (the mean of the points of each occupied voxel, as Open3D's
+Also: :class:`ScenePairs` (the part of :class:`~imatcher_core.data.KittiPairs` and
+:class:`~imatcher_core.data.ThreeDMatchPairs` that does not depend on the format: arguments, point files,
+items), :func:`voxel_downsample` (the mean of the points of each occupied voxel, as Open3D's
 ``voxel_down_sample``, computed in a fixed order so every machine gives the same bytes),
 :func:`point_limit_indices` (GeoTransformer's ``point_limit``: a random subset, here seeded) and
 :func:`item_rng` (the per-item generator of ``(seed, epoch, index)``).
@@ -24,6 +26,7 @@ from __future__ import annotations
 import builtins
 import codecs
 import io
+import math
 import pickle
 from collections.abc import Callable
 from pathlib import Path
@@ -31,10 +34,14 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.data import Dataset
 
+from ..gt_rotation import RotationStats
 from .errors import format_error
+from .validate import check_points
 
 __all__ = [
+    "ScenePairs",
     "check_relative_path",
     "item_rng",
     "load_metadata_pickle",
@@ -304,3 +311,150 @@ def metadata_items(path: Path, keys: tuple[str, ...]) -> list[dict[str, Any]]:
         if missing:
             raise format_error(path, f"missing key '{missing[0]}' (found: {sorted(map(str, it))})", f"item {i}")
     return items
+
+
+class ScenePairs(Dataset):
+    """The format-independent part of the scene-level pair datasets (KITTI odometry, 3DMatch).
+
+    The base of :class:`~imatcher_core.data.KittiPairs` and :class:`~imatcher_core.data.ThreeDMatchPairs`.
+    A subclass provides the hooks :meth:`_index` (the pairs of the metadata file, called last in ``__init__``:
+    records with ``pcd0``, ``pcd1`` and ``transform`` :math:`(4, 4)` float64, ``pcd1`` into ``pcd0``),
+    :meth:`_load_points` (read one point file), :meth:`_labels` (the extra keys of an item, in order) and
+    optionally :meth:`_repr_extra`.
+    Items are dicts: ``src`` :math:`(N, 3)` (``pcd1``), ``tgt`` :math:`(M, 3)` (``pcd0``), ``transform``
+    :math:`(4, 4)` (float32 CPU tensors), the labels and ``index`` (int).
+
+    Args:
+        root: the dataset folder (holding ``metadata/``).
+        subset: the name of a ``metadata/<subset>.pkl``.
+        point_limit: keep at most this many points per cloud (None: all), a random subset drawn from
+            ``(seed, index)``, or ``(seed, epoch, index)`` with ``train=True``.
+        voxel_size: when given, voxel-downsample each cloud first.
+        train: training mode (per-epoch sampling, epoch from :meth:`set_epoch`).
+        seed: base seed.
+    """
+
+    #: a subset named in the message of a bad ``subset`` (besides ``'train'``)
+    _subset_example = "test"
+
+    def __init__(
+        self,
+        root: str | Path,
+        subset: str = "train",
+        *,
+        point_limit: int | None = None,
+        voxel_size: float | None = None,
+        train: bool = False,
+        seed: int = 0,
+    ) -> None:
+        self.root = Path(root)
+        if not subset or "/" in subset or "\\" in subset or subset.startswith("."):
+            raise ValueError(
+                f"subset must be a metadata file name such as 'train' or {self._subset_example!r}, got {subset!r}"
+            )
+        if point_limit is not None and int(point_limit) <= 0:
+            raise ValueError(f"point_limit must be positive or None, got {point_limit}")
+        if voxel_size is not None and not (math.isfinite(voxel_size) and voxel_size > 0):
+            raise ValueError(f"voxel_size must be a finite number > 0 or None, got {voxel_size}")
+        self.subset = subset
+        self.point_limit = None if point_limit is None else int(point_limit)
+        self.voxel_size = None if voxel_size is None else float(voxel_size)
+        self.train = bool(train)
+        self.seed = int(seed)
+        self.epoch = 0
+        #: the GT rotations read and those projected to the nearest rotation (rounded annotations)
+        self.rotation_stats = RotationStats()
+        self.metadata_path = self.root / "metadata" / f"{subset}.pkl"
+        self.pairs = self._index()
+
+    # --- hooks ------------------------------------------------------------------------------
+
+    def _index(self) -> list[Any]:
+        """The validated pairs of :attr:`metadata_path` (each with ``pcd0``, ``pcd1``, ``transform``)."""
+        raise NotImplementedError
+
+    def _load_points(self, file: Path) -> np.ndarray:
+        """The stored array of one point file, unchecked (the format's reader)."""
+        raise NotImplementedError
+
+    def _labels(self, pair: Any) -> dict[str, Any]:
+        """The format's keys of an item and of :meth:`pair_info` (before the paths), in order."""
+        raise NotImplementedError
+
+    def _repr_extra(self) -> str:
+        """Text appended inside the repr (``", key=value"`` or empty)."""
+        return ""
+
+    # --- shared -----------------------------------------------------------------------------
+
+    def _point_files(self, item: dict[str, Any], i: int, base: Path, seen: set[Path]) -> list[Path]:
+        """The checked ``pcd0``, ``pcd1`` files of metadata item ``i`` (relative to ``base``; each new one exists).
+
+        Args:
+            item: the metadata item.
+            i: its index, for the message.
+            base: the folder its paths are relative to.
+            seen: the files checked already (updated).
+
+        Returns:
+            ``[pcd0, pcd1]``.
+        """
+        path = self.metadata_path
+        files = []
+        for key in ("pcd0", "pcd1"):
+            field = f"item {i}: {key}"
+            file = check_relative_path(item[key], base, path, field)
+            if file not in seen:
+                if not file.is_file():
+                    raise format_error(file, f"point file not found (named by {path}, {field})")
+                seen.add(file)
+            files.append(file)
+        return files
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the sampling of ``epoch`` (no effect when ``train=False``)."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def pair_info(self, index: int) -> dict[str, Any]:
+        """The metadata of item ``index`` without reading its points.
+
+        Returns:
+            The format's labels (those of an item), ``pcd0``, ``pcd1`` (paths) and ``transform``
+            (:math:`(4, 4)` float64 numpy, ``pcd1`` into ``pcd0``).
+        """
+        p = self.pairs[index]
+        return {**self._labels(p), "pcd0": p.pcd0, "pcd1": p.pcd1, "transform": p.transform.copy()}
+
+    def points(self, file: Path) -> np.ndarray:
+        """The validated points of one point file, :math:`(N, 3)` float64 (voxelised when ``voxel_size``)."""
+        pts = check_points(self._load_points(file), file, "points")
+        if self.voxel_size is not None:
+            pts = voxel_downsample(pts, self.voxel_size)
+        return pts
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} items")
+        p = self.pairs[index]
+        rng = item_rng(self.seed, self.epoch, index, self.train)
+        clouds = []
+        for file in (p.pcd1, p.pcd0):
+            pts = self.points(file)
+            keep = point_limit_indices(len(pts), self.point_limit, rng)
+            clouds.append(pts if keep is None else pts[keep])
+        return {
+            "src": torch.from_numpy(clouds[0].astype(np.float32)),
+            "tgt": torch.from_numpy(clouds[1].astype(np.float32)),
+            "transform": torch.from_numpy(p.transform.astype(np.float32)),
+            **self._labels(p),
+            "index": index,
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(root={str(self.root)!r}, subset={self.subset!r}, items={len(self)}, "
+            f"point_limit={self.point_limit}{self._repr_extra()})"
+        )

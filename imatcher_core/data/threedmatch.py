@@ -28,22 +28,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
-from torch.utils.data import Dataset
 
 from ..gt_rotation import RotationStats
 from .errors import format_error
-from .scene_io import (
-    check_relative_path,
-    item_rng,
-    load_torch_points,
-    metadata_int,
-    metadata_items,
-    point_limit_indices,
-    stack_arrays,
-    voxel_downsample,
-)
-from .validate import check_points, check_rigid_transforms, check_rotations
+from .scene_io import ScenePairs, load_torch_points, metadata_int, metadata_items, stack_arrays
+from .validate import check_rigid_transforms, check_rotations
 
 __all__ = [
     "BENCHMARKS",
@@ -247,7 +236,7 @@ class _Pair:
     transform: np.ndarray  # (4, 4) float64, pcd1 -> pcd0
 
 
-class ThreeDMatchPairs(Dataset):
+class ThreeDMatchPairs(ScenePairs):
     r"""Fragment pairs of 3DMatch / 3DLoMatch (or a set written by :func:`~imatcher_core.data.write_synthetic_3dmatch`).
 
     Validation (a :class:`DatasetFormatError` naming the file, the item and the key): when the dataset is
@@ -280,6 +269,8 @@ class ThreeDMatchPairs(Dataset):
     (float) and ``index`` (int). Clouds differ in size between items: batch them with a list collate.
     """
 
+    _subset_example = "3DMatch"
+
     def __init__(
         self,
         root: str | Path,
@@ -292,25 +283,11 @@ class ThreeDMatchPairs(Dataset):
         seed: int = 0,
         unsafe_load: bool = False,
     ) -> None:
-        self.root = Path(root)
-        if not subset or "/" in subset or "\\" in subset or subset.startswith("."):
-            raise ValueError(f"subset must be a metadata file name such as 'train' or '3DMatch', got {subset!r}")
-        if point_limit is not None and int(point_limit) <= 0:
-            raise ValueError(f"point_limit must be positive or None, got {point_limit}")
-        if voxel_size is not None and not (math.isfinite(voxel_size) and voxel_size > 0):
-            raise ValueError(f"voxel_size must be a finite number > 0 or None, got {voxel_size}")
-        self.subset = subset
-        self.point_limit = None if point_limit is None else int(point_limit)
-        self.voxel_size = None if voxel_size is None else float(voxel_size)
-        self.train = bool(train)
-        self.seed = int(seed)
+        # read by _index, which the base's __init__ calls (rotation_stats then also counts the gt.log rotations)
         self.unsafe_load = bool(unsafe_load)
-        self.epoch = 0
-        #: the GT rotations read (metadata and gt.log) and those projected to the nearest rotation
-        self.rotation_stats = RotationStats()
-        self.metadata_path = self.root / "metadata" / f"{subset}.pkl"
-        self.data_root = self.root / "data"
-        self.pairs = self._index(overlap_threshold)
+        self.overlap_threshold = overlap_threshold
+        self.data_root = Path(root) / "data"
+        super().__init__(root, subset, point_limit=point_limit, voxel_size=voxel_size, train=train, seed=seed)
         #: per scene, the ``gt.log`` and ``gt.info`` pairs (benchmark subsets whose folder exists)
         self.benchmark: dict[str, tuple[list[BenchmarkPair], list[BenchmarkPair]]] = {}
         self.benchmark_dir = self._benchmark_dir()
@@ -319,8 +296,8 @@ class ThreeDMatchPairs(Dataset):
 
     # --- index ------------------------------------------------------------------------------
 
-    def _index(self, overlap_threshold: float | None) -> list[_Pair]:
-        path = self.metadata_path
+    def _index(self) -> list[_Pair]:
+        overlap_threshold, path = self.overlap_threshold, self.metadata_path
         items = metadata_items(path, THREEDMATCH_KEYS)
 
         def field(i: int, key: str) -> str:
@@ -339,14 +316,7 @@ class ThreeDMatchPairs(Dataset):
             id0 = metadata_int(it["frag_id0"], path, field(i, "frag_id0"))
             id1 = metadata_int(it["frag_id1"], path, field(i, "frag_id1"))
             overlap = _overlap_field(it["overlap"], path, field(i, "overlap"))
-            files = []
-            for key in ("pcd0", "pcd1"):
-                file = check_relative_path(it[key], self.data_root, path, field(i, key))
-                if file not in seen:
-                    if not file.is_file():
-                        raise format_error(file, f"point file not found (named by {path}, {field(i, key)})")
-                    seen.add(file)
-                files.append(file)
+            files = self._point_files(it, i, self.data_root, seen)
             t = np.eye(4)
             t[:3, :3], t[:3, 3] = rots[i], trans[i]
             if overlap_threshold is None or overlap > overlap_threshold:
@@ -388,63 +358,14 @@ class ThreeDMatchPairs(Dataset):
                     )
             self.benchmark[scene] = (log, info)
 
-    # --- items ------------------------------------------------------------------------------
+    # --- hooks of ScenePairs ---------------------------------------------------------------
 
-    def set_epoch(self, epoch: int) -> None:
-        """Select the sampling of ``epoch`` (no effect when ``train=False``)."""
-        self.epoch = int(epoch)
+    def _load_points(self, file: Path) -> np.ndarray:
+        return load_torch_points(file, unsafe_load=self.unsafe_load)
 
-    def __len__(self) -> int:
-        return len(self.pairs)
+    def _labels(self, pair: _Pair) -> dict[str, Any]:
+        return {"scene_name": pair.scene_name, "frag_id0": pair.frag_id0, "frag_id1": pair.frag_id1,
+                "overlap": pair.overlap}  # fmt: skip
 
-    def pair_info(self, index: int) -> dict[str, Any]:
-        """The metadata of item ``index`` without reading its points.
-
-        Returns:
-            ``scene_name``, ``frag_id0``, ``frag_id1``, ``overlap``, ``pcd0``, ``pcd1`` (paths) and ``transform``
-            (:math:`(4, 4)` float64 numpy, fragment ``frag_id1`` into ``frag_id0``).
-        """
-        p = self.pairs[index]
-        return {
-            "scene_name": p.scene_name,
-            "frag_id0": p.frag_id0,
-            "frag_id1": p.frag_id1,
-            "overlap": p.overlap,
-            "pcd0": p.pcd0,
-            "pcd1": p.pcd1,
-            "transform": p.transform.copy(),
-        }
-
-    def points(self, file: Path) -> np.ndarray:
-        """The validated points of one fragment file, :math:`(N, 3)` float64 (voxelised when ``voxel_size``)."""
-        pts = check_points(load_torch_points(file, unsafe_load=self.unsafe_load), file, "points")
-        if self.voxel_size is not None:
-            pts = voxel_downsample(pts, self.voxel_size)
-        return pts
-
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        if not 0 <= index < len(self):
-            raise IndexError(f"index {index} out of range for {len(self)} items")
-        p = self.pairs[index]
-        rng = item_rng(self.seed, self.epoch, index, self.train)
-        clouds = []
-        for file in (p.pcd1, p.pcd0):
-            pts = self.points(file)
-            keep = point_limit_indices(len(pts), self.point_limit, rng)
-            clouds.append(pts if keep is None else pts[keep])
-        return {
-            "src": torch.from_numpy(clouds[0].astype(np.float32)),
-            "tgt": torch.from_numpy(clouds[1].astype(np.float32)),
-            "transform": torch.from_numpy(p.transform.astype(np.float32)),
-            "scene_name": p.scene_name,
-            "frag_id0": p.frag_id0,
-            "frag_id1": p.frag_id1,
-            "overlap": p.overlap,
-            "index": index,
-        }
-
-    def __repr__(self) -> str:
-        return (
-            f"ThreeDMatchPairs(root={str(self.root)!r}, subset={self.subset!r}, items={len(self)}, "
-            f"point_limit={self.point_limit}, benchmark={'yes' if self.benchmark else 'no'})"
-        )
+    def _repr_extra(self) -> str:
+        return f", benchmark={'yes' if self.benchmark else 'no'}"
