@@ -12,6 +12,7 @@ from __future__ import annotations
 import importlib
 import random
 import warnings
+from dataclasses import replace
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -25,7 +26,7 @@ from . import registry
 from .checkpoint import CheckpointError, load_checkpoint, state_fingerprint
 from .config import TrainConfig, load_adapter, matcher_options
 
-__all__ = ["build_patched_model", "load_init_checkpoint", "load_trained_model", "seed_everything"]
+__all__ = ["build_patched_model", "complete_from_data", "load_init_checkpoint", "load_trained_model", "seed_everything"]
 
 
 def seed_everything(seed: int) -> None:
@@ -64,6 +65,22 @@ def build_patched_model(cfg: TrainConfig, adapter: ModuleType | None = None) -> 
     adapter.patch(net, cfg.matcher, preset=cfg.preset, **estimator, **matcher_options(cfg))
     set_gt_matches(net, cfg.gt_matches)  # "nearest" (the layers' default) needs no MatchingLayer
     return net, fingerprint
+
+
+def complete_from_data(cfg: TrainConfig, adapter: ModuleType | None, train_set: Any) -> TrainConfig:
+    """``cfg`` with the ``build_model`` options the adapter derives from the training data filled in.
+
+    The optional protocol function ``overrides_from_data(preset, model_overrides, train_set) -> dict`` (the
+    GeoTransformer adapter's, for an upstream experiment: KPConv's neighbour limits, calibrated as upstream's
+    ``dataset.py`` does) is called once, before any model is built for training; what it returns is merged
+    into ``model_overrides``, so the run's saved configuration rebuilds the same model.
+    """
+    adapter = load_adapter(adapter or cfg.adapter)
+    hook = getattr(adapter, "overrides_from_data", None)
+    if hook is None:
+        return cfg
+    extra = hook(cfg.preset, dict(cfg.model_overrides), train_set)
+    return replace(cfg, model_overrides={**cfg.model_overrides, **extra}) if extra else cfg
 
 
 def _init_state_dict(obj: Any, path: str) -> dict[str, Tensor]:

@@ -73,7 +73,7 @@ from ..plugin.layer import SELECTIONS
 from .argtypes import MAX_SEED, float_in, int_at_least, seed_value
 from .atomic import atomic_write_json, atomic_write_text
 from .breakdown import breakdown_markdown, breakdown_record
-from .build import build_patched_model
+from .build import build_patched_model, complete_from_data
 from .checkpoint import CheckpointError, load_checkpoint, remove_stale_temporaries
 from .config import (
     MODEL_DEFINING,
@@ -352,8 +352,12 @@ def _header(base: TrainConfig, adapter: Any, data: dict[str, Any], results: list
     """The line above ``table.md``'s tables: data, size preset, seed(s), epochs, radius, estimators, wall time."""
     split = "validation (carved from the training data)" if data["eval_split"] == "val" else "test"
     seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"{len(seeds)} seeds ({', '.join(map(str, seeds))})"
+    model = model_description(base, adapter)
     return (
-        f"**{base.adapter.upper()}: Sinkhorn vs iMatcher** — data `{data['spec']}` "
+        f"**{base.adapter.upper()}: Sinkhorn vs iMatcher** — "
+        f"{f'model: {model}, ' if model else ''}"
+        f"{f'initialised from `{base.init_checkpoint}`, ' if base.init_checkpoint else ''}"
+        f"data `{data['spec']}` "
         f"({data['train_pairs']} train / {data['test_pairs']} {split} pairs), "
         f"{f'size preset `{size}`' if size else 'paper preset (no --size)'}, {seed_text}, "
         f"epochs {(runs[0]['trained_config'] or runs[0]['config'])['epochs'] or adapter.PRESETS[base.preset].epochs}, "
@@ -364,6 +368,12 @@ def _header(base: TrainConfig, adapter: Any, data: dict[str, Any], results: list
         f"wall time {wall / 60:.1f} min"
         f"{' (evaluation only: trainings reused)' if all(r['source'] != 'trained' for r in runs) else ''}.\n\n"
     )
+
+
+def model_description(cfg: TrainConfig, adapter: Any) -> str | None:
+    """What model the arms are (the adapter's optional ``describe_model(preset, model_overrides)``), or None."""
+    describe = getattr(adapter, "describe_model", None)
+    return None if describe is None else describe(cfg.preset, dict(cfg.model_overrides))
 
 
 def _selection_note(results: list[EvalResult]) -> str:
@@ -418,6 +428,8 @@ def _pool_seeds(base: TrainConfig, per_seed: dict[int, CompareResult], out: Path
     names = [r.name for r in first.results]
     record = {
         "adapter": base.adapter,
+        "model": first.record.get("model"),
+        "init_checkpoint": base.init_checkpoint,
         "data": first.record["data"],
         "size": size,
         "quick": size == "quick",
@@ -471,6 +483,7 @@ def _compare_seed(
     out = Path(out_dir or f"runs/compare-{base.adapter}-{stamp}")
     (out / "plots").mkdir(parents=True, exist_ok=True)
     bundle = resolve_data(data_spec_for(base), data_options_for(base), seed=base.seed, cache_dir=base.cache_dir)
+    base = complete_from_data(base, adapter, bundle.train)
     print(f"[compare] {base.adapter}: data {bundle.spec} ({len(bundle.train)} train / {len(bundle.test)} test pairs)"
           f" -> {out}", flush=True)  # fmt: skip
 
@@ -543,6 +556,8 @@ def _compare_seed(
             plot_registration(r, out / "plots" / f"registration_{slug}.png")
     record = {
         "adapter": base.adapter,
+        "model": model_description(base, adapter),
+        "init_checkpoint": base.init_checkpoint,
         "data": data,
         "size": size,
         "quick": size == "quick",

@@ -44,7 +44,7 @@ from ..geometry import apply_transform
 from ..plugin.layer import matching_layers
 from ..precision import exact_matmul
 from . import rundir
-from .build import build_patched_model, load_init_checkpoint, seed_everything
+from .build import build_patched_model, complete_from_data, load_init_checkpoint, seed_everything
 from .checkpoint import ADVICE as CHECKPOINT_ADVICE
 from .checkpoint import (
     CheckpointError,
@@ -262,8 +262,9 @@ def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | Non
         out.mkdir(parents=True, exist_ok=True)
     if folder is not None:
         _claim_folder(cfg, out, info, folder, overwrite)
-    cfg_dict = cfg.to_dict()
     bundle = data or resolve_data(data_spec_for(cfg), data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
+    cfg = complete_from_data(cfg, adapter_mod, bundle.train)
+    cfg_dict = cfg.to_dict()
     if hp["gap_threshold"] is None:  # the data's default radius (point density), see .data_stats
         from .data_stats import default_match_radius
 

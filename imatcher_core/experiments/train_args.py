@@ -109,6 +109,16 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--threads", type=_POS, default=None,
                    help="torch CPU threads (default: torch's); use 1 on a shared/oversubscribed machine")
     g.add_argument("--no-progress", action="store_true")
+    g = p.add_argument_group("the real upstream model (GeoTransformer: a checkout of qinzheng93/GeoTransformer)")
+    g.add_argument("--upstream-src", default=None, metavar="PATH",
+                   help="train and evaluate the experiment of this checkout instead of the built-in mini model "
+                   "(default with --upstream-experiment: $IMATCHER_GEOTRANSFORMER_SRC)")
+    g.add_argument("--upstream-experiment", default=None, metavar="NAME",
+                   help="the experiment folder under experiments/ (default: the preset's, e.g. "
+                   "geotransformer.3dmatch.stage4.gse.k3.max.oacl.stage2.sinkhorn)")
+    g.add_argument("--upstream-cfg", action="append", default=None, metavar="KEY=VALUE",
+                   help="change a field of the experiment's config (dotted path, Python literal value), e.g. "
+                   "backbone.init_dim=32; repeatable")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -179,6 +189,10 @@ def config_from_args(
         mcfg["use_gt_in_training"] = args.train_warp == "gt"
     if getattr(args, "emb_dims", None) is not None:
         mover["emb_dims"] = args.emb_dims
+    upstream = _upstream_overrides(args)
+    if upstream:  # the experiment defines the model: the size preset's mini-model and matcher widths do not apply
+        mover = {**{k: v for k, v in mover.items() if k == "emb_dims"}, **upstream}
+        mcfg = {k: v for k, v in mcfg.items() if k in _matcher_keys_given(args)}
     for key in ("epochs", "batch_size", "lr", "gap_threshold", "gap_margin", "grad_clip"):
         val = getattr(args, key, None)
         if val is not None:
@@ -208,6 +222,52 @@ def config_from_args(
         threads=args.threads,
         **t,
     )
+
+
+def _matcher_keys_given(args: argparse.Namespace) -> set[str]:
+    """The iMatcher options the command line itself set (kept for an upstream experiment)."""
+    given = {"feature_dim": args.matcher_d, "k": args.matcher_k, "score_scale": getattr(args, "score_scale", None),
+             "use_gt_in_training": getattr(args, "train_warp", None)}  # fmt: skip
+    return {k for k, v in given.items() if v is not None}
+
+
+def parse_upstream_cfg(items: list[str] | None) -> dict[str, object]:
+    """``["a.b=1", "c=x"]`` -> ``{"a.b": 1, "c": "x"}`` (values as Python literals, else strings).
+
+    Raises:
+        ValueError: an item without ``=`` or with an empty key.
+    """
+    import ast
+
+    out: dict[str, object] = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--upstream-cfg {item!r}: expected KEY=VALUE (e.g. backbone.init_dim=32)")
+        try:
+            value: object = ast.literal_eval(raw.strip())
+        except (ValueError, SyntaxError):
+            value = raw.strip()
+        out[key.strip()] = value
+    return out
+
+
+def _upstream_overrides(args: argparse.Namespace) -> dict[str, object]:
+    """The ``build_model`` options of ``--upstream-src/-experiment/-cfg`` (the adapter's ``upstream_overrides``)."""
+    src, name = getattr(args, "upstream_src", None), getattr(args, "upstream_experiment", None)
+    cfg_items = getattr(args, "upstream_cfg", None)
+    if src is None and name is None:
+        if cfg_items:
+            raise ValueError("--upstream-cfg changes the upstream experiment's config: give --upstream-experiment "
+                             "or --upstream-src too")  # fmt: skip
+        return {}
+    adapter = load_adapter(args.adapter)
+    hook = getattr(adapter, "upstream_overrides", None)
+    if hook is None:
+        raise ValueError(f"--upstream-src / --upstream-experiment: adapter {args.adapter!r} has no upstream model "
+                         "to train (GeoTransformer has)")  # fmt: skip
+    preset = args.preset or next(iter(adapter.PRESETS))
+    return dict(hook(preset, src, name, parse_upstream_cfg(cfg_items)))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -7,7 +7,8 @@
 
 See ``adapters/geotransformer/README.md`` for how the patch hooks into the real model. The trainer
 protocol (``imatcher train/compare --adapter geotransformer``) trains our GeoTransformer-shaped mini model
-(:mod:`.mini`) with GeoTransformer's loss (:mod:`.training`).
+(:mod:`.mini`) with GeoTransformer's loss (:mod:`.training`), or the experiment of the user's own checkout
+(:mod:`.checkout`: ``--upstream-experiment`` / ``--upstream-src``).
 """
 
 from .adapter import ADAPTER, MATCHERS, detect, is_patched, patch, patched, unpatch
@@ -30,13 +31,16 @@ from .training import (
     SCENE_ORACLE_COARSE,
     SIZES,
     build_model,
+    describe_model,
     estimate,
     gap_loss,
     inlier_ratio,
     last_correspondences,
     last_match,
     last_outputs,
+    overrides_from_data,
     set_ground_truth,
+    upstream_overrides,
 )
 
 #: What ``imatcher run --adapter geotransformer`` wraps the upstream script in (``--no-compat``: nothing).
@@ -57,6 +61,7 @@ __all__ = [
     "ab_evaluate",
     "build_data_dict",
     "build_model",
+    "describe_model",
     "detect",
     "estimate",
     "export_upstream_state_dict",
@@ -71,6 +76,7 @@ __all__ = [
     "lookup_rows",
     "nearest_gt_matches",
     "overlap_circle_loss",
+    "overrides_from_data",
     "patch",
     "patch_chunk_size",
     "patched",
@@ -81,4 +87,5 @@ __all__ = [
     "sinkhorn_dense_matching",
     "unpatch",
     "upstream_compat",
+    "upstream_overrides",
 ]

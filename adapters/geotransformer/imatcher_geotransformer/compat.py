@@ -7,7 +7,8 @@
   nearest-neighbour helpers pass ``n_jobs=-1`` to ``cKDTree.query``, which scipy >= 1.9 removed (``workers``
   replaces it): ``scipy.spatial.cKDTree`` is replaced for the run by a subclass that maps ``n_jobs`` to
   ``workers``; and, on a machine without CUDA only, upstream's hard-coded ``cuda`` moves
-  (``torch.Tensor.cuda``, ``torch.nn.Module.cuda``) return the tensor / module unchanged, so the scripts
+  (``torch.Tensor.cuda``, ``torch.nn.Module.cuda``) return the tensor (made contiguous, as the GPU copy would
+  be) / the module, so the scripts
   run on the CPU (with the CPU build of ``geotransformer.ext``, see the README).
 * :func:`export_upstream_state_dict`: a checkpoint trained under iMatcher holds the iMatcher's weights
   (``imatcher.*`` keys), so upstream's own ``test.py`` (a strict ``load_state_dict``) refuses it; this drops
@@ -52,7 +53,7 @@ def upstream_compat(weights_only_env: bool = True, kdtree_n_jobs: bool = True,
     Args:
         weights_only_env: set ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` unless the environment sets it.
         kdtree_n_jobs: replace ``scipy.spatial.cKDTree`` by a subclass accepting ``n_jobs``.
-        cuda_on_cpu: make ``Tensor.cuda`` / ``Module.cuda`` return their object unchanged; ``None``
+        cuda_on_cpu: make ``Tensor.cuda`` / ``Module.cuda`` stay on the CPU (a contiguous tensor, the module); ``None``
             (default): only when ``torch.cuda.is_available()`` is False.
 
     Yields:
@@ -69,9 +70,9 @@ def upstream_compat(weights_only_env: bool = True, kdtree_n_jobs: bool = True,
     try:
         if cuda_on_cpu:
             saved_cuda = (torch.Tensor.cuda, nn.Module.cuda)
-            torch.Tensor.cuda = _same  # type: ignore[method-assign,assignment]
+            torch.Tensor.cuda = _contiguous  # type: ignore[method-assign,assignment]
             nn.Module.cuda = _same  # type: ignore[method-assign,assignment]
-            changed.append("Tensor.cuda / Module.cuda return their object unchanged (no CUDA on this machine)")
+            changed.append("Tensor.cuda / Module.cuda stay on the CPU (no CUDA on this machine)")
         if weights_only_env and saved_env is None:
             os.environ[_WEIGHTS_ONLY_ENV] = "1"
             changed.append(f"{_WEIGHTS_ONLY_ENV}=1 (upstream torch.loads its own .pth data files)")
@@ -94,8 +95,17 @@ def upstream_compat(weights_only_env: bool = True, kdtree_n_jobs: bool = True,
 
 
 def _same(self: Any, *args: Any, **kwargs: Any) -> Any:
-    """``Tensor.cuda`` / ``Module.cuda`` on a machine without CUDA: the object itself."""
+    """``Module.cuda`` on a machine without CUDA: the module itself."""
     return self
+
+
+def _contiguous(self: Tensor, *args: Any, **kwargs: Any) -> Tensor:
+    """``Tensor.cuda`` on a machine without CUDA: the tensor, contiguous as a copy to the GPU would make it.
+
+    Upstream's KPConv ``view``s the column slices of its neighbour tables that its trainer moved with ``.cuda()``;
+    left non-contiguous on the CPU, that ``view`` fails.
+    """
+    return self.contiguous()
 
 
 def export_upstream_state_dict(model_or_state: nn.Module | Mapping[str, Tensor]) -> dict[str, Tensor]:

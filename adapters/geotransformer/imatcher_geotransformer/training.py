@@ -11,6 +11,10 @@ Evaluation is scene-level (:mod:`imatcher_core.experiments.scene_eval`): the den
 fine matching (``ref_corr_points`` / ``src_corr_points`` / ``corr_scores``, :func:`last_correspondences`)
 and the model's ``estimated_transform``.
 
+With ``upstream_experiment=`` (``--upstream-experiment NAME``) the model is instead the experiment of the user's
+GeoTransformer checkout (:mod:`.checkout`): upstream's model, its stacked-mode collate and its own ``OverallLoss``
+(``L_oc + L_m``); the same patch, the same runner, the same evaluation.
+
 The dataset items' ``tgt`` is GeoTransformer's reference (3DMatch ``pcd0``), ``src`` its source, and the
 items' ``transform`` maps source onto reference, as upstream's ``transform``.
 """
@@ -25,8 +29,19 @@ from torch import Tensor, nn
 
 from imatcher_core.matcher import IMatcherConfig
 from imatcher_core.plugin import AdapterPreset, unwrap_parallel
-from imatcher_core.plugin.kit import check_build_options
+from imatcher_core.plugin.kit import check_build_options, check_choice
 
+from .checkout import (
+    DEFAULT_EXPERIMENTS,
+    build_upstream_model,
+    calibrate_neighbor_limits,
+    experiment_config,
+    forward_pair,
+    load_experiment,
+    resolve_source,
+    upstream_loss,
+    upstream_state,
+)
 from .loss import overlap_circle_loss, point_matching_loss
 from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
 
@@ -39,13 +54,16 @@ __all__ = [
     "SIZES",
     "CircleLossConfig",
     "build_model",
+    "describe_model",
     "estimate",
     "gap_loss",
     "inlier_ratio",
     "last_correspondences",
     "last_match",
     "last_outputs",
+    "overrides_from_data",
     "set_ground_truth",
+    "upstream_overrides",
 ]
 
 #: The data kinds this adapter is evaluated on (scene-level metrics).
@@ -111,26 +129,92 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 
-_BUILD_OPTIONS = tuple(f for f in MiniConfig.__dataclass_fields__)
+#: ``build_model`` options selecting the user's real model (:mod:`.checkout`) instead of the mini model.
+UPSTREAM_OPTIONS = ("upstream_src", "upstream_experiment", "upstream_cfg", "neighbor_limits")
+_BUILD_OPTIONS = (*MiniConfig.__dataclass_fields__, *UPSTREAM_OPTIONS)
 _GT = "_imatcher_scene_gt"
 _LAST = "_imatcher_scene_last"
 _LOSS = "_imatcher_scene_loss"
 
 
 def build_model(preset: str = "3dmatch", **overrides: Any) -> nn.Module:
-    """The mini GeoTransformer of ``preset`` (:data:`MODEL_CONFIGS`), in training mode, unpatched.
+    """The mini GeoTransformer of ``preset`` (:data:`MODEL_CONFIGS`), or the user's real one; training mode, unpatched.
 
     Args:
         preset: ``"3dmatch"`` or ``"kitti"``.
-        **overrides: :class:`~.mini.MiniConfig` fields (``voxel_size``, ``output_dim``, ...).
+        **overrides: :class:`~.mini.MiniConfig` fields (``voxel_size``, ``output_dim``, ...), or, for the real
+            model of a checkout (:func:`~.checkout.build_upstream_model`): ``upstream_experiment`` (the experiment
+            folder's name), ``upstream_src`` (the checkout; default ``$IMATCHER_GEOTRANSFORMER_SRC``),
+            ``upstream_cfg`` (``{"dotted.field": value}`` changes of its config) and ``neighbor_limits`` (set by
+            :func:`overrides_from_data`).
 
     Raises:
-        ValueError: unknown preset. TypeError: unknown override.
+        ValueError: unknown preset, or upstream options without ``upstream_experiment``. TypeError: unknown
+            override, or mini-model options mixed with an upstream experiment.
     """
     check_build_options(preset, PRESETS, overrides, _BUILD_OPTIONS)
+    upstream = {k: overrides[k] for k in UPSTREAM_OPTIONS if k in overrides}
+    if upstream:
+        if not upstream.get("upstream_experiment"):
+            raise ValueError(f"{sorted(upstream)} given without upstream_experiment (--upstream-experiment NAME)")
+        mini = sorted(set(overrides) - set(UPSTREAM_OPTIONS))
+        if mini:
+            raise TypeError(f"mini-model option(s) {mini} do not apply to the upstream experiment "
+                            f"{upstream['upstream_experiment']!r} (change its config with upstream_cfg)")
+        return build_upstream_model(upstream.get("upstream_src"), upstream["upstream_experiment"],
+                                    upstream.get("upstream_cfg"), upstream.get("neighbor_limits"))  # fmt: skip
     net = MiniGeoTransformer(replace(MODEL_CONFIGS[preset], **overrides))
     setattr(net, _LOSS, LOSSES[preset])
     return net.train()
+
+
+def upstream_overrides(preset: str, src: str | None, experiment: str | None,
+                       cfg: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+    """The ``build_model`` options of ``--upstream-src`` / ``--upstream-experiment`` / ``--upstream-cfg``.
+
+    Args:
+        preset: ``"3dmatch"`` or ``"kitti"``: the default experiment (:data:`~.checkout.DEFAULT_EXPERIMENTS`).
+        src: the checkout; ``None``: ``$IMATCHER_GEOTRANSFORMER_SRC``. Kept resolved (an absolute path).
+        experiment: the experiment folder's name; ``None``: the preset's.
+        cfg: changes of the experiment's config (dotted paths); checked here against it.
+
+    Raises:
+        ValueError / FileNotFoundError / ImportError: no checkout, no such experiment, a checkout that does not
+            import; KeyError: a config field the experiment does not have.
+    """
+    check_choice("preset", preset, sorted(PRESETS))
+    root = resolve_source(src)
+    name = experiment or DEFAULT_EXPERIMENTS[preset]
+    experiment_config(load_experiment(root, name), cfg)  # a wrong field fails now, before any training
+    out: dict[str, Any] = {"upstream_src": str(root), "upstream_experiment": name}
+    if cfg:
+        out["upstream_cfg"] = dict(cfg)
+    return out
+
+
+def describe_model(preset: str, overrides: dict[str, Any]) -> str:
+    """One line naming the model the runner trains (for ``table.md`` and ``results.json``)."""
+    name = overrides.get("upstream_experiment")
+    if name:
+        changed = overrides.get("upstream_cfg") or {}
+        extra = f", config changes {changed}" if changed else ""
+        return f"GeoTransformer experiment `{name}` of the checkout `{overrides.get('upstream_src')}`{extra}"
+    return (f"our mini GeoTransformer (`imatcher_geotransformer.mini`, preset {preset}; its numbers are not "
+            "GeoTransformer's)")
+
+
+def overrides_from_data(preset: str, overrides: dict[str, Any], train_set: Any) -> dict[str, Any]:
+    """The ``build_model`` options that come from the training data (the runner calls this once, before training).
+
+    For an upstream experiment: KPConv's ``neighbor_limits``, calibrated on ``train_set`` by upstream's own
+    ``calibrate_neighbors_stack_mode`` (:func:`~.checkout.calibrate_neighbor_limits`), unless already given.
+    The mini model needs none: ``{}``.
+    """
+    if not overrides.get("upstream_experiment") or overrides.get("neighbor_limits") is not None:
+        return {}
+    experiment = load_experiment(overrides.get("upstream_src"), overrides["upstream_experiment"])
+    cfg = experiment_config(experiment, overrides.get("upstream_cfg"))
+    return {"neighbor_limits": calibrate_neighbor_limits(experiment, train_set, cfg)}
 
 
 def set_ground_truth(net: nn.Module, T_gt: Tensor | None) -> None:
@@ -163,12 +247,16 @@ def estimate(net: nn.Module, src: Tensor | list[Tensor], tgt: Tensor | list[Tens
     root = unwrap_parallel(net)
     gt = getattr(root, _GT, None)
     outs = []
+    upstream = upstream_state(root) is not None
+    if coarse_oracle and gt is None:
+        raise ValueError("coarse_oracle=True needs the GT: set_ground_truth(net, T_gt) first")
     for b, (s, t) in enumerate(zip(_clouds(src), _clouds(tgt))):
         transform = gt[b].to(s) if gt is not None else torch.eye(4, dtype=s.dtype, device=s.device)
+        if upstream:  # the user's real model: upstream's collate and forward
+            outs.append(forward_pair(net, t, s, transform, coarse_oracle=coarse_oracle))
+            continue
         data_dict = build_data_dict(t, s, transform, root.config)
         if coarse_oracle:
-            if gt is None:
-                raise ValueError("coarse_oracle=True needs the GT: set_ground_truth(net, T_gt) first")
             data_dict["coarse_oracle"] = True
         outs.append((data_dict, net(data_dict)))
     setattr(root, _LAST, outs)
@@ -199,6 +287,8 @@ def gap_loss(net: nn.Module, T_gt: Tensor, threshold: float, margin: float = 0.5
         A scalar.
     """
     root = unwrap_parallel(net)
+    if upstream_state(root) is not None:  # the experiment's own OverallLoss (L_oc + L_m), on its data_dict
+        return torch.stack([upstream_loss(root, out, data) for data, out in last_outputs(net)]).mean()
     circle = getattr(root, _LOSS, CircleLossConfig())
     losses = []
     for b, (_, out) in enumerate(last_outputs(net)):

@@ -206,3 +206,33 @@ def test_real_model_under_imatcher_run(upstream, tmp_path, monkeypatch, capsys):
     assert seen["finite"] and seen["scores"][1] == seen["scores"][2]
     assert any(k.startswith("imatcher.") for k in seen["keys"])
     assert "patched model.GeoTransformer with imatcher_geotransformer" in capsys.readouterr().out
+
+
+def test_real_compare_fine_tunes_from_an_upstream_snapshot(upstream, tmp_path, monkeypatch):
+    """``imatcher compare`` on the checkout's real 3DMatch experiment: ``--init`` from a snapshot in upstream's
+    layout (``{"epoch", "iteration", "model"}``), both arms trained one epoch, evaluated on the same pairs."""
+    import imatcher_geotransformer as geotr
+
+    from imatcher_core.experiments.compare import compare
+    from imatcher_core.experiments.config import TrainConfig
+    from imatcher_core.experiments.datasets import DataOptions
+
+    monkeypatch.chdir(tmp_path)
+    name = "geotransformer.3dmatch.stage4.gse.k3.max.oacl.stage2.sinkhorn"
+    overrides = geotr.upstream_overrides("3dmatch", SRC, name)
+    torch.manual_seed(3)
+    donor = geotr.build_model("3dmatch", **overrides)
+    snapshot = tmp_path / "geotransformer-3dmatch.pth.tar"
+    torch.save({"epoch": 40, "iteration": 0, "model": donor.state_dict()}, snapshot)
+    data = DataOptions(scene_point_limit=2000, synth_scene_rooms=(1, 1, 1), synth_scene_fragments=6,
+                       max_train_pairs=2, max_test_pairs=2)  # fmt: skip
+    base = TrainConfig(adapter="geotransformer", preset="3dmatch", epochs=1, data_options=data,
+                       model_overrides=overrides, init_checkpoint=str(snapshot), cache_dir=str(tmp_path / "cache"),
+                       progress=False)  # fmt: skip
+    with pytest.warns(UserWarning, match=rf"loaded {len(donor.state_dict())} tensor\(s\); \d+ iMatcher weight"):
+        result = compare(base, out_dir=tmp_path / "cmp", plots=False)
+    record = json.loads((tmp_path / "cmp" / "results.json").read_text())
+    assert record["model"].startswith(f"GeoTransformer experiment `{name}`") and record["identical_initial_backbone"]
+    assert len(record["runs"][0]["config"]["model_overrides"]["neighbor_limits"]) == 4
+    for r in result.results:
+        assert r.summary["num_pairs"] == 2 and np.isfinite(r.per_pair["rre"]).all()

@@ -6,7 +6,9 @@ point of the fine level), ``coarse_matching``, ``coarse_target`` (GT superpoint 
 mode), ``fine_matching`` (LocalGlobalRegistration) and ``optimal_transport``
 (LearnableLogOptimalTransport); ``num_points_in_patch``; stacked-mode ``data_dict`` with
 ``points``/``lengths`` lists (fine level 1 on 3DMatch/KITTI, 0 on ModelNet) and ``transform``
-(source -> reference); patch points gathered from the fine cloud padded with a zero sentinel row,
+(source -> reference; with upstream's ``neighbors`` tables, as the stand-in collate of
+``geotransformer/utils/data.py`` gives them, the fine features are of the neighbourhood centroids, gathered
+with ``view`` as KPConv does); patch points gathered from the fine cloud padded with a zero sentinel row,
 ``scores = einsum('bnd,bmd->bnm') / sqrt(C)``, ``self.optimal_transport(scores, ref_masks, src_masks)``
 into ``output_dict['matching_scores']``, then under ``no_grad`` ``[:, :-1, :-1]`` (no dustbin) to
 ``self.fine_matching(...)``. Backbone, transformer and superpoint matching are tiny stand-ins.
@@ -59,7 +61,14 @@ class Backbone(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(3, 32), nn.ReLU(), nn.Linear(32, output_dim))
 
     def forward(self, feats, data_dict):
-        fine = self.mlp(data_dict["points"][self.fine_level])
+        points = data_dict["points"][self.fine_level]
+        if "neighbors" in data_dict:  # a collated batch: the neighbourhood centroids, gathered as KPConv gathers
+            idx = data_dict["neighbors"][self.fine_level]
+            padded = torch.cat([points, torch.zeros_like(points[:1])], dim=0)
+            nb = padded.index_select(0, idx.view(-1)).view(*idx.shape, 3)  # view: as upstream's index_select
+            valid = (idx < points.shape[0]).unsqueeze(-1).to(points.dtype)
+            points = (nb * valid).sum(1) / valid.sum(1).clamp_min(1.0)
+        fine = self.mlp(points)
         coarse = self.mlp(data_dict["points"][-1])
         return [fine * feats[:1].sum(), coarse]
 
@@ -137,7 +146,9 @@ class GeoTransformer(nn.Module):
         ref_feats_c = F.normalize(feats_c[:ref_length_c], dim=1)
         src_feats_c = F.normalize(feats_c[ref_length_c:], dim=1)
         ref_feats_f, src_feats_f = feats_f[:ref_length_f], feats_f[ref_length_f:]
-        output_dict.update(ref_feats_f=ref_feats_f, src_feats_f=src_feats_f)
+        output_dict.update(ref_feats_f=ref_feats_f, src_feats_f=src_feats_f, ref_feats_c=ref_feats_c,
+                           src_feats_c=src_feats_c, gt_node_corr_indices=gt_node_corr_indices,
+                           gt_node_corr_overlaps=gt_node_corr_overlaps)
 
         with torch.no_grad():
             ref_node_corr_indices, src_node_corr_indices, node_corr_scores = self.coarse_matching(

@@ -1,0 +1,208 @@
+"""The user's own GeoTransformer experiment in ``imatcher train/compare`` (``--upstream-src/-experiment``).
+
+Run against the stand-in checkout under ``tests/standin`` (own code: upstream's experiment layout, ``make_cfg``,
+``create_model``, ``OverallLoss``, and ``geotransformer.utils.data``'s stacked-mode collate and neighbour
+calibration with upstream's signatures). ``test_geotr_upstream.py`` runs the same A/B on a real checkout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import imatcher_geotransformer as geotr
+import pytest
+import torch
+from imatcher_geotransformer import checkout
+
+from imatcher_core.experiments.config import TrainConfig
+from imatcher_core.experiments.datasets import DataOptions, resolve_data
+from imatcher_core.experiments.train_args import add_arguments, config_from_args, parse_upstream_cfg
+from imatcher_core.plugin.testing import isolated_import_path
+
+STANDIN = Path(__file__).parent / "standin"
+NAME = "geotransformer.standin"
+TINY_DATA = {"scene_point_limit": 500, "synth_scene_rooms": (1, 1, 1), "synth_scene_fragments": 6}
+TINY_MATCHER = {"feature_dim": 16, "k": 4}
+
+
+@pytest.fixture
+def standin_checkout():
+    """The stand-in checkout importable (its ``geotransformer`` package), removed again afterwards."""
+    with isolated_import_path(STANDIN, ("geotransformer",)):
+        yield STANDIN
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("scene-cache")
+    opts = DataOptions(**TINY_DATA, max_train_pairs=3, max_test_pairs=2)
+    return resolve_data("synthetic-3dmatch", opts, cache_dir=cache), cache
+
+
+def _overrides(limits=None, **cfg):
+    out = {"upstream_src": str(STANDIN), "upstream_experiment": NAME}
+    if cfg:
+        out["upstream_cfg"] = cfg
+    if limits is not None:
+        out["neighbor_limits"] = limits
+    return out
+
+
+def test_load_experiment_keeps_bare_module_names_free(standin_checkout):
+    exp = checkout.load_experiment(STANDIN, NAME)
+    assert exp.name == NAME and exp.root == STANDIN.resolve()
+    assert not any(n in sys.modules for n in ("config", "model", "loss", "backbone"))
+    assert f"imatcher_upstream.{NAME}.model" in sys.modules
+    assert checkout.load_experiment(str(STANDIN), NAME) is exp  # cached
+    cfg = checkout.experiment_config(exp, {"model.num_points_in_patch": 9})
+    assert cfg.model.num_points_in_patch == 9 and exp.make_cfg().model.num_points_in_patch == 12  # a copy
+
+
+def test_checkout_errors_name_what_is_wrong(standin_checkout, tmp_path, monkeypatch):
+    monkeypatch.delenv(checkout.SOURCE_ENV, raising=False)
+    with pytest.raises(ValueError, match="--upstream-src PATH or set IMATCHER_GEOTRANSFORMER_SRC"):
+        checkout.resolve_source(None)
+    with pytest.raises(FileNotFoundError, match="no geotransformer/ package"):
+        checkout.resolve_source(tmp_path)
+    with pytest.raises(FileNotFoundError, match=r"its experiments: \['geotransformer.standin'\]"):
+        checkout.load_experiment(STANDIN, "geotransformer.3dmatch.nope")
+    with pytest.raises(KeyError, match=r"has no model\.no_such_field"):
+        checkout.experiment_config(checkout.load_experiment(STANDIN, NAME), {"model.no_such_field": 1})
+    other = tmp_path / "other"
+    (other / "geotransformer").mkdir(parents=True)
+    (other / "geotransformer" / "__init__.py").write_text("")
+    (other / "experiments" / NAME).mkdir(parents=True)
+    (other / "experiments" / NAME / "model.py").write_text("")
+    with pytest.raises(ImportError, match="already imported from"):
+        checkout.load_experiment(other, NAME)
+
+
+def test_env_variable_names_the_checkout(standin_checkout, monkeypatch):
+    monkeypatch.setenv(checkout.SOURCE_ENV, str(STANDIN))
+    out = geotr.upstream_overrides("3dmatch", None, NAME, {"model.num_points_in_patch": 10})
+    assert out == {"upstream_src": str(STANDIN.resolve()), "upstream_experiment": NAME,
+                   "upstream_cfg": {"model.num_points_in_patch": 10}}  # fmt: skip
+    with pytest.raises(FileNotFoundError, match=r"no experiments/geotransformer\.3dmatch"):
+        geotr.upstream_overrides("3dmatch", None, None)  # the preset's default experiment is not in the stand-in
+
+
+def test_build_model_options(standin_checkout):
+    net = geotr.build_model("3dmatch", **_overrides())
+    assert type(net).__name__ == "GeoTransformer" and net.training
+    assert checkout.upstream_state(net).neighbor_limits is None
+    assert not any(k.startswith("_imatcher") for k in net.state_dict())  # upstream's state dict, nothing added
+    with pytest.raises(TypeError, match=r"mini-model option\(s\) \['hidden_dim'\]"):
+        geotr.build_model("3dmatch", hidden_dim=8, **_overrides())
+    with pytest.raises(ValueError, match="without upstream_experiment"):
+        geotr.build_model("3dmatch", upstream_src=str(STANDIN))
+    with pytest.raises(ValueError, match="3 backbone stages"):
+        geotr.build_model("3dmatch", **_overrides(limits=[5, 5]))
+
+
+def test_forward_needs_calibrated_limits_then_runs_both_arms(standin_checkout, scenes):
+    bundle, _ = scenes
+    limits = geotr.overrides_from_data("3dmatch", _overrides(), bundle.train)["neighbor_limits"]
+    assert len(limits) == 3 and all(isinstance(n, int) and n > 0 for n in limits)
+    assert geotr.overrides_from_data("3dmatch", _overrides(limits=limits), bundle.train) == {}
+    assert geotr.overrides_from_data("3dmatch", {}, bundle.train) == {}  # the mini model needs nothing
+    item = bundle.train[0]
+    exp = checkout.load_experiment(STANDIN, NAME)
+    raw = exp.collate([checkout.upstream_item(item["tgt"], item["src"], item["transform"])], 3, 0.05, 0.125, limits)
+    assert not all(t.is_contiguous() for t in raw["neighbors"])  # upstream's column slices, which KPConv views
+    uncalibrated = geotr.build_model("3dmatch", **_overrides())
+    with pytest.raises(RuntimeError, match="neighbour limits are not calibrated"):
+        geotr.estimate(uncalibrated, [item["src"]], [item["tgt"]])
+    for matcher in ("sinkhorn", "imatcher"):
+        torch.manual_seed(0)
+        net = geotr.build_model("3dmatch", **_overrides(limits=limits))
+        geotr.patch(net, matcher, preset="3dmatch", **(TINY_MATCHER if matcher == "imatcher" else {}))
+        geotr.set_ground_truth(net, item["transform"][None])
+        T = geotr.estimate(net, [item["src"]], [item["tgt"]])
+        assert T.shape == (1, 4, 4) and torch.isfinite(T).all()
+        data, out = geotr.last_outputs(net)[0]
+        assert all(t.is_contiguous() for t in data["neighbors"])  # moved as upstream's .cuda() copy would
+        loss = geotr.gap_loss(net, item["transform"][None], threshold=0.1)
+        expected = checkout.upstream_state(net).loss(out, data)["loss"]
+        assert torch.allclose(loss, expected)
+        loss.backward()
+        if matcher == "imatcher":
+            grads = [p.grad for n, p in net.named_parameters() if n.startswith("imatcher.")]
+            assert grads and all(g is not None and torch.isfinite(g).all() for g in grads)
+
+
+def test_coarse_oracle_uses_gt_superpoints_with_every_module_in_eval(standin_checkout, scenes):
+    bundle, _ = scenes
+    limits = geotr.overrides_from_data("3dmatch", _overrides(), bundle.train)["neighbor_limits"]
+    net = geotr.build_model("3dmatch", **_overrides(limits=limits))
+    geotr.patch(net, "imatcher", preset="3dmatch", **TINY_MATCHER)
+    net.eval()
+    seen = []
+    net.imatcher.register_forward_pre_hook(lambda m, args: seen.append(m.training))
+    item = bundle.test[0]
+    geotr.set_ground_truth(net, item["transform"][None])
+    with torch.no_grad():
+        geotr.estimate(net, [item["src"]], [item["tgt"]], coarse_oracle=True)
+    _, out = geotr.last_outputs(net)[0]
+    assert not any(m.training for m in net.modules())  # restored
+    assert seen and not any(seen)  # the matcher ran in eval: no GT reached it
+    gt = out["gt_node_corr_indices"]
+    got = out["ref_node_corr_knn_points"].shape[0]
+    assert got == min(gt.shape[0], 16)  # the fine stage got the GT superpoint pairs (num_targets = 16)
+
+
+def _args(*extra: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return parser.parse_args(["--adapter", "geotransformer", *extra])
+
+
+def test_command_line_options(standin_checkout):
+    assert parse_upstream_cfg(["a.b=3", "c=x", "d=[1, 2]"]) == {"a.b": 3, "c": "x", "d": [1, 2]}
+    with pytest.raises(ValueError, match="expected KEY=VALUE"):
+        parse_upstream_cfg(["nonsense"])
+    cfg = config_from_args(_args("--quick", "--upstream-src", str(STANDIN), "--upstream-experiment", NAME,
+                                 "--upstream-cfg", "model.num_points_in_patch=10", "--matcher-k", "5"))
+    assert cfg.model_overrides == {"upstream_src": str(STANDIN.resolve()), "upstream_experiment": NAME,
+                                   "upstream_cfg": {"model.num_points_in_patch": 10}}  # fmt: skip
+    assert cfg.matcher_config == {"k": 5}  # the quick size's mini-model widths do not apply; --matcher-k does
+    assert cfg.epochs == 5  # the quick size's schedule does
+    with pytest.raises(ValueError, match="give --upstream-experiment or --upstream-src too"):
+        config_from_args(_args("--upstream-cfg", "a=1"))
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    dcp = parser.parse_args(["--adapter", "dcp", "--upstream-experiment", NAME])
+    with pytest.raises(ValueError, match="adapter 'dcp' has no upstream model"):
+        config_from_args(dcp)
+
+
+@pytest.mark.slow
+def test_compare_on_the_checkout_with_init_and_load_dir(standin_checkout, scenes, tmp_path):
+    from imatcher_core.experiments.compare import compare
+
+    bundle, cache = scenes
+    torch.manual_seed(5)
+    donor = geotr.build_model("3dmatch", **_overrides())
+    snapshot = tmp_path / "geotransformer-standin.pth.tar"  # upstream's snapshot layout
+    torch.save({"epoch": 40, "iteration": 1000, "model": donor.state_dict()}, snapshot)
+    base = TrainConfig(adapter="geotransformer", preset="3dmatch", epochs=1, lr=1e-3, gap_threshold=0.1,
+                       data_options=DataOptions(**TINY_DATA, max_train_pairs=3, max_test_pairs=2),
+                       model_overrides=_overrides(), matcher_config=TINY_MATCHER, cache_dir=str(cache),
+                       init_checkpoint=str(snapshot), progress=False, threads=1)  # fmt: skip
+    with pytest.warns(UserWarning, match=r"loaded \d+ tensor\(s\); \d+ iMatcher weight\(s\) missing"):
+        result = compare(base, out_dir=tmp_path / "cmp", plots=False)
+    table = (tmp_path / "cmp" / "table.md").read_text()
+    assert f"GeoTransformer experiment `{NAME}`" in table and "initialised from" in table
+    record = json.loads((tmp_path / "cmp" / "results.json").read_text())
+    assert record["model"].startswith("GeoTransformer experiment") and record["identical_initial_backbone"]
+    for run in record["runs"]:
+        assert len(run["config"]["model_overrides"]["neighbor_limits"]) == 3
+    saved = json.loads((tmp_path / "cmp" / "train" / "imatcher" / "config.json").read_text())
+    assert saved["config"]["model_overrides"]["neighbor_limits"] == record["runs"][0]["config"]["model_overrides"][
+        "neighbor_limits"]
+    assert set(record["paired"]["iMatcher"]) >= {"fmr", "ir", "ir@250", "rr", "rre", "rte", "ir_gtc"}
+    again = compare(base, out_dir=tmp_path / "again", load_dir=tmp_path / "cmp", plots=False)  # --load-dir
+    assert all(r["source"].endswith("model.pt") for r in again.record["runs"])
+    assert again.results[1].per_pair["ir"] == result.results[1].per_pair["ir"]
