@@ -206,3 +206,13 @@ def test_compare_on_the_checkout_with_init_and_load_dir(standin_checkout, scenes
     again = compare(base, out_dir=tmp_path / "again", load_dir=tmp_path / "cmp", plots=False)  # --load-dir
     assert all(r["source"].endswith("model.pt") for r in again.record["runs"])
     assert again.results[1].per_pair["ir"] == result.results[1].per_pair["ir"]
+
+
+def test_cpu_cuda_shim_gives_contiguous_tensors_as_a_gpu_copy_would():
+    table = torch.arange(12).reshape(3, 4)[:, :2]  # a column slice, as upstream's radius_search returns
+    assert not table.is_contiguous()
+    with geotr.upstream_compat(weights_only_env=False, kdtree_n_jobs=False, cuda_on_cpu=True):
+        moved = table.cuda()
+        assert moved.is_contiguous() and moved.view(-1).tolist() == [0, 1, 4, 5, 8, 9]
+        whole = torch.ones(3)
+        assert whole.cuda() is whole
