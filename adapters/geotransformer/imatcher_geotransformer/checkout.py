@@ -16,8 +16,13 @@ runner trains and evaluates the real model instead of our mini model, through up
 * **Loss**: the experiment's ``loss.py`` ``OverallLoss(cfg)`` (``L_oc + L_m``: the paper's loss for this
   setting), for both arms.
 
-Ours, and documented as such: the pairs come from the runner's data (``--data``), as the data gives them:
-upstream's training-time augmentation (a random rotation of one cloud and 5 mm noise) is not applied.
+* **Augmentation** in training, as the experiment's config asks (``train.use_augmentation``; turn it off with
+  ``--upstream-cfg train.use_augmentation=False``): :func:`augment_pair`, upstream's recipe written here (its
+  dataset classes do it on items we do not use): a random rotation (upstream's ``random_sample_rotation``) of
+  one of the two clouds, uniform noise of width ``train.augmentation_noise``, and, where the config has them
+  (KITTI), a random scale in ``[augmentation_min_scale, augmentation_max_scale]`` and shifts in
+  ``±augmentation_shift``; the GT transform follows. Drawn from numpy's global stream, which the runner seeds.
+
 Without CUDA, upstream's hard-coded ``.cuda()`` calls are no-ops during each forward
 (:func:`~.compat.upstream_compat`). The experiment's ``config.py`` creates its ``output/`` folders in the
 checkout when imported, as it does under upstream's own scripts.
@@ -48,6 +53,7 @@ __all__ = [
     "DEFAULT_EXPERIMENTS",
     "SOURCE_ENV",
     "UpstreamExperiment",
+    "augment_pair",
     "build_upstream_model",
     "calibrate_neighbor_limits",
     "experiment_config",
@@ -306,6 +312,60 @@ def calibrate_neighbor_limits(net_or_experiment: nn.Module | UpstreamExperiment,
     return [int(n) for n in np.asarray(limits).reshape(-1)]
 
 
+def augment_pair(cfg: Any, ref: np.ndarray, src: np.ndarray, transform: np.ndarray,
+                 rotation_sampler: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Upstream's training augmentation of one pair (see the module docstring), with ``ref = src R^T + t`` kept.
+
+    Args:
+        cfg: the experiment's config (``train.augmentation_*``).
+        ref: :math:`(N, 3)` reference points (float32).
+        src: :math:`(M, 3)` source points (float32).
+        transform: :math:`(4, 4)` source -> reference.
+        rotation_sampler: upstream's ``random_sample_rotation(rotation_factor) -> (3, 3)``.
+
+    Returns:
+        The augmented ``(ref, src, transform)``, float32.
+    """
+    train = cfg.train
+    rotation, translation = transform[:3, :3].astype(np.float64), transform[:3, 3].astype(np.float64)
+    ref, src = ref.astype(np.float64), src.astype(np.float64)
+    kitti = hasattr(train, "augmentation_min_scale")
+    noise = float(train.augmentation_noise)
+
+    def jitter(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (a + (np.random.rand(*a.shape) - 0.5) * noise,  # noqa: NPY002 - upstream's stream
+                b + (np.random.rand(*b.shape) - 0.5) * noise)  # noqa: NPY002
+
+    if kitti:  # KITTI's order: noise first
+        ref, src = jitter(ref, src)
+    aug = np.asarray(rotation_sampler(float(train.augmentation_rotation)), dtype=np.float64)
+    if np.random.rand() > 0.5:  # noqa: NPY002 - rotate the reference
+        ref = ref @ aug.T
+        rotation, translation = aug @ rotation, aug @ translation
+    else:  # rotate the source
+        src = src @ aug.T
+        rotation = rotation @ aug.T
+    if not kitti:
+        ref, src = jitter(ref, src)
+    else:
+        lo, hi = float(train.augmentation_min_scale), float(train.augmentation_max_scale)
+        scale = lo + (hi - lo) * np.random.rand()  # noqa: NPY002
+        ref, src, translation = ref * scale, src * scale, translation * scale
+        shift = float(train.augmentation_shift)
+        ref_shift = np.random.uniform(-shift, shift, 3)  # noqa: NPY002
+        src_shift = np.random.uniform(-shift, shift, 3)  # noqa: NPY002
+        ref, src = ref + ref_shift, src + src_shift
+        translation = translation + ref_shift - rotation @ src_shift
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rotation, translation
+    return ref.astype(np.float32), src.astype(np.float32), out.astype(np.float32)
+
+
+def _augments(cfg: Any) -> bool:
+    train = getattr(cfg, "train", None)
+    return bool(getattr(train, "use_augmentation", False)) and hasattr(train, "augmentation_noise")
+
+
 def _to_device(value: Any, device: torch.device) -> Any:
     """Tensors moved to ``device`` and made contiguous, as upstream's ``to_cuda`` copy makes them.
 
@@ -357,7 +417,8 @@ def forward_pair(net: nn.Module, ref: Tensor, src: Tensor, transform: Tensor, *,
         coarse_oracle: (ours, evaluation) the GT superpoint pairs instead of the predicted ones.
 
     Returns:
-        ``(data_dict, output_dict)`` as upstream's trainer sees them.
+        ``(data_dict, output_dict)`` as upstream's trainer sees them; in training the pair is augmented as the
+        experiment's config asks (:func:`augment_pair`) and ``data_dict["transform"]`` is the augmented GT.
 
     Raises:
         RuntimeError: the neighbour limits were never calibrated.
@@ -370,8 +431,12 @@ def forward_pair(net: nn.Module, ref: Tensor, src: Tensor, transform: Tensor, *,
         raise RuntimeError("the upstream model's KPConv neighbour limits are not calibrated: the runner calibrates "
                            "them on the training pairs (calibrate_neighbor_limits) before the first forward")
     stages, voxel, radius = _stages(state.cfg)
-    data_dict = state.experiment.collate([upstream_item(ref, src, transform)], stages, voxel, radius,
-                                         state.neighbor_limits)  # fmt: skip
+    item = upstream_item(ref, src, transform)
+    if root.training and not coarse_oracle and _augments(state.cfg):
+        sampler = importlib.import_module("geotransformer.utils.pointcloud").random_sample_rotation
+        item["ref_points"], item["src_points"], item["transform"] = augment_pair(
+            state.cfg, item["ref_points"], item["src_points"], item["transform"], sampler)
+    data_dict = state.experiment.collate([item], stages, voxel, radius, state.neighbor_limits)
     data_dict = _to_device(data_dict, ref.device)
     with upstream_compat(weights_only_env=False, kdtree_n_jobs=False, cuda_on_cpu=ref.device.type != "cuda"), \
             _coarse_oracle(root, coarse_oracle):  # fmt: skip

@@ -314,11 +314,13 @@ def last_match(net: nn.Module) -> list[tuple[Tensor, Tensor, Tensor]]:
 def inlier_ratio(net: nn.Module, T_gt: Tensor, threshold: float) -> Tensor:
     """:math:`(B,)` share of the last forward's dense correspondences within ``threshold`` under the GT (0 if none)."""
     out = []
+    upstream = upstream_state(net) is not None  # its training pairs are augmented: their own GT is in the data_dict
+    outputs = last_outputs(net)
     for b, (ref, src, _) in enumerate(last_correspondences(net)):
         if ref.shape[0] == 0:
             out.append(torch.zeros((), dtype=torch.float64))
             continue
-        t = T_gt[b].to(src)
+        t = (outputs[b][0]["transform"] if upstream else T_gt[b]).to(src)
         res = (ref - (src @ t[:3, :3].T + t[:3, 3])).norm(dim=-1)
         out.append((res < threshold).double().mean().cpu())
     return torch.stack(out)

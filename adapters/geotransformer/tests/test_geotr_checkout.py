@@ -216,3 +216,76 @@ def test_cpu_cuda_shim_gives_contiguous_tensors_as_a_gpu_copy_would():
         assert moved.is_contiguous() and moved.view(-1).tolist() == [0, 1, 4, 5, 8, 9]
         whole = torch.ones(3)
         assert whole.cuda() is whole
+
+
+@pytest.mark.parametrize("kind", ["3dmatch", "kitti"])
+def test_augmentation_keeps_the_ground_truth(kind, standin_checkout):
+    from types import SimpleNamespace as ns
+
+    import numpy as np
+    from geotransformer.utils.pointcloud import random_sample_rotation
+
+    train = ns(use_augmentation=True, augmentation_noise=0.0, augmentation_rotation=1.0)
+    if kind == "kitti":
+        train.augmentation_min_scale, train.augmentation_max_scale, train.augmentation_shift = 0.8, 1.2, 2.0
+    rng = np.random.default_rng(0)
+    src = rng.normal(size=(50, 3)).astype(np.float32)
+    T = np.eye(4, dtype=np.float32)
+    T[:3, :3] = random_sample_rotation(1.0)
+    T[:3, 3] = [0.3, -1.0, 2.0]
+    ref = src @ T[:3, :3].T + T[:3, 3]
+    for seed in range(4):
+        np.random.seed(seed)  # noqa: NPY002
+        r2, s2, T2 = checkout.augment_pair(ns(train=train), ref, src, T, random_sample_rotation)
+        np.testing.assert_allclose(s2 @ T2[:3, :3].T + T2[:3, 3], r2, atol=1e-4 * (1 + np.abs(r2).max()))
+        assert not np.allclose(r2, ref) or not np.allclose(s2, src)  # something moved
+        np.testing.assert_allclose(T2[:3, :3] @ T2[:3, :3].T, np.eye(3), atol=1e-5)
+    train.augmentation_noise = 0.01
+    np.random.seed(0)  # noqa: NPY002
+    r2, s2, T2 = checkout.augment_pair(ns(train=train), ref, src, T, random_sample_rotation)
+    scale = 1.2 if kind == "kitti" else 1.0
+    residual = np.linalg.norm(s2 @ T2[:3, :3].T + T2[:3, 3] - r2, axis=1)
+    assert 0 < residual.max() <= np.sqrt(3) * 0.01 * scale + 1e-4  # two cubes of width 0.01 at most
+
+
+def test_training_forward_augments_and_evaluation_does_not(standin_checkout, scenes):
+    bundle, _ = scenes
+    limits = geotr.overrides_from_data("3dmatch", _overrides(), bundle.train)["neighbor_limits"]
+    item = bundle.train[0]
+    net = geotr.build_model("3dmatch", **_overrides(limits=limits))
+    geotr.patch(net, "sinkhorn", preset="3dmatch")
+    geotr.set_ground_truth(net, item["transform"][None])
+    geotr.estimate(net, [item["src"]], [item["tgt"]])
+    data, _ = geotr.last_outputs(net)[0]
+    assert not torch.allclose(data["transform"], item["transform"])  # augmented, GT following
+    ir = geotr.inlier_ratio(net, item["transform"][None], 0.1)  # judged against the augmented GT
+    assert ir.shape == (1,)
+    net.eval()
+    with torch.no_grad():
+        geotr.estimate(net, [item["src"]], [item["tgt"]], coarse_oracle=True)
+    data, _ = geotr.last_outputs(net)[0]
+    torch.testing.assert_close(data["transform"], item["transform"])
+    off = geotr.build_model("3dmatch", **_overrides(limits=limits, **{"train.use_augmentation": False}))
+    geotr.patch(off, "sinkhorn", preset="3dmatch")
+    geotr.set_ground_truth(off, item["transform"][None])
+    geotr.estimate(off, [item["src"]], [item["tgt"]])
+    torch.testing.assert_close(geotr.last_outputs(off)[0][0]["transform"], item["transform"])
+
+
+@pytest.mark.slow
+def test_train_calibrates_once_and_resumes(standin_checkout, scenes, tmp_path):
+    from imatcher_core.experiments.loop import train
+
+    _, cache = scenes
+    cfg = TrainConfig(adapter="geotransformer", preset="3dmatch", epochs=2, lr=1e-3, gap_threshold=0.1,
+                      data_options=DataOptions(**TINY_DATA, max_train_pairs=3, max_test_pairs=2),
+                      model_overrides=_overrides(), matcher_config=TINY_MATCHER, cache_dir=str(cache),
+                      progress=False, threads=1, out_dir=str(tmp_path / "run"), stop_after_epochs=1)  # fmt: skip
+    first = train(cfg)
+    assert first.epochs_run == 1
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())["config"]["model_overrides"]
+    assert len(saved["neighbor_limits"]) == 3
+    from dataclasses import replace
+
+    second = train(replace(cfg, resume=True, stop_after_epochs=None))  # the same limits again: the resume is accepted
+    assert second.epochs_run == 1 and second.history[-1]["epoch"] == 2

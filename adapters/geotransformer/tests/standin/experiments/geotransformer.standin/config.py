@@ -4,6 +4,7 @@ from types import SimpleNamespace as _ns
 
 _C = _ns(
     seed=7351,
+    train=_ns(use_augmentation=True, augmentation_noise=0.005, augmentation_rotation=1.0),
     backbone=_ns(num_stages=3, init_voxel_size=0.05, init_radius=0.125, output_dim=16, fine_level=1),
     model=_ns(num_points_in_patch=12, ground_truth_matching_radius=0.1, num_sinkhorn_iterations=20),
     coarse_matching=_ns(num_correspondences=16, num_targets=16),
