@@ -114,3 +114,15 @@ def test_a_given_matcher_counts_as_loaded_and_the_sinkhorn_arm_has_no_guard():
     sink = imatcher_dcp.patch(_upstream(), "sinkhorn")
     sink.load_state_dict(_upstream(seed=1).state_dict())
     _eval(sink)
+
+
+def test_a_checkpoint_of_other_matcher_options_says_how_to_load_it():
+    donor = imatcher_dcp.patch(_upstream(1), "imatcher", feature_dim=32, k=4)  # both project the 16-d features
+    net = imatcher_dcp.patch(_upstream(1), "imatcher", feature_dim=48, k=4)
+    with pytest.raises(ValueError, match=r"other matcher options\. .*patched with the options it was trained with "
+                                         r"\(this model: patch\(\.\.\., .*feature_dim=48"):
+        net.load_state_dict(donor.state_dict())
+    partial = {k: v for k, v in donor.state_dict().items() if "input_proj" not in k}
+    same = imatcher_dcp.patch(_upstream(1), "imatcher", feature_dim=32, k=4)
+    with pytest.raises(ValueError, match=r"neither a checkpoint of the unpatched model.*under imatcher run"):
+        same.load_state_dict(partial)

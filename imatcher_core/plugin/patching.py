@@ -182,9 +182,26 @@ def _tolerant_load_state_dict(
         raise ValueError(
             f"the state_dict has {len(present)} of the {record.tag} adapter's {len(adapter_keys)} weights: missing "
             f"{', '.join(missing[:8])}{', ...' if len(missing) > 8 else ''}; it is neither a checkpoint of the "
-            "unpatched model nor one of a model patched the same way (use a complete checkpoint)"
+            f"unpatched model nor one of a model patched the same way. {_same_options_hint(record)}"
+        )
+    wrong = [f"{k} {tuple(state_dict[k].shape)} vs {tuple(own[k].shape)}" for k in present
+             if hasattr(state_dict[k], "shape") and tuple(state_dict[k].shape) != tuple(own[k].shape)]  # fmt: skip
+    if wrong:
+        raise ValueError(
+            f"the state_dict's {record.tag} adapter weights have other shapes than this model's ({'; '.join(wrong[:3])}"
+            f"{'; ...' if len(wrong) > 3 else ''}): it was trained with other matcher options. "
+            f"{_same_options_hint(record)}"
         )
     return base(state_dict, strict=strict, assign=assign)
+
+
+def _same_options_hint(record: PatchRecord) -> str:
+    """What to do with a checkpoint trained under another patch (the error's second sentence)."""
+    given = {k: v for k, v in record.options.items() if not isinstance(v, nn.Module)}
+    return (f"A checkpoint trained with the iMatcher loads into a model patched with the options it was trained "
+            f"with (this model: patch(..., {', '.join(f'{k}={v!r}' for k, v in given.items())}); under imatcher run, "
+            f"the same --adapter and -o options); for the plain upstream weights, drop the adapter's keys "
+            f"({', '.join(p + '*' for p in record.root_prefixes)}) from the checkpoint.")
 
 
 def apply_patch(
