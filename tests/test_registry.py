@@ -201,3 +201,17 @@ def test_runner_names_adapter_modules_only_in_the_registry():
         code = "\n".join(line.split("#", 1)[0] for line in path.read_text().splitlines())
         offenders += [f"{path.name}: {name}" for name in (*ADAPTER_MODULES, '"learning3d') if name in code]
     assert not offenders
+
+
+def test_a_size_preset_can_differ_per_paper_preset():
+    from imatcher_core.experiments.train_args import size_for_preset
+
+    settings = {"train": {"epochs": 5, "model_overrides": {"voxel_size": 0.05, "hidden_dim": 32}},
+                "data": {"scene_point_limit": 2000},
+                "presets": {"kitti": {"train": {"model_overrides": {"voxel_size": 0.3}, "gap_threshold": 0.6},
+                                      "data": {"scene_point_limit": 4000}}}}  # fmt: skip
+    kitti = size_for_preset(settings, "kitti")
+    assert kitti == {"train": {"epochs": 5, "model_overrides": {"voxel_size": 0.3, "hidden_dim": 32},
+                               "gap_threshold": 0.6}, "data": {"scene_point_limit": 4000}}  # fmt: skip
+    assert size_for_preset(settings, "3dmatch") == {"train": settings["train"], "data": settings["data"]}
+    assert settings["train"]["model_overrides"]["voxel_size"] == 0.05  # not changed in place

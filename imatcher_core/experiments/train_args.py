@@ -21,7 +21,8 @@ from .datasets import DataOptions
 from .distributed import cleanup_distributed
 from .loop import train
 
-__all__ = ["add_arguments", "add_data_arguments", "add_model_arguments", "config_from_args", "run", "size_of"]
+__all__ = ["add_arguments", "add_data_arguments", "add_model_arguments", "config_from_args", "run", "size_for_preset",
+           "size_of"]
 
 _POS = int_at_least(1)  # a positive count
 
@@ -160,6 +161,9 @@ def config_from_args(
         raise ValueError(f"size preset {size!r} has no settings for adapter {args.adapter!r}; "
                          f"it has {sorted(sizes[size])}")  # fmt: skip
     quick = sizes[size][args.adapter] if size else {"train": {}, "data": {}}
+    if size:
+        preset = args.preset or next(iter(load_adapter(args.adapter).PRESETS))
+        quick = size_for_preset(quick, preset)
     opts = DataOptions(**quick["data"])
     for attr, key in (("num_src", "num_src"), ("num_tgt", "num_tgt"), ("mvp_points", "mvp_points"),
                       ("train_split", "train_split"), ("test_split", "test_split"),
@@ -222,6 +226,24 @@ def config_from_args(
         threads=args.threads,
         **t,
     )
+
+
+def size_for_preset(settings: dict, preset: str) -> dict:
+    """An adapter's size settings for one of its presets: ``settings["presets"][preset]`` merged over the rest.
+
+    A size preset may differ per paper preset (GeoTransformer's ``quick`` on KITTI-scale scenes needs other voxel
+    sizes than on 3DMatch-scale rooms): its optional ``"presets"`` entry maps a preset name to ``{"train": ...,
+    "data": ...}`` overrides, merged key by key (the ``model_overrides`` and ``matcher_config`` dicts too).
+    """
+    out = {"train": copy.deepcopy(settings.get("train", {})), "data": dict(settings.get("data", {}))}
+    overlay = settings.get("presets", {}).get(preset, {})
+    for key, value in overlay.get("train", {}).items():
+        if isinstance(value, dict) and isinstance(out["train"].get(key), dict):
+            out["train"][key] = {**out["train"][key], **value}
+        else:
+            out["train"][key] = copy.deepcopy(value)
+    out["data"].update(overlay.get("data", {}))
+    return out
 
 
 def _matcher_keys_given(args: argparse.Namespace) -> set[str]:
