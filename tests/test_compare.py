@@ -49,7 +49,8 @@ def test_data_specs():
     assert parse_data_spec(None) == ("synthetic-tudl", None)
     assert parse_data_spec("tudl:/data/tudl") == ("tudl", "/data/tudl")
     assert parse_data_spec("mvp:/x/MVP_Test_RG.h5") == ("mvp", "/x/MVP_Test_RG.h5")
-    for bad in ("scannet:/x", "tudl", "tudl:", "kitti:", "synthetic-tudl:/x", "synthetic-3dmatch:/x"):
+    for bad in ("scannet:/x", "tudl", "tudl:", "kitti:", "synthetic-tudl:/x", "synthetic-3dmatch:/x",
+                "synthetic-kitti:/x"):
         with pytest.raises(ValueError):
             parse_data_spec(bad)
 

@@ -4,7 +4,8 @@ Public API:
     * :class:`TUDLPairs`, :class:`MVPRGPairs`, :class:`ThreeDMatchPairs`, :class:`KittiPairs`: torch datasets
       yielding ``{"src", "tgt", "transform", ...}`` dicts with ``apply_transform(transform, src) ~ tgt``.
     * :func:`write_synthetic_tudl`, :func:`write_synthetic_mvp`, :func:`write_synthetic_3dmatch` (procedural
-      indoor scenes in GeoTransformer's 3DMatch layout): built-in data in the same formats.
+      indoor scenes in GeoTransformer's 3DMatch layout), :func:`write_synthetic_kitti` (procedural streets
+      scanned by a LiDAR, in its KITTI odometry layout): built-in data in the same formats.
     * :func:`read_gt_log`, :func:`read_gt_info`: the 3DMatch benchmark's ground truth.
     * :func:`read_ply`, :func:`write_ply`; :func:`farthest_point_sampling`, :func:`random_indices`;
       :func:`procedural_mesh`; :func:`render_depth`, :func:`render_scene` and sensor effects.
@@ -37,6 +38,7 @@ from .render import (
 )
 from .sampling import farthest_point_sampling, random_indices
 from .scenes import write_synthetic_3dmatch
+from .streets import write_synthetic_kitti
 from .synthetic import visible_points, write_synthetic_mvp, write_synthetic_tudl
 from .threedmatch import ThreeDMatchPairs, read_gt_info, read_gt_log
 from .tudl import TUDLPairs, estimate_normals, read_depth_png, read_json, read_mask_png
@@ -75,6 +77,7 @@ __all__ = [
     "visible_points",
     "write_ply",
     "write_synthetic_3dmatch",
+    "write_synthetic_kitti",
     "write_synthetic_mvp",
     "write_synthetic_tudl",
 ]

@@ -48,7 +48,7 @@ class TrainConfig:
     preset: str = "tudl"  # the adapter's PRESETS key (paper table row; LoGDesc: "mvp")
     init_checkpoint: str | None = None  # backbone weights loaded (strict=False) before training starts
     data: str | None = None  # tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp | 3dmatch:PATH | kitti:PATH |
-    # synthetic-3dmatch (None: the preset's built-in set, AdapterPreset.data)
+    # synthetic-3dmatch | synthetic-kitti (None: the preset's built-in set, AdapterPreset.data)
     data_options: DataOptions = field(default_factory=DataOptions)
     epochs: int | None = None  # preset: TUD-L DCP 20, RPMNet 30
     batch_size: int | None = None  # per process; preset: 16
@@ -241,7 +241,7 @@ def data_spec_for(cfg: TrainConfig) -> str:
     """``cfg.data``, or when it is None the built-in set of the adapter preset's benchmark (``AdapterPreset.data``).
 
     LoGDesc's MVP-RG preset trains on ``synthetic-mvp`` then, not on TUD-L-style data with MVP-RG's radius;
-    GeoTransformer's on ``synthetic-3dmatch``.
+    GeoTransformer's on ``synthetic-3dmatch`` (its ``kitti`` preset on ``synthetic-kitti``).
     """
     if cfg.data is not None:
         return cfg.data

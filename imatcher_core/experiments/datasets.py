@@ -17,10 +17,10 @@ Specs:
   which the next generation into that cache removes (:func:`remove_stale_generations`: folders
   whose lock nobody holds, or, without a lock file, untouched for an hour). Nothing is ever written
   into a user's data folder.
-* ``synthetic-3dmatch`` / ``3dmatch:PATH`` / ``kitti:PATH`` — scene-level fragment pairs in
-  GeoTransformer's layouts (the GeoTransformer adapter's data; ``synthetic-3dmatch`` is generated into the
-  cache like the other synthetic sets), see :mod:`.scene_data`; ``DataBundle.kind`` ``"3dmatch"`` /
-  ``"kitti"``. Clouds keep their sizes: batch them one pair at a time.
+* ``synthetic-3dmatch`` / ``3dmatch:PATH`` / ``synthetic-kitti`` / ``kitti:PATH`` — scene-level pairs in
+  GeoTransformer's layouts (the GeoTransformer adapter's data; ``synthetic-3dmatch`` and ``synthetic-kitti``
+  are generated into the cache like the other synthetic sets), see :mod:`.scene_data`; ``DataBundle.kind``
+  ``"3dmatch"`` / ``"kitti"``. Clouds keep their sizes: batch them one pair at a time.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ __all__ = [
 ]
 
 SYNTHETIC_VERSION = 1  # bump when the generators' output changes, to invalidate old caches
-KINDS = ("tudl", "mvp", "synthetic-tudl", "synthetic-mvp", "3dmatch", "kitti", "synthetic-3dmatch")
+KINDS = ("tudl", "mvp", "synthetic-tudl", "synthetic-mvp", "3dmatch", "kitti", "synthetic-3dmatch", "synthetic-kitti")
 
 
 @dataclass
@@ -87,11 +87,12 @@ class DataOptions:
     # training data: the last ``val_fraction`` of each object's training instances, held out of training)
     eval_split: str = "test"
     val_fraction: float = 0.2
-    # scene-level data (synthetic-3dmatch, 3dmatch:PATH, kitti:PATH; see .scene_data)
+    # scene-level data (synthetic-3dmatch, synthetic-kitti, 3dmatch:PATH, kitti:PATH; see .scene_data)
     scene_point_limit: int | None = None  # at most this many points per cloud (GeoTransformer's point_limit)
     scene_test_subset: str = "3DMatch"  # 3dmatch test subset: "3DMatch" or "3DLoMatch"
-    synth_scene_rooms: tuple[int, int, int] = (3, 1, 2)  # synthetic-3dmatch: train / val / test rooms
-    synth_scene_fragments: int = 8  # synthetic-3dmatch: fragments scanned per room
+    # synthetic-3dmatch: train / val / test rooms; synthetic-kitti: train / val / test sequences (<= 6 / 2 / 3)
+    synth_scene_rooms: tuple[int, int, int] = (3, 1, 2)
+    synth_scene_fragments: int = 8  # synthetic-3dmatch: fragments scanned per room; synthetic-kitti: scans per sequence
     extra: dict[str, Any] = field(default_factory=dict)  # reserved
 
     def to_dict(self) -> dict[str, Any]:
@@ -134,7 +135,7 @@ def parse_data_spec(spec: str | None) -> tuple[str, str | None]:
     kind, sep, path = spec.partition(":")
     if kind not in KINDS:
         raise ValueError(f"unknown data spec {spec!r}; use one of tudl:PATH, mvp:PATH, synthetic-tudl, synthetic-mvp, "
-                         "3dmatch:PATH, kitti:PATH, synthetic-3dmatch")
+                         "3dmatch:PATH, kitti:PATH, synthetic-3dmatch, synthetic-kitti")
     if kind.startswith("synthetic"):
         if sep:
             raise ValueError(f"{kind} takes no path (got {spec!r}); use --cache-dir to choose where it is written")
@@ -445,8 +446,8 @@ def resolve_data(
     """Build the train and test datasets named by ``spec`` (see the module docstring).
 
     Args:
-        spec: ``tudl:PATH``, ``mvp:PATH``, ``synthetic-tudl``, ``synthetic-mvp`` or ``None``
-            (synthetic TUD-L).
+        spec: ``tudl:PATH``, ``mvp:PATH``, ``synthetic-tudl``, ``synthetic-mvp``, ``3dmatch:PATH``, ``kitti:PATH``,
+            ``synthetic-3dmatch``, ``synthetic-kitti`` or ``None`` (synthetic TUD-L).
         opts: sampling options.
         seed: sampling seed of the training set (the test sampling uses a fixed seed so that every
             run evaluates the very same pairs).

@@ -45,10 +45,10 @@ full clouds) and ``rmse_points(net)``: the points MVP-RG's L_RMSE averages over 
 (``preset="3dmatch"`` / ``"kitti"``: its mini model, :mod:`imatcher_geotransformer.training`).
 
 Each ``AdapterPreset.data`` names the built-in set used without ``--data`` (GeoTransformer's presets:
-``synthetic-3dmatch``; :func:`.config.data_spec_for`). Scene-level data (``DataBundle.kind`` ``"3dmatch"`` /
-``"kitti"``) is evaluated by :mod:`.scene_eval`, which needs ``last_correspondences(net)`` (and reads an optional
-``SCENE_ORACLE_COARSE``). Optionally ``RUN_COMPAT``: a context-manager factory ``imatcher run`` wraps the
-upstream script in (GeoTransformer's compatibility shims).
+``synthetic-3dmatch`` and ``synthetic-kitti``; :func:`.config.data_spec_for`). Scene-level data
+(``DataBundle.kind`` ``"3dmatch"`` / ``"kitti"``) is evaluated by :mod:`.scene_eval`, which needs
+``last_correspondences(net)`` (and reads an optional ``SCENE_ORACLE_COARSE``). Optionally ``RUN_COMPAT``: a
+context-manager factory ``imatcher run`` wraps the upstream script in (GeoTransformer's compatibility shims).
 
 Adapters without the trainer protocol are still found by :func:`get_adapter` and listed by
 :func:`adapter_names`.

@@ -1,8 +1,12 @@
-"""The scene-level data specs of the runner: ``synthetic-3dmatch``, ``3dmatch:PATH`` and ``kitti:PATH``.
+"""The runner's scene-level data specs: ``synthetic-3dmatch``, ``synthetic-kitti``, ``3dmatch:PATH``, ``kitti:PATH``.
 
 * ``synthetic-3dmatch``: procedural indoor fragments (:func:`imatcher_core.data.write_synthetic_3dmatch`) in
   the exact 3DMatch layout, generated once into the cache (``DataOptions.synth_scene_rooms``: train / val /
   test rooms, ``synth_scene_fragments`` per room, ``data_seed``).
+* ``synthetic-kitti``: procedural streets scanned by a LiDAR (:func:`imatcher_core.data.write_synthetic_kitti`)
+  in the exact KITTI odometry layout, generated once into the cache (here ``DataOptions.synth_scene_rooms`` are
+  the train / val / test sequences, at most 6 / 2 / 3, and ``synth_scene_fragments`` the scans per sequence);
+  read as ``kitti:PATH`` is.
 * ``3dmatch:PATH``: GeoTransformer's ``data/3DMatch`` folder (:class:`~imatcher_core.data.ThreeDMatchPairs`):
   training on ``train``, testing on ``DataOptions.scene_test_subset`` (``3DMatch`` or ``3DLoMatch``), the
   validation split (``eval_split="val"``) on ``val``.
@@ -28,7 +32,7 @@ from torch.utils.data import Dataset
 __all__ = ["SCENE_KINDS", "WithInformation", "scene_datasets"]
 
 #: The data-spec kinds read here, and the ``DataBundle.kind`` (protocol of the metrics) of each.
-SCENE_KINDS = {"synthetic-3dmatch": "3dmatch", "3dmatch": "3dmatch", "kitti": "kitti"}
+SCENE_KINDS = {"synthetic-3dmatch": "3dmatch", "synthetic-kitti": "kitti", "3dmatch": "3dmatch", "kitti": "kitti"}
 
 
 class WithInformation(Dataset):
@@ -60,14 +64,21 @@ class WithInformation(Dataset):
         return item
 
 
-def _synthetic_root(opts: Any, cache: Path, generate: Callable[..., Path]) -> Path:
-    from ..data import write_synthetic_3dmatch
+def _synthetic_root(kind: str, opts: Any, cache: Path, generate: Callable[..., Path]) -> Path:
+    """The folder of a built-in scene set (``synthetic-3dmatch`` or ``synthetic-kitti``), generated when missing."""
+    from ..data import write_synthetic_3dmatch, write_synthetic_kitti
 
-    rooms = [int(r) for r in opts.synth_scene_rooms]
-    params = {"rooms": rooms, "fragments": int(opts.synth_scene_fragments), "seed": int(opts.data_seed)}
-    return generate(cache, "synthetic-3dmatch", params, lambda out: write_synthetic_3dmatch(
-        out, num_train_rooms=rooms[0], num_val_rooms=rooms[1], num_test_rooms=rooms[2],
-        fragments_per_room=int(opts.synth_scene_fragments), seed=int(opts.data_seed)))
+    counts = [int(r) for r in opts.synth_scene_rooms]
+    frames, seed = int(opts.synth_scene_fragments), int(opts.data_seed)
+    if kind == "synthetic-kitti":
+        params = {"sequences": counts, "frames": frames, "seed": seed}
+        return generate(cache, kind, params, lambda out: write_synthetic_kitti(
+            out, num_train_sequences=counts[0], num_val_sequences=counts[1], num_test_sequences=counts[2],
+            frames_per_sequence=frames, seed=seed))
+    params = {"rooms": counts, "fragments": frames, "seed": seed}
+    return generate(cache, kind, params, lambda out: write_synthetic_3dmatch(
+        out, num_train_rooms=counts[0], num_val_rooms=counts[1], num_test_rooms=counts[2],
+        fragments_per_room=frames, seed=seed))
 
 
 def scene_datasets(kind: str, path: str | None, opts: Any, seed: int, test_seed: int, cache: Path,
@@ -76,11 +87,11 @@ def scene_datasets(kind: str, path: str | None, opts: Any, seed: int, test_seed:
 
     Args:
         kind: a key of :data:`SCENE_KINDS`.
-        path: the dataset folder (``3dmatch`` / ``kitti``).
+        path: the dataset folder (``3dmatch`` / ``kitti``; None for the synthetic kinds).
         opts: the :class:`~.datasets.DataOptions`.
         seed: the training sampling seed.
         test_seed: the fixed test sampling seed.
-        cache: where ``synthetic-3dmatch`` is generated.
+        cache: where ``synthetic-3dmatch`` / ``synthetic-kitti`` are generated.
         generate: ``generate(cache, name, params, writer) -> folder``, the cache's generator
             (:func:`.datasets._generate_cached`: temporary folder, rename, locks).
 
@@ -90,13 +101,15 @@ def scene_datasets(kind: str, path: str | None, opts: Any, seed: int, test_seed:
     from ..data import KittiPairs, ThreeDMatchPairs
 
     limit = opts.scene_point_limit
-    if kind == "kitti":
+    if kind.startswith("synthetic"):
+        root = _synthetic_root(kind, opts, cache, generate)
+    else:
         root = Path(path).expanduser()  # type: ignore[arg-type]
+    if SCENE_KINDS[kind] == "kitti":
         test_subset = "val" if opts.eval_split == "val" else "test"
         train = KittiPairs(root, "train", point_limit=limit, train=True, seed=seed)
         test: Dataset = KittiPairs(root, test_subset, point_limit=limit, seed=test_seed)
     else:
-        root = _synthetic_root(opts, cache, generate) if kind == "synthetic-3dmatch" else Path(path).expanduser()  # type: ignore[arg-type]
         test_subset = "val" if opts.eval_split == "val" else opts.scene_test_subset
         train = ThreeDMatchPairs(root, "train", point_limit=limit, train=True, seed=seed)
         test = WithInformation(ThreeDMatchPairs(root, test_subset, point_limit=limit, seed=test_seed))

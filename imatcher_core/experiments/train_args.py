@@ -31,8 +31,8 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("data")
     g.add_argument("--data", default=None,
                    help="tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp | 3dmatch:PATH | kitti:PATH | "
-                   "synthetic-3dmatch (default: the adapter's built-in set: synthetic-tudl; LoGDesc synthetic-mvp; "
-                   "GeoTransformer synthetic-3dmatch)")
+                   "synthetic-3dmatch | synthetic-kitti (default: the adapter's built-in set: synthetic-tudl; LoGDesc "
+                   "synthetic-mvp; GeoTransformer synthetic-3dmatch, with --preset kitti synthetic-kitti)")
     g.add_argument("--cache-dir", default=None, help="where synthetic sets are generated (default ~/.cache/imatcher)")
     g.add_argument("--num-src", type=_POS, default=None, help="source points per pair (TUD-L default 512)")
     g.add_argument("--num-tgt", type=_POS, default=None, help="target points per pair (TUD-L default 1024)")
@@ -49,8 +49,8 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--val-fraction", type=float_in(0.0, 1.0, high_open=True), default=None,
                    help="share of each object's training instances held out by --eval-split val (default 0.2)")
     g.add_argument("--scene-point-limit", type=_POS, default=None,
-                   help="3dmatch / kitti / synthetic-3dmatch: at most this many points per cloud (GeoTransformer's "
-                   "point_limit; default: all, --quick 2000)")
+                   help="3dmatch / kitti / synthetic-3dmatch / synthetic-kitti: at most this many points per cloud "
+                   "(GeoTransformer's point_limit; default: all, --quick 2000)")
     g.add_argument("--scene-test-subset", choices=("3DMatch", "3DLoMatch"), default=None,
                    help="3dmatch:PATH / synthetic-3dmatch test benchmark (default 3DMatch)")
     g.add_argument("--synthetic-models", default=None,

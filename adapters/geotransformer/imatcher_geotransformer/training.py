@@ -80,7 +80,7 @@ PRESETS: dict[str, AdapterPreset] = {
                              data="synthetic-3dmatch"),
     "kitti": AdapterPreset(name="kitti", matcher=IMatcherConfig.preset("kitti"), epochs=40, batch_size=1,
                            lr=1e-4, weight_decay=1e-6, loss="oc+m", match_threshold=0.6, emb_dims=256,
-                           data="synthetic-3dmatch"),
+                           data="synthetic-kitti"),
 }
 
 

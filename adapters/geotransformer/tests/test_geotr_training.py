@@ -56,8 +56,10 @@ def test_trainer_protocol_and_default_data():
     assert registry.is_trainable(geotr)
     assert "geotransformer" in registry.trainable_adapters()
     assert data_spec_for(TrainConfig(adapter="geotransformer")) == "synthetic-3dmatch"
+    assert data_spec_for(TrainConfig(adapter="geotransformer", preset="kitti")) == "synthetic-kitti"
     assert data_spec_for(TrainConfig(adapter="dcp")) == "synthetic-tudl"
     assert parse_data_spec("synthetic-3dmatch") == ("synthetic-3dmatch", None)
+    assert parse_data_spec("synthetic-kitti") == ("synthetic-kitti", None)
     assert parse_data_spec("3dmatch:/x") == ("3dmatch", "/x")
     assert parse_data_spec("kitti:/y") == ("kitti", "/y")
 

@@ -1,0 +1,506 @@
+"""Procedural streets scanned by a rotating LiDAR, written in GeoTransformer's KITTI odometry layout.
+
+A street is the inside of a long box (a :class:`~.scenes.Room` along x: the ground, its long walls the far
+facades behind the buildings, its ends and its 40 m ceiling out of the LiDAR's reach) furnished with
+:class:`~.scenes.SceneBox` and :class:`~.scenes.SceneCylinder` solids: a road between raised sidewalks,
+building blocks along both sides (boxes of varied length, depth and height with gaps between them, some with
+a shop awning, some gaps closed by a wall or fence), cars parked along both kerbs (a body and a cabin, or a
+van), lamp posts and trees (a trunk and a crown) on the sidewalks.
+
+A vehicle drives along the right-hand lane (swaying gently, small yaw, pitch and roll), one scan every
+``frame_step`` metres. A scan is what a velodyne-like LiDAR (:class:`StreetLidar`: by default 32 beams over
+-24.8 to +2 degrees of elevation, 360 azimuth steps, mounted 1.73 m above the ground) sees: every ray cast
+analytically (:func:`~.scenes.ray_cast`), Gaussian noise added along the ray, returns nearer than
+``min_range`` or beyond ``max_range`` dropped, the points expressed in the sensor's frame (KITTI's velodyne
+frame: x forward, y left, z up) and voxel-downsampled at 0.3 m (GeoTransformer's KITTI voxel size).
+
+Pairs follow GeoTransformer's KITTI metadata: two scans of one sequence whose positions are at least
+``min_pair_distance`` (10 m) apart, here also at most ``max_pair_distance`` (20 m) so that they overlap; the
+transform maps the later scan (``pcd1``, the source) onto the earlier (``pcd0``, the reference):
+``inv(pose0) @ pose1``. Sequence ids follow upstream's splits (:data:`~.kitti.KITTI_SPLITS`: train 00-05,
+val 06-07, test 08-10), so :class:`~imatcher_core.data.KittiPairs` and upstream's ``KittiPairDataset`` read
+the set as they read the real one.
+
+Determinism: as in :mod:`.scenes`, every random draw is a float64 draw of a :class:`numpy.random.Generator`
+seeded from ``(seed, sequence id)``, array arithmetic is element-wise (no BLAS), small matrix products are
+Python float sums in a fixed order and trigonometry is on scalars only, so the files have the same bytes on
+every machine with the same numpy.
+"""
+
+from __future__ import annotations
+
+import math
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .kitti import KITTI_SPLITS
+from .scene_io import voxel_downsample
+from .scenes import Room, SceneBox, SceneCylinder, _matmul, _rigid_inverse, _rotate, ray_cast
+
+__all__ = [
+    "KITTI_VOXEL_SIZE",
+    "STREET_HEIGHT",
+    "Street",
+    "StreetLidar",
+    "drive",
+    "lidar_pose",
+    "pair_frames",
+    "procedural_street",
+    "scan_lidar",
+    "write_synthetic_kitti",
+]
+
+KITTI_VOXEL_SIZE = 0.3
+"""GeoTransformer's KITTI voxel size (``backbone.init_voxel_size``), metres."""
+
+STREET_HEIGHT = 40.0
+"""Height of the street's box, metres: its ceiling is far beyond the upward beams' reach."""
+
+
+@dataclass(frozen=True)
+class StreetLidar:
+    """A rotating multi-beam LiDAR (velodyne-like; frame: x forward, y left, z up).
+
+    Attributes:
+        beams: laser beams, evenly spaced in elevation (>= 2).
+        elevation_min_deg: the lowest beam's elevation, degrees.
+        elevation_max_deg: the highest beam's elevation, degrees.
+        azimuth_steps: firings per revolution (>= 1).
+        height: mounting height above the ground, metres.
+        min_range: nearest valid return, metres.
+        max_range: farthest valid return, metres.
+    """
+
+    beams: int = 32
+    elevation_min_deg: float = -24.8
+    elevation_max_deg: float = 2.0
+    azimuth_steps: int = 360
+    height: float = 1.73
+    min_range: float = 2.5
+    max_range: float = 80.0
+
+    def directions(self, azimuth_offset: float = 0.0) -> np.ndarray:
+        """Unit ray directions in the sensor frame, :math:`(B A, 3)` float64 (beam-major).
+
+        Args:
+            azimuth_offset: azimuth of the first firing, radians.
+
+        Returns:
+            :math:`(B A, 3)` directions, ``B`` beams by ``A`` azimuth steps.
+        """
+        step = (self.elevation_max_deg - self.elevation_min_deg) / (self.beams - 1)
+        elev = [math.radians(self.elevation_min_deg + b * step) for b in range(self.beams)]
+        azim = [azimuth_offset + 2.0 * math.pi * k / self.azimuth_steps for k in range(self.azimuth_steps)]
+        ce = np.repeat(np.array([math.cos(e) for e in elev]), self.azimuth_steps)
+        se = np.repeat(np.array([math.sin(e) for e in elev]), self.azimuth_steps)
+        ca = np.tile(np.array([math.cos(a) for a in azim]), self.beams)
+        sa = np.tile(np.array([math.sin(a) for a in azim]), self.beams)
+        return np.stack([ce * ca, ce * sa, se], axis=1)
+
+
+@dataclass
+class Street:
+    """A procedural street: its solids and the layout a drive needs.
+
+    Attributes:
+        room: the street's box (x along the street) and its solids.
+        centre: y of the road's centre line, metres.
+        road_half: half the road's width (kerb to kerb), metres.
+    """
+
+    room: Room
+    centre: float
+    road_half: float
+
+
+# --- the street -----------------------------------------------------------------------------------------
+
+
+def _box(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float, yaw: float = 0.0) -> SceneBox:
+    """The box spanning ``[x0, x1] x [y0, y1] x [z0, z1]`` (corners in any order), turned by ``yaw``."""
+    return SceneBox(((x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2), (abs(x1 - x0) / 2, abs(y1 - y0) / 2,
+                    abs(z1 - z0) / 2), yaw)  # fmt: skip
+
+
+def _buildings(rng: np.random.Generator, length: float, front: float, back: float) -> list[SceneBox]:
+    """The blocks of one side: facades at ``y = front`` (plus a setback), reaching at most to ``y = back``.
+
+    Blocks are 8-30 m long, 4-14 m deep and 5-25 m high; gaps of 0.5-2 m (30 %) or 3-15 m between them, a
+    wide gap closed by a wall or fence (1-2.5 m high) 40 % of the time; 30 % of the blocks have an awning
+    over the sidewalk.
+    """
+    side = 1.0 if back > front else -1.0
+    boxes = []
+    x = float(rng.uniform(0.0, 10.0))
+    while x < length:
+        size, setback = float(rng.uniform(8.0, 30.0)), float(rng.uniform(0.0, 2.0))
+        depth = min(float(rng.uniform(4.0, 14.0)), abs(back - front) - setback)
+        height = float(rng.uniform(5.0, 25.0))
+        face = front + side * setback
+        x1 = min(x + size, length)
+        boxes.append(_box(x, x1, face, face + side * depth, 0.0, height))
+        if rng.uniform() < 0.3 and x1 - x > 3.0:  # an awning over the sidewalk
+            reach, z = float(rng.uniform(0.6, 1.2)), float(rng.uniform(2.6, 3.2))
+            boxes.append(_box(x + 1.0, x1 - 1.0, face, face - side * (setback + reach), z, z + 0.25))
+        gap = float(rng.uniform(0.5, 2.0)) if rng.uniform() < 0.3 else float(rng.uniform(3.0, 15.0))
+        if gap >= 3.0 and rng.uniform() < 0.4:  # a wall or fence across the gap
+            boxes.append(_box(x1, x1 + gap, front, front + side * 0.2, 0.0, float(rng.uniform(1.0, 2.5))))
+        x = x1 + gap
+    return boxes
+
+
+def _parked_cars(rng: np.random.Generator, length: float, kerb: float, side: float) -> list[SceneBox]:
+    """Cars parked along the kerb at ``y = kerb`` (the road on the ``-side`` of it): about half the spaces taken.
+
+    A car is a body (3.8-4.8 m long, 0.3-1.0 m above the ground) and a cabin above it (up to 1.6 m); one
+    in six is a van (one box from 0.3 m up to 2.1-2.5 m). Yaw within 3 degrees of the street's.
+    """
+    boxes = []
+    x = float(rng.uniform(0.0, 8.0))
+    while x < length:
+        if rng.uniform() < 0.5:
+            x += float(rng.uniform(4.0, 12.0))
+            continue
+        half_len = float(rng.uniform(1.9, 2.4))
+        y = kerb - side * (0.3 + 0.9)
+        yaw = math.radians(float(rng.uniform(-3.0, 3.0)))
+        if rng.uniform() < 1.0 / 6.0:
+            hz = float(rng.uniform(0.9, 1.1))
+            boxes.append(SceneBox((x + half_len, y, 0.3 + hz), (half_len + 0.3, 0.95, hz), yaw))
+        else:
+            boxes.append(SceneBox((x + half_len, y, 0.65), (half_len, 0.9, 0.35), yaw))
+            shift = float(rng.uniform(-0.4, 0.1))
+            c, s = math.cos(yaw), math.sin(yaw)
+            boxes.append(SceneBox((x + half_len + c * shift, y + s * shift, 1.3), (1.1, 0.8, 0.3), yaw))
+        x += 2.0 * half_len + float(rng.uniform(0.5, 2.0))
+    return boxes
+
+
+def _posts_and_trees(rng: np.random.Generator, length: float, kerb: float, side: float,
+                     sidewalk: float) -> list[SceneCylinder]:  # fmt: skip
+    """Lamp posts (every 15-35 m, 0.5 m behind the kerb) and, on 60 % of the sides, trees (every 8-20 m).
+
+    A post is 5-9 m high, 8-15 cm in radius; a tree a trunk (15-30 cm, 2.5-4 m) and a crown (a cylinder
+    of radius 1.2-2.5 m, 2-4 m tall) on top.
+    """
+    cyls = []
+    x = float(rng.uniform(0.0, 20.0))
+    while x < length:
+        cyls.append(SceneCylinder(x, kerb + side * 0.5, float(rng.uniform(0.08, 0.15)), 0.0, float(rng.uniform(5, 9))))
+        x += float(rng.uniform(15.0, 35.0))
+    if rng.uniform() < 0.6:
+        x = float(rng.uniform(0.0, 10.0))
+        while x < length:
+            y = kerb + side * float(rng.uniform(1.0, max(sidewalk - 0.8, 1.0)))
+            top = float(rng.uniform(2.5, 4.0))
+            cyls.append(SceneCylinder(x, y, float(rng.uniform(0.15, 0.3)), 0.0, top))
+            cyls.append(SceneCylinder(x, y, float(rng.uniform(1.2, 2.5)), top - 0.3, top + float(rng.uniform(2, 4))))
+            x += float(rng.uniform(8.0, 20.0))
+    return cyls
+
+
+def procedural_street(rng: np.random.Generator, length: float) -> Street:
+    """A furnished street drawn from ``rng`` (float64 draws only).
+
+    The box is ``length`` long, 40-60 m wide and :data:`STREET_HEIGHT` high; the road 12-16 m wide, centred,
+    with 2.5-4 m sidewalks (15 cm high) up to the box's long walls; buildings behind the sidewalks, cars
+    parked in the road's outer 2 m, posts and trees on the sidewalks. The road's inner 7.4 m or more (between
+    the parked cars) is kept free, so a LiDAR driven there is never inside a solid.
+
+    Args:
+        rng: the generator.
+        length: the street's length along x, metres.
+
+    Returns:
+        The street.
+    """
+    width = float(rng.uniform(40.0, 60.0))
+    centre, road_half, sidewalk = width / 2, float(rng.uniform(6.0, 8.0)), float(rng.uniform(2.5, 4.0))
+    room = Room((length, width, STREET_HEIGHT))
+    for side in (-1.0, 1.0):
+        kerb = centre + side * road_half
+        wall = 0.0 if side < 0 else width
+        room.boxes.append(_box(0.0, length, kerb, wall, 0.0, 0.15))  # the sidewalk (and the ground behind)
+        room.boxes += _buildings(rng, length, kerb + side * sidewalk, wall - side * 0.5)
+        room.boxes += _parked_cars(rng, length, kerb, side)
+        room.cylinders += _posts_and_trees(rng, length, kerb, side, sidewalk)
+    return Street(room, centre, road_half)
+
+
+# --- driving and scanning -------------------------------------------------------------------------------
+
+
+def lidar_pose(x: float, y: float, z: float, yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+    """Sensor-to-world :math:`(4, 4)` of a LiDAR at ``(x, y, z)``: ``Rz(yaw) Ry(pitch) Rx(roll)`` (radians).
+
+    Args:
+        x: position x, metres.
+        y: position y.
+        z: position z (the sensor's height above the ground).
+        yaw: heading about +z.
+        pitch: rotation about the sensor's y axis.
+        roll: rotation about the sensor's x axis.
+
+    Returns:
+        The pose (rotation products by :func:`~.scenes._matmul`: the same bits everywhere).
+    """
+    cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+    cr, sr = math.cos(roll), math.sin(roll)
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    pose = np.eye(4)
+    pose[:3, :3] = _matmul(_matmul(rz, ry), rx)
+    pose[:3, 3] = (x, y, z)
+    return pose
+
+
+def drive(street: Street, steps: list[float], start: float, rng: np.random.Generator,
+          height: float = 1.73) -> list[np.ndarray]:  # fmt: skip
+    """The LiDAR poses of a drive along the street's right-hand lane (driving towards +x).
+
+    The lane's centre is 1.2-2 m right of the road's centre line; the vehicle sways about it (0.2-0.8 m,
+    a period of 60-150 m), heading along its path plus up to 0.5 degrees, pitch and roll within 0.5 degrees.
+
+    Args:
+        street: the street.
+        steps: the distances along x between consecutive scans, metres (one fewer than the scans).
+        start: x of the first scan.
+        rng: the generator.
+        height: the sensor's height above the ground.
+
+    Returns:
+        ``len(steps) + 1`` sensor-to-world :math:`(4, 4)` poses.
+    """
+    lane = street.centre - float(rng.uniform(1.2, 2.0))
+    amp, period = float(rng.uniform(0.2, 0.8)), float(rng.uniform(60.0, 150.0))
+    phase = float(rng.uniform(0.0, 2.0 * math.pi))
+    poses = []
+    x = start
+    for k in range(len(steps) + 1):
+        if k:
+            x += steps[k - 1]
+        arg = 2.0 * math.pi * x / period + phase
+        slope = amp * 2.0 * math.pi / period * math.cos(arg)
+        yaw = math.atan(slope) + math.radians(float(rng.uniform(-0.5, 0.5)))
+        pitch, roll = (math.radians(float(v)) for v in rng.uniform(-0.5, 0.5, size=2))
+        poses.append(lidar_pose(x, lane + amp * math.sin(arg), height, yaw, pitch, roll))
+    return poses
+
+
+def _within_reach(room: Room, origin: np.ndarray, reach: float) -> Room:
+    """The room with only the solids whose footprint comes within ``reach`` of ``origin`` (in x, y).
+
+    A solid beyond reach cannot give a return within it, nor hide one, so a scan keeps the same points.
+    """
+    ox, oy = float(origin[0]), float(origin[1])
+
+    def near(x: float, y: float, r: float) -> bool:
+        return math.sqrt((x - ox) ** 2 + (y - oy) ** 2) - r <= reach
+
+    boxes = [b for b in room.boxes if near(b.centre[0], b.centre[1], math.sqrt(b.half[0] ** 2 + b.half[1] ** 2))]
+    cyls = [c for c in room.cylinders if near(c.x, c.y, c.radius)]
+    return Room(room.size, boxes, cyls)
+
+
+def scan_lidar(
+    room: Room, pose: np.ndarray, rng: np.random.Generator, *, lidar: StreetLidar | None = None,
+    noise_std: float = 0.02,
+) -> np.ndarray:  # fmt: skip
+    """The points one revolution of the LiDAR at ``pose`` returns.
+
+    The first firing's azimuth is drawn from ``rng`` within one azimuth step (scans do not sample the same
+    directions); ranges get Gaussian noise (``noise_std``) along the ray; returns outside
+    ``[min_range, max_range]`` and any on the ceiling are dropped.
+
+    Args:
+        room: the scene (the sensor inside it).
+        pose: :math:`(4, 4)` sensor-to-world pose.
+        rng: generator of the azimuth offset and the noise.
+        lidar: the sensor (default :class:`StreetLidar`).
+        noise_std: range noise, metres.
+
+    Returns:
+        :math:`(N, 3)` float64 points in the sensor frame (not downsampled).
+    """
+    lid = lidar or StreetLidar()
+    dirs = lid.directions(float(rng.uniform(0.0, 2.0 * math.pi / lid.azimuth_steps)))
+    dirs_world = _rotate(pose, dirs)
+    origin = pose[:3, 3]
+    t = ray_cast(_within_reach(room, origin, lid.max_range + 1.0), origin, dirs_world)
+    on_ceiling = origin[2] + t * dirs_world[:, 2] >= room.size[2] - 1e-3
+    t = t + rng.standard_normal(len(t)) * noise_std
+    keep = np.isfinite(t) & (t >= lid.min_range) & (t <= lid.max_range) & ~on_ceiling
+    return dirs[keep] * t[keep, None]
+
+
+def pair_frames(positions: list[tuple[float, float, float]], min_distance: float,
+                max_distance: float) -> list[tuple[int, int, float]]:  # fmt: skip
+    """Every pair ``i < j`` of scans whose positions are ``min_distance``-``max_distance`` apart.
+
+    Args:
+        positions: the scans' positions, in order.
+        min_distance: the smallest distance of a pair, metres (GeoTransformer's KITTI pairs: 10 m).
+        max_distance: the largest distance of a pair.
+
+    Returns:
+        ``(i, j, distance)`` in lexicographic order of ``(i, j)``.
+    """
+    out = []
+    for i, a in enumerate(positions):
+        for j in range(i + 1, len(positions)):
+            b = positions[j]
+            dist = math.sqrt((b[0] - a[0]) ** 2 + (b[1] - a[1]) ** 2 + (b[2] - a[2]) ** 2)
+            if min_distance <= dist <= max_distance:
+                out.append((i, j, dist))
+    return out
+
+
+# --- the writer -----------------------------------------------------------------------------------------
+
+
+def _check_params(counts: dict[str, int], frames_per_sequence: int, voxel_size: float,
+                  frame_step: tuple[float, float], min_pair_distance: float, max_pair_distance: float,
+                  noise_std: float, lidar: StreetLidar) -> None:  # fmt: skip
+    """Raise a :class:`ValueError` naming the first bad argument of :func:`write_synthetic_kitti`."""
+    for subset, num in counts.items():
+        limit = len(KITTI_SPLITS[subset])
+        if not 1 <= num <= limit:
+            raise ValueError(f"num_{subset}_sequences must be in [1, {limit}] (upstream's {subset} sequences "
+                             f"{KITTI_SPLITS[subset]}), got {num}")  # fmt: skip
+    if frames_per_sequence < 2:
+        raise ValueError(f"frames_per_sequence must be >= 2, got {frames_per_sequence}")
+    if not (math.isfinite(voxel_size) and voxel_size > 0):
+        raise ValueError(f"voxel_size must be a finite number > 0, got {voxel_size}")
+    if len(frame_step) != 2 or not 0 < frame_step[0] <= frame_step[1]:
+        raise ValueError(f"frame_step must be (low, high) with 0 < low <= high, got {frame_step}")
+    if not 0 < min_pair_distance <= max_pair_distance:
+        raise ValueError(f"need 0 < min_pair_distance <= max_pair_distance, got {min_pair_distance}, "
+                         f"{max_pair_distance}")  # fmt: skip
+    if not noise_std >= 0:
+        raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+    if lidar.beams < 2 or lidar.azimuth_steps < 1:
+        raise ValueError(f"lidar needs beams >= 2 and azimuth_steps >= 1, got {lidar.beams}, {lidar.azimuth_steps}")
+    if not 0 <= lidar.min_range < lidar.max_range:
+        raise ValueError(f"lidar needs 0 <= min_range < max_range, got {lidar.min_range}, {lidar.max_range}")
+
+
+def _scan_sequence(seed: int, seq: int, frames: int, frame_step: tuple[float, float], lidar: StreetLidar,
+                   noise_std: float, voxel: float) -> tuple[list[np.ndarray], list[np.ndarray]]:  # fmt: skip
+    """The poses and downsampled :math:`(N, 3)` float32 scans of one sequence (a street of its own)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, seq]))
+    steps = [float(s) for s in rng.uniform(frame_step[0], frame_step[1], size=frames - 1)]
+    margin = lidar.max_range + 10.0  # the street's ends stay out of reach
+    street = procedural_street(rng, math.fsum(steps) + 2.0 * margin)
+    poses = drive(street, steps, margin, rng, lidar.height)
+    scans = [voxel_downsample(scan_lidar(street.room, p, rng, lidar=lidar, noise_std=noise_std), voxel)
+             for p in poses]  # fmt: skip
+    return poses, [s.astype(np.float32) for s in scans]
+
+
+def write_synthetic_kitti(
+    out_dir: str | Path,
+    *,
+    num_train_sequences: int = 3,
+    num_val_sequences: int = 1,
+    num_test_sequences: int = 2,
+    frames_per_sequence: int = 8,
+    seed: int = 0,
+    voxel_size: float = KITTI_VOXEL_SIZE,
+    noise_std: float = 0.02,
+    lidar: StreetLidar | None = None,
+    frame_step: tuple[float, float] = (1.5, 2.5),
+    min_pair_distance: float = 10.0,
+    max_pair_distance: float = 20.0,
+) -> dict[str, Any]:
+    """Generate procedural streets, drive a LiDAR along them and write the scans in GeoTransformer's KITTI layout.
+
+    Written::
+
+        out_dir/metadata/{train,val,test}.pkl
+        out_dir/downsampled/<seq:02d>/<frame:06d>.npy
+
+    Each sequence is a street of its own, scanned ``frames_per_sequence`` times ``frame_step`` metres apart
+    (drawn uniformly). Every pair of scans of a sequence :func:`pair_frames` keeps is an item ``{"seq_id",
+    "frame0", "frame1", "transform", "pcd0", "pcd1"}`` (Python ints, a :math:`(4, 4)` float64 ``transform``
+    mapping ``frame1``'s points onto ``frame0``'s, paths relative to ``out_dir``), as upstream's metadata.
+    Scans are :math:`(N, 3)` float32 ``.npy`` files saved with :func:`numpy.save`.
+
+    Args:
+        out_dir: output folder (created; existing files are overwritten).
+        num_train_sequences: sequences of ``train.pkl`` (ids 00-05, at most 6).
+        num_val_sequences: sequences of ``val.pkl`` (ids 06-07, at most 2).
+        num_test_sequences: sequences of ``test.pkl`` (ids 08-10, at most 3).
+        frames_per_sequence: scans per sequence (at least 2).
+        seed: seed of everything.
+        voxel_size: voxel downsampling of each scan, metres.
+        noise_std: range noise, metres.
+        lidar: the sensor (default :class:`StreetLidar`).
+        frame_step: ``(low, high)`` distance between consecutive scans, metres.
+        min_pair_distance: the smallest distance between the scans of a pair, metres.
+        max_pair_distance: the largest distance between the scans of a pair, metres.
+
+    Returns:
+        A summary: pairs and sequence ids per subset, scans, points per scan (min, max), and the parameters.
+
+    Raises:
+        ValueError: bad parameters (the message names the argument), or a subset that ends up without pairs
+            (use more frames per sequence).
+    """
+    lid = lidar or StreetLidar()
+    counts = {"train": num_train_sequences, "val": num_val_sequences, "test": num_test_sequences}
+    _check_params(counts, frames_per_sequence, voxel_size, frame_step, min_pair_distance, max_pair_distance,
+                  noise_std, lid)  # fmt: skip
+    out = Path(out_dir)
+    metadata: dict[str, list[dict[str, Any]]] = {name: [] for name in counts}
+    sequences = {name: list(KITTI_SPLITS[name][:num]) for name, num in counts.items()}
+    sizes = []
+    for subset, seqs in sequences.items():
+        for seq in seqs:
+            poses, scans = _scan_sequence(seed, seq, frames_per_sequence, frame_step, lid, noise_std, voxel_size)
+            folder = out / "downsampled" / f"{seq:02d}"
+            folder.mkdir(parents=True, exist_ok=True)
+            for frame, scan in enumerate(scans):
+                np.save(folder / f"{frame:06d}.npy", scan)
+                sizes.append(len(scan))
+            positions = [(float(p[0, 3]), float(p[1, 3]), float(p[2, 3])) for p in poses]
+            for i, j, _ in pair_frames(positions, min_pair_distance, max_pair_distance):
+                metadata[subset].append({
+                    "seq_id": seq,
+                    "frame0": i,
+                    "frame1": j,
+                    "transform": _matmul(_rigid_inverse(poses[i]), poses[j]),
+                    "pcd0": f"downsampled/{seq:02d}/{i:06d}.npy",
+                    "pcd1": f"downsampled/{seq:02d}/{j:06d}.npy",
+                })  # fmt: skip
+    for name, items in metadata.items():
+        if not items:
+            raise ValueError(f"no {name} pair {min_pair_distance}-{max_pair_distance} m apart: use more "
+                             "frames_per_sequence")  # fmt: skip
+    (out / "metadata").mkdir(parents=True, exist_ok=True)
+    for name, items in metadata.items():
+        with open(out / "metadata" / f"{name}.pkl", "wb") as fh:
+            pickle.dump(items, fh, protocol=4)
+    return {
+        "pairs": {name: len(items) for name, items in metadata.items()},
+        "sequences": sequences,
+        "scans": len(sizes),
+        "points_per_scan": (min(sizes), max(sizes)),
+        "params": {
+            "num_train_sequences": num_train_sequences,
+            "num_val_sequences": num_val_sequences,
+            "num_test_sequences": num_test_sequences,
+            "frames_per_sequence": frames_per_sequence,
+            "seed": seed,
+            "voxel_size": voxel_size,
+            "noise_std": noise_std,
+            "lidar": dict(vars(lid)),
+            "frame_step": list(frame_step),
+            "min_pair_distance": min_pair_distance,
+            "max_pair_distance": max_pair_distance,
+        },
+    }
