@@ -109,7 +109,8 @@ MODEL_CONFIGS: dict[str, MiniConfig] = {
 }
 
 #: ``--size quick`` (a CPU A/B in minutes) and ``--size cpu`` (longer): the mini model on a 5 cm grid (fine level
-#: 10 cm, so L_m's radius and the GT superpoint radius are 0.1 m), small widths.
+#: 10 cm, so L_m's radius and the GT superpoint radius are 0.1 m), small widths; with ``--preset kitti`` on
+#: upstream's KITTI grid (0.3 m, L_m radius 0.6 m) and the street scans of ``synthetic-kitti``.
 SIZES: dict[str, dict[str, dict[str, Any]]] = {
     "quick": {
         "train": {"epochs": 5, "batch_size": 1, "lr": 1e-3, "gap_threshold": 0.1,
@@ -118,6 +119,10 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
                                       "num_points_in_patch": 24, "num_correspondences": 48, "num_targets": 48},
                   "matcher_config": {"feature_dim": 32, "k": 8}},
         "data": {"scene_point_limit": 2000, "synth_scene_rooms": (3, 1, 2), "synth_scene_fragments": 8},
+        "presets": {"kitti": {  # street scans: upstream's KITTI grid (0.3 m, fine level 0.6 m), L_m radius 0.6 m
+            "train": {"gap_threshold": 0.6, "model_overrides": {"voxel_size": 0.3, "ground_truth_matching_radius": 0.6,
+                                                                "num_points_in_patch": 32}},
+            "data": {"scene_point_limit": 3000, "synth_scene_rooms": (2, 1, 1), "synth_scene_fragments": 12}}},
     },
     "cpu": {
         "train": {"epochs": 15, "batch_size": 1, "lr": 5e-4, "gap_threshold": 0.1,
@@ -126,6 +131,11 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
                                       "num_points_in_patch": 32, "num_correspondences": 96, "num_targets": 64},
                   "matcher_config": {"feature_dim": 64, "k": 12}},
         "data": {"scene_point_limit": 5000, "synth_scene_rooms": (6, 1, 3), "synth_scene_fragments": 10},
+        "presets": {"kitti": {
+            "train": {"gap_threshold": 0.6, "model_overrides": {"voxel_size": 0.3, "ground_truth_matching_radius": 0.6,
+                                                                "num_points_in_patch": 64},
+                      "matcher_config": {"k": 16}},
+            "data": {"scene_point_limit": 6000, "synth_scene_rooms": (4, 1, 2), "synth_scene_fragments": 16}}},
     },
 }
 

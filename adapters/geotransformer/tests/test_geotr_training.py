@@ -261,3 +261,20 @@ def test_coarse_oracle_uses_gt_superpoints_in_evaluation():
     gt = set(map(tuple, out["gt_node_corr_indices"].tolist()))
     pred = list(zip(out["ref_node_corr_indices"].tolist(), out["src_node_corr_indices"].tolist()))
     assert pred and all(p in gt for p in pred)
+
+
+def test_kitti_sizes_use_the_kitti_grid_and_street_scans():
+    import argparse
+
+    from imatcher_core.experiments.config import data_spec_for
+    from imatcher_core.experiments.train_args import add_arguments, config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    for size, patch in (("quick", 32), ("cpu", 64)):
+        cfg = config_from_args(parser.parse_args(["--adapter", "geotransformer", "--preset", "kitti", "--size", size]))
+        assert cfg.model_overrides["voxel_size"] == 0.3 and cfg.model_overrides["num_points_in_patch"] == patch
+        assert cfg.gap_threshold == 0.6 and data_spec_for(cfg) == "synthetic-kitti"
+        indoor = config_from_args(parser.parse_args(["--adapter", "geotransformer", "--size", size]))
+        assert indoor.model_overrides["voxel_size"] == 0.05 and data_spec_for(indoor) == "synthetic-3dmatch"
+    assert cfg.data_options.synth_scene_rooms == (4, 1, 2) and cfg.matcher_config["k"] == 16
