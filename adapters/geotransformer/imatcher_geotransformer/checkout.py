@@ -23,8 +23,8 @@ runner trains and evaluates the real model instead of our mini model, through up
   (KITTI), a random scale in ``[augmentation_min_scale, augmentation_max_scale]`` and shifts in
   ``±augmentation_shift``; the GT transform follows. Drawn from numpy's global stream, which the runner seeds.
 
-Without CUDA, upstream's hard-coded ``.cuda()`` calls are no-ops during each forward
-(:func:`~.compat.upstream_compat`). The experiment's ``config.py`` creates its ``output/`` folders in the
+Without CUDA, upstream's hard-coded moves to the GPU (``Tensor.cuda``, ``Module.cuda``) stay on the CPU during
+each forward (:func:`~.compat.upstream_compat`). The experiment's ``config.py`` creates its ``output/`` folders in the
 checkout when imported, as it does under upstream's own scripts.
 """
 

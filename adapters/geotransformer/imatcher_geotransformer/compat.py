@@ -102,7 +102,7 @@ def _same(self: Any, *args: Any, **kwargs: Any) -> Any:
 def _contiguous(self: Tensor, *args: Any, **kwargs: Any) -> Tensor:
     """``Tensor.cuda`` on a machine without CUDA: the tensor, contiguous as a copy to the GPU would make it.
 
-    Upstream's KPConv ``view``s the column slices of its neighbour tables that its trainer moved with ``.cuda()``;
+    Upstream's KPConv ``view``s the column slices of its neighbour tables that its trainer moved to the GPU;
     left non-contiguous on the CPU, that ``view`` fails.
     """
     return self.contiguous()
