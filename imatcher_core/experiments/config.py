@@ -71,6 +71,8 @@ class TrainConfig:
     imatcher_dustbin: str = "unassigned"  # dustbin of the iMatcher's gap loss (plugin.layer.DUSTBINS): "unassigned"
     # (default: log(1 - sum S)), ours "learned" (a learned scalar bin_score) or "none" (no dustbin); iMatcher only
     estimator: str = "default"  # evaluation pose: "default" (per matcher), "mutual_top1" or "native" (adapter.patch)
+    imatcher_confidence_threshold: float | None = None  # ours, GeoTransformer: the fine matching's threshold on the
+    # iMatcher's scores (None: the model's own, upstream's 0.05); iMatcher only, evaluation (not the loss)
     ablation: str | None = None  # paper ablation row "a".."e" (iMatcher only)
     model_overrides: dict[str, Any] = field(default_factory=dict)  # build_model overrides (emb_dims, ...)
     seed: int = 0
@@ -290,13 +292,16 @@ def matcher_options(cfg: TrainConfig) -> dict[str, Any]:
         raise ValueError(f"imatcher_dustbin must be one of {list(DUSTBINS)}, got {cfg.imatcher_dustbin!r}")
     if cfg.imatcher_dustbin != DUSTBINS[0]:
         opts["dustbin"] = cfg.imatcher_dustbin
+    if cfg.imatcher_confidence_threshold is not None:  # the GeoTransformer adapter's patch option
+        opts["confidence_threshold"] = cfg.imatcher_confidence_threshold
     return opts
 
 
 def comparable(cfg: dict[str, Any]) -> dict[str, Any]:
     """The config entries (of :meth:`TrainConfig.to_dict`) that must match for a resume to continue the same run."""
     ignore = {"resume", "out_dir", "stop_after_epochs", "stop_after_steps", "progress", "num_workers",
-              "cache_dir", "device", "save_every_steps", "threads", "estimator"}  # fmt: skip
+              "cache_dir", "device", "save_every_steps", "threads", "estimator",
+              "imatcher_confidence_threshold"}  # fmt: skip
     cfg = {"imatcher_dustbin": DUSTBINS[0], "gap_radius_factor": 2.0, "gt_matches": GT_MATCHES[0],
            **cfg}  # from before the options: their defaults
     return {k: v for k, v in cfg.items() if k not in ignore}

@@ -93,6 +93,10 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                    help="dustbin of the iMatcher's gap loss in training: unassigned (default: the leftover mass "
                    "log(1 - sum S)), learned (ours: a learned scalar bin score) or none (ours: no dustbin, matched "
                    "points only as anchors)")
+    g.add_argument("--imatcher-confidence-threshold", type=float_in(0.0, 1.0, low_open=False, high_open=True),
+                   default=None, metavar="T",
+                   help="GeoTransformer (ours): the fine matching's confidence threshold on the iMatcher's scores "
+                   "(default: the model's own, upstream's 0.05, set for its Sinkhorn); the Sinkhorn arm keeps its own")
     g.add_argument("--gt-matches", choices=GT_MATCHES, default="nearest",
                    help="GT matches of the gap loss in training, both arms: nearest (MDGAT's, default: each point's "
                    "nearest GT neighbour within the radius) or mutual (ours: mutual nearest pairs only)")
@@ -193,6 +197,12 @@ def config_from_args(
         mcfg["use_gt_in_training"] = args.train_warp == "gt"
     if getattr(args, "emb_dims", None) is not None:
         mover["emb_dims"] = args.emb_dims
+    if getattr(args, "imatcher_confidence_threshold", None) is not None:
+        import inspect
+
+        if "confidence_threshold" not in inspect.signature(load_adapter(args.adapter).patch).parameters:
+            raise ValueError(f"--imatcher-confidence-threshold: adapter {args.adapter!r} has no fine matching "
+                             "threshold to set (GeoTransformer has)")  # fmt: skip
     upstream = _upstream_overrides(args)
     if upstream:  # the experiment defines the model: the size preset's mini-model and matcher widths do not apply
         mover = {**{k: v for k, v in mover.items() if k == "emb_dims"}, **upstream}
@@ -214,6 +224,7 @@ def config_from_args(
         matcher_config=mcfg,
         estimator=getattr(args, "estimator", "default"),
         imatcher_dustbin=getattr(args, "imatcher_dustbin", "unassigned"),
+        imatcher_confidence_threshold=getattr(args, "imatcher_confidence_threshold", None),
         gt_matches=getattr(args, "gt_matches", "nearest"),
         **({"gap_radius_factor": args.gap_radius_factor} if getattr(args, "gap_radius_factor", None) else {}),
         model_overrides=mover,

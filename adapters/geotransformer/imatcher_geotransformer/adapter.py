@@ -36,7 +36,9 @@ Sinkhorn (same ``alpha``, iterations) device-agnostically and chunked; outputs e
 
 from __future__ import annotations
 
+import contextlib
 import contextvars
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -221,8 +223,26 @@ def _fine_matching_forward(self: nn.Module, ref_knn_points: Tensor, src_knn_poin
         scores_in = handed
     else:
         scores_in = handed[:, : score_mat.shape[1], : score_mat.shape[2]]
-    return base(ref_knn_points, src_knn_points, ref_knn_masks, src_knn_masks, scores_in, global_scores,
-                *args, **kwargs)
+    with _threshold(self, options["confidence_threshold"]):
+        return base(ref_knn_points, src_knn_points, ref_knn_masks, src_knn_masks, scores_in, global_scores,
+                    *args, **kwargs)
+
+
+@contextlib.contextmanager
+def _threshold(fine_matching: nn.Module, value: float | None) -> Iterator[None]:
+    """The registration's ``confidence_threshold`` set to ``value`` for one call (``None``: left as it is)."""
+    if value is None:
+        yield
+        return
+    if not hasattr(fine_matching, "confidence_threshold"):
+        raise RuntimeError("imatcher_geotransformer: confidence_threshold given, but the model's fine_matching has "
+                           "no confidence_threshold attribute (not GeoTransformer's LocalGlobalRegistration)")
+    saved = fine_matching.confidence_threshold
+    fine_matching.confidence_threshold = value
+    try:
+        yield
+    finally:
+        fine_matching.confidence_threshold = saved
 
 
 def _param_dtype(module: nn.Module) -> torch.dtype:
@@ -246,9 +266,19 @@ def detect(model: nn.Module) -> None:
 
 def _options(root: nn.Module, matcher: str, *, k: int | None = None, feature_dim: int | None = None,
              config: IMatcherConfig | None = None, chunk_size: int | None = None,
-             max_chunk_elements: int = DEFAULT_MAX_CHUNK_ELEMENTS, verify: bool = True) -> dict[str, Any]:
+             max_chunk_elements: int = DEFAULT_MAX_CHUNK_ELEMENTS, verify: bool = True,
+             confidence_threshold: float | None = None) -> dict[str, Any]:  # fmt: skip
+    if confidence_threshold is not None:
+        if matcher != "imatcher":
+            raise ValueError("confidence_threshold sets the fine matching's threshold on the iMatcher's scores: "
+                             "matcher='imatcher' only (the Sinkhorn arm keeps the model's own)")  # fmt: skip
+        value = float(confidence_threshold)
+        if not 0.0 <= value < 1.0:
+            raise ValueError(f"confidence_threshold must be in [0, 1), got {confidence_threshold!r}")
+        confidence_threshold = value
     return {"k": k, "feature_dim": feature_dim, "config": config, "chunk_size": chunk_size,
-            "max_chunk_elements": max_chunk_elements, "verify": verify}
+            "max_chunk_elements": max_chunk_elements, "verify": verify,
+            "confidence_threshold": confidence_threshold}  # fmt: skip
 
 
 def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
@@ -290,6 +320,7 @@ def patch(
     verify: bool = True,
     allow_untrained: bool = False,
     preset: str | None = None,
+    confidence_threshold: float | None = None,
     **config_overrides: Any,
 ) -> nn.Module:
     """Replace the fine-level dense matching of one GeoTransformer model instance.
@@ -314,6 +345,10 @@ def patch(
             (:mod:`imatcher_core.plugin.provenance`), since its scores would be random.
         preset: ``"3dmatch"`` or ``"kitti"``: the paper's iMatcher settings of that row (d = 256,
             k = 12 / 32) as the base config (the runner's ``imatcher train/compare`` passes it).
+        confidence_threshold: (ours, iMatcher only) the fine matching's ``confidence_threshold`` on the
+            iMatcher's scores, in [0, 1); ``None`` (default): the model's own (upstream's 0.05, set for its
+            Sinkhorn's scores, under which the iMatcher keeps far fewer correspondences:
+            ``benchmarks/geotransformer/``). Set for the registration call only; the module keeps its value.
         **config_overrides: :class:`IMatcherConfig` fields (``feature_dim``, ``k``, ...) applied to the
             base config (``config``, else ``preset``'s, else the default for the patch size).
 
@@ -336,7 +371,7 @@ def patch(
         config = config.replace(**config_overrides) if config_overrides else config
     return ADAPTER.patch(model, matcher, imatcher=imatcher, k=k, feature_dim=feature_dim, config=config,
                          chunk_size=chunk_size, max_chunk_elements=max_chunk_elements, verify=verify,
-                         allow_untrained=allow_untrained)
+                         allow_untrained=allow_untrained, confidence_threshold=confidence_threshold)
 
 
 def _make_config(root: nn.Module, k: int | None, feature_dim: int | None, config: IMatcherConfig | None

@@ -289,3 +289,21 @@ def test_train_calibrates_once_and_resumes(standin_checkout, scenes, tmp_path):
 
     second = train(replace(cfg, resume=True, stop_after_epochs=None))  # the same limits again: the resume is accepted
     assert second.epochs_run == 1 and second.history[-1]["epoch"] == 2
+
+
+def test_imatcher_confidence_threshold_reaches_the_imatcher_arm_only(standin_checkout):
+    from imatcher_core.experiments.compare import variants
+    from imatcher_core.experiments.config import comparable, matcher_options
+
+    cfg = config_from_args(_args("--quick", "--imatcher-confidence-threshold", "0.01"))
+    sinkhorn, imatcher = (c for _, _, c in variants(cfg))
+    assert matcher_options(imatcher)["confidence_threshold"] == 0.01
+    assert "confidence_threshold" not in matcher_options(sinkhorn)
+    unset = TrainConfig.from_dict({**cfg.to_dict(), "imatcher_confidence_threshold": None})
+    assert comparable(cfg.to_dict()) == comparable(unset.to_dict())  # an evaluation option: a resume may change it
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    with pytest.raises(ValueError, match="adapter 'dcp' has no fine matching threshold"):
+        config_from_args(parser.parse_args(["--adapter", "dcp", "--imatcher-confidence-threshold", "0.01"]))
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--adapter", "geotransformer", "--imatcher-confidence-threshold", "1.0"])

@@ -359,3 +359,24 @@ def test_an_upstream_snapshot_then_evaluation_raises(geotr_standin, monkeypatch)
     allow_untrained(model)
     with torch.no_grad():
         assert torch.isfinite(model(batch)["estimated_transform"]).all()
+
+
+def test_confidence_threshold_is_the_imatchers_for_one_call(geotr_standin):
+    from imatcher_geotransformer import patch, unpatch
+
+    torch.manual_seed(0)
+    model = geotr_standin.create_model(geotr_standin.make_cfg()).eval()
+    batch = geotr_standin.make_batch(1)
+    counts = {}
+    for threshold in (None, 0.0, 0.9):
+        patch(model, "imatcher", k=3, confidence_threshold=threshold)
+        with torch.no_grad():
+            counts[threshold] = model(batch)["ref_corr_points"].shape[0]
+        assert model.fine_matching.confidence_threshold == 0.05  # the module keeps the model's own value
+        unpatch(model)
+    assert counts[0.0] >= counts[None] >= counts[0.9]
+    assert counts[0.0] > counts[0.9]
+    with pytest.raises(ValueError, match="matcher='imatcher' only"):
+        patch(model, "sinkhorn", confidence_threshold=0.01)
+    with pytest.raises(ValueError, match=r"in \[0, 1\)"):
+        patch(model, "imatcher", k=3, confidence_threshold=1.5)
