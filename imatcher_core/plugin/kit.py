@@ -19,6 +19,7 @@ __all__ = [
     "matcher_config",
     "place_like",
     "supported_root",
+    "to_device",
     "training_api",
     "unsupported_model",
 ]
@@ -162,3 +163,19 @@ def supported_root(
         if not isinstance(getattr(net, attr, None), nn.Module):
             raise unsupported_model(tag, net, f"no submodule {attr!r}", flavors, supported)
     return net
+
+
+def to_device(obj: Any, device: Any, *, contiguous: bool = False) -> Any:
+    """``obj`` with every tensor in it (nested dicts, lists and tuples) moved to ``device``; the rest as is.
+
+    ``contiguous=True`` also makes each tensor contiguous, as a copy to another device does (upstream
+    GeoTransformer ``view``s sliced neighbour tables after its own ``to_cuda``).
+    """
+    if isinstance(obj, Tensor):
+        moved = obj.to(device)
+        return moved.contiguous() if contiguous else moved
+    if isinstance(obj, dict):
+        return {k: to_device(v, device, contiguous=contiguous) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(to_device(v, device, contiguous=contiguous) for v in obj)
+    return obj

@@ -9,9 +9,10 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
-from typing import Any
 
 import torch
+
+from .kit import to_device  # re-exported: the tests' name for it
 
 __all__ = [
     "TEST_DEVICE_ENV",
@@ -88,17 +89,6 @@ def device_under_test() -> tuple[torch.device, str | None]:
     if device.type == "cuda" and not torch.cuda.is_available():
         return device, f"needs CUDA (or {TEST_DEVICE_ENV}=cpu for a dry run on the CPU)"
     return device, None
-
-
-def to_device(obj: Any, device: torch.device | str) -> Any:
-    """``obj`` with every tensor in it (nested dicts, lists and tuples) moved to ``device``; the rest as is."""
-    if isinstance(obj, torch.Tensor):
-        return obj.to(device)
-    if isinstance(obj, dict):
-        return {k: to_device(v, device) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(to_device(v, device) for v in obj)
-    return obj
 
 
 @contextmanager

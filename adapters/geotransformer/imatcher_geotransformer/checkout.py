@@ -46,6 +46,7 @@ import torch
 from torch import Tensor, nn
 
 from imatcher_core.plugin import unwrap_parallel
+from imatcher_core.plugin.kit import to_device
 
 from .compat import upstream_compat
 
@@ -366,21 +367,6 @@ def _augments(cfg: Any) -> bool:
     return bool(getattr(train, "use_augmentation", False)) and hasattr(train, "augmentation_noise")
 
 
-def _to_device(value: Any, device: torch.device) -> Any:
-    """Tensors moved to ``device`` and made contiguous, as upstream's ``to_cuda`` copy makes them.
-
-    Upstream's ``radius_search`` returns column slices of the neighbour table (non-contiguous), which its KPConv
-    then ``view``s: that works on the GPU copies its trainer makes, and would fail on CPU tensors left as sliced.
-    """
-    if isinstance(value, Tensor):
-        return value.to(device).contiguous()
-    if isinstance(value, list | tuple):
-        return type(value)(_to_device(v, device) for v in value)
-    if isinstance(value, dict):
-        return {k: _to_device(v, device) for k, v in value.items()}
-    return value
-
-
 @contextlib.contextmanager
 def _coarse_oracle(root: nn.Module, on: bool) -> Iterator[None]:
     """Upstream's forward with the GT superpoint pairs (its training-mode branch) while every module stays in eval.
@@ -437,7 +423,8 @@ def forward_pair(net: nn.Module, ref: Tensor, src: Tensor, transform: Tensor, *,
         item["ref_points"], item["src_points"], item["transform"] = augment_pair(
             state.cfg, item["ref_points"], item["src_points"], item["transform"], sampler)
     data_dict = state.experiment.collate([item], stages, voxel, radius, state.neighbor_limits)
-    data_dict = _to_device(data_dict, ref.device)
+    # contiguous, as upstream's to_cuda copy makes them: its KPConv views the sliced neighbour tables
+    data_dict = to_device(data_dict, ref.device, contiguous=True)
     with upstream_compat(weights_only_env=False, kdtree_n_jobs=False, cuda_on_cpu=ref.device.type != "cuda"), \
             _coarse_oracle(root, coarse_oracle):  # fmt: skip
         output_dict = net(data_dict)
