@@ -613,7 +613,7 @@ class TestLocalConsistencyKernels:
     def test_streaming_chunk_sizes(self, monkeypatch, columns):
         from imatcher_core.matcher import fused, reference
 
-        monkeypatch.setattr(fused.edgeconv, "STREAM_COLUMNS", columns)
+        monkeypatch.setattr(fused.streaming, "STREAM_COLUMNS", columns)
         block = _edge_block(16, 5, 4, seed=4)
         feats = torch.randn(2, 20, 16, dtype=torch.float64)
         for real in (20, 4, 1):
@@ -635,7 +635,7 @@ class TestLocalConsistencyKernels:
             calls.append(args[1].shape)
             return original(*args, **kwargs)
 
-        monkeypatch.setattr(fused.edgeconv, "channel_major_linear", spy)
+        monkeypatch.setattr(fused.streaming, "channel_major_linear", spy)
         block = _edge_block(d, 5, 4 if d == 16 else 2, seed=5).to(dtype)
         feats = torch.randn(3, 20, d, dtype=dtype)
         mask = torch.arange(20).expand(3, 20) < torch.tensor([[20], [13], [4]])  # full, padded, fewer than k
@@ -661,7 +661,7 @@ class TestLocalConsistencyKernels:
             offsets.append(original(scale, shift))
             return offsets[-1]
 
-        monkeypatch.setattr(fused.edgeconv, "scale_out_offset", spy)
+        monkeypatch.setattr(fused.streaming, "scale_out_offset", spy)
         block = _edge_block(8, 5, 2, seed=8, shift_std=3.0)  # 8 d <= k M: worth folding; large shifts
         if zero_channel:
             block.norm2.weight.data[3] = 0.0  # a constant channel: ReLU(t)
@@ -821,8 +821,8 @@ class TestHeadKernels:
         alpha = torch.rand(2, 9, dtype=torch.float64)
         mask = torch.ones(2, 9, dtype=torch.bool)
         mask[1, 6:] = False
-        out = fused.h2_encode(compat.linears, compat.norms, alpha, mask)
-        torch.testing.assert_close(out, reference.h2(compat.linears, compat.norms, alpha, mask))
+        out = fused.encode_compatibility(compat.linears, compat.norms, alpha, mask)
+        torch.testing.assert_close(out, reference.encode_compatibility(compat.linears, compat.norms, alpha, mask))
         assert (out[~mask] == 0).all() and (out[mask] != 0).any()
 
     @pytest.mark.parametrize("momentum", [0.1, None])
@@ -889,13 +889,14 @@ class TestGeometryKernels:
         mask = torch.ones(2, 12, dtype=torch.bool)
         mask[1, 8:] = False
         sigma = torch.tensor(3.0, dtype=torch.float64, requires_grad=True)
-        got, want = spatial_consistency(pts, paired, mask, sigma), reference.fosc_alpha(pts, paired, mask, sigma)
+        got = spatial_consistency(pts, paired, mask, sigma)
+        want = reference.spatial_compatibility(pts, paired, mask, sigma)
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
         (g_got,), (g_want,) = torch.autograd.grad(got.sum(), sigma), torch.autograd.grad(want.sum(), sigma)
         torch.testing.assert_close(g_got, g_want, rtol=1e-12, atol=1e-12)
         assert (want[~mask] == 0).all() and (want[mask] > 0).all()
 
-    def test_mutual_nearest_equals_reference_and_respects_masks(self):
+    def test_bilateral_nearest_equals_reference_and_respects_masks(self):
         from imatcher_core.matcher import fused, reference
 
         torch.manual_seed(6)
@@ -905,7 +906,7 @@ class TestGeometryKernels:
         b_mask[1, 6:] = False
         a_mask[1, 5:] = False
         b[1, 6:] = a[1, :5].mean(0)  # padded targets sit where they would win if not masked
-        a_to_b, b_to_a = fused.mutual_nearest(a, b, a_mask, b_mask)
+        a_to_b, b_to_a = fused.bilateral_nearest(a, b, a_mask, b_mask)
         ref_a, ref_b = reference.bilateral_nearest(a, b, a_mask, b_mask)
         assert torch.equal(a_to_b[a_mask], ref_a[a_mask]) and torch.equal(b_to_a[b_mask], ref_b[b_mask])
         assert (a_to_b[1, :5] < 6).all()
@@ -1106,7 +1107,7 @@ class TestScoreScale:
         inner = torch.einsum("bmd,bnd->bmn", out.src_descriptors, out.tgt_descriptors)
         want = inner / math.sqrt(d) if score_scale == "sqrt_d" else inner
         torch.testing.assert_close(out.initial_scores, want, rtol=1e-12, atol=1e-12)
-        # the final S is the dual softmax of that S_hat, weighted by tau (Eq. imatcher_eq_softmax)
+        # the final S is the dual softmax of that S_hat, weighted by tau (Eq. (19))
         dual = torch.softmax(want, dim=2) * torch.softmax(want, dim=1)
         tau = out.src_matchability[:, :, None] * out.tgt_matchability[:, None, :]
         torch.testing.assert_close(out.scores, tau * dual, rtol=1e-9, atol=1e-12)
@@ -1225,3 +1226,48 @@ class TestForwardChunked:
         for bad in (0, -1, 1.5, True, None):
             with pytest.raises(ValueError, match="chunk_size"):
                 matcher.forward_chunked(*inputs, chunk_size=bad)
+
+
+class TestStepsInterface:
+    """The fused and the reference path: one set of steps under one set of names, chosen at construction."""
+
+    def test_both_paths_implement_every_step_with_one_signature(self):
+        import inspect
+
+        from imatcher_core.matcher.steps import FusedSteps, MatcherSteps, ReferenceSteps
+
+        steps = [name for name, _ in inspect.getmembers(MatcherSteps, inspect.isfunction) if not name.startswith("_")]
+        assert len(steps) == 10
+        for name in steps:
+            want = inspect.signature(getattr(MatcherSteps, name))
+            assert inspect.signature(getattr(FusedSteps, name)) == want, name
+            assert inspect.signature(getattr(ReferenceSteps, name)) == want, name
+
+    def test_the_kernels_share_the_step_names(self):
+        from imatcher_core.matcher import fused, reference
+
+        for name in ("local_consistency", "initial_scores", "guided_procrustes", "bilateral_nearest", "top1_pairs",
+                     "gather_rows", "spatial_compatibility", "encode_compatibility", "matchability_logits",
+                     "final_log_scores"):  # fmt: skip
+            assert callable(getattr(fused, name)) and callable(getattr(reference, name)), name
+        # the names from before, kept
+        assert fused.mutual_nearest is fused.bilateral_nearest and fused.h2_encode is fused.encode_compatibility
+        assert spatial_consistency is fused.spatial_compatibility
+        assert reference.fosc_alpha is reference.spatial_compatibility
+        assert reference.h2 is reference.encode_compatibility
+        assert reference.batch_gather is reference.gather_rows
+
+    @pytest.mark.parametrize("implementation", ["fused", "reference"])
+    def test_the_path_is_chosen_at_construction(self, implementation):
+        matcher = IMatcher(IMatcherConfig(feature_dim=16, k=4, num_groups=4, implementation=implementation))
+        assert matcher.steps.name == implementation and matcher.is_fused == (implementation == "fused")
+        assert copy.deepcopy(matcher).steps.name == implementation
+
+    def test_moved_edgeconv_names_keep_their_import_path(self):
+        from imatcher_core.matcher import edgeconv, fused, streaming
+
+        assert edgeconv.forward_streaming is streaming.forward_streaming
+        assert edgeconv.STREAM_COLUMNS == streaming.STREAM_COLUMNS
+        assert edgeconv.local_consistency is fused.local_consistency
+        with pytest.raises(AttributeError, match="no_such_name"):
+            edgeconv.no_such_name  # noqa: B018

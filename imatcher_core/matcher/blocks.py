@@ -12,7 +12,7 @@ __all__ = ["LocalConsistency", "MatchabilityHead", "SpatialCompatibility"]
 
 
 class LocalConsistency(nn.Module):
-    """GCNN local consistency (section "Graph CNN-based local consistency enforcement"): h1 and ``Linear(2d, d)``.
+    """GCNN local consistency (Sec. 4.1 "Graph CNN-based local consistency enforcement"): h1 and ``Linear(2d, d)``.
 
     EdgeConv on the descriptor-space kNN graph: edge input ``[f_i, f_i - f_j]`` (2d), h1 = three
     linear layers of widths d, d, 2d each with GroupNorm and ReLU, max-pool over the k neighbours,
@@ -33,7 +33,7 @@ class LocalConsistency(nn.Module):
 
 
 class SpatialCompatibility(nn.Module):
-    """The FOSC temperature sigma and the encoder h2 (section "1st Order spatial compatibility").
+    """The FOSC temperature sigma and the encoder h2 (Sec. 4.2 "1st Order spatial compatibility", Eqs. (12), (15)).
 
     h2 = 1 -> d/4 -> d/2 -> d, each Linear followed by BatchNorm and ReLU; ``sigma = exp(log_sigma)``.
     """
@@ -52,7 +52,7 @@ class SpatialCompatibility(nn.Module):
 
 
 class MatchabilityHead(nn.Module):
-    """h3: four linear layers of widths d/4, d/4, d/2, 1 (ReLU between) -> logit of tau (Eq. imatcher_eq_tau)."""
+    """h3: four linear layers of widths d/4, d/4, d/2, 1 (ReLU between) -> logit of tau (Eq. (17))."""
 
     def __init__(self, in_dim: int, d: int) -> None:
         super().__init__()

@@ -12,7 +12,7 @@ __all__ = ["ABLATIONS", "IMPLEMENTATIONS", "PRESETS", "SCORE_SCALES", "IMatcherC
 IMPLEMENTATIONS = ("fused", "reference")
 
 #: Values of :attr:`IMatcherConfig.score_scale`, the scaling of the initial scores S_hat:
-#: ``"none"``, the paper's ``S_hat_ij = (h_i)^T h_j`` (Eq. imatcher_eq_intermediate_matrix), and
+#: ``"none"``, the paper's ``S_hat_ij = (h_i)^T h_j`` (Eq. (5)), and
 #: ``"sqrt_d"``, ours (the DCP/GeoTransformer scaling), ``S_hat_ij = (h_i)^T h_j / sqrt(d)``.
 SCORE_SCALES = ("none", "sqrt_d")
 

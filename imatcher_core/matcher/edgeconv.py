@@ -1,11 +1,11 @@
-"""h1, the GCNN's EdgeConv on the descriptor-space kNN graph, fused (one cohesive kernel; see :mod:`.fused`).
+"""h1, the GCNN's EdgeConv on the descriptor-space kNN graph, fused: its kernels (paper Sec. 4.1, Eqs. (3)-(4)).
 
 The optimised form of :func:`.reference.local_consistency`: the kNN graph (:class:`EdgeGraph`), the
 first layer per point (:func:`first_layer_affine`), GroupNorm as affine maps from per-channel sums
-(:func:`affine_from_sums`), the custom autograd reductions, and the two drivers: every edge map whole
-for autograd and ``torch.compile`` (:func:`forward_full`) and the streaming inference path
-(:func:`forward_streaming`). :mod:`.fused`'s docstring says what makes each piece fast; its
-functions are re-exported there.
+(:func:`affine_from_sums`), the custom autograd reductions, and every edge map whole for autograd
+and ``torch.compile`` (:func:`forward_full`). The streaming inference path is
+:func:`.streaming.forward_streaming`; :func:`.fused.local_consistency` chooses between the two.
+:mod:`.fused`'s docstring says what makes each piece fast; these functions are re-exported there.
 
 No tensor is read on the host, except the fold check of the streaming path on CPU tensors
 (:func:`scale_out_offset`: no device to synchronise there); padding is known from Python (a mask of
@@ -27,7 +27,6 @@ from .reference import EdgeConvWeights
 
 __all__ = [
     "FUSED_ADD_RELU",
-    "STREAM_COLUMNS",
     "EdgeGraph",
     "add_relu",
     "affine_from_sums",
@@ -38,16 +37,26 @@ __all__ = [
     "edge_sum",
     "first_layer_affine",
     "forward_full",
-    "forward_streaming",
     "gamma_sign",
     "is_channel_major",
     "knn_in_feature_space",
-    "local_consistency",
     "pool_and_project",
     "pool_with_moments",
     "scale_out_offset",
     "sum_of_squares",
 ]
+
+#: Names that moved out of this module, and the module that has them now (still importable from here).
+_MOVED = {"STREAM_COLUMNS": "streaming", "forward_streaming": "streaming", "local_consistency": "fused"}
+
+
+def __getattr__(name: str) -> object:
+    """The names in :data:`_MOVED`, from their new modules (imported on first use: no import cycle)."""
+    if name in _MOVED:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_MOVED[name]}", __package__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 # ----------------------------------------------------------------------------------------------
 # Kernels
@@ -362,42 +371,8 @@ class EdgeGraph:
         return picked.view(b, -1, m, table.shape[1])
 
 
-#: Edges per batch item that the inference path keeps in flight per chunk (see
-#: :func:`forward_streaming`); about 3 MB of layer-2 activations at d = 256 (4 neighbour ranks
-#: at M = 768, the fastest of 1-12 ranks on a 2-core AVX-512 CPU).
-STREAM_COLUMNS = 3072
-
-
-
 # ----------------------------------------------------------------------------------------------
-# Step 1: local consistency (h1 on the kNN graph) and S_hat
-
-
-def local_consistency(block: EdgeConvWeights, feats: Tensor, mask: Tensor | None) -> Tensor:
-    """:func:`.reference.local_consistency`, fused: ``feats (B, M, d)`` -> ``h_hat (B, M, d)`` (view of ``(B, d, M)``).
-
-    Layout: the ``E = k M`` edges are ordered neighbour-major (``e = r M + i`` for the r-th
-    neighbour of point i). Layer 1 is ``ReLU(point_shift_i - table_j)`` on channels-last rows
-    ``(B, k, M, d)`` gathered by ``index_select`` (:func:`first_layer_affine`); layer 2's GEMM
-    reads them as a transposed view and writes channels-first ``(B, C, E)``, so that every later
-    GroupNorm statistic reduces along contiguous rows and the max over the k neighbours is an
-    element-wise max of k contiguous slices. Padded edges are zeroed before each GEMM (biases are
-    folded into the normalisation), so they add nothing to the sums.
-
-    Without autograd the edges stream (:func:`forward_streaming`, less memory); with autograd, or
-    while ``torch.compile`` traces (its fused kernels replace the hand-managed buffers), every map
-    is whole (:func:`forward_full`). Both compute the same function. ``mask`` None: every point real.
-    """
-    graph = EdgeGraph.build(feats, mask, block.k)
-    d = feats.shape[-1]
-    w_a, w_b = block.edge1.weight[:, :d], block.edge1.weight[:, d:]
-    centre = F.linear(feats, w_a + w_b)  # A, (B, M, d); the bias is folded into the normalisation
-    neighbour = F.linear(feats, w_b)  # B, (B, M, d)
-    first_layer = first_layer_affine(block, graph, centre, neighbour)
-    del centre, neighbour  # (B, M, d) each: not needed by the edge layers
-    if torch.is_grad_enabled() or torch.compiler.is_compiling():
-        return forward_full(block, graph, *first_layer)
-    return forward_streaming(block, graph, *first_layer)
+# The edge layers (h1) and the pooled projection
 
 
 def first_layer_affine(
@@ -446,7 +421,7 @@ def pool_and_project(block: EdgeConvWeights, graph: EdgeGraph, y_max: Tensor, su
         sum_x: :math:`(B, d)` sum of layer 3's input over the real edges.
         sum_sq: :math:`(B, 2d)` sum of ``(W3 x)**2`` over the real edges.
 
-    A channel-major ``y_max`` (:func:`forward_streaming`'s layout for many small items) is projected
+    A channel-major ``y_max`` (:func:`.streaming.forward_streaming`'s layout for many small items) is projected
     by one GEMM over the batch.
 
     Returns:
@@ -492,100 +467,3 @@ def forward_full(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, point_
     blocked = None if graph.max_blocked is None else graph.max_blocked[:, None]
     sum_sq, y_max = pool_with_moments(y_signed, blocked)
     return pool_and_project(block, graph, y_max, x.sum(-1), sum_sq)
-
-
-def forward_streaming(block: EdgeConvWeights, graph: EdgeGraph, table: Tensor, point_shift: Tensor) -> Tensor:
-    """Inference: layers 1 and 3 a chunk of neighbour ranks at a time, in place, no autograd (less memory traffic).
-
-    Two allocations carry every edge map: layer 2's output (the one whole map, chunk after chunk in
-    one block) and one chunk-sized scratch buffer, reused from chunk to chunk: it holds the gathered
-    layer-1 rows while layer 2 runs and layer 3's outputs after (a first chunk of a single neighbour
-    rank writes its layer-3 output into the running max's own ``(B, 2d, M)`` buffer instead).
-    Padded edges: zeroed before each GEMM; kept out of the max only where a real point has them
-    (``EdgeGraph.max_blocked``), since a padded point pools to 0 whatever its edges hold.
-
-    The same function as :func:`forward_full`, in fewer memory passes: layer 2 runs with
-    ``sign(gamma_2)`` folded into its weight rows, so that its GroupNorm scale ``s`` is positive and
-    ``ReLU(s y + t) = s ReLU(y + t / s)``: ``s`` goes into layer 3's weight columns
-    (:func:`scale_out_offset`) where those per-item weights are small next to the edge map.
-
-    Layout: batch-major ``(B, C, E)`` maps and one GEMM per item by default. Many small items
-    whose weights stay shared (B > 1 without the fold, e.g. GeoTransformer's patches) keep their
-    maps channel-major, ``(C, B, E)`` memory behind the same ``(B, C, E)`` views, so that every
-    edge GEMM is one ``(C_out, C_in) x (C_in, B E)`` product (:func:`channel_major_linear`); the
-    statistics and the max read the same contiguous rows either way.
-    """
-    b, m, d = point_shift.shape
-    k = graph.idx.shape[1]
-    # The fold needs per-item layer-3 weights; without it the weights are shared across the batch.
-    may_fold = 8 * d <= k * m
-    channel_major = b > 1 and not may_fold
-    linear = channel_major_linear if channel_major else batched_linear_channels_first
-    chunks = graph.rank_chunks(STREAM_COLUMNS)
-    widths = [b * (r.stop - r.start) * m for r in chunks]  # edges of each chunk, whole batch
-
-    def edge_map(memory: Tensor, channels: int) -> Tensor:
-        """A ``(B, channels, E)`` view of flat ``memory``, batch- or channel-major."""
-        if channel_major:
-            return memory.view(channels, b, -1).transpose(0, 1)
-        return memory.view(b, channels, -1)
-
-    layer2 = [edge_map(y, d) for y in point_shift.new_empty(d * sum(widths)).split([d * w for w in widths])]
-    scratch = point_shift.new_empty(2 * d * max(widths))  # (B r M, d) gathers, then (B, 2d, r M) layer 3
-    shift_rows = point_shift[:, None]  # (B, 1, M, d)
-    zero_padded_rows = not graph.all_valid and graph.max_blocked is None
-    if zero_padded_rows:  # only padded points have padded edges: ReLU(-inf - table_j) = 0 zeroes their rows
-        shift_rows = shift_rows.masked_fill(graph.lonely[..., None], -math.inf)
-
-    # Layer 2: its statistics need every edge, so its output is the one whole map.
-    sign2 = gamma_sign(block.norm2)  # (d,)
-    weight2 = block.edge2.weight * sign2[:, None]
-    sum2 = sq2 = table.new_zeros(b, d)
-    for ranks, width, y in zip(chunks, widths, layer2, strict=True):
-        x = graph.gather_rows(table, ranks, out=scratch[: d * width].view(-1, d))  # (B, r, M, d)
-        x = add_relu(shift_rows, x, alpha=-1.0, out=x)  # ReLU(point_shift_i - table_j)
-        if not graph.all_valid and not zero_padded_rows:
-            x.mul_(graph.weight[:, ranks, :, None])
-        linear(weight2, x.view(b, -1, d).transpose(1, 2), out=y)  # sign2 * W2 x
-        s1, s2 = channel_moments(y)  # (B, d) each
-        sum2, sq2 = sum2 + s1, sq2 + s2
-    scale2, shift2 = affine_from_sums(sum2 * sign2, sq2, graph.count, block.norm2, block.edge2.bias)
-    scale2 = scale2 * sign2  # |scale2|: GroupNorm(y + b2) = scale2 * (sign2 * y) + shift2
-
-    # Layer 3, chunk by chunk: its (B, 2d, r M) output is reduced (squares, max) and dropped.
-    weight3 = block.edge3.weight * gamma_sign(block.norm3)[:, None]  # (2d, d)
-    # The fold costs per-item weights, (B, 2d, d): worth it only when they are small next to
-    # the (B, d, k M) map whose multiply pass they save (not for GeoTransformer's small patches).
-    # The check reads two flags on the host: free on the CPU (where the fold pays), a sync elsewhere.
-    offset2 = scale_out_offset(scale2, shift2) if may_fold and scale2.device.type == "cpu" else None
-    if offset2 is not None:  # layer 3's input is scale2 * ReLU(y + offset2): scale2 goes into W3
-        weight3 = weight3 * scale2[:, None, :]  # (B, 2d, d)
-    sum_x = table.new_zeros(b, d)
-    sum_sq = table.new_zeros(b, 2 * d)
-    y_max: Tensor | None = None
-    for ranks, width, y2 in zip(chunks, widths, layer2, strict=True):
-        if offset2 is None:
-            affine_relu(y2, scale2[..., None], shift2[..., None])
-        else:
-            add_relu(y2, offset2[..., None], out=y2)
-        x = y2.view(b, d, -1, m)
-        if not graph.all_valid:
-            x.mul_(graph.weight[:, None, ranks])
-        x = x.flatten(2)
-        sum_x += edge_sum(x)
-        # A first chunk of one rank writes straight into the running max's own memory (no copy).
-        single = y_max is None and ranks.stop - ranks.start == 1
-        out = edge_map(point_shift.new_empty(2 * d * b * m) if single else scratch[: 2 * d * width], 2 * d)
-        y = linear(weight3, x, out=out).view(b, 2 * d, -1, m)
-        sum_sq += sum_of_squares(y)
-        if graph.max_blocked is not None:  # the chunk buffer is scratch: block padded edges in place
-            y.masked_fill_(graph.max_blocked[:, None, ranks], -math.inf)
-        ranks_left = range(y.shape[2])
-        if y_max is None:  # the first chunk starts the running max from its first two ranks (no copy, no fill)
-            y_max = torch.maximum(y[:, :, 0], y[:, :, 1]) if y.shape[2] > 1 else y[:, :, 0]
-            ranks_left = range(2, y.shape[2])
-        for rank in ranks_left:  # running max, one (B, 2d, M) slice at a time (amax fills, then reduces)
-            torch.maximum(y_max, y[:, :, rank], out=y_max)
-    if offset2 is not None:
-        sum_x = sum_x * scale2
-    return pool_and_project(block, graph, y_max, sum_x, sum_sq)

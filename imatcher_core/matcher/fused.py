@@ -1,9 +1,11 @@
 """The optimised implementation of the iMatcher layer: the same functions as :mod:`.reference`, computed faster.
 
-h1 (the GCNN's EdgeConv) lives in :mod:`.edgeconv`, re-exported here. Every function has a plain
-counterpart in :mod:`.reference` (``tests/test_matcher.py`` checks
-the two paths of :class:`~imatcher_core.IMatcher` against each other, values and gradients). What
-makes them fast, and why each piece exists:
+Each step of the paper has one name on both paths: every function here named like one of
+:mod:`.reference` computes the same step (``tests/test_matcher.py`` checks them, and the two paths of
+:class:`~imatcher_core.IMatcher`, against each other, values and gradients); :mod:`.steps` gives
+both paths one call signature. h1's kernels (the GCNN's EdgeConv) live in :mod:`.edgeconv` and its
+streaming inference path in :mod:`.streaming`, both re-exported here. What makes them fast, and why
+each piece exists:
 
 * h1's first layer runs per point and is gathered (k times fewer FLOPs than on the edges); its
   GroupNorm statistics come from per-point sums (no ``(B, M, k, 2d)`` edge tensor).
@@ -19,7 +21,7 @@ makes them fast, and why each piece exists:
 * Small same-sized clouds are described as one batch of 2B items (half the operator launches).
 * h2's BatchNorm folds into its linear layers in eval mode; the bilateral projection and h3's first
   layer compose into one linear map (no ``(B, M, 2d)`` copies).
-* The M x N stages share one pair of dual-softmax normalisers and compute distances as single GEMMs
+* The M x N computations share one pair of dual-softmax normalisers and compute distances as single GEMMs
   (of coordinates relative to a centroid: the expansion would cancel far from the origin); no
   ``M x N x d`` tensor is ever built.
 
@@ -38,13 +40,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..assignment import DualSoftmax, log_dual_softmax, pair_mask_or_none
+from ..assignment import DualSoftmax, log_dual_softmax, log_dual_softmax_assignment, pair_mask_or_none
 from ..geometry import masked_centroid, procrustes_unchecked
 from ..precision import exact_matmul, without_autocast
-from . import edgeconv  # noqa: F401 - the module (tests patch its constants)
+from . import edgeconv, streaming  # noqa: F401 - the modules (tests patch their constants)
 from .edgeconv import (  # re-exported: the fused path's h1 kernels
     FUSED_ADD_RELU,
-    STREAM_COLUMNS,
     EdgeGraph,
     add_relu,
     affine_from_sums,
@@ -55,16 +56,16 @@ from .edgeconv import (  # re-exported: the fused path's h1 kernels
     edge_sum,
     first_layer_affine,
     forward_full,
-    forward_streaming,
     gamma_sign,
     is_channel_major,
     knn_in_feature_space,
-    local_consistency,
     pool_and_project,
     pool_with_moments,
     scale_out_offset,
     sum_of_squares,
 )
+from .reference import EdgeConvWeights
+from .streaming import STREAM_COLUMNS, forward_streaming
 
 __all__ = [
     "FUSED_ADD_RELU",
@@ -74,11 +75,14 @@ __all__ = [
     "affine_from_sums",
     "affine_relu",
     "batched_linear_channels_first",
+    "bilateral_nearest",
     "centroid",
     "channel_major_linear",
     "channel_moments",
     "describe_pair",
     "edge_sum",
+    "encode_compatibility",
+    "final_log_scores",
     "first_layer_affine",
     "forward_full",
     "forward_streaming",
@@ -98,6 +102,7 @@ __all__ = [
     "pool_and_project",
     "pool_with_moments",
     "scale_out_offset",
+    "spatial_compatibility",
     "spatial_consistency",
     "squared_distance",
     "sum_of_squares",
@@ -176,51 +181,36 @@ def centroid(points: Tensor, mask: Tensor | None) -> Tensor:
         return points.sum(dim=1) / points.new_full((points.shape[0], 1), points.shape[1])
     return masked_centroid(points, mask)
 
+# ----------------------------------------------------------------------------------------------
+# Step 1 (Sec. 4.1): local consistency by graph CNN (EdgeConv) and the initial scores S_hat
 
-def mutual_nearest(a: Tensor, b: Tensor, a_mask: Tensor | None, b_mask: Tensor | None) -> tuple[Tensor, Tensor]:
-    """Nearest neighbour in 3D both ways: ``a (B, M, 3)``, ``b (B, N, 3)`` -> ``(B, M)``, ``(B, N)`` long.
 
-    ``a_to_b[i] = argmin_j ||a_i - b_j||`` over the real ``j`` and ``b_to_a[j]`` likewise; rows
-    of padded points hold an arbitrary index. One squared-distance map serves both directions,
-    computed relative to ``a``'s masked centroid (translation-invariant in float32). A mask of
-    None means every point is real (no masking pass).
+def local_consistency(block: EdgeConvWeights, feats: Tensor, mask: Tensor | None) -> Tensor:
+    """:func:`.reference.local_consistency`, fused: ``feats (B, M, d)`` -> ``h_hat (B, M, d)`` (view of ``(B, d, M)``).
+
+    Eqs. (3)-(4), h1 and its max-pool. Layout: the ``E = k M`` edges are ordered neighbour-major
+    (``e = r M + i`` for the r-th neighbour of point i). Layer 1 is ``ReLU(point_shift_i - table_j)``
+    on channels-last rows ``(B, k, M, d)`` gathered by ``index_select`` (:func:`first_layer_affine`);
+    layer 2's GEMM reads them as a transposed view and writes channels-first ``(B, C, E)``, so that
+    every later GroupNorm statistic reduces along contiguous rows and the max over the k neighbours
+    is an element-wise max of k contiguous slices. Padded edges are zeroed before each GEMM (biases
+    are folded into the normalisation), so they add nothing to the sums.
+
+    Without autograd the edges stream (:func:`.streaming.forward_streaming`, less memory); with
+    autograd, or while ``torch.compile`` traces (its fused kernels replace the hand-managed
+    buffers), every map is whole (:func:`.edgeconv.forward_full`). Both compute the same function.
+    ``mask`` None: every point real.
     """
-    with torch.no_grad():
-        d2 = squared_distance(a, b, centroid(a, a_mask))
-        pair_mask = pair_mask_or_none(a_mask, b_mask, d2)
-        if pair_mask is not None:
-            d2.masked_fill_(~pair_mask, math.inf)
-        # ``min(...).indices`` is argmin (first minimum on ties) in a faster kernel.
-        return d2.min(dim=2).indices, d2.min(dim=1).indices
-
-
-def spatial_consistency(points: Tensor, paired_points: Tensor, mask: Tensor | None, sigma: Tensor) -> Tensor:
-    """:func:`.reference.fosc_alpha` with distances as GEMMs, in place without autograd (Eq. imatcher_alpha_mean).
-
-    ``G_ij = | ||x_i - x_j|| - ||y_i~ - y_j~|| |`` and ``alpha_i = mean_j exp(-sigma G_ij)`` over the
-    valid ``j`` (``j = i`` included, as in the paper's sum over all M). The distances are direct
-    differences (:func:`pairwise_distance`; translation-invariant in float32). Memory
-    :math:`O(B M^2)`; in place when no gradient is recorded.
-
-    Args:
-        points: :math:`(B, M, 3)` one cloud.
-        paired_points: :math:`(B, M, 3)` the partner of each point in the other cloud.
-        mask: :math:`(B, M)` bool, or None (every point real).
-        sigma: scalar tensor > 0.
-
-    Returns:
-        :math:`(B, M)` alpha in (0, 1], 0 on padded points.
-    """
-    fmask = points.new_ones(points.shape[:2]) if mask is None else mask.to(points.dtype)
-    own = pairwise_distance(points, points)
-    paired = pairwise_distance(paired_points, paired_points)
-    neg_sigma = -sigma.to(points.dtype)
-    if torch.is_grad_enabled():
-        compat = torch.exp((own - paired).abs() * neg_sigma)
-    else:
-        compat = own.sub_(paired).abs_().mul_(neg_sigma).exp_()
-    total = exact_matmul(compat, fmask[..., None]).squeeze(-1)  # (B, M), sum over the real j
-    return total / fmask.sum(-1, keepdim=True) * fmask
+    graph = EdgeGraph.build(feats, mask, block.k)
+    d = feats.shape[-1]
+    w_a, w_b = block.edge1.weight[:, :d], block.edge1.weight[:, d:]
+    centre = F.linear(feats, w_a + w_b)  # A, (B, M, d); the bias is folded into the normalisation
+    neighbour = F.linear(feats, w_b)  # B, (B, M, d)
+    first_layer = first_layer_affine(block, graph, centre, neighbour)
+    del centre, neighbour  # (B, M, d) each: not needed by the edge layers
+    if torch.is_grad_enabled() or torch.compiler.is_compiling():
+        return forward_full(block, graph, *first_layer)
+    return forward_streaming(block, graph, *first_layer)
 
 
 #: Largest number of points (both clouds) that :func:`describe_pair` describes as one batch.
@@ -270,7 +260,7 @@ def initial_scores(src_desc: Tensor, tgt_desc: Tensor, score_scale: str = "none"
 
 
 # ----------------------------------------------------------------------------------------------
-# Step 2: repositioning and bilateral pairs
+# Step 2 (Sec. 4.2): repositioning by weighted Procrustes and bilateral nearest neighbours
 
 
 def guided_procrustes(
@@ -298,6 +288,24 @@ def guided_procrustes(
     return procrustes_unchecked(src_xyz, soft_tgt, weight, eps)
 
 
+def bilateral_nearest(a: Tensor, b: Tensor, a_mask: Tensor | None, b_mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    """Bilateral 3D nearest neighbours (Eq. (7) both ways): ``a (B, M, 3)``, ``b (B, N, 3)`` -> ``(B, M)``, ``(B, N)``.
+
+    ``a_to_b[i] = argmin_j ||a_i - b_j||`` over the real ``j`` and ``b_to_a[j]`` likewise; rows
+    of padded points hold an arbitrary index. One squared-distance map serves both directions,
+    computed relative to ``a``'s masked centroid (translation-invariant in float32). A mask of
+    None means every point is real (no masking pass). Each direction on its own: the pairs are
+    not mutual. :func:`.reference.bilateral_nearest`; formerly ``mutual_nearest``.
+    """
+    with torch.no_grad():
+        d2 = squared_distance(a, b, centroid(a, a_mask))
+        pair_mask = pair_mask_or_none(a_mask, b_mask, d2)
+        if pair_mask is not None:
+            d2.masked_fill_(~pair_mask, math.inf)
+        # ``min(...).indices`` is argmin (first minimum on ties) in a faster kernel.
+        return d2.min(dim=2).indices, d2.min(dim=1).indices
+
+
 def top1_pairs(s_hat: Tensor, dual: DualSoftmax) -> tuple[Tensor, Tensor]:
     """:func:`.reference.top1_pairs` reusing the masked S_hat when nothing is padded: ``(B, M)``, ``(B, N)`` long."""
     with torch.no_grad():
@@ -306,7 +314,36 @@ def top1_pairs(s_hat: Tensor, dual: DualSoftmax) -> tuple[Tensor, Tensor]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Steps 3-4: h2 and h3
+# Step 3 (Sec. 4.2): first-order spatial compatibility alpha and its encoding h2
+
+
+def spatial_compatibility(points: Tensor, paired_points: Tensor, mask: Tensor | None, sigma: Tensor) -> Tensor:
+    """First-order spatial compatibility alpha, Eqs. (10)-(14): :func:`.reference.spatial_compatibility`, fused.
+
+    ``G_ij = | ||x_i - x_j|| - ||y_i~ - y_j~|| |`` and ``alpha_i = mean_j exp(-sigma G_ij)`` over the
+    valid ``j`` (``j = i`` included, as in the paper's sum over all M). The distances are direct
+    differences (:func:`pairwise_distance`; translation-invariant in float32). Memory
+    :math:`O(B M^2)`; in place when no gradient is recorded. Formerly ``spatial_consistency``.
+
+    Args:
+        points: :math:`(B, M, 3)` one cloud.
+        paired_points: :math:`(B, M, 3)` the partner of each point in the other cloud.
+        mask: :math:`(B, M)` bool, or None (every point real).
+        sigma: scalar tensor > 0.
+
+    Returns:
+        :math:`(B, M)` alpha in (0, 1], 0 on padded points.
+    """
+    fmask = points.new_ones(points.shape[:2]) if mask is None else mask.to(points.dtype)
+    own = pairwise_distance(points, points)
+    paired = pairwise_distance(paired_points, paired_points)
+    neg_sigma = -sigma.to(points.dtype)
+    if torch.is_grad_enabled():
+        compat = torch.exp((own - paired).abs() * neg_sigma)
+    else:
+        compat = own.sub_(paired).abs_().mul_(neg_sigma).exp_()
+    total = exact_matmul(compat, fmask[..., None]).squeeze(-1)  # (B, M), sum over the real j
+    return total / fmask.sum(-1, keepdim=True) * fmask
 
 
 def masked_batch_norm(norm: nn.BatchNorm1d, x: Tensor, weight: Tensor) -> Tensor:
@@ -335,10 +372,12 @@ def masked_batch_norm(norm: nn.BatchNorm1d, x: Tensor, weight: Tensor) -> Tensor
     return y
 
 
-def h2_encode(
+def encode_compatibility(
     linears: Sequence[nn.Linear], norms: Sequence[nn.BatchNorm1d], alpha: Tensor, mask: Tensor | None
 ) -> Tensor:
-    """:func:`.reference.h2` with each eval-mode BatchNorm folded into the linear layer before it (one pass, not two).
+    """h2, Eq. (15): :func:`.reference.encode_compatibility` with each eval-mode BatchNorm folded into its linear layer.
+
+    One pass, not two (formerly ``h2_encode``).
 
     Every point goes through the layers (no boolean selection: no host read); with a mask, the
     training-mode statistics come from the real points only (:func:`masked_batch_norm`) and the
@@ -367,6 +406,10 @@ def h2_encode(
     return x.reshape(*alpha.shape, x.shape[-1])
 
 
+# ----------------------------------------------------------------------------------------------
+# Steps 4-5 (Sec. 4.2-4.3): the matchability tau and the fusion of the final S
+
+
 def matchability_logits(
     pair_proj: nn.Linear,
     h3: nn.Sequential,
@@ -377,9 +420,9 @@ def matchability_logits(
     v_hat: Tensor | None,
     bilateral: bool,
 ) -> tuple[Tensor, Tensor]:
-    """:func:`.reference.matchability_logits` with the bilateral projection composed into h3's first layer.
+    """:func:`.reference.matchability_logits` (Eqs. (8)-(9), (16)-(17)), the bilateral projection composed into h3.
 
-    The bilateral projection (Eq. imatcher_linear_proj) and h3's first layer have no activation
+    The bilateral projection (Eq. (9)) and h3's first layer have no activation
     between them, so they compose into one linear map, applied per cloud before the pairs are
     gathered: ``W_1 [v, W_p [h_i, h_i~] + b_p] + b_1 = W_v v + A h_i + C h_i~ + c`` with ``A, C`` of
     shape ``(d/4, d)``: a quarter of the projection's FLOPs and no ``(B, M, 2d)`` copies.
@@ -413,3 +456,31 @@ def matchability_logits(
         both = both + F.linear(v_hat, first.weight[:, :d])
     logits = rest(both).squeeze(-1)  # (B, M + N)
     return logits[:, : src_desc.shape[1]], logits[:, src_desc.shape[1] :]
+
+
+def final_log_scores(
+    s_hat: Tensor, src_logit: Tensor, tgt_logit: Tensor, src_mask: Tensor | None, tgt_mask: Tensor | None,
+    dual: DualSoftmax,
+) -> Tensor:
+    """:func:`.reference.final_log_scores` (Eqs. (18)-(19)) from the shared dual-softmax normalisers of S_hat.
+
+    Args:
+        s_hat: :math:`(B, M, N)`.
+        src_logit: :math:`(B, M)` the logit of tau^X.
+        tgt_logit: :math:`(B, N)`.
+        src_mask: :math:`(B, M)` bool, or None (every point real).
+        tgt_mask: :math:`(B, N)` bool, or None.
+        dual: the masked S_hat and its normalisers (:func:`~imatcher_core.assignment.masked_dual_softmax`).
+
+    Returns:
+        ``log S`` :math:`(B, M, N)`, ``MASKED_LOG_SCORE`` on padded entries.
+    """
+    return log_dual_softmax_assignment(
+        s_hat, F.logsigmoid(src_logit), F.logsigmoid(tgt_logit), src_mask, tgt_mask, normalisers=dual
+    )
+
+
+# The names these functions had before each step took one name on both paths.
+mutual_nearest = bilateral_nearest
+spatial_consistency = spatial_compatibility
+h2_encode = encode_compatibility

@@ -1,6 +1,7 @@
-"""The iMatcher layer as the paper writes it, in plain torch: the definition (paper, section "Proposed Method").
+"""The iMatcher layer as the paper writes it, in plain torch: the definition (paper, Sec. 4 "Proposed Method").
 
-One function per equation, each citing the paper's label. Nothing here is tuned for speed: the
+One function per step, each citing the paper's equation numbers (as the compiled paper numbers its
+display equations); :mod:`.fused` has the same steps under the same names. Nothing here is tuned for speed: the
 edge tensor ``(B, M, k, 2d)`` is built, ``nn.Linear`` / GroupNorm / ReLU are applied literally and
 pooled with ``amax``; masks are handled plainly. :mod:`.fused` computes the same functions faster;
 ``tests/test_matcher.py`` checks that both paths of :class:`~imatcher_core.IMatcher` agree (values
@@ -32,8 +33,10 @@ __all__ = [
     "bilateral_nearest",
     "dual_softmax",
     "edge_features",
+    "encode_compatibility",
     "final_log_scores",
     "fosc_alpha",
+    "gather_rows",
     "guided_procrustes",
     "h2",
     "initial_scores",
@@ -42,6 +45,7 @@ __all__ = [
     "masked_group_norm",
     "matchability_logits",
     "pairwise_distance",
+    "spatial_compatibility",
     "top1_pairs",
 ]
 
@@ -59,14 +63,14 @@ class EdgeConvWeights(Protocol):
     out: nn.Linear  # Linear(2d, d)
 
 
-def batch_gather(x: Tensor, idx: Tensor) -> Tensor:
+def gather_rows(x: Tensor, idx: Tensor) -> Tensor:
     """``out[b, ...] = x[b, idx[b, ...]]``: ``x (B, N, C)``, ``idx (B, ...)`` long -> ``(B, ..., C)``."""
     batch = torch.arange(x.shape[0], device=x.device).view(-1, *([1] * (idx.dim() - 1)))
     return x[batch, idx]
 
 
 # ----------------------------------------------------------------------------------------------
-# Graph CNN-based local consistency
+# Step 1 (Sec. 4.1): local consistency by graph CNN (EdgeConv) and the initial scores S_hat
 
 
 def knn_graph(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, Tensor]:
@@ -92,7 +96,7 @@ def knn_graph(feats: Tensor, mask: Tensor, k: int) -> tuple[Tensor, Tensor]:
 def edge_features(feats: Tensor, idx: Tensor) -> Tensor:
     """Edge features ``Delta f_i = [delta f_i1, ..., delta f_ik]``, ``delta f_ij = [f_i, f_i - f_j]``.
 
-    Eq. (imatcher_eq_intermediate_matrix), the first two of that label.
+    Eqs. (3)-(4).
 
     Args:
         feats: :math:`(B, M, d)`.
@@ -102,7 +106,7 @@ def edge_features(feats: Tensor, idx: Tensor) -> Tensor:
         :math:`(B, M, k, 2d)`.
     """
     f_i = feats[:, :, None].expand(-1, -1, idx.shape[-1], -1)
-    return torch.cat([f_i, f_i - batch_gather(feats, idx)], dim=-1)
+    return torch.cat([f_i, f_i - gather_rows(feats, idx)], dim=-1)
 
 
 def masked_group_norm(x: Tensor, valid: Tensor, norm: nn.GroupNorm) -> Tensor:
@@ -127,7 +131,7 @@ def masked_group_norm(x: Tensor, valid: Tensor, norm: nn.GroupNorm) -> Tensor:
 
 
 def local_consistency(block: EdgeConvWeights, feats: Tensor, mask: Tensor) -> Tensor:
-    """EdgeConv: ``h_i = max_k h1(Delta f_i)``, ``h_hat_i = Linear(2d, d)(h_i)`` (section "Graph CNN-based ...").
+    """EdgeConv: ``h_i = max_k h1(Delta f_i)``, ``h_hat_i = Linear(2d, d)(h_i)`` (Sec. 4.1, Eqs. (3)-(4)).
 
     h1 = three linear layers of widths d, d, 2d, each followed by GroupNorm and ReLU.
 
@@ -149,7 +153,7 @@ def local_consistency(block: EdgeConvWeights, feats: Tensor, mask: Tensor) -> Te
 
 
 def initial_scores(src_desc: Tensor, tgt_desc: Tensor, score_scale: str = "none") -> Tensor:
-    """``S_hat_ij = (h_hat^X_i)^T h_hat^Y_j`` (Eq. imatcher_eq_intermediate_matrix); ``/ sqrt(d)`` with ``"sqrt_d"``.
+    """``S_hat_ij = (h_hat^X_i)^T h_hat^Y_j`` (Eq. (5)); ``/ sqrt(d)`` with ``"sqrt_d"``.
 
     Args:
         src_desc: :math:`(B, M, d)`.
@@ -164,7 +168,7 @@ def initial_scores(src_desc: Tensor, tgt_desc: Tensor, score_scale: str = "none"
 
 
 def dual_softmax(s_hat: Tensor, src_mask: Tensor, tgt_mask: Tensor) -> Tensor:
-    """``Softmax_row(S_hat) o Softmax_col(S_hat)`` over the real pairs (Eq. imatcher_eq_softmax with S^M = 1).
+    """``Softmax_row(S_hat) o Softmax_col(S_hat)`` over the real pairs (Eq. (19) with S^M = 1).
 
     Args:
         s_hat: :math:`(B, M, N)`.
@@ -180,13 +184,13 @@ def dual_softmax(s_hat: Tensor, src_mask: Tensor, tgt_mask: Tensor) -> Tensor:
 
 
 # ----------------------------------------------------------------------------------------------
-# Correspondence repositioning
+# Step 2 (Sec. 4.2): repositioning by weighted Procrustes and bilateral nearest neighbours
 
 
 def guided_procrustes(
     src_xyz: Tensor, tgt_xyz: Tensor, s_hat: Tensor, src_mask: Tensor, tgt_mask: Tensor, eps: float
 ) -> tuple[Tensor, Tensor]:
-    """The weighted-SVD pre-alignment ``x_hat_i = R x_i + t`` guided by S_hat (Eq. imatcher_equation_warping).
+    """The weighted-SVD pre-alignment ``x_hat_i = R x_i + t`` guided by S_hat (Eq. (6)).
 
     With ``P`` the dual softmax of S_hat: soft targets ``y_bar_i = sum_j P_ij y_j / sum_j P_ij``
     and weights ``w_i = sum_j P_ij``.
@@ -209,7 +213,7 @@ def guided_procrustes(
 
 
 def bilateral_nearest(warped_src: Tensor, tgt_xyz: Tensor, src_mask: Tensor, tgt_mask: Tensor) -> tuple[Tensor, Tensor]:
-    """``i~ = argmin_j ||x_hat_i - y_j||`` and the same for each target point (Eq. imatcher_eq_matching_repos).
+    """``i~ = argmin_j ||x_hat_i - y_j||`` and the same for each target point (Eq. (7), both ways).
 
     Args:
         warped_src: :math:`(B, M, 3)` the pre-aligned source ``X_hat``.
@@ -243,7 +247,7 @@ def top1_pairs(s_hat: Tensor, src_mask: Tensor, tgt_mask: Tensor) -> tuple[Tenso
 
 
 # ----------------------------------------------------------------------------------------------
-# First-order spatial compatibility, h2, h3
+# Step 3 (Sec. 4.2): first-order spatial compatibility alpha and its encoding h2
 
 
 def pairwise_distance(points: Tensor) -> Tensor:
@@ -255,8 +259,8 @@ def pairwise_distance(points: Tensor) -> Tensor:
     return diff.square().sum(-1).clamp_min(torch.finfo(points.dtype).eps).sqrt()
 
 
-def fosc_alpha(points: Tensor, paired_points: Tensor, mask: Tensor, sigma: Tensor) -> Tensor:
-    """``alpha_i = sum_j exp(-sigma |d^X_ij - d^Y_i~j~|) / M`` over the real j (Eq. imatcher_alpha_mean).
+def spatial_compatibility(points: Tensor, paired_points: Tensor, mask: Tensor, sigma: Tensor) -> Tensor:
+    """FOSC: ``alpha_i = sum_j exp(-sigma |d^X_ij - d^Y_i~j~|) / M`` over the real j (Eqs. (10)-(14)).
 
     Args:
         points: :math:`(B, M, 3)` one cloud.
@@ -273,8 +277,10 @@ def fosc_alpha(points: Tensor, paired_points: Tensor, mask: Tensor, sigma: Tenso
     return (g_tilde * fmask[:, None, :]).sum(-1) / fmask.sum(-1, keepdim=True) * fmask
 
 
-def h2(linears: Sequence[nn.Linear], norms: Sequence[nn.BatchNorm1d], alpha: Tensor, mask: Tensor) -> Tensor:
-    """The FOSC encoder, ``v_hat_i`` of ``alpha_i`` (section "1st Order spatial compatibility").
+def encode_compatibility(
+    linears: Sequence[nn.Linear], norms: Sequence[nn.BatchNorm1d], alpha: Tensor, mask: Tensor
+) -> Tensor:
+    """h2, the FOSC encoder: ``v_hat_i = h2(alpha_i)`` (Eq. (15)).
 
     Three linear layers of widths d/4, d/2, d, each followed by BatchNorm and ReLU, on the real points.
 
@@ -295,6 +301,10 @@ def h2(linears: Sequence[nn.Linear], norms: Sequence[nn.BatchNorm1d], alpha: Ten
     return out
 
 
+# ----------------------------------------------------------------------------------------------
+# Steps 4-5 (Sec. 4.2-4.3): the matchability tau and the fusion of the final S
+
+
 def matchability_logits(
     pair_proj: nn.Linear,
     h3: nn.Sequential,
@@ -307,10 +317,10 @@ def matchability_logits(
 ) -> tuple[Tensor, Tensor]:
     """``h3(v_i)`` with ``v_i = [v_hat_i, W [h_hat_i, h_hat_i~] + b]``: the logit of tau.
 
-    Eqs. (imatcher_gcnn_corres_cat), (imatcher_linear_proj) and (imatcher_eq_tau).
+    Eqs. (8), (9), (16) and (17).
 
     Args:
-        pair_proj: ``W, b`` of Eq. (imatcher_linear_proj); ``Linear(d, d)`` on ``h_hat_i`` alone
+        pair_proj: ``W, b`` of Eq. (9); ``Linear(d, d)`` on ``h_hat_i`` alone
             without bilateral matching.
         h3: the matchability MLP.
         src_desc: :math:`(B, M, d)` h_hat^X.
@@ -318,14 +328,14 @@ def matchability_logits(
         src_pairs: :math:`(B, M)` long, ``i~``.
         tgt_pairs: :math:`(B, N)` long.
         v_hat: :math:`(B, M + N, d)` h2 of both clouds' alpha, or None without global consistency.
-        bilateral: whether ``h_hat_i~`` enters (Eq. imatcher_gcnn_corres_cat).
+        bilateral: whether ``h_hat_i~`` enters (Eq. (8)).
 
     Returns:
         Logits of tau^X :math:`(B, M)` and tau^Y :math:`(B, N)`.
     """
 
     def one_side(own: Tensor, other: Tensor, pairs: Tensor, v: Tensor | None) -> Tensor:
-        h = pair_proj(torch.cat([own, batch_gather(other, pairs)], dim=-1) if bilateral else own)
+        h = pair_proj(torch.cat([own, gather_rows(other, pairs)], dim=-1) if bilateral else own)
         return h3(h if v is None else torch.cat([v, h], dim=-1)).squeeze(-1)
 
     m = src_desc.shape[1]
@@ -336,9 +346,8 @@ def matchability_logits(
 def final_log_scores(s_hat: Tensor, src_logit: Tensor, tgt_logit: Tensor, src_mask: Tensor, tgt_mask: Tensor) -> Tensor:
     """``log S`` with ``S = (tau^X tau^Y^T) o Softmax_row(S_hat) o Softmax_col(S_hat)``.
 
-    Eqs. (imatcher_eq_tau_matrice) and (imatcher_eq_softmax), through
-    :func:`~imatcher_core.assignment.log_dual_softmax_assignment`; ``tau = Sigmoid(logit)``
-    (Eq. imatcher_eq_tau) enters as ``log tau = logsigmoid(logit)``.
+    Eqs. (18) and (19), through :func:`~imatcher_core.assignment.log_dual_softmax_assignment`;
+    ``tau = Sigmoid(logit)`` (Eq. (17)) enters as ``log tau = logsigmoid(logit)``.
 
     Args:
         s_hat: :math:`(B, M, N)`.
@@ -351,3 +360,9 @@ def final_log_scores(s_hat: Tensor, src_logit: Tensor, tgt_logit: Tensor, src_ma
         :math:`(B, M, N)`, ``MASKED_LOG_SCORE`` on padded entries.
     """
     return log_dual_softmax_assignment(s_hat, F.logsigmoid(src_logit), F.logsigmoid(tgt_logit), src_mask, tgt_mask)
+
+
+# The names these functions had before each step took one name on both paths.
+batch_gather = gather_rows
+fosc_alpha = spatial_compatibility
+h2 = encode_compatibility

@@ -1,4 +1,4 @@
-"""What :class:`~imatcher_core.IMatcher` returns (:class:`MatchResult`) and passes between stages (MatchState)."""
+"""What :class:`~imatcher_core.IMatcher` returns (:class:`MatchResult`) and hands from steps 1-3 on (MatchState)."""
 
 from __future__ import annotations
 
@@ -20,12 +20,12 @@ class MatchResult:
     Padded rows/columns hold ``MASKED_LOG_SCORE`` in the log fields and 0 in the others.
     """
 
-    scores: Tensor  # (B, M, N) final S in [0, 1] (Eq. imatcher_eq_softmax)
+    scores: Tensor  # (B, M, N) final S in [0, 1] (Eq. (19))
     log_scores: Tensor  # (B, M, N) log S, computed in the log domain
-    initial_scores: Tensor  # (B, M, N) S_hat, the GCNN inner products (Eq. intermediate matrix)
-    src_matchability: Tensor  # (B, M) tau^X (Eq. imatcher_eq_tau)
+    initial_scores: Tensor  # (B, M, N) S_hat, the GCNN inner products (Eq. (5))
+    src_matchability: Tensor  # (B, M) tau^X (Eq. (17))
     tgt_matchability: Tensor  # (B, N) tau^Y
-    src_consistency: Tensor  # (B, M) alpha^X (Eq. imatcher_alpha_mean)
+    src_consistency: Tensor  # (B, M) alpha^X (Eq. (14))
     tgt_consistency: Tensor  # (B, N) alpha^Y
     pre_alignment: Tensor  # (B, 4, 4) the repositioning transform src -> tgt (identity without Rep)
     pre_alignment_valid: Tensor  # (B,) bool, False where the guided Procrustes was degenerate
@@ -64,7 +64,7 @@ class MatchState:
     valid: Tensor  # (B,) bool
     src_pairs: Tensor  # (B, M) long, i~
     tgt_pairs: Tensor  # (B, N) long
-    src_alpha: Tensor  # (B, M) alpha^X (Eq. imatcher_alpha_mean)
+    src_alpha: Tensor  # (B, M) alpha^X (Eq. (14))
     tgt_alpha: Tensor  # (B, N) alpha^Y
     initial_scores: Tensor | None = None  # (B, M, N) S_hat, None when not kept
     dual: DualSoftmax | None = None  # its shared dual-softmax normalisers (fused path), None when not kept

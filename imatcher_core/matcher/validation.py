@@ -26,7 +26,7 @@ from .._checks import (
     reads_values,
 )
 
-__all__ = ["SUPPORTED_DTYPES", "validate_inputs"]
+__all__ = ["SUPPORTED_DTYPES", "lift_half", "validate_inputs"]
 
 #: Parameter dtypes :class:`IMatcher` runs in (``.half()`` / ``.bfloat16()`` raise a clear error).
 SUPPORTED_DTYPES = (torch.float32, torch.float64)
@@ -40,6 +40,12 @@ def feature_limit(feats: Tensor) -> float:
     """
     width = max(int(feats.shape[-1]), 1)
     return math.sqrt(torch.finfo(feats.dtype).max / width) / 4.0
+
+
+def lift_half(t: Tensor | None, dtype: torch.dtype) -> Tensor | None:
+    """``t`` cast to ``dtype`` when it is a float16/bfloat16 tensor (what autocast hands the matcher), else ``t``."""
+    half = isinstance(t, Tensor) and t.dtype in (torch.float16, torch.bfloat16)
+    return t.to(dtype) if half else t
 
 
 def validate_inputs(
@@ -64,6 +70,36 @@ def validate_inputs(
     near-rotations made exact (:func:`imatcher_core._checks.check_rigid_transform`; as given when
     values are not checked).
     """
+    b, m, n = _check_metadata(matcher, src_xyz, tgt_xyz, src_feats, tgt_feats, gt_transform)
+    masks = ((src_mask, m, "src_mask"), (tgt_mask, n, "tgt_mask"))
+    for mask, size, name in masks:
+        if mask is not None:
+            check_mask(mask, b, size, name, src_xyz.device, check_empty=False)
+    values = matcher.config.validate and reads_values()
+    clouds = ((src_xyz, "src_xyz", src_mask), (tgt_xyz, "tgt_xyz", tgt_mask))
+    feats = ((src_feats, "src_feats"), (tgt_feats, "tgt_feats"))
+    suspicious = values and b > 0 and _values_flagged(clouds, feats, masks)  # the one host read
+    if suspicious:  # the detailed checks, in order: they raise naming the argument
+        for x, name in ((src_xyz, "src_xyz"), (tgt_xyz, "tgt_xyz"), *feats):
+            check_finite(x, name)
+        for mask, size, name in masks:
+            if mask is not None:
+                check_mask(mask, b, size, name, src_xyz.device)
+    if gt_transform is not None:
+        gt_transform = _checked_gt(gt_transform, b, values)
+    if suspicious:
+        for xyz, name, mask in clouds:
+            check_coordinate_scale(xyz, name, mask)
+        for f, name in feats:
+            _check_feature_scale(f, name)
+    return src_mask, tgt_mask, gt_transform
+
+
+def _check_metadata(
+    matcher: nn.Module, src_xyz: Tensor, tgt_xyz: Tensor, src_feats: Tensor, tgt_feats: Tensor,
+    gt_transform: Tensor | None,
+) -> tuple[int, int, int]:
+    """Shapes, dtypes, devices and sizes of the clouds and features, and ``k`` (no tensor read): ``(B, M, N)``."""
     sizes: dict[str, int] = {}
     param = next(matcher.parameters())
     check(
@@ -108,44 +144,43 @@ def validate_inputs(
             raise ValueError(f"k={k} must be smaller than the number of source points M={m} (src_xyz)")
         if not k < n:
             raise ValueError(f"k={k} must be smaller than the number of target points N={n} (tgt_xyz)")
-    masks = ((src_mask, m, "src_mask"), (tgt_mask, n, "tgt_mask"))
-    for mask, size, name in masks:
-        if mask is not None:
-            check_mask(mask, b, size, name, src_xyz.device, check_empty=False)
-    values = matcher.config.validate and reads_values()
-    suspicious = False
-    if values and b > 0:
-        flags = [nonfinite_flag(x) for x in (src_xyz, tgt_xyz, src_feats, tgt_feats)]
-        flags += [empty_mask_flag(mask) for mask, _, _ in masks if mask is not None]
-        for xyz, mask in ((src_xyz, src_mask), (tgt_xyz, tgt_mask)):
-            overflow, coarse, _, _ = coordinate_scale_flags(xyz, mask)
-            flags.append(overflow | coarse)
-        limit = feature_limit(src_feats)
-        flags += [f.abs().amax() > limit for f in (src_feats, tgt_feats) if f.numel()]
-        suspicious = any_flagged(flags)  # the one host read
-    if suspicious:  # the detailed checks, in order: they raise naming the argument
-        for x, name in ((src_xyz, "src_xyz"), (tgt_xyz, "tgt_xyz"), (src_feats, "src_feats"),
-                        (tgt_feats, "tgt_feats")):  # fmt: skip
-            check_finite(x, name)
-        for mask, size, name in masks:
-            if mask is not None:
-                check_mask(mask, b, size, name, src_xyz.device)
-    if gt_transform is not None:
-        if values:
-            gt_transform = check_rigid_transform(gt_transform, "gt_transform", b)
-        else:
-            check_shape(gt_transform, [b, 4, 4], "gt_transform")
-            check(gt_transform.is_floating_point(),
-                  f"gt_transform must be a floating-point tensor, got {gt_transform.dtype}")  # fmt: skip
-    if suspicious:
-        check_coordinate_scale(src_xyz, "src_xyz", src_mask)
-        check_coordinate_scale(tgt_xyz, "tgt_xyz", tgt_mask)
-        for f, name in ((src_feats, "src_feats"), (tgt_feats, "tgt_feats")):
-            largest = float(f.abs().amax()) if f.numel() else 0.0
-            if largest > feature_limit(f):
-                raise ValueError(
-                    f"{name} has values of magnitude {largest:.3g}: inner products and squared distances of "
-                    f"{f.shape[-1]}-wide descriptors overflow {f.dtype} beyond {feature_limit(f):.3g}, and the scores "
-                    "would be noise; normalise or rescale the features (a backbone's outputs are usually O(1))"
-                )
-    return src_mask, tgt_mask, gt_transform
+    return b, m, n
+
+
+def _values_flagged(
+    clouds: tuple[tuple[Tensor, str, Tensor | None], ...],
+    feats: tuple[tuple[Tensor, str], ...],
+    masks: tuple[tuple[Tensor | None, int, str], ...],
+) -> bool:
+    """Whether any value needs the detailed checks: non-finite inputs, empty masks, coarse or huge scales.
+
+    One fused set of reductions and **one** host read.
+    """
+    flags = [nonfinite_flag(x) for x, _, _ in clouds] + [nonfinite_flag(f) for f, _ in feats]
+    flags += [empty_mask_flag(mask) for mask, _, _ in masks if mask is not None]
+    for xyz, _, mask in clouds:
+        overflow, coarse, _, _ = coordinate_scale_flags(xyz, mask)
+        flags.append(overflow | coarse)
+    limit = feature_limit(feats[0][0])
+    flags += [f.abs().amax() > limit for f, _ in feats if f.numel()]
+    return any_flagged(flags)
+
+
+def _checked_gt(gt_transform: Tensor, b: int, values: bool) -> Tensor:
+    """``gt_transform (B, 4, 4)``: rigid with its near-rotations made exact when values are read, else its metadata."""
+    if values:
+        return check_rigid_transform(gt_transform, "gt_transform", b)
+    check_shape(gt_transform, [b, 4, 4], "gt_transform")
+    check(gt_transform.is_floating_point(), f"gt_transform must be a floating-point tensor, got {gt_transform.dtype}")
+    return gt_transform
+
+
+def _check_feature_scale(f: Tensor, name: str) -> None:
+    """Raise naming ``name`` when the features are too large for their products to stay finite (a host read)."""
+    largest = float(f.abs().amax()) if f.numel() else 0.0
+    if largest > feature_limit(f):
+        raise ValueError(
+            f"{name} has values of magnitude {largest:.3g}: inner products and squared distances of "
+            f"{f.shape[-1]}-wide descriptors overflow {f.dtype} beyond {feature_limit(f):.3g}, and the scores "
+            "would be noise; normalise or rescale the features (a backbone's outputs are usually O(1))"
+        )
