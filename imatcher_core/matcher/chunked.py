@@ -12,19 +12,16 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from .._checks import check
 from ..precision import autocast_enabled
 from .results import MatchResult, MatchState
 from .validation import lift_half, validate_inputs
-
-if TYPE_CHECKING:
-    from .layer import IMatcher
 
 __all__ = ["forward_chunked"]
 
@@ -35,7 +32,7 @@ def _part(t: Tensor | None, sl: slice) -> Tensor | None:
 
 
 def forward_chunked(
-    matcher: IMatcher,
+    matcher: nn.Module,
     src_xyz: Tensor,
     tgt_xyz: Tensor,
     src_feats: Tensor,
@@ -57,7 +54,7 @@ def forward_chunked(
     each slice is an independent :meth:`IMatcher.forward`.
 
     Args:
-        matcher: the layer.
+        matcher: the :class:`~imatcher_core.IMatcher` (typed as a module: this module is a part of it).
         src_xyz: :math:`(B, M, 3)`.
         tgt_xyz: :math:`(B, N, 3)`.
         src_feats: :math:`(B, M, D)`.
@@ -92,7 +89,7 @@ def forward_chunked(
 
 
 def _forward(
-    matcher: IMatcher, src_xyz: Tensor, tgt_xyz: Tensor, src_feats: Tensor, tgt_feats: Tensor,
+    matcher: nn.Module, src_xyz: Tensor, tgt_xyz: Tensor, src_feats: Tensor, tgt_feats: Tensor,
     src_mask: Tensor | None, tgt_mask: Tensor | None, gt_transform: Tensor | None,
 ) -> MatchResult:
     """One slice as an independent :meth:`IMatcher.forward` (its hooks included)."""
@@ -101,7 +98,7 @@ def _forward(
 
 
 def _pooled(
-    matcher: IMatcher, slices: list[slice], inputs: tuple[Tensor | None, ...],
+    matcher: nn.Module, slices: list[slice], inputs: tuple[Tensor | None, ...],
     reduce: Callable[[MatchResult, slice], Any], recompute: bool,
 ) -> list[Any]:
     """The slices with batch statistics: checked once, steps 1-3 per slice, h2 once, steps 4-5 per slice."""
@@ -123,7 +120,7 @@ def _pooled(
 
 
 def _prepare_and_encode(
-    matcher: IMatcher, slices: list[slice], inputs: tuple[Tensor | None, ...], recompute: bool
+    matcher: nn.Module, slices: list[slice], inputs: tuple[Tensor | None, ...], recompute: bool
 ) -> tuple[list[MatchState], list[Tensor | None]]:
     """Steps 1-3 per slice, then h2 (Eq. (15)) once over every slice's alpha: the states and each slice's ``v_hat``."""
     keep = len(slices) == 1
@@ -144,7 +141,7 @@ def _prepare_and_encode(
 
 
 def _finish(
-    matcher: IMatcher, slices: list[slice], states: list[MatchState], v_parts: list[Tensor | None],
+    matcher: nn.Module, slices: list[slice], states: list[MatchState], v_parts: list[Tensor | None],
     reduce: Callable[[MatchResult, slice], Any], outside_autocast: Callable[[], contextlib.AbstractContextManager[Any]],
 ) -> Iterator[Any]:
     """Steps 4-5 per slice, each result reduced at once and its state dropped (only what ``reduce`` returns is kept)."""

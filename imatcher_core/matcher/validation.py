@@ -1,7 +1,8 @@
 """Input validation of :class:`~imatcher_core.IMatcher` at its public boundary, in one host read.
 
 Shapes, dtypes, devices and sizes are metadata (free, and guards of a compiled graph); the values
-need a host read, fused into one per call (:func:`validate_inputs`).
+need a host read, fused into one per call (:func:`validate_inputs`). Autocast's half-precision inputs are
+lifted to the parameters' dtype by :func:`lift_half`.
 """
 
 from __future__ import annotations
