@@ -1,4 +1,4 @@
-"""The dual-softmax assignment of Eq. (imatcher_eq_softmax) and the dustbin view of a dustbin-less assignment.
+"""The dual-softmax assignment of Eq. (19) and the dustbin view of a dustbin-less assignment.
 
 * :func:`log_dual_softmax_assignment`: ``log S = log tau^X_i + log tau^Y_j + log softmax_row(S_hat)
   + log softmax_col(S_hat)``, padded rows and columns masked with :data:`MASKED_LOG_SCORE`.
@@ -151,8 +151,8 @@ def log_dual_softmax_assignment(
 ) -> Tensor:
     """Log-scores ``log S = log tau^X_i + log tau^Y_j + log softmax_row(S_hat)_ij + log softmax_col(S_hat)_ij``.
 
-    The log of Eq. (imatcher_eq_softmax) with the matchability matrix of Eq.
-    (imatcher_eq_tau_matrice); padded rows/columns neither receive nor contribute mass.
+    The log of Eq. (19) with the matchability matrix of Eq. (18); padded rows/columns neither receive
+    nor contribute mass.
 
     Args:
         initial_scores: :math:`(B, M, N)` S_hat.
@@ -177,7 +177,7 @@ def log_balanced_assignment(
 ) -> Tensor:
     """One Sinkhorn step on a soft assignment: ``log S`` normalised over each row, then over each column.
 
-    Ours, not the paper's (an evaluation option). The dual softmax of Eq. (imatcher_eq_softmax) has no
+    Ours, not the paper's (an evaluation option). The dual softmax of Eq. (19) has no
     marginal constraint, so several rows can put their maximum on one "hub" column and share a
     single mutual top-1 pair; one row-then-column normalisation spreads that mass before the mutual
     top-1 selection (measured in ``benchmarks/matching_budgets/``: it triples the mutual pairs of a
@@ -306,7 +306,7 @@ def learned_bin_log_scores(
 ) -> Tensor:
     """Append a dustbin row and column holding one learned scalar, for the gap loss (ours, an option).
 
-    Ours, not the paper's: the paper trains iMatcher's dustbin-less ``S`` (Eq. imatcher_eq_softmax)
+    Ours, not the paper's: the paper trains iMatcher's dustbin-less ``S`` (Eq. (19))
     with the gap loss and does not say how unmatched points enter it; the default,
     :func:`unassigned_log_scores`, uses the leftover mass ``log(1 - sum S)``. This alternative is
     SuperGlue's / LoGDesc's learned dustbin score ``alpha`` put beside ``log S`` with no

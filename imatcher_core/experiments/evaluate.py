@@ -29,7 +29,7 @@ Protocol (both sides of an A/B comparison get exactly this):
 * Selection (ours, an option; iMatcher only): ``evaluate(selection="dual_softmax")`` makes the
   mutual top-1 pairs (the pose of the ``mutual_top1`` estimator, with their Procrustes weights, the
   IR and ``num_mutual``) come from the tau-free dual softmax ``softmax_row(S_hat) * softmax_col(S_hat)``
-  instead of the final ``S = S^M * (...)`` of Eq. (imatcher_eq_softmax); ``budget_ranking`` does the
+  instead of the final ``S = S^M * (...)`` of Eq. (19); ``budget_ranking`` does the
   same for the ranking of the IR@n budgets (default: as ``selection``). ``"S"``, the paper's, is
   the default of both; ``settings["selection"]`` and ``settings["budget_ranking"]`` record them.
   ``selection="balanced"`` (ours, any matcher) uses ``S`` after one row-then-column normalisation

@@ -15,10 +15,10 @@ Options of ours (not the paper's; the defaults are the paper's method), carried 
   dustbin (:func:`~imatcher_core.losses.gap_loss` with ``dustbin=False``). Training only: ``S``
   does not depend on it.
 * Evaluation selection (:data:`SELECTIONS`, :func:`~.layer.evaluation_selection`): ``"S"`` (default)
-  selects the mutual top-1 pairs of the final ``S`` of Eq. (imatcher_eq_softmax); ``"dual_softmax"``
+  selects the mutual top-1 pairs of the final ``S`` of Eq. (19); ``"dual_softmax"``
   (iMatcher only) selects them, and weights their Procrustes, with the tau-free dual softmax
   ``softmax_row(S_hat) * softmax_col(S_hat)``, i.e. ``S`` without the matchability matrix ``S^M``
-  (Eq. imatcher_eq_tau_matrice). ``"balanced"`` (ours, any matcher) uses ``S`` after one
+  (Eq. (18)). ``"balanced"`` (ours, any matcher) uses ``S`` after one
   row-then-column normalisation (:func:`~imatcher_core.assignment.log_balanced_assignment`): the dual
   softmax has no marginal constraint, and its "hub" columns cost mutual pairs.
   :meth:`MatchRecord.ranking_log_scores` gives each matrix.
@@ -145,9 +145,9 @@ class MatchRecord:
         """:math:`(B, M, N)` the log-scores that rank this step's pairs, for selection or the IR@n budgets.
 
         Args:
-            ranking: ``"S"``: :attr:`log_scores` (the paper's final S, Eq. imatcher_eq_softmax);
+            ranking: ``"S"``: :attr:`log_scores` (the paper's final S, Eq. (19));
                 ``"dual_softmax"`` (ours, iMatcher only): ``log softmax_row(S_hat) + log softmax_col(S_hat)``,
-                the same S without its matchability factor ``tau_i tau_j`` (Eq. imatcher_eq_tau_matrice),
+                the same S without its matchability factor ``tau_i tau_j`` (Eq. (18)),
                 computed from the result's ``initial_scores`` (S_hat) by
                 :func:`~imatcher_core.assignment.log_dual_softmax_assignment` with ``log tau = 0``;
                 ``"balanced"`` (ours, any matcher): :attr:`log_scores` normalised over each row,
