@@ -7,7 +7,7 @@ iMatcher arm :func:`imatcher_geotransformer.imatcher_dense_matching` (chunked). 
 (``eval()``, ``no_grad``). The two arms are timed round-robin as in ``imatcher bench`` (each timed
 call after an untimed call of the same arm); the time ratio is the median of the per-round ratios.
 Peak memory: ``torch.cuda.max_memory_allocated`` on CUDA; on CPU the high-water mark of the tensors
-the call allocates (``imatcher_core.experiments.bench.PeakMemory``).
+the call allocates (``imatcher_core.experiments.bench.matcher.PeakMemory``).
 
 Example::
 
@@ -27,7 +27,7 @@ from collections.abc import Callable
 import torch
 from imatcher_geotransformer import DEFAULT_MAX_CHUNK_ELEMENTS, imatcher_dense_matching, sinkhorn_dense_matching
 
-from imatcher_core.experiments.bench import (
+from imatcher_core.experiments.bench.matcher import (
     PeakMemory,
     _paired_ratios,
     _round_robin_times,

@@ -1,4 +1,4 @@
-"""IMatcher against the Sinkhorn layers: same as ``imatcher bench`` (see imatcher_core/experiments/bench.py).
+"""IMatcher against the Sinkhorn layers: same as ``imatcher bench`` (see imatcher_core/experiments/bench/matcher.py).
 
     python benchmarks/bench_matcher.py --quick
     python benchmarks/bench_matcher.py --sizes 768 --dims 256 --batches 1 --iters 100 --repeats 7
@@ -7,7 +7,7 @@
 import argparse
 import sys
 
-from imatcher_core.experiments import bench
+from imatcher_core.experiments.bench import matcher as bench
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__)

@@ -20,8 +20,11 @@ from collections.abc import Sequence
 MOVED: dict[str, str] = {
     "imatcher_core.patching": "imatcher_core.plugin.patching",
     **{
-        f"imatcher_core.{name}": f"imatcher_core.experiments.{name}"
-        for name in ("train", "compare", "evaluate", "report", "bench", "cli", "checkpoint", "distributed", "datasets")
+        f"imatcher_core.{name}": f"imatcher_core.experiments.{new}"
+        for name, new in (("train", "train.command"), ("compare", "compare.command"), ("evaluate", "evaluate.objects"),
+                          ("report", "results.report"), ("bench", "bench.matcher"), ("cli", "cli"),
+                          ("checkpoint", "io.checkpoint"), ("distributed", "train.distributed"),
+                          ("datasets", "datasets.resolve"))
     },
 }
 

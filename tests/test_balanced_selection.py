@@ -9,7 +9,7 @@ import torch
 
 from imatcher_core.assignment import MASKED_LOG_SCORE, log_balanced_assignment
 from imatcher_core.experiments.testing import tiny_train_config, toy_pairs
-from imatcher_core.experiments.train import TrainConfig
+from imatcher_core.experiments.train.config import TrainConfig
 from imatcher_core.pose import mutual_top1_mask
 
 
@@ -64,8 +64,9 @@ def test_bad_mask_names_the_argument():
 @pytest.mark.parametrize("matcher", ["imatcher", "sinkhorn"])
 def test_evaluate_balanced_selects_the_mutual_pairs_of_the_balanced_s(name, matcher):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.evaluate import evaluate
-    from imatcher_core.experiments.train import build_patched_model, load_adapter
+    from imatcher_core.experiments.evaluate.objects import evaluate
+    from imatcher_core.experiments.train.build import build_patched_model
+    from imatcher_core.experiments.train.config import load_adapter
 
     torch.manual_seed(0)
     torch.set_num_threads(1)
@@ -91,7 +92,7 @@ def test_evaluate_balanced_selects_the_mutual_pairs_of_the_balanced_s(name, matc
 
 def test_compare_applies_balanced_to_both_arms(tmp_path):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.compare import compare
+    from imatcher_core.experiments.compare.command import compare
 
     torch.set_num_threads(1)
     base = tiny_train_config(tmp_path / "cache", tmp_path / "train", epochs=1)

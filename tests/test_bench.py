@@ -11,7 +11,7 @@ import sys
 import pytest
 import torch
 
-from imatcher_core.experiments import bench
+from imatcher_core.experiments.bench import matcher as bench
 
 
 def test_grid_rows_and_table(tmp_path):
@@ -123,7 +123,7 @@ _GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 
 _FAULTS_AFTER_RETAIN = """
 import resource, torch
-from imatcher_core.experiments.bench import retain_freed_memory
+from imatcher_core.experiments.bench.matcher import retain_freed_memory
 
 def faults():
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt

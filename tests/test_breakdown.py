@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from imatcher_core.experiments.breakdown import breakdown_label, breakdown_stats, breakdown_table
-from imatcher_core.experiments.evaluate import EvalResult, summarize
+from imatcher_core.experiments.evaluate.breakdown import breakdown_label, breakdown_stats, breakdown_table
+from imatcher_core.experiments.evaluate.objects import EvalResult, summarize
 
 
 def _result(name: str, ir250: list[float], rre: list[float], obj: list[int], kind: str = "tudl") -> EvalResult:

@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import nn
 
-from imatcher_core.experiments import checkpoint as ck
+from imatcher_core.experiments.io import checkpoint as ck
 
 
 def _model(seed: int = 0) -> nn.Module:

@@ -9,11 +9,11 @@ from dataclasses import replace
 import pytest
 import torch
 
-from imatcher_core.experiments.datasets import DataOptions, parse_data_spec, resolve_data
-from imatcher_core.experiments.evaluate import EvalResult, summarize
-from imatcher_core.experiments.report import improvement, markdown_table
+from imatcher_core.experiments.datasets.resolve import DataOptions, parse_data_spec, resolve_data
+from imatcher_core.experiments.evaluate.objects import EvalResult, summarize
+from imatcher_core.experiments.results.report import improvement, markdown_table
 from imatcher_core.experiments.testing import tiny_train_config
-from imatcher_core.experiments.train import TrainConfig
+from imatcher_core.experiments.train.config import TrainConfig
 
 
 def test_improvement_follows_the_papers_rows():
@@ -96,7 +96,7 @@ def test_limited_rotation_keeps_pairs_consistent(tmp_path):
 @pytest.mark.slow
 def test_compare_end_to_end(tmp_path):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.compare import compare
+    from imatcher_core.experiments.compare.command import compare
 
     torch.set_num_threads(1)
     base = tiny_train_config(tmp_path / "cache", tmp_path / "unused", epochs=1)  # compare sets each arm's out_dir
@@ -138,7 +138,7 @@ def test_compare_end_to_end(tmp_path):
 
     # re-running in the same folder refuses to replace its tables; with overwrite it reuses the finished trainings
     # and moves the old tables aside; --load-dir of the folder itself re-tabulates it without overwrite
-    from imatcher_core.experiments.folders import OutputExistsError
+    from imatcher_core.experiments.io.folders import OutputExistsError
 
     with pytest.raises(OutputExistsError, match="--overwrite"):
         compare(base, out_dir=out, eval_batch_size=2)
@@ -174,7 +174,7 @@ def test_markdown_table_names_each_arms_estimator():
 
 
 def test_variants_share_everything_but_the_matcher():
-    from imatcher_core.experiments.compare import variants
+    from imatcher_core.experiments.compare.command import variants
 
     base = TrainConfig(adapter="rpmnet", seed=3, epochs=2, matcher_config={"k": 8})
     two = variants(base)

@@ -14,8 +14,8 @@ import pytest
 import torch
 
 from imatcher_core.experiments.cli import build_parser
-from imatcher_core.experiments.evaluate import EvalResult, _entries, summarize
-from imatcher_core.experiments.report import (
+from imatcher_core.experiments.evaluate.objects import EvalResult, _entries, summarize
+from imatcher_core.experiments.results.report import (
     markdown_table,
     paired_stats,
     paired_table,
@@ -26,7 +26,12 @@ from imatcher_core.experiments.report import (
     verdict,
 )
 from imatcher_core.experiments.testing import tiny_train_config
-from imatcher_core.experiments.train import CPU, QUICK, SIZES, TrainConfig, config_from_args
+from imatcher_core.experiments.train.command import config_from_args
+from imatcher_core.experiments.train.config import TrainConfig, size_presets
+
+CPU = size_presets()['cpu']
+QUICK = size_presets()['quick']
+SIZES = size_presets()
 
 # ------------------------------------------------------------------------------------- bootstrap
 
@@ -198,7 +203,7 @@ def test_size_presets_parse_and_apply():
 @pytest.mark.slow
 def test_two_seeds_end_to_end(tmp_path):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.compare import compare
+    from imatcher_core.experiments.compare.command import compare
 
     torch.set_num_threads(1)
     base = tiny_train_config(tmp_path / "cache", tmp_path / "unused", epochs=1, model_overrides={"emb_dims": 8},
@@ -243,7 +248,7 @@ def test_two_seeds_end_to_end(tmp_path):
 
     # a single-seed compare never writes into the multi-seed folder (its pooled tables stay); a re-run there needs
     # overwrite (the old tables are moved aside) and reuses every seed's trainings (resume per seed)
-    from imatcher_core.experiments.folders import OutputExistsError
+    from imatcher_core.experiments.io.folders import OutputExistsError
 
     pooled = (out / "results.json").read_text()
     for extra in ({}, {"overwrite": True}, {"load_dir": out}):
@@ -280,7 +285,7 @@ def test_two_seeds_end_to_end(tmp_path):
 
 
 def test_seed_plots_draw_the_spread(tmp_path):
-    from imatcher_core.experiments.report import plot_cumulative_errors, plot_ir_vs_correspondences
+    from imatcher_core.experiments.results.report import plot_cumulative_errors, plot_ir_vs_correspondences
 
     seeds = [_seed(0.0), _seed(10.0)]
     for plot, name in ((plot_ir_vs_correspondences, "ir.png"), (plot_cumulative_errors, "cdf.png")):
@@ -291,7 +296,7 @@ def test_seed_plots_draw_the_spread(tmp_path):
 
 
 def test_seeds_are_validated():
-    from imatcher_core.experiments.compare import compare
+    from imatcher_core.experiments.compare.command import compare
 
     for bad in ([], [0, 0], [-1], [1.5]):
         with pytest.raises(ValueError, match="seeds"):
@@ -301,7 +306,7 @@ def test_seeds_are_validated():
 
 
 def test_a_single_pair_is_never_significant_and_fallback_poses_are_counted():
-    from imatcher_core.experiments.report import MIN_PAIRS, verdict
+    from imatcher_core.experiments.results.report import MIN_PAIRS, verdict
 
     a = _result("Sinkhorn", [10.0], [0.2], [10.0], [0.1])
     b = _result("iMatcher", [5.0], [0.5], [20.0], [0.3])
@@ -316,7 +321,7 @@ def test_a_single_pair_is_never_significant_and_fallback_poses_are_counted():
 
 
 def test_fallback_poses_have_a_column():
-    from imatcher_core.experiments.evaluate import summarize
+    from imatcher_core.experiments.evaluate.objects import summarize
 
     one = _seed(0.0)
     for r, flags in zip(one, ([0.0, 1.0, 1.0, 0.0], [0.0] * 4)):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from imatcher_core.experiments import data_stats
 from imatcher_core.experiments.cli import SUBCOMMANDS, build_parser
+from imatcher_core.experiments.datasets import stats as data_stats
 from imatcher_core.experiments.testing import tiny_train_config
 from imatcher_core.geometry import apply_transform, random_transform
 
@@ -68,13 +68,14 @@ def test_data_stats_command(tmp_path, capsys, monkeypatch):
 
 def test_training_uses_the_data_default_radius(tmp_path):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.datasets import resolve_data
-    from imatcher_core.experiments.train import TrainConfig, _set_up, resolve_hparams
+    from imatcher_core.experiments.datasets.resolve import resolve_data
+    from imatcher_core.experiments.train.config import TrainConfig, resolve_hparams
+    from imatcher_core.experiments.train.loop import _set_up
 
     cfg = tiny_train_config(tmp_path / "cache", tmp_path / "run", epochs=1, batch_size=2,
                             data_options={"num_tgt": 32, "synth_train_frames": 1, "max_rotation_deg": None})
     opts = cfg.data_options
-    from imatcher_core.experiments.train import load_adapter
+    from imatcher_core.experiments.train.config import load_adapter
 
     assert resolve_hparams(cfg, load_adapter("dcp"))["gap_threshold"] is None  # no preset radius
     run = _set_up(cfg, None, None, None)
@@ -90,7 +91,9 @@ def test_training_uses_the_data_default_radius(tmp_path):
 
 def test_the_radius_factor_option_and_old_checkpoints():
     from imatcher_core.experiments.cli import build_parser
-    from imatcher_core.experiments.train import TrainConfig, _comparable, config_from_args
+    from imatcher_core.experiments.train.command import config_from_args
+    from imatcher_core.experiments.train.config import TrainConfig
+    from imatcher_core.experiments.train.config import comparable as _comparable
 
     argv = ["train", "--adapter", "dcp", "--quick"]
     assert config_from_args(build_parser().parse_args(argv)).gap_radius_factor == data_stats.RADIUS_FACTOR
@@ -105,8 +108,8 @@ def test_the_radius_factor_option_and_old_checkpoints():
 def test_the_default_radius_does_not_depend_on_the_epoch_the_set_was_left_at(tmp_path):
     """Both arms of a compare read one training set, the second after the first trained on it."""
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.datasets import resolve_data
-    from imatcher_core.experiments.train import _set_up
+    from imatcher_core.experiments.datasets.resolve import resolve_data
+    from imatcher_core.experiments.train.loop import _set_up
 
     cfg = tiny_train_config(tmp_path / "cache", tmp_path / "run", epochs=1, batch_size=2,
                             data_options={"num_tgt": 32, "max_rotation_deg": None})

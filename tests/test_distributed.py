@@ -10,7 +10,7 @@ import textwrap
 import pytest
 import torch
 
-from imatcher_core.experiments.distributed import EpochSampler, init_distributed
+from imatcher_core.experiments.train.distributed import EpochSampler, init_distributed
 
 
 def test_epoch_sampler_shards_partition_each_epoch():
@@ -40,7 +40,7 @@ WORKER = textwrap.dedent(
     """
     import os, sys, torch
     torch.set_num_threads(1)
-    from imatcher_core.experiments.distributed import cleanup_distributed
+    from imatcher_core.experiments.train.distributed import cleanup_distributed
     from imatcher_core.experiments.testing import tiny_train_config
     from imatcher_core.experiments.train import train
 
@@ -76,8 +76,9 @@ def test_two_rank_ddp_on_cpu_agrees(tmp_path):
     ck = torch.load(out / "checkpoints" / "last.pt", weights_only=True)
     assert len(ck["rng_per_rank"]) == 2
     # training moved the weights away from their initial values
-    from imatcher_core.experiments.datasets import DataOptions
-    from imatcher_core.experiments.train import TrainConfig, build_patched_model
+    from imatcher_core.experiments.datasets.resolve import DataOptions
+    from imatcher_core.experiments.train.build import build_patched_model
+    from imatcher_core.experiments.train.config import TrainConfig
 
     init, _ = build_patched_model(TrainConfig(adapter="dcp", model_overrides={"emb_dims": 16},
                                               matcher_config={"feature_dim": 16, "k": 4},

@@ -10,8 +10,8 @@ import pytest
 import torch
 from torch import nn
 
-from imatcher_core.experiments import checkpoint as ck
-from imatcher_core.experiments.checkpoint import CheckpointError, CheckpointWriteError
+from imatcher_core.experiments.io import checkpoint as ck
+from imatcher_core.experiments.io.checkpoint import CheckpointError, CheckpointWriteError
 from imatcher_core.experiments.testing import tiny_train_config as tiny
 
 
@@ -88,7 +88,7 @@ def test_other_write_errors_are_not_called_disk_full(tmp_path, monkeypatch):
 def stopped_run(tmp_path_factory):
     """A tiny run stopped after epoch 1 of 2 (its folder is copied by each test)."""
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.train import train
+    from imatcher_core.experiments.train.loop import train
 
     root = tmp_path_factory.mktemp("ckpt-faults")
     train(tiny(root / "cache", root / "run", stop_after_epochs=1))
@@ -102,7 +102,7 @@ def _copy(stopped_run, tmp_path):
 
 def _edit(path, fn) -> None:
     """Edit a checkpoint's entries, its digest written anew (the defect is in the content, not the bytes)."""
-    from imatcher_core.experiments.checkpoint import with_digest
+    from imatcher_core.experiments.io.checkpoint import with_digest
 
     ckpt = torch.load(path, weights_only=True)
     fn(ckpt)
@@ -112,7 +112,8 @@ def _edit(path, fn) -> None:
 @pytest.mark.parametrize("case", ["truncated", "zero-length", "random bytes", "no optimizer", "no scheduler",
                                   "another matcher", "epoch beyond the configured", "bad counters"])  # fmt: skip
 def test_resume_from_a_bad_checkpoint_is_one_clear_error(stopped_run, tmp_path, case):
-    from imatcher_core.experiments.train import build_patched_model, train
+    from imatcher_core.experiments.train.build import build_patched_model
+    from imatcher_core.experiments.train.loop import train
 
     out, cache = _copy(stopped_run, tmp_path)
     path = out / "checkpoints" / "last.pt"
@@ -137,7 +138,7 @@ def test_resume_from_a_bad_checkpoint_is_one_clear_error(stopped_run, tmp_path, 
 
 
 def test_resume_from_a_good_checkpoint_still_finishes(stopped_run, tmp_path):
-    from imatcher_core.experiments.train import train
+    from imatcher_core.experiments.train.loop import train
 
     out, cache = _copy(stopped_run, tmp_path)
     result = train(tiny(cache, out, resume=True))
@@ -145,7 +146,7 @@ def test_resume_from_a_good_checkpoint_still_finishes(stopped_run, tmp_path):
 
 
 def test_resume_from_a_checkpoint_with_flipped_bytes_refuses_naming_the_file(stopped_run, tmp_path):
-    from imatcher_core.experiments.train import train
+    from imatcher_core.experiments.train.loop import train
 
     out, cache = _copy(stopped_run, tmp_path)
     path = out / "checkpoints" / "last.pt"

@@ -54,7 +54,8 @@ def test_boundary_values_are_accepted(option, value, attr, parsed):
 @pytest.mark.parametrize("field", ["epochs", "batch_size", "lr_decay_every", "save_every_steps", "stop_after_epochs"])
 def test_python_api_rejects_the_same_ranges(tmp_path, field):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.train import TrainConfig, train
+    from imatcher_core.experiments.train.config import TrainConfig
+    from imatcher_core.experiments.train.loop import train
 
     with pytest.raises(ValueError, match=field):
         train(TrainConfig(**{field: 0}, out_dir=str(tmp_path / "o"), cache_dir=str(tmp_path / "c")))
@@ -88,15 +89,15 @@ def test_seeds_beyond_what_the_generators_take_are_a_parser_error(argv, tmp_path
 
 
 def test_seeds_are_range_checked_in_python_too():
-    from imatcher_core.experiments.compare import compare
-    from imatcher_core.experiments.config import TrainConfig
+    from imatcher_core.experiments.compare.command import compare
+    from imatcher_core.experiments.train.config import TrainConfig
 
     with pytest.raises(ValueError, match=r"seeds must be a non-empty list of integers in \[0, 4294967295\]"):
         compare(TrainConfig(), seeds=[2**64])
 
 
 def test_each_adapter_trains_on_its_own_benchmark_by_default():
-    from imatcher_core.experiments.config import TrainConfig, data_spec_for
+    from imatcher_core.experiments.train.config import TrainConfig, data_spec_for
 
     assert data_spec_for(TrainConfig(adapter="logdesc", preset="mvp")) == "synthetic-mvp"
     assert data_spec_for(TrainConfig(adapter="dcp")) == "synthetic-tudl"

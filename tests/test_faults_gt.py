@@ -79,7 +79,8 @@ def test_matcher_accepts_rigid_gt_neighbours(dtype):
 @pytest.fixture(scope="module")
 def dcp():
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.train import TrainConfig, build_patched_model
+    from imatcher_core.experiments.train.build import build_patched_model
+    from imatcher_core.experiments.train.config import TrainConfig
 
     net, _ = build_patched_model(TrainConfig(model_overrides={"emb_dims": 16},
                                              matcher_config={"feature_dim": 16, "k": 4}))  # fmt: skip
@@ -123,7 +124,8 @@ def test_rpmnet_gap_loss_rejects_bad_gt(case):
     pytest.importorskip("learning3d")
     import imatcher_rpmnet
 
-    from imatcher_core.experiments.train import TrainConfig, build_patched_model
+    from imatcher_core.experiments.train.build import build_patched_model
+    from imatcher_core.experiments.train.config import TrainConfig
 
     net, _ = build_patched_model(TrainConfig(adapter="rpmnet", model_overrides={"num_neighbors": 8},
                                              matcher_config={"feature_dim": 96, "k": 4}))  # fmt: skip

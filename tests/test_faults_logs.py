@@ -8,8 +8,8 @@ from collections import Counter
 
 import pytest
 
+from imatcher_core.experiments.io.rundir import reconcile_log
 from imatcher_core.experiments.testing import tiny_train_config as tiny
-from imatcher_core.experiments.train import reconcile_log
 
 
 def _rec(epoch: int, loss: float = 1.0) -> str:
@@ -87,7 +87,7 @@ def test_a_clean_log_is_left_untouched(tmp_path):
 
 def test_resume_of_a_finished_run_with_a_damaged_log(tmp_path):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.train import train
+    from imatcher_core.experiments.train.loop import train
 
     out = tmp_path / "run"
     cache = tmp_path / "cache"
@@ -102,7 +102,7 @@ def test_resume_of_a_finished_run_with_a_damaged_log(tmp_path):
     assert log.read_text().splitlines() == [lines[0], lines[2]]
     # a fresh run in the same folder refuses to replace the finished one; with overwrite it moves the run's files
     # (the log included) aside instead of deleting them
-    from imatcher_core.experiments.folders import OutputExistsError
+    from imatcher_core.experiments.io.folders import OutputExistsError
 
     with pytest.raises(OutputExistsError, match="--resume to continue it, --overwrite"):
         train(tiny(cache, out, epochs=1))

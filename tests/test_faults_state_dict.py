@@ -11,7 +11,8 @@ from imatcher_core.plugin.patching import AdapterWeightsNotLoadedWarning
 
 pytest.importorskip("learning3d")
 
-from imatcher_core.experiments.train import TrainConfig, build_patched_model
+from imatcher_core.experiments.train.build import build_patched_model
+from imatcher_core.experiments.train.config import TrainConfig
 
 
 def _net(matcher="imatcher", seed=0):

@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from imatcher_core.experiments import checkpoint as ck
-from imatcher_core.experiments import datasets
+from imatcher_core.experiments.datasets import resolve as datasets
+from imatcher_core.experiments.io import checkpoint as ck
 from imatcher_core.experiments.testing import tiny_train_config as tiny
 
 
@@ -24,7 +24,7 @@ def test_remove_stale_temporaries_only_touches_its_own_pattern(tmp_path):
 
 def test_a_run_removes_the_temporaries_of_killed_checkpoint_writes(tmp_path):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.train import train
+    from imatcher_core.experiments.train.loop import train
 
     out, cache = tmp_path / "run", tmp_path / "cache"
     train(tiny(cache, out, stop_after_epochs=1))

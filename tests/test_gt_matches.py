@@ -7,7 +7,10 @@ import torch
 
 from imatcher_core.correspondences import ground_truth_matches
 from imatcher_core.experiments.cli import build_parser
-from imatcher_core.experiments.train import TrainConfig, _check_ranges, _comparable, config_from_args
+from imatcher_core.experiments.train.command import config_from_args
+from imatcher_core.experiments.train.config import TrainConfig
+from imatcher_core.experiments.train.config import check_ranges as _check_ranges
+from imatcher_core.experiments.train.config import comparable as _comparable
 from imatcher_core.geometry import apply_transform, random_transform
 from imatcher_core.losses import gap_loss
 from imatcher_core.matcher import IMatcherConfig
@@ -92,7 +95,7 @@ def test_train_config_and_cli_reach_the_rule():
 @pytest.mark.parametrize("name", ["dcp", "rpmnet"])
 def test_build_patched_model_sets_the_rule_on_every_layer_of_both_arms(name):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.train import build_patched_model
+    from imatcher_core.experiments.train.build import build_patched_model
     from imatcher_core.plugin.layer import matching_layers
 
     overrides = {"emb_dims": 16} if name == "dcp" else {"num_neighbors": 8}

@@ -192,10 +192,10 @@ def _round_scene_gt(root, digits: int = 6, perturbation: float = 8e-3) -> int:
 def test_a_bop_folder_with_published_rounding_loads_trains_and_evaluates(tmp_path):
     pytest.importorskip("learning3d")
     from imatcher_core.data.synthetic import write_synthetic_tudl
-    from imatcher_core.experiments.compare import compare
-    from imatcher_core.experiments.data_stats import rotation_stats
-    from imatcher_core.experiments.datasets import DataOptions, resolve_data
-    from imatcher_core.experiments.train import TrainConfig
+    from imatcher_core.experiments.compare.command import compare
+    from imatcher_core.experiments.datasets.resolve import DataOptions, resolve_data
+    from imatcher_core.experiments.datasets.stats import rotation_stats
+    from imatcher_core.experiments.train.config import TrainConfig
 
     torch.set_num_threads(1)
     root = write_synthetic_tudl(tmp_path / "tudl", num_frames_per_object=2, objects=[1, 2], seed=0,

@@ -118,8 +118,8 @@ def test_library_never_imports_the_runner_or_an_adapter():
     ("old", "new"),
     [
         ("imatcher_core.patching", "imatcher_core.plugin.patching"),
-        ("imatcher_core.train", "imatcher_core.experiments.train"),
-        ("imatcher_core.compare", "imatcher_core.experiments.compare"),
+        ("imatcher_core.train", "imatcher_core.experiments.train.command"),
+        ("imatcher_core.compare", "imatcher_core.experiments.compare.command"),
         ("imatcher_core.cli", "imatcher_core.experiments.cli"),
     ],
 )

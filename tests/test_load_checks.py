@@ -10,8 +10,8 @@ import torch
 
 pytest.importorskip("learning3d")
 
-from imatcher_core.experiments.checkpoint import CheckpointError
-from imatcher_core.experiments.compare import compare
+from imatcher_core.experiments.compare.command import compare
+from imatcher_core.experiments.io.checkpoint import CheckpointError
 from imatcher_core.experiments.testing import tiny_train_config
 
 
@@ -83,7 +83,7 @@ def test_a_bad_matcher_option_fails_before_any_training(tmp_path, change, names)
 
 
 def test_init_that_loads_nothing_is_an_error(tmp_path):
-    from imatcher_core.experiments.build import build_patched_model, load_init_checkpoint
+    from imatcher_core.experiments.train.build import build_patched_model, load_init_checkpoint
 
     net, _ = build_patched_model(tiny_train_config(tmp_path, tmp_path))
     torch.save({"model": {"other.weight": torch.zeros(3, 3)}}, tmp_path / "other.pt")

@@ -1084,7 +1084,8 @@ class TestScoreScale:
     def test_cli_flag_reaches_the_matcher_options(self):
         import argparse
 
-        from imatcher_core.experiments.train import add_arguments, config_from_args, matcher_options
+        from imatcher_core.experiments.train.command import add_arguments, config_from_args
+        from imatcher_core.experiments.train.config import matcher_options
 
         parser = argparse.ArgumentParser()
         add_arguments(parser)

@@ -6,13 +6,13 @@ import ast
 import importlib.metadata
 import sys
 import types
-import warnings
 from pathlib import Path
 
 import pytest
 
-from imatcher_core.experiments import registry, train
+from imatcher_core.experiments import registry
 from imatcher_core.experiments.cli import build_parser
+from imatcher_core.experiments.train import config as train
 
 TRAINER_ATTRS = registry.TRAINER_PROTOCOL
 
@@ -134,14 +134,6 @@ def test_train_load_adapter_uses_the_registry(no_entry_points, clean_registratio
     assert train.load_adapter("mine") is mine
 
 
-def test_deprecated_adapters_constant(no_entry_points, clean_registrations):
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        assert train.ADAPTERS == {"dcp": "imatcher_dcp", "geotransformer": "imatcher_geotransformer",
-                                  "logdesc": "imatcher_logdesc", "rpmnet": "imatcher_rpmnet"}
-    assert any(issubclass(w.category, DeprecationWarning) for w in caught)
-
-
 def test_cli_adapter_choices_come_from_the_registry(no_entry_points, clean_registrations):
     registry.register_adapter("mine", _fake_adapter("mine"))
     args = build_parser().parse_args(["train", "--adapter", "mine"])
@@ -152,19 +144,19 @@ def test_cli_adapter_choices_come_from_the_registry(no_entry_points, clean_regis
 
 
 def test_size_presets_are_the_adapters_own(no_entry_points, clean_registrations):
-    """train.SIZES / QUICK / CPU gather each trainable adapter's SIZES (the same objects), user adapters included."""
+    """size_presets() gathers each trainable adapter's SIZES (the same objects), user adapters included."""
+    sizes = train.size_presets
     dcp, logdesc = registry.get_adapter("dcp"), registry.get_adapter("logdesc")
-    assert train.SIZES["quick"] is train.QUICK and train.SIZES["cpu"] is train.CPU
-    assert train.QUICK["dcp"] is dcp.SIZES["quick"] and train.CPU["dcp"] is dcp.SIZES["cpu"]
-    assert train.QUICK["logdesc"] is logdesc.SIZES["quick"] and "logdesc" not in train.CPU
-    assert list(train.CPU) == ["dcp", "rpmnet", "geotransformer"]
+    assert sizes()["quick"]["dcp"] is dcp.SIZES["quick"] and sizes()["cpu"]["dcp"] is dcp.SIZES["cpu"]
+    assert sizes()["quick"]["logdesc"] is logdesc.SIZES["quick"] and "logdesc" not in sizes()["cpu"]
+    assert list(sizes()["cpu"]) == ["dcp", "rpmnet", "geotransformer"]
     mine = _fake_adapter("mine")
     mine.SIZES = {"quick": {"train": {"epochs": 1}, "data": {}}, "tiny": {"train": {"epochs": 1}, "data": {}}}
     registry.register_adapter("mine", mine)
-    assert train.QUICK["mine"] is mine.SIZES["quick"] and set(train.SIZES["tiny"]) == {"mine"}
+    assert sizes()["quick"]["mine"] is mine.SIZES["quick"] and set(sizes()["tiny"]) == {"mine"}
     assert build_parser().parse_args(["train", "--adapter", "mine", "--size", "tiny"]).size == "tiny"
     registry.unregister_adapter("mine")
-    assert "tiny" not in train.SIZES and "mine" not in train.QUICK
+    assert "tiny" not in sizes() and "mine" not in sizes()["quick"]
 
 
 def test_warm_imports(monkeypatch):
@@ -204,7 +196,7 @@ def test_runner_names_adapter_modules_only_in_the_registry():
 
 
 def test_a_size_preset_can_differ_per_paper_preset():
-    from imatcher_core.experiments.train_args import size_for_preset
+    from imatcher_core.experiments.train.command import size_for_preset
 
     settings = {"train": {"epochs": 5, "model_overrides": {"voxel_size": 0.05, "hidden_dim": 32}},
                 "data": {"scene_point_limit": 2000},

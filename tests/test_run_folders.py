@@ -15,9 +15,9 @@ import pytest
 import torch
 from torch import nn
 
-from imatcher_core.experiments import atomic, rundir
-from imatcher_core.experiments.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from imatcher_core.experiments.folders import LOCK_NAME, FolderInUseError, OutputExistsError, folder_lock
+from imatcher_core.experiments.io import atomic, rundir
+from imatcher_core.experiments.io.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from imatcher_core.experiments.io.folders import LOCK_NAME, FolderInUseError, OutputExistsError, folder_lock
 from imatcher_core.experiments.testing import tiny_train_config as tiny
 
 # ------------------------------------------------------------------------------------------- the lock
@@ -29,7 +29,7 @@ def held(tmp_path):
     folder = tmp_path / "out"
     code = textwrap.dedent(f"""
         import sys, time
-        from imatcher_core.experiments.folders import folder_lock
+        from imatcher_core.experiments.io.folders import folder_lock
         with folder_lock({str(folder)!r}, "imatcher train"):
             print("locked", flush=True)
             sys.stdin.read()
@@ -56,8 +56,8 @@ def test_a_second_writer_refuses_at_once_naming_the_folder_and_the_holder(held):
 
 
 def test_train_and_compare_refuse_a_folder_in_use_before_writing_anything(held, tmp_path):
-    from imatcher_core.experiments.compare import compare
-    from imatcher_core.experiments.loop import train
+    from imatcher_core.experiments.compare.command import compare
+    from imatcher_core.experiments.train.loop import train
 
     folder, pid = held
     with pytest.raises(FolderInUseError, match=f"pid {pid} "):
@@ -110,7 +110,7 @@ def test_the_lock_is_reentrant_within_a_process(tmp_path):
 def finished_run(tmp_path_factory):
     """A finished tiny run (one epoch)."""
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.loop import train
+    from imatcher_core.experiments.train.loop import train
 
     root = tmp_path_factory.mktemp("finished")
     train(tiny(root / "cache", root / "run", epochs=1))
@@ -124,7 +124,7 @@ def _files(out):
 def test_a_fresh_train_refuses_to_replace_a_finished_run(finished_run, tmp_path):
     import shutil
 
-    from imatcher_core.experiments.loop import train
+    from imatcher_core.experiments.train.loop import train
 
     out = tmp_path / "run"
     shutil.copytree(finished_run / "run", out)
@@ -147,7 +147,7 @@ def test_a_fresh_train_refuses_to_replace_a_finished_run(finished_run, tmp_path)
 
 def test_a_fresh_train_sets_an_unfinished_log_aside_as_before(tmp_path):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.loop import train
+    from imatcher_core.experiments.train.loop import train
 
     out = tmp_path / "run"
     out.mkdir()
@@ -172,7 +172,7 @@ def _fake_compare(folder, seeds):
 
 @pytest.mark.parametrize("extra", [{}, {"overwrite": True}])
 def test_a_single_seed_compare_never_replaces_the_pooled_tables(tmp_path, extra):
-    from imatcher_core.experiments.compare import compare
+    from imatcher_core.experiments.compare.command import compare
 
     out = tmp_path / "cmp"
     before = _fake_compare(out, [0, 1, 2])
@@ -184,7 +184,7 @@ def test_a_single_seed_compare_never_replaces_the_pooled_tables(tmp_path, extra)
 
 @pytest.mark.parametrize("seeds", [[0], [0, 1]])
 def test_a_compare_refuses_to_replace_finished_tables(tmp_path, seeds):
-    from imatcher_core.experiments.compare import compare
+    from imatcher_core.experiments.compare.command import compare
 
     out = tmp_path / "cmp"
     before = _fake_compare(out, seeds)
@@ -270,7 +270,7 @@ def test_a_failed_log_append_names_the_file(tmp_path, monkeypatch):
 
 def test_plots_are_written_atomically(tmp_path, monkeypatch):
     pytest.importorskip("matplotlib")
-    from imatcher_core.experiments.report import _figure, save_figure
+    from imatcher_core.experiments.results.report import _figure, save_figure
 
     fig = _figure(2.0, 2.0)
     fig.add_subplot(1, 1, 1).plot([0, 1], [1, 0])
@@ -287,7 +287,8 @@ def test_plots_are_written_atomically(tmp_path, monkeypatch):
 def test_compare_writes_its_tables_through_the_atomic_helpers():
     import inspect
 
-    from imatcher_core.experiments import compare, report
+    from imatcher_core.experiments.compare import command as compare
+    from imatcher_core.experiments.results import report
 
     for module in (compare, report):
         source = inspect.getsource(module)
@@ -326,7 +327,7 @@ def test_a_checkpoint_without_a_digest_still_loads(tmp_path):
 def test_the_final_model_carries_a_digest(finished_run, tmp_path):
     import shutil
 
-    from imatcher_core.experiments.build import load_trained_model
+    from imatcher_core.experiments.train.build import load_trained_model
 
     path = tmp_path / "model.pt"
     shutil.copy(finished_run / "run" / "model.pt", path)

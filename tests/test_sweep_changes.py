@@ -15,7 +15,8 @@ def sweep(load_benchmark):
 
 
 def test_every_change_builds_a_valid_config(sweep, tmp_path, monkeypatch):
-    monkeypatch.setattr("imatcher_core.experiments.data_stats.default_match_radius", lambda train, factor: 0.1 * factor)
+    monkeypatch.setattr("imatcher_core.experiments.datasets.stats.default_match_radius",
+                        lambda train, factor: 0.1 * factor)
     bundle = SimpleNamespace(train=None)
     for change, (matcher, fields, mcfg, _, _) in sweep.CHANGES.items():
         cfg = sweep._config("dcp", change, 0, 1, tmp_path / change, bundle)
@@ -37,7 +38,8 @@ def test_the_smoothing_changes_reach_the_matcher(sweep, tmp_path):
 
 
 def test_a_sweep_on_other_models_renders_them_and_takes_the_presets_width(sweep, tmp_path):
-    from imatcher_core.experiments.train import QUICK, data_options_for
+    from imatcher_core.experiments.train.config import data_options_for, size_presets
+    QUICK = size_presets()['quick']
 
     models = str(tmp_path / "models")
     for adapter in ("dcp", "rpmnet"):

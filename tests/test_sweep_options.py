@@ -17,7 +17,8 @@ from imatcher_core.assignment import learned_bin_log_scores, unassigned_log_scor
 from imatcher_core.correspondences import ground_truth_matches, topk_correspondences
 from imatcher_core.experiments.cli import build_parser
 from imatcher_core.experiments.testing import tiny_train_config, toy_pairs
-from imatcher_core.experiments.train import TrainConfig, config_from_args, matcher_options
+from imatcher_core.experiments.train.command import config_from_args
+from imatcher_core.experiments.train.config import TrainConfig, matcher_options
 from imatcher_core.geometry import apply_transform, random_transform
 from imatcher_core.losses import gap_loss
 from imatcher_core.matcher import IMatcherConfig
@@ -277,7 +278,8 @@ def test_train_config_and_cli_reach_the_options():
 
 def _adapter(name: str):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.train import build_patched_model, load_adapter
+    from imatcher_core.experiments.train.build import build_patched_model
+    from imatcher_core.experiments.train.config import load_adapter
 
     overrides = {"emb_dims": 16} if name == "dcp" else {"num_neighbors": 8}
     cfg = TrainConfig(adapter=name, model_overrides=overrides, matcher_config={"feature_dim": 16, "k": 4})
@@ -288,7 +290,7 @@ def _adapter(name: str):
 def test_adapters_train_the_learned_bin_and_keep_it(name):
     adapter, cfg, build = _adapter(name)
     torch.set_num_threads(1)
-    from imatcher_core.experiments.train import _TrainStep, collate_pairs
+    from imatcher_core.experiments.train.loop import _TrainStep, collate_pairs
 
     net, _ = build(TrainConfig(**{**cfg.__dict__, "imatcher_dustbin": "learned"}))
     keys = [k for k in net.state_dict() if k.endswith("bin_score")]
@@ -307,7 +309,7 @@ def test_adapters_train_the_learned_bin_and_keep_it(name):
 
 @pytest.mark.parametrize("name", ["dcp", "rpmnet"])
 def test_evaluate_dual_softmax_selection_and_budget_ranking(name):
-    from imatcher_core.experiments.evaluate import evaluate
+    from imatcher_core.experiments.evaluate.objects import evaluate
 
     adapter, cfg, build = _adapter(name)
     torch.set_num_threads(1)
@@ -349,7 +351,7 @@ def test_evaluate_dual_softmax_selection_and_budget_ranking(name):
 
 def test_compare_records_the_selection_and_trains_the_bin(tmp_path):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.compare import compare
+    from imatcher_core.experiments.compare.command import compare
 
     torch.set_num_threads(1)
     base = tiny_train_config(tmp_path / "cache", tmp_path / "unused", epochs=1, imatcher_dustbin="learned")
@@ -366,7 +368,7 @@ def test_compare_records_the_selection_and_trains_the_bin(tmp_path):
 
 
 def test_a_checkpoint_from_before_the_dustbin_option_resumes_as_the_default():
-    from imatcher_core.experiments.train import _comparable
+    from imatcher_core.experiments.train.config import comparable as _comparable
 
     old = TrainConfig().to_dict()
     del old["imatcher_dustbin"]

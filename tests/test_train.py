@@ -10,19 +10,12 @@ import pytest
 import torch
 
 from imatcher_core.experiments.cli import build_parser
-from imatcher_core.experiments.datasets import DataOptions, resolve_data
+from imatcher_core.experiments.datasets.resolve import DataOptions, resolve_data
 from imatcher_core.experiments.testing import tiny_train_config as tiny
-from imatcher_core.experiments.train import (
-    _TrainStep,
-    build_patched_model,
-    collate_pairs,
-    config_from_args,
-    data_options_for,
-    load_adapter,
-    load_trained_model,
-    pose_loss,
-    train,
-)
+from imatcher_core.experiments.train.build import build_patched_model, load_trained_model
+from imatcher_core.experiments.train.command import config_from_args
+from imatcher_core.experiments.train.config import data_options_for, load_adapter
+from imatcher_core.experiments.train.loop import _TrainStep, collate_pairs, pose_loss, train
 from imatcher_core.plugin.testing import hide_cuda
 
 pytest.importorskip("learning3d")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from imatcher_core.experiments.datasets import DataOptions, resolve_data
+from imatcher_core.experiments.datasets.resolve import DataOptions, resolve_data
 
 _SCRIPTS = Path(__file__).resolve().parents[1] / "benchmarks" / "matching_budgets"
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from imatcher_core.experiments.datasets import DataOptions, holdout_indices, resolve_data
+from imatcher_core.experiments.datasets.resolve import DataOptions, holdout_indices, resolve_data
 
 
 def test_holdout_takes_the_tail_of_each_group():

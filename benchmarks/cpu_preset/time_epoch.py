@@ -19,8 +19,10 @@ import time
 import torch
 
 from imatcher_core.experiments.cli import build_parser
-from imatcher_core.experiments.datasets import resolve_data
-from imatcher_core.experiments.train import config_from_args, data_options_for, train
+from imatcher_core.experiments.datasets.resolve import resolve_data
+from imatcher_core.experiments.train.command import config_from_args
+from imatcher_core.experiments.train.config import data_options_for
+from imatcher_core.experiments.train.loop import train
 
 
 def main() -> None:

@@ -39,7 +39,7 @@ from pathlib import Path
 import torch
 from profile_breakdown import random_patches
 
-from imatcher_core.experiments.bench import _round_robin_times, add_environment_arguments, use_allocator
+from imatcher_core.experiments.bench.matcher import _round_robin_times, add_environment_arguments, use_allocator
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 
 ROOT = Path(__file__).resolve().parents[2]

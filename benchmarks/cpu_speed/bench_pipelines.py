@@ -35,13 +35,16 @@ from profile_breakdown import CATEGORIES
 from torch import nn
 from torch.profiler import ProfilerActivity, profile, record_function
 
-from imatcher_core.experiments.bench import (
+from imatcher_core.experiments.bench.matcher import (
     _paired_ratios,
     _round_robin_times,
     add_environment_arguments,
     use_allocator,
 )
-from imatcher_core.experiments.train import QUICK, TrainConfig, build_patched_model, load_adapter
+from imatcher_core.experiments.train.build import build_patched_model
+from imatcher_core.experiments.train.config import TrainConfig, load_adapter, size_presets
+
+QUICK = size_presets()['quick']
 
 
 def _cloud(n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

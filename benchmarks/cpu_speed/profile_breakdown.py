@@ -38,7 +38,7 @@ from pathlib import Path
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from imatcher_core.experiments.bench import add_environment_arguments, use_allocator
+from imatcher_core.experiments.bench.matcher import add_environment_arguments, use_allocator
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: the dense stage's inputs

@@ -24,11 +24,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from imatcher_core.experiments.build import load_trained_model
-from imatcher_core.experiments.config import data_options_for, data_spec_for, load_adapter
-from imatcher_core.experiments.datasets import resolve_data
-from imatcher_core.experiments.evaluate import evaluate
-from imatcher_core.experiments.report import seed_paired_table
+from imatcher_core.experiments.datasets.resolve import resolve_data
+from imatcher_core.experiments.evaluate.objects import evaluate
+from imatcher_core.experiments.results.report import seed_paired_table
+from imatcher_core.experiments.train.build import load_trained_model
+from imatcher_core.experiments.train.config import data_options_for, data_spec_for, load_adapter
 
 THRESHOLDS = (0.05, 0.02, 0.01, 0.005, 0.0)
 ARMS = {"sinkhorn": "Sinkhorn", "imatcher": "iMatcher"}

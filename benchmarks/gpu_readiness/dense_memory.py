@@ -46,7 +46,7 @@ def measure(arm: str, p: int, k_pts: int, k: int, channels: int, device: str) ->
     from bench_dense_matching import random_patches
     from imatcher_geotransformer import imatcher_dense_matching, sinkhorn_dense_matching
 
-    from imatcher_core.experiments.bench import PeakMemory
+    from imatcher_core.experiments.bench.matcher import PeakMemory
     from imatcher_core.matcher import IMatcher, IMatcherConfig
     from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 

@@ -89,8 +89,8 @@ def _model_path(run: dict[str, Any]) -> Path:
 
 
 def _resolve(cfg: Any) -> Any:
-    from imatcher_core.experiments.datasets import resolve_data
-    from imatcher_core.experiments.train import data_options_for
+    from imatcher_core.experiments.datasets.resolve import resolve_data
+    from imatcher_core.experiments.train.config import data_options_for
 
     return resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
 
@@ -126,7 +126,9 @@ def arm_pairs(model: Path, bundle: Any) -> Iterator[tuple[torch.Tensor, torch.Te
 def arm_records(model: Path, bundle: Any) -> Iterator[tuple[Any, torch.Tensor, int]]:
     """Per test pair of ``bundle``: one arm's main :class:`~imatcher_core.plugin.MatchRecord` (batch of 1),
     the distances ``(M, N)`` from its source points moved by the GT to its target points, and obj_id."""
-    from imatcher_core.experiments.train import _estimate, collate_pairs, load_adapter, load_trained_model
+    from imatcher_core.experiments.train.build import load_trained_model
+    from imatcher_core.experiments.train.config import load_adapter
+    from imatcher_core.experiments.train.loop import _estimate, collate_pairs
     from imatcher_core.geometry import apply_transform
     from imatcher_core.precision import exact_cdist
 
@@ -174,7 +176,7 @@ ArmStats = Callable[[Path, Any, float], dict[int, Any]]
 
 def seed_anatomy(seed_folder: Path, arm_stats: ArmStats = arm_anatomy) -> dict[str, dict[int, Any]]:
     """Per arm, ``arm_stats`` (:func:`arm_anatomy` or :func:`arm_misses`) of one seed's compare folder."""
-    from imatcher_core.experiments.train import TrainConfig
+    from imatcher_core.experiments.train.config import TrainConfig
 
     rec = json.loads((seed_folder / "results.json").read_text())
     threshold = rec["results"][0]["settings"]["ir_threshold"]
@@ -186,7 +188,7 @@ def seed_anatomy(seed_folder: Path, arm_stats: ArmStats = arm_anatomy) -> dict[s
 
 def sweep_anatomy(root: Path, changes: list[str], arm_stats: ArmStats = arm_anatomy) -> list[dict[str, Any]]:
     """Per seed (those every change has), per change: ``sweep.py``'s runs on their validation pairs."""
-    from imatcher_core.experiments.train import TrainConfig
+    from imatcher_core.experiments.train.config import TrainConfig
 
     seeds = sorted(set.intersection(*({p.parent.name for p in (root / c).glob("seed-*/model.pt")} for c in changes)))
     if not seeds:
@@ -228,7 +230,7 @@ def _miss_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, list[dic
 
 def ci_cell(diffs: list[np.ndarray]) -> str:
     """``mean [lo, hi]`` of per-seed paired differences (the seeds x pairs bootstrap), `` n.s.`` when it spans 0."""
-    from imatcher_core.experiments.report import seed_pair_bootstrap, verdict
+    from imatcher_core.experiments.results.report import seed_pair_bootstrap, verdict
 
     r = seed_pair_bootstrap(diffs)
     ns = " n.s." if verdict(r["lo"], r["hi"], None) == "not significant" else ""

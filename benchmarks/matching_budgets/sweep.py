@@ -4,7 +4,7 @@ Every run trains one arm of the quick preset (``imatcher compare --quick``'s set
 change, on the training data minus a validation split carved from it (``--eval-split val``: the
 last 20 % of each object's training frames), and evaluates it on that validation split. The test
 split is never read. Each (change, seed) is a folder ``<root>/<adapter>/<change>/seed-<s>/`` with
-the trainer's outputs and ``eval.json`` (the :class:`~imatcher_core.experiments.evaluate.EvalResult`);
+the trainer's outputs and ``eval.json`` (the :class:`~imatcher_core.experiments.evaluate.objects.EvalResult`);
 finished runs are skipped, interrupted ones resume.
 
     python benchmarks/matching_budgets/sweep.py run --adapter dcp --seeds 0 1 2 --changes sinkhorn default sqrt_d
@@ -19,7 +19,7 @@ cpu preset's real-model rows); give such a sweep its own ``--root``:
 
 ``report`` pairs every change with the default iMatcher of the same seed (and every arm with the
 Sinkhorn of the same seed) on the same validation pairs, with a 95 % bootstrap interval over seeds
-and pairs (:func:`imatcher_core.experiments.report.seed_pair_bootstrap` when available).
+and pairs (:func:`imatcher_core.experiments.results.report.seed_pair_bootstrap` when available).
 """
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ def _base_config(adapter: str, seed: int, threads: int, models: str | None = Non
     96), the width of the cpu-preset runs on those models; the synthetic sweep keeps ``BASE_MATCHER_D``.
     """
     from imatcher_core.experiments.cli import build_parser
-    from imatcher_core.experiments.train import config_from_args
+    from imatcher_core.experiments.train.command import config_from_args
 
     argv = ["train", "--adapter", adapter, "--quick", "--eval-split", "val", "--seed", str(seed), "--threads",
             str(threads), "--no-progress"]  # fmt: skip
@@ -108,7 +108,7 @@ def _base_config(adapter: str, seed: int, threads: int, models: str | None = Non
 
 
 def _config(adapter: str, change: str, seed: int, threads: int, out: Path, bundle, models: str | None = None):
-    from imatcher_core.experiments.data_stats import default_match_radius
+    from imatcher_core.experiments.datasets.stats import default_match_radius
 
     matcher, fields, mcfg, _, _ = CHANGES[change]
     cfg = _base_config(adapter, seed, threads, models)
@@ -123,8 +123,8 @@ def _config(adapter: str, change: str, seed: int, threads: int, out: Path, bundl
 def _write_eval(folder: Path, cfg, bundle, net, name: str, seed: int, extra: dict[str, Any],
                 train_time_s: float | None) -> dict[str, Any]:  # fmt: skip
     """Evaluate ``net`` on the validation pairs and write ``folder/eval.json``; returns the record."""
-    from imatcher_core.experiments.evaluate import evaluate
-    from imatcher_core.experiments.train import load_adapter
+    from imatcher_core.experiments.evaluate.objects import evaluate
+    from imatcher_core.experiments.train.config import load_adapter
 
     ev = evaluate(net, load_adapter(cfg.adapter), bundle.test, kind=bundle.kind, name=name, progress=False,
                   length_unit_mm=bundle.length_unit_mm or 256.0, **{"estimator": cfg.estimator, **extra})  # fmt: skip
@@ -139,8 +139,9 @@ def _write_eval(folder: Path, cfg, bundle, net, name: str, seed: int, extra: dic
 def run(args: argparse.Namespace) -> None:
     import torch
 
-    from imatcher_core.experiments.datasets import resolve_data
-    from imatcher_core.experiments.train import data_options_for, train
+    from imatcher_core.experiments.datasets.resolve import resolve_data
+    from imatcher_core.experiments.train.config import data_options_for
+    from imatcher_core.experiments.train.loop import train
 
     torch.set_num_threads(args.threads)
     root = Path(args.root) / args.adapter
@@ -170,8 +171,9 @@ def reeval(args: argparse.Namespace) -> None:
     """Evaluate finished runs again from their ``model.pt``: evaluation-only variants, new metrics."""
     import torch
 
-    from imatcher_core.experiments.datasets import resolve_data
-    from imatcher_core.experiments.train import data_options_for, load_trained_model
+    from imatcher_core.experiments.datasets.resolve import resolve_data
+    from imatcher_core.experiments.train.build import load_trained_model
+    from imatcher_core.experiments.train.config import data_options_for
 
     torch.set_num_threads(args.threads)
     root = Path(args.root) / args.adapter
@@ -211,7 +213,7 @@ def _values(rec: dict[str, Any], key: str) -> np.ndarray | None:
 
 def _bootstrap(diffs: list[np.ndarray], n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:
     try:
-        from imatcher_core.experiments.report import seed_pair_bootstrap
+        from imatcher_core.experiments.results.report import seed_pair_bootstrap
     except ImportError:
         seed_pair_bootstrap = None
     if seed_pair_bootstrap is not None:

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 from torch.utils.data import ConcatDataset, Dataset, Subset
 
-from imatcher_core.experiments.datasets import LimitedRotation
+from imatcher_core.experiments.datasets.resolve import LimitedRotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import sweep  # the sweep's configs, evaluation record and bootstrap
@@ -113,8 +113,9 @@ def heldout_bundle(bundle, obj: int):
 def run(args: argparse.Namespace) -> None:
     import torch
 
-    from imatcher_core.experiments.datasets import resolve_data
-    from imatcher_core.experiments.train import data_options_for, train
+    from imatcher_core.experiments.datasets.resolve import resolve_data
+    from imatcher_core.experiments.train.config import data_options_for
+    from imatcher_core.experiments.train.loop import train
 
     torch.set_num_threads(args.threads)
     root = Path(args.root) / args.adapter
@@ -142,8 +143,8 @@ def run(args: argparse.Namespace) -> None:
 
 def _sweep_tail(sweep_rec: dict[str, Any], obj: int, args: argparse.Namespace) -> np.ndarray:
     """``(V,)`` bool over the sweep's validation pairs: the pairs of object ``obj``."""
-    from imatcher_core.experiments.datasets import resolve_data
-    from imatcher_core.experiments.train import data_options_for
+    from imatcher_core.experiments.datasets.resolve import resolve_data
+    from imatcher_core.experiments.train.config import data_options_for
 
     base = sweep._base_config(args.adapter, int(sweep_rec["seed"]), 1)
     full = resolve_data(base.data, data_options_for(base), seed=int(sweep_rec["seed"]), cache_dir=base.cache_dir)

@@ -1,11 +1,16 @@
 """The experiment runner: training, A/B comparison, evaluation, reports, benchmarks and the ``imatcher`` command.
 
 Built on the library (:mod:`imatcher_core`) and the adapters, which it finds through
-:mod:`.registry`; nothing in the library imports this package.
+:mod:`.registry`; nothing in the library imports this package. Grouped by job:
 
-Training (``imatcher train``, :mod:`.train` re-exports all of it): :mod:`.config` (what a run is, the
-adapters' presets), :mod:`.build` (the model), :mod:`.loop` (the training loop), :mod:`.rundir` (the run
-folder and its log), :mod:`.checkpoint` (resumable checkpoints), :mod:`.train_args` (the command line),
-:mod:`.distributed` (several processes). Then :mod:`.compare` (the A/B), :mod:`.evaluate`, :mod:`.report`,
-:mod:`.bench`, :mod:`.datasets` and :mod:`.cli` (the ``imatcher`` command).
+* :mod:`.train`: ``imatcher train`` (the run's config, the model, the loop, the command line, DDP);
+* :mod:`.compare`: ``imatcher compare`` (the Sinkhorn vs iMatcher A/B);
+* :mod:`.evaluate`: object and scene evaluation side by side, and the per-condition breakdown;
+* :mod:`.results`: paired statistics, markdown tables and plots;
+* :mod:`.datasets`: the data a run uses (``--data``) and ``imatcher data-stats``;
+* :mod:`.io`: atomic files, folder locks, the run folder and checkpoints;
+* :mod:`.bench`: ``imatcher bench``;
+* :mod:`.run`: ``imatcher run`` (an upstream script, its models' matcher swapped);
+* :mod:`.cli` (the ``imatcher`` command), :mod:`.registry` (the adapters), :mod:`.argtypes` (option
+  types shared by the commands), :mod:`.testing` (small configs for tests).
 """

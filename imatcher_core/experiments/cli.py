@@ -18,10 +18,12 @@ import sys
 
 # subcommand -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "bench": ("imatcher_core.experiments.bench", "time and memory of IMatcher against the Sinkhorn layers"),
-    "train": ("imatcher_core.experiments.train", "train a patched DCP/RPMNet with the gap loss"),
-    "compare": ("imatcher_core.experiments.compare", "A/B: Sinkhorn vs iMatcher on the same model, data and seed"),
-    "data-stats": ("imatcher_core.experiments.data_stats", "share of points the gap loss labels matched, per radius"),
+    "bench": ("imatcher_core.experiments.bench.matcher", "time and memory of IMatcher against the Sinkhorn layers"),
+    "train": ("imatcher_core.experiments.train.command", "train a patched DCP/RPMNet with the gap loss"),
+    "compare": ("imatcher_core.experiments.compare.command",
+                "A/B: Sinkhorn vs iMatcher on the same model, data and seed"),
+    "data-stats": ("imatcher_core.experiments.datasets.stats",
+                   "share of points the gap loss labels matched, per radius"),
     "run": ("imatcher_core.experiments.run", "run an upstream script unmodified, its models' matcher swapped"),
 }
 

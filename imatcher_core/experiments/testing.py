@@ -9,14 +9,14 @@ from typing import Any
 
 import torch
 
-from .config import TrainConfig
-from .datasets import DataOptions
+from .datasets.resolve import DataOptions
+from .train.config import TrainConfig
 
 __all__ = ["tiny_train_config", "toy_pairs"]
 
 
 def tiny_train_config(cache: str | Path, out: str | Path, **overrides: Any) -> TrainConfig:
-    """A :class:`~imatcher_core.experiments.config.TrainConfig` that trains in seconds on the CPU.
+    """A :class:`~imatcher_core.experiments.train.config.TrainConfig` that trains in seconds on the CPU.
 
     DCP with iMatcher on the built-in synthetic TUD-L set at its smallest: 2 training / 1 test frame
     per object at 160 x 120, 32 source points, GT rotations <= 30 degrees, 16-wide embeddings,

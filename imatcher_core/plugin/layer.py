@@ -378,7 +378,7 @@ def set_gt_matches(net: nn.Module, rule: str) -> nn.Module:
     """Make every matching layer of ``net`` train its gap loss on ``rule``'s GT matches; returns ``net``.
 
     A training setting of the patched model (not saved in its ``state_dict``): set it again after
-    building the model, as :func:`imatcher_core.experiments.build.build_patched_model` does.
+    building the model, as :func:`imatcher_core.experiments.train.build.build_patched_model` does.
 
     Args:
         net: a patched model.

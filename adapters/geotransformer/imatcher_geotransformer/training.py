@@ -7,7 +7,7 @@ own loss ``L_oc + L_m`` (:func:`~.loss.overlap_circle_loss` on the superpoint fe
 Adam 1e-4, iMatcher d = 256 with k = 12 (3DMatch) or k = 32 (KITTI). The runner calls the loss through the
 protocol's ``gap_loss`` (its name in the protocol): for this adapter it is ``L_oc + L_m``, for both arms.
 
-Evaluation is scene-level (:mod:`imatcher_core.experiments.scene_eval`): the dense correspondences of the
+Evaluation is scene-level (:mod:`imatcher_core.experiments.evaluate.scenes`): the dense correspondences of the
 fine matching (``ref_corr_points`` / ``src_corr_points`` / ``corr_scores``, :func:`last_correspondences`)
 and the model's ``estimated_transform``.
 

@@ -17,9 +17,9 @@ import pytest
 import torch
 from imatcher_geotransformer import checkout
 
-from imatcher_core.experiments.config import TrainConfig
-from imatcher_core.experiments.datasets import DataOptions, resolve_data
-from imatcher_core.experiments.train_args import add_arguments, config_from_args, parse_upstream_cfg
+from imatcher_core.experiments.datasets.resolve import DataOptions, resolve_data
+from imatcher_core.experiments.train.command import add_arguments, config_from_args, parse_upstream_cfg
+from imatcher_core.experiments.train.config import TrainConfig
 from imatcher_core.plugin.testing import isolated_import_path
 
 STANDIN = Path(__file__).parent / "standin"
@@ -180,7 +180,7 @@ def test_command_line_options(standin_checkout):
 
 @pytest.mark.slow
 def test_compare_on_the_checkout_with_init_and_load_dir(standin_checkout, scenes, tmp_path):
-    from imatcher_core.experiments.compare import compare
+    from imatcher_core.experiments.compare.command import compare
 
     bundle, cache = scenes
     torch.manual_seed(5)
@@ -274,7 +274,7 @@ def test_training_forward_augments_and_evaluation_does_not(standin_checkout, sce
 
 @pytest.mark.slow
 def test_train_calibrates_once_and_resumes(standin_checkout, scenes, tmp_path):
-    from imatcher_core.experiments.loop import train
+    from imatcher_core.experiments.train.loop import train
 
     _, cache = scenes
     cfg = TrainConfig(adapter="geotransformer", preset="3dmatch", epochs=2, lr=1e-3, gap_threshold=0.1,
@@ -292,8 +292,8 @@ def test_train_calibrates_once_and_resumes(standin_checkout, scenes, tmp_path):
 
 
 def test_imatcher_confidence_threshold_reaches_the_imatcher_arm_only(standin_checkout):
-    from imatcher_core.experiments.compare import variants
-    from imatcher_core.experiments.config import comparable, matcher_options
+    from imatcher_core.experiments.compare.command import variants
+    from imatcher_core.experiments.train.config import comparable, matcher_options
 
     cfg = config_from_args(_args("--quick", "--imatcher-confidence-threshold", "0.01"))
     sinkhorn, imatcher = (c for _, _, c in variants(cfg))

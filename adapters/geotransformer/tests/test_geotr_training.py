@@ -16,9 +16,9 @@ import torch
 from imatcher_geotransformer.mini import MiniConfig, MiniGeoTransformer, build_data_dict, grid_subsample
 
 from imatcher_core.experiments import registry
-from imatcher_core.experiments.config import TrainConfig, data_spec_for
-from imatcher_core.experiments.datasets import DataOptions, parse_data_spec, resolve_data
-from imatcher_core.experiments.scene_eval import information_rmse
+from imatcher_core.experiments.datasets.resolve import DataOptions, parse_data_spec, resolve_data
+from imatcher_core.experiments.evaluate.scenes import information_rmse
+from imatcher_core.experiments.train.config import TrainConfig, data_spec_for
 
 TINY = {"voxel_size": 0.05, "hidden_dim": 16, "output_dim": 16, "num_neighbors": 8, "num_points_in_patch": 12,
         "num_correspondences": 16, "num_targets": 16, "ground_truth_matching_radius": 0.1}  # fmt: skip
@@ -183,7 +183,7 @@ def test_resolve_kitti(tmp_path):
 
 @pytest.mark.slow
 def test_tiny_compare_end_to_end(scene_cache, tmp_path):
-    from imatcher_core.experiments.compare import compare
+    from imatcher_core.experiments.compare.command import compare
 
     base = TrainConfig(adapter="geotransformer", preset="3dmatch", epochs=1, lr=1e-3, gap_threshold=0.1,
                        data_options=DataOptions(**TINY_DATA, max_train_pairs=3, max_test_pairs=3),
@@ -266,8 +266,8 @@ def test_coarse_oracle_uses_gt_superpoints_in_evaluation():
 def test_kitti_sizes_use_the_kitti_grid_and_street_scans():
     import argparse
 
-    from imatcher_core.experiments.config import data_spec_for
-    from imatcher_core.experiments.train_args import add_arguments, config_from_args
+    from imatcher_core.experiments.train.command import add_arguments, config_from_args
+    from imatcher_core.experiments.train.config import data_spec_for
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)

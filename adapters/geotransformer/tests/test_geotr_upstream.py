@@ -213,9 +213,9 @@ def test_real_compare_fine_tunes_from_an_upstream_snapshot(upstream, tmp_path, m
     layout (``{"epoch", "iteration", "model"}``), both arms trained one epoch, evaluated on the same pairs."""
     import imatcher_geotransformer as geotr
 
-    from imatcher_core.experiments.compare import compare
-    from imatcher_core.experiments.config import TrainConfig
-    from imatcher_core.experiments.datasets import DataOptions
+    from imatcher_core.experiments.compare.command import compare
+    from imatcher_core.experiments.datasets.resolve import DataOptions
+    from imatcher_core.experiments.train.config import TrainConfig
 
     monkeypatch.chdir(tmp_path)
     name = "geotransformer.3dmatch.stage4.gse.k3.max.oacl.stage2.sinkhorn"

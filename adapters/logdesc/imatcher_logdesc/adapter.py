@@ -69,7 +69,7 @@ MATCHERS = ("imatcher", "sinkhorn")
 DEFAULT_ESTIMATORS = {"imatcher": "mutual_top1", "sinkhorn": "native"}
 #: The paper's MVP-RG row ("Training parameters"): 200 epochs, batch 1, Adam 1e-4, d = 256, k = 12, gap loss.
 #: GT match radius 0.05: the paper and LoGDesc give none (LoGDesc ships no training code); 0.05 is the
-#: MVP-RG inlier radius of :mod:`imatcher_core.experiments.evaluate`, about the spacing of 768 farthest
+#: MVP-RG inlier radius of :mod:`imatcher_core.experiments.evaluate.objects`, about the spacing of 768 farthest
 #: points on MVP-RG's unit-sphere objects. ``emb_dims``: LoGDesc's ``descriptor_dim``.
 PRESETS: dict[str, AdapterPreset] = {
     "mvp": AdapterPreset(name="mvp", matcher=IMatcherConfig(feature_dim=256, k=12), epochs=200, batch_size=1,

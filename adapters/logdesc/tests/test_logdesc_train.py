@@ -9,9 +9,11 @@ import pytest
 import torch
 from imatcher_logdesc import build_model, estimate, gap_loss, input_settings, set_ground_truth
 
-from imatcher_core.experiments.compare import compare
-from imatcher_core.experiments.datasets import DataOptions, resolve_data
-from imatcher_core.experiments.train import TrainConfig, build_patched_model, data_options_for, train
+from imatcher_core.experiments.compare.command import compare
+from imatcher_core.experiments.datasets.resolve import DataOptions, resolve_data
+from imatcher_core.experiments.train.build import build_patched_model
+from imatcher_core.experiments.train.config import TrainConfig, data_options_for
+from imatcher_core.experiments.train.loop import train
 from imatcher_core.plugin.testing import isolated_import_path
 
 STANDIN = Path(__file__).parent / "standin"

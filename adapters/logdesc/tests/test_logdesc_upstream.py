@@ -159,8 +159,8 @@ def _write_mvp_rg(folder, n_train=6, n_test=3, points=160, seed=0):
 
 
 def _train_cfg(tmp_path, name, **kw):
-    from imatcher_core.experiments.datasets import DataOptions
-    from imatcher_core.experiments.train import TrainConfig
+    from imatcher_core.experiments.datasets.resolve import DataOptions
+    from imatcher_core.experiments.train.config import TrainConfig
 
     base = {"adapter": "logdesc", "preset": "mvp", "data": f"mvp:{tmp_path / 'mvp'}", "epochs": 3, "batch_size": 2,
             "lr": 3e-3, "out_dir": str(tmp_path / name), "progress": False, "threads": 1,
@@ -174,8 +174,8 @@ def _train_cfg(tmp_path, name, **kw):
 def _fixed_gap_loss(cfg, net):
     from imatcher_logdesc import estimate, gap_loss, set_ground_truth
 
-    from imatcher_core.experiments.datasets import resolve_data
-    from imatcher_core.experiments.train import data_options_for
+    from imatcher_core.experiments.datasets.resolve import resolve_data
+    from imatcher_core.experiments.train.config import data_options_for
 
     bundle = resolve_data(cfg.data, data_options_for(cfg), seed=cfg.seed)
     items = [bundle.train[i] for i in range(4)]
@@ -191,7 +191,8 @@ def _fixed_gap_loss(cfg, net):
 
 
 def test_real_logdesc_trains_and_resumes_exactly(real_logdesc, monkeypatch, tmp_path):
-    from imatcher_core.experiments.train import build_patched_model, train
+    from imatcher_core.experiments.train.build import build_patched_model
+    from imatcher_core.experiments.train.loop import train
 
     monkeypatch.setenv("IMATCHER_LOGDESC_SRC", SRC)
     _write_mvp_rg(tmp_path / "mvp")

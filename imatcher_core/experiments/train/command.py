@@ -12,12 +12,12 @@ import copy
 import os
 import time
 
-from ..matcher.config import SCORE_SCALES
-from ..plugin.layer import DUSTBINS, GT_MATCHES
-from . import registry
-from .argtypes import float_in, int_at_least, seed_value
+from ...matcher.config import SCORE_SCALES
+from ...plugin.layer import DUSTBINS, GT_MATCHES
+from .. import registry
+from ..argtypes import float_in, int_at_least, seed_value
+from ..datasets.resolve import DataOptions
 from .config import TrainConfig, load_adapter, size_presets
-from .datasets import DataOptions
 from .distributed import cleanup_distributed
 from .loop import train
 

@@ -20,9 +20,9 @@ from typing import Any
 
 from torch import nn
 
-from ..plugin.layer import DUSTBINS, GT_MATCHES
-from . import registry
-from .datasets import DataOptions
+from ...plugin.layer import DUSTBINS, GT_MATCHES
+from .. import registry
+from ..datasets.resolve import DataOptions
 
 __all__ = [
     "MODEL_DEFINING",
@@ -281,7 +281,7 @@ def matcher_options(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.ablation is not None:
         if cfg.matcher != "imatcher":
             raise ValueError("ablation rows apply to the iMatcher only (matcher='imatcher')")
-        from ..matcher import ABLATIONS
+        from ...matcher import ABLATIONS
 
         if cfg.ablation not in ABLATIONS:
             raise ValueError(f"unknown ablation row {cfg.ablation!r}; valid rows: {sorted(ABLATIONS)}")

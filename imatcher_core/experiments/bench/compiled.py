@@ -4,7 +4,7 @@ One matcher, one input per (B, M, d); the compiled arm is a deep copy of the sam
 compute the same function from the same parameters. Forward: eval mode without autograd;
 forward + backward: train mode (h2's BatchNorm in batch statistics), the backward of the log-scores'
 sum. Times are medians over round-robin rounds and the speed-up is the median of the per-round
-ratios eager / compiled (:func:`~imatcher_core.experiments.timing._round_robin_times`); the first
+ratios eager / compiled (:func:`~imatcher_core.experiments.bench.timing._round_robin_times`); the first
 call of the compiled arm (tracing + code generation) is reported apart, as ``compile s``.
 ``max rel diff`` is the largest difference between the arms of the log-scores (forward) or of the
 source features' gradient (forward + backward), relative to the largest magnitude of eager's. The
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..matcher import IMatcher, IMatcherConfig
+from ...matcher import IMatcher, IMatcherConfig
 from .timing import _round_robin_times, _sync
 
 __all__ = ["CompileRow", "compile_environment", "format_compile_table", "run_compile_benchmark"]

@@ -38,7 +38,7 @@ from typing import Any
 
 from torch.utils.data import Dataset
 
-from .scene_data import SCENE_KINDS, scene_datasets
+from .scenes import SCENE_KINDS, scene_datasets
 
 __all__ = [
     "DataBundle",
@@ -301,7 +301,7 @@ def _take(ds: Dataset, idx: list[int]) -> Dataset:
 
 
 def _tudl_pairs(root: Path, split: str, train: bool, opts: DataOptions, seed: int, frames: int | None):
-    from ..data import TUDLPairs
+    from ...data import TUDLPairs
 
     return TUDLPairs(
         root,
@@ -338,7 +338,7 @@ class WithNormals(Dataset):
         import numpy as np
         import torch
 
-        from ..data import estimate_normals
+        from ...data import estimate_normals
 
         item = dict(self.base[index])
         for key in ("src", "tgt"):
@@ -378,7 +378,7 @@ class LimitedRotation(Dataset):
 
         import torch
 
-        from ..geometry import apply_transform, invert_transform, random_rotation
+        from ...geometry import apply_transform, invert_transform, random_rotation
 
         item = dict(self.base[index])
         key = (self.seed * 1_000_003 + self.epoch) * 1_000_003 + index if self.train else self.seed * 1_000_003 + index
@@ -408,7 +408,7 @@ def _mvp_files(path: Path) -> tuple[Path, Path]:
 
 def synthetic_tudl_roots(opts: DataOptions, cache_dir: str | Path | None = None) -> tuple[Path, Path]:
     """Generate (once) and return the roots of the synthetic TUD-L training and test sets."""
-    from ..data import write_synthetic_tudl
+    from ...data import write_synthetic_tudl
 
     cache = Path(cache_dir).expanduser() if cache_dir else default_cache_dir()
     roots = []
@@ -484,12 +484,12 @@ def resolve_data(
         roots = {"train": str(train_root / train_split), "test": str(test_root / test_split)}
         bundle_kind, unit = "tudl", 256.0
     else:
-        from ..data import MVPRGPairs
+        from ...data import MVPRGPairs
 
         if kind == "mvp":
             train_file, test_file = _mvp_files(Path(path).expanduser())  # type: ignore[arg-type]
         else:
-            from ..data import write_synthetic_mvp
+            from ...data import write_synthetic_mvp
 
             params = {
                 "num_train": opts.synth_mvp_train,

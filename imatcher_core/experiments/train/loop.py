@@ -40,19 +40,21 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
-from ..geometry import apply_transform
-from ..plugin.layer import matching_layers
-from ..precision import exact_matmul
-from . import rundir
-from .build import build_patched_model, complete_from_data, load_init_checkpoint, seed_everything
-from .checkpoint import ADVICE as CHECKPOINT_ADVICE
-from .checkpoint import (
+from ...geometry import apply_transform
+from ...plugin.layer import matching_layers
+from ...precision import exact_matmul
+from ..datasets.resolve import DataBundle, resolve_data
+from ..io import rundir
+from ..io.checkpoint import ADVICE as CHECKPOINT_ADVICE
+from ..io.checkpoint import (
     CheckpointError,
     capture_rng_state,
     load_checkpoint,
     restore_rng_state,
     save_checkpoint,
 )
+from ..io.folders import FolderInUseError, OutputExistsError, folder_lock
+from .build import build_patched_model, complete_from_data, load_init_checkpoint, seed_everything
 from .config import (
     TrainConfig,
     TrainResult,
@@ -62,7 +64,6 @@ from .config import (
     load_adapter,
     resolve_hparams,
 )
-from .datasets import DataBundle, resolve_data
 from .distributed import (
     DistInfo,
     EpochSampler,
@@ -72,7 +73,6 @@ from .distributed import (
     broadcast_module_state,
     init_distributed,
 )
-from .folders import FolderInUseError, OutputExistsError, folder_lock
 
 __all__ = ["collate_pairs", "make_loader", "pose_loss", "train"]
 
@@ -266,7 +266,7 @@ def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | Non
     cfg = complete_from_data(cfg, adapter_mod, bundle.train)
     cfg_dict = cfg.to_dict()
     if hp["gap_threshold"] is None:  # the data's default radius (point density), see .data_stats
-        from .data_stats import default_match_radius
+        from ..datasets.stats import default_match_radius
 
         hp["gap_threshold"] = default_match_radius(bundle.train, factor=cfg.gap_radius_factor)
     net, fingerprint = build_patched_model(cfg, adapter_mod)

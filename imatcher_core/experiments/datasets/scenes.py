@@ -16,7 +16,7 @@
 Clouds keep their own sizes (``DataOptions.scene_point_limit`` caps them, GeoTransformer's ``point_limit``),
 so items are batched one pair at a time (the paper's batch size, 1). Test items of the 3DMatch benchmarks
 carry ``info``, the pair's :math:`(6, 6)` ``gt.info`` information matrix, when the benchmark files have it
-(the registration recall's RMSE, :func:`imatcher_core.experiments.scene_eval.information_rmse`).
+(the registration recall's RMSE, :func:`imatcher_core.experiments.evaluate.scenes.information_rmse`).
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ class WithInformation(Dataset):
 
 def _synthetic_root(kind: str, opts: Any, cache: Path, generate: Callable[..., Path]) -> Path:
     """The folder of a built-in scene set (``synthetic-3dmatch`` or ``synthetic-kitti``), generated when missing."""
-    from ..data import write_synthetic_3dmatch, write_synthetic_kitti
+    from ...data import write_synthetic_3dmatch, write_synthetic_kitti
 
     counts = [int(r) for r in opts.synth_scene_rooms]
     frames, seed = int(opts.synth_scene_fragments), int(opts.data_seed)
@@ -98,7 +98,7 @@ def scene_datasets(kind: str, path: str | None, opts: Any, seed: int, test_seed:
     Returns:
         ``(train, test, roots, bundle kind)``.
     """
-    from ..data import KittiPairs, ThreeDMatchPairs
+    from ...data import KittiPairs, ThreeDMatchPairs
 
     limit = opts.scene_point_limit
     if kind.startswith("synthetic"):

@@ -39,9 +39,9 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 
-from ..matcher import IMatcher, IMatcherConfig
-from ..sinkhorn import LearnableLogOptimalTransport, log_optimal_transport, rpm_sinkhorn
-from .argtypes import int_at_least, int_list_at_least
+from ...matcher import IMatcher, IMatcherConfig
+from ...sinkhorn import LearnableLogOptimalTransport, log_optimal_transport, rpm_sinkhorn
+from ..argtypes import int_at_least, int_list_at_least
 from .timing import _paired_ratios, _round_robin_times, _step, _sync  # noqa: F401 - shared, re-exported
 
 __all__ = [
@@ -334,7 +334,7 @@ def plot_rows(rows: list[BenchRow], path: str) -> str:
     IMatcher is the thick black line; each Sinkhorn layer has its own colour, its iteration counts
     their own line styles. Written with matplotlib's Agg canvas (headless); returns ``path``.
     """
-    from .report import _figure  # matplotlib is imported only when a plot is asked for
+    from ..results.report import _figure  # matplotlib is imported only when a plot is asked for
 
     fields = [("forward_ms", "forward"), ("forward_backward_ms", "forward + backward")]
     panels = sorted({(r.batch, r.dim) for r in rows})
@@ -370,7 +370,7 @@ def plot_rows(rows: list[BenchRow], path: str) -> str:
         ax.set_xlabel("points per cloud (M = N)")
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside right upper", fontsize=8)
-    from .report import save_figure
+    from ..results.report import save_figure
 
     return save_figure(fig, path, dpi=120)
 
@@ -432,7 +432,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plot", default=None, help="also draw time against M per (B, d) to this image (PNG)")
     parser.add_argument("--compile", action="store_true",
                         help="time IMatcher under torch.compile(fullgraph=True) against eager instead "
-                        "(imatcher_core.experiments.bench_compile; --modes, --compile-mode)")
+                        "(imatcher_core.experiments.bench.compiled; --modes, --compile-mode)")
     parser.add_argument("--modes", type=lambda t: tuple(t.split(",")), default=("forward", "forward+backward"),
                         help="with --compile: forward, forward+backward (comma-separated)")
     parser.add_argument("--compile-mode", default=None,
@@ -445,7 +445,7 @@ def run(args: argparse.Namespace) -> int:
         args.sizes, args.dims, args.batches = [256, 768], [256], [1]
     allocator = use_allocator(args.allocator, args.threads)
     if getattr(args, "compile", False):
-        from .bench_compile import compile_environment, format_compile_table, run_compile_benchmark
+        from .compiled import compile_environment, format_compile_table, run_compile_benchmark
 
         compiled_rows = run_compile_benchmark(
             args.sizes, args.dims, args.batches, k=args.k, repeats=args.repeats, device=args.device,
@@ -465,7 +465,7 @@ def run(args: argparse.Namespace) -> int:
     )
     print(format_table(rows))
     if args.jsonl:
-        from .atomic import atomic_write_text
+        from ..io.atomic import atomic_write_text
 
         atomic_write_text(args.jsonl, "".join(json.dumps(asdict(r)) + "\n" for r in rows))
     if args.plot:

@@ -63,17 +63,17 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
-from ..correspondences import topk_correspondences
-from ..metrics import (
+from ...correspondences import topk_correspondences
+from ...metrics import (
     correspondence_inlier_ratio,
     mvp_recall,
     registration_errors,
     tudl_errors,
     tudl_map,
 )
-from ..plugin.layer import SELECTIONS, estimator_of, evaluation_estimator, evaluation_selection, matching_layers
-from ..pose import mutual_top1_mask
-from .scene_eval import SCENE_IR_THRESHOLD, scene_evaluate
+from ...plugin.layer import SELECTIONS, estimator_of, evaluation_estimator, evaluation_selection, matching_layers
+from ...pose import mutual_top1_mask
+from .scenes import SCENE_IR_THRESHOLD, scene_evaluate
 
 __all__ = ["DEFAULT_IR_THRESHOLD", "PAIR_LABELS", "TOPK_COUNTS", "EvalResult", "evaluate", "summarize"]
 
@@ -130,7 +130,7 @@ def _sync(device: torch.device) -> None:
 
 
 def _collate(items: list[dict[str, Any]]) -> dict[str, Any]:
-    from .loop import collate_pairs
+    from ..train.loop import collate_pairs
 
     return collate_pairs(items)
 
@@ -285,7 +285,7 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
     seen = 0
 
     def run(batch: dict[str, Any]) -> torch.Tensor:
-        from .loop import _estimate
+        from ..train.loop import _estimate
 
         return _estimate(adapter, net, batch, dev)
 

@@ -5,12 +5,12 @@ under the same seed before the matcher is patched in; their fingerprints are che
 reported), the training data and its order (same datasets object, same seeded per-epoch
 permutation), the optimiser recipe and the test pairs. Each variant is trained (or loaded from a
 previous run's ``model.pt``; an interrupted run resumes) and evaluated with
-:func:`imatcher_core.experiments.evaluate.evaluate`.
+:func:`imatcher_core.experiments.evaluate.objects.evaluate`.
 
 Without ``--data`` the built-in synthetic TUD-L-style set is used (generated once into the cache).
 ``--size quick`` (alias ``--quick``) shrinks clouds, set and epochs to finish in minutes on 2 CPU
 cores, ``--size cpu`` is a larger CPU run (<= 15 min per arm on 2 cores, the paper's d), see
-:func:`imatcher_core.experiments.config.size_presets` (each adapter's ``SIZES``); without one the paper's
+:func:`imatcher_core.experiments.train.config.size_presets` (each adapter's ``SIZES``); without one the paper's
 preset is used (for GPUs).
 ``--ablation`` runs the paper's ablation rows (a)-(e) of the iMatcher next to the Sinkhorn.
 
@@ -69,26 +69,15 @@ from typing import Any
 
 import torch
 
-from ..plugin.layer import SELECTIONS
-from .argtypes import MAX_SEED, float_in, int_at_least, seed_value
-from .atomic import atomic_write_json, atomic_write_text
-from .breakdown import breakdown_markdown, breakdown_record
-from .build import build_patched_model, complete_from_data
-from .checkpoint import CheckpointError, load_checkpoint, remove_stale_temporaries
-from .config import (
-    MODEL_DEFINING,
-    TrainConfig,
-    config_differences,
-    data_options_for,
-    data_spec_for,
-    load_adapter,
-    size_presets,
-)
-from .datasets import resolve_data
-from .evaluate import EvalResult, evaluate
-from .folders import OutputExistsError, folder_lock, move_aside
-from .loop import train
-from .report import (
+from ...plugin.layer import SELECTIONS
+from ..argtypes import MAX_SEED, float_in, int_at_least, seed_value
+from ..datasets.resolve import resolve_data
+from ..evaluate.breakdown import breakdown_markdown, breakdown_record
+from ..evaluate.objects import EvalResult, evaluate
+from ..io.atomic import atomic_write_json, atomic_write_text
+from ..io.checkpoint import CheckpointError, load_checkpoint, remove_stale_temporaries
+from ..io.folders import OutputExistsError, folder_lock, move_aside
+from ..results.report import (
     PAIRED,
     markdown_table,
     paired_stats,
@@ -101,7 +90,18 @@ from .report import (
     seed_summary,
     seed_table,
 )
-from .train_args import add_data_arguments, add_model_arguments, config_from_args, size_of
+from ..train.build import build_patched_model, complete_from_data
+from ..train.command import add_data_arguments, add_model_arguments, config_from_args, size_of
+from ..train.config import (
+    MODEL_DEFINING,
+    TrainConfig,
+    config_differences,
+    data_options_for,
+    data_spec_for,
+    load_adapter,
+    size_presets,
+)
+from ..train.loop import train
 
 __all__ = ["CompareResult", "add_arguments", "compare", "run", "variants"]
 
@@ -504,7 +504,7 @@ def _compare_seed(
                   flush=True)  # fmt: skip
             loaded = None
         if loaded is not None:
-            from .distributed import resolve_device
+            from ..train.distributed import resolve_device
 
             device = resolve_device(cfg.device)
             net, fingerprint = _load_model(loaded, cfg, device)

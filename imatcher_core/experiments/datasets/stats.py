@@ -30,12 +30,12 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from ..correspondences import ground_truth_matches
-from ..geometry import apply_transform
-from ..gt_rotation import RotationStats
-from ..precision import exact_cdist
-from .argtypes import int_at_least
-from .datasets import DataOptions, parse_data_spec, resolve_data
+from ...correspondences import ground_truth_matches
+from ...geometry import apply_transform
+from ...gt_rotation import RotationStats
+from ...precision import exact_cdist
+from ..argtypes import int_at_least
+from .resolve import DataOptions, parse_data_spec, resolve_data
 
 __all__ = ["DENSITY_PAIRS", "RADIUS_FACTOR", "MatchedStats", "add_arguments", "default_match_radius",
            "matched_fractions", "mean_spacing", "median_gt_distance", "rotation_stats", "run"]

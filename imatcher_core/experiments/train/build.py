@@ -21,9 +21,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..plugin.layer import set_gt_matches
-from . import registry
-from .checkpoint import CheckpointError, load_checkpoint, state_fingerprint
+from ...plugin.layer import set_gt_matches
+from .. import registry
+from ..io.checkpoint import CheckpointError, load_checkpoint, state_fingerprint
 from .config import TrainConfig, load_adapter, matcher_options
 
 __all__ = ["build_patched_model", "complete_from_data", "load_init_checkpoint", "load_trained_model", "seed_everything"]
@@ -114,7 +114,7 @@ def load_init_checkpoint(net: nn.Module, path: str | Path, report: bool = True) 
         CheckpointError: an unreadable file, no state dict, a tensor whose shape does not fit, or no
             tensor of the model's (nothing would be loaded).
     """
-    from ..plugin.patching import AdapterWeightsNotLoadedWarning, get_patch, unwrap_parallel
+    from ...plugin.patching import AdapterWeightsNotLoadedWarning, get_patch, unwrap_parallel
 
     path = str(path)
     try:

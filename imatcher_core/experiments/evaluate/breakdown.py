@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from .evaluate import EvalResult
-from .report import _by_name, seed_pair_bootstrap, verdict
+from ..results.report import _by_name, seed_pair_bootstrap, verdict
+from .objects import EvalResult
 
 __all__ = [
     "BREAKDOWN_LABEL",

@@ -35,8 +35,8 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
-from ..geometry import apply_transform
-from ..metrics import alignment_error, relative_rotation_error, relative_translation_error
+from ...geometry import apply_transform
+from ...metrics import alignment_error, relative_rotation_error, relative_translation_error
 
 __all__ = ["SCENE_IR_THRESHOLD", "SCENE_TOPK", "information_rmse", "scene_evaluate", "scene_summary"]
 

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from .atomic import atomic_write
-from .evaluate import EvalResult
+from ..evaluate.objects import EvalResult
+from ..io.atomic import atomic_write
 
 __all__ = [
     "METRICS",

@@ -1,0 +1,11 @@
+"""Training (``imatcher train``): what a run is, the model, the loop, the command line, several processes.
+
+* :mod:`.config`: what a run is (:class:`~.config.TrainConfig`, :class:`~.config.TrainResult`), the
+  adapters' size presets and the values a run resolves from them;
+* :mod:`.build`: the model, built reproducibly, initialised from a backbone checkpoint or loaded once trained;
+* :mod:`.loop`: the training loop (:func:`~.loop.train`);
+* :mod:`.command`: the ``imatcher train`` command line (``add_arguments``, ``config_from_args``, ``run``);
+* :mod:`.distributed`: torchrun's processes (DDP, the sharded sampler).
+
+The run folder, its log and checkpoints are :mod:`imatcher_core.experiments.io`'s.
+"""
