@@ -27,13 +27,8 @@ from collections.abc import Callable
 import torch
 from imatcher_geotransformer import DEFAULT_MAX_CHUNK_ELEMENTS, imatcher_dense_matching, sinkhorn_dense_matching
 
-from imatcher_core.experiments.bench.matcher import (
-    PeakMemory,
-    _paired_ratios,
-    _round_robin_times,
-    add_environment_arguments,
-    use_allocator,
-)
+from imatcher_core.experiments.bench.matcher import PeakMemory, add_environment_arguments, use_allocator
+from imatcher_core.experiments.bench.timing import paired_ratios, round_robin_times
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 
@@ -92,10 +87,10 @@ def run(patches: int, points: list[int], channels: int, repeats: int, warmup: in
                                          max_chunk_elements)
         for _ in range(warmup - 1):
             sinkhorn_arm(), imatcher_arm()
-        times = _round_robin_times([imatcher_arm, sinkhorn_arm], device, repeats, backward=False)
+        times = round_robin_times([imatcher_arm, sinkhorn_arm], device, repeats, backward=False)
         t_i, t_s = (statistics.median(t) / 1e3 for t in times)
         rows.append({"K": k_pts, "k": cfg.k, "sinkhorn_s": t_s, "imatcher_s": t_i,
-                     "ratio": _paired_ratios(times)[1], "sinkhorn_mib": _peak_mib(sinkhorn_arm, device),
+                     "ratio": paired_ratios(times)[1], "sinkhorn_mib": _peak_mib(sinkhorn_arm, device),
                      "imatcher_mib": _peak_mib(imatcher_arm, device)})
     return rows
 

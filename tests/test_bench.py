@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from imatcher_core.experiments.bench import matcher as bench
+from imatcher_core.experiments.bench import timing
 
 
 def test_grid_rows_and_table(tmp_path):
@@ -42,12 +43,12 @@ def test_round_robin_interleaves_methods():
 
         return call
 
-    times = bench._round_robin_times([fn("a"), fn("b")], torch.device("cpu"), repeats=3, backward=False)
+    times = timing.round_robin_times([fn("a"), fn("b")], torch.device("cpu"), repeats=3, backward=False)
     assert len(times) == 2 and all(len(t) == 3 and min(t) >= 0 for t in times)
     # one warm-up each, then alternating pairs: an untimed call of the method, then its timed call
     assert calls == ["a", "b"] + ["a", "a", "b", "b"] * 3
     calls.clear()
-    times = bench._round_robin_times([fn("a"), fn("b")], torch.device("cpu"), repeats=3, backward=False,
+    times = timing.round_robin_times([fn("a"), fn("b")], torch.device("cpu"), repeats=3, backward=False,
                                      alternate=True)  # fmt: skip
     assert calls == ["a", "b", *["a", "a", "b", "b"], *["b", "b", "a", "a"], *["a", "a", "b", "b"]]
     assert all(len(t) == 3 for t in times)  # each method's times stay in its own list
@@ -57,10 +58,10 @@ def test_paired_ratios_cancel_a_shared_drift():
     """Rounds that are all 3x slower for every method (a busy machine) leave the paired ratio alone."""
     imatcher = [1.0, 3.0, 1.0, 3.0, 3.0]
     other = [2.0, 6.0, 2.0, 6.0, 6.0]
-    assert bench._paired_ratios([imatcher, other]) == [1.0, 0.5]
+    assert timing.paired_ratios([imatcher, other]) == [1.0, 0.5]
     # the machine slows down after round 2 (IMatcher's round 3 still ran fast): the ratio of the
     # medians would read 1 / 6, the paired ratio keeps 0.5
-    assert bench._paired_ratios([[1.0, 1.0, 1.0, 3.0, 3.0], [2.0, 2.0, 6.0, 6.0, 6.0]])[1] == 0.5
+    assert timing.paired_ratios([[1.0, 1.0, 1.0, 3.0, 3.0], [2.0, 2.0, 6.0, 6.0, 6.0]])[1] == 0.5
     rows = [
         bench.BenchRow(1, 8, 4, "IMatcher", None, 2.0, 4.0, 1.0, 1.0, 1.0, 1.0),
         bench.BenchRow(1, 8, 4, "x", 5, 4.0, 4.0, 1.0, 1.0, 0.4, 0.9),

@@ -11,7 +11,7 @@ import torch
 
 from imatcher_core.experiments.datasets.resolve import DataOptions, parse_data_spec, resolve_data
 from imatcher_core.experiments.evaluate.objects import EvalResult, summarize
-from imatcher_core.experiments.results.report import improvement, markdown_table
+from imatcher_core.experiments.results.tables import improvement, markdown_table
 from imatcher_core.experiments.testing import tiny_train_config
 from imatcher_core.experiments.train.config import TrainConfig
 

@@ -15,16 +15,8 @@ import torch
 
 from imatcher_core.experiments.cli import build_parser
 from imatcher_core.experiments.evaluate.objects import EvalResult, _entries, summarize
-from imatcher_core.experiments.results.report import (
-    markdown_table,
-    paired_stats,
-    paired_table,
-    seed_pair_bootstrap,
-    seed_paired_stats,
-    seed_paired_table,
-    seed_table,
-    verdict,
-)
+from imatcher_core.experiments.results.stats import paired_stats, seed_pair_bootstrap, seed_paired_stats, verdict
+from imatcher_core.experiments.results.tables import markdown_table, paired_table, seed_paired_table, seed_table
 from imatcher_core.experiments.testing import tiny_train_config
 from imatcher_core.experiments.train.command import config_from_args
 from imatcher_core.experiments.train.config import TrainConfig, size_presets
@@ -285,7 +277,7 @@ def test_two_seeds_end_to_end(tmp_path):
 
 
 def test_seed_plots_draw_the_spread(tmp_path):
-    from imatcher_core.experiments.results.report import plot_cumulative_errors, plot_ir_vs_correspondences
+    from imatcher_core.experiments.results.plots import plot_cumulative_errors, plot_ir_vs_correspondences
 
     seeds = [_seed(0.0), _seed(10.0)]
     for plot, name in ((plot_ir_vs_correspondences, "ir.png"), (plot_cumulative_errors, "cdf.png")):
@@ -306,7 +298,7 @@ def test_seeds_are_validated():
 
 
 def test_a_single_pair_is_never_significant_and_fallback_poses_are_counted():
-    from imatcher_core.experiments.results.report import MIN_PAIRS, verdict
+    from imatcher_core.experiments.results.stats import MIN_PAIRS, verdict
 
     a = _result("Sinkhorn", [10.0], [0.2], [10.0], [0.1])
     b = _result("iMatcher", [5.0], [0.5], [20.0], [0.3])

@@ -270,9 +270,9 @@ def test_a_failed_log_append_names_the_file(tmp_path, monkeypatch):
 
 def test_plots_are_written_atomically(tmp_path, monkeypatch):
     pytest.importorskip("matplotlib")
-    from imatcher_core.experiments.results.report import _figure, save_figure
+    from imatcher_core.experiments.results.plots import new_figure, save_figure
 
-    fig = _figure(2.0, 2.0)
+    fig = new_figure(2.0, 2.0)
     fig.add_subplot(1, 1, 1).plot([0, 1], [1, 0])
     path = save_figure(fig, tmp_path / "a.png")
     before = path.read_bytes()
@@ -285,12 +285,16 @@ def test_plots_are_written_atomically(tmp_path, monkeypatch):
 
 
 def test_compare_writes_its_tables_through_the_atomic_helpers():
+    import importlib
     import inspect
+    import pkgutil
 
-    from imatcher_core.experiments.compare import command as compare
-    from imatcher_core.experiments.results import report
+    from imatcher_core.experiments import compare, results
 
-    for module in (compare, report):
+    modules = [importlib.import_module(f"{package.__name__}.{info.name}") for package in (compare, results)
+               for info in pkgutil.iter_modules(package.__path__)]  # fmt: skip
+    assert len(modules) >= 4
+    for module in modules:
         source = inspect.getsource(module)
         assert ".write_text(" not in source and "fig.savefig(path" not in source, module.__name__
 

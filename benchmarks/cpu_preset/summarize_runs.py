@@ -94,7 +94,7 @@ def _paired_diff(new: dict[str, dict[str, Any]], base: dict[str, dict[str, Any]]
     """The seeds x pairs bootstrap of ``new - base`` per pair of metric ``key``."""
     import numpy as np
 
-    from imatcher_core.experiments.results.report import seed_pair_bootstrap
+    from imatcher_core.experiments.results.stats import seed_pair_bootstrap
 
     d = [np.array(new[s]["per_pair"][key], dtype=float) - np.array(base[s]["per_pair"][key], dtype=float)
          for s in sorted(new)]  # fmt: skip

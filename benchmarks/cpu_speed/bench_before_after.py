@@ -4,7 +4,7 @@
 and imported under another name (``imatcher_before``: the package's own imports are relative);
 "after" is the working tree. Both arms get the same weights and inputs; the script first reports
 whether their outputs are bit-identical (else the largest difference relative to each array's
-scale), then times the three arms round-robin (``imatcher bench``'s ``_round_robin_times``: each
+scale), then times the three arms round-robin (``imatcher bench``'s ``round_robin_times``: each
 timed call after an untimed call of the same arm, here with the order reversed every other round)
 and prints medians of the per-round ratios.
 
@@ -39,7 +39,8 @@ from pathlib import Path
 import torch
 from profile_breakdown import random_patches
 
-from imatcher_core.experiments.bench.matcher import _round_robin_times, add_environment_arguments, use_allocator
+from imatcher_core.experiments.bench.matcher import add_environment_arguments, use_allocator
+from imatcher_core.experiments.bench.timing import round_robin_times
 from imatcher_core.matcher import IMatcher, IMatcherConfig
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -150,7 +151,7 @@ def main(argv: list[str] | None = None) -> None:
             same = len(new) == len(old) and all(torch.equal(a, b) for a, b in zip(new, old))
             worst = max((((a - b).abs().max() / b.abs().clamp_max(1e6).max().clamp_min(1e-30)).item()
                          for a, b in zip(new, old) if a.is_floating_point() and a.numel()), default=0.0)  # fmt: skip
-            measured = _round_robin_times(list(arms.values()), torch.device("cpu"), args.rounds, backward=False,
+            measured = round_robin_times(list(arms.values()), torch.device("cpu"), args.rounds, backward=False,
                                           alternate=True)  # fmt: skip
             times = dict(zip(arms, measured, strict=True))
 

@@ -35,12 +35,8 @@ from profile_breakdown import CATEGORIES
 from torch import nn
 from torch.profiler import ProfilerActivity, profile, record_function
 
-from imatcher_core.experiments.bench.matcher import (
-    _paired_ratios,
-    _round_robin_times,
-    add_environment_arguments,
-    use_allocator,
-)
+from imatcher_core.experiments.bench.matcher import add_environment_arguments, use_allocator
+from imatcher_core.experiments.bench.timing import paired_ratios, round_robin_times
 from imatcher_core.experiments.train.build import build_patched_model
 from imatcher_core.experiments.train.config import TrainConfig, load_adapter, size_presets
 
@@ -150,7 +146,7 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.adapters:
         arms, timers = _arms(name, args.seed)
         with torch.no_grad():
-            times = _round_robin_times(arms, torch.device("cpu"), args.repeats, backward=False)
+            times = round_robin_times(arms, torch.device("cpu"), args.repeats, backward=False)
             layer = [timer.per_pipeline_call(1 + 2 * args.repeats) for timer in timers]  # every call of the arm
             calls = 3
             with profile(activities=[ProfilerActivity.CPU]) as prof:
@@ -158,7 +154,7 @@ def main(argv: list[str] | None = None) -> None:
                     arms[0]()
         timers[0].take()
         gemm = gemm_ms_inside(prof.events(), LayerTimer.LABEL) / calls
-        ratio = _paired_ratios(times)[1]
+        ratio = paired_ratios(times)[1]
         t_sk, l_im, l_sk = (statistics.median(v) for v in (times[1], layer[0], layer[1]))
         floor = (t_sk - l_sk + gemm) / t_sk
         print(f"| {name} | {statistics.median(times[0]):.1f} | {t_sk:.1f} | {ratio:.2f} | {l_im:.1f} / {l_sk:.1f} "

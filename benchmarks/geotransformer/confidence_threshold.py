@@ -26,7 +26,7 @@ import torch
 
 from imatcher_core.experiments.datasets.resolve import resolve_data
 from imatcher_core.experiments.evaluate.objects import evaluate
-from imatcher_core.experiments.results.report import seed_paired_table
+from imatcher_core.experiments.results.tables import seed_paired_table
 from imatcher_core.experiments.train.build import load_trained_model
 from imatcher_core.experiments.train.config import data_options_for, data_spec_for, load_adapter
 

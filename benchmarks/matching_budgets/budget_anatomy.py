@@ -230,7 +230,7 @@ def _miss_rows(label: str, per_seed: list[dict[str, dict[int, dict[int, list[dic
 
 def ci_cell(diffs: list[np.ndarray]) -> str:
     """``mean [lo, hi]`` of per-seed paired differences (the seeds x pairs bootstrap), `` n.s.`` when it spans 0."""
-    from imatcher_core.experiments.results.report import seed_pair_bootstrap, verdict
+    from imatcher_core.experiments.results.stats import seed_pair_bootstrap, verdict
 
     r = seed_pair_bootstrap(diffs)
     ns = " n.s." if verdict(r["lo"], r["hi"], None) == "not significant" else ""

@@ -19,7 +19,7 @@ cpu preset's real-model rows); give such a sweep its own ``--root``:
 
 ``report`` pairs every change with the default iMatcher of the same seed (and every arm with the
 Sinkhorn of the same seed) on the same validation pairs, with a 95 % bootstrap interval over seeds
-and pairs (:func:`imatcher_core.experiments.results.report.seed_pair_bootstrap` when available).
+and pairs (:func:`imatcher_core.experiments.results.stats.seed_pair_bootstrap` when available).
 """
 
 from __future__ import annotations
@@ -213,7 +213,7 @@ def _values(rec: dict[str, Any], key: str) -> np.ndarray | None:
 
 def _bootstrap(diffs: list[np.ndarray], n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:
     try:
-        from imatcher_core.experiments.results.report import seed_pair_bootstrap
+        from imatcher_core.experiments.results.stats import seed_pair_bootstrap
     except ImportError:
         seed_pair_bootstrap = None
     if seed_pair_bootstrap is not None:

@@ -4,7 +4,7 @@ One matcher, one input per (B, M, d); the compiled arm is a deep copy of the sam
 compute the same function from the same parameters. Forward: eval mode without autograd;
 forward + backward: train mode (h2's BatchNorm in batch statistics), the backward of the log-scores'
 sum. Times are medians over round-robin rounds and the speed-up is the median of the per-round
-ratios eager / compiled (:func:`~imatcher_core.experiments.bench.timing._round_robin_times`); the first
+ratios eager / compiled (:func:`~imatcher_core.experiments.bench.timing.round_robin_times`); the first
 call of the compiled arm (tracing + code generation) is reported apart, as ``compile s``.
 ``max rel diff`` is the largest difference between the arms of the log-scores (forward) or of the
 source features' gradient (forward + backward), relative to the largest magnitude of eager's. The
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 
 from ...matcher import IMatcher, IMatcherConfig
-from .timing import _round_robin_times, _sync
+from .timing import round_robin_times, sync_device
 
 __all__ = ["CompileRow", "compile_environment", "format_compile_table", "run_compile_benchmark"]
 
@@ -115,15 +115,15 @@ def _time_pair(
             out.sum().backward()
             return fs.grad.detach().clone()
 
-    _sync(dev)
+    sync_device(dev)
     start = time.perf_counter()
     got = result(compiled)  # tracing + code generation
-    _sync(dev)
+    sync_device(dev)
     compile_s = time.perf_counter() - start
     want = result(eager).double()
     diff = float((got.double() - want).abs().max() / want.abs().max().clamp_min(1e-30))
     with torch.set_grad_enabled(train):
-        times = _round_robin_times([arm(eager), arm(compiled)], dev, repeats, backward=train, alternate=True)
+        times = round_robin_times([arm(eager), arm(compiled)], dev, repeats, backward=train, alternate=True)
     fs.grad = None
     speedup = statistics.median(e / c for e, c in zip(*times, strict=True))  # eager / compiled, per round
     return CompileRow(*key, statistics.median(times[0]), statistics.median(times[1]), speedup, compile_s, diff)

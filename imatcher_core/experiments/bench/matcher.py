@@ -42,7 +42,7 @@ from torch.utils._pytree import tree_leaves
 from ...matcher import IMatcher, IMatcherConfig
 from ...sinkhorn import LearnableLogOptimalTransport, log_optimal_transport, rpm_sinkhorn
 from ..argtypes import int_at_least, int_list_at_least
-from .timing import _paired_ratios, _round_robin_times, _step, _sync  # noqa: F401 - shared, re-exported
+from .timing import call_once, paired_ratios, round_robin_times
 
 __all__ = [
     "BenchRow",
@@ -139,7 +139,7 @@ def _peak_mb(fn: Callable[[], torch.Tensor], device: torch.device, backward: boo
         torch.cuda.reset_peak_memory_stats(device)
         base = torch.cuda.memory_allocated(device)
     with PeakMemory() as tracker:
-        _step(fn, backward)
+        call_once(fn, backward)
     peak = tracker.peak
     if device.type == "cuda":
         peak = max(peak, torch.cuda.max_memory_allocated(device) - base)
@@ -252,17 +252,17 @@ def _run_grid(
         cases, feats = _cases(batch, points, dim, iters_list, k, dev, dtype, methods)
         with torch.no_grad():
             forward_fns = [make(False) for _, _, make in cases]
-            fwd = _round_robin_times(forward_fns, dev, repeats, backward=False)
+            fwd = round_robin_times(forward_fns, dev, repeats, backward=False)
             fwd_mb = [_peak_mb(fn, dev, backward=False) for fn in forward_fns]
         for f in feats:
             f.requires_grad_(True)
         train_fns = [make(True) for _, _, make in cases]
-        fb = _round_robin_times(train_fns, dev, repeats, backward=True)
+        fb = round_robin_times(train_fns, dev, repeats, backward=True)
         fb_mb = [_peak_mb(fn, dev, backward=True) for fn in train_fns]
         for f in feats:
             f.requires_grad_(False)
             f.grad = None
-        fwd_ratio, fb_ratio = _paired_ratios(fwd), _paired_ratios(fb)
+        fwd_ratio, fb_ratio = paired_ratios(fwd), paired_ratios(fb)
         for i, (name, iters, _) in enumerate(cases):
             rows.append(
                 BenchRow(
@@ -277,7 +277,7 @@ def format_table(rows: list[BenchRow]) -> str:
     """Markdown table with the ratio IMatcher / method for forward and forward+backward time.
 
     Times are medians over rounds; ratios are medians of the per-round ratios
-    (:func:`_paired_ratios`), or the ratio of the medians for rows that carry none.
+    (:func:`~.timing.paired_ratios`), or the ratio of the medians for rows that carry none.
     """
     ref = {(r.batch, r.points, r.dim): r for r in rows if r.method == "IMatcher"}
 
@@ -334,11 +334,11 @@ def plot_rows(rows: list[BenchRow], path: str) -> str:
     IMatcher is the thick black line; each Sinkhorn layer has its own colour, its iteration counts
     their own line styles. Written with matplotlib's Agg canvas (headless); returns ``path``.
     """
-    from ..results.report import _figure  # matplotlib is imported only when a plot is asked for
+    from ..results.plots import new_figure
 
     fields = [("forward_ms", "forward"), ("forward_backward_ms", "forward + backward")]
     panels = sorted({(r.batch, r.dim) for r in rows})
-    fig = _figure(3.6 * len(panels) + 2.4, 6.4, layout="constrained")
+    fig = new_figure(3.6 * len(panels) + 2.4, 6.4, layout="constrained")
     axes = fig.subplots(2, len(panels), squeeze=False, sharex=True)
     colours = {"rpm_sinkhorn": "tab:blue", "log_optimal_transport": "tab:orange",
                "LearnableLogOptimalTransport": "tab:green"}  # fmt: skip
@@ -370,7 +370,7 @@ def plot_rows(rows: list[BenchRow], path: str) -> str:
         ax.set_xlabel("points per cloud (M = N)")
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside right upper", fontsize=8)
-    from ..results.report import save_figure
+    from ..results.plots import save_figure
 
     return save_figure(fig, path, dpi=120)
 

@@ -8,21 +8,23 @@ from collections.abc import Callable
 
 import torch
 
-__all__ = ["_paired_ratios", "_round_robin_times", "_step", "_sync"]
+__all__ = ["call_once", "paired_ratios", "round_robin_times", "sync_device"]
 
 
-def _sync(device: torch.device) -> None:
+def sync_device(device: torch.device) -> None:
+    """Wait for the work queued on ``device`` (CUDA; a no-op on the CPU)."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)
 
 
-def _step(fn: Callable[[], torch.Tensor], backward: bool) -> None:
+def call_once(fn: Callable[[], torch.Tensor], backward: bool) -> None:
+    """Call ``fn`` once; with ``backward``, back-propagate the sum of its output."""
     out = fn()
     if backward:
         out.sum().backward()
 
 
-def _round_robin_times(
+def round_robin_times(
     fns: list[Callable[[], torch.Tensor]], device: torch.device, repeats: int, backward: bool, alternate: bool = False
 ) -> list[list[float]]:
     """Wall times (ms), ``repeats`` per function, timed in turn: round r of every method runs before round r + 1.
@@ -35,21 +37,21 @@ def _round_robin_times(
     follows the same other one. Every function runs ``1 + 2 * repeats`` times in all.
     """
     for fn in fns:  # lazy initialisation
-        _step(fn, backward)
+        call_once(fn, backward)
     times: list[list[float]] = [[] for _ in fns]
     for r in range(repeats):
         order = list(zip(fns, times))
         for fn, acc in order[::-1] if alternate and r % 2 else order:
-            _step(fn, backward)
-            _sync(device)
+            call_once(fn, backward)
+            sync_device(device)
             start = time.perf_counter()
-            _step(fn, backward)
-            _sync(device)
+            call_once(fn, backward)
+            sync_device(device)
             acc.append((time.perf_counter() - start) * 1e3)
     return times
 
 
-def _paired_ratios(times: list[list[float]]) -> list[float]:
+def paired_ratios(times: list[list[float]]) -> list[float]:
     """``times[0]`` (IMatcher) over each method's times: the median over rounds of the per-round ratio.
 
     Calls of one round run seconds apart at most, so a ratio taken within a round cancels the slow

@@ -77,19 +77,9 @@ from ..evaluate.objects import EvalResult, evaluate
 from ..io.atomic import atomic_write_json, atomic_write_text
 from ..io.checkpoint import CheckpointError, load_checkpoint, remove_stale_temporaries
 from ..io.folders import OutputExistsError, folder_lock, move_aside
-from ..results.report import (
-    PAIRED,
-    markdown_table,
-    paired_stats,
-    paired_table,
-    plot_cumulative_errors,
-    plot_ir_vs_correspondences,
-    plot_registration,
-    seed_paired_stats,
-    seed_paired_table,
-    seed_summary,
-    seed_table,
-)
+from ..results.plots import plot_cumulative_errors, plot_ir_vs_correspondences, plot_registration
+from ..results.stats import PAIRED, paired_stats, seed_paired_stats, seed_summary
+from ..results.tables import markdown_table, paired_table, seed_paired_table, seed_table
 from ..train.build import build_patched_model, complete_from_data
 from ..train.command import add_data_arguments, add_model_arguments, config_from_args, size_of
 from ..train.config import (

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ..results.report import _by_name, seed_pair_bootstrap, verdict
+from ..results.stats import by_name, seed_pair_bootstrap, verdict
 from .objects import EvalResult
 
 __all__ = [
@@ -156,7 +156,7 @@ def breakdown_record(per_seed: Sequence[Sequence[EvalResult]], baseline: str | N
         {value: breakdown_stats' entry}}}}`` (values as strings, in increasing order; the metrics of
         :data:`BREAKDOWN_METRICS` every result has), or None when there is nothing to split by.
     """
-    names, maps = _by_name(per_seed)
+    names, maps = by_name(per_seed)
     flat = [m[n] for m in maps for n in names]
     key = key or breakdown_label(flat)
     if key is None:

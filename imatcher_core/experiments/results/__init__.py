@@ -1,4 +1,8 @@
 """What a comparison reports: paired statistics over pairs and seeds, markdown tables and plots.
 
-* :mod:`.report`: the metrics' table, the paired bootstrap and its verdict, the seed summaries and the figures.
+* :mod:`.stats`: the paired bootstrap over pairs and seeds, its verdict, the summaries over seeds;
+* :mod:`.tables`: the markdown tables (the metrics with the paper's "Improvement (%)" rows, the paired
+  differences; one seed or several);
+* :mod:`.plots`: the figures (IR vs correspondences, cumulative errors, registration pictures), drawn
+  headless and saved atomically.
 """
