@@ -8,6 +8,7 @@ import torch
 from imatcher_core.experiments.cli import SUBCOMMANDS, build_parser
 from imatcher_core.experiments.datasets import stats as data_stats
 from imatcher_core.experiments.testing import tiny_train_config
+from imatcher_core.experiments.train import radius
 from imatcher_core.geometry import apply_transform, random_transform
 
 
@@ -36,20 +37,20 @@ class _Pairs(torch.utils.data.Dataset):
 def test_density_measures_and_default_radius():
     ds = _Pairs(step=0.1)
     assert data_stats.mean_spacing(ds) == pytest.approx(0.1, rel=1e-6)  # repeated points count once
-    assert data_stats.median_gt_distance(ds) == pytest.approx(0.05, rel=1e-6)
-    assert data_stats.default_match_radius(ds) == pytest.approx(data_stats.RADIUS_FACTOR * 0.05, rel=1e-6)
+    assert radius.median_gt_distance(ds) == pytest.approx(0.05, rel=1e-6)
+    assert radius.default_match_radius(ds) == pytest.approx(radius.RADIUS_FACTOR * 0.05, rel=1e-6)
 
 
 def test_matched_fractions_per_radius():
     ds = _Pairs(step=0.1)
-    tight, default = data_stats.matched_fractions(ds, [0.04, data_stats.default_match_radius(ds)])
+    tight, default = data_stats.matched_fractions(ds, [0.04, radius.default_match_radius(ds)])
     assert tight.mean == 0.0 and tight.worst == 0.0  # every source point is half a step from the target
     assert default.mean == 1.0 and default.worst == 1.0 and len(default.fractions) == 3
 
 
 def test_empty_dataset_is_a_clear_error():
     with pytest.raises(ValueError, match="no pairs"):
-        data_stats.median_gt_distance(_Pairs(0.1, count=0))
+        radius.median_gt_distance(_Pairs(0.1, count=0))
 
 
 def test_data_stats_command(tmp_path, capsys, monkeypatch):
@@ -80,11 +81,11 @@ def test_training_uses_the_data_default_radius(tmp_path):
     assert resolve_hparams(cfg, load_adapter("dcp"))["gap_threshold"] is None  # no preset radius
     run = _set_up(cfg, None, None, None)
     bundle = resolve_data(None, opts, cache_dir=tmp_path / "cache")
-    assert run.hp["gap_threshold"] == pytest.approx(data_stats.default_match_radius(bundle.train))
+    assert run.hp["gap_threshold"] == pytest.approx(radius.default_match_radius(bundle.train))
     fixed = _set_up(TrainConfig(**{**cfg.__dict__, "gap_threshold": 0.07}), None, None, None)
     assert fixed.hp["gap_threshold"] == 0.07
     tighter = _set_up(TrainConfig(**{**cfg.__dict__, "gap_radius_factor": 1.0}), None, None, None)
-    assert tighter.hp["gap_threshold"] == pytest.approx(run.hp["gap_threshold"] / data_stats.RADIUS_FACTOR)
+    assert tighter.hp["gap_threshold"] == pytest.approx(run.hp["gap_threshold"] / radius.RADIUS_FACTOR)
     with pytest.raises(ValueError, match="gap_radius_factor"):
         _set_up(TrainConfig(**{**cfg.__dict__, "gap_radius_factor": 0.0}), None, None, None)
 
@@ -96,7 +97,7 @@ def test_the_radius_factor_option_and_old_checkpoints():
     from imatcher_core.experiments.train.config import comparable as _comparable
 
     argv = ["train", "--adapter", "dcp", "--quick"]
-    assert config_from_args(build_parser().parse_args(argv)).gap_radius_factor == data_stats.RADIUS_FACTOR
+    assert config_from_args(build_parser().parse_args(argv)).gap_radius_factor == radius.RADIUS_FACTOR
     cfg = config_from_args(build_parser().parse_args([*argv, "--gap-radius-factor", "1"]))
     assert cfg.gap_radius_factor == 1.0
     old = TrainConfig().to_dict()
@@ -115,9 +116,9 @@ def test_the_default_radius_does_not_depend_on_the_epoch_the_set_was_left_at(tmp
                             data_options={"num_tgt": 32, "max_rotation_deg": None})
     opts = cfg.data_options
     bundle = resolve_data(None, opts, cache_dir=tmp_path / "cache")
-    at_zero = data_stats.default_match_radius(bundle.train)
+    at_zero = radius.default_match_radius(bundle.train)
     bundle.train.set_epoch(3)  # where the first arm's training left it
-    at_three = data_stats.RADIUS_FACTOR * data_stats.median_gt_distance(bundle.train)
+    at_three = radius.RADIUS_FACTOR * radius.median_gt_distance(bundle.train)
     assert at_three != pytest.approx(at_zero, rel=1e-9)  # the epochs draw other points
     run = _set_up(cfg, bundle, None, None)
     assert run.hp["gap_threshold"] == pytest.approx(at_zero, rel=1e-12)

@@ -15,7 +15,7 @@ def sweep(load_benchmark):
 
 
 def test_every_change_builds_a_valid_config(sweep, tmp_path, monkeypatch):
-    monkeypatch.setattr("imatcher_core.experiments.datasets.stats.default_match_radius",
+    monkeypatch.setattr("imatcher_core.experiments.train.radius.default_match_radius",
                         lambda train, factor: 0.1 * factor)
     bundle = SimpleNamespace(train=None)
     for change, (matcher, fields, mcfg, _, _) in sweep.CHANGES.items():

@@ -108,7 +108,7 @@ def _base_config(adapter: str, seed: int, threads: int, models: str | None = Non
 
 
 def _config(adapter: str, change: str, seed: int, threads: int, out: Path, bundle, models: str | None = None):
-    from imatcher_core.experiments.datasets.stats import default_match_radius
+    from imatcher_core.experiments.train.radius import default_match_radius
 
     matcher, fields, mcfg, _, _ = CHANGES[change]
     cfg = _base_config(adapter, seed, threads, models)

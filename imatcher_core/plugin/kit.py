@@ -45,7 +45,7 @@ class AdapterPreset:
     loss: str = "gap"  # MDGAT gap loss (paper)
     gap_margin: float = 0.5  # MDGAT's gamma
     match_threshold: float | None = None  # GT match radius of the gap loss (data units); None: from the data's
-    # point density (imatcher_core.experiments.datasets.stats.default_match_radius; no upstream radius exists)
+    # point density (imatcher_core.experiments.train.radius.default_match_radius; no upstream radius exists)
     emb_dims: int = 512  # backbone width used by build_model
     train_iterations: int | None = None  # RPMNet: iterations in training (2), None for DCP
     eval_iterations: int | None = None  # RPMNet: iterations in evaluation (5), None for DCP

@@ -8,15 +8,10 @@ source point that truly lies on the other cloud's surface is about one target sa
 from its nearest target point, and much more where the model's vertices are sparse (large flat
 faces): a radius below that step labels truly overlapping points unmatched.
 
-Neither upstream protocol gives a radius for these sets (DiffusionReg trains TUD-L with a pose
-loss; LoGDesc releases no training code; MDGAT's radius is for KITTI LiDAR keypoints in metres), so
-the default is set from the point density (ours): :data:`RADIUS_FACTOR` times the median distance
-from a source point to its nearest target point under the GT (the target's sampling step as the
-source sees it), over the first :data:`DENSITY_PAIRS` training pairs (:func:`default_match_radius`).
-Being a median, it is not pulled up by the truly non-overlapping points of partial scans. The mean
-nearest-neighbour spacing of the (distinct) target points is printed too; it understates the step on
-meshes whose vertices cluster. The command prints, per radius, the mean and worst matched fraction
-of the source points over the pairs, and the default radius for the spec.
+The default radius training uses is :func:`imatcher_core.experiments.train.radius.default_match_radius`
+(from the point density). The mean nearest-neighbour spacing of the (distinct) target points is printed
+too; it understates the step on meshes whose vertices cluster. The command prints, per radius, the
+mean and worst matched fraction of the source points over the pairs, and the default radius for the spec.
 """
 
 from __future__ import annotations
@@ -24,26 +19,18 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
-from torch import Tensor
 from torch.utils.data import Dataset
 
 from ...correspondences import ground_truth_matches
-from ...geometry import apply_transform
 from ...gt_rotation import RotationStats
 from ...precision import exact_cdist
 from ..argtypes import int_at_least
+from ..train.radius import DENSITY_PAIRS, RADIUS_FACTOR, as_batch, first_pairs, median_gt_distance
 from .resolve import DataOptions, parse_data_spec, resolve_data
 
-__all__ = ["DENSITY_PAIRS", "RADIUS_FACTOR", "MatchedStats", "add_arguments", "default_match_radius",
-           "matched_fractions", "mean_spacing", "median_gt_distance", "rotation_stats", "run"]
-
-#: The default gap-loss radius in units of the median source -> nearest-target GT distance (ours).
-RADIUS_FACTOR = 2.0
-#: Training pairs read to measure the density.
-DENSITY_PAIRS = 16
+__all__ = ["MatchedStats", "add_arguments", "matched_fractions", "mean_spacing", "rotation_stats", "run"]
 
 
 @dataclass
@@ -64,17 +51,6 @@ class MatchedStats:
         return min(self.fractions) if self.fractions else float("nan")
 
 
-def _pairs(dataset: Dataset, count: int | None) -> list[dict[str, Any]]:
-    n = len(dataset)  # type: ignore[arg-type]
-    n = n if count is None else min(n, int(count))
-    return [dataset[i] for i in range(n)]
-
-
-def _item(item: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
-    src, tgt = torch.as_tensor(item["src"])[None].double(), torch.as_tensor(item["tgt"])[None].double()
-    return src, tgt, torch.as_tensor(item["transform"])[None].double()
-
-
 def mean_spacing(dataset: Dataset, pairs: int | None = DENSITY_PAIRS) -> float:
     """Mean distance from each distinct target point to its nearest other one, over the first pairs.
 
@@ -86,7 +62,7 @@ def mean_spacing(dataset: Dataset, pairs: int | None = DENSITY_PAIRS) -> float:
         The mean spacing, in the units of the points.
     """
     values = []
-    for item in _pairs(dataset, pairs):
+    for item in first_pairs(dataset, pairs):
         tgt = torch.unique(torch.as_tensor(item["tgt"]).double(), dim=0)[None]
         if tgt.shape[1] < 2:
             continue
@@ -96,38 +72,6 @@ def mean_spacing(dataset: Dataset, pairs: int | None = DENSITY_PAIRS) -> float:
     if not values:
         raise ValueError("the dataset has no pair with two distinct target points: cannot measure its spacing")
     return float(torch.stack(values).mean())
-
-
-def median_gt_distance(dataset: Dataset, pairs: int | None = DENSITY_PAIRS) -> float:
-    """Median distance from a source point (moved by the GT) to its nearest target point, over the first pairs.
-
-    Args:
-        dataset: pairs (dicts with ``src (M, 3)``, ``tgt (N, 3)``, ``transform (4, 4)`` src -> tgt).
-        pairs: how many pairs to read (None: all).
-
-    Returns:
-        The median, in the units of the points.
-    """
-    values = []
-    for item in _pairs(dataset, pairs):
-        src, tgt, gt = _item(item)
-        values.append(exact_cdist(apply_transform(gt, src), tgt)[0].min(dim=1).values)
-    if not values:
-        raise ValueError("the dataset has no pairs: cannot measure its point density")
-    return float(torch.cat(values).median())
-
-
-def default_match_radius(dataset: Dataset, pairs: int | None = DENSITY_PAIRS, factor: float = RADIUS_FACTOR) -> float:
-    """The default GT match radius of the gap loss for ``dataset``: ``factor`` x :func:`median_gt_distance`.
-
-    Read at epoch 0: training items are drawn per ``(seed, epoch, index)``, so a set left at another epoch
-    (the second arm of a ``compare`` reads it after the first arm's training, a resumed run mid-way) would
-    give another radius. A set with ``set_epoch`` is set to epoch 0; the training loop sets each epoch
-    before it reads the set, so nothing else changes.
-    """
-    if hasattr(dataset, "set_epoch"):
-        dataset.set_epoch(0)
-    return float(factor) * median_gt_distance(dataset, pairs)
 
 
 def matched_fractions(dataset: Dataset, radii: list[float], pairs: int | None = None) -> list[MatchedStats]:
@@ -142,8 +86,8 @@ def matched_fractions(dataset: Dataset, radii: list[float], pairs: int | None = 
         One :class:`MatchedStats` per radius.
     """
     out = [MatchedStats(float(r), []) for r in radii]
-    for item in _pairs(dataset, pairs):
-        src, tgt, gt = _item(item)
+    for item in first_pairs(dataset, pairs):
+        src, tgt, gt = as_batch(item)
         for stats in out:
             gt0, _ = ground_truth_matches(src, tgt, gt, stats.radius)
             stats.fractions.append(float((gt0 >= 0).double().mean()))

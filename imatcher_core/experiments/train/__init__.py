@@ -5,7 +5,8 @@
 * :mod:`.build`: the model, built reproducibly, initialised from a backbone checkpoint or loaded once trained;
 * :mod:`.loop`: the training loop (:func:`~.loop.train`);
 * :mod:`.command`: the ``imatcher train`` command line (``add_arguments``, ``config_from_args``, ``run``);
-* :mod:`.distributed`: torchrun's processes (DDP, the sharded sampler).
+* :mod:`.distributed`: torchrun's processes (DDP, the sharded sampler);
+* :mod:`.radius`: the gap loss's default match radius, from the training data's point density.
 
 The run folder, its log and checkpoints are :mod:`imatcher_core.experiments.io`'s.
 """

@@ -58,7 +58,7 @@ class TrainConfig:
     weight_decay: float | None = None  # preset: 0
     grad_clip: float | None = None  # max gradient norm, None for no clipping
     gap_threshold: float | None = None  # GT match radius of the gap loss (data units); None: preset, else the
-    # data's default (data_stats.default_match_radius: gap_radius_factor x the median GT distance to the nearest
+    # data's default (train.radius.default_match_radius: gap_radius_factor x the median GT distance to the nearest
     # target point)
     gap_radius_factor: float = 2.0  # ours (no upstream value): data_stats.RADIUS_FACTOR; 1.0 won on the validation
     # split for DCP and RPMNet (benchmarks/matching_budgets), the published tables used 2.0

@@ -73,6 +73,7 @@ from .distributed import (
     broadcast_module_state,
     init_distributed,
 )
+from .radius import default_match_radius
 
 __all__ = ["collate_pairs", "make_loader", "pose_loss", "train"]
 
@@ -265,9 +266,7 @@ def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | Non
     bundle = data or resolve_data(data_spec_for(cfg), data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
     cfg = complete_from_data(cfg, adapter_mod, bundle.train)
     cfg_dict = cfg.to_dict()
-    if hp["gap_threshold"] is None:  # the data's default radius (point density), see .data_stats
-        from ..datasets.stats import default_match_radius
-
+    if hp["gap_threshold"] is None:  # the data's default radius (point density), see .radius
         hp["gap_threshold"] = default_match_radius(bundle.train, factor=cfg.gap_radius_factor)
     net, fingerprint = build_patched_model(cfg, adapter_mod)
     if cfg.init_checkpoint:
