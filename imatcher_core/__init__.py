@@ -8,11 +8,8 @@ Data loaders live in :mod:`.data`; the experiment runner (training, A/B, benchma
 ``imatcher`` command) in :mod:`.experiments`.
 """
 
-from . import _deprecated
 from .assignment import log_dual_softmax_assignment
 from .matcher import ABLATIONS, PRESETS, IMatcher, IMatcherConfig, MatchResult
-
-_deprecated.install()
 
 __all__ = [
     "ABLATIONS",
@@ -22,4 +19,4 @@ __all__ = [
     "MatchResult",
     "log_dual_softmax_assignment",
 ]
-__version__ = "0.2.0"
+__version__ = "0.3.0"

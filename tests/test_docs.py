@@ -39,3 +39,13 @@ def test_readme_points_at_files_that_exist():
     for path in paths:
         assert list(ROOT.glob(path.replace("<name>", "*").rstrip("/"))), f"README.md names {path}, which does not exist"
     assert len(text.splitlines()) <= 130  # a front page: details live in the adapter and benchmark READMEs
+
+
+def test_changelog_points_at_files_that_exist():
+    text = (ROOT / "CHANGELOG.md").read_text()
+    found = re.findall(r"`([\w./*<>-]+(?:/|\.md|\.py|\.sh))`", text)
+    paths = {p for p in found if p.split("/")[0] in ("imatcher_core", "adapters", "benchmarks", "tests", "docs")}
+    assert "imatcher_core/experiments/moved.py" in paths
+    for path in paths:
+        assert list(ROOT.glob(path.replace("<name>", "*").rstrip("/"))), f"CHANGELOG.md names {path}, missing"
+    assert text.startswith("# Changelog\n\n## Unreleased\n")

@@ -1,4 +1,4 @@
-"""The package layout: no import cycles, the library never imports the experiment runner, old paths still work."""
+"""The package layout: no import cycles, the library never imports the experiment runner, removed paths say where to."""
 
 from __future__ import annotations
 
@@ -117,34 +117,55 @@ def test_library_never_imports_the_runner_or_an_adapter():
 @pytest.mark.parametrize(
     ("old", "new"),
     [
-        ("imatcher_core.patching", "imatcher_core.plugin.patching"),
-        ("imatcher_core.train", "imatcher_core.experiments.train.command"),
-        ("imatcher_core.compare", "imatcher_core.experiments.compare.command"),
-        ("imatcher_core.cli", "imatcher_core.experiments.cli"),
+        ("imatcher_core.experiments.loop", "imatcher_core.experiments.train.loop"),
+        ("imatcher_core.experiments.checkpoint", "imatcher_core.experiments.io.checkpoint"),
+        ("imatcher_core.experiments.report", "imatcher_core.experiments.results.tables"),
+        ("imatcher_core.experiments.scene_eval", "imatcher_core.experiments.evaluate.scenes"),
     ],
 )
-def test_old_paths_warn_and_give_the_new_module(old, new):
+def test_a_removed_module_path_names_its_new_one(old, new):
+    with pytest.raises(ModuleNotFoundError, match=f"{old} was removed in 0.3.0: use {new}".replace(".", r"\.")):
+        importlib.import_module(old)
+
+
+def test_every_moved_module_exists():
+    from imatcher_core.experiments.moved import MOVED_MODULES
+
+    for old, new in MOVED_MODULES.items():
+        assert old not in sys.modules
+        importlib.import_module(new.split(" ")[0])
+
+
+@pytest.mark.parametrize(
+    ("package", "name", "home"),
+    [
+        ("imatcher_core.experiments.train", "TrainConfig", "imatcher_core.experiments.train.config"),
+        ("imatcher_core.experiments.train", "reconcile_log", "imatcher_core.experiments.io.rundir"),
+        ("imatcher_core.experiments.compare", "compare", "imatcher_core.experiments.compare.command"),
+        ("imatcher_core.experiments.evaluate", "EvalResult", "imatcher_core.experiments.evaluate.objects"),
+        ("imatcher_core.experiments.datasets", "resolve_data", "imatcher_core.experiments.datasets.resolve"),
+        ("imatcher_core.experiments.bench", "run_benchmark", "imatcher_core.experiments.bench.matcher"),
+    ],
+)
+def test_a_name_of_a_module_turned_package_names_its_module(package, name, home):
+    module = importlib.import_module(package)
+    with pytest.raises(ImportError, match=f"import it from {home}$".replace(".", r"\.")):
+        exec(f"from {package} import {name}", {})
+    with pytest.raises(AttributeError, match="no attribute 'not_a_name'"):
+        _ = module.not_a_name
+    assert importlib.import_module(home).__name__ == home  # the submodule itself still imports
+
+
+@pytest.mark.parametrize("old", ["imatcher_core.train", "imatcher_core.patching", "imatcher_core.registration"])
+def test_the_0_1_paths_are_gone(old):
     sys.modules.pop(old, None)
-    with pytest.warns(DeprecationWarning, match=new.replace(".", r"\.")):
-        module = importlib.import_module(old)
-    assert module is importlib.import_module(new)
-
-
-def test_registration_names_forward_to_their_new_homes():
-    sys.modules.pop("imatcher_core.registration", None)
-    with pytest.warns(DeprecationWarning):
-        registration = importlib.import_module("imatcher_core.registration")
-    from imatcher_core.plugin import MatchingLayer
-    from imatcher_core.pose import mutual_top1_procrustes
-
-    assert registration.MatchingLayer is MatchingLayer
-    assert registration.mutual_top1_procrustes is mutual_top1_procrustes
-    with pytest.raises(AttributeError, match="no attribute"):
-        _ = registration.not_a_name
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module(old)
 
 
 def test_new_paths_do_not_warn():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        importlib.import_module("imatcher_core.experiments.train")
+        importlib.import_module("imatcher_core.experiments.train.command")
+        importlib.import_module("imatcher_core.experiments.compare.command")
         importlib.import_module("imatcher_core.plugin")

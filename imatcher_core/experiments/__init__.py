@@ -13,4 +13,10 @@ Built on the library (:mod:`imatcher_core`) and the adapters, which it finds thr
 * :mod:`.run`: ``imatcher run`` (an upstream script, its models' matcher swapped);
 * :mod:`.cli` (the ``imatcher`` command), :mod:`.registry` (the adapters), :mod:`.argtypes` (option
   types shared by the commands), :mod:`.testing` (small configs for tests).
+
+The module paths of 0.2 that 0.3.0 removed raise an error naming their new path (:mod:`.moved`).
 """
+
+from . import moved
+
+moved.install()

@@ -5,3 +5,11 @@
 * :mod:`.scenes`: the scene datasets (3DMatch, KITTI: real folders or synthetic stand-ins);
 * :mod:`.stats`: ``imatcher data-stats``, the share of points the gap loss labels matched per radius.
 """
+
+import pkgutil as _pkgutil
+
+from ..moved import moved_names as _moved_names
+
+# the names of the 0.2 module datasets.py: an ImportError naming the module that holds each now
+__getattr__ = _moved_names(__name__, [f"{__name__}.{m}" for m in ["resolve"]],
+                           [m.name for m in _pkgutil.iter_modules(__path__)])

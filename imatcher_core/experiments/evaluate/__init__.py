@@ -6,3 +6,11 @@
   inlier ratio, feature-matching recall);
 * :mod:`.breakdown`: the per-condition breakdown of a comparison (by overlap, rotation, ...).
 """
+
+import pkgutil as _pkgutil
+
+from ..moved import moved_names as _moved_names
+
+# the names of the 0.2 module evaluate.py: an ImportError naming the module that holds each now
+__getattr__ = _moved_names(__name__, [f"{__name__}.{m}" for m in ["objects"]],
+                           [m.name for m in _pkgutil.iter_modules(__path__)])

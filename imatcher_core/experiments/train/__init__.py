@@ -10,3 +10,14 @@
 
 The run folder, its log and checkpoints are :mod:`imatcher_core.experiments.io`'s.
 """
+
+import pkgutil as _pkgutil
+
+from ..moved import moved_names as _moved_names
+
+# the names of the 0.2 module train.py: an ImportError naming the module that holds each now
+__getattr__ = _moved_names(
+    __name__,
+    [*(f"{__name__}.{m}" for m in ("config", "build", "loop", "command")), "imatcher_core.experiments.io.rundir"],
+    [m.name for m in _pkgutil.iter_modules(__path__)],
+)
