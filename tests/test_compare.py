@@ -9,7 +9,8 @@ from dataclasses import replace
 import pytest
 import torch
 
-from imatcher_core.experiments.datasets.resolve import DataOptions, parse_data_spec, resolve_data
+from imatcher_core.experiments.datasets.options import DataOptions, parse_data_spec
+from imatcher_core.experiments.datasets.resolve import resolve_data
 from imatcher_core.experiments.evaluate.objects import EvalResult, summarize
 from imatcher_core.experiments.results.tables import improvement, markdown_table
 from imatcher_core.experiments.testing import tiny_train_config
@@ -174,7 +175,7 @@ def test_markdown_table_names_each_arms_estimator():
 
 
 def test_variants_share_everything_but_the_matcher():
-    from imatcher_core.experiments.compare.command import variants
+    from imatcher_core.experiments.compare.arms import variants
 
     base = TrainConfig(adapter="rpmnet", seed=3, epochs=2, matcher_config={"k": 8})
     two = variants(base)

@@ -76,7 +76,7 @@ def test_two_rank_ddp_on_cpu_agrees(tmp_path):
     ck = torch.load(out / "checkpoints" / "last.pt", weights_only=True)
     assert len(ck["rng_per_rank"]) == 2
     # training moved the weights away from their initial values
-    from imatcher_core.experiments.datasets.resolve import DataOptions
+    from imatcher_core.experiments.datasets.options import DataOptions
     from imatcher_core.experiments.train.build import build_patched_model
     from imatcher_core.experiments.train.config import TrainConfig
 

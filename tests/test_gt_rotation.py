@@ -193,7 +193,8 @@ def test_a_bop_folder_with_published_rounding_loads_trains_and_evaluates(tmp_pat
     pytest.importorskip("learning3d")
     from imatcher_core.data.synthetic import write_synthetic_tudl
     from imatcher_core.experiments.compare.command import compare
-    from imatcher_core.experiments.datasets.resolve import DataOptions, resolve_data
+    from imatcher_core.experiments.datasets.options import DataOptions
+    from imatcher_core.experiments.datasets.resolve import resolve_data
     from imatcher_core.experiments.datasets.stats import rotation_stats
     from imatcher_core.experiments.train.config import TrainConfig
 

@@ -15,7 +15,8 @@ from scipy.spatial import cKDTree
 from imatcher_core.data import KittiPairs, write_synthetic_kitti
 from imatcher_core.data.scenes import Room
 from imatcher_core.data.streets import StreetLidar, drive, lidar_pose, pair_frames, procedural_street, scan_lidar
-from imatcher_core.experiments.datasets.resolve import DataOptions, parse_data_spec, resolve_data
+from imatcher_core.experiments.datasets.options import DataOptions, parse_data_spec
+from imatcher_core.experiments.datasets.resolve import resolve_data
 
 SMALL_LIDAR = StreetLidar(beams=16, azimuth_steps=180)
 SMALL = {"num_train_sequences": 1, "num_val_sequences": 1, "num_test_sequences": 1, "frames_per_sequence": 8,

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from imatcher_core.experiments.cli import build_parser
-from imatcher_core.experiments.datasets.resolve import DataOptions, resolve_data
+from imatcher_core.experiments.datasets.options import DataOptions
+from imatcher_core.experiments.datasets.resolve import resolve_data
 from imatcher_core.experiments.testing import tiny_train_config as tiny
 from imatcher_core.experiments.train.build import build_patched_model, load_trained_model
 from imatcher_core.experiments.train.command import config_from_args

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from imatcher_core.experiments.datasets.resolve import DataOptions, resolve_data
+from imatcher_core.experiments.datasets.options import DataOptions
+from imatcher_core.experiments.datasets.resolve import resolve_data
 
 _SCRIPTS = Path(__file__).resolve().parents[1] / "benchmarks" / "matching_budgets"
 

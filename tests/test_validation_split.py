@@ -5,7 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from imatcher_core.experiments.datasets.resolve import DataOptions, holdout_indices, resolve_data
+from imatcher_core.experiments.datasets.options import DataOptions
+from imatcher_core.experiments.datasets.resolve import resolve_data
+from imatcher_core.experiments.datasets.wrappers import holdout_indices
 
 
 def test_holdout_takes_the_tail_of_each_group():

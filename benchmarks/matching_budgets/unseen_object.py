@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 from torch.utils.data import ConcatDataset, Dataset, Subset
 
-from imatcher_core.experiments.datasets.resolve import LimitedRotation
+from imatcher_core.experiments.datasets.wrappers import LimitedRotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import sweep  # the sweep's configs, evaluation record and bootstrap

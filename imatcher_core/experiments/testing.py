@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-from .datasets.resolve import DataOptions
+from .datasets.options import DataOptions
 from .train.config import TrainConfig
 
 __all__ = ["tiny_train_config", "toy_pairs"]

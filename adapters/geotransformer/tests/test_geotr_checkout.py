@@ -17,7 +17,8 @@ import pytest
 import torch
 from imatcher_geotransformer import checkout
 
-from imatcher_core.experiments.datasets.resolve import DataOptions, resolve_data
+from imatcher_core.experiments.datasets.options import DataOptions
+from imatcher_core.experiments.datasets.resolve import resolve_data
 from imatcher_core.experiments.train.command import add_arguments, config_from_args, parse_upstream_cfg
 from imatcher_core.experiments.train.config import TrainConfig
 from imatcher_core.plugin.testing import isolated_import_path
@@ -292,7 +293,7 @@ def test_train_calibrates_once_and_resumes(standin_checkout, scenes, tmp_path):
 
 
 def test_imatcher_confidence_threshold_reaches_the_imatcher_arm_only(standin_checkout):
-    from imatcher_core.experiments.compare.command import variants
+    from imatcher_core.experiments.compare.arms import variants
     from imatcher_core.experiments.train.config import comparable, matcher_options
 
     cfg = config_from_args(_args("--quick", "--imatcher-confidence-threshold", "0.01"))

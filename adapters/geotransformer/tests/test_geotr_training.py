@@ -16,7 +16,8 @@ import torch
 from imatcher_geotransformer.mini import MiniConfig, MiniGeoTransformer, build_data_dict, grid_subsample
 
 from imatcher_core.experiments import registry
-from imatcher_core.experiments.datasets.resolve import DataOptions, parse_data_spec, resolve_data
+from imatcher_core.experiments.datasets.options import DataOptions, parse_data_spec
+from imatcher_core.experiments.datasets.resolve import resolve_data
 from imatcher_core.experiments.evaluate.scenes import information_rmse
 from imatcher_core.experiments.train.config import TrainConfig, data_spec_for
 

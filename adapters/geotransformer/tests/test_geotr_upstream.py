@@ -214,7 +214,7 @@ def test_real_compare_fine_tunes_from_an_upstream_snapshot(upstream, tmp_path, m
     import imatcher_geotransformer as geotr
 
     from imatcher_core.experiments.compare.command import compare
-    from imatcher_core.experiments.datasets.resolve import DataOptions
+    from imatcher_core.experiments.datasets.options import DataOptions
     from imatcher_core.experiments.train.config import TrainConfig
 
     monkeypatch.chdir(tmp_path)

@@ -10,7 +10,8 @@ import torch
 from imatcher_logdesc import build_model, estimate, gap_loss, input_settings, set_ground_truth
 
 from imatcher_core.experiments.compare.command import compare
-from imatcher_core.experiments.datasets.resolve import DataOptions, resolve_data
+from imatcher_core.experiments.datasets.options import DataOptions
+from imatcher_core.experiments.datasets.resolve import resolve_data
 from imatcher_core.experiments.train.build import build_patched_model
 from imatcher_core.experiments.train.config import TrainConfig, data_options_for
 from imatcher_core.experiments.train.loop import train

@@ -159,7 +159,7 @@ def _write_mvp_rg(folder, n_train=6, n_test=3, points=160, seed=0):
 
 
 def _train_cfg(tmp_path, name, **kw):
-    from imatcher_core.experiments.datasets.resolve import DataOptions
+    from imatcher_core.experiments.datasets.options import DataOptions
     from imatcher_core.experiments.train.config import TrainConfig
 
     base = {"adapter": "logdesc", "preset": "mvp", "data": f"mvp:{tmp_path / 'mvp'}", "epochs": 3, "batch_size": 2,

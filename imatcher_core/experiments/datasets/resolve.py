@@ -1,5 +1,8 @@
 """Resolve a ``--data`` spec into train/test datasets; built-in synthetic sets live in a cache.
 
+The options and the spec are :mod:`.options`', the dataset wrappers (subsets, the validation split,
+normals, limited rotations) :mod:`.wrappers`'.
+
 Specs:
 
 * ``tudl:PATH`` — a BOP TUD-L folder (``PATH/models``, ``PATH/<split>/...``): training on the
@@ -19,7 +22,7 @@ Specs:
   into a user's data folder.
 * ``synthetic-3dmatch`` / ``3dmatch:PATH`` / ``synthetic-kitti`` / ``kitti:PATH`` — scene-level pairs in
   GeoTransformer's layouts (the GeoTransformer adapter's data; ``synthetic-3dmatch`` and ``synthetic-kitti``
-  are generated into the cache like the other synthetic sets), see :mod:`.scene_data`; ``DataBundle.kind``
+  are generated into the cache like the other synthetic sets), see :mod:`.scenes`; ``DataBundle.kind``
   ``"3dmatch"`` / ``"kitti"``. Clouds keep their sizes: batch them one pair at a time.
 """
 
@@ -32,88 +35,24 @@ import shutil
 import tempfile
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from torch.utils.data import Dataset
 
+from .options import DataBundle, DataOptions, parse_data_spec
 from .scenes import SCENE_KINDS, scene_datasets
+from .wrappers import Frozen, LimitedRotation, WithNormals, holdout_indices, subset, take
 
 __all__ = [
-    "DataBundle",
-    "DataOptions",
-    "LimitedRotation",
-    "WithNormals",
+    "TEST_SEED",
     "default_cache_dir",
-    "holdout_indices",
-    "parse_data_spec",
     "remove_stale_generations",
     "resolve_data",
+    "synthetic_tudl_roots",
 ]
 
 SYNTHETIC_VERSION = 1  # bump when the generators' output changes, to invalidate old caches
-KINDS = ("tudl", "mvp", "synthetic-tudl", "synthetic-mvp", "3dmatch", "kitti", "synthetic-3dmatch", "synthetic-kitti")
-
-
-@dataclass
-class DataOptions:
-    """How pairs are drawn from a dataset (defaults: the paper's TUD-L protocol)."""
-
-    num_src: int = 512  # TUD-L: observed points drawn with replacement (DiffusionReg)
-    num_tgt: int | None = None  # TUD-L: model points; None: 1024 (DiffusionReg), == num_src for DCP (see train)
-    mvp_points: int | None = 768  # MVP-RG: farthest-point keypoints per cloud (LoGDesc)
-    normals: bool = False  # also return src/tgt normals (RPMNet's PPF features need them)
-    train_split: str = "train_real"  # tudl:PATH training split
-    test_split: str = "test"  # tudl:PATH test split
-    train_frames_per_object: int | None = None  # cap on TUD-L training instances per object
-    test_frames_per_object: int | None = 200  # TUD-L test instances per object (DiffusionReg: 200)
-    noise_std: float = 0.0  # Gaussian noise on the TUD-L source points (normalised units)
-    max_train_pairs: int | None = None  # keep only the first N training pairs (debugging)
-    max_test_pairs: int | None = None  # keep only N evenly spaced test pairs
-    # synthetic TUD-L generator (write_synthetic_tudl); the test set uses seed + 1
-    synth_train_frames: int = 100  # frames per object in the synthetic training set
-    synth_test_frames: int = 50  # frames per object in the synthetic test set
-    synth_image_size: tuple[int, int] = (640, 480)
-    synth_objects: list[int] | None = None  # procedural objects (default: all)
-    synth_models_dir: str | None = None  # render these BOP models instead (e.g. the real TUD-L ones)
-    # synthetic MVP-RG generator (write_synthetic_mvp)
-    synth_mvp_train: int = 256
-    synth_mvp_test: int = 64
-    synth_mvp_points: int = 2048
-    max_rotation_deg: float | None = None  # re-pose each target so the GT rotation is <= this (None: as stored)
-    data_seed: int = 0  # seed of the generated sets (independent of the training seed)
-    # evaluation split: "test" (the dataset's test split) or "val" (a validation split carved from the
-    # training data: the last ``val_fraction`` of each object's training instances, held out of training)
-    eval_split: str = "test"
-    val_fraction: float = 0.2
-    # scene-level data (synthetic-3dmatch, synthetic-kitti, 3dmatch:PATH, kitti:PATH; see .scene_data)
-    scene_point_limit: int | None = None  # at most this many points per cloud (GeoTransformer's point_limit)
-    scene_test_subset: str = "3DMatch"  # 3dmatch test subset: "3DMatch" or "3DLoMatch"
-    # synthetic-3dmatch: train / val / test rooms; synthetic-kitti: train / val / test sequences (<= 6 / 2 / 3)
-    synth_scene_rooms: tuple[int, int, int] = (3, 1, 2)
-    synth_scene_fragments: int = 8  # synthetic-3dmatch: fragments scanned per room; synthetic-kitti: scans per sequence
-    extra: dict[str, Any] = field(default_factory=dict)  # reserved
-
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-compatible dict (``synth_image_size`` as a list)."""
-        d = asdict(self)
-        d["synth_image_size"] = list(self.synth_image_size)
-        d["synth_scene_rooms"] = list(self.synth_scene_rooms)
-        return d
-
-
-@dataclass
-class DataBundle:
-    """The resolved datasets and what the evaluation needs to know about them."""
-
-    spec: str
-    kind: str  # "tudl", "mvp", "3dmatch" or "kitti" (the protocol of the metrics)
-    train: Dataset
-    test: Dataset
-    roots: dict[str, str]  # where the data was read from
-    length_unit_mm: float | None  # TUD-L: mm per point unit (256), None for MVP-RG
-    eval_split: str = "test"  # what ``test`` holds: "test" or "val" (carved from the training data)
 
 
 def default_cache_dir() -> Path:
@@ -122,27 +61,6 @@ def default_cache_dir() -> Path:
         return Path(os.environ["IMATCHER_CACHE"]).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base).expanduser() / "imatcher"
-
-
-def parse_data_spec(spec: str | None) -> tuple[str, str | None]:
-    """``"tudl:/x"`` -> ``("tudl", "/x")``; ``None`` -> the built-in synthetic TUD-L set.
-
-    Raises:
-        ValueError: unknown kind, or a path given to / missing from the wrong kind.
-    """
-    if spec is None or spec == "":
-        return "synthetic-tudl", None
-    kind, sep, path = spec.partition(":")
-    if kind not in KINDS:
-        raise ValueError(f"unknown data spec {spec!r}; use one of tudl:PATH, mvp:PATH, synthetic-tudl, synthetic-mvp, "
-                         "3dmatch:PATH, kitti:PATH, synthetic-3dmatch, synthetic-kitti")
-    if kind.startswith("synthetic"):
-        if sep:
-            raise ValueError(f"{kind} takes no path (got {spec!r}); use --cache-dir to choose where it is written")
-        return kind, None
-    if not path:
-        raise ValueError(f"data spec {spec!r} needs a path: {kind}:PATH")
-    return kind, path
 
 
 def _cache_key(name: str, params: dict[str, Any]) -> str:
@@ -234,72 +152,6 @@ def _generate_cached(cache_dir: Path, name: str, params: dict[str, Any], writer)
     return final
 
 
-def _subset(ds: Dataset, n: int | None, spread: bool) -> Dataset:
-    from torch.utils.data import Subset
-
-    total = len(ds)  # type: ignore[arg-type]
-    if n is None or n >= total:
-        return ds
-    if spread:  # evenly spaced, so every object/category stays represented
-        idx = sorted({round(i * (total - 1) / max(n - 1, 1)) for i in range(n)})
-    else:
-        idx = list(range(n))
-    sub = Subset(ds, idx)
-    if hasattr(ds, "set_epoch"):
-        sub.set_epoch = ds.set_epoch  # type: ignore[attr-defined]
-    return sub
-
-
-def holdout_indices(groups: list[int], fraction: float) -> tuple[list[int], list[int]]:
-    """Split item indices into ``(train, validation)``: the last ``fraction`` of each group's items.
-
-    Items of a group (a TUD-L object, an MVP-RG category) are in recording order, so a tail block
-    keeps consecutive video frames on one side (a random split would put near-duplicates of the
-    validation frames into training). Every group with at least two items keeps one for training
-    and gives at least one to validation.
-
-    Raises:
-        ValueError: ``fraction`` outside (0, 1), or nothing left to validate on.
-    """
-    if not 0.0 < fraction < 1.0:
-        raise ValueError(f"val_fraction must be in (0, 1), got {fraction}")
-    by_group: dict[int, list[int]] = {}
-    for i, g in enumerate(groups):
-        by_group.setdefault(int(g), []).append(i)
-    train_idx: list[int] = []
-    val_idx: list[int] = []
-    for members in by_group.values():
-        n = len(members)
-        n_val = 0 if n < 2 else min(n - 1, max(1, round(fraction * n)))
-        train_idx += members[: n - n_val]
-        val_idx += members[n - n_val :]
-    if not val_idx:
-        raise ValueError("the training data is too small to carve a validation split from (no group has 2 items)")
-    return sorted(train_idx), sorted(val_idx)
-
-
-class _Frozen(Dataset):
-    """A dataset whose per-epoch randomness stays at epoch 0 (a fixed validation draw)."""
-
-    def __init__(self, base: Dataset) -> None:
-        self.base = base
-
-    def __len__(self) -> int:
-        return len(self.base)  # type: ignore[arg-type]
-
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        return self.base[index]
-
-
-def _take(ds: Dataset, idx: list[int]) -> Dataset:
-    from torch.utils.data import Subset
-
-    sub = Subset(ds, idx)
-    if hasattr(ds, "set_epoch"):
-        sub.set_epoch = ds.set_epoch  # type: ignore[attr-defined]
-    return sub
-
-
 def _tudl_pairs(root: Path, split: str, train: bool, opts: DataOptions, seed: int, frames: int | None):
     from ...data import TUDLPairs
 
@@ -314,86 +166,6 @@ def _tudl_pairs(root: Path, split: str, train: bool, opts: DataOptions, seed: in
         seed=seed,
         frames_per_object=frames,
     )
-
-
-class WithNormals(Dataset):
-    """Adds PCA normals (``src_normals``, ``tgt_normals``) to a dataset without them (MVP-RG).
-
-    Normals come from the ``k`` nearest neighbours and are flipped to point away from the cloud's
-    centroid, a rule that commutes with rigid motions (so both clouds of a pair agree).
-    """
-
-    def __init__(self, base: Dataset, k: int = 30) -> None:
-        self.base, self.k = base, int(k)
-
-    def __len__(self) -> int:
-        return len(self.base)  # type: ignore[arg-type]
-
-    def set_epoch(self, epoch: int) -> None:
-        """Pass the epoch on to the wrapped dataset."""
-        if hasattr(self.base, "set_epoch"):
-            self.base.set_epoch(epoch)
-
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        import numpy as np
-        import torch
-
-        from ...data import estimate_normals
-
-        item = dict(self.base[index])
-        for key in ("src", "tgt"):
-            pts = item[key].numpy().astype(np.float64)
-            nrm = estimate_normals(pts, k=self.k)
-            outward = np.einsum("ij,ij->i", nrm, pts - pts.mean(axis=0)) < 0
-            nrm[outward] *= -1
-            item[f"{key}_normals"] = torch.from_numpy(nrm.astype(np.float32))
-        return item
-
-
-class LimitedRotation(Dataset):
-    """Re-poses each pair's target so that its ground-truth rotation is at most ``max_angle_deg``.
-
-    The target (and its normals) is moved by the rigid map ``A = T' T^{-1}`` where ``T`` is the
-    stored GT and ``T' = [R' | t]`` keeps its translation and draws ``R'`` with a uniformly random
-    axis and an angle ``U[0, max_angle_deg]`` (the RPMNet / MVP-RG protocol); the item's
-    ``transform`` becomes ``T'``. Draws are seeded by ``(seed, epoch, index)`` in training and
-    ``(seed, index)`` otherwise. The points themselves and the partiality are unchanged.
-    """
-
-    def __init__(self, base: Dataset, max_angle_deg: float, seed: int, train: bool) -> None:
-        self.base, self.max_angle = base, float(max_angle_deg)
-        self.seed, self.train, self.epoch = int(seed), bool(train), 0
-
-    def __len__(self) -> int:
-        return len(self.base)  # type: ignore[arg-type]
-
-    def set_epoch(self, epoch: int) -> None:
-        """Draw this epoch's per-item randomness from ``epoch`` (and pass it on to the wrapped dataset)."""
-        self.epoch = int(epoch)
-        if hasattr(self.base, "set_epoch"):
-            self.base.set_epoch(epoch)
-
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        import math
-
-        import torch
-
-        from ...geometry import apply_transform, invert_transform, random_rotation
-
-        item = dict(self.base[index])
-        key = (self.seed * 1_000_003 + self.epoch) * 1_000_003 + index if self.train else self.seed * 1_000_003 + index
-        gen = torch.Generator().manual_seed(int(key) % (2**63))
-        T = item["transform"].double()
-        T_new = T.clone()
-        T_new[:3, :3] = random_rotation(1, max_angle=math.radians(self.max_angle), dtype=torch.float64,
-                                        generator=gen)[0]  # fmt: skip
-        A = T_new @ invert_transform(T)
-        dtype = item["tgt"].dtype
-        item["tgt"] = apply_transform(A, item["tgt"].double()).to(dtype)
-        if "tgt_normals" in item:
-            item["tgt_normals"] = (item["tgt_normals"].double() @ A[:3, :3].T).to(dtype)
-        item["transform"] = T_new.to(item["transform"].dtype)
-        return item
 
 
 def _mvp_files(path: Path) -> tuple[Path, Path]:
@@ -440,6 +212,75 @@ def synthetic_tudl_roots(opts: DataOptions, cache_dir: str | Path | None = None)
     return roots[0], roots[1]
 
 
+#: The seed of the test sampling: identical test pairs for every method and run.
+TEST_SEED = 12345
+
+
+def _tudl_sets(kind: str, path: str | None, opts: DataOptions, seed: int,
+               cache: Path) -> tuple[Dataset, Dataset, dict[str, str]]:  # fmt: skip
+    """TUD-L (``tudl:PATH`` or the synthetic set): the training set, the test (or validation) set, their roots."""
+    if kind == "tudl":
+        root = Path(path).expanduser()  # type: ignore[arg-type]
+        train_root = test_root = root
+        train_split, test_split = opts.train_split, opts.test_split
+    else:
+        train_root, test_root = synthetic_tudl_roots(opts, cache)
+        train_split, test_split = "train", "test"
+    train = _tudl_pairs(train_root, train_split, True, opts, seed, opts.train_frames_per_object)
+    if opts.eval_split == "val":
+        test = _tudl_pairs(train_root, train_split, False, opts, TEST_SEED, opts.train_frames_per_object)
+        train_idx, val_idx = holdout_indices([e.obj_id for e in train.entries], opts.val_fraction)
+        train, test = take(train, train_idx), take(test, val_idx)
+        test_root, test_split = train_root, f"{train_split} (validation: last {opts.val_fraction:g} per object)"
+    else:
+        test_frames = opts.test_frames_per_object if kind == "tudl" else None
+        test = _tudl_pairs(test_root, test_split, False, opts, TEST_SEED, test_frames)
+    return train, test, {"train": str(train_root / train_split), "test": str(test_root / test_split)}
+
+
+def _mvp_roots(kind: str, path: str | None, opts: DataOptions, cache: Path) -> tuple[Path, Path]:
+    """The MVP-RG training and test files: ``mvp:PATH``'s, or the synthetic set's (generated once)."""
+    if kind == "mvp":
+        return _mvp_files(Path(path).expanduser())  # type: ignore[arg-type]
+    from ...data import write_synthetic_mvp
+
+    params = {
+        "num_train": opts.synth_mvp_train,
+        "num_test": opts.synth_mvp_test,
+        "num_points": opts.synth_mvp_points,
+        "seed": opts.data_seed,
+    }
+    root = _generate_cached(
+        cache,
+        "synthetic-mvp",
+        params,
+        lambda out: write_synthetic_mvp(
+            out, num_train=opts.synth_mvp_train, num_test=opts.synth_mvp_test,
+            num_points=opts.synth_mvp_points, seed=opts.data_seed,
+        ),
+    )
+    return _mvp_files(root)
+
+
+def _mvp_sets(kind: str, path: str | None, opts: DataOptions, seed: int,
+              cache: Path) -> tuple[Dataset, Dataset, dict[str, str]]:  # fmt: skip
+    """MVP-RG (``mvp:PATH`` or the synthetic set): the training set, the test (or validation) set, their files."""
+    from ...data import MVPRGPairs
+
+    train_file, test_file = _mvp_roots(kind, path, opts, cache)
+    train = MVPRGPairs(train_file, train=True, num_points=opts.mvp_points, seed=seed)
+    if opts.eval_split == "val":  # a fixed draw (epoch 0, test seed) of held-out training pairs
+        held = Frozen(MVPRGPairs(train_file, train=True, num_points=opts.mvp_points, seed=TEST_SEED))
+        train_idx, val_idx = holdout_indices(train.category_labels(), opts.val_fraction)
+        train, test = take(train, train_idx), take(held, val_idx)
+        test_file = Path(f"{train_file} (validation: last {opts.val_fraction:g} per category)")
+    else:
+        test = MVPRGPairs(test_file, train=False, num_points=opts.mvp_points, seed=TEST_SEED)
+    if opts.normals:
+        train, test = WithNormals(train), WithNormals(test)
+    return train, test, {"train": str(train_file), "test": str(test_file)}
+
+
 def resolve_data(
     spec: str | None, opts: DataOptions | None = None, *, seed: int = 0, cache_dir: str | Path | None = None
 ) -> DataBundle:
@@ -449,8 +290,8 @@ def resolve_data(
         spec: ``tudl:PATH``, ``mvp:PATH``, ``synthetic-tudl``, ``synthetic-mvp``, ``3dmatch:PATH``, ``kitti:PATH``,
             ``synthetic-3dmatch``, ``synthetic-kitti`` or ``None`` (synthetic TUD-L).
         opts: sampling options.
-        seed: sampling seed of the training set (the test sampling uses a fixed seed so that every
-            run evaluates the very same pairs).
+        seed: sampling seed of the training set (the test sampling uses a fixed seed, :data:`TEST_SEED`, so
+            that every run evaluates the very same pairs).
         cache_dir: where synthetic sets are generated.
     """
     opts = opts or DataOptions()
@@ -458,70 +299,16 @@ def resolve_data(
         raise ValueError(f"eval_split must be 'test' or 'val', got {opts.eval_split!r}")
     kind, path = parse_data_spec(spec)
     cache = Path(cache_dir).expanduser() if cache_dir else default_cache_dir()
-    test_seed = 12345  # fixed: identical test pairs for every method and run
+    unit: float | None = None
     if kind in SCENE_KINDS:
-        train, test, roots, bundle_kind = scene_datasets(kind, path, opts, seed, test_seed, cache, _generate_cached)
-        train = _subset(train, opts.max_train_pairs, spread=False)
-        test = _subset(test, opts.max_test_pairs, spread=True)
-        return DataBundle(spec or kind, bundle_kind, train, test, roots, None, opts.eval_split)
-    if kind in ("tudl", "synthetic-tudl"):
-        if kind == "tudl":
-            root = Path(path).expanduser()  # type: ignore[arg-type]
-            train_root = test_root = root
-            train_split, test_split = opts.train_split, opts.test_split
-        else:
-            train_root, test_root = synthetic_tudl_roots(opts, cache)
-            train_split, test_split = "train", "test"
-        train = _tudl_pairs(train_root, train_split, True, opts, seed, opts.train_frames_per_object)
-        if opts.eval_split == "val":
-            test = _tudl_pairs(train_root, train_split, False, opts, test_seed, opts.train_frames_per_object)
-            train_idx, val_idx = holdout_indices([e.obj_id for e in train.entries], opts.val_fraction)
-            train, test = _take(train, train_idx), _take(test, val_idx)
-            test_root, test_split = train_root, f"{train_split} (validation: last {opts.val_fraction:g} per object)"
-        else:
-            test_frames = opts.test_frames_per_object if kind == "tudl" else None
-            test = _tudl_pairs(test_root, test_split, False, opts, test_seed, test_frames)
-        roots = {"train": str(train_root / train_split), "test": str(test_root / test_split)}
-        bundle_kind, unit = "tudl", 256.0
+        train, test, roots, bundle_kind = scene_datasets(kind, path, opts, seed, TEST_SEED, cache, _generate_cached)
+    elif kind in ("tudl", "synthetic-tudl"):
+        (train, test, roots), bundle_kind, unit = _tudl_sets(kind, path, opts, seed, cache), "tudl", 256.0
     else:
-        from ...data import MVPRGPairs
-
-        if kind == "mvp":
-            train_file, test_file = _mvp_files(Path(path).expanduser())  # type: ignore[arg-type]
-        else:
-            from ...data import write_synthetic_mvp
-
-            params = {
-                "num_train": opts.synth_mvp_train,
-                "num_test": opts.synth_mvp_test,
-                "num_points": opts.synth_mvp_points,
-                "seed": opts.data_seed,
-            }
-            root = _generate_cached(
-                cache,
-                "synthetic-mvp",
-                params,
-                lambda out: write_synthetic_mvp(
-                    out, num_train=opts.synth_mvp_train, num_test=opts.synth_mvp_test,
-                    num_points=opts.synth_mvp_points, seed=opts.data_seed,
-                ),
-            )
-            train_file, test_file = _mvp_files(root)
-        train = MVPRGPairs(train_file, train=True, num_points=opts.mvp_points, seed=seed)
-        if opts.eval_split == "val":  # a fixed draw (epoch 0, test seed) of held-out training pairs
-            held = _Frozen(MVPRGPairs(train_file, train=True, num_points=opts.mvp_points, seed=test_seed))
-            train_idx, val_idx = holdout_indices(train.category_labels(), opts.val_fraction)
-            train, test = _take(train, train_idx), _take(held, val_idx)
-            test_file = Path(f"{train_file} (validation: last {opts.val_fraction:g} per category)")
-        else:
-            test = MVPRGPairs(test_file, train=False, num_points=opts.mvp_points, seed=test_seed)
-        if opts.normals:
-            train, test = WithNormals(train), WithNormals(test)
-        roots = {"train": str(train_file), "test": str(test_file)}
-        bundle_kind, unit = "mvp", None
-    if opts.max_rotation_deg is not None:
+        (train, test, roots), bundle_kind = _mvp_sets(kind, path, opts, seed, cache), "mvp"
+    if opts.max_rotation_deg is not None and kind not in SCENE_KINDS:
         train = LimitedRotation(train, opts.max_rotation_deg, seed, train=True)
-        test = LimitedRotation(test, opts.max_rotation_deg, test_seed, train=False)
-    train = _subset(train, opts.max_train_pairs, spread=False)
-    test = _subset(test, opts.max_test_pairs, spread=True)
-    return DataBundle(spec or "synthetic-tudl", bundle_kind, train, test, roots, unit, opts.eval_split)
+        test = LimitedRotation(test, opts.max_rotation_deg, TEST_SEED, train=False)
+    train = subset(train, opts.max_train_pairs, spread=False)
+    test = subset(test, opts.max_test_pairs, spread=True)
+    return DataBundle(spec or kind, bundle_kind, train, test, roots, unit, opts.eval_split)

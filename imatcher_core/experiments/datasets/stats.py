@@ -28,7 +28,8 @@ from ...gt_rotation import RotationStats
 from ...precision import exact_cdist
 from ..argtypes import int_at_least
 from ..train.radius import DENSITY_PAIRS, RADIUS_FACTOR, as_batch, first_pairs, median_gt_distance
-from .resolve import DataOptions, parse_data_spec, resolve_data
+from .options import DataOptions, parse_data_spec
+from .resolve import resolve_data
 
 __all__ = ["MatchedStats", "add_arguments", "matched_fractions", "mean_spacing", "rotation_stats", "run"]
 

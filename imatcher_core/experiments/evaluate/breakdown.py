@@ -4,7 +4,7 @@ A pooled mean can hide an effect whose sign changes between objects: TUD-L has t
 BOP-style results are read per object. This module splits each arm's per-pair values by a per-pair
 label that :func:`~.evaluate.evaluate` records (``EvalResult.labels``: TUD-L ``obj_id``, MVP-RG
 ``cat_label``) and gives, per label value, both arms' means and the paired difference with the
-seeds × pairs bootstrap of :func:`~.report.seed_pair_bootstrap`, restricted to that label's pairs.
+seeds × pairs bootstrap of :func:`~..results.stats.seed_pair_bootstrap`, restricted to that label's pairs.
 
 Conventions (ours):
 
@@ -177,7 +177,7 @@ def breakdown_markdown(record: dict[str, Any] | None) -> str:
     """Markdown of a :func:`breakdown_record`: one row per arm and label value; "" for None.
 
     Each cell of a metric reads ``base → new, diff [95 % CI]``, with "n.s." when the interval spans
-    zero and "(too few pairs ...)" below :data:`~.report.MIN_PAIRS` pairs. The pairs column counts the
+    zero and "(too few pairs ...)" below :data:`~..results.stats.MIN_PAIRS` pairs. The pairs column counts the
     label's pairs over all seeds.
     """
     if record is None:

@@ -28,7 +28,7 @@ __all__ = [
 
 
 def save_figure(fig: Any, path: str | Path, dpi: int = 130) -> Path:
-    """Save the matplotlib figure ``fig`` to ``path`` atomically (its format from the suffix; :mod:`.atomic`)."""
+    """Save the matplotlib figure ``fig`` to ``path`` atomically (its format from the suffix; :mod:`..io.atomic`)."""
     path = Path(path)
     fmt = path.suffix.lstrip(".").lower() or "png"
     return atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, dpi=dpi))

@@ -16,7 +16,7 @@ from ...matcher.config import SCORE_SCALES
 from ...plugin.layer import DUSTBINS, GT_MATCHES
 from .. import registry
 from ..argtypes import float_in, int_at_least, seed_value
-from ..datasets.resolve import DataOptions
+from ..datasets.options import DataOptions
 from .config import TrainConfig, load_adapter, size_presets
 from .distributed import cleanup_distributed
 from .loop import train

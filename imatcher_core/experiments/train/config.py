@@ -22,7 +22,7 @@ from torch import nn
 
 from ...plugin.layer import DUSTBINS, GT_MATCHES
 from .. import registry
-from ..datasets.resolve import DataOptions
+from ..datasets.options import DataOptions
 
 __all__ = [
     "MODEL_DEFINING",

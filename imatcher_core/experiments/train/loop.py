@@ -43,7 +43,8 @@ from torch.utils.data import DataLoader, Dataset
 from ...geometry import apply_transform
 from ...plugin.layer import matching_layers
 from ...precision import exact_matmul
-from ..datasets.resolve import DataBundle, resolve_data
+from ..datasets.options import DataBundle
+from ..datasets.resolve import resolve_data
 from ..io import rundir
 from ..io.checkpoint import ADVICE as CHECKPOINT_ADVICE
 from ..io.checkpoint import (
