@@ -71,7 +71,7 @@ def test_training_uses_the_data_default_radius(tmp_path):
     pytest.importorskip("learning3d")
     from imatcher_core.experiments.datasets.resolve import resolve_data
     from imatcher_core.experiments.train.config import TrainConfig, resolve_hparams
-    from imatcher_core.experiments.train.loop import _set_up
+    from imatcher_core.experiments.train.setup import set_up
 
     cfg = tiny_train_config(tmp_path / "cache", tmp_path / "run", epochs=1, batch_size=2,
                             data_options={"num_tgt": 32, "synth_train_frames": 1, "max_rotation_deg": None})
@@ -79,15 +79,15 @@ def test_training_uses_the_data_default_radius(tmp_path):
     from imatcher_core.experiments.train.config import load_adapter
 
     assert resolve_hparams(cfg, load_adapter("dcp"))["gap_threshold"] is None  # no preset radius
-    run = _set_up(cfg, None, None, None)
+    run = set_up(cfg, None, None, None)
     bundle = resolve_data(None, opts, cache_dir=tmp_path / "cache")
     assert run.hp["gap_threshold"] == pytest.approx(radius.default_match_radius(bundle.train))
-    fixed = _set_up(TrainConfig(**{**cfg.__dict__, "gap_threshold": 0.07}), None, None, None)
+    fixed = set_up(TrainConfig(**{**cfg.__dict__, "gap_threshold": 0.07}), None, None, None)
     assert fixed.hp["gap_threshold"] == 0.07
-    tighter = _set_up(TrainConfig(**{**cfg.__dict__, "gap_radius_factor": 1.0}), None, None, None)
+    tighter = set_up(TrainConfig(**{**cfg.__dict__, "gap_radius_factor": 1.0}), None, None, None)
     assert tighter.hp["gap_threshold"] == pytest.approx(run.hp["gap_threshold"] / radius.RADIUS_FACTOR)
     with pytest.raises(ValueError, match="gap_radius_factor"):
-        _set_up(TrainConfig(**{**cfg.__dict__, "gap_radius_factor": 0.0}), None, None, None)
+        set_up(TrainConfig(**{**cfg.__dict__, "gap_radius_factor": 0.0}), None, None, None)
 
 
 def test_the_radius_factor_option_and_old_checkpoints():
@@ -110,7 +110,7 @@ def test_the_default_radius_does_not_depend_on_the_epoch_the_set_was_left_at(tmp
     """Both arms of a compare read one training set, the second after the first trained on it."""
     pytest.importorskip("learning3d")
     from imatcher_core.experiments.datasets.resolve import resolve_data
-    from imatcher_core.experiments.train.loop import _set_up
+    from imatcher_core.experiments.train.setup import set_up
 
     cfg = tiny_train_config(tmp_path / "cache", tmp_path / "run", epochs=1, batch_size=2,
                             data_options={"num_tgt": 32, "max_rotation_deg": None})
@@ -120,7 +120,7 @@ def test_the_default_radius_does_not_depend_on_the_epoch_the_set_was_left_at(tmp
     bundle.train.set_epoch(3)  # where the first arm's training left it
     at_three = radius.RADIUS_FACTOR * radius.median_gt_distance(bundle.train)
     assert at_three != pytest.approx(at_zero, rel=1e-9)  # the epochs draw other points
-    run = _set_up(cfg, bundle, None, None)
+    run = set_up(cfg, bundle, None, None)
     assert run.hp["gap_threshold"] == pytest.approx(at_zero, rel=1e-12)
 
 

@@ -42,7 +42,7 @@ WORKER = textwrap.dedent(
     torch.set_num_threads(1)
     from imatcher_core.experiments.train.distributed import cleanup_distributed
     from imatcher_core.experiments.testing import tiny_train_config
-    from imatcher_core.experiments.train import train
+    from imatcher_core.experiments.train.loop import train
 
     out, cache = sys.argv[1], sys.argv[2]
     cfg = tiny_train_config(cache, out, epochs=1, batch_size=2, device="cpu", data_options={"max_rotation_deg": None})

@@ -290,7 +290,8 @@ def _adapter(name: str):
 def test_adapters_train_the_learned_bin_and_keep_it(name):
     adapter, cfg, build = _adapter(name)
     torch.set_num_threads(1)
-    from imatcher_core.experiments.train.loop import _TrainStep, collate_pairs
+    from imatcher_core.experiments.train.batches import collate_pairs
+    from imatcher_core.experiments.train.loop import _TrainStep
 
     net, _ = build(TrainConfig(**{**cfg.__dict__, "imatcher_dustbin": "learned"}))
     keys = [k for k in net.state_dict() if k.endswith("bin_score")]

@@ -13,10 +13,11 @@ from imatcher_core.experiments.cli import build_parser
 from imatcher_core.experiments.datasets.options import DataOptions
 from imatcher_core.experiments.datasets.resolve import resolve_data
 from imatcher_core.experiments.testing import tiny_train_config as tiny
+from imatcher_core.experiments.train.batches import collate_pairs
 from imatcher_core.experiments.train.build import build_patched_model, load_trained_model
 from imatcher_core.experiments.train.command import config_from_args
 from imatcher_core.experiments.train.config import data_options_for, load_adapter
-from imatcher_core.experiments.train.loop import _TrainStep, collate_pairs, pose_loss, train
+from imatcher_core.experiments.train.loop import _TrainStep, pose_loss, train
 from imatcher_core.plugin.testing import hide_cuda
 
 pytest.importorskip("learning3d")

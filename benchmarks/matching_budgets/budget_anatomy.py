@@ -126,9 +126,9 @@ def arm_pairs(model: Path, bundle: Any) -> Iterator[tuple[torch.Tensor, torch.Te
 def arm_records(model: Path, bundle: Any) -> Iterator[tuple[Any, torch.Tensor, int]]:
     """Per test pair of ``bundle``: one arm's main :class:`~imatcher_core.plugin.MatchRecord` (batch of 1),
     the distances ``(M, N)`` from its source points moved by the GT to its target points, and obj_id."""
+    from imatcher_core.experiments.train.batches import collate_pairs, estimate_pose
     from imatcher_core.experiments.train.build import load_trained_model
     from imatcher_core.experiments.train.config import load_adapter
-    from imatcher_core.experiments.train.loop import _estimate, collate_pairs
     from imatcher_core.geometry import apply_transform
     from imatcher_core.precision import exact_cdist
 
@@ -139,7 +139,7 @@ def arm_records(model: Path, bundle: Any) -> Iterator[tuple[Any, torch.Tensor, i
     with torch.no_grad():
         for i in range(len(bundle.test)):
             batch = collate_pairs([bundle.test[i]])
-            _estimate(adapter, net, batch, cpu)
+            estimate_pose(adapter, net, batch, cpu)
             record = adapter.last_match(net)
             gt = record.ground_truth(batch["transform"]).to(record.src_xyz.dtype)
             dist = exact_cdist(apply_transform(gt, record.src_xyz), record.tgt_xyz)[0]

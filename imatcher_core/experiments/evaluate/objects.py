@@ -130,7 +130,7 @@ def _sync(device: torch.device) -> None:
 
 
 def _collate(items: list[dict[str, Any]]) -> dict[str, Any]:
-    from ..train.loop import collate_pairs
+    from ..train.batches import collate_pairs
 
     return collate_pairs(items)
 
@@ -264,6 +264,61 @@ def _entries(scores: torch.Tensor, src_mask: torch.Tensor | None, tgt_mask: torc
     return rows.long() * cols.long()
 
 
+def _pose_errors(per: dict[str, list[float]], kind: str, T_est: torch.Tensor, gt: torch.Tensor,
+                 rmse_src: torch.Tensor, length_unit_mm: float) -> None:  # fmt: skip
+    """Append the batch's pose errors to ``per``: RRE, RTE, fallback poses, TUD-L's errors or MVP-RG's L_RMSE."""
+    err = registration_errors(T_est, gt, rmse_src if kind == "mvp" else None)
+    per["rre"] += err["rre"].tolist()
+    per["rte"] += err["rte"].tolist()
+    eye = torch.eye(4, dtype=T_est.dtype, device=T_est.device)
+    per["fallback_pose"] += (T_est == eye).flatten(1).all(dim=1).double().tolist()
+    if kind == "tudl":
+        args = (T_est[:, :3, :3], T_est[:, :3, 3], gt[:, :3, :3], gt[:, :3, 3])
+        rot, sq = tudl_errors(*args, length_unit_mm=length_unit_mm, convention="diffusionreg")
+        _, eu = tudl_errors(*args, length_unit_mm=length_unit_mm, convention="euclidean")
+        per["tudl_rot_deg"] += rot.tolist()
+        per["tudl_trans_cm"] += eu.tolist()
+        per["tudl_trans_cm2"] += sq.tolist()
+    else:
+        per["l_rmse"] += err["l_rmse"].tolist()
+
+
+def _match_stats(per: dict[str, list[float]], ir_k: dict[int, list[float]], adapter: ModuleType, net: nn.Module,
+                 gt: torch.Tensor, thr: float, ranking: str) -> None:  # fmt: skip
+    """Append the batch's match statistics: the IR, the mutual top-1 pairs and the IR@n of each budget n."""
+    record = adapter.last_match(net)
+    b = len(gt)
+    per["ir"] += adapter.inlier_ratio(net, gt, thr).double().tolist()
+    keep_mutual = mutual_top1_mask(record.selection_scores, record.src_mask, record.tgt_mask)
+    per["num_mutual"] += keep_mutual.sum(dim=(1, 2)).tolist()
+    step_gt = record.ground_truth(gt).to(record.src_xyz.dtype)
+    entries = _entries(record.log_scores, record.src_mask, record.tgt_mask)
+    ranked = record.ranking_log_scores(ranking)
+    for n in ir_k:
+        ir = torch.full((b,), float("nan"), dtype=torch.float64)
+        if bool((entries >= n).any()):
+            corr = topk_correspondences(ranked, n, src_mask=record.src_mask, tgt_mask=record.tgt_mask)
+            got = correspondence_inlier_ratio(corr, record.src_xyz, record.tgt_xyz, step_gt, thr)
+            ir = torch.where(entries >= n, got.double().cpu(), ir)
+        ir_k[n] += ir.tolist()
+
+
+def _keep_samples(samples: list[dict[str, Any]], keep: set[int], seen: int, batch: dict[str, Any],
+                  T_est: torch.Tensor, gt: torch.Tensor, per: dict[str, list[float]]) -> None:  # fmt: skip
+    """Keep the points and estimates of the batch's pairs whose dataset index is in ``keep`` (for pictures)."""
+    for j in range(len(gt)):
+        if seen + j in keep:
+            samples.append({
+                "index": seen + j,
+                "src": batch["src"][j].numpy().astype(np.float32),
+                "tgt": batch["tgt"][j].numpy().astype(np.float32),
+                "T_est": T_est[j].double().cpu().numpy(),
+                "T_gt": gt[j].double().cpu().numpy(),
+                "rre": per["rre"][seen + j],
+                "rte": per["rte"][seen + j],
+            })  # fmt: skip
+
+
 def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, name: str, dev: torch.device,
               batch_size: int, thr: float, length_unit_mm: float, topk_counts: Sequence[int],
               picture_indices: Sequence[int], progress: bool, num_workers: int,
@@ -271,24 +326,17 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
     """The loop of :func:`evaluate` (its arguments resolved; ``ranking``: its ``budget_ranking``)."""
     from tqdm.auto import tqdm
 
+    from ..train.batches import estimate_pose
+
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=_collate)
     keep = set(int(i) for i in picture_indices)
     per: dict[str, list[float]] = {k: [] for k in ("rre", "rte", "ir", "num_mutual", "time_ms", "fallback_pose")}
-    if kind == "tudl":
-        per.update({"tudl_rot_deg": [], "tudl_trans_cm": [], "tudl_trans_cm2": []})
-    else:
-        per["l_rmse"] = []
+    kind_keys = ("tudl_rot_deg", "tudl_trans_cm", "tudl_trans_cm2") if kind == "tudl" else ("l_rmse",)
+    per.update({k: [] for k in kind_keys})
     ir_k: dict[int, list[float]] = {int(n): [] for n in topk_counts}
     labels: dict[str, list[int]] | None = None  # the PAIR_LABELS of the first batch, then of every batch
     samples: list[dict[str, Any]] = []
-    warmed = False
     seen = 0
-
-    def run(batch: dict[str, Any]) -> torch.Tensor:
-        from ..train.loop import _estimate
-
-        return _estimate(adapter, net, batch, dev)
-
     for batch in tqdm(loader, desc=f"eval {name}", disable=not progress, leave=False, dynamic_ncols=True):
         gt = batch["transform"].to(dev)
         src = batch["src"].to(dev)
@@ -297,57 +345,19 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
             labels = {k: [] for k in PAIR_LABELS if k in batch}
         for key, values in labels.items():
             values += [int(v) for v in batch[key]]
-        if not warmed:  # one untimed pass: lazy initialisation, allocator warm-up
-            run(batch)
-            warmed = True
+        if not seen:  # one untimed pass: lazy initialisation, allocator warm-up
+            estimate_pose(adapter, net, batch, dev)
         _sync(dev)
         t0 = time.perf_counter()
-        T_est = run(batch)
+        T_est = estimate_pose(adapter, net, batch, dev)
         _sync(dev)
-        dt = (time.perf_counter() - t0) * 1000.0 / b
+        per["time_ms"] += [(time.perf_counter() - t0) * 1000.0 / b] * b
         T_est = T_est.to(gt.dtype)
         # L_RMSE over the source points, or over the points the adapter names (LoGDesc: its keypoints)
         rmse_src = adapter.rmse_points(net).to(gt) if kind == "mvp" and hasattr(adapter, "rmse_points") else src
-        err = registration_errors(T_est, gt, rmse_src if kind == "mvp" else None)
-        per["rre"] += err["rre"].tolist()
-        per["rte"] += err["rte"].tolist()
-        per["time_ms"] += [dt] * b
-        eye = torch.eye(4, dtype=T_est.dtype, device=T_est.device)
-        per["fallback_pose"] += (T_est == eye).flatten(1).all(dim=1).double().tolist()
-        if kind == "tudl":
-            args = (T_est[:, :3, :3], T_est[:, :3, 3], gt[:, :3, :3], gt[:, :3, 3])
-            rot, sq = tudl_errors(*args, length_unit_mm=length_unit_mm, convention="diffusionreg")
-            _, eu = tudl_errors(*args, length_unit_mm=length_unit_mm, convention="euclidean")
-            per["tudl_rot_deg"] += rot.tolist()
-            per["tudl_trans_cm"] += eu.tolist()
-            per["tudl_trans_cm2"] += sq.tolist()
-        else:
-            per["l_rmse"] += err["l_rmse"].tolist()
-        record = adapter.last_match(net)
-        per["ir"] += adapter.inlier_ratio(net, gt, thr).double().tolist()
-        keep_mutual = mutual_top1_mask(record.selection_scores, record.src_mask, record.tgt_mask)
-        per["num_mutual"] += keep_mutual.sum(dim=(1, 2)).tolist()
-        step_gt = record.ground_truth(gt).to(record.src_xyz.dtype)
-        entries = _entries(record.log_scores, record.src_mask, record.tgt_mask)
-        ranked = record.ranking_log_scores(ranking)
-        for n in ir_k:
-            ir = torch.full((b,), float("nan"), dtype=torch.float64)
-            if bool((entries >= n).any()):
-                corr = topk_correspondences(ranked, n, src_mask=record.src_mask, tgt_mask=record.tgt_mask)
-                got = correspondence_inlier_ratio(corr, record.src_xyz, record.tgt_xyz, step_gt, thr)
-                ir = torch.where(entries >= n, got.double().cpu(), ir)
-            ir_k[n] += ir.tolist()
-        for j in range(b):
-            if seen + j in keep:
-                samples.append({
-                    "index": seen + j,
-                    "src": batch["src"][j].numpy().astype(np.float32),
-                    "tgt": batch["tgt"][j].numpy().astype(np.float32),
-                    "T_est": T_est[j].double().cpu().numpy(),
-                    "T_gt": gt[j].double().cpu().numpy(),
-                    "rre": per["rre"][seen + j],
-                    "rte": per["rte"][seen + j],
-                })  # fmt: skip
+        _pose_errors(per, kind, T_est, gt, rmse_src, length_unit_mm)
+        _match_stats(per, ir_k, adapter, net, gt, thr, ranking)
+        _keep_samples(samples, keep, seen, batch, T_est, gt, per)
         seen += b
     for n, v in ir_k.items():
         per[f"ir@{n}"] = v

@@ -5,7 +5,7 @@ The recipe of the paper's "Training parameters" table: MDGAT's gap loss on the m
 learning-rate decay (every ``lr_decay_every`` epochs, GeoTransformer style), the epochs and batch size
 of the adapter's preset (:mod:`.config`).
 
-:func:`train` runs the steps :func:`_set_up`, :func:`_start` (:func:`_resume` or :func:`_start_fresh`),
+:func:`train` runs the steps :func:`~.setup.set_up`, :func:`_start` (:func:`_resume` or :func:`_start_fresh`),
 then per epoch :func:`_epoch` (its :func:`_step` calls, :func:`_checkpoint` inside the epoch when asked)
 and :func:`_end_epoch` (log record and checkpoint), and ``model.pt`` once every epoch is done; the files
 are those of :mod:`.rundir`.
@@ -31,20 +31,17 @@ import contextlib
 import enum
 import math
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
 from types import ModuleType
 from typing import Any
 
 import torch
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 
 from ...geometry import apply_transform
 from ...plugin.layer import matching_layers
 from ...precision import exact_matmul
 from ..datasets.options import DataBundle
-from ..datasets.resolve import resolve_data
 from ..io import rundir
 from ..io.checkpoint import ADVICE as CHECKPOINT_ADVICE
 from ..io.checkpoint import (
@@ -54,16 +51,12 @@ from ..io.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
-from ..io.folders import FolderInUseError, OutputExistsError, folder_lock
-from .build import build_patched_model, complete_from_data, load_init_checkpoint, seed_everything
+from .batches import estimate_pose, make_loader
+from .build import seed_everything
 from .config import (
     TrainConfig,
     TrainResult,
     config_differences,
-    data_options_for,
-    data_spec_for,
-    load_adapter,
-    resolve_hparams,
 )
 from .distributed import (
     DistInfo,
@@ -72,29 +65,10 @@ from .distributed import (
     all_reduce_mean,
     barrier,
     broadcast_module_state,
-    init_distributed,
 )
-from .radius import default_match_radius
+from .setup import Run, set_up
 
-__all__ = ["collate_pairs", "make_loader", "pose_loss", "train"]
-
-
-def collate_pairs(items: list[dict[str, Any]]) -> dict[str, Any]:
-    """Stack the tensors of dataset items; other values become lists."""
-    out: dict[str, Any] = {}
-    for key in items[0]:
-        vals = [it[key] for it in items]
-        out[key] = torch.stack(vals) if isinstance(vals[0], Tensor) else vals
-    return out
-
-
-def _estimate(adapter: ModuleType, net: nn.Module, batch: dict[str, Any], device: torch.device) -> Tensor:
-    src = batch["src"].to(device)
-    tgt = batch["tgt"].to(device)
-    kwargs = {}
-    if "src_normals" in batch:
-        kwargs = {"src_normals": batch["src_normals"].to(device), "tgt_normals": batch["tgt_normals"].to(device)}
-    return adapter.estimate(net, src, tgt, **kwargs)
+__all__ = ["pose_loss", "train"]
 
 
 def pose_loss(adapter_name: str, T_est: Tensor, T_gt: Tensor, src: Tensor) -> Tensor:
@@ -126,7 +100,7 @@ class _TrainStep(nn.Module):
         device = next(self.net.parameters()).device
         gt = batch["transform"].to(device)
         self._adapter.set_ground_truth(self.net, gt)
-        T_est = _estimate(self._adapter, self.net, batch, device)
+        T_est = estimate_pose(self._adapter, self.net, batch, device)
         gap = self._adapter.gap_loss(self.net, gt, self.threshold, margin=self.margin)
         if self.pose_weight > 0:
             pose = pose_loss(self._name, T_est, gt, batch["src"].to(device))
@@ -142,144 +116,10 @@ def _grads_finite(params: list[nn.Parameter]) -> bool:
     return bool(torch.stack([torch.isfinite(g).all() for g in grads]).all())
 
 
-def make_loader(
-    ds: Dataset, batch_size: int, sampler: EpochSampler | None, num_workers: int, seed: int = 0
-) -> DataLoader:
-    """A loader of ``ds`` in ``sampler``'s order, batches of ``batch_size`` collated by :func:`collate_pairs`.
-
-    Its own generator seeded by ``seed``, so that loading does not consume the global RNG.
-    """
-    return DataLoader(
-        ds,
-        generator=torch.Generator().manual_seed(seed),
-        batch_size=batch_size,
-        sampler=sampler,
-        shuffle=False,
-        num_workers=num_workers,
-        collate_fn=collate_pairs,
-        drop_last=False,
-    )
-
-
-
 # ---------------------------------------------------------------------------------------------- train
 
 
-@dataclass
-class _Run:
-    """The state of one training run, shared by its steps (set-up, resume, epoch, step, checkpoint).
-
-    The counters (``start_*``, ``global_step``), ``epoch_sums`` and ``history`` change as the run goes.
-    """
-
-    cfg: TrainConfig
-    adapter: ModuleType
-    info: DistInfo
-    hp: dict[str, Any]
-    out: Path
-    cfg_dict: dict[str, Any]
-    bundle: DataBundle
-    net: nn.Module
-    fingerprint: str
-    params: list[nn.Parameter]
-    optimizer: torch.optim.Optimizer
-    scheduler: torch.optim.lr_scheduler.LRScheduler
-    start_epoch: int = 0
-    start_step: int = 0
-    global_step: int = 0
-    epoch_sums: dict[str, float] = field(default_factory=dict)
-    history: list[dict[str, Any]] = field(default_factory=list)
-    resumed: bool = False
-
-    @property
-    def device(self) -> torch.device:
-        """The training device of this process."""
-        return self.info.device
-
-    @property
-    def ckpt_path(self) -> Path:
-        """``<out>/checkpoints/last.pt``."""
-        return rundir.checkpoint_path(self.out)
-
-    @property
-    def log_path(self) -> Path:
-        """``<out>/metrics.jsonl``."""
-        return rundir.log_path(self.out)
-
-    @property
-    def model_path(self) -> Path:
-        """``<out>/model.pt``, written once training has finished."""
-        return rundir.model_path(self.out)
-
-    def result(self, finished: bool, epochs_run: int = 0) -> TrainResult:
-        """The :class:`TrainResult` of the run as it stands."""
-        return TrainResult(self.net, self.cfg, self.hp, self.history, self.out, finished, self.fingerprint,
-                           epochs_run)  # fmt: skip
-
-
-def _claim_folder(cfg: TrainConfig, out: Path, info: DistInfo, folder: contextlib.ExitStack,
-                  overwrite: bool) -> None:  # fmt: skip
-    """Rank 0 locks ``out`` (held until ``folder`` closes) and checks that a fresh start replaces nothing.
-
-    A collective in a distributed run: every rank raises rank 0's error.
-
-    Raises:
-        FolderInUseError: another run writes ``out``.
-        OutputExistsError: a fresh run would replace a finished or resumable run (no ``overwrite``).
-    """
-    error: Exception | None = None
-    if info.is_main:
-        try:
-            folder.enter_context(folder_lock(out, "imatcher train"))
-            if not (cfg.resume and rundir.checkpoint_path(out).exists()):
-                rundir.check_fresh_start(out, cfg.resume, overwrite)
-        except (FolderInUseError, OutputExistsError) as err:
-            error = err
-    if info.distributed:
-        first = all_gather_objects(None if error is None else (type(error).__name__, str(error)))[0]
-        if first is not None and error is None:
-            cls = FolderInUseError if first[0] == FolderInUseError.__name__ else OutputExistsError
-            raise cls(first[1])
-    if error is not None:
-        raise error
-
-
-def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | None,
-            dist_info: DistInfo | None, folder: contextlib.ExitStack | None = None,
-            overwrite: bool = False) -> _Run:  # fmt: skip
-    """Set-up: threads, process group, hyper-parameters, output folder, data, model and optimizer.
-
-    With ``folder``, rank 0 locks the output folder until ``folder`` closes and checks that a fresh
-    run replaces nothing finished (unless ``overwrite``), before the data and the model: see
-    :func:`_claim_folder`. The data is resolved before the model is built, so that resolving it does
-    not consume the RNG streams a resumed run restores afterwards.
-    """
-    adapter_mod = load_adapter(adapter or cfg.adapter)
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
-    info = dist_info or init_distributed(cfg.device)
-    hp = resolve_hparams(cfg, adapter_mod)
-    out = Path(cfg.out_dir)
-    if info.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-    if folder is not None:
-        _claim_folder(cfg, out, info, folder, overwrite)
-    bundle = data or resolve_data(data_spec_for(cfg), data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
-    cfg = complete_from_data(cfg, adapter_mod, bundle.train)
-    cfg_dict = cfg.to_dict()
-    if hp["gap_threshold"] is None:  # the data's default radius (point density), see .radius
-        hp["gap_threshold"] = default_match_radius(bundle.train, factor=cfg.gap_radius_factor)
-    net, fingerprint = build_patched_model(cfg, adapter_mod)
-    if cfg.init_checkpoint:
-        load_init_checkpoint(net, cfg.init_checkpoint, report=info.is_main)
-    net.to(info.device)
-    params = [p for p in net.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=hp["lr"], weight_decay=hp["weight_decay"])
-    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=hp["lr_decay"])
-    return _Run(cfg, adapter_mod, info, hp, out, cfg_dict, bundle, net, fingerprint, params, optimizer, scheduler)
-
-
-def _resume(run: _Run) -> None:
+def _resume(run: Run) -> None:
     """Resume: restore model, optimizer, scheduler, counters and RNG states from ``last.pt``.
 
     The RNG states are the checkpointing rank's own when the world size is unchanged; with another
@@ -345,7 +185,7 @@ def _resume(run: _Run) -> None:
         run.history = rundir.reconcile_log(run.log_path, run.start_epoch)
 
 
-def _start_fresh(run: _Run) -> None:
+def _start_fresh(run: Run) -> None:
     """A new run: set an old ``metrics.jsonl`` aside (``metrics.jsonl.previous-<time>``), write ``config.json``.
 
     Rank 0 only. The old log is moved, not deleted, with a warning naming where it went.
@@ -355,7 +195,7 @@ def _start_fresh(run: _Run) -> None:
         rundir.write_run_config(run.out, run.cfg_dict, run.hp, run.fingerprint)
 
 
-def _start(run: _Run) -> None:
+def _start(run: Run) -> None:
     """Resume from ``last.pt`` when asked and present, else start fresh; then seed each rank of a new run.
 
     A new multi-process run seeds each rank differently (dropout etc. differ) but reproducibly.
@@ -372,7 +212,7 @@ def _start(run: _Run) -> None:
         torch.manual_seed(run.cfg.seed * 1000 + 7 + run.info.rank)
 
 
-def _step_module(run: _Run) -> nn.Module:
+def _step_module(run: Run) -> nn.Module:
     """The training objective as a module, wrapped in DistributedDataParallel on several processes."""
     step_module: nn.Module = _TrainStep(run.net, run.adapter, run.cfg.adapter, run.hp["gap_threshold"],
                                         run.hp["gap_margin"], run.cfg.pose_loss_weight)  # fmt: skip
@@ -388,7 +228,7 @@ def _step_module(run: _Run) -> nn.Module:
     return step_module
 
 
-def _checkpoint(run: _Run, epoch_done: int, step_in_epoch: int, sums: dict[str, float]) -> None:
+def _checkpoint(run: Run, epoch_done: int, step_in_epoch: int, sums: dict[str, float]) -> None:
     """Checkpoint: write ``last.pt`` atomically (rank 0) with every rank's RNG state.
 
     A collective: every rank must call it. ``epoch_done`` epochs and ``step_in_epoch`` steps of the
@@ -405,7 +245,7 @@ def _checkpoint(run: _Run, epoch_done: int, step_in_epoch: int, sums: dict[str, 
     barrier()
 
 
-def _step(run: _Run, step_module: nn.Module, batch: dict[str, Any]) -> Tensor:
+def _step(run: Run, step_module: nn.Module, batch: dict[str, Any]) -> Tensor:
     """Step: one optimizer step on ``batch``, skipped (on every rank) when the loss or a gradient is not finite.
 
     Adds the batch to ``run.epoch_sums`` and counts the step in ``run.global_step``.
@@ -439,7 +279,7 @@ def _accumulate(sums: dict[str, float], stats: Tensor, ok: bool, n: int) -> None
     sums["skipped_steps"] = sums.get("skipped_steps", 0.0) + (0 if ok else 1)
 
 
-def _epoch_loader(run: _Run, sampler: EpochSampler, epoch: int, skip: int) -> DataLoader:
+def _epoch_loader(run: Run, sampler: EpochSampler, epoch: int, skip: int) -> DataLoader:
     """The loader of ``epoch``, past its first ``skip`` batches (a resumed epoch).
 
     A fresh loader per epoch with its own seeded generator: the global RNG is not consumed.
@@ -458,7 +298,7 @@ class _EpochEnd(enum.Enum):
     INTERRUPTED = "interrupted"  # stop_after_steps reached inside the epoch (checkpointed there)
 
 
-def _epoch(run: _Run, step_module: nn.Module, sampler: EpochSampler, epoch: int,
+def _epoch(run: Run, step_module: nn.Module, sampler: EpochSampler, epoch: int,
            batches_per_epoch: int) -> _EpochEnd:  # fmt: skip
     """Epoch: the steps of ``epoch`` (from ``run.start_step`` when it is the resumed one).
 
@@ -498,7 +338,7 @@ def _epoch(run: _Run, step_module: nn.Module, sampler: EpochSampler, epoch: int,
     return _EpochEnd.STOPPED
 
 
-def _end_epoch(run: _Run, epoch: int, t_epoch: float) -> None:
+def _end_epoch(run: Run, epoch: int, t_epoch: float) -> None:
     """After an epoch's steps: learning-rate decay, BatchNorm sync, the ``metrics.jsonl`` record, a checkpoint."""
     lr_used = run.optimizer.param_groups[0]["lr"]
     if (epoch + 1) % run.hp["lr_decay_every"] == 0:
@@ -529,7 +369,7 @@ def _end_epoch(run: _Run, epoch: int, t_epoch: float) -> None:
     _checkpoint(run, epoch + 1, 0, {})
 
 
-def _finish_resumed(run: _Run) -> TrainResult:
+def _finish_resumed(run: Run) -> TrainResult:
     """A resumed run whose epochs were all done: write ``model.pt`` if a kill prevented it, train nothing."""
     if run.info.is_main and not run.model_path.exists():
         rundir.save_final(run.model_path, run.net, run.cfg_dict, run.hp, run.fingerprint)
@@ -546,7 +386,7 @@ def train(
 ) -> TrainResult:
     """Train one model (see the module docstring). Usable from Python; ``imatcher train`` calls it.
 
-    The steps: :func:`_set_up`, :func:`_start` (:func:`_resume` or :func:`_start_fresh`), then per
+    The steps: :func:`~.setup.set_up`, :func:`_start` (:func:`_resume` or :func:`_start_fresh`), then per
     epoch :func:`_epoch` (its :func:`_step` calls, :func:`_checkpoint` inside the epoch when asked)
     and :func:`_end_epoch` (log record and checkpoint), and ``model.pt`` once every epoch is done.
     Rank 0 holds the output folder's lock throughout (released on return and on any exception).
@@ -569,7 +409,7 @@ def train(
         OutputExistsError: a fresh run would replace an earlier run's files (without ``overwrite``).
     """
     with contextlib.ExitStack() as folder:
-        run = _set_up(cfg, data, adapter, dist_info, folder, overwrite)
+        run = set_up(cfg, data, adapter, dist_info, folder, overwrite)
         _start(run)
         epochs = run.hp["epochs"]
         if run.resumed and run.start_epoch >= epochs:
