@@ -11,6 +11,7 @@ import argparse
 import copy
 import os
 import time
+from typing import Any
 
 from ...matcher.config import SCORE_SCALES
 from ...plugin.layer import DUSTBINS, GT_MATCHES
@@ -155,19 +156,23 @@ def size_of(args: argparse.Namespace) -> str | None:
     return "quick" if quick else size
 
 
-def config_from_args(
-    args: argparse.Namespace, matcher: str | None = None, ablation: str | None = "args"
-) -> TrainConfig:
-    """A TrainConfig from parsed ``train``/``compare`` arguments (the size preset, :func:`size_of`, applied first)."""
+def _size_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The size preset's settings (:func:`size_of`) for the adapter and its paper preset: ``{"train", "data"}``."""
     size = size_of(args)
     sizes = size_presets()
     if size and args.adapter not in sizes[size]:
         raise ValueError(f"size preset {size!r} has no settings for adapter {args.adapter!r}; "
                          f"it has {sorted(sizes[size])}")  # fmt: skip
-    quick = sizes[size][args.adapter] if size else {"train": {}, "data": {}}
-    if size:
-        preset = args.preset or next(iter(load_adapter(args.adapter).PRESETS))
-        quick = size_for_preset(quick, preset)
+    if not size:
+        return {"train": {}, "data": {}}
+    return size_for_preset(sizes[size][args.adapter], args.preset or next(iter(load_adapter(args.adapter).PRESETS)))
+
+
+def config_from_args(
+    args: argparse.Namespace, matcher: str | None = None, ablation: str | None = "args"
+) -> TrainConfig:
+    """A TrainConfig from parsed ``train``/``compare`` arguments (the size preset, :func:`size_of`, applied first)."""
+    quick = _size_settings(args)
     opts = DataOptions(**quick["data"])
     for attr, key in (("num_src", "num_src"), ("num_tgt", "num_tgt"), ("mvp_points", "mvp_points"),
                       ("train_split", "train_split"), ("test_split", "test_split"),
