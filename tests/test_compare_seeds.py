@@ -21,8 +21,8 @@ from imatcher_core.experiments.testing import tiny_train_config
 from imatcher_core.experiments.train.command import config_from_args
 from imatcher_core.experiments.train.config import TrainConfig, size_presets
 
-CPU = size_presets()['cpu']
-QUICK = size_presets()['quick']
+CPU = size_presets()["cpu"]
+QUICK = size_presets()["quick"]
 SIZES = size_presets()
 
 # ------------------------------------------------------------------------------------- bootstrap

@@ -39,7 +39,7 @@ def test_the_smoothing_changes_reach_the_matcher(sweep, tmp_path):
 
 def test_a_sweep_on_other_models_renders_them_and_takes_the_presets_width(sweep, tmp_path):
     from imatcher_core.experiments.train.config import data_options_for, size_presets
-    QUICK = size_presets()['quick']
+    QUICK = size_presets()["quick"]
 
     models = str(tmp_path / "models")
     for adapter in ("dcp", "rpmnet"):

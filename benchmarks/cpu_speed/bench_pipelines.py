@@ -1,12 +1,12 @@
 """Per-pair evaluation time of DCP and RPMNet with iMatcher against their own Sinkhorn, as in ``compare --quick``.
 
 Both arms are the adapter's model built from the same seed with ``compare --quick``'s settings
-(each adapter's ``SIZES["quick"]``, gathered as :data:`imatcher_core.experiments.train.QUICK`, read at run
-time; at 0.2: DCP ``emb_dims=64``, iMatcher ``feature_dim=256`` (the paper's d; 64 before the
+(each adapter's ``SIZES["quick"]``, gathered by :func:`imatcher_core.experiments.train.config.size_presets`,
+read at run time; at 0.2: DCP ``emb_dims=64``, iMatcher ``feature_dim=256`` (the paper's d; 64 before the
 matching-budget sweep), 192 points per cloud; RPMNet
 ``num_neighbors=32``, iMatcher ``feature_dim=96``, 128 source and 256 target points, 5 RPMNet
 iterations in eval), patched with ``"sinkhorn"`` and ``"imatcher"``
-(:func:`imatcher_core.experiments.train.build_patched_model`), in eval mode under ``no_grad``, one
+(:func:`imatcher_core.experiments.train.build.build_patched_model`), in eval mode under ``no_grad``, one
 pair per call (``compare``'s ``--eval-batch-size 1``). The inputs are random object-like clouds
 (an ellipsoid's surface with normals, the target rotated and shifted), the weights untrained: the
 time per call does not depend on them. Timed round-robin as ``imatcher bench`` (each timed call
@@ -40,7 +40,7 @@ from imatcher_core.experiments.bench.timing import paired_ratios, round_robin_ti
 from imatcher_core.experiments.train.build import build_patched_model
 from imatcher_core.experiments.train.config import TrainConfig, load_adapter, size_presets
 
-QUICK = size_presets()['quick']
+QUICK = size_presets()["quick"]
 
 
 def _cloud(n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
