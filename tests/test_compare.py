@@ -185,3 +185,19 @@ def test_variants_share_everything_but_the_matcher():
     assert [c.ablation for _, _, c in rows] == [None, "a", "b", "c", "d", "e"]
     for _, _, c in rows:
         assert (c.seed, c.epochs, c.matcher_config, c.data_options) == (3, 2, {"k": 8}, base.data_options)
+
+
+def test_results_record_has_the_same_fields_for_one_seed_and_several():
+    from imatcher_core.experiments.compare.record import results_record
+
+    base = TrainConfig()
+    common = dict(model=None, data={"spec": "synthetic-tudl"}, size="quick", ablation=False, selection={},
+                  estimators={}, identical_backbone=True, fingerprints={}, table="t", paired_markdown="p",
+                  wall=1.234)  # fmt: skip
+    one = results_record(base, None, seeds=[3], layout={"runs": []}, **common)
+    two = results_record(base, None, seeds=[3, 4], layout={"per_seed": {}}, **common)
+    assert one["seed"] == 3 and "seeds" not in one and "seed_dirs" not in one
+    assert two["seeds"] == [3, 4] and two["seed_dirs"] == {"3": "seed-3", "4": "seed-4"} and "seed" not in two
+    assert set(one) - {"seed", "runs"} == set(two) - {"seeds", "seed_dirs", "per_seed"}
+    assert one["quick"] and one["wall_time_s"] == 1.23 and one["adapter"] == base.adapter
+    assert list(one)[-2:] == ["wall_time_s", "environment"]
