@@ -9,11 +9,12 @@ from dataclasses import replace
 import pytest
 import torch
 
-from imatcher_core.experiments.datasets import DataOptions, parse_data_spec, resolve_data
-from imatcher_core.experiments.evaluate import EvalResult, summarize
-from imatcher_core.experiments.report import improvement, markdown_table
+from imatcher_core.experiments.datasets.options import DataOptions, parse_data_spec
+from imatcher_core.experiments.datasets.resolve import resolve_data
+from imatcher_core.experiments.evaluate.objects import EvalResult, summarize
+from imatcher_core.experiments.results.tables import improvement, markdown_table
 from imatcher_core.experiments.testing import tiny_train_config
-from imatcher_core.experiments.train import TrainConfig
+from imatcher_core.experiments.train.config import TrainConfig
 
 
 def test_improvement_follows_the_papers_rows():
@@ -96,7 +97,7 @@ def test_limited_rotation_keeps_pairs_consistent(tmp_path):
 @pytest.mark.slow
 def test_compare_end_to_end(tmp_path):
     pytest.importorskip("learning3d")
-    from imatcher_core.experiments.compare import compare
+    from imatcher_core.experiments.compare.command import compare
 
     torch.set_num_threads(1)
     base = tiny_train_config(tmp_path / "cache", tmp_path / "unused", epochs=1)  # compare sets each arm's out_dir
@@ -138,7 +139,7 @@ def test_compare_end_to_end(tmp_path):
 
     # re-running in the same folder refuses to replace its tables; with overwrite it reuses the finished trainings
     # and moves the old tables aside; --load-dir of the folder itself re-tabulates it without overwrite
-    from imatcher_core.experiments.folders import OutputExistsError
+    from imatcher_core.experiments.io.folders import OutputExistsError
 
     with pytest.raises(OutputExistsError, match="--overwrite"):
         compare(base, out_dir=out, eval_batch_size=2)
@@ -174,7 +175,7 @@ def test_markdown_table_names_each_arms_estimator():
 
 
 def test_variants_share_everything_but_the_matcher():
-    from imatcher_core.experiments.compare import variants
+    from imatcher_core.experiments.compare.arms import variants
 
     base = TrainConfig(adapter="rpmnet", seed=3, epochs=2, matcher_config={"k": 8})
     two = variants(base)
@@ -184,3 +185,19 @@ def test_variants_share_everything_but_the_matcher():
     assert [c.ablation for _, _, c in rows] == [None, "a", "b", "c", "d", "e"]
     for _, _, c in rows:
         assert (c.seed, c.epochs, c.matcher_config, c.data_options) == (3, 2, {"k": 8}, base.data_options)
+
+
+def test_results_record_has_the_same_fields_for_one_seed_and_several():
+    from imatcher_core.experiments.compare.record import results_record
+
+    base = TrainConfig()
+    common = dict(model=None, data={"spec": "synthetic-tudl"}, size="quick", ablation=False, selection={},
+                  estimators={}, identical_backbone=True, fingerprints={}, table="t", paired_markdown="p",
+                  wall=1.234)  # fmt: skip
+    one = results_record(base, None, seeds=[3], layout={"runs": []}, **common)
+    two = results_record(base, None, seeds=[3, 4], layout={"per_seed": {}}, **common)
+    assert one["seed"] == 3 and "seeds" not in one and "seed_dirs" not in one
+    assert two["seeds"] == [3, 4] and two["seed_dirs"] == {"3": "seed-3", "4": "seed-4"} and "seed" not in two
+    assert set(one) - {"seed", "runs"} == set(two) - {"seeds", "seed_dirs", "per_seed"}
+    assert one["quick"] and one["wall_time_s"] == 1.23 and one["adapter"] == base.adapter
+    assert list(one)[-2:] == ["wall_time_s", "environment"]

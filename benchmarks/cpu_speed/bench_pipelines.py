@@ -1,12 +1,12 @@
 """Per-pair evaluation time of DCP and RPMNet with iMatcher against their own Sinkhorn, as in ``compare --quick``.
 
 Both arms are the adapter's model built from the same seed with ``compare --quick``'s settings
-(each adapter's ``SIZES["quick"]``, gathered as :data:`imatcher_core.experiments.train.QUICK`, read at run
-time; at 0.2: DCP ``emb_dims=64``, iMatcher ``feature_dim=256`` (the paper's d; 64 before the
+(each adapter's ``SIZES["quick"]``, gathered by :func:`imatcher_core.experiments.train.config.size_presets`,
+read at run time; at 0.2: DCP ``emb_dims=64``, iMatcher ``feature_dim=256`` (the paper's d; 64 before the
 matching-budget sweep), 192 points per cloud; RPMNet
 ``num_neighbors=32``, iMatcher ``feature_dim=96``, 128 source and 256 target points, 5 RPMNet
 iterations in eval), patched with ``"sinkhorn"`` and ``"imatcher"``
-(:func:`imatcher_core.experiments.train.build_patched_model`), in eval mode under ``no_grad``, one
+(:func:`imatcher_core.experiments.train.build.build_patched_model`), in eval mode under ``no_grad``, one
 pair per call (``compare``'s ``--eval-batch-size 1``). The inputs are random object-like clouds
 (an ellipsoid's surface with normals, the target rotated and shifted), the weights untrained: the
 time per call does not depend on them. Timed round-robin as ``imatcher bench`` (each timed call
@@ -35,13 +35,12 @@ from profile_breakdown import CATEGORIES
 from torch import nn
 from torch.profiler import ProfilerActivity, profile, record_function
 
-from imatcher_core.experiments.bench import (
-    _paired_ratios,
-    _round_robin_times,
-    add_environment_arguments,
-    use_allocator,
-)
-from imatcher_core.experiments.train import QUICK, TrainConfig, build_patched_model, load_adapter
+from imatcher_core.experiments.bench.matcher import add_environment_arguments, use_allocator
+from imatcher_core.experiments.bench.timing import paired_ratios, round_robin_times
+from imatcher_core.experiments.train.build import build_patched_model
+from imatcher_core.experiments.train.config import TrainConfig, load_adapter, size_presets
+
+QUICK = size_presets()["quick"]
 
 
 def _cloud(n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
@@ -147,7 +146,7 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.adapters:
         arms, timers = _arms(name, args.seed)
         with torch.no_grad():
-            times = _round_robin_times(arms, torch.device("cpu"), args.repeats, backward=False)
+            times = round_robin_times(arms, torch.device("cpu"), args.repeats, backward=False)
             layer = [timer.per_pipeline_call(1 + 2 * args.repeats) for timer in timers]  # every call of the arm
             calls = 3
             with profile(activities=[ProfilerActivity.CPU]) as prof:
@@ -155,7 +154,7 @@ def main(argv: list[str] | None = None) -> None:
                     arms[0]()
         timers[0].take()
         gemm = gemm_ms_inside(prof.events(), LayerTimer.LABEL) / calls
-        ratio = _paired_ratios(times)[1]
+        ratio = paired_ratios(times)[1]
         t_sk, l_im, l_sk = (statistics.median(v) for v in (times[1], layer[0], layer[1]))
         floor = (t_sk - l_sk + gemm) / t_sk
         print(f"| {name} | {statistics.median(times[0]):.1f} | {t_sk:.1f} | {ratio:.2f} | {l_im:.1f} / {l_sk:.1f} "
