@@ -10,6 +10,7 @@ import warnings
 from pathlib import Path
 
 import pytest
+import torch
 
 from imatcher_core.experiments import registry, train
 from imatcher_core.experiments.cli import build_parser
@@ -115,8 +116,8 @@ def test_unknown_and_broken_adapters(no_entry_points, clean_registrations):
 
 def test_missing_for_training_names_the_attributes():
     module = _fake_adapter("partial")
-    del module.gap_loss, module.PRESETS
-    assert registry.missing_for_training(module) == ["PRESETS", "gap_loss"]
+    del module.training_loss, module.PRESETS
+    assert registry.missing_for_training(module) == ["PRESETS", "training_loss"]
     assert not registry.is_trainable(module)
     assert registry.is_trainable(_fake_adapter("full"))
 
@@ -215,3 +216,51 @@ def test_a_size_preset_can_differ_per_paper_preset():
                                "gap_threshold": 0.6}, "data": {"scene_point_limit": 4000}}  # fmt: skip
     assert size_for_preset(settings, "3dmatch") == {"train": settings["train"], "data": settings["data"]}
     assert settings["train"]["model_overrides"]["voxel_size"] == 0.05  # not changed in place
+
+
+def test_adapters_from_the_environment(monkeypatch, no_entry_points, clean_registrations):
+    fake = _fake_adapter("fake_env_adapter")
+    monkeypatch.setitem(sys.modules, "fake_env_adapter", fake)
+    monkeypatch.setenv(registry.ADAPTERS_ENV, " envy = fake_env_adapter , ")
+    assert registry.get_adapter("envy") is fake
+    assert list(registry.adapter_sources())[-1] == "envy" and "envy" in registry.trainable_adapters()
+    assert registry.default_adapter() == next(iter(registry.BUNDLED))  # bundled first, whatever else is known
+    monkeypatch.setenv(registry.ADAPTERS_ENV, "envy")
+    with pytest.raises(ValueError, match=r"IMATCHER_ADAPTERS: 'envy' is not NAME=MODULE"):
+        registry.adapter_names()
+
+
+def test_the_older_objective_name_still_trains(no_entry_points, clean_registrations):
+    from imatcher_core.plugin import trainer
+
+    module = _fake_adapter("older")
+    del module.training_loss
+    module.gap_loss = object()
+    assert registry.is_trainable(module)
+    assert trainer.training_loss_of(module) is module.gap_loss
+    del module.gap_loss
+    with pytest.raises(trainer.TrainerProtocolError, match=r"'older' cannot be trained \(it lacks training_loss;"):
+        trainer.training_loss_of(module)
+
+
+def test_optional_hooks_have_their_defaults():
+    from imatcher_core.plugin import trainer
+
+    bare = _fake_adapter("bare")
+    assert trainer.hook(bare, "NEEDS_NORMALS") is False and trainer.hook(bare, "pose_loss") is None
+    assert registry.warm_imports(bare) == ()
+    with pytest.raises(KeyError, match="'NEEDS_NORMAL' is not an optional hook"):
+        trainer.hook(bare, "NEEDS_NORMAL")
+    # the bundled adapters carry their own rules
+    assert trainer.hook(registry.get_adapter("rpmnet"), "NEEDS_NORMALS") is True
+    assert trainer.hook(registry.get_adapter("dcp"), "SAME_SIZE_CLOUDS") is True
+    assert registry.warm_imports(registry.get_adapter("dcp")) == ("learning3d.models",)
+
+
+def test_a_pose_loss_weight_needs_a_pose_loss(no_entry_points, clean_registrations):
+    from imatcher_core.experiments.loop import pose_loss
+
+    registry.register_adapter("nopose", _fake_adapter("nopose"))
+    T = torch.eye(4)[None]
+    with pytest.raises(ValueError, match="adapter 'nopose' has no pose loss"):
+        pose_loss("nopose", T, T, torch.zeros(1, 3, 3))

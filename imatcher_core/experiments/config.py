@@ -21,6 +21,7 @@ from typing import Any
 from torch import nn
 
 from ..plugin.layer import DUSTBINS, GT_MATCHES
+from ..plugin.trainer import hook, missing_trainer_attributes
 from . import registry
 from .datasets import DataOptions
 
@@ -43,17 +44,17 @@ __all__ = [
 class TrainConfig:
     """Everything a training run depends on (``None`` = the adapter preset's value)."""
 
-    adapter: str = "dcp"  # "dcp", "rpmnet", "logdesc" or "geotransformer"
-    matcher: str = "imatcher"  # "imatcher", "sinkhorn" (or "softmax": DCP's own head)
-    preset: str = "tudl"  # the adapter's PRESETS key (paper table row; LoGDesc: "mvp")
+    adapter: str = field(default_factory=registry.default_adapter)  # a registry name (default: the first known)
+    matcher: str = "imatcher"  # "imatcher", "sinkhorn" (or "softmax": a baseline's own head, where it has one)
+    preset: str = "tudl"  # the adapter's PRESETS key (paper table row)
     init_checkpoint: str | None = None  # backbone weights loaded (strict=False) before training starts
     data: str | None = None  # tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp | 3dmatch:PATH | kitti:PATH |
     # synthetic-3dmatch | synthetic-kitti (None: the preset's built-in set, AdapterPreset.data)
     data_options: DataOptions = field(default_factory=DataOptions)
-    epochs: int | None = None  # preset: TUD-L DCP 20, RPMNet 30
+    epochs: int | None = None  # preset (paper table row)
     batch_size: int | None = None  # per process; preset: 16
     lr: float | None = None  # preset: 1e-4
-    lr_decay: float = 0.95  # exponential decay factor (GeoTransformer's 0.95)
+    lr_decay: float = 0.95  # exponential decay factor (0.95: the scene-level baseline's upstream recipe)
     lr_decay_every: int = 1  # epochs between decays (paper: 1 on 3DMatch, 4 on KITTI)
     weight_decay: float | None = None  # preset: 0
     grad_clip: float | None = None  # max gradient norm, None for no clipping
@@ -61,7 +62,7 @@ class TrainConfig:
     # data's default (data_stats.default_match_radius: gap_radius_factor x the median GT distance to the nearest
     # target point)
     gap_radius_factor: float = 2.0  # ours (no upstream value): data_stats.RADIUS_FACTOR; 1.0 won on the validation
-    # split for DCP and RPMNet (benchmarks/matching_budgets), the published tables used 2.0
+    # split for both object-level baselines (benchmarks/matching_budgets), the published tables used 2.0
     gap_margin: float | None = None  # MDGAT gap; preset: 0.5
     pose_loss_weight: float = 0.0  # add the baseline's own pose loss with this weight
     matcher_config: dict[str, Any] = field(default_factory=dict)  # IMatcherConfig overrides (d, k, ablation switches,
@@ -71,8 +72,9 @@ class TrainConfig:
     imatcher_dustbin: str = "unassigned"  # dustbin of the iMatcher's gap loss (plugin.layer.DUSTBINS): "unassigned"
     # (default: log(1 - sum S)), ours "learned" (a learned scalar bin_score) or "none" (no dustbin); iMatcher only
     estimator: str = "default"  # evaluation pose: "default" (per matcher), "mutual_top1" or "native" (adapter.patch)
-    imatcher_confidence_threshold: float | None = None  # ours, GeoTransformer: the fine matching's threshold on the
-    # iMatcher's scores (None: the model's own, upstream's 0.05); iMatcher only, evaluation (not the loss)
+    imatcher_confidence_threshold: float | None = None  # ours: a dense matching's threshold on the iMatcher's
+    # scores (the patch option confidence_threshold, for adapters that take it; None: the model's own); iMatcher
+    # only, evaluation (not the loss)
     ablation: str | None = None  # paper ablation row "a".."e" (iMatcher only)
     model_overrides: dict[str, Any] = field(default_factory=dict)  # build_model overrides (emb_dims, ...)
     seed: int = 0
@@ -127,14 +129,15 @@ def load_adapter(name: str | ModuleType) -> ModuleType:
 
     Raises:
         ValueError: for a name the registry does not know, or an adapter without the trainer protocol
-            (:data:`.registry.TRAINER_PROTOCOL`); the message lists the trainable adapters.
+            (:mod:`imatcher_core.plugin.trainer`; every missing attribute named); the message lists the
+            trainable adapters.
     """
     if isinstance(name, ModuleType):
         return name
     if name not in registry.adapter_names():
         raise ValueError(f"unknown adapter {name!r}; valid adapters: {registry.trainable_adapters()}")
     module = registry.get_adapter(name)
-    missing = registry.missing_for_training(module)
+    missing = missing_trainer_attributes(module)
     if missing:
         raise ValueError(f"adapter {name!r} cannot be trained (it lacks {', '.join(missing)}); "
                          f"valid adapters: {registry.trainable_adapters()}")  # fmt: skip
@@ -148,8 +151,8 @@ _SIZES_CACHE: tuple[tuple[tuple[str, str], ...], dict[str, dict[str, dict[str, A
 def size_presets() -> dict[str, dict[str, dict[str, Any]]]:
     """Size preset name -> adapter name -> ``{"train": TrainConfig overrides, "data": DataOptions overrides}``.
 
-    Gathered from the ``SIZES`` of every trainable adapter (today DCP and RPMNet: ``quick`` and ``cpu``;
-    LoGDesc: ``quick``); the values are the adapters' own dicts. The same table (the same objects) is
+    Gathered from the ``SIZES`` of every trainable adapter (e.g. ``quick`` and ``cpu``); the values are the
+    adapters' own dicts. The same table (the same objects) is
     returned while the registry's adapters stay the same.
     """
     global _SIZES_CACHE
@@ -166,7 +169,7 @@ def size_presets() -> dict[str, dict[str, dict[str, Any]]]:
 
 
 def _bundled_first(names: list[str]) -> list[str]:
-    """``names`` with the bundled adapters first, in :data:`.registry.BUNDLED` order (dcp, rpmnet, ...)."""
+    """``names`` with the bundled adapters first, in :data:`.registry.BUNDLED` order."""
     bundled = [n for n in registry.BUNDLED if n in names]
     return bundled + [n for n in names if n not in bundled]
 
@@ -242,8 +245,8 @@ def resolve_hparams(cfg: TrainConfig, adapter: ModuleType) -> dict[str, Any]:
 def data_spec_for(cfg: TrainConfig) -> str:
     """``cfg.data``, or when it is None the built-in set of the adapter preset's benchmark (``AdapterPreset.data``).
 
-    LoGDesc's MVP-RG preset trains on ``synthetic-mvp`` then, not on TUD-L-style data with MVP-RG's radius;
-    GeoTransformer's on ``synthetic-3dmatch`` (its ``kitti`` preset on ``synthetic-kitti``).
+    An MVP-RG preset trains on ``synthetic-mvp`` then, not on TUD-L-style data with MVP-RG's radius; a 3DMatch
+    preset on ``synthetic-3dmatch``.
     """
     if cfg.data is not None:
         return cfg.data
@@ -255,20 +258,20 @@ def data_spec_for(cfg: TrainConfig) -> str:
 def data_options_for(cfg: TrainConfig) -> DataOptions:
     """The config's data options completed for the adapter.
 
-    An adapter's optional ``DATA_OPTIONS`` dict overrides the options it needs (LoGDesc:
-    ``mvp_points=None``, the full clouds, since it samples its keypoints itself).
-    RPMNet: normals on (its PPF features need them). DCP: an unset ``num_tgt`` equals ``num_src``,
-    because learning3d's ``DCP.forward`` subtracts the two clouds' feature maps (its ``r`` output)
-    and so needs clouds of one size (DiffusionReg's own DCP takes 512 scan / 1024 model points).
+    The adapter's optional hooks (:mod:`imatcher_core.plugin.trainer`): ``DATA_OPTIONS`` overrides the options
+    it needs (e.g. ``mvp_points=None``: the full clouds, for a baseline that samples its keypoints itself);
+    ``NEEDS_NORMALS`` turns normals on; ``SAME_SIZE_CLOUDS`` makes an unset ``num_tgt`` equal ``num_src``
+    (else 1024).
     """
+    adapter = load_adapter(cfg.adapter)
     opts = cfg.data_options
-    forced = getattr(load_adapter(cfg.adapter), "DATA_OPTIONS", {})  # e.g. LoGDesc: full clouds
+    forced = hook(adapter, "DATA_OPTIONS")
     if forced:
         opts = replace(opts, **forced)
-    if cfg.adapter == "rpmnet" and not opts.normals:
+    if hook(adapter, "NEEDS_NORMALS") and not opts.normals:
         opts = replace(opts, normals=True)
     if opts.num_tgt is None:
-        opts = replace(opts, num_tgt=opts.num_src if cfg.adapter == "dcp" else 1024)
+        opts = replace(opts, num_tgt=opts.num_src if hook(adapter, "SAME_SIZE_CLOUDS") else 1024)
     return opts
 
 
@@ -292,7 +295,7 @@ def matcher_options(cfg: TrainConfig) -> dict[str, Any]:
         raise ValueError(f"imatcher_dustbin must be one of {list(DUSTBINS)}, got {cfg.imatcher_dustbin!r}")
     if cfg.imatcher_dustbin != DUSTBINS[0]:
         opts["dustbin"] = cfg.imatcher_dustbin
-    if cfg.imatcher_confidence_threshold is not None:  # the GeoTransformer adapter's patch option
+    if cfg.imatcher_confidence_threshold is not None:  # a patch option of adapters with a dense matching
         opts["confidence_threshold"] = cfg.imatcher_confidence_threshold
     return opts
 

@@ -31,6 +31,7 @@ import contextlib
 import enum
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -40,9 +41,8 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
-from ..geometry import apply_transform
 from ..plugin.layer import matching_layers
-from ..precision import exact_matmul
+from ..plugin.trainer import hook, training_loss_of
 from . import rundir
 from .build import build_patched_model, complete_from_data, load_init_checkpoint, seed_everything
 from .checkpoint import ADVICE as CHECKPOINT_ADVICE
@@ -95,18 +95,26 @@ def _estimate(adapter: ModuleType, net: nn.Module, batch: dict[str, Any], device
     return adapter.estimate(net, src, tgt, **kwargs)
 
 
-def pose_loss(adapter_name: str, T_est: Tensor, T_gt: Tensor, src: Tensor) -> Tensor:
-    """The baseline's own pose loss.
+def _pose_loss_of(adapter: str | ModuleType) -> Callable[[Tensor, Tensor, Tensor], Tensor]:
+    """The adapter's ``pose_loss`` hook (:mod:`imatcher_core.plugin.trainer`).
 
-    * DCP: ``MSE(R_estᵀ R_gt, I) + MSE(t_est, t_gt)`` (WangYueFt/dcp).
-    * RPMNet: mean L1 distance between the source moved by the estimate and by the GT
-      (yewzijian/RPMNet, without its Sinkhorn-specific inlier term).
+    Raises:
+        ValueError: the adapter has none.
     """
-    if adapter_name == "dcp":
-        eye = torch.eye(3, dtype=T_est.dtype, device=T_est.device).expand(T_est.shape[0], 3, 3)
-        rot = exact_matmul(T_est[:, :3, :3].transpose(1, 2), T_gt[:, :3, :3])
-        return nn.functional.mse_loss(rot, eye) + nn.functional.mse_loss(T_est[:, :3, 3], T_gt[:, :3, 3])
-    return (apply_transform(T_est, src) - apply_transform(T_gt, src)).abs().mean()
+    loss = hook(load_adapter(adapter), "pose_loss")
+    if loss is None:
+        raise ValueError(f"pose_loss_weight > 0 (--pose-loss-weight): adapter {adapter!r} has no pose loss "
+                         "(it declares no pose_loss)")  # fmt: skip
+    return loss
+
+
+def pose_loss(adapter: str | ModuleType, T_est: Tensor, T_gt: Tensor, src: Tensor) -> Tensor:
+    """The baseline's own pose loss: the adapter's ``pose_loss(T_est (B,4,4), T_gt (B,4,4), src (B,M,3))`` hook.
+
+    Raises:
+        ValueError: the adapter declares no pose loss.
+    """
+    return _pose_loss_of(adapter)(T_est, T_gt, src)
 
 
 class _TrainStep(nn.Module):
@@ -119,15 +127,17 @@ class _TrainStep(nn.Module):
         self._adapter = adapter
         self._name = adapter_name
         self.threshold, self.margin, self.pose_weight = threshold, margin, pose_weight
+        self._loss = training_loss_of(adapter)
+        self._pose_loss = _pose_loss_of(adapter) if pose_weight > 0 else None
 
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
         device = next(self.net.parameters()).device
         gt = batch["transform"].to(device)
         self._adapter.set_ground_truth(self.net, gt)
         T_est = _estimate(self._adapter, self.net, batch, device)
-        gap = self._adapter.gap_loss(self.net, gt, self.threshold, margin=self.margin)
-        if self.pose_weight > 0:
-            pose = pose_loss(self._name, T_est, gt, batch["src"].to(device))
+        gap = self._loss(self.net, gt, self.threshold, margin=self.margin)
+        if self._pose_loss is not None:
+            pose = self._pose_loss(T_est, gt, batch["src"].to(device))
         else:
             pose = gap.new_zeros(())
         return gap + self.pose_weight * pose, gap.detach(), pose.detach()

@@ -7,49 +7,27 @@ Sources, highest precedence first:
 
 1. :func:`register_adapter` (``register_adapter("mine", "my_pkg.imatcher_adapter")``, a module
    object, or the path of a ``.py`` file / package folder): for users' own adapters.
-2. Entry points of the group ``imatcher.adapters`` (:data:`ENTRY_POINT_GROUP`), declared by any
+2. The environment variable ``IMATCHER_ADAPTERS`` (:data:`ADAPTERS_ENV`): comma-separated
+   ``name=source`` items, each source as for :func:`register_adapter` (``"toy=imatcher_toy"``,
+   ``"mine=my_pkg.mod:ADAPTER,other=/path/to/adapter.py"``): an adapter that is neither installed nor
+   bundled, for one shell or one test, with no code of the runner touched.
+3. Entry points of the group ``imatcher.adapters`` (:data:`ENTRY_POINT_GROUP`), declared by any
    installed distribution, e.g. in this project's ``pyproject.toml``::
 
        [project.entry-points."imatcher.adapters"]
-       dcp = "imatcher_dcp"
+       mine = "imatcher_mine"
 
    An entry point's value is a module (``"pkg.mod"``) or an object in one (``"pkg.mod:attr"``).
-3. :data:`BUNDLED`: the module names of the adapters shipped in ``adapters/``, used for each name no
-   entry point declares. Entry points exist only once the project is installed (``pip install -e .``);
-   the fallback makes a source checkout on ``PYTHONPATH`` behave the same.
+4. :data:`BUNDLED` (:mod:`imatcher_core.plugin.bundled`): the module names of the adapters shipped in
+   ``adapters/``, used for each name no entry point declares. Entry points exist only once the project is
+   installed (``pip install -e .``); the fallback makes a source checkout on ``PYTHONPATH`` behave the same.
 
-Trainer protocol: an adapter can be trained (``imatcher train`` / ``imatcher compare``) when it has
-every attribute of :data:`TRAINER_PROTOCOL`:
+The default ``--adapter`` is the first known name (:func:`default_adapter`: the first bundled one).
 
-* ``PRESETS``: preset name -> an object with ``epochs``, ``batch_size``, ``lr`` (optionally
-  ``weight_decay``, ``match_threshold``, ``gap_margin``).
-* ``build_model(preset, **overrides) -> nn.Module``: the unpatched backbone, in training mode.
-* ``patch(net, matcher, preset=..., **matcher_options)``: swap the matcher in place.
-* ``set_ground_truth(net, T_gt | None)``: the GT transform the next forward records for the loss.
-* ``estimate(net, src, tgt, **normals) -> (B, 4, 4)``: the pose, through the patched matcher.
-* ``gap_loss(net, T_gt, threshold, margin=...) -> Tensor``: the gap loss of the last forward.
-* ``last_match(net)`` and ``inlier_ratio(net, T_gt, threshold) -> (B,)``: for the evaluation.
-
-Optionally ``WARM_IMPORTS``: modules the trainer imports before it seeds the RNG (a module whose
-import consumes the RNG would otherwise make the first model built in a process differ from later
-ones); the bundled DCP / RPMNet adapters, which build learning3d models, get ``learning3d.models``
-from :data:`BUNDLED_WARM_IMPORTS` while they do not declare it themselves.
-
-Optionally ``SIZES``: the adapter's size presets beside its paper ``PRESETS``, size name -> ``{"train":
-TrainConfig overrides, "data": DataOptions overrides}`` (``--size quick`` / ``--size cpu``; gathered by
-:func:`.config.size_presets`). The bundled DCP and RPMNet declare ``quick`` and ``cpu``, LoGDesc ``quick``.
-
-Optionally ``DATA_OPTIONS``: data options the adapter needs (LoGDesc: ``{"mvp_points": None}``, the
-full clouds) and ``rmse_points(net)``: the points MVP-RG's L_RMSE averages over for the last forward
-(LoGDesc: its keypoints). Trainable today: DCP, RPMNet, LoGDesc (``preset="mvp"``) and GeoTransformer
-(``preset="3dmatch"`` / ``"kitti"``: its mini model, :mod:`imatcher_geotransformer.training`).
-
-Each ``AdapterPreset.data`` names the built-in set used without ``--data`` (GeoTransformer's presets:
-``synthetic-3dmatch`` and ``synthetic-kitti``; :func:`.config.data_spec_for`). Scene-level data
-(``DataBundle.kind`` ``"3dmatch"`` / ``"kitti"``) is evaluated by :mod:`.scene_eval`, which needs
-``last_correspondences(net)`` (and reads an optional ``SCENE_ORACLE_COARSE``). Optionally ``RUN_COMPAT``: a
-context-manager factory ``imatcher run`` wraps the upstream script in (GeoTransformer's compatibility shims).
-
+An adapter can be trained (``imatcher train`` / ``imatcher compare``) when it follows the trainer protocol,
+:mod:`imatcher_core.plugin.trainer`: the attributes of :data:`TRAINER_PROTOCOL` (its ``REQUIRED``) and any of
+its optional hooks (``OPTIONAL``, each with its default: warm imports, size presets, data options, the need for
+normals or for clouds of one size, the pose loss, the scene-level and ``imatcher run`` hooks, ...).
 Adapters without the trainer protocol are still found by :func:`get_adapter` and listed by
 :func:`adapter_names`.
 """
@@ -59,18 +37,23 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import importlib.util
+import os
 import sys
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from ..plugin import trainer
+from ..plugin.bundled import BUNDLED
+
 __all__ = [
+    "ADAPTERS_ENV",
     "BUNDLED",
-    "BUNDLED_WARM_IMPORTS",
     "ENTRY_POINT_GROUP",
     "TRAINER_PROTOCOL",
     "adapter_names",
     "adapter_sources",
+    "default_adapter",
     "get_adapter",
     "is_trainable",
     "missing_for_training",
@@ -83,33 +66,14 @@ __all__ = [
 #: The entry-point group adapters are declared in.
 ENTRY_POINT_GROUP = "imatcher.adapters"
 
-#: Adapter name -> module name of the adapters bundled in ``adapters/``: the fallback for names no
-#: installed entry point declares (a source checkout that was never ``pip install``-ed).
-BUNDLED: dict[str, str] = {
-    "dcp": "imatcher_dcp",
-    "rpmnet": "imatcher_rpmnet",
-    "geotransformer": "imatcher_geotransformer",
-    "logdesc": "imatcher_logdesc",
-}
+#: The environment variable of adapters that are neither installed nor bundled (``name=source,...``).
+ADAPTERS_ENV = "IMATCHER_ADAPTERS"
 
-#: What an adapter module must expose to be trained by :mod:`.loop` (see the module docstring).
-TRAINER_PROTOCOL: tuple[str, ...] = (
-    "PRESETS",
-    "build_model",
-    "patch",
-    "set_ground_truth",
-    "estimate",
-    "gap_loss",
-    "last_match",
-    "inlier_ratio",
-)
+#: What an adapter module must expose to be trained by :mod:`.loop` (:data:`imatcher_core.plugin.trainer.REQUIRED`).
+TRAINER_PROTOCOL: tuple[str, ...] = trainer.REQUIRED
 
-#: Module name -> modules to import before seeding, for bundled adapters that do not declare
-#: ``WARM_IMPORTS`` themselves.
-BUNDLED_WARM_IMPORTS: dict[str, tuple[str, ...]] = {
-    "imatcher_dcp": ("learning3d.models",),
-    "imatcher_rpmnet": ("learning3d.models",),
-}
+#: Empty: the bundled adapters declare their ``WARM_IMPORTS`` themselves (kept for code that read it).
+BUNDLED_WARM_IMPORTS: dict[str, tuple[str, ...]] = {}
 
 #: Adapters registered at run time: name -> module, import path or file path.
 _REGISTERED: dict[str, ModuleType | str] = {}
@@ -151,12 +115,37 @@ def _entry_points() -> dict[str, str]:
     return {ep.name: ep.value for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)}
 
 
+def _from_environment() -> dict[str, str]:
+    """Name -> source of the ``IMATCHER_ADAPTERS`` items (``name=source``, comma-separated).
+
+    Raises:
+        ValueError: an item without ``=``, an empty name or an empty source.
+    """
+    out: dict[str, str] = {}
+    for item in filter(None, (part.strip() for part in os.environ.get(ADAPTERS_ENV, "").split(","))):
+        name, sep, source = (x.strip() for x in item.partition("="))
+        if not sep or not name or not source:
+            raise ValueError(f"{ADAPTERS_ENV}: {item!r} is not NAME=MODULE (e.g. toy=imatcher_toy, "
+                             "mine=pkg.mod:ADAPTER or mine=/path/to/adapter.py)")  # fmt: skip
+        out[name] = source
+    return out
+
+
 def adapter_sources() -> dict[str, ModuleType | str]:
-    """Every known adapter name -> where it comes from (module, import path or file path), by precedence."""
+    """Every known adapter name -> where it comes from (module, import path or file path), by precedence.
+
+    In the runner's order: the bundled names first (:data:`BUNDLED`), then the others as their sources list them.
+    """
     sources: dict[str, ModuleType | str] = dict(BUNDLED)
     sources.update(_entry_points())
+    sources.update(_from_environment())
     sources.update(_REGISTERED)
     return sources
+
+
+def default_adapter() -> str:
+    """The adapter ``imatcher train`` / ``compare`` use without ``--adapter``: the first of :func:`adapter_sources`."""
+    return next(iter(adapter_sources()))
 
 
 def adapter_names() -> list[str]:
@@ -214,8 +203,12 @@ def get_adapter(name: str | ModuleType) -> Any:
 
 
 def missing_for_training(adapter: Any) -> list[str]:
-    """The :data:`TRAINER_PROTOCOL` attributes ``adapter`` lacks (empty: it can be trained)."""
-    return [attr for attr in TRAINER_PROTOCOL if not hasattr(adapter, attr)]
+    """The :data:`TRAINER_PROTOCOL` attributes ``adapter`` lacks (empty: it can be trained).
+
+    The older ``gap_loss`` counts as ``training_loss``
+    (:func:`imatcher_core.plugin.trainer.missing_trainer_attributes`).
+    """
+    return trainer.missing_trainer_attributes(adapter)
 
 
 def is_trainable(adapter: Any) -> bool:
@@ -241,8 +234,5 @@ def trainable_adapters() -> list[str]:
 
 
 def warm_imports(adapter: Any) -> tuple[str, ...]:
-    """The modules to import before seeding for ``adapter``: its ``WARM_IMPORTS``, else the bundled default."""
-    declared = getattr(adapter, "WARM_IMPORTS", None)
-    if declared is not None:
-        return tuple(declared)
-    return BUNDLED_WARM_IMPORTS.get(getattr(adapter, "__name__", ""), ())
+    """The modules to import before seeding for ``adapter``: its ``WARM_IMPORTS`` (none by default)."""
+    return tuple(trainer.hook(adapter, "WARM_IMPORTS"))

@@ -14,6 +14,7 @@ import time
 
 from ..matcher.config import SCORE_SCALES
 from ..plugin.layer import DUSTBINS, GT_MATCHES
+from ..plugin.trainer import hook
 from . import registry
 from .argtypes import float_in, int_at_least, seed_value
 from .config import TrainConfig, load_adapter, size_presets
@@ -32,8 +33,8 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("data")
     g.add_argument("--data", default=None,
                    help="tudl:PATH | mvp:PATH | synthetic-tudl | synthetic-mvp | 3dmatch:PATH | kitti:PATH | "
-                   "synthetic-3dmatch | synthetic-kitti (default: the adapter's built-in set: synthetic-tudl; LoGDesc "
-                   "synthetic-mvp; GeoTransformer synthetic-3dmatch, with --preset kitti synthetic-kitti)")
+                   "synthetic-3dmatch | synthetic-kitti (default: the built-in set of the adapter's preset, e.g. "
+                   "synthetic-tudl)")
     g.add_argument("--cache-dir", default=None, help="where synthetic sets are generated (default ~/.cache/imatcher)")
     g.add_argument("--num-src", type=_POS, default=None, help="source points per pair (TUD-L default 512)")
     g.add_argument("--num-tgt", type=_POS, default=None, help="target points per pair (TUD-L default 1024)")
@@ -51,7 +52,7 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
                    help="share of each object's training instances held out by --eval-split val (default 0.2)")
     g.add_argument("--scene-point-limit", type=_POS, default=None,
                    help="3dmatch / kitti / synthetic-3dmatch / synthetic-kitti: at most this many points per cloud "
-                   "(GeoTransformer's point_limit; default: all, --quick 2000)")
+                   "(default: all; a size preset may set it)")
     g.add_argument("--scene-test-subset", choices=("3DMatch", "3DLoMatch"), default=None,
                    help="3dmatch:PATH / synthetic-3dmatch test benchmark (default 3DMatch)")
     g.add_argument("--synthetic-models", default=None,
@@ -61,9 +62,9 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
 def add_model_arguments(p: argparse.ArgumentParser) -> None:
     """The model and optimisation options of ``imatcher train`` / ``compare``."""
     g = p.add_argument_group("model and optimisation")
-    g.add_argument("--adapter", choices=registry.trainable_adapters(), default="dcp")
-    g.add_argument("--preset", default=None, help="adapter preset (paper table row; default: the adapter's first, "
-                   "tudl for DCP / RPMNet, mvp for LoGDesc)")
+    g.add_argument("--adapter", choices=registry.trainable_adapters(), default=registry.default_adapter(),
+                   help="the adapter (the registry's: installed, bundled, $IMATCHER_ADAPTERS; default: %(default)s)")
+    g.add_argument("--preset", default=None, help="adapter preset (paper table row; default: the adapter's first)")
     g.add_argument("--init", default=None, metavar="CHECKPOINT",
                    help="load these backbone weights (strict=False: the matcher's are expected to be missing)")
     g.add_argument("--size", choices=sorted(size_presets()), default=None,
@@ -87,7 +88,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                    help="add the baseline's own pose loss")
     g.add_argument("--estimator", choices=("default", "mutual_top1", "native"), default="default",
                    help="evaluation pose of both arms: default (mutual top-1 + score-weighted Procrustes for the "
-                   "iMatcher; for Sinkhorn the adapter's choice: DCP mutual top-1, RPMNet and LoGDesc their own), "
+                   "iMatcher; for Sinkhorn the adapter's choice, its DEFAULT_ESTIMATORS), "
                    "mutual_top1 or native (the baseline's own)")
     g.add_argument("--imatcher-dustbin", choices=DUSTBINS, default="unassigned",
                    help="dustbin of the iMatcher's gap loss in training: unassigned (default: the leftover mass "
@@ -95,8 +96,9 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                    "points only as anchors)")
     g.add_argument("--imatcher-confidence-threshold", type=float_in(0.0, 1.0, low_open=False, high_open=True),
                    default=None, metavar="T",
-                   help="GeoTransformer (ours): the fine matching's confidence threshold on the iMatcher's scores "
-                   "(default: the model's own, upstream's 0.05, set for its Sinkhorn); the Sinkhorn arm keeps its own")
+                   help="(ours) a dense matching's confidence threshold on the iMatcher's scores, for adapters "
+                   "whose patch takes confidence_threshold (default: the model's own, set for its Sinkhorn); the "
+                   "Sinkhorn arm keeps its own")
     g.add_argument("--gt-matches", choices=GT_MATCHES, default="nearest",
                    help="GT matches of the gap loss in training, both arms: nearest (MDGAT's, default: each point's "
                    "nearest GT neighbour within the radius) or mutual (ours: mutual nearest pairs only)")
@@ -105,7 +107,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                    "guided-Procrustes estimate, as in evaluation)")
     g.add_argument("--matcher-d", type=_POS, default=None, help="iMatcher feature_dim d")
     g.add_argument("--matcher-k", type=_POS, default=None, help="iMatcher graph neighbours k")
-    g.add_argument("--emb-dims", type=_POS, default=None, help="backbone width (DCP)")
+    g.add_argument("--emb-dims", type=_POS, default=None, help="backbone width (build_model's emb_dims)")
     g.add_argument("--seed", type=seed_value, default=0)
     g.add_argument("--score-scale", choices=SCORE_SCALES, default=None,
                    help="iMatcher S_hat scaling: none (the paper, default) or sqrt_d (ours: / sqrt(d))")
@@ -114,13 +116,12 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--threads", type=_POS, default=None,
                    help="torch CPU threads (default: torch's); use 1 on a shared/oversubscribed machine")
     g.add_argument("--no-progress", action="store_true")
-    g = p.add_argument_group("the real upstream model (GeoTransformer: a checkout of qinzheng93/GeoTransformer)")
+    g = p.add_argument_group("the real upstream model (adapters with upstream_overrides: a checkout of the baseline)")
     g.add_argument("--upstream-src", default=None, metavar="PATH",
                    help="train and evaluate the experiment of this checkout instead of the built-in mini model "
-                   "(default with --upstream-experiment: $IMATCHER_GEOTRANSFORMER_SRC)")
+                   "(default with --upstream-experiment: $IMATCHER_<ADAPTER>_SRC)")
     g.add_argument("--upstream-experiment", default=None, metavar="NAME",
-                   help="the experiment folder under experiments/ (default: the preset's, e.g. "
-                   "geotransformer.3dmatch.stage4.gse.k3.max.oacl.stage2.sinkhorn)")
+                   help="the experiment folder under experiments/ (default: the preset's)")
     g.add_argument("--upstream-cfg", action="append", default=None, metavar="KEY=VALUE",
                    help="change a field of the experiment's config (dotted path, Python literal value), e.g. "
                    "backbone.init_dim=32; repeatable")
@@ -182,7 +183,7 @@ def config_from_args(
         opts.synth_train_frames, opts.synth_test_frames = args.synthetic_frames
     if getattr(args, "synthetic_models", None):
         opts.synth_models_dir = args.synthetic_models
-    if args.adapter == "rpmnet":
+    if hook(load_adapter(args.adapter), "NEEDS_NORMALS"):
         opts.normals = True
     t = copy.deepcopy(quick["train"])
     mcfg = dict(t.pop("matcher_config", {}))
@@ -202,7 +203,7 @@ def config_from_args(
 
         if "confidence_threshold" not in inspect.signature(load_adapter(args.adapter).patch).parameters:
             raise ValueError(f"--imatcher-confidence-threshold: adapter {args.adapter!r} has no fine matching "
-                             "threshold to set (GeoTransformer has)")  # fmt: skip
+                             "threshold to set (its patch takes no confidence_threshold)")  # fmt: skip
     upstream = _upstream_overrides(args)
     if upstream:  # the experiment defines the model: the size preset's mini-model and matcher widths do not apply
         mover = {**{k: v for k, v in mover.items() if k == "emb_dims"}, **upstream}
@@ -242,7 +243,7 @@ def config_from_args(
 def size_for_preset(settings: dict, preset: str) -> dict:
     """An adapter's size settings for one of its presets: ``settings["presets"][preset]`` merged over the rest.
 
-    A size preset may differ per paper preset (GeoTransformer's ``quick`` on KITTI-scale scenes needs other voxel
+    A size preset may differ per paper preset (a ``quick`` size on KITTI-scale scenes may need other voxel
     sizes than on 3DMatch-scale rooms): its optional ``"presets"`` entry maps a preset name to ``{"train": ...,
     "data": ...}`` overrides, merged key by key (the ``model_overrides`` and ``matcher_config`` dicts too).
     """
@@ -295,12 +296,12 @@ def _upstream_overrides(args: argparse.Namespace) -> dict[str, object]:
                              "or --upstream-src too")  # fmt: skip
         return {}
     adapter = load_adapter(args.adapter)
-    hook = getattr(adapter, "upstream_overrides", None)
-    if hook is None:
+    overrides = hook(adapter, "upstream_overrides")
+    if overrides is None:
         raise ValueError(f"--upstream-src / --upstream-experiment: adapter {args.adapter!r} has no upstream model "
-                         "to train (GeoTransformer has)")  # fmt: skip
+                         "to train (no upstream_overrides)")  # fmt: skip
     preset = args.preset or next(iter(adapter.PRESETS))
-    return dict(hook(preset, src, name, parse_upstream_cfg(cfg_items)))
+    return dict(overrides(preset, src, name, parse_upstream_cfg(cfg_items)))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -10,6 +10,8 @@
 * :mod:`.kit`: presets, option checks, matcher configs and the unsupported-model error.
 * :mod:`.testing`: loading a baseline's stand-in in isolation (adapter tests).
 * :mod:`.compiled`: :func:`compile_matchers`, ``torch.compile`` for the matchers of a patched model.
+* :mod:`.trainer`: the trainer protocol (required attributes, optional hooks with their defaults, the check).
+* :mod:`.bundled`: the adapters shipped in ``adapters/``, by name.
 """
 
 from .adapter import Adapter, PatchPlan, Target

@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 from .._checks import check_rigid_transform
 from .kit import check_choice
-from .layer import MatchingLayer, MatchRecord, layer_records, record_inlier_ratio
+from .layer import MatchingLayer, MatchRecord, layer_records, record_gap_loss, record_inlier_ratio
 from .patching import PatchRecord, apply_patch, get_patch, remove_patch, resume_patch, suspend_patch, unwrap_parallel
 from .provenance import install_weights_guard
 
@@ -218,7 +218,7 @@ class Adapter:
             if suspended is not None:
                 resume_patch(root, suspended)
 
-    # The adapters whose patch carries a MatchingLayer (``state["layer"]``): DCP, RPMNet.
+    # For adapters whose patch carries a MatchingLayer (``state["layer"]``, PatchPlan's state).
 
     def layer(self, model: nn.Module) -> MatchingLayer:
         """The :class:`MatchingLayer` this adapter put on ``model``.
@@ -258,6 +258,30 @@ class Adapter:
             ``tgt_xyz`` (B, N, 3), masks, ``src_to_input`` (B, 4, 4).
         """
         return self.last_matches(model)[self.main_record]
+
+    def training_loss(self, model: nn.Module, gt_transform: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
+        """MDGAT's gap loss of the last forward pass's records, their mean, without re-running the model.
+
+        The trainer protocol's ``training_loss`` (:mod:`.trainer`) for an adapter whose every matching step is a
+        :class:`MatchingLayer` call; each record's dustbin is the patch's (:func:`~.record.record_gap_loss`).
+
+        Args:
+            model: the patched model, after a forward pass.
+            gt_transform: :math:`(B, 4, 4)` source -> target.
+            threshold: GT match radius (units of the points).
+            margin: the gap.
+
+        Returns:
+            Scalar loss.
+
+        Raises:
+            ValueError: ``gt_transform`` is not a float ``(B, 4, 4)`` rigid transform, or no forward pass yet.
+        """
+        gt_transform = check_rigid_transform(gt_transform, "gt_transform")
+        records = self.last_matches(model)
+        if not records:
+            raise ValueError(f"no forward pass of the model patched by {self.name} since it was patched")
+        return torch.stack([record_gap_loss(r, gt_transform, threshold, margin) for r in records]).mean()
 
     def inlier_ratio(self, model: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:
         """:math:`(B,)` share of :meth:`last_match`'s mutual top-1 pairs within ``threshold`` under the GT.

@@ -53,13 +53,14 @@ class AdapterPreset:
 
 
 def training_api() -> list[str]:
-    """The functions an adapter offers the experiment runner (DCP, RPMNet), for its ``__all__``.
+    """The functions a one-module adapter offers the experiment runner, for its ``__all__``.
 
     ``build_model``, ``detect``, ``estimate``, ``gap_loss``, ``inlier_ratio``, ``is_patched``,
-    ``last_match``, ``last_matches``, ``patch``, ``patched``, ``set_ground_truth``, ``unpatch``.
+    ``last_match``, ``last_matches``, ``patch``, ``patched``, ``set_ground_truth``, ``training_loss``,
+    ``unpatch`` (the trainer protocol, :mod:`.trainer`, with the patch API).
     """
     return ["build_model", "detect", "estimate", "gap_loss", "inlier_ratio", "is_patched", "last_match",
-            "last_matches", "patch", "patched", "set_ground_truth", "unpatch"]
+            "last_matches", "patch", "patched", "set_ground_truth", "training_loss", "unpatch"]
 
 
 def unsupported_model(tag: str, net: object, why: str, flavors: Mapping[str, str], supported: str = "") -> TypeError:

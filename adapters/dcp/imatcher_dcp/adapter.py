@@ -40,16 +40,17 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from imatcher_core._checks import check_rigid_transform
 from imatcher_core.geometry import make_transform, weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
 from imatcher_core.plugin import AdapterPreset, check_build_options, check_choice, place_like
 from imatcher_core.plugin.adapter import Adapter, PatchPlan
 from imatcher_core.plugin.kit import check_config_overrides, supported_root, training_api, unsupported_model
-from imatcher_core.plugin.layer import DUSTBINS, MATCHERS, MatchingLayer, record_gap_loss, resolve_estimator
+from imatcher_core.plugin.layer import DUSTBINS, MATCHERS, MatchingLayer, resolve_estimator
 from imatcher_core.plugin.patching import original_class
+from imatcher_core.plugin.trainer import rotation_mse_pose_loss
 
-__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "PRESETS", "SIZES", *training_api()]
+__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "PRESETS", "SAME_SIZE_CLOUDS", "SIZES",
+           "WARM_IMPORTS", "pose_loss", *training_api()]
 
 TAG = "dcp"
 
@@ -266,29 +267,20 @@ last_matches = ADAPTER.last_matches
 set_ground_truth = ADAPTER.set_ground_truth
 
 
-def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
-    """MDGAT's gap loss of the last forward pass's scores, without re-running the model.
+#: The trainer protocol's objective (:mod:`imatcher_core.plugin.trainer`): MDGAT's gap loss of the last forward
+#: pass's scores, without re-running the model; with ``cycle=True`` the mean over both head calls
+#: (:meth:`~imatcher_core.plugin.Adapter.training_loss`). ``gap_loss`` is its older name.
+training_loss = ADAPTER.training_loss
+gap_loss = training_loss
 
-    GT matches by nearest neighbour under ``gt_transform`` within ``threshold``; the scores are
-    given dustbins by :func:`imatcher_core.losses.unassigned_log_scores` for every matcher (the
-    patch's ``dustbin`` option of ours changes that for the iMatcher: ``"learned"``, ``"none"``). With
-    ``cycle=True`` the loss is the mean over both head calls.
-
-    Args:
-        net: the patched model, after a forward pass.
-        gt_transform: :math:`(B, 4, 4)` source -> target.
-        threshold: GT match radius (units of the points).
-        margin: the gap.
-
-    Returns:
-        Scalar loss.
-
-    Raises:
-        ValueError: ``gt_transform`` is not a float ``(B, 4, 4)`` rigid transform.
-    """
-    gt_transform = check_rigid_transform(gt_transform, "gt_transform")
-    records = ADAPTER.last_matches(net)
-    return torch.stack([record_gap_loss(r, gt_transform, threshold, margin) for r in records]).mean()
+# The trainer protocol's optional hooks (imatcher_core.plugin.trainer.OPTIONAL).
+#: learning3d's import builds default modules and so consumes the RNG: import it before seeding.
+WARM_IMPORTS = ("learning3d.models",)
+#: learning3d's ``DCP.forward`` subtracts the two clouds' feature maps (its ``r`` output), so it needs clouds of
+#: one size: an unset ``num_tgt`` equals ``num_src`` (DiffusionReg's own DCP takes 512 scan / 1024 model points).
+SAME_SIZE_CLOUDS = True
+#: DCP's own pose loss (WangYueFt/dcp): ``MSE(R_estᵀ R_gt, I) + MSE(t_est, t_gt)``.
+pose_loss = rotation_mse_pose_loss
 
 
 def estimate(

@@ -39,7 +39,9 @@ from .training import (
     last_match,
     last_outputs,
     overrides_from_data,
+    pose_loss,
     set_ground_truth,
+    training_loss,
     upstream_overrides,
 )
 
@@ -81,10 +83,12 @@ __all__ = [
     "patch_chunk_size",
     "patched",
     "point_matching_loss",
+    "pose_loss",
     "registration_summary",
     "scores_from_feats",
     "set_ground_truth",
     "sinkhorn_dense_matching",
+    "training_loss",
     "unpatch",
     "upstream_compat",
     "upstream_overrides",

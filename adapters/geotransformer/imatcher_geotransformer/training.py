@@ -5,7 +5,8 @@ as the real one. Training follows the paper's "Training parameters" row for this
 own loss ``L_oc + L_m`` (:func:`~.loss.overlap_circle_loss` on the superpoint features plus
 :func:`~.loss.point_matching_loss` on the fine matching scores, our implementations), batch 1, 40 epochs,
 Adam 1e-4, iMatcher d = 256 with k = 12 (3DMatch) or k = 32 (KITTI). The runner calls the loss through the
-protocol's ``gap_loss`` (its name in the protocol): for this adapter it is ``L_oc + L_m``, for both arms.
+protocol's ``training_loss``: for this adapter ``L_oc + L_m``, for both arms (``gap_loss``, its name in the
+protocol before, is kept as an alias).
 
 Evaluation is scene-level (:mod:`imatcher_core.experiments.scene_eval`): the dense correspondences of the
 fine matching (``ref_corr_points`` / ``src_corr_points`` / ``corr_scores``, :func:`last_correspondences`)
@@ -30,6 +31,7 @@ from torch import Tensor, nn
 from imatcher_core.matcher import IMatcherConfig
 from imatcher_core.plugin import AdapterPreset, unwrap_parallel
 from imatcher_core.plugin.kit import check_build_options, check_choice
+from imatcher_core.plugin.trainer import moved_source_l1_pose_loss
 
 from .checkout import (
     DEFAULT_EXPERIMENTS,
@@ -62,7 +64,9 @@ __all__ = [
     "last_match",
     "last_outputs",
     "overrides_from_data",
+    "pose_loss",
     "set_ground_truth",
+    "training_loss",
     "upstream_overrides",
 ]
 
@@ -281,11 +285,11 @@ def last_outputs(net: nn.Module) -> list[tuple[dict[str, Any], dict[str, Any]]]:
     return outs
 
 
-def gap_loss(net: nn.Module, T_gt: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
+def training_loss(net: nn.Module, T_gt: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
     """The training loss of this setting, ``L_oc + L_m``, averaged over the pairs of the last :func:`estimate`.
 
-    (The protocol's name; this adapter trains with GeoTransformer's loss, not the gap loss: ``margin`` is
-    unused.)
+    (The trainer protocol's objective; this adapter trains with GeoTransformer's loss, not the gap loss:
+    ``margin`` is unused. ``gap_loss`` is its older name.)
 
     Args:
         net: the model (training mode: the GT superpoint pairs are in its outputs).
@@ -309,6 +313,12 @@ def gap_loss(net: nn.Module, T_gt: Tensor, threshold: float, margin: float = 0.5
             l_oc = l_m * 0.0
         losses.append(l_oc + l_m)
     return torch.stack(losses).mean()
+
+
+#: The protocol's name for the objective before it was called ``training_loss``.
+gap_loss = training_loss
+#: ``--pose-loss-weight``: the mean L1 distance between the source moved by the estimate and by the GT (ours).
+pose_loss = moved_source_l1_pose_loss
 
 
 def last_correspondences(net: nn.Module) -> list[tuple[Tensor, Tensor, Tensor]]:

@@ -25,8 +25,10 @@ from .training import (
     input_settings,
     last_match,
     last_matches,
+    pose_loss,
     rmse_points,
     set_ground_truth,
+    training_loss,
 )
 
 #: Imported before the trainer seeds the RNG: none (the checkout's modules are imported by build_model).
@@ -58,7 +60,9 @@ __all__ = [
     "logdesc_vote",
     "patch",
     "patched",
+    "pose_loss",
     "rmse_points",
     "set_ground_truth",
+    "training_loss",
     "unpatch",
 ]

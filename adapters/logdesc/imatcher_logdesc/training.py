@@ -35,6 +35,7 @@ from imatcher_core.correspondences import ground_truth_matches
 from imatcher_core.losses import gap_loss as _gap_loss
 from imatcher_core.plugin import MatchRecord, check_build_options, record_inlier_ratio
 from imatcher_core.plugin.patching import get_patch, unwrap_parallel
+from imatcher_core.plugin.trainer import moved_source_l1_pose_loss
 
 from . import upstream
 from .adapter import ADAPTER, PRESETS
@@ -42,8 +43,8 @@ from .evaluation import estimate_transform
 from .inputs import InputSettings, logdesc_inputs
 
 __all__ = ["DATA_OPTIONS", "ESTIMATOR_LABELS", "PRESETS", "build_model", "estimate", "gap_loss", "inlier_ratio",
-           "input_settings",
-           "last_match", "last_matches", "rmse_points", "set_ground_truth"]
+           "input_settings", "last_match", "last_matches", "pose_loss", "rmse_points", "set_ground_truth",
+           "training_loss"]
 
 #: Data options this adapter needs from the trainer: the full clouds (it samples its own keypoints).
 DATA_OPTIONS: dict[str, Any] = {"mvp_points": None}
@@ -182,6 +183,13 @@ def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: flo
     kpts0, kpts1 = output["keypoints0"][..., :3].detach(), output["keypoints1"][..., :3].detach()
     gt0, gt1 = ground_truth_matches(kpts0, kpts1, gt_transform.detach().to(kpts0.dtype), threshold)
     return _gap_loss(scores, gt0, gt1, margin)
+
+
+#: The trainer protocol's objective (:mod:`imatcher_core.plugin.trainer`): :func:`gap_loss`.
+training_loss = gap_loss
+#: ``--pose-loss-weight``: the mean L1 distance between the source moved by the estimate and by the GT (ours; LoGDesc
+#: releases no training code).
+pose_loss = moved_source_l1_pose_loss
 
 
 def inlier_ratio(net: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:

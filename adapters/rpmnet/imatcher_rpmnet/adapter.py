@@ -66,10 +66,11 @@ from imatcher_core.plugin.layer import (
     resolve_estimator,
 )
 from imatcher_core.plugin.patching import PatchRecord, get_patch, original_class, unwrap_parallel
+from imatcher_core.plugin.trainer import moved_source_l1_pose_loss
 from imatcher_core.pose import mutual_top1_procrustes
 
-__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "MATCHERS", "PRESETS", "SIZES", "SOLVERS",
-           *training_api()]
+__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "MATCHERS", "NEEDS_NORMALS", "PRESETS",
+           "SIZES", "SOLVERS", "WARM_IMPORTS", "pose_loss", *training_api()]
 
 TAG = "rpmnet"
 _EPS = 1e-5  # RPMNet's denominator guard in the weighted reference
@@ -479,6 +480,19 @@ def gap_loss(
         return record_gap_loss(records[-1], gt_transform, threshold, margin)
     weights = iteration_weights(len(records), 0.5)
     return sum(w * record_gap_loss(r, gt_transform, threshold, margin) for w, r in zip(weights, records))  # type: ignore[return-value]
+
+
+#: The trainer protocol's objective (:mod:`imatcher_core.plugin.trainer`): :func:`gap_loss` over all iterations.
+training_loss = gap_loss
+
+# The trainer protocol's optional hooks (imatcher_core.plugin.trainer.OPTIONAL).
+#: learning3d's import builds default modules and so consumes the RNG: import it before seeding.
+WARM_IMPORTS = ("learning3d.models",)
+#: RPMNet's PPF features need normals: the trainer's data carry them.
+NEEDS_NORMALS = True
+#: RPMNet's own pose loss (yewzijian/RPMNet, without its Sinkhorn-specific inlier term): the mean L1 distance
+#: between the source moved by the estimate and by the GT.
+pose_loss = moved_source_l1_pose_loss
 
 
 def estimate(
