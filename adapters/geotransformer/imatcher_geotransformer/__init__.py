@@ -22,7 +22,6 @@ from .dense import (
     scores_from_feats,
     sinkhorn_dense_matching,
 )
-from .harness import ab_evaluate, registration_summary
 from .loss import fine_gap_loss, nearest_gt_matches, overlap_circle_loss, point_matching_loss
 from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
 from .training import (
@@ -60,7 +59,6 @@ __all__ = [
     "SIZES",
     "MiniConfig",
     "MiniGeoTransformer",
-    "ab_evaluate",
     "build_data_dict",
     "build_model",
     "describe_model",
@@ -84,7 +82,6 @@ __all__ = [
     "patched",
     "point_matching_loss",
     "pose_loss",
-    "registration_summary",
     "scores_from_feats",
     "set_ground_truth",
     "sinkhorn_dense_matching",
@@ -93,3 +90,16 @@ __all__ = [
     "upstream_compat",
     "upstream_overrides",
 ]
+
+#: Removed names -> what replaces them (a one-line error on access).
+_REMOVED = {
+    "ab_evaluate": "compare the arms with the runner: `imatcher compare --adapter geotransformer` (both arms in "
+                   "eval mode, scene-level FMR / IR / RR, imatcher_core.experiments)",
+    "registration_summary": "the runner's scene-level metrics (`imatcher compare --adapter geotransformer`)",
+}
+
+
+def __getattr__(name: str) -> object:
+    if name in _REMOVED:
+        raise AttributeError(f"imatcher_geotransformer.{name} was removed: {_REMOVED[name]}")
+    raise AttributeError(f"module 'imatcher_geotransformer' has no attribute {name!r}")

@@ -7,7 +7,6 @@ import copy
 import pytest
 import torch
 from imatcher_geotransformer import (
-    ab_evaluate,
     fine_gap_loss,
     imatcher_dense_matching,
     is_patched,
@@ -179,15 +178,11 @@ def test_modelnet_layout_fine_level_zero(geotr_standin):
     assert torch.isfinite(out["matching_scores"]).all()
 
 
-def test_ab_harness_runs_in_eval_and_restores(geotr_standin):
-    model = _model(geotr_standin).train()
-    modes = []
-    model.register_forward_pre_hook(lambda m, args: modes.append(m.training))
-    res = ab_evaluate(model, [geotr_standin.make_batch(8), geotr_standin.make_batch(9)], **_k_opts())
-    assert len(res["baseline"]) == len(res["patched"]) == 2
-    assert set(res["patched"][0]) >= {"RRE", "RTE", "IR", "num_corr"}
-    assert modes == [False] * 4
-    assert model.training and not is_patched(model)
+def test_the_removed_harness_names_its_replacement():
+    import imatcher_geotransformer
+
+    with pytest.raises(AttributeError, match="ab_evaluate was removed: compare the arms with the runner"):
+        imatcher_geotransformer.ab_evaluate  # noqa: B018
 
 
 def test_dataparallel_wrapper(geotr_standin):

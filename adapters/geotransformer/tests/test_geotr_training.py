@@ -182,9 +182,19 @@ def test_resolve_kitti(tmp_path):
 
 
 @pytest.mark.slow
-def test_tiny_compare_end_to_end(scene_cache, tmp_path):
+def test_tiny_compare_end_to_end(scene_cache, tmp_path, monkeypatch):
     from imatcher_core.experiments.compare import compare
+    from imatcher_core.plugin import get_patch
 
+    seen: list[tuple[bool, bool, str | None]] = []  # (gradients on, training mode, matcher) of every forward
+    forward = MiniGeoTransformer.forward
+
+    def recording(self, data_dict):
+        record = get_patch(self)
+        seen.append((torch.is_grad_enabled(), self.training, record.options["matcher"] if record else None))
+        return forward(self, data_dict)
+
+    monkeypatch.setattr(MiniGeoTransformer, "forward", recording)
     base = TrainConfig(adapter="geotransformer", preset="3dmatch", epochs=1, lr=1e-3, gap_threshold=0.1,
                        data_options=DataOptions(**TINY_DATA, max_train_pairs=3, max_test_pairs=3),
                        model_overrides=TINY, matcher_config=TINY_MATCHER, cache_dir=str(scene_cache),
@@ -197,6 +207,11 @@ def test_tiny_compare_end_to_end(scene_cache, tmp_path):
     assert set(record["paired"]["iMatcher"]) >= {"fmr", "ir", "ir@250", "rr", "rre", "rte", "ir_gtc"}
     assert (tmp_path / "cmp" / "plots" / "ir_vs_correspondences.png").exists()
     assert len(result.results) == 2 and result.results[0].summary["num_pairs"] == 3
+    # both arms trained in training mode and evaluated in eval mode, without gradients (GeoTransformer's training
+    # mode uses the GT superpoint pairs)
+    evaluated = [(training, matcher) for grad, training, matcher in seen if not grad]
+    assert {m for _, m in evaluated} == {"sinkhorn", "imatcher"} and not any(t for t, _ in evaluated)
+    assert {m for grad, t, m in seen if grad and t} == {"sinkhorn", "imatcher"}
     again = compare(base, out_dir=tmp_path / "again", load_dir=tmp_path / "cmp", plots=False)  # --load-dir
     assert all(r["source"].endswith("model.pt") for r in again.record["runs"])
     assert again.results[1].per_pair["ir"] == result.results[1].per_pair["ir"]
