@@ -12,6 +12,7 @@
 * :mod:`.compiled`: :func:`compile_matchers`, ``torch.compile`` for the matchers of a patched model.
 * :mod:`.trainer`: the trainer protocol (required attributes, optional hooks with their defaults, the check).
 * :mod:`.bundled`: the adapters shipped in ``adapters/``, by name.
+* :mod:`.upstream`: finding the user's checkout of a baseline (a path, ``IMATCHER_<NAME>_SRC``, the package).
 """
 
 from .adapter import Adapter, PatchPlan, Target

@@ -47,10 +47,12 @@ from torch import Tensor, nn
 
 from imatcher_core.plugin import unwrap_parallel
 from imatcher_core.plugin.kit import to_device
+from imatcher_core.plugin.upstream import Checkout, find_checkout
 
 from .compat import upstream_compat
 
 __all__ = [
+    "CHECKOUT",
     "DEFAULT_EXPERIMENTS",
     "SOURCE_ENV",
     "UpstreamExperiment",
@@ -65,8 +67,12 @@ __all__ = [
     "upstream_state",
 ]
 
+#: What the user's GeoTransformer checkout looks like (the kit's rule: ``--upstream-src``, the environment, the
+#: installed ``geotransformer`` package).
+CHECKOUT = Checkout(name="geotransformer", project="GeoTransformer", repository="qinzheng93/GeoTransformer",
+                    markers=("geotransformer/__init__.py", "experiments/"), package="geotransformer")
 #: The environment variable naming the user's GeoTransformer checkout.
-SOURCE_ENV = "IMATCHER_GEOTRANSFORMER_SRC"
+SOURCE_ENV = CHECKOUT.env
 #: The experiment of each preset in upstream's repository (``experiments/<name>``).
 DEFAULT_EXPERIMENTS = {
     "3dmatch": "geotransformer.3dmatch.stage4.gse.k3.max.oacl.stage2.sinkhorn",
@@ -112,21 +118,15 @@ class _UpstreamRun:
 
 
 def resolve_source(src: str | os.PathLike[str] | None) -> Path:
-    """The checkout: ``src``, else ``$IMATCHER_GEOTRANSFORMER_SRC``.
+    """The checkout: ``src``, else ``$IMATCHER_GEOTRANSFORMER_SRC``, else the folder of an importable package.
+
+    The kit's rule and messages (:func:`imatcher_core.plugin.upstream.find_checkout`, :data:`CHECKOUT`).
 
     Raises:
-        ValueError: neither given. FileNotFoundError: not a GeoTransformer checkout (no ``geotransformer/``
-            package or no ``experiments/`` folder).
+        CheckoutNotFoundError: none of them (a ValueError). NotACheckoutError: not a GeoTransformer checkout (no
+            ``geotransformer/`` package or no ``experiments/`` folder; a FileNotFoundError).
     """
-    value = src if src not in (None, "") else os.environ.get(SOURCE_ENV)
-    if not value:
-        raise ValueError(f"the upstream GeoTransformer checkout is not given: pass --upstream-src PATH or set "
-                         f"{SOURCE_ENV}")  # fmt: skip
-    root = Path(value).expanduser().resolve()
-    if not (root / "geotransformer" / "__init__.py").is_file() or not (root / "experiments").is_dir():
-        raise FileNotFoundError(f"upstream GeoTransformer checkout {root}: no geotransformer/ package or no "
-                                f"experiments/ folder there")  # fmt: skip
-    return root
+    return find_checkout(CHECKOUT, src)
 
 
 def _experiment_folder(root: Path, name: str) -> Path:

@@ -61,11 +61,16 @@ def test_load_experiment_keeps_bare_module_names_free(standin_checkout):
     assert cfg.model.num_points_in_patch == 9 and exp.make_cfg().model.num_points_in_patch == 12  # a copy
 
 
-def test_checkout_errors_name_what_is_wrong(standin_checkout, tmp_path, monkeypatch):
+def test_no_checkout_named_says_how_to_name_one(monkeypatch):
     monkeypatch.delenv(checkout.SOURCE_ENV, raising=False)
     with pytest.raises(ValueError, match="--upstream-src PATH or set IMATCHER_GEOTRANSFORMER_SRC"):
         checkout.resolve_source(None)
-    with pytest.raises(FileNotFoundError, match="no geotransformer/ package"):
+
+
+def test_checkout_errors_name_what_is_wrong(standin_checkout, tmp_path, monkeypatch):
+    monkeypatch.delenv(checkout.SOURCE_ENV, raising=False)
+    assert checkout.resolve_source(None) == STANDIN.resolve()  # nothing named: the importable package's checkout
+    with pytest.raises(FileNotFoundError, match=r"is not a GeoTransformer checkout: no geotransformer/__init__\.py"):
         checkout.resolve_source(tmp_path)
     with pytest.raises(FileNotFoundError, match=r"its experiments: \['geotransformer.standin'\]"):
         checkout.load_experiment(STANDIN, "geotransformer.3dmatch.nope")

@@ -1,7 +1,8 @@
 """Where the user's LoGDesc checkout is, and its two modules the trainer calls (never copied here).
 
-The checkout (karim416/LoGDesc, or anything with its layout) is named by ``IMATCHER_LOGDESC_SRC``
-or found through an importable ``models.LoGDesc_reg``:
+The checkout (karim416/LoGDesc, or anything with its layout) is found by the kit's rule
+(:func:`imatcher_core.plugin.upstream.find_checkout`: ``IMATCHER_LOGDESC_SRC``, else an importable
+``models.LoGDesc_reg``):
 
 * ``models/LoGDesc_reg.py``: ``LoGDesc_reg(config)`` (the model, see :mod:`.adapter`);
 * ``MVP_RG/registration/dataset.py``: ``furthest_point_sample(pts (P, 3), max_points) -> (K,)``
@@ -28,32 +29,28 @@ from types import ModuleType
 
 import numpy as np
 
-__all__ = ["ENV", "checkout_root", "cloud_seed", "dataset_module", "model_module", "seeded_numpy"]
+from imatcher_core.plugin.upstream import Checkout, find_checkout
 
+__all__ = ["CHECKOUT", "ENV", "checkout_root", "cloud_seed", "dataset_module", "model_module", "seeded_numpy"]
+
+#: What the LoGDesc checkout looks like (the kit's one rule: a path, ``IMATCHER_LOGDESC_SRC``, an importable
+#: ``models.LoGDesc_reg``; :func:`imatcher_core.plugin.upstream.find_checkout`).
+CHECKOUT = Checkout(name="logdesc", project="LoGDesc", repository="karim416/LoGDesc",
+                    markers=("models/LoGDesc_reg.py",), package="models.LoGDesc_reg", argument="src=PATH")
 #: The environment variable naming the LoGDesc checkout.
-ENV = "IMATCHER_LOGDESC_SRC"
+ENV = CHECKOUT.env
 _DATASET = Path("MVP_RG") / "registration" / "dataset.py"
-_ADVICE = (f"set {ENV}=<your LoGDesc checkout> (karim416/LoGDesc: models/LoGDesc_reg.py, "
-           f"{_DATASET.as_posix()}) or put the checkout on PYTHONPATH")
 _loaded: dict[str, ModuleType] = {}
 
 
-def checkout_root() -> Path:
-    """The LoGDesc checkout: ``$IMATCHER_LOGDESC_SRC``, else the folder above an importable ``models.LoGDesc_reg``.
+def checkout_root(src: str | os.PathLike[str] | None = None) -> Path:
+    """The LoGDesc checkout: ``src``, else ``$IMATCHER_LOGDESC_SRC``, else an importable ``models.LoGDesc_reg``'s.
 
     Raises:
-        ImportError: no checkout found (the message says how to name one).
+        CheckoutNotFoundError: none of them (an ImportError; the message says how to name one).
+        NotACheckoutError: the folder named has no ``models/LoGDesc_reg.py`` (a FileNotFoundError).
     """
-    env = os.environ.get(ENV)
-    if env:
-        root = Path(env).expanduser().resolve()
-        if not (root / "models" / "LoGDesc_reg.py").is_file():
-            raise ImportError(f"{ENV}={env} has no models/LoGDesc_reg.py: {_ADVICE}")
-        return root
-    spec = importlib.util.find_spec("models.LoGDesc_reg") if importlib.util.find_spec("models") else None
-    if spec is None or spec.origin is None:
-        raise ImportError(f"no LoGDesc checkout found: {_ADVICE}")
-    return Path(spec.origin).resolve().parents[1]
+    return find_checkout(CHECKOUT, src)
 
 
 def model_module() -> ModuleType:
@@ -80,7 +77,7 @@ def dataset_module() -> ModuleType:
     if key in _loaded:
         return _loaded[key]
     if not path.is_file():
-        raise ImportError(f"the LoGDesc checkout has no {_DATASET.as_posix()} ({path}): {_ADVICE}")
+        raise ImportError(f"the LoGDesc checkout has no {_DATASET.as_posix()} ({path}): {CHECKOUT.advice()}")
     spec = importlib.util.spec_from_file_location("imatcher_logdesc_upstream_dataset", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
