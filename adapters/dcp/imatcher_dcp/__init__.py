@@ -10,10 +10,11 @@ Example:
     torch.Size([1, 4, 4])
     >>> _ = imatcher_dcp.unpatch(net)
 
-See :mod:`imatcher_dcp.adapter` for the details.
+See :mod:`imatcher_dcp.adapter` for the patch and :mod:`imatcher_dcp.training` for the trainer protocol.
 """
 
-from . import adapter
+from . import adapter, training
 from .adapter import *  # noqa: F403  (exactly adapter.__all__)
+from .training import *  # noqa: F403  (exactly training.__all__)
 
-__all__ = adapter.__all__
+__all__ = sorted({*adapter.__all__, *training.__all__})

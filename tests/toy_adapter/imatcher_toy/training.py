@@ -10,7 +10,7 @@ from imatcher_core.plugin import check_build_options
 from imatcher_core.plugin.trainer import moved_source_l1_pose_loss
 
 from . import upstream
-from .patching import ADAPTER
+from .adapter import ADAPTER
 from .presets import PRESETS
 
 
