@@ -8,9 +8,12 @@
 See ``adapters/geotransformer/README.md`` for how the patch hooks into the real model. The trainer
 protocol (``imatcher train/compare --adapter geotransformer``) trains our GeoTransformer-shaped mini model
 (:mod:`.mini`) with GeoTransformer's loss (:mod:`.training`), or the experiment of the user's own checkout
-(:mod:`.checkout`: ``--upstream-experiment`` / ``--upstream-src``).
+(:mod:`.upstream`: ``--upstream-experiment`` / ``--upstream-src``).
 """
 
+import sys as _sys
+
+from . import upstream
 from .adapter import ADAPTER, MATCHERS, detect, is_patched, patch, patched, unpatch
 from .compat import export_upstream_state_dict, upstream_compat
 from .dense import (
@@ -90,6 +93,10 @@ __all__ = [
     "upstream_compat",
     "upstream_overrides",
 ]
+
+#: ``imatcher_geotransformer.checkout``: the module's name before it was called :mod:`.upstream`.
+checkout = upstream
+_sys.modules.setdefault(f"{__name__}.checkout", upstream)
 
 #: Removed names -> what replaces them (a one-line error on access).
 _REMOVED = {

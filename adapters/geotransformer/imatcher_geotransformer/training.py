@@ -13,7 +13,7 @@ fine matching (``ref_corr_points`` / ``src_corr_points`` / ``corr_scores``, :fun
 and the model's ``estimated_transform``.
 
 With ``upstream_experiment=`` (``--upstream-experiment NAME``) the model is instead the experiment of the user's
-GeoTransformer checkout (:mod:`.checkout`): upstream's model, its stacked-mode collate and its own ``OverallLoss``
+GeoTransformer checkout (:mod:`.upstream`): upstream's model, its stacked-mode collate and its own ``OverallLoss``
 (``L_oc + L_m``); the same patch, the same runner, the same evaluation.
 
 The dataset items' ``tgt`` is GeoTransformer's reference (3DMatch ``pcd0``), ``src`` its source, and the
@@ -33,7 +33,9 @@ from imatcher_core.plugin import AdapterPreset, unwrap_parallel
 from imatcher_core.plugin.kit import check_build_options, check_choice
 from imatcher_core.plugin.trainer import moved_source_l1_pose_loss
 
-from .checkout import (
+from .loss import overlap_circle_loss, point_matching_loss
+from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
+from .upstream import (
     DEFAULT_EXPERIMENTS,
     build_upstream_model,
     calibrate_neighbor_limits,
@@ -44,8 +46,6 @@ from .checkout import (
     upstream_loss,
     upstream_state,
 )
-from .loss import overlap_circle_loss, point_matching_loss
-from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
 
 __all__ = [
     "DATA_KINDS",
@@ -143,7 +143,7 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 
-#: ``build_model`` options selecting the user's real model (:mod:`.checkout`) instead of the mini model.
+#: ``build_model`` options selecting the user's real model (:mod:`.upstream`) instead of the mini model.
 UPSTREAM_OPTIONS = ("upstream_src", "upstream_experiment", "upstream_cfg", "neighbor_limits")
 _BUILD_OPTIONS = (*MiniConfig.__dataclass_fields__, *UPSTREAM_OPTIONS)
 _GT = "_imatcher_scene_gt"
@@ -157,7 +157,7 @@ def build_model(preset: str = "3dmatch", **overrides: Any) -> nn.Module:
     Args:
         preset: ``"3dmatch"`` or ``"kitti"``.
         **overrides: :class:`~.mini.MiniConfig` fields (``voxel_size``, ``output_dim``, ...), or, for the real
-            model of a checkout (:func:`~.checkout.build_upstream_model`): ``upstream_experiment`` (the experiment
+            model of a checkout (:func:`~.upstream.build_upstream_model`): ``upstream_experiment`` (the experiment
             folder's name), ``upstream_src`` (the checkout; default ``$IMATCHER_GEOTRANSFORMER_SRC``),
             ``upstream_cfg`` (``{"dotted.field": value}`` changes of its config) and ``neighbor_limits`` (set by
             :func:`overrides_from_data`).
@@ -187,7 +187,7 @@ def upstream_overrides(preset: str, src: str | None, experiment: str | None,
     """The ``build_model`` options of ``--upstream-src`` / ``--upstream-experiment`` / ``--upstream-cfg``.
 
     Args:
-        preset: ``"3dmatch"`` or ``"kitti"``: the default experiment (:data:`~.checkout.DEFAULT_EXPERIMENTS`).
+        preset: ``"3dmatch"`` or ``"kitti"``: the default experiment (:data:`~.upstream.DEFAULT_EXPERIMENTS`).
         src: the checkout; ``None``: ``$IMATCHER_GEOTRANSFORMER_SRC``. Kept resolved (an absolute path).
         experiment: the experiment folder's name; ``None``: the preset's.
         cfg: changes of the experiment's config (dotted paths); checked here against it.
@@ -221,7 +221,7 @@ def overrides_from_data(preset: str, overrides: dict[str, Any], train_set: Any) 
     """The ``build_model`` options that come from the training data (the runner calls this once, before training).
 
     For an upstream experiment: KPConv's ``neighbor_limits``, calibrated on ``train_set`` by upstream's own
-    ``calibrate_neighbors_stack_mode`` (:func:`~.checkout.calibrate_neighbor_limits`), unless already given.
+    ``calibrate_neighbors_stack_mode`` (:func:`~.upstream.calibrate_neighbor_limits`), unless already given.
     The mini model needs none: ``{}``.
     """
     if not overrides.get("upstream_experiment") or overrides.get("neighbor_limits") is not None:

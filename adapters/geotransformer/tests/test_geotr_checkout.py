@@ -15,7 +15,7 @@ from pathlib import Path
 import imatcher_geotransformer as geotr
 import pytest
 import torch
-from imatcher_geotransformer import checkout
+from imatcher_geotransformer import upstream as checkout
 
 from imatcher_core.experiments.config import TrainConfig
 from imatcher_core.experiments.datasets import DataOptions, resolve_data
