@@ -284,3 +284,20 @@ def test_pickling_is_refused_deepcopy_gives_an_independent_patched_copy(kind: Ki
         assert isinstance(pickle.loads(pickle.dumps(twin)), original)
     except pickle.PicklingError:
         assert kind.name == "geotransformer"
+
+
+def test_one_preset_versus_config_rule(kind: Kind) -> None:
+    """Every adapter: ``preset=`` or ``config=`` (the kit's check_preset_or_config), keyword fields change either."""
+    from imatcher_core.matcher import IMatcher
+
+    preset = next(iter(kind.module.PRESETS))
+    fields = {k: v for k, v in kind.first.items() if k in ("k", "feature_dim")}
+    config = kind.module.PRESETS[preset].matcher.replace(**fields)
+    model = kind.make()
+    with pytest.raises(ValueError, match=r"give preset= or config=, not both"):
+        kind.module.patch(model, "imatcher", preset=preset, config=config)
+    assert not kind.module.is_patched(model)
+    kind.module.patch(model, "imatcher", config=config.replace(k=fields["k"] + 1), k=fields["k"])
+    matcher = next(m for m in model.modules() if isinstance(m, IMatcher))
+    assert matcher.config.k == fields["k"]  # the keyword field changes the given config
+    assert matcher.config.feature_dim == config.feature_dim

@@ -16,6 +16,7 @@ __all__ = [
     "check_build_options",
     "check_choice",
     "check_config_overrides",
+    "check_preset_or_config",
     "matcher_config",
     "place_like",
     "supported_root",
@@ -102,6 +103,25 @@ def check_config_overrides(overrides: Mapping[str, Any], exclude: Collection[str
     unknown = sorted(set(overrides) - valid)
     if unknown:
         raise TypeError(f"unknown iMatcher option(s) {unknown}; valid: {sorted(valid)}")
+
+
+def check_preset_or_config(preset: str | None, config: IMatcherConfig | None, presets: Collection[str]) -> None:
+    """The one preset-versus-config rule of every adapter's ``patch``: ``preset=`` or ``config=``, not both.
+
+    A preset names a row of the adapter's presets (the paper's d and k); ``config`` is a full
+    :class:`~imatcher_core.matcher.IMatcherConfig`. Either is the base that keyword options (``k=``,
+    ``feature_dim=``, any other config field) then change; with neither, the adapter's default preset.
+
+    Raises:
+        ValueError: both given, or an unknown preset. TypeError: ``config`` is not an ``IMatcherConfig``.
+    """
+    if preset is not None and config is not None:
+        raise ValueError(f"give preset= or config=, not both (preset={preset!r} is a full config too: change its "
+                         "fields with keyword options such as k= or feature_dim=)")  # fmt: skip
+    if preset is not None:
+        check_choice("preset", preset, sorted(presets))
+    if config is not None and not isinstance(config, IMatcherConfig):
+        raise TypeError(f"config must be an IMatcherConfig, got {type(config).__name__}")
 
 
 def matcher_config(config: IMatcherConfig | None, default: str, *, k: int | None, width: int | None,

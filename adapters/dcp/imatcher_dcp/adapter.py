@@ -42,7 +42,7 @@ from torch import Tensor, nn
 
 from imatcher_core.geometry import weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
-from imatcher_core.plugin import AdapterPreset, check_choice, place_like
+from imatcher_core.plugin import AdapterPreset, check_choice, check_preset_or_config, place_like
 from imatcher_core.plugin.adapter import Adapter, PatchPlan
 from imatcher_core.plugin.kit import check_config_overrides, supported_root, unsupported_model
 from imatcher_core.plugin.layer import DUSTBINS, MATCHERS, MatchingLayer, resolve_estimator
@@ -187,13 +187,17 @@ def _patched_root_forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
 # Public API
 
 
-def _options(net: nn.Module, matcher: str, *, preset: str = "tudl", binarize: bool | None = None,
-             estimator: str = "default", dustbin: str = "unassigned", **config: Any) -> dict[str, Any]:
-    check_choice("preset", preset, sorted(PRESETS))
-    check_config_overrides(config, exclude=("input_dim",))
+def _options(net: nn.Module, matcher: str, *, preset: str | None = None, config: IMatcherConfig | None = None,
+             binarize: bool | None = None, estimator: str = "default", dustbin: str = "unassigned",
+             **overrides: Any) -> dict[str, Any]:  # fmt: skip
+    check_preset_or_config(preset, config, PRESETS)
+    check_config_overrides(overrides, exclude=("input_dim",))
     chosen = resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher], binarize)
     check_choice("dustbin", dustbin, DUSTBINS)
-    return {"preset": preset, "binarize": chosen == "mutual_top1", "dustbin": dustbin, **config}
+    base: dict[str, Any] = {"preset": next(iter(PRESETS))} if config is None and preset is None else {"preset": preset}
+    if config is not None:
+        base["config"] = config
+    return {**base, "binarize": chosen == "mutual_top1", "dustbin": dustbin, **overrides}
 
 
 def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
@@ -201,8 +205,10 @@ def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) 
     head, matcher = net.head, options["matcher"]
     cfg = None
     if matcher == "imatcher":
-        overrides = {k: v for k, v in options.items() if k not in ("matcher", "preset", "binarize", "dustbin")}
-        cfg = PRESETS[options["preset"]].matcher.replace(input_dim=int(head.emb_dims), **overrides)
+        overrides = {k: v for k, v in options.items() if k not in ("matcher", "preset", "config", "binarize",
+                                                                    "dustbin")}  # fmt: skip
+        base = options.get("config") or PRESETS[options["preset"]].matcher
+        cfg = base.replace(input_dim=int(head.emb_dims), **overrides)
     layer = MatchingLayer(matcher, cfg, binarize=options["binarize"], dustbin=options["dustbin"])
     layer = place_like(layer, head.reflect, net.training)
     targets = [
@@ -221,8 +227,8 @@ ADAPTER = Adapter(tag=TAG, matchers=tuple(MATCHERS), detect=detect, options=_opt
 
 
 def patch(
-    net: nn.Module, matcher: str = "imatcher", *, preset: str = "tudl", binarize: bool | None = None,
-    estimator: str = "default", dustbin: str = "unassigned", **config: Any
+    net: nn.Module, matcher: str = "imatcher", *, preset: str | None = None, config: IMatcherConfig | None = None,
+    binarize: bool | None = None, estimator: str = "default", dustbin: str = "unassigned", **overrides: Any
 ) -> nn.Module:
     """Replace the matching layer of a DCP model, in place and reversibly.
 
@@ -237,7 +243,9 @@ def patch(
         net: a learning3d / WangYueFt / DiffusionReg DCP with ``head='svd'`` (or a
             ``DataParallel`` / ``DistributedDataParallel`` holding one).
         matcher: ``"imatcher"``, ``"sinkhorn"`` or ``"softmax"`` (DCP's own).
-        preset: a key of :data:`PRESETS` (the iMatcher's ``feature_dim`` and ``k``).
+        preset: a key of :data:`PRESETS` (the iMatcher's ``feature_dim`` and ``k``; default ``"tudl"``).
+        config: a full :class:`~imatcher_core.IMatcherConfig` instead of a preset (not both: the kit's rule,
+            :func:`~imatcher_core.plugin.check_preset_or_config`); ``input_dim`` is the head's ``emb_dims``.
         binarize: older spelling of ``estimator``: True ``"mutual_top1"``, False ``"native"``.
         estimator: the evaluation pose: ``"mutual_top1"`` (mutual top-1 pairs + weighted
             Procrustes), ``"native"`` (DCP's soft solve: soft correspondences ``S·tgt / rowsum``)
@@ -246,8 +254,8 @@ def patch(
         dustbin: the dustbin of the iMatcher's gap loss in training (:data:`~imatcher_core.plugin.layer.DUSTBINS`):
             ``"unassigned"`` (default, ``log(1 - sum S)``), or ours ``"learned"`` (a learned scalar
             ``head.imatcher.bin_score``) or ``"none"``; ``"imatcher"`` only, evaluation unchanged.
-        **config: :class:`~imatcher_core.IMatcherConfig` overrides (``k=12``, ``feature_dim=...``);
-            used by ``"imatcher"`` only. ``input_dim`` is the head's ``emb_dims``.
+        **overrides: :class:`~imatcher_core.IMatcherConfig` fields changing the preset's or ``config``'s
+            (``k=12``, ``feature_dim=...``); used by ``"imatcher"`` only. ``input_dim`` is the head's ``emb_dims``.
 
     Returns:
         ``net`` (patched).
@@ -256,8 +264,8 @@ def patch(
         TypeError: unsupported model, or unknown option. ValueError: unknown matcher/preset/estimator,
         ``binarize`` contradicting ``estimator``, or the model is patched by another adapter.
     """
-    return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, estimator=estimator, dustbin=dustbin,
-                         **config)
+    return ADAPTER.patch(net, matcher, preset=preset, config=config, binarize=binarize, estimator=estimator,
+                         dustbin=dustbin, **overrides)
 
 
 unpatch, is_patched, patched = ADAPTER.unpatch, ADAPTER.is_patched, ADAPTER.patched

@@ -48,7 +48,7 @@ from torch import Tensor, nn
 from imatcher_core._checks import check_rigid_transform
 from imatcher_core.matcher import MASKED_LOG_SCORE, IMatcher, IMatcherConfig
 from imatcher_core.plugin import Adapter, PatchPlan, Target, matcher_config, place_like, unwrap_parallel
-from imatcher_core.plugin.kit import check_config_overrides
+from imatcher_core.plugin.kit import check_config_overrides, check_preset_or_config
 
 from .dense import (
     DEFAULT_MAX_CHUNK_ELEMENTS,
@@ -62,6 +62,8 @@ __all__ = ["ADAPTER", "MATCHERS", "TAG", "detect", "is_patched", "patch", "patch
 
 TAG = "geotransformer"
 MATCHERS = ("imatcher", "sinkhorn")
+#: The iMatcher presets ``patch(preset=...)`` takes (the paper's rows of this setting).
+_PRESETS = ("3dmatch", "kitti")
 _REQUIRED = ("backbone", "optimal_transport", "fine_matching")
 
 
@@ -344,7 +346,8 @@ def patch(
             upstream GeoTransformer snapshot) was loaded; by default that evaluation raises
             (:mod:`imatcher_core.plugin.provenance`), since its scores would be random.
         preset: ``"3dmatch"`` or ``"kitti"``: the paper's iMatcher settings of that row (d = 256,
-            k = 12 / 32) as the base config (the runner's ``imatcher train/compare`` passes it).
+            k = 12 / 32) as the base config (the runner's ``imatcher train/compare`` passes it); ``preset`` or
+            ``config``, not both (the kit's rule, :func:`~imatcher_core.plugin.check_preset_or_config`).
         confidence_threshold: (ours, iMatcher only) the fine matching's ``confidence_threshold`` on the
             iMatcher's scores, in [0, 1); ``None`` (default): the model's own (upstream's 0.05, set for its
             Sinkhorn's scores, under which the iMatcher keeps far fewer correspondences:
@@ -361,6 +364,7 @@ def patch(
         ValueError: unknown matcher, a model without the expected children, or a model patched by
         another adapter.
     """
+    check_preset_or_config(preset, config, _PRESETS)
     if preset is not None or config_overrides:
         check_config_overrides(config_overrides)
         if config is None:

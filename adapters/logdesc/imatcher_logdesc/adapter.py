@@ -48,12 +48,12 @@ from imatcher_core.plugin import (
     Adapter,
     AdapterPreset,
     PatchPlan,
-    check_choice,
     check_config_overrides,
     get_patch,
     matcher_config,
     place_like,
 )
+from imatcher_core.plugin.kit import check_preset_or_config
 from imatcher_core.plugin.layer import resolve_estimator
 from imatcher_core.pose import mutual_top1_mask
 from imatcher_core.sinkhorn import log_optimal_transport
@@ -193,11 +193,8 @@ def _options(root: nn.Module, matcher: str, *, k: int | None = None, feature_dim
              config: IMatcherConfig | None = None, dtype: torch.dtype = torch.float64, skip_sinkhorn: bool = True,
              eps: float = 1e-6, estimator: str = "default", preset: str | None = None,
              **overrides: Any) -> dict[str, Any]:  # fmt: skip
-    if preset is not None:
-        check_choice("preset", preset, sorted(PRESETS))
+    check_preset_or_config(preset, config, PRESETS)
     check_config_overrides(overrides, exclude=("input_dim",))
-    if config is not None and preset is not None:
-        raise ValueError("give config or preset, not both")
     return {"k": k, "feature_dim": feature_dim, "config": config, "dtype": dtype, "skip_sinkhorn": skip_sinkhorn,
             "eps": eps, "estimator": resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher]), "preset": preset,
             "overrides": dict(sorted(overrides.items()))}

@@ -53,7 +53,13 @@ from torch import Tensor, nn
 
 from imatcher_core.geometry import invert_transform, make_transform, weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
-from imatcher_core.plugin import AdapterPreset, check_choice, check_config_overrides, supported_root
+from imatcher_core.plugin import (
+    AdapterPreset,
+    check_choice,
+    check_config_overrides,
+    check_preset_or_config,
+    supported_root,
+)
 from imatcher_core.plugin.adapter import Adapter, PatchPlan
 from imatcher_core.plugin.kit import place_like, unsupported_model
 from imatcher_core.plugin.layer import (
@@ -336,15 +342,18 @@ def _patched_forward_original(self: nn.Module, data: dict, num_iter: int = 1) ->
 # Public API
 
 
-def _options(net: nn.Module, matcher: str, *, preset: str = "tudl", binarize: bool | None = None,
-             estimator: str = "default", solver: str = "procrustes", dustbin: str = "unassigned",
-             **config: Any) -> dict[str, Any]:
-    check_choice("preset", preset, sorted(PRESETS))
+def _options(net: nn.Module, matcher: str, *, preset: str | None = None, config: IMatcherConfig | None = None,
+             binarize: bool | None = None, estimator: str = "default", solver: str = "procrustes",
+             dustbin: str = "unassigned", **overrides: Any) -> dict[str, Any]:  # fmt: skip
+    check_preset_or_config(preset, config, PRESETS)
     check_choice("solver", solver, SOLVERS)
-    check_config_overrides(config)
+    check_config_overrides(overrides)
     chosen = resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher], binarize)
     check_choice("dustbin", dustbin, DUSTBINS)
-    return {"preset": preset, "binarize": chosen == "mutual_top1", "solver": solver, "dustbin": dustbin, **config}
+    base: dict[str, Any] = {"preset": next(iter(PRESETS))} if config is None and preset is None else {"preset": preset}
+    if config is not None:
+        base["config"] = config
+    return {**base, "binarize": chosen == "mutual_top1", "solver": solver, "dustbin": dustbin, **overrides}
 
 
 def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
@@ -352,8 +361,10 @@ def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) 
     flavor, matcher = detect(net), options["matcher"]
     cfg = None
     if matcher == "imatcher":
-        config = {k: v for k, v in options.items() if k not in ("matcher", "preset", "binarize", "solver", "dustbin")}
-        cfg = PRESETS[options["preset"]].matcher.replace(**{"input_dim": _feature_width(net.feat_extractor), **config})
+        config = {k: v for k, v in options.items()
+                  if k not in ("matcher", "preset", "config", "binarize", "solver", "dustbin")}  # fmt: skip
+        base = options.get("config") or PRESETS[options["preset"]].matcher
+        cfg = base.replace(**{"input_dim": _feature_width(net.feat_extractor), **config})
     layer = MatchingLayer(matcher, cfg, binarize=options["binarize"], dustbin=options["dustbin"])
     layer = place_like(layer, next(net.parameters(), None), net.training)
     methods: dict[str, Callable[..., Any]]
@@ -390,12 +401,13 @@ def patch(
     net: nn.Module,
     matcher: str = "imatcher",
     *,
-    preset: str = "tudl",
+    preset: str | None = None,
+    config: IMatcherConfig | None = None,
     binarize: bool | None = None,
     estimator: str = "default",
     solver: str = "procrustes",
     dustbin: str = "unassigned",
-    **config: Any,
+    **overrides: Any,
 ) -> nn.Module:
     """Replace the Sinkhorn step of an RPMNet model, in place and reversibly.
 
@@ -408,7 +420,9 @@ def patch(
         net: a learning3d or yewzijian/RPMNet model (or a ``DataParallel`` /
             ``DistributedDataParallel`` holding one).
         matcher: ``"imatcher"`` or ``"sinkhorn"`` (RPMNet's own).
-        preset: a key of :data:`PRESETS` (the iMatcher's ``feature_dim`` and ``k``).
+        preset: a key of :data:`PRESETS` (the iMatcher's ``feature_dim`` and ``k``; default ``"tudl"``).
+        config: a full :class:`~imatcher_core.IMatcherConfig` instead of a preset (not both: the kit's rule,
+            :func:`~imatcher_core.plugin.check_preset_or_config`).
         binarize: older spelling of ``estimator``: True ``"mutual_top1"``, False ``"native"``.
         estimator: the evaluation pose: ``"default"`` (``"mutual_top1"`` for the iMatcher,
             ``"native"`` for Sinkhorn), ``"mutual_top1"`` (mutual top-1 pairs + weighted
@@ -418,8 +432,9 @@ def patch(
         dustbin: the dustbin of the iMatcher's gap loss in training (:data:`~imatcher_core.plugin.layer.DUSTBINS`):
             ``"unassigned"`` (default, ``log(1 - sum S)``), or ours ``"learned"`` (a learned scalar
             ``imatcher.bin_score``) or ``"none"``; ``"imatcher"`` only, evaluation unchanged.
-        **config: :class:`~imatcher_core.IMatcherConfig` overrides (``k=...``, ``feature_dim=...``,
-            ``input_dim=...`` when the PPF width cannot be read); used by ``"imatcher"`` only.
+        **overrides: :class:`~imatcher_core.IMatcherConfig` fields changing the preset's or ``config``'s
+            (``k=...``, ``feature_dim=...``, ``input_dim=...`` when the PPF width cannot be read); used by
+            ``"imatcher"`` only.
 
     Returns:
         ``net`` (patched).
@@ -428,8 +443,8 @@ def patch(
         TypeError: unsupported model, or unknown option. ValueError: unknown matcher/preset/solver/
         estimator, ``binarize`` contradicting ``estimator``, or the model is patched by another adapter.
     """
-    return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, estimator=estimator, solver=solver,
-                         dustbin=dustbin, **config)
+    return ADAPTER.patch(net, matcher, preset=preset, config=config, binarize=binarize, estimator=estimator,
+                         solver=solver, dustbin=dustbin, **overrides)
 
 
 unpatch, is_patched, patched = ADAPTER.unpatch, ADAPTER.is_patched, ADAPTER.patched
