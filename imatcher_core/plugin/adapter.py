@@ -71,6 +71,11 @@ class Adapter:
         matcher_options: its options named like :class:`~imatcher_core.matcher.IMatcherConfig` fields
             (``k``, ``feature_dim``, ...) configure the iMatcher it builds, so ``imatcher run`` checks their
             values before the script runs (an iMatcher is built from them on the meta device).
+        records: ``records(root, record) -> list[MatchRecord]``, for a patch whose matching step is not a
+            :class:`MatchingLayer` call (the baseline's own transport): the last forward's records, built from
+            the patch record's state (:meth:`MatchRecord.of_scores`). Without it the patch's ``"layer"`` has
+            them. Either way :meth:`last_matches`, :meth:`last_match`, :meth:`inlier_ratio` and
+            :meth:`set_ground_truth` (without a layer: into ``record.state["gt"]``) are this class's.
     """
 
     tag: str
@@ -82,6 +87,7 @@ class Adapter:
     main_record: int = -1
     construction_targets: tuple[str, ...] = ()
     matcher_options: bool = False
+    records: Callable[[nn.Module, PatchRecord], list[MatchRecord]] | None = None
 
     @property
     def name(self) -> str:
@@ -218,7 +224,13 @@ class Adapter:
             if suspended is not None:
                 resume_patch(root, suspended)
 
-    # For adapters whose patch carries a MatchingLayer (``state["layer"]``, PatchPlan's state).
+    # The match records: a MatchingLayer's (``state["layer"]``, PatchPlan's state), or the ``records`` hook's.
+
+    def _patch_record(self, model: nn.Module) -> PatchRecord:
+        record = self.record(model)
+        if record is None or ("layer" not in record.state and self.records is None):
+            raise ValueError(f"the model is not patched by {self.name} (call {self.name}.patch(net) first)")
+        return record
 
     def layer(self, model: nn.Module) -> MatchingLayer:
         """The :class:`MatchingLayer` this adapter put on ``model``.
@@ -237,7 +249,10 @@ class Adapter:
         Raises:
             ValueError: not patched by this adapter, or no forward pass yet.
         """
-        return list(layer_records(self.layer(model)))
+        record = self._patch_record(model)
+        if "layer" in record.state:
+            return list(layer_records(record.state["layer"]))
+        return list(self.records(unwrap_parallel(model), record))  # type: ignore[misc]
 
     def set_ground_truth(self, model: nn.Module, gt_transform: Tensor | None) -> None:
         """Give the matching layer the (detached) GT ``(B, 4, 4)`` of the next forward passes, or None.
@@ -246,9 +261,13 @@ class Adapter:
             ValueError: ``gt_transform`` is not a float ``(B, 4, 4)`` rigid transform (zeros, a scaled
                 or random matrix, a reflection, a bad last row, an integer tensor, NaN).
         """
+        record = self._patch_record(model)
         if gt_transform is not None:
-            gt_transform = check_rigid_transform(gt_transform, "gt_transform")
-        self.layer(model).gt_transform = None if gt_transform is None else gt_transform.detach()
+            gt_transform = check_rigid_transform(gt_transform, "gt_transform").detach()
+        if "layer" in record.state:
+            record.state["layer"].gt_transform = gt_transform
+        else:
+            record.state["gt"] = gt_transform
 
     def last_match(self, model: nn.Module) -> MatchRecord:
         """The main matching record of the last forward pass (see :attr:`main_record`).

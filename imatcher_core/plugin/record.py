@@ -39,6 +39,7 @@ from torch import Tensor
 
 from .._checks import check
 from ..assignment import (
+    MASKED_LOG_SCORE,
     learned_bin_log_scores,
     log_balanced_assignment,
     log_dual_softmax_assignment,
@@ -117,6 +118,26 @@ class MatchRecord:
     bin_score: Tensor | None = field(default=None, repr=False)
     selection: str = "S"
     gt_matches: str = "nearest"
+
+    @classmethod
+    def of_scores(cls, matcher: str, log_scores: Tensor, src_xyz: Tensor, tgt_xyz: Tensor) -> MatchRecord:
+        """The record of a step whose scores the host model computed itself (every point valid, the input frame).
+
+        For an adapter whose matching step is not a :class:`~.layer.MatchingLayer` call (the baseline's own
+        transport with its own dustbin): its ``records`` (:class:`~.adapter.Adapter`) build one per step.
+
+        Args:
+            matcher: the matcher that produced them.
+            log_scores: :math:`(B, M, N)` log S, without a dustbin (clamped below at the masked score).
+            src_xyz: :math:`(B, M, 3)`.
+            tgt_xyz: :math:`(B, N, 3)`.
+        """
+        b, m, n = src_xyz.shape[0], src_xyz.shape[1], tgt_xyz.shape[1]
+        ones_src = torch.ones(b, m, dtype=torch.bool, device=src_xyz.device)
+        ones_tgt = torch.ones(b, n, dtype=torch.bool, device=src_xyz.device)
+        eye = torch.eye(4, dtype=src_xyz.dtype, device=src_xyz.device).expand(b, 4, 4)
+        return cls(matcher=matcher, log_scores=log_scores.clamp_min(MASKED_LOG_SCORE), src_xyz=src_xyz,
+                   tgt_xyz=tgt_xyz, src_mask=ones_src, tgt_mask=ones_tgt, src_to_input=eye)  # fmt: skip
 
     @property
     def scores(self) -> Tensor:

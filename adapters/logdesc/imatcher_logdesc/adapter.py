@@ -47,7 +47,9 @@ from imatcher_core.matcher import IMatcher, IMatcherConfig
 from imatcher_core.plugin import (
     Adapter,
     AdapterPreset,
+    MatchRecord,
     PatchPlan,
+    PatchRecord,
     check_config_overrides,
     get_patch,
     matcher_config,
@@ -217,8 +219,23 @@ def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None)
 #: The class ``imatcher run`` patches as it is built (the checkout's ``models/LoGDesc_reg.py``).
 CONSTRUCTION_TARGETS = ("models.LoGDesc_reg:LoGDesc_reg",)
 
+
+
+def _records(root: nn.Module, record: PatchRecord) -> list[MatchRecord]:
+    """The last forward's one matching step: the keypoints (input frame) and log S without the dustbin row/column.
+
+    LoGDesc's scores come from its own transport (the Sinkhorn arm's learned bin), so the kit's record is built
+    from them (:meth:`~imatcher_core.plugin.MatchRecord.of_scores`) rather than by a ``MatchingLayer``.
+    """
+    output = record.state.get("output")
+    if output is None:
+        raise ValueError("no forward pass since the model was patched: run the model first")
+    return [MatchRecord.of_scores(record.options["matcher"], output["scores"][:, :-1, :-1],
+                                  output["keypoints0"][..., :3], output["keypoints1"][..., :3])]  # fmt: skip
+
+
 ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build,
-                  construction_targets=CONSTRUCTION_TARGETS, matcher_options=True)
+                  construction_targets=CONSTRUCTION_TARGETS, matcher_options=True, records=_records)
 
 
 def patch(

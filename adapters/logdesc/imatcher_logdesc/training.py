@@ -30,11 +30,10 @@ import torch
 from torch import Tensor, nn
 
 from imatcher_core._checks import check_rigid_transform
-from imatcher_core.assignment import MASKED_LOG_SCORE
 from imatcher_core.correspondences import ground_truth_matches
 from imatcher_core.losses import gap_loss as _gap_loss
-from imatcher_core.plugin import MatchRecord, check_build_options, record_inlier_ratio
-from imatcher_core.plugin.patching import get_patch, unwrap_parallel
+from imatcher_core.plugin import check_build_options
+from imatcher_core.plugin.patching import unwrap_parallel
 from imatcher_core.plugin.trainer import moved_source_l1_pose_loss
 
 from . import upstream
@@ -95,15 +94,9 @@ def _state(net: nn.Module) -> dict[str, Any]:
     return record.state
 
 
-def set_ground_truth(net: nn.Module, gt_transform: Tensor | None) -> None:
-    """The (detached) GT ``(B, 4, 4)`` source -> target that :func:`estimate` passes as ``T_gt`` (None: none).
-
-    Raises:
-        ValueError: not patched by this adapter, or ``gt_transform`` not a float rigid ``(B, 4, 4)``.
-    """
-    if gt_transform is not None:
-        gt_transform = check_rigid_transform(gt_transform, "gt_transform")
-    _state(net)["gt"] = None if gt_transform is None else gt_transform.detach()
+#: The GT ``(B, 4, 4)`` source -> target that :func:`estimate` passes as ``T_gt`` in training (None: none); the kit's
+#: (:meth:`~imatcher_core.plugin.Adapter.set_ground_truth`: checked, detached, kept in the patch record).
+set_ground_truth = ADAPTER.set_ground_truth
 
 
 def _last_output(net: nn.Module) -> dict[str, Any]:
@@ -139,27 +132,9 @@ def estimate(net: nn.Module, src: Tensor, tgt: Tensor, *, src_normals: Tensor | 
     return estimate_transform(output)[0]
 
 
-def last_matches(net: nn.Module) -> list[MatchRecord]:
-    """The one matching step of the last forward, as a list (the protocol's shape)."""
-    return [last_match(net)]
-
-
-def last_match(net: nn.Module) -> MatchRecord:
-    """The last forward's matching step: keypoints (input frame) and log S without the dustbin.
-
-    Raises:
-        ValueError: not patched by this adapter, or no forward pass yet.
-    """
-    output = _last_output(net)
-    kpts0, kpts1 = output["keypoints0"][..., :3], output["keypoints1"][..., :3]
-    b, n, m = kpts0.shape[0], kpts0.shape[1], kpts1.shape[1]
-    log_scores = output["scores"][:, :-1, :-1].clamp_min(MASKED_LOG_SCORE)
-    ones = torch.ones(b, n, dtype=torch.bool, device=kpts0.device), torch.ones(b, m, dtype=torch.bool,
-                                                                                device=kpts0.device)
-    eye = torch.eye(4, dtype=kpts0.dtype, device=kpts0.device).expand(b, 4, 4)
-    matcher = get_patch(unwrap_parallel(net)).options["matcher"]  # type: ignore[union-attr]
-    return MatchRecord(matcher=matcher, log_scores=log_scores, src_xyz=kpts0, tgt_xyz=kpts1, src_mask=ones[0],
-                       tgt_mask=ones[1], src_to_input=eye)  # fmt: skip
+#: The last forward's one matching step (keypoints, log S without the dustbin), as the kit builds it from the
+#: patch's ``records`` hook (:mod:`.adapter`); ``last_matches`` is it as a list.
+last_match, last_matches = ADAPTER.last_match, ADAPTER.last_matches
 
 
 def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
@@ -192,10 +167,8 @@ training_loss = gap_loss
 pose_loss = moved_source_l1_pose_loss
 
 
-def inlier_ratio(net: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:
-    """:math:`(B,)` share of :func:`last_match`'s mutual top-1 pairs within ``threshold`` under the GT."""
-    gt_transform = check_rigid_transform(gt_transform, "gt_transform")
-    return record_inlier_ratio(last_match(net), gt_transform, threshold)
+#: :math:`(B,)` share of :func:`last_match`'s mutual top-1 pairs within ``threshold`` under the GT (the kit's).
+inlier_ratio = ADAPTER.inlier_ratio
 
 
 def rmse_points(net: nn.Module) -> Tensor:
