@@ -13,11 +13,13 @@ from types import ModuleType
 import torch
 
 from .kit import to_device  # re-exported: the tests' name for it
+from .upstream import Checkout, CheckoutNotFoundError, find_checkout
 
 __all__ = [
     "TEST_DEVICE_ENV",
     "assert_close_at_scale",
     "assert_grads_close",
+    "checkout_or_skip",
     "cpu_grads",
     "device_under_test",
     "hide_cuda",
@@ -72,6 +74,20 @@ def load_module(path: str | Path, name: str) -> ModuleType:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def checkout_or_skip(spec: Checkout) -> Path:
+    """The user's checkout of a baseline (:func:`~.upstream.find_checkout`), or skip the calling test without one.
+
+    A named folder that is no checkout still fails (:class:`~.upstream.NotACheckoutError`): a wrong setting
+    should not pass silently as a skip.
+    """
+    try:
+        return find_checkout(spec)
+    except CheckoutNotFoundError as err:
+        import pytest
+
+        pytest.skip(str(err))
 
 
 def device_under_test() -> tuple[torch.device, str | None]:

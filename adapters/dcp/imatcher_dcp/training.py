@@ -15,6 +15,7 @@ from imatcher_core.geometry import make_transform
 from imatcher_core.plugin import check_build_options
 from imatcher_core.plugin.trainer import rotation_mse_pose_loss
 
+from . import upstream
 from .adapter import ADAPTER, PRESETS, detect
 
 __all__ = ["SAME_SIZE_CLOUDS", "WARM_IMPORTS", "build_model", "estimate", "gap_loss", "inlier_ratio", "last_match",
@@ -101,7 +102,8 @@ def build_model(preset: str = "tudl", **overrides: Any) -> nn.Module:
         A ``learning3d.models.DCP`` in training mode.
     """
     check_build_options(preset, PRESETS, overrides, _BUILD_OPTIONS)
-    from learning3d.models import DCP, DGCNN
+    models = upstream.learning3d_models()
+    DCP, DGCNN = models.DCP, models.DGCNN
 
     emb_dims = int(overrides.get("emb_dims", PRESETS[preset].emb_dims))
     feature_model = overrides.get("feature_model") or DGCNN(emb_dims=emb_dims)

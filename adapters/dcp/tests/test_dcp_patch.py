@@ -7,19 +7,19 @@ import contextlib
 import copy
 import dataclasses
 import importlib
-import os
 import sys
-from pathlib import Path
 
 import imatcher_dcp
 import pytest
 import torch
+from imatcher_dcp.upstream import DIFFUSIONREG_CHECKOUT, WANGYUEFT_CHECKOUT
 from learning3d.models import DCP, DGCNN
 from torch import nn
 
 from imatcher_core.geometry import apply_transform, random_transform
 from imatcher_core.plugin import MatcherWeightsNotLoadedError, allow_untrained
 from imatcher_core.plugin.patching import adapter_state_dict
+from imatcher_core.plugin.testing import checkout_or_skip
 
 TOL = 1e-6
 M = 64
@@ -258,11 +258,8 @@ def test_gap_loss_training_lowers_loss_and_raises_inlier_ratio(matcher):
 # The original repositories (run when an environment variable names a checkout)
 
 
-def _import_from(env: str, module: str, subdir: str = ""):
-    root = os.environ.get(env)
-    if not root:
-        pytest.skip(f"set {env} to a checkout to run this test")
-    path = str(Path(root) / subdir)
+def _import_from(spec, module: str, subdir: str = ""):
+    path = str(checkout_or_skip(spec) / subdir)
     if path not in sys.path:
         sys.path.insert(0, path)
     return importlib.import_module(module)
@@ -276,7 +273,7 @@ def _dcp_args(**kw) -> argparse.Namespace:
 
 @pytest.mark.upstream
 def test_wangyueft_dcp():
-    model = _import_from("IMATCHER_DCP_SRC", "model")
+    model = _import_from(WANGYUEFT_CHECKOUT, "model")
     torch.manual_seed(0)
     net = model.DCP(_dcp_args()).eval()  # PointNet embedding: its DGCNN hard-codes cuda
     assert imatcher_dcp.detect(net) == "wangyueft"
@@ -297,7 +294,7 @@ def test_wangyueft_dcp():
 
 @pytest.mark.upstream
 def test_diffusionreg_dcp():
-    dcp = _import_from("IMATCHER_DIFFUSIONREG_SRC", "modules.DCP.dcp")
+    dcp = _import_from(DIFFUSIONREG_CHECKOUT, "modules.DCP.dcp")
     torch.manual_seed(0)
     net = dcp.DCP(_dcp_args()).eval()
     assert imatcher_dcp.detect(net) == "diffusionreg"

@@ -18,6 +18,7 @@ from imatcher_core.plugin.layer import MatchRecord, iteration_weights, record_ga
 from imatcher_core.plugin.patching import unwrap_parallel
 from imatcher_core.plugin.trainer import moved_source_l1_pose_loss
 
+from . import upstream
 from .adapter import ADAPTER, PRESETS, detect
 
 __all__ = ["NEEDS_NORMALS", "WARM_IMPORTS", "build_model", "estimate", "gap_loss", "inlier_ratio", "last_match",
@@ -145,7 +146,8 @@ def build_model(preset: str = "tudl", **overrides: Any) -> nn.Module:
         A ``learning3d.models.RPMNet`` in training mode.
     """
     check_build_options(preset, PRESETS, overrides, _BUILD_OPTIONS)
-    from learning3d.models import PPFNet, RPMNet
+    models = upstream.learning3d_models()
+    PPFNet, RPMNet = models.PPFNet, models.RPMNet
 
     feature_model = overrides.get("feature_model") or PPFNet(
         features=list(overrides.get("features", ["ppf", "dxyz", "xyz"])),

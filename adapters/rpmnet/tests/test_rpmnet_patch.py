@@ -5,9 +5,7 @@ from __future__ import annotations
 import argparse
 import copy
 import importlib
-import os
 import sys
-from pathlib import Path
 
 import imatcher_rpmnet
 import learning3d.models.rpmnet as l3d_rpmnet
@@ -18,6 +16,7 @@ from torch import nn
 
 from imatcher_core.geometry import apply_transform, random_transform
 from imatcher_core.plugin.patching import adapter_state_dict, allow_untrained
+from imatcher_core.plugin.testing import checkout_or_skip
 
 TOL = 1e-6
 M = 48
@@ -284,10 +283,7 @@ def test_gap_loss_training_lowers_loss_and_raises_inlier_ratio(matcher):
 
 @pytest.mark.upstream
 def test_original_rpmnet():
-    root = os.environ.get("IMATCHER_RPMNET_SRC")
-    if not root:
-        pytest.skip("set IMATCHER_RPMNET_SRC to a yewzijian/RPMNet checkout to run this test")
-    path = str(Path(root) / "src")
+    path = str(checkout_or_skip(imatcher_rpmnet.upstream.CHECKOUT) / "src")
     if path not in sys.path:
         sys.path.insert(0, path)
     rpmnet = importlib.import_module("models.rpmnet")
