@@ -2,7 +2,7 @@
 
 The recipe of the paper's "Training parameters" table: MDGAT's gap loss on the matcher's scores
 (optionally plus the baseline's own pose loss, :func:`pose_loss`), Adam at 1e-4 with an exponential
-learning-rate decay (every ``lr_decay_every`` epochs, GeoTransformer style), the epochs and batch size
+learning-rate decay (every ``lr_decay_every`` epochs, as the scene-level recipes), the epochs and batch size
 of the adapter's preset (:mod:`.config`).
 
 :func:`train` runs the steps :func:`_set_up`, :func:`_start` (:func:`_resume` or :func:`_start_fresh`),
