@@ -264,3 +264,20 @@ def test_a_pose_loss_weight_needs_a_pose_loss(no_entry_points, clean_registratio
     T = torch.eye(4)[None]
     with pytest.raises(ValueError, match="adapter 'nopose' has no pose loss"):
         pose_loss("nopose", T, T, torch.zeros(1, 3, 3))
+
+
+def test_every_adapter_attribute_the_runner_reads_is_in_the_protocol():
+    """Each ``getattr(adapter, "NAME", ...)`` / ``hasattr(adapter, "NAME")`` / ``hook(adapter, "NAME")`` of the runner
+    names a required attribute or an optional hook of imatcher_core.plugin.trainer (so the protocol is complete)."""
+    from imatcher_core.plugin import trainer
+
+    known = set(trainer.REQUIRED) | set(trainer.OPTIONAL) | set(trainer.LEGACY_NAMES.values()) | {"__name__"}
+    read = set()
+    for path in (Path(__file__).resolve().parents[1] / "imatcher_core" / "experiments").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
+                    and node.func.id in ("getattr", "hasattr", "hook") and len(node.args) >= 2
+                    and isinstance(node.args[0], ast.Name) and "adapter" in node.args[0].id
+                    and isinstance(node.args[1], ast.Constant)):  # fmt: skip
+                read.add(node.args[1].value)
+    assert read and read <= known, sorted(read - known)
