@@ -75,6 +75,8 @@ def test_the_toy_patch_records_through_the_kit_and_comes_off(toy):
     loss.backward()
     assert loss.ndim == 0 and torch.isfinite(loss)
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.imatcher.parameters())
+    with pytest.raises(ValueError, match="give preset= or config=, not both"):  # the kit's one rule
+        toy.patch(net, "imatcher", preset="toy", config=toy.PRESETS["toy"].matcher)
     toy.unpatch(net.eval())
     assert not toy.is_patched(net) and not hasattr(net, "imatcher")
     torch.testing.assert_close(net(src, tgt), before, rtol=0, atol=0)

@@ -12,7 +12,16 @@ from typing import Any
 
 from torch import Tensor, nn
 
-from imatcher_core.plugin import Adapter, MatchingLayer, PatchPlan, check_choice, check_config_overrides, place_like
+from imatcher_core.matcher import IMatcherConfig
+from imatcher_core.plugin import (
+    Adapter,
+    MatchingLayer,
+    PatchPlan,
+    check_choice,
+    check_config_overrides,
+    check_preset_or_config,
+    place_like,
+)
 from imatcher_core.plugin.kit import supported_root
 from imatcher_core.plugin.layer import DUSTBINS, resolve_estimator
 
@@ -46,20 +55,23 @@ def _forward(self: nn.Module, src: Tensor, tgt: Tensor) -> Tensor:
     return super(type(self), self).forward(src, tgt)
 
 
-def _options(net: nn.Module | None, matcher: str, *, preset: str = "toy", estimator: str = "default",
-             dustbin: str = "unassigned", **config: Any) -> dict[str, Any]:  # fmt: skip
-    check_choice("preset", preset, sorted(PRESETS))
-    check_config_overrides(config, exclude=("input_dim",))
+def _options(net: nn.Module | None, matcher: str, *, preset: str | None = None, config: IMatcherConfig | None = None,
+             estimator: str = "default", dustbin: str = "unassigned", **overrides: Any) -> dict[str, Any]:  # fmt: skip
+    check_preset_or_config(preset, config, PRESETS)  # the kit's rule: preset= or config=, not both
+    check_config_overrides(overrides, exclude=("input_dim",))
     check_choice("dustbin", dustbin, DUSTBINS)
     chosen = resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher])
-    return {"preset": preset, "binarize": chosen == "mutual_top1", "dustbin": dustbin, **config}
+    base = {"config": config} if config is not None else {"preset": preset or next(iter(PRESETS))}
+    return {**base, "binarize": chosen == "mutual_top1", "dustbin": dustbin, **overrides}
 
 
 def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
     cfg = None
     if options["matcher"] == "imatcher":
-        overrides = {k: v for k, v in options.items() if k not in ("matcher", "preset", "binarize", "dustbin")}
-        cfg = PRESETS[options["preset"]].matcher.replace(input_dim=net.width, **overrides)
+        skip = ("matcher", "preset", "config", "binarize", "dustbin")
+        overrides = {k: v for k, v in options.items() if k not in skip}
+        base = options.get("config") or PRESETS[options["preset"]].matcher
+        cfg = base.replace(input_dim=net.width, **overrides)
     layer = MatchingLayer(options["matcher"], cfg, binarize=options["binarize"], dustbin=options["dustbin"])
     layer = place_like(layer, next(net.parameters()), net.training)
     methods = {"forward": _forward, "match": _match, "solve": _solve}
