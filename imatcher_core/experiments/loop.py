@@ -31,7 +31,6 @@ import contextlib
 import enum
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -42,7 +41,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
 from ..plugin.layer import matching_layers
-from ..plugin.trainer import hook, training_loss_of
+from ..plugin.trainer import pose_loss_of, training_loss_of
 from . import rundir
 from .build import build_patched_model, complete_from_data, load_init_checkpoint, seed_everything
 from .checkpoint import ADVICE as CHECKPOINT_ADVICE
@@ -95,26 +94,9 @@ def _estimate(adapter: ModuleType, net: nn.Module, batch: dict[str, Any], device
     return adapter.estimate(net, src, tgt, **kwargs)
 
 
-def _pose_loss_of(adapter: str | ModuleType) -> Callable[[Tensor, Tensor, Tensor], Tensor]:
-    """The adapter's ``pose_loss`` hook (:mod:`imatcher_core.plugin.trainer`).
-
-    Raises:
-        ValueError: the adapter has none.
-    """
-    loss = hook(load_adapter(adapter), "pose_loss")
-    if loss is None:
-        raise ValueError(f"pose_loss_weight > 0 (--pose-loss-weight): adapter {adapter!r} has no pose loss "
-                         "(it declares no pose_loss)")  # fmt: skip
-    return loss
-
-
 def pose_loss(adapter: str | ModuleType, T_est: Tensor, T_gt: Tensor, src: Tensor) -> Tensor:
-    """The baseline's own pose loss: the adapter's ``pose_loss(T_est (B,4,4), T_gt (B,4,4), src (B,M,3))`` hook.
-
-    Raises:
-        ValueError: the adapter declares no pose loss.
-    """
-    return _pose_loss_of(adapter)(T_est, T_gt, src)
+    """The baseline's own pose loss: the adapter's ``pose_loss`` hook (ValueError without one)."""
+    return pose_loss_of(load_adapter(adapter), str(adapter))(T_est, T_gt, src)
 
 
 class _TrainStep(nn.Module):
@@ -128,7 +110,7 @@ class _TrainStep(nn.Module):
         self._name = adapter_name
         self.threshold, self.margin, self.pose_weight = threshold, margin, pose_weight
         self._loss = training_loss_of(adapter)
-        self._pose_loss = _pose_loss_of(adapter) if pose_weight > 0 else None
+        self._pose_loss = pose_loss_of(adapter, adapter_name) if pose_weight > 0 else None
 
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
         device = next(self.net.parameters()).device

@@ -46,6 +46,7 @@ __all__ = [
     "hook",
     "missing_trainer_attributes",
     "moved_source_l1_pose_loss",
+    "pose_loss_of",
     "rotation_mse_pose_loss",
     "training_loss_of",
 ]
@@ -183,6 +184,20 @@ def training_loss_of(adapter: Any) -> Callable[..., Tensor]:
     if loss is None:
         check_trainer(adapter)
     return loss  # type: ignore[return-value]
+
+
+def pose_loss_of(adapter: Any, name: str | None = None) -> Callable[[Tensor, Tensor, Tensor], Tensor]:
+    """The adapter's ``pose_loss`` hook (what ``--pose-loss-weight`` adds).
+
+    Raises:
+        ValueError: the adapter declares none.
+    """
+    loss = hook(adapter, "pose_loss")
+    if loss is None:
+        label = name or getattr(adapter, "__name__", type(adapter).__name__)
+        raise ValueError(f"pose_loss_weight > 0 (--pose-loss-weight): adapter {label!r} has no pose loss "
+                         "(it declares no pose_loss)")  # fmt: skip
+    return loss
 
 
 def rotation_mse_pose_loss(T_est: Tensor, T_gt: Tensor, src: Tensor) -> Tensor:
