@@ -10,6 +10,9 @@
 * :mod:`.kit`: presets, option checks, matcher configs and the unsupported-model error.
 * :mod:`.testing`: loading a baseline's stand-in in isolation (adapter tests).
 * :mod:`.compiled`: :func:`compile_matchers`, ``torch.compile`` for the matchers of a patched model.
+* :mod:`.trainer`: the trainer protocol (required attributes, optional hooks with their defaults, the check).
+* :mod:`.bundled`: the adapters shipped in ``adapters/``, by name.
+* :mod:`.upstream`: finding the user's checkout of a baseline (a path, ``IMATCHER_<NAME>_SRC``, the package).
 """
 
 from .adapter import Adapter, PatchPlan, Target
@@ -20,6 +23,7 @@ from .kit import (
     check_build_options,
     check_choice,
     check_config_overrides,
+    check_preset_or_config,
     matcher_config,
     place_like,
     supported_root,
@@ -74,6 +78,7 @@ __all__ = [
     "check_build_options",
     "check_choice",
     "check_config_overrides",
+    "check_preset_or_config",
     "compile_matchers",
     "get_patch",
     "is_patched",

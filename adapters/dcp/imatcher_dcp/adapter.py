@@ -40,16 +40,16 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from imatcher_core._checks import check_rigid_transform
-from imatcher_core.geometry import make_transform, weighted_procrustes
+from imatcher_core.geometry import weighted_procrustes
 from imatcher_core.matcher import IMatcherConfig
-from imatcher_core.plugin import AdapterPreset, check_build_options, check_choice, place_like
+from imatcher_core.plugin import AdapterPreset, check_choice, check_preset_or_config, place_like
 from imatcher_core.plugin.adapter import Adapter, PatchPlan
-from imatcher_core.plugin.kit import check_config_overrides, supported_root, training_api, unsupported_model
-from imatcher_core.plugin.layer import DUSTBINS, MATCHERS, MatchingLayer, record_gap_loss, resolve_estimator
+from imatcher_core.plugin.kit import check_config_overrides, supported_root, unsupported_model
+from imatcher_core.plugin.layer import DUSTBINS, MATCHERS, MatchingLayer, resolve_estimator
 from imatcher_core.plugin.patching import original_class
 
-__all__ = ["ADAPTER", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "PRESETS", "SIZES", *training_api()]
+__all__ = ["ADAPTER", "CONSTRUCTION_TARGETS", "DEFAULT_ESTIMATORS", "ESTIMATOR_LABELS", "FLAVORS", "PRESETS", "SIZES",
+           "detect", "is_patched", "patch", "patched", "unpatch"]
 
 TAG = "dcp"
 
@@ -187,13 +187,17 @@ def _patched_root_forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
 # Public API
 
 
-def _options(net: nn.Module, matcher: str, *, preset: str = "tudl", binarize: bool | None = None,
-             estimator: str = "default", dustbin: str = "unassigned", **config: Any) -> dict[str, Any]:
-    check_choice("preset", preset, sorted(PRESETS))
-    check_config_overrides(config, exclude=("input_dim",))
+def _options(net: nn.Module, matcher: str, *, preset: str | None = None, config: IMatcherConfig | None = None,
+             binarize: bool | None = None, estimator: str = "default", dustbin: str = "unassigned",
+             **overrides: Any) -> dict[str, Any]:  # fmt: skip
+    check_preset_or_config(preset, config, PRESETS)
+    check_config_overrides(overrides, exclude=("input_dim",))
     chosen = resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher], binarize)
     check_choice("dustbin", dustbin, DUSTBINS)
-    return {"preset": preset, "binarize": chosen == "mutual_top1", "dustbin": dustbin, **config}
+    base: dict[str, Any] = {"preset": next(iter(PRESETS))} if config is None and preset is None else {"preset": preset}
+    if config is not None:
+        base["config"] = config
+    return {**base, "binarize": chosen == "mutual_top1", "dustbin": dustbin, **overrides}
 
 
 def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) -> PatchPlan:
@@ -201,8 +205,10 @@ def _build(net: nn.Module, options: dict[str, Any], imatcher: nn.Module | None) 
     head, matcher = net.head, options["matcher"]
     cfg = None
     if matcher == "imatcher":
-        overrides = {k: v for k, v in options.items() if k not in ("matcher", "preset", "binarize", "dustbin")}
-        cfg = PRESETS[options["preset"]].matcher.replace(input_dim=int(head.emb_dims), **overrides)
+        overrides = {k: v for k, v in options.items() if k not in ("matcher", "preset", "config", "binarize",
+                                                                    "dustbin")}  # fmt: skip
+        base = options.get("config") or PRESETS[options["preset"]].matcher
+        cfg = base.replace(input_dim=int(head.emb_dims), **overrides)
     layer = MatchingLayer(matcher, cfg, binarize=options["binarize"], dustbin=options["dustbin"])
     layer = place_like(layer, head.reflect, net.training)
     targets = [
@@ -221,8 +227,8 @@ ADAPTER = Adapter(tag=TAG, matchers=tuple(MATCHERS), detect=detect, options=_opt
 
 
 def patch(
-    net: nn.Module, matcher: str = "imatcher", *, preset: str = "tudl", binarize: bool | None = None,
-    estimator: str = "default", dustbin: str = "unassigned", **config: Any
+    net: nn.Module, matcher: str = "imatcher", *, preset: str | None = None, config: IMatcherConfig | None = None,
+    binarize: bool | None = None, estimator: str = "default", dustbin: str = "unassigned", **overrides: Any
 ) -> nn.Module:
     """Replace the matching layer of a DCP model, in place and reversibly.
 
@@ -237,7 +243,9 @@ def patch(
         net: a learning3d / WangYueFt / DiffusionReg DCP with ``head='svd'`` (or a
             ``DataParallel`` / ``DistributedDataParallel`` holding one).
         matcher: ``"imatcher"``, ``"sinkhorn"`` or ``"softmax"`` (DCP's own).
-        preset: a key of :data:`PRESETS` (the iMatcher's ``feature_dim`` and ``k``).
+        preset: a key of :data:`PRESETS` (the iMatcher's ``feature_dim`` and ``k``; default ``"tudl"``).
+        config: a full :class:`~imatcher_core.IMatcherConfig` instead of a preset (not both: the kit's rule,
+            :func:`~imatcher_core.plugin.check_preset_or_config`); ``input_dim`` is the head's ``emb_dims``.
         binarize: older spelling of ``estimator``: True ``"mutual_top1"``, False ``"native"``.
         estimator: the evaluation pose: ``"mutual_top1"`` (mutual top-1 pairs + weighted
             Procrustes), ``"native"`` (DCP's soft solve: soft correspondences ``S·tgt / rowsum``)
@@ -246,8 +254,8 @@ def patch(
         dustbin: the dustbin of the iMatcher's gap loss in training (:data:`~imatcher_core.plugin.layer.DUSTBINS`):
             ``"unassigned"`` (default, ``log(1 - sum S)``), or ours ``"learned"`` (a learned scalar
             ``head.imatcher.bin_score``) or ``"none"``; ``"imatcher"`` only, evaluation unchanged.
-        **config: :class:`~imatcher_core.IMatcherConfig` overrides (``k=12``, ``feature_dim=...``);
-            used by ``"imatcher"`` only. ``input_dim`` is the head's ``emb_dims``.
+        **overrides: :class:`~imatcher_core.IMatcherConfig` fields changing the preset's or ``config``'s
+            (``k=12``, ``feature_dim=...``); used by ``"imatcher"`` only. ``input_dim`` is the head's ``emb_dims``.
 
     Returns:
         ``net`` (patched).
@@ -256,108 +264,19 @@ def patch(
         TypeError: unsupported model, or unknown option. ValueError: unknown matcher/preset/estimator,
         ``binarize`` contradicting ``estimator``, or the model is patched by another adapter.
     """
-    return ADAPTER.patch(net, matcher, preset=preset, binarize=binarize, estimator=estimator, dustbin=dustbin,
-                         **config)
+    return ADAPTER.patch(net, matcher, preset=preset, config=config, binarize=binarize, estimator=estimator,
+                         dustbin=dustbin, **overrides)
 
 
 unpatch, is_patched, patched = ADAPTER.unpatch, ADAPTER.is_patched, ADAPTER.patched
-last_match, inlier_ratio = ADAPTER.last_match, ADAPTER.inlier_ratio
-last_matches = ADAPTER.last_matches
-set_ground_truth = ADAPTER.set_ground_truth
+
+#: The trainer protocol's names that live in :mod:`.training` now (``imatcher_dcp.<name>`` still has them all).
+_MOVED = ("build_model", "estimate", "gap_loss", "inlier_ratio", "last_match", "last_matches", "pose_loss",
+          "SAME_SIZE_CLOUDS", "set_ground_truth", "training_loss", "WARM_IMPORTS")
 
 
-def gap_loss(net: nn.Module, gt_transform: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
-    """MDGAT's gap loss of the last forward pass's scores, without re-running the model.
-
-    GT matches by nearest neighbour under ``gt_transform`` within ``threshold``; the scores are
-    given dustbins by :func:`imatcher_core.losses.unassigned_log_scores` for every matcher (the
-    patch's ``dustbin`` option of ours changes that for the iMatcher: ``"learned"``, ``"none"``). With
-    ``cycle=True`` the loss is the mean over both head calls.
-
-    Args:
-        net: the patched model, after a forward pass.
-        gt_transform: :math:`(B, 4, 4)` source -> target.
-        threshold: GT match radius (units of the points).
-        margin: the gap.
-
-    Returns:
-        Scalar loss.
-
-    Raises:
-        ValueError: ``gt_transform`` is not a float ``(B, 4, 4)`` rigid transform.
-    """
-    gt_transform = check_rigid_transform(gt_transform, "gt_transform")
-    records = ADAPTER.last_matches(net)
-    return torch.stack([record_gap_loss(r, gt_transform, threshold, margin) for r in records]).mean()
-
-
-def estimate(
-    net: nn.Module, src: Tensor, tgt: Tensor, *,
-    src_normals: Tensor | None = None,
-    tgt_normals: Tensor | None = None,
-) -> Tensor:
-    """Run the model and return its pose, whichever DCP it is and however it is called.
-
-    Args:
-        net: a supported DCP (patched or not), in the mode the caller wants.
-        src: :math:`(B, M, 3)` source points.
-        tgt: :math:`(B, N, 3)` target points.
-        src_normals: :math:`(B, M, 3)` source normals.
-        tgt_normals: :math:`(B, N, 3)` target normals; both used only by a DiffusionReg
-            DCP with PPF features (zeros when omitted).
-
-    Returns:
-        :math:`(B, 4, 4)` source -> target.
-    """
-    flavor = detect(net)
-    if flavor == "learning3d":
-        if src.shape[1] != tgt.shape[1]:
-            raise ValueError(
-                f"learning3d's DCP needs clouds of equal size (its forward subtracts the two feature maps): "
-                f"src has {src.shape[1]} points, tgt {tgt.shape[1]}; resample one of them"
-            )
-        out = net(tgt, src)  # learning3d: forward(template, source), est_* map source onto template
-        return out["est_T"]
-    if flavor == "wangyueft":
-        rot, trans = net(src.transpose(1, 2).contiguous(), tgt.transpose(1, 2).contiguous())[:2]
-    else:
-        data = {
-            "src_pcd": src,
-            "model_pcd": tgt,
-            "src_pcd_normal": src_normals if src_normals is not None else torch.zeros_like(src),
-            "model_pcd_normal": tgt_normals if tgt_normals is not None else torch.zeros_like(tgt),
-        }
-        rot, trans = net(data)
-    return make_transform(rot, trans.reshape(-1, 3))
-
-
-_BUILD_OPTIONS = ("emb_dims", "pointer", "cycle", "feature_model")
-
-
-def build_model(preset: str = "tudl", **overrides: Any) -> nn.Module:
-    """The learning3d DCP of the paper's TUD-L setup (unpatched).
-
-    ``DCP(feature_model=DGCNN(emb_dims), pointer_="transformer", head="svd", cycle=False)``: DCP-v2
-    (DGCNN + one Transformer block with 4 heads, learning3d's fixed ff 1024) with DCP's original
-    width ``emb_dims=512``. The feature model is always built here, never learning3d's shared
-    default instance.
-
-    Args:
-        preset: a key of :data:`PRESETS` (its ``emb_dims``).
-        **overrides: ``emb_dims`` (int), ``pointer`` ("transformer" or "identity"), ``cycle``
-            (bool), ``feature_model`` (an ``nn.Module`` with ``emb_dims``, replacing the DGCNN).
-
-    Returns:
-        A ``learning3d.models.DCP`` in training mode.
-    """
-    check_build_options(preset, PRESETS, overrides, _BUILD_OPTIONS)
-    from learning3d.models import DCP, DGCNN
-
-    emb_dims = int(overrides.get("emb_dims", PRESETS[preset].emb_dims))
-    feature_model = overrides.get("feature_model") or DGCNN(emb_dims=emb_dims)
-    return DCP(
-        feature_model=feature_model,
-        cycle=bool(overrides.get("cycle", False)),
-        pointer_=overrides.get("pointer", "transformer"),
-        head="svd",
-    )
+def __getattr__(name: str) -> object:
+    if name in _MOVED:
+        raise AttributeError(f"imatcher_dcp.adapter.{name} moved: use imatcher_dcp.{name} "
+                             f"(imatcher_dcp.training.{name})")  # fmt: skip
+    raise AttributeError(f"module 'imatcher_dcp.adapter' has no attribute {name!r}")

@@ -8,9 +8,12 @@
 See ``adapters/geotransformer/README.md`` for how the patch hooks into the real model. The trainer
 protocol (``imatcher train/compare --adapter geotransformer``) trains our GeoTransformer-shaped mini model
 (:mod:`.mini`) with GeoTransformer's loss (:mod:`.training`), or the experiment of the user's own checkout
-(:mod:`.checkout`: ``--upstream-experiment`` / ``--upstream-src``).
+(:mod:`.upstream`: ``--upstream-experiment`` / ``--upstream-src``).
 """
 
+import sys as _sys
+
+from . import upstream
 from .adapter import ADAPTER, MATCHERS, detect, is_patched, patch, patched, unpatch
 from .compat import export_upstream_state_dict, upstream_compat
 from .dense import (
@@ -22,7 +25,6 @@ from .dense import (
     scores_from_feats,
     sinkhorn_dense_matching,
 )
-from .harness import ab_evaluate, registration_summary
 from .loss import fine_gap_loss, nearest_gt_matches, overlap_circle_loss, point_matching_loss
 from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
 from .training import (
@@ -39,7 +41,9 @@ from .training import (
     last_match,
     last_outputs,
     overrides_from_data,
+    pose_loss,
     set_ground_truth,
+    training_loss,
     upstream_overrides,
 )
 
@@ -58,7 +62,6 @@ __all__ = [
     "SIZES",
     "MiniConfig",
     "MiniGeoTransformer",
-    "ab_evaluate",
     "build_data_dict",
     "build_model",
     "describe_model",
@@ -81,11 +84,29 @@ __all__ = [
     "patch_chunk_size",
     "patched",
     "point_matching_loss",
-    "registration_summary",
+    "pose_loss",
     "scores_from_feats",
     "set_ground_truth",
     "sinkhorn_dense_matching",
+    "training_loss",
     "unpatch",
     "upstream_compat",
     "upstream_overrides",
 ]
+
+#: ``imatcher_geotransformer.checkout``: the module's name before it was called :mod:`.upstream`.
+checkout = upstream
+_sys.modules.setdefault(f"{__name__}.checkout", upstream)
+
+#: Removed names -> what replaces them (a one-line error on access).
+_REMOVED = {
+    "ab_evaluate": "compare the arms with the runner: `imatcher compare --adapter geotransformer` (both arms in "
+                   "eval mode, scene-level FMR / IR / RR, imatcher_core.experiments)",
+    "registration_summary": "the runner's scene-level metrics (`imatcher compare --adapter geotransformer`)",
+}
+
+
+def __getattr__(name: str) -> object:
+    if name in _REMOVED:
+        raise AttributeError(f"imatcher_geotransformer.{name} was removed: {_REMOVED[name]}")
+    raise AttributeError(f"module 'imatcher_geotransformer' has no attribute {name!r}")

@@ -47,13 +47,15 @@ from imatcher_core.matcher import IMatcher, IMatcherConfig
 from imatcher_core.plugin import (
     Adapter,
     AdapterPreset,
+    MatchRecord,
     PatchPlan,
-    check_choice,
+    PatchRecord,
     check_config_overrides,
     get_patch,
     matcher_config,
     place_like,
 )
+from imatcher_core.plugin.kit import check_preset_or_config
 from imatcher_core.plugin.layer import resolve_estimator
 from imatcher_core.pose import mutual_top1_mask
 from imatcher_core.sinkhorn import log_optimal_transport
@@ -193,11 +195,8 @@ def _options(root: nn.Module, matcher: str, *, k: int | None = None, feature_dim
              config: IMatcherConfig | None = None, dtype: torch.dtype = torch.float64, skip_sinkhorn: bool = True,
              eps: float = 1e-6, estimator: str = "default", preset: str | None = None,
              **overrides: Any) -> dict[str, Any]:  # fmt: skip
-    if preset is not None:
-        check_choice("preset", preset, sorted(PRESETS))
+    check_preset_or_config(preset, config, PRESETS)
     check_config_overrides(overrides, exclude=("input_dim",))
-    if config is not None and preset is not None:
-        raise ValueError("give config or preset, not both")
     return {"k": k, "feature_dim": feature_dim, "config": config, "dtype": dtype, "skip_sinkhorn": skip_sinkhorn,
             "eps": eps, "estimator": resolve_estimator(estimator, DEFAULT_ESTIMATORS[matcher]), "preset": preset,
             "overrides": dict(sorted(overrides.items()))}
@@ -220,8 +219,23 @@ def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None)
 #: The class ``imatcher run`` patches as it is built (the checkout's ``models/LoGDesc_reg.py``).
 CONSTRUCTION_TARGETS = ("models.LoGDesc_reg:LoGDesc_reg",)
 
+
+
+def _records(root: nn.Module, record: PatchRecord) -> list[MatchRecord]:
+    """The last forward's one matching step: the keypoints (input frame) and log S without the dustbin row/column.
+
+    LoGDesc's scores come from its own transport (the Sinkhorn arm's learned bin), so the kit's record is built
+    from them (:meth:`~imatcher_core.plugin.MatchRecord.of_scores`) rather than by a ``MatchingLayer``.
+    """
+    output = record.state.get("output")
+    if output is None:
+        raise ValueError("no forward pass since the model was patched: run the model first")
+    return [MatchRecord.of_scores(record.options["matcher"], output["scores"][:, :-1, :-1],
+                                  output["keypoints0"][..., :3], output["keypoints1"][..., :3])]  # fmt: skip
+
+
 ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build,
-                  construction_targets=CONSTRUCTION_TARGETS, matcher_options=True)
+                  construction_targets=CONSTRUCTION_TARGETS, matcher_options=True, records=_records)
 
 
 def patch(

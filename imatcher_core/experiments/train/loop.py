@@ -2,7 +2,7 @@
 
 The recipe of the paper's "Training parameters" table: MDGAT's gap loss on the matcher's scores
 (optionally plus the baseline's own pose loss, :func:`pose_loss`), Adam at 1e-4 with an exponential
-learning-rate decay (every ``lr_decay_every`` epochs, GeoTransformer style), the epochs and batch size
+learning-rate decay (every ``lr_decay_every`` epochs, as the scene-level recipes), the epochs and batch size
 of the adapter's preset (:mod:`.config`).
 
 :func:`train` runs the steps :func:`~.setup.set_up`, :func:`_start` (:func:`_resume` or :func:`_start_fresh`),
@@ -38,9 +38,8 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
-from ...geometry import apply_transform
 from ...plugin.layer import matching_layers
-from ...precision import exact_matmul
+from ...plugin.trainer import pose_loss_of, training_loss_of
 from ..datasets.options import DataBundle
 from ..io import rundir
 from ..io.checkpoint import ADVICE as CHECKPOINT_ADVICE
@@ -57,6 +56,7 @@ from .config import (
     TrainConfig,
     TrainResult,
     config_differences,
+    load_adapter,
 )
 from .distributed import (
     DistInfo,
@@ -71,18 +71,9 @@ from .setup import Run, set_up
 __all__ = ["pose_loss", "train"]
 
 
-def pose_loss(adapter_name: str, T_est: Tensor, T_gt: Tensor, src: Tensor) -> Tensor:
-    """The baseline's own pose loss.
-
-    * DCP: ``MSE(R_estᵀ R_gt, I) + MSE(t_est, t_gt)`` (WangYueFt/dcp).
-    * RPMNet: mean L1 distance between the source moved by the estimate and by the GT
-      (yewzijian/RPMNet, without its Sinkhorn-specific inlier term).
-    """
-    if adapter_name == "dcp":
-        eye = torch.eye(3, dtype=T_est.dtype, device=T_est.device).expand(T_est.shape[0], 3, 3)
-        rot = exact_matmul(T_est[:, :3, :3].transpose(1, 2), T_gt[:, :3, :3])
-        return nn.functional.mse_loss(rot, eye) + nn.functional.mse_loss(T_est[:, :3, 3], T_gt[:, :3, 3])
-    return (apply_transform(T_est, src) - apply_transform(T_gt, src)).abs().mean()
+def pose_loss(adapter: str | ModuleType, T_est: Tensor, T_gt: Tensor, src: Tensor) -> Tensor:
+    """The baseline's own pose loss: the adapter's ``pose_loss`` hook (ValueError without one)."""
+    return pose_loss_of(load_adapter(adapter), str(adapter))(T_est, T_gt, src)
 
 
 class _TrainStep(nn.Module):
@@ -95,15 +86,17 @@ class _TrainStep(nn.Module):
         self._adapter = adapter
         self._name = adapter_name
         self.threshold, self.margin, self.pose_weight = threshold, margin, pose_weight
+        self._loss = training_loss_of(adapter)
+        self._pose_loss = pose_loss_of(adapter, adapter_name) if pose_weight > 0 else None
 
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
         device = next(self.net.parameters()).device
         gt = batch["transform"].to(device)
         self._adapter.set_ground_truth(self.net, gt)
         T_est = estimate_pose(self._adapter, self.net, batch, device)
-        gap = self._adapter.gap_loss(self.net, gt, self.threshold, margin=self.margin)
-        if self.pose_weight > 0:
-            pose = pose_loss(self._name, T_est, gt, batch["src"].to(device))
+        gap = self._loss(self.net, gt, self.threshold, margin=self.margin)
+        if self._pose_loss is not None:
+            pose = self._pose_loss(T_est, gt, batch["src"].to(device))
         else:
             pose = gap.new_zeros(())
         return gap + self.pose_weight * pose, gap.detach(), pose.detach()
