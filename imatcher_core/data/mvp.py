@@ -31,6 +31,23 @@ __all__ = ["MVPRGPairs"]
 
 _LABEL_KEYS = ("cat_label", "cat_labels")
 
+#: A point farther from its cloud's median than this many 90th percentiles of the distances is damage.
+MAX_SPREAD = 50.0
+#: The two clouds of a pair (one object, moved rigidly) differ in size (90th percentile) by at most this.
+MAX_SIZE_RATIO = 20.0
+
+
+def _size(pts: np.ndarray) -> tuple[float, np.ndarray]:
+    """The 90th percentile of the distances to the coordinate-wise median, and those distances :math:`(P,)`."""
+    dist = np.linalg.norm(pts - np.median(pts, axis=0), axis=1)
+    return float(np.percentile(dist, 90)), dist
+
+
+def _check_float(dtype: np.dtype, path: Path, key: str) -> None:
+    """Points and transforms are real numbers: a floating dtype, as the format has them (float32)."""
+    if np.dtype(dtype).kind != "f":
+        raise format_error(path, f"expected a floating-point dataset (the format's float32), got dtype {dtype}", key)
+
 
 class MVPRGPairs(Dataset):
     """Partial-to-partial pairs from an MVP-RG h5 file.
@@ -61,6 +78,16 @@ class MVPRGPairs(Dataset):
       ``max |R^T R - I|`` within 2e-2, rounded ones replaced by the nearest rotation with one warning for
       the file, :mod:`imatcher_core.gt_rotation`; last row ``0 0 0 1``). These small arrays are kept in memory;
     * when an item is read: the points of that row (finite), so opening a large file stays fast.
+
+    Damaged files (flipped bytes on a disk or in a copy): a dataset written with HDF5's ``fletcher32``
+    checksum is verified by HDF5 on every read, and a mismatch is a :class:`DatasetFormatError` saying
+    the file is damaged (the published files carry no checksum). What was read is checked against
+    what the format promises: point and transform datasets of a floating dtype (the published files
+    are float32); each cloud compact, no point farther from its coordinate-wise median than
+    :data:`MAX_SPREAD` times the 90th percentile of those distances (a scan of one object spans a few
+    times that percentile; flipped bytes give coordinates of tens to millions); and the two clouds of
+    a pair (one object, moved rigidly) of like size, their 90th percentiles within a factor
+    :data:`MAX_SIZE_RATIO`. Valid files, the published ones included, pass these bounds by far.
     """
 
     def __init__(
@@ -154,6 +181,7 @@ class MVPRGPairs(Dataset):
             raise format_error(self.path, "missing key 'cat_label' (or 'cat_labels')", "cat_label")
         for key, ds in ((self._src_key, src), (self._tgt_key, tgt)):
             check_numeric_dtype(ds.dtype, self.path, key)
+            _check_float(ds.dtype, self.path, key)
         optional = ["match_level"] + ([] if self.train else ["rot_level"])
         for key in [label_key, *optional]:
             if key is None or key not in fh:
@@ -163,32 +191,64 @@ class MVPRGPairs(Dataset):
                 raise format_error(self.path, f"expected shape ({n},) or ({n}, 1), got {ds.shape}", key)
             check_numeric_dtype(ds.dtype, self.path, key)
             self._scalars[key] = check_labels(
-                np.asarray(ds[()]).reshape(n), self.path, lambda i, key=key: f"{key}, row {i}"
+                self._whole(ds, key).reshape(n), self.path, lambda i, key=key: f"{key}, row {i}"
             )
         if not self.train:
             tr = self._dataset(fh, "transforms")
             if tr.ndim != 3 or tuple(tr.shape[1:]) not in ((4, 4), (3, 4)) or tr.shape[0] != n:
                 raise format_error(self.path, f"expected shape ({n}, 4, 4), got {tr.shape}", "transforms")
             check_numeric_dtype(tr.dtype, self.path, "transforms")
-            t = np.asarray(tr[()], dtype=np.float64)
+            _check_float(tr.dtype, self.path, "transforms")
+            t = self._whole(tr, "transforms").astype(np.float64)
             t, repair = check_rigid_transforms(t, self.path, lambda i: f"transforms, row {i}")
             self.rotation_stats.add(repair)
             self._transforms = t
         return n, int(src.shape[1]), label_key
 
     def _read(self, key: str, index: int) -> np.ndarray:
-        fh = self._file()
+        return self._whole(self._dataset(self._file(), key), key, index)
+
+    def _whole(self, ds: h5py.Dataset, key: str, index: int | None = None) -> np.ndarray:
+        """``ds[index]`` (``ds[()]`` for None); a failed read, a checksum mismatch included, names file and key."""
+        where = key if index is None else f"{key}, row {index}"
         try:
-            return np.asarray(self._dataset(fh, key)[index])
+            return np.asarray(ds[() if index is None else index])
         except (OSError, ValueError, KeyError) as exc:
-            raise format_error(self.path, f"cannot read item {index} ({exc})", key) from None
+            if ds.fletcher32:
+                raise format_error(self.path, f"damaged: the data does not match its HDF5 (fletcher32) checksum "
+                                   f"({' '.join(str(exc).split())[:120]}); use an intact copy of the file",
+                                   where) from None  # fmt: skip
+            raise format_error(self.path, f"cannot read {'it' if index is None else f'item {index}'} ({exc})",
+                               where) from None  # fmt: skip
 
     def _scalar(self, key: str | None, index: int) -> int:
         values = None if key is None else self._scalars.get(key)
         return -1 if values is None else int(values[index])
 
-    def _cloud(self, key: str, index: int) -> np.ndarray:
-        return check_points(self._read(key, index), self.path, f"{key}, row {index}")
+    def _cloud(self, key: str, index: int) -> tuple[np.ndarray, float]:
+        """The points of row ``index`` of ``key`` :math:`(P, 3)`, checked (see the class docstring), and their size."""
+        where = f"{key}, row {index}"
+        pts = check_points(self._read(key, index), self.path, where)
+        size, dist = _size(pts)
+        far = int(np.argmax(dist))
+        if dist[far] > MAX_SPREAD * size:
+            raise format_error(self.path, f"point {far} {pts[far].tolist()} lies {dist[far] / max(size, 1e-300):.3g} "
+                               f"times the cloud's size (90th percentile of the distances to its median, {size:.3g}) "
+                               f"from it (at most {MAX_SPREAD:g}): damaged data (flipped bytes?); use an intact copy "
+                               "of the file", where)  # fmt: skip
+        return pts, size
+
+    def _pair(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Source and target points of pair ``index``; clouds of unlike sizes are damage."""
+        src, s_size = self._cloud(self._src_key, index)
+        tgt, t_size = self._cloud(self._tgt_key, index)
+        lo, hi = sorted((s_size, t_size))
+        if hi > MAX_SIZE_RATIO * lo:
+            raise format_error(self.path, f"the {self._src_key} and {self._tgt_key} clouds of one object differ in "
+                               f"size by {hi / max(lo, 1e-300):.3g} times (90th percentiles of the distances to their "
+                               f"medians: {s_size:.3g}, {t_size:.3g}; at most {MAX_SIZE_RATIO:g}): damaged data "
+                               "(flipped bytes?); use an intact copy of the file", f"row {index}")  # fmt: skip
+        return src, tgt
 
     # --- items ----------------------------------------------------------------------------
 
@@ -219,8 +279,7 @@ class MVPRGPairs(Dataset):
         if not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} items")
         rng, gen = self._seeds(index)
-        src = self._cloud(self._src_key, index)
-        tgt = self._cloud(self._tgt_key, index)
+        src, tgt = self._pair(index)
         src = torch.from_numpy(self._keypoints(src, rng))
         tgt = torch.from_numpy(self._keypoints(tgt, rng))
         if self.train:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import operator
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,7 +36,11 @@ from .render import backproject
 from .sampling import random_indices
 from .validate import check_intrinsics, check_points, check_rotations, json_number, json_number_rows, json_numbers
 
-__all__ = ["TUDLPairs", "estimate_normals", "read_depth_png", "read_json", "read_mask_png"]
+__all__ = ["MissingObjectWarning", "TUDLPairs", "estimate_normals", "read_depth_png", "read_json", "read_mask_png"]
+
+
+class MissingObjectWarning(UserWarning):
+    """Instances of objects that ``models_info.json`` does not list were left out (see :class:`TUDLPairs`)."""
 
 
 def read_json(path: Path) -> Any:
@@ -230,6 +235,13 @@ class TUDLPairs(Dataset):
     (at least one vertex, finite normals). Strings, bools, nulls and NaN are never taken for
     numbers. Pose checks are vectorised per scene. The PNGs are checked when an item is read.
 
+    An object that ``scene_gt.json`` annotates but ``models_info.json`` does not list (so it has no
+    model box to crop with) cannot give pairs. Without ``objects``, its instances are left out with
+    one :class:`MissingObjectWarning` naming ``models_info.json``, the object ids and how many
+    annotated instances were left out; the listed objects' pairs are complete and valid, and a
+    folder without a way to choose objects (``--data tudl:PATH``) stays usable. A warning rather
+    than an error for that reason; an ``objects`` list naming such an id is an error (no model).
+
     Sampling is deterministic: at test time (``train=False``) it depends on ``(seed, index)``
     only, in training on ``(seed, epoch, index)`` with the epoch set by :meth:`set_epoch`.
 
@@ -298,14 +310,36 @@ class TUDLPairs(Dataset):
         models_info = read_json(info_path)
         if not isinstance(models_info, dict):
             raise format_error(info_path, "expected an object mapping obj_id to its info")
+        listed_only = objects is None
         if objects is None:
             bad = next((k for k in models_info if not k.isdigit()), None)
             if bad is not None:
                 raise format_error(info_path, "keys must be object ids (non-negative integers)", f"obj_id {bad!r}")
             objects = sorted(int(k) for k in models_info)
         self.objects = [_positive_int("objects", o, 0) for o in objects]
+        #: instances per object id of the objects annotated but not listed in models_info.json (objects=None)
+        self._unlisted: dict[int, int] | None = {} if listed_only else None
+        self._listed_instances = 0
         self.entries = self._build_index(min_visible_px, frames_per_object)
+        if self._unlisted:
+            self._warn_unlisted(info_path)
         self.models = {o: self._load_model(o, models_info, info_path) for o in self.objects}
+
+    def _warn_unlisted(self, info_path: Path) -> None:
+        """One warning: the annotated objects that ``models_info.json`` lacks, and how many instances were left out."""
+        assert self._unlisted
+        ids = sorted(self._unlisted)
+        left = sum(self._unlisted.values())
+        total = left + self._listed_instances
+        warnings.warn(
+            f"{info_path}: no entry for object(s) {', '.join(map(str, ids))} that "
+            f"{self.root / self.split}/*/scene_gt.json annotate(s): their {left} annotated instance(s) of {total} "
+            f"were left out "
+            f"({', '.join(f'object {o}: {n}' for o, n in sorted(self._unlisted.items()))}); the pairs use "
+            f"object(s) {self.objects} only (restore the entries to use them all)",
+            MissingObjectWarning,
+            stacklevel=3,
+        )
 
     # --- index --------------------------------------------------------------------------
 
@@ -354,8 +388,13 @@ class TUDLPairs(Dataset):
             if not isinstance(insts, list):
                 raise format_error(gt_path, "expected a list of instances", f"image {im_id}")
             # every instance's obj_id is checked, also those of objects not selected
-            sel = [(gt_id, o) for gt_id, o in enumerate([_obj_id(g, gt_path, im_id, k) for k, g in enumerate(insts)])
-                   if o in wanted]  # fmt: skip
+            ids = [_obj_id(g, gt_path, im_id, k) for k, g in enumerate(insts)]
+            sel = [(gt_id, o) for gt_id, o in enumerate(ids) if o in wanted]
+            self._listed_instances += len(sel)
+            if self._unlisted is not None:
+                for o in ids:
+                    if o not in wanted:
+                        self._unlisted[o] = self._unlisted.get(o, 0) + 1
             if not sel:
                 continue
             cam_k, depth_scale = _camera(_get(cams, im_key, cam_path, f"image {im_id}"), cam_path, im_id)
