@@ -10,7 +10,9 @@ so that every adapter behaves the same way:
 
 * ``DataParallel`` / ``DistributedDataParallel`` wrappers are unwrapped by every function;
 * ``patch`` with the options the model is already patched with is a no-op; other options replace
-  the patch (fresh iMatcher weights unless an ``imatcher`` module is given);
+  the patch (fresh iMatcher weights unless an ``imatcher`` module is given), with one
+  :class:`~.patching.RepatchWarning` naming what changed when matcher parameters were replaced (an
+  optimizer created before holds the old ones: create it again; ``unpatch`` first to re-patch quietly);
 * ``patch`` / ``unpatch`` of a model patched by *another* adapter raise the same ValueError,
   naming that adapter; ``unpatch`` of an unpatched model is a no-op;
 * ``patched()`` puts the previous state back on exit: the previous patch of this adapter (the
@@ -30,7 +32,17 @@ from torch import Tensor, nn
 from .._checks import check_rigid_transform
 from .kit import check_choice
 from .layer import MatchingLayer, MatchRecord, layer_records, record_inlier_ratio
-from .patching import PatchRecord, apply_patch, get_patch, remove_patch, resume_patch, suspend_patch, unwrap_parallel
+from .patching import (
+    PatchRecord,
+    apply_patch,
+    get_patch,
+    matcher_parameters,
+    remove_patch,
+    resume_patch,
+    suspend_patch,
+    unwrap_parallel,
+    warn_repatch,
+)
 from .provenance import install_weights_guard
 
 __all__ = ["Adapter", "PatchPlan", "Target"]
@@ -139,10 +151,12 @@ class Adapter:
         root = unwrap_parallel(model)
         record = self.record(root)
         wanted = self.normalised_options(root, matcher, options)
+        old = None
         if record is not None:
             if record.options == wanted and imatcher is None:
                 record.state["allow_untrained"] = bool(allow_untrained)
                 return model
+            old = (record, matcher_parameters(record))
             self._remove(root, record)
         with torch.inference_mode(False):  # inference-mode parameters could never be trained
             plan = self.build(root, wanted, imatcher)
@@ -151,6 +165,8 @@ class Adapter:
         install_weights_guard(record, allowed=allow_untrained)
         if imatcher is not None:
             record.state["weights"] = "given"
+        if old is not None:
+            warn_repatch(root, old[0], old[1], record)
         return model
 
     def _remove(self, root: nn.Module, record: PatchRecord) -> None:

@@ -10,7 +10,9 @@ Checkpoint compatibility: the patched root also accepts a checkpoint of the *unp
 ``load_state_dict`` (strict or not): when none of the adapter's keys are present, the adapter keeps
 its current weights and only the original model's weights are loaded, with one
 :class:`AdapterWeightsNotLoadedWarning` listing the adapter keys left at their current (initial)
-values (a Sinkhorn-patched DCP's state_dict, which has no adapter keys, is such a checkpoint). A
+values (a Sinkhorn-patched DCP's state_dict, which has no adapter keys, is such a checkpoint); the
+result's ``missing_keys`` lists those adapter keys (strict or not), so that a caller's own check of
+what was not loaded, and every report built on it, counts them. A
 checkpoint holding some of the adapter's keys but not all is a ValueError (strict or not): its
 adapter weights would be partly loaded, partly random.
 
@@ -36,6 +38,7 @@ from .provenance import note_loaded, set_allow_untrained
 __all__ = [
     "AdapterWeightsNotLoadedWarning",
     "PatchRecord",
+    "RepatchWarning",
     "SuspendedPatch",
     "adapter_state_dict",
     "allow_untrained",
@@ -43,11 +46,13 @@ __all__ = [
     "get_patch",
     "is_patched",
     "is_patched_by",
+    "matcher_parameters",
     "original_class",
     "remove_patch",
     "resume_patch",
     "suspend_patch",
     "unwrap_parallel",
+    "warn_repatch",
 ]
 
 _RECORD_ATTR = "_imatcher_patch"
@@ -176,7 +181,9 @@ def _tolerant_load_state_dict(
             AdapterWeightsNotLoadedWarning,
             stacklevel=2,
         )
-        state_dict = {**dict(state_dict), **{k: own[k] for k in adapter_keys}}
+        result = base({**dict(state_dict), **{k: own[k] for k in adapter_keys}}, strict=strict, assign=assign)
+        result.missing_keys.extend(k for k in adapter_keys if k not in result.missing_keys)
+        return result
     elif len(present) < len(adapter_keys):
         missing = [k for k in adapter_keys if k not in state_dict]
         raise ValueError(
@@ -193,6 +200,39 @@ def _tolerant_load_state_dict(
             f"{_same_options_hint(record)}"
         )
     return base(state_dict, strict=strict, assign=assign)
+
+
+class RepatchWarning(UserWarning):
+    """Re-patching replaced a patched model's matcher parameters: an optimizer created before misses the new ones."""
+
+
+def matcher_parameters(record: PatchRecord) -> list[nn.Parameter]:
+    """The parameters of the child modules a patch added (its matcher's), in order."""
+    return [p for module, _, added in record.changed for name in added for p in getattr(module, name).parameters()]
+
+
+def warn_repatch(root: nn.Module, before: PatchRecord, old: list[nn.Parameter], after: PatchRecord) -> None:
+    """One :class:`RepatchWarning` when re-patching ``root`` (``before`` -> ``after``) replaced matcher parameters.
+
+    Silent when neither patch has parameters (Sinkhorn to Sinkhorn). The message names the options that
+    changed, the counts of old and new parameters and how to rebuild an optimizer.
+    """
+    new = matcher_parameters(after)
+    if not old and not new:
+        return
+    changed = [f"{k}: {before.options.get(k)!r} -> {after.options.get(k)!r}"
+               for k in dict.fromkeys([*before.options, *after.options])
+               if before.options.get(k) is not after.options.get(k) and before.options.get(k) != after.options.get(k)]
+    what = "; ".join(changed) if changed else "the same options, another imatcher module"
+    fresh = "" if after.state.get("weights") == "given" else ", initialised afresh"
+    warnings.warn(
+        f"re-patched {original_class(root).__qualname__} with {after.tag} ({what}): its {len(old)} matcher "
+        f"parameter(s) were replaced by {len(new)} new one(s){fresh}. "
+        f"An optimizer created before this patch holds the old parameters and does not train the new ones: create "
+        f"it again from model.parameters() (to re-patch without this warning, unpatch() the model first)",
+        RepatchWarning,
+        stacklevel=3,
+    )
 
 
 def _same_options_hint(record: PatchRecord) -> str:
