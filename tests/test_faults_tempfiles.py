@@ -8,18 +8,19 @@ import time
 
 import pytest
 
-from imatcher_core.experiments import checkpoint as ck
 from imatcher_core.experiments import datasets
+from imatcher_core.experiments.folders import STALE_UNLOCKED_S, remove_stale, try_lock
 from imatcher_core.experiments.testing import tiny_train_config as tiny
 
 
-def test_remove_stale_temporaries_only_touches_its_own_pattern(tmp_path):
+def test_remove_stale_only_touches_its_own_pattern(tmp_path):
     for name in (".last.pt.abc123.tmp", ".last.pt.x.tmp", ".model.pt.q.tmp", "last.pt", ".other.tmp", "keep.tmp"):
         (tmp_path / name).write_bytes(b"x" * 10)
-    removed = ck.remove_stale_temporaries(tmp_path / "last.pt")
+    with pytest.warns(UserWarning, match="removed 2 temporary file"):
+        removed = remove_stale(tmp_path, ["last.pt"], "killed writes")
     assert sorted(p.name for p in removed) == [".last.pt.abc123.tmp", ".last.pt.x.tmp"]
     assert sorted(p.name for p in tmp_path.iterdir()) == [".model.pt.q.tmp", ".other.tmp", "keep.tmp", "last.pt"]
-    assert ck.remove_stale_temporaries(tmp_path / "absent" / "last.pt") == []
+    assert remove_stale(tmp_path, ["absent/last.pt"], "killed writes") == []
 
 
 def test_a_run_removes_the_temporaries_of_killed_checkpoint_writes(tmp_path):
@@ -54,17 +55,18 @@ def test_stale_generation_folders_are_removed_live_ones_kept(tmp_path):
     cache = tmp_path / "cache"
     dead = _stale(cache, "dead", locked=False)
     live = _stale(cache, "live", locked=True)
-    old_unlocked = _stale(cache, "old", None, age_s=2 * datasets.STALE_UNLOCKED_S)
+    old_unlocked = _stale(cache, "old", None, age_s=2 * STALE_UNLOCKED_S)
     young_unlocked = _stale(cache, "young", None)
     other = cache / ".synthetic-mvp-x"
     other.mkdir()
     (other / ".lock").write_text("")
-    holder = datasets._try_lock(live / ".lock")  # a generation in progress holds its lock
+    holder = try_lock(live / ".lock")  # a generation in progress holds its lock
     assert holder is not None
     try:
-        removed = datasets.remove_stale_generations(cache, "synthetic-tudl")
+        with pytest.warns(UserWarning, match="removed 2 temporary folder"):
+            removed = remove_stale(cache, ["synthetic-tudl"], "interrupted generations")
     finally:
-        holder.close()
+        os.close(holder)
     assert sorted(removed) == sorted([dead, old_unlocked])
     assert live.exists() and young_unlocked.exists() and other.exists()
 

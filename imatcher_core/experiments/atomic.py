@@ -9,6 +9,10 @@ append-only log), whose failure also names the file.
 
 A failed write raises :class:`FileWriteError` (an ``OSError``) naming the file: ``could not write
 <path>: no space left on the device (the previous file there, if any, is intact)`` for a full disk.
+
+File modes are those ``open()`` would give: a new file gets ``0o666`` less the umask (``0o644``
+under the usual ``022``, so others can read the results of a shared runs folder), and a file
+written over keeps the mode it had.
 """
 
 from __future__ import annotations
@@ -55,6 +59,28 @@ def write_error(path: Path, err: BaseException, cls: type[OSError] = FileWriteEr
     return None
 
 
+def _umask() -> int:
+    """The process's umask (read from ``/proc`` where it is there, so that it is never changed, even briefly)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _mode_for(path: Path) -> int:
+    """The mode ``path`` gets: the one it has, else ``0o666`` less the umask (as ``open()`` creates files)."""
+    try:
+        return os.stat(path).st_mode & 0o7777
+    except OSError:
+        return 0o666 & ~_umask()
+
+
 def _fsync_folder(folder: Path) -> None:
     """Make a rename in ``folder`` durable; not available everywhere (e.g. Windows)."""
     try:
@@ -84,6 +110,8 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]
     Raises:
         FileWriteError: (or ``error_cls``) the file could not be written, naming it; the previous file
             at ``path`` is intact and no temporary file is left.
+
+    The file gets the mode ``open()`` would give it (see the module docstring).
     """
     path = Path(path)
     try:
@@ -92,6 +120,8 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]
     except OSError as err:
         raise write_error(path, err, error_cls) from err  # type: ignore[misc]
     try:
+        if hasattr(os, "fchmod"):  # mkstemp's 0600 replaced by the mode open() would give
+            os.fchmod(fd, _mode_for(path))
         with os.fdopen(fd, "wb") as fh:
             write(fh)
             fh.flush()

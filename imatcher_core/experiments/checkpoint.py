@@ -17,7 +17,7 @@ Saving writes a temporary file next to the target (``.<name>.<random>.tmp``), fl
 it, then ``os.replace``-s it over the target: a crash or an exception while saving leaves the
 previous checkpoint intact. A failed write raises :class:`CheckpointWriteError` (an ``OSError``)
 saying ``could not write <file>: no space left on the device`` when the disk is full. A process
-killed while saving leaves its temporary file behind; :func:`remove_stale_temporaries` removes
+killed while saving leaves its temporary file behind; :func:`~.folders.remove_stale` removes
 them (the trainer calls it when a run starts).
 
 Loading: a file that is not a readable checkpoint (empty, truncated, random bytes, another
@@ -47,7 +47,6 @@ __all__ = [
     "capture_rng_state",
     "load_checkpoint",
     "payload_digest",
-    "remove_stale_temporaries",
     "restore_rng_state",
     "save_checkpoint",
     "state_fingerprint",
@@ -76,28 +75,6 @@ class CheckpointWriteError(FileWriteError):
 
 
 _is_no_space = is_no_space  # the name from before :mod:`.atomic`
-
-
-def remove_stale_temporaries(path: str | os.PathLike[str]) -> list[Path]:
-    """Remove the temporary files that killed :func:`atomic_torch_save` calls left next to ``path``.
-
-    Only files named ``.<name of path>.*.tmp`` in ``path``'s folder are removed; call it when no
-    other process writes ``path`` (the trainer does, as a run starts, on rank 0).
-
-    Returns:
-        The files removed.
-    """
-    path = Path(path)
-    removed = []
-    if not path.parent.is_dir():
-        return removed
-    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
-        try:
-            tmp.unlink()
-        except FileNotFoundError:
-            continue
-        removed.append(tmp)
-    return removed
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:

@@ -74,7 +74,7 @@ from .argtypes import MAX_SEED, float_in, int_at_least, seed_value
 from .atomic import atomic_write_json, atomic_write_text
 from .breakdown import breakdown_markdown, breakdown_record
 from .build import build_patched_model, complete_from_data
-from .checkpoint import CheckpointError, load_checkpoint, remove_stale_temporaries
+from .checkpoint import CheckpointError, load_checkpoint
 from .config import (
     MODEL_DEFINING,
     TrainConfig,
@@ -86,7 +86,7 @@ from .config import (
 )
 from .datasets import resolve_data
 from .evaluate import EvalResult, evaluate
-from .folders import OutputExistsError, folder_lock, move_aside
+from .folders import OutputExistsError, folder_lock, move_aside, remove_stale
 from .loop import train
 from .report import (
     PAIRED,
@@ -333,8 +333,7 @@ def _check_out(out: Path, *, overwrite: bool, load_dir: str | Path | None, seeds
             f"{out} is the folder of a compare of several seeds (seed-<s>/ and the pooled table.md / results.json); "
             f"a single-seed compare there would replace its pooled tables: use --out {out / f'seed-{seeds[0]}'} "
             "(that seed's own folder) or a new --out")  # fmt: skip
-    for name in RESULT_FILES[:2]:  # left by a compare killed while writing them
-        remove_stale_temporaries(out / name)
+    remove_stale(out, RESULT_FILES[:2], "a compare killed while writing them")
     found = [name for name in RESULT_FILES[:2] if (out / name).exists()]
     if not found:
         return

@@ -14,7 +14,7 @@ Specs:
   written to a temporary folder and renamed into place, so an interrupted generation never leaves
   a half-written set behind and concurrent runs agree. A generating process holds an exclusive
   ``flock`` on ``<temporary folder>/.lock``; a killed one leaves its ``.<name>-*`` folder behind,
-  which the next generation into that cache removes (:func:`remove_stale_generations`: folders
+  which the next generation into that cache removes (:func:`~.folders.remove_stale`: folders
   whose lock nobody holds, or, without a lock file, untouched for an hour). Nothing is ever written
   into a user's data folder.
 * ``synthetic-3dmatch`` / ``3dmatch:PATH`` / ``synthetic-kitti`` / ``kitti:PATH`` — scene-level pairs in
@@ -30,14 +30,13 @@ import json
 import os
 import shutil
 import tempfile
-import time
-import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from torch.utils.data import Dataset
 
+from .folders import remove_stale, try_lock
 from .scene_data import SCENE_KINDS, scene_datasets
 
 __all__ = [
@@ -48,7 +47,6 @@ __all__ = [
     "default_cache_dir",
     "holdout_indices",
     "parse_data_spec",
-    "remove_stale_generations",
     "resolve_data",
 ]
 
@@ -150,74 +148,19 @@ def _cache_key(name: str, params: dict[str, Any]) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
-#: A temporary generation folder without a lock file (an older version's) is stale after this long.
-STALE_UNLOCKED_S = 3600.0
-
-
-def _try_lock(path: Path) -> Any:
-    """An open file holding an exclusive non-blocking ``flock`` on ``path``, or None when another process holds it."""
-    try:
-        import fcntl
-    except ImportError:  # no flock (Windows): treat as held, never remove
-        return None
-    fh = path.open("a")
-    try:
-        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        fh.close()
-        return None
-    return fh
-
-
-def remove_stale_generations(cache_dir: Path, name: str) -> list[Path]:
-    """Remove the ``.<name>-*`` temporary folders that killed generations left in ``cache_dir``.
-
-    A folder is stale when nobody holds the ``flock`` on its ``.lock`` (its generator has exited),
-    or, without a ``.lock``, when it was not modified for :data:`STALE_UNLOCKED_S` seconds. A
-    generation still running in another process keeps its lock and its folder.
-
-    Returns:
-        The folders removed.
-    """
-    removed: list[Path] = []
-    if not cache_dir.is_dir():
-        return removed
-    for folder in cache_dir.glob(f".{name}-*"):
-        if not folder.is_dir():
-            continue
-        lock = folder / ".lock"
-        if lock.exists():
-            held = _try_lock(lock)
-            if held is None:
-                continue
-            try:
-                shutil.rmtree(folder, ignore_errors=True)
-            finally:
-                held.close()
-        elif time.time() - folder.stat().st_mtime > STALE_UNLOCKED_S:
-            shutil.rmtree(folder, ignore_errors=True)
-        else:
-            continue
-        removed.append(folder)
-    return removed
-
-
 def _generate_cached(cache_dir: Path, name: str, params: dict[str, Any], writer) -> Path:
     """``cache_dir/name-<key>``; generated (via a temporary folder + rename) when missing.
 
     Before generating, the stale temporary folders of earlier, killed generations of ``name`` are
-    removed (:func:`remove_stale_generations`), with a warning naming them.
+    removed (:func:`~.folders.remove_stale`), with a warning naming them.
     """
     final = cache_dir / f"{name}-{_cache_key(name, params)}"
     if (final / ".complete").exists():
         return final
     cache_dir.mkdir(parents=True, exist_ok=True)
-    stale = remove_stale_generations(cache_dir, name)
-    if stale:
-        warnings.warn(f"removed {len(stale)} folder(s) left by interrupted {name} generations: "
-                      f"{', '.join(str(f) for f in stale)}", stacklevel=2)  # fmt: skip
+    remove_stale(cache_dir, [name], f"interrupted {name} generations")
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=cache_dir))
-    lock = _try_lock(tmp / ".lock")
+    lock = try_lock(tmp / ".lock")
     try:
         writer(tmp / "data")
         (tmp / "data" / "params.json").write_text(json.dumps(params, indent=1, sort_keys=True))
@@ -230,7 +173,7 @@ def _generate_cached(cache_dir: Path, name: str, params: dict[str, Any], writer)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         if lock is not None:
-            lock.close()
+            os.close(lock)
     return final
 
 

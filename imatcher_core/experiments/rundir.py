@@ -32,8 +32,8 @@ from typing import Any
 from torch import nn
 
 from .atomic import append_text, atomic_write_json, atomic_write_text
-from .checkpoint import atomic_torch_save, remove_stale_temporaries, with_digest
-from .folders import OutputExistsError, move_aside
+from .checkpoint import atomic_torch_save, with_digest
+from .folders import OutputExistsError, move_aside, remove_stale
 
 __all__ = [
     "append_record",
@@ -86,12 +86,11 @@ def save_final(path: Path, net: nn.Module, cfg: dict[str, Any], hp: dict[str, An
 
 
 def remove_stale_files(out: Path) -> None:
-    """Remove the temporaries killed atomic writes (checkpoint, model.pt, config.json, log) left in ``out``, warning."""
-    targets = (checkpoint_path(out), model_path(out), out / "config.json", log_path(out))
-    removed = [f for target in targets for f in remove_stale_temporaries(target)]
-    if removed:
-        warnings.warn(f"removed {len(removed)} temporary file(s) left by interrupted checkpoint writes: "
-                      f"{', '.join(str(f) for f in removed)}", stacklevel=3)  # fmt: skip
+    """Remove the temporaries killed atomic writes (checkpoint, model.pt, config.json, log) left in ``out``, warning.
+
+    :func:`~.folders.remove_stale` of the run's files.
+    """
+    remove_stale(out, RUN_FILES, "interrupted checkpoint writes")
 
 
 #: What a run leaves in its folder, relative to it: moved aside together when a fresh run overwrites it.
