@@ -283,7 +283,7 @@ def test_the_run_says_what_it_patched_and_fails_when_nothing_was(tmp_path, capsy
     err = capsys.readouterr().err
     assert "imatcher run: patched 1 model(s) with imatcher_dcp (matcher='imatcher'): learning3d.models.dcp.DCP" in err
     # the script builds a DCP, the command names RPMNet: nothing is patched, and that is an error
-    assert cli.main(["run", "--adapter", "rpmnet", "--", str(script), "save", *out]) == 3
+    assert cli.main(["run", "--adapter", "rpmnet", "--", str(script), "save", *out]) == 120
     err = capsys.readouterr().err
     assert "imatcher run: error: the script built no model that imatcher_rpmnet patches" in err
     assert cli.main(["run", "--adapter", "rpmnet", "--allow-unpatched", "--", str(script), "save", *out]) == 0

@@ -12,6 +12,15 @@ covers upstream's incompatibilities with current torch / scipy) wraps the run un
 line on stderr per thing it changes. The script's own ``state_dict`` checkpoints then hold the iMatcher weights
 and its own evaluation runs the patched model; a checkpoint written that way loads back under
 ``imatcher run`` with the same options.
+
+The last line on stderr says what happened, and the exit status tells it apart:
+
+* the script's own exit status when it ran with its models patched (``0`` on success; ``1`` and its
+  traceback when it crashed; ``sys.exit(n)``: ``n``), also when it failed before building one;
+* :data:`PATCH_FAILED` (121): the patch of a model the script built raised ("patch failed", with the
+  model's class and the cause; the script's traceback above);
+* :data:`NOTHING_PATCHED` (120): the script succeeded but built no model the adapter patches, so its
+  numbers are upstream's own (``--allow-unpatched``: the script's status, with a warning).
 """
 
 from __future__ import annotations
@@ -31,7 +40,7 @@ from ..plugin.provenance import ALLOW_UNTRAINED_ENV
 from . import registry
 from .argtypes import int_at_least, key_value
 
-__all__ = ["NOTHING_PATCHED", "add_arguments", "patch_options", "run", "run_script"]
+__all__ = ["NOTHING_PATCHED", "PATCH_FAILED", "add_arguments", "patch_options", "run", "run_script"]
 
 
 def _exit_status(code: Any) -> int:
@@ -68,6 +77,12 @@ def run_script(script: str | os.PathLike[str], args: Sequence[str] = (), *, keep
     Raises:
         FileNotFoundError: ``script`` is not a file.
     """
+    return _run_script(script, args, keep_path=keep_path)[0]
+
+
+def _run_script(script: str | os.PathLike[str], args: Sequence[str] = (), *,
+                keep_path: bool = False) -> tuple[int, str | None]:  # fmt: skip
+    """:func:`run_script`, and how the script ended: None (it returned), ``"exit"`` (``SystemExit``), ``"crash"``."""
     path = str(script)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"script {path!r}: no such file")
@@ -81,15 +96,15 @@ def run_script(script: str | os.PathLike[str], args: Sequence[str] = (), *, keep
     try:
         runpy.run_path(path, run_name="__main__")
     except SystemExit as exc:
-        return _exit_status(exc.code)
+        return _exit_status(exc.code), "exit"
     except Exception as exc:
         tb = _script_traceback(exc.__traceback__, path)
         sys.excepthook(type(exc), exc.with_traceback(tb), tb)
-        return 1
+        return 1, "crash"
     finally:
         sys.argv = saved_argv
         sys.path[:] = saved_path
-    return 0
+    return 0, None
 
 
 def patch_options(k: int | None = None, d: int | None = None, estimator: str | None = None,
@@ -110,6 +125,10 @@ def patch_options(k: int | None = None, d: int | None = None, estimator: str | N
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``imatcher run`` options: adapter, matcher and its options, then ``-- SCRIPT [ARGS...]``."""
+    p.epilog = (f"exit status: the script's own (0 on success, 1 with its traceback when it crashed, n for its "
+                f"sys.exit(n)); {PATCH_FAILED} when patching a model it built raised (patch failed); {NOTHING_PATCHED} "
+                "when it succeeded without building a model the adapter patches (nothing patched; --allow-unpatched: "
+                "the script's status). The last line on stderr says which.")
     p.usage = ("imatcher run --adapter NAME [--matcher M] [--k K] [--d D] [-o KEY=VALUE ...] [--quiet] "
                "[--allow-unpatched] [--allow-untrained] -- SCRIPT [ARGS]")
     p.add_argument("--adapter", required=True, choices=registry.adapter_names(), help="the baseline the script builds")
@@ -134,17 +153,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("script_args", nargs=argparse.REMAINDER, help="the script's own arguments")
 
 
-#: Exit status of ``imatcher run`` when the script ran but built no model the adapter patches.
-NOTHING_PATCHED = 3
+#: Exit status of ``imatcher run`` when the script succeeded but built no model the adapter patches.
+NOTHING_PATCHED = 120
+#: Exit status of ``imatcher run`` when patching a model the script built raised.
+PATCH_FAILED = 121
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``args.script`` with ``args.adapter``'s models patched as they are built.
 
     Returns:
-        The script's exit status; :data:`NOTHING_PATCHED` when it succeeded without building a
-        model the adapter patches (unless ``--allow-unpatched``): its numbers are then upstream's
-        own, not the matcher's asked for.
+        The script's exit status; :data:`PATCH_FAILED` when patching a model it built raised;
+        :data:`NOTHING_PATCHED` when it succeeded without building a model the adapter patches
+        (unless ``--allow-unpatched``): its numbers are then upstream's own, not the matcher's asked for.
     """
     adapter = registry.get_adapter(args.adapter)
     options = patch_options(args.k, args.d, args.estimator, args.option)
@@ -165,7 +186,7 @@ def run(args: argparse.Namespace) -> int:
             if not args.quiet:
                 for line in changed or ():
                     log(f"imatcher run: compatibility shim: {line}")
-            status = run_script(args.script, args.script_args)
+            status, ending = _run_script(args.script, args.script_args)
     finally:
         if args.allow_untrained:
             if saved is None:
@@ -173,14 +194,31 @@ def run(args: argparse.Namespace) -> int:
             else:
                 os.environ[ALLOW_UNTRAINED_ENV] = saved
     sys.stdout.flush()
-    built = hook.patched_classes
+    return _report(args, hook, status, ending, log)
+
+
+def _report(args: argparse.Namespace, hook: Any, status: int, ending: str | None, log: Any) -> int:
+    """The last line on stderr (what happened) and the exit status of :func:`run`."""
+    built, name = hook.patched_classes, hook.adapter.name
+    how = {"crash": f"crashed (exit status {status}; its traceback above)",
+           "exit": f"exited with status {status}"}.get(ending or "", f"ended with status {status}")  # fmt: skip
+    if hook.patch_failures:
+        cls, err = hook.patch_failures[0]
+        cause = " ".join(f"{type(err).__name__}: {err}".split())[:300]
+        log(f"imatcher run: error: patch failed: {name} raised patching the {cls} the script built ({cause}); "
+            f"the script {how}")  # fmt: skip
+        return PATCH_FAILED
     if built:
-        counts = {name: built.count(name) for name in dict.fromkeys(built)}
-        shown = ", ".join(f"{name}" + (f" x{n}" if n > 1 else "") for name, n in counts.items())
-        log(f"imatcher run: patched {len(built)} model(s) with {hook.adapter.name} (matcher={args.matcher!r}): {shown}")
+        counts = {c: built.count(c) for c in dict.fromkeys(built)}
+        shown = ", ".join(f"{c}" + (f" x{n}" if n > 1 else "") for c, n in counts.items())
+        log(f"imatcher run: patched {len(built)} model(s) with {name} (matcher={args.matcher!r}): {shown}"
+            + ("" if status == 0 and ending != "crash" else f"; the script {how}"))  # fmt: skip
+        return status
+    if status != 0 or ending == "crash":
+        log(f"imatcher run: the script {how} before building a model that {name} patches")
         return status
     targets = ", ".join(hook.adapter.construction_targets)
     log(f"imatcher run: {'warning' if args.allow_unpatched else 'error'}: the script built no model that "
-        f"{hook.adapter.name} patches (its targets: {targets}), so nothing ran with matcher={args.matcher!r}; "
+        f"{name} patches (its targets: {targets}), so nothing ran with matcher={args.matcher!r}; "
         f"check --adapter{'' if args.allow_unpatched else ' (--allow-unpatched to accept this)'}")
-    return status if args.allow_unpatched or status != 0 else NOTHING_PATCHED
+    return status if args.allow_unpatched else NOTHING_PATCHED

@@ -136,6 +136,8 @@ class ConstructionHook:
         self._patched: list[weakref.ref[nn.Module]] = []
         #: ``module.Class`` of every model patched, in order (also those no longer alive)
         self.patched_classes: list[str] = []
+        #: ``(module.Class, error)`` of every model whose patch raised (the error propagates from its constructor)
+        self.patch_failures: list[tuple[str, BaseException]] = []
         self._finder = _TargetFinder(self)
         self.active = False
 
@@ -273,9 +275,10 @@ class ConstructionHook:
         cls = type(model)
         try:
             self.adapter.patch(model, self.matcher, **self.options)
-        except (TypeError, ValueError) as err:
+        except Exception as err:
+            self.patch_failures.append((f"{cls.__module__}.{cls.__qualname__}", err))
             note = getattr(err, "add_note", None)
-            if note is not None:
+            if note is not None and isinstance(err, (TypeError, ValueError)):
                 note(f"(raised by {self.adapter.name}'s construction hook patching the "
                      f"{cls.__module__}.{cls.__qualname__} just built, matcher={self.matcher!r})")  # fmt: skip
             raise
