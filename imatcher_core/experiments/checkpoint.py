@@ -21,8 +21,12 @@ killed while saving leaves its temporary file behind; :func:`~.folders.remove_st
 them (the trainer calls it when a run starts).
 
 Loading: a file that is not a readable checkpoint (empty, truncated, random bytes, another
-format), or whose content does not match its digest (flipped bytes: a damaged disk or copy), raises
-:class:`CheckpointError` naming the file and what to do. Files of format 1 (no digest) still load.
+format), or whose content does not match its digest, raises :class:`CheckpointError` naming the file
+and what to do. A digest mismatch is told apart where the file allows it: a file whose zip records
+fail their CRC-32 is *corrupted* (flipped bytes: a damaged disk or copy); an intact file whose
+content differs from what was signed was *edited* (re-saved after a change: an optimizer stripped,
+a config relabelled), and the message says how to re-sign it if the edit was meant
+(:func:`resign_checkpoint`). Files of format 1 (no digest) still load.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import os
 import pickle
 import random
 import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +52,7 @@ __all__ = [
     "capture_rng_state",
     "load_checkpoint",
     "payload_digest",
+    "resign_checkpoint",
     "restore_rng_state",
     "save_checkpoint",
     "state_fingerprint",
@@ -254,9 +260,57 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
         raise CheckpointError(f"{path} is not an imatcher checkpoint (expected a dict with a 'model' entry): {ADVICE}")
     stored = ckpt.pop(DIGEST_KEY, None)
     if stored is not None and stored != payload_digest(ckpt):
-        raise CheckpointError(f"checkpoint {path} is corrupted: its content does not match the digest written with "
-                              f"it (damaged on disk or in a copy): {ADVICE}")  # fmt: skip
+        damaged = _damaged_record(path)
+        if damaged is not None:
+            raise CheckpointError(f"checkpoint {path} is corrupted: its content does not match the digest written "
+                                  f"with it (damaged on disk or in a copy: {damaged}): {ADVICE}")  # fmt: skip
+        raise CheckpointError(
+            f"checkpoint {path} was edited: the file is intact (every record passes its CRC-32) but its content does "
+            f"not match the digest written with it (changed and saved again after it was written, e.g. an optimizer "
+            f"stripped or a config relabelled). If that edit was yours, re-sign it: python -c \"from "
+            f"imatcher_core.experiments.checkpoint import resign_checkpoint; resign_checkpoint('{path}')\"; "
+            f"otherwise {ADVICE}"
+        )
     return ckpt
+
+
+def _damaged_record(path: Path) -> str | None:
+    """What of the zip file ``path`` fails its CRC-32 check (torch writes one per record), or None when all pass."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, RuntimeError) as err:  # a damaged zip directory
+        return f"its zip structure is damaged ({' '.join(str(err).split())[:120]})"
+    return None if bad is None else f"its record {bad} fails its CRC-32 check"
+
+
+def resign_checkpoint(path: str | os.PathLike[str], out: str | os.PathLike[str] | None = None) -> Path:
+    """Write the digest of a checkpoint's current content into it: accept an edit made on purpose.
+
+    For a checkpoint or ``model.pt`` changed and saved again by hand (an optimizer stripped, a config
+    relabelled), which :func:`load_checkpoint` then reports as edited. The file is read with
+    ``weights_only=True`` and written atomically (to ``out``, default ``path`` itself) with the SHA-256
+    of its content under ``sha256``.
+
+    Returns:
+        The path written.
+
+    Raises:
+        CheckpointError: the file is corrupted (a zip record fails its CRC-32: re-signing would make
+            damage look intact), unreadable, or not a checkpoint (no ``model`` entry).
+    """
+    path = Path(path)
+    damaged = _damaged_record(path)
+    if damaged is not None:
+        raise CheckpointError(f"checkpoint {path} is corrupted ({damaged}): re-signing it would hide the damage; "
+                              f"{ADVICE}")  # fmt: skip
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise CheckpointError(f"checkpoint {path} is unreadable ({' '.join(str(err).split())[:200]})") from err
+    if not isinstance(ckpt, dict) or "model" not in ckpt:
+        raise CheckpointError(f"{path} is not an imatcher checkpoint (expected a dict with a 'model' entry)")
+    return atomic_torch_save(with_digest(ckpt), path if out is None else out)
 
 
 def state_fingerprint(state: dict[str, torch.Tensor], prefix: str = "") -> str:
