@@ -34,12 +34,24 @@ def test_load_dir_must_exist_and_be_a_compare_folder(finished, tmp_path):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b" / "train").exists()  # nothing trained
 
 
-def test_an_arm_missing_from_the_load_dir_is_an_error(finished, tmp_path):
+def test_an_arm_missing_from_the_load_dir_is_trained_with_a_notice(finished, tmp_path):
     base, out = finished
     partial = tmp_path / "partial"
     shutil.copytree(out / "train" / "sinkhorn", partial / "train" / "sinkhorn")
-    with pytest.raises(FileNotFoundError, match=r"no train/imatcher/model.pt for the iMatcher arm"):
-        compare(base, out_dir=tmp_path / "c", load_dir=partial, plots=False)
+    with pytest.warns(UserWarning, match=r"no train/imatcher/model.pt for the iMatcher arm, so the iMatcher arm of "
+                                         r"seed 0 is trained") as caught:  # fmt: skip
+        res = compare(base, out_dir=tmp_path / "c", load_dir=partial, plots=False)
+    assert [r["source"] for r in res.record["runs"]] == [str(partial / "train" / "sinkhorn" / "model.pt"), "trained"]
+    assert sum("--load-dir" in str(w.message) for w in caught) == 1
+
+
+def test_a_seed_missing_from_a_multi_seed_load_dir_is_trained_with_a_notice(finished, tmp_path):
+    base, out = finished
+    multi = tmp_path / "multi"
+    shutil.copytree(out, multi / "seed-0")
+    with pytest.warns(UserWarning, match=rf"--load-dir {multi / 'seed-1'}: seed 1 is not in it"):
+        res = compare(replace(base, seed=1), seeds=[1], out_dir=tmp_path / "one", load_dir=multi, plots=False)
+    assert [r["source"] for r in res.record["runs"]] == ["trained", "trained"]
 
 
 @pytest.mark.parametrize(

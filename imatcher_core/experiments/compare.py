@@ -168,17 +168,20 @@ def _load_model(path: Path, cfg: TrainConfig, device: torch.device) -> tuple[tor
 
 
 def _check_load_dir(load_dir: str | Path | None, seeds: list[int]) -> None:
-    """A ``--load-dir`` must be a compare folder: ``train/<variant>/model.pt`` (one seed) or ``seed-<s>/``."""
+    """A ``--load-dir`` must be a compare folder: ``train/<variant>/model.pt`` (one seed) or ``seed-<s>/`` folders.
+
+    What it lacks, a seed or an arm, is trained, with a warning naming it (:func:`_compare_seed`).
+    """
     if load_dir is None:
         return
     root = Path(load_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"--load-dir {root}: no such folder")
-    if not (root / "train").is_dir() and not any((root / f"seed-{s}").is_dir() for s in seeds):
+    if not (root / "train").is_dir() and not any(p.is_dir() for p in root.glob("seed-*")):
         plain = (root / "model.pt").exists()
         hint = " (a train folder: pass its compare folder, the one holding train/)" if plain else ""
-        raise ValueError(f"--load-dir {root}: not a compare folder, it has neither train/ nor seed-<s>/ for seeds "
-                         f"{seeds}{hint}")
+        raise ValueError(f"--load-dir {root}: not a compare folder, it has neither train/ nor seed-<s>/ folders "
+                         f"(seeds asked: {seeds}){hint}")
 
 
 def _check_size(size: str | None, quick: bool) -> str | None:
@@ -255,7 +258,8 @@ def compare(
         out_dir: output folder (default ``runs/compare-<adapter>-<time>``); re-running with the
             same folder resumes unfinished trainings and reuses finished ones.
         load_dir: a previous compare folder whose ``train/<variant>/model.pt`` are loaded instead
-            of training (several seeds: ``<load_dir>/seed-<s>/train/<variant>/model.pt``).
+            of training (several seeds: ``<load_dir>/seed-<s>/train/<variant>/model.pt``). A seed or an
+            arm it lacks is trained, with a warning naming it.
         eval_batch_size: pairs per forward pass at test time (1: true per-pair latency).
         ir_threshold: inlier radius of the IR (default per dataset, see :mod:`.evaluate`).
         quick: the same as ``size="quick"`` (kept for compatibility).
@@ -282,8 +286,9 @@ def compare(
     _check_variants(base, ablation)
     out = Path(out_dir or f"runs/compare-{base.adapter}-{time.strftime('%Y%m%d-%H%M%S')}")
     if len(seeds) == 1:  # a multi-seed load_dir serves its seed-<s>/ here too
-        if load_dir is not None and (Path(load_dir) / f"seed-{seeds[0]}").is_dir():
-            load_dir = Path(load_dir) / f"seed-{seeds[0]}"
+        root = None if load_dir is None else Path(load_dir)
+        if root is not None and ((root / f"seed-{seeds[0]}").is_dir() or not (root / "train").is_dir()):
+            load_dir = root / f"seed-{seeds[0]}"  # a multi-seed folder (without that seed: trained, with a notice)
         with folder_lock(out, "imatcher compare"):
             _check_out(out, overwrite=overwrite, load_dir=load_dir, seeds=seeds)
             return _compare_seed(replace(base, seed=seeds[0]), ablation=ablation, out_dir=out, load_dir=load_dir,
@@ -495,12 +500,11 @@ def _compare_seed(
                       stop_after_epochs=None, stop_after_steps=None)  # fmt: skip
         loaded = Path(load_dir) / "train" / slug / "model.pt" if load_dir else None
         t_train = time.time()
-        if loaded is not None and not loaded.exists():
-            if Path(load_dir).is_dir():  # type: ignore[arg-type]
-                raise FileNotFoundError(f"--load-dir {load_dir}: no {loaded.relative_to(load_dir)} for the {label} "
-                                        "arm (train it first, or run without --load-dir)")
-            print(f"[compare] {label}: seed {base.seed} is not in --load-dir ({load_dir} does not exist): trained",
-                  flush=True)  # fmt: skip
+        if loaded is not None and not loaded.exists():  # one rule: what --load-dir lacks is trained, with a notice
+            lacks = (f"no {loaded.relative_to(load_dir)} for the {label} arm" if Path(load_dir).is_dir()  # type: ignore[arg-type]
+                     else f"seed {base.seed} is not in it ({load_dir} does not exist)")  # fmt: skip
+            warnings.warn(f"--load-dir {load_dir}: {lacks}, so the {label} arm of seed {base.seed} is trained "
+                          f"(into {cfg.out_dir})", stacklevel=2)  # fmt: skip
             loaded = None
         if loaded is not None:
             from .distributed import resolve_device
@@ -593,7 +597,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="tabulate afresh in an --out holding a finished table.md / results.json: they and plots/ are "
                    "moved to <out>/previous-<time>/ (finished trainings are reused); without it such a compare refuses")
     p.add_argument("--load-dir", default=None, help="a previous compare folder to load trained variants from "
-                   "(several seeds: its seed-<s>/ per seed, also with one --seeds value); an arm it lacks is trained")
+                   "(several seeds: its seed-<s>/ per seed, also with one --seeds value); a seed or an arm it lacks is "
+                   "trained, with a warning naming it")
     p.add_argument("--eval-batch-size", type=int_at_least(1), default=1)
     p.add_argument("--no-plots", action="store_true", help="write table.md and results.json only (no plots/)")
     p.add_argument("--ir-threshold", type=float_in(0.0), default=None,
