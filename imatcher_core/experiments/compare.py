@@ -299,7 +299,8 @@ def compare(
     with folder_lock(out, "imatcher compare"):
         seed_loads = {s: _seed_load_dir(load_dir, s) for s in seeds}  # before the tables are moved aside
         _check_out(out, overwrite=overwrite, load_dir=load_dir, seeds=seeds)
-        (out / "plots").mkdir(parents=True, exist_ok=True)
+        if plots:
+            (out / "plots").mkdir(parents=True, exist_ok=True)
         per_seed: dict[int, CompareResult] = {}
         for s in seeds:
             print(f"[compare] seed {s} ({seeds.index(s) + 1} of {len(seeds)})", flush=True)
@@ -485,7 +486,8 @@ def _compare_seed(
     adapter = load_adapter(base.adapter)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = Path(out_dir or f"runs/compare-{base.adapter}-{stamp}")
-    (out / "plots").mkdir(parents=True, exist_ok=True)
+    if plots:
+        (out / "plots").mkdir(parents=True, exist_ok=True)
     bundle = resolve_data(data_spec_for(base), data_options_for(base), seed=base.seed, cache_dir=base.cache_dir)
     base = complete_from_data(base, adapter, bundle.train)
     print(f"[compare] {base.adapter}: data {bundle.spec} ({len(bundle.train)} train / {len(bundle.test)} test pairs)"

@@ -265,6 +265,7 @@ def _set_up(cfg: TrainConfig, data: DataBundle | None, adapter: ModuleType | Non
     bundle = data or resolve_data(data_spec_for(cfg), data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir)
     cfg = complete_from_data(cfg, adapter_mod, bundle.train)
     cfg_dict = cfg.to_dict()
+    hp["data"] = bundle.spec  # what cfg.data=None stood for (the preset's set), in config.json's "resolved"
     if hp["gap_threshold"] is None:  # the data's default radius (point density), see .data_stats
         from .data_stats import default_match_radius
 

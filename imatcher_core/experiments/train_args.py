@@ -178,6 +178,9 @@ def config_from_args(
         val = getattr(args, attr, None)
         if val is not None:
             setattr(opts, key, val)
+    if getattr(args, "val_fraction", None) is not None and opts.eval_split != "val":
+        raise ValueError(f"--val-fraction {args.val_fraction} sizes the validation split of --eval-split val, but the "
+                         f"evaluation is on the {opts.eval_split} split: add --eval-split val, or drop --val-fraction")
     if getattr(args, "synthetic_frames", None):
         opts.synth_train_frames, opts.synth_test_frames = args.synthetic_frames
     if getattr(args, "synthetic_models", None):
