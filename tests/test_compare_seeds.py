@@ -235,7 +235,7 @@ def test_two_seeds_end_to_end(tmp_path):
     assert "2 seeds (0, 3)" in table and "size preset `quick`" in table
     assert "| IR@250 ↑ | IR@500 ↑ | IR@1000 ↑ | mutual pairs |" in table and " ± " in table
     assert "seeds × pairs bootstrap" in table and "| iMatcher − Sinkhorn | mutual pairs |" in table
-    assert not list((out / "plots").iterdir())  # plots=False
+    assert not (out / "plots").exists()  # plots=False: no plots/ folder at all
     assert "Per obj_id (Sinkhorn → arm, paired difference [95 % CI], pooled over 2 seeds" in table
     per_object = record["pooled"]["breakdown"]["arms"]["iMatcher"]["ir@250"]
     assert sorted(per_object) == ["1", "2", "3", "4"] and all(v["seeds"] == 2 for v in per_object.values())

@@ -100,7 +100,9 @@ def _results(out: Path) -> dict[str, bytes]:
 
 
 def _full_when_writing(monkeypatch, fragment: str) -> None:
-    """``os.fsync`` of a file whose path holds ``fragment`` fails as a full disk does."""
+    """``os.fsync`` of a file whose path holds ``fragment`` fails as a full disk does (Linux: ``/proc/self/fd``)."""
+    if not Path("/proc/self/fd").is_dir():
+        pytest.skip("needs /proc/self/fd to tell which file a descriptor writes")
     real = os.fsync
 
     def fsync(fd):
