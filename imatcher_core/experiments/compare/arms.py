@@ -111,13 +111,14 @@ class _Arm:
     train_s: float
 
 
-def _prepare(base: TrainConfig, out_dir: str | Path | None) -> tuple[TrainConfig, Any, DataBundle, Path]:
+def _prepare(base: TrainConfig, out_dir: str | Path | None, plots: bool) -> tuple[TrainConfig, Any, DataBundle, Path]:
     """Threads, the adapter, the output folder, the data and the configuration completed from it."""
     if base.threads:
         torch.set_num_threads(int(base.threads))
     adapter = load_adapter(base.adapter)
     out = Path(out_dir or f"runs/compare-{base.adapter}-{time.strftime('%Y%m%d-%H%M%S')}")
-    (out / "plots").mkdir(parents=True, exist_ok=True)
+    if plots:
+        (out / "plots").mkdir(parents=True, exist_ok=True)
     bundle = resolve_data(data_spec_for(base), data_options_for(base), seed=base.seed, cache_dir=base.cache_dir)
     base = complete_from_data(base, adapter, bundle.train)
     print(f"[compare] {base.adapter}: data {bundle.spec} ({len(bundle.train)} train / {len(bundle.test)} test pairs)"
@@ -130,12 +131,11 @@ def _arm_model(cfg: TrainConfig, label: str, slug: str, bundle: DataBundle, out:
     """The arm's model: loaded from ``load_dir`` when it has it, else trained (or reused from ``out``)."""
     loaded = Path(load_dir) / "train" / slug / "model.pt" if load_dir else None
     t_train = time.time()
-    if loaded is not None and not loaded.exists():
-        if Path(load_dir).is_dir():  # type: ignore[arg-type]
-            raise FileNotFoundError(f"--load-dir {load_dir}: no {loaded.relative_to(load_dir)} for the {label} "
-                                    "arm (train it first, or run without --load-dir)")
-        print(f"[compare] {label}: seed {cfg.seed} is not in --load-dir ({load_dir} does not exist): trained",
-              flush=True)  # fmt: skip
+    if loaded is not None and not loaded.exists():  # one rule: what --load-dir lacks is trained, with a notice
+        lacks = (f"no {loaded.relative_to(load_dir)} for the {label} arm" if Path(load_dir).is_dir()  # type: ignore[arg-type]
+                 else f"seed {cfg.seed} is not in it ({load_dir} does not exist)")  # fmt: skip
+        warnings.warn(f"--load-dir {load_dir}: {lacks}, so the {label} arm of seed {cfg.seed} is trained "
+                      f"(into {cfg.out_dir})", stacklevel=2)  # fmt: skip
         loaded = None
     if loaded is None:
         res = train(cfg, data=bundle, overwrite=overwrite)
@@ -195,7 +195,7 @@ def compare_seed(
         RuntimeError: the arms did not start from the same backbone weights.
     """
     t0 = time.time()
-    base, adapter, bundle, out = _prepare(base, out_dir)
+    base, adapter, bundle, out = _prepare(base, out_dir, plots)
     results: list[EvalResult] = []
     runs: list[dict[str, Any]] = []
     fingerprints: dict[str, str] = {}

@@ -66,8 +66,7 @@ from pathlib import Path
 
 from ...plugin.layer import SELECTIONS
 from ..argtypes import MAX_SEED, float_in, int_at_least, seed_value
-from ..io.checkpoint import remove_stale_temporaries
-from ..io.folders import OutputExistsError, folder_lock, move_aside
+from ..io.folders import OutputExistsError, folder_lock, move_aside, remove_stale
 from ..train.build import build_patched_model
 from ..train.command import add_data_arguments, add_model_arguments, config_from_args, size_of
 from ..train.config import TrainConfig, size_presets
@@ -79,17 +78,20 @@ __all__ = ["RESULT_FILES", "add_arguments", "compare", "run"]
 
 
 def _check_load_dir(load_dir: str | Path | None, seeds: list[int]) -> None:
-    """A ``--load-dir`` must be a compare folder: ``train/<variant>/model.pt`` (one seed) or ``seed-<s>/``."""
+    """A ``--load-dir`` must be a compare folder: ``train/<variant>/model.pt`` (one seed) or ``seed-<s>/`` folders.
+
+    What it lacks, a seed or an arm, is trained, with a warning naming it (:func:`_compare_seed`).
+    """
     if load_dir is None:
         return
     root = Path(load_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"--load-dir {root}: no such folder")
-    if not (root / "train").is_dir() and not any((root / f"seed-{s}").is_dir() for s in seeds):
+    if not (root / "train").is_dir() and not any(p.is_dir() for p in root.glob("seed-*")):
         plain = (root / "model.pt").exists()
         hint = " (a train folder: pass its compare folder, the one holding train/)" if plain else ""
-        raise ValueError(f"--load-dir {root}: not a compare folder, it has neither train/ nor seed-<s>/ for seeds "
-                         f"{seeds}{hint}")
+        raise ValueError(f"--load-dir {root}: not a compare folder, it has neither train/ nor seed-<s>/ folders "
+                         f"(seeds asked: {seeds}){hint}")
 
 
 def _check_size(size: str | None, quick: bool) -> str | None:
@@ -149,7 +151,8 @@ def compare(
         out_dir: output folder (default ``runs/compare-<adapter>-<time>``); re-running with the
             same folder resumes unfinished trainings and reuses finished ones.
         load_dir: a previous compare folder whose ``train/<variant>/model.pt`` are loaded instead
-            of training (several seeds: ``<load_dir>/seed-<s>/train/<variant>/model.pt``).
+            of training (several seeds: ``<load_dir>/seed-<s>/train/<variant>/model.pt``). A seed or an
+            arm it lacks is trained, with a warning naming it.
         eval_batch_size: pairs per forward pass at test time (1: true per-pair latency).
         ir_threshold: inlier radius of the IR (default per dataset, see :mod:`..evaluate.objects`).
         quick: the same as ``size="quick"`` (kept for compatibility).
@@ -176,8 +179,9 @@ def compare(
     _check_variants(base, ablation)
     out = Path(out_dir or f"runs/compare-{base.adapter}-{time.strftime('%Y%m%d-%H%M%S')}")
     if len(seeds) == 1:  # a multi-seed load_dir serves its seed-<s>/ here too
-        if load_dir is not None and (Path(load_dir) / f"seed-{seeds[0]}").is_dir():
-            load_dir = Path(load_dir) / f"seed-{seeds[0]}"
+        root = None if load_dir is None else Path(load_dir)
+        if root is not None and ((root / f"seed-{seeds[0]}").is_dir() or not (root / "train").is_dir()):
+            load_dir = root / f"seed-{seeds[0]}"  # a multi-seed folder (without that seed: trained, with a notice)
         with folder_lock(out, "imatcher compare"):
             _check_out(out, overwrite=overwrite, load_dir=load_dir, seeds=seeds)
             return compare_seed(replace(base, seed=seeds[0]), ablation=ablation, out_dir=out, load_dir=load_dir,
@@ -188,7 +192,8 @@ def compare(
     with folder_lock(out, "imatcher compare"):
         seed_loads = {s: seed_load_dir(load_dir, s) for s in seeds}  # before the tables are moved aside
         _check_out(out, overwrite=overwrite, load_dir=load_dir, seeds=seeds)
-        (out / "plots").mkdir(parents=True, exist_ok=True)
+        if plots:
+            (out / "plots").mkdir(parents=True, exist_ok=True)
         per_seed: dict[int, CompareResult] = {}
         for s in seeds:
             print(f"[compare] seed {s} ({seeds.index(s) + 1} of {len(seeds)})", flush=True)
@@ -227,8 +232,7 @@ def _check_out(out: Path, *, overwrite: bool, load_dir: str | Path | None, seeds
             f"{out} is the folder of a compare of several seeds (seed-<s>/ and the pooled table.md / results.json); "
             f"a single-seed compare there would replace its pooled tables: use --out {out / f'seed-{seeds[0]}'} "
             "(that seed's own folder) or a new --out")  # fmt: skip
-    for name in RESULT_FILES[:2]:  # left by a compare killed while writing them
-        remove_stale_temporaries(out / name)
+    remove_stale(out, RESULT_FILES[:2], "a compare killed while writing them")
     found = [name for name in RESULT_FILES[:2] if (out / name).exists()]
     if not found:
         return
@@ -252,7 +256,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="tabulate afresh in an --out holding a finished table.md / results.json: they and plots/ are "
                    "moved to <out>/previous-<time>/ (finished trainings are reused); without it such a compare refuses")
     p.add_argument("--load-dir", default=None, help="a previous compare folder to load trained variants from "
-                   "(several seeds: its seed-<s>/ per seed, also with one --seeds value); an arm it lacks is trained")
+                   "(several seeds: its seed-<s>/ per seed, also with one --seeds value); a seed or an arm it lacks is "
+                   "trained, with a warning naming it")
     p.add_argument("--eval-batch-size", type=int_at_least(1), default=1)
     p.add_argument("--no-plots", action="store_true", help="write table.md and results.json only (no plots/)")
     p.add_argument("--ir-threshold", type=float_in(0.0), default=None,
