@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("imatcher_core.experiments.compare", "A/B: Sinkhorn vs iMatcher on the same model, data and seed"),
     "data-stats": ("imatcher_core.experiments.data_stats", "share of points the gap loss labels matched, per radius"),
     "run": ("imatcher_core.experiments.run", "run an upstream script unmodified, its models' matcher swapped"),
+    "register": ("imatcher_core.inference.cli_register", "register your own point clouds with a trained model"),
 }
 
 
