@@ -69,6 +69,7 @@ from typing import Any
 
 import torch
 
+from ..inference.pictures import plot_match_samples
 from ..plugin.layer import SELECTIONS
 from .argtypes import MAX_SEED, float_in, int_at_least, seed_value
 from .atomic import atomic_write_json, atomic_write_text
@@ -554,6 +555,7 @@ def _compare_seed(
         plot_cumulative_errors(results, out / "plots" / "cumulative_errors.png")
         for r, (_, slug, _) in zip(results, variants(base, ablation)):
             plot_registration(r, out / "plots" / f"registration_{slug}.png")
+            plot_match_samples(r, out / "plots" / f"matches_{slug}.png", r.settings["ir_threshold"])
     record = {
         "adapter": base.adapter,
         "model": model_description(base, adapter),

@@ -64,6 +64,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from ..correspondences import topk_correspondences
+from ..inference.matches import match_sample
 from ..metrics import (
     correspondence_inlier_ratio,
     mvp_recall,
@@ -347,6 +348,7 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
                     "T_gt": gt[j].double().cpu().numpy(),
                     "rre": per["rre"][seen + j],
                     "rte": per["rte"][seen + j],
+                    **match_sample(adapter, net, j),  # the kept correspondences, for plots/matches_<arm>.png
                 })  # fmt: skip
         seen += b
     for n, v in ir_k.items():

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from ..geometry import apply_transform
 from ..pose import mutual_top1_mask
 
-__all__ = ["kept_correspondences", "nearest_indices"]
+__all__ = ["kept_correspondences", "match_sample", "nearest_indices"]
 
 
 def _from_record(record: object) -> list[tuple[Tensor, Tensor, Tensor]]:
@@ -68,3 +68,19 @@ def nearest_indices(cloud: np.ndarray, points: np.ndarray) -> np.ndarray:
 
     _, idx = cKDTree(np.asarray(cloud, dtype=np.float64)).query(np.asarray(points, dtype=np.float64), k=1)
     return np.asarray(idx, dtype=np.int64)
+
+
+def match_sample(adapter: ModuleType, net: nn.Module, index: int) -> dict[str, np.ndarray]:
+    """The kept correspondences of pair ``index`` of the last forward, for an evaluation's picture samples.
+
+    Returns:
+        ``{"match_src": (C, 3), "match_tgt": (C, 3), "match_scores": (C,)}`` float32, best first (the source and
+        target frames of the pair as given to the model); empty when the adapter records none.
+    """
+    try:
+        src, tgt, scores = kept_correspondences(adapter, net)[index]
+    except (AttributeError, IndexError, RuntimeError, ValueError):  # an adapter without a match record
+        return {}
+    order = scores.double().argsort(descending=True).cpu()
+    return {key: value.detach().cpu()[order].float().numpy()
+            for key, value in (("match_src", src), ("match_tgt", tgt), ("match_scores", scores))}

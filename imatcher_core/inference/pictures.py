@@ -68,6 +68,7 @@ def draw_matches(ax: Any, src: np.ndarray, tgt: np.ndarray, src_pts: np.ndarray,
         colours = [INLIER_COLOUR if ok else OUTLIER_COLOUR for ok in inliers[:c]]
     if c:
         ax.add_collection3d(Line3DCollection(segments, colors=colours, linewidths=0.6, alpha=0.8))
+    ax.view_init(elev=60, azim=-90)  # the x axis, along which the clouds are side by side, runs across
     ax.set_axis_off()
     shown = f"{c} of {len(src_pts)} correspondences" if c < len(src_pts) else f"{c} correspondences"
     if inliers is not None and len(inliers):

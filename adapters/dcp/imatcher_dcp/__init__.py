@@ -14,6 +14,7 @@ See :mod:`imatcher_dcp.adapter` for the details.
 """
 
 from . import adapter
-from .adapter import *  # noqa: F403  (exactly adapter.__all__)
+from .adapter import *  # noqa: F403  (adapter.__all__)
+from .inference import min_points
 
-__all__ = adapter.__all__
+__all__ = [*adapter.__all__, "min_points"]

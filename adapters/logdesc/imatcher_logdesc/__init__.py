@@ -14,6 +14,7 @@ from .adapter import (
     unpatch,
 )
 from .evaluation import estimate_transform, evaluate_mvp, logdesc_vote
+from .inference import min_points
 from .inputs import InputSettings, logdesc_inputs
 from .training import (
     DATA_OPTIONS,
@@ -56,6 +57,7 @@ __all__ = [
     "last_matches",
     "logdesc_inputs",
     "logdesc_vote",
+    "min_points",
     "patch",
     "patched",
     "rmse_points",
