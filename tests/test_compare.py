@@ -115,7 +115,8 @@ def test_compare_end_to_end(tmp_path):
         assert set(r["per_pair"]["fallback_pose"]) <= {0.0, 1.0}
         assert r["summary"]["fallback_poses"] == sum(r["per_pair"]["fallback_pose"])
         assert set(r["ir_vs_num_correspondences"]) == {"250", "500", "1000"}  # 32 x 32 = 1024 entries
-    for name in ("ir_vs_correspondences", "cumulative_errors", "registration_sinkhorn", "registration_imatcher"):
+    for name in ("ir_vs_correspondences", "cumulative_errors", "registration_sinkhorn", "registration_imatcher",
+                 "matches_sinkhorn", "matches_imatcher"):
         png = out / "plots" / f"{name}.png"
         assert png.exists() and png.read_bytes()[:4] == b"\x89PNG"
     assert len(res.results) == 2 and res.table in table
