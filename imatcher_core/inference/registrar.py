@@ -26,7 +26,7 @@ from torch import Tensor
 from ..data.errors import format_error
 from ..experiments.checkpoint import load_checkpoint
 from ..experiments.config import TrainConfig, load_adapter
-from .inputs import InputPlan, Prepared, input_plan, prepare_pair
+from .inputs import InputPlan, Prepared, data_kind, input_plan, prepare_pair
 from .matches import kept_correspondences, nearest_indices
 
 __all__ = ["ESTIMATORS", "Registrar", "Registration", "find_model", "load"]
@@ -124,6 +124,9 @@ def _restore(path: Path, device: torch.device, adapter: str | None, estimator: s
         raise ValueError(f"{path}: a model of the adapter {cfg.adapter!r}, which cannot be loaded here "
                          f"({err})") from None
     if estimator != "default":
+        if data_kind(cfg) in ("3dmatch", "kitti"):
+            raise ValueError(f"{path}: --estimator {estimator}: a scene-level model ({data_kind(cfg)}) uses its own "
+                             "pose (estimator 'default')")
         cfg = replace(cfg, estimator=estimator)
     try:
         net, _ = build_patched_model(cfg, module)
