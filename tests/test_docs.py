@@ -38,4 +38,4 @@ def test_readme_points_at_files_that_exist():
     assert {"benchmarks/README.md", "CHANGELOG.md", "adapters/*/README.md"} <= paths
     for path in paths:
         assert list(ROOT.glob(path.replace("<name>", "*").rstrip("/"))), f"README.md names {path}, which does not exist"
-    assert len(text.splitlines()) <= 130  # a front page: details live in the adapter and benchmark READMEs
+    assert len(text.splitlines()) <= 140  # a front page: details live in the adapter and benchmark READMEs

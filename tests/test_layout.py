@@ -107,10 +107,13 @@ def test_cycle_detector_finds_a_loop():
 
 
 def test_library_never_imports_the_runner_or_an_adapter():
+    runner = ("imatcher_core.experiments", "imatcher_core.inference")  # inference: trained runs on users' clouds
     graph = import_graph(_modules())
     for name, edges in graph.items():
-        if name.startswith("imatcher_core") and not name.startswith("imatcher_core.experiments"):
-            bad = {e for e in edges if e.startswith("imatcher_core.experiments") or not e.startswith("imatcher_core")}
+        if name.startswith("imatcher_core") and not name.startswith(runner):
+            bad = {e for e in edges if e.startswith(runner) or not e.startswith("imatcher_core")}
+            if name == "imatcher_core":  # imatcher_core.load() imports the runner's registrar when it is called
+                bad.discard("imatcher_core.inference.registrar")
             assert not bad, f"{name} imports {sorted(bad)}"
 
 

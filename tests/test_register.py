@@ -90,6 +90,8 @@ def test_load_gives_the_same_transform_and_its_rre(runs, capsys, tmp_path):
     assert corr.shape == (len(scores), 2) and corr.dtype == np.int64
     assert pose_errors(T, np.loadtxt(runs["gt"]))[0] == pytest.approx(pose_errors(written, np.loadtxt(runs["gt"]))[0],
                                                                       abs=1e-6)  # fmt: skip
+    registrar.adapter.set_ground_truth(registrar.net, torch.eye(4)[None])  # a stale GT must not reach the forward
+    np.testing.assert_array_equal(registrar.register(src, tgt)[0], T)
     T_t, _, _ = registrar.register(torch.from_numpy(src).float(), torch.from_numpy(tgt).float())  # tensors too
     np.testing.assert_allclose(T_t, T, atol=1e-5)  # float32 coordinates in
     batch, corr_b, _ = registrar.register(np.stack([src, src]), np.stack([tgt, tgt]))  # one batched forward

@@ -32,8 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="imatcher",
         description="iMatcher, a learned matcher for point cloud registration: benchmark it, train a "
-        "patched DCP/RPMNet, run a Sinkhorn vs iMatcher A/B comparison, or run an upstream script with "
-        "the matcher swapped.",
+        "patched DCP/RPMNet, run a Sinkhorn vs iMatcher A/B comparison, run an upstream script with "
+        "the matcher swapped, or register your own clouds with a trained model.",
     )
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error (or IMATCHER_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
