@@ -100,6 +100,23 @@ def test_load_gives_the_same_transform_and_its_rre(runs, capsys, tmp_path):
     np.testing.assert_allclose(batch[1], T, atol=1e-5)
 
 
+def test_registering_the_test_pairs_repeats_the_evaluation(runs):
+    """The compare's test pairs through ``load().register``: each arm's RRE is the evaluation's, pair by pair."""
+    import json
+
+    from imatcher_core.experiments.config import TrainConfig, data_options_for
+
+    record = json.loads((runs["cmp"] / "results.json").read_text())
+    for run, result in zip(record["runs"], record["results"]):
+        cfg = TrainConfig.from_dict(run["config"])
+        test = resolve_data(None, data_options_for(cfg), seed=cfg.seed, cache_dir=cfg.cache_dir).test
+        registrar = imatcher_core.load(runs["cmp"], arm=cfg.matcher)
+        for i in range(len(test)):
+            T, _, _ = registrar.register(test[i]["src"], test[i]["tgt"])
+            rre = pose_errors(T, test[i]["transform"].double().numpy())[0]
+            assert rre == pytest.approx(result["per_pair"]["rre"][i], abs=1e-3), (cfg.matcher, i)  # float32 poses
+
+
 def test_train_folder_and_arms(runs):
     train = imatcher_core.load(runs["train"])
     sinkhorn = imatcher_core.load(runs["cmp"], arm="sinkhorn")
@@ -199,6 +216,9 @@ def test_scale_far_off_is_noted(runs, capsys, tmp_path):
     np.save(tmp_path / "mm.npy", np.random.default_rng(2).normal(size=(64, 3)) * 100.0)  # millimetres
     code, text, _ = _register(capsys, tmp_path / "mm.npy", tmp_path / "mm.npy", "--model", runs["train"])
     assert code == 0 and "the model may fail at this scale" in text
+    np.save(tmp_path / "far.npy", np.random.default_rng(2).normal(size=(64, 3)) * 0.3 + [5.0, 0.0, 0.0])
+    code, text, _ = _register(capsys, tmp_path / "far.npy", tmp_path / "far.npy", "--model", runs["train"])
+    assert code == 0 and re.search(r"far\.npy: centred \(its centroid is [45]\.\d+ from the origin", text), text
 
 
 def test_evaluation_keeps_the_matches_of_its_picture_pairs(tmp_path):

@@ -6,8 +6,10 @@ The plan (:func:`input_plan`) comes from the run's own configuration, through th
 * object-level data (TUD-L, MVP-RG kinds): each cloud is drawn down to the training pairs' point counts
   (``num_src`` / ``num_tgt``; MVP-RG: its cloud size), uniformly without replacement (a seeded generator), and
   a cloud with fewer points keeps all of them; when the training pairs had equal counts (DCP) both clouds get
-  the smaller count. Each cloud is centred on its mean (the training sources are), a rigid shift undone on the
-  returned pose;
+  the smaller count. A TUD-L-kind source is centred on its mean (the training sources are); any cloud whose
+  centroid lies farther from the origin than :data:`OFFSET_FACTOR` times the training data's typical radius is
+  centred too (a note says so), and the other clouds keep their frame (the models are not translation invariant:
+  training-like clouds get exactly what the evaluation gives them). The shifts are undone on the returned pose;
 * scene-level data (3DMatch, KITTI kinds): at most ``scene_point_limit`` points (upstream's ``point_limit``),
   no centring: the model voxelises the clouds itself, at its training voxel size;
 * normals when the training pairs carried them (RPMNet): the file's, else PCA over the 30 nearest neighbours,
@@ -34,12 +36,17 @@ from ..experiments.config import TrainConfig, data_options_for, data_spec_for
 from ..experiments.datasets import parse_data_spec
 from ..experiments.scene_data import SCENE_KINDS
 
-__all__ = ["SCALE_TOLERANCE", "TYPICAL_RADIUS", "InputPlan", "Prepared", "data_kind", "input_plan", "prepare_pair"]
+__all__ = ["OFFSET_FACTOR", "SCALE_TOLERANCE", "TYPICAL_RADIUS", "InputPlan", "Prepared", "data_kind", "input_plan",
+           "prepare_pair"]
 
 #: Typical RMS radius (about the centroid) of a training cloud per data kind, in the data's units: TUD-L's
-#: normalised units (mm / 256; the synthetic set's clouds measure 0.25-0.45), MVP-RG's unit sphere, 3DMatch
+#: normalised units (mm / 256; the synthetic set's clouds measure 0.25-0.45), MVP-RG's unit sphere (0.63-0.66), 3DMatch
 #: fragments and KITTI scans in metres.
-TYPICAL_RADIUS = {"tudl": 0.35, "mvp": 0.5, "3dmatch": 1.5, "kitti": 15.0}
+TYPICAL_RADIUS = {"tudl": 0.35, "mvp": 0.65, "3dmatch": 1.5, "kitti": 15.0}
+#: An object-level cloud whose centroid lies farther than this many typical radii from the origin is centred (the
+#: synthetic training clouds' centroids: TUD-L targets within 0.75 of it with ``max_rotation_deg`` re-posing them,
+#: MVP-RG clouds within 0.6).
+OFFSET_FACTOR = 3.0
 #: A cloud whose RMS radius is more than this factor off :data:`TYPICAL_RADIUS` gets a note.
 SCALE_TOLERANCE = 4.0
 _NORMAL_K = 30
@@ -61,7 +68,8 @@ class InputPlan:
     num_src: int | None  # None: every point
     num_tgt: int | None
     equal_counts: bool
-    centre: bool
+    centre_src: bool  # always centre the source (TUD-L's training sources are centred)
+    recentre_far: bool  # centre a cloud whose centroid is far from the origin (object-level data)
     normals: bool
     min_points: int
     typical_radius: float
@@ -107,14 +115,14 @@ def input_plan(adapter: ModuleType, cfg: TrainConfig, net: nn.Module) -> InputPl
     if kind in ("3dmatch", "kitti"):
         limit = opts.scene_point_limit
         num_src = num_tgt = int(limit) if limit else None
-        equal, centre = False, False
+        equal, centre, far = False, False, False
     elif kind == "mvp":
         num_src = num_tgt = int(opts.mvp_points or opts.synth_mvp_points)
-        equal, centre = False, True
+        equal, centre, far = False, False, True
     else:
         num_src, num_tgt = int(opts.num_src), int(opts.num_tgt or opts.num_src)
-        equal, centre = num_src == num_tgt, True
-    return InputPlan(kind, num_src, num_tgt, equal, centre, bool(opts.normals), _min_points(adapter, cfg, net),
+        equal, centre, far = num_src == num_tgt, True, True
+    return InputPlan(kind, num_src, num_tgt, equal, centre, far, bool(opts.normals), _min_points(adapter, cfg, net),
                      TYPICAL_RADIUS[kind])  # fmt: skip
 
 
@@ -128,7 +136,7 @@ def _normals(points: np.ndarray) -> np.ndarray:
 
 
 def _prepare(points: np.ndarray, normals: np.ndarray | None, count: int | None, plan: InputPlan, role: str,
-             rng: np.random.Generator) -> Prepared:  # fmt: skip
+             rng: np.random.Generator, centre: bool) -> Prepared:  # fmt: skip
     n = len(points)
     notes = []
     if count is not None and n > count:
@@ -143,7 +151,12 @@ def _prepare(points: np.ndarray, normals: np.ndarray | None, count: int | None, 
         notes.append(f"{role}: its RMS radius {radius:.3g} is {ratio:.3g}x the training data's "
                      f"(~{plan.typical_radius:g}, {plan.kind}); the model may fail at this scale: express the clouds "
                      "in the training units")
-    offset = pts.mean(axis=0) if plan.centre else np.zeros(3)
+    centroid = pts.mean(axis=0)
+    far = plan.recentre_far and float(np.linalg.norm(centroid)) > OFFSET_FACTOR * plan.typical_radius
+    if far:
+        notes.append(f"{role}: centred (its centroid is {np.linalg.norm(centroid):.3g} from the origin, the training "
+                     f"clouds' within ~{OFFSET_FACTOR * plan.typical_radius:.3g}); the pose is given in your frames")
+    offset = centroid if centre or far else np.zeros(3)
     nrm = None
     if plan.normals:
         if normals is not None:
@@ -181,6 +194,6 @@ def prepare_pair(plan: InputPlan, src: np.ndarray, tgt: np.ndarray, *, src_norma
     num_src, num_tgt = plan.num_src, plan.num_tgt
     if plan.equal_counts:
         num_src = num_tgt = min(num_src or len(src), len(src), len(tgt))
-    a = _prepare(np.asarray(src, dtype=np.float64), src_normals, num_src, plan, str(names[0]), rng)
-    b = _prepare(np.asarray(tgt, dtype=np.float64), tgt_normals, num_tgt, plan, str(names[1]), rng)
+    a = _prepare(np.asarray(src, dtype=np.float64), src_normals, num_src, plan, str(names[0]), rng, plan.centre_src)
+    b = _prepare(np.asarray(tgt, dtype=np.float64), tgt_normals, num_tgt, plan, str(names[1]), rng, False)
     return a, b

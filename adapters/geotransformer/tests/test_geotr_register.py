@@ -35,7 +35,7 @@ def _check_registration(cfg: TrainConfig, run: Path) -> None:
     item = resolve_data(data_spec_for(cfg), data_options_for(cfg), cache_dir=cfg.cache_dir).test[0]
     src = np.concatenate([item["src"].numpy()] * 3)  # more points than the training limit (500)
     registrar = imatcher_core.load(run)
-    assert registrar.plan.kind == "3dmatch" and registrar.plan.num_src == 500 and not registrar.plan.centre
+    assert registrar.plan.kind == "3dmatch" and registrar.plan.num_src == 500 and not registrar.plan.centre_src
     T, corr, scores = registrar.register(src, item["tgt"].numpy())
     np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5)
     assert corr.shape == (len(scores), 2) and (corr[:, 0] < len(src)).all() and (corr[:, 1] < len(item["tgt"])).all()
