@@ -187,11 +187,18 @@ def test_each_bad_input_is_one_line_naming_the_file(runs, capsys, tmp_path):
     assert "does not match the digest" in _register(capsys, runs["a"], runs["b"], "--model", tmp_path / "damaged")[2]
 
 
-def test_a_model_of_another_adapter_is_refused(runs):
+def test_a_model_of_another_adapter_is_refused(runs, tmp_path):
     with pytest.raises(ValueError, match=r"model.pt: a model of the 'dcp' adapter, not of 'rpmnet'"):
         imatcher_core.load(runs["train"], adapter="rpmnet")
     with pytest.raises(CheckpointError):
         imatcher_core.load(runs["train"] / "metrics.jsonl")  # not a checkpoint
+    from imatcher_core.experiments.checkpoint import atomic_torch_save, load_checkpoint, with_digest
+
+    ckpt = load_checkpoint(runs["train"] / "model.pt")
+    ckpt["config"] = {**ckpt["config"], "adapter": "nobody"}
+    atomic_torch_save(with_digest(ckpt), tmp_path / "model.pt")  # a valid file, of an adapter not installed here
+    with pytest.raises(ValueError, match=r"model.pt: a model of the adapter 'nobody', which cannot be loaded here"):
+        imatcher_core.load(tmp_path)
 
 
 def test_rpmnet_gets_estimated_normals(tmp_path, capsys):
