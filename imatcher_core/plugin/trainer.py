@@ -121,6 +121,8 @@ OPTIONAL: dict[str, Hook] = {
     "SCENE_ORACLE_COARSE": Hook(False, "the scene evaluation also runs estimate(coarse_oracle=True)"),
     "SCENE_ESTIMATOR_LABEL": Hook("the model's own", "the label of the scene-level pose estimator"),
     "RUN_COMPAT": Hook(None, "a context-manager factory imatcher run wraps the upstream script in"),
+    "min_points": Hook(None, "min_points(preset, model_overrides) -> int: the fewest points per cloud the "
+                       "baseline accepts (imatcher register refuses smaller clouds, naming the file)"),
     "describe_model": Hook(None, "describe_model(preset, model_overrides) -> str: one line naming the model"),
     "overrides_from_data": Hook(None, "overrides_from_data(preset, model_overrides, train_set) -> dict: "
                                 "build_model options derived from the training data"),

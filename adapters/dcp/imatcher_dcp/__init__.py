@@ -15,6 +15,7 @@ See :mod:`imatcher_dcp.adapter` for the patch and :mod:`imatcher_dcp.training` f
 
 from . import adapter, training
 from .adapter import *  # noqa: F403  (exactly adapter.__all__)
+from .inference import min_points as min_points
 from .training import *  # noqa: F403  (exactly training.__all__)
 
-__all__ = sorted({*adapter.__all__, *training.__all__})
+__all__ = sorted({*adapter.__all__, *training.__all__, "min_points"})

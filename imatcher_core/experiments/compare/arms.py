@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from ...inference.pictures import plot_match_samples
 from ..datasets.options import DataBundle
 from ..datasets.resolve import resolve_data
 from ..evaluate.breakdown import breakdown_record
@@ -236,6 +237,7 @@ def _write_outputs(base: TrainConfig, adapter: Any, bundle: DataBundle, out: Pat
         plot_cumulative_errors(results, out / "plots" / "cumulative_errors.png")
         for r, (_, slug, _) in zip(results, variants(base, record_args["ablation"])):
             plot_registration(r, out / "plots" / f"registration_{slug}.png")
+            plot_match_samples(r, out / "plots" / f"matches_{slug}.png", r.settings["ir_threshold"])
     layout = {
         "runs": runs,
         "results": [r.to_dict() for r in results],

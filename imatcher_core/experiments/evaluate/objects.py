@@ -64,6 +64,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from ...correspondences import topk_correspondences
+from ...inference.matches import match_sample
 from ...metrics import (
     correspondence_inlier_ratio,
     mvp_recall,
@@ -304,7 +305,8 @@ def _match_stats(per: dict[str, list[float]], ir_k: dict[int, list[float]], adap
 
 
 def _keep_samples(samples: list[dict[str, Any]], keep: set[int], seen: int, batch: dict[str, Any],
-                  T_est: torch.Tensor, gt: torch.Tensor, per: dict[str, list[float]]) -> None:  # fmt: skip
+                  T_est: torch.Tensor, gt: torch.Tensor, per: dict[str, list[float]],
+                  adapter: ModuleType, net: nn.Module) -> None:  # fmt: skip
     """Keep the points and estimates of the batch's pairs whose dataset index is in ``keep`` (for pictures)."""
     for j in range(len(gt)):
         if seen + j in keep:
@@ -316,6 +318,7 @@ def _keep_samples(samples: list[dict[str, Any]], keep: set[int], seen: int, batc
                 "T_gt": gt[j].double().cpu().numpy(),
                 "rre": per["rre"][seen + j],
                 "rte": per["rte"][seen + j],
+                **match_sample(adapter, net, j),  # the kept correspondences, for plots/matches_<arm>.png
             })  # fmt: skip
 
 
@@ -357,7 +360,7 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
         rmse_src = adapter.rmse_points(net).to(gt) if kind == "mvp" and hasattr(adapter, "rmse_points") else src
         _pose_errors(per, kind, T_est, gt, rmse_src, length_unit_mm)
         _match_stats(per, ir_k, adapter, net, gt, thr, ranking)
-        _keep_samples(samples, keep, seen, batch, T_est, gt, per)
+        _keep_samples(samples, keep, seen, batch, T_est, gt, per, adapter, net)
         seen += b
     for n, v in ir_k.items():
         per[f"ir@{n}"] = v
