@@ -128,17 +128,18 @@ def overlap_circle_loss(
     log_scale: float = 24.0,
     positive_overlap: float = 0.1,
 ) -> Tensor:
-    """L_oc: the overlap-aware circle loss on the superpoint features (defaults: upstream's 3DMatch values).
+    """L_oc: upstream's ``CoarseMatchingLoss`` (``weighted_circle_loss``) on the superpoint features, our code.
 
     With ``d_ij`` the distance of the normalised superpoint features and ``o_ij`` the GT overlap of patches
     ``i`` (reference) and ``j`` (source), positives are the pairs with ``o_ij > positive_overlap`` and
     negatives those with ``o_ij = 0``. For each reference superpoint with a positive and a negative::
 
-        l_i = softplus(LSE_{j in P_i} [s w+_ij (d_ij - m+)] + LSE_{j in N_i} [s w-_ij (m- - d_ij)]) / s
+        l_i = softplus(LSE_j [s w+_ij (d_ij - m+)] + LSE_j [s w-_ij (m- - d_ij)]) / s
 
-    with ``w+_ij = sqrt(o_ij) * max(0, d_ij - opt+)`` (the overlap-aware weight) and ``w-_ij = max(0, opt- - d_ij)``
-    (both detached), ``s = log_scale``; the same over the source superpoints (columns), and the loss is the
-    mean of the two means.
+    with ``w+_ij = sqrt(o_ij) * max(0, d_ij - opt+)`` on positives, ``w-_ij = max(0, opt- - d_ij)`` on
+    negatives (both detached) and ``s = log_scale``. As upstream, both log-sum-exps run over the whole row: an
+    entry that is not a positive (not a negative) has weight 0 and so still adds ``exp(0)`` to its sum. The same
+    over the source superpoints (columns); the loss is the mean of the row mean and the column mean.
 
     Args:
         output_dict: ``ref_feats_c`` :math:`(N, C)` and ``src_feats_c`` :math:`(M, C)` (normalised),
@@ -151,7 +152,8 @@ def overlap_circle_loss(
         positive_overlap: smallest overlap of a positive.
 
     Returns:
-        A scalar (0, connected to the features, when no superpoint has both a positive and a negative).
+        A scalar. Where upstream's mean over an empty set gives NaN, ours averages the directions that have an
+        anchor and gives 0 (connected to the features) when neither has one.
     """
     ref, src = output_dict["ref_feats_c"], output_dict["src_feats_c"]
     idx, ov = output_dict["gt_node_corr_indices"], output_dict["gt_node_corr_overlaps"]
@@ -159,12 +161,11 @@ def overlap_circle_loss(
     overlaps[idx[:, 0], idx[:, 1]] = ov.to(ref)
     dist = (2.0 - 2.0 * ref @ src.T).clamp_min(0.0).add(1e-12).sqrt()  # unit vectors: |a-b|^2 = 2 - 2 a.b
     pos, neg = overlaps > positive_overlap, overlaps == 0
-    with torch.no_grad():
-        w_pos = (dist - positive_optimal).clamp_min(0.0) * overlaps.sqrt() * pos
-        w_neg = (negative_optimal - dist).clamp_min(0.0) * neg
-    big = 1e5
-    pos_logits = log_scale * (dist - positive_margin) * w_pos - big * (~pos)
-    neg_logits = log_scale * (negative_margin - dist) * w_neg - big * (~neg)
+    with torch.no_grad():  # weight 0 off the positives / negatives: those entries stay in the LSE as exp(0)
+        w_pos = torch.where(pos, (dist - positive_optimal).clamp_min(0.0) * overlaps.sqrt(), 0.0)
+        w_neg = torch.where(neg, (negative_optimal - dist).clamp_min(0.0), 0.0)
+    pos_logits = log_scale * (dist - positive_margin) * w_pos
+    neg_logits = log_scale * (negative_margin - dist) * w_neg
     terms = []
     for dim in (1, 0):
         valid = pos.any(dim) & neg.any(dim)
