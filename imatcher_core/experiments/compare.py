@@ -101,6 +101,9 @@ from .report import (
     seed_summary,
     seed_table,
 )
+from .scene_eval import SCENE_IR_THRESHOLD
+from .scene_metrics import budget_section as _budgets
+from .thresholds import SceneRunOptions, add_scene_arguments, arm_threshold, scene_run_options, threshold_note
 from .train_args import add_data_arguments, add_model_arguments, config_from_args, size_of
 
 __all__ = ["CompareResult", "add_arguments", "compare", "run", "variants"]
@@ -242,6 +245,7 @@ def compare(
     selection: str = "S",
     budget_ranking: str | None = None,
     overwrite: bool = False,
+    scene: SceneRunOptions | None = None,
 ) -> CompareResult:
     """Train (or load) and evaluate every variant of :func:`variants`; write table, JSON and plots.
 
@@ -270,6 +274,7 @@ def compare(
         overwrite: tabulate afresh in a folder holding a finished ``table.md`` / ``results.json``: they
             and ``plots/`` are moved to ``<out>/previous-<time>/`` (finished trainings are reused). Not
             needed when ``load_dir`` is ``out_dir`` itself (re-tabulating its trainings).
+        scene: the scene kinds' thresholds and pose estimator (:mod:`.thresholds`; default: its defaults).
 
     Raises:
         FolderInUseError: another run writes the output folder.
@@ -289,7 +294,7 @@ def compare(
             return _compare_seed(replace(base, seed=seeds[0]), ablation=ablation, out_dir=out, load_dir=load_dir,
                                  eval_batch_size=eval_batch_size, ir_threshold=ir_threshold, size=size,
                                  plots=plots, selection=selection, budget_ranking=budget_ranking,
-                                 overwrite=overwrite)  # fmt: skip
+                                 overwrite=overwrite, scene=scene)  # fmt: skip
     t0 = time.time()
     with folder_lock(out, "imatcher compare"):
         seed_loads = {s: _seed_load_dir(load_dir, s) for s in seeds}  # before the tables are moved aside
@@ -303,7 +308,8 @@ def compare(
                 per_seed[s] = _compare_seed(replace(base, seed=s), ablation=ablation, out_dir=out / f"seed-{s}",
                                             load_dir=seed_loads[s], eval_batch_size=eval_batch_size,
                                             ir_threshold=ir_threshold, size=size, plots=plots, selection=selection,
-                                            budget_ranking=budget_ranking, overwrite=overwrite)  # fmt: skip
+                                            budget_ranking=budget_ranking, overwrite=overwrite,
+                                            scene=scene)  # fmt: skip
         return _pool_seeds(base, per_seed, out, ablation, size, time.time() - t0, plots)
 
 
@@ -364,7 +370,7 @@ def _header(base: TrainConfig, adapter: Any, data: dict[str, Any], results: list
         f"IR radius {results[0].settings['ir_threshold']}, "
         f"pose estimators ({'--estimator ' + base.estimator}): "
         + "; ".join(f"{r.name}: {r.settings['estimator_label']}" for r in results) + ", "
-        f"{_selection_note(results)}"
+        f"{_selection_note(results)}{threshold_note(runs)}"
         f"wall time {wall / 60:.1f} min"
         f"{' (evaluation only: trainings reused)' if all(r['source'] != 'trained' for r in runs) else ''}.\n\n"
     )
@@ -473,6 +479,7 @@ def _compare_seed(
     selection: str = "S",
     budget_ranking: str | None = None,
     overwrite: bool = False,
+    scene: SceneRunOptions | None = None,
 ) -> CompareResult:
     """One seed's A/B (``base.seed``): the single-seed layout in ``out_dir`` (locked and checked by the caller)."""
     t0 = time.time()
@@ -525,14 +532,17 @@ def _compare_seed(
         own = {"selection": selection, "budget_ranking": budget_ranking}
         if cfg.matcher != "imatcher":  # dual_softmax needs the iMatcher's S_hat; balanced applies to every arm
             own = {k: v for k, v in own.items() if v == "balanced"}
+        scene = scene or SceneRunOptions()
+        threshold = arm_threshold(net, adapter, cfg, bundle.kind, scene)  # each arm's, by one rule
         ev = evaluate(net, adapter, bundle.test, kind=bundle.kind, name=label, batch_size=eval_batch_size,
                       ir_threshold=ir_threshold, length_unit_mm=bundle.length_unit_mm or 256.0,
-                      picture_indices=pictures, progress=base.progress, estimator=cfg.estimator, **own)  # fmt: skip
+                      picture_indices=pictures, progress=base.progress, estimator=cfg.estimator, **own,
+                      **(scene.eval_kwargs() if bundle.kind in SCENE_IR_THRESHOLD else {}))  # fmt: skip
         results.append(ev)
         runs.append({"label": label, "config": cfg.to_dict(), "source": source, "train_time_s": round(train_s, 2),
                      "estimator": ev.settings["estimator"], "estimator_label": ev.settings["estimator_label"],
                      "selection": ev.settings["selection"], "budget_ranking": ev.settings["budget_ranking"],
-                     "trained_config": trained_config,
+                     "trained_config": trained_config, "threshold": threshold,
                      "train_history": history, "backbone_fingerprint": fingerprint,
                      "trainable_parameters": sum(p.numel() for p in net.parameters() if p.requires_grad)})  # fmt: skip
         del net
@@ -548,7 +558,7 @@ def _compare_seed(
     paired = paired_table(results, baseline="Sinkhorn")
     breakdown = breakdown_record([results], baseline="Sinkhorn")
     atomic_write_text(out / "table.md", header + table + "\nPer-pair differences on the same test pairs:\n\n" + paired
-                      + _breakdown_section(breakdown, 1))  # fmt: skip
+                      + _breakdown_section(breakdown, 1) + _budgets(results))  # fmt: skip
     if plots:
         plot_ir_vs_correspondences(results, out / "plots" / "ir_vs_correspondences.png")
         plot_cumulative_errors(results, out / "plots" / "cumulative_errors.png")
@@ -604,6 +614,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "tau-free dual softmax (ours), or on S normalised over rows then cols (balanced, ours, both arms)")
     p.add_argument("--budget-ranking", choices=SELECTIONS, default=None,
                    help="what ranks the IR@n budgets (default: as --selection)")
+    add_scene_arguments(p)
     add_model_arguments(p)
     add_data_arguments(p)
 
@@ -615,7 +626,7 @@ def run(args: argparse.Namespace) -> int:
         base, seeds=args.seeds, ablation=args.ablation, out_dir=args.out, load_dir=args.load_dir,
         eval_batch_size=args.eval_batch_size, ir_threshold=args.ir_threshold, size=size_of(args),
         plots=not args.no_plots, selection=args.selection, budget_ranking=args.budget_ranking,
-        overwrite=args.overwrite,
+        overwrite=args.overwrite, scene=scene_run_options(args),
     )  # fmt: skip
     print()
     print((result.out_dir / "table.md").read_text())

@@ -73,6 +73,7 @@ from ..metrics import (
 )
 from ..plugin.layer import SELECTIONS, estimator_of, evaluation_estimator, evaluation_selection, matching_layers
 from ..pose import mutual_top1_mask
+from .scene_estimators import RANSAC_ITERATIONS
 from .scene_eval import SCENE_IR_THRESHOLD, scene_evaluate
 
 __all__ = ["DEFAULT_IR_THRESHOLD", "PAIR_LABELS", "TOPK_COUNTS", "EvalResult", "evaluate", "summarize"]
@@ -193,6 +194,8 @@ def evaluate(
     estimator: str | None = None,
     selection: str = "S",
     budget_ranking: str | None = None,
+    scene_estimator: str = "lgr",
+    ransac_iterations: int = RANSAC_ITERATIONS,
 ) -> EvalResult:
     """Evaluate one patched model on every pair of ``dataset`` (in order).
 
@@ -219,6 +222,8 @@ def evaluate(
             normalised over rows, then columns). Applies to the pose, ``ir`` and ``num_mutual``.
         budget_ranking: what ranks the entries of the IR@n budgets (``topk_correspondences``):
             one of the same three; ``None`` (default): as ``selection``.
+        scene_estimator: scene kinds: the pose, ``"lgr"`` (the model's own), ``"ransac"`` or ``"svd"``.
+        ransac_iterations: scene kinds: RANSAC's most hypotheses (upstream's 50,000).
 
     Returns:
         An :class:`EvalResult`.
@@ -231,7 +236,8 @@ def evaluate(
     if kind in SCENE_IR_THRESHOLD:  # 3DMatch / KITTI: scene-level metrics (.scene_eval)
         scene = scene_evaluate(net, adapter, dataset, kind=kind, name=name, device=device, ir_threshold=ir_threshold,
                                picture_indices=picture_indices, progress=progress, num_workers=num_workers,
-                               estimator=estimator, selection=selection, budget_ranking=budget_ranking)  # fmt: skip
+                               estimator=estimator, selection=selection, budget_ranking=budget_ranking,
+                               scene_estimator=scene_estimator, ransac_iterations=ransac_iterations)  # fmt: skip
         return EvalResult(name, kind, *scene, {})
     if kind not in DEFAULT_IR_THRESHOLD:
         raise ValueError(f"kind must be 'tudl', 'mvp', '3dmatch' or 'kitti', got {kind!r}")

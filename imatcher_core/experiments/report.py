@@ -22,6 +22,7 @@ import numpy as np
 
 from .atomic import atomic_write
 from .evaluate import EvalResult
+from .scene_metrics import SCENE_COLUMNS
 
 __all__ = [
     "METRICS",
@@ -84,24 +85,7 @@ METRICS: dict[str, list[tuple[str, str, bool | None, str]]] = {
 }
 
 #: Scene-level kinds (3DMatch, KITTI; :mod:`.scene_eval`): FMR, IR, IR@n, RR, RRE, RTE.
-_SCENE_COLUMNS: list[tuple[str, str, bool | None, str]] = [
-    ("FMR", "FMR ↑", True, "{:.3f}"),
-    ("IR", "IR ↑", True, "{:.3f}"),
-    *[(f"IR@{n}", f"IR@{n} ↑", True, "{:.3f}") for n in (250, 500, 1000, 2500, 5000)],
-    ("num_corr", "correspondences", None, "{:.0f}"),
-    ("RR", "RR ↑", True, "{:.3f}"),
-    ("RRE", "RRE (°) ↓", False, "{:.2f}"),
-    ("RRE_median", "RRE median (°) ↓", False, "{:.2f}"),
-    ("RTE", "RTE (m) ↓", False, "{:.3f}"),
-    ("RTE_median", "RTE median (m) ↓", False, "{:.3f}"),
-    ("fallback_poses", "fallback poses", None, "{:.0f}"),
-    ("time_ms", "Time/pair (ms) ↓", False, "{:.1f}"),
-    # ours, when the adapter evaluates the fine matching on the GT superpoint pairs as well (scene_eval)
-    ("IR_gtc", "IR, GT patches ↑", True, "{:.3f}"),
-    ("IR@250_gtc", "IR@250, GT patches ↑", True, "{:.3f}"),
-    ("FMR_gtc", "FMR, GT patches ↑", True, "{:.3f}"),
-    ("RRE_gtc", "RRE, GT patches (°) ↓", False, "{:.2f}"),
-]
+_SCENE_COLUMNS = SCENE_COLUMNS
 METRICS["3dmatch"] = _SCENE_COLUMNS
 METRICS["kitti"] = _SCENE_COLUMNS
 

@@ -22,6 +22,7 @@ from .dense import (
     scores_from_feats,
     sinkhorn_dense_matching,
 )
+from .evaluation import confidence_threshold_of, evaluation_timing, set_confidence_threshold
 from .harness import ab_evaluate, registration_summary
 from .loss import fine_gap_loss, nearest_gt_matches, overlap_circle_loss, point_matching_loss
 from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
@@ -61,9 +62,11 @@ __all__ = [
     "ab_evaluate",
     "build_data_dict",
     "build_model",
+    "confidence_threshold_of",
     "describe_model",
     "detect",
     "estimate",
+    "evaluation_timing",
     "export_upstream_state_dict",
     "fine_gap_loss",
     "gap_loss",
@@ -83,6 +86,7 @@ __all__ = [
     "point_matching_loss",
     "registration_summary",
     "scores_from_feats",
+    "set_confidence_threshold",
     "set_ground_truth",
     "sinkhorn_dense_matching",
     "unpatch",

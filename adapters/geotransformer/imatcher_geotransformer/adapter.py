@@ -57,6 +57,7 @@ from .dense import (
     scores_from_feats,
     sinkhorn_dense_matching,
 )
+from .evaluation import overhead_clock, stopwatch
 
 __all__ = ["ADAPTER", "MATCHERS", "TAG", "detect", "is_patched", "patch", "patched", "unpatch"]
 
@@ -194,6 +195,8 @@ def _fine_matching_forward(self: nn.Module, ref_knn_points: Tensor, src_knn_poin
     feats_f = feats_list[0]
     cloud, ref_length = _fine_level(session.data_dict, feats_f.shape[0])
 
+    clock = overhead_clock()  # open only while the runner times the evaluation
+    t0 = stopwatch(ref_knn_points) if clock is not None else 0.0
     with torch.set_grad_enabled(session.ot_grad_enabled):
         ref_feats = _patch_feats(ref_knn_points, ref_knn_masks, cloud[:ref_length], feats_f[:ref_length], "reference")
         src_feats = _patch_feats(src_knn_points, src_knn_masks, cloud[ref_length:], feats_f[ref_length:], "source")
@@ -207,6 +210,8 @@ def _fine_matching_forward(self: nn.Module, ref_knn_points: Tensor, src_knn_poin
                     "(duplicate fine points, or a forward hook altering the backbone output?); "
                     "pass verify=False to skip this check"
                 )
+        if clock is not None:  # the look-ups and the check: the patch's own work, reported apart
+            clock.append((stopwatch(ref_knn_points) - t0) * 1000.0)
         gt = session.data_dict.get("transform") if matcher.training else None
         if gt is not None:  # before any dtype conversion: an integer GT is an error, not a cast
             gt = check_rigid_transform(gt[None] if isinstance(gt, Tensor) and gt.dim() == 2 else gt,

@@ -44,6 +44,7 @@ from .checkout import (
 )
 from .loss import overlap_circle_loss, point_matching_loss
 from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
+from .registration import LocalGlobalRegistration
 
 __all__ = [
     "DATA_KINDS",
@@ -174,6 +175,7 @@ def build_model(preset: str = "3dmatch", **overrides: Any) -> nn.Module:
         return build_upstream_model(upstream.get("upstream_src"), upstream["upstream_experiment"],
                                     upstream.get("upstream_cfg"), upstream.get("neighbor_limits"))  # fmt: skip
     net = MiniGeoTransformer(replace(MODEL_CONFIGS[preset], **overrides))
+    net.fine_matching = LocalGlobalRegistration.like(net.fine_matching)  # upstream's degenerate branch
     setattr(net, _LOSS, LOSSES[preset])
     return net.train()
 
