@@ -61,3 +61,15 @@ def test_command_line_options():
     for bad in (["--confidence-threshold", "1.5"], ["--confidence-threshold", "best"], ["--scene-estimator", "icp"]):
         with pytest.raises(SystemExit):
             p.parse_args(bad)
+
+
+def test_threshold_note_per_arm_and_seed():
+    from imatcher_core.experiments.thresholds import threshold_note
+
+    runs = [{"label": "Sinkhorn", "threshold": {"rule": "validation", "value": 0.02}},
+            {"label": "iMatcher", "threshold": {"rule": "validation", "value": 0.005}},
+            {"label": "Sinkhorn", "threshold": {"rule": "validation", "value": 0.05}},
+            {"label": "iMatcher", "threshold": {"rule": "validation", "value": 0.01}}]  # fmt: skip
+    assert threshold_note(runs) == ("fine-matching confidence threshold: Sinkhorn 0.02/0.05 (validation), "
+                                    "iMatcher 0.005/0.01 (validation), ")  # fmt: skip
+    assert threshold_note([{"label": "x", "threshold": {"rule": None, "value": None}}]) == ""

@@ -10,6 +10,10 @@ alone gives: at CPU sizes the coarse stage is weak, so the paper protocol's RRE 
 patches) there, and evaluates that choice once on the test
 split, with the paired comparison over seeds and pairs.
 
+``imatcher compare`` now chooses each arm's threshold on validation itself (``--confidence-threshold``, by the
+rule of ``imatcher_core/experiments/thresholds.py``); this script reproduces the committed
+``confidence_threshold.md``, made before that (its rule: highest RR, then the lowest RRE with GT patches).
+
     python benchmarks/geotransformer/confidence_threshold.py runs/geotr-cpu-3seeds --seeds 0 1 2 \
         > benchmarks/geotransformer/confidence_threshold.md
 """

@@ -186,8 +186,16 @@ def arm_threshold(net: nn.Module, adapter: ModuleType, cfg: Any, kind: str, opti
     return {"rule": "validation", "value": value, "validation": rows, "validation_pairs": len(val.test)}
 
 
-def threshold_note(results_runs: list[dict[str, Any]]) -> str:
-    """The header's words on each arm's threshold ("" when none was set)."""
-    parts = [f"{r['label']} {r['threshold']['value']:g} ({r['threshold']['rule']})" for r in results_runs
-             if r.get("threshold", {}).get("value") is not None]  # fmt: skip
+def threshold_note(runs: list[dict[str, Any]]) -> str:
+    """The header's words on each arm's threshold, one value per seed (``""`` when none was set).
+
+    Args:
+        runs: ``results.json``'s ``runs`` (``label``, ``threshold``), of one or several seeds.
+    """
+    arms: dict[str, tuple[list[str], str]] = {}
+    for r in runs:
+        th = r.get("threshold") or {}
+        if th.get("value") is not None:
+            arms.setdefault(r["label"], ([], th["rule"]))[0].append(f"{th['value']:g}")
+    parts = [f"{label} {'/'.join(values)} ({rule})" for label, (values, rule) in arms.items()]
     return f"fine-matching confidence threshold: {', '.join(parts)}, " if parts else ""

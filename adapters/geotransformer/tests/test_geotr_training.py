@@ -194,6 +194,10 @@ def test_tiny_compare_end_to_end(scene_cache, tmp_path):
     assert "FMR" in table and "IR@250" in table and "RR" in table and "iMatcher" in table
     record = json.loads((tmp_path / "cmp" / "results.json").read_text())
     assert record["data"]["kind"] == "3dmatch" and record["identical_initial_backbone"]
+    for run in record["runs"]:  # each arm's threshold, chosen on the validation split by one rule
+        assert run["threshold"]["rule"] == "validation" and run["threshold"]["value"] is not None
+        assert f"{run['label']} {run['threshold']['value']:g} (validation)" in table
+    assert "RRE all pairs" in table and "RR@250" in table
     assert set(record["paired"]["iMatcher"]) >= {"fmr", "ir", "ir@250", "rr", "rre", "rte", "ir_gtc"}
     assert (tmp_path / "cmp" / "plots" / "ir_vs_correspondences.png").exists()
     assert len(result.results) == 2 and result.results[0].summary["num_pairs"] == 3
