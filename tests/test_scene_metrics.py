@@ -114,6 +114,12 @@ def test_ransac_recovers_a_known_pose_with_outliers():
     # the weighted SVD of all correspondences is pulled away by the outliers
     assert not torch.allclose(svd_pose(src, ref, torch.ones(400, dtype=torch.float64)), gt, atol=0.02)
     assert torch.equal(ransac_pose(src[:2], ref[:2]), torch.eye(4, dtype=torch.float64))
+    # float32 far from the origin (KITTI-like coordinates): the test runs on centred points
+    far = torch.tensor([60.0, -40.0, 2.0], dtype=torch.float64)
+    T32 = ransac_pose((src + far).float(), (ref + far).float(), iterations=5000, seed=1).double()
+    shift = torch.eye(4, dtype=torch.float64)
+    shift[:3, 3] = far
+    torch.testing.assert_close(T32, shift @ gt @ torch.linalg.inv(shift), atol=0.05, rtol=0)
 
 
 def test_svd_pose_exact_on_clean_correspondences():

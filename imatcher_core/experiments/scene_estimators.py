@@ -21,7 +21,7 @@ import math
 import torch
 from torch import Tensor
 
-from ..geometry import apply_transform, procrustes_unchecked
+from ..geometry import procrustes_unchecked
 
 __all__ = ["RANSAC_DISTANCE", "RANSAC_ITERATIONS", "RANSAC_SAMPLE", "SCENE_ESTIMATORS", "ransac_pose", "svd_pose"]
 
@@ -68,7 +68,8 @@ def ransac_pose(
         max_chunk_elements: hypotheses x correspondences per inlier count.
 
     Returns:
-        :math:`(4, 4)`, ``src.dtype``; the identity when fewer than 3 correspondences or no valid hypothesis.
+        :math:`(4, 4)`, ``src.dtype`` (the inlier test runs in it: float32 correspondences are tested in float32,
+        centred on their means); the identity when fewer than 3 correspondences or no valid hypothesis.
 
     Raises:
         ValueError: ``src`` / ``ref`` are not paired :math:`(C, 3)`, or ``iterations < 1``.
@@ -81,28 +82,34 @@ def ransac_pose(
     best = torch.eye(4, dtype=src.dtype, device=src.device)
     if c < RANSAC_SAMPLE:
         return best
+    # centred copies (accuracy of the inlier test in float32 far from the origin); poses mapped back at the end
+    src_o, ref_o = src.mean(0), ref.mean(0)
+    src0, ref0 = src - src_o, ref - ref_o
     gen = torch.Generator().manual_seed(int(seed))
     chunk = max(1, min(iterations, max_chunk_elements // c))
-    best_key = (0, -math.inf)  # (inliers, -inlier RMSE)
+    best_key, best0 = (0, -math.inf), None  # (inliers, -inlier RMSE), centred pose
     done, needed = 0, float(iterations)
     while done < min(iterations, needed):
         n = min(chunk, iterations - done)
         idx = _distinct_triples(n, c, gen).to(src.device)
-        hyps, valid = procrustes_unchecked(src[idx], ref[idx], torch.ones(n, RANSAC_SAMPLE, dtype=src.dtype,
-                                                                          device=src.device))  # fmt: skip
-        res = (apply_transform(hyps, src[None].expand(n, c, 3)) - ref).norm(dim=-1)  # (n, C)
-        inl = (res < distance) & valid[:, None]
+        hyps, valid = procrustes_unchecked(src0[idx], ref0[idx], src.new_ones(n, RANSAC_SAMPLE))
+        moved = torch.baddbmm(hyps[:, None, :3, 3], src0[None].expand(n, c, 3), hyps[:, :3, :3].transpose(1, 2))
+        sq = (moved - ref0).square().sum(-1)  # (n, C)
+        inl = (sq < distance * distance) & valid[:, None]
         count = inl.sum(1)
-        rmse = ((res.square() * inl).sum(1) / count.clamp_min(1)).sqrt()
+        rmse = ((sq * inl).sum(1) / count.clamp_min(1)).sqrt()
         key = count.double() * 1e9 - rmse.double()  # most inliers, then the lowest RMSE
         j = int(key.argmax())
         cand = (int(count[j]), -float(rmse[j]))
         if cand[0] > 0 and cand > best_key:
-            best_key, best = cand, hyps[j]
+            best_key, best0 = cand, hyps[j]
             fitness = cand[0] / c
             needed = (math.log(1.0 - confidence) / math.log(1.0 - fitness**RANSAC_SAMPLE)
                       if fitness < 1.0 else 0.0)  # fmt: skip
         done += n
+    if best0 is not None:  # x -> R (x - s) + r + t
+        best = best0.clone()
+        best[:3, 3] = best0[:3, 3] + ref_o - best0[:3, :3] @ src_o
     return best
 
 

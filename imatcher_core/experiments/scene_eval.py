@@ -196,7 +196,7 @@ def _timed_estimate(net: nn.Module, adapter: ModuleType, src: Tensor, tgt: Tenso
 def _pose(opts: SceneEvalOptions, T_lgr: Tensor, ref: Tensor, src: Tensor, scores: Tensor, seed: int) -> Tensor:
     """The estimator's pose from these correspondences (``lgr``: the model's, whatever they are)."""
     if opts.scene_estimator == "ransac":
-        return ransac_pose(src.double(), ref.double(), iterations=int(opts.ransac_iterations), seed=seed)
+        return ransac_pose(src, ref, iterations=int(opts.ransac_iterations), seed=seed).double()
     if opts.scene_estimator == "svd":
         return svd_pose(src.double(), ref.double(), scores.double())
     return T_lgr
