@@ -58,7 +58,8 @@ def test_command_line_options():
     assert opts.confidence_threshold == 0.02 and opts.eval_kwargs() == {"scene_estimator": "ransac",
                                                                          "ransac_iterations": 1000}  # fmt: skip
     assert scene_run_options(p.parse_args(["--confidence-threshold", "upstream"])).confidence_threshold == "upstream"
-    for bad in (["--confidence-threshold", "1.5"], ["--confidence-threshold", "best"], ["--scene-estimator", "icp"]):
+    for bad in (["--confidence-threshold", "1.5"], ["--confidence-threshold", "best"], ["--scene-estimator", "icp"],
+                ["--ransac-iterations", "0"]):
         with pytest.raises(SystemExit):
             p.parse_args(bad)
 

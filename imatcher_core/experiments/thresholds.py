@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 from torch import nn
 
+from .argtypes import int_at_least
 from .scene_estimators import RANSAC_ITERATIONS, SCENE_ESTIMATORS
 
 __all__ = ["THRESHOLD_GRID", "UPSTREAM_THRESHOLD", "SceneRunOptions", "add_scene_arguments", "arm_threshold",
@@ -86,15 +87,13 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene-estimator", choices=SCENE_ESTIMATORS, default="lgr",
                    help="scene kinds: the pose evaluated: lgr (the model's own, default), ransac or svd over the "
                    "dense correspondences (GeoTransformer's evaluator's --method)")
-    p.add_argument("--ransac-iterations", type=int, default=RANSAC_ITERATIONS, metavar="N",
+    p.add_argument("--ransac-iterations", type=int_at_least(1), default=RANSAC_ITERATIONS, metavar="N",
                    help=f"scene kinds, --scene-estimator ransac: most hypotheses (default {RANSAC_ITERATIONS}, "
                    "the paper's; the table's header says the number used)")
 
 
 def scene_run_options(args: argparse.Namespace) -> SceneRunOptions:
     """The :class:`SceneRunOptions` of parsed arguments (defaults for missing ones)."""
-    if getattr(args, "ransac_iterations", RANSAC_ITERATIONS) < 1:
-        raise ValueError(f"--ransac-iterations must be >= 1, got {args.ransac_iterations}")
     return SceneRunOptions(getattr(args, "confidence_threshold", "validation"),
                            getattr(args, "scene_estimator", "lgr"),
                            int(getattr(args, "ransac_iterations", RANSAC_ITERATIONS)))  # fmt: skip
