@@ -51,7 +51,7 @@ ROWS = [
 def test_rr_per_scene_then_scenes_over_non_consecutive_pairs():
     s = scene_summary("3dmatch", _per_pair(ROWS), budgets=())
     assert s["RR"] == pytest.approx((0.5 + 1.0) / 2)  # scene 0: 1 of 2 counted; scene 1: 1 of 1
-    assert s["RR_pairs"] == pytest.approx(2 / 3)
+    assert s["RR_pairs"] == pytest.approx(2 / 3) and s["RR_all"] == pytest.approx(3 / 4)
     assert s["rr_pairs_counted"] == 3 and s["registered_pairs"] == 2
 
 

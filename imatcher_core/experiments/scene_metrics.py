@@ -16,7 +16,8 @@ Over pairs (:func:`scene_summary`), as upstream:
   ``counted``); FMR, IR, RR, RRE, RTE are means per scene, then the mean over the scenes; RRE / RTE (and their
   medians) over the *registered* counted pairs only. KITTI: means over all pairs, RRE / RTE over the registered.
 * Extra columns (ours): ``RR_pairs`` (RR per counted pair, not per scene), ``RRE_all`` / ``RTE_all`` (every pair,
-  failures included), ``FMR_pairs`` / ``IR_pairs``.
+  failures included), ``FMR_pairs`` / ``IR_pairs``; in the summary only, ``RR_all`` (every pair, consecutive
+  fragments included) and the counts ``rr_pairs_counted`` / ``registered_pairs``.
 """
 
 from __future__ import annotations
@@ -184,6 +185,7 @@ def scene_summary(kind: str, per_pair: dict[str, list[float]], budgets: Sequence
     out = {"num_pairs": float(n), "rr_pairs_counted": float(counted.sum()), "registered_pairs": float(registered.sum()),
            "FMR": scene_mean("fmr"), "IR": scene_mean("ir"), "FMR_pairs": mean("fmr"), "IR_pairs": mean("ir"),
            "RR": scene_mean("rr", counted), "RR_pairs": mean("rr", counted),
+           "RR_all": mean("rr"),
            "RRE": scene_mean("rre", registered), "RTE": scene_mean("rte", registered),
            "RRE_median": scene_mean("rre", registered, np.median),
            "RTE_median": scene_mean("rte", registered, np.median),
