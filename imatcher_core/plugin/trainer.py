@@ -123,6 +123,11 @@ OPTIONAL: dict[str, Hook] = {
     "RUN_COMPAT": Hook(None, "a context-manager factory imatcher run wraps the upstream script in"),
     "min_points": Hook(None, "min_points(preset, model_overrides) -> int: the fewest points per cloud the "
                        "baseline accepts (imatcher register refuses smaller clouds, naming the file)"),
+    "set_confidence_threshold": Hook(None, "set_confidence_threshold(net, value): the scene model's fine-matching "
+                                     "confidence threshold (chosen per arm on the validation split)"),
+    "confidence_threshold_of": Hook(None, "confidence_threshold_of(net) -> float: the threshold the model applies"),
+    "evaluation_timing": Hook(None, "evaluation_timing() -> context manager yielding a list the patch appends its "
+                              "own overhead (ms) to: timed apart from the user's pipeline"),
     "describe_model": Hook(None, "describe_model(preset, model_overrides) -> str: one line naming the model"),
     "overrides_from_data": Hook(None, "overrides_from_data(preset, model_overrides, train_set) -> dict: "
                                 "build_model options derived from the training data"),

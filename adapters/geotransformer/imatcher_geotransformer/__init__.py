@@ -25,6 +25,7 @@ from .dense import (
     scores_from_feats,
     sinkhorn_dense_matching,
 )
+from .evaluation import confidence_threshold_of, evaluation_timing, set_confidence_threshold
 from .loss import fine_gap_loss, nearest_gt_matches, overlap_circle_loss, point_matching_loss
 from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
 from .training import (
@@ -64,9 +65,11 @@ __all__ = [
     "MiniGeoTransformer",
     "build_data_dict",
     "build_model",
+    "confidence_threshold_of",
     "describe_model",
     "detect",
     "estimate",
+    "evaluation_timing",
     "export_upstream_state_dict",
     "fine_gap_loss",
     "gap_loss",
@@ -86,6 +89,7 @@ __all__ = [
     "point_matching_loss",
     "pose_loss",
     "scores_from_feats",
+    "set_confidence_threshold",
     "set_ground_truth",
     "sinkhorn_dense_matching",
     "training_loss",

@@ -35,6 +35,7 @@ from imatcher_core.plugin.trainer import moved_source_l1_pose_loss
 
 from .loss import overlap_circle_loss, point_matching_loss
 from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
+from .registration import LocalGlobalRegistration
 from .upstream import (
     DEFAULT_EXPERIMENTS,
     build_upstream_model,
@@ -178,6 +179,7 @@ def build_model(preset: str = "3dmatch", **overrides: Any) -> nn.Module:
         return build_upstream_model(upstream.get("upstream_src"), upstream["upstream_experiment"],
                                     upstream.get("upstream_cfg"), upstream.get("neighbor_limits"))  # fmt: skip
     net = MiniGeoTransformer(replace(MODEL_CONFIGS[preset], **overrides))
+    net.fine_matching = LocalGlobalRegistration.like(net.fine_matching)  # upstream's degenerate branch
     setattr(net, _LOSS, LOSSES[preset])
     return net.train()
 

@@ -23,6 +23,8 @@ from ..datasets.options import DataBundle
 from ..datasets.resolve import resolve_data
 from ..evaluate.breakdown import breakdown_record
 from ..evaluate.objects import EvalResult, evaluate
+from ..evaluate.scene_metrics import budget_section
+from ..evaluate.scenes import SCENE_IR_THRESHOLD
 from ..io.atomic import atomic_write_json, atomic_write_text
 from ..io.checkpoint import CheckpointError, load_checkpoint
 from ..results.plots import plot_cumulative_errors, plot_ir_vs_correspondences, plot_registration
@@ -47,6 +49,7 @@ from .record import (
     selection_record,
     table_header,
 )
+from .thresholds import SceneRunOptions, arm_threshold
 
 __all__ = ["compare_seed", "load_model", "variants"]
 
@@ -154,14 +157,15 @@ def _arm_model(cfg: TrainConfig, label: str, slug: str, bundle: DataBundle, out:
 
 def _evaluate_arm(arm: _Arm, cfg: TrainConfig, label: str, adapter: Any, bundle: DataBundle, *,
                   pictures: list[int], eval_batch_size: int, ir_threshold: float | None, selection: str,
-                  budget_ranking: str | None) -> EvalResult:  # fmt: skip
+                  budget_ranking: str | None, scene: SceneRunOptions) -> EvalResult:  # fmt: skip
     """The arm evaluated on the test pairs; the iMatcher's selection options (``balanced`` for every arm)."""
     own = {"selection": selection, "budget_ranking": budget_ranking}
     if cfg.matcher != "imatcher":  # dual_softmax needs the iMatcher's S_hat; balanced applies to every arm
         own = {k: v for k, v in own.items() if v == "balanced"}
     return evaluate(arm.net, adapter, bundle.test, kind=bundle.kind, name=label, batch_size=eval_batch_size,
                     ir_threshold=ir_threshold, length_unit_mm=bundle.length_unit_mm or 256.0,
-                    picture_indices=pictures, progress=cfg.progress, estimator=cfg.estimator, **own)  # fmt: skip
+                    picture_indices=pictures, progress=cfg.progress, estimator=cfg.estimator, **own,
+                    **(scene.eval_kwargs() if bundle.kind in SCENE_IR_THRESHOLD else {}))  # fmt: skip
 
 
 def _run_entry(label: str, cfg: TrainConfig, arm: _Arm, ev: EvalResult) -> dict[str, Any]:
@@ -187,15 +191,18 @@ def compare_seed(
     selection: str = "S",
     budget_ranking: str | None = None,
     overwrite: bool = False,
+    scene: SceneRunOptions | None = None,
 ) -> CompareResult:
     """One seed's A/B (``base.seed``): the single-seed layout in ``out_dir`` (locked and checked by the caller).
 
-    The arguments are :func:`~.command.compare`'s (``size``: the size preset's name, only recorded).
+    The arguments are :func:`~.command.compare`'s (``size``: the size preset's name, only recorded; ``scene``:
+    the scene kinds' confidence threshold, chosen per arm by one rule, and pose estimator).
 
     Raises:
         RuntimeError: the arms did not start from the same backbone weights.
     """
     t0 = time.time()
+    scene = scene or SceneRunOptions()
     base, adapter, bundle, out = _prepare(base, out_dir, plots)
     results: list[EvalResult] = []
     runs: list[dict[str, Any]] = []
@@ -207,10 +214,12 @@ def compare_seed(
         arm = _arm_model(cfg, label, slug, bundle, out, load_dir, overwrite)
         fingerprints[label] = arm.fingerprint
         print(f"[compare] {label}: {arm.source} in {arm.train_s:.0f}s; evaluating", flush=True)
+        threshold = arm_threshold(arm.net, adapter, cfg, bundle.kind, scene)  # each arm's, by one rule
         ev = _evaluate_arm(arm, cfg, label, adapter, bundle, pictures=pictures, eval_batch_size=eval_batch_size,
-                           ir_threshold=ir_threshold, selection=selection, budget_ranking=budget_ranking)
+                           ir_threshold=ir_threshold, selection=selection, budget_ranking=budget_ranking,
+                           scene=scene)  # fmt: skip
         results.append(ev)
-        runs.append(_run_entry(label, cfg, arm, ev))
+        runs.append({**_run_entry(label, cfg, arm, ev), "threshold": threshold})
         del arm
     if len(set(fingerprints.values())) != 1:
         raise RuntimeError(f"the variants did not start from the same backbone weights: {fingerprints}")
@@ -231,7 +240,7 @@ def _write_outputs(base: TrainConfig, adapter: Any, bundle: DataBundle, out: Pat
     paired = paired_table(results, baseline="Sinkhorn")
     breakdown = breakdown_record([results], baseline="Sinkhorn")
     atomic_write_text(out / "table.md", header + table + "\nPer-pair differences on the same test pairs:\n\n" + paired
-                      + breakdown_section(breakdown, 1))  # fmt: skip
+                      + breakdown_section(breakdown, 1) + budget_section(results))  # fmt: skip
     if plots:
         plot_ir_vs_correspondences(results, out / "plots" / "ir_vs_correspondences.png")
         plot_cumulative_errors(results, out / "plots" / "cumulative_errors.png")

@@ -73,6 +73,7 @@ from ..train.config import TrainConfig, size_presets
 from .arms import compare_seed, variants
 from .record import CompareResult
 from .seeds import pool_seeds, seed_load_dir
+from .thresholds import SceneRunOptions, add_scene_arguments, scene_run_options
 
 __all__ = ["RESULT_FILES", "add_arguments", "compare", "run"]
 
@@ -138,6 +139,7 @@ def compare(
     selection: str = "S",
     budget_ranking: str | None = None,
     overwrite: bool = False,
+    scene: SceneRunOptions | None = None,
 ) -> CompareResult:
     """Train (or load) and evaluate every variant of :func:`variants`; write table, JSON and plots.
 
@@ -167,6 +169,7 @@ def compare(
         overwrite: tabulate afresh in a folder holding a finished ``table.md`` / ``results.json``: they
             and ``plots/`` are moved to ``<out>/previous-<time>/`` (finished trainings are reused). Not
             needed when ``load_dir`` is ``out_dir`` itself (re-tabulating its trainings).
+        scene: the scene kinds' thresholds and pose estimator (:mod:`.thresholds`; default: its defaults).
 
     Raises:
         FolderInUseError: another run writes the output folder.
@@ -187,7 +190,7 @@ def compare(
             return compare_seed(replace(base, seed=seeds[0]), ablation=ablation, out_dir=out, load_dir=load_dir,
                                  eval_batch_size=eval_batch_size, ir_threshold=ir_threshold, size=size,
                                  plots=plots, selection=selection, budget_ranking=budget_ranking,
-                                 overwrite=overwrite)  # fmt: skip
+                                 overwrite=overwrite, scene=scene)  # fmt: skip
     t0 = time.time()
     with folder_lock(out, "imatcher compare"):
         seed_loads = {s: seed_load_dir(load_dir, s) for s in seeds}  # before the tables are moved aside
@@ -202,7 +205,8 @@ def compare(
                 per_seed[s] = compare_seed(replace(base, seed=s), ablation=ablation, out_dir=out / f"seed-{s}",
                                             load_dir=seed_loads[s], eval_batch_size=eval_batch_size,
                                             ir_threshold=ir_threshold, size=size, plots=plots, selection=selection,
-                                            budget_ranking=budget_ranking, overwrite=overwrite)  # fmt: skip
+                                            budget_ranking=budget_ranking, overwrite=overwrite,
+                                           scene=scene)  # fmt: skip
         return pool_seeds(base, per_seed, out, ablation, size, time.time() - t0, plots)
 
 
@@ -267,6 +271,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "tau-free dual softmax (ours), or on S normalised over rows then cols (balanced, ours, both arms)")
     p.add_argument("--budget-ranking", choices=SELECTIONS, default=None,
                    help="what ranks the IR@n budgets (default: as --selection)")
+    add_scene_arguments(p)
     add_model_arguments(p)
     add_data_arguments(p)
 
@@ -278,7 +283,7 @@ def run(args: argparse.Namespace) -> int:
         base, seeds=args.seeds, ablation=args.ablation, out_dir=args.out, load_dir=args.load_dir,
         eval_batch_size=args.eval_batch_size, ir_threshold=args.ir_threshold, size=size_of(args),
         plots=not args.no_plots, selection=args.selection, budget_ranking=args.budget_ranking,
-        overwrite=args.overwrite,
+        overwrite=args.overwrite, scene=scene_run_options(args),
     )  # fmt: skip
     print()
     print((result.out_dir / "table.md").read_text())

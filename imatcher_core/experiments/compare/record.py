@@ -18,6 +18,7 @@ import torch
 from ..evaluate.breakdown import breakdown_markdown
 from ..evaluate.objects import EvalResult
 from ..train.config import TrainConfig
+from .thresholds import threshold_note
 
 __all__ = [
     "CompareResult",
@@ -141,7 +142,7 @@ def table_header(base: TrainConfig, adapter: Any, data: dict[str, Any], results:
         f"IR radius {results[0].settings['ir_threshold']}, "
         f"pose estimators ({'--estimator ' + base.estimator}): "
         + "; ".join(f"{r.name}: {r.settings['estimator_label']}" for r in results) + ", "
-        f"{_selection_note(results)}"
+        f"{_selection_note(results)}{threshold_note(runs)}"
         f"wall time {wall / 60:.1f} min"
         f"{' (evaluation only: trainings reused)' if all(r['source'] != 'trained' for r in runs) else ''}.\n\n"
     )

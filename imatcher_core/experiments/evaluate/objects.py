@@ -44,7 +44,7 @@ Protocol (both sides of an A/B comparison get exactly this):
   pairs, all-zero weights). Their errors are averaged into RRE/RTE like any other pair; the count
   says how many there were.
 * Scene-level kinds (``"3dmatch"``, ``"kitti"``: the GeoTransformer adapter's data): FMR, IR, IR@n, RR, RRE,
-  RTE on the model's dense correspondences and pose, see :mod:`.scene_eval` (:func:`evaluate` hands over).
+  RTE on the model's dense correspondences and pose, see :mod:`.scenes` (:func:`evaluate` hands over).
 * Labels: the integer :data:`PAIR_LABELS` the items carry (TUD-L ``obj_id``, MVP-RG ``cat_label``, ...)
   are kept per pair in ``EvalResult.labels``, for the per-object breakdown (:mod:`.breakdown`).
 """
@@ -74,6 +74,7 @@ from ...metrics import (
 )
 from ...plugin.layer import SELECTIONS, estimator_of, evaluation_estimator, evaluation_selection, matching_layers
 from ...pose import mutual_top1_mask
+from .scene_estimators import RANSAC_ITERATIONS
 from .scenes import SCENE_IR_THRESHOLD, scene_evaluate
 
 __all__ = ["DEFAULT_IR_THRESHOLD", "PAIR_LABELS", "TOPK_COUNTS", "EvalResult", "evaluate", "summarize"]
@@ -194,6 +195,8 @@ def evaluate(
     estimator: str | None = None,
     selection: str = "S",
     budget_ranking: str | None = None,
+    scene_estimator: str = "lgr",
+    ransac_iterations: int = RANSAC_ITERATIONS,
 ) -> EvalResult:
     """Evaluate one patched model on every pair of ``dataset`` (in order).
 
@@ -220,6 +223,8 @@ def evaluate(
             normalised over rows, then columns). Applies to the pose, ``ir`` and ``num_mutual``.
         budget_ranking: what ranks the entries of the IR@n budgets (``topk_correspondences``):
             one of the same three; ``None`` (default): as ``selection``.
+        scene_estimator: scene kinds: the pose, ``"lgr"`` (the model's own), ``"ransac"`` or ``"svd"``.
+        ransac_iterations: scene kinds: RANSAC's most hypotheses (upstream's 50,000).
 
     Returns:
         An :class:`EvalResult`.
@@ -229,10 +234,11 @@ def evaluate(
             model whose matching layers are not the iMatcher's, or anything but ``"S"`` for a model
             without matching layers.
     """
-    if kind in SCENE_IR_THRESHOLD:  # 3DMatch / KITTI: scene-level metrics (.scene_eval)
+    if kind in SCENE_IR_THRESHOLD:  # 3DMatch / KITTI: scene-level metrics (.scenes)
         scene = scene_evaluate(net, adapter, dataset, kind=kind, name=name, device=device, ir_threshold=ir_threshold,
                                picture_indices=picture_indices, progress=progress, num_workers=num_workers,
-                               estimator=estimator, selection=selection, budget_ranking=budget_ranking)  # fmt: skip
+                               estimator=estimator, selection=selection, budget_ranking=budget_ranking,
+                               scene_estimator=scene_estimator, ransac_iterations=ransac_iterations)  # fmt: skip
         return EvalResult(name, kind, *scene, {})
     if kind not in DEFAULT_IR_THRESHOLD:
         raise ValueError(f"kind must be 'tudl', 'mvp', '3dmatch' or 'kitti', got {kind!r}")
