@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ast
 import json
+import re
 import sys
 import types
 from pathlib import Path
@@ -107,3 +108,20 @@ def test_no_runner_file_names_an_adapter():
     names = set(registry.BUNDLED) | set(registry.BUNDLED.values()) | {"toy", "imatcher_toy"}
     for path in sorted((ROOT / "imatcher_core" / "experiments").rglob("*.py")):
         assert not names & _string_constants(path), path
+
+
+def test_no_runner_text_names_a_bundled_adapter():
+    """Nor does any text there (docstrings, comments, --help): adapter-specific facts live in the adapters.
+
+    Case-insensitive, whole words (``DCP``, ``GeoTransformer``, ``imatcher_logdesc``, ...), every file under
+    imatcher_core/experiments/ but compiled caches; no exception. (The toy's name stays out of this check: it is
+    the example of the ``IMATCHER_ADAPTERS`` syntax in the registry's docstring and error message.)
+    """
+    names = sorted(set(registry.BUNDLED) | set(registry.BUNDLED.values()))
+    word = re.compile(r"\b(" + "|".join(map(re.escape, names)) + r")\b", re.IGNORECASE)
+    files = [p for p in sorted((ROOT / "imatcher_core" / "experiments").rglob("*"))
+             if p.is_file() and "__pycache__" not in p.parts]  # fmt: skip
+    assert len(files) > 20
+    hits = [f"{p.relative_to(ROOT)}:{n}: {line.strip()}" for p in files
+            for n, line in enumerate(p.read_text().splitlines(), 1) if word.search(line)]  # fmt: skip
+    assert not hits, "\n".join(hits)

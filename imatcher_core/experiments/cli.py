@@ -19,7 +19,7 @@ import sys
 # subcommand -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("imatcher_core.experiments.bench.matcher", "time and memory of IMatcher against the Sinkhorn layers"),
-    "train": ("imatcher_core.experiments.train.command", "train a patched DCP/RPMNet with the gap loss"),
+    "train": ("imatcher_core.experiments.train.command", "train a patched baseline (gap loss, or its own)"),
     "compare": ("imatcher_core.experiments.compare.command",
                 "A/B: Sinkhorn vs iMatcher on the same model, data and seed"),
     "data-stats": ("imatcher_core.experiments.datasets.stats",
@@ -34,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="imatcher",
         description="iMatcher, a learned matcher for point cloud registration: benchmark it, train a "
-        "patched DCP/RPMNet, run a Sinkhorn vs iMatcher A/B comparison, run an upstream script with "
+        "patched baseline, run a Sinkhorn vs iMatcher A/B comparison, run an upstream script with "
         "the matcher swapped, or register your own clouds with a trained model.",
     )
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error (or IMATCHER_DEBUG=1)")

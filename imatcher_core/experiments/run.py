@@ -2,13 +2,13 @@
 
 ::
 
-    imatcher run --adapter dcp --matcher imatcher --k 12 -- main.py --exp_name x --eval
+    imatcher run --adapter NAME --matcher imatcher --k 12 -- main.py --exp_name x --eval
 
 runs ``main.py`` as ``python main.py --exp_name x --eval`` would (:func:`run_script`), with every
 model of the adapter's construction targets patched as soon as it is built
 (:func:`imatcher_core.plugin.construction.patch_on_construction`); one line on stderr per patched
-model unless ``--quiet``. An adapter's optional ``RUN_COMPAT`` (a context-manager factory; GeoTransformer's
-covers upstream's incompatibilities with current torch / scipy) wraps the run unless ``--no-compat``, one
+model unless ``--quiet``. An adapter's optional ``RUN_COMPAT`` (a context-manager factory, e.g. shims for
+upstream code's incompatibilities with current torch / scipy) wraps the run unless ``--no-compat``, one
 line on stderr per thing it changes. The script's own ``state_dict`` checkpoints then hold the iMatcher weights
 and its own evaluation runs the patched model; a checkpoint written that way loads back under
 ``imatcher run`` with the same options.
@@ -136,7 +136,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--k", type=int_at_least(1), default=None, help="iMatcher graph neighbours k")
     p.add_argument("--d", type=int_at_least(1), default=None, help="iMatcher feature width d (feature_dim)")
     p.add_argument("--estimator", choices=("default", "mutual_top1", "native"), default=None,
-                   help="evaluation pose (DCP, RPMNet, LoGDesc)")  # fmt: skip
+                   help="evaluation pose, for adapters with an estimator option (their README)")  # fmt: skip
     p.add_argument("-o", "--option", type=key_value, action="append", default=[], metavar="KEY=VALUE",
                    help="any other option of the adapter's patch(), e.g. -o preset=tudl -o verify=False")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no line on stderr per patched model")
@@ -147,8 +147,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="evaluate the matcher although a checkpoint without its weights was loaded (an upstream "
                         "checkpoint: the matcher as initialised, to fine-tune it); default: that raises")  # fmt: skip
     p.add_argument("--no-compat", action="store_true",
-                   help="do not apply the adapter's compatibility shims for the upstream code (GeoTransformer: "
-                   "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1, cKDTree.query(n_jobs=...))")  # fmt: skip
+                   help="do not apply the adapter's compatibility shims for the upstream code (its RUN_COMPAT, e.g. "
+                   "old torch / scipy calls)")  # fmt: skip
     p.add_argument("script", help="the script, run as `python SCRIPT ARGS` would run it")
     p.add_argument("script_args", nargs=argparse.REMAINDER, help="the script's own arguments")
 

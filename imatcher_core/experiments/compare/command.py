@@ -27,8 +27,8 @@ single-seed layout.
 
 Pose estimators (``--estimator``, both arms): ``default`` evaluates the iMatcher with the paper's
 mutual top-1 selection + weighted Procrustes (score weights, ours) and the Sinkhorn arm with the
-adapter's choice (ours; the paper gives no pose rule for the Sinkhorn arms): RPMNet and LoGDesc their
-own estimator, DCP mutual top-1 as for its iMatcher arm; ``mutual_top1`` or ``native``
+adapter's choice (ours; the paper gives no pose rule for the Sinkhorn arms; each adapter's
+``DEFAULT_ESTIMATORS`` and README say which); ``mutual_top1`` or ``native``
 puts both arms under one estimator for an A/B of the matcher alone. ``table.md`` (its header and
 "Pose from" column) and ``results.json`` (``estimators``, each run's ``estimator``) say which ran.
 

@@ -1,6 +1,6 @@
 """The scene-level A/B's run options, and the fine matching's confidence threshold of each arm, chosen fairly.
 
-A model whose fine matching keeps only the correspondences above a confidence threshold (GeoTransformer's
+A model whose fine matching keeps only the correspondences above a confidence threshold (a
 local-to-global registration: upstream's 0.05, set for its Sinkhorn's scores) gives each matcher a different
 share of its correspondences at one fixed value: the iMatcher's scores sit far below Sinkhorn's. ``imatcher
 compare`` therefore sets each arm's threshold by one rule (``--confidence-threshold``):
@@ -87,7 +87,7 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
                    "arm's own, chosen on the validation split by one rule), 'upstream' (0.05) or a number")
     p.add_argument("--scene-estimator", choices=SCENE_ESTIMATORS, default="lgr",
                    help="scene kinds: the pose evaluated: lgr (the model's own, default), ransac or svd over the "
-                   "dense correspondences (GeoTransformer's evaluator's --method)")
+                   "dense correspondences (the published evaluator's --method)")
     p.add_argument("--ransac-iterations", type=int_at_least(1), default=RANSAC_ITERATIONS, metavar="N",
                    help=f"scene kinds, --scene-estimator ransac: most hypotheses (default {RANSAC_ITERATIONS}, "
                    "the paper's; the table's header says the number used)")

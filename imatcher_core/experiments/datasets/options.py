@@ -17,9 +17,9 @@ class DataOptions:
     """How pairs are drawn from a dataset (defaults: the paper's TUD-L protocol)."""
 
     num_src: int = 512  # TUD-L: observed points drawn with replacement (DiffusionReg)
-    num_tgt: int | None = None  # TUD-L: model points; None: 1024 (DiffusionReg), == num_src for DCP (see train)
-    mvp_points: int | None = 768  # MVP-RG: farthest-point keypoints per cloud (LoGDesc)
-    normals: bool = False  # also return src/tgt normals (RPMNet's PPF features need them)
+    num_tgt: int | None = None  # TUD-L: model points; None: 1024 (DiffusionReg), num_src with SAME_SIZE_CLOUDS
+    mvp_points: int | None = 768  # MVP-RG: farthest-point keypoints per cloud (the MVP-RG baseline's)
+    normals: bool = False  # also return src/tgt normals (for PPF-style features)
     train_split: str = "train_real"  # tudl:PATH training split
     test_split: str = "test"  # tudl:PATH test split
     train_frames_per_object: int | None = None  # cap on TUD-L training instances per object
@@ -44,7 +44,7 @@ class DataOptions:
     eval_split: str = "test"
     val_fraction: float = 0.2
     # scene-level data (synthetic-3dmatch, synthetic-kitti, 3dmatch:PATH, kitti:PATH; see .scene_data)
-    scene_point_limit: int | None = None  # at most this many points per cloud (GeoTransformer's point_limit)
+    scene_point_limit: int | None = None  # at most this many points per cloud (the scene pipeline's point_limit)
     scene_test_subset: str = "3DMatch"  # 3dmatch test subset: "3DMatch" or "3DLoMatch"
     # synthetic-3dmatch: train / val / test rooms; synthetic-kitti: train / val / test sequences (<= 6 / 2 / 3)
     synth_scene_rooms: tuple[int, int, int] = (3, 1, 2)

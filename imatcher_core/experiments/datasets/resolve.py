@@ -21,9 +21,9 @@ Specs:
   whose lock nobody holds, or, without a lock file, untouched for an hour). Nothing is ever written
   into a user's data folder.
 * ``synthetic-3dmatch`` / ``3dmatch:PATH`` / ``synthetic-kitti`` / ``kitti:PATH`` — scene-level pairs in
-  GeoTransformer's layouts (the GeoTransformer adapter's data; ``synthetic-3dmatch`` and ``synthetic-kitti``
-  are generated into the cache like the other synthetic sets), see :mod:`.scenes`; ``DataBundle.kind``
-  ``"3dmatch"`` / ``"kitti"``. Clouds keep their sizes: batch them one pair at a time.
+  the published scene pipelines' layouts (for adapters with scene ``DATA_KINDS``; ``synthetic-3dmatch`` and
+  ``synthetic-kitti`` are generated into the cache like the other synthetic sets), see :mod:`.scenes`;
+  ``DataBundle.kind`` ``"3dmatch"`` / ``"kitti"``. Clouds keep their sizes: batch them one pair at a time.
 """
 
 from __future__ import annotations

@@ -7,13 +7,13 @@
   in the exact KITTI odometry layout, generated once into the cache (here ``DataOptions.synth_scene_rooms`` are
   the train / val / test sequences, at most 6 / 2 / 3, and ``synth_scene_fragments`` the scans per sequence);
   read as ``kitti:PATH`` is.
-* ``3dmatch:PATH``: GeoTransformer's ``data/3DMatch`` folder (:class:`~imatcher_core.data.ThreeDMatchPairs`):
+* ``3dmatch:PATH``: the scene pipeline's ``data/3DMatch`` folder (:class:`~imatcher_core.data.ThreeDMatchPairs`):
   training on ``train``, testing on ``DataOptions.scene_test_subset`` (``3DMatch`` or ``3DLoMatch``), the
   validation split (``eval_split="val"``) on ``val``.
-* ``kitti:PATH``: GeoTransformer's ``data/Kitti`` folder (:class:`~imatcher_core.data.KittiPairs`): ``train``,
-  ``test`` and ``val``.
+* ``kitti:PATH``: the scene pipeline's ``data/Kitti`` folder (:class:`~imatcher_core.data.KittiPairs`):
+  ``train``, ``test`` and ``val``.
 
-Clouds keep their own sizes (``DataOptions.scene_point_limit`` caps them, GeoTransformer's ``point_limit``),
+Clouds keep their own sizes (``DataOptions.scene_point_limit`` caps them, as the pipeline's ``point_limit``),
 so items are batched one pair at a time (the paper's batch size, 1). Test items of the 3DMatch benchmarks
 carry ``info``, the pair's :math:`(6, 6)` ``gt.info`` information matrix, when the benchmark files have it
 (the registration recall's RMSE, :func:`imatcher_core.experiments.evaluate.scenes.information_rmse`).
@@ -39,7 +39,7 @@ class WithInformation(Dataset):
     """Adds ``info`` (the pair's ``gt.info`` matrix, :math:`(6, 6)` float64) to the items of a 3DMatch benchmark.
 
     Pairs the benchmark has no information matrix for get none (the evaluation then uses the mean-distance
-    RMSE of GeoTransformer's evaluator).
+    RMSE of the published evaluator).
     """
 
     def __init__(self, base: Any) -> None:

@@ -117,7 +117,7 @@ class LimitedRotation(Dataset):
 
     The target (and its normals) is moved by the rigid map ``A = T' T^{-1}`` where ``T`` is the
     stored GT and ``T' = [R' | t]`` keeps its translation and draws ``R'`` with a uniformly random
-    axis and an angle ``U[0, max_angle_deg]`` (the RPMNet / MVP-RG protocol); the item's
+    axis and an angle ``U[0, max_angle_deg]`` (the ModelNet40 / MVP-RG object-registration protocol); the item's
     ``transform`` becomes ``T'``. Draws are seeded by ``(seed, epoch, index)`` in training and
     ``(seed, index)`` otherwise. The points themselves and the partiality are unchanged.
     """

@@ -6,9 +6,9 @@ Protocol (both sides of an A/B comparison get exactly this):
   gradients; the adapter's evaluation-mode pose, set by its ``estimator`` option or by
   ``evaluate(estimator=...)`` for the run: ``"mutual_top1"`` (mutual top-1 selection, then the
   weighted Procrustes with score weights: the paper's object-centric protocol with our weights, every
-  adapter's default for the iMatcher) or ``"native"`` (the baseline's own: RPMNet's soft solve, the
-  default for RPMNet's Sinkhorn). The Sinkhorn arms' defaults are our choice per adapter (the paper
-  gives no pose rule for them): DCP mutual top-1, RPMNet and LoGDesc their own estimator.
+  adapter's default for the iMatcher) or ``"native"`` (the baseline's own pose solve, e.g. a soft
+  Procrustes). The Sinkhorn arms' defaults are our choice per adapter (the paper gives no pose rule for
+  them): each adapter's ``DEFAULT_ESTIMATORS`` and README name them.
   ``settings["estimator"]`` and ``settings["estimator_label"]`` record which one ran.
 * Inference time: wall time of ``adapter.estimate`` only (data loading excluded; CUDA
   synchronised), after one untimed warm-up pass, divided by the pairs of the batch (use
@@ -38,13 +38,13 @@ Protocol (both sides of an A/B comparison get exactly this):
 * Pose errors: RRE (deg) and RTE; TUD-L also in DiffusionReg's convention (squared cm) and in
   Euclidean cm (:func:`imatcher_core.metrics.tudl_errors`), MVP-RG also L_RMSE (mean distance over
   the source points, or over the points an adapter's optional ``rmse_points(net)`` names for the
-  last forward: LoGDesc's keypoints, as its ``mvp_test.py``) and RR = share with L_RMSE < 0.1.
+  last forward: e.g. the baseline's keypoints, as its own MVP-RG test does) and RR = share with L_RMSE < 0.1.
 * Fallback poses (``per_pair["fallback_pose"]``, summary ``fallback_poses``): pairs whose estimate is
   exactly the identity, what the pose solvers return when they cannot solve (fewer than 3 mutual
   pairs, all-zero weights). Their errors are averaged into RRE/RTE like any other pair; the count
   says how many there were.
-* Scene-level kinds (``"3dmatch"``, ``"kitti"``: the GeoTransformer adapter's data): FMR, IR, IR@n, RR, RRE,
-  RTE on the model's dense correspondences and pose, see :mod:`.scenes` (:func:`evaluate` hands over).
+* Scene-level kinds (``"3dmatch"``, ``"kitti"``, for adapters whose ``DATA_KINDS`` name them): FMR, IR, IR@n, RR,
+  RRE, RTE on the model's dense correspondences and pose, see :mod:`.scenes` (:func:`evaluate` hands over).
 * Labels: the integer :data:`PAIR_LABELS` the items carry (TUD-L ``obj_id``, MVP-RG ``cat_label``, ...)
   are kept per pair in ``EvalResult.labels``, for the per-object breakdown (:mod:`.breakdown`).
 """
@@ -362,7 +362,7 @@ def _evaluate(net: nn.Module, adapter: ModuleType, dataset: Dataset, kind: str, 
         _sync(dev)
         per["time_ms"] += [(time.perf_counter() - t0) * 1000.0 / b] * b
         T_est = T_est.to(gt.dtype)
-        # L_RMSE over the source points, or over the points the adapter names (LoGDesc: its keypoints)
+        # L_RMSE over the source points, or over the points the adapter names (``rmse_points``)
         rmse_src = adapter.rmse_points(net).to(gt) if kind == "mvp" and hasattr(adapter, "rmse_points") else src
         _pose_errors(per, kind, T_est, gt, rmse_src, length_unit_mm)
         _match_stats(per, ir_k, adapter, net, gt, thr, ranking)

@@ -1,4 +1,4 @@
-"""Pose estimators of GeoTransformer's evaluator over a pair's dense correspondences: RANSAC and weighted SVD.
+"""Pose estimators of the published scene-level evaluator over a pair's dense correspondences: RANSAC, weighted SVD.
 
 * ``lgr``: the model's own pose (its local-to-global registration); nothing to compute here.
 * ``ransac``: our batched torch RANSAC with the settings of upstream's

@@ -1,4 +1,4 @@
-"""Scene-level metrics as GeoTransformer's evaluator computes them (``experiments/*/eval.py``), from per-pair values.
+"""Scene-level metrics as the published 3DMatch / KITTI evaluator computes them (its ``eval.py``), per-pair values in.
 
 Per pair (:func:`correspondence_metrics`, :func:`registration_metrics`):
 

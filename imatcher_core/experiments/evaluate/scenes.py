@@ -1,4 +1,4 @@
-"""Scene-level evaluation (3DMatch, KITTI): GeoTransformer's evaluator on a model's dense correspondences and pose.
+"""Scene-level evaluation (3DMatch, KITTI): the benchmarks' evaluator on a model's dense correspondences and pose.
 
 Protocol (both arms of an A/B get exactly this):
 
@@ -11,7 +11,7 @@ Protocol (both arms of an A/B get exactly this):
 * Time: wall time of ``adapter.estimate`` per pair after one untimed warm-up pass. When the adapter offers
   ``evaluation_timing`` (its patch's own work beyond the model's: look-ups, input checks), that part is measured
   apart: ``lookup_ms``, left out of ``time_ms``.
-* Ours, when the adapter declares ``SCENE_ORACLE_COARSE`` (GeoTransformer's mini model): a second forward
+* Ours, when the adapter declares ``SCENE_ORACLE_COARSE`` (a coarse-to-fine model): a second forward
   per pair with the GT superpoint pairs in place of the predicted ones (``estimate(..., coarse_oracle=True)``;
   the fine matcher still gets no GT) gives ``ir_gtc``, ``fmr_gtc``, ``ir@250_gtc`` and ``rre_gtc`` (summary
   ``IR (GT patches)``, ...): the fine matching alone, whatever the coarse stage learned. Not the paper's
@@ -52,7 +52,7 @@ from .scene_metrics import (
 __all__ = ["SCENE_IR_THRESHOLD", "SCENE_TOPK", "SceneEvalOptions", "information_rmse", "scene_evaluate",
            "scene_summary"]  # fmt: skip
 
-#: Inlier radius of the IR / FMR per kind (GeoTransformer: 0.1 m on 3DMatch, 1.0 m on KITTI).
+#: Inlier radius of the IR / FMR per kind (the published evaluator's: 0.1 m on 3DMatch, 1.0 m on KITTI).
 SCENE_IR_THRESHOLD = {"3dmatch": 0.1, "kitti": 1.0}
 #: What ``settings["estimator_label"]`` says of each estimator (``lgr``: the adapter's label, if any).
 ESTIMATOR_LABELS = {"ransac": "RANSAC over the correspondences", "svd": "weighted SVD over the correspondences"}

@@ -70,10 +70,10 @@ def build_patched_model(cfg: TrainConfig, adapter: ModuleType | None = None) -> 
 def complete_from_data(cfg: TrainConfig, adapter: ModuleType | None, train_set: Any) -> TrainConfig:
     """``cfg`` with the ``build_model`` options the adapter derives from the training data filled in.
 
-    The optional protocol function ``overrides_from_data(preset, model_overrides, train_set) -> dict`` (the
-    GeoTransformer adapter's, for an upstream experiment: KPConv's neighbour limits, calibrated as upstream's
-    ``dataset.py`` does) is called once, before any model is built for training; what it returns is merged
-    into ``model_overrides``, so the run's saved configuration rebuilds the same model.
+    The optional protocol function ``overrides_from_data(preset, model_overrides, train_set) -> dict`` (e.g.
+    the neighbour limits of a KPConv backbone, calibrated on the data as upstream's ``dataset.py`` does) is
+    called once, before any model is built for training; what it returns is merged into ``model_overrides``,
+    so the run's saved configuration rebuilds the same model.
     """
     adapter = load_adapter(adapter or cfg.adapter)
     hook = getattr(adapter, "overrides_from_data", None)
@@ -92,7 +92,7 @@ def _init_state_dict(obj: Any, path: str) -> dict[str, Tensor]:
     if not isinstance(obj, dict) or not obj or not all(isinstance(v, Tensor) for v in obj.values()):
         raise CheckpointError(f"--init {path}: no state dict of tensors (raw, or under 'model', 'state_dict' or "
                               "'net')")  # fmt: skip
-    prefix = "module."  # saved from a DataParallel / DistributedDataParallel (LoGDesc's published weights)
+    prefix = "module."  # saved from a DataParallel / DistributedDataParallel (as some published weights are)
     if all(k.startswith(prefix) for k in obj):
         obj = {k[len(prefix):]: v for k, v in obj.items()}
     return obj

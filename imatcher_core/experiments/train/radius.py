@@ -3,7 +3,7 @@
 The gap loss (MDGAT) labels a source point matched when its nearest target point under the GT
 pose is closer than the match radius (:func:`imatcher_core.correspondences.ground_truth_matches`).
 Neither upstream protocol gives a radius for the object sets (DiffusionReg trains TUD-L with a pose
-loss; LoGDesc releases no training code; MDGAT's radius is for KITTI LiDAR keypoints in metres), so
+loss; the MVP-RG baseline releases no training code; MDGAT's radius is for KITTI LiDAR keypoints in metres), so
 the default is set from the point density (ours): :data:`RADIUS_FACTOR` times the median distance
 from a source point to its nearest target point under the GT (the target's sampling step as the
 source sees it), over the first :data:`DENSITY_PAIRS` training pairs (:func:`default_match_radius`).
