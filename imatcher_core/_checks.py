@@ -273,7 +273,7 @@ _WARNED_PROJECTED: set[str] = set()
 
 
 def check_rigid_transform(
-    x: object, name: str, batch: int | None = None, *, tol: float | None = None
+    x: object, name: str, batch: int | None = None, *, tol: float | None = None, project: bool = True
 ) -> torch.Tensor:
     """Check a ``(B, 4, 4)`` rigid transform and return it with near-rotations made exact.
 
@@ -289,6 +289,8 @@ def check_rigid_transform(
         batch: the expected batch size B (None: any).
         tol: the largest orthonormality error accepted (None:
             :data:`~imatcher_core.gt_rotation.ROTATION_TOLERANCE`).
+        project: False: check only, and return ``x`` itself even when a rotation block is only near-exact
+            (no copy, no warning), for a caller that must keep the values as given.
 
     Returns:
         ``x`` itself when every rotation block is exact to its precision, else a copy (same dtype
@@ -322,7 +324,7 @@ def check_rigid_transform(
         if raised:
             item = int(bad.nonzero()[0, 0])
             raise ValueError(f"{name} is not a rigid transform: in batch item {item}, {what}")
-    if not flags[-1]:
+    if not flags[-1] or not project:
         return x
     if name not in _WARNED_PROJECTED:
         _WARNED_PROJECTED.add(name)

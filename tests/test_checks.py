@@ -69,3 +69,20 @@ class TestRigidTransform:
             check_rigid_transform(self._rigid(), "gt", batch=2)
         with pytest.raises(TypeError):
             check_rigid_transform([[1.0]], "gt")
+
+    def test_project_false_checks_but_keeps_a_near_rotation_as_given(self):
+        import warnings
+
+        t = self._rigid(torch.float32)
+        t[1, 0, 1] += 3e-4  # a rounded published pose: near-rigid, not exact in float32
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no projection, so no warning that one happened
+            kept = check_rigid_transform(t, "gt_as_given", project=False)
+        assert kept is t
+        from imatcher_core.gt_rotation import RotationProjectedWarning
+
+        with pytest.warns(RotationProjectedWarning):
+            projected = check_rigid_transform(t, "gt_projected_here")
+        assert not torch.equal(projected, t) and torch.allclose(projected, t, atol=1e-3)
+        with pytest.raises(ValueError, match="not orthonormal"):
+            check_rigid_transform(t * 2, "gt", project=False)

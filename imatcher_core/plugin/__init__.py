@@ -6,6 +6,8 @@
 * :mod:`.patching`: reversible per-instance patching (apply / remove / suspend / resume / record).
 * :mod:`.layer`: :class:`MatchingLayer` (the matcher a patched model runs) and the switches over its layers.
 * :mod:`.record`: :class:`MatchRecord` (what it keeps of each step) and the gap loss and IR computed from it.
+* :mod:`.correspondence_record`: :class:`CorrespondenceRecord`, the record of a model whose matching ends in dense
+  correspondences (one list per pair), and its IR.
 * :mod:`.provenance`: where a patch's matcher weights come from; no evaluation of untrained ones.
 * :mod:`.kit`: presets, option checks, matcher configs and the unsupported-model error.
 * :mod:`.testing`: loading a baseline's stand-in in isolation (adapter tests).
@@ -17,6 +19,7 @@
 
 from .adapter import Adapter, PatchPlan, Target
 from .compiled import compile_matchers
+from .correspondence_record import CorrespondenceRecord, record_correspondence_inlier_ratio
 from .kit import (
     CONFIG_FIELDS,
     AdapterPreset,
@@ -65,6 +68,7 @@ __all__ = [
     "Adapter",
     "AdapterPreset",
     "AdapterWeightsNotLoadedWarning",
+    "CorrespondenceRecord",
     "MatchRecord",
     "MatcherWeightsNotLoadedError",
     "MatchingLayer",
@@ -88,6 +92,7 @@ __all__ = [
     "matcher_config",
     "original_class",
     "place_like",
+    "record_correspondence_inlier_ratio",
     "record_gap_loss",
     "record_inlier_ratio",
     "remove_patch",

@@ -30,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import check_rigid_transform
+from .correspondence_record import CorrespondenceRecord, record_correspondence_inlier_ratio
 from .kit import check_choice
 from .layer import MatchingLayer, MatchRecord, layer_records, record_gap_loss, record_inlier_ratio
 from .patching import (
@@ -87,7 +88,14 @@ class Adapter:
             :class:`MatchingLayer` call (the baseline's own transport): the last forward's records, built from
             the patch record's state (:meth:`MatchRecord.of_scores`). Without it the patch's ``"layer"`` has
             them. Either way :meth:`last_matches`, :meth:`last_match`, :meth:`inlier_ratio` and
-            :meth:`set_ground_truth` (without a layer: into ``record.state["gt"]``) are this class's.
+            :meth:`set_ground_truth` (without a layer: into ``record.state["gt"]``) are this class's. A model
+            whose matching ends in dense correspondences returns a
+            :class:`~.correspondence_record.CorrespondenceRecord` per forward instead (its IR is then
+            :func:`~.correspondence_record.record_correspondence_inlier_ratio`; it trains with its own loss).
+        gt_as_given: :meth:`set_ground_truth` and :meth:`inlier_ratio` keep the GT exactly as given (still
+            checked rigid, but a near-rotation is not projected onto an exact one), for a model whose own
+            pipeline consumes the GT (its GT correspondences and loss come from it), so that its numbers are
+            those of the baseline fed the same poses. Default False: near-rotations are made exact.
     """
 
     tag: str
@@ -99,7 +107,8 @@ class Adapter:
     main_record: int = -1
     construction_targets: tuple[str, ...] = ()
     matcher_options: bool = False
-    records: Callable[[nn.Module, PatchRecord], list[MatchRecord]] | None = None
+    records: Callable[[nn.Module, PatchRecord], list[MatchRecord] | list[CorrespondenceRecord]] | None = None
+    gt_as_given: bool = False
 
     @property
     def name(self) -> str:
@@ -259,7 +268,11 @@ class Adapter:
             raise ValueError(f"the model is not patched by {self.name} (call {self.name}.patch(net) first)")
         return record.state["layer"]
 
-    def last_matches(self, model: nn.Module) -> list[MatchRecord]:
+    def _checked_gt(self, gt_transform: Tensor, name: str = "gt_transform") -> Tensor:
+        """``gt_transform`` checked rigid; near-rotations made exact unless :attr:`gt_as_given`."""
+        return check_rigid_transform(gt_transform, name, project=not self.gt_as_given)
+
+    def last_matches(self, model: nn.Module) -> list[MatchRecord] | list[CorrespondenceRecord]:
         """The records of the last forward pass (a new list).
 
         Raises:
@@ -279,18 +292,19 @@ class Adapter:
         """
         record = self._patch_record(model)
         if gt_transform is not None:
-            gt_transform = check_rigid_transform(gt_transform, "gt_transform").detach()
+            gt_transform = self._checked_gt(gt_transform).detach()
         if "layer" in record.state:
             record.state["layer"].gt_transform = gt_transform
         else:
             record.state["gt"] = gt_transform
 
-    def last_match(self, model: nn.Module) -> MatchRecord:
+    def last_match(self, model: nn.Module) -> MatchRecord | CorrespondenceRecord:
         """The main matching record of the last forward pass (see :attr:`main_record`).
 
         Returns:
             A :class:`MatchRecord`: ``log_scores_with_dustbin`` (B, M+1, N+1), ``src_xyz`` (B, M, 3),
-            ``tgt_xyz`` (B, N, 3), masks, ``src_to_input`` (B, 4, 4).
+            ``tgt_xyz`` (B, N, 3), masks, ``src_to_input`` (B, 4, 4); or, from a ``records`` hook of dense
+            correspondences, a :class:`~.correspondence_record.CorrespondenceRecord` (per pair ``(C_b, 3)``).
         """
         return self.last_matches(model)[self.main_record]
 
@@ -316,13 +330,22 @@ class Adapter:
         records = self.last_matches(model)
         if not records:
             raise ValueError(f"no forward pass of the model patched by {self.name} since it was patched")
+        if isinstance(records[0], CorrespondenceRecord):
+            raise TypeError(f"{self.name} records dense correspondences, which have no gap loss: use its own "
+                            "training_loss")  # fmt: skip
         return torch.stack([record_gap_loss(r, gt_transform, threshold, margin) for r in records]).mean()
 
     def inlier_ratio(self, model: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:
         """:math:`(B,)` share of :meth:`last_match`'s mutual top-1 pairs within ``threshold`` under the GT.
 
+        For a :class:`~.correspondence_record.CorrespondenceRecord`: the share of its correspondences
+        (:func:`~.correspondence_record.record_correspondence_inlier_ratio`, float64 on the CPU).
+
         Raises:
             ValueError: ``gt_transform`` is not a float ``(B, 4, 4)`` rigid transform.
         """
-        gt_transform = check_rigid_transform(gt_transform, "gt_transform")
-        return record_inlier_ratio(self.last_match(model), gt_transform, threshold)
+        gt_transform = self._checked_gt(gt_transform)
+        record = self.last_match(model)
+        if isinstance(record, CorrespondenceRecord):
+            return record_correspondence_inlier_ratio(record, gt_transform, threshold)
+        return record_inlier_ratio(record, gt_transform, threshold)

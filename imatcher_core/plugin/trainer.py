@@ -16,7 +16,8 @@ Required (8):
 * ``training_loss(net, T_gt, threshold, margin=...) -> Tensor``: the training objective of the last forward
   (MDGAT's gap loss for most baselines; GeoTransformer's ``L_oc + L_m``). The older name ``gap_loss`` is still
   accepted for adapters written before the rename (:func:`training_loss_of`).
-* ``last_match(net) -> MatchRecord`` and ``inlier_ratio(net, T_gt, threshold) -> (B,)``: for the evaluation.
+* ``last_match(net) -> MatchRecord`` (a :class:`~.correspondence_record.CorrespondenceRecord` for a model whose
+  matching ends in dense correspondences) and ``inlier_ratio(net, T_gt, threshold) -> (B,)``: for the evaluation.
 
 An adapter built on :class:`~.adapter.Adapter` and :class:`~.layer.MatchingLayer` gets the last four from its
 ``Adapter`` (``ADAPTER.set_ground_truth``, ``ADAPTER.training_loss``, ``ADAPTER.last_match``,
@@ -86,7 +87,7 @@ class TrainableAdapter(Protocol):
         ...
 
     def last_match(self, net: nn.Module) -> Any:
-        """The last forward's main :class:`~.record.MatchRecord`."""
+        """The last forward's main :class:`~.record.MatchRecord` (or a ``CorrespondenceRecord``)."""
         ...
 
     def inlier_ratio(self, net: nn.Module, gt_transform: Tensor, threshold: float) -> Tensor:

@@ -58,6 +58,7 @@ from .dense import (
     sinkhorn_dense_matching,
 )
 from .evaluation import overhead_clock, stopwatch
+from .records import correspondence_records
 
 __all__ = ["ADAPTER", "MATCHERS", "TAG", "detect", "is_patched", "patch", "patched", "unpatch"]
 
@@ -314,8 +315,11 @@ def _build(root: nn.Module, options: dict[str, Any], imatcher: nn.Module | None)
 #: (``create_model(cfg)``), imported as ``model`` by the experiment's ``trainval.py`` / ``test.py``.
 CONSTRUCTION_TARGETS = ("model:GeoTransformer",)
 
+#: The kit's record machinery (``last_match``, ``inlier_ratio``, ``set_ground_truth``) over the dense
+#: correspondences, the GT kept as given (:mod:`.records` says why).
 ADAPTER = Adapter(tag=TAG, matchers=MATCHERS, detect=detect, options=_options, build=_build,
-                  construction_targets=CONSTRUCTION_TARGETS, matcher_options=True)
+                  construction_targets=CONSTRUCTION_TARGETS, matcher_options=True, records=correspondence_records,
+                  gt_as_given=True)
 
 
 def patch(

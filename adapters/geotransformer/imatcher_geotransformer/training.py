@@ -10,7 +10,9 @@ protocol before, is kept as an alias).
 
 Evaluation is scene-level (:mod:`imatcher_core.experiments.evaluate.scenes`): the dense correspondences of the
 fine matching (``ref_corr_points`` / ``src_corr_points`` / ``corr_scores``, :func:`last_correspondences`)
-and the model's ``estimated_transform``.
+and the model's ``estimated_transform``. ``set_ground_truth``, ``last_match`` and ``inlier_ratio`` are the kit's
+(:data:`~.adapter.ADAPTER`'s, over a :class:`~imatcher_core.plugin.CorrespondenceRecord` of those
+correspondences, the GT kept as given: :mod:`.records`), so they need the model patched.
 
 With ``upstream_experiment=`` (``--upstream-experiment NAME``) the model is instead the experiment of the user's
 GeoTransformer checkout (:mod:`.upstream`): upstream's model, its stacked-mode collate and its own ``OverallLoss``
@@ -29,12 +31,14 @@ import torch
 from torch import Tensor, nn
 
 from imatcher_core.matcher import IMatcherConfig
-from imatcher_core.plugin import AdapterPreset, unwrap_parallel
+from imatcher_core.plugin import AdapterPreset, CorrespondenceRecord, unwrap_parallel
 from imatcher_core.plugin.kit import check_build_options, check_choice
 from imatcher_core.plugin.trainer import moved_source_l1_pose_loss
 
+from .adapter import ADAPTER
 from .loss import overlap_circle_loss, point_matching_loss
 from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
+from .records import last_outputs, remember_outputs
 from .registration import LocalGlobalRegistration
 from .upstream import (
     DEFAULT_EXPERIMENTS,
@@ -147,8 +151,6 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
 #: ``build_model`` options selecting the user's real model (:mod:`.upstream`) instead of the mini model.
 UPSTREAM_OPTIONS = ("upstream_src", "upstream_experiment", "upstream_cfg", "neighbor_limits")
 _BUILD_OPTIONS = (*MiniConfig.__dataclass_fields__, *UPSTREAM_OPTIONS)
-_GT = "_imatcher_scene_gt"
-_LAST = "_imatcher_scene_last"
 _LOSS = "_imatcher_scene_loss"
 
 
@@ -236,9 +238,19 @@ def overrides_from_data(preset: str, overrides: dict[str, Any], train_set: Any) 
 def set_ground_truth(net: nn.Module, T_gt: Tensor | None) -> None:
     """The GT ``(B, 4, 4)`` (source -> reference) the next :func:`estimate` puts into ``data_dict["transform"]``.
 
-    ``None`` (evaluation): the identity goes in; the model reads the GT in training mode only.
+    ``None`` (evaluation): the identity goes in; the model reads the GT in training mode only. The kit's
+    ``ADAPTER.set_ground_truth`` (into the patch record; checked rigid, kept as given: :mod:`.records`).
+
+    Raises:
+        ValueError: the model is not patched by this adapter, or ``T_gt`` is not a rigid ``(B, 4, 4)``.
     """
-    setattr(unwrap_parallel(net), _GT, None if T_gt is None else T_gt.detach())
+    ADAPTER.set_ground_truth(net, T_gt)
+
+
+def _ground_truth(root: nn.Module) -> Tensor | None:
+    """The GT :func:`set_ground_truth` gave the patched model (None: none, or an unpatched model)."""
+    record = ADAPTER.record(root)
+    return None if record is None else record.state.get("gt")
 
 
 def _clouds(x: Tensor | list[Tensor]) -> list[Tensor]:
@@ -261,7 +273,7 @@ def estimate(net: nn.Module, src: Tensor | list[Tensor], tgt: Tensor | list[Tens
         ``output_dict`` are kept for :func:`gap_loss` and :func:`last_correspondences`.
     """
     root = unwrap_parallel(net)
-    gt = getattr(root, _GT, None)
+    gt = _ground_truth(root)
     outs = []
     upstream = upstream_state(root) is not None
     if coarse_oracle and gt is None:
@@ -275,16 +287,8 @@ def estimate(net: nn.Module, src: Tensor | list[Tensor], tgt: Tensor | list[Tens
         if coarse_oracle:
             data_dict["coarse_oracle"] = True
         outs.append((data_dict, net(data_dict)))
-    setattr(root, _LAST, outs)
+    remember_outputs(root, outs)
     return torch.stack([o["estimated_transform"] for _, o in outs])
-
-
-def last_outputs(net: nn.Module) -> list[tuple[dict[str, Any], dict[str, Any]]]:
-    """``(data_dict, output_dict)`` of each pair of the last :func:`estimate`."""
-    outs = getattr(unwrap_parallel(net), _LAST, None)
-    if outs is None:
-        raise RuntimeError("imatcher_geotransformer: no forward recorded; call estimate() first")
-    return outs
 
 
 def training_loss(net: nn.Module, T_gt: Tensor, threshold: float, margin: float = 0.5) -> Tensor:
@@ -328,21 +332,18 @@ def last_correspondences(net: nn.Module) -> list[tuple[Tensor, Tensor, Tensor]]:
     return [(o["ref_corr_points"], o["src_corr_points"], o["corr_scores"]) for _, o in last_outputs(net)]
 
 
-def last_match(net: nn.Module) -> list[tuple[Tensor, Tensor, Tensor]]:
-    """The protocol's last match: here the dense correspondences (:func:`last_correspondences`)."""
-    return last_correspondences(net)
+def last_match(net: nn.Module) -> CorrespondenceRecord:
+    """The protocol's last match: the kit's record of the dense correspondences, ``ADAPTER.last_match``.
+
+    A :class:`~imatcher_core.plugin.CorrespondenceRecord`; its ``.pairs()`` are :func:`last_correspondences`.
+    """
+    return ADAPTER.last_match(net)
 
 
 def inlier_ratio(net: nn.Module, T_gt: Tensor, threshold: float) -> Tensor:
-    """:math:`(B,)` share of the last forward's dense correspondences within ``threshold`` under the GT (0 if none)."""
-    out = []
-    upstream = upstream_state(net) is not None  # its training pairs are augmented: their own GT is in the data_dict
-    outputs = last_outputs(net)
-    for b, (ref, src, _) in enumerate(last_correspondences(net)):
-        if ref.shape[0] == 0:
-            out.append(torch.zeros((), dtype=torch.float64))
-            continue
-        t = (outputs[b][0]["transform"] if upstream else T_gt[b]).to(src)
-        res = (ref - (src @ t[:3, :3].T + t[:3, 3])).norm(dim=-1)
-        out.append((res < threshold).double().mean().cpu())
-    return torch.stack(out)
+    """:math:`(B,)` share of the last forward's dense correspondences within ``threshold`` under the GT (0 if none).
+
+    ``ADAPTER.inlier_ratio`` (:func:`~imatcher_core.plugin.record_correspondence_inlier_ratio`): an upstream
+    experiment's training pairs are augmented, so their own GT (in the ``data_dict``) judges them.
+    """
+    return ADAPTER.inlier_ratio(net, T_gt, threshold)

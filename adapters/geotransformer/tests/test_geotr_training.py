@@ -121,6 +121,31 @@ def test_one_training_step_reaches_the_matcher(matcher):
         assert "optimal_transport.alpha" in names
 
 
+def test_the_protocol_records_through_the_kit_with_the_gt_as_given():
+    from imatcher_core.plugin import CorrespondenceRecord
+
+    ref, src, transform = _pair()
+    near = transform.clone()
+    near[0, 1] += 3e-4  # rounded as published poses are: the kit would otherwise make it an exact rotation
+    net = _model("sinkhorn").train()
+    geotr.set_ground_truth(net, near[None])
+    assert geotr.ADAPTER.record(net).state["gt"].equal(near[None])  # kept as given, in the patch record
+    geotr.estimate(net, src[None], ref[None])
+    assert geotr.last_outputs(net)[0][0]["transform"].equal(near)  # what the model's GT pairs come from
+    record = geotr.last_match(net)
+    assert isinstance(record, CorrespondenceRecord) and record.matcher == "sinkhorn" and record.own_gt is None
+    (r, s, c), = geotr.last_correspondences(net)
+    (r2, s2, c2), = record.pairs()
+    assert r2 is r and s2 is s and c2 is c and len(r) > 0
+    ir = geotr.inlier_ratio(net, near[None], 0.1)
+    by_hand = ((r - (s @ near[:3, :3].T + near[:3, 3])).norm(dim=-1) < 0.1).double().mean()
+    assert ir.dtype == torch.float64 and ir.tolist() == [by_hand.item()] and 0 < by_hand < 1
+    with pytest.raises(TypeError, match="no gap loss"):
+        geotr.ADAPTER.training_loss(net, transform[None], 0.1)
+    with pytest.raises(ValueError, match="not patched"):  # the GT lives in the patch record
+        geotr.set_ground_truth(_model(None), near[None])
+
+
 def test_losses_behave():
     ref, src, transform = _pair()
     net = _model("sinkhorn").train()
