@@ -38,8 +38,8 @@ from typing import Any
 import numpy as np
 
 from .kitti import KITTI_SPLITS
+from .scene_geometry import Room, SceneBox, SceneCylinder, _matmul, _rigid_inverse, _rotate, ray_cast
 from .scene_io import voxel_downsample
-from .scenes import Room, SceneBox, SceneCylinder, _matmul, _rigid_inverse, _rotate, ray_cast
 
 __all__ = [
     "KITTI_VOXEL_SIZE",

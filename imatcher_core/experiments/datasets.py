@@ -52,7 +52,7 @@ __all__ = [
     "resolve_data",
 ]
 
-SYNTHETIC_VERSION = 1  # bump when the generators' output changes, to invalidate old caches
+SYNTHETIC_VERSION = 2  # bump when the generators' output changes, to invalidate old caches
 KINDS = ("tudl", "mvp", "synthetic-tudl", "synthetic-mvp", "3dmatch", "kitti", "synthetic-3dmatch", "synthetic-kitti")
 
 
