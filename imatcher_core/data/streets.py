@@ -1,16 +1,12 @@
 """Procedural streets scanned by a rotating LiDAR, written in GeoTransformer's KITTI odometry layout.
 
-A street is the inside of a long box (a :class:`~.scenes.Room` along x: the ground, its long walls the far
-facades behind the buildings, its ends and its 40 m ceiling out of the LiDAR's reach) furnished with
-:class:`~.scenes.SceneBox` and :class:`~.scenes.SceneCylinder` solids: a road between raised sidewalks,
-building blocks along both sides (boxes of varied length, depth and height with gaps between them, some with
-a shop awning, some gaps closed by a wall or fence), cars parked along both kerbs (a body and a cabin, or a
-van), lamp posts and trees (a trunk and a crown) on the sidewalks.
+A street (:func:`~.street_props.procedural_street`) is a long box furnished with buildings (some with
+articulated facades), parked cars, posts, trees, bollards, benches and shelters.
 
 A vehicle drives along the right-hand lane (swaying gently, small yaw, pitch and roll), one scan every
 ``frame_step`` metres. A scan is what a velodyne-like LiDAR (:class:`StreetLidar`: by default 32 beams over
 -24.8 to +2 degrees of elevation, 360 azimuth steps, mounted 1.73 m above the ground) sees: every ray cast
-analytically (:func:`~.scenes.ray_cast`), Gaussian noise added along the ray, returns nearer than
+analytically (:func:`~.scene_geometry.ray_cast`), Gaussian noise added along the ray, returns nearer than
 ``min_range`` or beyond ``max_range`` dropped, the points expressed in the sensor's frame (KITTI's velodyne
 frame: x forward, y left, z up) and voxel-downsampled at 0.3 m (GeoTransformer's KITTI voxel size).
 
@@ -38,8 +34,9 @@ from typing import Any
 import numpy as np
 
 from .kitti import KITTI_SPLITS
-from .scene_geometry import Room, SceneBox, SceneCylinder, _matmul, _rigid_inverse, _rotate, ray_cast
+from .scene_geometry import Room, _matmul, _rigid_inverse, _rotate, ray_cast
 from .scene_io import voxel_downsample
+from .street_props import STREET_HEIGHT, Street, procedural_street
 
 __all__ = [
     "KITTI_VOXEL_SIZE",
@@ -56,10 +53,6 @@ __all__ = [
 
 KITTI_VOXEL_SIZE = 0.3
 """GeoTransformer's KITTI voxel size (``backbone.init_voxel_size``), metres."""
-
-STREET_HEIGHT = 40.0
-"""Height of the street's box, metres: its ceiling is far beyond the upward beams' reach."""
-
 
 @dataclass(frozen=True)
 class StreetLidar:
@@ -102,135 +95,6 @@ class StreetLidar:
         return np.stack([ce * ca, ce * sa, se], axis=1)
 
 
-@dataclass
-class Street:
-    """A procedural street: its solids and the layout a drive needs.
-
-    Attributes:
-        room: the street's box (x along the street) and its solids.
-        centre: y of the road's centre line, metres.
-        road_half: half the road's width (kerb to kerb), metres.
-    """
-
-    room: Room
-    centre: float
-    road_half: float
-
-
-# --- the street -----------------------------------------------------------------------------------------
-
-
-def _box(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float, yaw: float = 0.0) -> SceneBox:
-    """The box spanning ``[x0, x1] x [y0, y1] x [z0, z1]`` (corners in any order), turned by ``yaw``."""
-    return SceneBox(((x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2), (abs(x1 - x0) / 2, abs(y1 - y0) / 2,
-                    abs(z1 - z0) / 2), yaw)  # fmt: skip
-
-
-def _buildings(rng: np.random.Generator, length: float, front: float, back: float) -> list[SceneBox]:
-    """The blocks of one side: facades at ``y = front`` (plus a setback), reaching at most to ``y = back``.
-
-    Blocks are 8-30 m long, 4-14 m deep and 5-25 m high; gaps of 0.5-2 m (30 %) or 3-15 m between them, a
-    wide gap closed by a wall or fence (1-2.5 m high) 40 % of the time; 30 % of the blocks have an awning
-    over the sidewalk.
-    """
-    side = 1.0 if back > front else -1.0
-    boxes = []
-    x = float(rng.uniform(0.0, 10.0))
-    while x < length:
-        size, setback = float(rng.uniform(8.0, 30.0)), float(rng.uniform(0.0, 2.0))
-        depth = min(float(rng.uniform(4.0, 14.0)), abs(back - front) - setback)
-        height = float(rng.uniform(5.0, 25.0))
-        face = front + side * setback
-        x1 = min(x + size, length)
-        boxes.append(_box(x, x1, face, face + side * depth, 0.0, height))
-        if rng.uniform() < 0.3 and x1 - x > 3.0:  # an awning over the sidewalk
-            reach, z = float(rng.uniform(0.6, 1.2)), float(rng.uniform(2.6, 3.2))
-            boxes.append(_box(x + 1.0, x1 - 1.0, face, face - side * (setback + reach), z, z + 0.25))
-        gap = float(rng.uniform(0.5, 2.0)) if rng.uniform() < 0.3 else float(rng.uniform(3.0, 15.0))
-        if gap >= 3.0 and rng.uniform() < 0.4:  # a wall or fence across the gap
-            boxes.append(_box(x1, x1 + gap, front, front + side * 0.2, 0.0, float(rng.uniform(1.0, 2.5))))
-        x = x1 + gap
-    return boxes
-
-
-def _parked_cars(rng: np.random.Generator, length: float, kerb: float, side: float) -> list[SceneBox]:
-    """Cars parked along the kerb at ``y = kerb`` (the road on the ``-side`` of it): about half the spaces taken.
-
-    A car is a body (3.8-4.8 m long, 0.3-1.0 m above the ground) and a cabin above it (up to 1.6 m); one
-    in six is a van (one box from 0.3 m up to 2.1-2.5 m). Yaw within 3 degrees of the street's.
-    """
-    boxes = []
-    x = float(rng.uniform(0.0, 8.0))
-    while x < length:
-        if rng.uniform() < 0.5:
-            x += float(rng.uniform(4.0, 12.0))
-            continue
-        half_len = float(rng.uniform(1.9, 2.4))
-        y = kerb - side * (0.3 + 0.9)
-        yaw = math.radians(float(rng.uniform(-3.0, 3.0)))
-        if rng.uniform() < 1.0 / 6.0:
-            hz = float(rng.uniform(0.9, 1.1))
-            boxes.append(SceneBox((x + half_len, y, 0.3 + hz), (half_len + 0.3, 0.95, hz), yaw))
-        else:
-            boxes.append(SceneBox((x + half_len, y, 0.65), (half_len, 0.9, 0.35), yaw))
-            shift = float(rng.uniform(-0.4, 0.1))
-            c, s = math.cos(yaw), math.sin(yaw)
-            boxes.append(SceneBox((x + half_len + c * shift, y + s * shift, 1.3), (1.1, 0.8, 0.3), yaw))
-        x += 2.0 * half_len + float(rng.uniform(0.5, 2.0))
-    return boxes
-
-
-def _posts_and_trees(rng: np.random.Generator, length: float, kerb: float, side: float,
-                     sidewalk: float) -> list[SceneCylinder]:  # fmt: skip
-    """Lamp posts (every 15-35 m, 0.5 m behind the kerb) and, on 60 % of the sides, trees (every 8-20 m).
-
-    A post is 5-9 m high, 8-15 cm in radius; a tree a trunk (15-30 cm, 2.5-4 m) and a crown (a cylinder
-    of radius 1.2-2.5 m, 2-4 m tall) on top.
-    """
-    cyls = []
-    x = float(rng.uniform(0.0, 20.0))
-    while x < length:
-        cyls.append(SceneCylinder(x, kerb + side * 0.5, float(rng.uniform(0.08, 0.15)), 0.0, float(rng.uniform(5, 9))))
-        x += float(rng.uniform(15.0, 35.0))
-    if rng.uniform() < 0.6:
-        x = float(rng.uniform(0.0, 10.0))
-        while x < length:
-            y = kerb + side * float(rng.uniform(1.0, max(sidewalk - 0.8, 1.0)))
-            top = float(rng.uniform(2.5, 4.0))
-            cyls.append(SceneCylinder(x, y, float(rng.uniform(0.15, 0.3)), 0.0, top))
-            cyls.append(SceneCylinder(x, y, float(rng.uniform(1.2, 2.5)), top - 0.3, top + float(rng.uniform(2, 4))))
-            x += float(rng.uniform(8.0, 20.0))
-    return cyls
-
-
-def procedural_street(rng: np.random.Generator, length: float) -> Street:
-    """A furnished street drawn from ``rng`` (float64 draws only).
-
-    The box is ``length`` long, 40-60 m wide and :data:`STREET_HEIGHT` high; the road 12-16 m wide, centred,
-    with 2.5-4 m sidewalks (15 cm high) up to the box's long walls; buildings behind the sidewalks, cars
-    parked in the road's outer 2 m, posts and trees on the sidewalks. The road's inner 7.4 m or more (between
-    the parked cars) is kept free, so a LiDAR driven there is never inside a solid.
-
-    Args:
-        rng: the generator.
-        length: the street's length along x, metres.
-
-    Returns:
-        The street.
-    """
-    width = float(rng.uniform(40.0, 60.0))
-    centre, road_half, sidewalk = width / 2, float(rng.uniform(6.0, 8.0)), float(rng.uniform(2.5, 4.0))
-    room = Room((length, width, STREET_HEIGHT))
-    for side in (-1.0, 1.0):
-        kerb = centre + side * road_half
-        wall = 0.0 if side < 0 else width
-        room.boxes.append(_box(0.0, length, kerb, wall, 0.0, 0.15))  # the sidewalk (and the ground behind)
-        room.boxes += _buildings(rng, length, kerb + side * sidewalk, wall - side * 0.5)
-        room.boxes += _parked_cars(rng, length, kerb, side)
-        room.cylinders += _posts_and_trees(rng, length, kerb, side, sidewalk)
-    return Street(room, centre, road_half)
-
-
 # --- driving and scanning -------------------------------------------------------------------------------
 
 
@@ -246,7 +110,7 @@ def lidar_pose(x: float, y: float, z: float, yaw: float, pitch: float = 0.0, rol
         roll: rotation about the sensor's x axis.
 
     Returns:
-        The pose (rotation products by :func:`~.scenes._matmul`: the same bits everywhere).
+        The pose (rotation products by :func:`~.scene_geometry._matmul`: the same bits everywhere).
     """
     cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
     cr, sr = math.cos(roll), math.sin(roll)
@@ -402,6 +266,15 @@ def _scan_sequence(seed: int, seq: int, frames: int, frame_step: tuple[float, fl
     return poses, [s.astype(np.float32) for s in scans]
 
 
+def _write_scans(out: Path, seq: int, scans: list[np.ndarray]) -> list[int]:
+    """``out/downsampled/<seq>/<frame>.npy`` of each scan; their point counts."""
+    folder = out / "downsampled" / f"{seq:02d}"
+    folder.mkdir(parents=True, exist_ok=True)
+    for frame, scan in enumerate(scans):
+        np.save(folder / f"{frame:06d}.npy", scan)
+    return [len(scan) for scan in scans]
+
+
 def write_synthetic_kitti(
     out_dir: str | Path,
     *,
@@ -462,21 +335,13 @@ def write_synthetic_kitti(
     for subset, seqs in sequences.items():
         for seq in seqs:
             poses, scans = _scan_sequence(seed, seq, frames_per_sequence, frame_step, lid, noise_std, voxel_size)
-            folder = out / "downsampled" / f"{seq:02d}"
-            folder.mkdir(parents=True, exist_ok=True)
-            for frame, scan in enumerate(scans):
-                np.save(folder / f"{frame:06d}.npy", scan)
-                sizes.append(len(scan))
+            sizes += _write_scans(out, seq, scans)
             positions = [(float(p[0, 3]), float(p[1, 3]), float(p[2, 3])) for p in poses]
             for i, j, _ in pair_frames(positions, min_pair_distance, max_pair_distance):
-                metadata[subset].append({
-                    "seq_id": seq,
-                    "frame0": i,
-                    "frame1": j,
-                    "transform": _matmul(_rigid_inverse(poses[i]), poses[j]),
-                    "pcd0": f"downsampled/{seq:02d}/{i:06d}.npy",
-                    "pcd1": f"downsampled/{seq:02d}/{j:06d}.npy",
-                })  # fmt: skip
+                metadata[subset].append({"seq_id": seq, "frame0": i, "frame1": j,
+                                         "transform": _matmul(_rigid_inverse(poses[i]), poses[j]),
+                                         "pcd0": f"downsampled/{seq:02d}/{i:06d}.npy",
+                                         "pcd1": f"downsampled/{seq:02d}/{j:06d}.npy"})  # fmt: skip
     for name, items in metadata.items():
         if not items:
             raise ValueError(f"no {name} pair {min_pair_distance}-{max_pair_distance} m apart: use more "
@@ -485,22 +350,10 @@ def write_synthetic_kitti(
     for name, items in metadata.items():
         with open(out / "metadata" / f"{name}.pkl", "wb") as fh:
             pickle.dump(items, fh, protocol=4)
-    return {
-        "pairs": {name: len(items) for name, items in metadata.items()},
-        "sequences": sequences,
-        "scans": len(sizes),
-        "points_per_scan": (min(sizes), max(sizes)),
-        "params": {
-            "num_train_sequences": num_train_sequences,
-            "num_val_sequences": num_val_sequences,
-            "num_test_sequences": num_test_sequences,
-            "frames_per_sequence": frames_per_sequence,
-            "seed": seed,
-            "voxel_size": voxel_size,
-            "noise_std": noise_std,
-            "lidar": dict(vars(lid)),
-            "frame_step": list(frame_step),
-            "min_pair_distance": min_pair_distance,
-            "max_pair_distance": max_pair_distance,
-        },
-    }
+    params = {"num_train_sequences": num_train_sequences, "num_val_sequences": num_val_sequences,
+              "num_test_sequences": num_test_sequences, "frames_per_sequence": frames_per_sequence, "seed": seed,
+              "voxel_size": voxel_size, "noise_std": noise_std, "lidar": dict(vars(lid)),
+              "frame_step": list(frame_step), "min_pair_distance": min_pair_distance,
+              "max_pair_distance": max_pair_distance}  # fmt: skip
+    return {"pairs": {name: len(items) for name, items in metadata.items()}, "sequences": sequences,
+            "scans": len(sizes), "points_per_scan": (min(sizes), max(sizes)), "params": params}  # fmt: skip
