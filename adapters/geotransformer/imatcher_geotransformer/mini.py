@@ -16,12 +16,12 @@ ref_masks, src_masks)`` and, under ``no_grad``, ``[:, :-1, :-1]`` handed to ``fi
 replaces the predicted superpoint pairs by the GT pairs of largest overlap (an evaluation of the fine
 matching alone; the fine matcher still gets no GT).
 
-What is small: the backbone is KPConv-free (rotation-invariant point-pair features of the k nearest
-fine points, two layers, pooled onto grid-subsampled superpoints, decoded back to the fine points), the
-transformer is two blocks of self-attention (with a learned bias from the pairwise superpoint distances)
-and cross-attention, and the local-to-global registration is a compact re-implementation (one hypothesis
-per patch pair, the best by inlier count, then a few inlier re-weighted Procrustes steps). Everything is
-ours; nothing is copied from upstream.
+What is small: the backbone is KPConv-free (:mod:`.mini_backbone`: rotation-invariant point-pair-feature
+convolutions over the grid levels, decoded back to the fine points), the transformer
+(:mod:`.mini_attention`) has ``num_blocks`` blocks of geometric self-attention (distance and angular
+embedding, as upstream's) and cross-attention, and the local-to-global registration is a compact
+re-implementation (one hypothesis per patch pair, the best by inlier count, then a few inlier re-weighted
+Procrustes steps). Everything is ours; nothing is copied from upstream.
 """
 
 from __future__ import annotations
@@ -37,10 +37,15 @@ from torch.nn import functional as F
 from imatcher_core.geometry import apply_transform, procrustes_unchecked
 from imatcher_core.sinkhorn import LearnableLogOptimalTransport
 
+from .mini_attention import MiniTransformer
+from .mini_backbone import MiniBackbone
+
 __all__ = [
     "LocalGlobalRegistration",
+    "MiniBackbone",
     "MiniConfig",
     "MiniGeoTransformer",
+    "MiniTransformer",
     "SuperPointMatching",
     "SuperPointTargetGenerator",
     "build_data_dict",
@@ -62,9 +67,15 @@ class MiniConfig:
     fine_level: int = 1
     hidden_dim: int = 64  # backbone / transformer width
     output_dim: int = 64  # fine feature width C (upstream 256)
-    num_neighbors: int = 16  # fine k-NN of the point-pair features
+    num_neighbors: int = 16  # k-NN of the point-pair convolutions at the fine level (and of the strided ones)
+    coarse_neighbors: int = 12  # k-NN of the point-pair convolutions within the coarser levels
+    descriptor_radii: tuple[float, ...] = (1.25, 2.5, 3.75)  # the superpoints' PPF histograms, in coarse voxels
+    descriptor_bins: int = 6
     num_heads: int = 4
-    sigma_d: float = 0.2  # distance unit of the geometric attention bias (upstream's 3DMatch sigma_d; KITTI 4.8)
+    num_blocks: int = 2  # (geometric self-attention, cross-attention) blocks
+    sigma_d: float = 0.2  # distance unit of the geometric embedding (upstream's 3DMatch sigma_d; KITTI 4.8)
+    sigma_a: float = 15.0  # angle unit of the geometric embedding, degrees (upstream's)
+    angle_k: int = 3  # nearest superpoints of the angular embedding (upstream's)
     num_points_in_patch: int = 32  # K (upstream 64 on 3DMatch, 128 on KITTI)
     ground_truth_matching_radius: float = 0.05  # GT superpoint overlap radius (upstream 0.05 / KITTI 0.6)
     num_correspondences: int = 64  # superpoint correspondences in evaluation (upstream 256)
@@ -119,138 +130,6 @@ def build_data_dict(ref: Tensor, src: Tensor, transform: Tensor, config: MiniCon
         lengths.append(torch.tensor([r.shape[0], s.shape[0]], device=ref.device))
     return {"points": points, "lengths": lengths, "features": ref.new_ones(points[0].shape[0], 1),
             "transform": transform}
-
-
-def _knn(query: Tensor, support: Tensor, k: int) -> Tensor:
-    """:math:`(Q, k)` indices of the ``k`` nearest support points of every query point."""
-    d = torch.cdist(query, support)
-    return d.topk(k=min(k, support.shape[0]), dim=1, largest=False).indices
-
-
-@torch.no_grad()
-def _local_geometry(points: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Neighbour indices :math:`(N, k)`, PCA normals :math:`(N, 3)` and shape features :math:`(N, 2)`."""
-    idx = _knn(points, points, k)
-    nb = points[idx] - points[:, None]  # (N, k, 3)
-    cov = nb.transpose(1, 2) @ nb / idx.shape[1]
-    evals, evecs = torch.linalg.eigh(cov.double())
-    normals = evecs[:, :, 0].to(points.dtype)
-    evals = evals.clamp_min(0).to(points.dtype)
-    total = evals.sum(1, keepdim=True).clamp_min(1e-12)
-    shape = torch.stack([evals[:, 0] / total[:, 0], evals[:, 1] / total[:, 0]], dim=1)  # curvature, planarity
-    return idx, normals, shape
-
-
-def _pair_features(points: Tensor, normals: Tensor, idx: Tensor, scale: float) -> Tensor:
-    """Rotation-invariant point-pair features :math:`(N, k, 4)`: distance and three absolute cosines."""
-    d = points[idx] - points[:, None]
-    dist = d.norm(dim=-1, keepdim=True)
-    unit = d / dist.clamp_min(1e-9)
-    n_i, n_j = normals[:, None].expand_as(d), normals[idx]
-    cos = torch.stack([(n_i * unit).sum(-1).abs(), (n_j * unit).sum(-1).abs(), (n_i * n_j).sum(-1).abs()], -1)
-    return torch.cat([dist / scale, cos], dim=-1)
-
-
-def _mlp(dims: list[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i in range(len(dims) - 1):
-        layers.append(nn.Linear(dims[i], dims[i + 1]))
-        if i < len(dims) - 2:
-            layers += [nn.LayerNorm(dims[i + 1]), nn.ReLU()]
-    return nn.Sequential(*layers)
-
-
-class MiniBackbone(nn.Module):
-    """``(feats, data_dict) -> [fine feats (N_f, C), coarse feats (N_c, H)]``, each cloud on its own.
-
-    Fine: point-pair features of the ``num_neighbors`` nearest fine points, an MLP, max-pooled, plus the
-    local shape (PCA eigenvalue ratios); a second layer pools the neighbours' features with the same pair
-    features (a wider receptive field). Coarse: the fine features of the nearest fine points of each
-    superpoint, max-pooled and mixed. Decoder: each fine point's local feature with its superpoint's,
-    to the fine width ``C`` (the last ``nn.Linear`` of the module, which the adapter reads as the width).
-    The input ``feats`` (upstream's ones) are accepted for the call contract and not used.
-    """
-
-    def __init__(self, config: MiniConfig) -> None:
-        super().__init__()
-        h = config.hidden_dim
-        self.config = config
-        self.edge = _mlp([4, h // 2, h])
-        self.point = _mlp([h + 2, h, h])
-        self.edge2 = _mlp([h + 4, h, h])  # second layer: neighbours' features with the pair geometry
-        self.pool = _mlp([h, h, h])
-        self.decoder = _mlp([2 * h, h, config.output_dim])
-
-    def _cloud(self, fine: Tensor, coarse: Tensor) -> tuple[Tensor, Tensor]:
-        cfg = self.config
-        idx, normals, shape = _local_geometry(fine, cfg.num_neighbors)
-        scale = cfg.voxel_size * 2 ** (cfg.fine_level + 2)
-        pair = _pair_features(fine, normals, idx, scale)
-        edge = self.edge(pair).amax(dim=1)  # (N_f, H)
-        local = self.point(torch.cat([edge, shape], dim=1))
-        local = local + self.edge2(torch.cat([local[idx], pair], dim=-1)).amax(dim=1)  # a wider receptive field
-        with torch.no_grad():
-            near = _knn(coarse, fine, 2 * cfg.num_points_in_patch)  # (N_c, k) fine points of each superpoint
-            owner = _knn(fine, coarse, 1)[:, 0]  # (N_f,) nearest superpoint
-        feats_c = self.pool(local[near].amax(dim=1))
-        feats_f = self.decoder(torch.cat([local, feats_c[owner]], dim=1))
-        return feats_f, feats_c
-
-    def forward(self, feats: Tensor, data_dict: dict[str, Any]) -> list[Tensor]:
-        """Fine and coarse features of the stacked pair (reference rows first)."""
-        lvl = self.config.fine_level
-        fine, coarse = data_dict["points"][lvl], data_dict["points"][-1]
-        nf, nc = int(data_dict["lengths"][lvl][0]), int(data_dict["lengths"][-1][0])
-        ref_f, ref_c = self._cloud(fine[:nf], coarse[:nc])
-        src_f, src_c = self._cloud(fine[nf:], coarse[nc:])
-        return [torch.cat([ref_f, src_f]), torch.cat([ref_c, src_c])]
-
-
-class MiniTransformer(nn.Module):
-    """Geometric self-attention and cross-attention over the superpoints of the two clouds (ours, small).
-
-    Self-attention logits get a bias learned from the sinusoidal embedding of the pairwise superpoint
-    distances (``sigma_d`` apart per unit; rotation-invariant geometry, in the spirit of upstream's
-    geometric structure embedding without its angular part); cross-attention has none (the clouds are not
-    aligned). ``num_blocks`` of (self, cross), each with a residual and LayerNorm, then a linear output.
-    """
-
-    def __init__(self, hidden_dim: int, output_dim: int, num_heads: int, sigma_d: float = 0.2,
-                 num_blocks: int = 2, embed_dim: int = 16) -> None:  # fmt: skip
-        super().__init__()
-        self.num_heads, self.sigma_d, self.embed_dim = num_heads, sigma_d, embed_dim
-        self.geometry = nn.Sequential(nn.Linear(embed_dim, hidden_dim // 2), nn.ReLU(),
-                                      nn.Linear(hidden_dim // 2, num_blocks * num_heads))  # fmt: skip
-        self.self_attn = nn.ModuleList(nn.MultiheadAttention(hidden_dim, num_heads, batch_first=True)
-                                       for _ in range(num_blocks))  # fmt: skip
-        self.cross_attn = nn.ModuleList(nn.MultiheadAttention(hidden_dim, num_heads, batch_first=True)
-                                        for _ in range(num_blocks))  # fmt: skip
-        self.norms = nn.ModuleList(nn.LayerNorm(hidden_dim) for _ in range(2 * num_blocks))
-        self.out = nn.Linear(hidden_dim, output_dim)
-
-    def _bias(self, points: Tensor) -> Tensor:
-        """:math:`(blocks, heads, N, N)` attention biases from the pairwise distances of :math:`(N, 3)` points."""
-        d = torch.cdist(points, points) / self.sigma_d  # (N, N)
-        freq = torch.exp(torch.arange(0, self.embed_dim, 2, device=points.device, dtype=points.dtype)
-                         * (-math.log(10000.0) / self.embed_dim))  # fmt: skip
-        angles = d[..., None] * freq
-        emb = torch.cat([angles.sin(), angles.cos()], dim=-1)  # (N, N, E)
-        bias = self.geometry(emb)  # (N, N, blocks * heads)
-        n = points.shape[0]
-        return bias.permute(2, 0, 1).reshape(len(self.self_attn), self.num_heads, n, n)
-
-    def forward(self, ref_points: Tensor, src_points: Tensor, ref_feats: Tensor, src_feats: Tensor
-                ) -> tuple[Tensor, Tensor]:  # fmt: skip
-        """``(ref points (N, 3), src points (M, 3), ref (N, H), src (M, H)) -> (ref (N, C), src (M, C))``."""
-        r, s = ref_feats[None], src_feats[None]
-        ref_bias, src_bias = self._bias(ref_points), self._bias(src_points)
-        for i, (self_attn, cross_attn) in enumerate(zip(self.self_attn, self.cross_attn)):
-            norm_self, norm_cross = self.norms[2 * i], self.norms[2 * i + 1]
-            r = norm_self(r + self_attn(r, r, r, attn_mask=ref_bias[i], need_weights=False)[0])
-            s = norm_self(s + self_attn(s, s, s, attn_mask=src_bias[i], need_weights=False)[0])
-            r, s = (norm_cross(r + cross_attn(r, s, s, need_weights=False)[0]),
-                    norm_cross(s + cross_attn(s, r, r, need_weights=False)[0]))  # fmt: skip
-        return self.out(r[0]), self.out(s[0])
 
 
 def point_to_node_partition(points: Tensor, nodes: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -435,7 +314,8 @@ class MiniGeoTransformer(nn.Module):
         self.matching_radius = cfg.ground_truth_matching_radius
         self.fine_level = cfg.fine_level
         self.backbone = MiniBackbone(cfg)
-        self.transformer = MiniTransformer(cfg.hidden_dim, cfg.output_dim, cfg.num_heads, sigma_d=cfg.sigma_d)
+        self.transformer = MiniTransformer(cfg.hidden_dim, cfg.output_dim, cfg.num_heads, sigma_d=cfg.sigma_d,
+                                           num_blocks=cfg.num_blocks, sigma_a=cfg.sigma_a, angle_k=cfg.angle_k)
         self.coarse_target = SuperPointTargetGenerator(cfg.num_targets, cfg.overlap_threshold)
         self.coarse_matching = SuperPointMatching(cfg.num_correspondences)
         self.fine_matching = LocalGlobalRegistration(
@@ -447,85 +327,73 @@ class MiniGeoTransformer(nn.Module):
 
     def forward(self, data_dict: dict[str, Any]) -> dict[str, Any]:
         """One pair in upstream's stacked mode (:func:`build_data_dict`) -> upstream's ``output_dict``."""
-        output_dict: dict[str, Any] = {}
-        feats = data_dict["features"].detach()
+        out: dict[str, Any] = {}
         lvl = self.fine_level
-        ref_length_c = int(data_dict["lengths"][-1][0])
-        ref_length_f = int(data_dict["lengths"][lvl][0])
-        points_c = data_dict["points"][-1].detach()
-        points_f = data_dict["points"][lvl].detach()
-        ref_points_c, src_points_c = points_c[:ref_length_c], points_c[ref_length_c:]
-        ref_points_f, src_points_f = points_f[:ref_length_f], points_f[ref_length_f:]
-        output_dict.update(ref_points_c=ref_points_c, src_points_c=src_points_c, ref_points_f=ref_points_f,
-                           src_points_f=src_points_f)  # fmt: skip
-
-        k = self.num_points_in_patch
-        ref_owner, ref_node_masks, ref_node_knn_indices, ref_node_knn_masks = point_to_node_partition(
-            ref_points_f, ref_points_c, k)
-        src_owner, src_node_masks, src_node_knn_indices, src_node_knn_masks = point_to_node_partition(
-            src_points_f, src_points_c, k)
-        ref_padded_points_f = torch.cat([ref_points_f, torch.zeros_like(ref_points_f[:1])], dim=0)
-        src_padded_points_f = torch.cat([src_points_f, torch.zeros_like(src_points_f[:1])], dim=0)
-        ref_node_knn_points = ref_padded_points_f[ref_node_knn_indices]
-        src_node_knn_points = src_padded_points_f[src_node_knn_indices]
-
+        n_c, n_f = int(data_dict["lengths"][-1][0]), int(data_dict["lengths"][lvl][0])
+        points_c, points_f = data_dict["points"][-1].detach(), data_dict["points"][lvl].detach()
+        out.update(ref_points_c=points_c[:n_c], src_points_c=points_c[n_c:], ref_points_f=points_f[:n_f],
+                   src_points_f=points_f[n_f:])  # fmt: skip
+        ref = point_to_node_partition(out["ref_points_f"], out["ref_points_c"], self.num_points_in_patch)
+        src = point_to_node_partition(out["src_points_f"], out["src_points_c"], self.num_points_in_patch)
         oracle = bool(data_dict.get("coarse_oracle", False)) and not self.training  # ours: an evaluation option
         if self.training or oracle:  # the GT is read in training only (and by the oracle-coarse evaluation)
-            gt_node_corr_indices, gt_node_corr_overlaps = node_overlaps(
-                ref_points_f, src_points_f, ref_owner, src_owner, ref_points_c.shape[0], src_points_c.shape[0],
-                data_dict["transform"].detach(), self.matching_radius)
-            output_dict.update(gt_node_corr_indices=gt_node_corr_indices, gt_node_corr_overlaps=gt_node_corr_overlaps)
-
-        feats_list = self.backbone(feats, data_dict)
+            indices, overlaps = node_overlaps(out["ref_points_f"], out["src_points_f"], ref[0], src[0], n_c,
+                                              points_c.shape[0] - n_c, data_dict["transform"].detach(),
+                                              self.matching_radius)  # fmt: skip
+            out.update(gt_node_corr_indices=indices, gt_node_corr_overlaps=overlaps)
+        feats_list = self.backbone(data_dict["features"].detach(), data_dict)
         feats_c, feats_f = feats_list[-1], feats_list[0]
-        ref_feats_c, src_feats_c = self.transformer(ref_points_c, src_points_c, feats_c[:ref_length_c],
-                                                    feats_c[ref_length_c:])  # fmt: skip
-        ref_feats_c_norm, src_feats_c_norm = F.normalize(ref_feats_c, dim=1), F.normalize(src_feats_c, dim=1)
-        output_dict.update(ref_feats_c=ref_feats_c_norm, src_feats_c=src_feats_c_norm)
-        ref_feats_f, src_feats_f = feats_f[:ref_length_f], feats_f[ref_length_f:]
-        output_dict.update(ref_feats_f=ref_feats_f, src_feats_f=src_feats_f)
+        ref_c, src_c = self.transformer(out["ref_points_c"], out["src_points_c"], feats_c[:n_c], feats_c[n_c:])
+        out.update(ref_feats_c=F.normalize(ref_c, dim=1), src_feats_c=F.normalize(src_c, dim=1),
+                   ref_feats_f=feats_f[:n_f], src_feats_f=feats_f[n_f:])  # fmt: skip
+        node_corr_scores = self._node_correspondences(out, ref[1], src[1], oracle)
+        self._fine(out, ref, src, node_corr_scores)
+        return out
 
-        with torch.no_grad():
-            ref_node_corr_indices, src_node_corr_indices, node_corr_scores = self.coarse_matching(
-                ref_feats_c_norm, src_feats_c_norm, ref_node_masks, src_node_masks)
-            if oracle:  # the GT superpoint pairs of largest overlap, deterministically
-                keep = gt_node_corr_overlaps > self.coarse_target.overlap_threshold
-                order = gt_node_corr_overlaps[keep].argsort(descending=True)[: self.coarse_matching.num_correspondences]
-                if order.numel():
-                    pairs, node_corr_scores = gt_node_corr_indices[keep][order], gt_node_corr_overlaps[keep][order]
-                    ref_node_corr_indices, src_node_corr_indices = pairs[:, 0], pairs[:, 1]
-            if self.training:
-                targets = self.coarse_target(gt_node_corr_indices, gt_node_corr_overlaps)
-                if targets[0].numel():  # (ours) a pair without GT superpoint pairs keeps the predicted ones
-                    ref_node_corr_indices, src_node_corr_indices, node_corr_scores = targets
-        output_dict.update(ref_node_corr_indices=ref_node_corr_indices, src_node_corr_indices=src_node_corr_indices)
+    @torch.no_grad()
+    def _node_correspondences(self, out: dict[str, Any], ref_node_masks: Tensor, src_node_masks: Tensor,
+                              oracle: bool) -> Tensor:  # fmt: skip
+        """The superpoint pairs (into ``out``): predicted, the GT's best (oracle) or training's targets; scores."""
+        ref_idx, src_idx, scores = self.coarse_matching(out["ref_feats_c"], out["src_feats_c"], ref_node_masks,
+                                                        src_node_masks)  # fmt: skip
+        if oracle:  # the GT superpoint pairs of largest overlap, deterministically
+            overlaps = out["gt_node_corr_overlaps"]
+            keep = overlaps > self.coarse_target.overlap_threshold
+            order = overlaps[keep].argsort(descending=True)[: self.coarse_matching.num_correspondences]
+            if order.numel():
+                pairs, scores = out["gt_node_corr_indices"][keep][order], overlaps[keep][order]
+                ref_idx, src_idx = pairs[:, 0], pairs[:, 1]
+        if self.training:
+            targets = self.coarse_target(out["gt_node_corr_indices"], out["gt_node_corr_overlaps"])
+            if targets[0].numel():  # (ours) a pair without GT superpoint pairs keeps the predicted ones
+                ref_idx, src_idx, scores = targets
+        out.update(ref_node_corr_indices=ref_idx, src_node_corr_indices=src_idx)
+        return scores
 
-        ref_node_corr_knn_indices = ref_node_knn_indices[ref_node_corr_indices]
-        src_node_corr_knn_indices = src_node_knn_indices[src_node_corr_indices]
-        ref_node_corr_knn_masks = ref_node_knn_masks[ref_node_corr_indices]
-        src_node_corr_knn_masks = src_node_knn_masks[src_node_corr_indices]
-        ref_node_corr_knn_points = ref_node_knn_points[ref_node_corr_indices]
-        src_node_corr_knn_points = src_node_knn_points[src_node_corr_indices]
-        ref_padded_feats_f = torch.cat([ref_feats_f, torch.zeros_like(ref_feats_f[:1])], dim=0)
-        src_padded_feats_f = torch.cat([src_feats_f, torch.zeros_like(src_feats_f[:1])], dim=0)
-        ref_node_corr_knn_feats = ref_padded_feats_f[ref_node_corr_knn_indices]
-        src_node_corr_knn_feats = src_padded_feats_f[src_node_corr_knn_indices]
-        output_dict.update(
-            ref_node_corr_knn_points=ref_node_corr_knn_points, src_node_corr_knn_points=src_node_corr_knn_points,
-            ref_node_corr_knn_masks=ref_node_corr_knn_masks, src_node_corr_knn_masks=src_node_corr_knn_masks,
-        )
+    def _fine(self, out: dict[str, Any], ref: tuple[Tensor, ...], src: tuple[Tensor, ...], node_corr_scores: Tensor
+              ) -> None:  # fmt: skip
+        """Patch gathering, the optimal transport's ``matching_scores`` and the fine matching (into ``out``).
 
-        matching_scores = torch.einsum("bnd,bmd->bnm", ref_node_corr_knn_feats, src_node_corr_knn_feats)
-        matching_scores = matching_scores / feats_f.shape[1] ** 0.5
-        matching_scores = self.optimal_transport(matching_scores, ref_node_corr_knn_masks, src_node_corr_knn_masks)
-        output_dict["matching_scores"] = matching_scores
+        ``ref`` / ``src``: :func:`point_to_node_partition` of each cloud.
+        """
+        ref_i, src_i = out["ref_node_corr_indices"], out["src_node_corr_indices"]
+        ref_knn, src_knn = ref[2][ref_i], src[2][src_i]  # (P, K) indices into the padded fine clouds
+        ref_masks, src_masks = ref[3][ref_i], src[3][src_i]
 
+        def padded(x: Tensor) -> Tensor:  # the zero sentinel row of the empty slots
+            return torch.cat([x, torch.zeros_like(x[:1])], dim=0)
+
+        ref_points, src_points = padded(out["ref_points_f"])[ref_knn], padded(out["src_points_f"])[src_knn]
+        ref_feats, src_feats = padded(out["ref_feats_f"])[ref_knn], padded(out["src_feats_f"])[src_knn]
+        out.update(ref_node_corr_knn_points=ref_points, src_node_corr_knn_points=src_points,
+                   ref_node_corr_knn_masks=ref_masks, src_node_corr_knn_masks=src_masks)  # fmt: skip
+        matching_scores = torch.einsum("bnd,bmd->bnm", ref_feats, src_feats) / ref_feats.shape[-1] ** 0.5
+        matching_scores = self.optimal_transport(matching_scores, ref_masks, src_masks)
+        out["matching_scores"] = matching_scores
         with torch.no_grad():
             if not self.fine_matching.use_dustbin:
                 matching_scores = matching_scores[:, :-1, :-1]
-            ref_corr_points, src_corr_points, corr_scores, estimated_transform = self.fine_matching(
-                ref_node_corr_knn_points, src_node_corr_knn_points, ref_node_corr_knn_masks,
-                src_node_corr_knn_masks, matching_scores, node_corr_scores)
-            output_dict.update(ref_corr_points=ref_corr_points, src_corr_points=src_corr_points,
-                               corr_scores=corr_scores, estimated_transform=estimated_transform)
-        return output_dict
+            ref_corr, src_corr, corr_scores, transform = self.fine_matching(
+                ref_points, src_points, ref_masks, src_masks, matching_scores, node_corr_scores)
+        out.update(ref_corr_points=ref_corr, src_corr_points=src_corr, corr_scores=corr_scores,
+                   estimated_transform=transform)
