@@ -21,6 +21,7 @@ from imatcher_core.data.scenes import (
     SceneBox,
     SceneCamera,
     SceneCylinder,
+    SceneSphere,
     information_matrix,
     overlap_ratio,
     procedural_room,
@@ -57,6 +58,30 @@ def test_ray_cast_hits_walls_boxes_and_cylinders():
     t2 = ray_cast(room, np.array([1.0, 2.0, 1.5]), np.array([[0.0, 0.0, -1.0]]))
     t3 = ray_cast(room, np.array([0.2, 2.0, 0.25]), np.array([[1.0, 0.0, 0.0]]))
     np.testing.assert_allclose([t2[0], t3[0]], [1.0, 0.55])
+
+
+def test_ray_cast_hits_spheres_and_skips_solids_behind_the_origin():
+    room = Room((4.0, 3.0, 2.5))
+    room.spheres.append(SceneSphere((3.0, 1.0, 1.0), 0.5))
+    room.boxes.append(SceneBox((0.5, 1.0, 1.0), (0.2, 0.2, 0.2)))  # behind the rays below
+    dirs = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [math.sqrt(0.5), 0.0, math.sqrt(0.5)]])
+    t = ray_cast(room, np.array([1.0, 1.0, 1.0]), dirs)
+    assert t[0] == pytest.approx(1.5) and t[1] == pytest.approx(2.0)
+    # the diagonal ray passes the sphere's centre 2 * sqrt(0.5) = 1.41 m away: it reaches the ceiling
+    assert t[2] == pytest.approx(1.5 / math.sqrt(0.5))
+
+
+def test_rooms_are_cluttered_with_varied_solids():
+    for seed in range(3):
+        room = procedural_room(np.random.default_rng(seed))
+        assert len(room.boxes) >= 30 and len(room.cylinders) >= 5 and len(room.spheres) >= 2
+        radii = [c.radius for c in room.cylinders] + [s.radius for s in room.spheres]
+        assert min(radii) < 0.05 < 0.15 < max(radii)  # thin and large curved parts
+        width, depth, height = room.size
+        for b in room.boxes:  # nothing tall enters the cameras' free middle (1 m from the walls, 1.2-1.9 m)
+            inside = 1.0 < b.centre[0] < width - 1.0 and 1.0 < b.centre[1] < depth - 1.0
+            if inside and b.centre[2] - b.half[2] < 1.9:
+                assert b.centre[2] + b.half[2] < 1.2
 
 
 def test_scan_fragment_sees_the_surfaces():
@@ -159,6 +184,17 @@ def test_deterministic_bytes(small_set, tmp_path):
     assert _digest(tmp_path / "again") == _digest(root)
     write_synthetic_3dmatch(tmp_path / "other", seed=1, **SMALL)
     assert _digest(tmp_path / "other") != _digest(root)
+
+
+#: sha256 of the sorted (path, sha256) list of ``write_synthetic_3dmatch(seed=0, **SMALL)``: the same bytes on every
+#: machine (with numpy 2.x and torch 2.x, whose pickles these files are).
+RECORDED_DIGEST = "98b5860da0d365a8b07d8d86dadf18d352608ea3dfac980ab691cbbace6c74a2"
+
+
+def test_recorded_digest(small_set):
+    root, _ = small_set
+    listing = "".join(f"{path} {digest}\n" for path, digest in _digest(root).items())
+    assert hashlib.sha256(listing.encode()).hexdigest() == RECORDED_DIGEST
 
 
 def test_default_set_is_small_and_fast(tmp_path):

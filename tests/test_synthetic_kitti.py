@@ -104,6 +104,12 @@ def test_generation_is_deterministic(tmp_path):
     first = _digest(tmp_path / "a")
     assert first == _digest(tmp_path / "b")
     assert first != _digest(tmp_path / "c")
+    listing = "".join(f"{path} {digest}\n" for path, digest in first.items())
+    assert hashlib.sha256(listing.encode()).hexdigest() == RECORDED_DIGEST  # the same bytes on every machine
+
+
+#: sha256 of the sorted (path, sha256) list of the seed-3 set above (numpy 2.x .npy and pickle files).
+RECORDED_DIGEST = "3452feb6254cc459285d54201bc7c05d4f49ad21009f5ef6cb9bb289711e88fa"
 
 
 def test_lidar_scan_of_an_empty_street():
