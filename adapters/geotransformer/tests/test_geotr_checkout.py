@@ -168,7 +168,7 @@ def test_command_line_options(standin_checkout):
     assert cfg.model_overrides == {"upstream_src": str(STANDIN.resolve()), "upstream_experiment": NAME,
                                    "upstream_cfg": {"model.num_points_in_patch": 10}}  # fmt: skip
     assert cfg.matcher_config == {"k": 5}  # the quick size's mini-model widths do not apply; --matcher-k does
-    assert cfg.epochs == 5  # the quick size's schedule does
+    assert cfg.epochs == geotr.SIZES["quick"]["train"]["epochs"]  # the quick size's schedule does
     with pytest.raises(ValueError, match="give --upstream-experiment or --upstream-src too"):
         config_from_args(_args("--upstream-cfg", "a=1"))
     parser = argparse.ArgumentParser()
