@@ -149,6 +149,26 @@ def _room_pairs(frags: list[_Fragment], prefix: str, scene: str, radius: float, 
     return out
 
 
+def _file_test_pairs(metadata: dict[str, list[dict[str, Any]]], bench: dict[str, dict[str, list[Any]]], scene: str,
+                     frags: list[_Fragment], pairs: list[tuple[int, int, float, np.ndarray, dict[str, Any]]],
+                     lo_match_threshold: float, voxel_size: float, rng: np.random.Generator) -> None:  # fmt: skip
+    """Test pairs into 3DMatch (overlap above ``lo_match_threshold``) or 3DLoMatch, with their ``gt.info``."""
+    for i, j, ov, t, item in pairs:
+        name = "3DMatch" if ov > lo_match_threshold else "3DLoMatch"
+        metadata[name].append(item)
+        info = information_matrix(frags[i].points.astype(np.float64), frags[j].points.astype(np.float64), t,
+                                  voxel_size, rng)  # fmt: skip
+        bench[name].setdefault(scene, []).append((i, j, ov, t, info))
+
+
+def _save_fragments(folder: Path, frags: list[_Fragment]) -> list[int]:
+    """``folder/cloud_bin_<i>.pth`` of each fragment (:func:`torch.save` of the float32 array); their sizes."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, f in enumerate(frags):
+        torch.save(f.points, folder / f"cloud_bin_{i}.pth")
+    return [len(f.points) for f in frags]
+
+
 def _write_metadata(out: Path, metadata: dict[str, list[dict[str, Any]]],
                     bench: dict[str, dict[str, list[tuple[int, int, float, np.ndarray, np.ndarray]]]],
                     fragments: int, min_overlap: float, max_overlap: float) -> None:  # fmt: skip
@@ -225,42 +245,27 @@ def write_synthetic_3dmatch(
     Raises:
         ValueError: bad parameters, or a subset that ends up without pairs (use more fragments per room).
     """
+    params = {name: value for name, value in locals().items() if name not in ("out_dir", "camera")}
     test_names = _check_params(num_train_rooms, num_val_rooms, num_test_rooms, fragments_per_room, min_overlap,
                                max_overlap)  # fmt: skip
     cam = camera or SceneCamera()
     out = Path(out_dir)
-    rooms = (
-        [("train", "train", f"synthetic-room-{k:02d}", k) for k in range(num_train_rooms)]
-        + [("val", "train", f"synthetic-room-val-{k:02d}", k) for k in range(num_val_rooms)]
-        + [("test", "test", name, k) for k, name in enumerate(test_names)]
-    )
+    rooms = ([("train", "train", f"synthetic-room-{k:02d}", k) for k in range(num_train_rooms)]
+             + [("val", "train", f"synthetic-room-val-{k:02d}", k) for k in range(num_val_rooms)]
+             + [("test", "test", name, k) for k, name in enumerate(test_names)])  # fmt: skip
     metadata: dict[str, list[dict[str, Any]]] = {"train": [], "val": [], "3DMatch": [], "3DLoMatch": []}
-    bench: dict[str, dict[str, list[tuple[int, int, float, np.ndarray, np.ndarray]]]] = {"3DMatch": {}, "3DLoMatch": {}}
-    sizes = []
+    bench: dict[str, dict[str, list[Any]]] = {"3DMatch": {}, "3DLoMatch": {}}
+    sizes: list[int] = []
     for split, folder, scene, k in rooms:
         rng = np.random.default_rng(np.random.SeedSequence([seed, _SPLIT_CODE[split], k]))
         frags = _room_fragments(procedural_room(rng), fragments_per_room, rng, cam, views_per_fragment, noise_std,
                                 voxel_size)  # fmt: skip
-        scene_dir = out / "data" / folder / scene
-        scene_dir.mkdir(parents=True, exist_ok=True)
-        for i, f in enumerate(frags):
-            torch.save(f.points, scene_dir / f"cloud_bin_{i}.pth")
-            sizes.append(len(f.points))
-        for i, j, ov, t, item in _room_pairs(frags, f"{folder}/{scene}", scene, overlap_radius, min_overlap,
-                                             max_overlap):  # fmt: skip
-            if split != "test":
-                metadata[split].append(item)
-                continue
-            name = "3DMatch" if ov > lo_match_threshold else "3DLoMatch"
-            metadata[name].append(item)
-            info = information_matrix(frags[i].points.astype(np.float64), frags[j].points.astype(np.float64), t,
-                                      voxel_size, rng)  # fmt: skip
-            bench[name].setdefault(scene, []).append((i, j, ov, t, info))
+        sizes += _save_fragments(out / "data" / folder / scene, frags)
+        pairs = _room_pairs(frags, f"{folder}/{scene}", scene, overlap_radius, min_overlap, max_overlap)
+        if split != "test":
+            metadata[split] += [item for *_, item in pairs]
+        else:
+            _file_test_pairs(metadata, bench, scene, frags, pairs, lo_match_threshold, voxel_size, rng)
     _write_metadata(out, metadata, bench, fragments_per_room, min_overlap, max_overlap)
-    params = {"num_train_rooms": num_train_rooms, "num_val_rooms": num_val_rooms, "num_test_rooms": num_test_rooms,
-              "fragments_per_room": fragments_per_room, "seed": seed, "voxel_size": voxel_size,
-              "noise_std": noise_std, "views_per_fragment": views_per_fragment, "min_overlap": min_overlap,
-              "max_overlap": max_overlap, "lo_match_threshold": lo_match_threshold,
-              "overlap_radius": overlap_radius}  # fmt: skip
     return {"pairs": {name: len(items) for name, items in metadata.items()}, "fragments": len(sizes),
             "points_per_fragment": (min(sizes), max(sizes)), "params": params}  # fmt: skip

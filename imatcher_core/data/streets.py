@@ -324,7 +324,9 @@ def write_synthetic_kitti(
         ValueError: bad parameters (the message names the argument), or a subset that ends up without pairs
             (use more frames per sequence).
     """
+    params = {name: value for name, value in locals().items() if name != "out_dir"}
     lid = lidar or StreetLidar()
+    params.update(lidar=dict(vars(lid)), frame_step=list(frame_step))
     counts = {"train": num_train_sequences, "val": num_val_sequences, "test": num_test_sequences}
     _check_params(counts, frames_per_sequence, voxel_size, frame_step, min_pair_distance, max_pair_distance,
                   noise_std, lid)  # fmt: skip
@@ -350,10 +352,5 @@ def write_synthetic_kitti(
     for name, items in metadata.items():
         with open(out / "metadata" / f"{name}.pkl", "wb") as fh:
             pickle.dump(items, fh, protocol=4)
-    params = {"num_train_sequences": num_train_sequences, "num_val_sequences": num_val_sequences,
-              "num_test_sequences": num_test_sequences, "frames_per_sequence": frames_per_sequence, "seed": seed,
-              "voxel_size": voxel_size, "noise_std": noise_std, "lidar": dict(vars(lid)),
-              "frame_step": list(frame_step), "min_pair_distance": min_pair_distance,
-              "max_pair_distance": max_pair_distance}  # fmt: skip
     return {"pairs": {name: len(items) for name, items in metadata.items()}, "sequences": sequences,
             "scans": len(sizes), "points_per_scan": (min(sizes), max(sizes)), "params": params}  # fmt: skip
