@@ -248,8 +248,7 @@ def write_synthetic_3dmatch(
     params = {name: value for name, value in locals().items() if name not in ("out_dir", "camera")}
     test_names = _check_params(num_train_rooms, num_val_rooms, num_test_rooms, fragments_per_room, min_overlap,
                                max_overlap)  # fmt: skip
-    cam = camera or SceneCamera()
-    out = Path(out_dir)
+    cam, out = camera or SceneCamera(), Path(out_dir)
     rooms = ([("train", "train", f"synthetic-room-{k:02d}", k) for k in range(num_train_rooms)]
              + [("val", "train", f"synthetic-room-val-{k:02d}", k) for k in range(num_val_rooms)]
              + [("test", "test", name, k) for k, name in enumerate(test_names)])  # fmt: skip
