@@ -113,10 +113,10 @@ MODEL_CONFIGS: dict[str, MiniConfig] = {
 #: upstream's KITTI grid (0.3 m, L_m radius 0.6 m) and the street scans of ``synthetic-kitti``.
 SIZES: dict[str, dict[str, dict[str, Any]]] = {
     "quick": {
-        "train": {"epochs": 2, "batch_size": 1, "lr": 1e-3, "gap_threshold": 0.1,
+        "train": {"epochs": 3, "batch_size": 1, "lr": 1e-3, "gap_threshold": 0.1,
                   "model_overrides": {"voxel_size": 0.05, "ground_truth_matching_radius": 0.1, "hidden_dim": 32,
                                       "output_dim": 32, "num_neighbors": 12,
-                                      "num_points_in_patch": 24, "num_correspondences": 48, "num_targets": 48},
+                                      "num_points_in_patch": 24, "num_correspondences": 24, "num_targets": 48},
                   "matcher_config": {"feature_dim": 32, "k": 8}},
         "data": {"scene_point_limit": 2000, "synth_scene_rooms": (8, 1, 3), "synth_scene_fragments": 10},
         "presets": {"kitti": {  # street scans: upstream's KITTI grid (0.3 m, fine level 0.6 m), L_m radius 0.6 m
@@ -125,12 +125,12 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
             "data": {"scene_point_limit": 3000, "synth_scene_rooms": (2, 1, 1), "synth_scene_fragments": 12}}},
     },
     "cpu": {
-        "train": {"epochs": 6, "batch_size": 1, "lr": 5e-4, "gap_threshold": 0.1,
+        "train": {"epochs": 4, "batch_size": 1, "lr": 1e-3, "gap_threshold": 0.1,
                   "model_overrides": {"voxel_size": 0.05, "ground_truth_matching_radius": 0.1, "hidden_dim": 64,
                                       "output_dim": 64, "num_neighbors": 16,
-                                      "num_points_in_patch": 32, "num_correspondences": 96, "num_targets": 64},
+                                      "num_points_in_patch": 32, "num_correspondences": 64, "num_targets": 64},
                   "matcher_config": {"feature_dim": 64, "k": 12}},
-        "data": {"scene_point_limit": 4000, "synth_scene_rooms": (20, 2, 6), "synth_scene_fragments": 12},
+        "data": {"scene_point_limit": 4000, "synth_scene_rooms": (16, 2, 6), "synth_scene_fragments": 12},
         "presets": {"kitti": {
             "train": {"gap_threshold": 0.6, "model_overrides": {"voxel_size": 0.3, "ground_truth_matching_radius": 0.6,
                                                                 "num_points_in_patch": 64},
