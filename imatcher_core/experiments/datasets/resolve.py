@@ -50,7 +50,7 @@ __all__ = [
     "synthetic_tudl_roots",
 ]
 
-SYNTHETIC_VERSION = 1  # bump when the generators' output changes, to invalidate old caches
+SYNTHETIC_VERSION = 2  # bump when the generators' output changes, to invalidate old caches
 
 
 def default_cache_dir() -> Path:
