@@ -236,6 +236,10 @@ def test_tiny_compare_end_to_end(scene_cache, tmp_path, monkeypatch):
     assert "RRE all pairs" in table and "RR@250" in table
     assert set(record["paired"]["iMatcher"]) >= {"fmr", "ir", "ir@250", "rr", "rre", "rte", "ir_gtc"}
     assert (tmp_path / "cmp" / "plots" / "ir_vs_correspondences.png").exists()
+    sample = result.results[0].samples[0]  # the picture pairs keep the dense correspondences of their own forward
+    assert sample["match_src"].shape == sample["match_tgt"].shape and sample["match_src"].shape[1] == 3
+    assert sample["match_src"].shape[0] == len(sample["match_scores"]) > 0
+    assert (tmp_path / "cmp" / "plots" / "matches_sinkhorn.png").exists()
     assert len(result.results) == 2 and result.results[0].summary["num_pairs"] == 3
     # both arms trained in training mode and evaluated in eval mode, without gradients (GeoTransformer's training
     # mode uses the GT superpoint pairs)

@@ -32,6 +32,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
+from ...inference.matches import match_sample
 from ...plugin.trainer import hook
 from .scene_estimators import RANSAC_ITERATIONS, SCENE_ESTIMATORS, ransac_pose, svd_pose
 from .scene_metrics import (
@@ -157,12 +158,13 @@ def scene_evaluate(
         if index == 0:
             adapter.estimate(net, batch["src"].to(dev), batch["tgt"].to(dev))  # untimed warm-up
         rec, T_est = _pair_record(net, adapter, batch, index, dev, opts)
+        matches = match_sample(adapter, net, 0) if index in keep else {}  # this forward's, before the oracle's
         if oracle:
             rec.update(_oracle_record(net, adapter, batch, dev, opts.radius))
         records.append(rec)
         labels.append(_first(batch, "scene_name", _first(batch, "seq_id", "")))
         if index in keep:
-            samples.append(_sample(batch, index, T_est, rec))
+            samples.append({**_sample(batch, index, T_est, rec), **matches})
     per = {k: [r[k] for r in records] for k in (records[0] if records else _EMPTY_KEYS)}
     per["scene"], scenes = scene_group_index(labels)
     summary = scene_summary(opts.kind, per, opts.topk_counts)
