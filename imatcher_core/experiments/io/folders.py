@@ -60,6 +60,7 @@ __all__ = [
     "FolderInUseError",
     "OutputExistsError",
     "folder_lock",
+    "free_name",
     "lock_holder",
     "move_aside",
     "remove_stale",
@@ -434,7 +435,7 @@ def _restore(entry: _Aside) -> str:
         for name in entry.names:
             new, old = folder / name, aside / name
             if name in entry.present:
-                swap = _free_name(old.parent, f".{old.name}.new")
+                swap = free_name(old.parent, f".{old.name}.new")
                 if new.exists():
                     os.replace(new, swap)
                 os.replace(old, new)
@@ -448,15 +449,15 @@ def _restore(entry: _Aside) -> str:
     back = ", ".join(entry.present)
     if any(aside.iterdir()):
         stamp = aside.name.removeprefix("previous-")
-        target = _free_name(folder, f"interrupted-{stamp}")
+        target = free_name(folder, f"interrupted-{stamp}")
         os.replace(aside, target)
         return f"{folder} is as before this run: its earlier {back} moved back into place, the new files in {target}"
     aside.rmdir()
     return f"{folder} is as before this run: its earlier {back} moved back into place"
 
 
-def _free_name(folder: Path, base: str) -> Path:
-    """``folder/base``, or ``folder/base-<n>`` when that exists."""
+def free_name(folder: Path, base: str) -> Path:
+    """``folder/base``, or ``folder/base-<n>`` (the first free ``n``) when that exists."""
     target, n = folder / base, 1
     while target.exists():
         target, n = folder / f"{base}-{n}", n + 1
@@ -487,7 +488,7 @@ def move_aside(folder: str | os.PathLike[str], names: list[str], what: str) -> P
     present = [n for n in names if (folder / n).exists()]
     if not present:
         return None
-    aside = _free_name(folder, f"previous-{time.strftime('%Y%m%d-%H%M%S')}")
+    aside = free_name(folder, f"previous-{time.strftime('%Y%m%d-%H%M%S')}")
     entry = _Aside(folder, aside, list(names), [])
     try:
         for name in present:

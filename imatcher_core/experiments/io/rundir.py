@@ -33,7 +33,7 @@ from torch import nn
 
 from .atomic import append_text, atomic_write_json, atomic_write_text
 from .checkpoint import atomic_torch_save, with_digest
-from .folders import OutputExistsError, move_aside, remove_stale
+from .folders import OutputExistsError, free_name, move_aside, remove_stale
 
 __all__ = [
     "append_record",
@@ -126,12 +126,7 @@ def set_aside_previous_log(out: Path) -> None:
     log = log_path(out)
     if not log.exists():
         return
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    aside = log.with_name(f"{log.name}.previous-{stamp}")
-    n = 1
-    while aside.exists():
-        aside = log.with_name(f"{log.name}.previous-{stamp}-{n}")
-        n += 1
+    aside = _stamped_sibling(log, "previous")
     os.replace(log, aside)
     warnings.warn(f"{log} of an earlier run in {out} was moved to {aside} (a new run starts "
                   "there; use --resume to continue the earlier one)", stacklevel=3)  # fmt: skip
@@ -151,14 +146,14 @@ def _log_record(line: str) -> dict[str, Any] | None:
     return rec
 
 
+def _stamped_sibling(path: Path, kind: str) -> Path:
+    """A free ``<path>.<kind>-<time>`` (``-<n>`` added when taken) next to ``path``."""
+    return free_name(path.parent, f"{path.name}.{kind}-{time.strftime('%Y%m%d-%H%M%S')}")
+
+
 def _set_aside(path: Path, kind: str, lines: list[str]) -> Path:
     """Write ``lines`` (verbatim) to a new ``<path>.<kind>-<time>`` next to ``path``; returns it."""
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    target = path.with_name(f"{path.name}.{kind}-{stamp}")
-    n = 1
-    while target.exists():
-        target = path.with_name(f"{path.name}.{kind}-{stamp}-{n}")
-        n += 1
+    target = _stamped_sibling(path, kind)
     atomic_write_text(target, "".join(line + "\n" for line in lines))
     return target
 
