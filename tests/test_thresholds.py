@@ -74,3 +74,14 @@ def test_threshold_note_per_arm_and_seed():
     assert threshold_note(runs) == ("fine-matching confidence threshold: Sinkhorn 0.02/0.05 (validation), "
                                     "iMatcher 0.005/0.01 (validation), ")  # fmt: skip
     assert threshold_note([{"label": "x", "threshold": {"rule": None, "value": None}}]) == ""
+
+
+def test_the_grid_reaches_past_upstream_and_a_top_choice_is_flagged():
+    from imatcher_core.experiments.compare.thresholds import THRESHOLD_GRID, UPSTREAM_THRESHOLD, threshold_note
+
+    assert list(THRESHOLD_GRID) == sorted(THRESHOLD_GRID) and THRESHOLD_GRID[0] == 0.0
+    assert max(THRESHOLD_GRID) >= 4 * UPSTREAM_THRESHOLD  # a Sinkhorn arm preferring 0.1 is not cut by the grid
+    runs = [{"label": "Sinkhorn", "threshold": {"rule": "validation", "value": 0.5, "at_grid_top": True}},
+            {"label": "iMatcher", "threshold": {"rule": "validation", "value": 0.01, "at_grid_top": False}}]
+    assert threshold_note(runs) == ("fine-matching confidence threshold: Sinkhorn 0.5 at the grid's top "
+                                    "(validation), iMatcher 0.01 (validation), ")

@@ -43,8 +43,10 @@ from ..evaluate.scene_estimators import RANSAC_ITERATIONS, SCENE_ESTIMATORS
 __all__ = ["THRESHOLD_GRID", "UPSTREAM_THRESHOLD", "SceneRunOptions", "add_scene_arguments", "arm_threshold",
            "choose_threshold", "scene_run_options"]  # fmt: skip
 
-#: The thresholds the validation rule chooses from.
-THRESHOLD_GRID = (0.0, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1)
+#: The thresholds the validation rule chooses from: from keeping every mutual top-k entry (0) to half a
+#: Sinkhorn row's mass (0.5), so that neither arm's choice is cut by the grid (an arm choosing the top value
+#: is flagged ``at_grid_top`` in ``results.json`` and in the table's header).
+THRESHOLD_GRID = (0.0, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5)
 UPSTREAM_THRESHOLD = 0.05
 
 
@@ -182,7 +184,8 @@ def arm_threshold(net: nn.Module, adapter: ModuleType, cfg: Any, kind: str, opti
         per_threshold[t] = scene_evaluate(net, adapter, val.test, options=opts)[0]
     value, rows = choose_threshold(per_threshold)
     setter(net, value)
-    return {"rule": "validation", "value": value, "validation": rows, "validation_pairs": len(val.test)}
+    return {"rule": "validation", "value": value, "validation": rows, "validation_pairs": len(val.test),
+            "at_grid_top": value >= max(THRESHOLD_GRID)}
 
 
 def threshold_note(runs: list[dict[str, Any]]) -> str:
@@ -195,6 +198,7 @@ def threshold_note(runs: list[dict[str, Any]]) -> str:
     for r in runs:
         th = r.get("threshold") or {}
         if th.get("value") is not None:
-            arms.setdefault(r["label"], ([], th["rule"]))[0].append(f"{th['value']:g}")
+            top = " at the grid's top" if th.get("at_grid_top") else ""
+            arms.setdefault(r["label"], ([], th["rule"]))[0].append(f"{th['value']:g}{top}")
     parts = [f"{label} {'/'.join(values)} ({rule})" for label, (values, rule) in arms.items()]
     return f"fine-matching confidence threshold: {', '.join(parts)}, " if parts else ""
