@@ -183,3 +183,43 @@ def test_scene_evaluate_end_to_end_with_ransac_and_budgets():
     assert svd["RR@100"] == 1.0 and svd["RR"] < 1.0  # the outliers spoil the SVD of all, not of the best 100
     with pytest.raises(ValueError, match="scene_estimator"):
         scene_evaluate(net, adapter, items, kind="3dmatch", scene_estimator="icp")
+
+
+def test_ransac_samples_are_distinct_and_uniform():
+    from imatcher_core.experiments.evaluate.scene_estimators import _distinct_samples
+
+    for n in (3, 4):
+        idx = _distinct_samples(20000, 6, n, torch.Generator().manual_seed(3))
+        assert idx.shape == (20000, n) and int(idx.min()) >= 0 and int(idx.max()) <= 5
+        assert (idx.sort(1).values.diff(dim=1) > 0).all()  # n distinct indices per row
+        # every index equally likely in every slot: 20000 / 6 per cell, binomial std ~ 53
+        counts = torch.stack([torch.bincount(idx[:, j], minlength=6) for j in range(n)]).double()
+        assert (counts - 20000 / 6).abs().max() < 6 * (20000 * (1 / 6) * (5 / 6)) ** 0.5
+
+
+def test_ransac_uses_each_benchmarks_upstream_settings(monkeypatch):
+    from imatcher_core.experiments.evaluate import scenes
+    from imatcher_core.experiments.evaluate.scene_estimators import RANSAC_SETTINGS
+
+    assert RANSAC_SETTINGS == {"3dmatch": (0.05, 3), "kitti": (0.3, 4)}  # upstream's experiment configs
+    seen = []
+    monkeypatch.setattr(scenes, "ransac_pose", lambda src, ref, **kw: seen.append(kw) or torch.eye(4))
+    pts = torch.zeros(5, 3, dtype=torch.float64)
+    for kind in ("3dmatch", "kitti"):
+        opts = scenes.SceneEvalOptions(kind=kind, scene_estimator="ransac", ransac_iterations=7)
+        scenes._pose(opts, torch.eye(4), pts, pts, torch.ones(5), seed=0)
+    assert [(kw["distance"], kw["sample"], kw["iterations"]) for kw in seen] == [(0.05, 3, 7), (0.3, 4, 7)]
+
+
+def test_ransac_with_four_point_hypotheses_on_street_scale_noise():
+    g = torch.Generator().manual_seed(5)
+    gt = _pose(10.0, (3.0, -1.0, 0.2), axis=2)
+    src = (torch.rand(300, 3, generator=g, dtype=torch.float64) - 0.5) * 40.0
+    ref = apply_transform(gt, src) + 0.05 * torch.randn(300, 3, generator=g, dtype=torch.float64)
+    outliers = torch.rand(300, generator=g) < 0.6
+    ref[outliers] = (torch.rand(int(outliers.sum()), 3, generator=g, dtype=torch.float64) - 0.5) * 40.0
+    T = ransac_pose(src, ref, distance=0.3, sample=4, iterations=5000, seed=2)
+    assert torch.allclose(T[:3, :3], gt[:3, :3], atol=0.01) and torch.allclose(T[:3, 3], gt[:3, 3], atol=0.1)
+    assert torch.equal(ransac_pose(src[:3], ref[:3], sample=4), torch.eye(4, dtype=torch.float64))
+    with pytest.raises(ValueError, match="sample"):
+        ransac_pose(src, ref, sample=2)

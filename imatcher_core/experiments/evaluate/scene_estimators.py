@@ -3,9 +3,10 @@
 * ``lgr``: the model's own pose (its local-to-global registration); nothing to compute here.
 * ``ransac``: our batched torch RANSAC with the settings of upstream's
   ``registration_with_ransac_from_correspondences`` (open3d's ``registration_ransac_based_on_correspondence``,
-  point-to-point): inlier distance 0.05 m, 3 correspondences per hypothesis, at most ``iterations`` hypotheses
+  point-to-point) and each benchmark's settings of upstream's experiment configs (:data:`RANSAC_SETTINGS`:
+  3DMatch 0.05 m and 3 correspondences per hypothesis, KITTI 0.3 m and 4), at most ``iterations`` hypotheses
   (the paper's tables: 50,000) and open3d's convergence rule (stop once
-  ``log(1 - 0.999) / log(1 - fitness^3)`` hypotheses have been tried, checked per chunk of hypotheses); the best
+  ``log(1 - 0.999) / log(1 - fitness^n)`` hypotheses of ``n`` points have been tried, checked per chunk); the best
   hypothesis has the most inliers, ties to the lower inlier RMSE (open3d's order); no refit on the inliers
   (open3d's correspondence RANSAC has none).
 * ``svd``: one weighted Procrustes over every correspondence with its score (upstream's ``weighted_procrustes``).
@@ -23,7 +24,8 @@ from torch import Tensor
 
 from ...geometry import procrustes_unchecked
 
-__all__ = ["RANSAC_DISTANCE", "RANSAC_ITERATIONS", "RANSAC_SAMPLE", "SCENE_ESTIMATORS", "ransac_pose", "svd_pose"]
+__all__ = ["RANSAC_DISTANCE", "RANSAC_ITERATIONS", "RANSAC_SAMPLE", "RANSAC_SETTINGS", "SCENE_ESTIMATORS",
+           "ransac_pose", "svd_pose"]  # fmt: skip
 
 #: The evaluation's pose estimators (``lgr``: the model's own).
 SCENE_ESTIMATORS = ("lgr", "ransac", "svd")
@@ -31,18 +33,24 @@ RANSAC_DISTANCE = 0.05
 RANSAC_SAMPLE = 3
 RANSAC_ITERATIONS = 50_000
 RANSAC_CONFIDENCE = 0.999
+#: ``(inlier distance in metres, correspondences per hypothesis)`` of each scene kind: upstream's
+#: ``cfg.ransac.distance_threshold`` / ``cfg.ransac.num_points`` of its 3DMatch and KITTI experiments.
+RANSAC_SETTINGS = {"3dmatch": (RANSAC_DISTANCE, RANSAC_SAMPLE), "kitti": (0.3, 4)}
 
 
-def _distinct_triples(count: int, size: int, generator: torch.Generator) -> Tensor:
-    """``(count, 3)`` indices into ``size`` items, three distinct ones per row, uniformly."""
-    i0 = torch.randint(size, (count,), generator=generator)
-    i1 = torch.randint(size - 1, (count,), generator=generator)
-    i1 = i1 + (i1 >= i0).long()
-    lo, hi = torch.minimum(i0, i1), torch.maximum(i0, i1)
-    i2 = torch.randint(size - 2, (count,), generator=generator)
-    i2 = i2 + (i2 >= lo).long()
-    i2 = i2 + (i2 >= hi).long()
-    return torch.stack([i0, i1, i2], dim=1)
+def _distinct_samples(count: int, size: int, n: int, generator: torch.Generator) -> Tensor:
+    """``(count, n)`` indices into ``size >= n`` items, ``n`` distinct ones per row, uniformly.
+
+    The ``j``-th index is drawn from ``size - j`` values and shifted past the ``j`` already drawn (ascending),
+    so every ordered ``n``-tuple of distinct indices has the same probability.
+    """
+    picks = torch.empty(count, 0, dtype=torch.long)
+    for j in range(n):
+        draw = torch.randint(size - j, (count,), generator=generator)
+        for taken in picks.sort(dim=1).values.unbind(1):
+            draw = draw + (draw >= taken).long()
+        picks = torch.cat([picks, draw[:, None]], dim=1)
+    return picks
 
 
 @torch.no_grad()
@@ -51,6 +59,7 @@ def ransac_pose(
     ref: Tensor,
     *,
     distance: float = RANSAC_DISTANCE,
+    sample: int = RANSAC_SAMPLE,
     iterations: int = RANSAC_ITERATIONS,
     confidence: float = RANSAC_CONFIDENCE,
     seed: int = 0,
@@ -61,7 +70,8 @@ def ransac_pose(
     Args:
         src: :math:`(C, 3)` source correspondence points.
         ref: :math:`(C, 3)` their reference points.
-        distance: inlier distance (upstream: 0.05 m).
+        distance: inlier distance (upstream: 0.05 m on 3DMatch, 0.3 m on KITTI; :data:`RANSAC_SETTINGS`).
+        sample: correspondences per hypothesis (upstream: 3 on 3DMatch, 4 on KITTI), at least 3.
         iterations: most hypotheses.
         confidence: open3d's convergence confidence.
         seed: the sampling seed (a CPU generator: the same samples on every device).
@@ -69,18 +79,20 @@ def ransac_pose(
 
     Returns:
         :math:`(4, 4)`, ``src.dtype`` (the inlier test runs in it: float32 correspondences are tested in float32,
-        centred on their means); the identity when fewer than 3 correspondences or no valid hypothesis.
+        centred on their means); the identity when fewer than ``sample`` correspondences or no valid hypothesis.
 
     Raises:
-        ValueError: ``src`` / ``ref`` are not paired :math:`(C, 3)`, or ``iterations < 1``.
+        ValueError: ``src`` / ``ref`` are not paired :math:`(C, 3)`, ``sample < 3`` or ``iterations < 1``.
     """
     if src.dim() != 2 or src.shape[-1] != 3 or ref.shape != src.shape:
         raise ValueError(f"src and ref must both be (C, 3), got {tuple(src.shape)} and {tuple(ref.shape)}")
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if sample < 3:
+        raise ValueError(f"sample must be >= 3 (a rigid pose needs three points), got {sample}")
     c = src.shape[0]
     best = torch.eye(4, dtype=src.dtype, device=src.device)
-    if c < RANSAC_SAMPLE:
+    if c < sample:
         return best
     # centred copies (accuracy of the inlier test in float32 far from the origin); poses mapped back at the end
     src_o, ref_o = src.mean(0), ref.mean(0)
@@ -91,8 +103,8 @@ def ransac_pose(
     done, needed = 0, float(iterations)
     while done < min(iterations, needed):
         n = min(chunk, iterations - done)
-        idx = _distinct_triples(n, c, gen).to(src.device)
-        hyps, valid = procrustes_unchecked(src0[idx], ref0[idx], src.new_ones(n, RANSAC_SAMPLE))
+        idx = _distinct_samples(n, c, sample, gen).to(src.device)
+        hyps, valid = procrustes_unchecked(src0[idx], ref0[idx], src.new_ones(n, sample))
         moved = torch.baddbmm(hyps[:, None, :3, 3], src0[None].expand(n, c, 3), hyps[:, :3, :3].transpose(1, 2))
         sq = (moved - ref0).square().sum(-1)  # (n, C)
         inl = (sq < distance * distance) & valid[:, None]
@@ -104,7 +116,7 @@ def ransac_pose(
         if cand[0] > 0 and cand > best_key:
             best_key, best0 = cand, hyps[j]
             fitness = cand[0] / c
-            needed = (math.log(1.0 - confidence) / math.log(1.0 - fitness**RANSAC_SAMPLE)
+            needed = (math.log(1.0 - confidence) / math.log(1.0 - fitness**sample)
                       if fitness < 1.0 else 0.0)  # fmt: skip
         done += n
     if best0 is not None:  # x -> R (x - s) + r + t

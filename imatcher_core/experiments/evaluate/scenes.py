@@ -34,7 +34,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from ...inference.matches import match_sample
 from ...plugin.trainer import hook
-from .scene_estimators import RANSAC_ITERATIONS, SCENE_ESTIMATORS, ransac_pose, svd_pose
+from .scene_estimators import RANSAC_ITERATIONS, RANSAC_SETTINGS, SCENE_ESTIMATORS, ransac_pose, svd_pose
 from .scene_metrics import (
     FMR_TAU,
     KITTI_RR,
@@ -199,7 +199,9 @@ def _timed_estimate(net: nn.Module, adapter: ModuleType, src: Tensor, tgt: Tenso
 def _pose(opts: SceneEvalOptions, T_lgr: Tensor, ref: Tensor, src: Tensor, scores: Tensor, seed: int) -> Tensor:
     """The estimator's pose from these correspondences (``lgr``: the model's, whatever they are)."""
     if opts.scene_estimator == "ransac":
-        return ransac_pose(src, ref, iterations=int(opts.ransac_iterations), seed=seed).double()
+        distance, sample = RANSAC_SETTINGS[opts.kind]
+        return ransac_pose(src, ref, distance=distance, sample=sample, iterations=int(opts.ransac_iterations),
+                           seed=seed).double()  # fmt: skip
     if opts.scene_estimator == "svd":
         return svd_pose(src.double(), ref.double(), scores.double())
     return T_lgr
@@ -257,7 +259,8 @@ def _settings(adapter: ModuleType, opts: SceneEvalOptions, dev: torch.device, re
     label = (hook(adapter, "SCENE_ESTIMATOR_LABEL") if est == "lgr"
              else ESTIMATOR_LABELS[est])  # fmt: skip
     if est == "ransac":
-        label += f" ({int(opts.ransac_iterations)} iterations, 0.05 m, 3 points)"
+        distance, sample = RANSAC_SETTINGS[opts.kind]
+        label += f" ({int(opts.ransac_iterations)} iterations, {distance:g} m, {sample} points)"
     info_pairs = int(sum(r["info_rmse"] for r in records))
     return {"ir_threshold": opts.radius, "fmr_tau": FMR_TAU, "batch_size": 1, "device": str(dev),
             "topk_counts": [int(n) for n in opts.topk_counts],
