@@ -107,13 +107,15 @@ class CircleLossConfig:
 #: L_oc per preset.
 LOSSES: dict[str, CircleLossConfig] = {"3dmatch": CircleLossConfig(), "kitti": CircleLossConfig(log_scale=40.0)}
 
-#: The mini model per preset (paper-sized widths; upstream's 3DMatch / KITTI voxel sizes, patch sizes and radii).
+#: The mini model per preset: upstream's 3DMatch / KITTI experiment configs where they have a value (widths,
+#: three attention blocks, stages and voxel sizes, patch sizes, radii, the fine matching's top-k and acceptance
+#: radius: KITTI's LGR accepts at 0.6 m, its IR radius is 1.0 m).
 MODEL_CONFIGS: dict[str, MiniConfig] = {
-    "3dmatch": MiniConfig(hidden_dim=128, output_dim=256, num_points_in_patch=64, num_correspondences=256,
-                          num_targets=128),
-    "kitti": MiniConfig(voxel_size=0.3, num_stages=4, hidden_dim=128, output_dim=256, num_neighbors=16,
+    "3dmatch": MiniConfig(hidden_dim=256, output_dim=256, num_blocks=3, num_points_in_patch=64,
+                          num_correspondences=256, num_targets=128),
+    "kitti": MiniConfig(voxel_size=0.3, num_stages=5, hidden_dim=128, output_dim=256, num_blocks=3, num_neighbors=16,
                         num_points_in_patch=128, ground_truth_matching_radius=0.6, num_correspondences=256, sigma_d=4.8,
-                        num_targets=128, acceptance_radius=1.0),
+                        num_targets=128, topk=2, acceptance_radius=0.6),
 }
 
 #: ``--size quick`` (a CPU A/B in minutes) and ``--size cpu`` (longer): the mini model on a 5 cm grid (fine level
@@ -123,7 +125,7 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
     "quick": {
         "train": {"epochs": 3, "batch_size": 1, "lr": 1e-3, "gap_threshold": 0.1,
                   "model_overrides": {"voxel_size": 0.05, "ground_truth_matching_radius": 0.1, "hidden_dim": 32,
-                                      "output_dim": 32, "num_neighbors": 12,
+                                      "output_dim": 32, "num_neighbors": 12, "num_blocks": 2,
                                       "num_points_in_patch": 24, "num_correspondences": 24, "num_targets": 48},
                   "matcher_config": {"feature_dim": 32, "k": 8}},
         "data": {"scene_point_limit": 2000, "synth_scene_rooms": (8, 1, 3), "synth_scene_fragments": 10},
@@ -135,7 +137,7 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
     "cpu": {
         "train": {"epochs": 4, "batch_size": 1, "lr": 1e-3, "gap_threshold": 0.1,
                   "model_overrides": {"voxel_size": 0.05, "ground_truth_matching_radius": 0.1, "hidden_dim": 64,
-                                      "output_dim": 64, "num_neighbors": 16,
+                                      "output_dim": 64, "num_neighbors": 16, "num_blocks": 2,
                                       "num_points_in_patch": 32, "num_correspondences": 64, "num_targets": 64},
                   "matcher_config": {"feature_dim": 64, "k": 12}},
         "data": {"scene_point_limit": 4000, "synth_scene_rooms": (16, 2, 6), "synth_scene_fragments": 12},
