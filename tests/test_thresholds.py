@@ -85,3 +85,78 @@ def test_the_grid_reaches_past_upstream_and_a_top_choice_is_flagged():
             {"label": "iMatcher", "threshold": {"rule": "validation", "value": 0.01, "at_grid_top": False}}]
     assert threshold_note(runs) == ("fine-matching confidence threshold: Sinkhorn 0.5 at the grid's top "
                                     "(validation), iMatcher 0.01 (validation), ")
+
+
+def _recorded(tmp_path, *, grid=None, rule="validation", seed=0, options=None):
+    import json
+
+    from imatcher_core.experiments.compare.thresholds import THRESHOLD_GRID
+
+    rows = [{"threshold": t, "registered": 1.0, "inlier_f1": 0.5, "num_corr": 9.0, "candidate": True}
+            for t in (grid or THRESHOLD_GRID)]
+    opts = {"scene_point_limit": 2000, "scene_test_subset": "3DMatch", "eval_split": "test", "rooms": [8, 1, 3]}
+    record = {"seed": seed, "data": {"spec": "synthetic-3dmatch", "options": {**opts, **(options or {})}},
+              "runs": [{"label": "Sinkhorn", "threshold": {"rule": rule, "value": 0.2, "validation": rows}}]}
+    (tmp_path / "results.json").write_text(json.dumps(record))
+    return tmp_path
+
+
+class _Options:
+    def __init__(self, **kw):
+        self.kw = {"scene_point_limit": 2000, "scene_test_subset": "3DMatch", "eval_split": "test",
+                   "rooms": (8, 1, 3), **kw}
+
+    def to_dict(self):
+        return dict(self.kw)
+
+
+@pytest.fixture
+def current_data(monkeypatch):
+    """previous_choice's view of the current run's data: patched in, set by each test."""
+    import imatcher_core.experiments.train.config as config
+
+    state = {"options": _Options()}
+    monkeypatch.setattr(config, "data_spec_for", lambda cfg: "synthetic-3dmatch")
+    monkeypatch.setattr(config, "data_options_for", lambda cfg: state["options"])
+    return state
+
+
+def test_a_recorded_validation_choice_is_reused_on_another_test_subset(tmp_path, current_data, monkeypatch):
+    from types import SimpleNamespace
+
+    from imatcher_core.experiments.compare import thresholds
+
+    folder = _recorded(tmp_path)
+    current_data["options"] = _Options(scene_test_subset="3DLoMatch")  # another test split: the same validation
+    cfg = SimpleNamespace(seed=0, matcher="sinkhorn")
+    prev = thresholds.previous_choice(folder, "Sinkhorn", cfg)
+    assert prev["value"] == 0.2 and prev["reused_from"] == str(folder / "results.json")
+    assert thresholds.previous_choice(folder, "iMatcher", cfg) is None  # no such arm recorded
+
+    set_to = []
+    adapter = SimpleNamespace(set_confidence_threshold=lambda net, v: set_to.append(v),
+                              confidence_threshold_of=lambda net: set_to[-1])
+    monkeypatch.setattr(thresholds, "_validation_set", lambda cfg: pytest.fail("the validation pass ran again"))
+    got = thresholds.arm_threshold(None, adapter, cfg, "3dmatch", thresholds.SceneRunOptions(), previous=prev)
+    assert got is prev and set_to == [0.2]
+    note = thresholds.threshold_note([{"label": "Sinkhorn", "threshold": got}])
+    assert note == "fine-matching confidence threshold: Sinkhorn 0.2 (validation, chosen before), "
+
+
+@pytest.mark.parametrize("change", ["points", "seed", "grid", "rule", "missing", "garbage"])
+def test_a_recorded_choice_is_not_reused_when_anything_it_depends_on_differs(tmp_path, current_data, change):
+    from types import SimpleNamespace
+
+    from imatcher_core.experiments.compare.thresholds import previous_choice
+
+    folder = _recorded(tmp_path, grid=(0.0, 0.05, 0.1) if change == "grid" else None,
+                       rule="upstream" if change == "rule" else "validation")  # fmt: skip
+    if change == "points":
+        current_data["options"] = _Options(scene_point_limit=4000)
+    if change == "missing":
+        (folder / "results.json").unlink()
+    if change == "garbage":
+        (folder / "results.json").write_text("{not json")
+    cfg = SimpleNamespace(seed=1 if change == "seed" else 0, matcher="sinkhorn")
+    assert previous_choice(folder, "Sinkhorn", cfg) is None
+    assert previous_choice(None, "Sinkhorn", cfg) is None

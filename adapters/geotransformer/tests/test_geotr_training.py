@@ -249,6 +249,10 @@ def test_tiny_compare_end_to_end(scene_cache, tmp_path, monkeypatch):
     again = compare(base, out_dir=tmp_path / "again", load_dir=tmp_path / "cmp", plots=False)  # --load-dir
     assert all(r["source"].endswith("model.pt") for r in again.record["runs"])
     assert again.results[1].per_pair["ir"] == result.results[1].per_pair["ir"]
+    for before, now in zip(record["runs"], again.record["runs"]):  # the validation choice is not made again
+        assert now["threshold"]["value"] == before["threshold"]["value"]
+        assert now["threshold"]["reused_from"] == str(tmp_path / "cmp" / "results.json")
+    assert "(validation, chosen before)" in (tmp_path / "again" / "table.md").read_text()
 
 
 def test_upstream_compat_and_run_shim(tmp_path, monkeypatch, capsys):

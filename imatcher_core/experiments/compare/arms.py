@@ -49,7 +49,7 @@ from .record import (
     selection_record,
     table_header,
 )
-from .thresholds import SceneRunOptions, arm_threshold
+from .thresholds import SceneRunOptions, arm_threshold, previous_choice
 
 __all__ = ["compare_seed", "load_model", "variants"]
 
@@ -214,7 +214,9 @@ def compare_seed(
         arm = _arm_model(cfg, label, slug, bundle, out, load_dir, overwrite)
         fingerprints[label] = arm.fingerprint
         print(f"[compare] {label}: {arm.source} in {arm.train_s:.0f}s; evaluating", flush=True)
-        threshold = arm_threshold(arm.net, adapter, cfg, bundle.kind, scene)  # each arm's, by one rule
+        loaded = load_dir is not None and arm.source == str(Path(load_dir) / "train" / slug / "model.pt")
+        previous = previous_choice(load_dir, label, cfg) if loaded else None
+        threshold = arm_threshold(arm.net, adapter, cfg, bundle.kind, scene, previous=previous)  # one rule
         ev = _evaluate_arm(arm, cfg, label, adapter, bundle, pictures=pictures, eval_batch_size=eval_batch_size,
                            ir_threshold=ir_threshold, selection=selection, budget_ranking=budget_ranking,
                            scene=scene)  # fmt: skip

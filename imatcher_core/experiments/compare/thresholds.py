@@ -23,13 +23,20 @@ The rule (:func:`choose_threshold`), the same for both arms, on the model's own 
 
 Adapters opt in with ``set_confidence_threshold(net, value)`` and ``confidence_threshold_of(net)``; others are
 evaluated as they are (``rule: None``).
+
+Re-evaluating trained arms (``--load-dir``) on another test subset or with another pose estimator does not
+change the choice: it is made on the validation split with the model's own pose. The choice recorded in the
+loaded folder's ``results.json`` is then reused (:func:`previous_choice`: the same model file, the same grid, the
+same validation data and seed), and the record says so (``reused_from``); anything else chooses again.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 from types import ModuleType
 from typing import Any
 
@@ -41,7 +48,7 @@ from ..argtypes import int_at_least
 from ..evaluate.scene_estimators import RANSAC_ITERATIONS, SCENE_ESTIMATORS
 
 __all__ = ["THRESHOLD_GRID", "UPSTREAM_THRESHOLD", "SceneRunOptions", "add_scene_arguments", "arm_threshold",
-           "choose_threshold", "scene_run_options"]  # fmt: skip
+           "choose_threshold", "previous_choice", "scene_run_options"]  # fmt: skip
 
 #: The thresholds the validation rule chooses from: from keeping every mutual top-k entry (0) to half a
 #: Sinkhorn row's mass (0.5), so that neither arm's choice is cut by the grid (an arm choosing the top value
@@ -146,8 +153,47 @@ def _validation_set(cfg: Any) -> Any:
     return resolve_data(data_spec_for(cfg), opts, seed=cfg.seed, cache_dir=cfg.cache_dir)
 
 
+#: Data options that do not change the validation pairs (the test subset, the split evaluated).
+_NOT_VALIDATION = ("scene_test_subset", "eval_split")
+
+
+def _validation_identity(spec: str, options: dict[str, Any], seed: int) -> str:
+    kept = {k: v for k, v in options.items() if k not in _NOT_VALIDATION}
+    return json.dumps({"spec": spec, "options": kept, "seed": int(seed)}, sort_keys=True, default=str)
+
+
+def previous_choice(load_dir: str | Path | None, label: str, cfg: Any) -> dict[str, Any] | None:
+    """The validation choice of arm ``label`` recorded in ``<load_dir>/results.json``, when it still holds.
+
+    It holds for the arm's model loaded from that folder (the caller's check) when the record chose by
+    ``validation`` on :data:`THRESHOLD_GRID`, from the same validation data (data spec and options but the test
+    subset) and seed as ``cfg``'s.
+
+    Returns:
+        The recorded ``threshold`` entry with ``reused_from`` added, or ``None`` (no folder, no record, or another
+        grid, data or seed: the caller chooses again).
+    """
+    from ..train.config import data_options_for, data_spec_for
+
+    path = Path(load_dir) / "results.json" if load_dir else None
+    if path is None or not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+        run = next(r for r in record.get("runs", []) if r.get("label") == label)
+        th, data = run.get("threshold") or {}, record["data"]
+        grid = [float(row["threshold"]) for row in th.get("validation") or []]
+        before = _validation_identity(data["spec"], data["options"], record["seed"])
+    except (OSError, ValueError, KeyError, TypeError, StopIteration):
+        return None
+    now = _validation_identity(data_spec_for(cfg), json.loads(json.dumps(data_options_for(cfg).to_dict())), cfg.seed)
+    if th.get("rule") != "validation" or grid != list(THRESHOLD_GRID) or before != now:
+        return None
+    return {**th, "reused_from": str(path)}
+
+
 def arm_threshold(net: nn.Module, adapter: ModuleType, cfg: Any, kind: str, options: SceneRunOptions,
-                  progress: bool = False) -> dict[str, Any]:  # fmt: skip
+                  progress: bool = False, previous: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
     """Set one arm's confidence threshold by ``options.confidence_threshold`` and say what was set.
 
     Args:
@@ -157,6 +203,7 @@ def arm_threshold(net: nn.Module, adapter: ModuleType, cfg: Any, kind: str, opti
         kind: the data bundle's kind (only the scene kinds choose).
         options: the run's :class:`SceneRunOptions`.
         progress: tqdm bars of the validation passes.
+        previous: a still-valid earlier choice for this model (:func:`previous_choice`), reused by ``validation``.
 
     Returns:
         ``{"rule", "value", "validation"}``: ``rule`` ``None`` when the adapter or kind does not take a threshold;
@@ -175,6 +222,9 @@ def arm_threshold(net: nn.Module, adapter: ModuleType, cfg: Any, kind: str, opti
         value = UPSTREAM_THRESHOLD if rule == "upstream" else float(rule)
         setter(net, value)
         return {"rule": "upstream" if rule == "upstream" else "fixed", "value": value, "validation": None}
+    if previous is not None:
+        setter(net, float(previous["value"]))
+        return previous
     val = _validation_set(cfg)
     per_threshold = {}
     for t in THRESHOLD_GRID:
@@ -199,6 +249,7 @@ def threshold_note(runs: list[dict[str, Any]]) -> str:
         th = r.get("threshold") or {}
         if th.get("value") is not None:
             top = " at the grid's top" if th.get("at_grid_top") else ""
-            arms.setdefault(r["label"], ([], th["rule"]))[0].append(f"{th['value']:g}{top}")
+            rule = f"{th['rule']}, chosen before" if th.get("reused_from") else th["rule"]
+            arms.setdefault(r["label"], ([], rule))[0].append(f"{th['value']:g}{top}")
     parts = [f"{label} {'/'.join(values)} ({rule})" for label, (values, rule) in arms.items()]
     return f"fine-matching confidence threshold: {', '.join(parts)}, " if parts else ""
