@@ -87,16 +87,17 @@ def test_the_grid_reaches_past_upstream_and_a_top_choice_is_flagged():
                                     "(validation), iMatcher 0.01 (validation), ")
 
 
-def _recorded(tmp_path, *, grid=None, rule="validation", seed=0, options=None):
+def _recorded(tmp_path, *, grid=None, rule="validation", seed=0, options=None, rule_name=None):
     import json
 
-    from imatcher_core.experiments.compare.thresholds import THRESHOLD_GRID
+    from imatcher_core.experiments.compare.thresholds import RULE, THRESHOLD_GRID
 
     rows = [{"threshold": t, "registered": 1.0, "inlier_f1": 0.5, "num_corr": 9.0, "candidate": True}
             for t in (grid or THRESHOLD_GRID)]
     opts = {"scene_point_limit": 2000, "scene_test_subset": "3DMatch", "eval_split": "test", "rooms": [8, 1, 3]}
     record = {"seed": seed, "data": {"spec": "synthetic-3dmatch", "options": {**opts, **(options or {})}},
-              "runs": [{"label": "Sinkhorn", "threshold": {"rule": rule, "value": 0.2, "validation": rows}}]}
+              "runs": [{"label": "Sinkhorn", "threshold": {"rule": rule, "rule_name": rule_name or RULE, "value": 0.2,
+                                                           "validation": rows}}]}  # fmt: skip
     (tmp_path / "results.json").write_text(json.dumps(record))
     return tmp_path
 
@@ -143,14 +144,15 @@ def test_a_recorded_validation_choice_is_reused_on_another_test_subset(tmp_path,
     assert note == "fine-matching confidence threshold: Sinkhorn 0.2 (validation, chosen before), "
 
 
-@pytest.mark.parametrize("change", ["points", "seed", "grid", "rule", "missing", "garbage"])
+@pytest.mark.parametrize("change", ["points", "seed", "grid", "rule", "rule_name", "missing", "garbage"])
 def test_a_recorded_choice_is_not_reused_when_anything_it_depends_on_differs(tmp_path, current_data, change):
     from types import SimpleNamespace
 
     from imatcher_core.experiments.compare.thresholds import previous_choice
 
     folder = _recorded(tmp_path, grid=(0.0, 0.05, 0.1) if change == "grid" else None,
-                       rule="upstream" if change == "rule" else "validation")  # fmt: skip
+                       rule="upstream" if change == "rule" else "validation",
+                       rule_name="an earlier rule" if change == "rule_name" else None)  # fmt: skip
     if change == "points":
         current_data["options"] = _Options(scene_point_limit=4000)
     if change == "missing":
@@ -160,3 +162,19 @@ def test_a_recorded_choice_is_not_reused_when_anything_it_depends_on_differs(tmp
     cfg = SimpleNamespace(seed=1 if change == "seed" else 0, matcher="sinkhorn")
     assert previous_choice(folder, "Sinkhorn", cfg) is None
     assert previous_choice(None, "Sinkhorn", cfg) is None
+
+
+def test_a_threshold_that_keeps_one_correspondence_does_not_win_on_precision():
+    # a model with a low inlier ratio: t = 0 keeps 200 correspondences, 6 of them inliers; 0.3 keeps one, an
+    # inlier. The inlier F1 alone prefers 0.3 (IR 1, a sixth of the inliers); the registration then starves.
+    per = {0.0: _pairs([0.03] * 12, [200] * 12, [0] * 12),
+           0.1: _pairs([0.05] * 12, [80] * 12, [0] * 12),  # 4 inliers: two thirds kept
+           0.3: _pairs([1.0] * 12, [1] * 12, [0] * 12)}
+    t, rows = choose_threshold(per)
+    by_t = {r["threshold"]: r for r in rows}
+    assert by_t[0.3]["inlier_f1"] > by_t[0.1]["inlier_f1"]  # what the floor is there for
+    assert not by_t[0.3]["candidate"] and by_t[0.3]["inliers_kept"] == pytest.approx(1 / 6)
+    assert t == 0.1 and by_t[0.1]["inliers_kept"] == pytest.approx(4 / 6)
+    # no inlier anywhere: everything is kept
+    none = {0.0: _pairs([0.0] * 3, [50] * 3, [0] * 3), 0.5: _pairs([0.0] * 3, [2] * 3, [0] * 3)}
+    assert choose_threshold(none)[0] == 0.0

@@ -17,9 +17,15 @@ The rule (:func:`choose_threshold`), the same for both arms, on the model's own 
    the pairs of the *inlier F1* ``2 IR(t) K(t) / (IR(t) + K(t))``, with ``K(t)`` the share of the pair's largest
    inlier count over the grid that ``t`` keeps (0 when ``t`` keeps none): high when the kept correspondences are
    mostly inliers *and* most inliers are kept, so neither starving an arm nor flooding it scores well;
-2. registration decides only by a clear margin: every ``t`` with ``R(t) >= max R - m``,
+2. no starving: a ``t`` whose mean ``K(t)`` is below :data:`KEEP_FLOOR` (it drops more than half of the inliers
+   the model finds) is not a candidate; ``t = 0`` keeps them all, so one always remains. Without this floor a
+   model with a low inlier ratio has its highest ``Q`` at a threshold that keeps one or two correspondences (IR
+   near 1), and its registration falls back on every pair (ours);
+3. registration decides only by a clear margin: every remaining ``t`` with ``R(t) >= max R - m``,
    ``m = max(2, ceil(10 % of the pairs))``, is a candidate (differences of one or two pairs are ties);
-3. among the candidates the highest ``Q``; ties (within 1e-9) go to the larger threshold.
+4. among the candidates the highest ``Q``; ties (within 1e-9) go to the larger threshold.
+
+The record names the rule (:data:`RULE`): a choice made by another rule is never reused.
 
 Adapters opt in with ``set_confidence_threshold(net, value)`` and ``confidence_threshold_of(net)``; others are
 evaluated as they are (``rule: None``).
@@ -47,14 +53,18 @@ from ...plugin.trainer import hook
 from ..argtypes import int_at_least
 from ..evaluate.scene_estimators import RANSAC_ITERATIONS, SCENE_ESTIMATORS
 
-__all__ = ["THRESHOLD_GRID", "UPSTREAM_THRESHOLD", "SceneRunOptions", "add_scene_arguments", "arm_threshold",
-           "choose_threshold", "previous_choice", "scene_run_options"]  # fmt: skip
+__all__ = ["KEEP_FLOOR", "RULE", "THRESHOLD_GRID", "UPSTREAM_THRESHOLD", "SceneRunOptions", "add_scene_arguments",
+           "arm_threshold", "choose_threshold", "previous_choice", "scene_run_options"]  # fmt: skip
 
 #: The thresholds the validation rule chooses from: from keeping every mutual top-k entry (0) to half a
 #: Sinkhorn row's mass (0.5), so that neither arm's choice is cut by the grid (an arm choosing the top value
 #: is flagged ``at_grid_top`` in ``results.json`` and in the table's header).
 THRESHOLD_GRID = (0.0, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5)
 UPSTREAM_THRESHOLD = 0.05
+#: The least mean share of the model's inliers a candidate threshold keeps (rule step 2).
+KEEP_FLOOR = 0.5
+#: The rule's name in the record (a recorded choice is reused only under the same rule and grid).
+RULE = "inlier-F1, keeps >= 50 % of the inliers, registration margin max(2, 10 %)"
 
 
 @dataclass(frozen=True)
@@ -136,10 +146,14 @@ def choose_threshold(per_threshold: dict[float, dict[str, list[float]]]) -> tupl
     f1 = np.divide(2 * ir * kept, ir + kept, out=np.zeros_like(ir), where=(ir + kept) > 0)
     quality = f1.mean(axis=1) if f1.shape[1] else np.zeros(len(ts))
     registered = np.asarray([float(np.sum(per_threshold[t]["rr"])) for t in ts])
+    keeps = kept.mean(axis=1) if kept.shape[1] else np.ones(len(ts))
+    keeps[int(np.argmin(ts))] = max(float(keeps[int(np.argmin(ts))]), KEEP_FLOOR)  # the lowest always remains
+    fed = keeps >= KEEP_FLOOR - 1e-12
     margin = max(2, math.ceil(0.1 * ir.shape[1]))
-    candidate = registered >= registered.max() - margin
+    candidate = fed & (registered >= registered[fed].max() - margin)
     best = max((i for i in range(len(ts)) if candidate[i]), key=lambda i: (round(float(quality[i]), 9), ts[i]))
     rows = [{"threshold": float(t), "registered": float(registered[i]), "inlier_f1": float(quality[i]),
+             "inliers_kept": float(kept[i].mean()) if kept.shape[1] else 1.0,
              "num_corr": float(count[i].mean()) if count.shape[1] else 0.0, "candidate": bool(candidate[i])}
             for i, t in enumerate(ts)]  # fmt: skip
     return float(ts[best]), rows
@@ -166,8 +180,8 @@ def previous_choice(load_dir: str | Path | None, label: str, cfg: Any) -> dict[s
     """The validation choice of arm ``label`` recorded in ``<load_dir>/results.json``, when it still holds.
 
     It holds for the arm's model loaded from that folder (the caller's check) when the record chose by
-    ``validation`` on :data:`THRESHOLD_GRID`, from the same validation data (data spec and options but the test
-    subset) and seed as ``cfg``'s.
+    ``validation`` under :data:`RULE` on :data:`THRESHOLD_GRID`, from the same validation data (data spec and
+    options but the test subset) and seed as ``cfg``'s.
 
     Returns:
         The recorded ``threshold`` entry with ``reused_from`` added, or ``None`` (no folder, no record, or another
@@ -187,7 +201,7 @@ def previous_choice(load_dir: str | Path | None, label: str, cfg: Any) -> dict[s
     except (OSError, ValueError, KeyError, TypeError, StopIteration):
         return None
     now = _validation_identity(data_spec_for(cfg), json.loads(json.dumps(data_options_for(cfg).to_dict())), cfg.seed)
-    if th.get("rule") != "validation" or grid != list(THRESHOLD_GRID) or before != now:
+    if th.get("rule") != "validation" or th.get("rule_name") != RULE or grid != list(THRESHOLD_GRID) or before != now:
         return None
     return {**th, "reused_from": str(path)}
 
@@ -234,8 +248,8 @@ def arm_threshold(net: nn.Module, adapter: ModuleType, cfg: Any, kind: str, opti
         per_threshold[t] = scene_evaluate(net, adapter, val.test, options=opts)[0]
     value, rows = choose_threshold(per_threshold)
     setter(net, value)
-    return {"rule": "validation", "value": value, "validation": rows, "validation_pairs": len(val.test),
-            "at_grid_top": value >= max(THRESHOLD_GRID)}
+    return {"rule": "validation", "rule_name": RULE, "value": value, "validation": rows,
+            "validation_pairs": len(val.test), "at_grid_top": value >= max(THRESHOLD_GRID)}
 
 
 def threshold_note(runs: list[dict[str, Any]]) -> str:
