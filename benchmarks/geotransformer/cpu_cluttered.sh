@@ -7,12 +7,15 @@
 #   SEEDS="0 1 2"   the training seeds (default "0 1"; each takes about 80 min on one thread of a 2-core CPU)
 #   PARALLEL=2      seeds trained at once (one thread each)
 #   RANSAC_ITERATIONS=5000   RANSAC's most hypotheses (the paper's 50,000 is about 10x slower on a CPU)
+#   KITTI_SIZE=quick  the size of the street runs (at cpu a training step takes seconds: hours per arm)
+#   KITTI_SEEDS="0 1 2"
 set -euo pipefail
 
 runs=${1:-runs/geotr-cpu-cluttered}
 seeds=${SEEDS:-"0 1"}
 parallel=${PARALLEL:-2}
 iterations=${RANSAC_ITERATIONS:-5000}
+kitti_size=${KITTI_SIZE:-quick}
 common=(--adapter geotransformer --size cpu --threads 1 --no-progress)
 mkdir -p "$runs"
 
@@ -37,7 +40,9 @@ train_seeds 3dmatch
 pool 3dmatch 3dmatch-pooled
 pool 3dmatch 3dlomatch-pooled --scene-test-subset 3DLoMatch
 pool 3dmatch 3dmatch-ransac-pooled --scene-estimator ransac --ransac-iterations "$iterations"
-train_seeds kitti --preset kitti
-pool kitti kitti-pooled --preset kitti
-pool kitti kitti-ransac-pooled --preset kitti --scene-estimator ransac --ransac-iterations "$iterations"
+seeds=${KITTI_SEEDS:-"0 1 2"}
+common=(--adapter geotransformer --preset kitti --size "$kitti_size" --threads 1 --no-progress)
+train_seeds kitti
+pool kitti kitti-pooled
+pool kitti kitti-ransac-pooled --scene-estimator ransac --ransac-iterations "$iterations"
 echo "tables: $runs/*-pooled/table.md"
