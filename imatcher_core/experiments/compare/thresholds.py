@@ -147,13 +147,13 @@ def choose_threshold(per_threshold: dict[float, dict[str, list[float]]]) -> tupl
     quality = f1.mean(axis=1) if f1.shape[1] else np.zeros(len(ts))
     registered = np.asarray([float(np.sum(per_threshold[t]["rr"])) for t in ts])
     keeps = kept.mean(axis=1) if kept.shape[1] else np.ones(len(ts))
-    keeps[int(np.argmin(ts))] = max(float(keeps[int(np.argmin(ts))]), KEEP_FLOOR)  # the lowest always remains
     fed = keeps >= KEEP_FLOOR - 1e-12
+    fed[0] = True  # the lowest threshold keeps every inlier (none when the model finds none): it always remains
     margin = max(2, math.ceil(0.1 * ir.shape[1]))
     candidate = fed & (registered >= registered[fed].max() - margin)
     best = max((i for i in range(len(ts)) if candidate[i]), key=lambda i: (round(float(quality[i]), 9), ts[i]))
     rows = [{"threshold": float(t), "registered": float(registered[i]), "inlier_f1": float(quality[i]),
-             "inliers_kept": float(kept[i].mean()) if kept.shape[1] else 1.0,
+             "inliers_kept": float(keeps[i]),
              "num_corr": float(count[i].mean()) if count.shape[1] else 0.0, "candidate": bool(candidate[i])}
             for i, t in enumerate(ts)]  # fmt: skip
     return float(ts[best]), rows
@@ -200,7 +200,7 @@ def previous_choice(load_dir: str | Path | None, label: str, cfg: Any) -> dict[s
         before = _validation_identity(data["spec"], data["options"], record["seed"])
     except (OSError, ValueError, KeyError, TypeError, StopIteration):
         return None
-    now = _validation_identity(data_spec_for(cfg), json.loads(json.dumps(data_options_for(cfg).to_dict())), cfg.seed)
+    now = _validation_identity(data_spec_for(cfg), data_options_for(cfg).to_dict(), cfg.seed)
     if th.get("rule") != "validation" or th.get("rule_name") != RULE or grid != list(THRESHOLD_GRID) or before != now:
         return None
     return {**th, "reused_from": str(path)}
