@@ -134,8 +134,8 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
                                                                 "num_points_in_patch": 32}},
             "data": {"scene_point_limit": 3000, "synth_scene_rooms": (2, 1, 1), "synth_scene_fragments": 12}}},
     },
-    "cpu": {
-        "train": {"epochs": 4, "batch_size": 1, "lr": 1e-3, "gap_threshold": 0.1,
+    "cpu": {  # Adam 3e-4 (ours; upstream 1e-4): at 1e-3 the coarse stage's test PIR rose, then fell (0.32 -> 0.26)
+        "train": {"epochs": 4, "batch_size": 1, "lr": 3e-4, "gap_threshold": 0.1,
                   "model_overrides": {"voxel_size": 0.05, "ground_truth_matching_radius": 0.1, "hidden_dim": 64,
                                       "output_dim": 64, "num_neighbors": 16, "num_blocks": 2,
                                       "num_points_in_patch": 32, "num_correspondences": 64, "num_targets": 64},
