@@ -65,6 +65,14 @@ def test_rre_rte_over_registered_pairs_with_all_pairs_extra():
     assert s["IR_pairs"] == pytest.approx((0.5 + 0.01 + 0.4 + 0.2) / 4)
 
 
+def test_pir_is_averaged_per_scene_as_ir():
+    per = _per_pair(ROWS)
+    per["pir"] = [0.8, 0.2, 0.6, 0.1]
+    s = scene_summary("3dmatch", per, budgets=())
+    assert s["PIR"] == pytest.approx(((0.8 + 0.2 + 0.6) / 3 + 0.1) / 2) and s["PIR_pairs"] == pytest.approx(0.425)
+    assert "PIR" not in scene_summary("3dmatch", _per_pair(ROWS), budgets=())
+
+
 def test_kitti_averages_over_pairs_not_scenes():
     s = scene_summary("kitti", _per_pair(ROWS), budgets=())
     assert s["RR"] == pytest.approx(2 / 3)  # the counted flag is the caller's; scenes are ignored
@@ -183,6 +191,28 @@ def test_scene_evaluate_end_to_end_with_ransac_and_budgets():
     assert svd["RR@100"] == 1.0 and svd["RR"] < 1.0  # the outliers spoil the SVD of all, not of the best 100
     with pytest.raises(ValueError, match="scene_estimator"):
         scene_evaluate(net, adapter, items, kind="3dmatch", scene_estimator="icp")
+
+
+def test_scene_evaluate_reads_the_adapters_pir_with_the_gt():
+    g = torch.Generator().manual_seed(4)
+    gt = _pose(20.0, (0.3, 0.0, 0.1))
+    src = torch.rand(200, 3, generator=g, dtype=torch.float64)
+    src[0, 0] = 7.0
+    ref = apply_transform(gt, src)
+    adapter = _fake({7.0: (gt, ref, src, torch.ones(200, dtype=torch.float64))})
+    seen = []
+
+    def coarse_precision(net, T_gt):
+        seen.append(T_gt)
+        return torch.tensor([0.25])
+
+    adapter.coarse_precision = coarse_precision
+    item = {"src": src.float(), "tgt": ref.float(), "transform": gt.float(), "scene_name": "a", "frag_id0": 0,
+            "frag_id1": 2}  # fmt: skip
+    per, summ, _, _, settings = scene_evaluate(nn.Linear(1, 1), adapter, [item], kind="3dmatch", progress=False,
+                                               topk_counts=())  # fmt: skip
+    assert per["pir"] == [0.25] and summ["PIR"] == 0.25 and settings["pir"]
+    assert len(seen) == 1 and torch.allclose(seen[0][0], gt.float().double(), atol=1e-6)
 
 
 def test_ransac_samples_are_distinct_and_uniform():

@@ -129,6 +129,8 @@ OPTIONAL: dict[str, Hook] = {
     "confidence_threshold_of": Hook(None, "confidence_threshold_of(net) -> float: the threshold the model applies"),
     "evaluation_timing": Hook(None, "evaluation_timing() -> context manager yielding a list the patch appends its "
                               "own overhead (ms) to: timed apart from the user's pipeline"),
+    "coarse_precision": Hook(None, "coarse_precision(net, T_gt (B, 4, 4)) -> (B,): the last forward's superpoint "
+                             "correspondences' PIR (a coarse-to-fine model; scene evaluation)"),
     "describe_model": Hook(None, "describe_model(preset, model_overrides) -> str: one line naming the model"),
     "overrides_from_data": Hook(None, "overrides_from_data(preset, model_overrides, train_set) -> dict: "
                                 "build_model options derived from the training data"),

@@ -37,7 +37,7 @@ from imatcher_core.plugin.trainer import moved_source_l1_pose_loss
 
 from .adapter import ADAPTER
 from .loss import overlap_circle_loss, point_matching_loss
-from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
+from .mini import MiniConfig, MiniGeoTransformer, build_data_dict, node_overlaps, point_to_node_partition
 from .records import last_outputs, remember_outputs
 from .upstream import (
     DEFAULT_EXPERIMENTS,
@@ -60,6 +60,7 @@ __all__ = [
     "SIZES",
     "CircleLossConfig",
     "build_model",
+    "coarse_precision",
     "describe_model",
     "estimate",
     "gap_loss",
@@ -347,3 +348,49 @@ def inlier_ratio(net: nn.Module, T_gt: Tensor, threshold: float) -> Tensor:
     experiment's training pairs are augmented, so their own GT (in the ``data_dict``) judges them.
     """
     return ADAPTER.inlier_ratio(net, T_gt, threshold)
+
+
+@torch.no_grad()
+def coarse_precision(net: nn.Module, T_gt: Tensor) -> Tensor:
+    """:math:`(B,)` upstream's PIR of the last forward: the share of its superpoint correspondences that overlap.
+
+    As upstream's evaluator (``Evaluator.evaluate_coarse``, ``eval.acceptance_overlap = 0``): a predicted pair
+    ``(ref_node_corr_indices, src_node_corr_indices)`` counts when its two patches overlap under the GT, i.e.
+    some fine point of one lies within the model's ``matching_radius`` (upstream's
+    ``ground_truth_matching_radius``) of a GT-moved fine point of the other. The patches are the fine points'
+    nearest superpoints (:func:`~.mini.point_to_node_partition`, as upstream's partition); ours: every point of
+    a patch is used, where upstream's overlap reads each superpoint's ``num_points_in_patch`` nearest points
+    only (the same PIR unless a patch has more points than that). Works on the mini model and on a checkout's
+    (both write ``ref/src_points_f``, ``ref/src_points_c`` and the node correspondences).
+
+    Args:
+        net: the model after an :func:`estimate` (evaluation mode; the GT was not given to it).
+        T_gt: :math:`(B, 4, 4)` GT, source -> reference, one per pair of that forward.
+
+    Returns:
+        :math:`(B,)` in [0, 1]; 0 for a pair without superpoint correspondences.
+
+    Raises:
+        ValueError: ``T_gt`` has another number of pairs than the last forward.
+    """
+    outs = last_outputs(net)
+    if T_gt.shape[0] != len(outs):
+        raise ValueError(f"T_gt: {T_gt.shape[0]} transforms for the {len(outs)} pairs of the last forward")
+    root = unwrap_parallel(net)
+    radius = float(root.matching_radius)
+    values = []
+    for b, (_, out) in enumerate(outs):
+        ref_f, src_f, ref_c, src_c = (out[k] for k in ("ref_points_f", "src_points_f", "ref_points_c",
+                                                       "src_points_c"))  # fmt: skip
+        ref_i, src_i = out["ref_node_corr_indices"], out["src_node_corr_indices"]
+        if ref_i.numel() == 0:
+            values.append(ref_f.new_zeros(()))
+            continue
+        ref_owner = point_to_node_partition(ref_f, ref_c, 1)[0]
+        src_owner = point_to_node_partition(src_f, src_c, 1)[0]
+        pairs, _ = node_overlaps(ref_f, src_f, ref_owner, src_owner, ref_c.shape[0], src_c.shape[0],
+                                 T_gt[b].to(src_f), radius)  # fmt: skip
+        overlap = torch.zeros(ref_c.shape[0], src_c.shape[0], dtype=torch.bool, device=ref_f.device)
+        overlap[pairs[:, 0], pairs[:, 1]] = True
+        values.append(overlap[ref_i, src_i].to(ref_f.dtype).mean())
+    return torch.stack(values)

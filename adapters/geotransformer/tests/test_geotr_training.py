@@ -234,7 +234,8 @@ def test_tiny_compare_end_to_end(scene_cache, tmp_path, monkeypatch):
         assert run["threshold"]["rule"] == "validation" and run["threshold"]["value"] is not None
         assert f"{run['label']} {run['threshold']['value']:g} (validation)" in table
     assert "RRE all pairs" in table and "RR@250" in table
-    assert set(record["paired"]["iMatcher"]) >= {"fmr", "ir", "ir@250", "rr", "rre", "rte", "ir_gtc"}
+    assert set(record["paired"]["iMatcher"]) >= {"pir", "fmr", "ir", "ir@250", "rr", "rre", "rte", "ir_gtc"}
+    assert "PIR" in table and all(0.0 <= r.summary["PIR"] <= 1.0 for r in result.results)
     assert (tmp_path / "cmp" / "plots" / "ir_vs_correspondences.png").exists()
     sample = result.results[0].samples[0]  # the picture pairs keep the dense correspondences of their own forward
     assert sample["match_src"].shape == sample["match_tgt"].shape and sample["match_src"].shape[1] == 3
@@ -314,6 +315,35 @@ def test_coarse_oracle_uses_gt_superpoints_in_evaluation():
     gt = set(map(tuple, out["gt_node_corr_indices"].tolist()))
     pred = list(zip(out["ref_node_corr_indices"].tolist(), out["src_node_corr_indices"].tolist()))
     assert pred and all(p in gt for p in pred)
+
+
+def test_coarse_precision_is_upstreams_pir():
+    """PIR: 1 on the GT superpoint pairs, 0 under a GT that moves the source away; one value per pair."""
+    ref, src, transform = _pair()
+    net = _model(None).eval()
+    geotr.patch(net, matcher="sinkhorn")
+    geotr.set_ground_truth(net, transform[None])
+    with torch.no_grad():
+        geotr.estimate(net, src[None], ref[None], coarse_oracle=True)  # the GT superpoint pairs
+    assert geotr.coarse_precision(net, transform[None]).tolist() == [1.0]
+    away = transform.clone()
+    away[:3, 3] += 100.0
+    assert geotr.coarse_precision(net, away[None]).tolist() == [0.0]
+    geotr.set_ground_truth(net, None)
+    with torch.no_grad():
+        geotr.estimate(net, src[None], ref[None])  # predicted pairs: the share of them that overlap
+    _, out = geotr.last_outputs(net)[0]
+    pir = float(geotr.coarse_precision(net, transform[None])[0])
+    ref_owner = torch.cdist(out["ref_points_f"], out["ref_points_c"]).argmin(1)
+    src_owner = torch.cdist(out["src_points_f"], out["src_points_c"]).argmin(1)
+    moved = src @ transform[:3, :3].T + transform[:3, 3]
+    moved_f = out["src_points_f"] @ transform[:3, :3].T + transform[:3, 3]
+    close = torch.cdist(out["ref_points_f"], moved_f) < net.matching_radius
+    expected = [bool(close[ref_owner == i][:, src_owner == j].any())
+                for i, j in zip(out["ref_node_corr_indices"].tolist(), out["src_node_corr_indices"].tolist())]
+    assert moved.shape == src.shape and pir == pytest.approx(sum(expected) / len(expected))
+    with pytest.raises(ValueError, match="T_gt"):
+        geotr.coarse_precision(net, transform.expand(2, 4, 4))
 
 
 def test_kitti_sizes_use_the_kitti_grid_and_street_scans():

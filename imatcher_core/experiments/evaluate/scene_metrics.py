@@ -7,13 +7,15 @@ Per pair (:func:`correspondence_metrics`, :func:`registration_metrics`):
 * FMR@n, IR@n, RR@n (n in 250/500/1000/2500/5000): the same with only the ``n`` highest-scoring correspondences
   (all when fewer), as upstream's ``--num_corr n``; RR@n with the pose the estimator gives from them (the model's
   own pose, ``lgr``, does not change with n: upstream's ``lgr`` reads the pose the model saved).
+* PIR (a coarse-to-fine model's adapter, ``coarse_precision``): the share of its superpoint correspondences whose
+  patches overlap under the GT, as upstream's coarse evaluation.
 * RR: 3DMatch ``RMSE < 0.2 m`` with the benchmark's RMSE from the pair's ``gt.info`` (or, without one, the mean
   distance between the source moved by the estimate and by the GT); KITTI ``RRE < 5 deg and RTE < 2 m``.
 
 Over pairs (:func:`scene_summary`), as upstream:
 
 * 3DMatch / 3DLoMatch: RR counts only the non-consecutive fragment pairs (``frag_id1 > frag_id0 + 1``;
-  ``counted``); FMR, IR, RR, RRE, RTE are means per scene, then the mean over the scenes; RRE / RTE (and their
+  ``counted``); PIR, FMR, IR, RR, RRE, RTE are means per scene, then the mean over the scenes; RRE / RTE (and their
   medians) over the *registered* counted pairs only. KITTI: means over all pairs, RRE / RTE over the registered.
 * Extra columns (ours): ``RR_pairs`` (RR per counted pair, not per scene), ``RRE_all`` / ``RTE_all`` (every pair,
   failures included), ``FMR_pairs`` / ``IR_pairs``; in the summary only, ``RR_all`` (every pair, consecutive
@@ -163,7 +165,7 @@ def scene_summary(kind: str, per_pair: dict[str, list[float]], budgets: Sequence
         kind: ``"3dmatch"`` or ``"kitti"``.
         per_pair: lists of equal length; ``scene`` (a group index), ``counted`` (0/1), ``ir``, ``fmr``, ``rr``,
             ``rre``, ``rte``, ``rmse``, ``num_corr``, ``time_ms``, ``fallback_pose`` and the ``@n`` keys; the
-            ``_gtc`` keys when present.
+            ``pir`` and the ``_gtc`` keys when present.
         budgets: the n of the ``@n`` keys.
 
     Returns:
@@ -199,6 +201,8 @@ def scene_summary(kind: str, per_pair: dict[str, list[float]], budgets: Sequence
         if f"ir@{b}" in t:
             out.update({f"IR@{b}": scene_mean(f"ir@{b}"), f"FMR@{b}": scene_mean(f"fmr@{b}"),
                         f"RR@{b}": scene_mean(f"rr@{b}", counted)})  # fmt: skip
+    if "pir" in t:  # upstream's coarse precision, averaged as IR
+        out.update({"PIR": scene_mean("pir"), "PIR_pairs": mean("pir")})
     if "ir_gtc" in t:
         out.update({"IR_gtc": mean("ir_gtc"), "FMR_gtc": mean("fmr_gtc"), "IR@250_gtc": mean("ir@250_gtc"),
                     "RRE_gtc": mean("rre_gtc")})  # fmt: skip
@@ -214,6 +218,7 @@ def scene_group_index(labels: list[Any]) -> tuple[list[float], list[str]]:
 
 #: ``table.md``'s columns for the scene kinds: ``(summary key, header, higher is better, format)``.
 SCENE_COLUMNS: list[tuple[str, str, bool | None, str]] = [
+    ("PIR", "PIR ↑", True, "{:.3f}"),
     ("FMR", "FMR ↑", True, "{:.3f}"),
     ("IR", "IR ↑", True, "{:.3f}"),
     ("IR@250", "IR@250 ↑", True, "{:.3f}"),

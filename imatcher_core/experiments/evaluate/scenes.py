@@ -11,6 +11,9 @@ Protocol (both arms of an A/B get exactly this):
 * Time: wall time of ``adapter.estimate`` per pair after one untimed warm-up pass. When the adapter offers
   ``evaluation_timing`` (its patch's own work beyond the model's: look-ups, input checks), that part is measured
   apart: ``lookup_ms``, left out of ``time_ms``.
+* When the adapter offers ``coarse_precision(net, T_gt)`` (a coarse-to-fine model), upstream's PIR of each pair:
+  the share of the superpoint correspondences of the forward whose patches overlap under the GT (``pir``,
+  summary ``PIR``), computed after the timed forward.
 * Ours, when the adapter declares ``SCENE_ORACLE_COARSE`` (a coarse-to-fine model): a second forward
   per pair with the GT superpoint pairs in place of the predicted ones (``estimate(..., coarse_oracle=True)``;
   the fine matcher still gets no GT) gives ``ir_gtc``, ``fmr_gtc``, ``ir@250_gtc`` and ``rre_gtc`` (summary
@@ -217,6 +220,9 @@ def _pair_record(net: nn.Module, adapter: ModuleType, batch: dict[str, Any], ind
     ref_c, src_c, scores = adapter.last_correspondences(net)[0]
     res = residuals(ref_c, src_c, gt)
     rec = correspondence_metrics(res, scores, opts.radius, opts.topk_counts)
+    precision = hook(adapter, "coarse_precision")
+    if precision is not None:  # a coarse-to-fine model: its superpoint matching's PIR, read before any other pass
+        rec["pir"] = float(precision(net, gt[None])[0])
     info = batch["info"][0].numpy() if "info" in batch else None
     T_est = _pose(opts, T_lgr, ref_c, src_c, scores, index)
     rec.update(registration_metrics(opts.kind, T_est, gt, src[0], info))
@@ -271,7 +277,9 @@ def _settings(adapter: ModuleType, opts: SceneEvalOptions, dev: torch.device, re
             "rre_rte": "means over the registered pairs (RRE_all / RTE_all: every pair)",
             "scenes": scenes, "estimator": None, "scene_estimator": est, "estimator_label": label,
             "ransac_iterations": int(opts.ransac_iterations) if est == "ransac" else None,
-            "selection": "S", "budget_ranking": "S", "oracle_coarse": oracle}  # fmt: skip
+            "selection": "S", "budget_ranking": "S", "oracle_coarse": oracle,
+            "pir": ("the share of the superpoint correspondences whose patches overlap under the GT"
+                    if records and "pir" in records[0] else None)}  # fmt: skip
 
 
 def _collate_one(items: list[dict[str, Any]]) -> dict[str, Any]:

@@ -44,7 +44,7 @@ PAIRED: dict[str, list[tuple[str, str, bool | None]]] = {
     "mvp": [*_PAIRED_IR, ("rre", "RRE (°)", False), ("rte", "RTE", False), ("l_rmse", "L_RMSE", False)],
 }
 _PAIRED_SCENE: list[tuple[str, str, bool | None]] = [
-    ("fmr", "FMR", True), ("ir", "IR", True),
+    ("pir", "PIR", True), ("fmr", "FMR", True), ("ir", "IR", True),
     *[(f"ir@{n}", f"IR@{n}", True) for n in (250, 500, 1000, 2500, 5000)],
     ("num_corr", "correspondences", None), ("rr", "RR", True), ("rre", "RRE (°)", False), ("rte", "RTE (m)", False),
     ("ir_gtc", "IR, GT patches", True), ("ir@250_gtc", "IR@250, GT patches", True),
