@@ -208,7 +208,7 @@ def test_compare_on_the_checkout_with_init_and_load_dir(standin_checkout, scenes
     saved = json.loads((tmp_path / "cmp" / "train" / "imatcher" / "config.json").read_text())
     assert saved["config"]["model_overrides"]["neighbor_limits"] == record["runs"][0]["config"]["model_overrides"][
         "neighbor_limits"]
-    assert set(record["paired"]["iMatcher"]) >= {"fmr", "ir", "ir@250", "rr", "rre", "rte", "ir_gtc"}
+    assert set(record["paired"]["iMatcher"]) >= {"pir", "fmr", "ir", "ir@250", "rr", "rre", "rte", "ir_gtc"}
     again = compare(base, out_dir=tmp_path / "again", load_dir=tmp_path / "cmp", plots=False)  # --load-dir
     assert all(r["source"].endswith("model.pt") for r in again.record["runs"])
     assert again.results[1].per_pair["ir"] == result.results[1].per_pair["ir"]

@@ -123,7 +123,8 @@ class GeoTransformer(nn.Module):
         points_f = data_dict["points"][lvl].detach()
         ref_points_c, src_points_c = points_c[:ref_length_c], points_c[ref_length_c:]
         ref_points_f, src_points_f = points_f[:ref_length_f], points_f[ref_length_f:]
-        output_dict.update(ref_points_f=ref_points_f, src_points_f=src_points_f)
+        output_dict.update(ref_points_c=ref_points_c, src_points_c=src_points_c, ref_points_f=ref_points_f,
+                           src_points_f=src_points_f)
 
         ref_node_masks, ref_node_knn_indices, ref_node_knn_masks = _partition(
             ref_points_f, ref_points_c, self.num_points_in_patch)
@@ -156,6 +157,7 @@ class GeoTransformer(nn.Module):
             if self.training:
                 ref_node_corr_indices, src_node_corr_indices, node_corr_scores = self.coarse_target(
                     gt_node_corr_indices, gt_node_corr_overlaps)
+            output_dict.update(ref_node_corr_indices=ref_node_corr_indices, src_node_corr_indices=src_node_corr_indices)
 
         ref_node_corr_knn_indices = ref_node_knn_indices[ref_node_corr_indices]
         src_node_corr_knn_indices = src_node_knn_indices[src_node_corr_indices]
