@@ -23,8 +23,8 @@ from dataclasses import replace
 
 import torch
 from imatcher_geotransformer.loss import overlap_circle_loss
-from imatcher_geotransformer.mini import MiniGeoTransformer, build_data_dict, node_overlaps, point_to_node_partition
-from imatcher_geotransformer.mini_backbone import knn, oriented_normals, ppf_histograms
+from imatcher_geotransformer.mini import MiniGeoTransformer, build_data_dict, superpoint_overlaps
+from imatcher_geotransformer.mini_backbone import oriented_normals, superpoint_histograms
 from imatcher_geotransformer.training import LOSSES, MODEL_CONFIGS, SIZES
 from torch.nn import functional as F
 
@@ -41,10 +41,8 @@ def _prepared(item, cfg):
     lvl = cfg.fine_level
     n_f, n_c = int(data["lengths"][lvl][0]), int(data["lengths"][-1][0])
     fine, coarse = data["points"][lvl], data["points"][-1]
-    ref_owner = point_to_node_partition(fine[:n_f], coarse[:n_c], 1)[0]
-    src_owner = point_to_node_partition(fine[n_f:], coarse[n_c:], 1)[0]
-    pairs, overlaps = node_overlaps(fine[:n_f], fine[n_f:], ref_owner, src_owner, n_c, coarse.shape[0] - n_c,
-                                    transform, cfg.ground_truth_matching_radius)  # fmt: skip
+    pairs, overlaps = superpoint_overlaps(fine[:n_f], fine[n_f:], coarse[:n_c], coarse[n_c:], transform,
+                                          cfg.ground_truth_matching_radius)  # fmt: skip
     return data, pairs, overlaps, n_c
 
 
@@ -74,10 +72,7 @@ def _mean_pir(net, prepared) -> float:
 def _descriptor(cfg, levels: list) -> torch.Tensor:
     """The square roots of the superpoints' PPF histograms of one cloud's levels (fine first)."""
     _, normals, _ = oriented_normals(levels[0], cfg.num_neighbors)
-    mean = F.normalize(normals[knn(levels[-1], levels[0], cfg.num_neighbors)].mean(1), dim=-1)
-    voxel = cfg.voxel_size * 2 ** (cfg.num_stages - 1)
-    radii = tuple(r * voxel for r in cfg.descriptor_radii)
-    return ppf_histograms(levels[-1], mean, levels[0], normals, radii, cfg.descriptor_bins).sqrt()
+    return superpoint_histograms(levels, normals, cfg).sqrt()
 
 
 @torch.no_grad()

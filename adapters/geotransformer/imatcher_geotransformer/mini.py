@@ -53,6 +53,7 @@ __all__ = [
     "grid_subsample",
     "node_overlaps",
     "point_to_node_partition",
+    "superpoint_overlaps",
 ]
 
 
@@ -194,6 +195,27 @@ def node_overlaps(ref_points: Tensor, src_points: Tensor, ref_owner: Tensor, src
     overlap = 0.5 * (ref_share + src_share)
     indices = (overlap > 0).nonzero()
     return indices, overlap[indices[:, 0], indices[:, 1]]
+
+
+def superpoint_overlaps(ref_points: Tensor, src_points: Tensor, ref_nodes: Tensor, src_nodes: Tensor,
+                        transform: Tensor, radius: float) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """:func:`node_overlaps` of two clouds' patches, each fine point owned by its nearest superpoint.
+
+    Args:
+        ref_points: :math:`(N, 3)` reference fine points.
+        src_points: :math:`(M, 3)` source fine points.
+        ref_nodes: :math:`(N_c, 3)` reference superpoints.
+        src_nodes: :math:`(M_c, 3)` source superpoints.
+        transform: :math:`(4, 4)` source -> reference.
+        radius: the GT matching radius.
+
+    Returns:
+        ``(indices (G, 2) long, overlaps (G,))`` as :func:`node_overlaps`.
+    """
+    ref_owner = point_to_node_partition(ref_points, ref_nodes, 1)[0]
+    src_owner = point_to_node_partition(src_points, src_nodes, 1)[0]
+    return node_overlaps(ref_points, src_points, ref_owner, src_owner, ref_nodes.shape[0], src_nodes.shape[0],
+                         transform, radius)  # fmt: skip
 
 
 class SuperPointMatching(nn.Module):

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-__all__ = ["MiniBackbone", "PairConv", "knn", "oriented_normals", "pair_features"]
+__all__ = ["MiniBackbone", "PairConv", "knn", "oriented_normals", "pair_features", "superpoint_histograms"]
 
 
 def knn(query: Tensor, support: Tensor, k: int) -> Tensor:
@@ -105,6 +105,26 @@ def ppf_histograms(centres: Tensor, centre_normals: Tensor, points: Tensor, norm
     return torch.cat(out, dim=1)
 
 
+@torch.no_grad()
+def superpoint_histograms(levels: list[Tensor], fine_normals: Tensor, config: Any) -> Tensor:
+    r"""The superpoints' descriptor: :func:`ppf_histograms` about the mean normal of their nearest fine points.
+
+    Args:
+        levels: one cloud's grid levels, fine first, the superpoints last (each :math:`(N_l, 3)`).
+        fine_normals: :math:`(N_0, 3)` unit normals of the fine points (:func:`oriented_normals`).
+        config: ``num_neighbors``, ``voxel_size``, ``num_stages``, ``descriptor_radii`` (in coarse voxels) and
+            ``descriptor_bins``.
+
+    Returns:
+        :math:`(N_{last}, 4 \cdot bins \cdot len(radii))`.
+    """
+    mean = fine_normals[knn(levels[-1], levels[0], config.num_neighbors)].mean(1)
+    mean = mean / mean.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    coarse_voxel = config.voxel_size * 2 ** (config.num_stages - 1)
+    return ppf_histograms(levels[-1], mean, levels[0], fine_normals,
+                          tuple(r * coarse_voxel for r in config.descriptor_radii), config.descriptor_bins)
+
+
 def mlp(dims: list[int]) -> nn.Sequential:
     """Linear layers of widths ``dims``, LayerNorm and ReLU between them."""
     layers: list[nn.Module] = []
@@ -171,12 +191,8 @@ class MiniBackbone(nn.Module):
             x = within(x, pair_features(pts, normals_c, pts, normals_c, idx_c, scale * 2), idx_c, x)
             feats.append(x)
             normals = normals_c
-        with torch.no_grad():  # the superpoints' descriptor, about the mean normal of their nearest fine points
-            mean = fine_normals[knn(levels[-1], levels[0], k)].mean(1)
-            mean = mean / mean.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-            coarse_voxel = cfg.voxel_size * 2 ** (cfg.num_stages - 1)
-            hist = ppf_histograms(levels[-1], mean, levels[0], fine_normals,
-                                  tuple(r * coarse_voxel for r in cfg.descriptor_radii), cfg.descriptor_bins)
+        hist = superpoint_histograms(levels, fine_normals, cfg)
+        with torch.no_grad():
             owners = [knn(levels[0], pts, 1)[:, 0] for pts in levels[1:]]
         feats[-1] = self.mix(feats[-1] + self.descriptor(hist))
         context = [f.detach()[o] for f, o in zip(feats[1:], owners)]  # L_m does not train the coarse branch

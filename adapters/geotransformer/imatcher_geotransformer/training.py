@@ -37,7 +37,7 @@ from imatcher_core.plugin.trainer import moved_source_l1_pose_loss
 
 from .adapter import ADAPTER
 from .loss import overlap_circle_loss, point_matching_loss
-from .mini import MiniConfig, MiniGeoTransformer, build_data_dict, node_overlaps, point_to_node_partition
+from .mini import MiniConfig, MiniGeoTransformer, build_data_dict, superpoint_overlaps
 from .records import last_outputs, remember_outputs
 from .upstream import (
     DEFAULT_EXPERIMENTS,
@@ -386,10 +386,7 @@ def coarse_precision(net: nn.Module, T_gt: Tensor) -> Tensor:
         if ref_i.numel() == 0:
             values.append(ref_f.new_zeros(()))
             continue
-        ref_owner = point_to_node_partition(ref_f, ref_c, 1)[0]
-        src_owner = point_to_node_partition(src_f, src_c, 1)[0]
-        pairs, _ = node_overlaps(ref_f, src_f, ref_owner, src_owner, ref_c.shape[0], src_c.shape[0],
-                                 T_gt[b].to(src_f), radius)  # fmt: skip
+        pairs, _ = superpoint_overlaps(ref_f, src_f, ref_c, src_c, T_gt[b].to(src_f), radius)
         overlap = torch.zeros(ref_c.shape[0], src_c.shape[0], dtype=torch.bool, device=ref_f.device)
         overlap[pairs[:, 0], pairs[:, 1]] = True
         values.append(overlap[ref_i, src_i].to(ref_f.dtype).mean())
