@@ -96,8 +96,9 @@ def _recorded(tmp_path, *, grid=None, rule="validation", seed=0, options=None, r
             for t in (grid or THRESHOLD_GRID)]
     opts = {"scene_point_limit": 2000, "scene_test_subset": "3DMatch", "eval_split": "test", "rooms": [8, 1, 3]}
     record = {"seed": seed, "data": {"spec": "synthetic-3dmatch", "options": {**opts, **(options or {})}},
-              "runs": [{"label": "Sinkhorn", "threshold": {"rule": rule, "rule_name": rule_name or RULE, "value": 0.2,
-                                                           "validation": rows}}]}  # fmt: skip
+              "runs": [{"label": "Sinkhorn", "config": {"model_overrides": {}},
+                        "threshold": {"rule": rule, "rule_name": rule_name or RULE, "value": 0.2,
+                                      "validation": rows}}]}  # fmt: skip
     (tmp_path / "results.json").write_text(json.dumps(record))
     return tmp_path
 
@@ -129,7 +130,7 @@ def test_a_recorded_validation_choice_is_reused_on_another_test_subset(tmp_path,
 
     folder = _recorded(tmp_path)
     current_data["options"] = _Options(scene_test_subset="3DLoMatch")  # another test split: the same validation
-    cfg = SimpleNamespace(seed=0, matcher="sinkhorn")
+    cfg = SimpleNamespace(seed=0, matcher="sinkhorn", model_overrides={})
     prev = thresholds.previous_choice(folder, "Sinkhorn", cfg)
     assert prev["value"] == 0.2 and prev["reused_from"] == str(folder / "results.json")
     assert thresholds.previous_choice(folder, "iMatcher", cfg) is None  # no such arm recorded
@@ -144,7 +145,7 @@ def test_a_recorded_validation_choice_is_reused_on_another_test_subset(tmp_path,
     assert note == "fine-matching confidence threshold: Sinkhorn 0.2 (validation, chosen before), "
 
 
-@pytest.mark.parametrize("change", ["points", "seed", "grid", "rule", "rule_name", "missing", "garbage"])
+@pytest.mark.parametrize("change", ["points", "seed", "model", "grid", "rule", "rule_name", "missing", "garbage"])
 def test_a_recorded_choice_is_not_reused_when_anything_it_depends_on_differs(tmp_path, current_data, change):
     from types import SimpleNamespace
 
@@ -159,7 +160,8 @@ def test_a_recorded_choice_is_not_reused_when_anything_it_depends_on_differs(tmp
         (folder / "results.json").unlink()
     if change == "garbage":
         (folder / "results.json").write_text("{not json")
-    cfg = SimpleNamespace(seed=1 if change == "seed" else 0, matcher="sinkhorn")
+    cfg = SimpleNamespace(seed=1 if change == "seed" else 0, matcher="sinkhorn",
+                          model_overrides={"acceptance_radius": 0.2} if change == "model" else {})  # fmt: skip
     assert previous_choice(folder, "Sinkhorn", cfg) is None
     assert previous_choice(None, "Sinkhorn", cfg) is None
 

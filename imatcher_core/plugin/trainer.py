@@ -131,6 +131,9 @@ OPTIONAL: dict[str, Hook] = {
                               "own overhead (ms) to: timed apart from the user's pipeline"),
     "coarse_precision": Hook(None, "coarse_precision(net, T_gt (B, 4, 4)) -> (B,): the last forward's superpoint "
                              "correspondences' PIR (a coarse-to-fine model; scene evaluation)"),
+    "EVALUATION_OVERRIDES": Hook((), "build_model options that only change the evaluation (e.g. a registration's "
+                                 "acceptance radius): a model.pt trained under other values loads as the same "
+                                 "network (--load-dir), with a notice"),
     "describe_model": Hook(None, "describe_model(preset, model_overrides) -> str: one line naming the model"),
     "overrides_from_data": Hook(None, "overrides_from_data(preset, model_overrides, train_set) -> dict: "
                                 "build_model options derived from the training data"),

@@ -30,6 +30,7 @@ from .loss import fine_gap_loss, nearest_gt_matches, overlap_circle_loss, point_
 from .mini import MiniConfig, MiniGeoTransformer, build_data_dict
 from .training import (
     DATA_KINDS,
+    EVALUATION_OVERRIDES,
     PRESETS,
     SCENE_ORACLE_COARSE,
     SIZES,
@@ -57,6 +58,7 @@ __all__ = [
     "DATA_KINDS",
     "DEFAULT_MAX_CHUNK_ELEMENTS",
     "DEFAULT_MAX_RECOMPUTE_ELEMENTS",
+    "EVALUATION_OVERRIDES",
     "MATCHERS",
     "PRESETS",
     "RUN_COMPAT",

@@ -53,6 +53,7 @@ from .upstream import (
 
 __all__ = [
     "DATA_KINDS",
+    "EVALUATION_OVERRIDES",
     "LOSSES",
     "MODEL_CONFIGS",
     "PRESETS",
@@ -75,6 +76,10 @@ __all__ = [
     "upstream_overrides",
 ]
 
+#: Model options only the evaluation reads (the local-to-global registration's): a trained ``model.pt`` is the same
+#: network under other values of them (``imatcher compare --load-dir`` re-evaluates it).
+EVALUATION_OVERRIDES = ("acceptance_radius", "confidence_threshold", "correspondence_threshold",
+                        "num_refinement_steps")
 #: The data kinds this adapter is evaluated on (scene-level metrics).
 DATA_KINDS = ("3dmatch", "kitti")
 #: The scene evaluation also runs the fine matching on the GT superpoint pairs (``estimate(coarse_oracle=True)``).
@@ -119,32 +124,34 @@ MODEL_CONFIGS: dict[str, MiniConfig] = {
                         num_targets=128, topk=2, acceptance_radius=0.6),
 }
 
-#: ``--size quick`` (a CPU A/B in minutes) and ``--size cpu`` (longer): the mini model on a 5 cm grid (fine level
-#: 10 cm, so L_m's radius and the GT superpoint radius are 0.1 m), small widths; with ``--preset kitti`` on
-#: upstream's KITTI grid (0.3 m, L_m radius 0.6 m) and the street scans of ``synthetic-kitti``.
+#: ``--size quick`` (a CPU A/B in minutes) and ``--size cpu`` (longer): the mini model on a 5 cm grid, twice
+#: upstream's 3DMatch voxel, so upstream's lengths at the fine level double with it: L_m's radius and the GT
+#: superpoint radius 0.1 m (upstream 0.05 m), the LGR's acceptance radius 0.2 m (upstream 0.1 m; at 0.1 m the
+#: validation RR of both arms was 0.46, at 0.2 m 0.62, seed 0); small widths. With ``--preset kitti`` on
+#: upstream's KITTI grid (0.3 m: L_m radius and acceptance radius 0.6 m, upstream's) and ``synthetic-kitti``.
 SIZES: dict[str, dict[str, dict[str, Any]]] = {
     "quick": {
         "train": {"epochs": 3, "batch_size": 1, "lr": 1e-3, "gap_threshold": 0.1,
-                  "model_overrides": {"voxel_size": 0.05, "ground_truth_matching_radius": 0.1, "hidden_dim": 32,
-                                      "output_dim": 32, "num_neighbors": 12, "num_blocks": 2,
+                  "model_overrides": {"voxel_size": 0.05, "ground_truth_matching_radius": 0.1, "acceptance_radius": 0.2,
+                                      "hidden_dim": 32, "output_dim": 32, "num_neighbors": 12, "num_blocks": 2,
                                       "num_points_in_patch": 24, "num_correspondences": 24, "num_targets": 48},
                   "matcher_config": {"feature_dim": 32, "k": 8}},
         "data": {"scene_point_limit": 2000, "synth_scene_rooms": (8, 1, 3), "synth_scene_fragments": 10},
         "presets": {"kitti": {  # street scans: upstream's KITTI grid (0.3 m, fine level 0.6 m), L_m radius 0.6 m
             "train": {"gap_threshold": 0.6, "model_overrides": {"voxel_size": 0.3, "ground_truth_matching_radius": 0.6,
-                                                                "num_points_in_patch": 32}},
+                                                                "acceptance_radius": 0.6, "num_points_in_patch": 32}},
             "data": {"scene_point_limit": 3000, "synth_scene_rooms": (2, 1, 1), "synth_scene_fragments": 12}}},
     },
     "cpu": {  # Adam 3e-4 (ours; upstream 1e-4): at 1e-3 the coarse stage's test PIR rose, then fell (0.32 -> 0.26)
         "train": {"epochs": 4, "batch_size": 1, "lr": 3e-4, "gap_threshold": 0.1,
-                  "model_overrides": {"voxel_size": 0.05, "ground_truth_matching_radius": 0.1, "hidden_dim": 64,
-                                      "output_dim": 64, "num_neighbors": 16, "num_blocks": 2,
+                  "model_overrides": {"voxel_size": 0.05, "ground_truth_matching_radius": 0.1, "acceptance_radius": 0.2,
+                                      "hidden_dim": 64, "output_dim": 64, "num_neighbors": 16, "num_blocks": 2,
                                       "num_points_in_patch": 32, "num_correspondences": 64, "num_targets": 64},
                   "matcher_config": {"feature_dim": 64, "k": 12}},
         "data": {"scene_point_limit": 4000, "synth_scene_rooms": (16, 2, 6), "synth_scene_fragments": 12},
         "presets": {"kitti": {
             "train": {"gap_threshold": 0.6, "model_overrides": {"voxel_size": 0.3, "ground_truth_matching_radius": 0.6,
-                                                                "num_points_in_patch": 64},
+                                                                "acceptance_radius": 0.6, "num_points_in_patch": 64},
                       "matcher_config": {"k": 16}},
             "data": {"scene_point_limit": 6000, "synth_scene_rooms": (4, 1, 2), "synth_scene_fragments": 16}}},
     },

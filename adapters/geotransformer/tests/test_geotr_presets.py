@@ -53,8 +53,21 @@ def test_paper_presets_are_upstreams_configs(preset):
 @pytest.mark.parametrize("size", sorted(SIZES))
 def test_cpu_sizes_keep_kittis_matching_settings_and_two_blocks(size):
     kitti = size_for_preset(SIZES[size], "kitti")["train"]["model_overrides"]
-    assert "topk" not in kitti and "acceptance_radius" not in kitti and "num_stages" not in kitti  # upstream's
+    assert "topk" not in kitti and "num_stages" not in kitti  # upstream's
+    assert kitti["acceptance_radius"] == UPSTREAM["kitti"]["fine_matching.acceptance_radius"]  # on upstream's grid
+    assert kitti["voxel_size"] == UPSTREAM["kitti"]["backbone.init_voxel_size"]
     assert kitti["num_blocks"] == 2  # ours: the CPU sizes are smaller than the paper's
+
+
+@pytest.mark.parametrize("size", sorted(SIZES))
+def test_cpu_sizes_scale_upstreams_fine_level_lengths_with_their_voxel(size):
+    # a coarser grid than upstream's 3DMatch one moves every fine point further from its true match: the GT
+    # superpoint radius and the registration's acceptance radius keep upstream's ratio to the voxel (at 2x the
+    # voxel and upstream's 0.1 m acceptance radius, the validation RR of both arms fell from 0.62 to 0.46)
+    rooms = size_for_preset(SIZES[size], "3dmatch")["train"]["model_overrides"]
+    scale = rooms["voxel_size"] / UPSTREAM["3dmatch"]["backbone.init_voxel_size"]
+    for key in ("fine_matching.acceptance_radius", "model.ground_truth_matching_radius"):
+        assert rooms[OURS[key]] == pytest.approx(scale * UPSTREAM["3dmatch"][key]), key
 
 
 def _upstream_value(text: str, key: str) -> float:

@@ -19,6 +19,7 @@ from typing import Any
 import torch
 
 from ...inference.pictures import plot_match_samples
+from ...plugin.trainer import hook
 from ..datasets.options import DataBundle
 from ..datasets.resolve import resolve_data
 from ..evaluate.breakdown import breakdown_record
@@ -84,7 +85,9 @@ def load_model(path: Path, cfg: TrainConfig, device: torch.device) -> tuple[torc
     saved = ckpt.get("config")
     if not isinstance(saved, dict):
         raise ValueError(f"--load-dir: {path} has no training configuration (not written by imatcher train)")
-    differs = config_differences(saved, cfg.to_dict(), MODEL_DEFINING)
+    evaluation_only = tuple(f"model_overrides.{name}: " for name in
+                            hook(load_adapter(cfg.adapter), "EVALUATION_OVERRIDES"))  # fmt: skip
+    differs = [d for d in config_differences(saved, cfg.to_dict(), MODEL_DEFINING) if not d.startswith(evaluation_only)]
     if differs:
         raise ValueError(f"--load-dir: {path} is another model than this compare's {cfg.matcher} arm "
                          f"({'; '.join(differs)}); rerun with the options it was trained with, or without --load-dir")

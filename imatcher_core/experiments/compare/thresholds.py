@@ -171,9 +171,14 @@ def _validation_set(cfg: Any) -> Any:
 _NOT_VALIDATION = ("scene_test_subset", "eval_split")
 
 
-def _validation_identity(spec: str, options: dict[str, Any], seed: int) -> str:
+def _validation_identity(spec: str, options: dict[str, Any], seed: int, model_overrides: dict[str, Any]) -> str:
+    """What a validation choice depends on beyond the model file: the data, the seed and the model's settings.
+
+    The model's evaluation-time settings (the registration's acceptance radius, ...) change the pairs registered.
+    """
     kept = {k: v for k, v in options.items() if k not in _NOT_VALIDATION}
-    return json.dumps({"spec": spec, "options": kept, "seed": int(seed)}, sort_keys=True, default=str)
+    return json.dumps({"spec": spec, "options": kept, "seed": int(seed), "model": model_overrides}, sort_keys=True,
+                      default=str)  # fmt: skip
 
 
 def previous_choice(load_dir: str | Path | None, label: str, cfg: Any) -> dict[str, Any] | None:
@@ -181,7 +186,7 @@ def previous_choice(load_dir: str | Path | None, label: str, cfg: Any) -> dict[s
 
     It holds for the arm's model loaded from that folder (the caller's check) when the record chose by
     ``validation`` under :data:`RULE` on :data:`THRESHOLD_GRID`, from the same validation data (data spec and
-    options but the test subset) and seed as ``cfg``'s.
+    options but the test subset), seed and model settings (``model_overrides``) as ``cfg``'s.
 
     Returns:
         The recorded ``threshold`` entry with ``reused_from`` added, or ``None`` (no folder, no record, or another
@@ -197,10 +202,12 @@ def previous_choice(load_dir: str | Path | None, label: str, cfg: Any) -> dict[s
         run = next(r for r in record.get("runs", []) if r.get("label") == label)
         th, data = run.get("threshold") or {}, record["data"]
         grid = [float(row["threshold"]) for row in th.get("validation") or []]
-        before = _validation_identity(data["spec"], data["options"], record["seed"])
-    except (OSError, ValueError, KeyError, TypeError, StopIteration):
+        before = _validation_identity(data["spec"], data["options"], record["seed"],
+                                      run["config"].get("model_overrides") or {})  # fmt: skip
+    except (OSError, ValueError, KeyError, TypeError, StopIteration, AttributeError):
         return None
-    now = _validation_identity(data_spec_for(cfg), data_options_for(cfg).to_dict(), cfg.seed)
+    now = _validation_identity(data_spec_for(cfg), data_options_for(cfg).to_dict(), cfg.seed,
+                               dict(getattr(cfg, "model_overrides", None) or {}))  # fmt: skip
     if th.get("rule") != "validation" or th.get("rule_name") != RULE or grid != list(THRESHOLD_GRID) or before != now:
         return None
     return {**th, "reused_from": str(path)}
