@@ -253,3 +253,21 @@ def test_ransac_with_four_point_hypotheses_on_street_scale_noise():
     assert torch.equal(ransac_pose(src[:3], ref[:3], sample=4), torch.eye(4, dtype=torch.float64))
     with pytest.raises(ValueError, match="sample"):
         ransac_pose(src, ref, sample=2)
+
+
+def test_paired_rr_counts_the_pairs_upstream_counts():
+    # 3DMatch's RR is upstream's on the non-consecutive fragment pairs: the paired difference leaves the consecutive
+    # ones out (here the new arm registers only those), while IR is paired on every pair
+    from imatcher_core.experiments.evaluate.objects import EvalResult
+    from imatcher_core.experiments.results.stats import paired_stats, seed_paired_stats
+
+    counted = [1.0] * 12 + [0.0] * 12
+    base = EvalResult(name="Sinkhorn", kind="3dmatch", summary={}, ir_vs_k={}, settings={},
+                      per_pair={"rr": [1.0] * 12 + [0.0] * 12, "ir": [0.1] * 24, "counted": counted})
+    new = EvalResult(name="iMatcher", kind="3dmatch", summary={}, ir_vs_k={}, settings={},
+                     per_pair={"rr": [1.0] * 24, "ir": [0.2] * 24, "counted": counted})  # fmt: skip
+    rr = paired_stats(base, new, "rr", True)
+    assert rr["pairs"] == 12 and rr["mean_diff"] == 0.0 and not rr["significant"]
+    ir = paired_stats(base, new, "ir", True)
+    assert ir["pairs"] == 24 and abs(ir["mean_diff"] - 0.1) < 1e-12
+    assert seed_paired_stats([base, base], [new, new], "rr", True)["pairs"] == 24  # 12 per seed

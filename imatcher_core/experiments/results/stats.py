@@ -19,6 +19,7 @@ import numpy as np
 from ..evaluate.objects import EvalResult
 
 __all__ = [
+    "COUNTED_ONLY",
     "MIN_PAIRS",
     "PAIRED",
     "by_name",
@@ -52,6 +53,9 @@ _PAIRED_SCENE: list[tuple[str, str, bool | None]] = [
 ]
 PAIRED["3dmatch"] = _PAIRED_SCENE
 PAIRED["kitti"] = _PAIRED_SCENE
+#: Per-pair values upstream's evaluator reads on its counted pairs only (``per_pair["counted"]``: 3DMatch's RR on
+#: the non-consecutive fragment pairs): their paired differences leave the other pairs out.
+COUNTED_ONLY = frozenset({"rr"})
 
 
 def seed_pair_bootstrap(diffs: Sequence[np.ndarray], n_boot: int = 2000, seed: int = 0) -> dict[str, float]:
@@ -106,12 +110,16 @@ def seed_pair_bootstrap(diffs: Sequence[np.ndarray], n_boot: int = 2000, seed: i
 
 
 def _paired_diffs(base: EvalResult, new: EvalResult, key: str) -> np.ndarray:
-    """``new - base`` per test pair, NaN where either is not finite."""
+    """``new - base`` per test pair, NaN where either is not finite (or, for :data:`COUNTED_ONLY`, not counted)."""
     a = np.asarray(base.per_pair[key], dtype=np.float64)
     b = np.asarray(new.per_pair[key], dtype=np.float64)
     if a.shape != b.shape:
         raise ValueError(f"{new.name!r} and {base.name!r} have {len(b)} and {len(a)} pairs of {key!r}: not paired")
-    return np.where(np.isfinite(a) & np.isfinite(b), b - a, np.nan)
+    keep = np.isfinite(a) & np.isfinite(b)
+    counted = base.per_pair.get("counted")
+    if key in COUNTED_ONLY and counted is not None and len(counted) == len(a):
+        keep &= np.asarray(counted, dtype=np.float64) > 0
+    return np.where(keep, b - a, np.nan)
 
 
 def _shares(d: np.ndarray, higher_is_better: bool | None) -> tuple[float, float]:
