@@ -70,6 +70,14 @@ def _picture_indices(n: int, count: int = 3) -> list[int]:
     return sorted({round(i * (n - 1) / max(count - 1, 1)) for i in range(min(count, n))})
 
 
+def _network_config(config: dict[str, Any], evaluation_only: set[str]) -> dict[str, Any]:
+    """``config`` without the ``model_overrides`` only the evaluation reads (the adapter's ``EVALUATION_OVERRIDES``)."""
+    overrides = config.get("model_overrides")
+    if not isinstance(overrides, dict):
+        return config
+    return {**config, "model_overrides": {k: v for k, v in overrides.items() if k not in evaluation_only}}
+
+
 def load_model(path: Path, cfg: TrainConfig, device: torch.device) -> tuple[torch.nn.Module, str | None]:
     """The model of ``path`` (a ``model.pt`` of a compare's ``train/<variant>/``) for the variant ``cfg``.
 
@@ -85,9 +93,9 @@ def load_model(path: Path, cfg: TrainConfig, device: torch.device) -> tuple[torc
     saved = ckpt.get("config")
     if not isinstance(saved, dict):
         raise ValueError(f"--load-dir: {path} has no training configuration (not written by imatcher train)")
-    evaluation_only = tuple(f"model_overrides.{name}: " for name in
-                            hook(load_adapter(cfg.adapter), "EVALUATION_OVERRIDES"))  # fmt: skip
-    differs = [d for d in config_differences(saved, cfg.to_dict(), MODEL_DEFINING) if not d.startswith(evaluation_only)]
+    evaluation_only = set(hook(load_adapter(cfg.adapter), "EVALUATION_OVERRIDES"))
+    differs = config_differences(_network_config(saved, evaluation_only),
+                                 _network_config(cfg.to_dict(), evaluation_only), MODEL_DEFINING)  # fmt: skip
     if differs:
         raise ValueError(f"--load-dir: {path} is another model than this compare's {cfg.matcher} arm "
                          f"({'; '.join(differs)}); rerun with the options it was trained with, or without --load-dir")

@@ -206,8 +206,7 @@ def previous_choice(load_dir: str | Path | None, label: str, cfg: Any) -> dict[s
                                       run["config"].get("model_overrides") or {})  # fmt: skip
     except (OSError, ValueError, KeyError, TypeError, StopIteration, AttributeError):
         return None
-    now = _validation_identity(data_spec_for(cfg), data_options_for(cfg).to_dict(), cfg.seed,
-                               dict(getattr(cfg, "model_overrides", None) or {}))  # fmt: skip
+    now = _validation_identity(data_spec_for(cfg), data_options_for(cfg).to_dict(), cfg.seed, cfg.model_overrides)
     if th.get("rule") != "validation" or th.get("rule_name") != RULE or grid != list(THRESHOLD_GRID) or before != now:
         return None
     return {**th, "reused_from": str(path)}

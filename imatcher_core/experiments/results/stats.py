@@ -117,7 +117,7 @@ def _paired_diffs(base: EvalResult, new: EvalResult, key: str) -> np.ndarray:
         raise ValueError(f"{new.name!r} and {base.name!r} have {len(b)} and {len(a)} pairs of {key!r}: not paired")
     keep = np.isfinite(a) & np.isfinite(b)
     counted = base.per_pair.get("counted")
-    if key in COUNTED_ONLY and counted is not None and len(counted) == len(a):
+    if key in COUNTED_ONLY and counted is not None:
         keep &= np.asarray(counted, dtype=np.float64) > 0
     return np.where(keep, b - a, np.nan)
 
